@@ -1,0 +1,734 @@
+"""One case of jaxchute: frozen dataclasses, TOML loading, overrides and validation.
+
+A config is a TOML file with the sections of ``docs/interface.md``::
+
+    cfg = load_config("configs/small.toml", overrides=["run.precision=float64"])
+    cfg.run.dt, cfg.species[-1].diameter, rayleigh_time(cfg)
+    text = config_to_toml(cfg)            # fully resolved, enough to rerun the case
+
+Every key has a default (the seed study's case, ``jaxchute/data/paper.toml``), so an empty
+file, ``config_from_dict({})`` and ``Config()`` are all the paper case.  Loading is driven by
+one table, :data:`SCHEMA` (section -> key -> kind, check, unit); the few checks that involve
+several keys are the functions in :data:`_CROSS_CHECKS`.  Bad input raises
+:class:`ConfigError` with one line that names the dotted key, the value and what is allowed.
+Nothing is ever clamped silently.
+
+Only the standard library is used here, so that the command line can report a bad config
+before it imports jax.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import os
+import re
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis",
+    "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
+    "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
+    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of",
+]
+
+DT_FRACTION = 0.2
+"""The largest allowed ``run.dt`` as a fraction of the Rayleigh time of the smallest species."""
+
+MASS_FRACTION_TOLERANCE = 1e-6
+"""How far the species' mass fractions may sum away from 1."""
+
+
+class ConfigError(ValueError):
+    """A bad config: the message (one line) names the key, the value and what is allowed."""
+
+
+# --------------------------------------------------------------------------------------------
+# The dataclasses.  Their defaults are the seed study's case (docs/interface.md).
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Material:
+    """Particle-particle material (paper Table I)."""
+    youngs_modulus: float = 5e6     # Pa
+    poisson_ratio: float = 0.45
+    restitution: float = 0.9
+    friction: float = 0.3
+    density: float = 2500.0         # kg/m^3
+
+
+@dataclass(frozen=True)
+class Wall:
+    """Particle-wall properties; in a file, every key left out takes [material]'s value."""
+    youngs_modulus: float = 5e6     # Pa
+    poisson_ratio: float = 0.45
+    restitution: float = 0.9
+    friction: float = 0.3
+
+
+@dataclass(frozen=True)
+class Species:
+    """One particle species; the last one listed is "large" for phi_large."""
+    name: str
+    diameter: float                 # m
+    mass_fraction: float
+
+
+@dataclass(frozen=True)
+class Chute:
+    length: float = 1.3             # m, exit at z = length
+    radius: float = 0.025           # m, half-pipe radius
+    angle_deg: float = 30.0         # deg, default angle; commands may override
+    insertion_z: float = 0.3        # m, the insertion face is the plane z = insertion_z
+
+
+@dataclass(frozen=True)
+class Insertion:
+    n_particles: int = 2000
+    mass_rate: float = 0.1                                  # kg/s
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.1)  # m/s
+    face_x: tuple[float, float] = (-0.021, 0.021)           # m
+    face_y: tuple[float, float] = (-0.010, 0.030)           # m
+    seed: int = 0
+    replay: str = ""                # a CSV of release times, positions, diameters ("" = none)
+
+
+@dataclass(frozen=True)
+class Run:
+    dt: float = 1e-5                # s
+    t_end: float = 4.0              # s, upper bound; a run ends early once all have left
+    record_every: int = 1000        # steps between recorded series samples
+    snapshot_every: int = 0         # steps between particle snapshots (0: none)
+    precision: str = "float32"      # or "float64"
+
+
+@dataclass(frozen=True)
+class Analysis:
+    bin_width: float = 0.05         # s, exit-time bins for phi and S
+    smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
+
+
+DEFAULT_SPECIES = (
+    Species(name="small", diameter=0.002, mass_fraction=0.3),
+    Species(name="large", diameter=0.003, mass_fraction=0.7),
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
+    material: Material = field(default_factory=Material)
+    wall: Wall = field(default_factory=Wall)
+    species: tuple[Species, ...] = DEFAULT_SPECIES
+    chute: Chute = field(default_factory=Chute)
+    insertion: Insertion = field(default_factory=Insertion)
+    run: Run = field(default_factory=Run)
+    analysis: Analysis = field(default_factory=Analysis)
+
+
+# --------------------------------------------------------------------------------------------
+# Value kinds (the type of a key) and checks (its allowed range).
+# --------------------------------------------------------------------------------------------
+
+def _is_number(v: Any) -> bool:
+    """int or float, never bool (numpy numbers count too)."""
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
+def _is_integer(v: Any) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool) and type(v).__name__ != "bool_"
+
+
+@dataclass(frozen=True)
+class Kind:
+    """How a raw TOML value becomes a typed one; ``convert`` returns None for a wrong type."""
+    description: str
+    convert: Callable[[Any], Any]
+
+
+def _to_float(v):
+    return float(v) if _is_number(v) else None
+
+
+def _to_int(v):
+    return int(v) if _is_integer(v) else None
+
+
+def _to_str(v):
+    return v if isinstance(v, str) else None
+
+
+def _to_floats(n):
+    def convert(v):
+        if isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v):
+            return tuple(float(x) for x in v)
+        return None
+    return convert
+
+
+REAL = Kind("a number (int or float)", _to_float)
+INT = Kind("an integer", _to_int)
+STR = Kind("a string", _to_str)
+VEC3 = Kind("a list of 3 numbers [x, y, z]", _to_floats(3))
+PAIR = Kind("a list of 2 numbers [lo, hi]", _to_floats(2))
+
+
+def _num(x) -> str:
+    return repr(x) if isinstance(x, float) else str(x)
+
+
+@dataclass(frozen=True)
+class Range:
+    """lo < x (or <=) and x < hi (or <=); None: unbounded."""
+    lo: float | None = None
+    hi: float | None = None
+    lo_inclusive: bool = False
+    hi_inclusive: bool = False
+
+    def ok(self, v) -> bool:  # written so that NaN fails
+        lo_ok = self.lo is None or (v >= self.lo if self.lo_inclusive else v > self.lo)
+        hi_ok = self.hi is None or (v <= self.hi if self.hi_inclusive else v < self.hi)
+        return bool(lo_ok and hi_ok)
+
+    def allowed(self, name: str) -> str:
+        lo_op = "<=" if self.lo_inclusive else "<"
+        hi_op = "<=" if self.hi_inclusive else "<"
+        if self.hi is None:
+            return f"{name} {'>=' if self.lo_inclusive else '>'} {_num(self.lo)}"
+        if self.lo is None:
+            return f"{name} {hi_op} {_num(self.hi)}"
+        return f"{_num(self.lo)} {lo_op} {name} {hi_op} {_num(self.hi)}"
+
+
+@dataclass(frozen=True)
+class OneOf:
+    values: tuple
+
+    def ok(self, v) -> bool:
+        return v in self.values
+
+    def allowed(self, name: str) -> str:
+        return f"{name} one of " + ", ".join(_toml_value(x) for x in self.values)
+
+
+@dataclass(frozen=True)
+class NonEmpty:
+    def ok(self, v) -> bool:
+        return bool(v.strip())
+
+    def allowed(self, name: str) -> str:
+        return f"{name} a non-empty string"
+
+
+@dataclass(frozen=True)
+class Increasing:
+    def ok(self, v) -> bool:
+        return v[0] < v[1]
+
+    def allowed(self, name: str) -> str:
+        return f"{name} = [lo, hi] with lo < hi"
+
+
+POSITIVE = Range(lo=0)
+NON_NEGATIVE = Range(lo=0, lo_inclusive=True)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """One key: its kind, the check of its value (None: any) and its unit (for comments)."""
+    kind: Kind
+    check: Any = None
+    unit: str = ""
+
+
+_CONTACT = {
+    "youngs_modulus": Spec(REAL, POSITIVE, "Pa"),
+    "poisson_ratio": Spec(REAL, Range(0, 0.5, lo_inclusive=True)),
+    "restitution": Spec(REAL, Range(0, 1, hi_inclusive=True)),
+    "friction": Spec(REAL, NON_NEGATIVE),
+}
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    "material": {**_CONTACT, "density": Spec(REAL, POSITIVE, "kg/m^3")},
+    "wall": dict(_CONTACT),
+    "species": {  # an array of tables; every key is required in each entry
+        "name": Spec(STR, NonEmpty()),
+        "diameter": Spec(REAL, POSITIVE, "m"),
+        "mass_fraction": Spec(REAL, Range(0, 1, hi_inclusive=True)),
+    },
+    "chute": {
+        "length": Spec(REAL, POSITIVE, "m"),
+        "radius": Spec(REAL, POSITIVE, "m"),
+        "angle_deg": Spec(REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg"),
+        "insertion_z": Spec(REAL, POSITIVE, "m"),  # and < length: see _CROSS_CHECKS
+    },
+    "insertion": {
+        "n_particles": Spec(INT, Range(lo=1, lo_inclusive=True)),
+        "mass_rate": Spec(REAL, POSITIVE, "kg/s"),
+        "velocity": Spec(VEC3, None, "m/s"),
+        "face_x": Spec(PAIR, Increasing(), "m"),
+        "face_y": Spec(PAIR, Increasing(), "m"),
+        "seed": Spec(INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True)),
+        "replay": Spec(STR),  # "" or an existing file: see config_from_dict
+    },
+    "run": {
+        "dt": Spec(REAL, POSITIVE, "s"),
+        "t_end": Spec(REAL, POSITIVE, "s"),
+        "record_every": Spec(INT, Range(lo=1, lo_inclusive=True), "steps"),
+        "snapshot_every": Spec(INT, NON_NEGATIVE, "steps"),
+        "precision": Spec(STR, OneOf(("float32", "float64"))),
+    },
+    "analysis": {
+        "bin_width": Spec(REAL, POSITIVE, "s"),
+        "smoothing": Spec(REAL, POSITIVE, "s"),
+    },
+}
+
+_CLASSES = {
+    "material": Material, "wall": Wall, "species": Species, "chute": Chute,
+    "insertion": Insertion, "run": Run, "analysis": Analysis,
+}
+SECTIONS = tuple(SCHEMA)
+
+
+# --------------------------------------------------------------------------------------------
+# Formatting values for messages and for TOML output.
+# --------------------------------------------------------------------------------------------
+
+_BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f",
+            "\r": "\\r"}
+
+
+def _toml_string(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch in _ESCAPES:
+            out.append(_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04x}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_key(k: str) -> str:
+    return k if _BARE_KEY.match(k) else _toml_string(k)
+
+
+def _toml_value(v: Any) -> str:
+    """A value in TOML syntax (also how values are shown in error messages)."""
+    if isinstance(v, bool) or type(v).__name__ == "bool_":
+        return "true" if v else "false"
+    if _is_integer(v):
+        return str(int(v))
+    if _is_number(v):
+        return repr(float(v))  # repr round-trips; 'inf', '-inf', 'nan' are TOML too
+    if isinstance(v, str):
+        return _toml_string(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return _toml_value(dataclasses.asdict(v))
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def _show(v: Any) -> str:
+    try:
+        return _toml_value(v)
+    except TypeError:
+        return repr(v)
+
+
+def _type_name(v: Any) -> str:
+    if isinstance(v, Mapping):
+        return "table"
+    if isinstance(v, (list, tuple)):
+        return "array"
+    return {"bool": "boolean", "str": "string", "int": "integer"}.get(type(v).__name__,
+                                                                        type(v).__name__)
+
+
+# --------------------------------------------------------------------------------------------
+# Loading.
+# --------------------------------------------------------------------------------------------
+
+def _convert(key: str, raw: Any, spec: Spec) -> Any:
+    value = spec.kind.convert(raw)
+    name = key.rsplit(".", 1)[-1]
+    if value is None:
+        raise ConfigError(f"{key} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+                          f"allowed: {spec.kind.description}")
+    floats = (value,) if isinstance(value, float) else value if isinstance(value, tuple) else ()
+    if not all(math.isfinite(x) for x in floats):
+        allowed = spec.check.allowed(name) if spec.check else spec.kind.description
+        raise ConfigError(f"{key} = {_show(raw)} is not finite; allowed: finite values, {allowed}")
+    if spec.check is not None and not spec.check.ok(value):
+        raise ConfigError(f"{key} = {_show(raw)} is out of range; allowed: {spec.check.allowed(name)}")
+    return value
+
+
+def _table(section: str, raw: Any, where: str) -> Mapping:
+    if not isinstance(raw, Mapping):
+        raise ConfigError(f"{where} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+                          f"allowed: a table [{section}] of keys " + ", ".join(SCHEMA[section]))
+    return raw
+
+
+def _reject_unknown(section: str, raw: Mapping, where: str, header: str) -> None:
+    for key in raw:
+        if key not in SCHEMA[section]:
+            raise ConfigError(f"unknown key {where}.{key} = {_show(raw[key])}; allowed keys in "
+                              f"{header}: " + ", ".join(SCHEMA[section]))
+
+
+def _load_section(section: str, raw: Any, defaults: Mapping[str, Any]) -> dict[str, Any]:
+    """Typed, checked values of one [section]; keys left out take ``defaults``."""
+    raw = _table(section, raw, section)
+    _reject_unknown(section, raw, section, f"[{section}]")
+    return {key: _convert(f"{section}.{key}", raw.get(key, defaults[key]), spec)
+            for key, spec in SCHEMA[section].items()}
+
+
+def _defaults(cls) -> dict[str, Any]:
+    return {f.name: f.default for f in dataclasses.fields(cls)}
+
+
+def _load_species(raw: Any) -> tuple[Species, ...]:
+    keys = ", ".join(SCHEMA["species"])
+    if not isinstance(raw, (list, tuple)):
+        raise ConfigError(f"species = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+                          f"allowed: an array of tables [[species]] with keys {keys}")
+    if not raw:
+        raise ConfigError(f"species = []: no species; allowed: at least one [[species]] "
+                          f"with keys {keys}")
+    out = []
+    for i, entry in enumerate(raw):
+        where = f"species.{i}"
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{where} = {_show(entry)} has the wrong type "
+                              f"({_type_name(entry)}); allowed: a table with keys {keys}")
+        _reject_unknown("species", entry, where, "[[species]]")
+        for key in SCHEMA["species"]:
+            if key not in entry:
+                raise ConfigError(f"{where}.{key} is missing; allowed: each [[species]] "
+                                  f"needs all of {keys}")
+        out.append(Species(**{k: _convert(f"{where}.{k}", entry[k], spec)
+                              for k, spec in SCHEMA["species"].items()}))
+    names = [s.name for s in out]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ConfigError(f"species.{i}.name = {_show(name)} repeats species."
+                              f"{names.index(name)}.name; allowed: unique species names")
+    return tuple(out)
+
+
+def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None,
+                     check_files: bool = True) -> Config:
+    """The validated :class:`Config` of a TOML-like dict (as ``tomllib`` gives it).
+
+    Missing sections and keys take the paper case's defaults; missing [wall] keys take
+    [material]'s values.  A relative ``insertion.replay`` is resolved against ``base_dir``
+    (default: the current directory) and stored as an absolute path; with ``check_files``
+    it must exist.
+    """
+    if not isinstance(d, Mapping):
+        raise ConfigError(f"config = {_show(d)} has the wrong type ({_type_name(d)}); "
+                          f"allowed: a table of sections " + ", ".join(SECTIONS))
+    for section in d:
+        if section not in SCHEMA:
+            raise ConfigError(f"unknown section {section} = {_show(d[section])}; "
+                              f"allowed sections: " + ", ".join(SECTIONS))
+    material = _load_section("material", d.get("material", {}), _defaults(Material))
+    wall = _load_section("wall", d.get("wall", {}), material)
+    sections = {name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
+                for name in ("chute", "insertion", "run", "analysis")}
+    species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
+
+    replay = sections["insertion"].replay
+    if replay:
+        path = Path(replay).expanduser()
+        if not path.is_absolute():
+            path = Path(base_dir if base_dir is not None else os.getcwd()) / path
+        path = Path(os.path.abspath(path))
+        if check_files and not path.is_file():
+            raise ConfigError(f"insertion.replay = {_show(replay)}: no such file ({path}); "
+                              f"allowed: \"\" (no replay) or an existing CSV file")
+        sections["insertion"] = dataclasses.replace(sections["insertion"], replay=str(path))
+
+    cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **sections)
+    for check in _CROSS_CHECKS:
+        check(cfg)
+    return cfg
+
+
+# --------------------------------------------------------------------------------------------
+# Checks that involve several keys.
+# --------------------------------------------------------------------------------------------
+
+def rayleigh_time_of(radius: float, youngs_modulus: float, poisson_ratio: float,
+                     density: float) -> float:
+    """t_R = pi r sqrt(rho / G) / (0.1631 nu + 0.8766), G = E / (2 (1 + nu))  [s]."""
+    shear_modulus = youngs_modulus / (2.0 * (1.0 + poisson_ratio))
+    return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
+
+
+def rayleigh_time(cfg: Config) -> float:
+    """The Rayleigh time of the smallest species, with [material]'s properties [s]."""
+    m = cfg.material
+    r = min(s.diameter for s in cfg.species) / 2.0
+    return rayleigh_time_of(r, m.youngs_modulus, m.poisson_ratio, m.density)
+
+
+def _check_mass_fractions(cfg: Config) -> None:
+    total = math.fsum(s.mass_fraction for s in cfg.species)
+    if abs(total - 1.0) > MASS_FRACTION_TOLERANCE:
+        terms = " + ".join(f"{_num(s.mass_fraction)} ({s.name})" for s in cfg.species)
+        raise ConfigError(f"species.*.mass_fraction = {terms} = {total:.9g} does not sum to 1; "
+                          f"allowed: a sum of 1 within {MASS_FRACTION_TOLERANCE:g}")
+
+
+def _check_time_step(cfg: Config) -> None:
+    t_r = rayleigh_time(cfg)
+    if not cfg.run.dt <= DT_FRACTION * t_r:
+        smallest = min(cfg.species, key=lambda s: s.diameter)
+        raise ConfigError(
+            f"run.dt = {_num(cfg.run.dt)} s is too large for the contact stiffness; allowed: "
+            f"run.dt <= {DT_FRACTION} * t_R = {DT_FRACTION * t_r:.4g} s, where t_R = {t_r:.4g} s "
+            f"is the Rayleigh time of the smallest species ({smallest.name!r}, diameter "
+            f"{_num(smallest.diameter)} m; E = {_num(cfg.material.youngs_modulus)} Pa, "
+            f"nu = {_num(cfg.material.poisson_ratio)}, density = {_num(cfg.material.density)} kg/m^3)")
+
+
+def _check_chute_width(cfg: Config) -> None:
+    i, largest = max(enumerate(cfg.species), key=lambda t: t[1].diameter)
+    if not largest.diameter < cfg.chute.radius:
+        raise ConfigError(
+            f"chute.radius = {_num(cfg.chute.radius)} m is too narrow for species.{i}.diameter = "
+            f"{_num(largest.diameter)} m ({largest.name!r}); allowed: the largest diameter "
+            f"< chute.radius")
+
+
+def _check_insertion_z(cfg: Config) -> None:
+    if not cfg.chute.insertion_z < cfg.chute.length:
+        raise ConfigError(f"chute.insertion_z = {_num(cfg.chute.insertion_z)} m is not inside "
+                          f"the chute; allowed: 0 < insertion_z < chute.length = "
+                          f"{_num(cfg.chute.length)} m")
+
+
+def _check_face(cfg: Config) -> None:
+    r = cfg.chute.radius
+    (x_lo, x_hi), (y_lo, _) = cfg.insertion.face_x, cfg.insertion.face_y
+    if not (-r <= x_lo and x_hi <= r):
+        raise ConfigError(f"insertion.face_x = {_show(cfg.insertion.face_x)} m is not inside the "
+                          f"chute's cross-section; allowed: within [-chute.radius, chute.radius]"
+                          f" = [{_num(-r)}, {_num(r)}]")
+    if not -r <= y_lo:
+        raise ConfigError(f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
+                          f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}")
+
+
+_CROSS_CHECKS = (_check_mass_fractions, _check_chute_width, _check_time_step,
+                 _check_insertion_z, _check_face)
+
+
+# --------------------------------------------------------------------------------------------
+# Overrides ("section.key=value") and files.
+# --------------------------------------------------------------------------------------------
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``"section.key=value"`` -> (["section", "key"], value).
+
+    The value is TOML (``2e-5``, ``"float64"``, ``[0, 0, 0.2]``); a value that is not TOML
+    and does not start with a quote or bracket is taken as a bare string (``float64``).
+    """
+    key, eq, raw = text.partition("=")
+    key, raw = key.strip(), raw.strip()
+    if not eq or not key:
+        raise ConfigError(f"--set {text!r} is not an override; allowed: section.key=value, "
+                          f"e.g. run.dt=2e-5 or run.precision=\"float64\"")
+    try:
+        parsed = tomllib.loads(f"v = {raw}")
+        if set(parsed) != {"v"}:
+            raise tomllib.TOMLDecodeError("more than one value")
+        value = parsed["v"]
+    except tomllib.TOMLDecodeError as e:
+        if raw and raw[0] in "\"'[{" or "\n" in raw:
+            raise ConfigError(f"--set {key}={raw} is not a valid TOML value ({e}); allowed: "
+                              f"TOML values such as 2e-5, \"float64\", [0.0, 0.0, 0.2]") from None
+        value = raw  # a bare word: a string
+    return [p.strip() for p in key.split(".")], value
+
+
+def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """A copy of the raw dict ``d`` with ``"section.key=value"`` overrides applied.
+
+    Tables: ``section.key=v``.  Species: ``species.N.key=v`` (N an index or a species name)
+    or ``species=[{name = "a", diameter = 0.002, mass_fraction = 1.0}]`` to replace them all.
+    A relative ``insertion.replay`` is taken relative to the current directory.
+    """
+    import copy
+
+    if isinstance(overrides, str):
+        overrides = (overrides,)
+    out = copy.deepcopy(dict(d))
+    for text in overrides:
+        path, value = parse_override(text)
+        section, where = path[0], ".".join(path)
+        if section not in SCHEMA:
+            raise ConfigError(f"unknown section {where} (in --set {text}); allowed sections: "
+                              + ", ".join(SECTIONS))
+        if section == "species":
+            _override_species(out, path, value, text)
+            continue
+        if len(path) == 1 and isinstance(value, Mapping):
+            items = dict(value)
+        elif len(path) == 2:
+            items = {path[1]: value}
+        else:
+            raise ConfigError(f"--set {text}: {where} is not a key; allowed: {section}.KEY=value "
+                              f"with KEY one of " + ", ".join(SCHEMA[section]))
+        if section == "insertion" and isinstance(items.get("replay"), str) and items["replay"]:
+            items["replay"] = os.path.abspath(os.path.expanduser(items["replay"]))
+        table = out.setdefault(section, {})
+        _table(section, table, section)
+        table.update(items)
+    return out
+
+
+def _override_species(out: dict, path: list[str], value: Any, text: str) -> None:
+    if len(path) == 1:
+        out["species"] = value
+        return
+    if len(path) != 3:
+        raise ConfigError(f"--set {text}: allowed: species.N.KEY=value (N an index or a name, "
+                          f"KEY one of {', '.join(SCHEMA['species'])}) or species=[...]")
+    species = out.get("species")
+    if species is None:
+        species = out["species"] = [dataclasses.asdict(s) for s in DEFAULT_SPECIES]
+    if not isinstance(species, list) or not all(isinstance(s, Mapping) for s in species):
+        _load_species(species)  # raises the type error
+    names = [s.get("name") for s in species]
+    selector = path[1]
+    if selector.isdigit() and int(selector) < len(species):
+        index = int(selector)
+    elif selector in names:
+        index = names.index(selector)
+    else:
+        listing = ", ".join(f"{i} ({n})" for i, n in enumerate(names))
+        raise ConfigError(f"--set {text}: no species {selector!r}; allowed: an index or a name "
+                          f"of {listing}")
+    species[index][path[2]] = value
+
+
+def _read_toml(text: str, source: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{source}: not valid TOML: {e}") from None
+
+
+def _packaged_default() -> str:
+    """The text of jaxchute/data/paper.toml, from the installed package."""
+    try:
+        return resources.files("jaxchute").joinpath("data/paper.toml").read_text(encoding="utf-8")
+    except (NotADirectoryError, TypeError, ModuleNotFoundError):
+        # importlib.resources cannot read a namespace package through some editable-install
+        # finders (no jaxchute/__init__.py yet); the file sits beside this module anyway.
+        return (Path(__file__).parent / "data" / "paper.toml").read_text(encoding="utf-8")
+
+
+def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] = ()) -> Config:
+    """Load a config file (None: the packaged paper case) and apply ``--set`` overrides.
+
+    A relative ``insertion.replay`` in the file is resolved against the file's directory.
+    """
+    if path is None:
+        text = _packaged_default()
+        source, base_dir = "jaxchute/data/paper.toml", None
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+            raise ConfigError(f"config file {os.fspath(path)}: cannot read it ({reason}); "
+                              f"allowed: a readable TOML file") from None
+        source, base_dir = os.fspath(path), p.resolve().parent
+    raw = apply_overrides(_read_toml(text, source), overrides)
+    return config_from_dict(raw, base_dir=base_dir)
+
+
+# --------------------------------------------------------------------------------------------
+# Writing, and small conveniences.
+# --------------------------------------------------------------------------------------------
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """A plain dict (tables, lists, str, int, float) that ``config_from_dict`` turns back into cfg."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if f.name == "species":
+            out["species"] = [dataclasses.asdict(s) for s in value]
+        else:
+            out[f.name] = {k: list(v) if isinstance(v, tuple) else v
+                           for k, v in dataclasses.asdict(value).items()}
+    return out
+
+
+def config_to_toml(cfg: Config) -> str:
+    """The fully resolved config as TOML text, with units as comments.
+
+    ``config_from_dict(tomllib.loads(config_to_toml(cfg))) == cfg``.
+    """
+    d = config_to_dict(cfg)
+    lines = ["# jaxchute config, fully resolved"]
+
+    def table(header: str, section: str, values: Mapping[str, Any]) -> None:
+        lines.extend(["", header])
+        width = max(len(k) for k in values)
+        for key, value in values.items():
+            unit = SCHEMA[section][key].unit
+            line = f"{key.ljust(width)} = {_toml_value(value)}"
+            lines.append(f"{line}  # {unit}" if unit else line)
+
+    for section, values in d.items():
+        if section == "species":
+            for entry in values:
+                table("[[species]]", "species", entry)
+        else:
+            table(f"[{section}]", section, values)
+    return "\n".join(lines) + "\n"
+
+
+def validate(cfg: Config, *, check_files: bool = True) -> Config:
+    """Check a Config built by hand (the dataclasses themselves do not validate)."""
+    return config_from_dict(config_to_dict(cfg), check_files=check_files)
+
+
+def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
+    """A validated copy of cfg with some keys changed: ``replace(cfg, run={"dt": 2e-5})``.
+
+    ``species=`` takes a list of tables (or Species) and replaces them all.
+    """
+    d = config_to_dict(cfg)
+    for section, updates in section_updates.items():
+        if section not in SCHEMA:
+            raise ConfigError(f"unknown section {section}; allowed sections: " + ", ".join(SECTIONS))
+        if section == "species":
+            d["species"] = [dataclasses.asdict(s) if isinstance(s, Species) else dict(s)
+                            for s in updates]
+        else:
+            d[section] = {**d[section], **_table(section, updates, section)}
+    return config_from_dict(d)

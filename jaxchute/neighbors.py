@@ -1,0 +1,86 @@
+"""Neighbour lists (jax-md Dense, in free space) and the tangential history that rides on them.
+
+jax-md decides rebuilds itself inside `lax.cond`; here the decision is taken outside
+(`needs_rebuild`) so that a batch of cases can decide once for all of them (design.md, part 7),
+and the list is built with `dr_threshold = 0`, which makes jax-md's `update` always rebuild.
+The list holds every pair closer than `cutoff = 2 r_max + skin`; it stays valid while no
+particle that can still touch anything has moved more than skin / 2 since the last build.
+
+The history of a pair contact lives in the slot (i, k) of the list where partner idx[i, k]
+sits; `remap_history` carries each value to the partner's new slot after a rebuild.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition, space
+
+
+class Grid(NamedTuple):
+    """The box the list's cell grid covers (m): lower corner and size; cutoff and skin (m)."""
+
+    origin: np.ndarray
+    size: np.ndarray
+    cutoff: float
+    skin: float
+
+
+def neighbor_fn(grid: Grid):
+    """jax-md's Dense neighbour-list functions for positions given relative to grid.origin."""
+    displacement, _ = space.free()
+    return partition.neighbor_list(
+        displacement, jnp.asarray(grid.size), grid.cutoff, dr_threshold=0.0,
+        capacity_multiplier=1.0, format=partition.Dense)
+
+
+def allocate(fn, grid: Grid, position, max_neighbors, cell_capacity):
+    """A list with room for `max_neighbors` partners per particle and `cell_capacity`
+    particles per cell, built on `position` (m). The sizes are set, not inferred from the
+    start (which is sparse): see `capacity_estimate`; overflow recovery handles the rest."""
+    sized = fn.allocate(jnp.asarray(position) - grid.origin)
+    sized = dataclasses.replace(sized, max_occupancy=int(max_neighbors), cell_list_capacity=int(cell_capacity))
+    return fn.update(jnp.asarray(position) - grid.origin, sized)
+
+
+def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.64):
+    """(neighbours, particles per cell) in a random close packing of the smallest spheres:
+    solid_fraction * (volume / sphere volume), the densest state a granular flow reaches."""
+    sphere = 4.0 / 3.0 * np.pi * smallest_radius**3
+    neighbours = solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
+    cell = float(np.min(grid.size / np.floor(grid.size / grid.cutoff)))
+    per_cell = solid_fraction * cell**3 / sphere
+    return int(np.ceil(neighbours)), int(np.ceil(per_cell)) + 2
+
+
+def needs_rebuild(position, reference, movable, grid: Grid):
+    """True once a movable particle has moved more than skin/2 since the list was built."""
+    moved = jnp.sum((position - grid.origin - reference) ** 2, axis=-1)
+    return jnp.any(movable & (moved > (grid.skin / 2) ** 2))
+
+
+def remap_history(history, old_idx, new_idx):
+    """history (N, K_old, 3) aligned with old_idx (N, K_old) -> aligned with new_idx (N, K_new).
+
+    A partner found in both lists keeps its value; a new partner starts from zero.
+    """
+    n = old_idx.shape[0]
+    same = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
+    found = jnp.any(same, axis=-1)
+    slot = jnp.argmax(same, axis=-1)
+    carried = jnp.take_along_axis(history, slot[..., None], axis=1)
+    return jnp.where(found[..., None], carried, 0.0)
+
+
+def rebuild(fn_update, nbrs, history, position, grid: Grid):
+    """Rebuild `nbrs` on `position` and carry `history` to the new slots."""
+    new = fn_update(position - grid.origin, nbrs)
+    return new, remap_history(history, nbrs.idx, new.idx)
+
+
+def overflowed(nbrs):
+    """True if the list or its cell list ran out of room since it was allocated."""
+    return jax.device_get(nbrs.did_buffer_overflow)

@@ -1,0 +1,262 @@
+"""Exit-time observables: binning, segregation intensity (paper Eq. 5), its volume-weighted
+variant and the permutation noise floor.
+
+Host-side numpy only (no jax); every function is pure. Times are in s, volumes in m^3 (any
+consistent unit works: only ratios of volumes enter), diameters in m.
+
+Bin convention (the one that reproduces ../reference/README.md's S and S_w for LIGGGHTS):
+bins are half-open ``[edges[i], edges[i+1])`` of width ``bin_width``, starting at ``t0``
+(default: the first exit); ``B = floor((t_last - t0) / bin_width) + 1``, so the last exit lies
+inside the last bin, never on its open upper edge. An exit exactly on an inner edge belongs to
+the bin above it. phi_bar is the inserted large fraction of the config (0.7 for the seed study),
+not the fraction among the exits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "ExitBins",
+    "exit_bins",
+    "segregation_intensity",
+    "segregation_intensity_weighted",
+    "noise_floor",
+    "summarize_exits",
+    "sphere_volume",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class ExitBins:
+    """Exits sorted into time bins (arrays are read-only).
+
+    edges:     (B+1,) float64, s; bin i is [edges[i], edges[i+1]).
+    count:     (B,) int64, exits per bin.
+    volume:    (B,) float64, exited volume per bin (units of the input volumes).
+    phi_large: (B,) float64, volume fraction of large particles per bin; NaN where empty.
+
+    With no exits B = 0: ``edges`` has length 1 (``[t0]``) when t0 was given, else length 0.
+    """
+
+    edges: np.ndarray
+    count: np.ndarray
+    volume: np.ndarray
+    phi_large: np.ndarray
+
+    @property
+    def n_bins(self) -> int:
+        """Number of bins B."""
+        return int(self.count.shape[0])
+
+    @property
+    def centers(self) -> np.ndarray:
+        """(B,) bin mid-times, s."""
+        return 0.5 * (self.edges[:-1] + self.edges[1:])
+
+    @property
+    def nonempty(self) -> np.ndarray:
+        """(B,) bool, True where a bin holds at least one exit."""
+        return self.count > 0
+
+
+def sphere_volume(diameter) -> np.ndarray:
+    """Volume pi/6 d^3 (m^3) of spheres of diameter d (m)."""
+    d = np.asarray(diameter, dtype=np.float64)
+    return (np.pi / 6.0) * d**3
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+def _check_inputs(exit_time, volume, is_large, bin_width):
+    t = np.asarray(exit_time, dtype=np.float64).reshape(-1)
+    v = np.asarray(volume, dtype=np.float64).reshape(-1)
+    lg = np.asarray(is_large).reshape(-1).astype(bool)
+    if not (t.shape == v.shape == lg.shape):
+        raise ValueError(
+            f"exit_time, volume and is_large must have the same length, got "
+            f"{t.shape[0]}, {v.shape[0]}, {lg.shape[0]}"
+        )
+    if not np.all(np.isfinite(t)):
+        raise ValueError("exit_time must be finite (pass only the particles that exited)")
+    if np.any(~np.isfinite(v)) or np.any(v < 0):
+        raise ValueError("volume must be finite and non-negative")
+    bw = float(bin_width)
+    if not (bw > 0 and math.isfinite(bw)):
+        raise ValueError(f"bin_width must be a positive finite time in s, got {bin_width!r}")
+    return t, v, lg, bw
+
+
+def _edges(t: np.ndarray, bin_width: float, t0: float | None) -> np.ndarray:
+    """Bin edges from t0 covering max(t) strictly inside the last bin."""
+    if t.size == 0:
+        return np.empty(0) if t0 is None else np.array([float(t0)])
+    start = float(np.min(t)) if t0 is None else float(t0)
+    t_last = float(np.max(t))
+    if t_last < start:  # every exit before t0: no bins
+        return np.array([start])
+    n = int(math.floor((t_last - start) / bin_width)) + 1
+    edges = start + bin_width * np.arange(n + 1, dtype=np.float64)
+    # guard against rounding in the floor: last exit must satisfy edges[-2] <= t_last < edges[-1]
+    while edges[-1] <= t_last:
+        n += 1
+        edges = start + bin_width * np.arange(n + 1, dtype=np.float64)
+    while n > 1 and edges[-2] > t_last:
+        n -= 1
+        edges = edges[:-1]
+    return edges
+
+
+def _bin_index(t: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """Bin of each exit, -1 for exits outside [edges[0], edges[-1])."""
+    if edges.size < 2:
+        return np.full(t.shape, -1, dtype=np.int64)
+    idx = np.searchsorted(edges, t, side="right") - 1
+    nb = edges.size - 1
+    idx[(idx < 0) | (idx >= nb)] = -1
+    return idx.astype(np.int64)
+
+
+def _fill(idx, v, lg, nb):
+    keep = idx >= 0
+    i = idx[keep]
+    count = np.bincount(i, minlength=nb).astype(np.int64)
+    vol = np.bincount(i, weights=v[keep], minlength=nb).astype(np.float64)
+    vol_large = np.bincount(i, weights=v[keep] * lg[keep], minlength=nb).astype(np.float64)
+    return count, vol, vol_large
+
+
+def _phi(count, vol, vol_large):
+    phi = np.full(count.shape, np.nan)
+    ok = count > 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phi[ok] = vol_large[ok] / vol[ok]
+    return phi
+
+
+def exit_bins(exit_time, volume, is_large, bin_width: float, t0: float | None = None) -> ExitBins:
+    """Sort exits into time bins of ``bin_width`` s starting at ``t0`` s (default: first exit).
+
+    exit_time (n,) s; volume (n,) particle volumes; is_large (n,) bool. Exits before ``t0``
+    are left out of every bin. Returns :class:`ExitBins`; empty input gives B = 0.
+    """
+    t, v, lg, bw = _check_inputs(exit_time, volume, is_large, bin_width)
+    edges = _edges(t, bw, t0)
+    nb = max(edges.size - 1, 0)
+    idx = _bin_index(t, edges)
+    count, vol, vol_large = _fill(idx, v, lg, nb)
+    return ExitBins(
+        edges=_readonly(edges.astype(np.float64)),
+        count=_readonly(count),
+        volume=_readonly(vol),
+        phi_large=_readonly(_phi(count, vol, vol_large)),
+    )
+
+
+def _s(phi: np.ndarray, count: np.ndarray, phi_bar: float) -> float:
+    ok = count > 0
+    if not np.any(ok):
+        return math.nan
+    return float(np.sqrt(np.mean((phi[ok] - phi_bar) ** 2)))
+
+
+def _sw(phi: np.ndarray, count: np.ndarray, vol: np.ndarray, phi_bar: float) -> float:
+    ok = count > 0
+    w = vol[ok]
+    if not np.any(ok) or not np.sum(w) > 0:
+        return math.nan
+    return float(np.sqrt(np.sum(w * (phi[ok] - phi_bar) ** 2) / np.sum(w)))
+
+
+def segregation_intensity(bins: ExitBins, phi_bar: float) -> float:
+    """Eq. 5: S = sqrt(mean over non-empty bins of (phi_i - phi_bar)^2), dimensionless.
+
+    phi_bar is the inserted large volume fraction. NaN when no particle exited.
+    """
+    return _s(np.asarray(bins.phi_large), np.asarray(bins.count), float(phi_bar))
+
+
+def segregation_intensity_weighted(bins: ExitBins, phi_bar: float) -> float:
+    """S_w = sqrt(sum_i V_i (phi_i - phi_bar)^2 / sum_i V_i), V_i the volume exited in bin i.
+
+    Empty bins carry no weight. NaN when no particle exited.
+    """
+    return _sw(
+        np.asarray(bins.phi_large), np.asarray(bins.count), np.asarray(bins.volume), float(phi_bar)
+    )
+
+
+def noise_floor(
+    exit_time,
+    volume,
+    is_large,
+    bin_width: float,
+    phi_bar: float,
+    n_permutations: int = 200,
+    seed: int = 0,
+    t0: float | None = None,
+) -> tuple[float, float]:
+    """(mean S, mean S_w) with the species labels shuffled among the same exit times.
+
+    Each permutation reassigns the (volume, is_large) pairs at random to the exit times and
+    recomputes S and S_w with the same bins. Deterministic for a given ``seed``. NaN, NaN when
+    nothing exited or ``n_permutations`` is 0.
+    """
+    t, v, lg, bw = _check_inputs(exit_time, volume, is_large, bin_width)
+    n_perm = int(n_permutations)
+    if n_perm < 0:
+        raise ValueError(f"n_permutations must be >= 0, got {n_permutations!r}")
+    edges = _edges(t, bw, t0)
+    nb = max(edges.size - 1, 0)
+    if t.size == 0 or nb == 0 or n_perm == 0:
+        return math.nan, math.nan
+    idx = _bin_index(t, edges)
+    rng = np.random.default_rng(seed)
+    s = np.empty(n_perm)
+    sw = np.empty(n_perm)
+    for k in range(n_perm):
+        p = rng.permutation(t.size)
+        count, vol, vol_large = _fill(idx, v[p], lg[p], nb)
+        phi = _phi(count, vol, vol_large)
+        s[k] = _s(phi, count, phi_bar)
+        sw[k] = _sw(phi, count, vol, phi_bar)
+    return float(np.mean(s)), float(np.mean(sw))
+
+
+def summarize_exits(
+    exit_time,
+    exit_diameter,
+    exit_is_large,
+    phi_bar: float,
+    bin_width: float,
+    n_permutations: int = 200,
+    seed: int = 0,
+    t0: float | None = None,
+) -> dict:
+    """All segregation observables of one run's exits.
+
+    exit_time (n,) s, exit_diameter (n,) m (volume = pi/6 d^3), exit_is_large (n,) bool,
+    phi_bar the inserted large volume fraction, bin_width s. Returns a dict with
+    ``segregation_intensity``, ``segregation_intensity_weighted``, ``segregation_noise_floor``
+    (mean S over label permutations), ``segregation_noise_floor_weighted`` (mean S_w) and
+    ``bins`` (:class:`ExitBins`).
+    """
+    vol = sphere_volume(exit_diameter)
+    bins = exit_bins(exit_time, vol, exit_is_large, bin_width, t0=t0)
+    nf, nf_w = noise_floor(
+        exit_time, vol, exit_is_large, bin_width, phi_bar,
+        n_permutations=n_permutations, seed=seed, t0=t0,
+    )
+    return {
+        "segregation_intensity": segregation_intensity(bins, phi_bar),
+        "segregation_intensity_weighted": segregation_intensity_weighted(bins, phi_bar),
+        "segregation_noise_floor": nf,
+        "segregation_noise_floor_weighted": nf_w,
+        "bins": bins,
+    }

@@ -1,0 +1,389 @@
+"""The results file (HDF5) of docs/interface.md: write and read it back.
+
+Layout: root attrs ``command``, ``jaxchute_version``, ``created`` (ISO time); one group
+``/runs/NNNN`` per case with the attrs, datasets, ``series/<key>`` and ``segregation/...`` of
+the interface table (plus ``segregation/volume``, the exited volume per bin, m^3). Floating
+data is stored as float64, species as int32, counts as int64.
+
+Host-side (h5py + numpy, no jax). Writes are atomic: the file is built under a temporary name
+in the target directory and moved onto the final name only once complete, so an interrupted
+write never leaves a truncated file there and never destroys an older file of that name.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .observables import ExitBins
+
+__all__ = ["RunRecord", "LoadedResults", "write_results", "load_results", "load_group",
+           "jaxchute_version", "CORE_ATTRS"]
+
+#: run-group attributes taken from the Results object (name -> python type)
+CORE_ATTRS = {
+    "angle_deg": float,
+    "seed": int,
+    "config_toml": str,
+    "n_inserted": int,
+    "n_exited": int,
+    "n_lost": int,
+    "segregation_intensity": float,
+    "segregation_intensity_weighted": float,
+    "segregation_noise_floor": float,
+}
+#: written when the Results object has them (not part of the required contract)
+OPTIONAL_ATTRS = {"segregation_noise_floor_weighted": float}
+
+EXIT_DATASETS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
+
+
+@dataclass
+class RunRecord:
+    """One case read back from a results file; same names as the engine's Results.
+
+    Times in s, velocities in m/s. ``attrs`` holds every attribute of the run group;
+    ``extra_attrs`` only those beyond the interface's (message, n_steps, ...).
+    ``snapshots`` is the ``snapshots/`` group as nested dicts ({} when absent).
+    """
+
+    angle_deg: float
+    seed: int
+    config_toml: str
+    n_inserted: int
+    n_exited: int
+    n_lost: int
+    segregation_intensity: float
+    segregation_intensity_weighted: float
+    segregation_noise_floor: float
+    exit_time: np.ndarray
+    exit_species: np.ndarray
+    exit_velocity: np.ndarray
+    exit_release_time: np.ndarray
+    series: dict
+    bins: ExitBins
+    extra_attrs: dict = field(default_factory=dict)
+    attrs: dict = field(default_factory=dict)
+    segregation_noise_floor_weighted: float = math.nan
+    snapshots: dict = field(default_factory=dict)
+    name: str = ""
+
+
+@dataclass
+class LoadedResults:
+    """What :func:`load_results` returns; unpacks as ``runs, attrs = load_results(path)``."""
+
+    runs: list
+    attrs: dict
+
+    def __iter__(self):
+        return iter((self.runs, self.attrs))
+
+    def __len__(self):
+        return 2
+
+    def __getitem__(self, i):
+        return (self.runs, self.attrs)[i]
+
+
+def jaxchute_version() -> str:
+    """Installed jaxchute version; else ``jaxchute.__version__``; else ``"0+unknown"``."""
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return version("jaxchute")
+        except PackageNotFoundError:
+            pass
+    except Exception:  # pragma: no cover
+        pass
+    pkg = sys.modules.get("jaxchute")  # already imported (we are inside it); never import jax here
+    v = getattr(pkg, "__version__", None)
+    return str(v) if v else "0+unknown"
+
+
+# ------------------------------------------------------------------ helpers
+def _get(obj, name, default=...):
+    if isinstance(obj, Mapping):
+        if name in obj:
+            return obj[name]
+    elif hasattr(obj, name):
+        return getattr(obj, name)
+    if default is ...:
+        raise AttributeError(f"results object {type(obj).__name__} has no {name!r}")
+    return default
+
+
+def _as_array(x, name: str) -> np.ndarray:
+    """float -> float64, int -> int64, bool kept; anything else rejected."""
+    a = np.asarray(x)
+    if a.dtype.kind == "f":
+        return a.astype(np.float64)
+    if a.dtype.kind in "iu":
+        return a.astype(np.int64)
+    if a.dtype.kind == "b":
+        return a
+    if a.dtype.kind in "US":
+        return a.astype(object).astype(h5py.string_dtype())
+    raise TypeError(f"{name}: cannot store an array of dtype {a.dtype}")
+
+
+def _attr_value(v, name: str):
+    """Scalar attribute value for h5py (None is not stored)."""
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return np.int64(v)
+    if isinstance(v, (float, np.floating)):
+        return np.float64(v)
+    if isinstance(v, str):
+        return v
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, (np.ndarray, list, tuple)):
+        return _as_array(v, name)
+    a = np.asarray(v)  # e.g. a 0-d jax array
+    if a.ndim == 0 and a.dtype.kind in "biuf":
+        return _attr_value(a.item(), name)
+    return str(v)
+
+
+def _set_attrs(obj, attrs: Mapping):
+    for k, v in attrs.items():
+        if v is None:
+            continue
+        obj.attrs[k] = _attr_value(v, k)
+
+
+def _write_tree(group, tree: Mapping, where: str):
+    """Mapping -> group: nested mappings become subgroups, arrays (ndim >= 1) datasets,
+    scalars and strings attributes."""
+    for k, v in tree.items():
+        k = str(k)
+        if v is None:
+            continue
+        if isinstance(v, Mapping):
+            _write_tree(group.require_group(k), v, f"{where}/{k}")
+        elif isinstance(v, (str, bytes, Path)) or np.ndim(v) == 0:
+            group.attrs[k] = _attr_value(v, f"{where}/{k}")
+        else:
+            group.create_dataset(k, data=_as_array(v, f"{where}/{k}"))
+
+
+def _read_value(v):
+    if isinstance(v, bytes):
+        return v.decode()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray) and v.dtype.kind == "O":
+        return np.array([x.decode() if isinstance(x, bytes) else x for x in v.ravel()],
+                        dtype=object).reshape(v.shape)
+    return v
+
+
+def _read_attrs(obj) -> dict:
+    return {k: _read_value(v) for k, v in obj.attrs.items()}
+
+
+def _read_tree(group) -> dict:
+    out = _read_attrs(group)
+    for k, item in group.items():
+        out[k] = _read_tree(item) if isinstance(item, h5py.Group) else item[()]
+    return out
+
+
+def _prepare_run(r, i: int) -> dict:
+    """Collect and check one case before anything is written."""
+    attrs = {}
+    for k, typ in CORE_ATTRS.items():
+        v = _get(r, k)
+        attrs[k] = typ(v) if v is not None else (math.nan if typ is float else v)
+        if attrs[k] is None:
+            raise ValueError(f"run {i}: {k} is None")
+    for k, typ in OPTIONAL_ATTRS.items():
+        v = _get(r, k, None)
+        if v is not None:
+            attrs[k] = typ(v)
+    extra = dict(_get(r, "extra_attrs", None) or {})
+    clash = sorted(set(extra) & set(CORE_ATTRS))
+    if clash:
+        raise ValueError(f"run {i}: extra_attrs repeats the core attributes {clash}")
+    for k, v in extra.items():
+        if v is None and k in attrs:  # a None never hides a value already set
+            continue
+        attrs[k] = v
+
+    t = np.asarray(_get(r, "exit_time"), dtype=np.float64).reshape(-1)
+    n = t.shape[0]
+    sp = np.asarray(_get(r, "exit_species")).reshape(-1)
+    if sp.size and not np.all(sp == np.round(sp)):
+        raise ValueError(f"run {i}: exit_species must be integer indices")
+    sp = sp.astype(np.int32)
+    vel = np.asarray(_get(r, "exit_velocity"), dtype=np.float64).reshape(-1, 3)
+    rel = np.asarray(_get(r, "exit_release_time"), dtype=np.float64).reshape(-1)
+    for name, a in (("exit_species", sp), ("exit_velocity", vel), ("exit_release_time", rel)):
+        if a.shape[0] != n:
+            raise ValueError(f"run {i}: {name} has {a.shape[0]} rows, exit_time has {n}")
+
+    series = {str(k): _as_array(v, f"series/{k}") for k, v in dict(_get(r, "series")).items()}
+    bins = _get(r, "bins")
+    seg = {
+        "bin_edges": np.asarray(bins.edges, dtype=np.float64).reshape(-1),
+        "phi_large": np.asarray(bins.phi_large, dtype=np.float64).reshape(-1),
+        "count": np.asarray(bins.count).astype(np.int64).reshape(-1),
+    }
+    vol = getattr(bins, "volume", None)
+    if vol is not None:
+        seg["volume"] = np.asarray(vol, dtype=np.float64).reshape(-1)
+    nb = seg["count"].shape[0]
+    n_edges = seg["bin_edges"].shape[0]
+    ok = n_edges == nb + 1 or (nb == 0 and n_edges <= 1)
+    ok = ok and all(seg[k].shape[0] == nb for k in ("phi_large", "volume") if k in seg)
+    if not ok:
+        raise ValueError(f"run {i}: segregation bins are inconsistent "
+                         f"(edges {n_edges}, count {nb}, phi_large {seg['phi_large'].shape[0]})")
+    snaps = _get(r, "snapshots", None) or {}
+    return {
+        "attrs": attrs,
+        "data": {"exit_time": t, "exit_species": sp, "exit_velocity": vel,
+                 "exit_release_time": rel},
+        "series": series,
+        "segregation": seg,
+        "snapshots": snaps,
+    }
+
+
+def _write_file(h5path: str, prepared: list, command: str, extra_groups):
+    with h5py.File(h5path, "w") as f:
+        f.attrs["command"] = str(command)
+        f.attrs["jaxchute_version"] = jaxchute_version()
+        f.attrs["created"] = datetime.now().astimezone().isoformat(timespec="seconds")
+        runs = f.create_group("runs")
+        for i, p in enumerate(prepared):
+            g = runs.create_group(f"{i:04d}")
+            _set_attrs(g, p["attrs"])
+            for k, a in p["data"].items():
+                g.create_dataset(k, data=a)
+            s = g.create_group("series")
+            for k, a in p["series"].items():
+                s.create_dataset(k, data=a)
+            seg = g.create_group("segregation")
+            for k, a in p["segregation"].items():
+                seg.create_dataset(k, data=a)
+            if p["snapshots"]:
+                _write_tree(g.create_group("snapshots"), p["snapshots"], f"runs/{i:04d}/snapshots")
+        for name, tree in (extra_groups or {}).items():
+            if name == "runs":
+                raise ValueError("extra_groups may not be named 'runs'")
+            _write_tree(f.require_group(str(name)), tree, str(name))
+        f.flush()
+
+
+def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
+    """Write the cases of ``results_list`` (engine Results objects, RunRecords or mappings with
+    the same names) to ``path`` as ``/runs/0000``, ``/runs/0001``, ... Atomic: the file appears
+    under ``path`` complete or not at all (an existing file there survives a failed write).
+
+    ``extra_groups`` maps a root group name to a tree: nested mappings become subgroups,
+    arrays (ndim >= 1) datasets, scalars and strings attributes, e.g.
+    ``{"optimisation": {"angle_deg": [...], "objective": [...], "gradient": [...],
+    "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
+    Returns the final path.
+    """
+    path = Path(path)
+    prepared = [_prepare_run(r, i) for i, r in enumerate(results_list)]
+    directory = path.parent if str(path.parent) else Path(".")
+    directory.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    os.close(fd)
+    try:
+        _write_file(tmp, prepared, command, extra_groups)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def _bins_from(seg) -> ExitBins:
+    def arr(k, dtype, default=None):
+        if seg is not None and k in seg:
+            return np.asarray(seg[k][()], dtype=dtype)
+        return default
+
+    edges = arr("bin_edges", np.float64, np.empty(0))
+    count = arr("count", np.int64, np.zeros(0, np.int64))
+    phi = arr("phi_large", np.float64, np.full(count.shape, np.nan))
+    vol = arr("volume", np.float64, np.full(count.shape, np.nan))
+    for a in (edges, count, phi, vol):
+        a.flags.writeable = False
+    return ExitBins(edges=edges, count=count, volume=vol, phi_large=phi)
+
+
+def _read_run(name: str, g) -> RunRecord:
+    attrs = _read_attrs(g)
+    core = {}
+    for k, typ in CORE_ATTRS.items():
+        if k not in attrs:
+            raise KeyError(f"runs/{name}: missing attribute {k!r}")
+        core[k] = typ(attrs[k])
+    known = set(CORE_ATTRS) | set(OPTIONAL_ATTRS)
+    extra = {k: v for k, v in attrs.items() if k not in known}
+
+    def ds(k, dtype, shape):
+        return np.asarray(g[k][()], dtype=dtype) if k in g else np.zeros(shape, dtype)
+
+    series = {k: v[()] for k, v in g["series"].items()} if "series" in g else {}
+    return RunRecord(
+        **core,
+        exit_time=ds("exit_time", np.float64, (0,)),
+        exit_species=ds("exit_species", np.int32, (0,)),
+        exit_velocity=ds("exit_velocity", np.float64, (0, 3)),
+        exit_release_time=ds("exit_release_time", np.float64, (0,)),
+        series=series,
+        bins=_bins_from(g.get("segregation")),
+        extra_attrs=extra,
+        attrs=attrs,
+        segregation_noise_floor_weighted=float(attrs.get("segregation_noise_floor_weighted",
+                                                         math.nan)),
+        snapshots=_read_tree(g["snapshots"]) if "snapshots" in g else {},
+        name=name,
+    )
+
+
+def load_results(path) -> LoadedResults:
+    """Read a results file: ``runs, attrs = load_results(path)``.
+
+    ``runs`` is a list of :class:`RunRecord` in group order (0000, 0001, ...), ``attrs`` the
+    root attributes (command, jaxchute_version, created). Other root groups: :func:`load_group`.
+    """
+    with h5py.File(path, "r") as f:
+        attrs = _read_attrs(f)
+        runs = [_read_run(k, f["runs"][k]) for k in sorted(f["runs"])] if "runs" in f else []
+    return LoadedResults(runs=runs, attrs=attrs)
+
+
+def load_group(path, name: str) -> dict:
+    """A root group other than /runs (e.g. ``"optimisation"``) as a dict: datasets as numpy
+    arrays, attributes as python scalars/str, subgroups as nested dicts."""
+    with h5py.File(path, "r") as f:
+        if name not in f:
+            raise KeyError(f"{path}: no group {name!r}")
+        return _read_tree(f[name])

@@ -1,0 +1,340 @@
+"""A run: the scan of steps in chunks, neighbour-list overflow recovery, recording, `simulate()`.
+
+    engine = Engine(config)                        # static: compiled once per case shape
+    particles, state, nbrs = engine.init(inflow)   # per seed
+    state, nbrs, samples = engine.chunk(state, nbrs, particles, angle_deg)
+
+Each chunk is a `lax.scan` of `record_every`-step scans that ends with one series sample per
+record; Python only sees the chunk boundaries (to check overflow and faults, show progress and
+stop once every particle has left).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from typing import Any
+
+import jax
+
+jax.config.update("jax_enable_x64", True)  # float64 on request; float32 arrays stay float32
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax import lax  # noqa: E402
+
+from jaxchute import chute, contact, neighbors, observables  # noqa: E402
+from jaxchute.config import config_to_toml  # noqa: E402
+from jaxchute.insertion import make_inflow  # noqa: E402
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State  # noqa: E402
+from jaxchute.step import Model, advance, interact  # noqa: E402
+
+STEPS_PER_CHUNK = 2000      # about; a chunk is a whole number of records
+SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radius
+PARKING_SPACING = 2.5       # parking lattice spacing, in units of the list cutoff
+GROWTH = 1.5                # capacity factor after an overflow
+
+
+class SimulationFault(RuntimeError):
+    """A NaN or a runaway particle: the message names step, time and particle."""
+
+
+def max_speed(config):
+    """Speed (m/s) above which a particle has blown up.
+
+    No particle can gain more than the potential energy of a fall over the chute's length and
+    height, v_fall = sqrt(2 g (L + 2 Rc)), plus its insertion speed. Collisions can concentrate
+    energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
+    particles out at speeds of overlap/dt, orders of magnitude beyond it.
+    """
+    fall = math.sqrt(2 * chute.GRAVITY * (config.chute.length + 2 * config.chute.radius))
+    return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
+
+
+def _materials(config, dtype):
+    """Effective contact properties by species pair (S, S) and by species against the wall (S,)."""
+    m, w = config.material, config.wall
+    n_species = len(config.species)
+    E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
+    G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
+    E_pw = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    G_pw = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+
+    def table(value, shape):
+        return jnp.full(shape, value, dtype=dtype)
+
+    pair = contact.Material(table(E_pp, (n_species,) * 2), table(G_pp, (n_species,) * 2),
+                            table(contact.damping_beta(m.restitution), (n_species,) * 2),
+                            table(m.friction, (n_species,) * 2))
+    wall = contact.Material(table(E_pw, n_species), table(G_pw, n_species),
+                            table(contact.damping_beta(w.restitution), n_species),
+                            table(w.friction, n_species))
+    return pair, wall
+
+
+def _layout(config, n_particles, column_depth):
+    """The grid box (covering chute, waiting column and parking) and the parking places."""
+    radii = np.array([s.diameter / 2 for s in config.species])
+    skin = SKIN_PER_RADIUS * radii.min()
+    cutoff = 2 * radii.max() + skin
+    rc, length = config.chute.radius, config.chute.length
+    margin = 2 * cutoff
+    top = max(config.insertion.face_y[1], 0.0) + 0.02          # 2 cm of headroom above the inflow
+    spacing = PARKING_SPACING * cutoff
+    xs = np.arange(-rc, rc + 1e-12, spacing)
+    zs = np.arange(0.0, length, spacing)
+    layers = math.ceil(n_particles / (len(xs) * len(zs)))
+    x, y, z = np.meshgrid(xs, top + spacing * np.arange(1, layers + 1), zs, indexing="ij")
+    parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
+    z_min = min(0.0, config.chute.insertion_z - column_depth)
+    origin = np.array([-rc - margin, -rc - margin, z_min - margin])
+    upper = np.array([rc + margin, top + spacing * (layers + 1), length + margin])
+    return neighbors.Grid(origin, upper - origin, float(cutoff), float(skin)), parking
+
+
+@functools.lru_cache(maxsize=16)
+def _engine_for(config_key):
+    return Engine(config_key)
+
+
+def engine_for(config):
+    """The (cached) engine of a config: seed and angle do not change its compiled program."""
+    key = dataclasses.replace(config, insertion=dataclasses.replace(config.insertion, seed=0),
+                              chute=dataclasses.replace(config.chute, angle_deg=0.0))
+    return _engine_for(key)
+
+
+class Engine:
+    """Static description and compiled chunk function of one case shape."""
+
+    def __init__(self, config):
+        self.config = config
+        self.dtype = jnp.float64 if config.run.precision == "float64" else jnp.float32
+        inflow = make_inflow(config, seed=0)
+        self.n = len(inflow)
+        depth = float(np.max(inflow.release_time) * config.insertion.velocity[2])
+        grid, self.parking = _layout(config, self.n, depth)
+        self.grid = grid._replace(origin=grid.origin.astype(self.dtype), size=grid.size.astype(self.dtype))
+        pair, wall = _materials(config, self.dtype)
+        self.model = Model(dt=config.run.dt, pipe_radius=config.chute.radius, length=config.chute.length,
+                           grid=self.grid, pair_material=pair, wall_material=wall,
+                           max_speed=max_speed(config), dtype=self.dtype)
+        self.neighbor_fn = neighbors.neighbor_fn(self.grid)
+        radii = np.array([s.diameter / 2 for s in config.species])
+        self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
+        self.record_every = config.run.record_every
+        self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
+        self.chunk = jax.jit(self._chunk)
+
+    def particles(self, inflow) -> Particles:
+        cfg, dt = self.config, self.config.run.dt
+        radius = inflow.diameter / 2
+        mass = cfg.material.density * 4.0 / 3.0 * np.pi * radius**3
+        f = functools.partial(jnp.asarray, dtype=self.dtype)
+        return Particles(
+            radius=f(radius), mass=f(mass), inertia=f(0.4 * mass * radius**2),
+            species=jnp.asarray(inflow.species, jnp.int32),
+            release_step=jnp.asarray(np.ceil(inflow.release_time / dt - 1e-9), jnp.int32),
+            release_time=f(inflow.release_time), parking=f(self.parking))
+
+    def init(self, inflow, capacity=None):
+        """Particles, the state at t = 0 (every particle waiting behind the face) and its list."""
+        if len(inflow) != self.n:
+            raise ValueError(f"inflow has {len(inflow)} particles, the engine was built for {self.n}")
+        particles = self.particles(inflow)
+        position = inflow.position - inflow.release_time[:, None] * inflow.velocity
+        n, f = self.n, functools.partial(jnp.asarray, dtype=self.dtype)
+        k, cells = capacity or self.capacity
+        nbrs = neighbors.allocate(self.neighbor_fn, self.grid, f(position), k, cells)
+        zeros = jnp.zeros((n, 3), self.dtype)
+        state = State(
+            position=f(position), velocity=f(inflow.velocity), spin=zeros, force=zeros, torque=zeros,
+            pair_history=jnp.zeros((n, nbrs.idx.shape[1], 3), self.dtype),
+            wall_history=jnp.zeros((n, 2, 3), self.dtype),
+            status=jnp.full((n,), WAITING, jnp.int32), exit_time=jnp.full((n,), jnp.nan, self.dtype),
+            exit_velocity=jnp.full((n, 3), jnp.nan, self.dtype), step=jnp.zeros((), jnp.int32),
+            n_rebuilds=jnp.zeros((), jnp.int32), fault_step=jnp.full((), -1, jnp.int32),
+            fault_particle=jnp.full((), -1, jnp.int32))
+        return particles, state, nbrs
+
+    def reallocate(self, state, nbrs, factor=GROWTH):
+        """A larger list built on `state`, with the history carried over: for overflow recovery."""
+        k = max(int(nbrs.max_occupancy * factor), nbrs.max_occupancy + 1)
+        cells = max(int(nbrs.cell_list_capacity * factor), nbrs.cell_list_capacity + 1)
+        new = neighbors.allocate(self.neighbor_fn, self.grid, state.position, k, cells)
+        history = neighbors.remap_history(state.pair_history, nbrs.idx, new.idx)
+        return state.set(pair_history=history), new
+
+    def step(self, state, nbrs, particles, gravity):
+        """One full step, with the list rebuilt in between when it must be."""
+        state = advance(state, particles, self.model)
+        movable = state.status <= FLOWING
+        need = neighbors.needs_rebuild(state.position, nbrs.reference_position, movable, self.grid)
+        nbrs, history = lax.cond(
+            need,
+            lambda: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history, state.position, self.grid),
+            lambda: (nbrs, state.pair_history))
+        state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
+        return interact(state, particles, nbrs.idx, gravity, self.model), nbrs
+
+    def _chunk(self, state, nbrs, particles, angle_deg):
+        gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
+
+        def one_step(carry, _):
+            return self.step(*carry, particles, gravity), None
+
+        def one_record(carry, _):
+            carry, _ = lax.scan(one_step, carry, None, length=self.record_every)
+            return carry, sample(carry[0], particles, len(self.config.species), self.model.dt)
+
+        (state, nbrs), samples = lax.scan(one_record, (state, nbrs), None, length=self.records_per_chunk)
+        return state, nbrs, samples
+
+
+def sample(state: State, particles: Particles, n_species, dt):
+    """One series sample: time, counts, mean velocity of the particles in the chute (total and per
+    species; NaN where none)."""
+    flowing = state.status == FLOWING
+    by_species = (particles.species[:, None] == jnp.arange(n_species)[None, :]) & flowing[:, None]
+    count = jnp.sum(by_species, axis=0)
+    v_sum = jnp.einsum("ns,nd->sd", by_species.astype(state.velocity.dtype), state.velocity)
+    n_flowing = jnp.sum(flowing)
+    total = jnp.sum(jnp.where(flowing[:, None], state.velocity, 0.0), axis=0)
+    return {
+        "time": state.step * dt,
+        "step": state.step,
+        "n_in_chute": n_flowing,
+        "n_inserted": jnp.sum(state.status != WAITING),
+        "n_exited": jnp.sum(state.status == EXITED),
+        "n_lost": jnp.sum(state.status == LOST),
+        "velocity_mean": jnp.where(n_flowing > 0, total / jnp.maximum(n_flowing, 1), jnp.nan),
+        "velocity_mean_by_species": jnp.where(count[:, None] > 0, v_sum / jnp.maximum(count, 1)[:, None], jnp.nan),
+    }
+
+
+@dataclasses.dataclass
+class Results:
+    """What a run returns (numpy arrays; see interface.md for the HDF5 layout)."""
+
+    angle_deg: float
+    seed: int
+    config_toml: str
+    n_inserted: int
+    n_exited: int
+    n_lost: int
+    segregation_intensity: float
+    segregation_intensity_weighted: float
+    segregation_noise_floor: float
+    segregation_noise_floor_weighted: float
+    exit_time: np.ndarray
+    exit_species: np.ndarray
+    exit_velocity: np.ndarray
+    exit_release_time: np.ndarray
+    series: dict
+    bins: Any
+    message: str
+    completed: bool
+    extra_attrs: dict = dataclasses.field(default_factory=dict)
+
+
+def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
+    """Run one case to the end (or t_end, or a fault); returns (final state, samples, info)."""
+    cfg = engine.config
+    n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+    particles, state, nbrs = engine.init(inflow)
+    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0}
+    bar = _progress(progress, n_steps, label)
+    t0 = time.perf_counter()
+    try:
+        while int(state.step) < n_steps:
+            state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg)
+            if neighbors.overflowed(nbrs_new):
+                info["n_overflows"] += 1
+                state, nbrs = engine.reallocate(state, nbrs)
+                continue
+            samples = jax.device_get(samples)
+            if int(state_new.fault_step) >= 0:
+                info["fault"] = _fault_message(state_new, cfg.run.dt)
+                break  # keep the state and records of the last good chunk boundary
+            state, nbrs = state_new, nbrs_new
+            records.append(samples)
+            if bar is not None:
+                bar.update(int(state.step) - bar.n)
+                bar.set_postfix_str(f"t={float(samples['time'][-1]):.3f}s in_chute={int(samples['n_in_chute'][-1])}")
+            if not np.any(np.asarray(state.status) <= FLOWING):
+                break
+    finally:
+        if bar is not None:
+            bar.close()
+    info["wall_time_s"] = time.perf_counter() - t0
+    info["capacity"] = (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity))
+    series = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
+    return state, particles, series, info
+
+
+def _fault_message(state, dt):
+    step, i = int(state.fault_step), int(state.fault_particle)
+    v = np.asarray(state.velocity[i])
+    x = np.asarray(state.position[i])
+    return (f"run stopped: particle {i} blew up at step {step} (t = {step * dt:.6f} s): "
+            f"position {x.tolist()} m, velocity {v.tolist()} m/s")
+
+
+def _progress(progress, total, label):
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc=label or "jaxchute", unit="step", file=sys.stderr, mininterval=1.0,
+                dynamic_ncols=True)
+
+
+def simulate(config, angle_deg=None, seed=None, progress=False) -> Results:
+    """Run the case of `config` at `angle_deg` (default chute.angle_deg) with the inflow of
+    `seed` (default insertion.seed); returns `Results`. A fault (NaN, blow-up) stops the run:
+    the results up to there are returned with `completed = False` and the reason in `message`."""
+    angle = config.chute.angle_deg if angle_deg is None else float(angle_deg)
+    seed = config.insertion.seed if seed is None else int(seed)
+    config = dataclasses.replace(config, chute=dataclasses.replace(config.chute, angle_deg=angle),
+                                 insertion=dataclasses.replace(config.insertion, seed=seed))
+    engine = engine_for(config)
+    inflow = make_inflow(config, seed=seed)
+    state, particles, series, info = run_case(engine, inflow, angle, progress, f"{angle:g} deg seed {seed}")
+    return collect(config, state, particles, series, info)
+
+
+def collect(config, state, particles, series, info) -> Results:
+    """Results of a finished (or stopped) run from its final state and samples."""
+    status = np.asarray(state.status)
+    exited = np.flatnonzero(status == EXITED)
+    exited = exited[np.argsort(np.asarray(state.exit_time)[exited], kind="stable")]
+    species = np.asarray(particles.species)
+    diameters = np.array([s.diameter for s in config.species])
+    large = len(config.species) - 1
+    inserted = status != WAITING
+    volume = diameters[species] ** 3
+    phi_bar = float(volume[inserted & (species == large)].sum() / max(volume[inserted].sum(), 1e-300))
+    exit_time = np.asarray(state.exit_time, np.float64)[exited]
+    summary = observables.summarize_exits(exit_time, diameters[species[exited]], species[exited] == large,
+                                          phi_bar, config.analysis.bin_width)
+    n_steps = int(state.step)
+    completed = info["fault"] is None and not np.any(status <= FLOWING)
+    message = info["fault"] or ("completed: every particle has left the chute" if completed
+                                else f"stopped at t_end = {config.run.t_end} s with particles still in the chute")
+    return Results(
+        angle_deg=config.chute.angle_deg, seed=config.insertion.seed, config_toml=config_to_toml(config),
+        n_inserted=int(inserted.sum()), n_exited=len(exited), n_lost=int((status == LOST).sum()),
+        segregation_intensity=float(summary["segregation_intensity"]),
+        segregation_intensity_weighted=float(summary["segregation_intensity_weighted"]),
+        segregation_noise_floor=float(summary["segregation_noise_floor"]),
+        segregation_noise_floor_weighted=float(summary["segregation_noise_floor_weighted"]),
+        exit_time=exit_time, exit_species=species[exited].astype(np.int32),
+        exit_velocity=np.asarray(state.exit_velocity, np.float64)[exited],
+        exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
+        series=series, bins=summary["bins"], message=message, completed=completed,
+        extra_attrs={"message": message, "completed": completed, "n_steps": n_steps,
+                     "simulated_time_s": n_steps * config.run.dt, "wall_time_s": info["wall_time_s"],
+                     "n_rebuilds": int(state.n_rebuilds), "n_overflows": info["n_overflows"],
+                     "neighbor_capacity": info["capacity"][0], "cell_capacity": info["capacity"][1],
+                     "phi_bar": phi_bar, "precision": config.run.precision})

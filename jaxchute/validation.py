@@ -1,0 +1,120 @@
+"""The checks with known answers of physics.md, run through the engine's own step.
+
+    collision(v_rel)        head-on collision of two 3 mm spheres: restitution, contact time
+    incline(angle, mu)      a 3 mm sphere on the chute floor: acceleration down the slope
+
+Both run `Engine.step` (Verlet, contact law, walls, history) on hand-placed particles inside the
+chute, far from any wall they should not touch, in float64 unless asked otherwise.
+"""
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxchute import chute, contact
+from jaxchute.config import Config, Species
+from jaxchute.insertion import Inflow
+from jaxchute.simulate import Engine
+
+RADIUS = 0.0015  # m, the reference cases' sphere
+
+
+def _config(n_particles, dt, restitution, friction, precision):
+    base = Config()
+    material = dataclasses.replace(base.material, restitution=restitution, friction=friction)
+    wall = dataclasses.replace(base.wall, restitution=restitution, friction=friction)
+    return dataclasses.replace(
+        base, material=material, wall=wall, species=(Species("sphere", 2 * RADIUS, 1.0),),
+        insertion=dataclasses.replace(base.insertion, n_particles=n_particles),
+        run=dataclasses.replace(base.run, dt=dt, precision=precision))
+
+
+def _trajectory(engine, inflow, gravity, n_steps):
+    """Positions, velocities, spins and forces after every step (n_steps, N, 3)."""
+    particles, state, nbrs = engine.init(inflow)
+    gravity = jnp.asarray(gravity, engine.dtype)
+
+    @partial(jax.jit, static_argnums=0)
+    def run(n, state, nbrs):
+        def one(carry, _):
+            s, nb = engine.step(*carry, particles, gravity)
+            return (s, nb), (s.position, s.velocity, s.spin, s.force)
+        return lax.scan(one, (state, nbrs), None, length=n)[1]
+
+    return [np.asarray(a) for a in run(n_steps, state, nbrs)]
+
+
+def _inflow(position, velocity):
+    n = len(position)
+    return Inflow(np.zeros(n, int), np.full(n, 2 * RADIUS), np.zeros(n), np.asarray(position, float),
+                  np.asarray(velocity, float))
+
+
+def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"):
+    """Two spheres approaching head-on at v_rel (m/s), no gravity, as LIGGGHTS's in.collision.
+
+    Returns restitution (rebound/approach speed), contact time (s, overlap > 0, ends interpolated
+    within the step), Hertz's elastic contact time, kinetic energy before and after (J), the
+    largest change of total momentum (kg m/s) and the trajectory's final velocities."""
+    engine = Engine(_config(2, dt, restitution, friction, precision))
+    centre = np.array([0.0, -0.01, 0.5])      # mid-chute: 13.5 mm from the floor
+    gap = 0.0002                              # initial surface gap (m), as the deck
+    half = RADIUS + gap / 2
+    position = [centre - [half, 0, 0], centre + [half, 0, 0]]
+    velocity = [[v_rel / 2, 0, 0], [-v_rel / 2, 0, 0]]
+    n_steps = int(round((3 * gap / v_rel + 0.002) / dt))
+    x, v, _, _ = _trajectory(engine, _inflow(position, velocity), np.zeros(3), n_steps)
+
+    overlap = 2 * RADIUS - (x[:, 1, 0] - x[:, 0, 0])
+    t = dt * np.arange(1, n_steps + 1)
+    inside = np.flatnonzero(overlap > 0)
+    a, b = inside[0], inside[-1]
+    t_start = t[a - 1] + dt * (-overlap[a - 1]) / (overlap[a] - overlap[a - 1])
+    t_end = t[b] + dt * overlap[b] / (overlap[b] - overlap[b + 1])
+
+    mass = 2500.0 * 4 / 3 * np.pi * RADIUS**3
+    E_star = contact.effective_youngs_modulus(5e6, 0.45, 5e6, 0.45)
+    m_eff, r_eff = mass / 2, RADIUS / 2
+    t_hertz = 2.87 * (m_eff**2 / (r_eff * E_star**2 * v_rel)) ** 0.2
+    v_after = v[-1, 1, 0] - v[-1, 0, 0]
+    momentum = mass * (v[:, 0] + v[:, 1])
+    return {
+        "v_rel": v_rel, "dt": dt,
+        "restitution": v_after / v_rel,
+        "contact_time": t_end - t_start,
+        "hertz_contact_time": t_hertz,
+        "kinetic_energy_before": 0.5 * mass * 2 * (v_rel / 2) ** 2,
+        "kinetic_energy_after": 0.5 * mass * np.sum(v[-1] ** 2),
+        "momentum_change": float(np.max(np.abs(momentum))),
+        "max_overlap": float(overlap.max()),
+    }
+
+
+def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
+    """A sphere released at rest, just touching the chute floor, with gravity rotated by the
+    angle (as LIGGGHTS's in.incline). The floor under the sphere is the half-pipe's straight
+    bottom line. Returns the measured acceleration (least-squares slope of v_z over the last
+    three quarters of the run), the angular acceleration and the theories for rolling and sliding."""
+    engine = Engine(_config(1, dt, 0.9, friction, precision))
+    position = [[0.0, -engine.config.chute.radius + RADIUS, 0.3]]
+    n_steps = int(round(t_end / dt))
+    _, v, w, _ = _trajectory(engine, _inflow(position, [[0.0, 0.0, 0.0]]), chute.gravity(angle_deg), n_steps)
+    t = dt * np.arange(1, n_steps + 1)
+    late = t > t_end / 4
+    accel = np.polyfit(t[late], v[late, 0, 2], 1)[0]
+    spin_accel = np.polyfit(t[late], w[late, 0, 0], 1)[0]
+    theta = np.deg2rad(angle_deg)
+    g = chute.GRAVITY
+    return {
+        "angle_deg": angle_deg, "friction": friction,
+        "acceleration": accel, "spin_acceleration": spin_accel,
+        "rolling": 5 / 7 * g * np.sin(theta),
+        "sliding": g * (np.sin(theta) - friction * np.cos(theta)),
+        "sliding_spin": 5 * friction * g * np.cos(theta) / (2 * RADIUS),
+        "rolls": friction > 2 / 7 * np.tan(theta),
+    }
