@@ -46,9 +46,10 @@ def allocate(fn, grid: Grid, position, max_neighbors, cell_capacity):
     return fn.update(jnp.asarray(position) - grid.origin, sized)
 
 
-def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.64):
-    """(neighbours, particles per cell) in a random close packing of the smallest spheres:
-    solid_fraction * (volume / sphere volume), the densest state a granular flow reaches."""
+def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
+    """(neighbours, particles per cell) of the smallest spheres at `solid_fraction`:
+    solid_fraction * (volume / sphere volume). A start: the lists grow on overflow, and an
+    engine keeps what it learned for its next runs."""
     sphere = 4.0 / 3.0 * np.pi * smallest_radius**3
     neighbours = solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
     cell = float(np.min(grid.size / np.floor(grid.size / grid.cutoff)))
@@ -62,23 +63,31 @@ def needs_rebuild(position, reference, movable, grid: Grid):
     return jnp.any(movable & (moved > (grid.skin / 2) ** 2))
 
 
-def remap_history(history, old_idx, new_idx):
+def remap_history(history, old_idx, new_idx, capacity=None):
     """history (N, K_old, 3) aligned with old_idx (N, K_old) -> aligned with new_idx (N, K_new).
 
-    A partner found in both lists keeps its value; a new partner starts from zero.
+    A partner found in both lists keeps its value; a new partner starts from zero. Only slots
+    with a non-zero history (open contacts, at most `capacity`; default all slots) are looked
+    up, each against its row of the new list: O(capacity K_new), not O(N K_old K_new).
     """
-    n = old_idx.shape[0]
-    same = (new_idx[:, :, None] == old_idx[:, None, :]) & (new_idx[:, :, None] < n)
-    found = jnp.any(same, axis=-1)
-    slot = jnp.argmax(same, axis=-1)
-    carried = jnp.take_along_axis(history, slot[..., None], axis=1)
-    return jnp.where(found[..., None], carried, 0.0)
+    n, k_old = old_idx.shape
+    k_new = new_idx.shape[1]
+    capacity = n * k_old if capacity is None else capacity
+    (slot,) = jnp.nonzero(jnp.any(history != 0, axis=-1).ravel(), size=capacity, fill_value=n * k_old)
+    live = slot < n * k_old
+    slot = jnp.where(live, slot, 0)
+    row, partner = slot // k_old, old_idx.ravel()[slot]
+    same = new_idx[row] == partner[:, None]                       # (capacity, K_new)
+    found = live & (partner < n) & jnp.any(same, axis=-1)
+    target = jnp.where(found, row * k_new + jnp.argmax(same, axis=-1), n * k_new)
+    values = history.reshape(n * k_old, 3)[slot]
+    return jnp.zeros((n * k_new, 3), history.dtype).at[target].set(values, mode="drop").reshape(n, k_new, 3)
 
 
-def rebuild(fn_update, nbrs, history, position, grid: Grid):
-    """Rebuild `nbrs` on `position` and carry `history` to the new slots."""
+def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
+    """Rebuild `nbrs` on `position` and carry `history` (at most `capacity` open contacts) to the new slots."""
     new = fn_update(position - grid.origin, nbrs)
-    return new, remap_history(history, nbrs.idx, new.idx)
+    return new, remap_history(history, nbrs.idx, new.idx, capacity)
 
 
 def overflowed(nbrs):

@@ -24,6 +24,7 @@ jax.config.update("jax_enable_x64", True)  # float64 on request; float32 arrays 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
+from jax_md import partition  # noqa: E402
 
 from jaxchute import chute, contact, neighbors, observables  # noqa: E402
 from jaxchute.config import config_to_toml  # noqa: E402
@@ -33,8 +34,9 @@ from jaxchute.step import Model, advance, interact  # noqa: E402
 
 STEPS_PER_CHUNK = 2000      # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radius
-PARKING_SPACING = 2.5       # parking lattice spacing, in units of the list cutoff
+PARKING_SPACING = 1.05      # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5                # capacity factor after an overflow
+CONTACTS_PER_PARTICLE = 1   # initial room in the contact list; it grows on overflow (a dense bed needs ~5)
 
 
 class SimulationFault(RuntimeError):
@@ -75,23 +77,28 @@ def _materials(config, dtype):
 
 
 def _layout(config, n_particles, column_depth):
-    """The grid box (covering chute, waiting column and parking) and the parking places."""
+    """The grid box (covering chute, waiting column and parking) and the parking places.
+
+    Particles that have left are parked on a lattice past the exit, one list cutoff apart,
+    where they have no neighbours and fill no cell of the flow; the box's top is 3 cm above
+    the insertion face, as the reference deck's domain (a particle thrown higher is lost).
+    """
     radii = np.array([s.diameter / 2 for s in config.species])
     skin = SKIN_PER_RADIUS * radii.min()
     cutoff = 2 * radii.max() + skin
     rc, length = config.chute.radius, config.chute.length
     margin = 2 * cutoff
-    top = max(config.insertion.face_y[1], 0.0) + 0.02          # 2 cm of headroom above the inflow
+    top = max(config.insertion.face_y[1], 0.0) + 0.03
+    lo = np.array([-rc - margin, -rc - margin, min(0.0, config.chute.insertion_z - column_depth) - margin])
     spacing = PARKING_SPACING * cutoff
-    xs = np.arange(-rc, rc + 1e-12, spacing)
-    zs = np.arange(0.0, length, spacing)
-    layers = math.ceil(n_particles / (len(xs) * len(zs)))
-    x, y, z = np.meshgrid(xs, top + spacing * np.arange(1, layers + 1), zs, indexing="ij")
+    xs = np.arange(lo[0] + spacing / 2, rc + margin - spacing / 2, spacing)
+    ys = np.arange(lo[1] + spacing / 2, top - spacing / 2, spacing)
+    layers = math.ceil(n_particles / (len(xs) * len(ys)))
+    zs = length + margin + spacing * np.arange(layers)
+    x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
     parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
-    z_min = min(0.0, config.chute.insertion_z - column_depth)
-    origin = np.array([-rc - margin, -rc - margin, z_min - margin])
-    upper = np.array([rc + margin, top + spacing * (layers + 1), length + margin])
-    return neighbors.Grid(origin, upper - origin, float(cutoff), float(skin)), parking
+    hi = np.array([rc + margin, top, zs[-1] + margin])
+    return neighbors.Grid(lo, hi - lo, float(cutoff), float(skin)), parking
 
 
 @functools.lru_cache(maxsize=16)
@@ -124,8 +131,14 @@ class Engine:
         self.neighbor_fn = neighbors.neighbor_fn(self.grid)
         radii = np.array([s.diameter / 2 for s in config.species])
         self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
+        self.contact_capacity = CONTACTS_PER_PARTICLE * self.n
         self.record_every = config.run.record_every
         self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
+        self.chunk = jax.jit(self._chunk)
+
+    def grow_contacts(self, factor=GROWTH):
+        """More room in the contact list (a new compiled chunk): for overflow recovery."""
+        self.contact_capacity = int(self.contact_capacity * factor) + 1
         self.chunk = jax.jit(self._chunk)
 
     def particles(self, inflow) -> Particles:
@@ -156,16 +169,23 @@ class Engine:
             status=jnp.full((n,), WAITING, jnp.int32), exit_time=jnp.full((n,), jnp.nan, self.dtype),
             exit_velocity=jnp.full((n, 3), jnp.nan, self.dtype), step=jnp.zeros((), jnp.int32),
             n_rebuilds=jnp.zeros((), jnp.int32), fault_step=jnp.full((), -1, jnp.int32),
-            fault_particle=jnp.full((), -1, jnp.int32))
+            fault_particle=jnp.full((), -1, jnp.int32),
+            fault_speed=jnp.zeros((), self.dtype), contact_overflow=jnp.zeros((), bool))
         return particles, state, nbrs
 
-    def reallocate(self, state, nbrs, factor=GROWTH):
-        """A larger list built on `state`, with the history carried over: for overflow recovery."""
-        k = max(int(nbrs.max_occupancy * factor), nbrs.max_occupancy + 1)
-        cells = max(int(nbrs.cell_list_capacity * factor), nbrs.cell_list_capacity + 1)
+    def reallocate(self, state, overflowed_nbrs, factor=GROWTH):
+        """A list built on `state` with more room where `overflowed_nbrs` ran out (slots per
+        row, or places per cell), the history carried over; the engine keeps the new sizes
+        for its later runs. For overflow recovery."""
+        k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
+        code = int(overflowed_nbrs.error.code)
+        if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
+            k = int(k * factor) + 1
+        if code & partition.PEC.CELL_LIST_OVERFLOW:
+            cells = int(cells * factor) + 1
+        self.capacity = (k, cells)
         new = neighbors.allocate(self.neighbor_fn, self.grid, state.position, k, cells)
-        history = neighbors.remap_history(state.pair_history, nbrs.idx, new.idx)
-        return state.set(pair_history=history), new
+        return new
 
     def step(self, state, nbrs, particles, gravity):
         """One full step, with the list rebuilt in between when it must be."""
@@ -174,10 +194,11 @@ class Engine:
         need = neighbors.needs_rebuild(state.position, nbrs.reference_position, movable, self.grid)
         nbrs, history = lax.cond(
             need,
-            lambda: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history, state.position, self.grid),
+            lambda: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history, state.position, self.grid,
+                                      self.contact_capacity),
             lambda: (nbrs, state.pair_history))
         state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
-        return interact(state, particles, nbrs.idx, gravity, self.model), nbrs
+        return interact(state, particles, nbrs.idx, gravity, self.model, self.contact_capacity), nbrs
 
     def _chunk(self, state, nbrs, particles, angle_deg):
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
@@ -252,11 +273,17 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
             state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg)
             if neighbors.overflowed(nbrs_new):
                 info["n_overflows"] += 1
-                state, nbrs = engine.reallocate(state, nbrs)
+                new = engine.reallocate(state, nbrs_new)
+                state = state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, new.idx))
+                nbrs = new
+                continue
+            if bool(state_new.contact_overflow):
+                info["n_overflows"] += 1
+                engine.grow_contacts()
                 continue
             samples = jax.device_get(samples)
             if int(state_new.fault_step) >= 0:
-                info["fault"] = _fault_message(state_new, cfg.run.dt)
+                info["fault"] = _fault_message(state_new, state, cfg.run.dt, engine.model.max_speed)
                 break  # keep the state and records of the last good chunk boundary
             state, nbrs = state_new, nbrs_new
             records.append(samples)
@@ -270,16 +297,16 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
             bar.close()
     info["wall_time_s"] = time.perf_counter() - t0
     info["capacity"] = (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity))
+    info["contact_capacity"] = engine.contact_capacity
     series = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
     return state, particles, series, info
 
 
-def _fault_message(state, dt):
-    step, i = int(state.fault_step), int(state.fault_particle)
-    v = np.asarray(state.velocity[i])
-    x = np.asarray(state.position[i])
-    return (f"run stopped: particle {i} blew up at step {step} (t = {step * dt:.6f} s): "
-            f"position {x.tolist()} m, velocity {v.tolist()} m/s")
+def _fault_message(faulty, kept, dt, max_speed):
+    """The message of a fault in `faulty` (a state past it); `kept` is the last good state."""
+    step, i, speed = int(faulty.fault_step), int(faulty.fault_particle), float(faulty.fault_speed)
+    return (f"run stopped: particle {i} blew up at step {step} (t = {step * dt:.6f} s): speed {speed:.4g} m/s "
+            f"(NaN or above the bound {max_speed:.3g} m/s); results are kept up to t = {int(kept.step) * dt:.6f} s")
 
 
 def _progress(progress, total, label):
@@ -337,4 +364,5 @@ def collect(config, state, particles, series, info) -> Results:
                      "simulated_time_s": n_steps * config.run.dt, "wall_time_s": info["wall_time_s"],
                      "n_rebuilds": int(state.n_rebuilds), "n_overflows": info["n_overflows"],
                      "neighbor_capacity": info["capacity"][0], "cell_capacity": info["capacity"][1],
+                     "contact_capacity": info["contact_capacity"],
                      "phi_bar": phi_bar, "precision": config.run.precision})

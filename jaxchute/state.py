@@ -33,7 +33,9 @@ class State:
     status: (N,) WAITING / FLOWING / EXITED / LOST.
     exit_time (s), exit_velocity (m/s): set when a particle crosses z = L.
     step: steps done. n_rebuilds: neighbour-list builds so far.
-    fault_step, fault_particle: first step and particle with a NaN or a runaway speed (-1: none).
+    fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN
+        or a runaway speed (-1: none).
+    contact_overflow: True once more slots touched than the contact list holds.
     """
 
     position: jnp.ndarray
@@ -50,3 +52,5 @@ class State:
     n_rebuilds: jnp.ndarray
     fault_step: jnp.ndarray
     fault_particle: jnp.ndarray
+    fault_speed: jnp.ndarray
+    contact_overflow: jnp.ndarray

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 
 from jaxchute import chute, contact
@@ -71,32 +72,51 @@ def _pick(material: contact.Material, *index):
     return contact.Material(*(field[index] for field in material))
 
 
-def pair_forces(state: State, particles: Particles, idx, model: Model):
-    """Force (N, 3), torque (N, 3) and new history (N, K, 3) of the particle-particle contacts."""
-    n = state.position.shape[0]
-    flowing = state.status == FLOWING
+def pair_forces(state: State, particles: Particles, idx, model: Model, capacity: int):
+    """Force (N, 3), torque (N, 3) and new history (N, K, 3) of the particle-particle contacts,
+    and whether more than `capacity` slots were touching.
+
+    Only a few of the K slots of a row touch at any time, so the touching slots are first
+    gathered into a list of `capacity` contacts and the contact law runs on that list.
+    A WAITING particle is an obstacle moving at the insertion velocity, as in LIGGGHTS's
+    insert/stream: it pushes FLOWING particles and is not pushed (`interact` drops its force);
+    two waiting particles never interact.
+    """
+    n, k = idx.shape
+    solid = state.status <= FLOWING
+    waiting = state.status == WAITING
     valid = idx < n
-    j = jnp.where(valid, idx, 0)
-    r_i = particles.radius[:, None]
-    r_j = particles.radius[j]
-    gap = state.position[:, None, :] - state.position[j]          # from j to i
+    partner = jnp.where(valid, idx, 0)
+    gap = state.position[:, None, :] - state.position[partner]
+    reach = particles.radius[:, None] + particles.radius[partner]
+    pair = valid & solid[:, None] & solid[partner] & ~(waiting[:, None] & waiting[partner])
+    touching = pair & (jnp.sum(gap * gap, axis=-1) < reach**2)
+
+    (slot,) = jnp.nonzero(touching.ravel(), size=capacity, fill_value=n * k)
+    live = slot < n * k
+    slot = jnp.where(live, slot, 0)
+    i, j = slot // k, partner.ravel()[slot]
+    gap = state.position[i] - state.position[j]                    # from j to i
     dist2 = jnp.sum(gap * gap, axis=-1)
-    can_touch = valid & flowing[:, None] & flowing[j] & (dist2 < (r_i + r_j) ** 2)
-    dist = jnp.sqrt(jnp.where(can_touch, dist2, 1.0))
-    normal = gap / dist[..., None]
-    overlap = jnp.where(can_touch, r_i + r_j - dist, 0.0)
+    dist = jnp.sqrt(jnp.where(live, dist2, 1.0))
+    normal = gap / dist[:, None]
+    r_i, r_j = particles.radius[i], particles.radius[j]
+    overlap = jnp.where(live, r_i + r_j - dist, 0.0)
     lever_i = r_i - 0.5 * overlap
     lever_j = r_j - 0.5 * overlap
-    rolling = lever_i[..., None] * state.spin[:, None, :] + lever_j[..., None] * state.spin[j]
-    velocity = state.velocity[:, None, :] - state.velocity[j] - _cross(rolling, normal)
-    m_i, m_j = particles.mass[:, None], particles.mass[j]
-    material = _pick(model.pair_material, particles.species[:, None], particles.species[j])
+    rolling = lever_i[:, None] * state.spin[i] + lever_j[:, None] * state.spin[j]
+    velocity = state.velocity[i] - state.velocity[j] - _cross(rolling, normal)
+    m_i, m_j = particles.mass[i], particles.mass[j]
+    material = _pick(model.pair_material, particles.species[i], particles.species[j])
+    history = state.pair_history.reshape(n * k, 3)[slot]
     f_normal, f_tangent, history = contact.hertz_history(
-        overlap, normal, velocity, state.pair_history, r_i * r_j / (r_i + r_j),
-        m_i * m_j / (m_i + m_j), material, model.dt)
-    force = jnp.sum(f_normal + f_tangent, axis=1)
-    torque = jnp.sum(-lever_i[..., None] * _cross(normal, f_tangent), axis=1)
-    return force, torque, history
+        overlap, normal, velocity, history, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j),
+        material, model.dt)
+    force = jax.ops.segment_sum(f_normal + f_tangent, i, num_segments=n, indices_are_sorted=True)
+    torque = jax.ops.segment_sum(-lever_i[:, None] * _cross(normal, f_tangent), i, num_segments=n,
+                                 indices_are_sorted=True)
+    new_history = jnp.zeros((n * k, 3), history.dtype).at[jnp.where(live, slot, n * k)].set(history, mode="drop")
+    return force, torque, new_history.reshape(n, k, 3), jnp.sum(touching) > capacity
 
 
 def wall_forces(state: State, particles: Particles, model: Model):
@@ -119,10 +139,11 @@ def wall_forces(state: State, particles: Particles, model: Model):
     return force, torque, history
 
 
-def interact(state: State, particles: Particles, idx, gravity, model: Model) -> State:
-    """Forces at the current positions (half-step velocities), then the second half kick."""
+def interact(state: State, particles: Particles, idx, gravity, model: Model, capacity: int) -> State:
+    """Forces at the current positions (half-step velocities), then the second half kick.
+    `capacity`: room for this many touching neighbour slots (twice the pair contacts)."""
     flowing = (state.status == FLOWING)[:, None]
-    f_pair, t_pair, pair_history = pair_forces(state, particles, idx, model)
+    f_pair, t_pair, pair_history, overflow = pair_forces(state, particles, idx, model, capacity)
     f_wall, t_wall, wall_history = wall_forces(state, particles, model)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
@@ -133,8 +154,11 @@ def interact(state: State, particles: Particles, idx, gravity, model: Model) -> 
     speed2 = jnp.sum(velocity * velocity, axis=-1)
     bad = flowing[:, 0] & ~(jnp.all(jnp.isfinite(state.position), axis=-1) & (speed2 <= model.max_speed**2))
     first = (state.fault_step < 0) & jnp.any(bad)
+    worst = jnp.argmax(bad).astype(jnp.int32)
     return state.set(
         velocity=velocity, spin=spin, force=force, torque=torque,
         pair_history=pair_history, wall_history=wall_history,
+        contact_overflow=state.contact_overflow | overflow,
         fault_step=jnp.where(first, state.step, state.fault_step),
-        fault_particle=jnp.where(first, jnp.argmax(bad).astype(jnp.int32), state.fault_particle))
+        fault_particle=jnp.where(first, worst, state.fault_particle),
+        fault_speed=jnp.where(first, jnp.sqrt(speed2[worst]), state.fault_speed))
