@@ -66,7 +66,7 @@ def main():
             ("  pair forces", timed(f_pair, state, nbrs.idx)),
             ("  wall forces", timed(f_wall, state)),
             ("rebuild + history remap", timed(f_reb, nbrs, state))]
-    t_chunk = timed(engine.chunk, state, nbrs, particles, a.angle, repeat=2)
+    t_chunk = timed(engine.chunk, state, nbrs, particles, a.angle, 10**9, repeat=2)
     steps = engine.records_per_chunk * engine.record_every
     rows.append((f"chunk of {steps} steps, per step", t_chunk / steps))
     n = engine.n

@@ -5,7 +5,7 @@
     jaxchute optimise [CONFIG] [--init DEG] [--bounds LO,HI] [--steps K] [--seeds ...] [--out FILE.h5]
     jaxchute plot     FILE.h5 [--out DIR]
     jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] --out DIR
-    jaxchute validate [--out DIR]
+    jaxchute validate [--out DIR] [--reference DIR]
 
 A bad config (or a bad argument value) is one line ``jaxchute: error: ...`` on stderr and exit
 status 2, before anything heavy is imported: jax is imported only once a command has a valid
@@ -15,10 +15,13 @@ config and is about to simulate.
 from __future__ import annotations
 
 import argparse
+import csv
 import math
 import os
 import shlex
 import sys
+import time
+from pathlib import Path
 from typing import Sequence
 
 from jaxchute.config import ConfigError, load_config, replace
@@ -134,8 +137,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export_liggghts)
 
     p = sub.add_parser("validate", help="the physics checks of physics.md, as a table",
-                       description="Run the physics checks of docs/physics.md and print a table.")
-    p.add_argument("--out", default=None, metavar="DIR", help="also write the table and data here")
+                       description="Run the physics checks of docs/physics.md (head-on collisions, a "
+                                   "sphere on an incline) against theory and LIGGGHTS; print a "
+                                   "markdown table. Exit status 0 if every check passes, 1 if not.")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="also write DIR/validation.md and DIR/validation.csv")
+    p.add_argument("--reference", default=None, metavar="DIR",
+                   help="LIGGGHTS's results (collision.csv, incline.csv); default: "
+                        "../shared/reference/liggghts beside the repository or the current directory")
+    p.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)  # the tests' short path
     p.set_defaults(func=cmd_validate)
     return parser
 
@@ -247,8 +257,196 @@ def cmd_export_liggghts(args, argv) -> int:
     return _not_available("export-liggghts")
 
 
+# --------------------------------------------------------------------------------------------
+# validate: the physics checks of physics.md (the same cases and tolerances as
+# tests/test_physics.py), as one table.
+# --------------------------------------------------------------------------------------------
+
+_VALIDATE_FIELDS = ("check", "quantity", "unit", "jaxchute", "theory", "liggghts", "rel_diff_theory",
+                    "rel_diff_liggghts", "tol_theory", "tol_liggghts", "result")
+_RESTITUTION = 0.9
+_QUICK_INCLINE_T_END = 0.05   # s
+# Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
+# yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
+# the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-4.
+_QUICK_INCLINE_LIGGGHTS_TOL = 1e-3
+
+
+def _reference_dir(arg: str | None) -> Path | None:
+    if arg is not None:
+        path = Path(arg)
+        if not path.is_dir():
+            raise UsageError(f"--reference {arg}: no such directory; allowed: a directory with "
+                             f"LIGGGHTS's collision.csv and incline.csv (../shared/reference/liggghts)")
+        return path
+    repository = Path(__file__).resolve().parents[1]
+    for base in (repository, Path.cwd().resolve()):
+        path = base.parent / "shared" / "reference" / "liggghts"
+        if path.is_dir():
+            return path
+    return None
+
+
+def _read_reference(ref: Path | None, name: str) -> list[dict] | None:
+    if ref is None or not (ref / name).is_file():
+        return None
+    with open(ref / name, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _check_row(check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None,
+               tol_liggghts=None, scale=None) -> dict:
+    """One row: relative differences (to |theory|, or to `scale` where theory is 0) and the result
+    (pass: every comparison that can be made is within its tolerance; n/a: none can)."""
+    value = float(value)
+    rel_theory = None if theory is None else abs(value - theory) / (abs(theory) if scale is None else scale)
+    rel_liggghts = None if liggghts is None else abs(value - liggghts) / abs(liggghts)
+    judged = [(r, tol) for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
+              if r is not None and tol is not None]
+    result = "n/a" if not judged else ("pass" if all(r <= tol for r, tol in judged) else "FAIL")
+    return {"check": check, "quantity": quantity, "unit": unit, "jaxchute": value, "theory": theory,
+            "liggghts": liggghts, "rel_diff_theory": rel_theory, "rel_diff_liggghts": rel_liggghts,
+            "tol_theory": tol_theory if theory is not None else None,
+            "tol_liggghts": tol_liggghts if liggghts is not None else None, "result": result}
+
+
+def _collision_rows(validation, v_rel, reference) -> list[dict]:
+    dt = 1e-5
+    r = validation.collision(v_rel, dt=dt)
+    row = next((x for x in reference or () if math.isclose(float(x["v_rel_nominal_mps"]), v_rel)
+                and math.isclose(float(x["dt_s"]), dt)), None)
+    name = f"collision {v_rel:g} m/s (e {_RESTITUTION:g}, dt {dt:g} s)"
+    mass = 2500.0 * 4 / 3 * math.pi * validation.RADIUS**3
+    return [
+        # theory: rebound/approach = e up to the time-step error, 1 %; LIGGGHTS: same law, Verlet
+        # and dt, so round-off and its 8 printed digits: 1e-5 (e) and 1e-4 (contact time)
+        _check_row(name, "restitution", "", r["restitution"], _RESTITUTION, 1e-2,
+                   None if row is None else float(row["e_measured"]), 1e-5),
+        _check_row(name, "contact time", "s", r["contact_time"], None, None,
+                   None if row is None else float(row["t_contact_s"]), 1e-4),
+        # every pair force is computed from both sides, bit-identical and opposite
+        _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15,
+                   scale=mass * v_rel),
+    ]
+
+
+def _elastic_rows(validation) -> list[dict]:
+    r = validation.collision(1.0, dt=1e-6, restitution=1.0, friction=0.0)
+    name = "elastic collision 1 m/s (e 1, mu 0, dt 1e-06 s)"
+    return [
+        # Hertz's 2.87 is itself rounded to 3 digits: 2 %
+        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"], 2e-2),
+        # Verlet's energy error over ~400 steps of contact: O((dt/t_c)^2); the bound is 1e-4
+        _check_row(name, "kinetic energy after", "J", r["kinetic_energy_after"],
+                   r["kinetic_energy_before"], 1e-4),
+    ]
+
+
+def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=1e-4) -> list[dict]:
+    r = validation.incline(angle, mu, t_end=t_end)
+    rolls = bool(r["rolls"])
+    liggghts = None
+    rows = [x for x in reference or () if x["case"] == f"a{angle:g}_mu{mu:g}_prim"]
+    if rows:
+        import numpy as np
+
+        t = np.array([float(x["t_s"]) for x in rows])
+        vz = np.array([float(x["vz_mps"]) for x in rows])
+        # the window of jaxchute's own fit: t > t_end/4 (t > 0.05 s for the full 0.2 s)
+        late = (t > t_end / 4) & (t <= t_end + 1e-12)
+        if late.sum() >= 2:
+            liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
+    name = f"incline {angle:g} deg, mu {mu:g} ({'rolling' if rolls else 'sliding'}, {t_end:g} s)"
+    theory = r["rolling"] if rolls else r["sliding"]
+    out = [_check_row(name, "acceleration", "m/s^2", r["acceleration"], float(theory), 1e-2,
+                      liggghts, tol_liggghts)]
+    if not rolls:
+        out.append(_check_row(name, "spin acceleration", "rad/s^2", r["spin_acceleration"],
+                              float(r["sliding_spin"]), 1e-2))
+    return out
+
+
+def _cell(x, fmt) -> str:
+    return "—" if x is None else format(x, fmt)
+
+
+def _markdown(rows) -> str:
+    lines = ["| check | jaxchute | theory | LIGGGHTS | rel. diff theory | rel. diff LIGGGHTS | "
+             "tolerance theory / LIGGGHTS | result |",
+             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    for r in rows:
+        unit = f" ({r['unit']})" if r["unit"] else ""
+        lines.append(
+            f"| {r['check']}: {r['quantity']}{unit} | {_cell(r['jaxchute'], '.7g')} | "
+            f"{_cell(r['theory'], '.7g')} | {_cell(r['liggghts'], '.7g')} | "
+            f"{_cell(r['rel_diff_theory'], '.1e')} | {_cell(r['rel_diff_liggghts'], '.1e')} | "
+            f"{_cell(r['tol_theory'], 'g')} / {_cell(r['tol_liggghts'], 'g')} | {r['result']} |")
+    return "\n".join(lines)
+
+
 def cmd_validate(args, argv) -> int:
-    return _not_available("validate")
+    reference = _reference_dir(args.reference)
+    out = Path(args.out) if args.out is not None else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise UsageError(f"--out {args.out} is a file; allowed: a directory (created if missing)")
+    collisions = _read_reference(reference, "collision.csv")
+    inclines = _read_reference(reference, "incline.csv")
+    if collisions is None or inclines is None:
+        where = "no reference directory found" if reference is None else f"in {reference}"
+        print(f"{PROG} validate: LIGGGHTS reference incomplete ({where}; collision.csv "
+              f"{'found' if collisions is not None else 'missing'}, incline.csv "
+              f"{'found' if inclines is not None else 'missing'}): those columns stay empty",
+              file=sys.stderr)
+
+    from jaxchute import validation  # imports jax: only now
+
+    if args.quick:
+        cases = [("collision 1 m/s", lambda: _collision_rows(validation, 1.0, collisions)),
+                 ("incline 30 deg, mu 0.3", lambda: _incline_rows(
+                     validation, 30, 0.3, inclines, t_end=_QUICK_INCLINE_T_END,
+                     tol_liggghts=_QUICK_INCLINE_LIGGGHTS_TOL))]
+    else:
+        cases = [(f"collision {v:g} m/s", lambda v=v: _collision_rows(validation, v, collisions))
+                 for v in (0.1, 1.0, 3.0)]
+        cases.append(("elastic collision 1 m/s", lambda: _elastic_rows(validation)))
+        cases += [(f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: _incline_rows(validation, a, mu, inclines))
+                  for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))]
+    rows = []
+    for i, (label, run) in enumerate(cases, 1):
+        t0 = time.perf_counter()
+        print(f"{PROG} validate: [{i}/{len(cases)}] {label} ...", file=sys.stderr, flush=True)
+        new = run()
+        rows += new
+        results = ", ".join(f"{r['quantity']} {r['result']}" for r in new)
+        print(f"{PROG} validate: [{i}/{len(cases)}] {label}: {results} "
+              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+
+    failed = [r for r in rows if r["result"] == "FAIL"]
+    judged = [r for r in rows if r["result"] != "n/a"]
+    table = _markdown(rows)
+    summary = (f"{len(judged) - len(failed)} of {len(judged)} checks pass"
+               + (f"; FAILED: {', '.join(r['check'] + ': ' + r['quantity'] for r in failed)}" if failed else ""))
+    print(table)
+    print()
+    print(summary)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        source = str(reference) if reference is not None else "not found"
+        (out / "validation.md").write_text(
+            "# jaxchute validate\n\n"
+            f"The physics checks of docs/physics.md{' (quick subset)' if args.quick else ''}, in "
+            "float64 through the engine's own step, against theory and LIGGGHTS 3.8 "
+            f"(reference: {source}). Relative differences are to |theory| (to m v_rel for the "
+            "momentum change) and to LIGGGHTS's value.\n\n"
+            f"{table}\n\n{summary}\n", encoding="utf-8")
+        with open(out / "validation.csv", "w", newline="", encoding="utf-8") as f:
+            writer = csv.DictWriter(f, fieldnames=_VALIDATE_FIELDS, lineterminator="\n")
+            writer.writeheader()
+            for r in rows:
+                writer.writerow({k: "" if r[k] is None else (repr(r[k]) if isinstance(r[k], float) else r[k])
+                                 for k in _VALIDATE_FIELDS})
+        print(f"wrote {out / 'validation.md'} and {out / 'validation.csv'}")
+    return 1 if failed else 0
 
 
 # --------------------------------------------------------------------------------------------

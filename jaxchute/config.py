@@ -539,8 +539,36 @@ def _check_face(cfg: Config) -> None:
                           f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}")
 
 
+MAX_STREAM_SOLID_FRACTION = 0.30
+"""The densest stream the insertion face may need: random sequential packing of spheres jams
+near a solid fraction of 0.38 (monodisperse) and needs very many tries beyond about 0.3."""
+
+
+def stream_solid_fraction(cfg: Config) -> float:
+    """Solid fraction the stream through the insertion face needs to carry the mass rate."""
+    ins = cfg.insertion
+    area = (ins.face_x[1] - ins.face_x[0]) * (ins.face_y[1] - ins.face_y[0])
+    return ins.mass_rate / (cfg.material.density * ins.velocity[2] * area) if ins.velocity[2] > 0 else math.inf
+
+
+def _check_stream(cfg: Config) -> None:
+    ins = cfg.insertion
+    if cfg.insertion.replay:
+        return
+    if not ins.velocity[2] > 0:
+        raise ConfigError(f"insertion.velocity = {_show(list(ins.velocity))}: allowed: a z component > 0, "
+                          f"so that particles cross the insertion face")
+    phi = stream_solid_fraction(cfg)
+    if phi > MAX_STREAM_SOLID_FRACTION:
+        raise ConfigError(
+            f"insertion.face_x = {_show(list(ins.face_x))}, insertion.face_y = {_show(list(ins.face_y))}: "
+            f"the face is too small to carry insertion.mass_rate = {_num(ins.mass_rate)} kg/s at "
+            f"{_num(ins.velocity[2])} m/s (the stream would need a solid fraction of {phi:.2f}); "
+            f"allowed: at most {MAX_STREAM_SOLID_FRACTION}")
+
+
 _CROSS_CHECKS = (_check_mass_fractions, _check_chute_width, _check_time_step,
-                 _check_insertion_z, _check_face)
+                 _check_insertion_z, _check_face, _check_stream)
 
 
 # --------------------------------------------------------------------------------------------

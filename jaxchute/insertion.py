@@ -16,9 +16,6 @@ import numpy as np
 
 from jaxchute.config import ConfigError
 
-# Random sequential addition of spheres jams near a solid fraction of 0.38 (monodisperse);
-# beyond about 0.3 it needs very many tries. A face whose stream needs more cannot carry the rate.
-MAX_STREAM_SOLID_FRACTION = 0.30
 MAX_TRIES_PER_PARTICLE = 2000
 
 
@@ -50,28 +47,13 @@ def species_counts(config):
     return counts
 
 
-def stream_solid_fraction(config):
-    """Solid fraction the stream needs through the face to carry the mass rate."""
-    ins = config.insertion
-    area = (ins.face_x[1] - ins.face_x[0]) * (ins.face_y[1] - ins.face_y[0])
-    return ins.mass_rate / (config.material.density * ins.velocity[2] * area)
-
-
 def make_inflow(config, seed=None):
-    """The seeded random inflow of `config` (or the replayed one if `insertion.replay` is set)."""
+    """The seeded random inflow of `config` (or the replayed one if `insertion.replay` is set).
+    The config's validation has checked that the face can carry the mass rate."""
     if config.insertion.replay:
         return replay_inflow(config, config.insertion.replay)
     ins = config.insertion
     seed = ins.seed if seed is None else seed
-    if ins.velocity[2] <= 0:
-        raise ConfigError(f"insertion.velocity = {list(ins.velocity)}: the z component must be > 0 "
-                          "so that particles cross the insertion face")
-    phi = stream_solid_fraction(config)
-    if phi > MAX_STREAM_SOLID_FRACTION:
-        raise ConfigError(
-            f"insertion.face_x = {list(ins.face_x)}, insertion.face_y = {list(ins.face_y)}: the face is too "
-            f"small to carry insertion.mass_rate = {ins.mass_rate} kg/s at {ins.velocity[2]} m/s (needs a "
-            f"solid fraction {phi:.2f} in the stream; at most {MAX_STREAM_SOLID_FRACTION} is allowed)")
     rng = np.random.default_rng(seed)
     counts = species_counts(config)
     species = rng.permutation(np.repeat(np.arange(len(counts)), counts))

@@ -30,11 +30,27 @@ class Grid(NamedTuple):
 
 
 def neighbor_fn(grid: Grid):
-    """jax-md's Dense neighbour-list functions for positions given relative to grid.origin."""
+    """jax-md's Dense neighbour-list functions for positions given relative to grid.origin.
+
+    jax-md's `allocate` makes new cell-list functions at every call and a list carries them as
+    static pytree data, so lists of two allocations would look different to `jax.jit` and every
+    new inflow would recompile the run. They depend only on the box and the cutoff, fixed here:
+    every list of this neighbor_fn carries the first one's.
+    """
     displacement, _ = space.free()
-    return partition.neighbor_list(
+    fns = partition.neighbor_list(
         displacement, jnp.asarray(grid.size), grid.cutoff, dr_threshold=0.0,
         capacity_multiplier=1.0, format=partition.Dense)
+    shared = []
+
+    def allocate(position, extra_capacity=0, **kwargs):
+        nbrs = fns.allocate(position, extra_capacity, **kwargs)
+        if nbrs.cell_list_fn is not None:
+            shared[:] = shared or [nbrs.cell_list_fn]
+            nbrs = dataclasses.replace(nbrs, cell_list_fn=shared[0])
+        return nbrs
+
+    return partition.NeighborListFns(allocate, fns.update)
 
 
 def allocate(fn, grid: Grid, position, max_neighbors, cell_capacity):

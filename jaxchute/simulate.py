@@ -2,7 +2,7 @@
 
     engine = Engine(config)                        # static: compiled once per case shape
     particles, state, nbrs = engine.init(inflow)   # per seed
-    state, nbrs, samples = engine.chunk(state, nbrs, particles, angle_deg)
+    state, nbrs, samples = engine.chunk(state, nbrs, particles, angle_deg, last_step)
 
 Each chunk is a `lax.scan` of `record_every`-step scans that ends with one series sample per
 record; Python only sees the chunk boundaries (to check overflow and faults, show progress and
@@ -200,11 +200,13 @@ class Engine:
         state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
         return interact(state, particles, nbrs.idx, gravity, self.model, self.contact_capacity), nbrs
 
-    def _chunk(self, state, nbrs, particles, angle_deg):
+    def _chunk(self, state, nbrs, particles, angle_deg, last_step):
+        """records_per_chunk records of record_every steps; steps past `last_step` do nothing."""
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
 
         def one_step(carry, _):
-            return self.step(*carry, particles, gravity), None
+            return lax.cond(carry[0].step < last_step, lambda: self.step(*carry, particles, gravity),
+                            lambda: carry), None
 
         def one_record(carry, _):
             carry, _ = lax.scan(one_step, carry, None, length=self.record_every)
@@ -270,7 +272,7 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
     t0 = time.perf_counter()
     try:
         while int(state.step) < n_steps:
-            state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg)
+            state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg, n_steps)
             if neighbors.overflowed(nbrs_new):
                 info["n_overflows"] += 1
                 new = engine.reallocate(state, nbrs_new)
@@ -285,8 +287,9 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
             if int(state_new.fault_step) >= 0:
                 info["fault"] = _fault_message(state_new, state, cfg.run.dt, engine.model.max_speed)
                 break  # keep the state and records of the last good chunk boundary
+            fresh = np.diff(np.concatenate([[int(state.step)], samples["step"]])) > 0  # none past the end
             state, nbrs = state_new, nbrs_new
-            records.append(samples)
+            records.append({k: v[fresh] for k, v in samples.items()})
             if bar is not None:
                 bar.update(int(state.step) - bar.n)
                 bar.set_postfix_str(f"t={float(samples['time'][-1]):.3f}s in_chute={int(samples['n_in_chute'][-1])}")

@@ -47,6 +47,7 @@ CASES = {
     "dt too large": (["run.dt=1e-4"], ["run.dt", "0.0001", "t_R", "0.2"]),
     "chute too narrow": (["chute.radius=0.002"], ["chute.radius", "0.002", "species.1.diameter", "0.003"]),
     "face outside": (["insertion.face_x=[-0.03,0.02]"], ["insertion.face_x", "-0.03", "chute.radius"]),
+    "face too small": (["insertion.face_x=[-0.005,0.005]"], ["insertion.face_x", "insertion.mass_rate", "0.3"]),
     "replay missing": (["insertion.replay=nope.csv"], ["insertion.replay", "nope.csv", "no such file"]),
     "bad TOML value": (["run.dt=[1,"], ["run.dt", "not a valid TOML value"]),
     "not an override": (["run.dt"], ["run.dt", "section.key=value"]),
@@ -106,7 +107,7 @@ def test_help_exits_zero(tmp_path):
 @pytest.mark.parametrize("argv", [
     ["sweep"], ["sweep", "--angles", "15,30", "--seeds", "0,1"],
     ["optimise", "--init", "30", "--bounds", "15,60", "--steps", "3"],
-    ["export-liggghts", "--out", "deck"], ["validate"],
+    ["export-liggghts", "--out", "deck"],
 ])
 def test_commands_not_yet_available(argv, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

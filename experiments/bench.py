@@ -1,0 +1,84 @@
+"""Speed of jaxchute against LIGGGHTS serial on the study's case, in one sitting.
+
+    python experiments/bench.py [--angle 30] [--seed 0] [--precisions float32,float64] [--no-liggghts]
+
+For each precision, jaxchute runs the whole packaged case (2000 particles, until every particle
+has left), after a short warm-up run that compiles the chunk; then LIGGGHTS (Debian's `liggghts`)
+runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
+particle-steps per second counted two ways (all N particles for every step; only the particles in
+the chute / domain, as LIGGGHTS's figure in ../shared/reference/README.md), and the ratio of times
+to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def bench_jaxchute(angle, seed, precision):
+    import jaxchute
+    cfg = jaxchute.load_config(None, [f'run.precision="{precision}"'])
+    warm = jaxchute.load_config(None, [f'run.precision="{precision}"', "run.t_end=0.02"])
+    jaxchute.simulate(warm, angle_deg=angle, seed=seed)          # compiles the engine's chunk
+    t0 = time.perf_counter()
+    r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed)
+    wall = time.perf_counter() - t0
+    steps = r.extra_attrs["n_steps"]
+    n_in = np.asarray(r.series["n_in_chute"], float)
+    in_chute_steps = float(np.sum(n_in) * cfg.run.record_every)
+    return {"code": f"jaxchute {precision}", "steps": steps, "wall_s": wall,
+            "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
+            "in_domain_particle_steps_per_s": in_chute_steps / wall,
+            "n_exited": r.n_exited, "n_lost": r.n_lost, "n_rebuilds": r.extra_attrs["n_rebuilds"],
+            "capacities": [r.extra_attrs["neighbor_capacity"], r.extra_attrs["cell_capacity"],
+                           r.extra_attrs["contact_capacity"]]}
+
+
+def bench_liggghts(angle, n_particles):
+    from bench_liggghts import run_liggghts_case
+    work = Path(tempfile.mkdtemp(prefix="bench_liggghts_"))
+    try:
+        r = run_liggghts_case(angle, n_particles, 4.0, work)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return {"code": "LIGGGHTS serial", "steps": r["steps"], "wall_s": r["wall_s"], "cpu_s": r["cpu_s"],
+            "all_particle_steps_per_s": n_particles * r["steps"] / r["wall_s"],
+            "in_domain_particle_steps_per_s": r["particle_steps"] / r["wall_s"]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--angle", type=float, default=30.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--precisions", default="float32,float64")
+    p.add_argument("--no-liggghts", action="store_true")
+    p.add_argument("--json", help="also write the rows here")
+    a = p.parse_args(argv)
+    rows = [bench_jaxchute(a.angle, a.seed, prec) for prec in a.precisions.split(",")]
+    for row in rows:
+        print(json.dumps(row), file=sys.stderr)
+    if not a.no_liggghts and shutil.which("liggghts"):
+        rows.append(bench_liggghts(a.angle, 2000))
+    reference = next((r for r in rows if r["code"].startswith("LIGGGHTS")), None)
+    print(f"| code | steps | wall s | particle-steps/s (all N) | particle-steps/s (in chute/domain) | "
+          f"LIGGGHTS time / this time |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        ratio = f"{reference['wall_s'] / r['wall_s']:.2f}" if reference else "n/a"
+        print(f"| {r['code']} | {r['steps']} | {r['wall_s']:.1f} | {r['all_particle_steps_per_s']:.3g} | "
+              f"{r['in_domain_particle_steps_per_s']:.3g} | {ratio} |")
+    if a.json:
+        Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,163 @@
+"""Neighbour lists: the tangential history's remap after a rebuild, overflow recovery (a run that
+overflowed and regrew its list gives the same answer as one that never did), the rebuild test."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxchute import neighbors
+from jaxchute import simulate as sim  # noqa: F401  (enables float64 in jax)
+from jaxchute.config import load_config
+from jaxchute.insertion import make_inflow
+from jaxchute.state import FLOWING
+
+import jax.numpy as jnp
+
+# The same small float64 case as tests/test_run.py, so that one pytest session builds (and, once
+# an engine's compiled chunk is reused across inflows, compiles) its cached engine once.
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
+             "chute.length=0.09"]
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(SMALL, OVERRIDES)
+
+
+# ---------------------------------------------------------------------------- remap_history
+
+def _history(idx, n, rng):
+    """A distinct history vector per (particle, partner); garbage in the empty (sentinel) slots,
+    which must never be carried anywhere."""
+    h = np.full(idx.shape + (3,), 999.0)
+    for i, row in enumerate(idx):
+        for k, j in enumerate(row):
+            if j < n:
+                h[i, k] = [100 * i + j, -(100 * i + j), 0.5 + i + 10 * j] + rng.normal(size=3) * 1e-3
+    return h
+
+
+def _expected(history, old_idx, new_idx, n):
+    out = np.zeros(new_idx.shape + (3,))
+    for i in range(n):
+        old = {int(j): history[i, k] for k, j in enumerate(old_idx[i]) if j < n}
+        for k, j in enumerate(new_idx[i]):
+            if j < n and int(j) in old:
+                out[i, k] = old[int(j)]
+    return out
+
+
+@pytest.mark.parametrize("old_idx, new_idx", [
+    # K grows 3 -> 4. Row 0: partner 2 moves to slot 0, partner 1 disappears, 3 is new.
+    # Row 1: 3 and 0 swap slots, 2 is new. Row 2: partner 0 moves behind an empty slot.
+    # Row 3: unchanged.
+    ([[1, 2, 4], [0, 3, 4], [0, 4, 4], [1, 4, 4]],
+     [[2, 3, 4, 4], [3, 0, 2, 4], [4, 0, 4, 4], [1, 4, 4, 4]]),
+    # K shrinks 4 -> 2: survivors change slots, the rest disappear; row 2 loses everything.
+    ([[1, 2, 3, 4], [3, 2, 0, 4], [0, 1, 3, 4], [4, 4, 4, 4]],
+     [[3, 1], [0, 4], [4, 4], [2, 4]]),
+])
+def test_remap_history_follows_each_partner(old_idx, new_idx):
+    n = 4
+    old_idx, new_idx = np.array(old_idx, np.int32), np.array(new_idx, np.int32)
+    history = _history(old_idx, n, np.random.default_rng(0))
+    got = np.asarray(neighbors.remap_history(jnp.asarray(history), jnp.asarray(old_idx), jnp.asarray(new_idx)))
+    assert got.shape == new_idx.shape + (3,)
+    np.testing.assert_array_equal(got, _expected(history, old_idx, new_idx, n))
+    # and spelled out for the first case's row 0: partner 2 from slot 1 to slot 0, new partner 3 zero
+    if old_idx.shape[1] == 3:
+        np.testing.assert_array_equal(got[0, 0], history[0, 1])
+        np.testing.assert_array_equal(got[0, 1:], 0.0)
+        np.testing.assert_array_equal(got[1, 0], history[1, 1])   # partner 3: slot 1 -> 0
+        np.testing.assert_array_equal(got[1, 1], history[1, 0])   # partner 0: slot 0 -> 1
+        np.testing.assert_array_equal(got[2, 1], history[2, 0])
+
+
+def test_history_survives_a_regrown_list(config):
+    """What overflow recovery does: a larger list built on the same positions (jax-md orders its
+    slots anew) and the history remapped onto it keeps every partner's value."""
+    engine = sim.Engine(config)
+    _, state, nbrs = engine.init(make_inflow(config, seed=0))
+    n = engine.n
+    old_idx = np.asarray(nbrs.idx)
+    assert np.any(old_idx < n), "the waiting column should have neighbours"
+    k = int(np.max(np.sum(old_idx < n, axis=1)))
+    new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, 2 * old_idx.shape[1] + 1,
+                             2 * int(nbrs.cell_list_capacity))
+    new_idx = np.asarray(new.idx)
+    assert new_idx.shape[1] > old_idx.shape[1] >= k
+    assert not neighbors.overflowed(nbrs) and not neighbors.overflowed(new)
+    for i in range(n):   # the same partners, in whatever slot order
+        assert set(old_idx[i][old_idx[i] < n]) == set(new_idx[i][new_idx[i] < n])
+    history = _history(old_idx, n, np.random.default_rng(1))
+    got = neighbors.remap_history(jnp.asarray(history), nbrs.idx, new.idx)
+    np.testing.assert_array_equal(np.asarray(got), _expected(history, old_idx, new_idx, n))
+
+
+# ---------------------------------------------------------------------------- overflow recovery
+
+@pytest.mark.slow
+def test_forced_overflow_gives_the_same_run(config):
+    inflow = make_inflow(config, seed=0)
+    angle = 30.0
+    s0, _, series0, info0 = sim.run_case(sim.engine_for(config), inflow, angle)
+    assert info0["n_overflows"] == 0
+
+    engine = sim.Engine(config)      # a fresh engine: the cached one must keep its capacity
+    # One slot fewer than the list at t = 0 holds: it overflows at once (a sure overflow, and only
+    # one or two regrowths, each a new compilation), then maybe again as the flow gets denser.
+    _, _, nbrs = engine.init(inflow)
+    occupancy = int(np.max(np.sum(np.asarray(nbrs.idx) < engine.n, axis=1)))
+    assert occupancy >= 2
+    engine.capacity = (occupancy - 1, engine.capacity[1])
+    s1, _, series1, info1 = sim.run_case(engine, inflow, angle)
+    assert info1["n_overflows"] > 0
+    assert info1["capacity"][0] >= occupancy
+
+    assert int(s1.step) == int(s0.step)
+    np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
+    assert np.sum(np.asarray(s0.status) == FLOWING) > 0
+    # The lists hold the same pairs in a different slot order (and are rebuilt at different
+    # steps), so each pair-force sum is added up in another order: a difference of round-off,
+    # ~1e-16 relative per step, that stays at ~1e-15 m over this short, dilute run. A missed
+    # contact or a lost tangential history would change a velocity by F dt / m ~ 1e-2 m/s within
+    # one step and a position by ~1e-7 m: 1e-9 m (1e-6 of the smallest radius) and 1e-9 m/s tell
+    # the two apart with margins of 1e5 on both sides.
+    np.testing.assert_allclose(np.asarray(s1.position), np.asarray(s0.position), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(s1.velocity), np.asarray(s0.velocity), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(s1.exit_time), np.asarray(s0.exit_time), rtol=0, atol=1e-12)
+    assert series1.keys() == series0.keys()
+    for key in series0:
+        np.testing.assert_allclose(np.asarray(series1[key], float), np.asarray(series0[key], float),
+                                   rtol=0, atol=1e-9, err_msg=key)
+
+
+# ---------------------------------------------------------------------------- needs_rebuild
+
+def test_needs_rebuild_at_half_the_skin():
+    grid = neighbors.Grid(origin=np.array([-0.05, -0.05, -0.1]), size=np.array([0.1, 0.1, 0.5]),
+                          cutoff=0.004, skin=0.001)
+    start = np.array([[0.0, -0.01, 0.1], [0.01, 0.0, 0.2], [0.0, 0.05, 0.3]])
+    reference = jnp.asarray(start - grid.origin)         # jax-md keeps positions relative to the box
+    direction = np.array([1.0, -2.0, 2.0]) / 3.0          # a unit vector, not along an axis
+    half = grid.skin / 2
+
+    def need(displacement, movable):
+        position = jnp.asarray(start + displacement)
+        return bool(neighbors.needs_rebuild(position, reference, jnp.asarray(movable), grid))
+
+    movable = np.array([True, True, False])
+    still = np.zeros_like(start)
+    assert not need(still, movable)
+    just_under, just_over, far = still.copy(), still.copy(), still.copy()
+    just_under[0] = 0.999 * half * direction
+    just_over[0] = 1.001 * half * direction
+    assert not need(just_under, movable)
+    assert need(just_over, movable)
+    # a parked (non-movable) particle may move anywhere: it touches nothing
+    far[2] = [0.3, 0.2, -0.4]
+    assert not need(far, movable)
+    assert not need(far + just_under, movable)
+    assert need(far + just_over, movable)
+    assert need(far, np.array([True, True, True]))

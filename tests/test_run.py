@@ -1,0 +1,244 @@
+"""Whole runs on a small float64 case: particle accounting, determinism and seeds, the inflow,
+interpolated exits, a fault that stops a run, and one compilation per case shape."""
+import dataclasses
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxchute import simulate as sim
+from jaxchute.config import ConfigError, load_config
+from jaxchute.insertion import make_inflow
+from jaxchute.state import EXITED, FLOWING
+from jaxchute.step import advance
+
+import jax.numpy as jnp
+
+# The same case as tests/test_neighbors.py (one cached engine per pytest session): the small
+# chute cut to 9 cm, 4000 steps of 2e-5 s; at 45 degrees about 20 of the 150 particles exit.
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
+             "chute.length=0.09"]
+COUNTS = ("n_inserted", "n_exited", "n_lost", "n_in_chute")
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(SMALL, OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def runs(config):
+    """Seed 0 at 45 degrees twice, then seed 1 at 60 degrees, all through `simulate`."""
+    return {"a": sim.simulate(config, angle_deg=45.0, seed=0),
+            "a again": sim.simulate(config, angle_deg=45.0, seed=0),
+            "b": sim.simulate(config, angle_deg=60.0, seed=1)}
+
+
+def _mass_balance(series):
+    for key in COUNTS:
+        assert key in series, key
+    inserted, exited, lost, in_chute = (np.asarray(series[k]) for k in COUNTS)
+    np.testing.assert_array_equal(inserted, exited + lost + in_chute)
+    assert np.all(np.diff(inserted) >= 0) and np.all(np.diff(exited) >= 0) and np.all(np.diff(lost) >= 0)
+
+
+# ---------------------------------------------------------------------------- accounting
+
+@pytest.mark.parametrize("name", ["a", "b"])
+def test_mass_balance_at_every_sample(runs, config, name):
+    r = runs[name]
+    series = r.series
+    _mass_balance(series)
+    n_samples = math.ceil(config.run.t_end / config.run.dt / config.run.record_every)
+    assert len(series["time"]) >= n_samples
+    np.testing.assert_allclose(series["time"], series["step"] * config.run.dt, rtol=1e-12)
+    # the results are those of the last sample's state
+    assert (r.n_inserted, r.n_exited, r.n_lost) == tuple(int(series[k][-1]) for k in COUNTS[:3])
+    assert r.n_inserted == config.insertion.n_particles     # all in within ~0.03 s
+    assert r.n_exited > 0 and len(r.exit_time) == r.n_exited
+    assert r.completed == (series["n_in_chute"][-1] == 0)
+
+
+def test_same_seed_gives_identical_numbers(runs):
+    a, b = runs["a"], runs["a again"]
+    for key in ("n_inserted", "n_exited", "n_lost", "segregation_intensity",
+                "segregation_intensity_weighted", "segregation_noise_floor"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+    for key in ("exit_time", "exit_species", "exit_velocity", "exit_release_time"):
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
+    assert a.series.keys() == b.series.keys()
+    for key in a.series:
+        np.testing.assert_array_equal(a.series[key], b.series[key], err_msg=key)
+
+
+def test_different_seeds_differ(runs, config):
+    inflow0, inflow1 = make_inflow(config, seed=0), make_inflow(config, seed=1)
+    assert not np.array_equal(inflow0.release_time, inflow1.release_time)
+    assert not np.array_equal(inflow0.position, inflow1.position)
+    b = runs["b"]
+    assert b.seed == 1 and b.angle_deg == 60.0
+    # seed 1's run released seed 1's particles: every exit's release time is one of seed 1's
+    assert b.n_exited > 0
+    assert np.all(np.isin(b.exit_release_time, inflow1.release_time))
+    assert not np.all(np.isin(b.exit_release_time, inflow0.release_time))
+    assert not np.array_equal(runs["a"].exit_time[:5], b.exit_time[:5])
+
+
+def test_a_run_compiles_once(runs, config):
+    """Seed and angle are data: simulate at another seed and angle reuses the compiled chunk."""
+    engine = sim.engine_for(config)
+    assert engine is sim.engine_for(dataclasses.replace(
+        config, chute=dataclasses.replace(config.chute, angle_deg=60.0),
+        insertion=dataclasses.replace(config.insertion, seed=1)))
+    assert engine.chunk._cache_size() == 1
+
+
+# ---------------------------------------------------------------------------- the inflow
+
+@pytest.fixture(scope="module")
+def paper():
+    return load_config(None)
+
+
+@pytest.fixture(scope="module")
+def paper_inflow(paper):
+    assert paper.insertion.n_particles == 2000
+    return make_inflow(paper, seed=0)
+
+
+def test_inflow_honours_the_mass_fractions(paper, paper_inflow):
+    inflow = paper_inflow
+    assert len(inflow) == 2000
+    diameters = np.array([s.diameter for s in paper.species])
+    np.testing.assert_array_equal(inflow.diameter, diameters[inflow.species])
+    mass = paper.material.density * np.pi / 6 * diameters**3       # one particle, by species
+    by_species = np.bincount(inflow.species, minlength=len(diameters)) * mass
+    fractions = np.array([s.mass_fraction for s in paper.species])
+    assert np.all(np.abs(by_species - fractions * by_species.sum()) <= mass.max())
+
+
+def test_inflow_column_has_no_overlaps(paper, paper_inflow):
+    inflow = paper_inflow
+    ins = paper.insertion
+    assert np.all(np.diff(inflow.release_time) >= 0) and inflow.release_time[0] > 0
+    np.testing.assert_allclose(inflow.position[:, 2], paper.chute.insertion_z)
+    np.testing.assert_allclose(inflow.velocity, np.broadcast_to(ins.velocity, inflow.velocity.shape))
+    start = inflow.position - inflow.release_time[:, None] * inflow.velocity   # where each is at t = 0
+    radius = inflow.diameter / 2
+    assert np.all(start[:, 2] <= paper.chute.insertion_z - radius + 1e-12)
+    assert np.all(start[:, 0] - radius >= ins.face_x[0] - 1e-12) and np.all(start[:, 0] + radius <= ins.face_x[1] + 1e-12)
+    assert np.all(start[:, 1] - radius >= ins.face_y[0] - 1e-12) and np.all(start[:, 1] + radius <= ins.face_y[1] + 1e-12)
+    below_rim = start[:, 1] < 0
+    assert np.all(np.hypot(start[below_rim, 0], start[below_rim, 1]) + radius[below_rim] <= paper.chute.radius + 1e-12)
+    closest = np.inf
+    for lo in range(0, len(start), 250):                              # all pairs, in blocks
+        d = np.linalg.norm(start[lo:lo + 250, None, :] - start[None, :, :], axis=-1)
+        gap = d - radius[lo:lo + 250, None] - radius[None, :]
+        gap[np.arange(len(gap)), np.arange(lo, lo + len(gap))] = np.inf
+        closest = min(closest, gap.min())
+    assert closest >= 0.0
+
+
+def test_inflow_mean_mass_rate(paper, paper_inflow):
+    inflow = paper_inflow
+    mass = paper.material.density * np.pi / 6 * inflow.diameter**3
+    rate = paper.insertion.mass_rate
+    # the whole stream passes the face in one column's crossing time
+    assert mass.sum() / inflow.release_time[-1] == pytest.approx(rate, rel=0.05)
+    # and steadily: the slope of the mass released so far over the middle 80 % of the stream
+    t, released = inflow.release_time, np.cumsum(mass)
+    middle = (t > np.quantile(t, 0.1)) & (t < np.quantile(t, 0.9))
+    assert np.polyfit(t[middle], released[middle], 1)[0] == pytest.approx(rate, rel=0.05)
+
+
+def test_a_face_too_small_for_the_mass_rate_is_a_config_error():
+    # caught when the config is loaded, before anything is simulated (or jax imported)
+    with pytest.raises(ConfigError) as e:
+        load_config(None, ["insertion.face_x=[-0.005,0.005]"])
+    assert "insertion.face_x" in str(e.value) and "insertion.mass_rate" in str(e.value)
+    assert "0.1" in str(e.value)
+
+
+# ---------------------------------------------------------------------------- exits
+
+def test_exit_times_are_interpolated_within_the_step(runs, config):
+    r = runs["a"]
+    dt = config.run.dt
+    t = r.exit_time
+    assert np.all(np.isfinite(t)) and np.all(np.diff(t) >= 0)
+    assert np.all(t > r.exit_release_time)
+    steps = t / dt
+    assert np.all(np.abs(steps - np.round(steps)) > 1e-6), "exit times on the dt grid: not interpolated"
+    # A particle marked at step s has exit_time in ((s - 1) dt, s dt]: so by each sample, the exits
+    # with exit_time <= the sample's time are exactly those counted as exited then.
+    series = r.series
+    for time, n_exited in zip(series["time"], series["n_exited"]):
+        assert np.sum(t <= time + 1e-12) == n_exited
+    assert np.all(r.exit_velocity[:, 2] > 0), "an exit speed is not downstream"
+    assert np.all(np.isfinite(r.exit_velocity))
+
+
+def test_advance_interpolates_the_crossing(config):
+    engine = sim.engine_for(config)
+    particles, state, _ = engine.init(make_inflow(config, seed=0))
+    dt, length = config.run.dt, config.chute.length
+    v = np.array([0.1, -0.2, 1.5])
+    position = np.asarray(state.position).copy()
+    velocity = np.asarray(state.velocity).copy()
+    status = np.asarray(state.status).copy()
+    position[0] = [0.0, -0.02, length - 0.3 * dt * v[2]]   # crosses 0.3 of the way into the step
+    position[1] = [0.0, -0.02, length - 1.2 * dt * v[2]]   # crosses in the next step
+    velocity[:2] = v
+    status[:2] = FLOWING
+    f = lambda a: jnp.asarray(a, engine.dtype)  # noqa: E731
+    state = state.set(position=f(position), velocity=f(velocity), status=jnp.asarray(status),
+                      step=jnp.asarray(7, jnp.int32))
+    one = advance(state, particles, engine.model)
+    assert int(one.status[0]) == EXITED and int(one.status[1]) == FLOWING
+    assert float(one.exit_time[0]) == pytest.approx(7.3 * dt, rel=1e-9)
+    assert 7 * dt < float(one.exit_time[0]) <= int(one.step) * dt
+    np.testing.assert_allclose(np.asarray(one.exit_velocity[0]), v)
+    np.testing.assert_allclose(np.asarray(one.position[0]), np.asarray(particles.parking[0]))
+    two = advance(one, particles, engine.model)
+    assert int(two.status[1]) == EXITED
+    assert float(two.exit_time[1]) == pytest.approx(8.2 * dt, rel=1e-9)
+    assert float(two.exit_time[0]) == float(one.exit_time[0])   # set once
+
+
+# ---------------------------------------------------------------------------- a fault
+
+@pytest.mark.slow
+def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
+    engine = sim.Engine(config)   # a fresh engine, before its first chunk is traced
+    # 0.6 m/s: twice the insertion speed, reached ~0.05 s after the first release (the fall to
+    # the floor), so several samples come before the fault. Chunks of one record (500 steps)
+    # keep the kept part long whatever STEPS_PER_CHUNK is.
+    engine.model = dataclasses.replace(engine.model, max_speed=0.6)
+    engine.records_per_chunk = 1
+    chunk_steps = engine.record_every
+    state, particles, series, info = sim.run_case(engine, make_inflow(config, seed=0), 30.0)
+    r = sim.collect(config, state, particles, series, info)
+
+    assert r.completed is False
+    assert info["fault"] and r.message == info["fault"]
+    m = re.search(r"particle (\d+) blew up at step (\d+) \(t = ([0-9.eE+-]+) s\)", r.message)
+    assert m, r.message
+    particle, step, t = int(m.group(1)), int(m.group(2)), float(m.group(3))
+    assert 0 <= particle < engine.n
+    assert t == pytest.approx(step * config.run.dt, abs=1e-6)
+    assert t < config.run.t_end
+    # the kept series is what came before the chunk with the fault
+    assert len(series["time"]) >= 2
+    last = int(series["step"][-1])
+    assert last < step <= last + chunk_steps
+    assert int(state.step) == last
+    np.testing.assert_array_equal(series["step"], chunk_steps * np.arange(1, len(series["step"]) + 1))
+    _mass_balance(series)
+    assert (r.n_inserted, r.n_exited, r.n_lost) == tuple(int(series[k][-1]) for k in COUNTS[:3])
+    # the particle had been released; before the fault every speed was within the limit
+    assert float(particles.release_time[particle]) < t
+    flowing = np.asarray(state.status) == FLOWING
+    assert np.all(np.linalg.norm(np.asarray(state.velocity)[flowing], axis=1) <= 0.6)
