@@ -26,7 +26,7 @@ import numpy as np
 
 from .observables import ExitBins
 
-__all__ = ["RunRecord", "LoadedResults", "write_results", "load_results", "load_group",
+__all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group",
            "jaxchute_version", "CORE_ATTRS"]
 
 #: run-group attributes taken from the Results object (name -> python type)
@@ -48,12 +48,13 @@ EXIT_DATASETS = ("exit_time", "exit_species", "exit_velocity", "exit_release_tim
 
 
 @dataclass
-class RunRecord:
-    """One case read back from a results file; same names as the engine's Results.
+class Results:
+    """One simulated case: what `jaxchute.simulate` returns and `load_results` reads back.
 
-    Times in s, velocities in m/s. ``attrs`` holds every attribute of the run group;
-    ``extra_attrs`` only those beyond the interface's (message, n_steps, ...).
-    ``snapshots`` is the ``snapshots/`` group as nested dicts ({} when absent).
+    Times in s, velocities in m/s. ``extra_attrs`` holds the run's attributes beyond the
+    interface's (message, completed, n_steps, wall_time_s, n_rebuilds, ...); ``attrs`` (read back
+    only) every attribute of the run group; ``snapshots`` the ``snapshots/`` group as nested
+    dicts ({} when absent).
     """
 
     angle_deg: float
@@ -76,6 +77,16 @@ class RunRecord:
     segregation_noise_floor_weighted: float = math.nan
     snapshots: dict = field(default_factory=dict)
     name: str = ""
+
+    @property
+    def message(self) -> str:
+        """How the run ended (completed, stopped at t_end, or the fault)."""
+        return str(self.extra_attrs.get("message", ""))
+
+    @property
+    def completed(self) -> bool:
+        """True if every particle left the chute before t_end and without a fault."""
+        return bool(self.extra_attrs.get("completed", False))
 
 
 @dataclass
@@ -289,7 +300,7 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
 
 
 def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
-    """Write the cases of ``results_list`` (engine Results objects, RunRecords or mappings with
+    """Write the cases of ``results_list`` (engine Results objects, Resultss or mappings with
     the same names) to ``path`` as ``/runs/0000``, ``/runs/0001``, ... Atomic: the file appears
     under ``path`` complete or not at all (an existing file there survives a failed write).
 
@@ -337,7 +348,7 @@ def _bins_from(seg) -> ExitBins:
     return ExitBins(edges=edges, count=count, volume=vol, phi_large=phi)
 
 
-def _read_run(name: str, g) -> RunRecord:
+def _read_run(name: str, g) -> Results:
     attrs = _read_attrs(g)
     core = {}
     for k, typ in CORE_ATTRS.items():
@@ -351,7 +362,7 @@ def _read_run(name: str, g) -> RunRecord:
         return np.asarray(g[k][()], dtype=dtype) if k in g else np.zeros(shape, dtype)
 
     series = {k: v[()] for k, v in g["series"].items()} if "series" in g else {}
-    return RunRecord(
+    return Results(
         **core,
         exit_time=ds("exit_time", np.float64, (0,)),
         exit_species=ds("exit_species", np.int32, (0,)),
@@ -371,7 +382,7 @@ def _read_run(name: str, g) -> RunRecord:
 def load_results(path) -> LoadedResults:
     """Read a results file: ``runs, attrs = load_results(path)``.
 
-    ``runs`` is a list of :class:`RunRecord` in group order (0000, 0001, ...), ``attrs`` the
+    ``runs`` is a list of :class:`Results` in group order (0000, 0001, ...), ``attrs`` the
     root attributes (command, jaxchute_version, created). Other root groups: :func:`load_group`.
     """
     with h5py.File(path, "r") as f:

@@ -15,8 +15,6 @@ import functools
 import math
 import sys
 import time
-from typing import Any
-
 import jax
 
 jax.config.update("jax_enable_x64", True)  # float64 on request; float32 arrays stay float32
@@ -28,6 +26,7 @@ from jax_md import partition  # noqa: E402
 
 from jaxchute import chute, contact, neighbors, observables  # noqa: E402
 from jaxchute.config import config_to_toml  # noqa: E402
+from jaxchute.results import Results  # noqa: E402
 from jaxchute.insertion import make_inflow  # noqa: E402
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State  # noqa: E402
 from jaxchute.step import Model, advance, interact  # noqa: E402
@@ -237,31 +236,6 @@ def sample(state: State, particles: Particles, n_species, dt):
     }
 
 
-@dataclasses.dataclass
-class Results:
-    """What a run returns (numpy arrays; see interface.md for the HDF5 layout)."""
-
-    angle_deg: float
-    seed: int
-    config_toml: str
-    n_inserted: int
-    n_exited: int
-    n_lost: int
-    segregation_intensity: float
-    segregation_intensity_weighted: float
-    segregation_noise_floor: float
-    segregation_noise_floor_weighted: float
-    exit_time: np.ndarray
-    exit_species: np.ndarray
-    exit_velocity: np.ndarray
-    exit_release_time: np.ndarray
-    series: dict
-    bins: Any
-    message: str
-    completed: bool
-    extra_attrs: dict = dataclasses.field(default_factory=dict)
-
-
 def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
     """Run one case to the end (or t_end, or a fault); returns (final state, samples, info)."""
     cfg = engine.config
@@ -362,7 +336,7 @@ def collect(config, state, particles, series, info) -> Results:
         exit_time=exit_time, exit_species=species[exited].astype(np.int32),
         exit_velocity=np.asarray(state.exit_velocity, np.float64)[exited],
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
-        series=series, bins=summary["bins"], message=message, completed=completed,
+        series=series, bins=summary["bins"],
         extra_attrs={"message": message, "completed": completed, "n_steps": n_steps,
                      "simulated_time_s": n_steps * config.run.dt, "wall_time_s": info["wall_time_s"],
                      "n_rebuilds": int(state.n_rebuilds), "n_overflows": info["n_overflows"],

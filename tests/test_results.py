@@ -18,7 +18,7 @@ except ImportError:  # not installed: run from the source tree
 
 from jaxchute import results as R
 from jaxchute.observables import exit_bins, sphere_volume, summarize_exits
-from jaxchute.results import RunRecord, load_group, load_results, write_results
+from jaxchute.results import Results, load_group, load_results, write_results
 
 
 def fake_results(n=50, T=7, seed=0, angle=30.0, with_extra=True):
@@ -99,7 +99,7 @@ def test_round_trip(tmp_path):
     assert created.tzinfo is not None
     assert [r.name for r in recs] == ["0000", "0001"]
     for rec, res in zip(recs, runs):
-        assert isinstance(rec, RunRecord)
+        assert isinstance(rec, Results)
         assert_same(rec, res)
     assert recs[0].extra_attrs == {"message": "finished", "n_steps": 140000, "wall_time_s": 12.5,
                                    "n_rebuilds": 37, "early_stop": True}
