@@ -25,7 +25,9 @@ Quantities (per run, then averaged over the runs of each side):
 
 For each quantity the table gives the jaxchute mean over its runs, the LIGGGHTS mean over its
 seed sets, the LIGGGHTS spread (max - min, i.e. |A - B| for two sets), the combined standard
-error of the two means where the quantity is a mean over particles (std/sqrt(n) per run,
+error of the two means where the quantity is a mean over particles (std/sqrt(n) per run;
+for the counts exited and lost, sqrt(lost), since particles are lost over the rim one by one,
+as Poisson events, and exited = inserted - lost;
 combined as sqrt(sum se^2)/k over the k runs of a side, then sqrt(se_jax^2 + se_ligghts^2)),
 the allowed difference max(LIGGGHTS spread, 3 * combined SE), the difference jaxchute -
 LIGGGHTS and a verdict: ``ok`` when |difference| <= allowed, else ``DEFECT``.
@@ -134,10 +136,10 @@ def noise_floor(t, diameter, is_large, bin_width, phi_bar, n_perm=200, seed=0):
 # Per-run quantities
 # ---------------------------------------------------------------------------------------------
 
-# (key, label, unit, is a mean over particles)
+# (key, label, unit, has a standard error: a mean over particles, or a Poisson count)
 QUANTITIES = [
-    ("exited", "particles exited", "", False),
-    ("lost", "lost over the rim (inserted - exited)", "", False),
+    ("exited", "particles exited", "", True),
+    ("lost", "lost over the rim (inserted - exited)", "", True),
     ("t_exit_small", "mean exit time, small", "s", True),
     ("t_exit_large", "mean exit time, large", "s", True),
     ("t_res_small", "mean residence time, small", "s", True),
@@ -167,8 +169,11 @@ def run_quantities(t_exit, is_large, diameter, t_release, speed, n_inserted, bin
     t_exit = np.asarray(t_exit, dtype=np.float64)
     lg = np.asarray(is_large, dtype=bool)
     res = t_exit - np.asarray(t_release, dtype=np.float64)
-    q = {"exited": (float(t_exit.size), None),
-         "lost": (float(n_inserted - t_exit.size), None)}
+    # A count of rare independent events (a particle thrown over the rim) is Poisson:
+    # its standard error is sqrt(count).
+    n_lost = float(n_inserted - t_exit.size)
+    q = {"exited": (float(t_exit.size), np.sqrt(max(n_lost, 1.0))),
+         "lost": (n_lost, np.sqrt(max(n_lost, 1.0)))}
     for name, m in (("small", ~lg), ("large", lg)):
         q[f"t_exit_{name}"] = _mean_se(t_exit[m])
         q[f"t_res_{name}"] = _mean_se(res[m])
@@ -410,8 +415,9 @@ def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference
              + " (the deck's exit dump records only v_z, so the README's figure may be v_z: "
              "compare with --speed vz as well)")
     L.append("- allowed = max(LIGGGHTS seed spread, 3 x combined standard error); combined SE = "
-             "sqrt(SE_jax^2 + SE_LIGGGHTS^2), SE of a side = sqrt(sum of per-run (std/sqrt n)^2) "
-             "/ runs; counts and S, S_w have no SE (allowed = seed spread)")
+             "sqrt(SE_jax^2 + SE_LIGGGHTS^2), SE of a side = sqrt(sum of per-run SE^2) / runs; per-run "
+             "SE = std/sqrt(n) for means, sqrt(lost) for the counts (particles are lost one by one, "
+             "Poisson); S and S_w have no SE (allowed = seed spread)")
     L.append("")
     L.append("| quantity | unit | jaxchute | jaxchute spread | LIGGGHTS | LIGGGHTS spread "
              "| combined SE | allowed | difference | verdict |")
