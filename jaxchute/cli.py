@@ -268,7 +268,7 @@ _RESTITUTION = 0.9
 _QUICK_INCLINE_T_END = 0.05   # s
 # Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
 # yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
-# the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-4.
+# the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-6.
 _QUICK_INCLINE_LIGGGHTS_TOL = 1e-3
 
 
@@ -313,17 +313,17 @@ def _check_row(check, quantity, unit, value, theory=None, tol_theory=None, liggg
 def _collision_rows(validation, v_rel, reference) -> list[dict]:
     dt = 1e-5
     r = validation.collision(v_rel, dt=dt)
+    tol = validation.TOLERANCES
     row = next((x for x in reference or () if math.isclose(float(x["v_rel_nominal_mps"]), v_rel)
                 and math.isclose(float(x["dt_s"]), dt)), None)
     name = f"collision {v_rel:g} m/s (e {_RESTITUTION:g}, dt {dt:g} s)"
     mass = 2500.0 * 4 / 3 * math.pi * validation.RADIUS**3
     return [
-        # theory: rebound/approach = e up to the time-step error, 1 %; LIGGGHTS: same law, Verlet
-        # and dt, so round-off and its 8 printed digits: 1e-5 (e) and 1e-4 (contact time)
-        _check_row(name, "restitution", "", r["restitution"], _RESTITUTION, 1e-2,
-                   None if row is None else float(row["e_measured"]), 1e-5),
+        # tolerances: validation.TOLERANCES, where each is justified
+        _check_row(name, "restitution", "", r["restitution"], _RESTITUTION, tol["restitution_vs_theory"],
+                   None if row is None else float(row["e_measured"]), tol["collision_vs_liggghts"]),
         _check_row(name, "contact time", "s", r["contact_time"], None, None,
-                   None if row is None else float(row["t_contact_s"]), 1e-4),
+                   None if row is None else float(row["t_contact_s"]), tol["collision_vs_liggghts"]),
         # every pair force is computed from both sides, bit-identical and opposite
         _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15,
                    scale=mass * v_rel),
@@ -333,17 +333,19 @@ def _collision_rows(validation, v_rel, reference) -> list[dict]:
 def _elastic_rows(validation) -> list[dict]:
     r = validation.collision(1.0, dt=1e-6, restitution=1.0, friction=0.0)
     name = "elastic collision 1 m/s (e 1, mu 0, dt 1e-06 s)"
+    tol = validation.TOLERANCES
     return [
-        # Hertz's 2.87 is itself rounded to 3 digits: 2 %
-        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"], 2e-2),
-        # Verlet's energy error over ~400 steps of contact: O((dt/t_c)^2); the bound is 1e-4
+        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"],
+                   tol["contact_time_vs_hertz"]),
         _check_row(name, "kinetic energy after", "J", r["kinetic_energy_after"],
-                   r["kinetic_energy_before"], 1e-4),
+                   r["kinetic_energy_before"], tol["elastic_energy"]),
     ]
 
 
-def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=1e-4) -> list[dict]:
+def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None) -> list[dict]:
     r = validation.incline(angle, mu, t_end=t_end)
+    tol = validation.TOLERANCES
+    tol_liggghts = tol["incline_vs_liggghts"] if tol_liggghts is None else tol_liggghts
     rolls = bool(r["rolls"])
     liggghts = None
     rows = [x for x in reference or () if x["case"] == f"a{angle:g}_mu{mu:g}_prim"]
@@ -358,11 +360,11 @@ def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=1e-4
             liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
     name = f"incline {angle:g} deg, mu {mu:g} ({'rolling' if rolls else 'sliding'}, {t_end:g} s)"
     theory = r["rolling"] if rolls else r["sliding"]
-    out = [_check_row(name, "acceleration", "m/s^2", r["acceleration"], float(theory), 1e-2,
-                      liggghts, tol_liggghts)]
+    out = [_check_row(name, "acceleration", "m/s^2", r["acceleration"], float(theory),
+                      tol["incline_vs_theory"], liggghts, tol_liggghts)]
     if not rolls:
         out.append(_check_row(name, "spin acceleration", "rad/s^2", r["spin_acceleration"],
-                              float(r["sliding_spin"]), 1e-2))
+                              float(r["sliding_spin"]), tol["incline_vs_theory"]))
     return out
 
 

@@ -23,6 +23,26 @@ from jaxchute.simulate import Engine
 
 RADIUS = 0.0015  # m, the reference cases' sphere
 
+# Relative tolerances of the checks (tests/test_physics.py and `jaxchute validate` use these).
+TOLERANCES = {
+    # rebound/approach = e for this damping model, up to the time-step error (LIGGGHTS itself
+    # is 0.1 % off at dt = 1e-5): the issue's 1 %
+    "restitution_vs_theory": 1e-2,
+    # same law, same Verlet, same dt as LIGGGHTS: what is left is round-off and the 8 digits
+    # LIGGGHTS printed (measured: 3e-9 for e, 1e-8 for contact times); 1e-6 keeps a 100x margin
+    "collision_vs_liggghts": 1e-6,
+    # Hertz's prefactor 2.87 is itself rounded (2.868...): 2 %
+    "contact_time_vs_hertz": 2e-2,
+    # e = 1, mu = 0 at dt = 1e-6: Verlet's energy error over a ~400-step contact is
+    # O((dt/t_c)^2) ~ 1e-5; the issue's bound
+    "elastic_energy": 1e-4,
+    # a = 5/7 g sin or g (sin - mu cos): the issue's 1 % (LIGGGHTS's lever arm R - dn/2 costs 3e-4)
+    "incline_vs_theory": 1e-2,
+    # the same law and lever arm as LIGGGHTS, least-squares slopes of v_z over t > 0.05 s of the
+    # same motion (measured: 5e-8); 1e-6 keeps a 20x margin and still sees the 3e-4 lever-arm effect
+    "incline_vs_liggghts": 1e-6,
+}
+
 
 def _config(n_particles, dt, restitution, friction, precision):
     base = Config()

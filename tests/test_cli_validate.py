@@ -49,7 +49,7 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
     assert float(restitution["jaxchute"]) == pytest.approx(0.9, rel=1e-2)
     if (REFERENCE / "collision.csv").is_file():   # the default lookup found LIGGGHTS's results
         assert float(restitution["liggghts"]) == pytest.approx(0.90109536)
-        assert float(restitution["rel_diff_liggghts"]) <= 1e-5
+        assert float(restitution["rel_diff_liggghts"]) <= 1e-6
         assert records[3]["liggghts"] != ""
     md = (tmp_path / "checks" / "validation.md").read_text()
     assert "| check | jaxchute | theory | LIGGGHTS |" in md and "4 of 4 checks pass" in md
@@ -102,7 +102,10 @@ def _incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
 
 
 def _fake_validation(monkeypatch, collision=_collision, incline=_incline):
-    fake = types.SimpleNamespace(RADIUS=RADIUS, collision=collision, incline=incline)
+    # the stand-in's tolerances: the real module's values (validation.TOLERANCES)
+    tolerances = {"restitution_vs_theory": 1e-2, "collision_vs_liggghts": 1e-6, "contact_time_vs_hertz": 2e-2,
+                  "elastic_energy": 1e-4, "incline_vs_theory": 1e-2, "incline_vs_liggghts": 1e-6}
+    fake = types.SimpleNamespace(RADIUS=RADIUS, TOLERANCES=tolerances, collision=collision, incline=incline)
     monkeypatch.setitem(sys.modules, "jaxchute.validation", fake)
     monkeypatch.setattr(jaxchute, "validation", fake, raising=False)
 
@@ -147,7 +150,7 @@ def test_full_list_of_checks(tmp_path, monkeypatch, capsys):
     slopes = [r for r in records if r["quantity"] == "acceleration"]
     assert all(float(r["rel_diff_liggghts"]) < 1e-9 for r in slopes)   # LIGGGHTS's slope of vz
     assert [r["tol_theory"] for r in records[:3]] == ["0.01", "", "1e-15"]
-    assert [r["tol_liggghts"] for r in records[:3]] == ["1e-05", "0.0001", ""]
+    assert [r["tol_liggghts"] for r in records[:3]] == ["1e-06", "1e-06", ""]
 
 
 def test_a_failed_check_exits_1(tmp_path, monkeypatch, capsys):
