@@ -500,8 +500,9 @@ def main(argv=None) -> int:
     ap.add_argument("--reference", default=REFERENCE,
                     help=f"reference folder with README.md and liggghts/ (default {REFERENCE})")
     ap.add_argument("--bin-width", type=float, default=0.05, help="exit-time bin, s (0.05)")
-    ap.add_argument("--speed", choices=("norm", "vz"), default="norm",
-                    help="jaxchute exit speed: |v| (norm, default) or the downstream v_z")
+    ap.add_argument("--speed", choices=("norm", "vz"), default="vz",
+                    help="jaxchute exit speed: the downstream v_z (default: LIGGGHTS's exit record, "
+                         "the deck's exit dump, holds v_z only) or |v| (norm)")
     ap.add_argument("--phi-bar", type=float, default=0.7,
                     help="inserted large volume fraction (0.7)")
     args = ap.parse_args(argv)
