@@ -271,6 +271,8 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
                 break
     finally:
         if bar is not None:
+            bar.total = bar.n  # the run may end before t_end: show it as done
+            bar.refresh()
             bar.close()
     info["wall_time_s"] = time.perf_counter() - t0
     info["capacity"] = (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity))
