@@ -121,11 +121,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results file (default %(default)s)")
     p.set_defaults(func=cmd_optimise)
 
-    p = sub.add_parser("plot", help="the paper's figures from a results file",
-                       description="Draw the paper's figures from a results file.")
-    p.add_argument("file", metavar="FILE.h5", help="a results file written by jaxchute")
+    p = sub.add_parser("plot", help="the paper's figures from results files",
+                       description="Draw the paper's figures (PNG) from one or more results files; "
+                                   "runs are grouped by angle, seeds averaged. Prints the files "
+                                   "written, one per line.")
+    p.add_argument("files", nargs="+", metavar="FILE.h5", help="results files written by jaxchute")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="figure directory (default: FILE's name without .h5, plus _plots)")
+                   help="figure directory (default: the first FILE's name without .h5, plus _plots)")
+    p.add_argument("--time", dest="snapshot_time", type=float, default=None, metavar="T",
+                   help="time (s) of the particle picture, where the file holds snapshots "
+                        "(default: the snapshot with the most particles)")
     p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("export-liggghts", help="write a case as a LIGGGHTS deck",
@@ -247,9 +252,23 @@ def cmd_optimise(args, argv) -> int:
 
 
 def cmd_plot(args, argv) -> int:
-    if not os.path.isfile(args.file):
-        raise UsageError(f"{args.file}: no such results file")
-    return _not_available("plot")
+    for f in args.files:
+        if not os.path.isfile(f):
+            raise UsageError(f"{f}: no such results file")
+    first = Path(args.files[0])
+    out = Path(args.out) if args.out is not None else first.with_name(
+        (first.name[:-3] if first.name.endswith(".h5") else first.name) + "_plots")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is a file; allowed: a directory (created if missing)")
+    from jaxchute.plots import PlotInputError, plot_files  # numpy, h5py, matplotlib: only now
+
+    try:
+        written = plot_files(args.files, out, snapshot_time=args.snapshot_time)
+    except PlotInputError as e:
+        raise UsageError(str(e)) from None
+    for path in written:
+        print(path)
+    return 0
 
 
 def cmd_export_liggghts(args, argv) -> int:

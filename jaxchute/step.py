@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxchute import chute, contact
-from jaxchute.neighbors import Grid
+from jaxchute.neighbors import Grid, compact
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
 
 
@@ -92,7 +92,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     pair = valid & solid[:, None] & solid[partner] & ~(waiting[:, None] & waiting[partner])
     touching = pair & (jnp.sum(gap * gap, axis=-1) < reach**2)
 
-    (slot,) = jnp.nonzero(touching.ravel(), size=capacity, fill_value=n * k)
+    slot, n_touching = compact(touching, capacity)
     live = slot < n * k
     slot = jnp.where(live, slot, 0)
     i, j = slot // k, partner.ravel()[slot]
@@ -116,7 +116,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     torque = jax.ops.segment_sum(-lever_i[:, None] * _cross(normal, f_tangent), i, num_segments=n,
                                  indices_are_sorted=True)
     new_history = jnp.zeros((n * k, 3), history.dtype).at[jnp.where(live, slot, n * k)].set(history, mode="drop")
-    return force, torque, new_history.reshape(n, k, 3), jnp.sum(touching) > capacity
+    return force, torque, new_history.reshape(n, k, 3), n_touching > capacity
 
 
 def wall_forces(state: State, particles: Particles, model: Model):

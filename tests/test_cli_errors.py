@@ -122,7 +122,7 @@ def test_plot_arguments(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip().startswith("jaxchute: error: none.h5")
     (tmp_path / "r.h5").write_bytes(b"")
     assert main(["plot", "r.h5", "--out", "figs"]) == 2
-    assert "not available yet" in capsys.readouterr().err
+    assert "not an HDF5 results file" in capsys.readouterr().err
 
 
 def test_argument_parsing():

@@ -161,3 +161,15 @@ def test_needs_rebuild_at_half_the_skin():
     assert not need(far + just_under, movable)
     assert need(far + just_over, movable)
     assert need(far, np.array([True, True, True]))
+
+
+@pytest.mark.parametrize("density", [0.0, 0.05, 0.5, 1.0])
+def test_compact_equals_nonzero(density):
+    """The contact-list compaction is jnp.nonzero(mask.ravel(), size=capacity), overflow included."""
+    rng = np.random.default_rng(1)
+    mask = jnp.asarray(rng.random((50, 7)) < density)
+    for capacity in (10, 350, 400):
+        got, count = neighbors.compact(mask, capacity)
+        (want,) = jnp.nonzero(mask.ravel(), size=capacity, fill_value=mask.size)
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        assert int(count) == int(mask.sum())

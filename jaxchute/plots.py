@@ -1,0 +1,743 @@
+"""The paper's figures (Panda & Tan, Figs. 4-12) from jaxchute results files.
+
+    paths = plot_files(["sweep.h5"], "figs")          # -> list of the PNG files written
+
+Runs are grouped by chute angle; where an angle has several seeds, curves are the mean over
+them with a band of +-1 sample standard deviation, and S is shown with error bars of the same.
+Figures (``<a>`` is the angle in the file name, e.g. ``30deg``, ``22p5deg``):
+
+=================================  ==========================================================
+``mean_speed.png``                 \\|<v>\\| of the particles in the chute vs time, per angle
+``velocity_components.png``        <vx>, <vy>, <vz> vs time (three panels), per angle
+``velocity_by_species_<a>.png``    the same per species (small vs large), one file per angle
+``particles_in_chute.png``         number of particles in the chute vs time, per angle
+``phi_large_exit_<a>.png``         large volume fraction of the exits vs exit time (the bins),
+                                   the inserted fraction dashed, exits per bin behind
+``segregation_vs_angle.png``       S and S_w vs angle, each with its noise floor
+``exit_time_hist_<a>.png``         exit-time histograms per species
+``snapshot_<a>_s<seed>.png``       side and top view of the particles, coloured by species;
+                                   only where the file holds ``snapshots`` (else skipped with
+                                   a note)
+=================================  ==========================================================
+
+Host-side (numpy, h5py, matplotlib; never jax). matplotlib is imported only when a figure is
+drawn, and only through its object API with the Agg canvas: no pyplot, no global backend change.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["PlotInputError", "Case", "load_cases", "group_by_angle", "plot_files", "plot_runs",
+           "angle_tag"]
+
+
+class PlotInputError(ValueError):
+    """A results file that cannot be plotted (missing, not HDF5, not jaxchute's, no runs),
+    or matplotlib missing. The message is one line naming the file."""
+
+
+# ------------------------------------------------------------------------------------------
+# Input.
+# ------------------------------------------------------------------------------------------
+
+@dataclass
+class Case:
+    """One run of a results file with what the figures need from its config."""
+
+    run: object                      # jaxchute.results.Results
+    source: str                      # the file it came from
+    species_names: list = field(default_factory=list)
+    diameters: list = field(default_factory=list)   # m, per species (empty if unknown)
+    bin_width: float = 0.05          # s, analysis.bin_width
+    chute_length: float = math.nan   # m
+    chute_radius: float = math.nan   # m
+    phi_bar: float = math.nan        # inserted large volume fraction
+
+    @property
+    def angle(self) -> float:
+        return float(self.run.angle_deg)
+
+    @property
+    def seed(self) -> int:
+        return int(self.run.seed)
+
+
+def _parse_config(text: str) -> dict:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # python < 3.11
+        try:
+            import tomli as tomllib
+        except ModuleNotFoundError:
+            return {}
+    try:
+        return tomllib.loads(text or "")
+    except Exception:
+        return {}
+
+
+def _case(run, source: str) -> Case:
+    cfg = _parse_config(getattr(run, "config_toml", ""))
+    species = cfg.get("species") if isinstance(cfg.get("species"), list) else []
+    n_species = len(species)
+    by_species = run.series.get("velocity_mean_by_species")
+    if by_species is not None and np.ndim(by_species) == 3:
+        n_species = max(n_species, int(np.shape(by_species)[1]))
+    if run.exit_species.size:
+        n_species = max(n_species, int(np.max(run.exit_species)) + 1)
+    n_species = max(n_species, 1)
+    names = []
+    for i in range(n_species):
+        name = species[i].get("name") if i < len(species) and isinstance(species[i], dict) else None
+        names.append(str(name) if name else
+                     ({0: "small", 1: "large"}.get(i, f"species {i}") if n_species == 2 else f"species {i}"))
+    diameters = []
+    if len(species) == n_species:
+        try:
+            diameters = [float(s["diameter"]) for s in species]
+        except (KeyError, TypeError, ValueError):
+            diameters = []
+    chute = cfg.get("chute", {}) if isinstance(cfg.get("chute"), dict) else {}
+    analysis = cfg.get("analysis", {}) if isinstance(cfg.get("analysis"), dict) else {}
+    bin_width = _float(analysis.get("bin_width"), math.nan)
+    edges = np.asarray(run.bins.edges, dtype=float)
+    if not bin_width > 0:
+        bin_width = float(np.median(np.diff(edges))) if edges.size >= 2 else 0.05
+    phi_bar = _float(run.extra_attrs.get("phi_bar"), math.nan)
+    if not math.isfinite(phi_bar) and species:
+        try:  # one density for every species: the volume fraction is the mass fraction
+            phi_bar = float(species[-1]["mass_fraction"])
+        except (KeyError, TypeError, ValueError):
+            pass
+    return Case(run=run, source=source, species_names=names, diameters=diameters,
+                bin_width=bin_width, chute_length=_float(chute.get("length"), math.nan),
+                chute_radius=_float(chute.get("radius"), math.nan), phi_bar=phi_bar)
+
+
+def _float(x, default: float) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return default
+
+
+def load_cases(paths: Iterable) -> list[Case]:
+    """Every run of every file, in file and group order. Raises :class:`PlotInputError`."""
+    import h5py
+
+    from jaxchute.results import load_results
+
+    cases = []
+    for p in paths:
+        p = str(p)
+        if not Path(p).is_file():
+            raise PlotInputError(f"{p}: no such results file")
+        try:
+            is_h5 = h5py.is_hdf5(p)
+        except OSError:
+            is_h5 = False
+        if not is_h5:
+            raise PlotInputError(f"{p}: not an HDF5 results file")
+        try:
+            with h5py.File(p, "r") as f:
+                has_runs = "runs" in f
+            if not has_runs:
+                raise PlotInputError(f"{p}: not a jaxchute results file (no /runs group)")
+            runs, _ = load_results(p)
+        except PlotInputError:
+            raise
+        except (KeyError, OSError, ValueError, TypeError) as e:
+            raise PlotInputError(f"{p}: not a jaxchute results file ({' '.join(str(e).split())})")
+        if not runs:
+            raise PlotInputError(f"{p}: the results file holds no runs")
+        cases += [_case(r, p) for r in runs]
+    return cases
+
+
+def group_by_angle(cases: Sequence[Case]) -> dict:
+    """{angle_deg: [cases sorted by seed]}, angles ascending."""
+    groups: dict = {}
+    for c in cases:
+        groups.setdefault(c.angle, []).append(c)
+    return {a: sorted(groups[a], key=lambda c: c.seed) for a in sorted(groups)}
+
+
+def angle_tag(angle: float) -> str:
+    """File-name form of an angle: 30 -> '30deg', 22.5 -> '22p5deg', -5 -> 'm5deg'."""
+    return f"{angle:g}".replace("-", "m").replace(".", "p") + "deg"
+
+
+# ------------------------------------------------------------------------------------------
+# Seed statistics.
+# ------------------------------------------------------------------------------------------
+
+def _series_on_grid(cases: Sequence[Case], key: str, grid: np.ndarray, after_end=None):
+    """(n_runs, len(grid), ...) of series[key], interpolated linearly onto ``grid`` within each
+    run's own time span; NaN outside it (``after_end`` after the end of a completed run)."""
+    out = None
+    for i, c in enumerate(cases):
+        s = c.run.series
+        t = np.asarray(s.get("time", []), dtype=float).reshape(-1)
+        if key not in s or t.size == 0:
+            continue
+        v = np.asarray(s[key], dtype=float)
+        if v.shape[0] != t.size:
+            continue
+        if out is None:
+            out = np.full((len(cases), grid.size) + v.shape[1:], np.nan)
+        flat = v.reshape(t.size, -1)
+        res = np.full((grid.size, flat.shape[1]), np.nan)
+        inside = (grid >= t[0] - 1e-12) & (grid <= t[-1] + 1e-12)
+        for j in range(flat.shape[1]):
+            res[inside, j] = np.interp(grid[inside], t, flat[:, j])
+            # np.interp spreads a NaN sample only to its neighbours' intervals; keep exact NaNs
+            nan_t = t[~np.isfinite(flat[:, j])]
+            if nan_t.size:
+                res[np.isin(np.round(grid, 9), np.round(nan_t, 9)), j] = np.nan
+        if after_end is not None and getattr(c.run, "completed", False):
+            res[grid > t[-1] + 1e-12] = after_end
+        out[i] = res.reshape((grid.size,) + v.shape[1:])
+    return out
+
+
+def _time_grid(cases: Sequence[Case]) -> np.ndarray:
+    ts = [np.asarray(c.run.series.get("time", []), dtype=float).reshape(-1) for c in cases]
+    ts = [t for t in ts if t.size]
+    return np.unique(np.round(np.concatenate(ts), 9)) if ts else np.empty(0)
+
+
+def _mean_sd(a: np.ndarray, axis=0):
+    """nan-mean and sample s.d. (NaN where fewer than two finite values) along ``axis``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        n = np.sum(np.isfinite(a), axis=axis)
+        mean = np.nanmean(a, axis=axis)
+        sd = np.nanstd(a, axis=axis, ddof=1)
+    sd = np.where(n >= 2, sd, np.nan)
+    return mean, sd
+
+
+def _seeds_text(groups: dict) -> str:
+    """'seeds 0, 1' when every angle has the same seeds, else per angle."""
+    sets = {a: [c.seed for c in cs] for a, cs in groups.items()}
+    distinct = {tuple(v) for v in sets.values()}
+    if len(distinct) == 1:
+        seeds = next(iter(distinct))
+        return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+    return "seeds " + "; ".join(f"{a:g}°: {','.join(map(str, v))}" for a, v in sets.items())
+
+
+def _angles_text(groups: dict) -> str:
+    return ("angle " if len(groups) == 1 else "angles ") + ", ".join(f"{a:g}°" for a in groups)
+
+
+def _band_text(groups: dict) -> str:
+    n = max(len(cs) for cs in groups.values())
+    return "mean ± 1 s.d. over seeds" if n > 1 else "one seed per angle"
+
+
+# ------------------------------------------------------------------------------------------
+# matplotlib (imported here only).
+# ------------------------------------------------------------------------------------------
+
+def _matplotlib():
+    try:
+        import matplotlib  # noqa: F401
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise PlotInputError("matplotlib is needed for the figures: pip install 'jaxchute[plot]'")
+    return Figure, FigureCanvasAgg
+
+
+def _new_figure(nrows=1, ncols=1, size=(7.0, 4.5), **kw):
+    Figure, Canvas = _matplotlib()
+    fig = Figure(figsize=size, layout="constrained")
+    Canvas(fig)  # Agg: no pyplot, no global backend
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axes
+
+
+def _colours(angles) -> dict:
+    _matplotlib()
+    import matplotlib
+
+    angles = list(angles)
+    if len(angles) <= 10:
+        cmap = matplotlib.colormaps["tab10"]
+        return {a: cmap(i) for i, a in enumerate(angles)}
+    cmap = matplotlib.colormaps["viridis"]
+    return {a: cmap(i / max(len(angles) - 1, 1)) for i, a in enumerate(angles)}
+
+
+def _save(fig, out_dir: Path, name: str, written: list) -> None:
+    path = out_dir / name
+    fig.savefig(path, dpi=120)
+    written.append(path)
+
+
+def _line_with_band(ax, x, mean, sd, colour, label):
+    ax.plot(x, mean, color=colour, lw=1.6, label=label)
+    if np.any(np.isfinite(sd)):
+        ax.fill_between(x, mean - sd, mean + sd, color=colour, alpha=0.25, lw=0)
+
+
+def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
+    seeds = [c.seed for c in cs]
+    s = f"{angle:g}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} " \
+        f"{','.join(map(str, seeds))})"
+    return s + extra
+
+
+# ------------------------------------------------------------------------------------------
+# The figures.
+# ------------------------------------------------------------------------------------------
+
+def _fig_mean_speed(groups, colours, out_dir, written):
+    fig, ax = _new_figure()
+    ax = ax[0, 0]
+    for a, cs in groups.items():
+        grid = _time_grid(cs)
+        v = _series_on_grid(cs, "velocity_mean", grid)
+        if v is None:
+            continue
+        mean, sd = _mean_sd(np.linalg.norm(v, axis=-1))
+        _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(a, cs))
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("mean speed |<v>| (m/s)")
+    ax.set_title(f"Mean speed of the particles in the chute\n{_angles_text(groups)}; "
+                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(title="chute angle", fontsize=8)
+    _save(fig, out_dir, "mean_speed.png", written)
+
+
+def _fig_components(groups, colours, out_dir, written):
+    fig, axes = _new_figure(3, 1, size=(7.0, 8.0), sharex=True)
+    names = ("vx (cross-stream)", "vy (normal to the floor)", "vz (downstream)")
+    for a, cs in groups.items():
+        grid = _time_grid(cs)
+        v = _series_on_grid(cs, "velocity_mean", grid)
+        if v is None:
+            continue
+        mean, sd = _mean_sd(v)
+        for k in range(3):
+            _line_with_band(axes[k, 0], grid, mean[:, k], sd[:, k], colours[a], _angle_label(a, cs))
+    for k in range(3):
+        axes[k, 0].set_ylabel(f"<{names[k].split()[0]}> (m/s)")
+        axes[k, 0].set_title(f"mean {names[k]}", fontsize=9)
+        axes[k, 0].grid(alpha=0.3)
+        axes[k, 0].axhline(0, color="0.5", lw=0.6)
+    axes[2, 0].set_xlabel("time t (s)")
+    axes[0, 0].legend(title="chute angle", fontsize=8)
+    fig.suptitle(f"Mean velocity components of the particles in the chute\n{_angles_text(groups)}; "
+                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    _save(fig, out_dir, "velocity_components.png", written)
+
+
+def _fig_components_by_species(a, cs, out_dir, written):
+    grid = _time_grid(cs)
+    v = _series_on_grid(cs, "velocity_mean_by_species", grid)
+    if v is None or v.ndim != 4:
+        return
+    fig, axes = _new_figure(3, 1, size=(7.0, 8.0), sharex=True)
+    names = ("vx (cross-stream)", "vy (normal to the floor)", "vz (downstream)")
+    mean, sd = _mean_sd(v)
+    species = cs[0].species_names
+    colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    for s in range(v.shape[2]):
+        name = species[s] if s < len(species) else f"species {s}"
+        d = cs[0].diameters[s] if s < len(cs[0].diameters) else None
+        label = name + (f" ({d * 1e3:g} mm)" if d else "")
+        for k in range(3):
+            _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k],
+                            colours[s % len(colours)], label)
+    for k in range(3):
+        axes[k, 0].set_ylabel(f"<{names[k].split()[0]}> (m/s)")
+        axes[k, 0].set_title(f"mean {names[k]}", fontsize=9)
+        axes[k, 0].grid(alpha=0.3)
+        axes[k, 0].axhline(0, color="0.5", lw=0.6)
+    axes[2, 0].set_xlabel("time t (s)")
+    axes[0, 0].legend(title="species", fontsize=8)
+    seeds = ",".join(str(c.seed) for c in cs)
+    band = "mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed"
+    fig.suptitle(f"Mean velocity per species, chute angle {a:g}°\n"
+                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}", fontsize=10)
+    _save(fig, out_dir, f"velocity_by_species_{angle_tag(a)}.png", written)
+
+
+def _fig_in_chute(groups, colours, out_dir, written):
+    fig, ax = _new_figure()
+    ax = ax[0, 0]
+    for a, cs in groups.items():
+        grid = _time_grid(cs)
+        n = _series_on_grid(cs, "n_in_chute", grid, after_end=0.0)
+        if n is None:
+            continue
+        mean, sd = _mean_sd(n)
+        lost = np.mean([c.run.n_lost for c in cs])
+        _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(
+            a, cs, f", {lost:g} {'mean ' if len(cs) > 1 else ''}lost over the rim"))
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("particles in the chute")
+    ax.set_ylim(bottom=0)
+    ax.set_title(f"Number of particles in the chute\n{_angles_text(groups)}; "
+                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(title="chute angle", fontsize=8)
+    _save(fig, out_dir, "particles_in_chute.png", written)
+
+
+def _fig_phi(a, cs, out_dir, written):
+    fig, ax = _new_figure(size=(7.5, 4.8))
+    ax = ax[0, 0]
+    ax2 = ax.twinx()
+    ax.set_zorder(ax2.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    cmap_seed = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
+                 "tab:olive", "tab:cyan"]
+    many = len(cs) > 1
+    counts_max = 0
+    for i, c in enumerate(cs):
+        b = c.run.bins
+        edges = np.asarray(b.edges, dtype=float)
+        if edges.size < 2:
+            continue
+        centres = 0.5 * (edges[:-1] + edges[1:])
+        phi = np.asarray(b.phi_large, dtype=float)
+        colour = cmap_seed[i % len(cmap_seed)]
+        ax.plot(centres, phi, "o" if many else "o-", ms=4, color=colour,
+                alpha=0.6 if many else 1.0, lw=1.2,
+                label=f"seed {c.seed}: S = {c.run.segregation_intensity:.3f}, "
+                      f"S_w = {c.run.segregation_intensity_weighted:.3f}")
+        if not many:
+            ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0,
+                    label="exits per bin")
+            counts_max = max(counts_max, int(np.max(b.count)) if b.count.size else 0)
+    if many and cs[0].diameters and all(c.diameters == cs[0].diameters for c in cs):
+        from jaxchute.observables import exit_bins, sphere_volume
+
+        t0 = min(float(c.run.exit_time.min()) for c in cs if c.run.exit_time.size)
+        t_end = max(float(c.run.exit_time.max()) for c in cs if c.run.exit_time.size)
+        bw = cs[0].bin_width
+        n_bins = int(math.floor((t_end - t0) / bw)) + 1
+        phis, counts = [], []
+        large = len(cs[0].diameters) - 1
+        for c in cs:
+            d = np.asarray(cs[0].diameters)[c.run.exit_species]
+            b = exit_bins(c.run.exit_time, sphere_volume(d), c.run.exit_species == large, bw, t0=t0)
+            phi = np.full(n_bins, np.nan)
+            cnt = np.zeros(n_bins)
+            m = min(n_bins, b.count.size)
+            phi[:m], cnt[:m] = b.phi_large[:m], b.count[:m]
+            phis.append(phi)
+            counts.append(cnt)
+        edges = t0 + bw * np.arange(n_bins + 1)
+        centres = 0.5 * (edges[:-1] + edges[1:])
+        mean, sd = _mean_sd(np.array(phis))
+        ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="s-", color="k", ms=4, lw=1.4,
+                    capsize=3, label=f"mean ± 1 s.d. over {len(cs)} seeds (common bins)")
+        cnt = np.mean(counts, axis=0)
+        ax2.bar(centres, cnt, width=bw * 0.9, color="0.85", lw=0,
+                label="exits per bin (mean over seeds)")
+        counts_max = max(counts_max, float(np.max(cnt)) if cnt.size else 0)
+    phi_bar = np.nanmean([c.phi_bar for c in cs]) if any(math.isfinite(c.phi_bar) for c in cs) \
+        else math.nan
+    if math.isfinite(phi_bar):
+        ax.axhline(phi_bar, color="k", ls="--", lw=1.2, label=f"inserted φ̄ = {phi_bar:.3f}")
+    ax.set_ylim(0, 1.12)
+    ax2.set_ylim(0, max(counts_max, 1) * 2.5)  # bars in the lower part, behind the points
+    ax.set_xlabel("exit time t (s)")
+    ax.set_ylabel("large volume fraction φ_large at the exit (–)")
+    ax2.set_ylabel("particles exited per bin", color="0.4")
+    ax2.tick_params(axis="y", colors="0.4")
+    ax.grid(alpha=0.3)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper center", ncol=2)
+    seeds = ",".join(str(c.seed) for c in cs)
+    ax.set_title(f"Large-particle volume fraction of the exiting particles, chute angle {a:g}°\n"
+                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; exit-time bins of "
+                 f"{cs[0].bin_width * 1e3:g} ms", fontsize=10)
+    _save(fig, out_dir, f"phi_large_exit_{angle_tag(a)}.png", written)
+
+
+def _fig_segregation(groups, colours, out_dir, written):
+    angles = np.array(list(groups))
+    n_seeds = [len(cs) for cs in groups.values()]
+
+    def stat(attr):
+        vals = [np.array([_float(getattr(c.run, attr, math.nan), math.nan) for c in cs])
+                for cs in groups.values()]
+        mean = np.array([np.nanmean(v) if np.any(np.isfinite(v)) else np.nan for v in vals])
+        sd = np.array([np.nanstd(v, ddof=1) if np.sum(np.isfinite(v)) >= 2 else np.nan for v in vals])
+        return vals, mean, sd
+
+    fig, axes = _new_figure(1, 2, size=(10.0, 4.5), sharey=True)
+    panels = (("segregation_intensity", "segregation_noise_floor", "S (Eq. 5)", "S"),
+              ("segregation_intensity_weighted", "segregation_noise_floor_weighted",
+               "volume-weighted S_w", "S_w"))
+    for ax, (key, floor_key, title, sym) in zip(axes[0], panels):
+        vals, mean, sd = stat(key)
+        for a, v in zip(angles, vals):
+            if v.size > 1:
+                ax.plot(np.full(v.size, a), v, ".", color="0.6", ms=5, zorder=1)
+        ax.errorbar(angles, mean, yerr=None if np.all(np.isnan(sd)) else np.nan_to_num(sd),
+                    fmt="o-", color="tab:blue", capsize=4, lw=1.5, ms=6, zorder=3,
+                    label=sym + (" (mean ± 1 s.d. over seeds; grey: each seed)"
+                                 if max(n_seeds) > 1 else ""))
+        _, fmean, fsd = stat(floor_key)
+        if np.any(np.isfinite(fmean)):
+            ax.errorbar(angles, fmean, yerr=None if np.all(np.isnan(fsd)) else np.nan_to_num(fsd),
+                        fmt="s--", color="tab:gray", capsize=3, lw=1.2, ms=5, zorder=2,
+                        label=f"noise floor of {sym} (labels shuffled)")
+        else:
+            ax.plot([], [], " ", label=f"noise floor of {sym}: not in the file")
+        ax.set_xlabel("chute angle θ (°)")
+        ax.set_title(title, fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.set_xticks(angles)
+        ax.set_xticklabels([f"{a:g}" for a in angles])
+        ax.legend(fontsize=8)
+    axes[0, 0].set_ylabel("segregation intensity (dimensionless)")
+    axes[0, 0].set_ylim(bottom=0)
+    if max(n_seeds) == 1:
+        bars = "one seed per angle: no error bars"
+    elif min(n_seeds) == 1:
+        bars = "error bars: ±1 s.d. over seeds (none where an angle has one seed)"
+    else:
+        bars = "error bars: ±1 s.d. over seeds"
+    fig.suptitle(f"Segregation intensity vs chute angle; {_seeds_text(groups)}\n{bars}", fontsize=10)
+    _save(fig, out_dir, "segregation_vs_angle.png", written)
+
+
+def _fig_exit_hist(a, cs, out_dir, written):
+    times = [c.run.exit_time for c in cs if c.run.exit_time.size]
+    if not times:
+        return
+    t0 = min(float(t.min()) for t in times)
+    t1 = max(float(t.max()) for t in times)
+    bw = cs[0].bin_width / 2
+    edges = t0 + bw * np.arange(int(math.floor((t1 - t0) / bw)) + 2)
+    fig, ax = _new_figure()
+    ax = ax[0, 0]
+    names = cs[0].species_names
+    colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    n_species = max(len(names), max(int(c.run.exit_species.max()) + 1 for c in cs
+                                    if c.run.exit_species.size))
+    for s in range(n_species):
+        per_seed = np.array([np.histogram(c.run.exit_time[c.run.exit_species == s], edges)[0]
+                             for c in cs], dtype=float)
+        mean, sd = _mean_sd(per_seed)
+        all_t = np.concatenate([c.run.exit_time[c.run.exit_species == s] for c in cs])
+        name = names[s] if s < len(names) else f"species {s}"
+        med = f", median {np.median(all_t):.3f} s" if all_t.size else ""
+        col = colours[s % len(colours)]
+        ax.stairs(mean, edges, color=col, lw=1.6,
+                  label=f"{name}: {all_t.size / len(cs):g} exits{med}")
+        if np.any(np.isfinite(sd)):
+            centres = 0.5 * (edges[:-1] + edges[1:])
+            ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="none", ecolor=col,
+                        alpha=0.6, capsize=2)
+    ax.set_xlabel("exit time t (s)")
+    ax.set_ylabel(f"particles exited per {bw * 1e3:g} ms" + (" (mean over seeds)" if len(cs) > 1 else ""))
+    ax.grid(alpha=0.3)
+    ax.legend(title="species", fontsize=8)
+    seeds = ",".join(str(c.seed) for c in cs)
+    band = "; error bars ±1 s.d. over seeds" if len(cs) > 1 else ""
+    ax.set_title(f"Exit-time distribution per species, chute angle {a:g}°\n"
+                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}{band}", fontsize=10)
+    _save(fig, out_dir, f"exit_time_hist_{angle_tag(a)}.png", written)
+
+
+# ------------------------------------------------------------------------------------------
+# Snapshots (only when the file holds them).
+# ------------------------------------------------------------------------------------------
+
+_POSITION_KEYS = ("position", "positions", "x", "pos")
+_SPECIES_KEYS = ("species", "type")
+_RADIUS_KEYS = ("radius", "radii")
+
+
+def _first(d: dict, keys):
+    for k in keys:
+        if k in d:
+            return d[k]
+    return None
+
+
+def _snapshot_frames(snap: dict) -> list:
+    """[(time, position (M,3), species (M,) or None, radius (M,) or None)] from a snapshots
+    tree: either one subgroup per snapshot, or stacked (K, N, 3) arrays (rows of NaN, or
+    beyond ``count``/``n_active``, or where ``active``/``mask`` is false, are not particles),
+    or one (M, 3) array. Raises ValueError when the layout is not understood."""
+    frames = []
+    subs = [(k, v) for k, v in sorted(snap.items()) if isinstance(v, dict)]
+    subs = [(k, v) for k, v in subs if _first(v, _POSITION_KEYS) is not None]
+    if subs:
+        for k, v in subs:
+            pos = np.asarray(_first(v, _POSITION_KEYS), dtype=float).reshape(-1, 3)
+            t = _float(np.asarray(v.get("time", np.nan)).reshape(-1)[0]
+                       if np.size(v.get("time", np.nan)) else np.nan, math.nan)
+            sp = _first(v, _SPECIES_KEYS)
+            rad = _first(v, _RADIUS_KEYS)
+            frames.append(_clean(t, pos, sp, rad))
+        return frames
+    pos = _first(snap, _POSITION_KEYS)
+    if pos is None:
+        raise ValueError("no position data")
+    pos = np.asarray(pos, dtype=float)
+    if pos.ndim == 2:
+        pos = pos[None]
+    if pos.ndim != 3 or pos.shape[-1] != 3:
+        raise ValueError(f"position has shape {pos.shape}, expected (K, N, 3) or (M, 3)")
+    k_frames = pos.shape[0]
+    times = np.asarray(snap.get("time", np.full(k_frames, np.nan)), dtype=float).reshape(-1)
+    if times.size != k_frames:
+        times = np.full(k_frames, np.nan)
+    sp, rad = _first(snap, _SPECIES_KEYS), _first(snap, _RADIUS_KEYS)
+    mask = _first(snap, ("active", "mask"))
+    count = _first(snap, ("count", "n_active"))
+
+    def per_frame(a, i):
+        if a is None:
+            return None
+        a = np.asarray(a)
+        return a[i] if a.ndim == 2 and a.shape[0] == k_frames else a
+
+    for i in range(k_frames):
+        p = pos[i]
+        keep = np.all(np.isfinite(p), axis=1)
+        if mask is not None:
+            keep &= np.asarray(per_frame(mask, i), dtype=bool).reshape(-1)[:p.shape[0]]
+        if count is not None:
+            keep &= np.arange(p.shape[0]) < int(np.asarray(count).reshape(-1)[i])
+        s_i, r_i = per_frame(sp, i), per_frame(rad, i)
+        frames.append(_clean(times[i], p[keep],
+                             None if s_i is None else np.asarray(s_i).reshape(-1)[keep],
+                             None if r_i is None else np.asarray(r_i).reshape(-1)[keep]))
+    return frames
+
+
+def _clean(t, pos, sp, rad):
+    m = pos.shape[0]
+    sp = None if sp is None or np.size(sp) != m else np.asarray(sp).reshape(-1).astype(int)
+    rad = None if rad is None or np.size(rad) != m else np.asarray(rad, dtype=float).reshape(-1)
+    return (float(t), pos, sp, rad)
+
+
+def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
+    times = np.array([f[0] for f in frames])
+    if snapshot_time is not None and np.any(np.isfinite(times)):
+        i = int(np.nanargmin(np.abs(times - snapshot_time)))
+    else:  # the fullest chute
+        i = int(np.argmax([f[1].shape[0] for f in frames]))
+    t, pos, sp, rad = frames[i]
+    fig, axes = _new_figure(2, 1, size=(11.0, 5.0), sharex=True)
+    names = c.species_names
+    colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    groups = [(None, np.ones(pos.shape[0], bool))] if sp is None else \
+        [(s, sp == s) for s in np.unique(sp)]
+    L, R = c.chute_length, c.chute_radius
+    for ax, (k, ylab) in zip(axes[:, 0], ((1, "y, normal to the floor (m)"),
+                                         (0, "x, cross-stream (m)"))):
+        for s, m in groups:
+            label = "particles" if s is None else (names[s] if s < len(names) else f"species {s}")
+            size = 2.0 if rad is None else (rad[m] / np.nanmax(rad)) ** 2 * 4.0
+            ax.scatter(pos[m, 2], pos[m, k], s=size, color=colours[(s or 0) % len(colours)],
+                       lw=0, label=f"{label} ({int(m.sum())})")
+        if math.isfinite(L) and math.isfinite(R):
+            lines = ((-R, 0.0) if k == 1 else (-R, R))
+            for y in lines:
+                ax.plot([0, L], [y, y], color="0.4", lw=0.8,
+                        ls="-" if (k == 0 or y < 0) else ":")
+            ax.plot([L, L], [lines[0], lines[1]], color="0.4", lw=0.8, ls="--")
+        ax.set_ylabel(ylab)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title("side view (floor solid, rim dotted, exit dashed)", fontsize=9)
+    axes[1, 0].set_title("top view", fontsize=9)
+    axes[1, 0].set_xlabel("z, downstream along the chute (m)")
+    axes[0, 0].legend(title="species", fontsize=8, loc="upper right", markerscale=3)
+    when = f"t = {t:.3f} s" if math.isfinite(t) else f"snapshot {i}"
+    fig.suptitle(f"Particles in the chute at {when}, chute angle {c.angle:g}°, seed {c.seed} "
+                 f"(chute frame)", fontsize=10)
+    _save(fig, out_dir, f"snapshot_{angle_tag(c.angle)}_s{c.seed}.png", written)
+
+
+# ------------------------------------------------------------------------------------------
+# Entry points.
+# ------------------------------------------------------------------------------------------
+
+def _stderr_note(msg: str) -> None:
+    print(f"jaxchute plot: {msg}", file=sys.stderr)
+
+
+def plot_runs(cases: Sequence[Case], out_dir, *, snapshot_time: float | None = None,
+              note: Callable[[str], None] = _stderr_note) -> list[Path]:
+    """Draw every figure for ``cases`` (see the module docstring) into ``out_dir`` (created);
+    returns the written PNG paths. ``note`` receives one line per figure skipped."""
+    if not cases:
+        raise PlotInputError("no runs to plot")
+    _matplotlib()
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise PlotInputError(f"--out {out_dir}: is a file; allowed: a directory (created if missing)")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    groups = group_by_angle(cases)
+    for a, cs in groups.items():
+        seeds = [c.seed for c in cs]
+        dup = sorted({s for s in seeds if seeds.count(s) > 1})
+        if dup:
+            note(f"angle {a:g}°: seed(s) {','.join(map(str, dup))} appear more than once; "
+                 "each copy counts as a seed")
+    colours = _colours(groups)
+    written: list[Path] = []
+    _fig_mean_speed(groups, colours, out_dir, written)
+    _fig_components(groups, colours, out_dir, written)
+    for a, cs in groups.items():
+        _fig_components_by_species(a, cs, out_dir, written)
+    _fig_in_chute(groups, colours, out_dir, written)
+    for a, cs in groups.items():
+        _fig_phi(a, cs, out_dir, written)
+    _fig_segregation(groups, colours, out_dir, written)
+    for a, cs in groups.items():
+        _fig_exit_hist(a, cs, out_dir, written)
+
+    with_snaps = 0
+    for a, cs in groups.items():
+        c = next((c for c in cs if c.run.snapshots), None)
+        if c is None:
+            continue
+        with_snaps += 1
+        try:
+            frames = [f for f in _snapshot_frames(c.run.snapshots) if f[1].shape[0]]
+        except ValueError as e:
+            note(f"{c.source} run {getattr(c.run, 'name', '')}: snapshots not understood ({e}); "
+                 "skipped the picture of the chute")
+            continue
+        if not frames:
+            note(f"{c.source}: the snapshots of angle {a:g}° hold no particles; skipped")
+            continue
+        _fig_snapshot(c, frames, snapshot_time, out_dir, written)
+    if with_snaps == 0:
+        note("no particle snapshots in the file(s) (run.snapshot_every = 0): "
+             "skipped the picture of the particles in the chute")
+    return written
+
+
+def plot_files(paths, out_dir, *, snapshot_time: float | None = None,
+               note: Callable[[str], None] = _stderr_note) -> list[Path]:
+    """Load every run of the results files ``paths`` (one path or a list) and draw the figures
+    into ``out_dir``; returns the written PNG paths. Raises :class:`PlotInputError` for a
+    missing or unreadable file."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    return plot_runs(load_cases(paths), out_dir, snapshot_time=snapshot_time, note=note)
