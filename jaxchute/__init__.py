@@ -9,7 +9,7 @@ __all__ = ["ConfigError", "load_config", "simulate", "load_results", "__version_
 def __getattr__(name):
     # jax loads only when a simulation is asked for, so the CLI's --help and config errors are fast.
     if name == "simulate":
-        from jaxchute.simulate import simulate
+        from jaxchute.engine import simulate
         return simulate
     if name == "load_results":
         from jaxchute.results import load_results

@@ -208,7 +208,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     _check_out_file(args.out)
     from jaxchute.results import write_results  # these import jax: only now
-    from jaxchute.simulate import simulate
+    from jaxchute.engine import simulate
 
     results = simulate(cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True)
     write_results(args.out, [results], command=_command_line(argv))

@@ -19,7 +19,7 @@ from jax import lax
 from jaxchute import chute, contact
 from jaxchute.config import Config, Species
 from jaxchute.insertion import Inflow
-from jaxchute.simulate import Engine
+from jaxchute.engine import Engine
 
 RADIUS = 0.0015  # m, the reference cases' sphere
 

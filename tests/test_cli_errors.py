@@ -90,7 +90,7 @@ def test_config_errors_do_not_import_jax(tmp_path):
     """A bad config is reported before jax (or the engine) is imported."""
     code = ("import sys; from jaxchute.cli import main; "
             "rc = main(['run', '--set', 'run.dt=1e-4', '--out', 'x.h5']); "
-            "print(rc, 'jax' in sys.modules, 'jaxchute.simulate' in sys.modules)")
+            "print(rc, 'jax' in sys.modules, 'jaxchute.engine' in sys.modules)")
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=120)
@@ -167,7 +167,7 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     def write_results(path, results_list, command):
         calls["write"] = (path, results_list, command)
 
-    monkeypatch.setitem(sys.modules, "jaxchute.simulate", types.SimpleNamespace(simulate=simulate))
+    monkeypatch.setitem(sys.modules, "jaxchute.engine", types.SimpleNamespace(simulate=simulate))
     monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=write_results))
     monkeypatch.chdir(tmp_path)
     small = str(ROOT / "configs" / "small.toml")
@@ -193,7 +193,7 @@ def test_run_checks_the_output_path_before_simulating(tmp_path, monkeypatch, cap
     def simulate(*a, **k):
         raise AssertionError("must not simulate")
 
-    monkeypatch.setitem(sys.modules, "jaxchute.simulate", types.SimpleNamespace(simulate=simulate))
+    monkeypatch.setitem(sys.modules, "jaxchute.engine", types.SimpleNamespace(simulate=simulate))
     monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=simulate))
     assert main(["run", "--out", str(tmp_path / "no" / "such" / "dir" / "r.h5")]) == 2
     assert main(["run", "--out", str(tmp_path)]) == 2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxchute import neighbors
-from jaxchute import simulate as sim  # noqa: F401  (enables float64 in jax)
+from jaxchute import engine as sim  # noqa: F401  (enables float64 in jax)
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FLOWING

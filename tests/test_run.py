@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxchute import simulate as sim
+from jaxchute import engine as sim
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING
@@ -242,3 +242,11 @@ def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
     assert float(particles.release_time[particle]) < t
     flowing = np.asarray(state.status) == FLOWING
     assert np.all(np.linalg.norm(np.asarray(state.velocity)[flowing], axis=1) <= 0.6)
+
+
+def test_public_simulate_stays_the_function():
+    """jaxchute.simulate is the function, also after the engine module has been imported."""
+    import jaxchute
+    import jaxchute.engine
+    assert jaxchute.simulate is jaxchute.engine.simulate
+    assert jaxchute.simulate is jaxchute.simulate
