@@ -16,7 +16,7 @@ import numpy as np
 from jaxchute import neighbors, step as stepmod
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
-from jaxchute.simulate import engine_for, run_case
+from jaxchute.engine import engine_for, run_case
 from jaxchute import chute
 
 
