@@ -35,15 +35,19 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
                      "collision 1 m/s (e 0.9, dt 1e-05 s): contact time (s)",
                      "collision 1 m/s (e 0.9, dt 1e-05 s): momentum change (kg m/s)",
                      "incline 30 deg, mu 0.3 (rolling, 0.05 s): acceleration (m/s^2)"]
-    assert all(row.rstrip().endswith("| pass |") for row in rows), out
-    assert "4 of 4 checks pass" in out
+    # without the LIGGGHTS reference beside the repository the contact time has nothing to be
+    # judged against ("n/a"); every check that can be made must pass
+    have_reference = (REFERENCE / "collision.csv").is_file()
+    verdicts = [row.rstrip().rsplit("|", 2)[-2].strip() for row in rows]
+    assert verdicts == ["pass"] * 4 if have_reference else set(verdicts) <= {"pass", "n/a"}, out
+    assert ("4 of 4 checks pass" if have_reference else "3 of 3 checks pass") in out
     assert "[1/2] collision 1 m/s" in err and "[2/2] incline 30 deg, mu 0.3" in err
     assert "Traceback" not in err
 
     with open(tmp_path / "checks" / "validation.csv", newline="") as f:
         records = list(csv.DictReader(f))
     assert [r["quantity"] for r in records] == ["restitution", "contact time", "momentum change", "acceleration"]
-    assert all(r["result"] == "pass" for r in records)
+    assert all(r["result"] == "pass" or (not have_reference and r["result"] == "n/a") for r in records)
     restitution = records[0]
     assert float(restitution["theory"]) == 0.9
     assert float(restitution["jaxchute"]) == pytest.approx(0.9, rel=1e-2)
@@ -52,7 +56,7 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
         assert float(restitution["rel_diff_liggghts"]) <= 1e-6
         assert records[3]["liggghts"] != ""
     md = (tmp_path / "checks" / "validation.md").read_text()
-    assert "| check | jaxchute | theory | LIGGGHTS |" in md and "4 of 4 checks pass" in md
+    assert "| check | jaxchute | theory | LIGGGHTS |" in md and ("4 of 4 checks pass" if have_reference else "3 of 3 checks pass") in md
 
 
 def test_quick_is_hidden_and_arguments_parse(capsys):
