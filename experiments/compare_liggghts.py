@@ -411,9 +411,9 @@ def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference
              f"summary table of {reference}/README.md; they have no standard error, so the "
              "allowed difference for them uses the jaxchute standard error and the A/B spread. "
              "jaxchute's exit speed here is "
-             + ("|v| at the exit" if speed == "norm" else "the downstream component v_z")
-             + " (the deck's exit dump records only v_z, so the README's figure may be v_z: "
-             "compare with --speed vz as well)")
+             + ("|v| at the exit (the deck's exit dump records only v_z: --speed vz compares like "
+                "with like)" if speed == "norm" else
+                "the downstream component v_z, as the deck's exit dump records it"))
     L.append("- allowed = max(LIGGGHTS seed spread, 3 x combined standard error); combined SE = "
              "sqrt(SE_jax^2 + SE_LIGGGHTS^2), SE of a side = sqrt(sum of per-run SE^2) / runs; per-run "
              "SE = std/sqrt(n) for means, sqrt(lost) for the counts (particles are lost one by one, "
