@@ -236,7 +236,38 @@ def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out)
-    return _not_available("sweep")
+    from jaxchute.results import write_results  # these import jax: only now
+    from jaxchute.sweep import sweep
+
+    seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
+    n = len(args.angles) * len(seeds)
+    print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {n} cases in one batch",
+          file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    results = sweep(cfg, args.angles, seeds, progress=True)
+    print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    write_results(args.out, results, command=_command_line(argv))
+    print(_sweep_table(results))
+    for r in results:
+        if not r.completed and "t_end" not in r.message:
+            print(f"angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}")
+    if results:
+        print(f"neighbour-list rebuilds of the batch: {results[0].extra_attrs.get('sweep_batch_rebuilds')}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+_SWEEP_COLUMNS = ("angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor")
+
+
+def _sweep_table(results) -> str:
+    """The S table of a sweep: one row per case, columns aligned."""
+    rows = [[_fmt(r.angle_deg), str(r.seed), str(r.n_exited), str(r.n_lost), _fmt(r.segregation_intensity),
+             _fmt(r.segregation_intensity_weighted), _fmt(r.segregation_noise_floor)] for r in results]
+    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c) for i, c in enumerate(_SWEEP_COLUMNS)]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(_SWEEP_COLUMNS, widths))]
+    lines += ["  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
 
 
 def cmd_optimise(args, argv) -> int:

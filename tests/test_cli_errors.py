@@ -105,7 +105,6 @@ def test_help_exits_zero(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [
-    ["sweep"], ["sweep", "--angles", "15,30", "--seeds", "0,1"],
     ["optimise", "--init", "30", "--bounds", "15,60", "--steps", "3"],
     ["export-liggghts", "--out", "deck"],
 ])

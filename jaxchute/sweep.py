@@ -1,0 +1,237 @@
+"""A grid of angles and seeds as ONE vmapped, jitted program (design.md, part 7).
+
+    results = sweep(config, angles=[15, 30, 45, 60], seeds=[0, 1])   # angle-major order
+
+Every case (angle, seed) of the grid is one slice of a batch: the per-case Particles (from
+`make_inflow(config, seed)`), States and neighbour lists are stacked along a leading "cases"
+axis, and a batched chunk runs `lax.scan` over steps, each step being
+
+    vmap(advance) -> vmap(needs_rebuild) -> ONE decision jnp.any(...) -> lax.cond(any, vmap(rebuild), identity)
+    -> vmap(interact)
+
+The cond's predicate is a scalar outside the vmap, so the batch rebuilds all its lists when any
+case needs it and never otherwise (under vmap a cond on a per-case predicate would become a
+select and rebuild at every step). The batch's rebuild count is kept in a scalar; every case's
+`n_rebuilds` is the batch's.
+
+Chunks, records, overflow recovery and the end of a run follow `engine.run_case`:
+- a neighbour-list overflow in any case reallocates every case's list larger and reruns the chunk;
+- a contact-list overflow in any case grows the engine's contact list and reruns the chunk;
+- a fault (NaN, blow-up) in any case stops the whole batch at the last good chunk boundary;
+  the faulty case's message says what happened, the others' that the sweep was stopped;
+- a case whose chute is empty at a chunk boundary is finished there (its state and records are
+  those of that boundary, as a single run's would be); the batch goes on until every case is
+  finished or t_end is reached.
+
+With more than one device the batch axis is sharded over a 1-D mesh ("cases"), the batch padded
+to a multiple of the device count by repeating the last case (its copy never changes the
+rebuild decision: it needs a rebuild exactly when the original does); the padding is dropped.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import weakref
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+from jax_md import partition
+
+from jaxchute import chute, engine as eng, neighbors
+from jaxchute.insertion import make_inflow
+from jaxchute.state import FLOWING
+from jaxchute.step import advance, interact
+
+__all__ = ["sweep", "case_config", "pad_cases"]
+
+
+def case_config(config, angle, seed):
+    """`config` with chute.angle_deg and insertion.seed of one case (as `engine.simulate`)."""
+    return dataclasses.replace(config, chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
+                               insertion=dataclasses.replace(config.insertion, seed=int(seed)))
+
+
+def pad_cases(n_cases, n_devices):
+    """Indices of the padded batch: 0..n_cases-1, then the last case repeated up to a multiple of n_devices."""
+    padded = math.ceil(n_cases / n_devices) * n_devices
+    return list(range(n_cases)) + [n_cases - 1] * (padded - n_cases)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
+
+
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+_CHUNKS = weakref.WeakKeyDictionary()   # engine -> {contact capacity: jitted batched chunk}
+
+
+def _batched_chunk(engine):
+    """The jitted batched chunk of `engine` at its current contact capacity (cached: one
+    compilation per engine, contact capacity and batch shape)."""
+    cache = _CHUNKS.setdefault(engine, {})
+    if engine.contact_capacity not in cache:
+        cache[engine.contact_capacity] = _make_batched_chunk(engine)
+    return cache[engine.contact_capacity]
+
+
+def _make_batched_chunk(engine):
+    model, fn, grid = engine.model, engine.neighbor_fn, engine.grid
+    capacity = engine.contact_capacity
+    n_species, dt = len(engine.config.species), engine.model.dt
+
+    v_advance = jax.vmap(lambda s, p: advance(s, p, model))
+    v_need = jax.vmap(lambda x, ref, m: neighbors.needs_rebuild(x, ref, m, grid))
+    v_rebuild = jax.vmap(lambda nb, h, x: neighbors.rebuild(fn.update, nb, h, x, grid, capacity))
+    v_interact = jax.vmap(lambda s, p, idx, g: interact(s, p, idx, g, model, capacity))
+    v_sample = jax.vmap(lambda s, p: eng.sample(s, p, n_species, dt))
+
+    def chunk(state, nbrs, particles, angle_deg, last_step, batch_rebuilds):
+        gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
+
+        def step(carry):
+            state, nbrs, count = carry
+            state = v_advance(state, particles)
+            need = jnp.any(v_need(state.position, nbrs.reference_position, state.status <= FLOWING))
+            nbrs, history = lax.cond(need, lambda: v_rebuild(nbrs, state.pair_history, state.position),
+                                     lambda: (nbrs, state.pair_history))
+            state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
+            return v_interact(state, particles, nbrs.idx, gravity), nbrs, count + need.astype(jnp.int32)
+
+        def one_step(carry, _):
+            # every case has done the same number of steps: one scalar decision for the batch
+            return lax.cond(carry[0].step[0] < last_step, step, lambda c: c, carry), None
+
+        def one_record(carry, _):
+            carry, _ = lax.scan(one_step, carry, None, length=engine.record_every)
+            return carry, v_sample(carry[0], particles)
+
+        (state, nbrs, batch_rebuilds), samples = lax.scan(
+            one_record, (state, nbrs, batch_rebuilds), None, length=engine.records_per_chunk)
+        return state, nbrs, batch_rebuilds, samples
+
+    return jax.jit(chunk)
+
+
+def _reallocate(engine, state, overflowed_nbrs, place, factor=eng.GROWTH):
+    """Every case's list rebuilt on `state` with more room where any case ran out (as
+    `Engine.reallocate`, the codes of all cases together), the histories carried over."""
+    k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
+    code = int(np.bitwise_or.reduce(np.asarray(jax.device_get(overflowed_nbrs.error.code)).ravel()))
+    if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
+        k = int(k * factor) + 1
+    if code & partition.PEC.CELL_LIST_OVERFLOW:
+        cells = int(cells * factor) + 1
+    engine.capacity = (k, cells)
+    position = np.asarray(jax.device_get(state.position))
+    new = _stack([neighbors.allocate(engine.neighbor_fn, engine.grid, jnp.asarray(x), k, cells) for x in position])
+    history = jax.vmap(neighbors.remap_history)(state.pair_history, overflowed_nbrs.idx, new.idx)
+    return state.set(pair_history=history), place(new)
+
+
+def _placer(n_devices):
+    """A function that puts a batched pytree on the devices (sharded along its first axis)."""
+    if n_devices <= 1:
+        return lambda tree: tree
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()), ("cases",))
+    sharding = NamedSharding(mesh, PartitionSpec("cases"))
+    return lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def sweep(config, angles, seeds=None, progress=False):
+    """Run every (angle, seed) of the grid as one batch; returns one `Results` per case,
+    angle-major: [(a0, s0), (a0, s1), ..., (a1, s0), ...]. `seeds` defaults to insertion.seed."""
+    angles = [float(a) for a in angles]
+    seeds = [config.insertion.seed] if seeds is None else [int(s) for s in seeds]
+    cases = [(a, s) for a in angles for s in seeds]
+    if not cases:
+        return []
+    engine = eng.engine_for(config)
+    cfg = engine.config
+    n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+
+    n_devices = len(jax.devices())
+    order = pad_cases(len(cases), n_devices)
+    place = _placer(n_devices)
+    inits = {s: engine.init(make_inflow(case_config(config, 0.0, s), seed=s)) for s in seeds}
+    particles = place(_stack([inits[cases[i][1]][0] for i in order]))
+    state = place(_stack([inits[cases[i][1]][1] for i in order]))
+    nbrs = place(_stack([inits[cases[i][1]][2] for i in order]))
+    angle = place(jnp.asarray([cases[i][0] for i in order], engine.dtype))
+    batch_rebuilds = jnp.zeros((), jnp.int32)
+
+    n = len(cases)
+    records = [[] for _ in range(n)]
+    finished = [None] * n            # the state of a case at the boundary where its chute emptied
+    info = {"n_overflows": 0, "fault": None, "compile_s": 0.0}
+    faults = [None] * n
+    bar = eng._progress(progress, n_steps, f"sweep of {n} cases")
+    t0 = time.perf_counter()
+    try:
+        while int(state.step[0]) < n_steps and not all(f is not None for f in finished):
+            state_new, nbrs_new, rebuilds_new, samples = _batched_chunk(engine)(state, nbrs, particles, angle, n_steps,
+                                                                     batch_rebuilds)
+            if np.any(neighbors.overflowed(nbrs_new)):
+                info["n_overflows"] += 1
+                state, nbrs = _reallocate(engine, state, nbrs_new, place)
+                continue
+            if bool(np.any(jax.device_get(state_new.contact_overflow))):
+                info["n_overflows"] += 1
+                engine.grow_contacts()
+                continue
+            samples = jax.device_get(samples)
+            fault_step = np.asarray(jax.device_get(state_new.fault_step))[:n]
+            if np.any(fault_step >= 0):
+                for i in np.flatnonzero(fault_step >= 0):
+                    if finished[i] is None:
+                        faults[i] = eng._fault_message(_take(state_new, int(i)), _take(state, int(i)),
+                                                       cfg.run.dt, engine.model.max_speed)
+                if any(f is not None for f in faults):
+                    break  # keep the states and records of the last good chunk boundary
+            steps = np.asarray(samples["step"])                     # (records, cases)
+            fresh = np.diff(np.concatenate([[int(state.step[0])], steps[:, 0]])) > 0
+            state, nbrs, batch_rebuilds = state_new, nbrs_new, rebuilds_new
+            status = np.asarray(jax.device_get(state.status))
+            for i in range(n):
+                if finished[i] is None:
+                    records[i].append({k: np.asarray(v)[fresh, i] for k, v in samples.items()})
+                    if not np.any(status[i] <= FLOWING):
+                        finished[i] = jax.device_get(_take(state, i))
+            if bar is not None:
+                bar.update(int(state.step[0]) - bar.n)
+                in_chute = int(np.sum(np.asarray(samples["n_in_chute"])[-1, :n]))
+                bar.set_postfix_str(f"t={float(steps[-1, 0]) * cfg.run.dt:.3f}s in_chute={in_chute} "
+                                    f"rebuilds={int(batch_rebuilds)}")
+    finally:
+        if bar is not None:
+            bar.total = bar.n
+            bar.refresh()
+            bar.close()
+    wall = time.perf_counter() - t0
+
+    if any(f is not None for f in faults):
+        bad = [f"{cases[i][0]:g} deg seed {cases[i][1]}" for i in range(n) if faults[i] is not None]
+        stopped = (f"sweep stopped: a fault in case {', '.join(bad)}; results are kept up to "
+                   f"t = {int(state.step[0]) * cfg.run.dt:.6f} s")
+    host_state = jax.device_get(state)
+    host_particles = jax.device_get(particles)
+    out = []
+    for i, (a, s) in enumerate(cases):
+        case_info = dict(info, wall_time_s=wall, capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+                         contact_capacity=engine.contact_capacity)
+        if finished[i] is None and any(f is not None for f in faults):
+            case_info["fault"] = faults[i] or stopped
+        final = finished[i] if finished[i] is not None else _take(host_state, i)
+        series = ({k: np.concatenate([r[k] for r in records[i]]) for k in records[i][0]} if records[i] else {})
+        r = eng.collect(case_config(config, a, s), final, _take(host_particles, i), series, case_info)
+        r.extra_attrs.update({"sweep_n_cases": n, "sweep_batch_rebuilds": int(batch_rebuilds),
+                              "sweep_n_devices": n_devices})
+        out.append(r)
+    return out

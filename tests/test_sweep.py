@@ -1,0 +1,175 @@
+"""The vmapped sweep (jaxchute.sweep, design.md part 7): each case equals its single run, the
+batch rebuilds its lists no more often than its cases would together and at least as often as
+the busiest one, sharding over devices changes nothing, and `jaxchute sweep` writes the runs.
+
+A tiny float64 case (tests/test_run.py's idea, cut further): 60 particles on the small chute cut
+to 9 cm with the insertion face at 7 cm, 2500 steps of 2e-5 s; the first particles exit at
+about 0.046 s (26 of 60 at 60 degrees, 12 at 45 by t_end = 0.05 s).
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from jaxchute import engine as sim
+from jaxchute.cli import main
+from jaxchute.config import load_config
+from jaxchute.sweep import pad_cases, sweep
+
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.05", "run.record_every=500",
+             "chute.length=0.09", "chute.insertion_z=0.07", "insertion.n_particles=60"]
+ANGLES, SEEDS = [45.0, 60.0], [0, 1]
+SCALARS = ("angle_deg", "seed", "n_inserted", "n_exited", "n_lost", "segregation_intensity",
+           "segregation_intensity_weighted", "segregation_noise_floor")
+EXITS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
+# The batch rebuilds all its lists whenever any case needs it, so a case's list is rebuilt at
+# other steps than in its single run. A rebuild does not change which pairs are found (every
+# pair within the cutoff, and the list stays valid either way), only the order of the slots in
+# a row, and so the order in which a particle's contact forces are summed: round-off, 1e-16
+# relative per step. Over 2500 steps of a dilute flow it stays far below 1e-9 (measured: the
+# series and exit lists agree to the last bit or nearly); 1e-9 s on exit times, 1e-9 relative
+# on velocities leaves room for a little chaotic growth and still catches any real difference
+# (a step is 2e-5 s, and a missed or extra contact changes velocities by percents).
+RTOL, ATOL_T = 1e-9, 1e-9
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(SMALL, OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def batch(config):
+    return sweep(config, ANGLES, SEEDS)
+
+
+@pytest.fixture(scope="module")
+def singles(config):
+    return {(a, s): sim.simulate(config, angle_deg=a, seed=s) for a in ANGLES for s in SEEDS}
+
+
+def _assert_same(r, s, rtol=RTOL, atol_t=ATOL_T, what=""):
+    for key in SCALARS[:5]:
+        assert getattr(r, key) == getattr(s, key), f"{what} {key}"
+    for key in SCALARS[5:]:
+        np.testing.assert_allclose(getattr(r, key), getattr(s, key), rtol=1e-6, atol=1e-9, err_msg=f"{what} {key}")
+    np.testing.assert_array_equal(r.exit_species, s.exit_species, err_msg=what)
+    np.testing.assert_allclose(r.exit_time, s.exit_time, rtol=0, atol=atol_t, err_msg=what)
+    np.testing.assert_allclose(r.exit_release_time, s.exit_release_time, rtol=0, atol=1e-15, err_msg=what)
+    np.testing.assert_allclose(r.exit_velocity, s.exit_velocity, rtol=rtol, atol=1e-12, err_msg=what)
+    assert r.series.keys() == s.series.keys(), what
+    for key in s.series:
+        a, b = np.asarray(r.series[key]), np.asarray(s.series[key])
+        assert a.shape == b.shape, f"{what} series {key}"
+        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-12, equal_nan=True, err_msg=f"{what} series {key}")
+
+
+def test_order_and_each_case_equals_its_single_run(batch, singles):
+    assert [(r.angle_deg, r.seed) for r in batch] == [(a, s) for a in ANGLES for s in SEEDS]
+    assert sum(r.n_exited for r in batch) > 0          # the comparison covers exits
+    for r in batch:
+        s = singles[(r.angle_deg, r.seed)]
+        _assert_same(r, s, what=f"{r.angle_deg} deg seed {r.seed}")
+        assert r.completed == s.completed and r.extra_attrs["n_steps"] == s.extra_attrs["n_steps"]
+
+
+def test_batch_rebuilds_no_more_than_its_cases_together(batch, singles):
+    counts = [s.extra_attrs["n_rebuilds"] for s in singles.values()]
+    n_batch = batch[0].extra_attrs["sweep_batch_rebuilds"]
+    print(f"rebuilds: batch {n_batch}, single runs {counts} (sum {sum(counts)}, max {max(counts)})")
+    assert max(counts) <= n_batch <= sum(counts)
+    # every case's count is the batch's (no case finished early in this short run)
+    assert all(r.extra_attrs["n_rebuilds"] == n_batch for r in batch)
+
+
+def test_pad_cases():
+    assert pad_cases(4, 1) == [0, 1, 2, 3]
+    assert pad_cases(4, 4) == [0, 1, 2, 3]
+    assert pad_cases(2, 4) == [0, 1, 1, 1]
+    assert pad_cases(5, 4) == [0, 1, 2, 3, 4, 4, 4, 4]
+
+
+_SHARDED = """
+import json, sys
+import jax
+from jaxchute.config import load_config
+from jaxchute.sweep import sweep
+assert len(jax.devices()) == 4, jax.devices()
+cfg = load_config(sys.argv[1], json.loads(sys.argv[2]))
+out = {}
+for name, angles, seeds in (("full", [45.0, 60.0], [0, 1]), ("padded", [45.0, 60.0], [0])):
+    out[name] = [{"angle_deg": r.angle_deg, "seed": r.seed, "n_inserted": r.n_inserted,
+                  "n_exited": r.n_exited, "n_lost": r.n_lost,
+                  "segregation_intensity": r.segregation_intensity,
+                  "segregation_intensity_weighted": r.segregation_intensity_weighted,
+                  "segregation_noise_floor": r.segregation_noise_floor,
+                  "exit_time": r.exit_time.tolist(), "exit_species": r.exit_species.tolist(),
+                  "exit_velocity": r.exit_velocity.tolist(),
+                  "exit_release_time": r.exit_release_time.tolist(),
+                  "series": {k: v.tolist() for k, v in r.series.items()},
+                  "n_devices": r.extra_attrs["sweep_n_devices"],
+                  "n_rebuilds": r.extra_attrs["n_rebuilds"]} for r in sweep(cfg, angles, seeds)]
+print("JSON" + json.dumps(out))
+"""
+
+
+class _Loaded:
+    def __init__(self, d):
+        for k, v in d.items():
+            setattr(self, k, v)
+        for k in ("exit_time", "exit_velocity", "exit_release_time"):
+            setattr(self, k, np.asarray(d[k], np.float64).reshape(-1, 3) if k == "exit_velocity"
+                    else np.asarray(d[k], np.float64))
+        self.exit_species = np.asarray(d["exit_species"])
+        self.series = {k: np.asarray([np.nan if x is None else x for x in v] if np.ndim(v) == 1 else v,
+                                     dtype=np.float64) for k, v in d["series"].items()}
+
+
+def test_sharded_over_4_devices_equals_unsharded(batch):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", _SHARDED, str(SMALL), json.dumps(OVERRIDES)],
+                          env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(x for x in proc.stdout.splitlines() if x.startswith("JSON"))
+    out = json.loads(line[4:])
+    by_case = {(r.angle_deg, r.seed): r for r in batch}
+    assert [(d["angle_deg"], d["seed"]) for d in out["full"]] == list(by_case)
+    assert [(d["angle_deg"], d["seed"]) for d in out["padded"]] == [(45.0, 0), (60.0, 0)]
+    for d in out["full"]:
+        r = by_case[(d["angle_deg"], d["seed"])]
+        assert d["n_devices"] == 4
+        assert d["n_rebuilds"] == r.extra_attrs["n_rebuilds"]
+        _assert_same(_Loaded(d), r, what=f"sharded {d['angle_deg']} deg seed {d['seed']}")
+    for d in out["padded"]:   # 2 cases padded to 4: the padding changes nothing and is dropped
+        _assert_same(_Loaded(d), by_case[(d["angle_deg"], d["seed"])],
+                     what=f"padded {d['angle_deg']} deg seed {d['seed']}")
+
+
+def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    argv = ["sweep", str(SMALL), "--angles", "45,60", "--seeds", "0,1", "--out", "s.h5"]
+    for o in OVERRIDES:
+        argv += ["--set", o]
+    assert main(argv) == 0
+    out, err = capsys.readouterr()
+    lines = out.splitlines()
+    assert lines[0].split() == ["angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor"]
+    rows = [x.split() for x in lines[1:5]]
+    assert [(float(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in rows] == \
+        [(r.angle_deg, r.seed, r.n_exited, r.n_lost) for r in batch]
+    assert "wrote s.h5" in out and "4 cases" in err
+    with h5py.File(tmp_path / "s.h5") as f:
+        runs = sorted(f["runs"])
+        assert len(runs) == 4
+        assert [(float(f["runs"][k].attrs["angle_deg"]), int(f["runs"][k].attrs["seed"])) for k in runs] == \
+            [(r.angle_deg, r.seed) for r in batch]
+        assert f.attrs["command"].startswith("jaxchute sweep")
+        for k, r in zip(runs, batch):
+            np.testing.assert_allclose(f["runs"][k]["exit_time"][()], r.exit_time, rtol=0, atol=ATOL_T)
