@@ -172,32 +172,39 @@ class Engine:
             fault_speed=jnp.zeros((), self.dtype), contact_overflow=jnp.zeros((), bool))
         return particles, state, nbrs
 
-    def reallocate(self, state, overflowed_nbrs, factor=GROWTH):
-        """A list built on `state` with more room where `overflowed_nbrs` ran out (slots per
-        row, or places per cell), the history carried over; the engine keeps the new sizes
-        for its later runs. For overflow recovery."""
+    def grow_lists(self, overflowed_nbrs, factor=GROWTH):
+        """New list sizes with more room where `overflowed_nbrs` ran out (slots per row, or
+        places per cell; a batch of lists counts as one); the engine keeps them for its later
+        runs. Returns (slots per row, places per cell). For overflow recovery."""
         k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
-        code = int(overflowed_nbrs.error.code)
+        code = int(np.bitwise_or.reduce(np.ravel(jax.device_get(overflowed_nbrs.error.code))))
         if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
             k = int(k * factor) + 1
         if code & partition.PEC.CELL_LIST_OVERFLOW:
             cells = int(cells * factor) + 1
         self.capacity = (k, cells)
-        new = neighbors.allocate(self.neighbor_fn, self.grid, state.position, k, cells)
-        return new
+        return self.capacity
+
+    def reallocate(self, state, overflowed_nbrs, factor=GROWTH):
+        """A list built on `state` with the sizes of `grow_lists`: for overflow recovery."""
+        return neighbors.allocate(self.neighbor_fn, self.grid, state.position, *self.grow_lists(overflowed_nbrs, factor))
+
+    def step_parts(self, particles, gravity):
+        """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
+        of one case, for `step_with_rebuild` (a batch vmaps them)."""
+        model, grid, capacity = self.model, self.grid, self.contact_capacity
+        return (
+            lambda state: advance(state, particles, model),
+            lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position,
+                                                       state.status <= FLOWING, grid),
+            lambda state, nbrs: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history,
+                                                  state.position, grid, capacity),
+            lambda state, nbrs: interact(state, particles, nbrs.idx, gravity, model, capacity))
 
     def step(self, state, nbrs, particles, gravity):
         """One full step, with the list rebuilt in between when it must be."""
-        state = advance(state, particles, self.model)
-        movable = state.status <= FLOWING
-        need = neighbors.needs_rebuild(state.position, nbrs.reference_position, movable, self.grid)
-        nbrs, history = lax.cond(
-            need,
-            lambda: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history, state.position, self.grid,
-                                      self.contact_capacity),
-            lambda: (nbrs, state.pair_history))
-        state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
-        return interact(state, particles, nbrs.idx, gravity, self.model, self.contact_capacity), nbrs
+        state, nbrs, _ = step_with_rebuild(state, nbrs, *self.step_parts(particles, gravity))
+        return state, nbrs
 
     def _chunk(self, state, nbrs, particles, angle_deg, last_step):
         """records_per_chunk records of record_every steps; steps past `last_step` do nothing."""
@@ -213,6 +220,16 @@ class Engine:
 
         (state, nbrs), samples = lax.scan(one_record, (state, nbrs), None, length=self.records_per_chunk)
         return state, nbrs, samples
+
+
+def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, interact_fn):
+    """advance; rebuild the list (and carry the history) if `needs_rebuild_fn` says so, in one
+    `lax.cond` on a scalar; interact. Returns (state, nbrs, whether it rebuilt)."""
+    state = advance_fn(state)
+    need = needs_rebuild_fn(state, nbrs)
+    nbrs, history = lax.cond(need, lambda: rebuild_fn(state, nbrs), lambda: (nbrs, state.pair_history))
+    state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
+    return interact_fn(state, nbrs), nbrs, need
 
 
 def sample(state: State, particles: Particles, n_species, dt):

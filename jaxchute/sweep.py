@@ -38,12 +38,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jax_md import partition
 
 from jaxchute import chute, engine as eng, neighbors
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FLOWING
-from jaxchute.step import advance, interact
 
 __all__ = ["sweep", "case_config", "pad_cases"]
 
@@ -80,28 +78,26 @@ def _batched_chunk(engine):
     return cache[engine.contact_capacity]
 
 
-def _make_batched_chunk(engine):
-    model, fn, grid = engine.model, engine.neighbor_fn, engine.grid
-    capacity = engine.contact_capacity
-    n_species, dt = len(engine.config.species), engine.model.dt
+def _batched_parts(engine, particles, gravity):
+    """`Engine.step_parts` of every case, vmapped over the batch's leading axis."""
+    def batched(i):
+        return lambda *args: jax.vmap(lambda p, g, *a: engine.step_parts(p, g)[i](*a))(particles, gravity, *args)
+    return tuple(batched(i) for i in range(4))
 
-    v_advance = jax.vmap(lambda s, p: advance(s, p, model))
-    v_need = jax.vmap(lambda x, ref, m: neighbors.needs_rebuild(x, ref, m, grid))
-    v_rebuild = jax.vmap(lambda nb, h, x: neighbors.rebuild(fn.update, nb, h, x, grid, capacity))
-    v_interact = jax.vmap(lambda s, p, idx, g: interact(s, p, idx, g, model, capacity))
+
+def _make_batched_chunk(engine):
+    n_species, dt = len(engine.config.species), engine.model.dt
     v_sample = jax.vmap(lambda s, p: eng.sample(s, p, n_species, dt))
 
     def chunk(state, nbrs, particles, angle_deg, last_step, batch_rebuilds):
         gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
+        advance_fn, needs_fn, rebuild_fn, interact_fn = _batched_parts(engine, particles, gravity)
 
         def step(carry):
             state, nbrs, count = carry
-            state = v_advance(state, particles)
-            need = jnp.any(v_need(state.position, nbrs.reference_position, state.status <= FLOWING))
-            nbrs, history = lax.cond(need, lambda: v_rebuild(nbrs, state.pair_history, state.position),
-                                     lambda: (nbrs, state.pair_history))
-            state = state.set(pair_history=history, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
-            return v_interact(state, particles, nbrs.idx, gravity), nbrs, count + need.astype(jnp.int32)
+            state, nbrs, need = eng.step_with_rebuild(
+                state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn)
+            return state, nbrs, count + need.astype(jnp.int32)
 
         def one_step(carry, _):
             # every case has done the same number of steps: one scalar decision for the batch
@@ -118,16 +114,10 @@ def _make_batched_chunk(engine):
     return jax.jit(chunk)
 
 
-def _reallocate(engine, state, overflowed_nbrs, place, factor=eng.GROWTH):
-    """Every case's list rebuilt on `state` with more room where any case ran out (as
-    `Engine.reallocate`, the codes of all cases together), the histories carried over."""
-    k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
-    code = int(np.bitwise_or.reduce(np.asarray(jax.device_get(overflowed_nbrs.error.code)).ravel()))
-    if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
-        k = int(k * factor) + 1
-    if code & partition.PEC.CELL_LIST_OVERFLOW:
-        cells = int(cells * factor) + 1
-    engine.capacity = (k, cells)
+def _reallocate(engine, state, overflowed_nbrs, place):
+    """Every case's list rebuilt on `state` with the sizes of `Engine.grow_lists` (where any
+    case ran out), the histories carried over."""
+    k, cells = engine.grow_lists(overflowed_nbrs)
     position = np.asarray(jax.device_get(state.position))
     new = _stack([neighbors.allocate(engine.neighbor_fn, engine.grid, jnp.asarray(x), k, cells) for x in position])
     history = jax.vmap(neighbors.remap_history)(state.pair_history, overflowed_nbrs.idx, new.idx)
