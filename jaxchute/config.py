@@ -567,8 +567,16 @@ def _check_stream(cfg: Config) -> None:
             f"allowed: at most {MAX_STREAM_SOLID_FRACTION}")
 
 
+def _check_snapshot_every(cfg: Config) -> None:
+    every, record = cfg.run.snapshot_every, cfg.run.record_every
+    if every and every % record:
+        raise ConfigError(f"run.snapshot_every = {every} steps is not a multiple of run.record_every = "
+                          f"{record}; allowed: 0 (no snapshots) or a multiple of run.record_every "
+                          f"(snapshots are taken at series samples)")
+
+
 _CROSS_CHECKS = (_check_mass_fractions, _check_chute_width, _check_time_step,
-                 _check_insertion_z, _check_face, _check_stream)
+                 _check_insertion_z, _check_face, _check_stream, _check_snapshot_every)
 
 
 # --------------------------------------------------------------------------------------------

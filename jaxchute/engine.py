@@ -216,7 +216,8 @@ class Engine:
 
         def one_record(carry, _):
             carry, _ = lax.scan(one_step, carry, None, length=self.record_every)
-            return carry, sample(carry[0], particles, len(self.config.species), self.model.dt)
+            return carry, sample(carry[0], particles, len(self.config.species), self.model.dt,
+                                 self.config.run.snapshot_every > 0)
 
         (state, nbrs), samples = lax.scan(one_record, (state, nbrs), None, length=self.records_per_chunk)
         return state, nbrs, samples
@@ -232,16 +233,19 @@ def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, int
     return interact_fn(state, nbrs), nbrs, need
 
 
-def sample(state: State, particles: Particles, n_species, dt):
+def sample(state: State, particles: Particles, n_species, dt, snapshot=False):
     """One series sample: time, counts, mean velocity of the particles in the chute (total and per
-    species; NaN where none)."""
+    species; NaN where none); with `snapshot`, also every particle's status, position (m),
+    velocity (m/s) and spin (rad/s) under "snapshot" (`snapshot_frames` keeps those asked for)."""
     flowing = state.status == FLOWING
     by_species = (particles.species[:, None] == jnp.arange(n_species)[None, :]) & flowing[:, None]
     count = jnp.sum(by_species, axis=0)
     v_sum = jnp.einsum("ns,nd->sd", by_species.astype(state.velocity.dtype), state.velocity)
     n_flowing = jnp.sum(flowing)
     total = jnp.sum(jnp.where(flowing[:, None], state.velocity, 0.0), axis=0)
-    return {
+    extra = ({"snapshot": {"status": state.status, "position": state.position, "velocity": state.velocity,
+                           "spin": state.spin}} if snapshot else {})
+    return extra | {
         "time": state.step * dt,
         "step": state.step,
         "n_in_chute": n_flowing,
@@ -253,12 +257,28 @@ def sample(state: State, particles: Particles, n_species, dt):
     }
 
 
+def snapshot_frames(snapshot, steps, every, particles, dt):
+    """The particle snapshots among one chunk's records: those at a multiple of `every` steps,
+    each with only the particles in the chute. `snapshot` holds (records, N, ...) arrays (host),
+    `steps` the records' steps. Returns a list of frames: time (s), step, and per particle in the
+    chute its index `id`, position (m), velocity (m/s), spin (rad/s), species and radius (m)."""
+    frames = []
+    for r in np.flatnonzero(np.asarray(steps) % every == 0):
+        flowing = np.flatnonzero(snapshot["status"][r] == FLOWING)
+        frames.append({"time": int(steps[r]) * dt, "step": int(steps[r]), "id": flowing.astype(np.int32),
+                       **{k: np.asarray(snapshot[k][r])[flowing] for k in ("position", "velocity", "spin")},
+                       "species": np.asarray(particles.species)[flowing],
+                       "radius": np.asarray(particles.radius)[flowing]})
+    return frames
+
+
 def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
-    """Run one case to the end (or t_end, or a fault); returns (final state, samples, info)."""
+    """Run one case to the end (or t_end, or a fault); returns (final state, particles, series,
+    info); info["snapshots"] holds the particle snapshots (`snapshot_frames`) when asked for."""
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
     particles, state, nbrs = engine.init(inflow)
-    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0}
+    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": []}
     bar = _progress(progress, n_steps, label)
     t0 = time.perf_counter()
     try:
@@ -280,6 +300,11 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
                 break  # keep the state and records of the last good chunk boundary
             fresh = np.diff(np.concatenate([[int(state.step)], samples["step"]])) > 0  # none past the end
             state, nbrs = state_new, nbrs_new
+            snapshot = samples.pop("snapshot", None)
+            if snapshot is not None:
+                info["snapshots"] += snapshot_frames({k: v[fresh] for k, v in snapshot.items()},
+                                                     samples["step"][fresh], cfg.run.snapshot_every,
+                                                     particles, cfg.run.dt)
             records.append({k: v[fresh] for k, v in samples.items()})
             if bar is not None:
                 bar.update(int(state.step) - bar.n)
@@ -296,6 +321,16 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
     info["contact_capacity"] = engine.contact_capacity
     series = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
     return state, particles, series, info
+
+
+def snapshot_tree(frames):
+    """The `snapshots` group of a run (results.py writes it): `time` (T,) s, `step` (T,) and one
+    subgroup per frame, 00000, 00001, ... ({} without frames)."""
+    if not frames:
+        return {}
+    tree = {"time": np.array([f["time"] for f in frames]), "step": np.array([f["step"] for f in frames])}
+    tree.update({f"{k:05d}": frame for k, frame in enumerate(frames)})
+    return tree
 
 
 def _fault_message(faulty, kept, dt, max_speed):
@@ -355,7 +390,7 @@ def collect(config, state, particles, series, info) -> Results:
         exit_time=exit_time, exit_species=species[exited].astype(np.int32),
         exit_velocity=np.asarray(state.exit_velocity, np.float64)[exited],
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
-        series=series, bins=summary["bins"],
+        series=series, bins=summary["bins"], snapshots=snapshot_tree(info.get("snapshots", [])),
         extra_attrs={"message": message, "completed": completed, "n_steps": n_steps,
                      "simulated_time_s": n_steps * config.run.dt, "wall_time_s": info["wall_time_s"],
                      "n_rebuilds": int(state.n_rebuilds), "n_overflows": info["n_overflows"],

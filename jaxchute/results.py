@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from .observables import ExitBins
+from .xdmf import write_xdmf
 
 __all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group",
            "jaxchute_version", "CORE_ATTRS"]
@@ -308,6 +309,7 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
     arrays (ndim >= 1) datasets, scalars and strings attributes, e.g.
     ``{"optimisation": {"angle_deg": [...], "objective": [...], "gradient": [...],
     "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
+    Where a run holds snapshots, the XDMF file of `jaxchute.xdmf` is written beside it.
     Returns the final path.
     """
     path = Path(path)
@@ -330,6 +332,8 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
         except FileNotFoundError:
             pass
         raise
+    if any(p["snapshots"] for p in prepared):
+        write_xdmf(path)
     return path
 
 

@@ -87,7 +87,8 @@ def _batched_parts(engine, particles, gravity):
 
 def _make_batched_chunk(engine):
     n_species, dt = len(engine.config.species), engine.model.dt
-    v_sample = jax.vmap(lambda s, p: eng.sample(s, p, n_species, dt))
+    snapshot = engine.config.run.snapshot_every > 0
+    v_sample = jax.vmap(lambda s, p: eng.sample(s, p, n_species, dt, snapshot))
 
     def chunk(state, nbrs, particles, angle_deg, last_step, batch_rebuilds):
         gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
@@ -159,9 +160,11 @@ def sweep(config, angles, seeds=None, progress=False):
 
     n = len(cases)
     records = [[] for _ in range(n)]
+    snapshots = [[] for _ in range(n)]
     finished = [None] * n            # the state of a case at the boundary where its chute emptied
     info = {"n_overflows": 0, "fault": None, "compile_s": 0.0}
     faults = [None] * n
+    host_particles = jax.device_get(particles)
     bar = eng._progress(progress, n_steps, f"sweep of {n} cases")
     t0 = time.perf_counter()
     try:
@@ -189,9 +192,14 @@ def sweep(config, angles, seeds=None, progress=False):
             fresh = np.diff(np.concatenate([[int(state.step[0])], steps[:, 0]])) > 0
             state, nbrs, batch_rebuilds = state_new, nbrs_new, rebuilds_new
             status = np.asarray(jax.device_get(state.status))
+            snapshot = samples.pop("snapshot", None)
             for i in range(n):
                 if finished[i] is None:
                     records[i].append({k: np.asarray(v)[fresh, i] for k, v in samples.items()})
+                    if snapshot is not None:
+                        snapshots[i] += eng.snapshot_frames(
+                            {k: np.asarray(v)[fresh, i] for k, v in snapshot.items()}, steps[fresh, i],
+                            cfg.run.snapshot_every, _take(host_particles, i), cfg.run.dt)
                     if not np.any(status[i] <= FLOWING):
                         finished[i] = jax.device_get(_take(state, i))
             if bar is not None:
@@ -211,10 +219,9 @@ def sweep(config, angles, seeds=None, progress=False):
         stopped = (f"sweep stopped: a fault in case {', '.join(bad)}; results are kept up to "
                    f"t = {int(state.step[0]) * cfg.run.dt:.6f} s")
     host_state = jax.device_get(state)
-    host_particles = jax.device_get(particles)
     out = []
     for i, (a, s) in enumerate(cases):
-        case_info = dict(info, wall_time_s=wall, capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+        case_info = dict(info, wall_time_s=wall, snapshots=snapshots[i], capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
                          contact_capacity=engine.contact_capacity)
         if finished[i] is None and any(f is not None for f in faults):
             case_info["fault"] = faults[i] or stopped

@@ -153,12 +153,14 @@ def test_mapping_results_and_extra_groups(tmp_path):
 
 def test_snapshots_are_written_when_present(tmp_path):
     res = fake_results()
-    res.snapshots = {"time": np.array([0.1, 0.2]), "0000": {"position": np.zeros((4, 3)),
-                                                            "species": np.array([0, 1, 1, 0])}}
+    res.snapshots = {"time": np.array([0.1]), "00000": {"time": 0.1, "position": np.zeros((4, 3)),
+                                                        "species": np.array([0, 1, 1, 0])}}
     write_results(tmp_path / "s.h5", [res], command="x")
     (rec,), _ = load_results(tmp_path / "s.h5")
-    np.testing.assert_array_equal(rec.snapshots["time"], [0.1, 0.2])
-    assert rec.snapshots["0000"]["position"].shape == (4, 3)
+    np.testing.assert_array_equal(rec.snapshots["time"], [0.1])
+    assert rec.snapshots["00000"]["position"].shape == (4, 3)
+    assert rec.snapshots["00000"]["time"] == 0.1
+    assert (tmp_path / "s.xdmf").exists()   # tests/test_snapshots.py checks its content
 
 
 def test_bad_results_are_rejected_before_writing(tmp_path):
