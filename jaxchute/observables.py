@@ -26,6 +26,7 @@ __all__ = [
     "segregation_intensity_weighted",
     "noise_floor",
     "summarize_exits",
+    "by_angle",
     "sphere_volume",
 ]
 
@@ -260,3 +261,24 @@ def summarize_exits(
         "segregation_noise_floor_weighted": nf_w,
         "bins": bins,
     }
+
+
+BY_ANGLE = {"S": "segregation_intensity", "S_w": "segregation_intensity_weighted",
+            "noise_floor": "segregation_noise_floor", "noise_floor_w": "segregation_noise_floor_weighted"}
+
+
+def by_angle(results) -> list[dict]:
+    """The seed study's table: per angle (ascending), the number of seeds and, for S, S_w and
+    their noise floors, the mean over seeds and the spread (sample standard deviation over
+    seeds; NaN with one seed). `results`: objects with `angle_deg` and the attributes of
+    :data:`BY_ANGLE` (jaxchute Results)."""
+    rows = []
+    for angle in sorted({float(r.angle_deg) for r in results}):
+        runs = [r for r in results if float(r.angle_deg) == angle]
+        row = {"angle_deg": angle, "n_seeds": len(runs)}
+        for name, attr in BY_ANGLE.items():
+            values = np.array([float(getattr(r, attr, math.nan)) for r in runs])
+            row[name] = float(np.mean(values))
+            row[name + "_spread"] = float(np.std(values, ddof=1)) if len(values) > 1 else math.nan
+        rows.append(row)
+    return rows

@@ -238,3 +238,21 @@ def test_reference_liggghts_s_and_s_w(name, n_exited, S, S_w):
     assert bins.edges[0] == t.min()
     assert round(segregation_intensity(bins, 0.7), 3) == S
     assert round(segregation_intensity_weighted(bins, 0.7), 3) == S_w
+
+
+def test_by_angle_means_and_spreads_over_seeds():
+    from types import SimpleNamespace
+
+    from jaxchute.observables import by_angle
+
+    def run(angle, s, sw):
+        return SimpleNamespace(angle_deg=angle, segregation_intensity=s, segregation_intensity_weighted=sw,
+                               segregation_noise_floor=0.1, segregation_noise_floor_weighted=0.05)
+
+    rows = by_angle([run(60, 0.2, 0.04), run(30, 0.1, 0.02), run(30, 0.3, 0.06), run(60, 0.2, 0.08)])
+    assert [(r["angle_deg"], r["n_seeds"]) for r in rows] == [(30.0, 2), (60.0, 2)]
+    assert rows[0]["S"] == pytest.approx(0.2) and rows[0]["S_spread"] == pytest.approx(np.sqrt(0.02))
+    assert rows[1]["S_spread"] == 0.0 and rows[1]["S_w"] == pytest.approx(0.06)
+    assert rows[1]["noise_floor"] == pytest.approx(0.1) and rows[1]["noise_floor_w_spread"] == 0.0
+    (single,) = by_angle([run(45, 0.2, 0.04)])
+    assert math.isnan(single["S_spread"])
