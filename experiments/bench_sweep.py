@@ -1,24 +1,53 @@
-"""A sweep of angles as one vmapped program against the same cases run one after another.
+"""A sweep of angles as one vmapped program, the same cases one after another, and LIGGGHTS.
 
-    python experiments/bench_sweep.py [--angles 15,30,45,60] [--seeds 0] [--t-end 0.3] [--precision float32]
+    python experiments/bench_sweep.py [--angles 15,30,45,60] [--seeds 0] [--t-end 0.5]
+                                      [--precision float32] [--no-liggghts] [--json FILE]
 
-Both are compiled first (a 0.02 s warm-up of each); then the sweep and the sequential runs of
-the packaged case are timed, and the script prints both times, their ratio, and the neighbour
-rebuild counts (the batch's, and each case's alone).
+All on the packaged case (2000 particles) cut at `--t-end` s of simulated time, in one sitting on
+one machine: jaxchute's vmapped sweep and the same cases run one after another with
+`jaxchute.simulate` (both compiled first by a 0.02 s warm-up, so compile time is not counted),
+then, where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the
+same angles with the same particle count and stop time (experiments/bench_liggghts.py; its deck
+checks the stop time every 0.05 s, so keep --t-end a multiple of 0.05). Prints wall seconds,
+particle-steps per second (all N for every step), the neighbour rebuilds (the batch's and each
+case's alone) and the ratios of times.
 """
 import argparse
+import json
+import shutil
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jaxchute
 from jaxchute.sweep import sweep
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+def liggghts_cases(angles, n_particles, t_end):
+    """Wall seconds of LIGGGHTS running each angle, one after another."""
+    from bench_liggghts import run_liggghts_case
+
+    walls = []
+    for angle in angles:
+        work = Path(tempfile.mkdtemp(prefix="bench_sweep_liggghts_"))
+        try:
+            walls.append(run_liggghts_case(angle, n_particles, t_end, work)["wall_s"])
+        finally:
+            shutil.rmtree(work, ignore_errors=True)
+    return walls
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--angles", default="15,30,45,60")
     p.add_argument("--seeds", default="0")
-    p.add_argument("--t-end", type=float, default=0.3)
+    p.add_argument("--t-end", type=float, default=0.5)
     p.add_argument("--precision", default="float32")
+    p.add_argument("--no-liggghts", action="store_true")
+    p.add_argument("--json", help="also write the numbers here")
     a = p.parse_args(argv)
     angles = [float(x) for x in a.angles.split(",")]
     seeds = [int(x) for x in a.seeds.split(",")]
@@ -33,10 +62,28 @@ def main(argv=None):
     t0 = time.perf_counter()
     singles = [jaxchute.simulate(cfg, angle_deg=an, seed=s) for an in angles for s in seeds]
     t_seq = time.perf_counter() - t0
-    print(f"{len(singles)} cases, t_end {a.t_end} s, {cfg.insertion.n_particles} particles, {a.precision}: "
-          f"vmapped sweep {t_batch:.1f} s, one after another {t_seq:.1f} s, ratio {t_seq / t_batch:.2f}")
-    print(f"rebuilds: batch {batch[0].extra_attrs['sweep_batch_rebuilds']}, cases alone "
+    n, steps = cfg.insertion.n_particles, batch[0].extra_attrs["n_steps"]
+    rows = [("jaxchute vmapped sweep", t_batch), ("jaxchute one after another", t_seq)]
+    if not a.no_liggghts and shutil.which("liggghts"):
+        walls = liggghts_cases(angles, n, a.t_end)
+        rows.append(("LIGGGHTS serial, one after another", sum(walls) * len(seeds)))
+        print(f"LIGGGHTS per angle (s): {[round(w, 1) for w in walls]}"
+              + (f", times {len(seeds)} seeds" if len(seeds) > 1 else ""))
+    cases = len(singles)
+    print(f"{cases} cases ({a.angles} deg x seeds {a.seeds}), t_end {a.t_end} s ({steps} steps), {n} particles, "
+          f"{a.precision}")
+    print("| run | wall s | particle-steps/s (all N) | one-after-another jaxchute / this | LIGGGHTS / this |")
+    print("|---|---|---|---|---|")
+    lig = rows[2][1] if len(rows) > 2 else None
+    for name, wall in rows:
+        ratio = f"{lig / wall:.2f}" if lig else "n/a"
+        print(f"| {name} | {wall:.1f} | {cases * n * steps / wall:.3g} | {t_seq / wall:.2f} | {ratio} |")
+    print(f"neighbour rebuilds: batch {batch[0].extra_attrs['sweep_batch_rebuilds']}, cases alone "
           f"{[r.extra_attrs['n_rebuilds'] for r in singles]}")
+    if a.json:
+        Path(a.json).write_text(json.dumps({"rows": rows, "cases": cases, "steps": steps, "n": n,
+                                            "rebuilds_batch": batch[0].extra_attrs["sweep_batch_rebuilds"],
+                                            "rebuilds_alone": [r.extra_attrs["n_rebuilds"] for r in singles]}))
 
 
 if __name__ == "__main__":

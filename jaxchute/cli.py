@@ -4,7 +4,7 @@
     jaxchute sweep    [CONFIG] --angles 15,30,45,60 [--seeds 0,1,2,3] [--set K=V]... [--out FILE.h5]
     jaxchute optimise [CONFIG] [--init DEG] [--bounds LO,HI] [--steps K] [--seeds ...] [--out FILE.h5]
     jaxchute plot     FILE.h5 [--out DIR]
-    jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] --out DIR
+    jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
 
 A bad config (or a bad argument value) is one line ``jaxchute: error: ...`` on stderr and exit
@@ -104,6 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="insertion seeds (default insertion.seed)")
     p.add_argument("--out", default="jaxchute_sweep.h5", metavar="FILE.h5",
                    help="results file (default %(default)s)")
+    p.add_argument("--figures", default=None, metavar="DIR",
+                   help="also draw the figures of `jaxchute plot` into DIR")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="find the angle that minimises S_w",
@@ -236,6 +238,8 @@ def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out)
+    if args.figures is not None and os.path.exists(args.figures) and not os.path.isdir(args.figures):
+        raise UsageError(f"--figures {args.figures}: is a file; allowed: a directory (created if missing)")
     from jaxchute.results import write_results  # these import jax: only now
     from jaxchute.sweep import sweep
 
@@ -248,13 +252,37 @@ def cmd_sweep(args, argv) -> int:
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     write_results(args.out, results, command=_command_line(argv))
     print(_sweep_table(results))
+    print()
+    print(_angle_table(results))
     for r in results:
         if not r.completed and "t_end" not in r.message:
             print(f"angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}")
     if results:
         print(f"neighbour-list rebuilds of the batch: {results[0].extra_attrs.get('sweep_batch_rebuilds')}")
     print(f"wrote {args.out}")
+    if args.figures is not None:
+        from jaxchute.plots import plot_files
+
+        written = plot_files([args.out], Path(args.figures))
+        print(f"wrote {len(written)} figures to {args.figures}")
     return 0
+
+
+def _angle_table(results) -> str:
+    """Per angle: S, S_w and the noise floor as mean +- spread (std over seeds)."""
+    from jaxchute.observables import by_angle
+
+    def cell(row, name):
+        spread = row[name + "_spread"]
+        return _fmt(row[name]) + ("" if spread != spread else f" +- {_fmt(spread)}")
+
+    header = ("angle_deg", "seeds", "S", "S_w", "noise_floor", "noise_floor_w")
+    rows = [[_fmt(r["angle_deg"]), str(r["n_seeds"]), cell(r, "S"), cell(r, "S_w"), cell(r, "noise_floor"),
+             cell(r, "noise_floor_w")] for r in by_angle(results)]
+    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c) for i, c in enumerate(header)]
+    lines = ["mean +- spread (std) over seeds:", "  ".join(c.rjust(w) for c, w in zip(header, widths))]
+    lines += ["  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in rows]
+    return "\n".join(lines)
 
 
 _SWEEP_COLUMNS = ("angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor")
@@ -303,8 +331,16 @@ def cmd_plot(args, argv) -> int:
 
 
 def cmd_export_liggghts(args, argv) -> int:
-    load_config(args.config, _case_overrides(args))
-    return _not_available("export-liggghts")
+    cfg = load_config(args.config, _case_overrides(args))
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise UsageError(f"--out {args.out} is a file; allowed: a directory (created if missing)")
+    from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
+
+    deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out)
+    for name in (deck.name, CASE, *MESHES):
+        print(f"wrote {deck.parent / name}")
+    print(f"run it with: cd {shlex.quote(str(deck.parent))} && liggghts -in {deck.name}")
+    return 0
 
 
 # --------------------------------------------------------------------------------------------

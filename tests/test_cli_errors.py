@@ -106,7 +106,6 @@ def test_help_exits_zero(tmp_path):
 
 @pytest.mark.parametrize("argv", [
     ["optimise", "--init", "30", "--bounds", "15,60", "--steps", "3"],
-    ["export-liggghts", "--out", "deck"],
 ])
 def test_commands_not_yet_available(argv, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

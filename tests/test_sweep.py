@@ -154,7 +154,7 @@ def test_sharded_over_4_devices_equals_unsharded(batch):
 
 def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    argv = ["sweep", str(SMALL), "--angles", "45,60", "--seeds", "0,1", "--out", "s.h5"]
+    argv = ["sweep", str(SMALL), "--angles", "45,60", "--seeds", "0,1", "--out", "s.h5", "--figures", "figs"]
     for o in OVERRIDES:
         argv += ["--set", o]
     assert main(argv) == 0
@@ -165,6 +165,18 @@ def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, ca
     assert [(float(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in rows] == \
         [(r.angle_deg, r.seed, r.n_exited, r.n_lost) for r in batch]
     assert "wrote s.h5" in out and "4 cases" in err
+    # the per-angle table: mean +- spread (sample std over the two seeds) of S, S_w, noise floor
+    at = lines.index("mean +- spread (std) over seeds:")
+    assert lines[at + 1].split() == ["angle_deg", "seeds", "S", "S_w", "noise_floor", "noise_floor_w"]
+    for row, angle in zip(lines[at + 2:at + 4], (45.0, 60.0)):
+        cells = row.split()
+        runs = [r for r in batch if r.angle_deg == angle]
+        assert float(cells[0]) == angle and int(cells[1]) == 2
+        s = [r.segregation_intensity_weighted for r in runs]
+        assert float(cells[5]) == pytest.approx(np.mean(s), rel=1e-3)          # printed to 4 digits
+        assert float(cells[7]) == pytest.approx(np.std(s, ddof=1), rel=1e-3, abs=1e-4)
+    assert "figures to figs" in out
+    assert (tmp_path / "figs" / "segregation_vs_angle.png").exists()
     with h5py.File(tmp_path / "s.h5") as f:
         runs = sorted(f["runs"])
         assert len(runs) == 4

@@ -1,0 +1,520 @@
+"""One jaxchute case as a LIGGGHTS 3.8 deck, and readers for what the deck writes (numpy only).
+
+    deck = write_deck(cfg, angle_deg=30, seed=0, out_dir="deck30")  # then: cd deck30 && liggghts -in in.chute
+    exits = read_exits("deck30")                    # exit time, id, species, diameter, velocity
+    series = read_thermo("deck30/log.liggghts")     # per-species mean velocities in the chute
+    write_replay("deck30")                          # LIGGGHTS's inflow as a CSV for insertion.replay
+
+The deck is the reference deck's (../shared/reference/decks/in.chute) recipe with every value
+taken from the config: `pair_style gran model hertz tangential history`, mesh walls of the same
+model, `fix insert/stream` through the insertion face, `fix massflow/mesh` on the exit face.
+Species k (0-based) is atom type k+1; the walls have their own type, n_species+1, so that the
+particle-wall restitution and friction (LIGGGHTS takes them from the per-type-pair tables at
+(particle type, wall type)) and the wall's Young's modulus and Poisson ratio are [wall]'s.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from jaxchute.config import Config, ConfigError, config_to_toml, load_config, replace
+
+__all__ = ["write_deck", "read_exits", "read_thermo", "read_inflow", "write_replay", "liggghts_seeds",
+           "pipe_segments", "resting_overlap", "DECK", "CASE", "MESHES"]
+
+DECK = "in.chute"
+CASE = "jaxchute.toml"          # the resolved config of the deck (with its angle and seed)
+MESHES = ("chute_pipe.stl", "chute_end.stl", "inface.stl", "exitface.stl")
+GRAVITY = 9.81                  # m/s^2, as jaxchute.chute.GRAVITY
+EXTRUDE_LENGTH = 0.01           # m, depth of each insert/stream packet behind the face (the reference's)
+CHUNK_STEPS = 5000              # steps per `run` between the deck's stop checks (the reference's)
+EXIT_WINDOW = 0.03              # m, the exit dump records particles within this distance of z = L
+EXIT_DUMP_EVERY = 100           # steps between exit-window records (fewer if the window needs it)
+DOMAIN_MARGIN = 0.015           # m, around the pipe in x and y, and behind the insertion volume
+DOMAIN_TOP = 0.03               # m above the insertion face (and above jaxchute's grid top)
+PIPE_PIECE = 0.05               # m, facet length along z (the cylinder is straight along z: no error)
+
+
+# --------------------------------------------------------------------------------------------
+# Seeds and mesh resolution.
+# --------------------------------------------------------------------------------------------
+
+def _is_prime(n: int) -> bool:
+    if n < 2 or n % 2 == 0:
+        return n == 2
+    return all(n % k for k in range(3, math.isqrt(n) + 1, 2))
+
+
+def liggghts_seeds(seed: int, n: int) -> list[int]:
+    """n distinct primes in (1e7, 1e8) derived from `seed` (LIGGGHTS wants primes > 10000)."""
+    rng = np.random.default_rng(seed)
+    primes: list[int] = []
+    while len(primes) < n:
+        p = int(rng.integers(10_000_000, 99_000_000))
+        while not _is_prime(p):
+            p += 1
+        if p not in primes:
+            primes.append(p)
+    return primes
+
+
+def resting_overlap(config: Config) -> float:
+    """Hertz overlap (m) of the smallest particle resting on the wall under its own weight."""
+    m, w = config.material, config.wall
+    r = min(s.diameter for s in config.species) / 2
+    youngs = 1.0 / ((1 - m.poisson_ratio**2) / m.youngs_modulus + (1 - w.poisson_ratio**2) / w.youngs_modulus)
+    weight = m.density * 4 / 3 * math.pi * r**3 * GRAVITY
+    return (3 * weight / (4 * youngs * math.sqrt(r))) ** (2 / 3)
+
+
+def pipe_segments(config: Config) -> int:
+    """Facets around the half-pipe's semicircle (even, so that a vertex lies at the bottom).
+
+    A facet spanning dphi = pi/n lies inside the circle by at most its sagitta
+    Rc (1 - cos(dphi/2)). The smallest overlap scale of the flow is a small bead resting on the
+    wall under its own weight (resting_overlap: 0.85 um for the paper's beads; the weight of the
+    layers above and impacts at 0.5 m/s give a few um to 60 um). With the sagitta below it, a bead
+    moving across facets sees its contact's overlap change by less than the overlap itself (the
+    facets along z are exact: the cylinder is straight). Paper case: n = 192, sagitta 0.84 um,
+    facets 0.82 mm wide; the reference deck's 64 facets have a sagitta of 7.5 um, 9 resting
+    overlaps. The finer mesh costs LIGGGHTS about 2.2x the time of the 64-facet one (measured on
+    configs/small.toml and on the first 0.25 s of the paper case, where most beads touch the wall).
+    """
+    sagitta = resting_overlap(config)
+    half_angle = math.acos(max(1.0 - sagitta / config.chute.radius, -1.0))
+    n = math.ceil(math.pi / (2 * half_angle))
+    return n + n % 2
+
+
+# --------------------------------------------------------------------------------------------
+# STL meshes (frame of physics.md: x cross-stream, y up from the floor, z downstream).
+# --------------------------------------------------------------------------------------------
+
+def _write_stl(path: Path, name: str, triangles: np.ndarray) -> int:
+    """An ASCII STL of triangles (n, 3, 3) (m); normals from the winding. Returns n."""
+    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    lines = [f"solid {name}"]
+    for n, tri in zip(normals, triangles):
+        lines += [f"  facet normal {n[0]:.12e} {n[1]:.12e} {n[2]:.12e}", "    outer loop"]
+        lines += [f"      vertex {v[0]:.12e} {v[1]:.12e} {v[2]:.12e}" for v in tri]
+        lines += ["    endloop", "  endfacet"]
+    lines.append(f"endsolid {name}")
+    path.write_text("\n".join(lines) + "\n", encoding="ascii")
+    return len(triangles)
+
+
+def _semicircle(radius: float, n: int) -> np.ndarray:
+    """(n+1, 2) points of the lower semicircle (y <= 0) from (-R, 0) to (R, 0), exact at the ends
+    and at the bottom (0, -R)."""
+    phi = np.linspace(np.pi, 2 * np.pi, n + 1)
+    xy = radius * np.column_stack([np.cos(phi), np.sin(phi)])
+    xy[[0, -1], 1] = 0.0
+    xy[n // 2] = (0.0, -radius)
+    return xy
+
+
+def _half_pipe(radius: float, length: float, n: int) -> np.ndarray:
+    """Triangles of the half-pipe x^2 + y^2 = R^2, y <= 0, 0 <= z <= L (normals towards the axis)."""
+    xy = _semicircle(radius, n)
+    zs = np.linspace(0.0, length, max(1, math.ceil(length / PIPE_PIECE)) + 1)
+    tris = []
+    for z0, z1 in zip(zs[:-1], zs[1:]):
+        for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:]):
+            p00, p10, p01, p11 = (x0, y0, z0), (x1, y1, z0), (x0, y0, z1), (x1, y1, z1)
+            tris += [(p00, p01, p11), (p00, p11, p10)]
+    return np.array(tris, dtype=float)
+
+
+def _half_disc(radius: float, z: float, n: int) -> np.ndarray:
+    """A fan of n triangles from the axis: the half-disc y <= 0, rho <= R in the plane z (normal +z)."""
+    xy = _semicircle(radius, n)
+    return np.array([((0.0, 0.0, z), (x0, y0, z), (x1, y1, z))
+                     for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:])], dtype=float)
+
+
+def _rectangle(z: float, xr, yr) -> np.ndarray:
+    """Two triangles of the rectangle xr x yr in the plane z (normal +z)."""
+    a, b, c, d = (xr[0], yr[0], z), (xr[1], yr[0], z), (xr[1], yr[1], z), (xr[0], yr[1], z)
+    return np.array([(a, b, c), (a, c, d)], dtype=float)
+
+
+# --------------------------------------------------------------------------------------------
+# The deck.
+# --------------------------------------------------------------------------------------------
+
+def _g(x: float) -> str:
+    return repr(float(x))
+
+
+def _check_exportable(cfg: Config, extrude: float) -> None:
+    """What insert/stream cannot do as jaxchute's inflow does: raise ConfigError."""
+    ins, rc = cfg.insertion, cfg.chute.radius
+    r_max = max(s.diameter for s in cfg.species) / 2
+    if ins.replay:
+        raise ConfigError(f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
+                          f"insert/stream; allowed: \"\" for export-liggghts")
+    # insert/stream places centres anywhere on the face (jaxchute keeps spheres inside the pipe)
+    x_far = max(abs(ins.face_x[0]), abs(ins.face_x[1]))
+    if ins.face_y[0] < 0 and math.hypot(x_far, ins.face_y[0]) + r_max > rc:
+        raise ConfigError(f"insertion.face_x = {list(ins.face_x)}, insertion.face_y = {list(ins.face_y)}: "
+                          f"a sphere of radius {r_max} m centred at a lower corner reaches into the "
+                          f"half-pipe wall (radius {rc} m), where LIGGGHTS's insert/stream would put it; "
+                          f"allowed: hypot(corner) + largest radius <= chute.radius")
+    if cfg.chute.insertion_z - extrude - 2 * r_max < 0:
+        raise ConfigError(f"chute.insertion_z = {cfg.chute.insertion_z} m: LIGGGHTS's insertion volume "
+                          f"({extrude} m deep behind the face) reaches the end wall; allowed: "
+                          f"insertion_z >= {extrude + 2 * r_max:.4g} m")
+
+
+def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
+    """Write the LIGGGHTS deck of `config` at `angle_deg` with seeds derived from `seed` into
+    out_dir (created): in.chute, the STL meshes and jaxchute.toml (the resolved case). Returns
+    the path of in.chute; run it with `liggghts -in in.chute` from out_dir."""
+    cfg = replace(config, chute={"angle_deg": float(angle_deg)}, insertion={"seed": int(seed)})
+    out = Path(out_dir)
+    ch, ins, run, m, w = cfg.chute, cfg.insertion, cfg.run, cfg.material, cfg.wall
+    n_species = len(cfg.species)
+    wall_type = n_species + 1
+    r_min = min(s.diameter for s in cfg.species) / 2
+    r_max = max(s.diameter for s in cfg.species) / 2
+    # packets every insert_every steps, each extrude = (insert_every + 1/2) v_z dt deep, so that
+    # LIGGGHTS's int(extrude / (v_z dt)) is insert_every whatever the rounding; >= 3 radii needed
+    step_length = ins.velocity[2] * run.dt
+    insert_every = max(round(EXTRUDE_LENGTH / step_length), math.ceil(4 * r_max / step_length))
+    extrude = (insert_every + 0.5) * step_length
+    _check_exportable(cfg, extrude)
+    rc, length = ch.radius, ch.length
+    # an upper bound of any speed: free fall over the chute from the inflow speed
+    v_max = math.sqrt(float(np.dot(ins.velocity, ins.velocity)) + 2 * GRAVITY * length)
+    exit_every = max(1, min(EXIT_DUMP_EVERY, math.floor(EXIT_WINDOW / (v_max * run.dt))))
+    top = max(ins.face_y[1], 0.0) + DOMAIN_TOP
+    # the box: the reference's (4 cm wide, 3 cm above the face); past the exit it holds the exit
+    # window, so that every crossing has a record on both sides (v_max * exit_every * dt <= window)
+    lo = (-rc - DOMAIN_MARGIN, -rc - DOMAIN_MARGIN, min(0.0, ch.insertion_z - extrude - 2 * r_max) - DOMAIN_MARGIN)
+    hi = (rc + DOMAIN_MARGIN, top, length + EXIT_WINDOW + 0.01)
+    n_seg = pipe_segments(cfg)
+    seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + n_species)
+    theta = math.radians(ch.angle_deg)
+    gy, gz = -math.cos(theta), math.sin(theta)
+    chunk = run.record_every * max(1, round(CHUNK_STEPS / run.record_every))
+
+    out.mkdir(parents=True, exist_ok=True)
+    facets = {
+        "chute_pipe.stl": _write_stl(out / "chute_pipe.stl", "chute_pipe", _half_pipe(rc, length, n_seg)),
+        "chute_end.stl": _write_stl(out / "chute_end.stl", "chute_end", _half_disc(rc, 0.0, n_seg)),
+        "inface.stl": _write_stl(out / "inface.stl", "inface", _rectangle(ch.insertion_z, ins.face_x, ins.face_y)),
+        # the chute's cross-section: the half-disc below the rim and the open rectangle above it
+        # up to 1 mm under the box's top (a particle knocked over the rim, |x| > Rc, is lost in
+        # jaxchute, not exited, also if it slides down the outside of the pipe here)
+        "exitface.stl": _write_stl(out / "exitface.stl", "exitface", np.concatenate(
+            [_half_disc(rc, length, n_seg), _rectangle(length, (-rc, rc), (0.0, top - 0.001))])),
+    }
+    (out / CASE).write_text(config_to_toml(cfg), encoding="utf-8")
+
+    types = range(1, wall_type + 1)
+
+    def per_type(particle, wall):
+        return " ".join(_g(particle) for _ in range(n_species)) + " " + _g(wall)
+
+    def per_pair(particle, wall):
+        rows = [[wall if wall_type in (i, j) else particle for j in types] for i in types]
+        return " &\n    ".join(" ".join(_g(v) for v in row) for row in rows)
+
+    species_doc = "\n".join(f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction "
+                            f"{s.mass_fraction}" for k, s in enumerate(cfg.species))
+    templates = "\n".join(
+        f"fix pts{k + 1} all particletemplate/sphere {seed_templates[k]} atom_type {k + 1} "
+        f"density constant {_g(m.density)} radius constant {_g(s.diameter / 2)}"
+        for k, s in enumerate(cfg.species))
+    distribution = " ".join(f"pts{k + 1} {_g(s.mass_fraction)}" for k, s in enumerate(cfg.species))
+    fields = ["v_one", "v_flow", "v_fvx", "v_fvy", "v_fvz"]
+    species_vars = []
+    thermo_cols = ["step", "atoms", "v_time", "v_nins", "v_nexit", "v_mexit", "v_nchute", "v_nflow",
+                   "v_vx", "v_vy", "v_vz"]
+    for k in range(1, n_species + 1):
+        c = len(fields)  # c_red[c+1] is this species' count
+        fields += [f"v_f{k}", f"v_fvx{k}", f"v_fvy{k}", f"v_fvz{k}"]
+        species_vars += [f"variable f{k} atom v_flow*(type=={k})"]
+        species_vars += [f"variable fv{a}{k} atom v{a}*v_f{k}" for a in "xyz"]
+        species_vars += [f"variable n{k} equal c_red[{c + 1}]"]
+        species_vars += [f"variable v{a}{k} equal c_red[{c + 2 + i}]/(c_red[{c + 1}]+(c_red[{c + 1}]==0))"
+                         for i, a in enumerate("xyz")]
+        thermo_cols += [f"v_n{k}", f"v_vx{k}", f"v_vy{k}", f"v_vz{k}"]
+    species_vars = "\n".join(species_vars)
+    insert_steps = f"floor((step-1)/{insert_every})*{insert_every}+{insert_every + 1}"
+
+    deck = f"""\
+# LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
+# Run it from this directory:   liggghts -in in.chute
+# (a shorter hard stop: liggghts -in in.chute -var TMAX 0.05). It writes log.liggghts (thermo: counts
+# and per-species mean velocities of the released particles in the chute), exit_raw.txt (one line
+# per particle crossing the exit face), exit_dump.txt (the exit window, to refine the exit times)
+# and ins_dump.txt (each inserted particle's insertion and release step); jaxchute.liggghts's
+# read_exits, read_thermo and write_replay read them.
+#
+# Frame: x cross-stream, y normal to the chute floor (up = +y), z downstream. The half-pipe
+# (y <= 0, radius {rc} m, 0 <= z <= {length} m) is closed at z = 0, open at the exit and the rim.
+# Chute angle {ch.angle_deg} deg, entering through gravity only: g = 9.81 * (0, -cos, sin).
+# Atom types:
+{species_doc}
+#   type {wall_type}: the walls (half-pipe, end wall; the faces use it too but touch nothing)
+# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
+# Meshes: {", ".join(f"{name} {n} facets" for name, n in facets.items())}.
+
+variable TMAX index {_g(run.t_end)}
+
+atom_style      granular
+atom_modify     map array
+boundary        f f f
+newton          off
+communicate     single vel yes
+units           si
+
+region          domain block {_g(lo[0])} {_g(hi[0])} {_g(lo[1])} {_g(hi[1])} {_g(lo[2])} {_g(hi[2])} units box
+create_box      {wall_type} domain
+
+neighbor        {_g(r_min)} bin
+neigh_modify    delay 0
+
+# materials: particle-particle from [material], particle-wall (type {wall_type}) from [wall]
+fix m1 all property/global youngsModulus peratomtype {per_type(m.youngs_modulus, w.youngs_modulus)}
+fix m2 all property/global poissonsRatio peratomtype {per_type(m.poisson_ratio, w.poisson_ratio)}
+fix m3 all property/global coefficientRestitution peratomtypepair {wall_type} &
+    {per_pair(m.restitution, w.restitution)}
+fix m4 all property/global coefficientFriction peratomtypepair {wall_type} &
+    {per_pair(m.friction, w.friction)}
+
+pair_style      gran model hertz tangential history
+pair_coeff      * *
+
+timestep        {_g(run.dt)}
+
+fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
+
+# walls: the half-pipe ({n_seg} facets around, see jaxchute.liggghts.pipe_segments) and the end half-disc
+fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}
+fix endw   all mesh/surface file chute_end.stl  type {wall_type}
+fix walls  all wall/gran model hertz tangential history mesh n_meshes 2 meshes pipe endw
+
+# faces for insertion and exit counting (not walls)
+fix inface   all mesh/surface/planar file inface.stl   type {wall_type}
+fix exitface all mesh/surface/planar file exitface.stl type {wall_type}
+
+{templates}
+fix pdd all particledistribution/discrete {seed_distribution} {n_species} {distribution}
+
+# packets of {_g(extrude)} m depth behind the face every {insert_every} steps, moving at the insertion
+# velocity with no forces until they cross the face
+fix ins all insert/stream seed {seed_insert} distributiontemplate pdd nparticles {ins.n_particles} &
+    massrate {_g(ins.mass_rate)} vel constant {_g(ins.velocity[0])} {_g(ins.velocity[1])} {_g(ins.velocity[2])} &
+    overlapcheck yes insertion_face inface extrude_length {_g(extrude)}
+
+fix integr all nve/sphere
+
+fix exitc all massflow/mesh mesh exitface vec_side 0. 0. 1. count once file exit_raw.txt writeTime
+
+# ---- thermo: particles in the chute (inside the pipe, or above it within the rim) and, of them,
+# those released by insert/stream (column 5 of its per-atom record is the release step)
+region inpipe cylinder z 0.0 0.0 {_g(rc)} 0.0 {_g(length)} units box
+region aboverim block {_g(-rc)} {_g(rc)} 0.0 {_g(hi[1])} 0.0 {_g(length)} units box
+region chuteR union 2 inpipe aboverim
+variable one  atom 1.0
+variable flow atom step>=f_release_fix_insert_stream[5]
+variable fvx  atom vx*v_flow
+variable fvy  atom vy*v_flow
+variable fvz  atom vz*v_flow
+{species_vars}
+compute red all reduce/region chuteR sum {" ".join(fields)}
+variable time   equal step*dt
+variable nins   equal f_ins[1]
+variable nexit  equal f_exitc[2]
+variable mexit  equal f_exitc[1]
+variable nchute equal c_red[1]
+variable nflow  equal c_red[2]
+variable vx     equal c_red[3]/(c_red[2]+(c_red[2]==0))
+variable vy     equal c_red[4]/(c_red[2]+(c_red[2]==0))
+variable vz     equal c_red[5]/(c_red[2]+(c_red[2]==0))
+
+thermo_style    custom {" ".join(thermo_cols)}
+thermo_modify   lost ignore norm no
+thermo          {run.record_every}
+thermo_modify   format float %.10g
+
+# ---- inflow record: every particle at its insertion step (steps 1, {insert_every + 1}, ...), with its
+# insertion position and step and its release step
+variable nextins equal {insert_steps}
+dump dins all custom {insert_every} ins_dump.txt id type radius f_release_fix_insert_stream[1] &
+    f_release_fix_insert_stream[2] f_release_fix_insert_stream[3] f_release_fix_insert_stream[4] &
+    f_release_fix_insert_stream[5]
+dump_modify dins every v_nextins thresh z < {_g(ch.insertion_z)} sort id &
+    format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
+
+# ---- exit window: particles within {EXIT_WINDOW} m of z = {length} every {exit_every} steps, to interpolate
+# each crossing time (exit_raw.txt prints the step time to 4 digits)
+dump dexit all custom {exit_every} exit_dump.txt id type x y z vx vy vz
+dump_modify dexit thresh z > {_g(length - EXIT_WINDOW)} sort id format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
+
+# ---- run in chunks of {chunk} steps until every particle has been inserted and has left the chute
+# (exited or lost), or t >= TMAX
+variable nstepmax equal round(${{TMAX}}/{_g(run.dt)})
+variable left equal v_nstepmax-step
+variable nrun equal v_left+({chunk}<v_left)*({chunk}-v_left)
+variable done equal (v_nins>={ins.n_particles})*(v_nchute==0)
+variable over equal step>=v_nstepmax
+label runloop
+run ${{nrun}} pre no post no
+print "CHECK t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
+if "${{done}} == 1" then "jump SELF finished"
+if "${{over}} == 1" then "jump SELF finished"
+jump SELF runloop
+label finished
+print "FINISHED t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
+"""
+    path = out / DECK
+    path.write_text(deck, encoding="utf-8")
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Readers.
+# --------------------------------------------------------------------------------------------
+
+def _read_dump(path: Path) -> dict[str, np.ndarray]:
+    """A LAMMPS text dump as one array per column (all frames stacked) plus `step`."""
+    columns, rows, steps = None, [], []
+    lines = iter(path.read_text().splitlines())
+    for line in lines:
+        if line.startswith("ITEM: TIMESTEP"):
+            step = int(next(lines))
+        elif line.startswith("ITEM: NUMBER OF ATOMS"):
+            count = int(next(lines))
+        elif line.startswith("ITEM: ATOMS"):
+            columns = line.split()[2:]
+            for _ in range(count):
+                rows.append([float(v) for v in next(lines).split()])
+            steps += [step] * count
+    if columns is None:
+        return {}
+    data = np.array(rows, dtype=float).reshape(-1, len(columns))
+    out = {c: data[:, i] for i, c in enumerate(columns)}
+    out["step"] = np.array(steps, dtype=np.int64)
+    return out
+
+
+def read_exits(out_dir) -> dict[str, np.ndarray]:
+    """The particles that left through the exit face of a deck's run, sorted by exit time:
+    `time` (s, crossing of z = L interpolated within the exit window's records), `id`, `species`
+    (0-based), `diameter` (m) and `velocity` (n, 3) (m/s, at the crossing)."""
+    out = Path(out_dir)
+    cfg = load_config(out / CASE)
+    length, dt = cfg.chute.length, cfg.run.dt
+    # exit_raw.txt: id, step time, diameter, x, y, z, vx, vy, vz, each to 4 digits
+    lines = (out / "exit_raw.txt").read_text().splitlines()
+    raw = np.array([line.split() for line in lines if line.strip() and not line.startswith("#")],
+                   dtype=float).reshape(-1, 9)
+    ids = raw[:, 0].astype(np.int64)
+    time, velocity = raw[:, 1].copy(), raw[:, 6:9].copy()
+    diameters = np.array([s.diameter for s in cfg.species])
+    species = np.argmin(np.abs(raw[:, 2, None] - diameters[None, :]), axis=1)
+    window = _read_dump(out / "exit_dump.txt")
+    if window:
+        order = np.lexsort((window["step"], window["id"]))
+        w = {k: v[order] for k, v in window.items()}
+        z, v = w["z"], np.stack([w["vx"], w["vy"], w["vz"]], axis=1)
+        crossing = np.flatnonzero((w["id"][:-1] == w["id"][1:]) & (z[:-1] < length) & (z[1:] >= length))
+        first = {int(w["id"][i]): i for i in crossing[::-1]}  # the first crossing of each id
+        for j, pid in enumerate(ids):
+            i = first.get(int(pid))
+            if i is None:
+                continue  # no record on both sides of the face: keep exit_raw's values
+            frac = (length - z[i]) / (z[i + 1] - z[i])
+            time[j] = (w["step"][i] + frac * (w["step"][i + 1] - w["step"][i])) * dt
+            velocity[j] = v[i] + frac * (v[i + 1] - v[i])
+            species[j] = int(w["type"][i]) - 1
+    order = np.argsort(time, kind="stable")
+    return {"time": time[order], "id": ids[order], "species": species[order],
+            "diameter": diameters[species][order], "velocity": velocity[order]}
+
+
+def read_thermo(log) -> dict[str, np.ndarray]:
+    """The thermo series of a deck's log.liggghts: `time` (T,) s, `step`, `n_inserted`, `n_exited`,
+    `n_in_chute` (released particles in the chute), `velocity_mean` (T, 3) m/s and per species
+    `n_by_species` (T, S) and `velocity_mean_by_species` (T, S, 3) (NaN where none), as
+    jaxchute's series. Repeated steps (each `run` chunk prints its first step again) are kept once."""
+    header, rows = None, {}
+    for line in Path(log).read_text().splitlines():
+        tok = line.split()
+        if not tok:
+            continue
+        if tok[0] == "Step":
+            header = tok
+            continue
+        if header is None or len(tok) != len(header):
+            continue
+        try:
+            values = [float(t) for t in tok]
+        except ValueError:
+            continue
+        rows[int(values[0])] = values
+    if header is None or not rows:
+        raise ValueError(f"{log}: no thermo output")
+    data = np.array([rows[s] for s in sorted(rows)])
+    # the log names a thermo column v_NAME as NAME
+    col = {name.removeprefix("v_"): data[:, i] for i, name in enumerate(header)}
+    n_species = sum(1 for name in col if name.startswith("n") and name[1:].isdigit())
+
+    def mean(n, suffix=""):
+        v = np.stack([col[f"v{a}{suffix}"] for a in "xyz"], axis=-1)
+        return np.where(n[:, None] > 0, v, np.nan)
+
+    species = range(1, n_species + 1)
+    return {
+        "time": col["time"], "step": col["Step"].astype(np.int64),
+        "n_inserted": col["nins"].astype(np.int64), "n_exited": col["nexit"].astype(np.int64),
+        "n_in_chute": col["nflow"].astype(np.int64), "velocity_mean": mean(col["nflow"]),
+        "n_by_species": np.stack([col[f"n{k}"] for k in species], axis=1).astype(np.int64),
+        "velocity_mean_by_species": np.stack([mean(col[f"n{k}"], str(k)) for k in species], axis=1),
+    }
+
+
+def read_inflow(out_dir) -> dict[str, np.ndarray]:
+    """LIGGGHTS's inflow from the deck's ins_dump.txt, one entry per particle sorted by release:
+    `id`, `species`, `diameter` (m), `insert_time` (s), `position` (n, 3) m where it was inserted,
+    `release_time` (s, the step insert/stream releases it) and `release_position` (n, 3) m."""
+    out = Path(out_dir)
+    cfg = load_config(out / CASE)
+    dt = cfg.run.dt
+    dump = _read_dump(out / "ins_dump.txt")
+    if not dump:
+        raise ValueError(f"{out / 'ins_dump.txt'}: no particles recorded")
+    ids, first = np.unique(dump["id"].astype(np.int64), return_index=True)  # a record per id
+    rec = {k: v[first] for k, v in dump.items()}
+    col = "f_release_fix_insert_stream[{}]".format
+    position = np.stack([rec[col(i)] for i in (1, 2, 3)], axis=1)
+    insert_step, release_step = rec[col(4)], rec[col(5)]
+    # while waiting, insert/stream moves a particle at the face-normal part of the velocity
+    v_normal = np.array([0.0, 0.0, cfg.insertion.velocity[2]])
+    release_position = position + ((release_step - insert_step) * dt)[:, None] * v_normal
+    order = np.argsort(release_step, kind="stable")
+    return {"id": ids[order], "species": (rec["type"][order] - 1).astype(np.int64),
+            "diameter": 2 * rec["radius"][order], "insert_time": insert_step[order] * dt,
+            "position": position[order], "release_time": release_step[order] * dt,
+            "release_position": release_position[order]}
+
+
+def write_replay(out_dir, path=None) -> Path:
+    """Write the deck run's inflow as a CSV that jaxchute's `insertion.replay` reads (the layout of
+    the reference's insert_*.csv); default out_dir/insert.csv. Returns its path."""
+    inflow = read_inflow(out_dir)
+    path = Path(out_dir) / "insert.csv" if path is None else Path(path)
+    lines = ["t_release_s,id,diameter_m,x_m,y_m,t_insert_s,z_insert_m"]
+    for t, i, d, (x, y, _), t_ins, (_, _, z_ins) in zip(
+            inflow["release_time"], inflow["id"], inflow["diameter"], inflow["release_position"],
+            inflow["insert_time"], inflow["position"]):
+        lines.append(f"{float(t)!r},{int(i)},{float(d)!r},{float(x)!r},{float(y)!r},"
+                     f"{float(t_ins)!r},{float(z_ins)!r}")
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
