@@ -106,6 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results file (default %(default)s)")
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw the figures of `jaxchute plot` into DIR")
+    p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
+                   help="at most B cases per vmapped batch (default: as many as fit in memory)")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes (jax.distributed; JAXCHUTE_COORDINATOR, "
+                        "JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID or the cluster's own detection): "
+                        "each runs its share of the cases, process 0 merges the results")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="find the angle that minimises S_w",
@@ -240,17 +246,31 @@ def cmd_sweep(args, argv) -> int:
     _check_out_file(args.out)
     if args.figures is not None and os.path.exists(args.figures) and not os.path.isdir(args.figures):
         raise UsageError(f"--figures {args.figures}: is a file; allowed: a directory (created if missing)")
-    from jaxchute.results import write_results  # these import jax: only now
-    from jaxchute.sweep import sweep
+    from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
+
+    process, n_processes = distributed.initialize() if args.distributed else (0, 1)
+    from jaxchute.results import write_results
+    from jaxchute.sweep import run_cases
 
     seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
-    n = len(args.angles) * len(seeds)
-    print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {n} cases in one batch",
+    cases = [(a, s) for a in args.angles for s in seeds]
+    mine = [cases[i] for i in distributed.share(len(cases), process, n_processes)]
+    where = f" (process {process} of {n_processes}: {len(mine)} of them)" if n_processes > 1 else ""
+    batches = f"batches of at most {args.batch_size}" if args.batch_size else "one batch, or as many as memory needs"
+    print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {len(cases)} cases{where}, in {batches}",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
-    results = sweep(cfg, args.angles, seeds, progress=True)
+    results = run_cases(cfg, mine, progress=True, batch_size=args.batch_size)
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
-    write_results(args.out, results, command=_command_line(argv))
+    if n_processes > 1:
+        part = write_results(distributed.part_path(args.out, process, n_processes), results,
+                             command=_command_line(argv))
+        if process != 0:
+            print(f"process {process}: wrote {part}; process 0 merges the parts into {args.out}")
+            return 0
+        results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv))
+    else:
+        write_results(args.out, results, command=_command_line(argv))
     print(_sweep_table(results))
     print()
     print(_angle_table(results))
@@ -258,7 +278,10 @@ def cmd_sweep(args, argv) -> int:
         if not r.completed and "t_end" not in r.message:
             print(f"angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}")
     if results:
-        print(f"neighbour-list rebuilds of the batch: {results[0].extra_attrs.get('sweep_batch_rebuilds')}")
+        per_batch = {r.extra_attrs.get("sweep_batch", 0): r.extra_attrs.get("sweep_batch_rebuilds") for r in results}
+        print("neighbour-list rebuilds of the batch: " if len(per_batch) == 1 else "neighbour-list rebuilds per batch: ",
+              end="")
+        print(", ".join(str(per_batch[b]) for b in sorted(per_batch)))
     print(f"wrote {args.out}")
     if args.figures is not None:
         from jaxchute.plots import plot_files

@@ -26,11 +26,14 @@ Chunks, records, overflow recovery and the end of a run follow `engine.run_case`
 With more than one device the batch axis is sharded over a 1-D mesh ("cases"), the batch padded
 to a multiple of the device count by repeating the last case (its copy never changes the
 rebuild decision: it needs a rebuild exactly when the original does); the padding is dropped.
+A grid larger than memory holds (`default_batch_size`, or `batch_size`) runs as several batches,
+one after another; over several machines, jaxchute/distributed.py gives each process its share.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 import weakref
 
@@ -43,7 +46,7 @@ from jaxchute import chute, engine as eng, neighbors
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FLOWING
 
-__all__ = ["sweep", "case_config", "pad_cases"]
+__all__ = ["sweep", "run_cases", "case_config", "pad_cases", "default_batch_size"]
 
 
 def case_config(config, angle, seed):
@@ -125,32 +128,77 @@ def _reallocate(engine, state, overflowed_nbrs, place):
     return state.set(pair_history=history), place(new)
 
 
-def _placer(n_devices):
-    """A function that puts a batched pytree on the devices (sharded along its first axis)."""
-    if n_devices <= 1:
+def _placer(devices):
+    """A function that puts a batched pytree on `devices` (sharded along its first axis)."""
+    if len(devices) <= 1:
         return lambda tree: tree
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    mesh = Mesh(np.array(jax.devices()), ("cases",))
+    mesh = Mesh(np.array(devices), ("cases",))
     sharding = NamedSharding(mesh, PartitionSpec("cases"))
     return lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
-def sweep(config, angles, seeds=None, progress=False):
-    """Run every (angle, seed) of the grid as one batch; returns one `Results` per case,
-    angle-major: [(a0, s0), (a0, s1), ..., (a1, s0), ...]. `seeds` defaults to insertion.seed."""
-    angles = [float(a) for a in angles]
+def sweep(config, angles, seeds=None, progress=False, batch_size=None):
+    """Run every (angle, seed) of the grid; returns one `Results` per case, angle-major:
+    [(a0, s0), (a0, s1), ..., (a1, s0), ...]. `seeds` defaults to insertion.seed. See `run_cases`."""
     seeds = [config.insertion.seed] if seeds is None else [int(s) for s in seeds]
-    cases = [(a, s) for a in angles for s in seeds]
+    return run_cases(config, [(float(a), s) for a in angles for s in seeds], progress, batch_size)
+
+
+def case_bytes(engine):
+    """An estimate of the memory (bytes) one case of a batch needs: its State, list and
+    Particles, times 4 for the chunk's temporaries (the contact list, the new history, the
+    rebuild's cell list and remap; measured: 2-3x the state on the paper case)."""
+    particles, state, nbrs = engine.init(make_inflow(engine.config, seed=0))
+    arrays = jax.tree_util.tree_leaves((particles, state, nbrs.idx, nbrs.reference_position))
+    return 4 * sum(int(np.asarray(x).nbytes) for x in arrays)
+
+
+def device_bytes(device):
+    """Memory (bytes) of `device`: its allocator's limit where it reports one (GPU), else half
+    of this machine's physical memory (CPU)."""
+    stats = device.memory_stats() or {}
+    if "bytes_limit" in stats:
+        return int(stats["bytes_limit"])
+    return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
+
+
+def default_batch_size(engine, devices):
+    """The most cases per batch that fit the devices' memory (`case_bytes` per case), a
+    multiple of the device count."""
+    per_device = max(1, device_bytes(devices[0]) // case_bytes(engine))
+    return per_device * len(devices)
+
+
+def run_cases(config, cases, progress=False, batch_size=None, devices=None):
+    """Run the (angle, seed) `cases` in vmapped batches of at most `batch_size` cases (default:
+    what fits in memory, `default_batch_size`), each batch sharded over `devices` (default this
+    process's devices, `jax.local_devices()`); returns one `Results` per case, in order."""
+    cases = [(float(a), int(s)) for a, s in cases]
     if not cases:
         return []
     engine = eng.engine_for(config)
+    devices = list(devices or jax.local_devices())
+    if batch_size is None:
+        batch_size = default_batch_size(engine, devices)
+    batch_size = max(len(devices), batch_size // len(devices) * len(devices))
+    results = []
+    for batch, first in enumerate(range(0, len(cases), batch_size)):
+        for r in _run_batch(engine, config, cases[first:first + batch_size], devices, progress):
+            r.extra_attrs["sweep_batch"] = batch
+            results.append(r)
+    return results
+
+
+def _run_batch(engine, config, cases, devices, progress):
+    """One vmapped batch of `cases`, sharded over `devices`."""
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
-
-    n_devices = len(jax.devices())
+    n_devices = len(devices)
     order = pad_cases(len(cases), n_devices)
-    place = _placer(n_devices)
+    place = _placer(devices)
+    seeds = sorted({s for _, s in cases})
     inits = {s: engine.init(make_inflow(case_config(config, 0.0, s), seed=s)) for s in seeds}
     particles = place(_stack([inits[cases[i][1]][0] for i in order]))
     state = place(_stack([inits[cases[i][1]][1] for i in order]))

@@ -7,7 +7,7 @@ to 9 cm with the insertion face at 7 cm, 2500 steps of 2e-5 s; the first particl
 about 0.046 s (26 of 60 at 60 degrees, 12 at 45 by t_end = 0.05 s).
 """
 import json
-import math
+import socket
 import os
 import subprocess
 import sys
@@ -20,7 +20,8 @@ import pytest
 from jaxchute import engine as sim
 from jaxchute.cli import main
 from jaxchute.config import load_config
-from jaxchute.sweep import pad_cases, sweep
+from jaxchute.results import load_results
+from jaxchute.sweep import case_bytes, default_batch_size, pad_cases, run_cases, sweep
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.05", "run.record_every=500",
@@ -185,3 +186,49 @@ def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, ca
         assert f.attrs["command"].startswith("jaxchute sweep")
         for k, r in zip(runs, batch):
             np.testing.assert_allclose(f["runs"][k]["exit_time"][()], r.exit_time, rtol=0, atol=ATOL_T)
+
+
+def test_batches_of_two_equal_one_batch(batch, config):
+    parts = run_cases(config, [(r.angle_deg, r.seed) for r in batch], batch_size=2)
+    assert [r.extra_attrs["sweep_batch"] for r in parts] == [0, 0, 1, 1]
+    for r, s in zip(parts, batch):
+        _assert_same(r, s, what=f"batch of 2, {r.angle_deg} deg seed {r.seed}")
+    # each batch decides its rebuilds for its own cases only
+    assert all(r.extra_attrs["sweep_batch_rebuilds"] <= batch[0].extra_attrs["sweep_batch_rebuilds"] for r in parts)
+
+
+def test_default_batch_size_is_what_fits_in_memory(config):
+    engine = sim.engine_for(config)
+
+    class Device:
+        def memory_stats(self):
+            return {"bytes_limit": 10 * case_bytes(engine) + 1}
+
+    assert default_batch_size(engine, [Device(), Device()]) == 20     # 10 per device, 2 devices
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def test_cli_sweep_distributed_over_two_processes(batch, tmp_path):
+    """Two local processes started with jax.distributed share the 4 cases; process 0 merges."""
+    out = tmp_path / "d.h5"
+    argv = [sys.executable, "-m", "jaxchute", "sweep", str(SMALL), "--angles", "45,60", "--seeds", "0,1",
+            "--out", str(out), "--distributed"] + [a for o in OVERRIDES for a in ("--set", o)]
+    port = _free_port()
+    procs = [subprocess.Popen(argv, env=dict(os.environ, JAX_PLATFORMS="cpu", JAXCHUTE_COORDINATOR=f"localhost:{port}",
+                                             JAXCHUTE_NUM_PROCESSES="2", JAXCHUTE_PROCESS_ID=str(p)),
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for p in (0, 1)]
+    outputs = [p.communicate(timeout=900) for p in procs]
+    for p, (stdout, stderr) in zip(procs, outputs):
+        assert p.returncode == 0, stderr[-3000:]
+    assert "process 1 of 2: 2 of them" in outputs[1][1]
+    assert f"wrote {out}" in outputs[0][0]
+    runs, attrs = load_results(out)
+    assert [(r.angle_deg, r.seed) for r in runs] == [(r.angle_deg, r.seed) for r in batch]
+    for r, s in zip(runs, batch):
+        _assert_same(r, s, what=f"distributed {r.angle_deg} deg seed {r.seed}")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["d.h5"]     # the part files are gone
