@@ -1,12 +1,13 @@
 """A sweep of angles as one vmapped program, the same cases one after another, and LIGGGHTS.
 
     python experiments/bench_sweep.py [--angles 15,30,45,60] [--seeds 0] [--t-end 0.5]
-                                      [--precision float32] [--no-liggghts] [--json FILE]
+                                      [--precision float32] [--cpu-devices 2] [--no-liggghts] [--json FILE]
 
 All on the packaged case (2000 particles) cut at `--t-end` s of simulated time, in one sitting on
 one machine: jaxchute's vmapped sweep and the same cases run one after another with
 `jaxchute.simulate` (both compiled first by a 0.02 s warm-up, so compile time is not counted),
-then, where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the
+the sweep again sharded over `--cpu-devices` XLA CPU devices (one per core: what
+XLA_FLAGS=--xla_force_host_platform_device_count=2 gives `jaxchute sweep` on this machine), then, where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the
 same angles with the same particle count and stop time (experiments/bench_liggghts.py; its deck
 checks the stop time every 0.05 s, so keep --t-end a multiple of 0.05). Prints wall seconds,
 particle-steps per second (all N for every step), the neighbour rebuilds (the batch's and each
@@ -14,7 +15,9 @@ case's alone) and the ratios of times.
 """
 import argparse
 import json
+import os
 import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -40,6 +43,30 @@ def liggghts_cases(angles, n_particles, t_end):
     return walls
 
 
+_SHARDED = """
+import json, sys, time
+import jaxchute
+from jaxchute.sweep import sweep
+angles, seeds, overrides = json.loads(sys.argv[1])
+cfg = jaxchute.load_config(None, overrides)
+sweep(jaxchute.load_config(None, overrides + ["run.t_end=0.02"]), angles, seeds)
+t0 = time.perf_counter()
+batch = sweep(cfg, angles, seeds)
+print("JSON" + json.dumps([time.perf_counter() - t0, batch[0].extra_attrs["sweep_n_devices"]]))
+"""
+
+
+def sharded_sweep(angles, seeds, overrides, n_devices):
+    """Wall seconds of the vmapped sweep sharded over `n_devices` CPU devices (a subprocess:
+    XLA's device count is fixed when jax starts); compiled first, as the others."""
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", _SHARDED, json.dumps([angles, seeds, overrides])], env=env,
+                         capture_output=True, text=True, check=True).stdout
+    wall, used = json.loads(next(x for x in out.splitlines() if x.startswith("JSON"))[4:])
+    assert used == n_devices, used
+    return wall
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--angles", default="15,30,45,60")
@@ -47,6 +74,8 @@ def main(argv=None):
     p.add_argument("--t-end", type=float, default=0.5)
     p.add_argument("--precision", default="float32")
     p.add_argument("--no-liggghts", action="store_true")
+    p.add_argument("--cpu-devices", type=int, default=2,
+                   help="also time the sweep sharded over this many CPU devices (0: skip; default 2)")
     p.add_argument("--json", help="also write the numbers here")
     a = p.parse_args(argv)
     angles = [float(x) for x in a.angles.split(",")]
@@ -64,9 +93,14 @@ def main(argv=None):
     t_seq = time.perf_counter() - t0
     n, steps = cfg.insertion.n_particles, batch[0].extra_attrs["n_steps"]
     rows = [("jaxchute vmapped sweep", t_batch), ("jaxchute one after another", t_seq)]
+    if a.cpu_devices > 1:
+        rows.append((f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices",
+                     sharded_sweep(angles, seeds, [prec, f"run.t_end={a.t_end}"], a.cpu_devices)))
+    lig = None
     if not a.no_liggghts and shutil.which("liggghts"):
         walls = liggghts_cases(angles, n, a.t_end)
-        rows.append(("LIGGGHTS serial, one after another", sum(walls) * len(seeds)))
+        lig = sum(walls) * len(seeds)
+        rows.append(("LIGGGHTS serial, one after another", lig))
         print(f"LIGGGHTS per angle (s): {[round(w, 1) for w in walls]}"
               + (f", times {len(seeds)} seeds" if len(seeds) > 1 else ""))
     cases = len(singles)
@@ -74,7 +108,6 @@ def main(argv=None):
           f"{a.precision}")
     print("| run | wall s | particle-steps/s (all N) | one-after-another jaxchute / this | LIGGGHTS / this |")
     print("|---|---|---|---|---|")
-    lig = rows[2][1] if len(rows) > 2 else None
     for name, wall in rows:
         ratio = f"{lig / wall:.2f}" if lig else "n/a"
         print(f"| {name} | {wall:.1f} | {cases * n * steps / wall:.3g} | {t_seq / wall:.2f} | {ratio} |")

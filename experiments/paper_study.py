@@ -93,7 +93,7 @@ def trend_rows(rows):
     return lo["angle_deg"], hi["angle_deg"], out
 
 
-def report(results, config, args, timings):
+def report(results, config, args):
     rows = by_angle(results)
     lines = ["# The seed study: segregation vs chute angle", "",
              f"`python experiments/paper_study.py --angles {args.angles} --seeds {args.seeds}"
@@ -132,13 +132,14 @@ def report(results, config, args, timings):
                      f"{_pm(np.mean(s), spread(s))} | {_pm(np.mean(sw), spread(sw))} | {_pm(np.mean(nf), spread(nf))} |")
         lines.append(f"| {row['angle_deg']:g} | jaxchute | {row['n_seeds']} | {_pm(row['S'], row['S_spread'])} | "
                      f"{_pm(row['S_w'], row['S_w_spread'])} | {_pm(row['noise_floor'], row['noise_floor_spread'])} |")
-    lines += ["", "## Runs", "", "| angle | seed | exited | lost | S | S_w | wall s (this study) | message |",
+    lines += ["", "## Runs", "", "Wall time: the run's own (`wall_time_s` in its file), taken with other jobs beside it "
+              f"(this script runs {args.jobs} at a time): not a benchmark, see experiments/bench*.py.", "",
+              "| angle | seed | exited | lost | S | S_w | wall s | message |",
               "|---|---|---|---|---|---|---|---|"]
     for r in sorted(results, key=lambda r: (r.angle_deg, r.seed)):
-        wall = timings.get((float(r.angle_deg), int(r.seed)))
+        wall = float(r.extra_attrs.get("wall_time_s", math.nan))
         lines.append(f"| {r.angle_deg:g} | {r.seed} | {r.n_exited} | {r.n_lost} | {r.segregation_intensity:.4f} | "
-                     f"{r.segregation_intensity_weighted:.4f} | {'reused' if wall is None else f'{wall:.0f}'} | "
-                     f"{r.message} |")
+                     f"{r.segregation_intensity_weighted:.4f} | {wall:.0f} | {r.message} |")
     return "\n".join(lines) + "\n"
 
 
@@ -160,10 +161,8 @@ def main(argv=None) -> int:
     todo = [(a, s) for a in angles for s in seeds if not is_done(case_file(args.runs, a, s), config, a, s)]
     print(f"{len(angles) * len(seeds) - len(todo)} cases already done, {len(todo)} to run, {args.jobs} at a time",
           file=sys.stderr, flush=True)
-    timings = {}
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for a, s, wall, rc in pool.map(lambda c: run_case(case_file(args.runs, *c), *c, args.overrides), todo):
-            timings[(a, s)] = wall
             print(f"angle {a:g} seed {s}: {'ok' if rc == 0 else f'FAILED (exit {rc})'} in {wall:.0f} s",
                   file=sys.stderr, flush=True)
             if rc != 0:
@@ -172,7 +171,7 @@ def main(argv=None) -> int:
 
     files = [case_file(args.runs, a, s) for a in angles for s in seeds]
     results = [load_results(f).runs[0] for f in files]
-    text = report(results, config, args, timings)
+    text = report(results, config, args)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(text)
     figures = args.figures or str(Path(args.out).with_suffix("")) + "_figures"
