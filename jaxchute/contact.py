@@ -42,9 +42,9 @@ def effective_shear_modulus(E1, nu1, E2, nu2):
 
 
 def damping_beta(restitution):
-    """beta = ln(e) / sqrt(ln(e)^2 + pi^2)  (dimensionless, <= 0; 0 for e = 1)."""
-    log_e = np.log(restitution)
-    return log_e / np.sqrt(log_e**2 + np.pi**2)
+    """beta = ln(e) / sqrt(ln(e)^2 + pi^2)  (dimensionless, <= 0; 0 for e = 1); traceable in e."""
+    log_e = jnp.log(restitution)
+    return log_e / jnp.sqrt(log_e**2 + np.pi**2)
 
 
 class Material(NamedTuple):
@@ -93,7 +93,7 @@ def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt
     xi = history + vt * dt
     xi = xi - _dot(xi, normal) * normal
     Ft = -kt[..., None] * xi
-    Ft_elastic = kt * jnp.sqrt(jnp.sum(xi * xi, axis=-1))
+    Ft_elastic = kt * _safe_sqrt(jnp.sum(xi * xi, axis=-1))      # xi = 0 in padding slots: no NaN in grad
     Ft_coulomb = material.friction * jnp.abs(Fn)
     sliding = Ft_elastic > Ft_coulomb
     ratio = Ft_coulomb / jnp.where(sliding, Ft_elastic, 1.0)

@@ -189,10 +189,13 @@ class Engine:
         """A list built on `state` with the sizes of `grow_lists`: for overflow recovery."""
         return neighbors.allocate(self.neighbor_fn, self.grid, state.position, *self.grow_lists(overflowed_nbrs, factor))
 
-    def step_parts(self, particles, gravity):
+    def step_parts(self, particles, gravity, model=None, contact_capacity=None):
         """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
-        of one case, for `step_with_rebuild` (a batch vmaps them)."""
-        model, grid, capacity = self.model, self.grid, self.contact_capacity
+        of one case, for `step_with_rebuild` (a batch vmaps them); `model` and `contact_capacity`
+        default to the engine's (gradients.py passes materials traced from parameters)."""
+        model = self.model if model is None else model
+        capacity = self.contact_capacity if contact_capacity is None else contact_capacity
+        grid = self.grid
         return (
             lambda state: advance(state, particles, model),
             lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position,

@@ -161,4 +161,5 @@ def interact(state: State, particles: Particles, idx, gravity, model: Model, cap
         contact_overflow=state.contact_overflow | overflow,
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
-        fault_speed=jnp.where(first, jnp.sqrt(speed2[worst]), state.fault_speed))
+        # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad
+        fault_speed=jnp.where(first, jax.lax.stop_gradient(jnp.sqrt(speed2[worst])), state.fault_speed))
