@@ -97,7 +97,7 @@ def test_forward_reverse_and_finite_differences_agree(derivatives, name):
 
 def test_the_scalars_are_what_they_say(case, derivatives):
     """S_w of the rollout's end equals observables' hard S_w in the limit, and the angle moves it."""
-    f, params, state, nbrs = case["f"], case["params"], case["state"], case["nbrs"]
+    params, state, nbrs = case["params"], case["state"], case["nbrs"]
     final, _ = jax.jit(gr.rollout(case["engine"], case["particles"], N_ROLLOUT))(params, state, nbrs)
     exited = np.asarray(final.status) == EXITED
     assert exited.sum() - int(jnp.sum(state.status == EXITED)) >= 20      # exits inside the rollout
