@@ -78,7 +78,7 @@ def pipe_segments(config: Config) -> int:
     layers above and impacts at 0.5 m/s give a few um to 60 um). With the sagitta below it, a bead
     moving across facets sees its contact's overlap change by less than the overlap itself (the
     facets along z are exact: the cylinder is straight). Paper case: n = 192, sagitta 0.84 um,
-    facets 0.82 mm wide; the reference deck's 64 facets have a sagitta of 7.5 um, 9 resting
+    facets 0.41 mm wide (pi Rc / n); the reference deck's 64 facets have a sagitta of 7.5 um, 9 resting
     overlaps. The finer mesh costs LIGGGHTS about 2.2x the time of the 64-facet one (measured on
     configs/small.toml and on the first 0.25 s of the paper case, where most beads touch the wall).
     """
