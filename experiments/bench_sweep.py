@@ -88,9 +88,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     batch = sweep(cfg, angles, seeds)
     t_batch = time.perf_counter() - t0
+    print(f"vmapped sweep: {t_batch:.1f} s", flush=True)
     t0 = time.perf_counter()
     singles = [jaxchute.simulate(cfg, angle_deg=an, seed=s) for an in angles for s in seeds]
     t_seq = time.perf_counter() - t0
+    print(f"one after another: {t_seq:.1f} s", flush=True)
     n, steps = cfg.insertion.n_particles, batch[0].extra_attrs["n_steps"]
     rows = [("jaxchute vmapped sweep", t_batch), ("jaxchute one after another", t_seq)]
     if a.cpu_devices > 1:
