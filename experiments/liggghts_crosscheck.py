@@ -378,6 +378,19 @@ def _spread(values):
     return (max(v) - min(v)) if len(v) >= 2 else math.nan
 
 
+def _pairs(data, angle, seeds):
+    """The seeds each code has at `angle`, and the (code, seed) pairs each comparison takes:
+    replay vs LIGGGHTS (same seed), own vs LIGGGHTS (all pairs), and each code's seed-to-seed."""
+    have = {code: [s for s in seeds if (code, angle, s) in data] for code in CODES}
+    pairs = {
+        "replay_vs_liggghts": [(("replay", x), ("liggghts", x)) for x in have["replay"] if x in have["liggghts"]],
+        "own_vs_liggghts": [(("own", x), ("liggghts", y)) for x in have["own"] for y in have["liggghts"]],
+    }
+    for code in ("liggghts", "own", "replay"):
+        pairs[f"{code}_seeds"] = [((code, x), (code, y)) for x, y in itertools.combinations(have[code], 2)]
+    return have, pairs
+
+
 def compare_angle(data, cfg, angle, seeds) -> dict:
     """Everything of one angle: scalars per code and seed, KS tables, series RMS tables."""
     sc = {code: {s: per_run_scalars(data[code, angle, s], cfg) for s in seeds if (code, angle, s) in data}
@@ -405,6 +418,7 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
         rows.append({"key": key, "label": label, "unit": unit, "mean": mean, "spread": spread,
                      "d_replay": d_replay, "d_own": d_own, "allowed": allowed, "se_replay": se_r,
                      "se_own": se_o, "values": val})
+    have, pairs = _pairs(data, angle, seeds)
     # KS on exit times and residence times, per species
     ks_rows = []
     for what in ("exit", "residence"):
@@ -415,15 +429,7 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
                 t = run["exit_time"][m]
                 return t - run["exit_release"][m] if what == "residence" else t
 
-            have = {code: [s_ for s_ in seeds if (code, angle, s_) in data] for code in CODES}
             row = {"what": what, "species": s.name}
-            pairs = {
-                "replay_vs_liggghts": [(("replay", x), ("liggghts", x)) for x in have["replay"] if x in have["liggghts"]],
-                "own_vs_liggghts": [(("own", x), ("liggghts", y)) for x in have["own"] for y in have["liggghts"]],
-                "liggghts_seeds": [(("liggghts", x), ("liggghts", y)) for x, y in itertools.combinations(have["liggghts"], 2)],
-                "own_seeds": [(("own", x), ("own", y)) for x, y in itertools.combinations(have["own"], 2)],
-                "replay_seeds": [(("replay", x), ("replay", y)) for x, y in itertools.combinations(have["replay"], 2)],
-            }
             for name, plist in pairs.items():
                 res = [ks(sample(*a), sample(*b)) for a, b in plist]
                 row[name] = (float(np.mean([r[0] for r in res])) if res else math.nan,
@@ -439,14 +445,6 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
     rms_rows = []
     for k, s in enumerate(cfg.species):
         for axis, comp in enumerate("xyz"):
-            have = {code: [s_ for s_ in seeds if (code, angle, s_) in data] for code in CODES}
-            pairs = {
-                "replay_vs_liggghts": [(("replay", x), ("liggghts", x)) for x in have["replay"] if x in have["liggghts"]],
-                "own_vs_liggghts": [(("own", x), ("liggghts", y)) for x in have["own"] for y in have["liggghts"]],
-                "liggghts_seeds": [(("liggghts", x), ("liggghts", y)) for x, y in itertools.combinations(have["liggghts"], 2)],
-                "own_seeds": [(("own", x), ("own", y)) for x, y in itertools.combinations(have["own"], 2)],
-                "replay_seeds": [(("replay", x), ("replay", y)) for x, y in itertools.combinations(have["replay"], 2)],
-            }
             row = {"species": s.name, "component": f"v{comp}"}
             for name, plist in pairs.items():
                 res = [series_rms(data[(*a[:1], angle, a[1])], data[(*b[:1], angle, b[1])], k, axis, n_total)

@@ -302,10 +302,7 @@ def _angle_table(results) -> str:
     header = ("angle_deg", "seeds", "S", "S_w", "noise_floor", "noise_floor_w")
     rows = [[_fmt(r["angle_deg"]), str(r["n_seeds"]), cell(r, "S"), cell(r, "S_w"), cell(r, "noise_floor"),
              cell(r, "noise_floor_w")] for r in by_angle(results)]
-    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c) for i, c in enumerate(header)]
-    lines = ["mean +- spread (std) over seeds:", "  ".join(c.rjust(w) for c, w in zip(header, widths))]
-    lines += ["  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in rows]
-    return "\n".join(lines)
+    return "mean +- spread (std) over seeds:\n" + _aligned(header, rows)
 
 
 _SWEEP_COLUMNS = ("angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor")
@@ -315,10 +312,13 @@ def _sweep_table(results) -> str:
     """The S table of a sweep: one row per case, columns aligned."""
     rows = [[_fmt(r.angle_deg), str(r.seed), str(r.n_exited), str(r.n_lost), _fmt(r.segregation_intensity),
              _fmt(r.segregation_intensity_weighted), _fmt(r.segregation_noise_floor)] for r in results]
-    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c) for i, c in enumerate(_SWEEP_COLUMNS)]
-    lines = ["  ".join(c.rjust(w) for c, w in zip(_SWEEP_COLUMNS, widths))]
-    lines += ["  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in rows]
-    return "\n".join(lines)
+    return _aligned(_SWEEP_COLUMNS, rows)
+
+
+def _aligned(header, rows) -> str:
+    """A header and rows of strings as right-aligned columns."""
+    widths = [max(len(c), *(len(row[i]) for row in rows)) if rows else len(c) for i, c in enumerate(header)]
+    return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in [list(header), *rows])
 
 
 def cmd_optimise(args, argv) -> int:
