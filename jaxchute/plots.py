@@ -313,11 +313,16 @@ def _fig_mean_speed(groups, colours, out_dir, written):
         _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(a, cs))
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("mean speed |<v>| (m/s)")
-    ax.set_title(f"Mean speed of the particles in the chute\n{_angles_text(groups)}; "
-                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    _finish_by_angle(fig, ax, "Mean speed of the particles in the chute", groups, out_dir, "mean_speed.png", written)
+
+
+def _finish_by_angle(fig, ax, title, groups, out_dir, name, written):
+    """Title (with the angles, seeds and band shown), grid and angle legend of a one-panel
+    figure of series by angle; then save it as `name`."""
+    ax.set_title(f"{title}\n{_angles_text(groups)}; {_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(title="chute angle", fontsize=8)
-    _save(fig, out_dir, "mean_speed.png", written)
+    _save(fig, out_dir, name, written)
 
 
 def _fig_components(groups, colours, out_dir, written):
@@ -389,11 +394,7 @@ def _fig_in_chute(groups, colours, out_dir, written):
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("particles in the chute")
     ax.set_ylim(bottom=0)
-    ax.set_title(f"Number of particles in the chute\n{_angles_text(groups)}; "
-                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(title="chute angle", fontsize=8)
-    _save(fig, out_dir, "particles_in_chute.png", written)
+    _finish_by_angle(fig, ax, "Number of particles in the chute", groups, out_dir, "particles_in_chute.png", written)
 
 
 def _fig_phi(a, cs, out_dir, written):
