@@ -235,11 +235,6 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
                 raise ConfigError(f"{flag} {value!r}: {e}") from None
 
 
-def _not_available(name: str) -> int:
-    print(f"{PROG} {name}: not available yet in this version", file=sys.stderr)
-    return 2
-
-
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
@@ -324,13 +319,37 @@ def _aligned(header, rows) -> str:
 def cmd_optimise(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--bounds", args.bounds, "--seeds", args.seeds)
-    if args.init is not None:
-        _check_cases(cfg, "--init", [args.init], "--seeds", None)
-        if not args.bounds[0] <= args.init <= args.bounds[1]:
-            raise UsageError(f"--init {args.init!r} lies outside --bounds "
-                             f"{args.bounds[0]!r},{args.bounds[1]!r}")
+    init = args.init
+    if init is None:  # chute.angle_deg, or the middle of the bounds where it lies outside them
+        inside = args.bounds[0] <= cfg.chute.angle_deg <= args.bounds[1]
+        init = cfg.chute.angle_deg if inside else 0.5 * (args.bounds[0] + args.bounds[1])
+    _check_cases(cfg, "--init", [init], "--seeds", None)
+    if not args.bounds[0] <= init <= args.bounds[1]:
+        raise UsageError(f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
+                         f"allowed: an angle between them")
     _check_out_file(args.out)
-    return _not_available("optimise")
+    from jaxchute.optimise import optimise
+    from jaxchute.results import write_results
+
+    seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
+    o = cfg.optimise
+    how = (f"smoothed estimator: {o.n_perturbations} antithetic pairs per seed, sigma {_fmt(o.perturbation_deg)} deg"
+           if o.estimator == "smoothed" else f"pathwise estimator, tangents damped at {_fmt(o.tangent_damping)}/s")
+    cap = f", mean exit speed capped at {_fmt(o.max_exit_speed)} m/s" if o.max_exit_speed > 0 else ""
+    print(f"{PROG} optimise: {o.objective} from {_fmt(init)} deg in [{_fmt(args.bounds[0])}, {_fmt(args.bounds[1])}], "
+          f"{args.steps} Adam steps of {_fmt(o.learning_rate)} deg, seeds {','.join(map(str, seeds))}; {how}{cap}",
+          file=sys.stderr, flush=True)
+    (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
+    write_results(args.out, history.runs, command=_command_line(argv), extra_groups={"optimisation": history.group()})
+    header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
+    rows = [[str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)] for k, (a, j, g, f, v) in enumerate(zip(
+        history.angle_deg, history.objective, history.gradient, history.scalars["value_objective"],
+        history.scalars["value_mean_exit_speed"]))]
+    print(_aligned(header, rows))
+    print(f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
+          f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations")
+    print(f"wrote {args.out}")
+    return 0
 
 
 def cmd_plot(args, argv) -> int:

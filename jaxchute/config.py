@@ -35,7 +35,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = [
-    "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis",
+    "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis", "Optimise",
     "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
     "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
     "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of",
@@ -117,6 +117,19 @@ class Analysis:
     smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
 
 
+@dataclass(frozen=True)
+class Optimise:
+    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
+    objective: str = "segregation_intensity_weighted"   # a scalar of jaxchute.objective.OBJECTIVES
+    estimator: str = "smoothed"     # or "pathwise" (damped forward mode); see jaxchute/estimators.py
+    learning_rate: float = 2.0      # deg, Adam's step size on the angle
+    perturbation_deg: float = 2.5   # deg, std of the smoothed estimator's angle perturbations
+    n_perturbations: int = 2        # antithetic pairs of perturbations per seed and iteration
+    tangent_damping: float = 200.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact)
+    max_exit_speed: float = 0.0     # m/s, cap on the mean exit speed (0: no cap)
+    penalty: float = 10.0           # weight of (mean exit speed - cap)^2 above the cap, per (m/s)^2
+
+
 DEFAULT_SPECIES = (
     Species(name="small", diameter=0.002, mass_fraction=0.3),
     Species(name="large", diameter=0.003, mass_fraction=0.7),
@@ -133,6 +146,7 @@ class Config:
     insertion: Insertion = field(default_factory=Insertion)
     run: Run = field(default_factory=Run)
     analysis: Analysis = field(default_factory=Analysis)
+    optimise: Optimise = field(default_factory=Optimise)
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,11 +305,23 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "bin_width": Spec(REAL, POSITIVE, "s"),
         "smoothing": Spec(REAL, POSITIVE, "s"),
     },
+    "optimise": {
+        "objective": Spec(STR, OneOf(("segregation_intensity_weighted", "segregation_intensity",
+                                      "mean_exit_speed", "time_to_empty"))),
+        "estimator": Spec(STR, OneOf(("smoothed", "pathwise"))),
+        "learning_rate": Spec(REAL, POSITIVE, "deg"),
+        "perturbation_deg": Spec(REAL, POSITIVE, "deg"),
+        "n_perturbations": Spec(INT, Range(lo=1, lo_inclusive=True)),
+        "tangent_damping": Spec(REAL, NON_NEGATIVE, "1/s"),
+        "max_exit_speed": Spec(REAL, NON_NEGATIVE, "m/s"),
+        "penalty": Spec(REAL, NON_NEGATIVE, "(m/s)^-2"),
+    },
 }
 
 _CLASSES = {
     "material": Material, "wall": Wall, "species": Species, "chute": Chute,
     "insertion": Insertion, "run": Run, "analysis": Analysis,
+    "optimise": Optimise,
 }
 SECTIONS = tuple(SCHEMA)
 
@@ -453,7 +479,7 @@ def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None
     material = _load_section("material", d.get("material", {}), _defaults(Material))
     wall = _load_section("wall", d.get("wall", {}), material)
     sections = {name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-                for name in ("chute", "insertion", "run", "analysis")}
+                for name in ("chute", "insertion", "run", "analysis", "optimise")}
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
     replay = sections["insertion"].replay

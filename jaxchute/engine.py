@@ -25,7 +25,7 @@ from jax import lax  # noqa: E402
 from jax_md import partition  # noqa: E402
 
 from jaxchute import chute, contact, neighbors, observables  # noqa: E402
-from jaxchute.config import config_to_toml  # noqa: E402
+from jaxchute.config import Optimise, config_to_toml  # noqa: E402
 from jaxchute.results import Results  # noqa: E402
 from jaxchute.insertion import make_inflow  # noqa: E402
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State  # noqa: E402
@@ -106,9 +106,9 @@ def _engine_for(config_key):
 
 
 def engine_for(config):
-    """The (cached) engine of a config: seed and angle do not change its compiled program."""
+    """The (cached) engine of a config: seed, angle and [optimise] do not change its compiled program."""
     key = dataclasses.replace(config, insertion=dataclasses.replace(config.insertion, seed=0),
-                              chute=dataclasses.replace(config.chute, angle_deg=0.0))
+                              chute=dataclasses.replace(config.chute, angle_deg=0.0), optimise=Optimise())
     return _engine_for(key)
 
 

@@ -104,16 +104,6 @@ def test_help_exits_zero(tmp_path):
         assert command in proc.stdout
 
 
-@pytest.mark.parametrize("argv", [
-    ["optimise", "--init", "30", "--bounds", "15,60", "--steps", "3"],
-])
-def test_commands_not_yet_available(argv, capsys, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert err == f"jaxchute {argv[0]}: not available yet in this version"
-
-
 def test_plot_arguments(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["plot", "none.h5"]) == 2

@@ -1,0 +1,323 @@
+"""Estimators of the angle derivative of a whole run's objective (S_w by default), which a
+chaotic flow makes hard (design.md, part 6; issue 4, item 3).
+
+    est = smoothed(config, 30.0, seeds=[0, 1, 2])                 # an Estimate
+    est = pathwise(config, 30.0, seeds=[0, 1, 2], damping=200.0)  # damped forward mode
+    est.value["objective"], est.gradient["objective"], est.error["objective"]   # per degree
+
+- `pathwise`: forward mode (jax.jvp) through the whole run from t = 0, the seeds as one vmapped
+  batch, carrying d state / d angle; the derivative of each particle's exit time and velocity
+  gives the objective's by the chain rule (objective.py). With `damping` = 0 it is the exact
+  derivative of each simulated path, which grows like exp(t / Lyapunov time) and is useless
+  past a few thousand steps. With `damping` = r > 0 every step multiplies the carried tangent by
+  exp(-r dt) (the state itself is unchanged): what the angle did more than ~1/r ago is forgotten,
+  so the tangent stays bounded, at the price of a bias (the slow, mean-flow response that builds
+  up over the whole run is damped too); the exit records are not damped.
+- `smoothed`: the derivative of the objective averaged over Gaussian angle perturbations,
+  d/d theta E[f(theta + sigma eps)] = E[(f(theta + sigma eps) - f(theta - sigma eps)) eps] / (2 sigma),
+  from antithetic pairs of plain runs with the same seed (common random numbers), all of them one
+  vmapped sweep (sweep.run_cases). Unbiased for the smoothed curve, whose slope differs from the
+  curve's by O(sigma^2 f'''); needs only values, so chaos costs it variance, never a blow-up.
+
+Both report the value and derivative of the config's objective ([optimise] objective) and of the
+mean exit speed (for the optimiser's speed cap), with the standard error over seeds (pairs).
+"""
+from __future__ import annotations
+
+import math
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxchute import chute, engine as eng, neighbors, objective as obj, sweep as sw
+from jaxchute.insertion import make_inflow
+from jaxchute.state import EXITED, FLOWING
+
+SCALARS = ("objective", "mean_exit_speed")
+_DAMPED_FIELDS = ("position", "velocity", "spin", "force", "torque", "pair_history", "wall_history")
+
+
+class Estimate(NamedTuple):
+    """At `angle_deg`: per scalar of SCALARS its mean `value` over the simulations, its angle
+    derivative `gradient` (per deg) and the standard error of that derivative over the seeds (or
+    pairs); `n_simulations` runs were used; `results` holds them (jaxchute Results)."""
+
+    angle_deg: float
+    value: dict
+    gradient: dict
+    error: dict
+    n_simulations: int
+    results: list
+
+
+def exits_of_results(results, config) -> obj.Exits:
+    """objective.Exits of a finished run's Results (float64): its exited particles only."""
+    diameters = np.array([s.diameter for s in config.species])
+    species = np.asarray(results.exit_species)
+    return obj.Exits(time=jnp.asarray(results.exit_time, jnp.float64),
+                     velocity=jnp.asarray(results.exit_velocity, jnp.float64),
+                     exited=jnp.ones(len(species), bool),
+                     volume=jnp.asarray(np.pi / 6 * diameters[species] ** 3, jnp.float64),
+                     large=jnp.asarray(species == len(config.species) - 1),
+                     phi_bar=jnp.asarray(results.extra_attrs["phi_bar"], jnp.float64))
+
+
+def scalar_fns(config, exit_time):
+    """{name: f(exits)} for SCALARS: the config's objective (soft bins wide enough for these
+    host-side exit times) and the mean exit speed."""
+    a = config.analysis
+    n_bins = obj.bins_needed(exit_time, a.bin_width) + 2 if len(exit_time) else 1
+    return {"objective": obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins),
+            "mean_exit_speed": obj.mean_exit_speed}
+
+
+def scalars_of(results, config) -> dict:
+    """The SCALARS of one finished run (NaN where nothing exited)."""
+    if results.n_exited == 0:
+        return {k: math.nan for k in SCALARS}
+    exits = exits_of_results(results, config)
+    return {k: float(f(exits)) for k, f in scalar_fns(config, results.exit_time).items()}
+
+
+# ------------------------------------------------------------------------------------------
+# Smoothed: antithetic Gaussian perturbations of the angle, one vmapped sweep.
+# ------------------------------------------------------------------------------------------
+
+def perturbations(angles, seeds, n_pairs, rng):
+    """eps (len(angles), len(seeds), n_pairs), standard normal: the draws of `smoothed_many`."""
+    return rng.standard_normal((len(angles), len(seeds), n_pairs))
+
+
+def smoothed_many(config, angles, seeds, sigma, n_pairs, rng, progress=False, batch_size=None):
+    """`smoothed` at several angles as ONE sweep (one vmapped program, in batches as memory
+    needs): the optimiser's several tracks share it. Returns one Estimate per angle."""
+    eps = perturbations(angles, seeds, n_pairs, rng)
+    cases = []
+    for i, a in enumerate(angles):
+        for j, s in enumerate(seeds):
+            for k in range(n_pairs):
+                for sign in (1.0, -1.0):
+                    # a perturbed angle stays inside the config's range (clipped: never near 15-60 deg)
+                    cases.append((float(np.clip(a + sign * sigma * eps[i, j, k], 0.0, 90.0)), int(s)))
+    results = sw.run_cases(config, cases, progress=progress, batch_size=batch_size)
+    values = [scalars_of(r, config) for r in results]
+    out, per_angle = [], len(seeds) * n_pairs * 2
+    for i, a in enumerate(angles):
+        block = values[i * per_angle:(i + 1) * per_angle]
+        plus, minus = block[0::2], block[1::2]
+        value, gradient, error = {}, {}, {}
+        for name in SCALARS:
+            fp = np.array([v[name] for v in plus])
+            fm = np.array([v[name] for v in minus])
+            g = (fp - fm) * eps[i].ravel() / (2 * sigma)     # one sample per (seed, pair)
+            value[name] = float(np.nanmean(np.concatenate([fp, fm])))
+            gradient[name] = float(np.nanmean(g))
+            finite = np.isfinite(g)
+            error[name] = float(np.std(g[finite], ddof=1) / math.sqrt(finite.sum())) if finite.sum() > 1 else math.nan
+        out.append(Estimate(float(a), value, gradient, error, per_angle,
+                            results[i * per_angle:(i + 1) * per_angle]))
+    return out
+
+
+def smoothed(config, angle, seeds, sigma=None, n_pairs=None, rng=None, progress=False, batch_size=None):
+    """The smoothed estimator at one angle (deg): `n_pairs` antithetic pairs theta +- sigma eps
+    per seed (defaults: [optimise] perturbation_deg, n_perturbations)."""
+    o = config.optimise
+    return smoothed_many(config, [angle], seeds, o.perturbation_deg if sigma is None else sigma,
+                         o.n_perturbations if n_pairs is None else n_pairs,
+                         rng if rng is not None else np.random.default_rng(0), progress, batch_size)[0]
+
+
+# ------------------------------------------------------------------------------------------
+# Pathwise: forward mode through the whole run, tangents optionally damped.
+# ------------------------------------------------------------------------------------------
+
+class TangentRun(NamedTuple):
+    """A run with its angle derivative (per deg): `results` (Results), the derivative of each
+    exited particle's exit time (s/deg) and exit velocity (m/s/deg), in the order of
+    results.exit_time, and `series`: at each chunk boundary the time (s), the mean v_z of the
+    particles in the chute (m/s), its derivative along the path (m/s/deg) and the largest
+    |d position / d angle| among them (m/deg)."""
+
+    results: object
+    d_exit_time: np.ndarray
+    d_exit_velocity: np.ndarray
+    series: dict
+
+
+def _zero_tangent(tree):
+    def zero(x):
+        x = jnp.asarray(x)
+        return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
+    return jax.tree_util.tree_map(zero, tree)
+
+
+def damp_tangent(state, keep):
+    """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields."""
+    def damp(x):
+        fixed = lax.stop_gradient(x)
+        return fixed + keep * (x - fixed)
+    return state.set(**{k: damp(getattr(state, k)) for k in _DAMPED_FIELDS})
+
+
+def _make_tangent_chunk(engine, length, damping):
+    keep = math.exp(-damping * engine.model.dt)
+
+    def chunk(angle, state, nbrs, particles, last_step):
+        gravity = jax.vmap(chute.gravity)(angle)
+        advance_fn, needs_fn, rebuild_fn, interact_fn = sw._batched_parts(engine, particles, gravity)
+
+        def step(carry):
+            state, nbrs = carry
+            if keep < 1.0:
+                state = damp_tangent(state, keep)
+            state, nbrs, _ = eng.step_with_rebuild(state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)),
+                                                   rebuild_fn, interact_fn)
+            return state, nbrs
+
+        def one(carry, _):
+            return lax.cond(carry[0].step[0] < last_step, step, lambda c: c, carry), None
+
+        return lax.scan(one, (state, nbrs), None, length=length)[0]
+
+    @jax.jit
+    def tangent_chunk(angle, state, nbrs, particles, last_step, d_state):
+        (state, nbrs), (d_state, _) = jax.jvp(lambda a, s: chunk(a, s, nbrs, particles, last_step),
+                                              (angle, state), (jnp.ones_like(angle), d_state))
+        return state, nbrs, d_state
+
+    return tangent_chunk
+
+
+_TANGENT_CHUNKS = {}
+
+
+def _tangent_chunk(engine, length, damping):
+    key = (id(engine), engine.contact_capacity, length, float(damping))
+    if key not in _TANGENT_CHUNKS:
+        _TANGENT_CHUNKS[key] = _make_tangent_chunk(engine, length, damping)
+    return _TANGENT_CHUNKS[key]
+
+
+def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
+    """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) as one
+    vmapped batch in forward mode: one TangentRun per case. `damping` (1/s): the tangents' decay
+    rate (0: the exact pathwise derivative). Lists that overflow are rebuilt larger and the chunk
+    rerun, as in a sweep; a fault (NaN, blow-up) raises SimulationFault."""
+    engine = eng.engine_for(config)
+    cfg = engine.config
+    n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+    cases = [(float(a), int(s)) for a, s in cases]
+    inits = {s: engine.init(make_inflow(sw.case_config(config, 0.0, s), seed=s)) for s in {s for _, s in cases}}
+    particles = sw._stack([inits[s][0] for _, s in cases])
+    state = sw._stack([inits[s][1] for _, s in cases])
+    nbrs = sw._stack([inits[s][2] for _, s in cases])
+    angle = jnp.asarray([a for a, _ in cases], engine.dtype)
+    d_state = _zero_tangent(state)
+    series = {k: [] for k in ("time", "velocity_z", "d_velocity_z", "tangent_max")}
+    info = {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": []}
+    bar = eng._progress(progress, n_steps, f"forward mode, {len(cases)} cases")
+    t0 = time.perf_counter()
+    try:
+        while int(state.step[0]) < n_steps:
+            new, nbrs_new, d_new = _tangent_chunk(engine, chunk_steps, damping)(angle, state, nbrs, particles,
+                                                                                 n_steps, d_state)
+            if np.any(neighbors.overflowed(nbrs_new)):
+                info["n_overflows"] += 1
+                old_idx = nbrs.idx
+                state, nbrs = sw._reallocate(engine, state, nbrs_new, lambda tree: tree)
+                d_state = d_state.set(pair_history=jax.vmap(neighbors.remap_history)(d_state.pair_history, old_idx,
+                                                                                       nbrs.idx))
+                continue
+            if bool(np.any(jax.device_get(new.contact_overflow))):
+                info["n_overflows"] += 1
+                engine.grow_contacts()
+                continue
+            fault = np.asarray(jax.device_get(new.fault_step))
+            if np.any(fault >= 0):
+                i = int(np.flatnonzero(fault >= 0)[0])
+                raise eng.SimulationFault(f"forward-mode run of {cases[i][0]:g} deg seed {cases[i][1]}: " +
+                                          eng._fault_message(sw._take(new, i), sw._take(state, i), cfg.run.dt,
+                                                             engine.model.max_speed))
+            state, nbrs, d_state = new, nbrs_new, d_new
+            _record(series, state, d_state, cfg.run.dt)
+            if bar is not None:
+                bar.update(int(state.step[0]) - bar.n)
+                bar.set_postfix_str(f"t={int(state.step[0]) * cfg.run.dt:.3f}s "
+                                    f"in_chute={int(np.sum(np.asarray(state.status) == FLOWING))}")
+            if not np.any(np.asarray(state.status) <= FLOWING):
+                break
+    finally:
+        if bar is not None:
+            bar.total = bar.n
+            bar.refresh()
+            bar.close()
+    info.update(wall_time_s=time.perf_counter() - t0, capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+                contact_capacity=engine.contact_capacity)
+    host, d_host, host_particles = jax.device_get((state, d_state, particles))
+    out = []
+    for i, (a, s) in enumerate(cases):
+        final = sw._take(host, i)
+        results = eng.collect(sw.case_config(config, a, s), final, sw._take(host_particles, i), {}, dict(info))
+        exited = np.flatnonzero(np.asarray(final.status) == EXITED)
+        exited = exited[np.argsort(np.asarray(final.exit_time)[exited], kind="stable")]   # as collect orders them
+        out.append(TangentRun(results, np.asarray(d_host.exit_time[i], np.float64)[exited],
+                              np.asarray(d_host.exit_velocity[i], np.float64)[exited],
+                              {k: np.array([row[i] for row in v]) for k, v in series.items()}))
+    return out
+
+
+def _record(series, state, d_state, dt):
+    status, velocity, d_velocity, d_position = (np.asarray(x) for x in jax.device_get(
+        (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position)))
+    flowing = status == FLOWING
+    n = np.maximum(flowing.sum(axis=1), 1)
+    series["time"].append(np.full(len(status), int(np.asarray(state.step)[0]) * dt))
+    series["velocity_z"].append(np.where(flowing, velocity, 0.0).sum(axis=1) / n)
+    series["d_velocity_z"].append(np.where(flowing, d_velocity, 0.0).sum(axis=1) / n)
+    series["tangent_max"].append(np.where(flowing, np.linalg.norm(d_position, axis=-1), 0.0).max(axis=1))
+
+
+def derivatives_of(tangent: TangentRun, config) -> tuple[dict, dict]:
+    """(value, derivative per deg) of each of SCALARS of a TangentRun, by the chain rule through
+    its exit times and velocities (objective.py's smooth scalars)."""
+    r = tangent.results
+    if r.n_exited == 0:
+        return {k: math.nan for k in SCALARS}, {k: math.nan for k in SCALARS}
+    exits = exits_of_results(r, config)
+    value, derivative = {}, {}
+    for name, f in scalar_fns(config, r.exit_time).items():
+        v, d = jax.jvp(lambda t, u: f(exits._replace(time=t, velocity=u)), (exits.time, exits.velocity),
+                       (jnp.asarray(tangent.d_exit_time), jnp.asarray(tangent.d_exit_velocity)))
+        value[name], derivative[name] = float(v), float(d)
+    return value, derivative
+
+
+def pathwise_many(config, angles, seeds, damping=None, progress=False):
+    """`pathwise` at several angles as ONE forward-mode batch (angles x seeds). One Estimate per angle."""
+    damping = config.optimise.tangent_damping if damping is None else damping
+    cases = [(float(a), int(s)) for a in angles for s in seeds]
+    runs = tangent_run(config, cases, damping, progress=progress)
+    out = []
+    for i, a in enumerate(angles):
+        block = runs[i * len(seeds):(i + 1) * len(seeds)]
+        pairs = [derivatives_of(t, config) for t in block]
+        value, gradient, error = {}, {}, {}
+        for name in SCALARS:
+            v = np.array([p[0][name] for p in pairs])
+            d = np.array([p[1][name] for p in pairs])
+            value[name], gradient[name] = float(np.nanmean(v)), float(np.nanmean(d))
+            finite = np.isfinite(d)
+            error[name] = float(np.std(d[finite], ddof=1) / math.sqrt(finite.sum())) if finite.sum() > 1 else math.nan
+        out.append(Estimate(float(a), value, gradient, error, len(block), [t.results for t in block]))
+    return out
+
+
+def pathwise(config, angle, seeds, damping=None, progress=False):
+    """The (damped) pathwise estimator at one angle (deg), averaged over `seeds` (one vmapped
+    batch); `damping` (1/s) defaults to [optimise] tangent_damping, 0 is the exact derivative."""
+    return pathwise_many(config, [angle], seeds, damping, progress)[0]

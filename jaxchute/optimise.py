@@ -1,0 +1,145 @@
+"""The angle of least segregation: projected Adam (optax) on the chute angle.
+
+    histories = optimise(config, inits=[25.0, 50.0], bounds=(15.0, 60.0), n_steps=10, seeds=[0, 1])
+
+Each iteration estimates, at every track's angle, the objective J and its angle derivative with
+the config's estimator ([optimise] estimator, jaxchute/estimators.py), every track and seed in
+ONE vmapped program; then one Adam step (step size [optimise] learning_rate, deg, decaying to a
+tenth of it over the run) per track,
+projected back into [lo, hi] (optax.projections.projection_box), so an iterate never leaves the
+bounds. (The smoothed estimator's perturbed runs may lie up to a few sigma outside them.)
+
+    J = f + penalty * max(0, v - max_exit_speed)^2       (when max_exit_speed > 0)
+
+f is the objective (default S_w), v the mean exit speed (m/s); a cap on v gives the problem an
+interior optimum when S_w falls with the angle.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+
+import jax.numpy as jnp
+import numpy as np
+import optax
+from optax import projections
+
+from jaxchute import estimators
+
+FINAL_RATE = 0.1   # the step size decays (cosine) from learning_rate to this fraction of it
+
+
+@dataclasses.dataclass
+class History:
+    """One track of the optimiser, one row per iteration: the angle where it was evaluated (deg),
+    J, dJ/d angle (per deg), the objective f and mean exit speed v (m/s) with their derivatives
+    and standard errors; `final_angle_deg` is the iterate after the last step, `best_angle_deg`
+    the evaluated angle of least J; `n_simulations` the runs it used; `runs` their Results."""
+
+    angle_deg: list = dataclasses.field(default_factory=list)
+    objective: list = dataclasses.field(default_factory=list)
+    gradient: list = dataclasses.field(default_factory=list)
+    scalars: dict = dataclasses.field(default_factory=dict)
+    final_angle_deg: float = float("nan")
+    n_simulations: int = 0
+    max_exit_speed: float = 0.0
+    runs: list = dataclasses.field(default_factory=list)
+
+    @property
+    def best_angle_deg(self) -> float:
+        return float(self.angle_deg[int(np.argmin(self.objective))]) if self.objective else float("nan")
+
+    def group(self) -> dict:
+        """The /optimisation group of interface.md (results.write_results' extra_groups)."""
+        tree = {"angle_deg": np.array(self.angle_deg), "objective": np.array(self.objective),
+                "gradient": np.array(self.gradient), "best_angle_deg": self.best_angle_deg,
+                "final_angle_deg": self.final_angle_deg, "n_simulations": self.n_simulations,
+                "max_exit_speed": self.max_exit_speed}
+        tree.update({k: np.array(v) for k, v in self.scalars.items()})
+        return tree
+
+
+def penalised(value, gradient, cap, weight):
+    """(J, dJ) from the objective's and the mean exit speed's values and derivatives (dicts of
+    estimators.SCALARS): J = f + weight max(0, v - cap)^2 (no penalty where cap <= 0)."""
+    f, df = value["objective"], gradient["objective"]
+    if cap <= 0:
+        return f, df
+    excess = max(0.0, value["mean_exit_speed"] - cap)
+    return f + weight * excess**2, df + 2 * weight * excess * gradient["mean_exit_speed"]
+
+
+def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None):
+    """Projected Adam from `inits` (deg): `evaluate(angles)` -> (J, dJ) arrays (one per track) at
+    every iteration; after each Adam step the angles are projected into `bounds`. The step size
+    decays from `learning_rate` (deg) to FINAL_RATE of it over the n_steps (cosine), so an
+    iterate driven by noisy derivatives settles instead of jittering by a full step. Returns
+    (evaluated angles (n_steps, tracks), J, dJ, final angles). `report(k, angles, J, dJ)` is
+    called after each evaluation (progress)."""
+    lo, hi = (float(b) for b in bounds)
+    angle = jnp.clip(jnp.asarray(inits, jnp.float64), lo, hi)
+    adam = optax.adam(optax.cosine_decay_schedule(learning_rate, max(n_steps - 1, 1), alpha=FINAL_RATE))
+    state = adam.init(angle)
+    rows = ([], [], [])
+    for k in range(n_steps):
+        value, gradient = evaluate(np.asarray(angle))
+        value, gradient = np.asarray(value, np.float64), np.asarray(gradient, np.float64)
+        for row, x in zip(rows, (np.asarray(angle), value, gradient)):
+            row.append(x)
+        if report is not None:
+            report(k, np.asarray(angle), value, gradient)
+        # a NaN derivative (no exits) must not move the angle: Adam sees 0 for it
+        updates, state = adam.update(jnp.nan_to_num(jnp.asarray(gradient)), state, angle)
+        angle = projections.projection_box(optax.apply_updates(angle, updates), lo, hi)
+    return (*(np.array(r) for r in rows), np.asarray(angle))
+
+
+def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progress=False, batch_size=None):
+    """Projected Adam on the angle from each of `inits` (deg, one track each), the objective and
+    its derivative from the config's estimator averaged over `seeds`, every track's simulations
+    of an iteration in one vmapped program. `caps` (m/s, per track) default to [optimise]
+    max_exit_speed. Returns one History per track."""
+    o = config.optimise
+    caps = [o.max_exit_speed] * len(inits) if caps is None else [float(c) for c in caps]
+    if len(caps) != len(inits):
+        raise ValueError(f"caps has {len(caps)} entries for {len(inits)} starting angles")
+    rng = np.random.default_rng(0) if rng is None else rng
+    histories = [History(max_exit_speed=c) for c in caps]
+    names = [f"{part}_{name}" for name in estimators.SCALARS for part in ("value", "gradient", "error")]
+    for h in histories:
+        h.scalars = {n: [] for n in names}
+
+    def evaluate(angles):
+        t0 = time.perf_counter()
+        if o.estimator == "smoothed":
+            found = estimators.smoothed_many(config, list(angles), seeds, o.perturbation_deg, o.n_perturbations,
+                                             rng, progress=progress, batch_size=batch_size)
+        else:
+            found = estimators.pathwise_many(config, list(angles), seeds, o.tangent_damping, progress=progress)
+        J, dJ = [], []
+        for h, est, cap in zip(histories, found, caps):
+            j, dj = penalised(est.value, est.gradient, cap, o.penalty)
+            J.append(j)
+            dJ.append(dj)
+            h.n_simulations += est.n_simulations
+            h.runs += est.results
+            for name in estimators.SCALARS:
+                for part, source in (("value", est.value), ("gradient", est.gradient), ("error", est.error)):
+                    h.scalars[f"{part}_{name}"].append(source[name])
+        evaluate.wall = time.perf_counter() - t0
+        return np.array(J), np.array(dJ)
+
+    def report(k, angles, J, dJ):
+        if progress:
+            for t, (a, j, d) in enumerate(zip(angles, J, dJ)):
+                track = f" track {t}" if len(angles) > 1 else ""
+                print(f"optimise: iteration {k + 1}/{n_steps}{track}: angle {a:.3f} deg, J {j:.5g}, dJ/dangle "
+                      f"{d:.4g} per deg ({histories[t].n_simulations} simulations, {evaluate.wall:.1f} s)",
+                      file=sys.stderr, flush=True)
+
+    angles, J, dJ, final = descend(evaluate, inits, bounds, n_steps, o.learning_rate, report)
+    for t, h in enumerate(histories):
+        h.angle_deg, h.objective, h.gradient = list(angles[:, t]), list(J[:, t]), list(dJ[:, t])
+        h.final_angle_deg = float(final[t])
+    return histories

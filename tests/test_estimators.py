@@ -1,0 +1,103 @@
+"""The angle-derivative estimators of jaxchute.estimators: the forward-mode run from t = 0
+equals central finite differences of whole runs (float64), its damping shrinks the tangents and
+leaves the path alone, and the smoothed estimator is unbiased for the Gaussian-smoothed curve."""
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxchute import estimators as est
+from jaxchute.config import load_config
+from jaxchute.state import State
+from jaxchute.sweep import run_cases
+
+# A very short chute (2 cm from the insertion face to the exit) at 45 degrees, 60 particles,
+# dt 2e-5 s: the whole run takes ~3500 steps (0.07 s) and every particle leaves, so the set of
+# exits is fixed and the pathwise derivative of the run is short enough to be exact and finite.
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.1", "chute.length=0.07",
+             "insertion.n_particles=60"]
+ANGLE = 45.0
+H = 1e-4   # deg; the central difference's relative error on this case is ~1e-7 (measured at h and h/10)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(SMALL, OVERRIDES)
+
+
+@pytest.fixture(scope="module")
+def exact(config):
+    return est.tangent_run(config, [(ANGLE, 0)], damping=0.0)[0]
+
+
+@pytest.fixture(scope="module")
+def differences(config):
+    plus, minus = run_cases(config, [(ANGLE + H, 0), (ANGLE - H, 0)])
+    return plus, minus
+
+
+def test_forward_mode_run_is_the_plain_run(config, exact, differences):
+    (plain,) = run_cases(config, [(ANGLE, 0)])
+    assert exact.results.n_exited == plain.n_exited == 60 and exact.results.completed
+    np.testing.assert_array_equal(exact.results.exit_time, plain.exit_time)
+
+
+def test_forward_mode_equals_central_differences(config, exact, differences):
+    plus, minus = differences
+    assert plus.n_exited == minus.n_exited == 60
+    # every particle's exit time: the same order in the three runs, derivative within 1e-4
+    fd_time = (plus.exit_time - minus.exit_time) / (2 * H)
+    np.testing.assert_allclose(exact.d_exit_time, fd_time, rtol=1e-4, atol=1e-4 * np.abs(fd_time).max())
+    value, derivative = est.derivatives_of(exact, config)
+    fp, fm = est.scalars_of(plus, config), est.scalars_of(minus, config)
+    for name in est.SCALARS:
+        fd = (fp[name] - fm[name]) / (2 * H)
+        assert abs(derivative[name]) > 1e-6, name          # a real slope, far above the FD noise
+        np.testing.assert_allclose(derivative[name], fd, rtol=1e-4, err_msg=name)
+        np.testing.assert_allclose(value[name], est.scalars_of(exact.results, config)[name], rtol=1e-12)
+
+
+def test_damping_scales_the_tangent_and_not_the_state():
+    x = jnp.arange(6.0).reshape(2, 3)
+    state = State(position=x, velocity=2 * x, spin=x, force=x, torque=x, pair_history=jnp.ones((2, 1, 3)),
+                  wall_history=jnp.ones((2, 2, 3)), status=jnp.zeros(2, jnp.int32), exit_time=jnp.zeros(2),
+                  exit_velocity=jnp.zeros((2, 3)), step=jnp.zeros((), jnp.int32), n_rebuilds=jnp.zeros((), jnp.int32),
+                  fault_step=jnp.zeros((), jnp.int32), fault_particle=jnp.zeros((), jnp.int32),
+                  fault_speed=jnp.zeros(()), contact_overflow=jnp.zeros((), bool))
+    f = lambda s: est.damp_tangent(s, 0.25)
+    out, tangent = jax.jvp(f, (state,), (est._zero_tangent(state).set(velocity=jnp.ones((2, 3)),
+                                                                         exit_time=jnp.ones(2)),))
+    np.testing.assert_array_equal(out.velocity, state.velocity)
+    np.testing.assert_allclose(tangent.velocity, 0.25)
+    np.testing.assert_allclose(tangent.exit_time, 1.0)   # exit records are never damped
+
+
+def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
+    # damping at 1e4/s forgets the angle after ~0.1 ms (5 steps): the exit times' derivatives
+    # (built over the ~0.07 s of flight) must shrink by far more than 10x; the path is the same
+    damped = est.tangent_run(config, [(ANGLE, 0)], damping=1e4)[0]
+    np.testing.assert_array_equal(damped.results.exit_time, exact.results.exit_time)
+    assert np.abs(damped.d_exit_time).max() < 0.1 * np.abs(exact.d_exit_time).max()
+
+
+def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypatch):
+    # f(theta) = (theta - 40)^3 / 100: the smoothed curve's slope at theta is
+    # f'(theta) + sigma^2 f'''(theta) / 2 = 3 (theta - 40)^2 / 100 + sigma^2 * 3 / 100
+    def fake_run_cases(config, cases, progress=False, batch_size=None):
+        return [SimpleNamespace(angle=a) for a, _ in cases]
+
+    monkeypatch.setattr(est.sw, "run_cases", fake_run_cases)
+    monkeypatch.setattr(est, "scalars_of", lambda r, c: {"objective": (r.angle - 40) ** 3 / 100,
+                                                         "mean_exit_speed": 0.02 * r.angle})
+    sigma = 2.0
+    e = est.smoothed(config, 30.0, seeds=range(50), sigma=sigma, n_pairs=200, rng=np.random.default_rng(1))
+    expected = 3 * 10**2 / 100 + sigma**2 * 3 / 100
+    assert e.n_simulations == 50 * 200 * 2
+    # 1e4 samples: the estimate lies within 4 standard errors of the truth, and the error is honest
+    assert abs(e.gradient["objective"] - expected) < 4 * e.error["objective"]
+    assert e.error["objective"] < 0.02 * expected
+    np.testing.assert_allclose(e.gradient["mean_exit_speed"], 0.02, rtol=0.03)
