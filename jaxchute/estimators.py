@@ -157,26 +157,25 @@ def _zero_tangent(tree):
 
 
 def damp_tangent(state, keep):
-    """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields."""
+    """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields;
+    `keep` a scalar or one factor per case of a batched state (leading axis)."""
+    keep = jnp.asarray(keep)
+
     def damp(x):
         fixed = lax.stop_gradient(x)
-        return fixed + keep * (x - fixed)
+        return fixed + keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim)).astype(x.dtype) * (x - fixed)
     return state.set(**{k: damp(getattr(state, k)) for k in _DAMPED_FIELDS})
 
 
-def _make_tangent_chunk(engine, length, damping):
-    keep = math.exp(-damping * engine.model.dt)
-
-    def chunk(angle, state, nbrs, particles, last_step):
+def _make_tangent_chunk(engine, length):
+    def chunk(angle, keep, state, nbrs, particles, last_step):
         gravity = jax.vmap(chute.gravity)(angle)
         advance_fn, needs_fn, rebuild_fn, interact_fn = sw._batched_parts(engine, particles, gravity)
 
         def step(carry):
             state, nbrs = carry
-            if keep < 1.0:
-                state = damp_tangent(state, keep)
-            state, nbrs, _ = eng.step_with_rebuild(state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)),
-                                                   rebuild_fn, interact_fn)
+            state, nbrs, _ = eng.step_with_rebuild(damp_tangent(state, keep), nbrs, advance_fn,
+                                                   lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn)
             return state, nbrs
 
         def one(carry, _):
@@ -185,8 +184,8 @@ def _make_tangent_chunk(engine, length, damping):
         return lax.scan(one, (state, nbrs), None, length=length)[0]
 
     @jax.jit
-    def tangent_chunk(angle, state, nbrs, particles, last_step, d_state):
-        (state, nbrs), (d_state, _) = jax.jvp(lambda a, s: chunk(a, s, nbrs, particles, last_step),
+    def tangent_chunk(angle, keep, state, nbrs, particles, last_step, d_state):
+        (state, nbrs), (d_state, _) = jax.jvp(lambda a, s: chunk(a, keep, s, nbrs, particles, last_step),
                                               (angle, state), (jnp.ones_like(angle), d_state))
         return state, nbrs, d_state
 
@@ -196,17 +195,17 @@ def _make_tangent_chunk(engine, length, damping):
 _TANGENT_CHUNKS = {}
 
 
-def _tangent_chunk(engine, length, damping):
-    key = (id(engine), engine.contact_capacity, length, float(damping))
+def _tangent_chunk(engine, length):
+    key = (id(engine), engine.contact_capacity, length)
     if key not in _TANGENT_CHUNKS:
-        _TANGENT_CHUNKS[key] = _make_tangent_chunk(engine, length, damping)
+        _TANGENT_CHUNKS[key] = _make_tangent_chunk(engine, length)
     return _TANGENT_CHUNKS[key]
 
 
 def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
     """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) as one
     vmapped batch in forward mode: one TangentRun per case. `damping` (1/s): the tangents' decay
-    rate (0: the exact pathwise derivative). Lists that overflow are rebuilt larger and the chunk
+    rate (0: the exact pathwise derivative), one for all cases or one per case. Lists that overflow are rebuilt larger and the chunk
     rerun, as in a sweep; a fault (NaN, blow-up) raises SimulationFault."""
     engine = eng.engine_for(config)
     cfg = engine.config
@@ -217,6 +216,7 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
     state = sw._stack([inits[s][1] for _, s in cases])
     nbrs = sw._stack([inits[s][2] for _, s in cases])
     angle = jnp.asarray([a for a, _ in cases], engine.dtype)
+    keep = jnp.exp(-jnp.broadcast_to(jnp.asarray(damping, jnp.float64), (len(cases),)) * cfg.run.dt).astype(engine.dtype)
     d_state = _zero_tangent(state)
     series = {k: [] for k in ("time", "velocity_z", "d_velocity_z", "tangent_max")}
     info = {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": []}
@@ -224,8 +224,8 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
     t0 = time.perf_counter()
     try:
         while int(state.step[0]) < n_steps:
-            new, nbrs_new, d_new = _tangent_chunk(engine, chunk_steps, damping)(angle, state, nbrs, particles,
-                                                                                 n_steps, d_state)
+            new, nbrs_new, d_new = _tangent_chunk(engine, chunk_steps)(angle, keep, state, nbrs, particles,
+                                                                        n_steps, d_state)
             if np.any(neighbors.overflowed(nbrs_new)):
                 info["n_overflows"] += 1
                 old_idx = nbrs.idx

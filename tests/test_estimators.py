@@ -78,9 +78,11 @@ def test_damping_scales_the_tangent_and_not_the_state():
 
 def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
     # damping at 1e4/s forgets the angle after ~0.1 ms (5 steps): the exit times' derivatives
-    # (built over the ~0.07 s of flight) must shrink by far more than 10x; the path is the same
-    damped = est.tangent_run(config, [(ANGLE, 0)], damping=1e4)[0]
+    # (built over the ~0.07 s of flight) must shrink by far more than 10x; the path is the same.
+    # Both rates in one batch: the undamped case of the batch is the run alone.
+    undamped, damped = est.tangent_run(config, [(ANGLE, 0), (ANGLE, 0)], damping=[0.0, 1e4])
     np.testing.assert_array_equal(damped.results.exit_time, exact.results.exit_time)
+    np.testing.assert_allclose(undamped.d_exit_time, exact.d_exit_time, rtol=1e-9, atol=1e-12)
     assert np.abs(damped.d_exit_time).max() < 0.1 * np.abs(exact.d_exit_time).max()
 
 
