@@ -734,11 +734,58 @@ def plot_runs(cases: Sequence[Case], out_dir, *, snapshot_time: float | None = N
     return written
 
 
+def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> None:
+    """`jaxchute optimise`'s path: the evaluated angle per iteration, and J against the angle
+    with an arrow downhill (the estimated derivative's sign) at each evaluation."""
+    fig, axes = _new_figure(1, 2, size=(11.0, 4.2))
+    angle, J = np.asarray(group["angle_deg"]), np.asarray(group["objective"])
+    k = np.arange(1, len(angle) + 1)
+    ax = axes[0, 0]
+    ax.plot(k, angle, "o-")
+    ax.axhline(float(group["final_angle_deg"]), ls="--", lw=1, color="k",
+               label=f"final iterate {float(group['final_angle_deg']):.2f}°")
+    ax.set(xlabel="iteration", ylabel="angle (deg)", title="optimiser path")
+    ax.legend(fontsize=8)
+    ax = axes[0, 1]
+    ax.plot(angle, J, "o-", label="J (objective + cap penalty), arrows: downhill")
+    if "value_objective" in group:
+        ax.plot(angle, np.asarray(group["value_objective"]), ".", label="objective alone")
+    for a, j, g in zip(angle, J, np.asarray(group["gradient"])):
+        ax.annotate("", xy=(a - np.sign(g) * 1.0, j), xytext=(a, j), arrowprops={"arrowstyle": "->", "lw": 0.8})
+    ax.set(xlabel="angle (deg)", ylabel="J", title=f"{path.name}: best {float(group['best_angle_deg']):.2f}°, "
+           f"{int(group['n_simulations'])} simulations")
+    ax.legend(fontsize=8)
+    _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
+
+
 def plot_files(paths, out_dir, *, snapshot_time: float | None = None,
                note: Callable[[str], None] = _stderr_note) -> list[Path]:
     """Load every run of the results files ``paths`` (one path or a list) and draw the figures
     into ``out_dir``; returns the written PNG paths. Raises :class:`PlotInputError` for a
-    missing or unreadable file."""
+    missing or unreadable file. A file of `jaxchute optimise` gives the optimiser's path
+    (`optimisation_FILE.png`) instead: its runs are at perturbed angles, one per angle."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
-    return plot_runs(load_cases(paths), out_dir, snapshot_time=snapshot_time, note=note)
+    paths = [Path(p) for p in paths]
+    cases = load_cases(paths)
+    optimised = [p for p in paths if _optimisation_group(p) is not None]
+    written: list[Path] = []
+    if optimised:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        for p in optimised:
+            _fig_optimisation(p, _optimisation_group(p), out, written)
+    rest = [c for c in cases if Path(c.source) not in optimised]
+    if rest or not optimised:
+        written += plot_runs(rest, out_dir, snapshot_time=snapshot_time, note=note)
+    return written
+
+
+def _optimisation_group(path: Path):
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        if "optimisation" not in f:
+            return None
+    from jaxchute.results import load_group
+    return load_group(path, "optimisation")

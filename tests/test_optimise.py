@@ -78,6 +78,8 @@ def test_cli_writes_the_optimisation_group(estimator, per_iteration, tmp_path, m
         assert g.attrs["best_angle_deg"] in g["angle_deg"][:]
         # the cap (0.5 m/s, below these exit speeds) adds its penalty to J
         assert np.all(g["objective"][:] > g["value_objective"][:])
+    assert main(["plot", "opt.h5", "--out", "figures"]) == 0
+    assert capsys.readouterr().out.split() == [str(Path("figures") / "optimisation_opt.png")]
 
 
 def test_cli_rejects_an_init_outside_the_bounds(tmp_path, monkeypatch, capsys):
