@@ -139,7 +139,8 @@ def main(argv=None):
             t = time.perf_counter()
             e = est.smoothed(config, theta0, seeds, sigma=sigma, n_pairs=2, rng=np.random.default_rng(7), progress=True)
             found[key] = {"wall_s": time.perf_counter() - t, "n": e.n_simulations, "gradient": e.gradient,
-                          "error": e.error, "value": e.value}
+                          "error": e.error, "value": e.value, "angles": [r.angle_deg for r in e.results],
+                          "values": [est.scalars_of(r, config) for r in e.results]}
             cache.write_text(json.dumps(found, allow_nan=True))
 
     report(args, config, found, angles, curve, truth, theta0, seeds)
@@ -196,7 +197,13 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
         add(name, grads, len(sel), len(sel) * per_case)
     for sigma in SIGMAS:
         f = found[f"smoothed_{sigma:g}"]
-        add(f"(c) smoothed σ = {sigma:g}°", f["gradient"], f["n"], f["wall_s"], f["error"])
+        add(f"(c) smoothed σ = {sigma:g}°, least-squares secant (the default)", f["gradient"], f["n"], f["wall_s"],
+            f["error"])
+        # the same runs read as the plain Gaussian-smoothing estimator, mean of (f+ - f-) eps / (2 sigma)
+        h = (np.array(f["angles"][0::2]) - np.array(f["angles"][1::2])) / 2
+        plain_form = {k: [(p[k] - m[k]) * (x / sigma) / (2 * sigma) for p, m, x in
+                          zip(f["values"][0::2], f["values"][1::2], h)] for k in est.SCALARS}
+        add(f"(c) smoothed σ = {sigma:g}°, plain mean of (f+ − f−) ε / 2σ", plain_form, f["n"], 0.0)
 
     header = ["estimator", "dS_w/dθ (per deg)", "z", "d v_exit/dθ (m/s/deg)", "z", "simulations", "cost (plain runs)"]
     lines = [f"# Estimators of dS_w/dθ on the study's case ({args.mixture}, {args.particles} particles, {theta0:g}°)", "",

@@ -125,7 +125,8 @@ class Optimise:
     learning_rate: float = 2.0      # deg, Adam's step size on the angle
     perturbation_deg: float = 2.5   # deg, std of the smoothed estimator's angle perturbations
     n_perturbations: int = 2        # antithetic pairs of perturbations per seed and iteration
-    tangent_damping: float = 200.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact)
+    tangent_damping: float = 300.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact); above
+                                    # the ~200-260/s growth rate measured on the study's case
     max_exit_speed: float = 0.0     # m/s, cap on the mean exit speed (0: no cap)
     penalty: float = 10.0           # weight of (mean exit speed - cap)^2 above the cap, per (m/s)^2
 

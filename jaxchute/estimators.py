@@ -2,7 +2,7 @@
 chaotic flow makes hard (design.md, part 6; issue 4, item 3).
 
     est = smoothed(config, 30.0, seeds=[0, 1, 2])                 # an Estimate
-    est = pathwise(config, 30.0, seeds=[0, 1, 2], damping=200.0)  # damped forward mode
+    est = pathwise(config, 30.0, seeds=[0, 1, 2], damping=300.0)  # damped forward mode
     est.value["objective"], est.gradient["objective"], est.error["objective"]   # per degree
 
 - `pathwise`: forward mode (jax.jvp) through the whole run from t = 0, the seeds as one vmapped
@@ -13,11 +13,12 @@ chaotic flow makes hard (design.md, part 6; issue 4, item 3).
   exp(-r dt) (the state itself is unchanged): what the angle did more than ~1/r ago is forgotten,
   so the tangent stays bounded, at the price of a bias (the slow, mean-flow response that builds
   up over the whole run is damped too); the exit records are not damped.
-- `smoothed`: the derivative of the objective averaged over Gaussian angle perturbations,
-  d/d theta E[f(theta + sigma eps)] = E[(f(theta + sigma eps) - f(theta - sigma eps)) eps] / (2 sigma),
-  from antithetic pairs of plain runs with the same seed (common random numbers), all of them one
-  vmapped sweep (sweep.run_cases). Unbiased for the smoothed curve, whose slope differs from the
-  curve's by O(sigma^2 f'''); needs only values, so chaos costs it variance, never a blow-up.
+- `smoothed`: the slope of the objective smoothed over Gaussian angle perturbations,
+  d/d theta E[f(theta + sigma eps)], from antithetic pairs theta +- sigma eps of plain runs with
+  the same seed (common random numbers), all of them one vmapped sweep (sweep.run_cases), read
+  as the least-squares line through the pairs (`secant_slope`). It is the slope of the smoothed
+  curve (which differs from the curve's by O(sigma^2 f3)); it needs only values, so chaos
+  costs it variance, never a blow-up.
 
 Both report the value and derivative of the config's objective ([optimise] objective) and of the
 mean exit speed (for the optimiser's speed cap), with the standard error over seeds (pairs).
@@ -92,6 +93,28 @@ def perturbations(angles, seeds, n_pairs, rng):
     return rng.standard_normal((len(angles), len(seeds), n_pairs))
 
 
+def secant_slope(differences, offsets):
+    """(slope, standard error) of antithetic pairs, `differences` f(theta + h_j) - f(theta - h_j)
+    at `offsets` h_j: the least-squares line through the origin of differences / 2 against h,
+    i.e. the h^2-weighted mean of the pairs' secant slopes.
+
+    The plain Gaussian-smoothing estimator, the mean of (f+ - f-) eps / (2 sigma), has the same
+    expectation but adds the scatter of the eps^2 draws: for a linear f it is f' mean(eps^2), off
+    by a relative sqrt(2 / n) (on the study's case the exit speed's slope came out at half the
+    swept one from 8 pairs); dividing by sum(h^2) removes that. For a cubic f it tends to
+    f' + sigma^2 f3 / 2 (f3: the third derivative), the slope of the Gaussian-smoothed curve."""
+    d, h = np.asarray(differences, float) / 2, np.asarray(offsets, float)
+    keep = np.isfinite(d) & (h != 0)
+    d, h = d[keep], h[keep]
+    if len(d) == 0:
+        return math.nan, math.nan
+    slope = float(np.sum(d * h) / np.sum(h * h))
+    if len(d) < 2:
+        return slope, math.nan
+    residual = d - slope * h
+    return slope, float(math.sqrt(np.sum(residual**2) / (len(d) - 1) / np.sum(h * h)))
+
+
 def smoothed_many(config, angles, seeds, sigma, n_pairs, rng, progress=False, batch_size=None):
     """`smoothed` at several angles as ONE sweep (one vmapped program, in batches as memory
     needs): the optimiser's several tracks share it. Returns one Estimate per angle."""
@@ -110,14 +133,13 @@ def smoothed_many(config, angles, seeds, sigma, n_pairs, rng, progress=False, ba
         block = values[i * per_angle:(i + 1) * per_angle]
         plus, minus = block[0::2], block[1::2]
         value, gradient, error = {}, {}, {}
+        offsets = np.array([cases[i * per_angle + 2 * m][0] - cases[i * per_angle + 2 * m + 1][0]
+                            for m in range(len(plus))]) / 2          # sigma eps of each pair (deg)
         for name in SCALARS:
             fp = np.array([v[name] for v in plus])
             fm = np.array([v[name] for v in minus])
-            g = (fp - fm) * eps[i].ravel() / (2 * sigma)     # one sample per (seed, pair)
             value[name] = float(np.nanmean(np.concatenate([fp, fm])))
-            gradient[name] = float(np.nanmean(g))
-            finite = np.isfinite(g)
-            error[name] = float(np.std(g[finite], ddof=1) / math.sqrt(finite.sum())) if finite.sum() > 1 else math.nan
+            gradient[name], error[name] = secant_slope(fp - fm, offsets)
         out.append(Estimate(float(a), value, gradient, error, per_angle,
                             results[i * per_angle:(i + 1) * per_angle]))
     return out

@@ -102,4 +102,8 @@ def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypat
     # 1e4 samples: the estimate lies within 4 standard errors of the truth, and the error is honest
     assert abs(e.gradient["objective"] - expected) < 4 * e.error["objective"]
     assert e.error["objective"] < 0.02 * expected
-    np.testing.assert_allclose(e.gradient["mean_exit_speed"], 0.02, rtol=0.03)
+    # a linear scalar: every pair's secant is its slope, so the estimate is exact, whatever the draws
+    np.testing.assert_allclose(e.gradient["mean_exit_speed"], 0.02, rtol=1e-9)
+    few = est.smoothed(config, 30.0, seeds=[0], sigma=sigma, n_pairs=3, rng=np.random.default_rng(2))
+    np.testing.assert_allclose(few.gradient["mean_exit_speed"], 0.02, rtol=1e-9)
+    assert few.error["mean_exit_speed"] < 1e-9
