@@ -157,10 +157,17 @@ def _mean_se(x):
 
 
 def _growth(t, grow):
+    """The e-folding rate (1/s) of the largest tangent, a log-linear fit from its first positive
+    value to its last finite one, and when it stops being finite."""
     finite = np.isfinite(grow)
-    last = np.flatnonzero(finite)[-1]
-    text = f"{grow[0]:.2g} m/deg at t = {t[0]:.2f} s, {grow[last]:.2g} at t = {t[last]:.2f} s"
-    return text + (f", not finite from t = {t[np.flatnonzero(~finite)[0]]:.2f} s" if not finite.all() else "")
+    ok = finite & (grow > 0)
+    first = np.flatnonzero(ok)[0]
+    end = np.flatnonzero(~finite)[0] if not finite.all() else len(grow)
+    span = np.arange(first, end)[ok[first:end]]
+    rate = np.polyfit(t[span], np.log(grow[span]), 1)[0] if len(span) > 2 else math.nan
+    text = (f"it grows from {grow[first]:.2g} m/deg at t = {t[first]:.2f} s at an e-folding rate of {rate:.0f}/s "
+            f"(a log-linear fit up to t = {t[span[-1]]:.2f} s)")
+    return text + (f" and is not finite from t = {t[end]:.2f} s on (float32)" if end < len(grow) else "")
 
 
 def report(args, config, found, angles, curve, truth, theta0, seeds):
@@ -231,7 +238,8 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
     fd_mean = np.mean([x[:n] for x in fd_series], axis=0)
     path_mean = np.mean(d_path[:, :n], axis=0)
     rel = np.abs(path_mean - fd_mean) / np.maximum(np.abs(fd_mean), 1e-12)
-    bad = np.flatnonzero(~(rel < 0.1))
+    compared = np.isfinite(fd_mean) & (np.abs(fd_mean) > 0)
+    bad = np.flatnonzero(compared & ~(rel < 0.1))
     fail_t = t[bad[0]] if len(bad) else math.nan
     grow = np.nanmax(tangent, axis=0)
     lines += ["", "## (a) Where the exact pathwise derivative fails", "",

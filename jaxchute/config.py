@@ -123,7 +123,7 @@ class Optimise:
     objective: str = "segregation_intensity_weighted"   # a scalar of jaxchute.objective.OBJECTIVES
     estimator: str = "smoothed"     # or "pathwise" (damped forward mode); see jaxchute/estimators.py
     learning_rate: float = 2.0      # deg, Adam's step size on the angle
-    perturbation_deg: float = 2.5   # deg, std of the smoothed estimator's angle perturbations
+    perturbation_deg: float = 5.0   # deg, std of the smoothed estimator's angle perturbations
     n_perturbations: int = 2        # antithetic pairs of perturbations per seed and iteration
     tangent_damping: float = 300.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact); above
                                     # the ~200-260/s growth rate measured on the study's case

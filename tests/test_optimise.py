@@ -87,3 +87,13 @@ def test_cli_rejects_an_init_outside_the_bounds(tmp_path, monkeypatch, capsys):
     assert main(["optimise", "--init", "70", "--bounds", "15,60"]) == 2
     err = capsys.readouterr().err
     assert "--init 70.0" in err and "15.0,60.0" in err
+
+
+@pytest.mark.parametrize("setting, allowed", [('optimise.estimator="adjoint"', '"smoothed", "pathwise"'),
+                                              ("optimise.learning_rate=0", "learning_rate > 0"),
+                                              ("optimise.n_perturbations=0", "n_perturbations >= 1")])
+def test_cli_names_a_bad_optimise_setting(setting, allowed, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["optimise", "--set", setting]) == 2
+    err = capsys.readouterr().err
+    assert setting.split("=")[0] in err and allowed in err and "Traceback" not in err
