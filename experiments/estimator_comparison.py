@@ -262,16 +262,16 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
     ax.set(xlabel="angle (deg)", ylabel="smooth S_w", title="fine sweep")
     ax.legend(fontsize=8)
     for ax, k, label in ((axes[1], "objective", "dS_w/dθ (per deg)"), (axes[2], "mean_exit_speed", "d v_exit/dθ (m/s/deg)")):
-        pts = [(name, mm, ss) for name, kk, mm, ss in points if kk == k and np.isfinite(mm)]
-        y = np.arange(len(pts))
-        ax.errorbar([q[1] for q in pts], y, xerr=[2 * q[2] if np.isfinite(q[2]) else 0 for q in pts], fmt="o")
         s, e, _ = truth[k]
+        lo, hi = (-20 * (abs(s) + 2 * e), 20 * (abs(s) + 2 * e)) if k == "objective" else (-0.5 * abs(s), 2 * abs(s))
+        pts = [(name, mm, ss) for name, kk, mm, ss in points if kk == k]
+        y = np.arange(len(pts))
+        shown = [lo <= q[1] <= hi for q in pts]
+        ax.errorbar([q[1] if ok else np.nan for q, ok in zip(pts, shown)], y,
+                    xerr=[2 * q[2] if ok and np.isfinite(q[2]) else 0 for q, ok in zip(pts, shown)], fmt="o")
         ax.axvspan(s - 2 * e, s + 2 * e, alpha=0.25, color="k", label="swept slope ± 2 SE")
-        ax.set_yticks(y, [q[0] for q in pts], fontsize=7)
-        ax.set(xlabel=label)
-        if k == "objective":
-            lim = 20 * max(abs(s) + 2 * e, 1e-4)
-            ax.set_xlim(-lim, lim)
+        ax.set_yticks(y, [q[0] + ("" if ok else " (off scale)") for q, ok in zip(pts, shown)], fontsize=7)
+        ax.set(xlabel=label, xlim=(lo, hi))
         ax.legend(fontsize=8)
     fig.tight_layout()
     figure = RESULTS / f"estimator_comparison_{args.mixture}.png"
