@@ -113,7 +113,7 @@ def report(args, out, seeds):
         ax.fill_between(angles, m - 2 * se, m + 2 * se, alpha=0.2, color="C0", label="swept S_w ± 2 SE")
         ax.plot(angles, m, "o-", ms=3, color="C0")
         _, _, Jc, _ = swept_optimum(angles, curve, d["cap"])
-        ax.plot(angles, Jc, ":", color="C3", label=f"swept J with cap {d['cap']:g} m/s")
+        ax.plot(angles, Jc, ":", color="k", label=f"swept J with cap {d['cap']:g} m/s")
         for i, tr in enumerate(d["tracks"]):
             best, tied, _, _ = swept_optimum(angles, curve, tr["cap"])
             lines.append(f"| {mixture} | {tr['start']:g} | {tr['cap'] or 'none'} | {tr['final']:.1f} | {tr['best']:.1f} | "
