@@ -115,7 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("optimise", aliases=["optimize"], help="find the angle that minimises S_w",
-                       description="Gradient-based search of the chute angle minimising S_w.")
+                       description="Projected Adam on the chute angle minimising [optimise] objective (default "
+                                   "S_w, plus a penalty above [optimise] max_exit_speed), its derivative from "
+                                   "[optimise] estimator (default: smoothed, antithetic angle perturbations as one "
+                                   "vmapped sweep per iteration). Writes every run and /optimisation.")
     _add_config(p)
     p.add_argument("--init", type=float, default=None, metavar="DEG",
                    help="starting angle (default chute.angle_deg)")
