@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 sys.path.insert(0, str(ROOT))
 
-from estimator_comparison import MIXTURES, RESULTS, RUNS, base_config, fine_sweep, swept_curve  # noqa: E402
+from estimator_comparison import MIXTURES, RESULTS, RUNS, base_config, fine_sweep, seed_band, swept_curve  # noqa: E402
 from jaxchute.optimise import optimise  # noqa: E402
 
 CAP_ANGLE = 40.0        # deg: the cap is the swept mean exit speed here
@@ -43,8 +43,7 @@ def swept_optimum(angles, curve, cap):
     tell apart from it)."""
     f, v = curve["objective"], curve["mean_exit_speed"]
     J = f + (PENALTY * np.maximum(0.0, v - cap) ** 2 if cap > 0 else 0.0)
-    mean = np.nanmean(J, axis=1)
-    se = np.nanstd(J, axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(J), axis=1))
+    mean, se = seed_band(J)
     best = int(np.nanargmin(mean))
     tied = angles[mean - 2 * se <= mean[best] + 2 * se[best]]
     return float(angles[best]), tied, mean, se
@@ -108,8 +107,7 @@ def report(args, out, seeds):
     fig, axes = plt.subplots(1, len(out), figsize=(6.5 * len(out), 4.5), squeeze=False)
     for ax, (mixture, d) in zip(axes[0], out.items()):
         angles, curve = d["angles"], d["curve"]
-        m = np.nanmean(curve["objective"], axis=1)
-        se = np.nanstd(curve["objective"], axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(curve["objective"]), axis=1))
+        m, se = seed_band(curve["objective"])
         ax.fill_between(angles, m - 2 * se, m + 2 * se, alpha=0.2, color="C0", label="swept S_w ± 2 SE")
         ax.plot(angles, m, "o-", ms=3, color="C0")
         _, _, Jc, _ = swept_optimum(angles, curve, d["cap"])

@@ -73,6 +73,12 @@ def swept_curve(runs, config):
     return np.array(SWEEP_ANGLES), values
 
 
+def seed_band(values):
+    """Mean and standard error over the seeds (axis 1) of per-seed values (A, S)."""
+    return (np.nanmean(values, axis=1),
+            np.nanstd(values, axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(values), axis=1)))
+
+
 def local_slope(angles, values, theta0, half_width=7.5):
     """Least-squares slope (per deg) of every per-seed value within +-half_width of theta0, and
     its standard error from the residuals."""
@@ -252,8 +258,7 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2))
     ax = axes[0]
-    m = np.nanmean(curve["objective"], axis=1)
-    se = np.nanstd(curve["objective"], axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(curve["objective"]), axis=1))
+    m, se = seed_band(curve["objective"])
     ax.fill_between(angles, m - 2 * se, m + 2 * se, alpha=0.25, label="sweep mean ± 2 SE")
     ax.plot(angles, m, "o-", ms=3)
     s, e, c = truth["objective"]

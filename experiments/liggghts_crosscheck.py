@@ -77,7 +77,9 @@ COLOR = {"liggghts": "k", "replay": "tab:red", "own": "tab:blue"}
 def case_tag(cfg, overrides) -> str:
     """A readable, unique name of the case: the overrides plus a hash of the resolved config."""
     base = replace(cfg, chute={"angle_deg": 0.0}, insertion={"seed": 0})
-    digest = hashlib.sha1(config_to_toml(base).encode()).hexdigest()[:8]
+    # [optimise] (the last section) never changes a run: hashed without it, as before it existed
+    simulated = config_to_toml(base).split("\n[optimise]\n")[0]
+    digest = hashlib.sha1(simulated.encode()).hexdigest()[:8]
     words = [o.split("=", 1) for o in overrides]
     short = "_".join(f"{k.split('.')[-1]}{re.sub(r'[^A-Za-z0-9.,-]', '', v)}" for k, v in words)
     return (short[:60] + "_" if short else "") + digest
@@ -621,6 +623,11 @@ def _f(x, digits=4):
     return f"{x:.{digits}g}" if abs(x) < 1e-3 else f"{x:.{digits}f}"
 
 
+def _captioned_table(L, caption, columns):
+    """Append a blank line, `caption`, a blank line and a markdown table head with `columns` to L."""
+    L += ["", caption, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
 def _verdict(d, allowed, se):
     if not math.isfinite(d):
         return "-"
@@ -871,12 +878,9 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
                      f"{_f(r['mean']['replay'])} | {_f(r['d_replay'])} | {_f(r['mean']['own'])} | "
                      f"{_f(r['spread']['own'])} | {_f(r['d_own'])} | {_f(r['allowed'])} | "
                      f"{_f(3 * r['se_replay'])} / {_f(3 * r['se_own'])} | {vr} | {vo} |")
-        L.append("")
-        L.append("Exit and residence times, two-sample KS (D, smallest p over the pairs):")
-        L.append("")
-        L.append("| times | species | replay vs LIGGGHTS | own vs LIGGGHTS | LIGGGHTS seeds | own seeds | replay seeds | "
-                 "5% crit (one pair) | pooled own vs pooled LIGGGHTS |")
-        L.append("|" + "---|" * 9)
+        _captioned_table(L, "Exit and residence times, two-sample KS (D, smallest p over the pairs):",
+                         ["times", "species", "replay vs LIGGGHTS", "own vs LIGGGHTS", "LIGGGHTS seeds", "own seeds",
+                          "replay seeds", "5% crit (one pair)", "pooled own vs pooled LIGGGHTS"])
         for row in res["ks"]:
             def c(name):
                 d, p, _, n = row[name]
@@ -885,12 +889,10 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
             L.append(f"| {row['what']} | {row['species']} | {c('replay_vs_liggghts')} | {c('own_vs_liggghts')} | "
                      f"{c('liggghts_seeds')} | {c('own_seeds')} | {c('replay_seeds')} | "
                      f"{row['replay_vs_liggghts'][2]:.3f} | {pd:.3f} (p {pp:.2g}, crit {pc:.3f}) |")
-        L.append("")
-        L.append("Mean-velocity series, RMS difference (m/s):")
-        L.append("")
-        L.append("| species | component | replay vs LIGGGHTS | own vs LIGGGHTS | own vs LIGGGHTS, own shifted by the "
-                 "release-time difference | LIGGGHTS seeds | own seeds | replay seeds |")
-        L.append("|" + "---|" * 8)
+        _captioned_table(L, "Mean-velocity series, RMS difference (m/s):",
+                         ["species", "component", "replay vs LIGGGHTS", "own vs LIGGGHTS",
+                          "own vs LIGGGHTS, own shifted by the release-time difference", "LIGGGHTS seeds", "own seeds",
+                          "replay seeds"])
         for row in res["rms"]:
             L.append(f"| {row['species']} | {row['component']} | " + " | ".join(
                 f"{row[k]:.4f}" for k in ("replay_vs_liggghts", "own_vs_liggghts", "own_vs_liggghts_shifted",

@@ -117,10 +117,14 @@ class Analysis:
     smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
 
 
+OBJECTIVES = ("segregation_intensity_weighted", "segregation_intensity", "mean_exit_speed", "time_to_empty")
+"""The scalars `jaxchute optimise` can minimise (jaxchute.objective computes them)."""
+
+
 @dataclass(frozen=True)
 class Optimise:
     """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
-    objective: str = "segregation_intensity_weighted"   # a scalar of jaxchute.objective.OBJECTIVES
+    objective: str = "segregation_intensity_weighted"   # one of OBJECTIVES
     estimator: str = "smoothed"     # or "pathwise" (damped forward mode); see jaxchute/estimators.py
     learning_rate: float = 2.0      # deg, Adam's step size on the angle
     perturbation_deg: float = 5.0   # deg, std of the smoothed estimator's angle perturbations
@@ -307,8 +311,7 @@ SCHEMA: dict[str, dict[str, Spec]] = {
         "smoothing": Spec(REAL, POSITIVE, "s"),
     },
     "optimise": {
-        "objective": Spec(STR, OneOf(("segregation_intensity_weighted", "segregation_intensity",
-                                      "mean_exit_speed", "time_to_empty"))),
+        "objective": Spec(STR, OneOf(OBJECTIVES)),
         "estimator": Spec(STR, OneOf(("smoothed", "pathwise"))),
         "learning_rate": Spec(REAL, POSITIVE, "deg"),
         "perturbation_deg": Spec(REAL, POSITIVE, "deg"),

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from typing import NamedTuple
 
 import jax
@@ -35,7 +36,6 @@ import numpy as np
 from jax import lax
 
 from jaxchute import chute, engine as eng, neighbors, objective as obj, sweep as sw
-from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING
 
 SCALARS = ("objective", "mean_exit_speed")
@@ -88,11 +88,6 @@ def scalars_of(results, config) -> dict:
 # Smoothed: antithetic Gaussian perturbations of the angle, one vmapped sweep.
 # ------------------------------------------------------------------------------------------
 
-def perturbations(angles, seeds, n_pairs, rng):
-    """eps (len(angles), len(seeds), n_pairs), standard normal: the draws of `smoothed_many`."""
-    return rng.standard_normal((len(angles), len(seeds), n_pairs))
-
-
 def secant_slope(differences, offsets):
     """(slope, standard error) of antithetic pairs, `differences` f(theta + h_j) - f(theta - h_j)
     at `offsets` h_j: the least-squares line through the origin of differences / 2 against h,
@@ -118,7 +113,7 @@ def secant_slope(differences, offsets):
 def smoothed_many(config, angles, seeds, sigma, n_pairs, rng, progress=False, batch_size=None):
     """`smoothed` at several angles as ONE sweep (one vmapped program, in batches as memory
     needs): the optimiser's several tracks share it. Returns one Estimate per angle."""
-    eps = perturbations(angles, seeds, n_pairs, rng)
+    eps = rng.standard_normal((len(angles), len(seeds), n_pairs))
     cases = []
     for i, a in enumerate(angles):
         for j, s in enumerate(seeds):
@@ -191,13 +186,10 @@ def damp_tangent(state, keep):
 
 def _make_tangent_chunk(engine, length):
     def chunk(angle, keep, state, nbrs, particles, last_step):
-        gravity = jax.vmap(chute.gravity)(angle)
-        advance_fn, needs_fn, rebuild_fn, interact_fn = sw._batched_parts(engine, particles, gravity)
+        batch_step = sw.batched_step(sw._batched_parts(engine, particles, jax.vmap(chute.gravity)(angle)))
 
         def step(carry):
-            state, nbrs = carry
-            state, nbrs, _ = eng.step_with_rebuild(damp_tangent(state, keep), nbrs, advance_fn,
-                                                   lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn)
+            state, nbrs, _ = batch_step(damp_tangent(carry[0], keep), carry[1])
             return state, nbrs
 
         def one(carry, _):
@@ -214,14 +206,17 @@ def _make_tangent_chunk(engine, length):
     return tangent_chunk
 
 
-_TANGENT_CHUNKS = {}
+_TANGENT_CHUNKS = weakref.WeakKeyDictionary()   # engine -> {(contact capacity, length): jitted chunk}
 
 
 def _tangent_chunk(engine, length):
-    key = (id(engine), engine.contact_capacity, length)
-    if key not in _TANGENT_CHUNKS:
-        _TANGENT_CHUNKS[key] = _make_tangent_chunk(engine, length)
-    return _TANGENT_CHUNKS[key]
+    """The jitted forward-mode chunk of `engine` (one compilation per contact capacity, length
+    and batch shape, as sweep's batched chunk)."""
+    cache = _TANGENT_CHUNKS.setdefault(engine, {})
+    key = (engine.contact_capacity, length)
+    if key not in cache:
+        cache[key] = _make_tangent_chunk(engine, length)
+    return cache[key]
 
 
 def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
@@ -233,10 +228,7 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
     cases = [(float(a), int(s)) for a, s in cases]
-    inits = {s: engine.init(make_inflow(sw.case_config(config, 0.0, s), seed=s)) for s in {s for _, s in cases}}
-    particles = sw._stack([inits[s][0] for _, s in cases])
-    state = sw._stack([inits[s][1] for _, s in cases])
-    nbrs = sw._stack([inits[s][2] for _, s in cases])
+    particles, state, nbrs = sw.initial_batch(engine, config, cases)
     angle = jnp.asarray([a for a, _ in cases], engine.dtype)
     keep = jnp.exp(-jnp.broadcast_to(jnp.asarray(damping, jnp.float64), (len(cases),)) * cfg.run.dt).astype(engine.dtype)
     d_state = _zero_tangent(state)
@@ -266,12 +258,11 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
                                           eng._fault_message(sw._take(new, i), sw._take(state, i), cfg.run.dt,
                                                              engine.model.max_speed))
             state, nbrs, d_state = new, nbrs_new, d_new
-            _record(series, state, d_state, cfg.run.dt)
+            status = _record(series, state, d_state, cfg.run.dt)
             if bar is not None:
                 bar.update(int(state.step[0]) - bar.n)
-                bar.set_postfix_str(f"t={int(state.step[0]) * cfg.run.dt:.3f}s "
-                                    f"in_chute={int(np.sum(np.asarray(state.status) == FLOWING))}")
-            if not np.any(np.asarray(state.status) <= FLOWING):
+                bar.set_postfix_str(f"t={int(state.step[0]) * cfg.run.dt:.3f}s in_chute={int(np.sum(status == FLOWING))}")
+            if not np.any(status <= FLOWING):
                 break
     finally:
         if bar is not None:
@@ -294,6 +285,7 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
 
 
 def _record(series, state, d_state, dt):
+    """Append one chunk boundary's series values (TangentRun); returns the host status (cases, N)."""
     status, velocity, d_velocity, d_position = (np.asarray(x) for x in jax.device_get(
         (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position)))
     flowing = status == FLOWING
@@ -302,6 +294,7 @@ def _record(series, state, d_state, dt):
     series["velocity_z"].append(np.where(flowing, velocity, 0.0).sum(axis=1) / n)
     series["d_velocity_z"].append(np.where(flowing, d_velocity, 0.0).sum(axis=1) / n)
     series["tangent_max"].append(np.where(flowing, np.linalg.norm(d_position, axis=-1), 0.0).max(axis=1))
+    return status
 
 
 def derivatives_of(tangent: TangentRun, config) -> tuple[dict, dict]:

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr
 
+from jaxchute.config import OBJECTIVES
 from jaxchute.state import EXITED, WAITING, Particles, State
 
 
@@ -142,7 +143,6 @@ def time_to_empty(exits: Exits, smoothing):
     return soft_max_time(exits, smoothing)
 
 
-OBJECTIVES = ("segregation_intensity_weighted", "segregation_intensity", "mean_exit_speed", "time_to_empty")
 
 
 def objective(name, bin_width, smoothing, n_bins: int, t0=None):

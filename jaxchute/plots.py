@@ -768,13 +768,13 @@ def plot_files(paths, out_dir, *, snapshot_time: float | None = None,
         paths = [paths]
     paths = [Path(p) for p in paths]
     cases = load_cases(paths)
-    optimised = [p for p in paths if _optimisation_group(p) is not None]
+    optimised = {p: g for p in paths if (g := _optimisation_group(p)) is not None}
     written: list[Path] = []
     if optimised:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        for p in optimised:
-            _fig_optimisation(p, _optimisation_group(p), out, written)
+        for p, group in optimised.items():
+            _fig_optimisation(p, group, out, written)
     rest = [c for c in cases if Path(c.source) not in optimised]
     if rest or not optimised:
         written += plot_runs(rest, out_dir, snapshot_time=snapshot_time, note=note)
@@ -782,10 +782,10 @@ def plot_files(paths, out_dir, *, snapshot_time: float | None = None,
 
 
 def _optimisation_group(path: Path):
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        if "optimisation" not in f:
-            return None
+    """The file's /optimisation group as a dict, or None."""
     from jaxchute.results import load_group
-    return load_group(path, "optimisation")
+
+    try:
+        return load_group(path, "optimisation")
+    except KeyError:
+        return None

@@ -95,12 +95,11 @@ def _make_batched_chunk(engine):
 
     def chunk(state, nbrs, particles, angle_deg, last_step, batch_rebuilds):
         gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
-        advance_fn, needs_fn, rebuild_fn, interact_fn = _batched_parts(engine, particles, gravity)
+        batch_step = batched_step(_batched_parts(engine, particles, gravity))
 
         def step(carry):
             state, nbrs, count = carry
-            state, nbrs, need = eng.step_with_rebuild(
-                state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn)
+            state, nbrs, need = batch_step(state, nbrs)
             return state, nbrs, count + need.astype(jnp.int32)
 
         def one_step(carry, _):
@@ -191,6 +190,21 @@ def run_cases(config, cases, progress=False, batch_size=None, devices=None):
     return results
 
 
+def initial_batch(engine, config, cases):
+    """(particles, state, nbrs) at t = 0 of the (angle, seed) `cases`, stacked along a leading
+    axis (one inflow per distinct seed)."""
+    inits = {s: engine.init(make_inflow(case_config(config, 0.0, s), seed=s)) for s in {s for _, s in cases}}
+    return tuple(_stack([inits[s][part] for _, s in cases]) for part in range(3))
+
+
+def batched_step(parts):
+    """step(state, nbrs) -> (state, nbrs, rebuilt) of a batch from its vmapped `_batched_parts`:
+    one rebuild decision for the whole batch (any case that needs it)."""
+    advance_fn, needs_fn, rebuild_fn, interact_fn = parts
+    return lambda state, nbrs: eng.step_with_rebuild(state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)),
+                                                     rebuild_fn, interact_fn)
+
+
 def _run_batch(engine, config, cases, devices, progress):
     """One vmapped batch of `cases`, sharded over `devices`."""
     cfg = engine.config
@@ -198,11 +212,7 @@ def _run_batch(engine, config, cases, devices, progress):
     n_devices = len(devices)
     order = pad_cases(len(cases), n_devices)
     place = _placer(devices)
-    seeds = sorted({s for _, s in cases})
-    inits = {s: engine.init(make_inflow(case_config(config, 0.0, s), seed=s)) for s in seeds}
-    particles = place(_stack([inits[cases[i][1]][0] for i in order]))
-    state = place(_stack([inits[cases[i][1]][1] for i in order]))
-    nbrs = place(_stack([inits[cases[i][1]][2] for i in order]))
+    particles, state, nbrs = place(initial_batch(engine, config, [cases[i] for i in order]))
     angle = place(jnp.asarray([cases[i][0] for i in order], engine.dtype))
     batch_rebuilds = jnp.zeros((), jnp.int32)
 
