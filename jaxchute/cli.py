@@ -455,7 +455,7 @@ def _collision_rows(validation, v_rel, reference) -> list[dict]:
                    None if row is None else float(row["e_measured"]), tol["collision_vs_liggghts"]),
         _check_row(name, "contact time", "s", r["contact_time"], None, None,
                    None if row is None else float(row["t_contact_s"]), tol["collision_vs_liggghts"]),
-        # every pair force is computed from both sides, bit-identical and opposite
+        # each pair force is computed once, added to one particle and subtracted from the other
         _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15,
                    scale=mass * v_rel),
     ]

@@ -35,7 +35,7 @@ STEPS_PER_CHUNK = 2000      # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radius
 PARKING_SPACING = 1.05      # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5                # capacity factor after an overflow
-CONTACTS_PER_PARTICLE = 1   # initial room in the contact list; it grows on overflow (a dense bed needs ~5)
+CONTACTS_PER_PARTICLE = 1   # initial room in the contact list (pairs); it grows on overflow (a dense bed needs ~2.5)
 
 
 class SimulationFault(RuntimeError):

@@ -1,27 +1,39 @@
-"""Neighbour lists (jax-md Dense, in free space) and the tangential history that rides on them.
+"""Neighbour lists (jax-md's Dense `NeighborList`, each pair once) and the tangential history
+that rides on them.
 
-jax-md decides rebuilds itself inside `lax.cond`; here the decision is taken outside
-(`needs_rebuild`) so that a batch of cases can decide once for all of them (design.md, part 7),
-and the list is built with `dr_threshold = 0`, which makes jax-md's `update` always rebuild.
-The list holds every pair closer than `cutoff = 2 r_max + skin`; it stays valid while no
-particle that can still touch anything has moved more than skin / 2 since the last build.
+The list holds every pair closer than `cutoff = 2 r_max + skin` once, in the row of one of its
+two particles; it stays valid while no particle that can still touch anything has moved more
+than skin / 2 since the last build. The rebuild decision is taken outside the list
+(`needs_rebuild`) so that a batch of cases can decide once for all of them (design.md, part 7).
+
+The lists are jax-md `NeighborList`s (Dense format, its overflow codes), built here by a sort
+over cells instead of jax-md's cell list: jax-md's build scans 27 cells of fixed capacity per
+particle, computes each distance twice and packs the rows with a cumsum, XLA's slowest
+operation on CPU; it took 7-16 ms per rebuild of the paper case, a third of a run
+(experiments/profile_step.py). `build` sorts the particles by cell (z, then y, then x), so
+that each row of three cells along x is one contiguous range of the sorted particles, and scans
+only half of the 3 x 3 rows around a particle's cell (the half shell: each pair found once).
 
 The history of a pair contact lives in the slot (i, k) of the list where partner idx[i, k]
 sits; `remap_history` carries each value to the partner's new slot after a rebuild.
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition, space
+from jax_md import partition
+
+# The half shell: of the 3 x 3 rows of cells (dz, dy) around a particle's cell, those with
+# dz > 0, or dz = 0 and dy > 0; in its own row (0, 0), only the particles after it in cell order.
+# A pair in two different rows is found from the one whose offset to the other is listed here.
+HALF_SHELL = ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1))
 
 
 class Grid(NamedTuple):
-    """The box the list's cell grid covers (m): lower corner and size; cutoff and skin (m)."""
+    """The box the list's cells cover (m): lower corner and size; cutoff and skin (m)."""
 
     origin: np.ndarray
     size: np.ndarray
@@ -30,47 +42,97 @@ class Grid(NamedTuple):
 
 
 def neighbor_fn(grid: Grid):
-    """jax-md's Dense neighbour-list functions for positions given relative to grid.origin.
+    """(allocate, update) of each-pair-once Dense lists for positions given relative to
+    grid.origin (m): `allocate(position, max_neighbors, row_capacity)`, `update(position, nbrs)`.
 
-    jax-md's `allocate` makes new cell-list functions at every call and a list carries them as
-    static pytree data, so lists of two allocations would look different to `jax.jit` and every
-    new inflow would recompile the run. They depend only on the box and the cutoff, fixed here:
-    every list of this neighbor_fn carries the first one's.
+    A list's `max_occupancy` is its slots per row (K) and its `cell_list_capacity` the most
+    particles a row of three cells may hold (the window scanned per row of the half shell);
+    running out of either sets jax-md's NEIGHBOR_LIST_OVERFLOW or CELL_LIST_OVERFLOW code, which
+    stays set until the list is allocated anew.
     """
-    displacement, _ = space.free()
-    fns = partition.neighbor_list(
-        displacement, jnp.asarray(grid.size), grid.cutoff, dr_threshold=0.0,
-        capacity_multiplier=1.0, format=partition.Dense)
-    shared = []
+    dims = np.maximum(np.floor(np.asarray(grid.size) / grid.cutoff).astype(np.int64), 1)
+    cell = np.asarray(grid.size) / dims                             # every side >= cutoff
+    nx, ny, nz = (int(d) + 2 for d in dims)                         # one empty cell around the box
+    n_cells = nx * ny * nz
+    offsets = np.array([(dz * ny + dy) * nx for dz, dy in HALF_SHELL])
+    cutoff2 = grid.cutoff**2
 
-    def allocate(position, extra_capacity=0, **kwargs):
-        nbrs = fns.allocate(position, extra_capacity, **kwargs)
-        if nbrs.cell_list_fn is not None:
-            shared[:] = shared or [nbrs.cell_list_fn]
-            nbrs = dataclasses.replace(nbrs, cell_list_fn=shared[0])
-        return nbrs
+    def build(position, max_neighbors, row_capacity, error):
+        n, k, w = position.shape[0], max_neighbors, row_capacity
+        key_type = jnp.int32 if n_cells * n < 2**31 else jnp.int64
+        c = jnp.clip(jnp.floor(position / jnp.asarray(cell, position.dtype)).astype(jnp.int32), 0,
+                     jnp.asarray(dims - 1, jnp.int32)) + 1
+        cid = (c[:, 2] * ny + c[:, 1]) * nx + c[:, 0]
+        key = jnp.sort(cid.astype(key_type) * n + jnp.arange(n, dtype=key_type))   # one int sort
+        order = (key % n).astype(jnp.int32)                         # particle at each sorted place
+        sorted_cid = (key // n).astype(jnp.int32)
+        place = jnp.arange(n, dtype=jnp.int32)
+        rank = jnp.zeros(n, jnp.int32).at[order].set(place)
+        # first and last sorted place of each cell (n and -1 where empty): a row of three cells
+        # along x is the sorted range from its first cell's first place to its last cell's last
+        first = jnp.full(n_cells, n, jnp.int32).at[sorted_cid].min(place)
+        last = jnp.full(n_cells, -1, jnp.int32).at[sorted_cid].max(place)
+        row = cid[:, None] + jnp.asarray(offsets, jnp.int32)        # (N, 5): middle cell of each row
+        lo = jnp.minimum(jnp.minimum(first[row - 1], first[row]), first[row + 1])
+        hi = jnp.maximum(jnp.maximum(last[row - 1], last[row]), last[row + 1]) + 1
+        lo = lo.at[:, 0].set(rank + 1)                              # own row: later particles only
+        window_overflow = jnp.any(hi - lo > w)
+        # candidates (W, N, 5): the window axis first, so that the prefix below runs over whole
+        # (N, 5) planes (as the minor axis it made the stack the build's slowest step)
+        slot = lo[None] + jnp.arange(w, dtype=jnp.int32)[:, None, None]
+        inside = slot < hi[None]
+        table = jnp.concatenate([position, place[:, None].astype(position.dtype)], axis=1)[order]
+        other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])   # (W, N, 5, 4)
+        dist2 = sum((position[None, :, None, a] - other[..., a]) ** 2 for a in range(3))
+        near = inside & (dist2 < cutoff2)
+        # left-pack each particle's near candidates: prefix counts along the window of each of
+        # the 5 rows (W steps), then across the rows (5 steps)
+        count = near.astype(jnp.int32)
+        within = [count[0]]
+        for column in range(1, w):
+            within.append(within[-1] + count[column])
+        within = jnp.stack(within)                                  # (W, N, 5)
+        per_row = within[-1]
+        before = jnp.concatenate([jnp.zeros((n, 1), jnp.int32), jnp.cumsum(per_row, axis=1)[:, :-1]], axis=1)
+        occupancy = before[:, -1] + per_row[:, -1]
+        column = jnp.where(near, jnp.minimum(before[None] + within - 1, k), k)
+        flat = (jnp.arange(n, dtype=jnp.int32)[None, :, None] * (k + 1) + column).ravel()
+        partner = other[..., 3].astype(jnp.int32).ravel()
+        idx = jnp.full((n * (k + 1),), n, jnp.int32).at[flat].set(partner).reshape(n, k + 1)[:, :k]
+        error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
+        error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(occupancy) > k)
+        return partition.NeighborList(
+            idx=idx, reference_position=position, error=error, cell_list_capacity=int(w),
+            max_occupancy=int(k), format=partition.Dense, cell_size=None,
+            cell_list_fn=None, update_fn=update)
 
-    return partition.NeighborListFns(allocate, fns.update)
+    def allocate(position, max_neighbors, row_capacity):
+        return build(position, int(max_neighbors), int(row_capacity),
+                     partition.PartitionError(jnp.zeros((), jnp.uint8)))
+
+    def update(position, nbrs, **_):
+        return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error)
+
+    return partition.NeighborListFns(allocate, update)
 
 
-def allocate(fn, grid: Grid, position, max_neighbors, cell_capacity):
-    """A list with room for `max_neighbors` partners per particle and `cell_capacity`
-    particles per cell, built on `position` (m). The sizes are set, not inferred from the
+def allocate(fn, grid: Grid, position, max_neighbors, row_capacity):
+    """A list with room for `max_neighbors` partners per particle and `row_capacity` particles
+    per row of three cells, built on `position` (m). The sizes are set, not inferred from the
     start (which is sparse): see `capacity_estimate`; overflow recovery handles the rest."""
-    sized = fn.allocate(jnp.asarray(position) - grid.origin)
-    sized = dataclasses.replace(sized, max_occupancy=int(max_neighbors), cell_list_capacity=int(cell_capacity))
-    return fn.update(jnp.asarray(position) - grid.origin, sized)
+    return fn.allocate(jnp.asarray(position) - grid.origin, max_neighbors, row_capacity)
 
 
 def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
-    """(neighbours, particles per cell) of the smallest spheres at `solid_fraction`:
-    solid_fraction * (volume / sphere volume). A start: the lists grow on overflow, and an
-    engine keeps what it learned for its next runs."""
+    """(slots per row, particles per row of three cells) of the smallest spheres at
+    `solid_fraction`: half (each pair once) of solid_fraction * (cutoff sphere / sphere volume),
+    and solid_fraction * (three cells / sphere volume). A start: the lists grow on overflow, and
+    an engine keeps what it learned for its next runs."""
     sphere = 4.0 / 3.0 * np.pi * smallest_radius**3
-    neighbours = solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
-    cell = float(np.min(grid.size / np.floor(grid.size / grid.cutoff)))
-    per_cell = solid_fraction * cell**3 / sphere
-    return int(np.ceil(neighbours)), int(np.ceil(per_cell)) + 2
+    neighbours = 0.5 * solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
+    cell = np.asarray(grid.size) / np.maximum(np.floor(np.asarray(grid.size) / grid.cutoff), 1)
+    per_row = solid_fraction * 3 * float(np.prod(cell)) / sphere
+    return int(np.ceil(neighbours)), int(np.ceil(per_row)) + 2
 
 
 def needs_rebuild(position, reference, movable, grid: Grid):

@@ -5,8 +5,9 @@
     interact:  forces and torques at the new x;  v += dt/2 F/m;  w += dt/2 T/I
 
 Splitting the step at the rebuild lets a batch of cases decide one rebuild for all of them.
-Forces act on FLOWING particles only; every pair is computed from both sides (i, k) and (j, k'),
-which keeps each particle's sum a gather (no scatter) and the pair forces exactly opposite.
+Forces act on FLOWING particles only. The neighbour list holds each pair once (neighbors.py):
+the law runs once per touching pair, and its force is added to one particle and subtracted from
+the other, so pair forces are exactly opposite.
 """
 from __future__ import annotations
 
@@ -74,7 +75,7 @@ def _pick(material: contact.Material, *index):
 
 def pair_forces(state: State, particles: Particles, idx, model: Model, capacity: int):
     """Force (N, 3), torque (N, 3) and new history (N, K, 3) of the particle-particle contacts,
-    and whether more than `capacity` slots were touching.
+    and whether more than `capacity` pairs were touching.
 
     Only a few of the K slots of a row touch at any time, so the touching slots are first
     gathered into a list of `capacity` contacts and the contact law runs on that list.
@@ -83,65 +84,75 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     two waiting particles never interact.
     """
     n, k = idx.shape
-    solid = state.status <= FLOWING
-    waiting = state.status == WAITING
+    # 1 waiting, 2 flowing, 0 gone: a pair interacts where the product is at least 2
+    kind = jnp.where(state.status == WAITING, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
+    table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
     valid = idx < n
     partner = jnp.where(valid, idx, 0)
-    gap = state.position[:, None, :] - state.position[partner]
-    reach = particles.radius[:, None] + particles.radius[partner]
-    pair = valid & solid[:, None] & solid[partner] & ~(waiting[:, None] & waiting[partner])
-    touching = pair & (jnp.sum(gap * gap, axis=-1) < reach**2)
+    other = jax.lax.optimization_barrier(table[partner])          # (N, K, 5): one gather of rows
+    dist2 = sum((state.position[:, None, a] - other[..., a]) ** 2 for a in range(3))  # by component: faster on CPU
+    reach = particles.radius[:, None] + other[..., 3]
+    touching = valid & (kind[:, None] * other[..., 4] >= 2.0) & (dist2 < reach**2)
 
     slot, n_touching = compact(touching, capacity)
     live = slot < n * k
     slot = jnp.where(live, slot, 0)
     i, j = slot // k, partner.ravel()[slot]
-    gap = state.position[i] - state.position[j]                    # from j to i
+    table = jnp.concatenate([state.position, state.velocity, state.spin,
+                             particles.radius[:, None], particles.mass[:, None]], axis=1)
+    t_i, t_j = jax.lax.optimization_barrier((table[i], table[j]))   # one gather of rows per side
+    p_i, v_i, w_i, r_i, m_i = t_i[:, 0:3], t_i[:, 3:6], t_i[:, 6:9], t_i[:, 9], t_i[:, 10]
+    p_j, v_j, w_j, r_j, m_j = t_j[:, 0:3], t_j[:, 3:6], t_j[:, 6:9], t_j[:, 9], t_j[:, 10]
+    gap = p_i - p_j                    # from j to i
     dist2 = jnp.sum(gap * gap, axis=-1)
     dist = jnp.sqrt(jnp.where(live, dist2, 1.0))
     normal = gap / dist[:, None]
-    r_i, r_j = particles.radius[i], particles.radius[j]
     overlap = jnp.where(live, r_i + r_j - dist, 0.0)
     lever_i = r_i - 0.5 * overlap
     lever_j = r_j - 0.5 * overlap
-    rolling = lever_i[:, None] * state.spin[i] + lever_j[:, None] * state.spin[j]
-    velocity = state.velocity[i] - state.velocity[j] - _cross(rolling, normal)
-    m_i, m_j = particles.mass[i], particles.mass[j]
+    rolling = lever_i[:, None] * w_i + lever_j[:, None] * w_j
+    velocity = v_i - v_j - _cross(rolling, normal)
     material = _pick(model.pair_material, particles.species[i], particles.species[j])
     history = state.pair_history.reshape(n * k, 3)[slot]
     f_normal, f_tangent, history = contact.hertz_history(
         overlap, normal, velocity, history, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j),
         material, model.dt)
-    force = jax.ops.segment_sum(f_normal + f_tangent, i, num_segments=n, indices_are_sorted=True)
-    torque = jax.ops.segment_sum(-lever_i[:, None] * _cross(normal, f_tangent), i, num_segments=n,
-                                 indices_are_sorted=True)
+    # On j the force is -F, at the lever arm lever_j along +normal: its torque is -lever_j n x Ft.
+    f_pair = f_normal + f_tangent
+    n_cross_t = _cross(normal, f_tangent)
+    force = (jax.ops.segment_sum(f_pair, i, num_segments=n, indices_are_sorted=True)
+             - jax.ops.segment_sum(f_pair, j, num_segments=n))
+    torque = -(jax.ops.segment_sum(lever_i[:, None] * n_cross_t, i, num_segments=n, indices_are_sorted=True)
+               + jax.ops.segment_sum(lever_j[:, None] * n_cross_t, j, num_segments=n))
     new_history = jnp.zeros((n * k, 3), history.dtype).at[jnp.where(live, slot, n * k)].set(history, mode="drop")
     return force, torque, new_history.reshape(n, k, 3), n_touching > capacity
 
 
 def wall_forces(state: State, particles: Particles, model: Model):
-    """Force, torque and new wall history (N, 2, 3) of the half-pipe and end-wall contacts."""
+    """Force, torque and new wall history (N, 2, 3) of the half-pipe and end-wall contacts.
+    The two walls are evaluated one after the other on (N, 3) arrays: summing (N, 2, 3) arrays
+    over the wall axis was the step's slowest operation on CPU."""
     flowing = state.status == FLOWING
-    radius = particles.radius
-    pipe = chute.pipe_contact(state.position, radius, model.pipe_radius, model.length)
-    end = chute.end_wall_contact(state.position, radius, model.pipe_radius)
-    overlap = jnp.stack([pipe[0], end[0]], axis=1)                 # (N, 2)
-    overlap = jnp.where(flowing[:, None], overlap, 0.0)
-    normal = jnp.stack([pipe[1], end[1]], axis=1)                  # (N, 2, 3), wall -> particle
-    lever = radius[:, None] - 0.5 * jnp.maximum(overlap, 0.0)
-    velocity = state.velocity[:, None, :] - _cross(lever[..., None] * state.spin[:, None, :], normal)
-    material = _pick(model.wall_material, particles.species[:, None])
-    f_normal, f_tangent, history = contact.hertz_history(
-        overlap, normal, velocity, state.wall_history, radius[:, None], particles.mass[:, None],
-        material, model.dt)
-    force = jnp.sum(f_normal + f_tangent, axis=1)
-    torque = jnp.sum(-lever[..., None] * _cross(normal, f_tangent), axis=1)
-    return force, torque, history
+    radius, spin = particles.radius, state.spin
+    material = _pick(model.wall_material, particles.species)
+    walls = (chute.pipe_contact(state.position, radius, model.pipe_radius, model.length),
+             chute.end_wall_contact(state.position, radius, model.pipe_radius))
+    force, torque, history = 0.0, 0.0, []
+    for wall, (overlap, normal) in enumerate(walls):                # normal: wall -> particle
+        overlap = jnp.where(flowing, overlap, 0.0)
+        lever = radius - 0.5 * jnp.maximum(overlap, 0.0)
+        velocity = state.velocity - _cross(lever[:, None] * spin, normal)
+        f_normal, f_tangent, xi = contact.hertz_history(
+            overlap, normal, velocity, state.wall_history[:, wall], radius, particles.mass, material, model.dt)
+        force = force + f_normal + f_tangent
+        torque = torque - lever[:, None] * _cross(normal, f_tangent)
+        history.append(xi)
+    return force, torque, jnp.stack(history, axis=1)
 
 
 def interact(state: State, particles: Particles, idx, gravity, model: Model, capacity: int) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
-    `capacity`: room for this many touching neighbour slots (twice the pair contacts)."""
+    `capacity`: room for this many touching pairs."""
     flowing = (state.status == FLOWING)[:, None]
     f_pair, t_pair, pair_history, overflow = pair_forces(state, particles, idx, model, capacity)
     f_wall, t_wall, wall_history = wall_forces(state, particles, model)
