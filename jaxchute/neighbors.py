@@ -3,7 +3,7 @@ that rides on them.
 
 The list holds every pair closer than `cutoff = 2 r_max + skin` once, in the row of one of its
 two particles; it stays valid while no particle that can still touch anything has moved more
-than skin / 2 since the last build. The rebuild decision is taken outside the list
+than skin / 2 since the last build, relative to their common shift (`needs_rebuild`). The rebuild decision is taken outside the list
 (`needs_rebuild`) so that a batch of cases can decide once for all of them (design.md, part 7).
 
 The lists are jax-md `NeighborList`s (Dense format, its overflow codes), built here by a sort
@@ -136,9 +136,22 @@ def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
 
 
 def needs_rebuild(position, reference, movable, grid: Grid):
-    """True once a movable particle has moved more than skin/2 since the list was built."""
-    moved = jnp.sum((position - grid.origin - reference) ** 2, axis=-1)
-    return jnp.any(movable & (moved > (grid.skin / 2) ** 2))
+    """True once a movable particle has moved more than skin/2 since the list was built,
+    relative to the movable particles' common shift.
+
+    The list stays valid while every pair's distance has changed by less than the skin, and
+    |d_i - d_j| <= |d_i - c| + |d_j - c| for the displacements d since the build and any vector c.
+    Here c is the midrange of the displacements (per component), so a chute flow that moves as
+    a whole rebuilds only when it shears or spreads by the skin, not whenever it has advanced
+    by half of it.
+    """
+    moved = position - grid.origin - reference
+    big = jnp.asarray(jnp.inf, moved.dtype)
+    low = jnp.min(jnp.where(movable[:, None], moved, big), axis=0)
+    high = jnp.max(jnp.where(movable[:, None], moved, -big), axis=0)
+    shift = jnp.where(jnp.any(movable), 0.5 * (low + high), 0.0)
+    apart = jnp.sum((moved - shift) ** 2, axis=-1)
+    return jnp.any(movable & (apart > (grid.skin / 2) ** 2))
 
 
 def compact(mask, capacity):

@@ -12,6 +12,7 @@ from jaxchute.insertion import make_inflow
 from jaxchute.state import FLOWING
 
 import jax.numpy as jnp
+from jax_md import partition
 
 # The same small float64 case as tests/test_run.py, so that one pytest session builds (and, once
 # an engine's compiled chunk is reused across inflows, compiles) its cached engine once.
@@ -135,13 +136,12 @@ def test_forced_overflow_gives_the_same_run(config):
 
 # ---------------------------------------------------------------------------- needs_rebuild
 
-def test_needs_rebuild_at_half_the_skin():
+def test_needs_rebuild_at_the_skin_apart():
     grid = neighbors.Grid(origin=np.array([-0.05, -0.05, -0.1]), size=np.array([0.1, 0.1, 0.5]),
                           cutoff=0.004, skin=0.001)
     start = np.array([[0.0, -0.01, 0.1], [0.01, 0.0, 0.2], [0.0, 0.05, 0.3]])
-    reference = jnp.asarray(start - grid.origin)         # jax-md keeps positions relative to the box
+    reference = jnp.asarray(start - grid.origin)         # lists keep positions relative to the box
     direction = np.array([1.0, -2.0, 2.0]) / 3.0          # a unit vector, not along an axis
-    half = grid.skin / 2
 
     def need(displacement, movable):
         position = jnp.asarray(start + displacement)
@@ -150,17 +150,91 @@ def test_needs_rebuild_at_half_the_skin():
     movable = np.array([True, True, False])
     still = np.zeros_like(start)
     assert not need(still, movable)
-    just_under, just_over, far = still.copy(), still.copy(), still.copy()
-    just_under[0] = 0.999 * half * direction
-    just_over[0] = 1.001 * half * direction
-    assert not need(just_under, movable)
-    assert need(just_over, movable)
+    # moving together, by many skins, changes no distance
+    assert not need(still + 7.3 * grid.skin * direction, movable)
+    # two movable particles: a rebuild once they have moved a skin apart (from any common shift)
+    for shift in (0.0, 5.0 * grid.skin):
+        just_under, just_over = still + shift * direction, still + shift * direction
+        just_under[0] += 0.999 * grid.skin * direction
+        just_over[0] += 1.001 * grid.skin * direction
+        assert not need(just_under, movable)
+        assert need(just_over, movable)
     # a parked (non-movable) particle may move anywhere: it touches nothing
+    far = still.copy()
     far[2] = [0.3, 0.2, -0.4]
     assert not need(far, movable)
-    assert not need(far + just_under, movable)
-    assert need(far + just_over, movable)
     assert need(far, np.array([True, True, True]))
+
+
+def _pairs_within(position, distance):
+    gap = np.linalg.norm(position[:, None] - position[None], axis=-1)
+    i, j = np.nonzero(np.triu(gap < distance, 1))
+    return set(zip(i.tolist(), j.tolist()))
+
+
+def _listed(idx, n):
+    """The pairs (i < j) of a list, and how many entries it has (a pair listed twice counts twice)."""
+    rows, cols = np.nonzero(idx < n)
+    pairs = [(min(i, idx[i, k]), max(i, idx[i, k])) for i, k in zip(rows, cols)]
+    return set(pairs), len(pairs)
+
+
+def _clustered(rng, grid, n):
+    """n positions in the grid, half of them packed in a small ball (crowded cells)."""
+    lo, size = grid.origin, grid.size
+    spread = lo + rng.random((n // 2, 3)) * size
+    ball = lo + size / 2 + rng.normal(size=(n - n // 2, 3)) * 1.5 * grid.cutoff
+    return np.concatenate([spread, np.clip(ball, lo, lo + size * (1 - 1e-9))])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_list_holds_every_pair_once_and_flags_overflow(seed):
+    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
+                          cutoff=0.004, skin=0.001)
+    fn = neighbors.neighbor_fn(grid)
+    rng = np.random.default_rng(seed)
+    position = _clustered(rng, grid, 400)
+    want = _pairs_within(position, grid.cutoff)
+    assert len(want) > 400
+    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 200)
+    assert not neighbors.overflowed(nbrs)
+    got, entries = _listed(np.asarray(nbrs.idx), len(position))
+    assert got == want and entries == len(want)       # every pair, and once only
+    # rebuilt on moved positions by update(), the list is that of the new positions
+    moved = np.clip(position + rng.normal(size=position.shape) * grid.skin, grid.origin,
+                    grid.origin + grid.size * (1 - 1e-9))
+    rebuilt = fn.update(jnp.asarray(moved) - grid.origin, nbrs)
+    assert _listed(np.asarray(rebuilt.idx), len(moved))[0] == _pairs_within(moved, grid.cutoff)
+    # too few slots per row, or too small a window over a row of cells: the overflow codes
+    occupancy = int(np.max(np.sum(np.asarray(nbrs.idx) < len(position), axis=1)))
+    short = neighbors.allocate(fn, grid, jnp.asarray(position), occupancy - 1, 200)
+    assert int(short.error.code) == partition.PEC.NEIGHBOR_LIST_OVERFLOW
+    narrow = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 3)
+    assert int(narrow.error.code) & partition.PEC.CELL_LIST_OVERFLOW
+    # the codes stay set through later updates, until a list is allocated anew
+    assert int(fn.update(jnp.asarray(position) - grid.origin, short).error.code) & partition.PEC.NEIGHBOR_LIST_OVERFLOW
+
+
+def test_list_stays_valid_until_a_rebuild_is_needed():
+    """Between rebuilds the list must hold every pair that can touch (closer than 2 r_max =
+    cutoff - skin): random common shifts plus random relative moves, checked against brute force."""
+    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
+                          cutoff=0.004, skin=0.001)
+    fn = neighbors.neighbor_fn(grid)
+    rng = np.random.default_rng(2)
+    position = _clustered(rng, grid, 300)
+    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 200)
+    listed = _listed(np.asarray(nbrs.idx), len(position))[0]
+    movable = jnp.ones(len(position), bool)
+    valid_cases = 0
+    for trial in range(40):
+        shift = rng.normal(size=3) * 3 * grid.skin
+        jitter = rng.normal(size=position.shape) * grid.skin * rng.uniform(0.05, 0.4)
+        moved = position + shift + jitter
+        if not bool(neighbors.needs_rebuild(jnp.asarray(moved), nbrs.reference_position, movable, grid)):
+            valid_cases += 1
+            assert _pairs_within(moved, grid.cutoff - grid.skin) <= listed
+    assert valid_cases >= 5    # the loop did test lists that were kept
 
 
 @pytest.mark.parametrize("density", [0.0, 0.05, 0.5, 1.0])
