@@ -3,8 +3,9 @@ that rides on them.
 
 The list holds every pair closer than `cutoff = 2 r_max + skin` once, in the row of one of its
 two particles; it stays valid while no particle that can still touch anything has moved more
-than skin / 2 since the last build, relative to their common shift (`needs_rebuild`). The rebuild decision is taken outside the list
-(`needs_rebuild`) so that a batch of cases can decide once for all of them (design.md, part 7).
+than skin / 2 since the last build, relative to their common shift. The rebuild decision
+(`needs_rebuild`) is taken outside the list so that a batch of cases can decide once for all
+of them (design.md, part 7).
 
 The lists are jax-md `NeighborList`s (Dense format, its overflow codes), built here by a sort
 over cells instead of jax-md's cell list: jax-md's build scans 27 cells of fixed capacity per
