@@ -210,20 +210,25 @@ class Engine:
         return state, nbrs
 
     def _chunk(self, state, nbrs, particles, angle_deg, last_step):
-        """records_per_chunk records of record_every steps; steps past `last_step` do nothing."""
+        """records_per_chunk records of record_every steps; no step goes past `last_step`."""
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
 
-        def one_step(carry, _):
-            return lax.cond(carry[0].step < last_step, lambda: self.step(*carry, particles, gravity),
-                            lambda: carry), None
-
         def one_record(carry, _):
-            carry, _ = lax.scan(one_step, carry, None, length=self.record_every)
+            carry = steps_until(lambda c: self.step(*c, particles, gravity), lambda c: c[0].step,
+                                carry, self.record_every, last_step)
             return carry, sample(carry[0], particles, len(self.config.species), self.model.dt,
                                  self.config.run.snapshot_every > 0)
 
         (state, nbrs), samples = lax.scan(one_record, (state, nbrs), None, length=self.records_per_chunk)
         return state, nbrs, samples
+
+
+def steps_until(step_fn, step_of, carry, n, last_step):
+    """`n` steps of `step_fn` on carry, or fewer if `step_of(carry)` reaches `last_step` first.
+    A `lax.while_loop`: a `lax.cond` per step around the step copied the whole carry (~12 % of
+    the step on CPU)."""
+    stop = jnp.minimum(step_of(carry) + n, last_step)
+    return lax.while_loop(lambda c: step_of(c) < stop, step_fn, carry)
 
 
 def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, interact_fn):

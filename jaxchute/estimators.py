@@ -192,10 +192,7 @@ def _make_tangent_chunk(engine, length):
             state, nbrs, _ = batch_step(damp_tangent(carry[0], keep), carry[1])
             return state, nbrs
 
-        def one(carry, _):
-            return lax.cond(carry[0].step[0] < last_step, step, lambda c: c, carry), None
-
-        return lax.scan(one, (state, nbrs), None, length=length)[0]
+        return eng.steps_until(step, lambda c: c[0].step[0], (state, nbrs), length, last_step)
 
     @jax.jit
     def tangent_chunk(angle, keep, state, nbrs, particles, last_step, d_state):

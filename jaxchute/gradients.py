@@ -94,7 +94,7 @@ def model_with(model: Model, params: Params) -> Model:
 
 
 def contact_capacity(engine: Engine, room=ROOM) -> int:
-    """Touching slots of a rollout's contact list: `room` times the engine's."""
+    """Touching pairs a rollout's contact list holds: `room` times the engine's."""
     return int(engine.contact_capacity * room)
 
 

@@ -77,7 +77,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     """Force (N, 3), torque (N, 3) and new history (N, K, 3) of the particle-particle contacts,
     and whether more than `capacity` pairs were touching.
 
-    Only a few of the K slots of a row touch at any time, so the touching slots are first
+    Only a few of the K slots of a row touch at any time, so the touching pairs are first
     gathered into a list of `capacity` contacts and the contact law runs on that list.
     A WAITING particle is an obstacle moving at the insertion velocity, as in LIGGGHTS's
     insert/stream: it pushes FLOWING particles and is not pushed (`interact` drops its force);

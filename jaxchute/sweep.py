@@ -102,12 +102,9 @@ def _make_batched_chunk(engine):
             state, nbrs, need = batch_step(state, nbrs)
             return state, nbrs, count + need.astype(jnp.int32)
 
-        def one_step(carry, _):
-            # every case has done the same number of steps: one scalar decision for the batch
-            return lax.cond(carry[0].step[0] < last_step, step, lambda c: c, carry), None
-
         def one_record(carry, _):
-            carry, _ = lax.scan(one_step, carry, None, length=engine.record_every)
+            # every case has done the same number of steps: one scalar decision for the batch
+            carry = eng.steps_until(step, lambda c: c[0].step[0], carry, engine.record_every, last_step)
             return carry, v_sample(carry[0], particles)
 
         (state, nbrs, batch_rebuilds), samples = lax.scan(

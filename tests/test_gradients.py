@@ -111,7 +111,8 @@ def test_the_scalars_are_what_they_say(case, derivatives):
 
 
 def test_a_list_without_room_raises_and_names_the_knob(case):
-    # room 0.01: one touching slot in the contact list (a pair fills two) instead of the engine's 150
-    f = gr.scalar_of_run(case["engine"], case["particles"], 200, lambda s, p: jnp.sum(s.velocity), room=0.01)
-    with pytest.raises(gr.OutOfRoom, match="contact list .* room larger than 0.01"):
+    # room 0.005: no room for a touching pair in the contact list instead of the engine's 150
+    assert gr.contact_capacity(case["engine"], 0.005) == 0
+    f = gr.scalar_of_run(case["engine"], case["particles"], 200, lambda s, p: jnp.sum(s.velocity), room=0.005)
+    with pytest.raises(gr.OutOfRoom, match="contact list .* room larger than 0.005"):
         gr.value(f)(case["params"], case["state"], case["nbrs"])
