@@ -1,40 +1,108 @@
-"""Where a step's time goes: times each part of the step on a flowing paper-size state.
+"""Where a step's time goes, on a flowing paper-size state.
 
-    python experiments/profile_step.py [--t-warm 0.3] [--precision float32] [--angle 30]
+    python experiments/profile_step.py [--t-warm 0.5] [--precision float32] [--angle 30] [--top 25]
 
-Runs the paper case to t_warm (a flowing bed), then times, each jitted alone and repeated:
-the whole step (no rebuild), advance, pair forces, wall forces, a neighbour rebuild with the
-history remap, and one chunk of steps. Prints ms per call and particle-steps per second.
+Runs the paper case to t_warm (a flowing bed), then, each inside one jitted `lax.fori_loop` (so
+that no dispatch from Python is counted): the step as a run takes it (rebuilding when it must),
+the step with no rebuild, a rebuild of the list with the history remap, and the list build
+alone. Then an op-level profile of the step: a `jax.profiler` trace of the loop, its XLA ops'
+time attributed to the jaxchute source line each comes from (the compiled program's stack
+frames), printed per op and per line. Also prints how many pairs and wall contacts touch, out of
+the list's entries and the contact lists' room.
 """
+from __future__ import annotations
+
 import argparse
-import dataclasses
+import collections
+import glob
+import gzip
+import json
+import re
+import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
-from jaxchute import neighbors, step as stepmod
+from jaxchute import chute, neighbors
 from jaxchute.config import load_config
+from jaxchute.engine import engine_for, run_case, step_with_rebuild
 from jaxchute.insertion import make_inflow
-from jaxchute.engine import engine_for, run_case
-from jaxchute import chute
+from jaxchute.state import FLOWING
+
+OUR_FILES = ("step.py", "contact.py", "chute.py", "neighbors.py", "engine.py")
 
 
-def timed(fn, *args, repeat=20):
-    out = fn(*args)
-    jax.block_until_ready(out)
-    t0 = time.perf_counter()
+def per_call_ms(body, carry, reps, repeat=3):
+    """Best of `repeat` timings of `reps` calls of body inside one jitted fori_loop, per call."""
+    f = jax.jit(lambda c: lax.fori_loop(0, reps, lambda i, c: body(c), c))
+    jax.block_until_ready(f(carry))
+    best = np.inf
     for _ in range(repeat):
-        out = fn(*args)
-    jax.block_until_ready(out)
-    return (time.perf_counter() - t0) / repeat * 1e3
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(carry))
+        best = min(best, time.perf_counter() - t0)
+    return best / reps * 1e3
+
+
+def _frames(hlo_text):
+    """stack_frame_id -> [(file, function, line), ...] innermost first, from a compiled module's text."""
+    def section(name):
+        return re.search(rf"\n{name}\n(.*?)\n\n", hlo_text, re.S).group(1).splitlines()
+    files = {int(x.split()[0]): x.split(None, 1)[1].strip('"').split("/")[-1] for x in section("FileNames")}
+    funcs = {int(x.split()[0]): x.split(None, 1)[1].strip('"') for x in section("FunctionNames")}
+    locations, frames = {}, {}
+    for x in section("FileLocations"):
+        m = re.match(r"(\d+) \{file_name_id=(\d+) function_name_id=(\d+) line=(\d+)", x)
+        locations[int(m[1])] = (files[int(m[2])], funcs[int(m[3])], int(m[4]))
+    for x in section("StackFrames"):
+        m = re.match(r"(\d+) \{file_location_id=(\d+)(?: parent_frame_id=(\d+))?", x)
+        frames[int(m[1])] = (int(m[2]), int(m[3]) if m[3] else 0)
+
+    def chain(frame):
+        out = []
+        while frame in frames:
+            location, parent = frames[frame]
+            out.append(locations[location])
+            if parent == frame:
+                break
+            frame = parent
+        return [x for x in out if x[0] in OUR_FILES]
+    return chain
+
+
+def op_profile(fn, carry, reps):
+    """(total us, [(us, op, source)], {source line: us}) per call of fn, from a profiler trace."""
+    loop = jax.jit(lambda c: lax.fori_loop(0, reps, lambda i, c: fn(c), c)).lower(carry).compile()
+    text = loop.as_text()
+    chain = _frames(text)
+    frame_of = {m[1]: int(m[2]) for m in re.finditer(r"\n\s*(?:ROOT )?%?([\w.\-]+) = .*?stack_frame_id=(\d+)", text)}
+    jax.block_until_ready(loop(carry))
+    with tempfile.TemporaryDirectory() as trace_dir:
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            jax.block_until_ready(loop(carry))
+        events = json.load(gzip.open(glob.glob(f"{trace_dir}/**/*.json.gz", recursive=True)[0]))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    spent = collections.Counter()
+    for e in events:
+        if e.get("ph") == "X" and e["name"] in frame_of:
+            spent[e["name"]] += e.get("dur", 0) / reps
+    ops, lines = [], collections.Counter()
+    for op, us in spent.most_common():
+        where = chain(frame_of[op])
+        ops.append((us, op, " < ".join(f"{f}:{n} {fn_}" for f, fn_, n in where[:2]) or "(jax internals)"))
+        lines[f"{where[0][0]}:{where[0][2]} {where[0][1]}" if where else "(jax internals)"] += us
+    return sum(spent.values()), ops, lines
 
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--t-warm", type=float, default=0.3)
+    p.add_argument("--t-warm", type=float, default=0.5)
     p.add_argument("--precision", default="float32")
     p.add_argument("--angle", type=float, default=30.0)
+    p.add_argument("--top", type=int, default=25)
     p.add_argument("--set", action="append", default=[])
     a = p.parse_args()
     cfg = load_config(None, [f'run.precision="{a.precision}"', f"run.t_end={a.t_warm}"] + a.set)
@@ -43,36 +111,48 @@ def main():
     t0 = time.perf_counter()
     state, particles, series, info = run_case(engine, inflow, a.angle)
     wall = time.perf_counter() - t0
-    n_steps = int(state.step)
-    print(f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile) = {n_steps / wall:.0f} steps/s, "
-          f"{n_steps * engine.n / wall:.3g} particle-steps/s; rebuilds {int(state.n_rebuilds)} "
-          f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps), capacity {info['capacity']}, "
-          f"in chute {int(series['n_in_chute'][-1])}")
-    _, _, nbrs = engine.init(inflow)
+    n_steps, n = int(state.step), engine.n
+    print(f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
+          f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {info['capacity']}, "
+          f"contact lists {engine.contact_capacity}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}")
     nbrs = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, *info["capacity"])
-    g = chute.gravity(np.asarray(a.angle, engine.dtype))
-    m = engine.model
-    f_step = jax.jit(lambda s, nb: engine.step(s, nb, particles, g))
-    f_adv = jax.jit(lambda s: stepmod.advance(s, particles, m))
-    f_pair = jax.jit(lambda s, idx: stepmod.pair_forces(s, particles, idx, m, engine.contact_capacity))
-    f_wall = jax.jit(lambda s: stepmod.wall_forces(s, particles, m))
-    f_inter = jax.jit(lambda s, idx: stepmod.interact(s, particles, idx, g, m, engine.contact_capacity))
-    f_reb = jax.jit(lambda nb, s: neighbors.rebuild(engine.neighbor_fn.update, nb, s.pair_history, s.position, engine.grid))
-    f_needs = jax.jit(lambda s, nb: neighbors.needs_rebuild(s.position, nb.reference_position, s.status <= 1, engine.grid))
-    rows = [("full step (no rebuild)", timed(f_step, state, nbrs)),
-            ("advance", timed(f_adv, state)),
-            ("needs_rebuild", timed(f_needs, state, nbrs)),
-            ("interact", timed(f_inter, state, nbrs.idx)),
-            ("  pair forces", timed(f_pair, state, nbrs.idx)),
-            ("  wall forces", timed(f_wall, state)),
-            ("rebuild + history remap", timed(f_reb, nbrs, state))]
-    t_chunk = timed(engine.chunk, state, nbrs, particles, a.angle, 10**9, repeat=2)
-    steps = engine.records_per_chunk * engine.record_every
-    rows.append((f"chunk of {steps} steps, per step", t_chunk / steps))
-    n = engine.n
-    print(f"N = {n}, K = {nbrs.idx.shape[1]}, cell capacity {nbrs.cell_list_capacity}, {a.precision}")
+    state = state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, nbrs.idx))
+    gravity = chute.gravity(np.asarray(a.angle, engine.dtype))
+    advance, needs_rebuild, rebuild, interact = engine.step_parts(particles, gravity)
+
+    position = np.asarray(state.position, float)
+    radius = np.asarray(particles.radius, float)
+    flowing = np.asarray(state.status) == FLOWING
+    gap = np.linalg.norm(position[:, None] - position[None], axis=-1)
+    touching = np.triu(gap < radius[:, None] + radius[None], 1) & flowing[:, None] & flowing[None]
+    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > engine.model.pipe_radius - radius)
+    print(f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
+          f"(room {engine.contact_capacity} each); list entries {int(jnp.sum(nbrs.idx < n))} in {nbrs.idx.shape}")
+
+    def full_step(carry):
+        return engine.step(*carry, particles, gravity)
+
+    def step_no_rebuild(carry):
+        s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.zeros((), bool), rebuild, interact)
+        return s, nb
+
+    position_rel = state.position - engine.grid.origin
+    rows = [("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), 1000)),
+            ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), 1000)),
+            ("rebuild + history remap", per_call_ms(
+                lambda c: rebuild(state.set(pair_history=c[1]), c[0]), (nbrs, state.pair_history), 50)),
+            ("  list build alone", per_call_ms(lambda nb: engine.neighbor_fn.update(position_rel, nb), nbrs, 50))]
+    print(f"N = {n}, {a.precision}")
     for name, ms in rows:
         print(f"{name:32s} {ms:8.3f} ms   {n / ms * 1e3:10.3g} particle-steps/s")
+
+    total, ops, lines = op_profile(full_step, (state, nbrs), 500)
+    print(f"\nop-level profile of the step (jax.profiler trace; {total:.0f} us per step in XLA ops)")
+    for us, op, where in ops[:a.top]:
+        print(f"{us:8.1f} us  {op[:30]:30s} {where}")
+    print("\nby source line (innermost jaxchute frame of each op)")
+    for where, us in lines.most_common(a.top):
+        print(f"{us:8.1f} us  {100 * us / total:5.1f} %  {where}")
 
 
 if __name__ == "__main__":

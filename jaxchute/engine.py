@@ -35,7 +35,7 @@ STEPS_PER_CHUNK = 2000      # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radius
 PARKING_SPACING = 1.05      # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5                # capacity factor after an overflow
-CONTACTS_PER_PARTICLE = 1   # initial room in the contact list (pairs); it grows on overflow (a dense bed needs ~2.5)
+CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on the half-pipe), grown on overflow
 
 
 class SimulationFault(RuntimeError):
@@ -130,7 +130,7 @@ class Engine:
         self.neighbor_fn = neighbors.neighbor_fn(self.grid)
         radii = np.array([s.diameter / 2 for s in config.species])
         self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
-        self.contact_capacity = CONTACTS_PER_PARTICLE * self.n
+        self.contact_capacity = math.ceil(CONTACTS_PER_PARTICLE * self.n)
         self.record_every = config.run.record_every
         self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
         self.chunk = jax.jit(self._chunk)

@@ -96,7 +96,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
 
     slot, n_touching = compact(touching, capacity)
     live = slot < n * k
-    slot = jnp.where(live, slot, 0)
+    slot = jnp.where(live, slot, n * k - 1)                        # padding: the last row, so i stays sorted
     i, j = slot // k, partner.ravel()[slot]
     table = jnp.concatenate([state.position, state.velocity, state.spin,
                              particles.radius[:, None], particles.mass[:, None]], axis=1)
@@ -128,34 +128,56 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     return force, torque, new_history.reshape(n, k, 3), n_touching > capacity
 
 
-def wall_forces(state: State, particles: Particles, model: Model):
-    """Force, torque and new wall history (N, 2, 3) of the half-pipe and end-wall contacts.
-    The two walls are evaluated one after the other on (N, 3) arrays: summing (N, 2, 3) arrays
-    over the wall axis was the step's slowest operation on CPU."""
+def wall_forces(state: State, particles: Particles, model: Model, capacity: int):
+    """Force, torque and new wall history (N, 2, 3) of the half-pipe and end-wall contacts, and
+    whether more than `capacity` particles touched the half-pipe.
+
+    Few particles touch a wall at a time (81 of 2000 in the paper case's flow at 30 degrees), so
+    the particles touching the half-pipe are gathered into a list of `capacity` contacts, as the
+    pairs are. The end wall z = 0 is evaluated only in steps where a flowing particle is within
+    its radius of it (in a batch of cases, jax turns the `lax.cond` into both branches).
+    """
+    n = state.position.shape[0]
     flowing = state.status == FLOWING
-    radius, spin = particles.radius, state.spin
-    material = _pick(model.wall_material, particles.species)
-    walls = (chute.pipe_contact(state.position, radius, model.pipe_radius, model.length),
-             chute.end_wall_contact(state.position, radius, model.pipe_radius))
-    force, torque, history = 0.0, 0.0, []
-    for wall, (overlap, normal) in enumerate(walls):                # normal: wall -> particle
-        overlap = jnp.where(flowing, overlap, 0.0)
-        lever = radius - 0.5 * jnp.maximum(overlap, 0.0)
-        velocity = state.velocity - _cross(lever[:, None] * spin, normal)
+    radius = particles.radius
+
+    def one_wall(overlap, normal, history, who):
+        """The law on the contacts of particles `who` (normal: wall -> particle)."""
+        r, spin = radius[who], state.spin[who]
+        lever = r - 0.5 * jnp.maximum(overlap, 0.0)
+        velocity = state.velocity[who] - _cross(lever[:, None] * spin, normal)
         f_normal, f_tangent, xi = contact.hertz_history(
-            overlap, normal, velocity, state.wall_history[:, wall], radius, particles.mass, material, model.dt)
-        force = force + f_normal + f_tangent
-        torque = torque - lever[:, None] * _cross(normal, f_tangent)
-        history.append(xi)
-    return force, torque, jnp.stack(history, axis=1)
+            overlap, normal, velocity, history, r, particles.mass[who],
+            _pick(model.wall_material, particles.species[who]), model.dt)
+        return f_normal + f_tangent, -lever[:, None] * _cross(normal, f_tangent), xi
+
+    overlap, normal = chute.pipe_contact(state.position, radius, model.pipe_radius, model.length)
+    touching = flowing & (overlap > 0)
+    who, n_touching = compact(touching[:, None], capacity)         # (capacity,) particle indices
+    live = who < n
+    who = jnp.where(live, who, n - 1)                              # padding last: who stays sorted
+    force, torque, xi = one_wall(jnp.where(live, overlap[who], 0.0), normal[who],
+                                 state.wall_history[who, 0], who)
+    pipe = (jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
+            jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
+            jnp.zeros((n, 3), xi.dtype).at[jnp.where(live, who, n)].set(xi, mode="drop"))
+
+    def end_wall():
+        overlap, normal = chute.end_wall_contact(state.position, radius, model.pipe_radius)
+        return one_wall(jnp.where(flowing, overlap, 0.0), normal, state.wall_history[:, 1], jnp.arange(n))
+
+    near_end = jnp.any(flowing & (state.position[:, 2] < radius))
+    end = jax.lax.cond(near_end, end_wall, lambda: (jnp.zeros_like(state.position),) * 3)  # no contact, no history
+    return (pipe[0] + end[0], pipe[1] + end[1], jnp.stack([pipe[2], end[2]], axis=1),
+            n_touching > capacity)
 
 
 def interact(state: State, particles: Particles, idx, gravity, model: Model, capacity: int) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
-    `capacity`: room for this many touching pairs."""
+    `capacity`: room for this many touching pairs, and as many particles touching the half-pipe."""
     flowing = (state.status == FLOWING)[:, None]
     f_pair, t_pair, pair_history, overflow = pair_forces(state, particles, idx, model, capacity)
-    f_wall, t_wall, wall_history = wall_forces(state, particles, model)
+    f_wall, t_wall, wall_history, wall_overflow = wall_forces(state, particles, model, capacity)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt
@@ -169,7 +191,7 @@ def interact(state: State, particles: Particles, idx, gravity, model: Model, cap
     return state.set(
         velocity=velocity, spin=spin, force=force, torque=torque,
         pair_history=pair_history, wall_history=wall_history,
-        contact_overflow=state.contact_overflow | overflow,
+        contact_overflow=state.contact_overflow | overflow | wall_overflow,
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad
