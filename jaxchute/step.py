@@ -86,10 +86,10 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     n, k = idx.shape
     # 1 waiting, 2 flowing, 0 gone: a pair interacts where the product is at least 2
     kind = jnp.where(state.status == WAITING, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
-    table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
+    reach_table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
     valid = idx < n
     partner = jnp.where(valid, idx, 0)
-    other = jax.lax.optimization_barrier(table[partner])          # (N, K, 5): one gather of rows
+    other = jax.lax.optimization_barrier(reach_table[partner])    # (N, K, 5): one gather of rows
     dist2 = sum((state.position[:, None, a] - other[..., a]) ** 2 for a in range(3))  # by component: faster on CPU
     reach = particles.radius[:, None] + other[..., 3]
     touching = valid & (kind[:, None] * other[..., 4] >= 2.0) & (dist2 < reach**2)
@@ -98,9 +98,9 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     live = slot < n * k
     slot = jnp.where(live, slot, n * k - 1)                        # padding: the last row, so i stays sorted
     i, j = slot // k, partner.ravel()[slot]
-    table = jnp.concatenate([state.position, state.velocity, state.spin,
-                             particles.radius[:, None], particles.mass[:, None]], axis=1)
-    t_i, t_j = jax.lax.optimization_barrier((table[i], table[j]))   # one gather of rows per side
+    body_table = jnp.concatenate([state.position, state.velocity, state.spin,
+                                  particles.radius[:, None], particles.mass[:, None]], axis=1)
+    t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))   # one gather of rows per side
     p_i, v_i, w_i, r_i, m_i = t_i[:, 0:3], t_i[:, 3:6], t_i[:, 6:9], t_i[:, 9], t_i[:, 10]
     p_j, v_j, w_j, r_j, m_j = t_j[:, 0:3], t_j[:, 3:6], t_j[:, 6:9], t_j[:, 9], t_j[:, 10]
     gap = p_i - p_j                    # from j to i
