@@ -174,8 +174,8 @@ class Engine:
 
     def grow_lists(self, overflowed_nbrs, factor=GROWTH):
         """New list sizes with more room where `overflowed_nbrs` ran out (slots per row, or
-        places per cell; a batch of lists counts as one); the engine keeps them for its later
-        runs. Returns (slots per row, places per cell). For overflow recovery."""
+        places in a row of cells; a batch of lists counts as one); the engine keeps them for its later
+        runs. Returns (slots per row, places in a row of cells). For overflow recovery."""
         k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
         code = int(np.bitwise_or.reduce(np.ravel(jax.device_get(overflowed_nbrs.error.code))))
         if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
@@ -282,15 +282,17 @@ def snapshot_frames(snapshot, steps, every, particles, dt):
 
 def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
     """Run one case to the end (or t_end, or a fault); returns (final state, particles, series,
-    info); info["snapshots"] holds the particle snapshots (`snapshot_frames`) when asked for."""
+    info); info["snapshots"] holds the particle snapshots (`snapshot_frames`) when asked for, and
+    info["chunks"] each kept chunk's last step, wall seconds and rebuilds so far."""
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
     particles, state, nbrs = engine.init(inflow)
-    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": []}
+    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": [], "chunks": []}
     bar = _progress(progress, n_steps, label)
     t0 = time.perf_counter()
     try:
         while int(state.step) < n_steps:
+            t_chunk = time.perf_counter()
             state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg, n_steps)
             if neighbors.overflowed(nbrs_new):
                 info["n_overflows"] += 1
@@ -307,6 +309,8 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
                 info["fault"] = _fault_message(state_new, state, cfg.run.dt, engine.model.max_speed)
                 break  # keep the state and records of the last good chunk boundary
             fresh = np.diff(np.concatenate([[int(state.step)], samples["step"]])) > 0  # none past the end
+            info["chunks"].append({"step": int(state_new.step), "wall_s": time.perf_counter() - t_chunk,
+                                   "n_rebuilds": int(state_new.n_rebuilds)})
             state, nbrs = state_new, nbrs_new
             snapshot = samples.pop("snapshot", None)
             if snapshot is not None:

@@ -42,6 +42,22 @@ class Grid(NamedTuple):
     skin: float
 
 
+def _cells(grid: Grid):
+    """(cells per side (3,), cell sides (3,) m): the most cells whose every side is >= cutoff."""
+    dims = np.maximum(np.floor(np.asarray(grid.size) / grid.cutoff).astype(np.int64), 1)
+    return dims, np.asarray(grid.size) / dims
+
+
+def _running_count(mask, axis):
+    """Inclusive prefix count of mask along `axis`, unrolled over that (short) axis: XLA's CPU
+    cumsum is several times slower."""
+    count = mask.astype(jnp.int32)
+    total = [jnp.take(count, 0, axis=axis)]
+    for i in range(1, mask.shape[axis]):
+        total.append(total[-1] + jnp.take(count, i, axis=axis))
+    return jnp.stack(total, axis=axis)
+
+
 def neighbor_fn(grid: Grid):
     """(allocate, update) of each-pair-once Dense lists for positions given relative to
     grid.origin (m): `allocate(position, max_neighbors, row_capacity)`, `update(position, nbrs)`.
@@ -51,8 +67,7 @@ def neighbor_fn(grid: Grid):
     running out of either sets jax-md's NEIGHBOR_LIST_OVERFLOW or CELL_LIST_OVERFLOW code, which
     stays set until the list is allocated anew.
     """
-    dims = np.maximum(np.floor(np.asarray(grid.size) / grid.cutoff).astype(np.int64), 1)
-    cell = np.asarray(grid.size) / dims                             # every side >= cutoff
+    dims, cell = _cells(grid)
     nx, ny, nz = (int(d) + 2 for d in dims)                         # one empty cell around the box
     n_cells = nx * ny * nz
     offsets = np.array([(dz * ny + dy) * nx for dz, dy in HALF_SHELL])
@@ -88,11 +103,7 @@ def neighbor_fn(grid: Grid):
         near = inside & (dist2 < cutoff2)
         # left-pack each particle's near candidates: prefix counts along the window of each of
         # the 5 rows (W steps), then across the rows (5 steps)
-        count = near.astype(jnp.int32)
-        within = [count[0]]
-        for column in range(1, w):
-            within.append(within[-1] + count[column])
-        within = jnp.stack(within)                                  # (W, N, 5)
+        within = _running_count(near, axis=0)                       # (W, N, 5)
         per_row = within[-1]
         before = jnp.concatenate([jnp.zeros((n, 1), jnp.int32), jnp.cumsum(per_row, axis=1)[:, :-1]], axis=1)
         occupancy = before[:, -1] + per_row[:, -1]
@@ -131,8 +142,7 @@ def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
     an engine keeps what it learned for its next runs."""
     sphere = 4.0 / 3.0 * np.pi * smallest_radius**3
     neighbours = 0.5 * solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
-    cell = np.asarray(grid.size) / np.maximum(np.floor(np.asarray(grid.size) / grid.cutoff), 1)
-    per_row = solid_fraction * 3 * float(np.prod(cell)) / sphere
+    per_row = solid_fraction * 3 * float(np.prod(_cells(grid)[1])) / sphere
     return int(np.ceil(neighbours)), int(np.ceil(per_row)) + 2
 
 
@@ -163,11 +173,7 @@ def compact(mask, capacity):
     the (short) rows is unrolled, only the (N,) row totals go through cumsum.
     """
     n, k = mask.shape
-    count = mask.astype(jnp.int32)
-    within = [count[:, 0]]
-    for column in range(1, k):
-        within.append(within[-1] + count[:, column])
-    within = jnp.stack(within, axis=1)                              # inclusive prefix per row
+    within = _running_count(mask, axis=1)                           # inclusive prefix per row
     row_total = within[:, -1]
     row_start = jnp.cumsum(row_total) - row_total
     place = jnp.where(mask, row_start[:, None] + within - 1, capacity)
@@ -204,5 +210,5 @@ def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
 
 
 def overflowed(nbrs):
-    """True if the list or its cell list ran out of room since it was allocated."""
+    """True if the list ran out of slots per row, or of room in a row of cells, since it was allocated."""
     return jax.device_get(nbrs.did_buffer_overflow)
