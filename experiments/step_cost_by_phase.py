@@ -33,7 +33,9 @@ def main():
         print(f"t = {chunk['step'] * cfg.run.dt:.2f} s  {chunk['wall_s'] * 1e3 / (chunk['step'] - step):.3f} ms/step  "
               f"rebuilds {chunk['n_rebuilds'] - rebuilds:3d}  waiting {waiting:4d}  flowing {flowing:4d}", flush=True)
         step, rebuilds = chunk["step"], chunk["n_rebuilds"]
-    print(f"total {info['wall_time_s']:.1f} s, {info['n_overflows']} overflow reruns (not listed)")
+    print(f"total {info['wall_time_s']:.1f} s, {info['n_overflows']} overflow reruns and "
+          f"{info['n_reach_reruns']} reach reruns (not listed); compiled subset sizes "
+          f"{sorted({key[0] for key in engine.compiled})}")
 
 
 if __name__ == "__main__":

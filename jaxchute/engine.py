@@ -2,29 +2,49 @@
 
     engine = Engine(config)                        # static: compiled once per case shape
     particles, state, nbrs = engine.init(inflow)   # per seed
-    state, nbrs, samples = engine.chunk(state, nbrs, particles, angle_deg, last_step)
+    state, nbrs, part_nbrs, reached, samples = engine.chunk(state, nbrs, particles, angle_deg, last_step)
 
-Each chunk is a `lax.scan` of `record_every`-step scans that ends with one series sample per
-record; Python only sees the chunk boundaries (to check overflow and faults, show progress and
-stop once every particle has left).
+Each chunk runs on the particles in play (in_play.py), gathered with their rows of the list
+into the smallest of a few compiled sizes; a `lax.scan` of `record_every`-step loops ends with
+one series sample per record, and the subset is put back. Python only sees the chunk boundaries
+(to choose the subset, check overflow and faults, show progress and stop once every particle
+has left).
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
 import math
+import os
 import sys
 import time
+from pathlib import Path
+
 import jax
 
 jax.config.update("jax_enable_x64", True)  # float64 on request; float32 arrays stay float32
+
+
+def _keep_compiled_programs():
+    """Keep compiled programs on disk (JAX's persistent compilation cache), so that a later
+    process loads a chunk instead of compiling it again (4.5 s to compile one chunk of the
+    paper case on this 2-core CPU, 0.9 s to load it; a run compiles one per subset size).
+    The folder is $JAXCHUTE_CACHE_DIR (set it empty to turn this off), by default
+    ~/.cache/jaxchute/xla; a cache set through JAX's own JAX_COMPILATION_CACHE_DIR is kept."""
+    folder = os.environ.get("JAXCHUTE_CACHE_DIR", str(Path.home() / ".cache" / "jaxchute" / "xla"))
+    if folder and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", folder)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+_keep_compiled_programs()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jax import lax  # noqa: E402
 from jax_md import partition  # noqa: E402
 
-from jaxchute import chute, contact, neighbors, observables  # noqa: E402
+from jaxchute import chute, contact, in_play, neighbors, observables  # noqa: E402
 from jaxchute.config import Optimise, config_to_toml  # noqa: E402
 from jaxchute.results import Results  # noqa: E402
 from jaxchute.insertion import make_inflow  # noqa: E402
@@ -130,15 +150,24 @@ class Engine:
         self.neighbor_fn = neighbors.neighbor_fn(self.grid)
         radii = np.array([s.diameter / 2 for s in config.species])
         self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
-        self.contact_capacity = math.ceil(CONTACTS_PER_PARTICLE * self.n)
+        self.contacts_per_particle = CONTACTS_PER_PARTICLE
         self.record_every = config.run.record_every
         self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
-        self.chunk = jax.jit(self._chunk)
+        self.face_z = config.chute.insertion_z
+        self.compiled = {}          # (subset size, contact room, list sizes) -> jitted chunk
+
+    def contact_room(self, n_held):
+        """Room of the contact lists of a step holding `n_held` particles."""
+        return math.ceil(self.contacts_per_particle * n_held)
+
+    @property
+    def contact_capacity(self):
+        """Room of the contact lists of a step holding every particle."""
+        return self.contact_room(self.n)
 
     def grow_contacts(self, factor=GROWTH):
-        """More room in the contact list (a new compiled chunk): for overflow recovery."""
-        self.contact_capacity = int(self.contact_capacity * factor) + 1
-        self.chunk = jax.jit(self._chunk)
+        """More room in the contact lists (new compiled chunks): for overflow recovery."""
+        self.contacts_per_particle = (self.contact_capacity * factor + 1) / self.n
 
     def particles(self, inflow) -> Particles:
         cfg, dt = self.config, self.config.run.dt
@@ -185,21 +214,23 @@ class Engine:
         self.capacity = (k, cells)
         return self.capacity
 
-    def reallocate(self, state, overflowed_nbrs, factor=GROWTH):
-        """A list built on `state` with the sizes of `grow_lists`: for overflow recovery."""
-        return neighbors.allocate(self.neighbor_fn, self.grid, state.position, *self.grow_lists(overflowed_nbrs, factor))
-
-    def step_parts(self, particles, gravity, model=None, contact_capacity=None):
+    def step_parts(self, particles, gravity, model=None, contact_capacity=None, play=None):
         """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
         of one case, for `step_with_rebuild` (a batch vmaps them); `model` and `contact_capacity`
-        default to the engine's (gradients.py passes materials traced from parameters)."""
+        default to the engine's (gradients.py passes materials traced from parameters); `play`
+        (N,) marks the particles in play (in_play.py; default all): only those count for a rebuild."""
         model = self.model if model is None else model
         capacity = self.contact_capacity if contact_capacity is None else contact_capacity
         grid = self.grid
+
+        def movable(state):
+            moving = state.status <= FLOWING
+            return moving if play is None else moving & (play | (state.status == FLOWING))
+
         return (
             lambda state: advance(state, particles, model),
             lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position,
-                                                       state.status <= FLOWING, grid),
+                                                       movable(state), grid),
             lambda state, nbrs: neighbors.rebuild(self.neighbor_fn.update, nbrs, state.pair_history,
                                                   state.position, grid, capacity),
             lambda state, nbrs: interact(state, particles, nbrs.idx, gravity, model, capacity))
@@ -209,18 +240,52 @@ class Engine:
         state, nbrs, _ = step_with_rebuild(state, nbrs, *self.step_parts(particles, gravity))
         return state, nbrs
 
-    def _chunk(self, state, nbrs, particles, angle_deg, last_step):
-        """records_per_chunk records of record_every steps; no step goes past `last_step`."""
+    def subsets(self, state, particles, horizon, everyone=False):
+        """The `in_play.Subset`s of a chunk of `horizon` s from `state` and `particles`, batched
+        along a leading axis (host work on the (C, N) arrays)."""
+        status, position, velocity, radius = jax.device_get((state.status, state.position, state.velocity,
+                                                             particles.radius))
+        return in_play.subsets(status, position[..., 2], velocity[..., 2], radius, horizon, self.face_z, everyone)
+
+    def chunk(self, state, nbrs, particles, angle_deg, last_step, everyone=False):
+        """Up to records_per_chunk records of record_every steps (none past `last_step`) on the
+        particles in play (`everyone`: every waiting particle in play); `nbrs` is the list of
+        the whole state. Returns the whole state and its list, the subset's list (for its
+        overflow codes), whether a particle out of play came within reach (`in_play.reached`:
+        rerun with `everyone`) and the samples."""
+        steps = min(self.records_per_chunk * self.record_every, int(last_step) - int(state.step))
+        batch = self.subsets(*jax.tree_util.tree_map(lambda x: x[None], (state, particles)), steps * self.model.dt,
+                             everyone)
+        subset = in_play.Subset(*(field[0] for field in batch))
+        return self.compiled_chunk(len(subset.index))(state, nbrs, particles, subset, angle_deg, last_step)
+
+    def compiled_chunk(self, size):
+        """The jitted chunk on subsets of `size` particles (one compilation per size, contact
+        room and list sizes)."""
+        key = (size, self.contact_room(size), self.capacity)
+        if key not in self.compiled:
+            self.compiled[key] = jax.jit(functools.partial(self._chunk, contact_room=key[1]))
+        return self.compiled[key]
+
+    def _chunk(self, state, nbrs, particles, subset, angle_deg, last_step, contact_room):
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
+        part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, subset.index, *self.capacity)
+        parts = self.step_parts(part_particles, gravity, contact_capacity=contact_room, play=subset.in_play)
+
+        def step(carry):
+            part, part_nbrs, reached = carry
+            part, part_nbrs, _ = step_with_rebuild(part, part_nbrs, *parts)
+            return part, part_nbrs, reached | in_play.reached(part, part_particles, subset.limit)
 
         def one_record(carry, _):
-            carry = steps_until(lambda c: self.step(*c, particles, gravity), lambda c: c[0].step,
-                                carry, self.record_every, last_step)
-            return carry, sample(carry[0], particles, len(self.config.species), self.model.dt,
-                                 self.config.run.snapshot_every > 0)
+            carry = steps_until(step, lambda c: c[0].step, carry, self.record_every, last_step)
+            return carry, sample(carry[0], part_particles, len(self.config.species), self.model.dt,
+                                 self.config.run.snapshot_every > 0, subset)
 
-        (state, nbrs), samples = lax.scan(one_record, (state, nbrs), None, length=self.records_per_chunk)
-        return state, nbrs, samples
+        (part, part_nbrs, reached), samples = lax.scan(one_record, (part, part_nbrs, jnp.zeros((), bool)), None,
+                                                       length=self.records_per_chunk)
+        state, nbrs = in_play.scatter(state, part, part_nbrs, subset.index, subset.in_play, self.model.dt)
+        return state, nbrs, part_nbrs, reached, samples
 
 
 def steps_until(step_fn, step_of, carry, n, last_step):
@@ -241,25 +306,29 @@ def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, int
     return interact_fn(state, nbrs), nbrs, need
 
 
-def sample(state: State, particles: Particles, n_species, dt, snapshot=False):
+def sample(state: State, particles: Particles, n_species, dt, snapshot=False, subset=None):
     """One series sample: time, counts, mean velocity of the particles in the chute (total and per
     species; NaN where none); with `snapshot`, also every particle's status, position (m),
-    velocity (m/s) and spin (rad/s) under "snapshot" (`snapshot_frames` keeps those asked for)."""
+    velocity (m/s) and spin (rad/s) under "snapshot" (`snapshot_frames` keeps those asked for).
+    On a chunk's `subset` (in_play.Subset) the counts include the particles not held, and the
+    snapshot their indices `id`."""
     flowing = state.status == FLOWING
     by_species = (particles.species[:, None] == jnp.arange(n_species)[None, :]) & flowing[:, None]
     count = jnp.sum(by_species, axis=0)
     v_sum = jnp.einsum("ns,nd->sd", by_species.astype(state.velocity.dtype), state.velocity)
     n_flowing = jnp.sum(flowing)
     total = jnp.sum(jnp.where(flowing[:, None], state.velocity, 0.0), axis=0)
+    ids = jnp.arange(state.status.shape[0], dtype=jnp.int32) if subset is None else subset.index
+    outside = jnp.zeros(4, jnp.int32) if subset is None else jnp.asarray(subset.outside, jnp.int32)
     extra = ({"snapshot": {"status": state.status, "position": state.position, "velocity": state.velocity,
-                           "spin": state.spin}} if snapshot else {})
+                           "spin": state.spin, "id": ids}} if snapshot else {})
     return extra | {
         "time": state.step * dt,
         "step": state.step,
         "n_in_chute": n_flowing,
-        "n_inserted": jnp.sum(state.status != WAITING),
-        "n_exited": jnp.sum(state.status == EXITED),
-        "n_lost": jnp.sum(state.status == LOST),
+        "n_inserted": jnp.sum(state.status != WAITING) + outside[1] + outside[2] + outside[3],
+        "n_exited": jnp.sum(state.status == EXITED) + outside[2],
+        "n_lost": jnp.sum(state.status == LOST) + outside[3],
         "velocity_mean": jnp.where(n_flowing > 0, total / jnp.maximum(n_flowing, 1), jnp.nan),
         "velocity_mean_by_species": jnp.where(count[:, None] > 0, v_sum / jnp.maximum(count, 1)[:, None], jnp.nan),
     }
@@ -268,15 +337,17 @@ def sample(state: State, particles: Particles, n_species, dt, snapshot=False):
 def snapshot_frames(snapshot, steps, every, particles, dt):
     """The particle snapshots among one chunk's records: those at a multiple of `every` steps,
     each with only the particles in the chute. `snapshot` holds (records, N, ...) arrays (host),
-    `steps` the records' steps. Returns a list of frames: time (s), step, and per particle in the
-    chute its index `id`, position (m), velocity (m/s), spin (rad/s), species and radius (m)."""
+    `steps` the records' steps, `particles` every particle's. Returns a list of frames: time (s),
+    step, and per particle in the chute its index `id`, position (m), velocity (m/s), spin (rad/s),
+    species and radius (m), in the order of `id`."""
     frames = []
     for r in np.flatnonzero(np.asarray(steps) % every == 0):
         flowing = np.flatnonzero(snapshot["status"][r] == FLOWING)
-        frames.append({"time": int(steps[r]) * dt, "step": int(steps[r]), "id": flowing.astype(np.int32),
+        ids = np.asarray(snapshot["id"][r])[flowing]
+        frames.append({"time": int(steps[r]) * dt, "step": int(steps[r]), "id": ids.astype(np.int32),
                        **{k: np.asarray(snapshot[k][r])[flowing] for k in ("position", "velocity", "spin")},
-                       "species": np.asarray(particles.species)[flowing],
-                       "radius": np.asarray(particles.radius)[flowing]})
+                       "species": np.asarray(particles.species)[ids],
+                       "radius": np.asarray(particles.radius)[ids]})
     return frames
 
 
@@ -287,23 +358,29 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
     particles, state, nbrs = engine.init(inflow)
-    records, info = [], {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": [], "chunks": []}
+    records = []
+    info = {"n_overflows": 0, "n_reach_reruns": 0, "fault": None, "compile_s": 0.0, "snapshots": [], "chunks": []}
     bar = _progress(progress, n_steps, label)
     t0 = time.perf_counter()
+    everyone = False           # after a chunk that `reached` out of play: rerun it with every waiting particle
     try:
         while int(state.step) < n_steps:
             t_chunk = time.perf_counter()
-            state_new, nbrs_new, samples = engine.chunk(state, nbrs, particles, angle_deg, n_steps)
-            if neighbors.overflowed(nbrs_new):
+            state_new, nbrs_new, part_nbrs, reached, samples = engine.chunk(state, nbrs, particles, angle_deg,
+                                                                            n_steps, everyone)
+            if neighbors.overflowed(part_nbrs):
                 info["n_overflows"] += 1
-                new = engine.reallocate(state, nbrs_new)
-                state = state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, new.idx))
-                nbrs = new
+                engine.grow_lists(part_nbrs)
                 continue
             if bool(state_new.contact_overflow):
                 info["n_overflows"] += 1
                 engine.grow_contacts()
                 continue
+            if bool(reached):
+                info["n_reach_reruns"] += 1
+                everyone = True
+                continue
+            everyone = False
             samples = jax.device_get(samples)
             if int(state_new.fault_step) >= 0:
                 info["fault"] = _fault_message(state_new, state, cfg.run.dt, engine.model.max_speed)

@@ -4,7 +4,9 @@
 
 Every case (angle, seed) of the grid is one slice of a batch: the per-case Particles (from
 `make_inflow(config, seed)`), States and neighbour lists are stacked along a leading "cases"
-axis, and a batched chunk runs `lax.scan` over steps, each step being
+axis. Each chunk runs on every case's particles in play (in_play.py), in subsets of one size
+for the batch (the smallest compiled size that holds the busiest case), and `lax.scan`s over
+steps, each step being
 
     vmap(advance) -> vmap(needs_rebuild) -> ONE decision jnp.any(...) -> lax.cond(any, vmap(rebuild), identity)
     -> vmap(interact)
@@ -15,8 +17,10 @@ select and rebuild at every step). The batch's rebuild count is kept in a scalar
 `n_rebuilds` is the batch's.
 
 Chunks, records, overflow recovery and the end of a run follow `engine.run_case`:
-- a neighbour-list overflow in any case reallocates every case's list larger and reruns the chunk;
+- a neighbour-list overflow in any case grows every case's list and reruns the chunk;
 - a contact-list overflow in any case grows the engine's contact list and reruns the chunk;
+- a particle out of play within reach in any case (`in_play.reached`) reruns the chunk with
+  every waiting particle in play;
 - a fault (NaN, blow-up) in any case stops the whole batch at the last good chunk boundary;
   the faulty case's message says what happened, the others' that the sweep was stopped;
 - a case whose chute is empty at a chunk boundary is finished there (its state and records are
@@ -42,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxchute import chute, engine as eng, neighbors
+from jaxchute import chute, engine as eng, in_play, neighbors
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FLOWING
 
@@ -69,47 +73,60 @@ def _take(tree, i):
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-_CHUNKS = weakref.WeakKeyDictionary()   # engine -> {contact capacity: jitted batched chunk}
+_CHUNKS = weakref.WeakKeyDictionary()   # engine -> {(subset size, contact room, list sizes): jitted batched chunk}
 
 
-def _batched_chunk(engine):
-    """The jitted batched chunk of `engine` at its current contact capacity (cached: one
-    compilation per engine, contact capacity and batch shape)."""
+def _batched_chunk(engine, size):
+    """The jitted batched chunk of `engine` on subsets of `size` particles (cached: one
+    compilation per engine, size, contact room, list sizes and batch shape)."""
     cache = _CHUNKS.setdefault(engine, {})
-    if engine.contact_capacity not in cache:
-        cache[engine.contact_capacity] = _make_batched_chunk(engine)
-    return cache[engine.contact_capacity]
+    key = (size, engine.contact_room(size), engine.capacity)
+    if key not in cache:
+        cache[key] = _make_batched_chunk(engine, key[1])
+    return cache[key]
 
 
-def _batched_parts(engine, particles, gravity):
-    """`Engine.step_parts` of every case, vmapped over the batch's leading axis."""
+def _batched_parts(engine, particles, gravity, contact_capacity=None, play=None):
+    """`Engine.step_parts` of every case, vmapped over the batch's leading axis (`play` (C, N)
+    the particles in play of each case, default all)."""
     def batched(i):
-        return lambda *args: jax.vmap(lambda p, g, *a: engine.step_parts(p, g)[i](*a))(particles, gravity, *args)
+        def run(*args):
+            def one(p, g, pl, *a):
+                return engine.step_parts(p, g, contact_capacity=contact_capacity, play=pl)[i](*a)
+            return jax.vmap(one, in_axes=(0, 0, None if play is None else 0) + (0,) * len(args))(
+                particles, gravity, play, *args)
+        return run
     return tuple(batched(i) for i in range(4))
 
 
-def _make_batched_chunk(engine):
+def _make_batched_chunk(engine, contact_room):
     n_species, dt = len(engine.config.species), engine.model.dt
     snapshot = engine.config.run.snapshot_every > 0
-    v_sample = jax.vmap(lambda s, p: eng.sample(s, p, n_species, dt, snapshot))
+    v_sample = jax.vmap(lambda s, p, sub: eng.sample(s, p, n_species, dt, snapshot, sub))
+    v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *engine.capacity))
+    v_scatter = jax.vmap(lambda s, part, nb, index, play: in_play.scatter(s, part, nb, index, play, dt))
+    v_reached = jax.vmap(in_play.reached)
 
-    def chunk(state, nbrs, particles, angle_deg, last_step, batch_rebuilds):
+    def chunk(state, nbrs, particles, subset, angle_deg, last_step, batch_rebuilds):
         gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
-        batch_step = batched_step(_batched_parts(engine, particles, gravity))
+        part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
+        batch_step = batched_step(_batched_parts(engine, part_particles, gravity, contact_room, subset.in_play))
 
         def step(carry):
-            state, nbrs, count = carry
-            state, nbrs, need = batch_step(state, nbrs)
-            return state, nbrs, count + need.astype(jnp.int32)
+            part, part_nbrs, count, reached = carry
+            part, part_nbrs, need = batch_step(part, part_nbrs)
+            return part, part_nbrs, count + need.astype(jnp.int32), reached | v_reached(part, part_particles, subset.limit)
 
         def one_record(carry, _):
             # every case has done the same number of steps: one scalar decision for the batch
             carry = eng.steps_until(step, lambda c: c[0].step[0], carry, engine.record_every, last_step)
-            return carry, v_sample(carry[0], particles)
+            return carry, v_sample(carry[0], part_particles, subset)
 
-        (state, nbrs, batch_rebuilds), samples = lax.scan(
-            one_record, (state, nbrs, batch_rebuilds), None, length=engine.records_per_chunk)
-        return state, nbrs, batch_rebuilds, samples
+        carry = (part, part_nbrs, batch_rebuilds, jnp.zeros(angle_deg.shape, bool))
+        (part, part_nbrs, batch_rebuilds, reached), samples = lax.scan(one_record, carry, None,
+                                                                       length=engine.records_per_chunk)
+        state, nbrs = v_scatter(state, part, part_nbrs, subset.index, subset.in_play)
+        return state, nbrs, part_nbrs, reached, batch_rebuilds, samples
 
     return jax.jit(chunk)
 
@@ -217,23 +234,31 @@ def _run_batch(engine, config, cases, devices, progress):
     records = [[] for _ in range(n)]
     snapshots = [[] for _ in range(n)]
     finished = [None] * n            # the state of a case at the boundary where its chute emptied
-    info = {"n_overflows": 0, "fault": None, "compile_s": 0.0}
+    info = {"n_overflows": 0, "n_reach_reruns": 0, "fault": None, "compile_s": 0.0}
+    everyone = False   # after a chunk that `reached` out of play: rerun it with every waiting particle
     faults = [None] * n
     host_particles = jax.device_get(particles)
     bar = eng._progress(progress, n_steps, f"sweep of {n} cases")
     t0 = time.perf_counter()
     try:
         while int(state.step[0]) < n_steps and not all(f is not None for f in finished):
-            state_new, nbrs_new, rebuilds_new, samples = _batched_chunk(engine)(state, nbrs, particles, angle, n_steps,
-                                                                     batch_rebuilds)
-            if np.any(neighbors.overflowed(nbrs_new)):
+            chunk_steps = min(engine.records_per_chunk * engine.record_every, n_steps - int(state.step[0]))
+            subset = engine.subsets(state, particles, chunk_steps * cfg.run.dt, everyone)
+            state_new, nbrs_new, part_nbrs, reached, rebuilds_new, samples = _batched_chunk(
+                engine, subset.index.shape[1])(state, nbrs, particles, place(subset), angle, n_steps, batch_rebuilds)
+            if np.any(neighbors.overflowed(part_nbrs)):
                 info["n_overflows"] += 1
-                state, nbrs = _reallocate(engine, state, nbrs_new, place)
+                engine.grow_lists(part_nbrs)
                 continue
             if bool(np.any(jax.device_get(state_new.contact_overflow))):
                 info["n_overflows"] += 1
                 engine.grow_contacts()
                 continue
+            if bool(np.any(jax.device_get(reached))):
+                info["n_reach_reruns"] += 1
+                everyone = True
+                continue
+            everyone = False
             samples = jax.device_get(samples)
             fault_step = np.asarray(jax.device_get(state_new.fault_step))[:n]
             if np.any(fault_step >= 0):

@@ -2,13 +2,17 @@
 interpolated exits, a fault that stops a run, and one compilation per case shape."""
 import dataclasses
 import math
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from jaxchute import engine as sim
+from jaxchute import in_play
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING
@@ -87,13 +91,31 @@ def test_different_seeds_differ(runs, config):
     assert not np.array_equal(runs["a"].exit_time[:5], b.exit_time[:5])
 
 
-def test_a_run_compiles_once(runs, config):
-    """Seed and angle are data: simulate at another seed and angle reuses the compiled chunk."""
+def test_a_run_compiles_once_per_subset_size(runs, config):
+    """Seed and angle are data: the runs at another seed and angle reuse the compiled chunks,
+    one per subset size of particles in play (in_play.sizes) that the runs needed."""
     engine = sim.engine_for(config)
     assert engine is sim.engine_for(dataclasses.replace(
         config, chute=dataclasses.replace(config.chute, angle_deg=60.0),
         insertion=dataclasses.replace(config.insertion, seed=1)))
-    assert engine.chunk._cache_size() == 1
+    assert engine.compiled, "the runs compiled no chunk"
+    assert {size for size, *_ in engine.compiled} <= set(in_play.sizes(engine.n))
+    assert all(chunk._cache_size() == 1 for chunk in engine.compiled.values())
+
+
+def test_compiled_chunks_are_kept_on_disk(tmp_path):
+    """A run writes its compiled chunks to $JAXCHUTE_CACHE_DIR, so a later process loads them;
+    an empty JAXCHUTE_CACHE_DIR writes nothing (not even under the default ~/.cache)."""
+    code = ("import sys, jaxchute; from jaxchute.config import load_config; "
+            "jaxchute.simulate(load_config(sys.argv[1], sys.argv[2:]))")
+    argv = [sys.executable, "-c", code, str(SMALL), *OVERRIDES, "run.t_end=0.01"]
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAXCHUTE_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
+    subprocess.run(argv, env=env, check=True, capture_output=True)
+    assert any(p.name.startswith("jit_") for p in (tmp_path / "xla").iterdir())
+    env.update(JAXCHUTE_CACHE_DIR="", HOME=str(tmp_path / "home"))
+    subprocess.run(argv, env=env, check=True, capture_output=True)
+    assert not (tmp_path / "home").exists()
 
 
 # ---------------------------------------------------------------------------- the inflow

@@ -143,14 +143,20 @@ def test_no_snapshots_unless_asked(tmp_path):
 
 
 def test_snapshot_ids_are_flowing_particles(config):
-    """The ids of a frame are exactly the particles whose status is FLOWING at that step."""
+    """The ids of a frame are exactly the particles whose status is FLOWING at that step, as
+    indices of all particles (a chunk holds only the particles in play, in_play.py)."""
     from jaxchute.insertion import make_inflow
 
     engine = sim.engine_for(config)
     particles, state, nbrs = engine.init(make_inflow(config, seed=0))
-    state, nbrs, samples = engine.chunk(state, nbrs, particles, ANGLE, 2500)
-    status = np.asarray(samples["snapshot"]["status"])
-    frames = sim.snapshot_frames({k: np.asarray(v) for k, v in samples["snapshot"].items()},
-                                 np.asarray(samples["step"]), EVERY, particles, config.run.dt)
+    state, nbrs, _, _, samples = engine.chunk(state, nbrs, particles, ANGLE, 2500)
+    snap = {k: np.asarray(v) for k, v in samples["snapshot"].items()}
+    frames = sim.snapshot_frames(snap, np.asarray(samples["step"]), EVERY, particles, config.run.dt)
+    assert len(frames) == len(samples["step"])
     for r, frame in enumerate(frames):
-        assert np.array_equal(frame["id"], np.flatnonzero(status[r] == FLOWING))
+        assert np.array_equal(frame["id"], snap["id"][r][snap["status"][r] == FLOWING])
+    last = frames[-1]                     # at the chunk's end: compare with the whole state
+    assert last["step"] == int(state.step) and len(last["id"]) > 0
+    np.testing.assert_array_equal(last["id"], np.flatnonzero(np.asarray(state.status) == FLOWING))
+    np.testing.assert_array_equal(last["position"], np.asarray(state.position)[last["id"]])
+    np.testing.assert_array_equal(last["radius"], np.asarray(particles.radius)[last["id"]])

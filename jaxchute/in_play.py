@@ -1,0 +1,164 @@
+"""The particles in play in a chunk, and the subset of the particles a chunk runs on.
+
+A step costs in proportion to the particles it holds, whether they flow or not: 0.10 ms for
+250, 0.38 ms for 1000 and 0.55-0.68 ms for 2000 on this 2-core CPU
+(experiments/step_cost_by_phase.py). Most of a run's particles are out of play most of the
+time: early on they wait far behind the insertion face, at the end they are parked past the
+exit. So each chunk runs on a subset:
+
+- in play: every FLOWING particle, and every WAITING one that a flowing particle could reach
+  during the chunk (below);
+- the subset: those, filled up with other particles (parked ones first, then waiting ones) to
+  the smallest of a few sizes (`sizes`) that holds them, so that a run compiles a chunk once per
+  size, not once per count. Fillers are simulated like every other particle; they touch nothing.
+
+Which waiting particles a flowing one can reach. A waiting particle moves at the insertion
+velocity; with v_z > 0 it is never farther along z during a chunk than where it is at the
+chunk's end, z_end. It is in play if z_end + r >= cut, cut being SLACK behind the lowest z - r
+of the flowing particles (or the insertion face, if lower) at the chunk's start. `limit`, the
+largest z_end + r of the waiting particles out of play, is then below every flowing particle's
+z - r at the start, and a flowing particle j touches a waiting particle i only if
+z_j - r_j < z_i + r_i. So while every flowing particle keeps z - r >= limit, no particle out of
+play is touched: the chunk checks this at every step (`reached`), and the caller reruns a chunk
+that fails it with every waiting particle in play. Particles out of play are left out of the
+rebuild criterion as well (they touch nothing, so their list entries may go stale).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jax_md import partition
+
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
+
+SLACK = 0.002                                 # m; flowing particles rarely go back 2 mm in a chunk
+FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 3 / 4, 1)   # compiled sizes, as fractions of all particles
+ALIGN = 32                                    # sizes are multiples of this (or all particles)
+STALE = 1e3                                   # m: spacing of the far references of `stale` rows
+
+
+class Subset(NamedTuple):
+    """One chunk's subset of a case (host arrays).
+
+    index (M,): the particles held, ascending; in_play (M,): which of them are in play;
+    limit: the largest z + r (m) a waiting particle out of play reaches in the chunk (-inf: none);
+    outside (4,): how many of the particles not held are WAITING, FLOWING, EXITED, LOST.
+    """
+
+    index: np.ndarray
+    in_play: np.ndarray
+    limit: float
+    outside: np.ndarray
+
+
+def sizes(n):
+    """The compiled subset sizes of a case of n particles, ascending (the last is n)."""
+    return tuple(sorted({min(n, ALIGN * int(np.ceil(f * n / ALIGN))) for f in FRACTIONS}))
+
+
+def size_for(count, n):
+    """The smallest of `sizes(n)` that holds `count` particles."""
+    return next(s for s in sizes(n) if s >= count)
+
+
+def in_play(status, z, velocity_z, radius, horizon, face_z, everyone=False):
+    """(N,) bool: the particles a chunk of `horizon` s must simulate; `everyone`: every waiting one
+    too (the rerun after `reached`). Host arrays: status, z (m), v_z (m/s), radius (m) per particle."""
+    flowing, waiting = status == FLOWING, status == WAITING
+    if everyone or np.any(velocity_z[waiting] <= 0):
+        return flowing | waiting
+    z_end = z + velocity_z * horizon
+    cut = min(face_z, np.min(z[flowing] - radius[flowing], initial=np.inf)) - SLACK
+    return flowing | (waiting & (z_end + radius >= cut))
+
+
+def choose(status, z, velocity_z, radius, horizon, play, size):
+    """The `Subset` of `size` particles holding those in `play` (N,), filled up with parked
+    particles first (no neighbours), then with the waiting ones nearest the face."""
+    waiting = status == WAITING
+    z_end = z + velocity_z * horizon
+    if play.sum() > size:
+        raise ValueError(f"{int(play.sum())} particles in play do not fit a subset of {size}")
+    # order of preference: in play, parked, then waiting by z_end descending
+    group = np.where(play, 0, np.where(waiting, 2, 1))
+    order = np.lexsort((-np.where(waiting, z_end, 0.0), group))
+    index = np.sort(order[:size])
+    held = np.zeros(len(status), bool)
+    held[index] = True
+    out = waiting & ~play
+    limit = float(np.max(z_end[out] + radius[out], initial=-np.inf))
+    return Subset(index.astype(np.int32), play[index], limit,
+                  np.bincount(status[~held], minlength=4)[[WAITING, FLOWING, EXITED, LOST]])
+
+
+def subsets(status, z, velocity_z, radius, horizon, face_z, everyone=False):
+    """The `Subset`s of a batch of cases (host arrays (C, N)) for a chunk of `horizon` s: one
+    size for all, the smallest of `sizes` that holds the particles in play of every case.
+    Returns a Subset of (C, ...) arrays."""
+    plays = [in_play(*case, horizon, face_z, everyone) for case in zip(status, z, velocity_z, radius)]
+    size = size_for(max(int(p.sum()) for p in plays), status.shape[1])
+    chosen = [choose(*case, horizon, play, size) for *case, play in zip(status, z, velocity_z, radius, plays)]
+    return Subset(*(np.stack(field) for field in zip(*chosen)))
+
+
+def reached(state: State, particles: Particles, limit):
+    """True if a flowing particle could touch a waiting particle out of play (z - r < limit)."""
+    return jnp.any((state.status == FLOWING) & (state.position[:, 2] - particles.radius < limit))
+
+
+def gather(state: State, particles: Particles, nbrs, index, max_neighbors, row_capacity):
+    """The rows `index` (M,) of a state, its particles and its list: the list's partners
+    renumbered into the subset (M where a partner is not held, or none), its rows padded to
+    `max_neighbors` slots, room for `row_capacity` particles per row of cells, no overflow yet.
+    Rows that `scatter` marked stale keep their far reference: the first step rebuilds."""
+    n, m = state.position.shape[0], index.shape[0]
+    place = jnp.full(n + 1, m, jnp.int32).at[index].set(jnp.arange(m, dtype=jnp.int32))
+
+    def rows(x):
+        return x[index] if x.ndim else x
+
+    more = max_neighbors - nbrs.idx.shape[1]         # the slots grow, never shrink
+    idx = jnp.pad(place[nbrs.idx[index]], ((0, 0), (0, more)), constant_values=m)
+    history = jnp.pad(state.pair_history[index], ((0, 0), (0, more), (0, 0)))
+    part = jax.tree_util.tree_map(rows, state.set(pair_history=jnp.zeros((n, 0, 3), state.pair_history.dtype)))
+    part_nbrs = nbrs.set(idx=idx, reference_position=nbrs.reference_position[index],
+                         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
+                         max_occupancy=int(max_neighbors), cell_list_capacity=int(row_capacity))
+    return part.set(pair_history=history), jax.tree_util.tree_map(rows, particles), part_nbrs
+
+
+def stale(n, dtype):
+    """Reference positions (N, 3) that make every row they are given rebuild at the next
+    step: rows STALE m apart, far beyond any skin (neighbors.needs_rebuild)."""
+    return -STALE * jnp.arange(1, n + 1, dtype=dtype)[:, None] * jnp.ones(3, dtype)
+
+
+def scatter(state: State, part: State, part_nbrs, index, play, dt):
+    """`state` with the subset `part` (rows `index`) put back, and the subset's list renumbered
+    to all particles (N: no partner). Only the rows in `play` keep their reference positions
+    (the others were not watched by the rebuild criterion): the rest are made `stale`.
+    The particles not held touch nothing (their histories are zero); the waiting ones among
+    them move on at their velocity for the chunk's steps of `dt` s, the parked ones stay."""
+    n, m = state.position.shape[0], index.shape[0]
+    history = jnp.zeros((n,) + part.pair_history.shape[1:], part.pair_history.dtype)
+    waiting = (state.status == WAITING)[:, None]
+    elapsed = (part.step - state.step) * jnp.asarray(dt, state.position.dtype)
+    state = state.set(position=jnp.where(waiting, state.position + elapsed * state.velocity, state.position),
+                      pair_history=history)
+
+    def put(full, rows):
+        return full.at[index].set(rows) if full.ndim else rows
+
+    merged = jax.tree_util.tree_map(put, state, part)
+    merged = merged.set(fault_particle=jnp.where(part.fault_particle >= 0, index[jnp.maximum(part.fault_particle, 0)],
+                                                 part.fault_particle))
+    partner = jnp.where(part_nbrs.idx < m, index[jnp.minimum(part_nbrs.idx, m - 1)], n)
+    far = stale(n, part_nbrs.reference_position.dtype)
+    reference = far.at[index].set(jnp.where(play[:, None], part_nbrs.reference_position, far[index]))
+    nbrs = part_nbrs.set(idx=jnp.full((n, partner.shape[1]), n, jnp.int32).at[index].set(partner),
+                         reference_position=reference)
+    return merged, nbrs

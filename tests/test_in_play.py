@@ -1,0 +1,161 @@
+"""The particles in play (jaxchute/in_play.py): which particles a chunk holds, the round trip of
+a subset through gather and scatter, and runs on subsets equal to runs on every particle, also
+when a flowing particle reaches behind the particles in play and the chunk is rerun.
+"""
+import dataclasses
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxchute import engine as sim
+from jaxchute import in_play, neighbors
+from jaxchute.config import load_config
+from jaxchute.insertion import make_inflow
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING
+
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+# tests/test_sweep.py's tiny float64 case run longer: 60 particles, 9 cm chute, face at 7 cm, 4000 steps
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
+             "chute.length=0.09", "chute.insertion_z=0.07", "insertion.n_particles=60"]
+
+
+def test_sizes_are_few_aligned_and_end_at_all_particles():
+    assert in_play.sizes(2000) == (256, 512, 1024, 1504, 2000)
+    assert in_play.sizes(60) == (32, 60)
+    assert in_play.size_for(1, 2000) == 256 and in_play.size_for(257, 2000) == 512
+    assert in_play.size_for(2000, 2000) == 2000
+
+
+def _column():
+    """12 particles: 3 flowing near the face (z = 0.07 m), 6 waiting behind it in a column
+    moving at 0.1 m/s, 2 exited, 1 lost."""
+    status = np.array([FLOWING] * 3 + [WAITING] * 6 + [EXITED] * 2 + [LOST])
+    z = np.array([0.071, 0.074, 0.080, 0.069, 0.067, 0.064, 0.060, 0.050, 0.040, 2.0, 2.1, 2.2])
+    radius = np.full(12, 0.001)
+    velocity_z = np.where(status == WAITING, 0.1, 0.0)
+    return status, z, velocity_z, radius
+
+
+def test_in_play_holds_the_flowing_and_the_waiting_within_reach():
+    status, z, velocity_z, radius = _column()
+    horizon = 0.01                                    # s: the column moves 1 mm
+    play = in_play.in_play(status, z, velocity_z, radius, horizon, face_z=0.07)
+    # cut = lowest flowing z - r (0.070) - SLACK (0.002) = 0.068; a waiting particle is in play
+    # if z + 0.001 (the chunk's travel) + r >= 0.068: particles 3 and 4, not 5 (0.066)
+    np.testing.assert_array_equal(play, [1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0, 0])
+    assert in_play.in_play(status, z, velocity_z, radius, horizon, 0.07, everyone=True).sum() == 9
+
+    sub = in_play.choose(status, z, velocity_z, radius, horizon, play, size=9)
+    # the 5 in play, then the 3 parked (fillers without neighbours), then the waiting one
+    # nearest the face; the waiting 6-8 stay out
+    np.testing.assert_array_equal(sub.index, [0, 1, 2, 3, 4, 5, 9, 10, 11])
+    np.testing.assert_array_equal(sub.in_play, [1, 1, 1, 1, 1, 0, 0, 0, 0])
+    assert sub.limit == pytest.approx(0.064 + 0.001 + 0.001)         # particle 5 at the chunk's end
+    assert sub.limit < 0.070 - in_play.SLACK                          # below every flowing z - r
+    np.testing.assert_array_equal(sub.outside, [3, 0, 0, 0])         # waiting, flowing, exited, lost
+    # a larger subset takes the waiting nearest the face next
+    np.testing.assert_array_equal(in_play.choose(status, z, velocity_z, radius, horizon, play, 10).index,
+                                  [0, 1, 2, 3, 4, 5, 6, 9, 10, 11])
+    with pytest.raises(ValueError, match="5 particles in play do not fit a subset of 4"):
+        in_play.choose(status, z, velocity_z, radius, horizon, play, 4)
+
+
+@pytest.fixture(scope="module")
+def config():
+    return load_config(SMALL, OVERRIDES)
+
+
+def test_gather_then_scatter_gives_the_state_back(config):
+    engine = sim.Engine(config)
+    particles, state, nbrs = engine.init(make_inflow(config, seed=0))
+    n = engine.n
+    rng = np.random.default_rng(0)
+    status = np.asarray(state.status).copy()
+    status[rng.choice(n, 20, replace=False)] = FLOWING
+    state = state.set(status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))),
+                      pair_history=jnp.asarray(rng.normal(size=state.pair_history.shape)))
+    index = np.sort(rng.choice(n, 32, replace=False)).astype(np.int32)
+    play = np.ones(32, bool)
+    k, cells = engine.capacity
+    part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, jnp.asarray(index), k + 2, cells)
+    np.testing.assert_array_equal(np.asarray(part.position), np.asarray(state.position)[index])
+    np.testing.assert_array_equal(np.asarray(part_particles.radius), np.asarray(particles.radius)[index])
+    assert part_nbrs.idx.shape == (32, k + 2) and part.pair_history.shape == (32, k + 2, 3)
+    # a partner held is renumbered into the subset, one not held becomes "none" (32)
+    full_idx = np.asarray(nbrs.idx)
+    for row, i in enumerate(index):
+        held = [np.searchsorted(index, j) for j in full_idx[i] if j in index]
+        assert sorted(np.asarray(part_nbrs.idx)[row][np.asarray(part_nbrs.idx)[row] < 32]) == sorted(held)
+
+    part = part.set(step=part.step + 100)                              # the chunk did 100 steps
+    back, back_nbrs = in_play.scatter(state, part, part_nbrs, jnp.asarray(index), jnp.asarray(play), config.run.dt)
+    out = np.setdiff1d(np.arange(n), index)
+    np.testing.assert_array_equal(np.asarray(back.spin), np.asarray(state.spin))
+    np.testing.assert_array_equal(np.asarray(back.pair_history)[index][:, :k], np.asarray(state.pair_history)[index])
+    assert not np.any(np.asarray(back.pair_history)[out])             # no contacts outside the subset
+    waiting_out = out[status[out] == WAITING]
+    moved = np.asarray(back.position)[waiting_out] - np.asarray(state.position)[waiting_out]
+    np.testing.assert_allclose(moved, 100 * config.run.dt * np.asarray(state.velocity)[waiting_out], rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(back.position)[index], np.asarray(state.position)[index])
+    # the list comes back with the held rows' pairs among held particles, the rest stale
+    back_idx = np.asarray(back_nbrs.idx)
+    for i in index:
+        assert set(back_idx[i][back_idx[i] < n]) == {j for j in full_idx[i] if j in index}
+    assert np.all(back_idx[out] == n)
+    assert np.all(np.abs(np.asarray(back_nbrs.reference_position)[out]) >= in_play.STALE)
+
+
+def _run(config, fractions=None, slack=None, monkeypatch=None):
+    if fractions is not None:
+        monkeypatch.setattr(in_play, "FRACTIONS", fractions)
+    if slack is not None:
+        monkeypatch.setattr(in_play, "SLACK", slack)
+    engine = sim.Engine(config)
+    engine.records_per_chunk = 1             # chunks of 500 steps: the subsets follow the flow closely
+    out = sim.run_case(engine, make_inflow(config, seed=0), 45.0)
+    monkeypatch.undo()
+    return engine, out
+
+
+@pytest.fixture(scope="module")
+def all_particles(config):
+    mp = pytest.MonkeyPatch()
+    return _run(config, fractions=(1,), monkeypatch=mp)
+
+
+# Runs on subsets hold the same touching pairs as runs on every particle, but their lists are
+# rebuilt at other steps (the criterion watches only particles in play) and sum a particle's
+# contact forces in another order: round-off, ~1e-16 relative per step, that stays far below
+# 1e-9 over this short, dilute run (as tests/test_sweep.py argues). A contact missed, or one
+# with a particle out of play, changes a velocity by F dt / m ~ 1e-2 m/s within one step.
+ATOL = 1e-9
+
+
+def _assert_same_run(a, b):
+    (s0, _, series0, _), (s1, _, series1, _) = a, b
+    np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
+    assert int(s1.step) == int(s0.step)
+    for key in ("position", "velocity", "spin", "exit_time", "exit_velocity"):
+        np.testing.assert_allclose(np.asarray(getattr(s1, key)), np.asarray(getattr(s0, key)), rtol=0, atol=ATOL,
+                                   equal_nan=True, err_msg=key)
+    for key in series0:
+        np.testing.assert_allclose(series1[key], series0[key], rtol=0, atol=ATOL, equal_nan=True, err_msg=key)
+
+
+def test_runs_on_subsets_equal_the_run_on_every_particle(config, all_particles, monkeypatch):
+    engine, out = _run(config, monkeypatch=monkeypatch)
+    sizes = {key[0] for key in engine.compiled}
+    assert min(sizes) < engine.n, sizes                     # the run did hold fewer particles
+    assert {key[0] for key in all_particles[0].compiled} == {engine.n}
+    assert np.sum(np.asarray(out[0].status) == EXITED) > 0
+    _assert_same_run(all_particles[1], out)
+
+
+def test_a_flowing_particle_within_reach_reruns_the_chunk(config, all_particles, monkeypatch):
+    """With the cut 2 cm ahead of the flowing particles (SLACK < 0), waiting particles they
+    touch are out of play: the chunk must see it and be rerun with every waiting one in play."""
+    engine, out = _run(config, slack=-0.02, monkeypatch=monkeypatch)
+    assert out[3]["n_reach_reruns"] > 0
+    _assert_same_run(all_particles[1], out)
