@@ -3,7 +3,9 @@
     python experiments/bench.py [--angle 30] [--seed 0] [--precisions float32,float64] [--no-liggghts]
 
 For each precision, jaxchute runs the whole packaged case (2000 particles, until every particle
-has left), after a short warm-up run that compiles the chunk; then LIGGGHTS (Debian's `liggghts`)
+has left) twice in one process: the first run compiles its chunks (one per subset size of the
+particles in play, jaxchute/in_play.py; the compilation cache starts empty), the second finds
+them compiled; then LIGGGHTS (Debian's `liggghts`)
 runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
 particle-steps per second counted two ways (all N particles for every step; only the particles in
 the chute / domain, as LIGGGHTS's figure in ../shared/reference/README.md), and the ratio of times
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -25,22 +28,26 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def bench_jaxchute(angle, seed, precision):
+    """Two runs of the case in this process: the first compiles its chunks (one per subset size
+    of particles in play; the compilation cache is an empty folder, see main), the second finds
+    them compiled."""
     import jaxchute
     cfg = jaxchute.load_config(None, [f'run.precision="{precision}"'])
-    warm = jaxchute.load_config(None, [f'run.precision="{precision}"', "run.t_end=0.02"])
-    jaxchute.simulate(warm, angle_deg=angle, seed=seed)          # compiles the engine's chunk
-    t0 = time.perf_counter()
-    r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed)
-    wall = time.perf_counter() - t0
-    steps = r.extra_attrs["n_steps"]
-    n_in = np.asarray(r.series["n_in_chute"], float)
-    in_chute_steps = float(np.sum(n_in) * cfg.run.record_every)
-    return {"code": f"jaxchute {precision}", "steps": steps, "wall_s": wall,
-            "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
-            "in_domain_particle_steps_per_s": in_chute_steps / wall,
-            "n_exited": r.n_exited, "n_lost": r.n_lost, "n_rebuilds": r.extra_attrs["n_rebuilds"],
-            "capacities": [r.extra_attrs["neighbor_capacity"], r.extra_attrs["cell_capacity"],
-                           r.extra_attrs["contact_capacity"]]}
+    rows = []
+    for label in ("first run, compiling", "compiled"):
+        t0 = time.perf_counter()
+        r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed)
+        wall = time.perf_counter() - t0
+        steps = r.extra_attrs["n_steps"]
+        n_in = np.asarray(r.series["n_in_chute"], float)
+        in_chute_steps = float(np.sum(n_in) * cfg.run.record_every)
+        rows.append({"code": f"jaxchute {precision} ({label})", "steps": steps, "wall_s": wall,
+                     "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
+                     "in_domain_particle_steps_per_s": in_chute_steps / wall,
+                     "n_exited": r.n_exited, "n_lost": r.n_lost, "n_rebuilds": r.extra_attrs["n_rebuilds"],
+                     "capacities": [r.extra_attrs["neighbor_capacity"], r.extra_attrs["cell_capacity"],
+                                    r.extra_attrs["contact_capacity"]]})
+    return rows
 
 
 def bench_liggghts(angle, n_particles):
@@ -63,14 +70,15 @@ def main(argv=None):
     p.add_argument("--no-liggghts", action="store_true")
     p.add_argument("--json", help="also write the rows here")
     a = p.parse_args(argv)
-    rows = [bench_jaxchute(a.angle, a.seed, prec) for prec in a.precisions.split(",")]
+    os.environ["JAXCHUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_xla_")   # nothing compiled yet
+    rows = [row for prec in a.precisions.split(",") for row in bench_jaxchute(a.angle, a.seed, prec)]
     for row in rows:
         print(json.dumps(row), file=sys.stderr)
     if not a.no_liggghts and shutil.which("liggghts"):
         rows.append(bench_liggghts(a.angle, 2000))
     reference = next((r for r in rows if r["code"].startswith("LIGGGHTS")), None)
-    print(f"| code | steps | wall s | particle-steps/s (all N) | particle-steps/s (in chute/domain) | "
-          f"LIGGGHTS time / this time |")
+    print("| code | steps | wall s | particle-steps/s (all N) | particle-steps/s (in chute/domain) | "
+          "LIGGGHTS time / this time |")
     print("|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{reference['wall_s'] / r['wall_s']:.2f}" if reference else "n/a"

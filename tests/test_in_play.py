@@ -2,7 +2,6 @@
 a subset through gather and scatter, and runs on subsets equal to runs on every particle, also
 when a flowing particle reaches behind the particles in play and the chunk is rerun.
 """
-import dataclasses
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -10,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxchute import engine as sim
-from jaxchute import in_play, neighbors
+from jaxchute import in_play
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING
