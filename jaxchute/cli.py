@@ -107,7 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw the figures of `jaxchute plot` into DIR")
     p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
-                   help="at most B cases per vmapped batch (default: as many as fit in memory)")
+                   help="B slots in the vmapped batch, each running one case at a time (default: one per "
+                        "CPU device; on other devices as many as fit in memory)")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes (jax.distributed; JAXCHUTE_COORDINATOR, "
                         "JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID or the cluster's own detection): "
@@ -254,7 +255,8 @@ def cmd_sweep(args, argv) -> int:
     cases = [(a, s) for a in args.angles for s in seeds]
     mine = [cases[i] for i in distributed.share(len(cases), process, n_processes)]
     where = f" (process {process} of {n_processes}: {len(mine)} of them)" if n_processes > 1 else ""
-    batches = f"batches of at most {args.batch_size}" if args.batch_size else "one batch, or as many as memory needs"
+    batches = (f"a batch of {args.batch_size} slots" if args.batch_size
+               else "a batch of one slot per CPU device, or as many as memory holds elsewhere")
     print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {len(cases)} cases{where}, in {batches}",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()
@@ -276,10 +278,7 @@ def cmd_sweep(args, argv) -> int:
         if not r.completed and "t_end" not in r.message:
             print(f"angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}")
     if results:
-        per_batch = {r.extra_attrs.get("sweep_batch", 0): r.extra_attrs.get("sweep_batch_rebuilds") for r in results}
-        print("neighbour-list rebuilds of the batch: " if len(per_batch) == 1 else "neighbour-list rebuilds per batch: ",
-              end="")
-        print(", ".join(str(per_batch[b]) for b in sorted(per_batch)))
+        print("neighbour-list rebuilds per case: " + ", ".join(str(r.extra_attrs.get("n_rebuilds")) for r in results))
     print(f"wrote {args.out}")
     if args.figures is not None:
         from jaxchute.plots import plot_files

@@ -150,24 +150,28 @@ class Engine:
         self.neighbor_fn = neighbors.neighbor_fn(self.grid)
         radii = np.array([s.diameter / 2 for s in config.species])
         self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
-        self.contacts_per_particle = CONTACTS_PER_PARTICLE
+        self.contact_rooms = {}     # subset size -> room of its contact lists, once grown
         self.record_every = config.run.record_every
         self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
         self.face_z = config.chute.insertion_z
         self.compiled = {}          # (subset size, contact room, list sizes) -> jitted chunk
 
     def contact_room(self, n_held):
-        """Room of the contact lists of a step holding `n_held` particles."""
-        return math.ceil(self.contacts_per_particle * n_held)
+        """Room of the contact lists of a step holding `n_held` particles: CONTACTS_PER_PARTICLE
+        of them at first, more once it overflowed (each size on its own: a subset near the
+        insertion face is denser than the whole flow)."""
+        return self.contact_rooms.get(n_held, math.ceil(CONTACTS_PER_PARTICLE * n_held))
 
     @property
     def contact_capacity(self):
         """Room of the contact lists of a step holding every particle."""
         return self.contact_room(self.n)
 
-    def grow_contacts(self, factor=GROWTH):
-        """More room in the contact lists (new compiled chunks): for overflow recovery."""
-        self.contacts_per_particle = (self.contact_capacity * factor + 1) / self.n
+    def grow_contacts(self, n_held=None, factor=GROWTH):
+        """More room in the contact lists of steps holding `n_held` particles (default all; a
+        new compiled chunk): for overflow recovery."""
+        n_held = self.n if n_held is None else n_held
+        self.contact_rooms[n_held] = int(self.contact_room(n_held) * factor) + 1
 
     def particles(self, inflow) -> Particles:
         cfg, dt = self.config, self.config.run.dt
@@ -240,12 +244,13 @@ class Engine:
         state, nbrs, _ = step_with_rebuild(state, nbrs, *self.step_parts(particles, gravity))
         return state, nbrs
 
-    def subsets(self, state, particles, horizon, everyone=False):
+    def subsets(self, state, particles, horizon, everyone=False, active=None):
         """The `in_play.Subset`s of a chunk of `horizon` s from `state` and `particles`, batched
-        along a leading axis (host work on the (C, N) arrays)."""
+        along a leading axis (host work on the (C, N) arrays); `active` as in_play.subsets."""
         status, position, velocity, radius = jax.device_get((state.status, state.position, state.velocity,
                                                              particles.radius))
-        return in_play.subsets(status, position[..., 2], velocity[..., 2], radius, horizon, self.face_z, everyone)
+        return in_play.subsets(status, position[..., 2], velocity[..., 2], radius, horizon, self.face_z, everyone,
+                               active)
 
     def chunk(self, state, nbrs, particles, angle_deg, last_step, everyone=False):
         """Up to records_per_chunk records of record_every steps (none past `last_step`) on the
@@ -374,7 +379,7 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
                 continue
             if bool(state_new.contact_overflow):
                 info["n_overflows"] += 1
-                engine.grow_contacts()
+                engine.grow_contacts(part_nbrs.idx.shape[0])
                 continue
             if bool(reached):
                 info["n_reach_reruns"] += 1

@@ -95,11 +95,14 @@ def choose(status, z, velocity_z, radius, horizon, play, size):
                   np.bincount(status[~held], minlength=4)[[WAITING, FLOWING, EXITED, LOST]])
 
 
-def subsets(status, z, velocity_z, radius, horizon, face_z, everyone=False):
+def subsets(status, z, velocity_z, radius, horizon, face_z, everyone=False, active=None):
     """The `Subset`s of a batch of cases (host arrays (C, N)) for a chunk of `horizon` s: one
-    size for all, the smallest of `sizes` that holds the particles in play of every case.
-    Returns a Subset of (C, ...) arrays."""
-    plays = [in_play(*case, horizon, face_z, everyone) for case in zip(status, z, velocity_z, radius)]
+    size for all, the smallest of `sizes` that holds the particles in play of every case;
+    `active` (C,) bool: the cases whose results count (default all; the others have nothing
+    in play). Returns a Subset of (C, ...) arrays."""
+    active = np.ones(len(status), bool) if active is None else active
+    plays = [in_play(*case, horizon, face_z, everyone) & on
+             for *case, on in zip(status, z, velocity_z, radius, active)]
     size = size_for(max(int(p.sum()) for p in plays), status.shape[1])
     chosen = [choose(*case, horizon, play, size) for *case, play in zip(status, z, velocity_z, radius, plays)]
     return Subset(*(np.stack(field) for field in zip(*chosen)))

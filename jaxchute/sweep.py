@@ -13,8 +13,7 @@ steps, each step being
 
 The cond's predicate is a scalar outside the vmap, so the batch rebuilds all its lists when any
 case needs it and never otherwise (under vmap a cond on a per-case predicate would become a
-select and rebuild at every step). The batch's rebuild count is kept in a scalar; every case's
-`n_rebuilds` is the batch's.
+select and rebuild at every step). Every case's `n_rebuilds` is the batch's.
 
 Chunks, records, overflow recovery and the end of a run follow `engine.run_case`:
 - a neighbour-list overflow in any case grows every case's list and reruns the chunk;
@@ -30,6 +29,9 @@ Chunks, records, overflow recovery and the end of a run follow `engine.run_case`
 With more than one device the batch axis is sharded over a 1-D mesh ("cases"), the batch padded
 to a multiple of the device count by repeating the last case (its copy never changes the
 rebuild decision: it needs a rebuild exactly when the original does); the padding is dropped.
+Each device runs its share of the cases as a batch of its own (`jax.shard_map`): its rebuild
+decision and step loop are its own, with no exchange between devices inside a chunk, so a
+case's `n_rebuilds` is that of its device's cases.
 A grid larger than memory holds (`default_batch_size`, or `batch_size`) runs as several batches,
 one after another; over several machines, jaxchute/distributed.py gives each process its share.
 """
@@ -45,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxchute import chute, engine as eng, in_play, neighbors
 from jaxchute.insertion import make_inflow
@@ -76,13 +79,14 @@ def _take(tree, i):
 _CHUNKS = weakref.WeakKeyDictionary()   # engine -> {(subset size, contact room, list sizes): jitted batched chunk}
 
 
-def _batched_chunk(engine, size):
-    """The jitted batched chunk of `engine` on subsets of `size` particles (cached: one
-    compilation per engine, size, contact room, list sizes and batch shape)."""
+def _batched_chunk(engine, size, mesh=None):
+    """The jitted batched chunk of `engine` on subsets of `size` particles, over the devices of
+    `mesh` (None: one device) (cached: one compilation per engine, size, contact room, list
+    sizes, mesh and batch shape)."""
     cache = _CHUNKS.setdefault(engine, {})
-    key = (size, engine.contact_room(size), engine.capacity)
+    key = (size, engine.contact_room(size), engine.capacity, mesh)
     if key not in cache:
-        cache[key] = _make_batched_chunk(engine, key[1])
+        cache[key] = _make_batched_chunk(engine, key[1], mesh)
     return cache[key]
 
 
@@ -99,7 +103,7 @@ def _batched_parts(engine, particles, gravity, contact_capacity=None, play=None)
     return tuple(batched(i) for i in range(4))
 
 
-def _make_batched_chunk(engine, contact_room):
+def _make_batched_chunk(engine, contact_room, mesh=None):
     n_species, dt = len(engine.config.species), engine.model.dt
     snapshot = engine.config.run.snapshot_every > 0
     v_sample = jax.vmap(lambda s, p, sub: eng.sample(s, p, n_species, dt, snapshot, sub))
@@ -107,28 +111,34 @@ def _make_batched_chunk(engine, contact_room):
     v_scatter = jax.vmap(lambda s, part, nb, index, play: in_play.scatter(s, part, nb, index, play, dt))
     v_reached = jax.vmap(in_play.reached)
 
-    def chunk(state, nbrs, particles, subset, angle_deg, last_step, batch_rebuilds):
+    def chunk(state, nbrs, particles, subset, angle_deg, n_steps):
+        """`n_steps` steps of every slot (at most records_per_chunk records), counted here: the
+        slots' cases may have started at different steps."""
         gravity = jax.vmap(chute.gravity)(angle_deg.astype(engine.dtype))
         part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
         batch_step = batched_step(_batched_parts(engine, part_particles, gravity, contact_room, subset.in_play))
 
         def step(carry):
-            part, part_nbrs, count, reached = carry
-            part, part_nbrs, need = batch_step(part, part_nbrs)
-            return part, part_nbrs, count + need.astype(jnp.int32), reached | v_reached(part, part_particles, subset.limit)
+            part, part_nbrs, done, reached = carry
+            part, part_nbrs, _ = batch_step(part, part_nbrs)
+            return part, part_nbrs, done + 1, reached | v_reached(part, part_particles, subset.limit)
 
         def one_record(carry, _):
-            # every case has done the same number of steps: one scalar decision for the batch
-            carry = eng.steps_until(step, lambda c: c[0].step[0], carry, engine.record_every, last_step)
+            carry = eng.steps_until(step, lambda c: c[2], carry, engine.record_every, n_steps)
             return carry, v_sample(carry[0], part_particles, subset)
 
-        carry = (part, part_nbrs, batch_rebuilds, jnp.zeros(angle_deg.shape, bool))
-        (part, part_nbrs, batch_rebuilds, reached), samples = lax.scan(one_record, carry, None,
-                                                                       length=engine.records_per_chunk)
+        carry = (part, part_nbrs, jnp.zeros((), jnp.int32), jnp.zeros(angle_deg.shape, bool))
+        (part, part_nbrs, _, reached), samples = lax.scan(one_record, carry, None, length=engine.records_per_chunk)
         state, nbrs = v_scatter(state, part, part_nbrs, subset.index, subset.in_play)
-        return state, nbrs, part_nbrs, reached, batch_rebuilds, samples
+        return state, nbrs, part_nbrs, reached, samples
 
-    return jax.jit(chunk)
+    if mesh is None:
+        return jax.jit(chunk)
+    # each device runs its own cases: their rebuild decisions and loops are its own, with no
+    # exchange between devices inside the chunk
+    cases = PartitionSpec("cases")
+    return jax.jit(jax.shard_map(chunk, mesh=mesh, in_specs=(cases,) * 5 + (PartitionSpec(),),
+                                 out_specs=(cases,) * 4 + (PartitionSpec(None, "cases"),), check_vma=False))
 
 
 def _reallocate(engine, state, overflowed_nbrs, place):
@@ -141,13 +151,16 @@ def _reallocate(engine, state, overflowed_nbrs, place):
     return state.set(pair_history=history), place(new)
 
 
-def _placer(devices):
-    """A function that puts a batched pytree on `devices` (sharded along its first axis)."""
-    if len(devices) <= 1:
-        return lambda tree: tree
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+def _mesh(devices):
+    """The 1-D mesh ("cases") of `devices`; None for one device."""
+    return Mesh(np.array(devices), ("cases",)) if len(devices) > 1 else None
 
-    mesh = Mesh(np.array(devices), ("cases",))
+
+def _placer(mesh):
+    """A function that puts a batched pytree on the devices of `mesh` (sharded along its first
+    axis); the identity without a mesh."""
+    if mesh is None:
+        return lambda tree: tree
     sharding = NamedSharding(mesh, PartitionSpec("cases"))
     return lambda tree: jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
@@ -178,16 +191,22 @@ def device_bytes(device):
 
 
 def default_batch_size(engine, devices):
-    """The most cases per batch that fit the devices' memory (`case_bytes` per case), a
-    multiple of the device count."""
+    """The slots of a sweep's batch (a multiple of the device count): on CPU one per device (a
+    vmapped batch on one CPU device runs its cases no faster than one after another: 261 s
+    against 209 s for the 4 angles' first 0.5 s, experiments/bench_sweep.py), elsewhere as many
+    cases as fit the devices' memory (`case_bytes` per case)."""
+    if getattr(devices[0], "platform", None) == "cpu":
+        return len(devices)
     per_device = max(1, device_bytes(devices[0]) // case_bytes(engine))
     return per_device * len(devices)
 
 
 def run_cases(config, cases, progress=False, batch_size=None, devices=None):
-    """Run the (angle, seed) `cases` in vmapped batches of at most `batch_size` cases (default:
-    what fits in memory, `default_batch_size`), each batch sharded over `devices` (default this
-    process's devices, `jax.local_devices()`); returns one `Results` per case, in order."""
+    """Run the (angle, seed) `cases` through one vmapped batch of `batch_size` slots (default
+    `default_batch_size`; rounded to a multiple of the device count, at most the cases padded
+    to one), sharded over `devices` (default this process's devices, `jax.local_devices()`):
+    each slot runs one case at a time and takes the next case waiting when its case ends.
+    Returns one `Results` per case, in order."""
     cases = [(float(a), int(s)) for a, s in cases]
     if not cases:
         return []
@@ -195,13 +214,8 @@ def run_cases(config, cases, progress=False, batch_size=None, devices=None):
     devices = list(devices or jax.local_devices())
     if batch_size is None:
         batch_size = default_batch_size(engine, devices)
-    batch_size = max(len(devices), batch_size // len(devices) * len(devices))
-    results = []
-    for batch, first in enumerate(range(0, len(cases), batch_size)):
-        for r in _run_batch(engine, config, cases[first:first + batch_size], devices, progress):
-            r.extra_attrs["sweep_batch"] = batch
-            results.append(r)
-    return results
+    n_slots = len(pad_cases(min(max(batch_size, 1), len(cases)), len(devices)))
+    return _run_slots(engine, config, cases, n_slots, devices, progress)
 
 
 def initial_batch(engine, config, cases):
@@ -219,74 +233,118 @@ def batched_step(parts):
                                                      rebuild_fn, interact_fn)
 
 
-def _run_batch(engine, config, cases, devices, progress):
-    """One vmapped batch of `cases`, sharded over `devices`."""
+def _put(batch, slot, tree):
+    """The host batch `batch` with slot `slot` replaced by `tree` (one case's arrays)."""
+    def put(b, x):
+        b = np.array(b)
+        b[slot] = x
+        return b
+    return jax.tree_util.tree_map(put, batch, tree)
+
+
+def _run_slots(engine, config, cases, n_slots, devices, progress):
+    """The `cases` through the `n_slots` slots of one vmapped batch sharded over `devices`.
+
+    A slot's case ends at a chunk boundary: its chute is empty, t_end is reached, or it faulted
+    (then it keeps the state and records of the last good boundary, and the chunk is rerun for
+    the others). The slot then takes the next case waiting; a slot with none left runs on
+    without a case (its results are not kept, nor does it count for the subset size or the
+    overflow and fault checks)."""
     cfg = engine.config
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
-    n_devices = len(devices)
-    order = pad_cases(len(cases), n_devices)
-    place = _placer(devices)
-    particles, state, nbrs = place(initial_batch(engine, config, [cases[i] for i in order]))
-    angle = place(jnp.asarray([cases[i][0] for i in order], engine.dtype))
-    batch_rebuilds = jnp.zeros((), jnp.int32)
+    mesh = _mesh(devices)
+    place = _placer(mesh)
+    inflows = {}
+
+    def start(i):
+        """(particles, state, nbrs, angle) of case i at t = 0, on the host."""
+        angle, seed = cases[i]
+        if seed not in inflows:
+            inflows[seed] = make_inflow(case_config(config, 0.0, seed), seed=seed)
+        return jax.device_get((*engine.init(inflows[seed]), jnp.asarray(angle, engine.dtype)))
+
+    queue = list(range(len(cases)))
+    slot_case = [queue.pop(0) if queue else None for _ in range(n_slots)]
+    host = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
+    particles, state, nbrs, angle = place(host)
+    host_particles = jax.device_get(particles)
 
     n = len(cases)
     records = [[] for _ in range(n)]
     snapshots = [[] for _ in range(n)]
-    finished = [None] * n            # the state of a case at the boundary where its chute emptied
+    finals, faults = [None] * n, [None] * n
     info = {"n_overflows": 0, "n_reach_reruns": 0, "fault": None, "compile_s": 0.0}
     everyone = False   # after a chunk that `reached` out of play: rerun it with every waiting particle
-    faults = [None] * n
-    host_particles = jax.device_get(particles)
-    bar = eng._progress(progress, n_steps, f"sweep of {n} cases")
+    bar = eng._progress(progress, n_steps * n, f"sweep of {n} cases in {n_slots} slots")
     t0 = time.perf_counter()
+
+    def refill(slots):
+        """Put the next cases waiting into the free `slots` (a host round trip)."""
+        nonlocal particles, state, nbrs, angle, host_particles
+        free = [s for s in slots if queue]
+        if not free:
+            return
+        batch = jax.device_get((particles, state, nbrs, angle))
+        for s in free:
+            slot_case[s] = queue.pop(0)
+            batch = _put(batch, s, start(slot_case[s]))
+        particles, state, nbrs, angle = place(batch)
+        host_particles = batch[0]
+
     try:
-        while int(state.step[0]) < n_steps and not all(f is not None for f in finished):
-            chunk_steps = min(engine.records_per_chunk * engine.record_every, n_steps - int(state.step[0]))
-            subset = engine.subsets(state, particles, chunk_steps * cfg.run.dt, everyone)
-            state_new, nbrs_new, part_nbrs, reached, rebuilds_new, samples = _batched_chunk(
-                engine, subset.index.shape[1])(state, nbrs, particles, place(subset), angle, n_steps, batch_rebuilds)
-            if np.any(neighbors.overflowed(part_nbrs)):
+        while any(c is not None for c in slot_case):
+            active = np.array([c is not None for c in slot_case])
+            at = np.asarray(jax.device_get(state.step))
+            chunk_steps = int(min(engine.records_per_chunk * engine.record_every, np.min(n_steps - at[active])))
+            subset = engine.subsets(state, particles, chunk_steps * cfg.run.dt, everyone, active)
+            state_new, nbrs_new, part_nbrs, reached, samples = _batched_chunk(engine, subset.index.shape[1], mesh)(
+                state, nbrs, particles, place(subset), angle, jnp.asarray(chunk_steps, jnp.int32))
+            if np.any(np.asarray(neighbors.overflowed(part_nbrs))[active]):
                 info["n_overflows"] += 1
                 engine.grow_lists(part_nbrs)
                 continue
-            if bool(np.any(jax.device_get(state_new.contact_overflow))):
+            if np.any(np.asarray(jax.device_get(state_new.contact_overflow))[active]):
                 info["n_overflows"] += 1
-                engine.grow_contacts()
+                engine.grow_contacts(subset.index.shape[1])
                 continue
-            if bool(np.any(jax.device_get(reached))):
+            if np.any(np.asarray(jax.device_get(reached))[active]):
                 info["n_reach_reruns"] += 1
                 everyone = True
                 continue
             everyone = False
+            fault_step = np.asarray(jax.device_get(state_new.fault_step))
+            faulty = [s for s in np.flatnonzero(active & (fault_step >= 0))]
+            if faulty:   # those cases end at the last good boundary; the chunk is rerun for the others
+                for s in faulty:
+                    c = slot_case[s]
+                    faults[c] = eng._fault_message(_take(state_new, int(s)), _take(state, int(s)), cfg.run.dt,
+                                                   engine.model.max_speed)
+                    finals[c], slot_case[s] = jax.device_get(_take(state, int(s))), None
+                refill(faulty)
+                continue
             samples = jax.device_get(samples)
-            fault_step = np.asarray(jax.device_get(state_new.fault_step))[:n]
-            if np.any(fault_step >= 0):
-                for i in np.flatnonzero(fault_step >= 0):
-                    if finished[i] is None:
-                        faults[i] = eng._fault_message(_take(state_new, int(i)), _take(state, int(i)),
-                                                       cfg.run.dt, engine.model.max_speed)
-                if any(f is not None for f in faults):
-                    break  # keep the states and records of the last good chunk boundary
-            steps = np.asarray(samples["step"])                     # (records, cases)
-            fresh = np.diff(np.concatenate([[int(state.step[0])], steps[:, 0]])) > 0
-            state, nbrs, batch_rebuilds = state_new, nbrs_new, rebuilds_new
+            steps = np.asarray(samples["step"])                     # (records, slots)
+            fresh = np.diff(np.concatenate([at[None], steps]), axis=0) > 0
+            state, nbrs = state_new, nbrs_new
             status = np.asarray(jax.device_get(state.status))
             snapshot = samples.pop("snapshot", None)
-            for i in range(n):
-                if finished[i] is None:
-                    records[i].append({k: np.asarray(v)[fresh, i] for k, v in samples.items()})
-                    if snapshot is not None:
-                        snapshots[i] += eng.snapshot_frames(
-                            {k: np.asarray(v)[fresh, i] for k, v in snapshot.items()}, steps[fresh, i],
-                            cfg.run.snapshot_every, _take(host_particles, i), cfg.run.dt)
-                    if not np.any(status[i] <= FLOWING):
-                        finished[i] = jax.device_get(_take(state, i))
+            ended = []
+            for s in np.flatnonzero(active):
+                c = slot_case[s]
+                keep = fresh[:, s]
+                records[c].append({k: np.asarray(v)[keep, s] for k, v in samples.items()})
+                if snapshot is not None:
+                    snapshots[c] += eng.snapshot_frames({k: np.asarray(v)[keep, s] for k, v in snapshot.items()},
+                                                        steps[keep, s], cfg.run.snapshot_every,
+                                                        _take(host_particles, s), cfg.run.dt)
+                if not np.any(status[s] <= FLOWING) or steps[-1, s] >= n_steps:
+                    finals[c], slot_case[s] = jax.device_get(_take(state, int(s))), None
+                    ended.append(s)
+            refill(ended)
             if bar is not None:
-                bar.update(int(state.step[0]) - bar.n)
-                in_chute = int(np.sum(np.asarray(samples["n_in_chute"])[-1, :n]))
-                bar.set_postfix_str(f"t={float(steps[-1, 0]) * cfg.run.dt:.3f}s in_chute={in_chute} "
-                                    f"rebuilds={int(batch_rebuilds)}")
+                bar.update(chunk_steps * int(active.sum()))
+                in_chute = int(np.sum(np.asarray(samples["n_in_chute"])[-1][active]))
+                bar.set_postfix_str(f"cases done {sum(f is not None for f in finals)}/{n} in_chute={in_chute}")
     finally:
         if bar is not None:
             bar.total = bar.n
@@ -294,21 +352,14 @@ def _run_batch(engine, config, cases, devices, progress):
             bar.close()
     wall = time.perf_counter() - t0
 
-    if any(f is not None for f in faults):
-        bad = [f"{cases[i][0]:g} deg seed {cases[i][1]}" for i in range(n) if faults[i] is not None]
-        stopped = (f"sweep stopped: a fault in case {', '.join(bad)}; results are kept up to "
-                   f"t = {int(state.step[0]) * cfg.run.dt:.6f} s")
-    host_state = jax.device_get(state)
     out = []
     for i, (a, s) in enumerate(cases):
-        case_info = dict(info, wall_time_s=wall, snapshots=snapshots[i], capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+        case_info = dict(info, wall_time_s=wall, snapshots=snapshots[i], fault=faults[i],
+                         capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
                          contact_capacity=engine.contact_capacity)
-        if finished[i] is None and any(f is not None for f in faults):
-            case_info["fault"] = faults[i] or stopped
-        final = finished[i] if finished[i] is not None else _take(host_state, i)
         series = ({k: np.concatenate([r[k] for r in records[i]]) for k in records[i][0]} if records[i] else {})
-        r = eng.collect(case_config(config, a, s), final, _take(host_particles, i), series, case_info)
-        r.extra_attrs.update({"sweep_n_cases": n, "sweep_batch_rebuilds": int(batch_rebuilds),
-                              "sweep_n_devices": n_devices})
+        particles_i = engine.particles(inflows[s])
+        r = eng.collect(case_config(config, a, s), finals[i], jax.device_get(particles_i), series, case_info)
+        r.extra_attrs.update({"sweep_n_cases": n, "sweep_n_slots": n_slots, "sweep_n_devices": len(devices)})
         out.append(r)
     return out

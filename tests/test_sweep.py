@@ -1,6 +1,7 @@
 """The vmapped sweep (jaxchute.sweep, design.md part 7): each case equals its single run, the
 batch rebuilds its lists no more often than its cases would together and at least as often as
-the busiest one, sharding over devices changes nothing, and `jaxchute sweep` writes the runs.
+the busiest one, sharding over devices changes nothing (each device rebuilds for its own
+cases), and `jaxchute sweep` writes the runs.
 
 A tiny float64 case (tests/test_run.py's idea, cut further): 60 particles on the small chute cut
 to 9 cm with the insertion face at 7 cm, 2500 steps of 2e-5 s; the first particles exit at
@@ -48,7 +49,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def batch(config):
-    return sweep(config, ANGLES, SEEDS)
+    return sweep(config, ANGLES, SEEDS, batch_size=4)      # the 4 cases side by side in one batch
 
 
 @pytest.fixture(scope="module")
@@ -83,11 +84,12 @@ def test_order_and_each_case_equals_its_single_run(batch, singles):
 
 def test_batch_rebuilds_no_more_than_its_cases_together(batch, singles):
     counts = [s.extra_attrs["n_rebuilds"] for s in singles.values()]
-    n_batch = batch[0].extra_attrs["sweep_batch_rebuilds"]
+    n_batch = batch[0].extra_attrs["n_rebuilds"]
     print(f"rebuilds: batch {n_batch}, single runs {counts} (sum {sum(counts)}, max {max(counts)})")
     assert max(counts) <= n_batch <= sum(counts)
     # every case's count is the batch's (no case finished early in this short run)
     assert all(r.extra_attrs["n_rebuilds"] == n_batch for r in batch)
+    assert all(r.extra_attrs["sweep_n_slots"] == 4 for r in batch)
 
 
 def test_pad_cases():
@@ -133,7 +135,7 @@ class _Loaded:
                                      dtype=np.float64) for k, v in d["series"].items()}
 
 
-def test_sharded_over_4_devices_equals_unsharded(batch):
+def test_sharded_over_4_devices_equals_unsharded(batch, singles):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", _SHARDED, str(SMALL), json.dumps(OVERRIDES)],
                           env=env, capture_output=True, text=True, timeout=900)
@@ -146,7 +148,8 @@ def test_sharded_over_4_devices_equals_unsharded(batch):
     for d in out["full"]:
         r = by_case[(d["angle_deg"], d["seed"])]
         assert d["n_devices"] == 4
-        assert d["n_rebuilds"] == r.extra_attrs["n_rebuilds"]
+        # one case per device, each deciding its own rebuilds: those of the case alone
+        assert d["n_rebuilds"] == singles[(d["angle_deg"], d["seed"])].extra_attrs["n_rebuilds"]
         _assert_same(_Loaded(d), r, what=f"sharded {d['angle_deg']} deg seed {d['seed']}")
     for d in out["padded"]:   # 2 cases padded to 4: the padding changes nothing and is dropped
         _assert_same(_Loaded(d), by_case[(d["angle_deg"], d["seed"])],
@@ -188,23 +191,45 @@ def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, ca
             np.testing.assert_allclose(f["runs"][k]["exit_time"][()], r.exit_time, rtol=0, atol=ATOL_T)
 
 
-def test_batches_of_two_equal_one_batch(batch, config):
+def test_two_slots_taking_the_cases_in_turn_equal_one_batch(batch, config):
     parts = run_cases(config, [(r.angle_deg, r.seed) for r in batch], batch_size=2)
-    assert [r.extra_attrs["sweep_batch"] for r in parts] == [0, 0, 1, 1]
+    assert all(r.extra_attrs["sweep_n_slots"] == 2 for r in parts)
     for r, s in zip(parts, batch):
-        _assert_same(r, s, what=f"batch of 2, {r.angle_deg} deg seed {r.seed}")
-    # each batch decides its rebuilds for its own cases only
-    assert all(r.extra_attrs["sweep_batch_rebuilds"] <= batch[0].extra_attrs["sweep_batch_rebuilds"] for r in parts)
+        _assert_same(r, s, what=f"2 slots, {r.angle_deg} deg seed {r.seed}")
+    # two cases at a time decide their rebuilds for themselves only
+    assert all(r.extra_attrs["n_rebuilds"] <= batch[0].extra_attrs["n_rebuilds"] for r in parts)
+
+
+def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
+    """One slot, three cases of different lengths: a case that empties its chute ends there and
+    the next starts in its slot at once; each equals its single run."""
+    short = load_config(SMALL, OVERRIDES[:2] + ["run.t_end=0.08"] + OVERRIDES[3:] + ["insertion.n_particles=20"])
+    cases = [(60.0, 0), (45.0, 1), (60.0, 1)]
+    got = run_cases(short, cases, batch_size=1)
+    alone = [sim.simulate(short, angle_deg=a, seed=s) for a, s in cases]
+    assert sum(r.completed for r in alone) >= 2            # cases that end early, so slots change hands
+    for r, s in zip(got, alone):
+        assert r.extra_attrs["sweep_n_slots"] == 1
+        _assert_same(r, s, what=f"queued {r.angle_deg} deg seed {r.seed}")
+        assert r.completed == s.completed
 
 
 def test_default_batch_size_is_what_fits_in_memory(config):
     engine = sim.engine_for(config)
 
     class Device:
+        platform = "gpu"
+
         def memory_stats(self):
             return {"bytes_limit": 10 * case_bytes(engine) + 1}
 
     assert default_batch_size(engine, [Device(), Device()]) == 20     # 10 per device, 2 devices
+
+
+def test_default_batch_on_cpu_is_one_slot_per_device(config):
+    import jax
+    engine = sim.engine_for(config)
+    assert default_batch_size(engine, jax.devices("cpu")) == len(jax.devices("cpu"))
 
 
 def _free_port():
