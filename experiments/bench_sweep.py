@@ -1,18 +1,26 @@
 """A sweep of angles as one vmapped program, the same cases one after another, and LIGGGHTS.
 
     python experiments/bench_sweep.py [--angles 15,30,45,60] [--seeds 0] [--t-end 0.5]
-                                      [--precision float32] [--cpu-devices 2] [--no-liggghts] [--json FILE]
+                                      [--precision float32] [--cpu-devices 2] [--sharded-only]
+                                      [--no-liggghts] [--json FILE]
 
 All on the packaged case (2000 particles) cut at `--t-end` s of simulated time (a case that ends
-earlier stops there), in one sitting on one machine: jaxchute's vmapped sweep and the same cases
-run one after another with `jaxchute.simulate` (both compiled first by a whole sweep and run, so
-compile time is not counted; `--sharded-only` skips these two), the sweep again sharded over
-`--cpu-devices` XLA CPU devices (one per core: what
-XLA_FLAGS=--xla_force_host_platform_device_count=2 gives `jaxchute sweep` on this machine), timed
-on its first run (compiling, from an empty compilation cache) and once compiled, then, where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the
-same angles with the same particle count and stop time (experiments/bench_liggghts.py; its deck
-checks the stop time every 0.05 s, so keep --t-end a multiple of 0.05). Prints wall seconds,
-the neighbour rebuilds (the batch's and each case's alone) and the ratios of times.
+earlier stops there; `--t-end 4` runs every case to its end), in one sitting on one machine:
+
+- jaxchute's vmapped sweep on one device with every case side by side, and the same cases one
+  after another with `jaxchute.simulate` (both compiled first by a whole sweep and run, so
+  compile time is not counted; `--sharded-only` skips these two);
+- the sweep sharded over `--cpu-devices` XLA CPU devices (one per core: what
+  XLA_FLAGS=--xla_force_host_platform_device_count=2 gives `jaxchute sweep` on this machine),
+  one slot per device, each slot taking the next case when its case ends; timed on its first
+  run (compiling, from an empty compilation cache) and again once compiled;
+- where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the same
+  angles with the same particle count and stop time, one after another
+  (experiments/bench_liggghts.py; its deck checks the stop time every 0.05 s, so keep --t-end a
+  multiple of 0.05).
+
+Prints wall seconds, the neighbour rebuilds (the batch's and each case's alone) and the ratios
+of times.
 """
 import argparse
 import json
@@ -93,17 +101,19 @@ def main(argv=None):
     cases, n = len(angles) * len(seeds), cfg.insertion.n_particles
     if not a.sharded_only:
         # compiled first: a short sweep and run compile the first subset sizes, a whole sweep the rest
-        sweep(cfg, angles, seeds)
+        side_by_side = len(angles) * len(seeds)             # every case in a slot of its own
+        sweep(cfg, angles, seeds, batch_size=side_by_side)
         jaxchute.simulate(cfg, angle_deg=angles[0], seed=seeds[0])
         t0 = time.perf_counter()
-        batch = sweep(cfg, angles, seeds)
+        batch = sweep(cfg, angles, seeds, batch_size=side_by_side)
         t_batch = time.perf_counter() - t0
         print(f"vmapped sweep: {t_batch:.1f} s", flush=True)
         t0 = time.perf_counter()
         singles = [jaxchute.simulate(cfg, angle_deg=an, seed=s) for an in angles for s in seeds]
         t_seq = time.perf_counter() - t0
         print(f"one after another: {t_seq:.1f} s", flush=True)
-        rows = [("jaxchute vmapped sweep (compiled)", t_batch), ("jaxchute one after another (compiled)", t_seq)]
+        rows = [("jaxchute vmapped sweep, every case side by side, 1 device (compiled)", t_batch),
+                ("jaxchute one after another (compiled)", t_seq)]
     if a.cpu_devices > 1:
         first, compiled = sharded_sweep(angles, seeds, [prec, f"run.t_end={a.t_end}"], a.cpu_devices)
         print(f"sharded sweep: first run {first:.1f} s, compiled {compiled:.1f} s", flush=True)
@@ -125,7 +135,7 @@ def main(argv=None):
         print(f"| {name} | {wall:.1f} | {seq} | {ratio} |")
     rebuilds = {}
     if batch:
-        rebuilds = {"rebuilds_batch": batch[0].extra_attrs["sweep_batch_rebuilds"],
+        rebuilds = {"rebuilds_batch": batch[0].extra_attrs["n_rebuilds"],
                     "rebuilds_alone": [r.extra_attrs["n_rebuilds"] for r in singles]}
         print(f"neighbour rebuilds: batch {rebuilds['rebuilds_batch']}, cases alone {rebuilds['rebuilds_alone']}")
     if a.json:
