@@ -55,7 +55,7 @@ STEPS_PER_CHUNK = 2000      # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radius
 PARKING_SPACING = 1.05      # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5                # capacity factor after an overflow
-CONTACTS_PER_PARTICLE = 0.5   # initial room of the contact lists (touching pairs, particles on the half-pipe), grown on overflow
+CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on the half-pipe), grown on overflow
 
 
 class SimulationFault(RuntimeError):
@@ -169,12 +169,9 @@ class Engine:
 
     def grow_contacts(self, n_held=None, factor=GROWTH):
         """More room in the contact lists of steps holding `n_held` particles (default all; a
-        new compiled chunk), and as much room per particle for the larger subset sizes (a flow
-        dense enough to overflow one size fills the larger ones as densely): for overflow recovery."""
+        new compiled chunk): for overflow recovery."""
         n_held = self.n if n_held is None else n_held
-        per_particle = (int(self.contact_room(n_held) * factor) + 1) / n_held
-        for size in {n_held, *(m for m in in_play.sizes(self.n) if m > n_held)}:
-            self.contact_rooms[size] = max(self.contact_room(size), math.ceil(per_particle * size))
+        self.contact_rooms[n_held] = int(self.contact_room(n_held) * factor) + 1
 
     def particles(self, inflow) -> Particles:
         cfg, dt = self.config, self.config.run.dt
