@@ -107,8 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw the figures of `jaxchute plot` into DIR")
     p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
-                   help="B slots in the vmapped batch, each running one case at a time (default: one per "
-                        "CPU device; on other devices as many as fit in memory)")
+                   help="B slots in the vmapped batch, each running one case at a time (default: as many "
+                        "per CPU device as hold 2000 particles; on other devices as many as fit in memory)")
     p.add_argument("--distributed", action="store_true",
                    help="one of several processes (jax.distributed; JAXCHUTE_COORDINATOR, "
                         "JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID or the cluster's own detection): "
@@ -256,7 +256,7 @@ def cmd_sweep(args, argv) -> int:
     mine = [cases[i] for i in distributed.share(len(cases), process, n_processes)]
     where = f" (process {process} of {n_processes}: {len(mine)} of them)" if n_processes > 1 else ""
     batches = (f"a batch of {args.batch_size} slots" if args.batch_size
-               else "a batch of one slot per CPU device, or as many as memory holds elsewhere")
+               else "a batch of slots holding 2000 particles per CPU device, or as many as memory holds elsewhere")
     print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {len(cases)} cases{where}, in {batches}",
           file=sys.stderr, flush=True)
     t0 = time.perf_counter()

@@ -190,13 +190,18 @@ def device_bytes(device):
     return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
 
 
+CPU_SLOT_PARTICLES = 2000   # particles that one CPU device holds side by side in a batch
+
+
 def default_batch_size(engine, devices):
-    """The slots of a sweep's batch (a multiple of the device count): on CPU one per device (a
-    vmapped batch on one CPU device runs its cases no faster than one after another: 261 s
-    against 209 s for the 4 angles' first 0.5 s, experiments/bench_sweep.py), elsewhere as many
-    cases as fit the devices' memory (`case_bytes` per case)."""
+    """The slots of a sweep's batch (a multiple of the device count). On CPU, as many cases per
+    device as hold CPU_SLOT_PARTICLES particles together, at least one: a vmapped batch of the
+    paper's 2000-particle cases on one CPU device is no faster than its cases one after another
+    (261 s against 209 s for the 4 angles' first 0.5 s, experiments/bench_sweep.py), while small
+    cases are dominated by a step's fixed cost, which a batch shares. Elsewhere as many cases as
+    fit the devices' memory (`case_bytes` per case)."""
     if getattr(devices[0], "platform", None) == "cpu":
-        return len(devices)
+        return max(1, CPU_SLOT_PARTICLES // engine.n) * len(devices)
     per_device = max(1, device_bytes(devices[0]) // case_bytes(engine))
     return per_device * len(devices)
 

@@ -226,10 +226,15 @@ def test_default_batch_size_is_what_fits_in_memory(config):
     assert default_batch_size(engine, [Device(), Device()]) == 20     # 10 per device, 2 devices
 
 
-def test_default_batch_on_cpu_is_one_slot_per_device(config):
+def test_default_batch_on_cpu_holds_2000_particles_per_device(config):
     import jax
-    engine = sim.engine_for(config)
-    assert default_batch_size(engine, jax.devices("cpu")) == len(jax.devices("cpu"))
+    cpus = jax.devices("cpu")
+    engine = sim.engine_for(config)                                    # 60 particles a case
+    assert default_batch_size(engine, cpus) == (2000 // 60) * len(cpus)
+
+    class Paper:
+        n = 2000
+    assert default_batch_size(Paper(), cpus) == len(cpus) == default_batch_size(Paper(), cpus[:1]) * len(cpus)
 
 
 def _free_port():
