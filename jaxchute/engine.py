@@ -247,10 +247,9 @@ class Engine:
     def subsets(self, state, particles, horizon, everyone=False, active=None):
         """The `in_play.Subset`s of a chunk of `horizon` s from `state` and `particles`, batched
         along a leading axis (host work on the (C, N) arrays); `active` as in_play.subsets."""
-        status, position, velocity, radius = jax.device_get((state.status, state.position, state.velocity,
-                                                             particles.radius))
-        return in_play.subsets(status, position[..., 2], velocity[..., 2], radius, horizon, self.face_z, everyone,
-                               active)
+        status, z, velocity_z, radius = jax.device_get((state.status, state.position[..., 2],
+                                                        state.velocity[..., 2], particles.radius))
+        return in_play.subsets(status, z, velocity_z, radius, horizon, self.face_z, everyone, active)
 
     def chunk(self, state, nbrs, particles, angle_deg, last_step, everyone=False):
         """Up to records_per_chunk records of record_every steps (none past `last_step`) on the

@@ -2,38 +2,36 @@
 
     results = sweep(config, angles=[15, 30, 45, 60], seeds=[0, 1])   # angle-major order
 
-Every case (angle, seed) of the grid is one slice of a batch: the per-case Particles (from
-`make_inflow(config, seed)`), States and neighbour lists are stacked along a leading "cases"
-axis. Each chunk runs on every case's particles in play (in_play.py), in subsets of one size
-for the batch (the smallest compiled size that holds the busiest case), and `lax.scan`s over
-steps, each step being
+The program runs a batch of slots: the per-case Particles (from `make_inflow(config, seed)`),
+States and neighbour lists are stacked along a leading axis, one slot per case in progress.
+Each slot runs one case at a time and takes the next case waiting when its case ends (its
+chute empty, t_end reached, or a fault), so short cases do not wait for long ones. Each chunk
+runs on every slot's particles in play (in_play.py), in subsets of one size for the batch (the
+smallest compiled size that holds the busiest slot), and `lax.scan`s over steps, each step being
 
     vmap(advance) -> vmap(needs_rebuild) -> ONE decision jnp.any(...) -> lax.cond(any, vmap(rebuild), identity)
     -> vmap(interact)
 
-The cond's predicate is a scalar outside the vmap, so the batch rebuilds all its lists when any
-case needs it and never otherwise (under vmap a cond on a per-case predicate would become a
-select and rebuild at every step). Every case's `n_rebuilds` is the batch's.
+The cond's predicate is a scalar outside the vmap, so the slots rebuild all their lists when any
+of them needs it and never otherwise (under vmap a cond on a per-case predicate would become a
+select and rebuild at every step); a case's `n_rebuilds` counts those decisions while it ran.
 
-Chunks, records, overflow recovery and the end of a run follow `engine.run_case`:
-- a neighbour-list overflow in any case grows every case's list and reruns the chunk;
-- a contact-list overflow in any case grows the engine's contact list and reruns the chunk;
-- a particle out of play within reach in any case (`in_play.reached`) reruns the chunk with
+Chunks, records, overflow recovery and the end of a case follow `engine.run_case`:
+- a neighbour-list overflow in any slot grows every slot's list and reruns the chunk;
+- a contact-list overflow in any slot grows the engine's contact list and reruns the chunk;
+- a particle out of play within reach in any slot (`in_play.reached`) reruns the chunk with
   every waiting particle in play;
-- a fault (NaN, blow-up) in any case stops the whole batch at the last good chunk boundary;
-  the faulty case's message says what happened, the others' that the sweep was stopped;
-- a case whose chute is empty at a chunk boundary is finished there (its state and records are
-  those of that boundary, as a single run's would be); the batch goes on until every case is
-  finished or t_end is reached.
+- a fault (NaN, blow-up) ends its case at the last good chunk boundary (with the fault's
+  message), and the chunk is rerun for the others;
+- a case whose chute is empty at a chunk boundary, or that reached t_end, ends there (its state
+  and records are those of that boundary, as a single run's would be).
 
-With more than one device the batch axis is sharded over a 1-D mesh ("cases"), the batch padded
-to a multiple of the device count by repeating the last case (its copy never changes the
-rebuild decision: it needs a rebuild exactly when the original does); the padding is dropped.
-Each device runs its share of the cases as a batch of its own (`jax.shard_map`): its rebuild
-decision and step loop are its own, with no exchange between devices inside a chunk, so a
-case's `n_rebuilds` is that of its device's cases.
-A grid larger than memory holds (`default_batch_size`, or `batch_size`) runs as several batches,
-one after another; over several machines, jaxchute/distributed.py gives each process its share.
+With more than one device the slots are sharded over a 1-D mesh ("cases"), their number a
+multiple of the device count (slots without a case run on, their results dropped). Each device
+runs its slots as a batch of its own (`jax.shard_map`): its rebuild decision and step loop are
+its own, with no exchange between devices inside a chunk. The number of slots is
+`default_batch_size` (or `batch_size`); over several machines, jaxchute/distributed.py gives
+each process its share of the cases.
 """
 from __future__ import annotations
 
@@ -318,7 +316,7 @@ def _run_slots(engine, config, cases, n_slots, devices, progress):
                 continue
             everyone = False
             fault_step = np.asarray(jax.device_get(state_new.fault_step))
-            faulty = [s for s in np.flatnonzero(active & (fault_step >= 0))]
+            faulty = list(np.flatnonzero(active & (fault_step >= 0)))
             if faulty:   # those cases end at the last good boundary; the chunk is rerun for the others
                 for s in faulty:
                     c = slot_case[s]
