@@ -116,7 +116,7 @@ def main():
           f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {info['capacity']}, "
           f"contact lists {engine.contact_capacity}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}")
     nbrs = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, *info["capacity"])
-    state = state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, nbrs.idx))
+    state = state.set(pair_history=jnp.zeros((nbrs.idx.shape[1], 3), engine.dtype))   # open contacts: none kept
     gravity = chute.gravity(np.asarray(a.angle, engine.dtype))
     advance, needs_rebuild, rebuild, interact = engine.step_parts(particles, gravity)
 
@@ -127,7 +127,7 @@ def main():
     touching = np.triu(gap < radius[:, None] + radius[None], 1) & flowing[:, None] & flowing[None]
     on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > engine.model.pipe_radius - radius)
     print(f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
-          f"(room {engine.contact_capacity} each); list entries {int(jnp.sum(nbrs.idx < n))} in {nbrs.idx.shape}")
+          f"(room {engine.contact_capacity} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}")
 
     def full_step(carry):
         return engine.step(*carry, particles, gravity)

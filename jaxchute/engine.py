@@ -56,6 +56,7 @@ SKIN_PER_RADIUS = 1.0       # neighbour-list skin, in units of the smallest radi
 PARKING_SPACING = 1.05      # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5                # capacity factor after an overflow
 CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on the half-pipe), grown on overflow
+PAIRS_PER_PARTICLE = 4.0    # initial room of the neighbour lists (pairs closer than the cutoff), grown on overflow
 
 
 class SimulationFault(RuntimeError):
@@ -149,12 +150,29 @@ class Engine:
                            max_speed=max_speed(config), dtype=self.dtype)
         self.neighbor_fn = neighbors.neighbor_fn(self.grid)
         radii = np.array([s.diameter / 2 for s in config.species])
-        self.capacity = neighbors.capacity_estimate(self.grid, radii.min())
+        self.row_capacity = neighbors.row_capacity_estimate(self.grid, radii.min())
+        self.pair_rooms = {}        # subset size -> room of its neighbour lists, once grown
         self.contact_rooms = {}     # subset size -> room of its contact lists, once grown
         self.record_every = config.run.record_every
         self.records_per_chunk = max(1, round(STEPS_PER_CHUNK / self.record_every))
         self.face_z = config.chute.insertion_z
         self.compiled = {}          # (subset size, contact room, list sizes) -> jitted chunk
+
+    def list_sizes(self, n_held):
+        """(room for pairs, particles per row of cells) of the neighbour lists of a step holding
+        `n_held` particles: PAIRS_PER_PARTICLE per particle at first, more once it overflowed
+        (each size on its own). The list of every particle has room for the pairs of any size,
+        since a chunk puts its subset's pairs back into it (`in_play.scatter`)."""
+        room = self.pair_rooms.get(n_held, math.ceil(PAIRS_PER_PARTICLE * n_held))
+        if n_held == self.n:
+            room = max([room, *self.pair_rooms.values()])
+        row = neighbors.COMPACT_ROW            # whole rows for `neighbors.compact`: no padding per step
+        return row * math.ceil(room / row), self.row_capacity
+
+    @property
+    def capacity(self):
+        """(room for pairs, particles per row of cells) of the list of every particle."""
+        return self.list_sizes(self.n)
 
     def contact_room(self, n_held):
         """Room of the contact lists of a step holding `n_held` particles: CONTACTS_PER_PARTICLE
@@ -191,12 +209,12 @@ class Engine:
         particles = self.particles(inflow)
         position = inflow.position - inflow.release_time[:, None] * inflow.velocity
         n, f = self.n, functools.partial(jnp.asarray, dtype=self.dtype)
-        k, cells = capacity or self.capacity
-        nbrs = neighbors.allocate(self.neighbor_fn, self.grid, f(position), k, cells)
+        pairs, cells = capacity or self.capacity
+        nbrs = neighbors.allocate(self.neighbor_fn, self.grid, f(position), pairs, cells)
         zeros = jnp.zeros((n, 3), self.dtype)
         state = State(
             position=f(position), velocity=f(inflow.velocity), spin=zeros, force=zeros, torque=zeros,
-            pair_history=jnp.zeros((n, nbrs.idx.shape[1], 3), self.dtype),
+            pair_history=jnp.zeros((nbrs.idx.shape[1], 3), self.dtype),
             wall_history=jnp.zeros((n, 2, 3), self.dtype),
             status=jnp.full((n,), WAITING, jnp.int32), exit_time=jnp.full((n,), jnp.nan, self.dtype),
             exit_velocity=jnp.full((n, 3), jnp.nan, self.dtype), step=jnp.zeros((), jnp.int32),
@@ -206,17 +224,27 @@ class Engine:
         return particles, state, nbrs
 
     def grow_lists(self, overflowed_nbrs, factor=GROWTH):
-        """New list sizes with more room where `overflowed_nbrs` ran out (slots per row, or
-        places in a row of cells; a batch of lists counts as one); the engine keeps them for its later
-        runs. Returns (slots per row, places in a row of cells). For overflow recovery."""
-        k, cells = int(overflowed_nbrs.max_occupancy), int(overflowed_nbrs.cell_list_capacity)
+        """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
+        a row of cells; a batch of lists counts as one); the engine keeps it for its later runs.
+        Returns the new `list_sizes` of that size. For overflow recovery."""
+        n_held = overflowed_nbrs.reference_position.shape[-2]
         code = int(np.bitwise_or.reduce(np.ravel(jax.device_get(overflowed_nbrs.error.code))))
         if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
-            k = int(k * factor) + 1
+            self.pair_rooms[n_held] = int(overflowed_nbrs.max_occupancy * factor) + 1
         if code & partition.PEC.CELL_LIST_OVERFLOW:
-            cells = int(cells * factor) + 1
-        self.capacity = (k, cells)
-        return self.capacity
+            self.row_capacity = int(overflowed_nbrs.cell_list_capacity * factor) + 1
+        return self.list_sizes(n_held)
+
+    def fit(self, state, nbrs):
+        """`state` and the list of every particle `nbrs` (a batch: leading axes), padded to the
+        room of `list_sizes` once a size's room grew past it (the history padded with zeros)."""
+        more = self.capacity[0] - nbrs.idx.shape[-1]
+        if more <= 0:
+            return state, nbrs
+        lead = nbrs.idx.ndim - 2
+        idx = jnp.pad(nbrs.idx, ((0, 0),) * (lead + 1) + ((0, more),), constant_values=self.n)
+        history = jnp.pad(state.pair_history, ((0, 0),) * lead + ((0, more), (0, 0)))
+        return state.set(pair_history=history), nbrs.set(idx=idx, max_occupancy=self.capacity[0])
 
     def step_parts(self, particles, gravity, model=None, contact_capacity=None, play=None):
         """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
@@ -266,14 +294,14 @@ class Engine:
     def compiled_chunk(self, size):
         """The jitted chunk on subsets of `size` particles (one compilation per size, contact
         room and list sizes)."""
-        key = (size, self.contact_room(size), self.capacity)
+        key = (size, self.contact_room(size), self.list_sizes(size))
         if key not in self.compiled:
             self.compiled[key] = jax.jit(functools.partial(self._chunk, contact_room=key[1]))
         return self.compiled[key]
 
     def _chunk(self, state, nbrs, particles, subset, angle_deg, last_step, contact_room):
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
-        part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, subset.index, *self.capacity)
+        part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, subset.index, *self.list_sizes(len(subset.index)))
         parts = self.step_parts(part_particles, gravity, contact_capacity=contact_room, play=subset.in_play)
 
         def step(carry):
@@ -288,7 +316,7 @@ class Engine:
 
         (part, part_nbrs, reached), samples = lax.scan(one_record, (part, part_nbrs, jnp.zeros((), bool)), None,
                                                        length=self.records_per_chunk)
-        state, nbrs = in_play.scatter(state, part, part_nbrs, subset.index, subset.in_play, self.model.dt)
+        state, nbrs = in_play.scatter(state, nbrs, part, part_nbrs, subset.index, self.model.dt)
         return state, nbrs, part_nbrs, reached, samples
 
 
@@ -375,10 +403,11 @@ def run_case(engine: Engine, inflow, angle_deg, progress=False, label=""):
             if neighbors.overflowed(part_nbrs):
                 info["n_overflows"] += 1
                 engine.grow_lists(part_nbrs)
+                state, nbrs = engine.fit(state, nbrs)
                 continue
             if bool(state_new.contact_overflow):
                 info["n_overflows"] += 1
-                engine.grow_contacts(part_nbrs.idx.shape[0])
+                engine.grow_contacts(part_nbrs.reference_position.shape[0])
                 continue
             if bool(reached):
                 info["n_reach_reruns"] += 1

@@ -241,7 +241,8 @@ def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
                 info["n_overflows"] += 1
                 old_idx = nbrs.idx
                 state, nbrs = sw._reallocate(engine, state, nbrs_new, lambda tree: tree)
-                d_state = d_state.set(pair_history=jax.vmap(neighbors.remap_history)(d_state.pair_history, old_idx,
+                d_state = d_state.set(pair_history=jax.vmap(
+                    lambda h, old, idx: neighbors.remap_history(h, old, idx, engine.n))(d_state.pair_history, old_idx,
                                                                                        nbrs.idx))
                 continue
             if bool(np.any(jax.device_get(new.contact_overflow))):

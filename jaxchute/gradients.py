@@ -128,9 +128,9 @@ def rollout(engine: Engine, particles: Particles, n_steps: int, room=ROOM, check
 
 def with_room(engine: Engine, state: State, nbrs, room=ROOM):
     """(state, nbrs) with a list `room` times the engine's sizes built on state (history carried)."""
-    k, cells = engine.capacity
-    new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, int(k * room), int(cells * room))
-    return state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, new.idx)), new
+    pairs, cells = engine.capacity
+    new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, int(pairs * room), int(cells * room))
+    return state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, new.idx, engine.n)), new
 
 
 def check_room(room_report: Room, room=ROOM, dt=None):
@@ -150,8 +150,8 @@ def start(engine: Engine, inflow, params: Params, n_steps: int, room=ROOM, chunk
     """(particles, state, nbrs) after `n_steps` plain steps from t = 0 at `params` (in compiled
     chunks of `chunk` steps, the lists checked after each), with lists `room` times the engine's
     sizes: a flowing state to start differentiable rollouts from."""
-    k, cells = engine.capacity
-    particles, state, nbrs = engine.init(inflow, capacity=(int(k * room), int(cells * room)))
+    pairs, cells = engine.capacity
+    particles, state, nbrs = engine.init(inflow, capacity=(int(pairs * room), int(cells * room)))
     run = jax.jit(rollout(engine, particles, chunk, room))
     rest = jax.jit(rollout(engine, particles, n_steps % chunk, room)) if n_steps % chunk else None
     for piece in [run] * (n_steps // chunk) + ([rest] if rest else []):

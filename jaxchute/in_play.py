@@ -22,6 +22,11 @@ z_j - r_j < z_i + r_i. So while every flowing particle keeps z - r >= limit, no 
 play is touched: the chunk checks this at every step (`reached`), and the caller reruns a chunk
 that fails it with every waiting particle in play. Particles out of play are left out of the
 rebuild criterion as well (they touch nothing, so their list entries may go stale).
+
+The subset's neighbour list is built at its chunk's first step: between chunks only the open
+contacts (the pairs with a tangential history) are kept, in the list of every particle
+(`gather`, `scatter`). One build per chunk of ~2000 steps, against a rebuild every ~60 steps
+in a flow.
 """
 from __future__ import annotations
 
@@ -33,6 +38,7 @@ import numpy as np
 
 from jax_md import partition
 
+from jaxchute import neighbors
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
 
 SLACK = 0.002                                 # m; flowing particles rarely go back 2 mm in a chunk
@@ -113,24 +119,30 @@ def reached(state: State, particles: Particles, limit):
     return jnp.any((state.status == FLOWING) & (state.position[:, 2] - particles.radius < limit))
 
 
-def gather(state: State, particles: Particles, nbrs, index, max_neighbors, row_capacity):
-    """The rows `index` (M,) of a state, its particles and its list: the list's partners
-    renumbered into the subset (M where a partner is not held, or none), its rows padded to
-    `max_neighbors` slots, room for `row_capacity` particles per row of cells, no overflow yet.
-    Rows that `scatter` marked stale keep their far reference: the first step rebuilds."""
+def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capacity):
+    """The rows `index` (M,) of a state and its particles, and a list of the subset with room
+    for `max_pairs` pairs and `row_capacity` particles per row of cells. The list holds the open
+    contacts among the rows (pairs with a history, renumbered into the subset) and `stale`
+    references: the first step rebuilds it and carries their histories over. It overflows if
+    more contacts are open than it has room for."""
     n, m = state.position.shape[0], index.shape[0]
     place = jnp.full(n + 1, m, jnp.int32).at[index].set(jnp.arange(m, dtype=jnp.int32))
+    pair = place[nbrs.idx]                                       # (2, P), m where not held
+    open_ = (pair[0] < m) & (pair[1] < m) & jnp.any(state.pair_history != 0, axis=-1)
+    slot, count = neighbors.compact(open_, max_pairs)
+    live = slot < open_.shape[0]
+    slot = jnp.where(live, slot, 0)
+    idx = jnp.where(live[None], pair[:, slot], m)
+    history = jnp.where(live[:, None], state.pair_history[slot], 0.0)
 
     def rows(x):
         return x[index] if x.ndim else x
 
-    more = max_neighbors - nbrs.idx.shape[1]         # the slots grow, never shrink
-    idx = jnp.pad(place[nbrs.idx[index]], ((0, 0), (0, more)), constant_values=m)
-    history = jnp.pad(state.pair_history[index], ((0, 0), (0, more), (0, 0)))
-    part = jax.tree_util.tree_map(rows, state.set(pair_history=jnp.zeros((n, 0, 3), state.pair_history.dtype)))
-    part_nbrs = nbrs.set(idx=idx, reference_position=nbrs.reference_position[index],
-                         error=partition.PartitionError(jnp.zeros((), jnp.uint8)),
-                         max_occupancy=int(max_neighbors), cell_list_capacity=int(row_capacity))
+    part = jax.tree_util.tree_map(rows, state.set(pair_history=None))
+    error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(partition.PEC.NEIGHBOR_LIST_OVERFLOW,
+                                                                      count > max_pairs)
+    part_nbrs = nbrs.set(idx=idx, reference_position=stale(m, nbrs.reference_position.dtype), error=error,
+                         max_occupancy=int(max_pairs), cell_list_capacity=int(row_capacity))
     return part.set(pair_history=history), jax.tree_util.tree_map(rows, particles), part_nbrs
 
 
@@ -140,28 +152,27 @@ def stale(n, dtype):
     return -STALE * jnp.arange(1, n + 1, dtype=dtype)[:, None] * jnp.ones(3, dtype)
 
 
-def scatter(state: State, part: State, part_nbrs, index, play, dt):
-    """`state` with the subset `part` (rows `index`) put back, and the subset's list renumbered
-    to all particles (N: no partner). Only the rows in `play` keep their reference positions
-    (the others were not watched by the rebuild criterion): the rest are made `stale`.
-    The particles not held touch nothing (their histories are zero); the waiting ones among
-    them move on at their velocity for the chunk's steps of `dt` s, the parked ones stay."""
+def scatter(state: State, nbrs, part: State, part_nbrs, index, dt):
+    """`state` and its list `nbrs` with the subset `part` and its list (rows `index`) put back:
+    the subset's pairs renumbered to all particles, with their histories, in the room of `nbrs`
+    (which must hold them: `Engine.list_sizes`), and `stale` references. The particles not held
+    touch nothing (their histories are zero); the waiting ones among them move on at their
+    velocity for the chunk's steps of `dt` s, the parked ones stay."""
     n, m = state.position.shape[0], index.shape[0]
-    history = jnp.zeros((n,) + part.pair_history.shape[1:], part.pair_history.dtype)
+    room, held = nbrs.idx.shape[1], part_nbrs.idx.shape[1]
+    if held > room:
+        raise ValueError(f"a subset's list of {held} pairs does not fit the list of all particles ({room})")
     waiting = (state.status == WAITING)[:, None]
     elapsed = (part.step - state.step) * jnp.asarray(dt, state.position.dtype)
-    state = state.set(position=jnp.where(waiting, state.position + elapsed * state.velocity, state.position),
-                      pair_history=history)
+    state = state.set(position=jnp.where(waiting, state.position + elapsed * state.velocity, state.position))
 
     def put(full, rows):
         return full.at[index].set(rows) if full.ndim else rows
 
-    merged = jax.tree_util.tree_map(put, state, part)
+    merged = jax.tree_util.tree_map(put, state.set(pair_history=None), part.set(pair_history=None))
     merged = merged.set(fault_particle=jnp.where(part.fault_particle >= 0, index[jnp.maximum(part.fault_particle, 0)],
-                                                 part.fault_particle))
-    partner = jnp.where(part_nbrs.idx < m, index[jnp.minimum(part_nbrs.idx, m - 1)], n)
-    far = stale(n, part_nbrs.reference_position.dtype)
-    reference = far.at[index].set(jnp.where(play[:, None], part_nbrs.reference_position, far[index]))
-    nbrs = part_nbrs.set(idx=jnp.full((n, partner.shape[1]), n, jnp.int32).at[index].set(partner),
-                         reference_position=reference)
-    return merged, nbrs
+                                                 part.fault_particle),
+                        pair_history=jnp.pad(part.pair_history, ((0, room - held), (0, 0))))
+    pair = jnp.where(part_nbrs.idx < m, index[jnp.minimum(part_nbrs.idx, m - 1)], n)
+    return merged, nbrs.set(idx=jnp.pad(pair, ((0, 0), (0, room - held)), constant_values=n),
+                            reference_position=stale(n, nbrs.reference_position.dtype), error=part_nbrs.error)

@@ -1,22 +1,28 @@
-"""Neighbour lists (jax-md's Dense `NeighborList`, each pair once) and the tangential history
-that rides on them.
+"""Neighbour lists (jax-md `NeighborList`s of format OrderedSparse: a flat list of pairs, each
+pair once) and the tangential history that rides on them.
 
-The list holds every pair closer than `cutoff = 2 r_max + skin` once, in the row of one of its
-two particles; it stays valid while no particle that can still touch anything has moved more
-than skin / 2 since the last build, relative to their common shift. The rebuild decision
-(`needs_rebuild`) is taken outside the list so that a batch of cases can decide once for all
-of them (design.md, part 7).
+The list holds every pair closer than `cutoff = 2 r_max + skin` once, as idx[:, p] = (i, j),
+sorted by i, padded at the end with (N, N); it stays valid while no particle that can still
+touch anything has moved more than skin / 2 since the last build, relative to their common
+shift. The rebuild decision (`needs_rebuild`) is taken outside the list so that a batch of cases
+can decide once for all of them (design.md, part 7).
 
-The lists are jax-md `NeighborList`s (Dense format, its overflow codes), built here by a sort
-over cells instead of jax-md's cell list: jax-md's build scans 27 cells of fixed capacity per
-particle, computes each distance twice and packs the rows with a cumsum, XLA's slowest
-operation on CPU; it took 7-16 ms per rebuild of the paper case, a third of a run
-(experiments/profile_step.py). `build` sorts the particles by cell (z, then y, then x), so
-that each row of three cells along x is one contiguous range of the sorted particles, and scans
-only half of the 3 x 3 rows around a particle's cell (the half shell: each pair found once).
+A flat list, not a Dense (N, K) one: a step tests every entry for contact, and K must hold the
+most crowded particle's partners (29 in the 15 degree paper case, where the mean is 3), so a
+Dense list made a step test ten times more slots than there are pairs; a flat list's room
+follows the number of pairs (`max_occupancy` is that room).
 
-The history of a pair contact lives in the slot (i, k) of the list where partner idx[i, k]
-sits; `remap_history` carries each value to the partner's new slot after a rebuild.
+The lists are built here by a sort over cells instead of jax-md's cell list: jax-md's build
+scans 27 cells of fixed capacity per particle, computes each distance twice and packs the rows
+with a cumsum, XLA's slowest operation on CPU; it took 7-16 ms per rebuild of the paper case, a
+third of a run (experiments/profile_step.py). `build` sorts the particles by cell (z, then y,
+then x), so that each row of three cells along x is one contiguous range of the sorted
+particles, and scans only half of the 3 x 3 rows around a particle's cell (the half shell: each
+pair found once).
+
+The history of a pair contact lives at the pair's place p in the list (history[p], the
+displacement of i relative to j); `remap_history` carries each value to the pair's new place
+after a rebuild, negated where the pair is now stored the other way round.
 """
 from __future__ import annotations
 
@@ -31,6 +37,7 @@ from jax_md import partition
 # dz > 0, or dz = 0 and dy > 0; in its own row (0, 0), only the particles after it in cell order.
 # A pair in two different rows is found from the one whose offset to the other is listed here.
 HALF_SHELL = ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1))
+COMPACT_ROW = 8     # `compact` cuts a flat mask into rows of this many entries
 
 
 class Grid(NamedTuple):
@@ -59,10 +66,10 @@ def _running_count(mask, axis):
 
 
 def neighbor_fn(grid: Grid):
-    """(allocate, update) of each-pair-once Dense lists for positions given relative to
-    grid.origin (m): `allocate(position, max_neighbors, row_capacity)`, `update(position, nbrs)`.
+    """(allocate, update) of each-pair-once flat lists for positions given relative to
+    grid.origin (m): `allocate(position, max_pairs, row_capacity)`, `update(position, nbrs)`.
 
-    A list's `max_occupancy` is its slots per row (K) and its `cell_list_capacity` the most
+    A list's `max_occupancy` is its room for pairs and its `cell_list_capacity` the most
     particles a row of three cells may hold (the window scanned per row of the half shell);
     running out of either sets jax-md's NEIGHBOR_LIST_OVERFLOW or CELL_LIST_OVERFLOW code, which
     stays set until the list is allocated anew.
@@ -73,8 +80,8 @@ def neighbor_fn(grid: Grid):
     offsets = np.array([(dz * ny + dy) * nx for dz, dy in HALF_SHELL])
     cutoff2 = grid.cutoff**2
 
-    def build(position, max_neighbors, row_capacity, error):
-        n, k, w = position.shape[0], max_neighbors, row_capacity
+    def build(position, max_pairs, row_capacity, error):
+        n, p, w = position.shape[0], max_pairs, row_capacity
         key_type = jnp.int32 if n_cells * n < 2**31 else jnp.int64
         c = jnp.clip(jnp.floor(position / jnp.asarray(cell, position.dtype)).astype(jnp.int32), 0,
                      jnp.asarray(dims - 1, jnp.int32)) + 1
@@ -101,25 +108,29 @@ def neighbor_fn(grid: Grid):
         other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])   # (W, N, 5, 4)
         dist2 = sum((position[None, :, None, a] - other[..., a]) ** 2 for a in range(3))
         near = inside & (dist2 < cutoff2)
-        # left-pack each particle's near candidates: prefix counts along the window of each of
-        # the 5 rows (W steps), then across the rows (5 steps)
+        # the place of each near candidate in the flat list: particle i's pairs follow those of
+        # the particles before it; within them, prefix counts along the window of each of the 5
+        # rows (W steps), then across the rows (5 steps)
         within = _running_count(near, axis=0)                       # (W, N, 5)
         per_row = within[-1]
         before = jnp.concatenate([jnp.zeros((n, 1), jnp.int32), jnp.cumsum(per_row, axis=1)[:, :-1]], axis=1)
-        occupancy = before[:, -1] + per_row[:, -1]
-        column = jnp.where(near, jnp.minimum(before[None] + within - 1, k), k)
-        flat = (jnp.arange(n, dtype=jnp.int32)[None, :, None] * (k + 1) + column).ravel()
+        occupancy = before[:, -1] + per_row[:, -1]                  # pairs of each particle i
+        start = jnp.cumsum(occupancy) - occupancy
+        total = start[-1] + occupancy[-1]
+        at = jnp.where(near, start[None, :, None] + before[None] + within - 1, p).ravel()
         partner = other[..., 3].astype(jnp.int32).ravel()
-        idx = jnp.full((n * (k + 1),), n, jnp.int32).at[flat].set(partner).reshape(n, k + 1)[:, :k]
+        j = jnp.full((p,), n, jnp.int32).at[at].set(partner, mode="drop")
+        flat = jnp.arange(p, dtype=jnp.int32)
+        i = jnp.where(flat < total, jnp.searchsorted(start, flat, side="right").astype(jnp.int32) - 1, n)
         error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
-        error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, jnp.max(occupancy) > k)
+        error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
         return partition.NeighborList(
-            idx=idx, reference_position=position, error=error, cell_list_capacity=int(w),
-            max_occupancy=int(k), format=partition.Dense, cell_size=None,
+            idx=jnp.stack([i, j]), reference_position=position, error=error, cell_list_capacity=int(w),
+            max_occupancy=int(p), format=partition.OrderedSparse, cell_size=None,
             cell_list_fn=None, update_fn=update)
 
-    def allocate(position, max_neighbors, row_capacity):
-        return build(position, int(max_neighbors), int(row_capacity),
+    def allocate(position, max_pairs, row_capacity):
+        return build(position, int(max_pairs), int(row_capacity),
                      partition.PartitionError(jnp.zeros((), jnp.uint8)))
 
     def update(position, nbrs, **_):
@@ -128,22 +139,19 @@ def neighbor_fn(grid: Grid):
     return partition.NeighborListFns(allocate, update)
 
 
-def allocate(fn, grid: Grid, position, max_neighbors, row_capacity):
-    """A list with room for `max_neighbors` partners per particle and `row_capacity` particles
-    per row of three cells, built on `position` (m). The sizes are set, not inferred from the
-    start (which is sparse): see `capacity_estimate`; overflow recovery handles the rest."""
-    return fn.allocate(jnp.asarray(position) - grid.origin, max_neighbors, row_capacity)
+def allocate(fn, grid: Grid, position, max_pairs, row_capacity):
+    """A list with room for `max_pairs` pairs and `row_capacity` particles per row of three
+    cells, built on `position` (m). The sizes are set, not inferred from the start (which is
+    sparse): see `row_capacity_estimate`; overflow recovery handles the rest."""
+    return fn.allocate(jnp.asarray(position) - grid.origin, max_pairs, row_capacity)
 
 
-def capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
-    """(slots per row, particles per row of three cells) of the smallest spheres at
-    `solid_fraction`: half (each pair once) of solid_fraction * (cutoff sphere / sphere volume),
-    and solid_fraction * (three cells / sphere volume). A start: the lists grow on overflow, and
-    an engine keeps what it learned for its next runs."""
+def row_capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
+    """Particles per row of three cells of the smallest spheres at `solid_fraction`:
+    solid_fraction * (three cells / sphere volume). A start: the lists grow on overflow, and an
+    engine keeps what it learned for its next runs."""
     sphere = 4.0 / 3.0 * np.pi * smallest_radius**3
-    neighbours = 0.5 * solid_fraction * 4.0 / 3.0 * np.pi * grid.cutoff**3 / sphere
-    per_row = solid_fraction * 3 * float(np.prod(_cells(grid)[1])) / sphere
-    return int(np.ceil(neighbours)), int(np.ceil(per_row)) + 2
+    return int(np.ceil(solid_fraction * 3 * float(np.prod(_cells(grid)[1])) / sphere)) + 2
 
 
 def needs_rebuild(position, reference, movable, grid: Grid):
@@ -166,12 +174,19 @@ def needs_rebuild(position, reference, movable, grid: Grid):
 
 
 def compact(mask, capacity):
-    """The flat indices (row * K + column, ascending) of the True entries of mask (N, K), in an
-    array of `capacity` filled with N * K past the last one; and how many there are.
+    """The flat indices (row * K + column, ascending) of the True entries of mask (N, K) or (P,),
+    in an array of `capacity` filled with mask.size past the last one; and how many there are.
 
     Same as jnp.nonzero(mask.ravel(), size=capacity), 2-3x faster on CPU: the prefix sum along
-    the (short) rows is unrolled, only the (N,) row totals go through cumsum.
+    the (short) rows is unrolled, only the (N,) row totals go through cumsum (a flat mask is
+    cut into rows of COMPACT_ROW).
     """
+    if mask.ndim == 1:
+        size = mask.shape[0]
+        rows = -(-size // COMPACT_ROW)
+        padded = jnp.pad(mask, (0, rows * COMPACT_ROW - size)).reshape(rows, COMPACT_ROW)
+        out, count = compact(padded, capacity)
+        return jnp.minimum(out, size), count
     n, k = mask.shape
     within = _running_count(mask, axis=1)                           # inclusive prefix per row
     row_total = within[:, -1]
@@ -182,31 +197,46 @@ def compact(mask, capacity):
     return out, row_start[-1] + row_total[-1]
 
 
-def remap_history(history, old_idx, new_idx, capacity=None):
-    """history (N, K_old, 3) aligned with old_idx (N, K_old) -> aligned with new_idx (N, K_new).
+def _pair_key(i, j, n):
+    """One integer per unordered pair {i, j} of n particles."""
+    key_type = jnp.int32 if n * n < 2**31 else jnp.int64
+    return jnp.minimum(i, j).astype(key_type) * n + jnp.maximum(i, j)
 
-    A partner found in both lists keeps its value; a new partner starts from zero. Only slots
-    with a non-zero history (open contacts, at most `capacity`; default all slots) are looked
-    up, each against its row of the new list: O(capacity K_new), not O(N K_old K_new).
+
+def remap_history(history, old_idx, new_idx, n, capacity=None):
+    """history (P_old, 3) aligned with old_idx (2, P_old) -> aligned with new_idx (2, P_new),
+    lists of n particles.
+
+    A pair found in both lists keeps its value, negated if the new list stores it the other way
+    round (history is the displacement of idx[0] relative to idx[1]); a new pair starts from
+    zero. Only places with a non-zero history (open contacts, at most `capacity`; default all)
+    are carried: sorted by pair, and each new pair looks itself up among them
+    (O(P_new log capacity)).
     """
-    n, k_old = old_idx.shape
-    k_new = new_idx.shape[1]
-    capacity = n * k_old if capacity is None else capacity
+    p_old = old_idx.shape[1]
+    capacity = max(1, min(p_old, p_old if capacity is None else capacity))
     slot, _ = compact(jnp.any(history != 0, axis=-1), capacity)
-    live = slot < n * k_old
+    live = slot < p_old
     slot = jnp.where(live, slot, 0)
-    row, partner = slot // k_old, old_idx.ravel()[slot]
-    same = new_idx[row] == partner[:, None]                       # (capacity, K_new)
-    found = live & (partner < n) & jnp.any(same, axis=-1)
-    target = jnp.where(found, row * k_new + jnp.argmax(same, axis=-1), n * k_new)
-    values = history.reshape(n * k_old, 3)[slot]
-    return jnp.zeros((n * k_new, 3), history.dtype).at[target].set(values, mode="drop").reshape(n, k_new, 3)
+    i, j = old_idx[0, slot], old_idx[1, slot]
+    live = live & (i < n) & (j < n)
+    key = _pair_key(i, j, n)
+    key = jnp.where(live, key, jnp.iinfo(key.dtype).max)
+    value = history[slot] * jnp.where(i < j, 1, -1).astype(history.dtype)[:, None]   # as stored with i < j
+    order = jnp.argsort(key)
+    key, value = key[order], value[order]
+    new_i, new_j = new_idx
+    new_key = _pair_key(new_i, new_j, n)
+    at = jnp.minimum(jnp.searchsorted(key, new_key), capacity - 1)
+    found = (key[at] == new_key) & (new_i < n) & (new_j < n)
+    sign = jnp.where(new_i < new_j, 1, -1).astype(history.dtype)
+    return jnp.where(found[:, None], value[at] * sign[:, None], 0.0)
 
 
 def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
     """Rebuild `nbrs` on `position` and carry `history` (at most `capacity` open contacts) to the new slots."""
     new = fn_update(position - grid.origin, nbrs)
-    return new, remap_history(history, nbrs.idx, new.idx, capacity)
+    return new, remap_history(history, nbrs.idx, new.idx, position.shape[0], capacity)
 
 
 def overflowed(nbrs):

@@ -74,30 +74,31 @@ def _pick(material: contact.Material, *index):
 
 
 def pair_forces(state: State, particles: Particles, idx, model: Model, capacity: int):
-    """Force (N, 3), torque (N, 3) and new history (N, K, 3) of the particle-particle contacts,
-    and whether more than `capacity` pairs were touching.
+    """Force (N, 3), torque (N, 3) and new history (P, 3) of the particle-particle contacts of
+    the pairs idx (2, P) (neighbors.py), and whether more than `capacity` pairs were touching.
 
-    Only a few of the K slots of a row touch at any time, so the touching pairs are first
-    gathered into a list of `capacity` contacts and the contact law runs on that list.
+    Only a few of the listed pairs touch at any time, so the touching pairs are first gathered
+    into a list of `capacity` contacts and the contact law runs on that list.
     A WAITING particle is an obstacle moving at the insertion velocity, as in LIGGGHTS's
     insert/stream: it pushes FLOWING particles and is not pushed (`interact` drops its force);
     two waiting particles never interact.
     """
-    n, k = idx.shape
+    n, p = state.position.shape[0], idx.shape[1]
     # 1 waiting, 2 flowing, 0 gone: a pair interacts where the product is at least 2
     kind = jnp.where(state.status == WAITING, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
     reach_table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
-    valid = idx < n
-    partner = jnp.where(valid, idx, 0)
-    other = jax.lax.optimization_barrier(reach_table[partner])    # (N, K, 5): one gather of rows
-    dist2 = sum((state.position[:, None, a] - other[..., a]) ** 2 for a in range(3))  # by component: faster on CPU
-    reach = particles.radius[:, None] + other[..., 3]
-    touching = valid & (kind[:, None] * other[..., 4] >= 2.0) & (dist2 < reach**2)
+    valid = idx[0] < n
+    end_i, end_j = jax.lax.optimization_barrier((reach_table[jnp.minimum(idx[0], n - 1)],
+                                                 reach_table[jnp.minimum(idx[1], n - 1)]))   # (P, 5) each
+    dist2 = sum((end_i[:, a] - end_j[:, a]) ** 2 for a in range(3))   # by component: faster on CPU
+    reach = end_i[:, 3] + end_j[:, 3]
+    touching = valid & (end_i[:, 4] * end_j[:, 4] >= 2.0) & (dist2 < reach**2)
 
     slot, n_touching = compact(touching, capacity)
-    live = slot < n * k
-    slot = jnp.where(live, slot, n * k - 1)                        # padding: the last row, so i stays sorted
-    i, j = slot // k, partner.ravel()[slot]
+    live = slot < p
+    slot = jnp.where(live, slot, 0)
+    i = jnp.where(live, idx[0, slot], n - 1)                       # padding: the last particle, so i stays sorted
+    j = jnp.where(live, idx[1, slot], n - 1)
     body_table = jnp.concatenate([state.position, state.velocity, state.spin,
                                   particles.radius[:, None], particles.mass[:, None]], axis=1)
     t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))   # one gather of rows per side
@@ -113,7 +114,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     rolling = lever_i[:, None] * w_i + lever_j[:, None] * w_j
     velocity = v_i - v_j - _cross(rolling, normal)
     material = _pick(model.pair_material, particles.species[i], particles.species[j])
-    history = state.pair_history.reshape(n * k, 3)[slot]
+    history = state.pair_history[slot]
     f_normal, f_tangent, history = contact.hertz_history(
         overlap, normal, velocity, history, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j),
         material, model.dt)
@@ -124,8 +125,8 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
              - jax.ops.segment_sum(f_pair, j, num_segments=n))
     torque = -(jax.ops.segment_sum(lever_i[:, None] * n_cross_t, i, num_segments=n, indices_are_sorted=True)
                + jax.ops.segment_sum(lever_j[:, None] * n_cross_t, j, num_segments=n))
-    new_history = jnp.zeros((n * k, 3), history.dtype).at[jnp.where(live, slot, n * k)].set(history, mode="drop")
-    return force, torque, new_history.reshape(n, k, 3), n_touching > capacity
+    new_history = jnp.zeros((p, 3), history.dtype).at[jnp.where(live, slot, p)].set(history, mode="drop")
+    return force, torque, new_history, n_touching > capacity
 
 
 def wall_forces(state: State, particles: Particles, model: Model, capacity: int):

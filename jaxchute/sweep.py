@@ -82,9 +82,9 @@ def _batched_chunk(engine, size, mesh=None):
     `mesh` (None: one device) (cached: one compilation per engine, size, contact room, list
     sizes, mesh and batch shape)."""
     cache = _CHUNKS.setdefault(engine, {})
-    key = (size, engine.contact_room(size), engine.capacity, mesh)
+    key = (size, engine.contact_room(size), engine.list_sizes(size), mesh)
     if key not in cache:
-        cache[key] = _make_batched_chunk(engine, key[1], mesh)
+        cache[key] = _make_batched_chunk(engine, key[1], key[2], mesh)
     return cache[key]
 
 
@@ -101,12 +101,12 @@ def _batched_parts(engine, particles, gravity, contact_capacity=None, play=None)
     return tuple(batched(i) for i in range(4))
 
 
-def _make_batched_chunk(engine, contact_room, mesh=None):
+def _make_batched_chunk(engine, contact_room, list_sizes, mesh=None):
     n_species, dt = len(engine.config.species), engine.model.dt
     snapshot = engine.config.run.snapshot_every > 0
     v_sample = jax.vmap(lambda s, p, sub: eng.sample(s, p, n_species, dt, snapshot, sub))
-    v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *engine.capacity))
-    v_scatter = jax.vmap(lambda s, part, nb, index, play: in_play.scatter(s, part, nb, index, play, dt))
+    v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *list_sizes))
+    v_scatter = jax.vmap(lambda s, nb, part, part_nb, index: in_play.scatter(s, nb, part, part_nb, index, dt))
     v_reached = jax.vmap(in_play.reached)
 
     def chunk(state, nbrs, particles, subset, angle_deg, n_steps):
@@ -127,7 +127,7 @@ def _make_batched_chunk(engine, contact_room, mesh=None):
 
         carry = (part, part_nbrs, jnp.zeros((), jnp.int32), jnp.zeros(angle_deg.shape, bool))
         (part, part_nbrs, _, reached), samples = lax.scan(one_record, carry, None, length=engine.records_per_chunk)
-        state, nbrs = v_scatter(state, part, part_nbrs, subset.index, subset.in_play)
+        state, nbrs = v_scatter(state, nbrs, part, part_nbrs, subset.index)
         return state, nbrs, part_nbrs, reached, samples
 
     if mesh is None:
@@ -142,10 +142,11 @@ def _make_batched_chunk(engine, contact_room, mesh=None):
 def _reallocate(engine, state, overflowed_nbrs, place):
     """Every case's list rebuilt on `state` with the sizes of `Engine.grow_lists` (where any
     case ran out), the histories carried over."""
-    k, cells = engine.grow_lists(overflowed_nbrs)
+    pairs, cells = engine.grow_lists(overflowed_nbrs)
     position = np.asarray(jax.device_get(state.position))
-    new = _stack([neighbors.allocate(engine.neighbor_fn, engine.grid, jnp.asarray(x), k, cells) for x in position])
-    history = jax.vmap(neighbors.remap_history)(state.pair_history, overflowed_nbrs.idx, new.idx)
+    new = _stack([neighbors.allocate(engine.neighbor_fn, engine.grid, jnp.asarray(x), pairs, cells) for x in position])
+    history = jax.vmap(lambda h, old, idx: neighbors.remap_history(h, old, idx, engine.n))(
+        state.pair_history, overflowed_nbrs.idx, new.idx)
     return state.set(pair_history=history), place(new)
 
 
@@ -305,6 +306,7 @@ def _run_slots(engine, config, cases, n_slots, devices, progress):
             if np.any(np.asarray(neighbors.overflowed(part_nbrs))[active]):
                 info["n_overflows"] += 1
                 engine.grow_lists(part_nbrs)
+                state, nbrs = place(engine.fit(state, nbrs))
                 continue
             if np.any(np.asarray(jax.device_get(state_new.contact_overflow))[active]):
                 info["n_overflows"] += 1

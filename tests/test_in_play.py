@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxchute import engine as sim
-from jaxchute import in_play
+from jaxchute import in_play, neighbors
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING
@@ -73,37 +73,51 @@ def test_gather_then_scatter_gives_the_state_back(config):
     rng = np.random.default_rng(0)
     status = np.asarray(state.status).copy()
     status[rng.choice(n, 20, replace=False)] = FLOWING
+    full_idx = np.asarray(nbrs.idx)
+    entries = int(np.sum(full_idx[0] < n))
+    history = rng.normal(size=state.pair_history.shape)
+    history[rng.random(len(history)) < 0.5] = 0.0                  # half the pairs are not touching
+    history[entries:] = 0.0                                         # nor is the padding
     state = state.set(status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))),
-                      pair_history=jnp.asarray(rng.normal(size=state.pair_history.shape)))
+                      pair_history=jnp.asarray(history))
     index = np.sort(rng.choice(n, 32, replace=False)).astype(np.int32)
-    play = np.ones(32, bool)
-    k, cells = engine.capacity
-    part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, jnp.asarray(index), k + 2, cells)
+    # the open contacts among the rows, renumbered into the subset
+    held = {int(i): k for k, i in enumerate(index)}
+    open_ = {(held[i], held[j]): history[p] for p, (i, j) in enumerate(full_idx.T)
+             if i in held and j in held and np.any(history[p] != 0)}
+    assert len(open_) >= 2
+    pairs, cells = engine.list_sizes(32)
+    part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, jnp.asarray(index), pairs, cells)
     np.testing.assert_array_equal(np.asarray(part.position), np.asarray(state.position)[index])
     np.testing.assert_array_equal(np.asarray(part_particles.radius), np.asarray(particles.radius)[index])
-    assert part_nbrs.idx.shape == (32, k + 2) and part.pair_history.shape == (32, k + 2, 3)
-    # a partner held is renumbered into the subset, one not held becomes "none" (32)
-    full_idx = np.asarray(nbrs.idx)
-    for row, i in enumerate(index):
-        held = [np.searchsorted(index, j) for j in full_idx[i] if j in index]
-        assert sorted(np.asarray(part_nbrs.idx)[row][np.asarray(part_nbrs.idx)[row] < 32]) == sorted(held)
+    assert part_nbrs.idx.shape == (2, pairs) and part.pair_history.shape == (pairs, 3)
+    got = {(int(i), int(j)): np.asarray(part.pair_history)[p] for p, (i, j) in enumerate(np.asarray(part_nbrs.idx).T)
+           if i < 32}
+    assert got.keys() == open_.keys()
+    for pair, value in open_.items():
+        np.testing.assert_array_equal(got[pair], value)
+    assert np.all(np.abs(np.asarray(part_nbrs.reference_position)) >= in_play.STALE)   # the first step rebuilds
+    assert not neighbors.overflowed(part_nbrs)
+    # a list with less room than the open contacts overflows
+    _, _, small = in_play.gather(state, particles, nbrs, jnp.asarray(index), len(open_) - 1, cells)
+    assert neighbors.overflowed(small)
 
     part = part.set(step=part.step + 100)                              # the chunk did 100 steps
-    back, back_nbrs = in_play.scatter(state, part, part_nbrs, jnp.asarray(index), jnp.asarray(play), config.run.dt)
+    back, back_nbrs = in_play.scatter(state, nbrs, part, part_nbrs, jnp.asarray(index), config.run.dt)
     out = np.setdiff1d(np.arange(n), index)
     np.testing.assert_array_equal(np.asarray(back.spin), np.asarray(state.spin))
-    np.testing.assert_array_equal(np.asarray(back.pair_history)[index][:, :k], np.asarray(state.pair_history)[index])
-    assert not np.any(np.asarray(back.pair_history)[out])             # no contacts outside the subset
     waiting_out = out[status[out] == WAITING]
     moved = np.asarray(back.position)[waiting_out] - np.asarray(state.position)[waiting_out]
     np.testing.assert_allclose(moved, 100 * config.run.dt * np.asarray(state.velocity)[waiting_out], rtol=1e-12)
     np.testing.assert_array_equal(np.asarray(back.position)[index], np.asarray(state.position)[index])
-    # the list comes back with the held rows' pairs among held particles, the rest stale
-    back_idx = np.asarray(back_nbrs.idx)
-    for i in index:
-        assert set(back_idx[i][back_idx[i] < n]) == {j for j in full_idx[i] if j in index}
-    assert np.all(back_idx[out] == n)
-    assert np.all(np.abs(np.asarray(back_nbrs.reference_position)[out]) >= in_play.STALE)
+    # the list of all particles comes back with the subset's pairs in their numbers, and their histories
+    assert back_nbrs.idx.shape == nbrs.idx.shape and back.pair_history.shape == state.pair_history.shape
+    back_pairs = {(int(i), int(j)): np.asarray(back.pair_history)[p]
+                  for p, (i, j) in enumerate(np.asarray(back_nbrs.idx).T) if i < n}
+    assert back_pairs.keys() == {(int(index[i]), int(index[j])) for i, j in open_}
+    for (i, j), value in open_.items():
+        np.testing.assert_array_equal(back_pairs[(int(index[i]), int(index[j]))], value)
+    assert np.all(np.abs(np.asarray(back_nbrs.reference_position)) >= in_play.STALE)
 
 
 def _run(config, fractions=None, slack=None, monkeypatch=None):

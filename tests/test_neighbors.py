@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxchute import neighbors
+from jaxchute import in_play, neighbors
 from jaxchute import engine as sim  # noqa: F401  (enables float64 in jax)
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
@@ -29,70 +29,93 @@ def config():
 # ---------------------------------------------------------------------------- remap_history
 
 def _history(idx, n, rng):
-    """A distinct history vector per (particle, partner); garbage in the empty (sentinel) slots,
-    which must never be carried anywhere."""
-    h = np.full(idx.shape + (3,), 999.0)
-    for i, row in enumerate(idx):
-        for k, j in enumerate(row):
-            if j < n:
-                h[i, k] = [100 * i + j, -(100 * i + j), 0.5 + i + 10 * j] + rng.normal(size=3) * 1e-3
+    """A distinct history vector per listed pair (2, P); garbage at the padding places, which
+    must never be carried anywhere."""
+    h = np.full((idx.shape[1], 3), 999.0)
+    for p, (i, j) in enumerate(idx.T):
+        if i < n:
+            h[p] = [100 * i + j, -(100 * i + j), 0.5 + i + 10 * j] + rng.normal(size=3) * 1e-3
     return h
 
 
 def _expected(history, old_idx, new_idx, n):
-    out = np.zeros(new_idx.shape + (3,))
-    for i in range(n):
-        old = {int(j): history[i, k] for k, j in enumerate(old_idx[i]) if j < n}
-        for k, j in enumerate(new_idx[i]):
-            if j < n and int(j) in old:
-                out[i, k] = old[int(j)]
+    """Each pair's history (the displacement of idx[0] relative to idx[1]) at its new place,
+    negated where the new list stores the pair the other way round; zero for new pairs."""
+    old = {}
+    for p, (i, j) in enumerate(old_idx.T):
+        if i < n:
+            old[(min(i, j), max(i, j))] = history[p] * (1 if i < j else -1)
+    out = np.zeros((new_idx.shape[1], 3))
+    for p, (i, j) in enumerate(new_idx.T):
+        if i < n and (min(i, j), max(i, j)) in old:
+            out[p] = old[(min(i, j), max(i, j))] * (1 if i < j else -1)
     return out
 
 
-@pytest.mark.parametrize("old_idx, new_idx", [
-    # K grows 3 -> 4. Row 0: partner 2 moves to slot 0, partner 1 disappears, 3 is new.
-    # Row 1: 3 and 0 swap slots, 2 is new. Row 2: partner 0 moves behind an empty slot.
-    # Row 3: unchanged.
-    ([[1, 2, 4], [0, 3, 4], [0, 4, 4], [1, 4, 4]],
-     [[2, 3, 4, 4], [3, 0, 2, 4], [4, 0, 4, 4], [1, 4, 4, 4]]),
-    # K shrinks 4 -> 2: survivors change slots, the rest disappear; row 2 loses everything.
-    ([[1, 2, 3, 4], [3, 2, 0, 4], [0, 1, 3, 4], [4, 4, 4, 4]],
-     [[3, 1], [0, 4], [4, 4], [2, 4]]),
+def _flat(pairs, room, n):
+    """A flat list (2, room) of `pairs`, padded with (n, n)."""
+    idx = np.full((2, room), n, np.int32)
+    idx[:, :len(pairs)] = np.array(pairs, np.int32).T
+    return idx
+
+
+@pytest.mark.parametrize("old_pairs, new_pairs, room", [
+    # (0, 2) moves to the front, (1, 0) disappears, (2, 3) is now stored as (3, 2), (1, 3) is new
+    ([(1, 0), (0, 2), (2, 3)], [(0, 2), (1, 3), (3, 2)], 5),
+    # the room shrinks: the survivors change places, (0, 3) flips, the rest disappear
+    ([(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)], [(3, 0), (1, 2)], 2),
 ])
-def test_remap_history_follows_each_partner(old_idx, new_idx):
+def test_remap_history_follows_each_pair(old_pairs, new_pairs, room):
     n = 4
-    old_idx, new_idx = np.array(old_idx, np.int32), np.array(new_idx, np.int32)
+    old_idx, new_idx = _flat(old_pairs, 6, n), _flat(new_pairs, room, n)
     history = _history(old_idx, n, np.random.default_rng(0))
-    got = np.asarray(neighbors.remap_history(jnp.asarray(history), jnp.asarray(old_idx), jnp.asarray(new_idx)))
-    assert got.shape == new_idx.shape + (3,)
+    got = np.asarray(neighbors.remap_history(jnp.asarray(history), jnp.asarray(old_idx), jnp.asarray(new_idx), n))
+    assert got.shape == (room, 3)
     np.testing.assert_array_equal(got, _expected(history, old_idx, new_idx, n))
-    # and spelled out for the first case's row 0: partner 2 from slot 1 to slot 0, new partner 3 zero
-    if old_idx.shape[1] == 3:
-        np.testing.assert_array_equal(got[0, 0], history[0, 1])
-        np.testing.assert_array_equal(got[0, 1:], 0.0)
-        np.testing.assert_array_equal(got[1, 0], history[1, 1])   # partner 3: slot 1 -> 0
-        np.testing.assert_array_equal(got[1, 1], history[1, 0])   # partner 0: slot 0 -> 1
-        np.testing.assert_array_equal(got[2, 1], history[2, 0])
+    # and spelled out for the first case
+    if room == 5:
+        np.testing.assert_array_equal(got[0], history[1])        # (0, 2): place 1 -> 0
+        np.testing.assert_array_equal(got[1], 0.0)               # (1, 3) is new
+        np.testing.assert_array_equal(got[2], -history[2])       # (2, 3) stored as (3, 2): xi of 3 rel. to 2
+        np.testing.assert_array_equal(got[3:], 0.0)              # padding
+
+
+def test_remap_history_keeps_a_contact_whose_pair_turns_round():
+    """A touching pair that a rebuild stores the other way round (its particles crossed cells)
+    keeps its history, negated: the list of two particles side by side along x, before and
+    after the one behind overtakes the other across a cell boundary."""
+    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
+                          cutoff=0.004, skin=0.001)
+    fn = neighbors.neighbor_fn(grid)
+    cell = grid.size[0] / np.floor(grid.size[0] / grid.cutoff)
+    edge = grid.origin[0] + 5 * cell                    # a cell boundary along x
+    before = np.array([[edge - 0.0005, 0.0, 0.0], [edge + 0.0015, 0.0, 0.0]])   # 0 in the cell before 1's
+    after = np.array([[edge + 0.0005, 0.0, 0.0], [edge - 0.0015, 0.0, 0.0]])    # and now 1 before 0
+    old = neighbors.allocate(fn, grid, jnp.asarray(before), 4, 10)
+    new = neighbors.allocate(fn, grid, jnp.asarray(after), 4, 10)
+    assert tuple(np.asarray(old.idx)[:, 0]) == (0, 1) and tuple(np.asarray(new.idx)[:, 0]) == (1, 0)
+    history = np.zeros((4, 3))
+    history[0] = [1e-6, 2e-6, -3e-6]
+    got = np.asarray(neighbors.remap_history(jnp.asarray(history), old.idx, new.idx, 2))
+    np.testing.assert_array_equal(got[0], -history[0])
+    np.testing.assert_array_equal(got[1:], 0.0)
 
 
 def test_history_survives_a_regrown_list(config):
-    """What overflow recovery does: a larger list built on the same positions (jax-md orders its
-    slots anew) and the history remapped onto it keeps every partner's value."""
+    """What overflow recovery does: a larger list built on the same positions and the history
+    remapped onto it keeps every pair's value."""
     engine = sim.Engine(config)
     _, state, nbrs = engine.init(make_inflow(config, seed=0))
     n = engine.n
     old_idx = np.asarray(nbrs.idx)
-    assert np.any(old_idx < n), "the waiting column should have neighbours"
-    k = int(np.max(np.sum(old_idx < n, axis=1)))
+    assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
     new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, 2 * old_idx.shape[1] + 1,
                              2 * int(nbrs.cell_list_capacity))
     new_idx = np.asarray(new.idx)
-    assert new_idx.shape[1] > old_idx.shape[1] >= k
     assert not neighbors.overflowed(nbrs) and not neighbors.overflowed(new)
-    for i in range(n):   # the same partners, in whatever slot order
-        assert set(old_idx[i][old_idx[i] < n]) == set(new_idx[i][new_idx[i] < n])
+    assert _listed(old_idx, n) == _listed(new_idx, n)
     history = _history(old_idx, n, np.random.default_rng(1))
-    got = neighbors.remap_history(jnp.asarray(history), nbrs.idx, new.idx)
+    got = neighbors.remap_history(jnp.asarray(history), nbrs.idx, new.idx, n)
     np.testing.assert_array_equal(np.asarray(got), _expected(history, old_idx, new_idx, n))
 
 
@@ -106,15 +129,12 @@ def test_forced_overflow_gives_the_same_run(config):
     assert info0["n_overflows"] == 0
 
     engine = sim.Engine(config)      # a fresh engine: the cached one must keep its capacity
-    # One slot fewer than the list at t = 0 holds: it overflows at once (a sure overflow, and only
-    # one or two regrowths, each a new compilation), then maybe again as the flow gets denser.
-    _, _, nbrs = engine.init(inflow)
-    occupancy = int(np.max(np.sum(np.asarray(nbrs.idx) < engine.n, axis=1)))
-    assert occupancy >= 2
-    engine.capacity = (occupancy - 1, engine.capacity[1])
+    # Room for one pair per two particles in every subset's list: the dense inflow overflows it
+    # (a sure overflow, and a few regrowths, each a new compilation).
+    engine.pair_rooms = {size: size // 2 for size in in_play.sizes(engine.n)}
     s1, _, series1, info1 = sim.run_case(engine, inflow, angle)
     assert info1["n_overflows"] > 0
-    assert info1["capacity"][0] >= occupancy
+    assert any(engine.list_sizes(size)[0] > size // 2 for size in in_play.sizes(engine.n))
 
     assert int(s1.step) == int(s0.step)
     np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
@@ -173,9 +193,9 @@ def _pairs_within(position, distance):
 
 
 def _listed(idx, n):
-    """The pairs (i < j) of a list, and how many entries it has (a pair listed twice counts twice)."""
-    rows, cols = np.nonzero(idx < n)
-    pairs = [(min(i, idx[i, k]), max(i, idx[i, k])) for i, k in zip(rows, cols)]
+    """The pairs (i < j) of a flat list (2, P), and how many entries it has (a pair listed twice
+    counts twice)."""
+    pairs = [(min(i, j), max(i, j)) for i, j in np.asarray(idx).T if i < n]
     return set(pairs), len(pairs)
 
 
@@ -196,7 +216,7 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
     position = _clustered(rng, grid, 400)
     want = _pairs_within(position, grid.cutoff)
     assert len(want) > 400
-    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 200)
+    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 30 * len(position), 200)
     assert not neighbors.overflowed(nbrs)
     got, entries = _listed(np.asarray(nbrs.idx), len(position))
     assert got == want and entries == len(want)       # every pair, and once only
@@ -205,11 +225,13 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
                     grid.origin + grid.size * (1 - 1e-9))
     rebuilt = fn.update(jnp.asarray(moved) - grid.origin, nbrs)
     assert _listed(np.asarray(rebuilt.idx), len(moved))[0] == _pairs_within(moved, grid.cutoff)
-    # too few slots per row, or too small a window over a row of cells: the overflow codes
-    occupancy = int(np.max(np.sum(np.asarray(nbrs.idx) < len(position), axis=1)))
-    short = neighbors.allocate(fn, grid, jnp.asarray(position), occupancy - 1, 200)
+    # sorted by the first particle, the padding (n, n) last
+    first = np.asarray(nbrs.idx)[0]
+    assert np.all(np.diff(first) >= 0) and np.all(np.asarray(nbrs.idx)[:, entries:] == len(position))
+    # too little room for the pairs, or too small a window over a row of cells: the overflow codes
+    short = neighbors.allocate(fn, grid, jnp.asarray(position), entries - 1, 200)
     assert int(short.error.code) == partition.PEC.NEIGHBOR_LIST_OVERFLOW
-    narrow = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 3)
+    narrow = neighbors.allocate(fn, grid, jnp.asarray(position), 30 * len(position), 3)
     assert int(narrow.error.code) & partition.PEC.CELL_LIST_OVERFLOW
     # the codes stay set through later updates, until a list is allocated anew
     assert int(fn.update(jnp.asarray(position) - grid.origin, short).error.code) & partition.PEC.NEIGHBOR_LIST_OVERFLOW
@@ -223,7 +245,7 @@ def test_list_stays_valid_until_a_rebuild_is_needed():
     fn = neighbors.neighbor_fn(grid)
     rng = np.random.default_rng(2)
     position = _clustered(rng, grid, 300)
-    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 60, 200)
+    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 30 * len(position), 200)
     listed = _listed(np.asarray(nbrs.idx), len(position))[0]
     movable = jnp.ones(len(position), bool)
     valid_cases = 0
@@ -238,11 +260,13 @@ def test_list_stays_valid_until_a_rebuild_is_needed():
 
 
 @pytest.mark.parametrize("density", [0.0, 0.05, 0.5, 1.0])
-def test_compact_equals_nonzero(density):
-    """The contact-list compaction is jnp.nonzero(mask.ravel(), size=capacity), overflow included."""
+@pytest.mark.parametrize("shape", [(50, 7), (347,)])
+def test_compact_equals_nonzero(density, shape):
+    """The contact-list compaction is jnp.nonzero(mask.ravel(), size=capacity), overflow included
+    (a flat mask as well, whose size is no multiple of its rows)."""
     rng = np.random.default_rng(1)
-    mask = jnp.asarray(rng.random((50, 7)) < density)
-    for capacity in (10, 350, 400):
+    mask = jnp.asarray(rng.random(shape) < density)
+    for capacity in (10, 340, 400):
         got, count = neighbors.compact(mask, capacity)
         (want,) = jnp.nonzero(mask.ravel(), size=capacity, fill_value=mask.size)
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
