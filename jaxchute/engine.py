@@ -236,15 +236,17 @@ class Engine:
         return self.list_sizes(n_held)
 
     def fit(self, state, nbrs):
-        """`state` and the list of every particle `nbrs` (a batch: leading axes), padded to the
-        room of `list_sizes` once a size's room grew past it (the history padded with zeros)."""
-        more = self.capacity[0] - nbrs.idx.shape[-1]
-        if more <= 0:
-            return state, nbrs
-        lead = nbrs.idx.ndim - 2
-        idx = jnp.pad(nbrs.idx, ((0, 0),) * (lead + 1) + ((0, more),), constant_values=self.n)
-        history = jnp.pad(state.pair_history, ((0, 0),) * lead + ((0, more), (0, 0)))
-        return state.set(pair_history=history), nbrs.set(idx=idx, max_occupancy=self.capacity[0])
+        """`state` and the list of every particle `nbrs` (a batch: leading axes) with the sizes of
+        `capacity` once a list grew: its pairs padded to the room of every size (the history with
+        zeros), and the room per row of cells. For overflow recovery."""
+        pairs, cells = self.capacity
+        more = pairs - nbrs.idx.shape[-1]
+        if more > 0:
+            lead = nbrs.idx.ndim - 2
+            nbrs = nbrs.set(idx=jnp.pad(nbrs.idx, ((0, 0),) * (lead + 1) + ((0, more),), constant_values=self.n),
+                            max_occupancy=pairs)
+            state = state.set(pair_history=jnp.pad(state.pair_history, ((0, 0),) * lead + ((0, more), (0, 0))))
+        return state, nbrs.set(cell_list_capacity=cells)
 
     def step_parts(self, particles, gravity, model=None, contact_capacity=None, play=None):
         """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)

@@ -240,5 +240,5 @@ def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
 
 
 def overflowed(nbrs):
-    """True if the list ran out of slots per row, or of room in a row of cells, since it was allocated."""
+    """True if the list ran out of room for pairs, or of room in a row of cells, since it was allocated."""
     return jax.device_get(nbrs.did_buffer_overflow)

@@ -28,7 +28,7 @@ class State:
     """Everything that changes from step to step.
 
     position, velocity, spin (rad/s), force (N), torque (N m): (N, 3) at the end of a step.
-    pair_history: (N, K, 3) tangential displacement (m) per neighbour-list slot.
+    pair_history: (P, 3) tangential displacement (m) per pair of the neighbour list (neighbors.py).
     wall_history: (N, 2, 3) the same for the half-pipe and the end wall.
     status: (N,) WAITING / FLOWING / EXITED / LOST.
     exit_time (s), exit_velocity (m/s): set when a particle crosses z = L.

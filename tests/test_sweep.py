@@ -18,7 +18,7 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxchute import engine as sim
+from jaxchute import engine as sim, in_play
 from jaxchute.cli import main
 from jaxchute.config import load_config
 from jaxchute.results import load_results
@@ -212,6 +212,22 @@ def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
         assert r.extra_attrs["sweep_n_slots"] == 1
         _assert_same(r, s, what=f"queued {r.angle_deg} deg seed {r.seed}")
         assert r.completed == s.completed
+
+
+def test_a_slot_takes_the_next_case_with_the_lists_grown(config):
+    """One slot, two cases, lists that start too small (room for one pair, two particles per row
+    of cells): the first case's lists grow, the second starts in the slot with the grown sizes,
+    and each equals its single run."""
+    tight = load_config(SMALL, OVERRIDES[:2] + ["run.t_end=0.06"] + OVERRIDES[3:] + ["insertion.n_particles=59"])
+    engine = sim.engine_for(tight)
+    engine.pair_rooms = {size: 1 for size in in_play.sizes(engine.n)}
+    engine.row_capacity = 2
+    cases = [(60.0, 0), (60.0, 1)]
+    got = run_cases(tight, cases, batch_size=1)
+    assert got[0].extra_attrs["n_overflows"] >= 2
+    assert engine.row_capacity > 2 and engine.list_sizes(engine.n)[0] > 8
+    for r, (a, s) in zip(got, cases):
+        _assert_same(r, sim.simulate(tight, angle_deg=a, seed=s), what=f"grown lists, {a} deg seed {s}")
 
 
 def test_default_batch_size_is_what_fits_in_memory(config):
