@@ -4,7 +4,7 @@
     particles, state, nbrs = engine.init(inflow)   # per seed
     state, nbrs, part_nbrs, reached, samples = engine.chunk(state, nbrs, particles, angle_deg, last_step)
 
-Each chunk runs on the particles in play (in_play.py), gathered with their rows of the list
+Each chunk runs on the particles in play (in_play.py), gathered with their open contacts
 into the smallest of a few compiled sizes; a `lax.scan` of `record_every`-step loops ends with
 one series sample per record, and the subset is put back. Python only sees the chunk boundaries
 (to choose the subset, check overflow and faults, show progress and stop once every particle

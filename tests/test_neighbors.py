@@ -139,7 +139,7 @@ def test_forced_overflow_gives_the_same_run(config):
     assert int(s1.step) == int(s0.step)
     np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
     assert np.sum(np.asarray(s0.status) == FLOWING) > 0
-    # The lists hold the same pairs in a different slot order (and are rebuilt at different
+    # The lists hold the same pairs in a different order (and are rebuilt at different
     # steps), so each pair-force sum is added up in another order: a difference of round-off,
     # ~1e-16 relative per step, that stays at ~1e-15 m over this short, dilute run. A missed
     # contact or a lost tangential history would change a velocity by F dt / m ~ 1e-2 m/s within
