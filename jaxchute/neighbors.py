@@ -234,7 +234,7 @@ def remap_history(history, old_idx, new_idx, n, capacity=None):
 
 
 def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
-    """Rebuild `nbrs` on `position` and carry `history` (at most `capacity` open contacts) to the new slots."""
+    """Rebuild `nbrs` on `position` and carry `history` (at most `capacity` open contacts) to the new places."""
     new = fn_update(position - grid.origin, nbrs)
     return new, remap_history(history, nbrs.idx, new.idx, position.shape[0], capacity)
 
