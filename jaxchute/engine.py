@@ -298,12 +298,12 @@ class Engine:
         room and list sizes)."""
         key = (size, self.contact_room(size), self.list_sizes(size))
         if key not in self.compiled:
-            self.compiled[key] = jax.jit(functools.partial(self._chunk, contact_room=key[1]))
+            self.compiled[key] = jax.jit(functools.partial(self._chunk, contact_room=key[1], list_sizes=key[2]))
         return self.compiled[key]
 
-    def _chunk(self, state, nbrs, particles, subset, angle_deg, last_step, contact_room):
+    def _chunk(self, state, nbrs, particles, subset, angle_deg, last_step, contact_room, list_sizes):
         gravity = chute.gravity(jnp.asarray(angle_deg, self.dtype))
-        part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, subset.index, *self.list_sizes(len(subset.index)))
+        part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, subset.index, *list_sizes)
         parts = self.step_parts(part_particles, gravity, contact_capacity=contact_room, play=subset.in_play)
 
         def step(carry):

@@ -214,7 +214,7 @@ def remap_history(history, old_idx, new_idx, n, capacity=None):
     (O(P_new log capacity)).
     """
     p_old = old_idx.shape[1]
-    capacity = max(1, min(p_old, p_old if capacity is None else capacity))
+    capacity = max(1, p_old if capacity is None else min(capacity, p_old))   # at least one place to look up
     slot, _ = compact(jnp.any(history != 0, axis=-1), capacity)
     live = slot < p_old
     slot = jnp.where(live, slot, 0)
