@@ -3,7 +3,7 @@ of granular flow down a half-pipe chute, in JAX."""
 from jaxchute.config import ConfigError, load_config
 
 __version__ = "0.1.0"
-__all__ = ["ConfigError", "load_config", "simulate", "load_results", "__version__"]
+__all__ = ["ConfigError", "load_config", "simulate", "load_results", "configure", "__version__"]
 
 
 def __getattr__(name):
@@ -11,6 +11,9 @@ def __getattr__(name):
     if name == "simulate":
         from jaxchute.engine import simulate
         return simulate
+    if name == "configure":
+        from jaxchute.runtime import configure
+        return configure
     if name == "load_results":
         from jaxchute.results import load_results
         return load_results

@@ -23,7 +23,8 @@ surface_model_default.h) and is checked against LIGGGHTS's own runs in tests/.
 """
 from __future__ import annotations
 
-from typing import NamedTuple
+from dataclasses import dataclass, field
+from typing import NamedTuple, Protocol
 
 import jax.numpy as jnp
 import numpy as np
@@ -47,6 +48,33 @@ def damping_beta(restitution):
     return log_e / jnp.sqrt(log_e**2 + np.pi**2)
 
 
+class Contact(NamedTuple):
+    """One or many contacts of body 1 with body 2, as a contact law sees them.
+
+    overlap (...,) m; normal (..., 3) unit vector from body 2 to body 1; velocity (..., 3) of
+    body 1 relative to body 2 at the contact point (m/s); radius R* (m) and mass m* (kg), the
+    effective ones of the contact."""
+
+    overlap: jnp.ndarray
+    normal: jnp.ndarray
+    velocity: jnp.ndarray
+    radius: jnp.ndarray
+    mass: jnp.ndarray
+
+
+class ContactLaw(Protocol):
+    """A contact law: the force on body 1 and the new per-contact state.
+
+    `state_sizes` names the law's per-contact state fields and their trailing sizes; a run
+    keeps them per listed pair (P, size) and per particle and wall (N, W, size), zero where no
+    contact is open. `law(contact, state, material, dt)` returns (normal force (..., 3),
+    tangential force (..., 3), new state {name: (..., size)}) for state {name: (..., size)}."""
+
+    state_sizes: dict
+
+    def __call__(self, contact: Contact, state: dict, material: "Material", dt: float): ...
+
+
 class Material(NamedTuple):
     """Effective properties of one kind of contact (arrays broadcast over contacts)."""
 
@@ -62,8 +90,14 @@ def _safe_sqrt(x):
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
+def dot(a, b):
+    """a . b over the last axis (3): written out, so that it is summed in one order in every
+    program (XLA may reorder a `jnp.sum` differently in a batched one)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
 def _dot(a, b):
-    return jnp.sum(a * b, axis=-1, keepdims=True)
+    return dot(a, b)[..., None]
 
 
 def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt):
@@ -93,7 +127,7 @@ def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt
     xi = history + vt * dt
     xi = xi - _dot(xi, normal) * normal
     Ft = -kt[..., None] * xi
-    Ft_elastic = kt * _safe_sqrt(jnp.sum(xi * xi, axis=-1))      # xi = 0 in padding slots: no NaN in grad
+    Ft_elastic = kt * _safe_sqrt(dot(xi, xi))      # xi = 0 in padding slots: no NaN in grad
     Ft_coulomb = material.friction * jnp.abs(Fn)
     sliding = Ft_elastic > Ft_coulomb
     ratio = Ft_coulomb / jnp.where(sliding, Ft_elastic, 1.0)
@@ -104,3 +138,19 @@ def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt
     return (jnp.where(mask, Fn[..., None] * normal, 0.0),
             jnp.where(mask, Ft, 0.0),
             jnp.where(mask, xi, 0.0))
+
+
+@dataclass(frozen=True)
+class HertzHistory:
+    """LIGGGHTS 3.8 `gran model hertz tangential history` (this module's docstring): one
+    per-contact state field, "history", the tangential displacement xi (m)."""
+
+    state_sizes: dict = field(default_factory=lambda: {"history": 3})
+
+    def __call__(self, contact: Contact, state: dict, material: Material, dt: float):
+        f_normal, f_tangent, history = hertz_history(contact.overlap, contact.normal, contact.velocity,
+                                                     state["history"], contact.radius, contact.mass, material, dt)
+        return f_normal, f_tangent, {"history": history}
+
+    def __hash__(self):
+        return hash(type(self))

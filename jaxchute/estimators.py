@@ -1,5 +1,5 @@
 """Estimators of the angle derivative of a whole run's objective (S_w by default), which a
-chaotic flow makes hard (design.md, part 6; issue 4, item 3).
+chaotic flow makes hard (docs/design.md).
 
     est = smoothed(config, 30.0, seeds=[0, 1, 2])                 # an Estimate
     est = pathwise(config, 30.0, seeds=[0, 1, 2], damping=300.0)  # damped forward mode
@@ -26,20 +26,22 @@ mean exit speed (for the optimiser's speed cap), with the standard error over se
 from __future__ import annotations
 
 import math
-import time
-import weakref
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
-from jaxchute import chute, engine as eng, neighbors, objective as obj, sweep as sw
-from jaxchute.state import EXITED, FLOWING
+from jaxchute import driver
+from jaxchute import objective as obj
+from jaxchute import sweep as sw
+from jaxchute.driver import SimulationFault
+from jaxchute.engine import collect
+from jaxchute.insertion import make_inflow
+from jaxchute.model import build, case_inputs
+from jaxchute.state import EXITED
 
 SCALARS = ("objective", "mean_exit_speed")
-_DAMPED_FIELDS = ("position", "velocity", "spin", "force", "torque", "pair_history", "wall_history")
 
 
 class Estimate(NamedTuple):
@@ -166,133 +168,32 @@ class TangentRun(NamedTuple):
     series: dict
 
 
-def _zero_tangent(tree):
-    def zero(x):
-        x = jnp.asarray(x)
-        return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
-    return jax.tree_util.tree_map(zero, tree)
-
-
-def damp_tangent(state, keep):
-    """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields;
-    `keep` a scalar or one factor per case of a batched state (leading axis)."""
-    keep = jnp.asarray(keep)
-
-    def damp(x):
-        fixed = lax.stop_gradient(x)
-        return fixed + keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim)).astype(x.dtype) * (x - fixed)
-    return state.set(**{k: damp(getattr(state, k)) for k in _DAMPED_FIELDS})
-
-
-def _make_tangent_chunk(engine, length):
-    def chunk(angle, keep, state, nbrs, particles, last_step):
-        batch_step = sw.batched_step(sw._batched_parts(engine, particles, jax.vmap(chute.gravity)(angle)))
-
-        def step(carry):
-            state, nbrs, _ = batch_step(damp_tangent(carry[0], keep), carry[1])
-            return state, nbrs
-
-        return eng.steps_until(step, lambda c: c[0].step[0], (state, nbrs), length, last_step)
-
-    @jax.jit
-    def tangent_chunk(angle, keep, state, nbrs, particles, last_step, d_state):
-        (state, nbrs), (d_state, _) = jax.jvp(lambda a, s: chunk(a, keep, s, nbrs, particles, last_step),
-                                              (angle, state), (jnp.ones_like(angle), d_state))
-        return state, nbrs, d_state
-
-    return tangent_chunk
-
-
-_TANGENT_CHUNKS = weakref.WeakKeyDictionary()   # engine -> {(contact capacity, length): jitted chunk}
-
-
-def _tangent_chunk(engine, length):
-    """The jitted forward-mode chunk of `engine` (one compilation per contact capacity, length
-    and batch shape, as sweep's batched chunk)."""
-    cache = _TANGENT_CHUNKS.setdefault(engine, {})
-    key = (engine.contact_capacity, length)
-    if key not in cache:
-        cache[key] = _make_tangent_chunk(engine, length)
-    return cache[key]
-
-
-def tangent_run(config, cases, damping=0.0, chunk_steps=1000, progress=False):
-    """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) as one
-    vmapped batch in forward mode: one TangentRun per case. `damping` (1/s): the tangents' decay
-    rate (0: the exact pathwise derivative), one for all cases or one per case. Lists that overflow are rebuilt larger and the chunk
-    rerun, as in a sweep; a fault (NaN, blow-up) raises SimulationFault."""
-    engine = eng.engine_for(config)
-    cfg = engine.config
-    n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
+    """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) in
+    forward mode, through the driver (a batch of slots, as a sweep): one TangentRun per case.
+    `damping` (1/s): the tangents' decay rate (0: the exact pathwise derivative), one for all
+    cases or one per case. A fault (NaN, blow-up) raises SimulationFault."""
     cases = [(float(a), int(s)) for a, s in cases]
-    particles, state, nbrs = sw.initial_batch(engine, config, cases)
-    angle = jnp.asarray([a for a, _ in cases], engine.dtype)
-    keep = jnp.exp(-jnp.broadcast_to(jnp.asarray(damping, jnp.float64), (len(cases),)) * cfg.run.dt).astype(engine.dtype)
-    d_state = _zero_tangent(state)
-    series = {k: [] for k in ("time", "velocity_z", "d_velocity_z", "tangent_max")}
-    info = {"n_overflows": 0, "fault": None, "compile_s": 0.0, "snapshots": []}
-    bar = eng._progress(progress, n_steps, f"forward mode, {len(cases)} cases")
-    t0 = time.perf_counter()
-    try:
-        while int(state.step[0]) < n_steps:
-            new, nbrs_new, d_new = _tangent_chunk(engine, chunk_steps)(angle, keep, state, nbrs, particles,
-                                                                        n_steps, d_state)
-            if np.any(neighbors.overflowed(nbrs_new)):
-                info["n_overflows"] += 1
-                old_idx = nbrs.idx
-                state, nbrs = sw._reallocate(engine, state, nbrs_new, lambda tree: tree)
-                d_state = d_state.set(pair_history=jax.vmap(
-                    lambda h, old, idx: neighbors.remap_history(h, old, idx, engine.n))(d_state.pair_history, old_idx,
-                                                                                       nbrs.idx))
-                continue
-            if bool(np.any(jax.device_get(new.contact_overflow))):
-                info["n_overflows"] += 1
-                engine.grow_contacts()
-                continue
-            fault = np.asarray(jax.device_get(new.fault_step))
-            if np.any(fault >= 0):
-                i = int(np.flatnonzero(fault >= 0)[0])
-                raise eng.SimulationFault(f"forward-mode run of {cases[i][0]:g} deg seed {cases[i][1]}: " +
-                                          eng._fault_message(sw._take(new, i), sw._take(state, i), cfg.run.dt,
-                                                             engine.model.max_speed))
-            state, nbrs, d_state = new, nbrs_new, d_new
-            status = _record(series, state, d_state, cfg.run.dt)
-            if bar is not None:
-                bar.update(int(state.step[0]) - bar.n)
-                bar.set_postfix_str(f"t={int(state.step[0]) * cfg.run.dt:.3f}s in_chute={int(np.sum(status == FLOWING))}")
-            if not np.any(status <= FLOWING):
-                break
-    finally:
-        if bar is not None:
-            bar.total = bar.n
-            bar.refresh()
-            bar.close()
-    info.update(wall_time_s=time.perf_counter() - t0, capacity=(int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
-                contact_capacity=engine.contact_capacity)
-    host, d_host, host_particles = jax.device_get((state, d_state, particles))
+    model = build(config)
+    rates = np.broadcast_to(np.asarray(damping, np.float64), (len(cases),))
+    inflows = {s: make_inflow(sw.case_config(config, 0.0, s), seed=s) for s in {s for _, s in cases}}
+    n_slots = len(cases) if batch_size is None else min(batch_size, len(cases))
+    runs, capacities = driver.run(
+        model,
+        [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}", float(np.exp(-r * model.dt)))
+         for (a, s), r in zip(cases, rates)],
+        n_slots=n_slots, transform="tangent", progress=progress, label=f"forward mode, {len(cases)} cases")
     out = []
-    for i, (a, s) in enumerate(cases):
-        final = sw._take(host, i)
-        results = eng.collect(sw.case_config(config, a, s), final, sw._take(host_particles, i), {}, dict(info))
+    for (a, s), run in zip(cases, runs):
+        if run.fault:
+            raise SimulationFault(f"forward-mode run of {a:g} deg seed {s}: {run.fault}")
+        final = run.state
+        results = collect(sw.case_config(config, a, s), run, capacities)
         exited = np.flatnonzero(np.asarray(final.status) == EXITED)
-        exited = exited[np.argsort(np.asarray(final.exit_time)[exited], kind="stable")]   # as collect orders them
-        out.append(TangentRun(results, np.asarray(d_host.exit_time[i], np.float64)[exited],
-                              np.asarray(d_host.exit_velocity[i], np.float64)[exited],
-                              {k: np.array([row[i] for row in v]) for k, v in series.items()}))
+        exited = exited[np.argsort(np.asarray(final.exit_time)[exited], kind="stable")]  # as collect orders them
+        out.append(TangentRun(results, np.asarray(run.d_state.exit_time, np.float64)[exited],
+                              np.asarray(run.d_state.exit_velocity, np.float64)[exited], run.boundary))
     return out
-
-
-def _record(series, state, d_state, dt):
-    """Append one chunk boundary's series values (TangentRun); returns the host status (cases, N)."""
-    status, velocity, d_velocity, d_position = (np.asarray(x) for x in jax.device_get(
-        (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position)))
-    flowing = status == FLOWING
-    n = np.maximum(flowing.sum(axis=1), 1)
-    series["time"].append(np.full(len(status), int(np.asarray(state.step)[0]) * dt))
-    series["velocity_z"].append(np.where(flowing, velocity, 0.0).sum(axis=1) / n)
-    series["d_velocity_z"].append(np.where(flowing, d_velocity, 0.0).sum(axis=1) / n)
-    series["tangent_max"].append(np.where(flowing, np.linalg.norm(d_position, axis=-1), 0.0).max(axis=1))
-    return status
 
 
 def derivatives_of(tangent: TangentRun, config) -> tuple[dict, dict]:

@@ -2,17 +2,17 @@
 parameters: forward mode (jax.jvp, memory flat in the number of steps) and reverse mode
 (jax.grad through checkpointed chunks of the scan).
 
-    params = gradients.params_of(config)                       # angle_deg, friction, ...
-    particles, state, nbrs = gradients.start(engine, inflow, params, 3000)   # a flowing state
-    f = gradients.scalar_of_run(engine, particles, 500, scalar, checkpoint_every=25)
-    value, d_angle = gradients.forward(f)(params, state, nbrs)  # per degree; or any tangent
-    value, grads = gradients.reverse(f)(params, state, nbrs)  # a Params; f checkpointed
+    model, params = build(config), gradients.params_of(config)   # angle_deg, friction, ...
+    begin = gradients.start(model, inflow, params, 3000)          # a flowing state
+    f = gradients.scalar_of_run(model, begin, 500, scalar, checkpoint_every=25)
+    value, d_angle = gradients.forward(f)(params, begin.state, begin.nbrs)  # per degree; or any tangent
+    value, grads = gradients.reverse(f)(params, begin.state, begin.nbrs)  # a Params; f checkpointed
 
-The rollout is the engine's own step (Engine.step_parts + step_with_rebuild) with the materials
+The rollout is the run's own step (step.step_parts + step_with_rebuild) with the materials
 and gravity traced from `Params`. Neighbour-list rebuilds stay inside `lax.cond`: the list's
 indices are integers and carry no tangent, so both modes see the path as piecewise smooth in
 the parameters. Lists cannot grow inside a traced rollout: they are allocated `room` times
-the engine's sizes and the rollout's end is checked (`OutOfRoom` names the knob).
+the sizes its start learned and the rollout's end is checked (`OutOfRoom` names the knob).
 
 Not a parameter: the mass rate. It enters as the inflow's release schedule, release times
 t_r = (depth behind the face) / v_z of a random packing drawn for that rate (insertion.py), and a
@@ -23,25 +23,25 @@ come at a rate proportional to the shift, so they add an O(1) term the pathwise 
 never sees: a jvp in the rate would be biased, not just noisy. Differentiate it by finite
 differences over seeds, or make the release sub-step first.
 
-A granular flow is chaotic (design.md, part 6): these derivatives are exact for the simulated
+A granular flow is chaotic (docs/design.md): these derivatives are exact for the simulated
 path and agree with finite differences over some thousand steps; over a whole run they
-explode, which is the estimators' problem (issue 4, item 3), not this module's.
+explode, which is the estimators' problem (estimators.py), not this module's.
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxchute import chute, contact, neighbors
-from jaxchute.engine import STEPS_PER_CHUNK, Engine, SimulationFault, step_with_rebuild
+from jaxchute import chute, contact, driver, neighbors
+from jaxchute.driver import SimulationFault
+from jaxchute.model import Capacities, CaseInputs, Model
 from jaxchute.state import Particles, State
-from jaxchute.step import Model
+from jaxchute.step import step_parts, step_with_rebuild
 
-ROOM = 2.0   # list sizes of a rollout, in units of the engine's (learned) sizes
+ROOM = 2.0  # list sizes of a rollout, in units of the sizes learned by its start
 
 
 class Params(NamedTuple):
@@ -64,6 +64,16 @@ class Room(NamedTuple):
     fault_step: jnp.ndarray
 
 
+class Start(NamedTuple):
+    """A flowing state to start rollouts from: particles, state, its list (with room), and the
+    capacities the run to it learned."""
+
+    particles: Particles
+    state: State
+    nbrs: object
+    capacities: Capacities
+
+
 class OutOfRoom(RuntimeError):
     """A list of a differentiable rollout overflowed: rerun with a larger `room`."""
 
@@ -72,8 +82,7 @@ def params_of(config, angle_deg=None) -> Params:
     """The Params of a config (float64 scalars), at `angle_deg` (default chute.angle_deg)."""
     angle = config.chute.angle_deg if angle_deg is None else angle_deg
     m, w = config.material, config.wall
-    return Params(*(jnp.asarray(v, jnp.float64) for v in
-                    (angle, m.friction, m.restitution, w.friction, w.restitution)))
+    return Params(*(jnp.asarray(v, jnp.float64) for v in (angle, m.friction, m.restitution, w.friction, w.restitution)))
 
 
 def angle_tangent(params: Params) -> Params:
@@ -81,39 +90,35 @@ def angle_tangent(params: Params) -> Params:
     return Params(*(jnp.ones_like(p) if i == 0 else jnp.zeros_like(p) for i, p in enumerate(params)))
 
 
-def model_with(model: Model, params: Params) -> Model:
-    """`model` with its contact damping and friction from `params` (one material for every species
-    pair, as config.py has it); E* and G* stay the model's."""
+def inputs_of(model: Model, params: Params) -> CaseInputs:
+    """The CaseInputs of `params` (traced): gravity of the angle, the contact damping and
+    friction from `params` (one material for every species pair, as config.py has it); E* and
+    G* stay the model's."""
+    params = Params(*(jnp.asarray(p, model.dtype) for p in params))
+
     def material(table, restitution, friction):
         return table._replace(beta=jnp.full_like(table.beta, contact.damping_beta(restitution)),
                               friction=jnp.full_like(table.friction, friction))
 
-    return dataclasses.replace(
-        model, pair_material=material(model.pair_material, params.restitution, params.friction),
-        wall_material=material(model.wall_material, params.wall_restitution, params.wall_friction))
+    return CaseInputs(params.angle_deg, chute.gravity(params.angle_deg),
+                      material(model.pair_material, params.restitution, params.friction),
+                      material(model.wall_material, params.wall_restitution, params.wall_friction))
 
 
-def contact_capacity(engine: Engine, room=ROOM) -> int:
-    """Touching pairs a rollout's contact list holds: `room` times the engine's."""
-    return int(engine.contact_capacity * room)
-
-
-def rollout(engine: Engine, particles: Particles, n_steps: int, room=ROOM, checkpoint_every=0):
+def rollout(model: Model, particles: Particles, n_steps: int, contact_capacity: int, checkpoint_every=0):
     """run(params, state, nbrs) -> (state, nbrs) after `n_steps` steps: pure, jit-able and
     differentiable in params (and state) by jvp and grad. checkpoint_every > 0 runs the scan in
     jax.checkpoint'ed chunks of that many steps, so reverse mode keeps n_steps / checkpoint_every
     carries and one chunk's residuals instead of every step's."""
-    capacity = contact_capacity(engine, room)
 
     def run(params: Params, state: State, nbrs):
-        params = Params(*(jnp.asarray(p, engine.dtype) for p in params))
-        parts = engine.step_parts(particles, chute.gravity(params.angle_deg), model_with(engine.model, params),
-                                  capacity)
+        parts = step_parts(model, particles, inputs_of(model, params), contact_capacity)
 
         def steps(carry, length):
             def one(carry, _):
                 state, nbrs, _ = step_with_rebuild(*carry, *parts)
                 return (state, nbrs), None
+
             return lax.scan(one, carry, None, length=length)[0]
 
         carry = (state, nbrs)
@@ -126,11 +131,12 @@ def rollout(engine: Engine, particles: Particles, n_steps: int, room=ROOM, check
     return run
 
 
-def with_room(engine: Engine, state: State, nbrs, room=ROOM):
-    """(state, nbrs) with a list `room` times the engine's sizes built on state (history carried)."""
-    pairs, cells = engine.capacity
-    new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, int(pairs * room), int(cells * room))
-    return state.set(pair_history=neighbors.remap_history(state.pair_history, nbrs.idx, new.idx, engine.n)), new
+def with_room(model: Model, state: State, nbrs, capacities: Capacities, room=ROOM):
+    """(state, nbrs) with a list `room` times the sizes of `capacities` built on state (the
+    contact state carried)."""
+    pairs, cells = capacities.list_sizes(model.n)
+    new = neighbors.allocate(model.neighbor_fn, model.grid, state.position, int(pairs * room), int(cells * room))
+    return state.set(pair=neighbors.remap_pairs(state.pair, nbrs.idx, new.idx, model.n)), new
 
 
 def check_room(room_report: Room, room=ROOM, dt=None):
@@ -139,37 +145,39 @@ def check_room(room_report: Room, room=ROOM, dt=None):
     for name, flag in (("neighbour list", report.neighbor_overflow), ("contact list", report.contact_overflow)):
         if bool(jnp.any(flag)):
             raise OutOfRoom(f"the {name} of the differentiable rollout overflowed: rerun with room larger than "
-                            f"{room} (gradients.ROOM, the factor over the engine's list sizes)")
+                            f"{room} (gradients.ROOM, the factor over the start's list sizes)")
     fault = int(jnp.max(report.fault_step))
     if fault >= 0:
         when = f" (t = {fault * dt:.6f} s)" if dt else ""
         raise SimulationFault(f"a particle blew up at step {fault}{when} in the differentiable rollout")
 
 
-def start(engine: Engine, inflow, params: Params, n_steps: int, room=ROOM, chunk=STEPS_PER_CHUNK):
-    """(particles, state, nbrs) after `n_steps` plain steps from t = 0 at `params` (in compiled
-    chunks of `chunk` steps, the lists checked after each), with lists `room` times the engine's
-    sizes: a flowing state to start differentiable rollouts from."""
-    pairs, cells = engine.capacity
-    particles, state, nbrs = engine.init(inflow, capacity=(int(pairs * room), int(cells * room)))
-    run = jax.jit(rollout(engine, particles, chunk, room))
-    rest = jax.jit(rollout(engine, particles, n_steps % chunk, room)) if n_steps % chunk else None
-    for piece in [run] * (n_steps // chunk) + ([rest] if rest else []):
-        state, nbrs = piece(params, state, nbrs)
-        check_room(Room(nbrs.did_buffer_overflow, state.contact_overflow, state.fault_step), room, engine.model.dt)
-    return particles, state, nbrs
+def start(model: Model, inflow, params: Params, n_steps: int, room=ROOM) -> Start:
+    """A flowing state after `n_steps` plain steps from t = 0 at `params` (a driver run, its
+    lists grown as they must), with a list `room` times the learned sizes: the start of
+    differentiable rollouts."""
+    inputs = jax.device_get(inputs_of(model, params))
+    (run,), capacities = driver.run(model, [driver.Case(inputs, inflow)], last_step=n_steps)
+    if run.fault:
+        raise SimulationFault(run.fault)
+    particles = jax.tree_util.tree_map(jnp.asarray, run.particles)
+    state, nbrs = with_room(model, jax.tree_util.tree_map(jnp.asarray, run.state), run.nbrs, capacities, room)
+    return Start(particles, state, nbrs, capacities)
 
 
-def scalar_of_run(engine: Engine, particles: Particles, n_steps: int, scalar, room=ROOM, checkpoint_every=0):
-    """f(params, state, nbrs) -> (scalar(final state, particles), Room) of an n_steps rollout."""
-    run = rollout(engine, particles, n_steps, room, checkpoint_every)
+def scalar_of_run(model: Model, begin: Start, n_steps: int, scalar, room=ROOM, checkpoint_every=0):
+    """f(params, state, nbrs) -> (scalar(final state, particles), Room) of an n_steps rollout
+    from a Start (its particles; contact lists `room` times the start's)."""
+    capacity = int(begin.capacities.contact_room(model.n) * room)
+    particles = begin.particles
+    run = rollout(model, particles, n_steps, capacity, checkpoint_every)
 
     def f(params, state, nbrs):
         final, final_nbrs = run(params, state, nbrs)
         return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, final.contact_overflow,
                                               final.fault_step)
 
-    f.room, f.n_steps, f.dt = room, n_steps, engine.model.dt
+    f.room, f.n_steps, f.dt = room, n_steps, model.dt
     return f
 
 

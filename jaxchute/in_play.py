@@ -24,7 +24,7 @@ that fails it with every waiting particle in play. Particles out of play are lef
 rebuild criterion as well (they touch nothing, so their list entries may go stale).
 
 The subset's neighbour list is built at its chunk's first step: between chunks only the open
-contacts (the pairs with a tangential history) are kept, in the list of every particle
+contacts (the pairs with a contact state) are kept, in the list of every particle
 (`gather`, `scatter`). One build per chunk of ~2000 steps, against a rebuild every ~60 steps
 in a flow.
 """
@@ -39,7 +39,7 @@ import numpy as np
 from jax_md import partition
 
 from jaxchute import neighbors
-from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, map_pairs, open_contacts, waiting_position
 
 SLACK = 0.002                                 # m; flowing particles rarely go back 2 mm in a chunk
 FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 3 / 4, 1)   # compiled sizes, as fractions of all particles
@@ -122,28 +122,34 @@ def reached(state: State, particles: Particles, limit):
 def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capacity):
     """The rows `index` (M,) of a state and its particles, and a list of the subset with room
     for `max_pairs` pairs and `row_capacity` particles per row of cells. The list holds the open
-    contacts among the rows (pairs with a history, renumbered into the subset) and `stale`
-    references: the first step rebuilds it and carries their histories over. It overflows if
-    more contacts are open than it has room for."""
+    contacts among the rows (pairs with a contact state, renumbered into the subset) and `stale`
+    references: the first step rebuilds it and carries their state over. It overflows if more
+    contacts are open than it has room for."""
     n, m = state.position.shape[0], index.shape[0]
     place = jnp.full(n + 1, m, jnp.int32).at[index].set(jnp.arange(m, dtype=jnp.int32))
-    pair = place[nbrs.idx]                                       # (2, P), m where not held
-    open_ = (pair[0] < m) & (pair[1] < m) & jnp.any(state.pair_history != 0, axis=-1)
+    pair = place[nbrs.idx]  # (2, P), m where not held
+    open_ = (pair[0] < m) & (pair[1] < m) & open_contacts(state.pair)
     slot, count = neighbors.compact(open_, max_pairs)
     live = slot < open_.shape[0]
     slot = jnp.where(live, slot, 0)
     idx = jnp.where(live[None], pair[:, slot], m)
-    history = jnp.where(live[:, None], state.pair_history[slot], 0.0)
+    contacts = map_pairs(lambda x: jnp.where(live.reshape((-1,) + (1,) * (x.ndim - 1)), x[slot], 0.0), state.pair)
 
     def rows(x):
         return x[index] if x.ndim else x
 
-    part = jax.tree_util.tree_map(rows, state.set(pair_history=None))
-    error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(partition.PEC.NEIGHBOR_LIST_OVERFLOW,
-                                                                      count > max_pairs)
-    part_nbrs = nbrs.set(idx=idx, reference_position=stale(m, nbrs.reference_position.dtype), error=error,
-                         max_occupancy=int(max_pairs), cell_list_capacity=int(row_capacity))
-    return part.set(pair_history=history), jax.tree_util.tree_map(rows, particles), part_nbrs
+    part = jax.tree_util.tree_map(rows, state.set(pair=None))
+    error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(
+        partition.PEC.NEIGHBOR_LIST_OVERFLOW, count > max_pairs
+    )
+    part_nbrs = nbrs.set(
+        idx=idx,
+        reference_position=stale(m, nbrs.reference_position.dtype),
+        error=error,
+        max_occupancy=int(max_pairs),
+        cell_list_capacity=int(row_capacity),
+    )
+    return part.set(pair=contacts), jax.tree_util.tree_map(rows, particles), part_nbrs
 
 
 def stale(n, dtype):
@@ -152,27 +158,33 @@ def stale(n, dtype):
     return -STALE * jnp.arange(1, n + 1, dtype=dtype)[:, None] * jnp.ones(3, dtype)
 
 
-def scatter(state: State, nbrs, part: State, part_nbrs, index, dt):
+def scatter(state: State, nbrs, part: State, part_nbrs, index, particles: Particles, dt):
     """`state` and its list `nbrs` with the subset `part` and its list (rows `index`) put back:
-    the subset's pairs renumbered to all particles, with their histories, in the room of `nbrs`
-    (which must hold them: `Engine.list_sizes`), and `stale` references. The particles not held
-    touch nothing (their histories are zero); the waiting ones among them move on at their
-    velocity for the chunk's steps of `dt` s, the parked ones stay."""
+    the subset's pairs renumbered to all particles, with their contact state, in the room of
+    `nbrs` (which must hold them: `Capacities.list_sizes`), and `stale` references. The
+    particles not held touch nothing (their contact state is zero); the waiting ones among them
+    move on to `waiting_position` at the subset's step (of `dt` s), the parked ones stay."""
     n, m = state.position.shape[0], index.shape[0]
     room, held = nbrs.idx.shape[1], part_nbrs.idx.shape[1]
     if held > room:
         raise ValueError(f"a subset's list of {held} pairs does not fit the list of all particles ({room})")
     waiting = (state.status == WAITING)[:, None]
-    elapsed = (part.step - state.step) * jnp.asarray(dt, state.position.dtype)
-    state = state.set(position=jnp.where(waiting, state.position + elapsed * state.velocity, state.position))
+    moved = waiting_position(particles, state.velocity, part.step, dt)
+    state = state.set(position=jnp.where(waiting, moved, state.position))
 
     def put(full, rows):
         return full.at[index].set(rows) if full.ndim else rows
 
-    merged = jax.tree_util.tree_map(put, state.set(pair_history=None), part.set(pair_history=None))
-    merged = merged.set(fault_particle=jnp.where(part.fault_particle >= 0, index[jnp.maximum(part.fault_particle, 0)],
-                                                 part.fault_particle),
-                        pair_history=jnp.pad(part.pair_history, ((0, room - held), (0, 0))))
+    merged = jax.tree_util.tree_map(put, state.set(pair=None), part.set(pair=None))
+    merged = merged.set(
+        fault_particle=jnp.where(
+            part.fault_particle >= 0, index[jnp.maximum(part.fault_particle, 0)], part.fault_particle
+        ),
+        pair=map_pairs(lambda x: jnp.pad(x, ((0, room - held),) + ((0, 0),) * (x.ndim - 1)), part.pair),
+    )
     pair = jnp.where(part_nbrs.idx < m, index[jnp.minimum(part_nbrs.idx, m - 1)], n)
-    return merged, nbrs.set(idx=jnp.pad(pair, ((0, 0), (0, room - held)), constant_values=n),
-                            reference_position=stale(n, nbrs.reference_position.dtype), error=part_nbrs.error)
+    return merged, nbrs.set(
+        idx=jnp.pad(pair, ((0, 0), (0, room - held)), constant_values=n),
+        reference_position=stale(n, nbrs.reference_position.dtype),
+        error=part_nbrs.error,
+    )

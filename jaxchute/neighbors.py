@@ -2,10 +2,10 @@
 pair once) and the tangential history that rides on them.
 
 The list holds every pair closer than `cutoff = 2 r_max + skin` once, as idx[:, p] = (i, j),
-sorted by i, padded at the end with (N, N); it stays valid while no particle that can still
+i < j, sorted by (i, j), padded at the end with (N, N); it stays valid while no particle that can still
 touch anything has moved more than skin / 2 since the last build, relative to their common
 shift. The rebuild decision (`needs_rebuild`) is taken outside the list so that a batch of cases
-can decide once for all of them (design.md, part 7).
+can decide once for all of them (docs/design.md).
 
 A flat list, not a Dense (N, K) one: a step tests every entry for contact, and K must hold the
 most crowded particle's partners (29 in the 15 degree paper case, where the mean is 3), so a
@@ -20,9 +20,13 @@ then x), so that each row of three cells along x is one contiguous range of the 
 particles, and scans only half of the 3 x 3 rows around a particle's cell (the half shell: each
 pair found once).
 
-The history of a pair contact lives at the pair's place p in the list (history[p], the
-displacement of i relative to j); `remap_history` carries each value to the pair's new place
-after a rebuild, negated where the pair is now stored the other way round.
+Every pair is stored as (lower id, higher id), the list sorted by both (canonical order): the
+contact list of a step, and so the order in which forces are summed, depends only on which
+pairs touch, never on when the list was built or which other pairs it holds.
+
+The contact state of a pair (e.g. its tangential history, the displacement of i relative to j)
+lives at the pair's place p in the list; `remap_pairs` carries it to the pair's new place after
+a rebuild.
 """
 from __future__ import annotations
 
@@ -32,6 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax_md import partition
+
+from jaxchute.state import map_pairs, open_contacts
 
 # The half shell: of the 3 x 3 rows of cells (dz, dy) around a particle's cell, those with
 # dz > 0, or dz = 0 and dy > 0; in its own row (0, 0), only the particles after it in cell order.
@@ -122,6 +128,9 @@ def neighbor_fn(grid: Grid):
         j = jnp.full((p,), n, jnp.int32).at[at].set(partner, mode="drop")
         flat = jnp.arange(p, dtype=jnp.int32)
         i = jnp.where(flat < total, jnp.searchsorted(start, flat, side="right").astype(jnp.int32) - 1, n)
+        # canonical order: each pair as (lower id, higher id), sorted by both; so the touching
+        # pairs, and with them every force sum, come in one order whenever the list was built
+        i, j = jax.lax.sort((jnp.minimum(i, j), jnp.maximum(i, j)), num_keys=2)
         error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
         error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
         return partition.NeighborList(
@@ -203,40 +212,42 @@ def _pair_key(i, j, n):
     return jnp.minimum(i, j).astype(key_type) * n + jnp.maximum(i, j)
 
 
-def remap_history(history, old_idx, new_idx, n, capacity=None):
-    """history (P_old, 3) aligned with old_idx (2, P_old) -> aligned with new_idx (2, P_new),
-    lists of n particles.
+def remap_pairs(pair, old_idx, new_idx, n, capacity=None):
+    """A contact state `pair` ({name: (P_old, ...)}, aligned with old_idx (2, P_old)) aligned
+    with new_idx (2, P_new) instead, lists of n particles in canonical order (i < j).
 
-    A pair found in both lists keeps its value, negated if the new list stores it the other way
-    round (history is the displacement of idx[0] relative to idx[1]); a new pair starts from
-    zero. Only places with a non-zero history (open contacts, at most `capacity`; default all)
-    are carried: sorted by pair, and each new pair looks itself up among them
-    (O(P_new log capacity)).
+    A pair found in both lists keeps its values; a new pair starts from zero. Only places with
+    a non-zero state (open contacts, at most `capacity`; default all) are carried: sorted by
+    pair, and each new pair looks itself up among them (O(P_new log capacity)).
     """
     p_old = old_idx.shape[1]
-    capacity = max(1, p_old if capacity is None else min(capacity, p_old))   # at least one place to look up
-    slot, _ = compact(jnp.any(history != 0, axis=-1), capacity)
+    capacity = max(1, p_old if capacity is None else min(capacity, p_old))  # at least one place to look up
+    slot, _ = compact(open_contacts(pair), capacity)
     live = slot < p_old
     slot = jnp.where(live, slot, 0)
     i, j = old_idx[0, slot], old_idx[1, slot]
     live = live & (i < n) & (j < n)
     key = _pair_key(i, j, n)
     key = jnp.where(live, key, jnp.iinfo(key.dtype).max)
-    value = history[slot] * jnp.where(i < j, 1, -1).astype(history.dtype)[:, None]   # as stored with i < j
     order = jnp.argsort(key)
-    key, value = key[order], value[order]
+    key = key[order]
     new_i, new_j = new_idx
     new_key = _pair_key(new_i, new_j, n)
     at = jnp.minimum(jnp.searchsorted(key, new_key), capacity - 1)
     found = (key[at] == new_key) & (new_i < n) & (new_j < n)
-    sign = jnp.where(new_i < new_j, 1, -1).astype(history.dtype)
-    return jnp.where(found[:, None], value[at] * sign[:, None], 0.0)
+
+    def carry(x):
+        value = x[slot][order][at]
+        return jnp.where(found.reshape(found.shape + (1,) * (x.ndim - 1)), value, 0.0)
+
+    return map_pairs(carry, pair)
 
 
-def rebuild(fn_update, nbrs, history, position, grid: Grid, capacity=None):
-    """Rebuild `nbrs` on `position` and carry `history` (at most `capacity` open contacts) to the new places."""
+def rebuild(fn_update, nbrs, pair, position, grid: Grid, capacity=None):
+    """Rebuild `nbrs` on `position` and carry the contact state `pair` (at most `capacity` open
+    contacts) to the new places."""
     new = fn_update(position - grid.origin, nbrs)
-    return new, remap_history(history, nbrs.idx, new.idx, position.shape[0], capacity)
+    return new, remap_pairs(pair, nbrs.idx, new.idx, position.shape[0], capacity)
 
 
 def overflowed(nbrs):

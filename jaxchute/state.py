@@ -1,6 +1,14 @@
-"""The pytrees a run carries: `Particles` (fixed per case) and `State` (what each step changes)."""
+"""The pytrees a run carries: `Particles` (fixed per case) and `State` (what each step changes).
+
+Contact state is generic: `State.pair` holds the contact law's per-pair fields, one row per
+pair of the neighbour list (P, ...), and `State.wall` the same per particle and wall
+(N, W, ...). Rebuilds, subsets and padding handle every field alike (`map_pairs`), so a new
+state variable of a contact law is one more entry of its `state_sizes`.
+"""
+
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax_md import dataclasses
 
@@ -12,7 +20,8 @@ WAITING, FLOWING, EXITED, LOST = 0, 1, 2, 3
 @dataclasses.dataclass
 class Particles:
     """Per particle (N,): radius (m), mass (kg), moment of inertia (kg m^2), species index,
-    the step at which it is released, its parking place (N, 3) (m) once it has left."""
+    the step at which it is released and its release time (s), its place at t = 0 (N, 3) (m)
+    and its parking place (N, 3) (m) once it has left."""
 
     radius: jnp.ndarray
     mass: jnp.ndarray
@@ -20,6 +29,7 @@ class Particles:
     species: jnp.ndarray
     release_step: jnp.ndarray
     release_time: jnp.ndarray
+    origin: jnp.ndarray
     parking: jnp.ndarray
 
 
@@ -28,8 +38,10 @@ class State:
     """Everything that changes from step to step.
 
     position, velocity, spin (rad/s), force (N), torque (N m): (N, 3) at the end of a step.
-    pair_history: (P, 3) tangential displacement (m) per pair of the neighbour list (neighbors.py).
-    wall_history: (N, 2, 3) the same for the half-pipe and the end wall.
+    pair: the contact law's state per pair of the neighbour list, {name: (P, ...)}
+        (Hertz with history: "history", the tangential displacement (m) of the pair's first
+        particle relative to its second).
+    wall: the same per particle and wall, {name: (N, W, ...)}.
     status: (N,) WAITING / FLOWING / EXITED / LOST.
     exit_time (s), exit_velocity (m/s): set when a particle crosses z = L.
     step: steps done. n_rebuilds: neighbour-list builds so far.
@@ -43,8 +55,8 @@ class State:
     spin: jnp.ndarray
     force: jnp.ndarray
     torque: jnp.ndarray
-    pair_history: jnp.ndarray
-    wall_history: jnp.ndarray
+    pair: dict
+    wall: dict
     status: jnp.ndarray
     exit_time: jnp.ndarray
     exit_velocity: jnp.ndarray
@@ -54,3 +66,22 @@ class State:
     fault_particle: jnp.ndarray
     fault_speed: jnp.ndarray
     contact_overflow: jnp.ndarray
+
+
+def map_pairs(fn, pair: dict) -> dict:
+    """`fn` applied to every per-pair field (P, ...) of a contact state."""
+    return jax.tree_util.tree_map(fn, pair)
+
+
+def open_contacts(pair: dict):
+    """(P,) True where any per-pair field is non-zero: a contact that carries state."""
+    flags = [jnp.any(x.reshape(x.shape[0], -1) != 0, axis=-1) for x in jax.tree_util.tree_leaves(pair)]
+    return jnp.any(jnp.stack(flags), axis=0)
+
+
+def waiting_position(particles: Particles, velocity, step, dt):
+    """Where a waiting particle is after `step` steps of `dt` s: its place at t = 0 moved at its
+    (constant) insertion velocity. One closed form wherever a run moves a waiting particle, so
+    that its place does not depend on how many steps it was moved at a time."""
+    elapsed = step.astype(particles.origin.dtype) * jnp.asarray(dt, particles.origin.dtype)
+    return particles.origin + elapsed * velocity

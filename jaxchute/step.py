@@ -5,48 +5,34 @@
     interact:  forces and torques at the new x;  v += dt/2 F/m;  w += dt/2 T/I
 
 Splitting the step at the rebuild lets a batch of cases decide one rebuild for all of them.
-Forces act on FLOWING particles only. The neighbour list holds each pair once (neighbors.py):
-the law runs once per touching pair, and its force is added to one particle and subtracted from
-the other, so pair forces are exactly opposite.
+Forces act on FLOWING particles only. The neighbour list holds each pair once, in canonical
+order (neighbors.py): the law runs once per touching pair, its force is added to one particle
+and subtracted from the other (pair forces are exactly opposite), and the sums run over the
+touching pairs in one order, whatever else the list holds.
 """
-from __future__ import annotations
 
-from dataclasses import dataclass
+from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 
-from jaxchute import chute, contact
-from jaxchute.neighbors import Grid, compact
-from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
-
-
-@dataclass(frozen=True, eq=False)
-class Model:
-    """The static description of a case (everything but the angle and the inflow)."""
-
-    dt: float
-    pipe_radius: float
-    length: float
-    grid: Grid
-    pair_material: contact.Material   # (S, S) arrays, by species pair
-    wall_material: contact.Material   # (S,) arrays, by species (particle against wall)
-    max_speed: float                  # m/s; faster means a blow-up
-    dtype: object
-
-
-def _cross(a, b):
-    return jnp.cross(a, b)
+from jaxchute import chute, neighbors
+from jaxchute.contact import Contact, Material, dot
+from jaxchute.model import CaseInputs, Model
+from jaxchute.neighbors import compact
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, waiting_position
 
 
 def advance(state: State, particles: Particles, model: Model) -> State:
-    """First half kick and drift; then release, exit (time interpolated in the step) and loss."""
+    """First half kick and drift; then release, exit (time interpolated in the step) and loss.
+    A waiting particle's place is the closed form `waiting_position`."""
     dt = model.dt
     half = 0.5 * dt
     velocity = state.velocity + half * state.force / particles.mass[:, None]
     spin = state.spin + half * state.torque / particles.inertia[:, None]
-    position = state.position + dt * velocity
     step = state.step + 1
+    was_waiting = (state.status == WAITING)[:, None]
+    position = jnp.where(was_waiting, waiting_position(particles, velocity, step, dt), state.position + dt * velocity)
 
     status = jnp.where((state.status == WAITING) & (step >= particles.release_step), FLOWING, state.status)
     flowing = status == FLOWING
@@ -66,16 +52,21 @@ def advance(state: State, particles: Particles, model: Model) -> State:
         position=jnp.where(gone, particles.parking, position),
         velocity=jnp.where(gone, 0.0, velocity),
         spin=jnp.where(gone, 0.0, spin),
-        status=status, exit_time=exit_time, exit_velocity=exit_velocity, step=step)
+        status=status,
+        exit_time=exit_time,
+        exit_velocity=exit_velocity,
+        step=step,
+    )
 
 
-def _pick(material: contact.Material, *index):
-    return contact.Material(*(field[index] for field in material))
+def _pick(material: Material, *index) -> Material:
+    return Material(*(field[index] for field in material))
 
 
-def pair_forces(state: State, particles: Particles, idx, model: Model, capacity: int):
-    """Force (N, 3), torque (N, 3) and new history (P, 3) of the particle-particle contacts of
-    the pairs idx (2, P) (neighbors.py), and whether more than `capacity` pairs were touching.
+def pair_forces(state: State, particles: Particles, idx, model: Model, material: Material, capacity: int):
+    """Force (N, 3), torque (N, 3) and new contact state {name: (P, ...)} of the
+    particle-particle contacts of the pairs idx (2, P) (neighbors.py), and whether more than
+    `capacity` pairs were touching. `material`: (S, S) by species pair.
 
     Only a few of the listed pairs touch at any time, so the touching pairs are first gathered
     into a list of `capacity` contacts and the contact law runs on that list.
@@ -88,112 +79,189 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, capacity:
     kind = jnp.where(state.status == WAITING, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
     reach_table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
     valid = idx[0] < n
-    end_i, end_j = jax.lax.optimization_barrier((reach_table[jnp.minimum(idx[0], n - 1)],
-                                                 reach_table[jnp.minimum(idx[1], n - 1)]))   # (P, 5) each
-    dist2 = sum((end_i[:, a] - end_j[:, a]) ** 2 for a in range(3))   # by component: faster on CPU
+    end_i, end_j = jax.lax.optimization_barrier(
+        (reach_table[jnp.minimum(idx[0], n - 1)], reach_table[jnp.minimum(idx[1], n - 1)])
+    )  # (P, 5) each
+    dist2 = sum((end_i[:, a] - end_j[:, a]) ** 2 for a in range(3))  # by component: faster on CPU
     reach = end_i[:, 3] + end_j[:, 3]
     touching = valid & (end_i[:, 4] * end_j[:, 4] >= 2.0) & (dist2 < reach**2)
 
     slot, n_touching = compact(touching, capacity)
     live = slot < p
     slot = jnp.where(live, slot, 0)
-    i = jnp.where(live, idx[0, slot], n - 1)                       # padding: the last particle, so i stays sorted
+    i = jnp.where(live, idx[0, slot], n - 1)  # padding: the last particle, so i stays sorted
     j = jnp.where(live, idx[1, slot], n - 1)
-    body_table = jnp.concatenate([state.position, state.velocity, state.spin,
-                                  particles.radius[:, None], particles.mass[:, None]], axis=1)
-    t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))   # one gather of rows per side
+    body_table = jnp.concatenate(
+        [state.position, state.velocity, state.spin, particles.radius[:, None], particles.mass[:, None]], axis=1
+    )
+    t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))  # one gather of rows per side
     p_i, v_i, w_i, r_i, m_i = t_i[:, 0:3], t_i[:, 3:6], t_i[:, 6:9], t_i[:, 9], t_i[:, 10]
     p_j, v_j, w_j, r_j, m_j = t_j[:, 0:3], t_j[:, 3:6], t_j[:, 6:9], t_j[:, 9], t_j[:, 10]
-    gap = p_i - p_j                    # from j to i
-    dist2 = jnp.sum(gap * gap, axis=-1)
+    gap = p_i - p_j  # from j to i
+    dist2 = dot(gap, gap)
     dist = jnp.sqrt(jnp.where(live, dist2, 1.0))
     normal = gap / dist[:, None]
     overlap = jnp.where(live, r_i + r_j - dist, 0.0)
     lever_i = r_i - 0.5 * overlap
     lever_j = r_j - 0.5 * overlap
     rolling = lever_i[:, None] * w_i + lever_j[:, None] * w_j
-    velocity = v_i - v_j - _cross(rolling, normal)
-    material = _pick(model.pair_material, particles.species[i], particles.species[j])
-    history = state.pair_history[slot]
-    f_normal, f_tangent, history = contact.hertz_history(
-        overlap, normal, velocity, history, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j),
-        material, model.dt)
+    velocity = v_i - v_j - jnp.cross(rolling, normal)
+    geometry = Contact(overlap, normal, velocity, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j))
+    f_normal, f_tangent, new = model.law(
+        geometry,
+        {k: v[slot] for k, v in state.pair.items()},
+        _pick(material, particles.species[i], particles.species[j]),
+        model.dt,
+    )
     # On j the force is -F, at the lever arm lever_j along +normal: its torque is -lever_j n x Ft.
     f_pair = f_normal + f_tangent
-    n_cross_t = _cross(normal, f_tangent)
-    force = (jax.ops.segment_sum(f_pair, i, num_segments=n, indices_are_sorted=True)
-             - jax.ops.segment_sum(f_pair, j, num_segments=n))
-    torque = -(jax.ops.segment_sum(lever_i[:, None] * n_cross_t, i, num_segments=n, indices_are_sorted=True)
-               + jax.ops.segment_sum(lever_j[:, None] * n_cross_t, j, num_segments=n))
-    new_history = jnp.zeros((p, 3), history.dtype).at[jnp.where(live, slot, p)].set(history, mode="drop")
-    return force, torque, new_history, n_touching > capacity
+    n_cross_t = jnp.cross(normal, f_tangent)
+    force = jax.ops.segment_sum(f_pair, i, num_segments=n, indices_are_sorted=True) - jax.ops.segment_sum(
+        f_pair, j, num_segments=n
+    )
+    torque = -(
+        jax.ops.segment_sum(lever_i[:, None] * n_cross_t, i, num_segments=n, indices_are_sorted=True)
+        + jax.ops.segment_sum(lever_j[:, None] * n_cross_t, j, num_segments=n)
+    )
+    where = jnp.where(live, slot, p)
+    pair = {k: jnp.zeros((p, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for k, v in new.items()}
+    return force, torque, pair, n_touching > capacity
 
 
-def wall_forces(state: State, particles: Particles, model: Model, capacity: int):
-    """Force, torque and new wall history (N, 2, 3) of the half-pipe and end-wall contacts, and
-    whether more than `capacity` particles touched the half-pipe.
+def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int):
+    """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, and
+    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species.
 
-    Few particles touch a wall at a time (81 of 2000 in the paper case's flow at 30 degrees), so
-    the particles touching the half-pipe are gathered into a list of `capacity` contacts, as the
-    pairs are. The end wall z = 0 is evaluated only in steps where a flowing particle is within
-    its radius of it (in a batch of cases, jax turns the `lax.cond` into both branches).
+    A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
+    paper case's flow at 30 degrees) is evaluated on a contact list of the touching particles,
+    as the pairs are; another only in steps where its `near` test says a particle may touch it
+    (in a batch of cases, jax turns that `lax.cond` into both branches).
     """
     n = state.position.shape[0]
     flowing = state.status == FLOWING
     radius = particles.radius
 
-    def one_wall(overlap, normal, history, who):
+    def law(overlap, normal, wall_state, who):
         """The law on the contacts of particles `who` (normal: wall -> particle)."""
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
-        velocity = state.velocity[who] - _cross(lever[:, None] * spin, normal)
-        f_normal, f_tangent, xi = contact.hertz_history(
-            overlap, normal, velocity, history, r, particles.mass[who],
-            _pick(model.wall_material, particles.species[who]), model.dt)
-        return f_normal + f_tangent, -lever[:, None] * _cross(normal, f_tangent), xi
+        velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
+        f_normal, f_tangent, new = model.law(
+            Contact(overlap, normal, velocity, r, particles.mass[who]),
+            wall_state,
+            _pick(material, particles.species[who]),
+            model.dt,
+        )
+        return f_normal + f_tangent, -lever[:, None] * jnp.cross(normal, f_tangent), new
 
-    overlap, normal = chute.pipe_contact(state.position, radius, model.pipe_radius, model.length)
-    touching = flowing & (overlap > 0)
-    who, n_touching = compact(touching[:, None], capacity)         # (capacity,) particle indices
-    live = who < n
-    who = jnp.where(live, who, n - 1)                              # padding last: who stays sorted
-    force, torque, xi = one_wall(jnp.where(live, overlap[who], 0.0), normal[who],
-                                 state.wall_history[who, 0], who)
-    pipe = (jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
+    def listed(wall, k):
+        overlap, normal = wall.contact(state.position, radius)
+        who, n_touching = compact((flowing & (overlap > 0))[:, None], capacity)  # (capacity,) particle indices
+        live = who < n
+        who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
+        force, torque, new = law(
+            jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who, k] for f, v in state.wall.items()}, who
+        )
+        where = jnp.where(live, who, n)
+        return (
+            jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
             jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
-            jnp.zeros((n, 3), xi.dtype).at[jnp.where(live, who, n)].set(xi, mode="drop"))
+            {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()},
+            n_touching > capacity,
+        )
 
-    def end_wall():
-        overlap, normal = chute.end_wall_contact(state.position, radius, model.pipe_radius)
-        return one_wall(jnp.where(flowing, overlap, 0.0), normal, state.wall_history[:, 1], jnp.arange(n))
+    def gated(wall, k):
+        def evaluate():
+            overlap, normal = wall.contact(state.position, radius)
+            return law(
+                jnp.where(flowing, overlap, 0.0), normal, {f: v[:, k] for f, v in state.wall.items()}, jnp.arange(n)
+            )
 
-    near_end = jnp.any(flowing & (state.position[:, 2] < radius))
-    end = jax.lax.cond(near_end, end_wall, lambda: (jnp.zeros_like(state.position),) * 3)  # no contact, no history
-    return (pipe[0] + end[0], pipe[1] + end[1], jnp.stack([pipe[2], end[2]], axis=1),
-            n_touching > capacity)
+        def none():  # no contact, no state
+            return jnp.zeros_like(state.position), jnp.zeros_like(state.position), {
+                f: jnp.zeros_like(v[:, k]) for f, v in state.wall.items()
+            }
+
+        near = wall.near(state.position, radius, flowing)
+        force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
+        return force, torque, new, jnp.zeros((), bool)
+
+    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in enumerate(model.walls)]
+    force, torque = parts[0][0], parts[0][1]
+    for f, t, _, _ in parts[1:]:
+        force, torque = force + f, torque + t
+    wall = {f: jnp.stack([part[2][f] for part in parts], axis=1) for f in state.wall}
+    overflow = jnp.any(jnp.stack([part[3] for part in parts]))
+    return force, torque, wall, overflow
 
 
-def interact(state: State, particles: Particles, idx, gravity, model: Model, capacity: int) -> State:
+def interact(state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
-    `capacity`: room for this many touching pairs, and as many particles touching the half-pipe."""
+    `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
+    touching pairs, and as many particles touching a listed wall."""
     flowing = (state.status == FLOWING)[:, None]
-    f_pair, t_pair, pair_history, overflow = pair_forces(state, particles, idx, model, capacity)
-    f_wall, t_wall, wall_history, wall_overflow = wall_forces(state, particles, model, capacity)
+    f_pair, t_pair, pair, overflow = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
+    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt
     velocity = state.velocity + half * force / particles.mass[:, None]
     spin = state.spin + half * torque / particles.inertia[:, None]
 
-    speed2 = jnp.sum(velocity * velocity, axis=-1)
+    speed2 = dot(velocity, velocity)
     bad = flowing[:, 0] & ~(jnp.all(jnp.isfinite(state.position), axis=-1) & (speed2 <= model.max_speed**2))
     first = (state.fault_step < 0) & jnp.any(bad)
     worst = jnp.argmax(bad).astype(jnp.int32)
     return state.set(
-        velocity=velocity, spin=spin, force=force, torque=torque,
-        pair_history=pair_history, wall_history=wall_history,
+        velocity=velocity,
+        spin=spin,
+        force=force,
+        torque=torque,
+        pair=pair,
+        wall=wall,
         contact_overflow=state.contact_overflow | overflow | wall_overflow,
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad
-        fault_speed=jnp.where(first, jax.lax.stop_gradient(jnp.sqrt(speed2[worst])), state.fault_speed))
+        fault_speed=jnp.where(first, jax.lax.stop_gradient(jnp.sqrt(speed2[worst])), state.fault_speed),
+    )
+
+
+def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None):
+    """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
+    of one case, for `step_with_rebuild` (a batch vmaps them). `capacity`: the contact lists'
+    room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
+    for a rebuild."""
+    grid = model.grid
+    gravity = inputs.gravity
+
+    def movable(state):
+        moving = state.status <= FLOWING
+        return moving if play is None else moving & (play | (state.status == FLOWING))
+
+    return (
+        lambda state: advance(state, particles, model),
+        lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position, movable(state), grid),
+        lambda state, nbrs: neighbors.rebuild(
+            model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity
+        ),
+        lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity),
+    )
+
+
+def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, interact_fn):
+    """advance; rebuild the list (and carry the contact state) if `needs_rebuild_fn` says so,
+    in one `lax.cond` on a scalar; interact. Returns (state, nbrs, whether it rebuilt)."""
+    state = advance_fn(state)
+    need = needs_rebuild_fn(state, nbrs)
+    nbrs, pair = jax.lax.cond(need, lambda: rebuild_fn(state, nbrs), lambda: (nbrs, state.pair))
+    state = state.set(pair=pair, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
+    return interact_fn(state, nbrs), nbrs, need
+
+
+def steps_until(step_fn, step_of, carry, n, last_step):
+    """`n` steps of `step_fn` on carry, or fewer if `step_of(carry)` reaches `last_step` first.
+    A `lax.while_loop`: a `lax.cond` per step around the step copied the whole carry (~12 % of
+    the step on CPU)."""
+    stop = jnp.minimum(step_of(carry) + n, last_step)
+    return jax.lax.while_loop(lambda c: step_of(c) < stop, step_fn, carry)

@@ -1,25 +1,23 @@
-"""The checks with known answers of physics.md, run through the engine's own step.
+"""The checks with known answers of docs/physics.md, run through the same driver as every run.
 
     collision(v_rel)        head-on collision of two 3 mm spheres: restitution, contact time
     incline(angle, mu)      a 3 mm sphere on the chute floor: acceleration down the slope
 
-Both run `Engine.step` (Verlet, contact law, walls, history) on hand-placed particles inside the
-chute, far from any wall they should not touch, in float64 unless asked otherwise.
+Both run the driver (driver.py: Verlet, contact law, walls, history, as every run) on
+hand-placed particles inside the chute, far from any wall they should not touch, in float64
+unless asked otherwise, recording every step.
 """
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
-
-import jax
-import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
-from jaxchute import chute, contact
+from jaxchute import chute, contact, driver
+from jaxchute.chunk import trajectory
 from jaxchute.config import Config, Species
+from jaxchute.driver import SimulationFault
 from jaxchute.insertion import Inflow
-from jaxchute.engine import Engine
+from jaxchute.model import build, case_inputs
 
 RADIUS = 0.0015  # m, the reference cases' sphere
 
@@ -51,22 +49,17 @@ def _config(n_particles, dt, restitution, friction, precision):
     return dataclasses.replace(
         base, material=material, wall=wall, species=(Species("sphere", 2 * RADIUS, 1.0),),
         insertion=dataclasses.replace(base.insertion, n_particles=n_particles),
-        run=dataclasses.replace(base.run, dt=dt, precision=precision))
+        run=dataclasses.replace(base.run, dt=dt, precision=precision, record_every=1))
 
 
-def _trajectory(engine, inflow, gravity, n_steps):
-    """Positions, velocities, spins and forces after every step (n_steps, N, 3)."""
-    particles, state, nbrs = engine.init(inflow)
-    gravity = jnp.asarray(gravity, engine.dtype)
-
-    @partial(jax.jit, static_argnums=0)
-    def run(n, state, nbrs):
-        def one(carry, _):
-            s, nb = engine.step(*carry, particles, gravity)
-            return (s, nb), (s.position, s.velocity, s.spin, s.force)
-        return lax.scan(one, (state, nbrs), None, length=n)[1]
-
-    return [np.asarray(a) for a in run(n_steps, state, nbrs)]
+def _trajectory(model, inflow, gravity, n_steps):
+    """Positions, velocities, spins and forces after every step (n_steps, N, 3): a driver run
+    that records every step (chunk.trajectory)."""
+    inputs = case_inputs(model, 0.0)._replace(gravity=np.asarray(gravity, model.dtype))
+    (run,), _ = driver.run(model, [driver.Case(inputs, inflow)], observe=trajectory, last_step=n_steps)
+    if run.fault:
+        raise SimulationFault(run.fault)
+    return [np.asarray(run.series[k]) for k in ("position", "velocity", "spin", "force")]
 
 
 def _inflow(position, velocity):
@@ -81,14 +74,14 @@ def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"
     Returns restitution (rebound/approach speed), contact time (s, overlap > 0, ends interpolated
     within the step), Hertz's elastic contact time, kinetic energy before and after (J), the
     largest change of total momentum (kg m/s) and the trajectory's final velocities."""
-    engine = Engine(_config(2, dt, restitution, friction, precision))
+    model = build(_config(2, dt, restitution, friction, precision))
     centre = np.array([0.0, -0.01, 0.5])      # mid-chute: 13.5 mm from the floor
     gap = 0.0002                              # initial surface gap (m), as the deck
     half = RADIUS + gap / 2
     position = [centre - [half, 0, 0], centre + [half, 0, 0]]
     velocity = [[v_rel / 2, 0, 0], [-v_rel / 2, 0, 0]]
     n_steps = int(round((3 * gap / v_rel + 0.002) / dt))
-    x, v, _, _ = _trajectory(engine, _inflow(position, velocity), np.zeros(3), n_steps)
+    x, v, _, _ = _trajectory(model, _inflow(position, velocity), np.zeros(3), n_steps)
 
     overlap = 2 * RADIUS - (x[:, 1, 0] - x[:, 0, 0])
     t = dt * np.arange(1, n_steps + 1)
@@ -120,10 +113,11 @@ def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
     angle (as LIGGGHTS's in.incline). The floor under the sphere is the half-pipe's straight
     bottom line. Returns the measured acceleration (least-squares slope of v_z over the last
     three quarters of the run), the angular acceleration and the theories for rolling and sliding."""
-    engine = Engine(_config(1, dt, 0.9, friction, precision))
-    position = [[0.0, -engine.config.chute.radius + RADIUS, 0.3]]
+    model = build(_config(1, dt, 0.9, friction, precision))
+    position = [[0.0, -model.pipe_radius + RADIUS, 0.3]]
     n_steps = int(round(t_end / dt))
-    _, v, w, _ = _trajectory(engine, _inflow(position, [[0.0, 0.0, 0.0]]), chute.gravity(angle_deg), n_steps)
+    _, v, w, _ = _trajectory(model, _inflow(position, [[0.0, 0.0, 0.0]]), case_inputs(model, angle_deg).gravity,
+                             n_steps)
     t = dt * np.arange(1, n_steps + 1)
     late = t > t_end / 4
     accel = np.polyfit(t[late], v[late, 0, 2], 1)[0]

@@ -68,7 +68,7 @@ def test_damping_scales_the_tangent_and_not_the_state():
                   exit_velocity=jnp.zeros((2, 3)), step=jnp.zeros((), jnp.int32), n_rebuilds=jnp.zeros((), jnp.int32),
                   fault_step=jnp.zeros((), jnp.int32), fault_particle=jnp.zeros((), jnp.int32),
                   fault_speed=jnp.zeros(()), contact_overflow=jnp.zeros((), bool))
-    f = lambda s: est.damp_tangent(s, 0.25)
+    f = lambda s: damp_tangent(s, 0.25)
     out, tangent = jax.jvp(f, (state,), (est._zero_tangent(state).set(velocity=jnp.ones((2, 3)),
                                                                          exit_time=jnp.ones(2)),))
     np.testing.assert_array_equal(out.velocity, state.velocity)

@@ -1,14 +1,17 @@
-"""Neighbour lists: the tangential history's remap after a rebuild, overflow recovery (a run that
-overflowed and regrew its list gives the same answer as one that never did), the rebuild test."""
+"""Neighbour lists: canonical order, the contact state's remap after a rebuild, overflow recovery
+(a run that overflowed and regrew its lists gives the same bits as one that never did), the
+rebuild test."""
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from jaxchute import in_play, neighbors
-from jaxchute import engine as sim  # noqa: F401  (enables float64 in jax)
+import dataclasses
+
+from jaxchute import driver, in_play, neighbors
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
+from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.state import FLOWING
 
 import jax.numpy as jnp
@@ -26,7 +29,7 @@ def config():
     return load_config(SMALL, OVERRIDES)
 
 
-# ---------------------------------------------------------------------------- remap_history
+# ---------------------------------------------------------------------------- remap_pairs
 
 def _history(idx, n, rng):
     """A distinct history vector per listed pair (2, P); garbage at the padding places, which
@@ -39,16 +42,12 @@ def _history(idx, n, rng):
 
 
 def _expected(history, old_idx, new_idx, n):
-    """Each pair's history (the displacement of idx[0] relative to idx[1]) at its new place,
-    negated where the new list stores the pair the other way round; zero for new pairs."""
-    old = {}
-    for p, (i, j) in enumerate(old_idx.T):
-        if i < n:
-            old[(min(i, j), max(i, j))] = history[p] * (1 if i < j else -1)
+    """Each pair's history at its new place; zero for new pairs."""
+    old = {(i, j): history[p] for p, (i, j) in enumerate(old_idx.T) if i < n}
     out = np.zeros((new_idx.shape[1], 3))
     for p, (i, j) in enumerate(new_idx.T):
-        if i < n and (min(i, j), max(i, j)) in old:
-            out[p] = old[(min(i, j), max(i, j))] * (1 if i < j else -1)
+        if i < n and (i, j) in old:
+            out[p] = old[(i, j)]
     return out
 
 
@@ -59,31 +58,46 @@ def _flat(pairs, room, n):
     return idx
 
 
+def _remap(history, old_idx, new_idx, n):
+    return np.asarray(neighbors.remap_pairs({"history": jnp.asarray(history)}, jnp.asarray(old_idx),
+                                            jnp.asarray(new_idx), n)["history"])
+
+
 @pytest.mark.parametrize("old_pairs, new_pairs, room", [
-    # (0, 2) moves to the front, (1, 0) disappears, (2, 3) is now stored as (3, 2), (1, 3) is new
-    ([(1, 0), (0, 2), (2, 3)], [(0, 2), (1, 3), (3, 2)], 5),
-    # the room shrinks: the survivors change places, (0, 3) flips, the rest disappear
-    ([(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)], [(3, 0), (1, 2)], 2),
+    # (0, 2) moves to the front, (0, 1) disappears, (2, 3) moves on, (1, 3) is new
+    ([(0, 1), (0, 2), (2, 3)], [(0, 2), (1, 3), (2, 3)], 5),
+    # the room shrinks: the survivors change places, the rest disappear
+    ([(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)], [(0, 3), (1, 2)], 2),
 ])
-def test_remap_history_follows_each_pair(old_pairs, new_pairs, room):
+def test_remap_follows_each_pair(old_pairs, new_pairs, room):
     n = 4
     old_idx, new_idx = _flat(old_pairs, 6, n), _flat(new_pairs, room, n)
     history = _history(old_idx, n, np.random.default_rng(0))
-    got = np.asarray(neighbors.remap_history(jnp.asarray(history), jnp.asarray(old_idx), jnp.asarray(new_idx), n))
+    got = _remap(history, old_idx, new_idx, n)
     assert got.shape == (room, 3)
     np.testing.assert_array_equal(got, _expected(history, old_idx, new_idx, n))
     # and spelled out for the first case
     if room == 5:
         np.testing.assert_array_equal(got[0], history[1])        # (0, 2): place 1 -> 0
         np.testing.assert_array_equal(got[1], 0.0)               # (1, 3) is new
-        np.testing.assert_array_equal(got[2], -history[2])       # (2, 3) stored as (3, 2): xi of 3 rel. to 2
+        np.testing.assert_array_equal(got[2], history[2])        # (2, 3): place 2 -> 2
         np.testing.assert_array_equal(got[3:], 0.0)              # padding
 
 
-def test_remap_history_keeps_a_contact_whose_pair_turns_round():
-    """A touching pair that a rebuild stores the other way round (its particles crossed cells)
-    keeps its history, negated: the list of two particles side by side along x, before and
-    after the one behind overtakes the other across a cell boundary."""
+def test_remap_carries_every_field_of_the_contact_state():
+    """Contact state is a pytree: every per-pair field (here a vector and a scalar one) follows its pair."""
+    n = 4
+    old_idx, new_idx = _flat([(0, 1), (1, 2)], 3, n), _flat([(1, 2), (0, 3)], 3, n)
+    pair = {"history": jnp.asarray([[1.0, 2, 3], [4, 5, 6], [0, 0, 0]]), "spring": jnp.asarray([[7.0], [8.0], [0.0]])}
+    got = neighbors.remap_pairs(pair, jnp.asarray(old_idx), jnp.asarray(new_idx), n)
+    np.testing.assert_array_equal(np.asarray(got["history"]), [[4, 5, 6], [0, 0, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(np.asarray(got["spring"]), [[8.0], [0.0], [0.0]])
+
+
+def test_a_pair_is_stored_the_same_way_whatever_its_cells():
+    """Two particles side by side along x, before and after the one behind overtakes the other
+    across a cell boundary: the list stores their pair as (0, 1) both times (canonical order),
+    so the remap keeps its history as it is."""
     grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
                           cutoff=0.004, skin=0.001)
     fn = neighbors.neighbor_fn(grid)
@@ -93,65 +107,56 @@ def test_remap_history_keeps_a_contact_whose_pair_turns_round():
     after = np.array([[edge + 0.0005, 0.0, 0.0], [edge - 0.0015, 0.0, 0.0]])    # and now 1 before 0
     old = neighbors.allocate(fn, grid, jnp.asarray(before), 4, 10)
     new = neighbors.allocate(fn, grid, jnp.asarray(after), 4, 10)
-    assert tuple(np.asarray(old.idx)[:, 0]) == (0, 1) and tuple(np.asarray(new.idx)[:, 0]) == (1, 0)
+    assert tuple(np.asarray(old.idx)[:, 0]) == (0, 1) and tuple(np.asarray(new.idx)[:, 0]) == (0, 1)
     history = np.zeros((4, 3))
     history[0] = [1e-6, 2e-6, -3e-6]
-    got = np.asarray(neighbors.remap_history(jnp.asarray(history), old.idx, new.idx, 2))
-    np.testing.assert_array_equal(got[0], -history[0])
+    got = _remap(history, old.idx, new.idx, 2)
+    np.testing.assert_array_equal(got[0], history[0])
     np.testing.assert_array_equal(got[1:], 0.0)
 
 
 def test_history_survives_a_regrown_list(config):
     """What overflow recovery does: a larger list built on the same positions and the history
     remapped onto it keeps every pair's value."""
-    engine = sim.Engine(config)
-    _, state, nbrs = engine.init(make_inflow(config, seed=0))
-    n = engine.n
+    model = build(config)
+    _, state, nbrs = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
+    n = model.n
     old_idx = np.asarray(nbrs.idx)
     assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
-    new = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, 2 * old_idx.shape[1] + 1,
+    new = neighbors.allocate(model.neighbor_fn, model.grid, state.position, 2 * old_idx.shape[1] + 1,
                              2 * int(nbrs.cell_list_capacity))
     new_idx = np.asarray(new.idx)
     assert not neighbors.overflowed(nbrs) and not neighbors.overflowed(new)
     assert _listed(old_idx, n) == _listed(new_idx, n)
     history = _history(old_idx, n, np.random.default_rng(1))
-    got = neighbors.remap_history(jnp.asarray(history), nbrs.idx, new.idx, n)
-    np.testing.assert_array_equal(np.asarray(got), _expected(history, old_idx, new_idx, n))
+    got = _remap(history, nbrs.idx, new.idx, n)
+    np.testing.assert_array_equal(got, _expected(history, old_idx, new_idx, n))
 
 
 # ---------------------------------------------------------------------------- overflow recovery
 
 @pytest.mark.slow
 def test_forced_overflow_gives_the_same_run(config):
-    inflow = make_inflow(config, seed=0)
-    angle = 30.0
-    s0, _, series0, info0 = sim.run_case(sim.engine_for(config), inflow, angle)
-    assert info0["n_overflows"] == 0
-
-    engine = sim.Engine(config)      # a fresh engine: the cached one must keep its capacity
+    model, inflow = build(config), make_inflow(config, seed=0)
+    case = driver.Case(case_inputs(model, 30.0), inflow)
+    (plain,), _ = driver.run(model, [case])
+    assert plain.n_overflows == 0
     # Room for one pair per two particles in every subset's list: the dense inflow overflows it
     # (a sure overflow, and a few regrowths, each a new compilation).
-    engine.pair_rooms = {size: size // 2 for size in in_play.sizes(engine.n)}
-    s1, _, series1, info1 = sim.run_case(engine, inflow, angle)
-    assert info1["n_overflows"] > 0
-    assert any(engine.list_sizes(size)[0] > size // 2 for size in in_play.sizes(engine.n))
-
-    assert int(s1.step) == int(s0.step)
-    np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
-    assert np.sum(np.asarray(s0.status) == FLOWING) > 0
-    # The lists hold the same pairs in a different order (and are rebuilt at different
-    # steps), so each pair-force sum is added up in another order: a difference of round-off,
-    # ~1e-16 relative per step, that stays at ~1e-15 m over this short, dilute run. A missed
-    # contact or a lost tangential history would change a velocity by F dt / m ~ 1e-2 m/s within
-    # one step and a position by ~1e-7 m: 1e-9 m (1e-6 of the smallest radius) and 1e-9 m/s tell
-    # the two apart with margins of 1e5 on both sides.
-    np.testing.assert_allclose(np.asarray(s1.position), np.asarray(s0.position), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(s1.velocity), np.asarray(s0.velocity), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(np.asarray(s1.exit_time), np.asarray(s0.exit_time), rtol=0, atol=1e-12)
-    assert series1.keys() == series0.keys()
-    for key in series0:
-        np.testing.assert_allclose(np.asarray(series1[key], float), np.asarray(series0[key], float),
-                                   rtol=0, atol=1e-9, err_msg=key)
+    tight = dataclasses.replace(Capacities.initial(model), pairs=tuple((s, s // 2) for s in in_play.sizes(model.n)))
+    (grown,), capacities = driver.run(model, [case], capacities=tight)
+    assert grown.n_overflows > 0
+    assert any(capacities.list_sizes(size)[0] > size // 2 for size in in_play.sizes(model.n))
+    # The lists hold the same touching pairs in canonical order (and are rebuilt at other
+    # steps): every force sum runs in the same order, so the runs are the same to the last bit.
+    assert int(grown.state.step) == int(plain.state.step)
+    assert np.sum(np.asarray(plain.state.status) == FLOWING) > 0
+    for key in ("status", "position", "velocity", "spin", "exit_time", "exit_velocity"):
+        np.testing.assert_array_equal(np.asarray(getattr(grown.state, key)), np.asarray(getattr(plain.state, key)),
+                                      err_msg=key)
+    assert grown.series.keys() == plain.series.keys()
+    for key in plain.series:
+        np.testing.assert_array_equal(grown.series[key], plain.series[key], err_msg=key)
 
 
 # ---------------------------------------------------------------------------- needs_rebuild
@@ -225,9 +230,10 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
                     grid.origin + grid.size * (1 - 1e-9))
     rebuilt = fn.update(jnp.asarray(moved) - grid.origin, nbrs)
     assert _listed(np.asarray(rebuilt.idx), len(moved))[0] == _pairs_within(moved, grid.cutoff)
-    # sorted by the first particle, the padding (n, n) last
-    first = np.asarray(nbrs.idx)[0]
-    assert np.all(np.diff(first) >= 0) and np.all(np.asarray(nbrs.idx)[:, entries:] == len(position))
+    # canonical: each pair as (lower, higher), sorted by both, the padding (n, n) last
+    i, j = np.asarray(nbrs.idx)[:, :entries]
+    assert np.all(i < j) and np.all(np.diff(i.astype(np.int64) * len(position) + j) > 0)
+    assert np.all(np.asarray(nbrs.idx)[:, entries:] == len(position))
     # too little room for the pairs, or too small a window over a row of cells: the overflow codes
     short = neighbors.allocate(fn, grid, jnp.asarray(position), entries - 1, 200)
     assert int(short.error.code) == partition.PEC.NEIGHBOR_LIST_OVERFLOW

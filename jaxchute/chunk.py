@@ -1,0 +1,208 @@
+"""The compiled program of a run: one always-batched chunk of steps, and the cache that holds
+the compiled chunks.
+
+A chunk advances a batch of C cases (a single run is a batch of one) by up to
+`records_per_chunk` records of `record_every` steps, on each case's particles in play
+(in_play.py): it gathers the subset, `lax.scan`s over records (a `lax.while_loop` of steps
+each, stopping at the chunk's last step), records one observation per record and puts the
+subset back. Each step is
+
+    vmap(advance) -> vmap(needs_rebuild) -> ONE decision jnp.any(...) -> lax.cond(any, vmap(rebuild), identity)
+    -> vmap(interact)
+
+The cond's predicate is a scalar outside the vmap, so the cases rebuild their lists together
+(under vmap a cond on a per-case predicate would rebuild at every step). With canonical lists
+(neighbors.py) when a case rebuilt changes none of its numbers.
+
+Transforms wrap the chunk as Brax's wrappers wrap `env.step`: `tangent` runs it under
+`jax.jvp` in the angle, its tangents optionally damped at every step (estimators.py).
+With several devices the batch is sharded over a 1-D mesh ("cases") and each device runs its
+cases as a batch of its own (`jax.shard_map`: its own rebuild decision, no exchange inside a
+chunk).
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+from jax.sharding import PartitionSpec
+
+from jaxchute import chute, in_play
+from jaxchute.model import CaseInputs, Model
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
+from jaxchute.step import step_parts, step_with_rebuild, steps_until
+
+DAMPED_FIELDS = ("position", "velocity", "spin", "force", "torque", "pair", "wall")
+
+
+def sample(model: Model, state: State, particles: Particles, subset):
+    """One series sample of a case: time, counts, mean velocity of the particles in the chute
+    (total and per species; NaN where none); with run.snapshot_every, also every held
+    particle's status, position (m), velocity (m/s), spin (rad/s) and index `id` under
+    "snapshot". The counts include the particles the chunk's `subset` does not hold."""
+    flowing = state.status == FLOWING
+    by_species = (particles.species[:, None] == jnp.arange(model.n_species)[None, :]) & flowing[:, None]
+    count = jnp.sum(by_species, axis=0)
+    v_sum = jnp.einsum("ns,nd->sd", by_species.astype(state.velocity.dtype), state.velocity)
+    n_flowing = jnp.sum(flowing)
+    total = jnp.sum(jnp.where(flowing[:, None], state.velocity, 0.0), axis=0)
+    outside = jnp.asarray(subset.outside, jnp.int32)
+    extra = {}
+    if model.snapshot_every > 0:
+        extra = {"snapshot": {"status": state.status, "position": state.position, "velocity": state.velocity,
+                              "spin": state.spin, "id": subset.index}}
+    return extra | {
+        "time": state.step * model.dt,
+        "step": state.step,
+        "n_in_chute": n_flowing,
+        "n_inserted": jnp.sum(state.status != WAITING) + outside[1] + outside[2] + outside[3],
+        "n_exited": jnp.sum(state.status == EXITED) + outside[2],
+        "n_lost": jnp.sum(state.status == LOST) + outside[3],
+        "velocity_mean": jnp.where(n_flowing > 0, total / jnp.maximum(n_flowing, 1), jnp.nan),
+        "velocity_mean_by_species": jnp.where(count[:, None] > 0, v_sum / jnp.maximum(count, 1)[:, None], jnp.nan),
+    }
+
+
+def trajectory(model: Model, state: State, particles: Particles, subset):
+    """An observation of every held particle's position, velocity, spin and force (N, 3) and the
+    step: for runs that record every step (validation.py)."""
+    return {"step": state.step, "position": state.position, "velocity": state.velocity, "spin": state.spin,
+            "force": state.force}
+
+
+def damp_tangent(state: State, keep):
+    """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields;
+    `keep` a scalar or one factor per case of a batched state (leading axis)."""
+    keep = jnp.asarray(keep)
+
+    def damp(x):
+        fixed = lax.stop_gradient(x)
+        return fixed + keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim)).astype(x.dtype) * (x - fixed)
+
+    return state.set(**{k: jax.tree_util.tree_map(damp, getattr(state, k)) for k in DAMPED_FIELDS})
+
+
+def _batched_parts(model, particles, inputs, capacity, play):
+    """`step.step_parts` of every case, vmapped over the batch's leading axis."""
+    def batched(i):
+        def run(*args):
+            def one(p, c, pl, *a):
+                return step_parts(model, p, c, capacity, pl)[i](*a)
+
+            return jax.vmap(one)(particles, inputs, play, *args)
+
+        return run
+
+    return tuple(batched(i) for i in range(4))
+
+
+def batched_step(parts):
+    """step(state, nbrs) -> (state, nbrs, rebuilt) of a batch from its vmapped parts: one
+    rebuild decision for the whole batch (any case that needs it)."""
+    advance_fn, needs_fn, rebuild_fn, interact_fn = parts
+    return lambda state, nbrs: step_with_rebuild(
+        state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn
+    )
+
+
+def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=False):
+    """chunk(n_steps, inputs, state, nbrs, particles, subset[, keep]) -> (state, nbrs, part_nbrs,
+    reached, samples) of a batch (leading axis C on every argument but `n_steps`): `n_steps`
+    steps of every case (at most records_per_chunk records), counted here (the cases may have
+    started at different steps). `damped`: the state's tangents are multiplied by `keep` (C,)
+    before every step. part_nbrs: the subsets' lists (their overflow codes); reached: (C,) a
+    particle out of play came within reach (rerun with every waiting particle in play);
+    samples: `observe` of each case at each record, (records, C, ...)."""
+    v_observe = jax.vmap(lambda s, p, sub: observe(model, s, p, sub))
+    v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *list_sizes))
+    v_scatter = jax.vmap(lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p,
+                                                                                  model.dt))
+    v_reached = jax.vmap(in_play.reached)
+
+    def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
+        part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
+        step = batched_step(_batched_parts(model, part_particles, inputs, contact_room, subset.in_play))
+
+        def one_step(carry):
+            part, part_nbrs, done, reached = carry
+            if damped:
+                part = damp_tangent(part, keep)
+            part, part_nbrs, _ = step(part, part_nbrs)
+            return part, part_nbrs, done + 1, reached | v_reached(part, part_particles, subset.limit)
+
+        def one_record(carry, _):
+            carry = steps_until(one_step, lambda c: c[2], carry, model.record_every, n_steps)
+            return carry, v_observe(carry[0], part_particles, subset)
+
+        carry = (part, part_nbrs, jnp.zeros((), jnp.int32), jnp.zeros(inputs.angle_deg.shape, bool))
+        (part, part_nbrs, _, reached), samples = lax.scan(one_record, carry, None, length=model.records_per_chunk)
+        state, nbrs = v_scatter(state, nbrs, part, part_nbrs, subset.index, particles)
+        return state, nbrs, part_nbrs, reached, samples
+
+    return chunk
+
+
+def tangent(chunk):
+    """The chunk under forward mode in the angle: chunk(n_steps, inputs, state, nbrs, particles,
+    subset, keep, d_state) -> (state, nbrs, part_nbrs, reached, samples, d_state), d_state the
+    tangent d state / d angle (per deg) carried along."""
+    def run(n_steps, inputs, state, nbrs, particles, subset, keep, d_state):
+        def f(angle, s):
+            # the primal keeps the inputs' gravity bit for bit; the tangent is chute.gravity's
+            g = jax.vmap(chute.gravity)(angle)
+            gravity = inputs.gravity + (g - lax.stop_gradient(g))
+            return chunk(n_steps, inputs._replace(angle_deg=angle, gravity=gravity), s, nbrs, particles, subset, keep)
+
+        out, d_out = jax.jvp(f, (inputs.angle_deg, state), (jnp.ones_like(inputs.angle_deg), d_state))
+        return (*out, d_out[0])
+
+    return run
+
+
+def zero_tangent(tree):
+    """Zero tangents of a pytree (float0 for its integer leaves)."""
+    def zero(x):
+        x = jnp.asarray(x)
+        return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else jnp.zeros(x.shape, jax.dtypes.float0)
+
+    return jax.tree_util.tree_map(zero, tree)
+
+
+class Programs:
+    """The compiled chunks of a process, by model and shape: (model, subset size, contact room,
+    list sizes, mesh, observation, transform) -> a jitted chunk. A driver takes one (by default
+    the process's `PROGRAMS`); models are held weakly."""
+
+    def __init__(self):
+        self._cache = weakref.WeakKeyDictionary()
+        self._ran = weakref.WeakKeyDictionary()  # model -> keys of programs that have run (compiled)
+
+    def ran(self, model: Model, key) -> bool:
+        """Whether the program `key` of `model` has run before (is compiled)."""
+        return key in self._ran.get(model, ())
+
+    def mark_ran(self, model: Model, key) -> None:
+        self._ran.setdefault(model, set()).add(key)
+
+    def chunk(self, model: Model, size: int, contact_room: int, list_sizes, mesh=None, observe=sample,
+              transform: str = "plain"):
+        key = (size, contact_room, tuple(list_sizes), mesh, observe, transform)
+        cache = self._cache.setdefault(model, {})
+        if key not in cache:
+            body = make_chunk(model, tuple(list_sizes), contact_room, observe, damped=transform == "tangent")
+            fn = tangent(body) if transform == "tangent" else body
+            n_extra = 2 if transform == "tangent" else 0
+            if mesh is None:
+                cache[key] = jax.jit(fn)
+            else:
+                cases = PartitionSpec("cases")
+                out_specs = (cases,) * 4 + (PartitionSpec(None, "cases"),) + (cases,) * (n_extra // 2)
+                cache[key] = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (cases,) * (5 + n_extra),
+                                                   out_specs=out_specs, check_vma=False))
+        return key, cache[key]
+
+
+PROGRAMS = Programs()

@@ -1,0 +1,367 @@
+"""The one host driver of every run: cases through the compiled chunk (chunk.py) in a batch of
+slots, with overflow recovery, particles in play, the reach check, faults and progress.
+
+    runs, capacities = run(model, [Case(inputs, inflow, label)], n_slots=1)   # a single run
+    runs, capacities = run(model, cases, n_slots=4, devices=jax.local_devices())   # a sweep
+
+A single run is a batch of one slot; a sweep a batch of several, sharded over the devices;
+a forward-mode run (`transform="tangent"`) carries d state / d angle with each case; a
+validation run records every step (`observe=chunk.trajectory`). Python sees only the chunk
+boundaries (about every 2000 steps), where it:
+
+- grows the lists' room and reruns the chunk when a list overflowed in any case (the neighbour
+  list of a subset size, a row of cells, or the contact list: `Capacities`, returned to the
+  caller for its next runs);
+- reruns the chunk with every waiting particle in play when a particle out of play came
+  within reach (in_play.py);
+- ends a case that faulted (NaN, blow-up) at its last good chunk boundary, with the fault's
+  message, and reruns the chunk for the others;
+- ends a case whose chute is empty, or that reached its last step, and puts the next case
+  waiting into its slot (a slot with none left runs on without a case, its results dropped).
+
+With canonical lists (neighbors.py), closed-form waiting particles (state.py) and gravity
+computed once per case (model.case_inputs), a case gives the same numbers, to the last bit on
+a CPU, whichever slot, batch, subset size or device it runs in.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from jaxchute import in_play, neighbors
+from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
+from jaxchute.model import CaseInputs, Capacities, Model, fit, initial_state, make_particles
+from jaxchute.state import FLOWING
+
+
+class SimulationFault(RuntimeError):
+    """A NaN or a runaway particle: the message names step, time and particle."""
+
+
+@dataclass
+class Case:
+    """One case to run: its inputs (model.case_inputs), its inflow (insertion.Inflow), a label
+    for progress, and for forward-mode runs the factor `keep` (exp(-damping dt)) by which its
+    tangents are multiplied at every step."""
+
+    inputs: CaseInputs
+    inflow: object
+    label: str = ""
+    keep: float = 1.0
+
+
+@dataclass
+class CaseRun:
+    """What a run of one case gave (host arrays): its final state and particles, the series of
+    its observations (concatenated records), its snapshot frames, the fault message (None:
+    none), per kept chunk its last step, wall seconds and rebuilds so far, and the final list
+    of every particle `nbrs` (its open contacts). Forward mode
+    adds the final tangent `d_state` and `boundary`: at each chunk boundary the time (s), mean
+    v_z of the particles in the chute (m/s), its tangent (m/s/deg) and the largest
+    |d position / d angle| among them (m/deg)."""
+
+    state: object
+    particles: object
+    series: dict
+    snapshots: list
+    fault: str | None
+    chunks: list
+    wall_time_s: float
+    n_overflows: int
+    n_reach_reruns: int
+    nbrs: object = None
+    d_state: object = None
+    boundary: dict = field(default_factory=dict)
+
+
+def last_step_of(model: Model) -> int:
+    """The last step of a run of the model's case: run.t_end / run.dt, rounded up."""
+    return math.ceil(model.case.run.t_end / model.dt - 1e-9)
+
+
+def _mesh(devices):
+    """The 1-D mesh ("cases") of `devices`; None for one device."""
+    return Mesh(np.array(devices), ("cases",)) if len(devices) > 1 else None
+
+
+def _placer(mesh):
+    """Puts a batched pytree on the devices of `mesh` (sharded along its first axis)."""
+    if mesh is None:
+        return lambda tree: tree
+    sharding = NamedSharding(mesh, PartitionSpec("cases"))
+
+    def put(x):
+        return x if getattr(x, "dtype", None) == jax.dtypes.float0 else jax.device_put(x, sharding)
+
+    return lambda tree: jax.tree_util.tree_map(put, tree)
+
+
+def _stack(trees):
+    return jax.tree_util.tree_map(lambda *x: np.stack(x), *trees)
+
+
+def _take(tree, i):
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def _put(batch, slot, tree):
+    """The host batch `batch` with slot `slot` replaced by `tree` (one case's arrays)."""
+    def put(b, x):
+        b = np.array(b)
+        b[slot] = x
+        return b
+
+    return jax.tree_util.tree_map(put, batch, tree)
+
+
+def fault_message(faulty, kept, dt, max_speed) -> str:
+    """The message of a fault in `faulty` (a state past it); `kept` is the last good state."""
+    step, i, speed = int(faulty.fault_step), int(faulty.fault_particle), float(faulty.fault_speed)
+    return (
+        f"run stopped: particle {i} blew up at step {step} (t = {step * dt:.6f} s): speed {speed:.4g} m/s "
+        f"(NaN or above the bound {max_speed:.3g} m/s); results are kept up to t = {int(kept.step) * dt:.6f} s"
+    )
+
+
+def snapshot_frames(snapshot, steps, every, particles, dt):
+    """The particle snapshots among one chunk's records: those at a multiple of `every` steps,
+    each with only the particles in the chute. `snapshot` holds (records, M, ...) arrays (host),
+    `steps` the records' steps, `particles` every particle's. Returns a list of frames: time (s),
+    step, and per particle in the chute its index `id`, position (m), velocity (m/s), spin (rad/s),
+    species and radius (m), in the order of `id`."""
+    frames = []
+    for r in np.flatnonzero(np.asarray(steps) % every == 0):
+        flowing = np.flatnonzero(snapshot["status"][r] == FLOWING)
+        ids = np.asarray(snapshot["id"][r])[flowing]
+        frames.append({
+            "time": int(steps[r]) * dt, "step": int(steps[r]), "id": ids.astype(np.int32),
+            **{k: np.asarray(snapshot[k][r])[flowing] for k in ("position", "velocity", "spin")},
+            "species": np.asarray(particles.species)[ids], "radius": np.asarray(particles.radius)[ids],
+        })
+    return frames
+
+
+class _Progress:
+    """A tqdm bar of the steps of every case (stderr), whose total shrinks when a case ends
+    before its last step, and which says when it waits for a compilation."""
+
+    def __init__(self, enabled, total, label):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, mininterval=1.0,
+                            dynamic_ncols=True)
+        self.label = label
+
+    def compiling(self, size):
+        if self.bar is not None:
+            self.bar.set_description(f"{self.label} (compiling the chunk of {size} particles)")
+            self.bar.refresh()
+
+    def advance(self, steps, postfix):
+        if self.bar is not None:
+            self.bar.set_description(self.label)
+            self.bar.update(steps)
+            self.bar.set_postfix_str(postfix)
+
+    def shrink(self, steps):
+        if self.bar is not None and steps > 0:
+            self.bar.total -= steps
+            self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _tangent_boundary(state, d_state, dt):
+    """Per slot: time, mean v_z in the chute, its tangent and the largest |d position| (host)."""
+    status, velocity, d_velocity, d_position, step = (np.asarray(x) for x in jax.device_get(
+        (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position, state.step)))
+    flowing = status == FLOWING
+    n = np.maximum(flowing.sum(axis=1), 1)
+    return {
+        "time": step * dt,
+        "velocity_z": np.where(flowing, velocity, 0.0).sum(axis=1) / n,
+        "d_velocity_z": np.where(flowing, d_velocity, 0.0).sum(axis=1) / n,
+        "tangent_max": np.where(flowing, np.linalg.norm(d_position, axis=-1), 0.0).max(axis=1),
+    }
+
+
+def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", observe=sample,
+        capacities: Capacities | None = None, programs: Programs = PROGRAMS, last_step=None,
+        progress=False, label="jaxchute"):
+    """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
+    of `devices`, default one device) to their ends: every particle gone, `last_step` (default
+    run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle);
+    `observe`: the observation recorded every run.record_every steps (chunk.sample, or
+    chunk.trajectory). Returns (one CaseRun per case in order, the grown Capacities)."""
+    if not cases:
+        return [], capacities
+    devices = list(devices or [jax.devices()[0]])
+    n_slots = max(n_slots, 1)
+    if n_slots % len(devices):
+        raise ValueError(f"{n_slots} slots do not divide over {len(devices)} devices")
+    capacities = capacities or Capacities.initial(model)
+    last = last_step_of(model) if last_step is None else int(last_step)
+    tangent = transform == "tangent"
+    mesh, place = _mesh(devices), _placer(_mesh(devices))
+    chunk_steps_max = model.records_per_chunk * model.record_every
+
+    def start(c):
+        """(inputs, particles, state, nbrs, keep) of case c at t = 0, on the host."""
+        particles, state, nbrs = initial_state(model, cases[c].inflow, capacities)
+        keep = np.asarray(cases[c].keep, model.dtype)
+        return jax.device_get((cases[c].inputs, particles, state, nbrs, keep))
+
+    queue = list(range(len(cases)))
+    slot_case = [queue.pop(0) if queue else None for _ in range(n_slots)]
+    batch = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
+    inputs, particles, state, nbrs, keep = place(batch)
+    host_particles = batch[1]
+    d_state = zero_tangent(state) if tangent else None
+
+    n = len(cases)
+    records, snapshots, chunks = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
+    boundary = [{} for _ in range(n)]
+    finals = [None] * n
+    counts = [{"n_overflows": 0, "n_reach_reruns": 0} for _ in range(n)]
+    started = {c: time.perf_counter() for c in slot_case if c is not None}
+    bar = _Progress(progress, n * last, label)
+    everyone = False  # after a chunk that `reached` out of play: rerun it with every waiting particle
+
+    def finish(s, final, final_nbrs, d_final, fault=None):
+        c = slot_case[s]
+        finals[c] = (final, final_nbrs, d_final, fault, time.perf_counter() - started[c])
+        bar.shrink(last - int(final.step))
+        slot_case[s] = None
+
+    def refill(slots):
+        """Put the next cases waiting into the free `slots` (a host round trip)."""
+        nonlocal inputs, particles, state, nbrs, keep, d_state, host_particles
+        free = [s for s in slots if queue]
+        if not free:
+            return
+        host = jax.device_get((inputs, particles, state, nbrs, keep))
+        d_host = jax.device_get(d_state) if tangent else None
+        for s in free:
+            slot_case[s] = queue.pop(0)
+            started[slot_case[s]] = time.perf_counter()
+            host = _put(host, s, start(slot_case[s]))
+            if tangent:
+                d_host = jax.tree_util.tree_map(
+                    lambda b: b if b.dtype == jax.dtypes.float0 else _put(b, s, np.zeros(b.shape[1:], b.dtype)),
+                    d_host)
+        inputs, particles, state, nbrs, keep = place(host)
+        d_state = place(d_host) if tangent else None
+        host_particles = host[1]
+
+    try:
+        while any(c is not None for c in slot_case):
+            active = np.array([c is not None for c in slot_case])
+            t_chunk = time.perf_counter()
+            at = np.asarray(jax.device_get(state.step))
+            steps = int(min(chunk_steps_max, np.min(last - at[active])))
+            status, z, velocity_z, radius = jax.device_get(
+                (state.status, state.position[..., 2], state.velocity[..., 2], particles.radius))
+            subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
+            size = subset.index.shape[1]
+            key, program = programs.chunk(model, size, capacities.contact_room(size), capacities.list_sizes(size),
+                                          mesh, observe, transform)
+            if not programs.ran(model, key):
+                bar.compiling(size)
+            extra = (keep, d_state) if tangent else ()
+            out = program(jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
+            programs.mark_ran(model, key)
+            state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
+            d_new = out[5] if tangent else None
+            live = [c for c in slot_case if c is not None]
+            if np.any(np.asarray(neighbors.overflowed(part_nbrs))[active]):
+                for c in live:
+                    counts[c]["n_overflows"] += 1
+                capacities = capacities.grown_lists(part_nbrs)
+                fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []))
+                state, nbrs = place(fitted[0]), place(fitted[1])
+                d_state = place(fitted[2]) if tangent else None
+                continue
+            if np.any(np.asarray(jax.device_get(state_new.contact_overflow))[active]):
+                for c in live:
+                    counts[c]["n_overflows"] += 1
+                capacities = capacities.grown_contacts(size)
+                continue
+            if np.any(np.asarray(jax.device_get(reached))[active]):
+                for c in live:
+                    counts[c]["n_reach_reruns"] += 1
+                everyone = True
+                continue
+            everyone = False
+            fault_step = np.asarray(jax.device_get(state_new.fault_step))
+            faulty = list(np.flatnonzero(active & (fault_step >= 0)))
+            if faulty:  # those cases end at the last good boundary; the chunk is rerun for the others
+                host_new, host_old, host_nbrs = jax.device_get((state_new, state, nbrs))
+                d_host = jax.device_get(d_state) if tangent else None
+                for s in faulty:
+                    kept = _take(host_old, int(s))
+                    finish(int(s), kept, _take(host_nbrs, int(s)), _take(d_host, int(s)) if tangent else None,
+                           fault_message(_take(host_new, int(s)), kept, model.dt, model.max_speed))
+                refill(faulty)
+                continue
+            samples = jax.device_get(samples)
+            record_steps = np.asarray(samples["step"])  # (records, slots)
+            fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
+            state, nbrs, d_state = state_new, nbrs_new, d_new
+            host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
+            snapshot = samples.pop("snapshot", None)
+            edge = _tangent_boundary(state, d_state, model.dt) if tangent else None
+            wall = time.perf_counter() - t_chunk
+            ended = []
+            for s in np.flatnonzero(active):
+                c = slot_case[s]
+                keep_rows = fresh[:, s]
+                records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
+                chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
+                if snapshot is not None:
+                    snapshots[c] += snapshot_frames({k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
+                                                    record_steps[keep_rows, s], model.snapshot_every,
+                                                    _take(host_particles, s), model.dt)
+                if tangent:
+                    for k, v in edge.items():
+                        boundary[c].setdefault(k, []).append(v[s])
+                if not np.any(host_status[s] <= FLOWING) or record_steps[-1, s] >= last:
+                    ended.append(int(s))
+            if ended:
+                host, host_nbrs = jax.device_get((state, nbrs))
+                d_host = jax.device_get(d_state) if tangent else None
+                for s in ended:
+                    finish(s, _take(host, s), _take(host_nbrs, s), _take(d_host, s) if tangent else None)
+                refill(ended)
+            done = sum(f is not None for f in finals)
+            bar.advance(steps * int(active.sum()),
+                        f"cases done {done}/{n}" if n > 1 else f"t={int(np.max(record_steps[-1])) * model.dt:.3f}s")
+    finally:
+        bar.close()
+
+    out = []
+    for c in range(n):
+        final, final_nbrs, d_final, fault, wall = finals[c]
+        series = {k: np.concatenate([r[k] for r in records[c]]) for k in records[c][0]} if records[c] else {}
+        out.append(CaseRun(
+            state=final, particles=host_particles_of(model, cases[c]), series=series,
+            snapshots=snapshots[c], fault=fault, chunks=chunks[c], wall_time_s=wall, nbrs=final_nbrs, d_state=d_final,
+            boundary={k: np.asarray(v) for k, v in boundary[c].items()}, **counts[c]))
+    return out, capacities
+
+
+def host_particles_of(model: Model, case: Case):
+    """The Particles of a case, on the host."""
+    return jax.device_get(make_particles(model, case.inflow))
+

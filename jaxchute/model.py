@@ -1,0 +1,349 @@
+"""A case as values: `config -> Model` (static, pure), the per-case inputs of a run, the
+lists' capacities (an immutable value that runs grow and return) and the state at t = 0.
+
+    model = build(config)                         # cached: one Model per case shape
+    inputs = case_inputs(model, angle_deg)        # traced per case: angle, materials
+    capacities = Capacities.initial(model)
+    particles, state, nbrs = initial_state(model, inflow, capacities)
+
+A Model depends on the case only, not on its angle, its inflow's seed or `[optimise]`: those
+change no compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition
+
+from jaxchute import chute, contact, neighbors
+from jaxchute.config import Config, Optimise
+from jaxchute.insertion import make_inflow
+from jaxchute.state import WAITING, Particles, State
+
+STEPS_PER_CHUNK = 2000  # about; a chunk is a whole number of records
+SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
+PARKING_SPACING = 1.05  # parking lattice spacing, in units of the list cutoff
+GROWTH = 1.5  # capacity factor after an overflow
+CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
+PAIRS_PER_PARTICLE = 4.0  # initial room of the neighbour lists (pairs closer than the cutoff)
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """The static description of a case: everything but its angle, materials' values and inflow.
+
+    case: the config with angle 0, seed 0 and default [optimise]; n: particles; dt (s);
+    grid: the neighbour lists' box; parking (N, 3) m; walls (walls.py); law (contact.py);
+    pair_material (S, S) and wall_material (S,): the config's effective contact properties;
+    max_speed (m/s): faster means a blow-up; record_every: steps per series sample;
+    records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells.
+    """
+
+    case: Config
+    dtype: object
+    n: int
+    dt: float
+    pipe_radius: float
+    length: float
+    grid: neighbors.Grid
+    parking: np.ndarray
+    walls: tuple
+    law: contact.HertzHistory
+    pair_material: contact.Material
+    wall_material: contact.Material
+    max_speed: float
+    record_every: int
+    records_per_chunk: int
+    face_z: float
+    row_capacity: int
+    n_species: int
+    snapshot_every: int
+
+    @functools.cached_property
+    def neighbor_fn(self):
+        return neighbors.neighbor_fn(self.grid)
+
+
+class CaseInputs(NamedTuple):
+    """What a run takes per case as traced values: the chute angle (deg), gravity in the chute
+    frame (3,) m/s^2 (`chute.gravity` of the angle) and the effective contact properties by
+    species pair (S, S) and by species against the walls (S,)."""
+
+    angle_deg: jnp.ndarray
+    gravity: jnp.ndarray
+    pair_material: contact.Material
+    wall_material: contact.Material
+
+
+def max_speed(config) -> float:
+    """Speed (m/s) above which a particle has blown up.
+
+    No particle can gain more than the potential energy of a fall over the chute's length and
+    height, v_fall = sqrt(2 g (L + 2 Rc)), plus its insertion speed. Collisions can concentrate
+    energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
+    particles out at speeds of overlap/dt, orders of magnitude beyond it.
+    """
+    fall = math.sqrt(2 * chute.GRAVITY * (config.chute.length + 2 * config.chute.radius))
+    return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
+
+
+def materials(config, dtype):
+    """Effective contact properties by species pair (S, S) and by species against the wall (S,)."""
+    m, w = config.material, config.wall
+    n_species = len(config.species)
+    E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
+    G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
+    E_pw = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    G_pw = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+
+    def table(value, shape):
+        return jnp.full(shape, value, dtype=dtype)
+
+    pair = contact.Material(
+        table(E_pp, (n_species,) * 2),
+        table(G_pp, (n_species,) * 2),
+        table(contact.damping_beta(m.restitution), (n_species,) * 2),
+        table(m.friction, (n_species,) * 2),
+    )
+    wall = contact.Material(
+        table(E_pw, n_species),
+        table(G_pw, n_species),
+        table(contact.damping_beta(w.restitution), n_species),
+        table(w.friction, n_species),
+    )
+    return pair, wall
+
+
+def _layout(config, n_particles, column_depth):
+    """The grid box (covering chute, waiting column and parking) and the parking places.
+
+    Particles that have left are parked on a lattice past the exit, one list cutoff apart,
+    where they have no neighbours and fill no cell of the flow; the box's top is 3 cm above
+    the insertion face, as the reference deck's domain (a particle thrown higher is lost).
+    """
+    radii = np.array([s.diameter / 2 for s in config.species])
+    skin = SKIN_PER_RADIUS * radii.min()
+    cutoff = 2 * radii.max() + skin
+    rc, length = config.chute.radius, config.chute.length
+    margin = 2 * cutoff
+    top = max(config.insertion.face_y[1], 0.0) + 0.03
+    lo = np.array([-rc - margin, -rc - margin, min(0.0, config.chute.insertion_z - column_depth) - margin])
+    spacing = PARKING_SPACING * cutoff
+    xs = np.arange(lo[0] + spacing / 2, rc + margin - spacing / 2, spacing)
+    ys = np.arange(lo[1] + spacing / 2, top - spacing / 2, spacing)
+    layers = math.ceil(n_particles / (len(xs) * len(ys)))
+    zs = length + margin + spacing * np.arange(layers)
+    x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
+    parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
+    hi = np.array([rc + margin, top, zs[-1] + margin])
+    return neighbors.Grid(lo, hi - lo, float(cutoff), float(skin)), parking
+
+
+def case_key(config) -> Config:
+    """The part of a config that a compiled program depends on: angle, seed and [optimise] reset."""
+    return dataclasses.replace(
+        config,
+        insertion=dataclasses.replace(config.insertion, seed=0),
+        chute=dataclasses.replace(config.chute, angle_deg=0.0),
+        optimise=Optimise(),
+    )
+
+
+def build(config) -> Model:
+    """The Model of a config (cached per `case_key`: the same case gives the same Model)."""
+    return _build(case_key(config))
+
+
+@functools.lru_cache(maxsize=16)
+def _build(case) -> Model:
+    if case.run.precision == "float64" and not jax.config.jax_enable_x64:
+        raise RuntimeError('run.precision = "float64" needs 64-bit JAX: call jaxchute.configure() first '
+                           "(the command line does)")
+    dtype = jnp.float64 if case.run.precision == "float64" else jnp.float32
+    inflow = make_inflow(case, seed=0)
+    n = len(inflow)
+    depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
+    grid, parking = _layout(case, n, depth)
+    grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
+    pair, wall = materials(case, dtype)
+    radii = np.array([s.diameter / 2 for s in case.species])
+    return Model(
+        case=case,
+        dtype=dtype,
+        n=n,
+        dt=case.run.dt,
+        pipe_radius=case.chute.radius,
+        length=case.chute.length,
+        grid=grid,
+        parking=parking,
+        walls=chute.walls(case.chute.radius, case.chute.length),
+        law=contact.HertzHistory(),
+        pair_material=pair,
+        wall_material=wall,
+        max_speed=max_speed(case),
+        record_every=case.run.record_every,
+        records_per_chunk=max(1, round(STEPS_PER_CHUNK / case.run.record_every)),
+        face_z=case.chute.insertion_z,
+        row_capacity=neighbors.row_capacity_estimate(grid, radii.min()),
+        n_species=len(case.species),
+        snapshot_every=case.run.snapshot_every,
+    )
+
+
+def case_inputs(model: Model, angle_deg) -> CaseInputs:
+    """The CaseInputs of the model's own materials at `angle_deg`. Gravity is computed here, in
+    float64 on the host, and rounded once to the run's precision: the same bits however the
+    case is then batched."""
+    theta = np.deg2rad(float(angle_deg))
+    gravity = chute.GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
+    return CaseInputs(jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), model.pair_material,
+                      model.wall_material)
+
+
+@dataclass(frozen=True)
+class Capacities:
+    """Room of the lists, per number of particles a step holds (a subset size): learned by
+    overflow, grown by `grown_*` (new values), kept by the caller for its next runs.
+
+    pairs: ((size, room for pairs), ...) once grown (else PAIRS_PER_PARTICLE per particle);
+    contacts: ((size, room for touching pairs and particles on a listed wall), ...) once grown
+    (else CONTACTS_PER_PARTICLE per particle); row: particles per row of three cells;
+    n: particles of the case.
+    """
+
+    n: int
+    row: int
+    pairs: tuple = ()
+    contacts: tuple = ()
+
+    @classmethod
+    def initial(cls, model: Model) -> "Capacities":
+        return cls(n=model.n, row=model.row_capacity)
+
+    def list_sizes(self, n_held: int) -> tuple[int, int]:
+        """(room for pairs, particles per row of cells) of the lists of a step holding `n_held`
+        particles. The list of every particle has room for the pairs of any size, since a chunk
+        puts its subset's pairs back into it (`in_play.scatter`)."""
+        rooms = dict(self.pairs)
+        room = rooms.get(n_held, math.ceil(PAIRS_PER_PARTICLE * n_held))
+        if n_held == self.n:
+            room = max([room, *rooms.values()])
+        row = neighbors.COMPACT_ROW  # whole rows for `neighbors.compact`: no padding per step
+        return row * math.ceil(room / row), self.row
+
+    def contact_room(self, n_held: int) -> int:
+        """Room of the contact lists of a step holding `n_held` particles (each size on its own:
+        a subset near the insertion face is denser than the whole flow)."""
+        return dict(self.contacts).get(n_held, math.ceil(CONTACTS_PER_PARTICLE * n_held))
+
+    def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> "Capacities":
+        """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
+        a row of cells; a batch of lists counts as one)."""
+        n_held = overflowed_nbrs.reference_position.shape[-2]
+        code = int(np.bitwise_or.reduce(np.ravel(jax.device_get(overflowed_nbrs.error.code))))
+        pairs, row = dict(self.pairs), self.row
+        if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
+            pairs[n_held] = int(overflowed_nbrs.max_occupancy * factor) + 1
+        if code & partition.PEC.CELL_LIST_OVERFLOW:
+            row = int(overflowed_nbrs.cell_list_capacity * factor) + 1
+        return dataclasses.replace(self, pairs=tuple(sorted(pairs.items())), row=row)
+
+    def grown_contacts(self, n_held: int, factor=GROWTH) -> "Capacities":
+        """More room in the contact lists of steps holding `n_held` particles."""
+        contacts = dict(self.contacts)
+        contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
+        return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def scaled(self, factor: float) -> "Capacities":
+        """Every room `factor` times larger (differentiable rollouts run without recovery)."""
+        sizes = {*dict(self.pairs), *dict(self.contacts), self.n}
+        return dataclasses.replace(
+            self,
+            row=int(self.row * factor),
+            pairs=tuple((s, int(self.list_sizes(s)[0] * factor)) for s in sorted(sizes)),
+            contacts=tuple((s, int(self.contact_room(s) * factor)) for s in sorted(sizes)),
+        )
+
+
+def make_particles(model: Model, inflow) -> Particles:
+    """The Particles of an inflow (insertion.Inflow) in the model's precision."""
+    cfg, dt = model.case, model.dt
+    radius = inflow.diameter / 2
+    mass = cfg.material.density * 4.0 / 3.0 * np.pi * radius**3
+    f = functools.partial(jnp.asarray, dtype=model.dtype)
+    return Particles(
+        radius=f(radius),
+        mass=f(mass),
+        inertia=f(0.4 * mass * radius**2),
+        species=jnp.asarray(inflow.species, jnp.int32),
+        release_step=jnp.asarray(np.ceil(inflow.release_time / dt - 1e-9), jnp.int32),
+        release_time=f(inflow.release_time),
+        origin=f(inflow.position - inflow.release_time[:, None] * inflow.velocity),
+        parking=f(model.parking),
+    )
+
+
+def contact_fields(law, rows: int, dtype, walls: int | None = None) -> dict:
+    """Zero contact state of `law` for `rows` pairs, or (with `walls`) rows x walls."""
+    lead = (rows,) if walls is None else (rows, walls)
+    return {name: jnp.zeros((*lead, size), dtype) for name, size in law.state_sizes.items()}
+
+
+def initial_state(model: Model, inflow, capacities: Capacities):
+    """Particles, the state at t = 0 (every particle waiting behind the face) and its list."""
+    if len(inflow) != model.n:
+        raise ValueError(f"inflow has {len(inflow)} particles, the model was built for {model.n}")
+    particles = make_particles(model, inflow)
+    n, dtype = model.n, model.dtype
+    pairs, cells = capacities.list_sizes(n)
+    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, particles.origin, pairs, cells)
+    zeros = jnp.zeros((n, 3), dtype)
+    state = State(
+        position=particles.origin,
+        velocity=jnp.asarray(inflow.velocity, dtype),
+        spin=zeros,
+        force=zeros,
+        torque=zeros,
+        pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
+        wall=contact_fields(model.law, n, dtype, len(model.walls)),
+        status=jnp.full((n,), WAITING, jnp.int32),
+        exit_time=jnp.full((n,), jnp.nan, dtype),
+        exit_velocity=jnp.full((n, 3), jnp.nan, dtype),
+        step=jnp.zeros((), jnp.int32),
+        n_rebuilds=jnp.zeros((), jnp.int32),
+        fault_step=jnp.full((), -1, jnp.int32),
+        fault_particle=jnp.full((), -1, jnp.int32),
+        fault_speed=jnp.zeros((), dtype),
+        contact_overflow=jnp.zeros((), bool),
+    )
+    return particles, state, nbrs
+
+
+def fit(capacities: Capacities, state: State, nbrs, *tangents):
+    """`state` (and `tangents` of it) and the list of every particle `nbrs` (a batch: leading
+    axes) with the sizes of `capacities`: its pairs padded to the room of every size (the
+    contact state with zeros), and the room per row of cells. For overflow recovery."""
+    pairs, cells = capacities.list_sizes(capacities.n)
+    more = pairs - nbrs.idx.shape[-1]
+    lead = nbrs.idx.ndim - 2
+    if more > 0:
+        nbrs = nbrs.set(
+            idx=jnp.pad(nbrs.idx, ((0, 0),) * (lead + 1) + ((0, more),), constant_values=capacities.n),
+            max_occupancy=pairs,
+        )
+
+    def pad(s):
+        if more <= 0:
+            return s
+        return s.set(pair=jax.tree_util.tree_map(
+            lambda x: jnp.pad(x, ((0, 0),) * lead + ((0, more),) + ((0, 0),) * (x.ndim - lead - 1)), s.pair))
+
+    return (pad(state), nbrs.set(cell_list_capacity=cells), *(pad(t) for t in tangents))
