@@ -15,7 +15,7 @@ import pytest
 import jaxchute
 from jaxchute.cli import build_parser, main
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "liggghts"
+REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"   # LIGGGHTS's runs (tests/data/README.md)
 
 
 def _table_rows(stdout):
@@ -26,7 +26,7 @@ def _table_rows(stdout):
 @pytest.mark.slow
 def test_quick_validate(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    rc = main(["validate", "--quick", "--out", "checks"])
+    rc = main(["validate", "--quick", "--out", "checks", "--reference", str(REFERENCE)])
     out, err = capsys.readouterr()
     assert rc == 0, out + err
     rows = _table_rows(out)
@@ -35,7 +35,7 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
                      "collision 1 m/s (e 0.9, dt 1e-05 s): contact time (s)",
                      "collision 1 m/s (e 0.9, dt 1e-05 s): momentum change (kg m/s)",
                      "incline 30 deg, mu 0.3 (rolling, 0.05 s): acceleration (m/s^2)"]
-    # without the LIGGGHTS reference beside the repository the contact time has nothing to be
+    # without the LIGGGHTS reference (tests/data/liggghts) the contact time has nothing to be
     # judged against ("n/a"); every check that can be made must pass
     have_reference = (REFERENCE / "collision.csv").is_file()
     verdicts = [row.rstrip().rsplit("|", 2)[-2].strip() for row in rows]
@@ -51,7 +51,7 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
     restitution = records[0]
     assert float(restitution["theory"]) == 0.9
     assert float(restitution["jaxchute"]) == pytest.approx(0.9, rel=1e-2)
-    if (REFERENCE / "collision.csv").is_file():   # the default lookup found LIGGGHTS's results
+    if have_reference:   # judged against LIGGGHTS's results
         assert float(restitution["liggghts"]) == pytest.approx(0.90109536)
         assert float(restitution["rel_diff_liggghts"]) <= 1e-6
         assert records[3]["liggghts"] != ""

@@ -22,7 +22,7 @@ from jaxchute.observables import (
     summarize_exits,
 )
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+REFERENCE = Path(__file__).resolve().parent / "data"   # LIGGGHTS's runs (tests/data/README.md)
 
 
 # ---------------------------------------------------------------- bin edges
@@ -229,7 +229,7 @@ REF_TABLE = [
 def test_reference_liggghts_s_and_s_w(name, n_exited, S, S_w):
     path = REFERENCE / "liggghts" / name
     if not path.is_file():
-        pytest.skip(f"LIGGGHTS reference data not found at {path} (expects ../shared beside the repo)")
+        pytest.skip(f"LIGGGHTS reference data not found at {path} (tests/data/README.md)")
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     t, d = data[:, 0], data[:, 2]
     assert t.size == n_exited

@@ -1,5 +1,5 @@
 """The checks with known answers of physics.md, against theory and against LIGGGHTS 3.8's runs
-(../shared/reference/liggghts), all in float64 through the engine's own step."""
+(tests/data/liggghts), all in float64 through the engine's own step."""
 import csv
 from pathlib import Path
 
@@ -9,13 +9,13 @@ import pytest
 from jaxchute import validation
 from jaxchute.validation import TOLERANCES as TOL
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "liggghts"
+REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"   # LIGGGHTS's runs (tests/data/README.md)
 
 
 def _liggghts(name):
     path = REFERENCE / name
     if not path.is_file():
-        pytest.skip(f"LIGGGHTS reference {path} not found (../shared beside the repository)")
+        pytest.skip(f"LIGGGHTS reference {path} not found (tests/data/README.md)")
     with open(path) as f:
         return list(csv.DictReader(f))
 
