@@ -20,6 +20,7 @@ already, its modules are simply used.
 
 Use ``from jaxchute._jaxmd import partition, dataclasses``.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -35,7 +36,7 @@ def _bare_package(name: str) -> types.ModuleType:
     imports its submodules as attributes on first use (PEP 562)."""
     if name in sys.modules:
         return sys.modules[name]
-    spec = importlib.util.find_spec(name)     # finds the package; runs none of its code
+    spec = importlib.util.find_spec(name)  # finds the package; runs none of its code
     if spec is None or spec.submodule_search_locations is None:
         raise ImportError(f"{name} is not installed (jaxchute needs its neighbour lists: pip install jax-md)")
     package = importlib.util.module_from_spec(spec)

@@ -38,6 +38,7 @@ and warns if jax had already been imported. Call it first, before anything impor
 first thing in ``main``). Errors that stop a computation still reach the user as Python exceptions;
 ``TF_CPP_MIN_LOG_LEVEL=0`` brings XLA's C++ log lines back.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -51,9 +52,9 @@ __all__ = ["configure", "default_cache_dir", "machine_key"]
 
 # XLA's C++ log threshold: 0 all, 1 no INFO, 2 no WARNING, 3 no ERROR (FATAL stays).
 QUIET_XLA_LOG_LEVEL = "3"
-MIN_COMPILE_TIME_S = 1.0   # programs that compile faster than this are not worth a file
+MIN_COMPILE_TIME_S = 1.0  # programs that compile faster than this are not worth a file
 
-_DEFAULT = object()         # configure(cache_dir=...) not given: $JAXCHUTE_CACHE_DIR or ~/.cache/...
+_DEFAULT = object()  # configure(cache_dir=...) not given: $JAXCHUTE_CACHE_DIR or ~/.cache/...
 
 
 def default_cache_dir() -> str | None:
@@ -72,13 +73,13 @@ def machine_key() -> str:
             fields = {}
             for line in f:
                 if not line.strip():
-                    break                                   # the first processor is enough
+                    break  # the first processor is enough
                 name, _, value = line.partition(":")
                 fields[name.strip()] = value.strip()
         for name in ("vendor_id", "model name", "CPU implementer", "CPU part"):
             described.append(fields.get(name, ""))
         described.append(" ".join(sorted((fields.get("flags") or fields.get("Features") or "").split())))
-    except OSError:                                          # not Linux: architecture and processor only
+    except OSError:  # not Linux: architecture and processor only
         pass
     return f"{arch}-{hashlib.sha256(chr(0).join(described).encode()).hexdigest()[:12]}"
 
@@ -100,14 +101,17 @@ def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT) -> s
     cached = bool(cache_dir) or own_jax_cache
     if cached and "TF_CPP_MIN_LOG_LEVEL" not in os.environ:
         if "jaxlib" in sys.modules or "jax" in sys.modules:
-            warnings.warn("jaxchute.runtime.configure() was called after jax was imported: XLA's "
-                          "false 'Target machine feature +prefer-no-scatter' errors on loads from the "
-                          "compilation cache cannot be silenced any more (call configure() first)",
-                          RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "jaxchute.runtime.configure() was called after jax was imported: XLA's "
+                "false 'Target machine feature +prefer-no-scatter' errors on loads from the "
+                "compilation cache cannot be silenced any more (call configure() first)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         else:
             os.environ["TF_CPP_MIN_LOG_LEVEL"] = QUIET_XLA_LOG_LEVEL
 
-    import jax   # only now: the environment above must be set before jaxlib loads
+    import jax  # only now: the environment above must be set before jaxlib loads
 
     jax.config.update("jax_enable_x64", bool(precision_x64))
     if own_jax_cache or not cache_dir:

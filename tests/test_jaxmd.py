@@ -1,6 +1,7 @@
 """jaxchute._jaxmd: jax-md's partition and dataclasses without jax_md/__init__.py, the same
 classes as a normal `import jax_md` gives, in either order. Fresh subprocesses: the point is
 what a process has imported."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -18,13 +19,16 @@ def test_light_import_first_then_jax_md():
     out = _python(
         "import sys\n"
         "from jaxchute._jaxmd import partition, dataclasses\n"
-        "heavy = [m for m in ('jax_md.rigid_body', 'jax_md.nn', 'jax_md.energy', 'flax', 'e3nn_jax') if m in sys.modules]\n"
-        "print(len(heavy))\n"
+        "heavy = ('jax_md.rigid_body', 'jax_md.nn', 'jax_md.energy', 'flax', 'e3nn_jax')\n"
+        "print(sum(m in sys.modules for m in heavy))\n"
         "import jax_md\n"
         "from jax_md import partition as p2\n"
-        "print(p2.NeighborList is partition.NeighborList, jax_md.partition.NeighborListFns is partition.NeighborListFns,\n"
-        "      jax_md.dataclasses.dataclass is dataclasses.dataclass, partition.OrderedSparse is p2.NeighborListFormat.OrderedSparse)\n"
-        "print(callable(jax_md.space.free), 'jax_md.energy' in sys.modules)\n")
+        "print(p2.NeighborList is partition.NeighborList,\n"
+        "      jax_md.partition.NeighborListFns is partition.NeighborListFns,\n"
+        "      jax_md.dataclasses.dataclass is dataclasses.dataclass,\n"
+        "      partition.OrderedSparse is p2.NeighborListFormat.OrderedSparse)\n"
+        "print(callable(jax_md.space.free), 'jax_md.energy' in sys.modules)\n"
+    )
     assert out == ["0", "True", "True", "True", "True", "True", "False"]
 
 
@@ -32,8 +36,11 @@ def test_jax_md_first_then_light_import():
     out = _python(
         "import jax_md\n"
         "from jaxchute import _jaxmd\n"
-        "print(_jaxmd.partition is jax_md.partition, _jaxmd.partition.NeighborList is jax_md.partition.NeighborList,\n"
-        "      _jaxmd.partition.PartitionError is jax_md.partition.PartitionError, _jaxmd.dataclasses is jax_md.dataclasses)\n")
+        "print(_jaxmd.partition is jax_md.partition,\n"
+        "      _jaxmd.partition.NeighborList is jax_md.partition.NeighborList,\n"
+        "      _jaxmd.partition.PartitionError is jax_md.partition.PartitionError,\n"
+        "      _jaxmd.dataclasses is jax_md.dataclasses)\n"
+    )
     assert out == ["True"] * 4
 
 
@@ -45,5 +52,6 @@ def test_submodules_on_demand():
         "try:\n"
         "    jax_md.no_such_module\n"
         "except AttributeError:\n"
-        "    print('AttributeError')\n")
+        "    print('AttributeError')\n"
+    )
     assert out == ["jax_md.energy", "AttributeError"]

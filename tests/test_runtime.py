@@ -3,6 +3,7 @@
 
 Each case runs in a fresh subprocess: the settings are process-wide and XLA reads its log level
 when jaxlib loads."""
+
 import os
 import subprocess
 import sys
@@ -28,15 +29,19 @@ x = jnp.arange(64, dtype=jnp.float64)
 print("dtype", f(x).dtype, "hits", len(hits), "folder", folder)
 """
 
-ALARM = "Target machine feature"          # cpu_aot_loader.cc's message
+ALARM = "Target machine feature"  # cpu_aot_loader.cc's message
 
 
 def _run(cache, **env):
-    environ = {k: v for k, v in os.environ.items()
-               if k not in ("TF_CPP_MIN_LOG_LEVEL", "JAX_COMPILATION_CACHE_DIR", "JAXCHUTE_CACHE_DIR")}
+    environ = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("TF_CPP_MIN_LOG_LEVEL", "JAX_COMPILATION_CACHE_DIR", "JAXCHUTE_CACHE_DIR")
+    }
     environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT) + os.pathsep + environ.get("PYTHONPATH", ""), **env)
-    p = subprocess.run([sys.executable, "-c", SCRIPT, str(cache)], capture_output=True, text=True,
-                       env=environ, cwd=ROOT, timeout=300)
+    p = subprocess.run(
+        [sys.executable, "-c", SCRIPT, str(cache)], capture_output=True, text=True, env=environ, cwd=ROOT, timeout=300
+    )
     assert p.returncode == 0, p.stdout + p.stderr
     words = p.stdout.split()
     return {"dtype": words[1], "hits": int(words[3]), "folder": words[5], "stderr": p.stderr}
@@ -44,7 +49,7 @@ def _run(cache, **env):
 
 def test_cache_loads_without_false_alarm(tmp_path):
     cold = _run(tmp_path)
-    assert cold["dtype"] == "float64"                                  # x64 on
+    assert cold["dtype"] == "float64"  # x64 on
     assert cold["hits"] == 0 and Path(cold["folder"]).parent == tmp_path
     assert any(Path(cold["folder"]).iterdir()), "nothing was written to the cache"
     warm = _run(tmp_path)
@@ -65,11 +70,19 @@ def test_no_cache_and_machine_key():
 
     key = runtime.machine_key()
     assert key == runtime.machine_key() and key.count("-") >= 1 and "/" not in key
-    p = subprocess.run([sys.executable, "-c", "from jaxchute import runtime; import os; "
-                        "print(runtime.configure(cache_dir=None), os.environ.get('TF_CPP_MIN_LOG_LEVEL'))"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=300,
-                       env={**{k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"},
-                            "PYTHONPATH": str(ROOT)})
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            "from jaxchute import runtime; import os; "
+            "print(runtime.configure(cache_dir=None), os.environ.get('TF_CPP_MIN_LOG_LEVEL'))",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+        env={**{k: v for k, v in os.environ.items() if k != "TF_CPP_MIN_LOG_LEVEL"}, "PYTHONPATH": str(ROOT)},
+    )
     assert p.returncode == 0, p.stderr
     folder, level = p.stdout.split()
-    assert folder == "None" and level != runtime.QUIET_XLA_LOG_LEVEL   # no cache: XLA's log level left to jax
+    assert folder == "None" and level != runtime.QUIET_XLA_LOG_LEVEL  # no cache: XLA's log level left to jax
