@@ -216,7 +216,7 @@ def test_summarize_exits_keys_and_values():
 
 
 # ---------------------------------------------------------------- LIGGGHTS reference data
-# README table: S = Eq. 5 with 0.05 s bins from the first exit, phi_bar = 0.7; S_w likewise.
+# the reference README's summary (quoted in tests/data/README.md): S = Eq. 5 with 0.05 s bins from the first exit, phi_bar = 0.7; S_w likewise.
 REF_TABLE = [
     ("exit_30_A.csv", 1997, 0.231, 0.059),
     ("exit_30_B.csv", 1996, 0.115, 0.047),
