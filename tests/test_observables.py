@@ -216,7 +216,7 @@ def test_summarize_exits_keys_and_values():
 
 
 # ---------------------------------------------------------------- LIGGGHTS reference data
-# the reference README's summary (quoted in tests/data/README.md): S = Eq. 5 with 0.05 s bins from the first exit, phi_bar = 0.7; S_w likewise.
+# the reference README's summary (tests/data/README.md): Eq. 5 with 0.05 s bins from the first exit, phi_bar 0.7
 REF_TABLE = [
     ("exit_30_A.csv", 1997, 0.231, 0.059),
     ("exit_30_B.csv", 1996, 0.115, 0.047),
