@@ -22,7 +22,7 @@ from jaxchute.observables import (
     summarize_exits,
 )
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared" / "reference"
+REFERENCE = Path(__file__).resolve().parent / "data"   # LIGGGHTS's runs (tests/data/README.md)
 
 
 # ---------------------------------------------------------------- bin edges
@@ -216,7 +216,7 @@ def test_summarize_exits_keys_and_values():
 
 
 # ---------------------------------------------------------------- LIGGGHTS reference data
-# README table: S = Eq. 5 with 0.05 s bins from the first exit, phi_bar = 0.7; S_w likewise.
+# the reference README's summary (tests/data/README.md): Eq. 5 with 0.05 s bins from the first exit, phi_bar 0.7
 REF_TABLE = [
     ("exit_30_A.csv", 1997, 0.231, 0.059),
     ("exit_30_B.csv", 1996, 0.115, 0.047),
@@ -229,7 +229,7 @@ REF_TABLE = [
 def test_reference_liggghts_s_and_s_w(name, n_exited, S, S_w):
     path = REFERENCE / "liggghts" / name
     if not path.is_file():
-        pytest.skip(f"LIGGGHTS reference data not found at {path} (expects ../shared beside the repo)")
+        pytest.skip(f"LIGGGHTS reference data not found at {path} (tests/data/README.md)")
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     t, d = data[:, 0], data[:, 2]
     assert t.size == n_exited
