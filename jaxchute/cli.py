@@ -198,16 +198,14 @@ def _fmt(x) -> str:
 
 
 def _summary(results, cfg, out: str) -> str:
+    from jaxchute.observables import stored  # numpy: already loaded by config
+
     n_in, n_ex, n_lost = int(results.n_inserted), int(results.n_exited), int(results.n_lost)
     lines = [
         f"angle {_fmt(cfg.chute.angle_deg)} deg, seed {cfg.insertion.seed}",
         f"particles: inserted {n_in}, exited {n_ex}, lost {n_lost}, "
         f"still in the chute {n_in - n_ex - n_lost}",
-        f"S = {_fmt(results.segregation_intensity)}, "
-        f"S_w = {_fmt(results.segregation_intensity_weighted)}, "
-        f"noise floor = {_fmt(results.segregation_noise_floor)}"
-        + (f" (S_w: {_fmt(results.segregation_noise_floor_weighted)})"
-           if hasattr(results, "segregation_noise_floor_weighted") else ""),
+        ", ".join(f"{o.symbol} = {_fmt(getattr(results, o.name, math.nan))}" for o in stored()),
     ]
     message = getattr(results, "message", "")
     if message:
@@ -290,26 +288,33 @@ def cmd_sweep(args, argv) -> int:
 
 def _angle_table(results) -> str:
     """Per angle: S, S_w and the noise floor as mean +- spread (std over seeds)."""
-    from jaxchute.observables import by_angle
+    from jaxchute.observables import BY_ANGLE, by_angle
 
     def cell(row, name):
         spread = row[name + "_spread"]
         return _fmt(row[name]) + ("" if spread != spread else f" +- {_fmt(spread)}")
 
-    header = ("angle_deg", "seeds", "S", "S_w", "noise_floor", "noise_floor_w")
-    rows = [[_fmt(r["angle_deg"]), str(r["n_seeds"]), cell(r, "S"), cell(r, "S_w"), cell(r, "noise_floor"),
-             cell(r, "noise_floor_w")] for r in by_angle(results)]
+    header = ("angle_deg", "seeds", *BY_ANGLE)
+    rows = [[_fmt(r["angle_deg"]), str(r["n_seeds"]), *(cell(r, symbol) for symbol in BY_ANGLE)]
+            for r in by_angle(results)]
     return "mean +- spread (std) over seeds:\n" + _aligned(header, rows)
 
 
-_SWEEP_COLUMNS = ("angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor")
+def _table_observables():
+    """The observables of the per-case table and of `run`'s summary (declaration order)."""
+    from jaxchute.observables import OBSERVABLES
+
+    return [o for o in OBSERVABLES if o.in_table]
 
 
 def _sweep_table(results) -> str:
-    """The S table of a sweep: one row per case, columns aligned."""
-    rows = [[_fmt(r.angle_deg), str(r.seed), str(r.n_exited), str(r.n_lost), _fmt(r.segregation_intensity),
-             _fmt(r.segregation_intensity_weighted), _fmt(r.segregation_noise_floor)] for r in results]
-    return _aligned(_SWEEP_COLUMNS, rows)
+    """The S table of a sweep: one row per case (angle_deg, seed, n_exited, n_lost, then the
+    observables declared in_table: S, S_w, noise_floor), columns aligned."""
+    shown = _table_observables()
+    header = ("angle_deg", "seed", "n_exited", "n_lost", *(o.symbol for o in shown))
+    rows = [[_fmt(r.angle_deg), str(r.seed), str(r.n_exited), str(r.n_lost),
+             *(_fmt(getattr(r, o.name, math.nan)) for o in shown)] for r in results]
+    return _aligned(header, rows)
 
 
 def _aligned(header, rows) -> str:

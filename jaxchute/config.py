@@ -13,8 +13,8 @@ several keys are the functions in :data:`_CROSS_CHECKS`.  Bad input raises
 :class:`ConfigError` with one line that names the dotted key, the value and what is allowed.
 Nothing is ever clamped silently.
 
-Only the standard library is used here, so that the command line can report a bad config
-before it imports jax.
+Only the standard library (and numpy, through the observables' declarations) is used here,
+so that the command line can report a bad config before it imports jax.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
+
+from jaxchute import observables as _observables  # numpy only: the observables' declarations
 
 try:  # Python 3.11+
     import tomllib
@@ -117,8 +119,9 @@ class Analysis:
     smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
 
 
-OBJECTIVES = ("segregation_intensity_weighted", "segregation_intensity", "mean_exit_speed", "time_to_empty")
-"""The scalars `jaxchute optimise` can minimise (jaxchute.objective computes them)."""
+OBJECTIVES = _observables.OBJECTIVES
+"""The scalars `jaxchute optimise` can minimise: the observables declared with a smooth twin
+(jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
 
 
 @dataclass(frozen=True)

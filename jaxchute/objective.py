@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr
 
-from jaxchute.config import OBJECTIVES
+from jaxchute.observables import OBJECTIVES, declared
 from jaxchute.state import EXITED, WAITING, Particles, State
 
 
@@ -143,17 +143,14 @@ def time_to_empty(exits: Exits, smoothing):
     return soft_max_time(exits, smoothing)
 
 
-
-
 def objective(name, bin_width, smoothing, n_bins: int, t0=None):
-    """f(exits) -> scalar for one of OBJECTIVES (default of the project: S_w), with the config's
-    analysis.bin_width and analysis.smoothing (s)."""
-    if name == "segregation_intensity_weighted":
-        return lambda exits: segregation_intensity_weighted(exits, bin_width, smoothing, n_bins, t0)
-    if name == "segregation_intensity":
-        return lambda exits: segregation_intensity(exits, bin_width, smoothing, n_bins, t0)
-    if name == "mean_exit_speed":
-        return mean_exit_speed
-    if name == "time_to_empty":
-        return lambda exits: time_to_empty(exits, smoothing)
-    raise ValueError(f"objective {name!r}: one of {', '.join(OBJECTIVES)}")
+    """f(exits) -> scalar: the smooth twin of the observable `name` (one of OBJECTIVES; the
+    project's default is S_w), with the config's analysis.bin_width and analysis.smoothing (s),
+    `n_bins` soft bins (static) from `t0` (s; default the soft first exit)."""
+    if name not in OBJECTIVES:
+        raise ValueError(f"objective {name!r}: one of {', '.join(OBJECTIVES)}")
+    o = declared(name)
+    given = {"bin_width": bin_width, "smoothing": smoothing, "n_bins": n_bins, "t0": t0}
+    fn = globals()[o.smooth]
+    args = [given[a] for a in o.smooth_args]
+    return lambda exits: fn(exits, *args)

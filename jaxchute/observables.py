@@ -10,16 +10,31 @@ bins are half-open ``[edges[i], edges[i+1])`` of width ``bin_width``, starting a
 inside the last bin, never on its open upper edge. An exit exactly on an inner edge belongs to
 the bin above it. phi_bar is the inserted large fraction of the config (0.7 for the seed study),
 not the fraction among the exits.
+
+The observables themselves are declared once, in :data:`OBSERVABLES` (name, symbol, unit,
+label, hard value, smooth twin, where it is shown). The results file, the CLI tables, the
+per-angle table, the figures' labels and config's OBJECTIVES iterate over it: a new observable
+is one :class:`Observable` here (and, if it is to be optimised, its smooth function in
+objective.py).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
+from typing import Callable
 
 import numpy as np
 
 __all__ = [
+    "Observable",
+    "OBSERVABLES",
+    "OBJECTIVES",
+    "BY_ANGLE",
+    "HostExits",
+    "stored",
+    "declared",
     "ExitBins",
     "exit_bins",
     "segregation_intensity",
@@ -230,6 +245,131 @@ def noise_floor(
     return float(np.mean(s)), float(np.mean(sw))
 
 
+@dataclass(frozen=True, eq=False)
+class HostExits:
+    """One run's exits on the host, what the hard values of :data:`OBSERVABLES` read.
+
+    time (n,) s, diameter (n,) m, is_large (n,) bool, velocity (n, 3) m/s or None (unknown),
+    phi_bar the inserted large volume fraction, bin_width s; the noise floor uses
+    ``n_permutations`` label shuffles of ``seed``; bins start at ``t0`` (default: first exit).
+    """
+
+    time: np.ndarray
+    diameter: np.ndarray
+    is_large: np.ndarray
+    phi_bar: float
+    bin_width: float
+    velocity: np.ndarray | None = None
+    n_permutations: int = 200
+    seed: int = 0
+    t0: float | None = None
+
+    @cached_property
+    def volume(self) -> np.ndarray:
+        """(n,) m^3."""
+        return sphere_volume(self.diameter)
+
+    @cached_property
+    def bins(self) -> ExitBins:
+        return exit_bins(self.time, self.volume, self.is_large, self.bin_width, t0=self.t0)
+
+    @cached_property
+    def noise_floors(self) -> tuple[float, float]:
+        """(mean S, mean S_w) over label permutations (computed once for both)."""
+        return noise_floor(self.time, self.volume, self.is_large, self.bin_width, self.phi_bar,
+                           n_permutations=self.n_permutations, seed=self.seed, t0=self.t0)
+
+
+def _mean_speed(ex: HostExits) -> float:
+    if ex.velocity is None or len(ex.time) == 0:
+        return math.nan
+    return float(np.mean(np.linalg.norm(np.asarray(ex.velocity, np.float64).reshape(-1, 3), axis=1)))
+
+
+def _last_exit(ex: HostExits) -> float:
+    return float(np.max(ex.time)) if len(ex.time) else math.nan
+
+
+@dataclass(frozen=True)
+class Observable:
+    """The one declaration of a scalar of a run.
+
+    name:      the attribute of Results and of a run group in the results file (and the
+               objective's name in [optimise] objective).
+    symbol:    its short name: the CLI's column and the per-angle table's key.
+    unit:      its unit ("" for dimensionless).
+    label:     how a figure or a sentence names it.
+    hard:      its value (float, NaN where undefined) from a run's :class:`HostExits`.
+    stored:    kept in Results and in the results file (computed once, at the end of a run).
+    required:  a reader refuses a run group without it (False: older files may lack it: NaN).
+    smooth:    the name of its differentiable twin in jaxchute.objective (None: none), which
+               takes (exits, *smooth_args) with smooth_args among bin_width, smoothing,
+               n_bins, t0; an observable with a twin can be [optimise] objective.
+    in_table:  a column of the per-case table (`sweep`) and of `run`'s summary line.
+    per_angle: a column of the per-angle table (mean and spread over seeds).
+    floor:     for a segregation measure, the name of its noise floor (figures pair them).
+    """
+
+    name: str
+    symbol: str
+    unit: str
+    label: str
+    hard: Callable[[HostExits], float]
+    stored: bool = False
+    required: bool = False
+    smooth: str | None = None
+    smooth_args: tuple[str, ...] = ()
+    in_table: bool = False
+    per_angle: bool = False
+    floor: str | None = None
+
+
+_BINNED = ("bin_width", "smoothing", "n_bins", "t0")
+
+OBSERVABLES: tuple[Observable, ...] = (
+    Observable("segregation_intensity", "S", "", "S (Eq. 5)",
+               lambda ex: segregation_intensity(ex.bins, ex.phi_bar),
+               stored=True, required=True, smooth="segregation_intensity", smooth_args=_BINNED,
+               in_table=True, per_angle=True, floor="segregation_noise_floor"),
+    Observable("segregation_intensity_weighted", "S_w", "", "volume-weighted S_w",
+               lambda ex: segregation_intensity_weighted(ex.bins, ex.phi_bar),
+               stored=True, required=True, smooth="segregation_intensity_weighted",
+               smooth_args=_BINNED, in_table=True, per_angle=True,
+               floor="segregation_noise_floor_weighted"),
+    Observable("segregation_noise_floor", "noise_floor", "", "noise floor of S (labels shuffled)",
+               lambda ex: ex.noise_floors[0], stored=True, required=True, in_table=True,
+               per_angle=True),
+    Observable("segregation_noise_floor_weighted", "noise_floor_w", "",
+               "noise floor of S_w (labels shuffled)", lambda ex: ex.noise_floors[1],
+               stored=True, per_angle=True),
+    Observable("mean_exit_speed", "v_exit", "m/s", "mean exit speed |v|", _mean_speed,
+               smooth="mean_exit_speed"),
+    Observable("time_to_empty", "t_empty", "s", "time to empty the chute (last exit)",
+               _last_exit, smooth="time_to_empty", smooth_args=("smoothing",)),
+)
+
+_BY_NAME = {o.name: o for o in OBSERVABLES}
+
+OBJECTIVES: tuple[str, ...] = tuple(o.name for o in OBSERVABLES if o.smooth)
+"""The scalars `jaxchute optimise` can minimise: the observables with a smooth twin."""
+
+BY_ANGLE: dict[str, str] = {o.symbol: o.name for o in OBSERVABLES if o.per_angle}
+"""The per-angle table's keys (symbols) and the Results attribute each averages."""
+
+
+def declared(name: str) -> Observable:
+    """The declaration of the observable `name` (KeyError naming the declared ones)."""
+    try:
+        return _BY_NAME[name]
+    except KeyError:
+        raise KeyError(f"no observable {name!r}; declared: {', '.join(_BY_NAME)}") from None
+
+
+def stored() -> tuple[Observable, ...]:
+    """The observables kept in Results and in the results file, in declaration order."""
+    return tuple(o for o in OBSERVABLES if o.stored)
+
+
 def summarize_exits(
     exit_time,
     exit_diameter,
@@ -239,39 +379,29 @@ def summarize_exits(
     n_permutations: int = 200,
     seed: int = 0,
     t0: float | None = None,
+    exit_velocity=None,
 ) -> dict:
-    """All segregation observables of one run's exits.
+    """The stored observables of one run's exits, by name, and ``bins`` (:class:`ExitBins`).
 
     exit_time (n,) s, exit_diameter (n,) m (volume = pi/6 d^3), exit_is_large (n,) bool,
-    phi_bar the inserted large volume fraction, bin_width s. Returns a dict with
-    ``segregation_intensity``, ``segregation_intensity_weighted``, ``segregation_noise_floor``
-    (mean S over label permutations), ``segregation_noise_floor_weighted`` (mean S_w) and
-    ``bins`` (:class:`ExitBins`).
+    phi_bar the inserted large volume fraction, bin_width s, exit_velocity (n, 3) m/s or None.
+    The keys are the names of :func:`stored` (segregation_intensity, ..._weighted,
+    segregation_noise_floor (mean S over label permutations), ..._weighted) plus ``bins``.
     """
-    vol = sphere_volume(exit_diameter)
-    bins = exit_bins(exit_time, vol, exit_is_large, bin_width, t0=t0)
-    nf, nf_w = noise_floor(
-        exit_time, vol, exit_is_large, bin_width, phi_bar,
-        n_permutations=n_permutations, seed=seed, t0=t0,
-    )
-    return {
-        "segregation_intensity": segregation_intensity(bins, phi_bar),
-        "segregation_intensity_weighted": segregation_intensity_weighted(bins, phi_bar),
-        "segregation_noise_floor": nf,
-        "segregation_noise_floor_weighted": nf_w,
-        "bins": bins,
-    }
-
-
-BY_ANGLE = {"S": "segregation_intensity", "S_w": "segregation_intensity_weighted",
-            "noise_floor": "segregation_noise_floor", "noise_floor_w": "segregation_noise_floor_weighted"}
+    ex = HostExits(np.asarray(exit_time, np.float64).reshape(-1),
+                   np.asarray(exit_diameter, np.float64).reshape(-1),
+                   np.asarray(exit_is_large).reshape(-1).astype(bool), float(phi_bar),
+                   bin_width, exit_velocity, n_permutations, seed, t0)
+    out = {o.name: o.hard(ex) for o in stored()}
+    out["bins"] = ex.bins
+    return out
 
 
 def by_angle(results) -> list[dict]:
-    """The seed study's table: per angle (ascending), the number of seeds and, for S, S_w and
-    their noise floors, the mean over seeds and the spread (sample standard deviation over
-    seeds; NaN with one seed). `results`: objects with `angle_deg` and the attributes of
-    :data:`BY_ANGLE` (jaxchute Results)."""
+    """The seed study's table: per angle (ascending), the number of seeds and, for every
+    per-angle observable (:data:`BY_ANGLE`: S, S_w and their noise floors), the mean over seeds
+    and the spread (sample standard deviation over seeds; NaN with one seed). `results`:
+    objects with `angle_deg` and those attributes (jaxchute Results)."""
     rows = []
     for angle in sorted({float(r.angle_deg) for r in results}):
         runs = [r for r in results if float(r.angle_deg) == angle]

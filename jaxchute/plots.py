@@ -398,6 +398,8 @@ def _fig_in_chute(groups, colours, out_dir, written):
 
 
 def _fig_phi(a, cs, out_dir, written):
+    from jaxchute.observables import OBSERVABLES
+
     fig, ax = _new_figure(size=(7.5, 4.8))
     ax = ax[0, 0]
     ax2 = ax.twinx()
@@ -417,8 +419,9 @@ def _fig_phi(a, cs, out_dir, written):
         colour = cmap_seed[i % len(cmap_seed)]
         ax.plot(centres, phi, "o" if many else "o-", ms=4, color=colour,
                 alpha=0.6 if many else 1.0, lw=1.2,
-                label=f"seed {c.seed}: S = {c.run.segregation_intensity:.3f}, "
-                      f"S_w = {c.run.segregation_intensity_weighted:.3f}")
+                label=f"seed {c.seed}: " + ", ".join(
+                    f"{o.symbol} = {_float(getattr(c.run, o.name, math.nan), math.nan):.3f}"
+                    for o in OBSERVABLES if o.floor))
         if not many:
             ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0,
                     label="exits per bin")
@@ -483,9 +486,10 @@ def _fig_segregation(groups, colours, out_dir, written):
         return vals, mean, sd
 
     fig, axes = _new_figure(1, 2, size=(10.0, 4.5), sharey=True)
-    panels = (("segregation_intensity", "segregation_noise_floor", "S (Eq. 5)", "S"),
-              ("segregation_intensity_weighted", "segregation_noise_floor_weighted",
-               "volume-weighted S_w", "S_w"))
+    from jaxchute.observables import OBSERVABLES
+
+    # one panel per segregation measure declared with a noise floor (S and S_w)
+    panels = [(o.name, o.floor, o.label, o.symbol) for o in OBSERVABLES if o.floor]
     for ax, (key, floor_key, title, sym) in zip(axes[0], panels):
         vals, mean, sd = stat(key)
         for a, v in zip(angles, vals):

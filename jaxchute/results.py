@@ -17,20 +17,21 @@ import os
 import sys
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from datetime import datetime
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from .observables import ExitBins
+from .observables import ExitBins, stored
 from .xdmf import write_xdmf
 
 __all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group",
            "jaxchute_version", "CORE_ATTRS"]
 
-#: run-group attributes taken from the Results object (name -> python type)
+#: run-group attributes taken from the Results object (name -> python type): the case, the
+#: counts and the required observables of jaxchute.observables.OBSERVABLES
 CORE_ATTRS = {
     "angle_deg": float,
     "seed": int,
@@ -38,24 +39,24 @@ CORE_ATTRS = {
     "n_inserted": int,
     "n_exited": int,
     "n_lost": int,
-    "segregation_intensity": float,
-    "segregation_intensity_weighted": float,
-    "segregation_noise_floor": float,
+    **{o.name: float for o in stored() if o.required},
 }
-#: written when the Results object has them (not part of the required contract)
-OPTIONAL_ATTRS = {"segregation_noise_floor_weighted": float}
+#: the stored observables a file may lack (older files): written when the Results object has
+#: them, read back as NaN when absent
+OPTIONAL_ATTRS = {o.name: float for o in stored() if not o.required}
 
 EXIT_DATASETS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
 
 
 @dataclass
-class Results:
+class _Case:
     """One simulated case: what `jaxchute.simulate` returns and `load_results` reads back.
 
-    Times in s, velocities in m/s. ``extra_attrs`` holds the run's attributes beyond the
-    interface's (message, completed, n_steps, wall_time_s, n_rebuilds, ...); ``attrs`` (read back
-    only) every attribute of the run group; ``snapshots`` the ``snapshots/`` group as nested
-    dicts ({} when absent).
+    Times in s, velocities in m/s. Every stored observable of jaxchute.observables.OBSERVABLES
+    is an attribute too (a float, NaN where unknown), e.g. ``segregation_intensity``.
+    ``extra_attrs`` holds the run's attributes beyond the interface's (message, completed,
+    n_steps, wall_time_s, n_rebuilds, ...); ``attrs`` (read back only) every attribute of the
+    run group; ``snapshots`` the ``snapshots/`` group as nested dicts ({} when absent).
     """
 
     angle_deg: float
@@ -64,9 +65,6 @@ class Results:
     n_inserted: int
     n_exited: int
     n_lost: int
-    segregation_intensity: float
-    segregation_intensity_weighted: float
-    segregation_noise_floor: float
     exit_time: np.ndarray
     exit_species: np.ndarray
     exit_velocity: np.ndarray
@@ -75,7 +73,6 @@ class Results:
     bins: ExitBins
     extra_attrs: dict = field(default_factory=dict)
     attrs: dict = field(default_factory=dict)
-    segregation_noise_floor_weighted: float = math.nan
     snapshots: dict = field(default_factory=dict)
     name: str = ""
 
@@ -88,6 +85,14 @@ class Results:
     def completed(self) -> bool:
         """True if every particle left the chute before t_end and without a fault."""
         return bool(self.extra_attrs.get("completed", False))
+
+
+# the stored observables are fields (keyword arguments, NaN by default) taken from their
+# declarations, so that a new observable needs no edit here
+Results = make_dataclass("Results", [(o.name, float, field(default=math.nan)) for o in stored()],
+                         bases=(_Case,))
+Results.__doc__ = _Case.__doc__
+Results.__module__ = __name__
 
 
 @dataclass
@@ -376,8 +381,7 @@ def _read_run(name: str, g) -> Results:
         bins=_bins_from(g.get("segregation")),
         extra_attrs=extra,
         attrs=attrs,
-        segregation_noise_floor_weighted=float(attrs.get("segregation_noise_floor_weighted",
-                                                         math.nan)),
+        **{k: float(attrs.get(k, math.nan)) for k in OPTIONAL_ATTRS},
         snapshots=_read_tree(g["snapshots"]) if "snapshots" in g else {},
         name=name,
     )

@@ -173,7 +173,7 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
 
     out = capsys.readouterr().out
     for part in ("angle 45 deg", "seed 7", "inserted 150", "exited 140", "lost 3",
-                 "S = 0.1235", "S_w = 0.0456", "noise floor = 0.0789 (S_w: 0.0321)", "ran 5000 steps", "r.h5"):
+                 "S = 0.1235", "S_w = 0.0456", "noise_floor = 0.0789", "noise_floor_w = 0.0321", "ran 5000 steps", "r.h5"):
         assert part in out, (part, out)
 
 

@@ -147,3 +147,21 @@ def test_smooth_equals_hard_on_a_real_run():
     speed = np.linalg.norm(r.exit_velocity, axis=1).mean()
     v = jnp.asarray(r.exit_velocity)
     assert float(obj.mean_exit_speed(exits._replace(velocity=v))) == pytest.approx(speed, rel=1e-12)
+
+
+def test_every_declared_smooth_twin_tends_to_its_hard_value(hand_built):
+    """Each observable of OBSERVABLES with a smooth twin: objective(name) at smoothing 1e-9 s
+    equals the declaration's hard value on the same exits."""
+    from jaxchute.observables import OBJECTIVES, OBSERVABLES, HostExits
+
+    t, diameter, large = hand_built
+    velocity = np.random.default_rng(4).normal(size=(t.size, 3))
+    host = HostExits(t, diameter, large, PHI_BAR, 0.05, velocity=velocity, n_permutations=0)
+    exits = _exits(t, diameter, large, velocity=velocity)
+    twins = [o for o in OBSERVABLES if o.smooth]
+    assert [o.name for o in twins] == list(OBJECTIVES) and len(twins) >= 4
+    for o in twins:
+        smooth = float(obj.objective(o.name, 0.05, 1e-9, host.bins.n_bins)(exits))
+        assert smooth == pytest.approx(o.hard(host), rel=1e-8), o.name
+    with pytest.raises(ValueError, match="one of segregation_intensity"):
+        obj.objective("segregation_noise_floor", 0.05, 1e-9, 4)

@@ -256,3 +256,30 @@ def test_by_angle_means_and_spreads_over_seeds():
     assert rows[1]["noise_floor"] == pytest.approx(0.1) and rows[1]["noise_floor_w_spread"] == 0.0
     (single,) = by_angle([run(45, 0.2, 0.04)])
     assert math.isnan(single["S_spread"])
+
+
+def test_declarations_are_unique_and_complete():
+    from jaxchute.observables import BY_ANGLE, OBSERVABLES, declared, stored
+
+    names = [o.name for o in OBSERVABLES]
+    symbols = [o.symbol for o in OBSERVABLES]
+    assert len(set(names)) == len(names) and len(set(symbols)) == len(symbols)
+    for o in OBSERVABLES:
+        assert o.floor is None or declared(o.floor).stored, o.name
+        assert not (o.in_table or o.per_angle) or o.stored, o.name  # a table shows what is kept
+    assert set(BY_ANGLE.values()) <= {o.name for o in stored()}
+    with pytest.raises(KeyError, match="declared: segregation_intensity"):
+        declared("no_such")
+
+
+def test_hard_values_of_the_unstored_observables():
+    from jaxchute.observables import HostExits, declared
+
+    t = np.array([0.5, 0.2, 0.9])
+    v = np.array([[3.0, 4.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, 2.0]])
+    ex = HostExits(t, np.full(3, 0.002), np.zeros(3, bool), 0.7, 0.1, velocity=v)
+    assert declared("mean_exit_speed").hard(ex) == pytest.approx(8.0 / 3.0)
+    assert declared("time_to_empty").hard(ex) == 0.9
+    empty = HostExits(np.zeros(0), np.zeros(0), np.zeros(0, bool), 0.7, 0.1)
+    assert math.isnan(declared("mean_exit_speed").hard(empty))
+    assert math.isnan(declared("time_to_empty").hard(empty))

@@ -1,5 +1,6 @@
 """`jaxchute plot` and jaxchute.plots on small fake results files (no simulation, no jax)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -182,6 +183,8 @@ def test_other_commands_do_not_import_matplotlib(tmp_path):
     code = ("import sys; from jaxchute.cli import main; main(['plot', 'missing.h5']); "
             "main(['run', '--set', 'no.such=1']); "
             "print('matplotlib' in sys.modules, 'jax' in sys.modules)")
+    root = str(Path(__file__).resolve().parents[1])  # jaxchute need not be installed
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                          text=True, env=None)
+                          text=True, env=env)
     assert proc.stdout.strip() == "False False", proc.stdout + proc.stderr
