@@ -40,7 +40,8 @@ __all__ = [
     "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis", "Optimise",
     "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
     "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
-    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of",
+    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of", "key",
+    "large_species_index",
 ]
 
 DT_FRACTION = 0.2
@@ -52,109 +53,6 @@ MASS_FRACTION_TOLERANCE = 1e-6
 
 class ConfigError(ValueError):
     """A bad config: the message (one line) names the key, the value and what is allowed."""
-
-
-# --------------------------------------------------------------------------------------------
-# The dataclasses.  Their defaults are the seed study's case (docs/interface.md).
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Material:
-    """Particle-particle material (paper Table I)."""
-    youngs_modulus: float = 5e6     # Pa
-    poisson_ratio: float = 0.45
-    restitution: float = 0.9
-    friction: float = 0.3
-    density: float = 2500.0         # kg/m^3
-
-
-@dataclass(frozen=True)
-class Wall:
-    """Particle-wall properties; in a file, every key left out takes [material]'s value."""
-    youngs_modulus: float = 5e6     # Pa
-    poisson_ratio: float = 0.45
-    restitution: float = 0.9
-    friction: float = 0.3
-
-
-@dataclass(frozen=True)
-class Species:
-    """One particle species; the last one listed is "large" for phi_large."""
-    name: str
-    diameter: float                 # m
-    mass_fraction: float
-
-
-@dataclass(frozen=True)
-class Chute:
-    length: float = 1.3             # m, exit at z = length
-    radius: float = 0.025           # m, half-pipe radius
-    angle_deg: float = 30.0         # deg, default angle; commands may override
-    insertion_z: float = 0.3        # m, the insertion face is the plane z = insertion_z
-
-
-@dataclass(frozen=True)
-class Insertion:
-    n_particles: int = 2000
-    mass_rate: float = 0.1                                  # kg/s
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.1)  # m/s
-    face_x: tuple[float, float] = (-0.021, 0.021)           # m
-    face_y: tuple[float, float] = (-0.010, 0.030)           # m
-    seed: int = 0
-    replay: str = ""                # a CSV of release times, positions, diameters ("" = none)
-
-
-@dataclass(frozen=True)
-class Run:
-    dt: float = 1e-5                # s
-    t_end: float = 4.0              # s, upper bound; a run ends early once all have left
-    record_every: int = 1000        # steps between recorded series samples
-    snapshot_every: int = 0         # steps between particle snapshots (0: none)
-    precision: str = "float32"      # or "float64"
-
-
-@dataclass(frozen=True)
-class Analysis:
-    bin_width: float = 0.05         # s, exit-time bins for phi and S
-    smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
-
-
-OBJECTIVES = _observables.OBJECTIVES
-"""The scalars `jaxchute optimise` can minimise: the observables declared with a smooth twin
-(jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
-
-
-@dataclass(frozen=True)
-class Optimise:
-    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
-    objective: str = "segregation_intensity_weighted"   # one of OBJECTIVES
-    estimator: str = "smoothed"     # or "pathwise" (damped forward mode); see jaxchute/estimators.py
-    learning_rate: float = 2.0      # deg, Adam's step size on the angle
-    perturbation_deg: float = 5.0   # deg, std of the smoothed estimator's angle perturbations
-    n_perturbations: int = 2        # antithetic pairs of perturbations per seed and iteration
-    tangent_damping: float = 300.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact); above
-                                    # the ~200-260/s growth rate measured on the study's case
-    max_exit_speed: float = 0.0     # m/s, cap on the mean exit speed (0: no cap)
-    penalty: float = 10.0           # weight of (mean exit speed - cap)^2 above the cap, per (m/s)^2
-
-
-DEFAULT_SPECIES = (
-    Species(name="small", diameter=0.002, mass_fraction=0.3),
-    Species(name="large", diameter=0.003, mass_fraction=0.7),
-)
-
-
-@dataclass(frozen=True)
-class Config:
-    """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
-    material: Material = field(default_factory=Material)
-    wall: Wall = field(default_factory=Wall)
-    species: tuple[Species, ...] = DEFAULT_SPECIES
-    chute: Chute = field(default_factory=Chute)
-    insertion: Insertion = field(default_factory=Insertion)
-    run: Run = field(default_factory=Run)
-    analysis: Analysis = field(default_factory=Analysis)
-    optimise: Optimise = field(default_factory=Optimise)
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,64 +170,131 @@ class Spec:
     unit: str = ""
 
 
-_CONTACT = {
-    "youngs_modulus": Spec(REAL, POSITIVE, "Pa"),
-    "poisson_ratio": Spec(REAL, Range(0, 0.5, lo_inclusive=True)),
-    "restitution": Spec(REAL, Range(0, 1, hi_inclusive=True)),
-    "friction": Spec(REAL, NON_NEGATIVE),
-}
 
-SCHEMA: dict[str, dict[str, Spec]] = {
-    "material": {**_CONTACT, "density": Spec(REAL, POSITIVE, "kg/m^3")},
-    "wall": dict(_CONTACT),
-    "species": {  # an array of tables; every key is required in each entry
-        "name": Spec(STR, NonEmpty()),
-        "diameter": Spec(REAL, POSITIVE, "m"),
-        "mass_fraction": Spec(REAL, Range(0, 1, hi_inclusive=True)),
-    },
-    "chute": {
-        "length": Spec(REAL, POSITIVE, "m"),
-        "radius": Spec(REAL, POSITIVE, "m"),
-        "angle_deg": Spec(REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg"),
-        "insertion_z": Spec(REAL, POSITIVE, "m"),  # and < length: see _CROSS_CHECKS
-    },
-    "insertion": {
-        "n_particles": Spec(INT, Range(lo=1, lo_inclusive=True)),
-        "mass_rate": Spec(REAL, POSITIVE, "kg/s"),
-        "velocity": Spec(VEC3, None, "m/s"),
-        "face_x": Spec(PAIR, Increasing(), "m"),
-        "face_y": Spec(PAIR, Increasing(), "m"),
-        "seed": Spec(INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True)),
-        "replay": Spec(STR),  # "" or an existing file: see config_from_dict
-    },
-    "run": {
-        "dt": Spec(REAL, POSITIVE, "s"),
-        "t_end": Spec(REAL, POSITIVE, "s"),
-        "record_every": Spec(INT, Range(lo=1, lo_inclusive=True), "steps"),
-        "snapshot_every": Spec(INT, NON_NEGATIVE, "steps"),
-        "precision": Spec(STR, OneOf(("float32", "float64"))),
-    },
-    "analysis": {
-        "bin_width": Spec(REAL, POSITIVE, "s"),
-        "smoothing": Spec(REAL, POSITIVE, "s"),
-    },
-    "optimise": {
-        "objective": Spec(STR, OneOf(OBJECTIVES)),
-        "estimator": Spec(STR, OneOf(("smoothed", "pathwise"))),
-        "learning_rate": Spec(REAL, POSITIVE, "deg"),
-        "perturbation_deg": Spec(REAL, POSITIVE, "deg"),
-        "n_perturbations": Spec(INT, Range(lo=1, lo_inclusive=True)),
-        "tangent_damping": Spec(REAL, NON_NEGATIVE, "1/s"),
-        "max_exit_speed": Spec(REAL, NON_NEGATIVE, "m/s"),
-        "penalty": Spec(REAL, NON_NEGATIVE, "(m/s)^-2"),
-    },
-}
+def key(default: Any = dataclasses.MISSING, kind: Kind = REAL, check: Any = None, unit: str = ""):
+    """A config key: a dataclass field whose metadata carries its kind, check and unit (the one
+    declaration of the key; :data:`SCHEMA` is read from these)."""
+    return field(default=default, metadata={"spec": Spec(kind, check, unit)})
+
+
+# --------------------------------------------------------------------------------------------
+# The dataclasses.  Their defaults are the seed study's case (docs/interface.md); each field is
+# one key with its kind, check and unit.
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Contact:
+    """The keys of a contact law shared by [material] and [wall]."""
+    youngs_modulus: float = key(5e6, REAL, POSITIVE, "Pa")
+    poisson_ratio: float = key(0.45, REAL, Range(0, 0.5, lo_inclusive=True))
+    restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))
+    friction: float = key(0.3, REAL, NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class Material(_Contact):
+    """Particle-particle material (paper Table I)."""
+    density: float = key(2500.0, REAL, POSITIVE, "kg/m^3")
+
+
+@dataclass(frozen=True)
+class Wall(_Contact):
+    """Particle-wall properties; in a file, every key left out takes [material]'s value."""
+
+
+@dataclass(frozen=True)
+class Species:
+    """One particle species (every key required in each [[species]])."""
+    name: str = key(kind=STR, check=NonEmpty())
+    diameter: float = key(kind=REAL, check=POSITIVE, unit="m")
+    mass_fraction: float = key(kind=REAL, check=Range(0, 1, hi_inclusive=True))
+
+
+@dataclass(frozen=True)
+class Chute:
+    length: float = key(1.3, REAL, POSITIVE, "m")            # exit at z = length
+    radius: float = key(0.025, REAL, POSITIVE, "m")          # half-pipe radius
+    angle_deg: float = key(30.0, REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg")
+    insertion_z: float = key(0.3, REAL, POSITIVE, "m")       # the insertion face z = insertion_z (< length)
+
+
+@dataclass(frozen=True)
+class Insertion:
+    n_particles: int = key(2000, INT, Range(lo=1, lo_inclusive=True))
+    mass_rate: float = key(0.1, REAL, POSITIVE, "kg/s")
+    velocity: tuple[float, float, float] = key((0.0, 0.0, 0.1), VEC3, None, "m/s")
+    face_x: tuple[float, float] = key((-0.021, 0.021), PAIR, Increasing(), "m")
+    face_y: tuple[float, float] = key((-0.010, 0.030), PAIR, Increasing(), "m")
+    seed: int = key(0, INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True))
+    replay: str = key("", STR)      # a CSV of release times, positions, diameters ("" = none)
+
+
+@dataclass(frozen=True)
+class Run:
+    dt: float = key(1e-5, REAL, POSITIVE, "s")
+    t_end: float = key(4.0, REAL, POSITIVE, "s")             # upper bound; a run ends once all have left
+    record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples
+    snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none)
+    precision: str = key("float32", STR, OneOf(("float32", "float64")))
+
+
+@dataclass(frozen=True)
+class Analysis:
+    bin_width: float = key(0.05, REAL, POSITIVE, "s")        # exit-time bins for phi and S
+    smoothing: float = key(0.01, REAL, POSITIVE, "s")        # soft bins of the differentiable S
+    large_species: str = key("", STR)  # the species counted "large" in phi, S, S_w ("": the last listed)
+
+
+OBJECTIVES = _observables.OBJECTIVES
+"""The scalars `jaxchute optimise` can minimise: the observables declared with a smooth twin
+(jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
+
+
+@dataclass(frozen=True)
+class Optimise:
+    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
+    objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES))
+    estimator: str = key("smoothed", STR, OneOf(("smoothed", "pathwise")))  # jaxchute/estimators.py
+    learning_rate: float = key(2.0, REAL, POSITIVE, "deg")       # Adam's step size on the angle
+    perturbation_deg: float = key(5.0, REAL, POSITIVE, "deg")    # std of the smoothed estimator's perturbations
+    n_perturbations: int = key(2, INT, Range(lo=1, lo_inclusive=True))  # antithetic pairs per seed and iteration
+    # decay rate of the pathwise estimator's tangents (0: exact); above the ~200-260/s growth
+    # rate measured on the study's case
+    tangent_damping: float = key(300.0, REAL, NON_NEGATIVE, "1/s")
+    max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
+    penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")   # weight of (speed - cap)^2 above the cap
+
+
+DEFAULT_SPECIES = (
+    Species(name="small", diameter=0.002, mass_fraction=0.3),
+    Species(name="large", diameter=0.003, mass_fraction=0.7),
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
+    material: Material = field(default_factory=Material)
+    wall: Wall = field(default_factory=Wall)
+    species: tuple[Species, ...] = DEFAULT_SPECIES
+    chute: Chute = field(default_factory=Chute)
+    insertion: Insertion = field(default_factory=Insertion)
+    run: Run = field(default_factory=Run)
+    analysis: Analysis = field(default_factory=Analysis)
+    optimise: Optimise = field(default_factory=Optimise)
+
 
 _CLASSES = {
     "material": Material, "wall": Wall, "species": Species, "chute": Chute,
     "insertion": Insertion, "run": Run, "analysis": Analysis,
     "optimise": Optimise,
 }
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    section: {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)}
+    for section, cls in _CLASSES.items()
+}
+"""section -> key -> Spec (kind, check, unit), read from the dataclasses' fields."""
 SECTIONS = tuple(SCHEMA)
 
 
@@ -608,7 +573,23 @@ def _check_snapshot_every(cfg: Config) -> None:
                           f"(snapshots are taken at series samples)")
 
 
-_CROSS_CHECKS = (_check_mass_fractions, _check_chute_width, _check_time_step,
+def large_species_index(cfg: Config) -> int:
+    """The index of the species counted as "large" for phi, S and S_w: analysis.large_species,
+    or the last species listed where it is ""."""
+    name = cfg.analysis.large_species
+    names = [s.name for s in cfg.species]
+    return names.index(name) if name else len(names) - 1
+
+
+def _check_large_species(cfg: Config) -> None:
+    name, names = cfg.analysis.large_species, [s.name for s in cfg.species]
+    if name and name not in names:
+        raise ConfigError(f"analysis.large_species = {_show(name)} is not a species; allowed: \"\" "
+                          f"(the last species listed, {names[-1]!r}) or one of "
+                          + ", ".join(repr(n) for n in names))
+
+
+_CROSS_CHECKS = (_check_large_species, _check_mass_fractions, _check_chute_width, _check_time_step,
                  _check_insertion_z, _check_face, _check_stream, _check_snapshot_every)
 
 

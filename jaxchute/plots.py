@@ -60,6 +60,7 @@ class Case:
     chute_length: float = math.nan   # m
     chute_radius: float = math.nan   # m
     phi_bar: float = math.nan        # inserted large volume fraction
+    large: int = -1                  # index of the "large" species (analysis.large_species)
 
     @property
     def angle(self) -> float:
@@ -111,15 +112,26 @@ def _case(run, source: str) -> Case:
     edges = np.asarray(run.bins.edges, dtype=float)
     if not bin_width > 0:
         bin_width = float(np.median(np.diff(edges))) if edges.size >= 2 else 0.05
+    large = _large_index(run)
     phi_bar = _float(run.extra_attrs.get("phi_bar"), math.nan)
     if not math.isfinite(phi_bar) and species:
         try:  # one density for every species: the volume fraction is the mass fraction
-            phi_bar = float(species[-1]["mass_fraction"])
-        except (KeyError, TypeError, ValueError):
+            phi_bar = float(species[large]["mass_fraction"])
+        except (KeyError, TypeError, ValueError, IndexError):
             pass
     return Case(run=run, source=source, species_names=names, diameters=diameters,
                 bin_width=bin_width, chute_length=_float(chute.get("length"), math.nan),
-                chute_radius=_float(chute.get("radius"), math.nan), phi_bar=phi_bar)
+                chute_radius=_float(chute.get("radius"), math.nan), phi_bar=phi_bar, large=large)
+
+
+def _large_index(run) -> int:
+    """The run's "large" species (analysis.large_species; default the last)."""
+    from jaxchute.results import case_species
+
+    try:
+        return case_species(getattr(run, "config_toml", ""))[1]
+    except ValueError:
+        return -1
 
 
 def _float(x, default: float) -> float:
@@ -434,7 +446,7 @@ def _fig_phi(a, cs, out_dir, written):
         bw = cs[0].bin_width
         n_bins = int(math.floor((t_end - t0) / bw)) + 1
         phis, counts = [], []
-        large = len(cs[0].diameters) - 1
+        large = cs[0].large % len(cs[0].diameters)
         for c in cs:
             d = np.asarray(cs[0].diameters)[c.run.exit_species]
             b = exit_bins(c.run.exit_time, sphere_volume(d), c.run.exit_species == large, bw, t0=t0)

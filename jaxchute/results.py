@@ -2,7 +2,8 @@
 
 Layout: root attrs ``command``, ``jaxchute_version``, ``created`` (ISO time); one group
 ``/runs/NNNN`` per case with the attrs, datasets, ``series/<key>`` and ``segregation/...`` of
-the interface table (plus ``segregation/volume``, the exited volume per bin, m^3). Floating
+the interface table (plus ``segregation/volume``, the exited volume per bin, m^3, and
+``exit_diameter``, m, per exit; a file without it reads it from the config's species). Floating
 data is stored as float64, species as int32, counts as int64.
 
 Host-side (h5py + numpy, no jax). Writes are atomic: the file is built under a temporary name
@@ -45,7 +46,35 @@ CORE_ATTRS = {
 #: them, read back as NaN when absent
 OPTIONAL_ATTRS = {o.name: float for o in stored() if not o.required}
 
-EXIT_DATASETS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
+EXIT_DATASETS = ("exit_time", "exit_species", "exit_diameter", "exit_velocity", "exit_release_time")
+
+
+def case_species(config_toml: str) -> tuple[np.ndarray, int]:
+    """(diameter (S,) m per species, index of the "large" species) of a run's config text: its
+    [[species]] (default: the paper case's) and analysis.large_species ("" or absent: the last).
+    Reads older files too (it needs only these two keys)."""
+    from .config import DEFAULT_SPECIES, ConfigError, tomllib
+
+    try:
+        d = tomllib.loads(config_toml or "")
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"the run's config_toml is not valid TOML: {e}") from None
+    species = d.get("species") or [{"name": s.name, "diameter": s.diameter} for s in DEFAULT_SPECIES]
+    names = [str(s.get("name", "")) for s in species]
+    large = str(d.get("analysis", {}).get("large_species", "") or "")
+    if large and large not in names:
+        raise ConfigError(f"analysis.large_species = {large!r} is not one of the run's species {names}")
+    return (np.array([float(s["diameter"]) for s in species], np.float64),
+            names.index(large) if large else len(names) - 1)
+
+
+def _diameters_of(config_toml: str, exit_species: np.ndarray, where: str) -> np.ndarray:
+    """exit_diameter (m) from the species of the run's config (for results without it)."""
+    diameters, _ = case_species(config_toml)
+    if exit_species.size and not (0 <= exit_species.min() and exit_species.max() < diameters.size):
+        raise ValueError(f"{where}: exit_species reaches species {int(exit_species.max())}, the config "
+                         f"has {diameters.size}")
+    return diameters[exit_species.astype(np.int64)]
 
 
 @dataclass
@@ -75,6 +104,17 @@ class _Case:
     attrs: dict = field(default_factory=dict)
     snapshots: dict = field(default_factory=dict)
     name: str = ""
+    exit_diameter: np.ndarray | None = None  # (n,) m; None: taken from the config's species
+
+    def __post_init__(self):
+        if self.exit_diameter is None:
+            self.exit_diameter = _diameters_of(self.config_toml, np.asarray(self.exit_species),
+                                               f"run {self.name or self.seed}")
+
+    @property
+    def exit_is_large(self) -> np.ndarray:
+        """(n,) bool: the exit is of the species analysis.large_species (default the last)."""
+        return np.asarray(self.exit_species) == case_species(self.config_toml)[1]
 
     @property
     def message(self) -> str:
@@ -247,7 +287,11 @@ def _prepare_run(r, i: int) -> dict:
     sp = sp.astype(np.int32)
     vel = np.asarray(_get(r, "exit_velocity"), dtype=np.float64).reshape(-1, 3)
     rel = np.asarray(_get(r, "exit_release_time"), dtype=np.float64).reshape(-1)
-    for name, a in (("exit_species", sp), ("exit_velocity", vel), ("exit_release_time", rel)):
+    diameter = _get(r, "exit_diameter", None)
+    diameter = (_diameters_of(attrs["config_toml"], sp, f"run {i}") if diameter is None
+                else np.asarray(diameter, dtype=np.float64).reshape(-1))
+    for name, a in (("exit_species", sp), ("exit_diameter", diameter), ("exit_velocity", vel),
+                    ("exit_release_time", rel)):
         if a.shape[0] != n:
             raise ValueError(f"run {i}: {name} has {a.shape[0]} rows, exit_time has {n}")
 
@@ -271,8 +315,8 @@ def _prepare_run(r, i: int) -> dict:
     snaps = _get(r, "snapshots", None) or {}
     return {
         "attrs": attrs,
-        "data": {"exit_time": t, "exit_species": sp, "exit_velocity": vel,
-                 "exit_release_time": rel},
+        "data": {"exit_time": t, "exit_species": sp, "exit_diameter": diameter,
+                 "exit_velocity": vel, "exit_release_time": rel},
         "series": series,
         "segregation": seg,
         "snapshots": snaps,
@@ -375,6 +419,7 @@ def _read_run(name: str, g) -> Results:
         **core,
         exit_time=ds("exit_time", np.float64, (0,)),
         exit_species=ds("exit_species", np.int32, (0,)),
+        exit_diameter=np.asarray(g["exit_diameter"][()], np.float64) if "exit_diameter" in g else None,
         exit_velocity=ds("exit_velocity", np.float64, (0, 3)),
         exit_release_time=ds("exit_release_time", np.float64, (0,)),
         series=series,

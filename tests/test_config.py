@@ -391,3 +391,30 @@ def test_file_errors(tmp_path):
     wrong = tmp_path / "wrong.toml"
     wrong.write_text("run = 5\n")
     _raises(["run = 5", "wrong type", "table [run]"], load_config, wrong)
+
+
+def test_schema_is_read_from_the_dataclasses():
+    """Each key is declared once, as a field: SCHEMA holds exactly the fields and their metadata."""
+    import dataclasses as dc
+
+    from jaxchute.config import Analysis, Material, Wall
+
+    assert list(SCHEMA["material"]) == [f.name for f in dc.fields(Material)]
+    assert list(SCHEMA["wall"]) == [f.name for f in dc.fields(Wall)]
+    assert SCHEMA["analysis"]["bin_width"] is dc.fields(Analysis)[0].metadata["spec"]
+    assert SCHEMA["run"]["dt"].unit == "s" and SCHEMA["chute"]["angle_deg"].unit == "deg"
+    for section, keys in SCHEMA.items():
+        assert keys, section
+
+
+def test_large_species_defaults_to_the_last_and_must_name_a_species():
+    from jaxchute.config import large_species_index, load_config
+
+    cfg = config_from_dict({})
+    assert cfg.analysis.large_species == "" and large_species_index(cfg) == 1
+    small_is_large = config_from_dict({"analysis": {"large_species": "small"}})
+    assert large_species_index(small_is_large) == 0
+    with pytest.raises(ConfigError) as e:
+        load_config(None, ["analysis.large_species=huge"])
+    msg = str(e.value)
+    assert "analysis.large_species" in msg and '"huge"' in msg and "'small'" in msg and "\n" not in msg

@@ -68,6 +68,9 @@ def assert_same(rec, res):
             assert a == b, k
             assert type(a) is R.CORE_ATTRS[k], k
     for k in R.EXIT_DATASETS:
+        if k == "exit_diameter" and not hasattr(res, k):  # a writer without it: from the species
+            np.testing.assert_array_equal(rec.exit_diameter, np.where(res.exit_species == 1, 0.003, 0.002))
+            continue
         np.testing.assert_array_equal(getattr(rec, k), np.asarray(getattr(res, k)), err_msg=k)
     assert rec.exit_time.dtype == np.float64
     assert rec.exit_species.dtype == np.int32
@@ -241,3 +244,28 @@ def test_bins_from_observables_round_trip(tmp_path):
     np.testing.assert_array_equal(rec.bins.count, [2, 0, 0, 2])
     assert np.isnan(rec.bins.phi_large[1:3]).all()
     np.testing.assert_array_equal(rec.bins.edges, bins.edges)
+
+
+def test_exit_diameter_written_and_computed_for_older_files(tmp_path):
+    res = fake_results(n=20)
+    res.exit_diameter = np.linspace(0.001, 0.004, 20)        # as the engine will give it
+    path = write_results(tmp_path / "d.h5", [res], command="t")
+    (rec,) = load_results(path).runs
+    np.testing.assert_array_equal(rec.exit_diameter, res.exit_diameter)
+    with h5py.File(path, "a") as f:                          # an older file: no exit_diameter
+        del f["runs/0000/exit_diameter"]
+        f["runs/0000"].attrs["config_toml"] = (
+            '[[species]]\nname = "a"\ndiameter = 0.001\nmass_fraction = 0.5\n'
+            '[[species]]\nname = "b"\ndiameter = 0.004\nmass_fraction = 0.5\n'
+            '[analysis]\nlarge_species = "a"\n')
+    (old,) = load_results(path).runs
+    np.testing.assert_array_equal(old.exit_diameter, np.where(res.exit_species == 1, 0.004, 0.001))
+    np.testing.assert_array_equal(old.exit_is_large, res.exit_species == 0)  # "a" named large
+
+
+def test_results_fields_follow_the_declared_observables():
+    from jaxchute.observables import stored
+
+    names = {o.name for o in stored()}
+    assert names <= set(R.Results.__dataclass_fields__)
+    assert {k for k in R.CORE_ATTRS if k.startswith("segregation")} | set(R.OPTIONAL_ATTRS) == names
