@@ -41,7 +41,7 @@ __all__ = [
     "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
     "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
     "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of", "key",
-    "large_species_index",
+    "large_species_index", "MAX_STEPS", "memory_estimate", "check_memory", "machine_memory",
 ]
 
 DT_FRACTION = 0.2
@@ -49,6 +49,9 @@ DT_FRACTION = 0.2
 
 MASS_FRACTION_TOLERANCE = 1e-6
 """How far the species' mass fractions may sum away from 1."""
+
+MAX_STEPS = 2**31
+"""Steps of a run must stay below this: the engine's step counter is an int32."""
 
 
 class ConfigError(ValueError):
@@ -233,8 +236,8 @@ class Insertion:
 class Run:
     dt: float = key(1e-5, REAL, POSITIVE, "s")
     t_end: float = key(4.0, REAL, POSITIVE, "s")             # upper bound; a run ends once all have left
-    record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples
-    snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none)
+    record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples (< 2^31)
+    snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none; < 2^31)
     precision: str = key("float32", STR, OneOf(("float32", "float64")))
 
 
@@ -565,6 +568,32 @@ def _check_stream(cfg: Config) -> None:
             f"allowed: at most {MAX_STREAM_SOLID_FRACTION}")
 
 
+def n_steps_bound(cfg: Config) -> float:
+    """The most steps a run takes, run.t_end / run.dt (a float: inf where it overflows)."""
+    return cfg.run.t_end / cfg.run.dt
+
+
+def _check_step_count(cfg: Config) -> None:
+    for name in ("record_every", "snapshot_every"):
+        every = getattr(cfg.run, name)
+        if every >= MAX_STEPS:
+            raise ConfigError(f"run.{name} = {every} steps overflows the step counter (an int32); "
+                              f"allowed: run.{name} < 2^31 = {MAX_STEPS}")
+    n = n_steps_bound(cfg)
+    if not n < MAX_STEPS:
+        raise ConfigError(f"run.t_end = {_num(cfg.run.t_end)} s is {n:.4g} steps of run.dt = {_num(cfg.run.dt)} s; "
+                          f"allowed: fewer than 2^31 = {MAX_STEPS} steps (run.t_end < "
+                          f"{MAX_STEPS * cfg.run.dt:.6g} s at this dt; the step counter is an int32)")
+
+
+def _check_sideways(cfg: Config) -> None:
+    v = cfg.insertion.velocity
+    if not cfg.insertion.replay and (v[0] != 0 or v[1] != 0):
+        raise ConfigError(f"insertion.velocity = {_show(list(v))} m/s has a sideways component; allowed: "
+                          f"[0, 0, vz] with vz > 0 (the stream behind the face would drift off it; "
+                          f"a replay file may carry one, its positions are given on the face)")
+
+
 def _check_snapshot_every(cfg: Config) -> None:
     every, record = cfg.run.snapshot_every, cfg.run.record_every
     if every and every % record:
@@ -590,7 +619,107 @@ def _check_large_species(cfg: Config) -> None:
 
 
 _CROSS_CHECKS = (_check_large_species, _check_mass_fractions, _check_chute_width, _check_time_step,
-                 _check_insertion_z, _check_face, _check_stream, _check_snapshot_every)
+                 _check_step_count, _check_insertion_z, _check_face, _check_sideways, _check_stream,
+                 _check_snapshot_every)
+
+
+# --------------------------------------------------------------------------------------------
+# The memory a case needs, from the config alone (checked by the CLI before a run starts).
+# --------------------------------------------------------------------------------------------
+
+PARTICLE_WORDS = 96
+"""Words (4 bytes in float32, 8 in float64) per particle: the state (position, velocity, spin,
+force, torque, wall history, exit time and velocity: 27), the fixed data (radius, mass, inertia,
+species, release, parking: 10), the list's reference positions (3), twice over for the step's
+new state, and room for the temporaries of a step."""
+PAIRS_PER_PARTICLE_BOUND = 16
+"""Neighbour-list pairs per particle the estimate allows for (the engine starts at 4 and grows
+the lists; 29 partners is the most crowded particle of the study, the mean is 3)."""
+PAIR_WORDS = 8
+"""Words per pair: its two indices, the tangential history (3) and the pair force (3)."""
+CELL_SOLID_FRACTION = 0.35
+"""Packing of the smallest spheres a cell row is sized for (as neighbors.row_capacity_estimate)."""
+BIN_BYTES = 64
+"""Bytes per exit-time bin on the host: edges, counts, volumes, large volumes, phi (float64),
+and the noise floor's permuted copies of them."""
+SNAPSHOT_WORDS = 14
+"""Float64 values per particle in a snapshot (position, velocity, spin, radius, species, id)."""
+
+
+def memory_estimate(cfg: Config) -> dict[str, float]:
+    """Bytes one case needs, by part, from the config alone:
+
+    particles   N * PARTICLE_WORDS * w                               (w = 4 or 8 bytes)
+    pairs       N * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * w
+    cells       rows * room * 8, rows = ceil(H / c) * ceil(Z / c) rows of cells of side
+                c = 2 r_max + r_min (the list cutoff) over the height H = R + 2c + max(face_y, 0)
+                + 0.03 m and the length Z = L + |insertion column| + 4c, room = ceil(0.35 * 3 c^3
+                / (4/3 pi r_min^3)) + 2 particles per row, an int32 index and its sort key each
+    bins        (t_end / bin_width + 1) * BIN_BYTES                  (host, float64)
+    snapshots   (t_end / dt / snapshot_every) * N * SNAPSHOT_WORDS * 8   (kept until written)
+
+    An estimate (the lists grow on overflow, compiled programs need more): it tells a case that
+    cannot fit from one that may; the keys of each part are in :data:`MEMORY_KEYS`.
+    """
+    n = cfg.insertion.n_particles
+    word = 8 if cfg.run.precision == "float64" else 4
+    r = [s.diameter / 2 for s in cfg.species]
+    cutoff = 2 * max(r) + min(r)
+    ins, chute = cfg.insertion, cfg.chute
+    # mean particle mass (kg) of the mix: 1 / sum_i (mass fraction_i / particle mass_i)
+    mean_mass = 1.0 / math.fsum(s.mass_fraction / (cfg.material.density * math.pi / 6 * s.diameter**3)
+                                for s in cfg.species)
+    column = ins.velocity[2] * n * mean_mass / ins.mass_rate if ins.velocity[2] > 0 else 0.0
+    height = chute.radius + 2 * cutoff + max(ins.face_y[1], 0.0) + 0.03
+    length = chute.length + max(column - chute.insertion_z, 0.0) + 4 * cutoff
+    rows = math.ceil(height / cutoff) * math.ceil(length / cutoff)
+    room = math.ceil(CELL_SOLID_FRACTION * 3 * cutoff**3 / (4 / 3 * math.pi * min(r) ** 3)) + 2
+    steps = n_steps_bound(cfg)
+    snapshots = steps / cfg.run.snapshot_every if cfg.run.snapshot_every else 0.0
+    return {
+        "particles": float(n * PARTICLE_WORDS * word),
+        "pairs": float(n * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * word),
+        "cells": float(rows * room * 8),
+        "bins": (cfg.run.t_end / cfg.analysis.bin_width + 1) * BIN_BYTES,
+        "snapshots": snapshots * n * SNAPSHOT_WORDS * 8,
+    }
+
+
+MEMORY_KEYS = {"particles": ("insertion.n_particles",), "pairs": ("insertion.n_particles",),
+               "cells": ("chute.length", "insertion.n_particles"),
+               "bins": ("analysis.bin_width", "run.t_end"),
+               "snapshots": ("run.snapshot_every", "insertion.n_particles")}
+"""The keys that set each part of :func:`memory_estimate`."""
+
+
+def machine_memory() -> int | None:
+    """Physical memory of this machine in bytes (os.sysconf), None where unknown."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.3g} GiB"
+
+
+def check_memory(cfg: Config, available: int | None = None) -> None:
+    """Refuse (ConfigError, one line) a case whose :func:`memory_estimate` exceeds `available`
+    bytes (default: this machine's physical memory; nothing is checked where it is unknown)."""
+    available = machine_memory() if available is None else available
+    parts = memory_estimate(cfg)
+    total = math.fsum(parts.values())
+    if available is None or total <= available:
+        return
+    part = max(parts, key=parts.get)
+    values = {"insertion.n_particles": cfg.insertion.n_particles, "chute.length": cfg.chute.length,
+              "analysis.bin_width": cfg.analysis.bin_width, "run.t_end": cfg.run.t_end,
+              "run.snapshot_every": cfg.run.snapshot_every}
+    named = ", ".join(f"{k} = {_num(values[k])}" for k in MEMORY_KEYS[part])
+    raise ConfigError(f"{named}: the case needs about {_gib(total)} of memory ({part}: {_gib(parts[part])}) "
+                      f"and this machine has {_gib(available)}; allowed: a case that fits (fewer "
+                      f"particles, a shorter chute, wider analysis.bin_width, rarer run.snapshot_every)")
 
 
 # --------------------------------------------------------------------------------------------

@@ -104,27 +104,80 @@ def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
     return centres
 
 
+REPLAY_COLUMNS = ("t_release_s", "diameter_m", "x_m", "y_m")
+
+
+def _replay_error(path, where: str, problem: str, allowed: str) -> ConfigError:
+    return ConfigError(f"insertion.replay = {str(path)!r}, {where}: {problem}; allowed: {allowed}")
+
+
+def read_replay(config, path=None) -> dict[str, np.ndarray]:
+    """The columns t_release_s (s), diameter_m, x_m, y_m (m) of a replay CSV, checked: every cell
+    a finite number, release times >= 0, each diameter one species', each centre (x, y) on the
+    insertion face. A bad file raises ConfigError naming the file, the row (1 = the header) and
+    the column. numpy only, so the CLI checks it before jax loads."""
+    path = Path(config.insertion.replay if path is None else path)
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            body = list(reader)
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise _replay_error(path, "cannot read it", reason, "a readable UTF-8 CSV text file") from None
+    header = [h.strip() for h in header or ()]
+    missing = [c for c in REPLAY_COLUMNS if c not in header]
+    if missing:
+        raise _replay_error(path, "row 1 (header)", f"no column {', '.join(missing)}",
+                            f"a header with the columns {', '.join(REPLAY_COLUMNS)}")
+    rows = [(k, r) for k, r in enumerate(body, start=2) if any(c.strip() for c in r)]
+    if not rows:
+        raise _replay_error(path, "after the header", "no particle", "one row per particle")
+    columns = {c: header.index(c) for c in REPLAY_COLUMNS}
+    data = {c: np.empty(len(rows)) for c in REPLAY_COLUMNS}
+    for n, (k, row) in enumerate(rows):
+        if len(row) < len(header):
+            raise _replay_error(path, f"row {k}", f"{len(row)} cells, the header has {len(header)}",
+                                "a cell in every column")
+        for c, j in columns.items():
+            try:
+                value = float(row[j])
+            except ValueError:
+                raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not a number",
+                                    "finite numbers") from None
+            if not np.isfinite(value):
+                raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not finite",
+                                    "finite numbers")
+            data[c][n] = value
+    rownum = [k for k, _ in rows]
+    ins, diameters = config.insertion, np.array([s.diameter for s in config.species])
+
+    def refuse_where(bad, column, problem, allowed):
+        if np.any(bad):
+            n = int(np.flatnonzero(bad)[0])
+            raise _replay_error(path, f"row {rownum[n]}, column {column}",
+                                f"{data[column][n]!r} {problem}", allowed)
+
+    refuse_where(data["t_release_s"] < 0, "t_release_s", "is negative", "release times >= 0 s")
+    nearest = np.min(np.abs(data["diameter_m"][:, None] - diameters[None, :]), axis=1)
+    refuse_where(nearest > 1e-3 * np.abs(data["diameter_m"]), "diameter_m", "m matches no species",
+                 "the species' diameters " + ", ".join(f"{float(d):g}" for d in diameters) + " m")
+    for column, (lo, hi), key in (("x_m", ins.face_x, "face_x"), ("y_m", ins.face_y, "face_y")):
+        refuse_where((data[column] < lo) | (data[column] > hi), column, "m lies off the insertion face",
+                     f"insertion.{key} = [{lo:g}, {hi:g}] m")
+    return data
+
+
 def replay_inflow(config, path):
     """The inflow of a CSV with columns t_release_s, diameter_m, x_m, y_m (as in LIGGGHTS's
-    insert_*.csv of ../shared/reference): each particle appears at (x, y, insertion_z) at its release
-    time with `insertion.velocity`. Species are matched by diameter."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"insertion.replay = {str(path)!r}: no such file")
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    need = {"t_release_s", "diameter_m", "x_m", "y_m"}
-    if not rows or not need <= set(rows[0]):
-        raise ConfigError(f"insertion.replay = {str(path)!r}: needs the columns {sorted(need)}")
-    t = np.array([float(r["t_release_s"]) for r in rows])
-    d = np.array([float(r["diameter_m"]) for r in rows])
-    xy = np.array([[float(r["x_m"]), float(r["y_m"])] for r in rows])
+    insert_*.csv of ../shared/reference; checked by `read_replay`): each particle appears at
+    (x, y, insertion_z) at its release time with `insertion.velocity`. Species are matched by
+    diameter."""
+    data = read_replay(config, path)
+    t, d = data["t_release_s"], data["diameter_m"]
+    xy = np.column_stack([data["x_m"], data["y_m"]])
     diameters = np.array([s.diameter for s in config.species])
     species = np.argmin(np.abs(d[:, None] - diameters[None, :]), axis=1)
-    off = np.abs(diameters[species] - d) > 1e-3 * d
-    if np.any(off):
-        raise ConfigError(f"insertion.replay = {str(path)!r}: diameter {d[off][0]} m matches no species "
-                          f"(species diameters {list(diameters)})")
     order = np.argsort(t, kind="stable")
     position = np.column_stack([xy, np.full(len(t), config.chute.insertion_z)])[order]
     velocity = np.broadcast_to(np.asarray(config.insertion.velocity, float), position.shape).copy()

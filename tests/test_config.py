@@ -118,10 +118,11 @@ def test_wall_keys_default_to_material():
 @pytest.mark.parametrize("cfg", [
     Config(),
     load_config(SMALL),
-    load_config(overrides=["run.precision=float64", "insertion.velocity=[0.01, -0.02, 0.2]",
+    load_config(overrides=["run.precision=float64", "insertion.velocity=[0, 0, 0.2]",
                            "species.0.diameter=0.0011", "species.0.name=\"tiny \\\"one\\\"\"",
                            "wall.youngs_modulus=7e6", "material.friction=0", "run.dt=3e-6",
-                           "chute.angle_deg=12.345678901234567", "insertion.seed=4294967295"]),
+                           "chute.angle_deg=12.345678901234567", "insertion.seed=4294967295",
+                           "analysis.large_species=large"]),
     config_from_dict({"species": [{"name": "only", "diameter": 0.002, "mass_fraction": 1.0}]}),
     config_from_dict({"species": [{"name": n, "diameter": d, "mass_fraction": f} for n, d, f in
                                   [("a", 0.001, 0.1), ("b", 0.002, 0.2), ("c", 0.004, 0.7)]]}),
@@ -418,3 +419,22 @@ def test_large_species_defaults_to_the_last_and_must_name_a_species():
         load_config(None, ["analysis.large_species=huge"])
     msg = str(e.value)
     assert "analysis.large_species" in msg and '"huge"' in msg and "'small'" in msg and "\n" not in msg
+
+
+def test_step_counter_and_sideways_velocity_and_memory_are_refused():
+    from jaxchute.config import MAX_STEPS, check_memory, load_config
+
+    _raises(["run.t_end", "30000.0", "3e+09 steps", "2^31"], load_config, SMALL,
+            overrides=["run.t_end=30000"])
+    load_config(SMALL, overrides=["run.t_end=20000"])                 # 2e9 steps: allowed
+    _raises(["run.record_every", str(MAX_STEPS), "run.record_every < 2^31"], load_config,
+            overrides=[f"run.record_every={MAX_STEPS}"])
+    _raises(["insertion.velocity", "0.01", "sideways", "[0, 0, vz]"], load_config,
+            overrides=["insertion.velocity=[0.01, 0, 0.1]"])
+    cfg = load_config()
+    check_memory(cfg, available=2**30)                                # the paper case: a few MB
+    for override, parts in [("chute.length=1e6", ["chute.length = 1000000.0", "cells"]),
+                            ("insertion.n_particles=1000000000", ["insertion.n_particles = 1000000000"]),
+                            ("analysis.bin_width=1e-12", ["analysis.bin_width = 1e-12", "bins"])]:
+        _raises([*parts, "GiB of memory", "this machine has 1 GiB", "allowed:"], check_memory,
+                load_config(overrides=[override]), available=2**30)
