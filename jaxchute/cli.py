@@ -7,9 +7,16 @@
     jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
 
-A bad config (or a bad argument value) is one line ``jaxchute: error: ...`` on stderr and exit
-status 2, before anything heavy is imported: jax is imported only once a command has a valid
-config and is about to simulate.
+A bad config (or a bad argument value, output path, replay file, or a case too big for this
+machine's memory) is one line ``jaxchute: error: ...`` on stderr and exit status 2, before
+anything heavy is imported: jax is imported only once a command has a valid config and is about
+to simulate.
+
+Exit status: 0 completed; 1 `validate` found a failing check; 2 bad input (nothing simulated,
+nothing written); 3 a numerical fault in a run (the results file is written, the faulty run
+marked completed = false with the fault in its message); 130 interrupted (Ctrl-C: no traceback,
+an earlier results file of that name intact). An existing results file is never replaced
+unless --overwrite is given (run, sweep, optimise).
 """
 
 from __future__ import annotations
@@ -20,13 +27,15 @@ import math
 import os
 import shlex
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Sequence
 
-from jaxchute.config import ConfigError, load_config, replace
+from jaxchute.config import ConfigError, check_memory, load_config, replace
 
 PROG = "jaxchute"
+EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED = 0, 2, 3, 130
 
 
 class UsageError(Exception):
@@ -39,13 +48,16 @@ class UsageError(Exception):
 
 def _list_of(convert, what: str):
     def parse(text: str):
-        try:
-            values = [convert(x) for x in text.split(",") if x.strip()]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}")
-        if not values:
+        items = [x.strip() for x in text.split(",")]
+        if not any(items):
             raise argparse.ArgumentTypeError(f"{text!r}: expected at least one of {what}")
-        return values
+        if not all(items):
+            raise argparse.ArgumentTypeError(f"{text!r} has an empty entry; allowed: a comma-separated "
+                                             f"list of {what}")
+        try:
+            return [convert(x) for x in items]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}") from None
     return parse
 
 
@@ -74,6 +86,16 @@ def _positive_int(text: str) -> int:
 # The parser.
 # --------------------------------------------------------------------------------------------
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line ``jaxchute: error: ...`` (exit 2), no usage block."""
+
+    def error(self, message):
+        hint = f"; see {self.prog} --help"
+        self.exit(EXIT_BAD_INPUT, f"{PROG}: error: {' '.join(message.split())}{hint}\n")
+
+
+_OVERWRITE_HELP = "replace FILE.h5 if it exists (without it an existing file is refused: exit 2)"
+
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("config", nargs="?", metavar="CONFIG",
                    help="a TOML case (default: the packaged paper case, configs/paper.toml)")
@@ -83,8 +105,9 @@ def _add_config(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog=PROG, description="Differentiable DEM of granular flow down a half-pipe chute.")
+    parser = _Parser(
+        prog=PROG, epilog="exit status: 0 completed, 1 validate found a failing check, 2 bad input (nothing "
+                          "run), 3 a numerical fault (results written, run marked incomplete), 130 interrupted", description="Differentiable DEM of granular flow down a half-pipe chute.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("run", help="simulate one case", description="Simulate one case.")
@@ -93,6 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
     p.add_argument("--out", default="jaxchute_run.h5", metavar="FILE.h5",
                    help="results file (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("sweep", help="simulate a grid of angles and seeds",
@@ -104,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="insertion seeds (default insertion.seed)")
     p.add_argument("--out", default="jaxchute_sweep.h5", metavar="FILE.h5",
                    help="results file (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.add_argument("--figures", default=None, metavar="DIR",
                    help="also draw the figures of `jaxchute plot` into DIR")
     p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
@@ -131,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds averaged in the objective (default insertion.seed)")
     p.add_argument("--out", default="jaxchute_optimise.h5", metavar="FILE.h5",
                    help="results file (default %(default)s)")
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_optimise)
 
     p = sub.add_parser("plot", help="the paper's figures from results files",
@@ -181,12 +207,86 @@ def _case_overrides(args) -> list[str]:
     return overrides
 
 
-def _check_out_file(path: str) -> None:
+# --------------------------------------------------------------------------------------------
+# Checks before anything runs: output paths, the case's memory, a replay file.
+# --------------------------------------------------------------------------------------------
+
+def _existing_ancestor(flag: str, path: str) -> Path:
+    """The nearest existing directory above `path`; refused where that is a file."""
+    here = Path(os.path.abspath(path)).parent
+    while not here.exists():
+        here = here.parent
+    if not here.is_dir():
+        raise UsageError(f"{flag} {path} lies under the file {here}; allowed: a path in a directory")
+    return here
+
+
+def _probe_writable(flag: str, path: str, directory: Path) -> None:
+    """Create and remove a file in `directory`: the honest test that a result can be written
+    there (os.access says yes to root in /proc or on a read-only mount)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxchute-probe.", dir=directory)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        reason = e.strerror or type(e).__name__
+        raise UsageError(f"{flag} {path}: cannot write in {directory} ({reason}); allowed: a path in "
+                         f"a writable directory") from None
+
+
+def _check_out_file(path: str, overwrite: bool = False, flag: str = "--out") -> None:
+    """A results file can be written at `path`: not a directory, in an existing writable
+    directory, not under a file, and not an existing file unless `overwrite`."""
+    if not path.strip():
+        raise UsageError(f"{flag} {path!r} is empty; allowed: a file name such as run.h5")
     if os.path.isdir(path):
-        raise UsageError(f"--out {path} is a directory; allowed: a file name such as run.h5")
+        raise UsageError(f"{flag} {path} is a directory; allowed: a file name such as run.h5")
     parent = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(parent):
-        raise UsageError(f"--out {path}: the directory {parent} does not exist")
+    ancestor = _existing_ancestor(flag, path)
+    if str(ancestor) != parent:
+        raise UsageError(f"{flag} {path}: the directory {parent} does not exist; allowed: a file in an "
+                         f"existing directory")
+    if os.path.lexists(path):
+        if not os.path.isfile(path):
+            raise UsageError(f"{flag} {path} exists and is not a regular file; allowed: a new file name")
+        if not overwrite:
+            raise UsageError(f"{flag} {path} exists; allowed: a new file name, or --overwrite to "
+                             f"replace it")
+    _probe_writable(flag, path, ancestor)
+
+
+def _check_out_dir(flag: str, path: str) -> None:
+    """A directory that exists or can be created at `path`, writable."""
+    if not path.strip():
+        raise UsageError(f"{flag} {path!r} is empty; allowed: a directory (created if missing)")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise UsageError(f"{flag} {path} is a file; allowed: a directory (created if missing)")
+    _probe_writable(flag, path, Path(path) if os.path.isdir(path) else _existing_ancestor(flag, path))
+
+
+def _check_case(cfg, optimise: bool = False) -> None:
+    """What the config alone cannot say: the case fits in memory, its replay file is sound."""
+    check_memory(cfg, optimise=optimise)
+    if cfg.insertion.replay:
+        from jaxchute.insertion import read_replay  # numpy only
+
+        read_replay(cfg)
+
+
+def _faulted(results) -> bool:
+    """A run that stopped on a numerical fault (NaN, blow-up): exit status 3."""
+    extra = getattr(results, "extra_attrs", None) or {}
+    if "fault" in extra:
+        return bool(extra["fault"])
+    return str(getattr(results, "message", "")).startswith("run stopped:")
+
+
+def _fault_status(results_list) -> int:
+    faulted = [r for r in results_list if _faulted(r)]
+    for r in faulted:
+        print(f"{PROG}: numerical fault at angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}",
+              file=sys.stderr)
+    return EXIT_FAULT if faulted else EXIT_OK
 
 
 def _fmt(x) -> str:
@@ -216,14 +316,15 @@ def _summary(results, cfg, out: str) -> str:
 
 def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    _check_out_file(args.out)
+    _check_out_file(args.out, args.overwrite)
+    _check_case(cfg)
     from jaxchute.results import write_results  # these import jax: only now
     from jaxchute.engine import simulate
 
     results = simulate(cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True)
     write_results(args.out, [results], command=_command_line(argv))
     print(_summary(results, cfg, args.out))
-    return 0
+    return _fault_status([results])
 
 
 def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
@@ -240,9 +341,10 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
-    _check_out_file(args.out)
-    if args.figures is not None and os.path.exists(args.figures) and not os.path.isdir(args.figures):
-        raise UsageError(f"--figures {args.figures}: is a file; allowed: a directory (created if missing)")
+    _check_out_file(args.out, args.overwrite)
+    if args.figures is not None:
+        _check_out_dir("--figures", args.figures)
+    _check_case(cfg)
     from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
@@ -283,7 +385,7 @@ def cmd_sweep(args, argv) -> int:
 
         written = plot_files([args.out], Path(args.figures))
         print(f"wrote {len(written)} figures to {args.figures}")
-    return 0
+    return _fault_status(results)
 
 
 def _angle_table(results) -> str:
@@ -334,7 +436,8 @@ def cmd_optimise(args, argv) -> int:
     if not args.bounds[0] <= init <= args.bounds[1]:
         raise UsageError(f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
                          f"allowed: an angle between them")
-    _check_out_file(args.out)
+    _check_out_file(args.out, args.overwrite)
+    _check_case(cfg, optimise=True)
     from jaxchute.optimise import optimise
     from jaxchute.results import write_results
 
@@ -356,7 +459,7 @@ def cmd_optimise(args, argv) -> int:
     print(f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
           f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations")
     print(f"wrote {args.out}")
-    return 0
+    return _fault_status(history.runs)
 
 
 def cmd_plot(args, argv) -> int:
@@ -366,8 +469,7 @@ def cmd_plot(args, argv) -> int:
     first = Path(args.files[0])
     out = Path(args.out) if args.out is not None else first.with_name(
         (first.name[:-3] if first.name.endswith(".h5") else first.name) + "_plots")
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"--out {out}: is a file; allowed: a directory (created if missing)")
+    _check_out_dir("--out", str(out))
     from jaxchute.plots import PlotInputError, plot_files  # numpy, h5py, matplotlib: only now
 
     try:
@@ -381,8 +483,11 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise UsageError(f"--out {args.out} is a file; allowed: a directory (created if missing)")
+    _check_out_dir("--out", args.out)
+    if cfg.insertion.replay:
+        from jaxchute.insertion import read_replay
+
+        read_replay(cfg)
     from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
 
     deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out)
@@ -524,8 +629,8 @@ def _markdown(rows) -> str:
 def cmd_validate(args, argv) -> int:
     reference = _reference_dir(args.reference)
     out = Path(args.out) if args.out is not None else None
-    if out is not None and out.exists() and not out.is_dir():
-        raise UsageError(f"--out {args.out} is a file; allowed: a directory (created if missing)")
+    if out is not None:
+        _check_out_dir("--out", args.out)
     collisions = _read_reference(reference, "collision.csv")
     inclines = _read_reference(reference, "incline.csv")
     if collisions is None or inclines is None:
@@ -597,18 +702,18 @@ def _one_line(e: BaseException) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 2 bad arguments or config)."""
+    """Run the CLI; returns the exit status (module docstring: 0, 1, 2, 3 or 130)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as e:  # argparse's own errors (status 2) and --help (status 0)
-        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+    except SystemExit as e:  # argparse's own errors (status 2, one line) and --help (status 0)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_BAD_INPUT)
     try:
         return args.func(args, argv)
     except (ConfigError, UsageError) as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
-        return 130
+        print(f"{PROG}: interrupted (an earlier results file of that name is intact)", file=sys.stderr)
+        return EXIT_INTERRUPTED

@@ -538,6 +538,11 @@ def _check_face(cfg: Config) -> None:
     if not -r <= y_lo:
         raise ConfigError(f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
                           f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}")
+    largest = max(s.diameter for s in cfg.species)
+    for name, (lo, hi) in (("face_x", cfg.insertion.face_x), ("face_y", cfg.insertion.face_y)):
+        if not hi - lo > largest:
+            raise ConfigError(f"insertion.{name} = {_show([lo, hi])} m is narrower than the largest "
+                              f"species diameter {_num(largest)} m; allowed: hi - lo > {_num(largest)}")
 
 
 MAX_STREAM_SOLID_FRACTION = 0.30
@@ -646,7 +651,12 @@ SNAPSHOT_WORDS = 14
 """Float64 values per particle in a snapshot (position, velocity, spin, radius, species, id)."""
 
 
-def memory_estimate(cfg: Config) -> dict[str, float]:
+SOFT_BIN_WORDS = 4
+"""Float64 values per particle and soft bin of the differentiable objective (membership, its
+CDF terms and their derivatives): an (N, bins) matrix each."""
+
+
+def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     """Bytes one case needs, by part, from the config alone:
 
     particles   N * PARTICLE_WORDS * w                               (w = 4 or 8 bytes)
@@ -657,6 +667,7 @@ def memory_estimate(cfg: Config) -> dict[str, float]:
                 / (4/3 pi r_min^3)) + 2 particles per row, an int32 index and its sort key each
     bins        (t_end / bin_width + 1) * BIN_BYTES                  (host, float64)
     snapshots   (t_end / dt / snapshot_every) * N * SNAPSHOT_WORDS * 8   (kept until written)
+    soft_bins   with `optimise`: N * (t_end / bin_width + 1) * SOFT_BIN_WORDS * 8
 
     An estimate (the lists grow on overflow, compiled programs need more): it tells a case that
     cannot fit from one that may; the keys of each part are in :data:`MEMORY_KEYS`.
@@ -682,13 +693,15 @@ def memory_estimate(cfg: Config) -> dict[str, float]:
         "cells": float(rows * room * 8),
         "bins": (cfg.run.t_end / cfg.analysis.bin_width + 1) * BIN_BYTES,
         "snapshots": snapshots * n * SNAPSHOT_WORDS * 8,
+        "soft_bins": n * (cfg.run.t_end / cfg.analysis.bin_width + 1) * SOFT_BIN_WORDS * 8 if optimise else 0.0,
     }
 
 
 MEMORY_KEYS = {"particles": ("insertion.n_particles",), "pairs": ("insertion.n_particles",),
                "cells": ("chute.length", "insertion.n_particles"),
                "bins": ("analysis.bin_width", "run.t_end"),
-               "snapshots": ("run.snapshot_every", "insertion.n_particles")}
+               "snapshots": ("run.snapshot_every", "insertion.n_particles"),
+               "soft_bins": ("analysis.bin_width", "insertion.n_particles")}
 """The keys that set each part of :func:`memory_estimate`."""
 
 
@@ -704,11 +717,11 @@ def _gib(b: float) -> str:
     return f"{b / 2**30:.3g} GiB"
 
 
-def check_memory(cfg: Config, available: int | None = None) -> None:
+def check_memory(cfg: Config, available: int | None = None, optimise: bool = False) -> None:
     """Refuse (ConfigError, one line) a case whose :func:`memory_estimate` exceeds `available`
     bytes (default: this machine's physical memory; nothing is checked where it is unknown)."""
     available = machine_memory() if available is None else available
-    parts = memory_estimate(cfg)
+    parts = memory_estimate(cfg, optimise)
     total = math.fsum(parts.values())
     if available is None or total <= available:
         return

@@ -156,7 +156,7 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
         if np.any(bad):
             n = int(np.flatnonzero(bad)[0])
             raise _replay_error(path, f"row {rownum[n]}, column {column}",
-                                f"{data[column][n]!r} {problem}", allowed)
+                                f"{float(data[column][n])!r} {problem}", allowed)
 
     refuse_where(data["t_release_s"] < 0, "t_release_s", "is negative", "release times >= 0 s")
     nearest = np.min(np.abs(data["diameter_m"][:, None] - diameters[None, :]), axis=1)

@@ -13,6 +13,7 @@ write never leaves a truncated file there and never destroys an older file of th
 
 from __future__ import annotations
 
+import glob
 import math
 import os
 import sys
@@ -349,6 +350,32 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
         f.flush()
 
 
+def _tmp_prefix(path: Path) -> str:
+    """Hidden temporary files of a write of `path`: ``.NAME.PID.XXXXXXXX.tmp`` beside it."""
+    return f".{path.name}.{os.getpid()}."
+
+
+def _remove_stale_tmps(path: Path) -> None:
+    """Remove what killed writes of `path` left (SIGKILL runs no cleanup): temporary files of it
+    whose writing process no longer exists."""
+    directory = path.parent if str(path.parent) else Path(".")
+    for tmp in directory.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # alive: another write of the same name, leave it
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # alive, another user's
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
 def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
     """Write the cases of ``results_list`` (engine Results objects, Resultss or mappings with
     the same names) to ``path`` as ``/runs/0000``, ``/runs/0001``, ... Atomic: the file appears
@@ -359,13 +386,15 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
     ``{"optimisation": {"angle_deg": [...], "objective": [...], "gradient": [...],
     "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
     Where a run holds snapshots, the XDMF file of `jaxchute.xdmf` is written beside it.
-    Returns the final path.
+    The temporary file is ``.NAME.PID.XXXXXXXX.tmp`` in the same directory; one left by a killed
+    write (its process gone) is removed at the next write of NAME. Returns the final path.
     """
     path = Path(path)
     prepared = [_prepare_run(r, i) for i, r in enumerate(results_list)]
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    _remove_stale_tmps(path)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=directory)
     os.close(fd)
     try:
         _write_file(tmp, prepared, command, extra_groups)

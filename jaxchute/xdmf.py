@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from xml.sax.saxutils import quoteattr
+from xml.sax.saxutils import escape, quoteattr
 
 import h5py
 
@@ -38,7 +38,7 @@ def _data_item(h5_name, dataset) -> str:
     kind = "Float" if dataset.dtype.kind == "f" else "Int"
     dims = " ".join(str(d) for d in dataset.shape)
     return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{dataset.dtype.itemsize}" '
-            f'Format="HDF">{h5_name}:{dataset.name}</DataItem>')
+            f'Format="HDF">{escape(f"{h5_name}:{dataset.name}")}</DataItem>')
 
 
 def _frame_grid(h5_name, run, key, frame) -> list[str]:
@@ -85,6 +85,6 @@ def write_xdmf(h5_path) -> Path | None:
                       "  </Domain>", "</Xdmf>", ""])
     path = xdmf_path(h5_path)
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
     return path

@@ -269,3 +269,32 @@ def test_results_fields_follow_the_declared_observables():
     names = {o.name for o in stored()}
     assert names <= set(R.Results.__dataclass_fields__)
     assert {k for k in R.CORE_ATTRS if k.startswith("segregation")} | set(R.OPTIONAL_ATTRS) == names
+
+
+def test_xdmf_of_a_file_name_with_xml_characters_parses(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    res = fake_results(n=10)
+    res.snapshots = {"time": np.array([0.1]), "step": np.array([10]),
+                     "00000": {"time": 0.1, "position": np.zeros((4, 3)), "radius": np.full(4, 0.001)}}
+    path = write_results(tmp_path / "a&b<c.h5", [res], command="t")
+    root = ET.parse(path.with_suffix(".xdmf")).getroot()
+    items = [e.text for e in root.iter("DataItem")]
+    assert items and all(t.startswith("a&b<c.h5:/runs/0000/snapshots/00000/") for t in items)
+
+
+def test_a_killed_write_leaves_no_tmp_for_long(tmp_path):
+    """SIGKILL runs no cleanup: a stale temporary file of a dead process is removed by the next
+    write of the same name; one of a live process (another write) is left alone."""
+    import subprocess
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = tmp_path / f".r.h5.{dead}.abcdefgh.tmp"
+    live = tmp_path / f".r.h5.{os.getpid()}.zzzzzzzz.tmp"
+    other = tmp_path / f".q.h5.{dead}.abcdefgh.tmp"
+    for f in (stale, live, other):
+        f.write_bytes(b"partial")
+    write_results(tmp_path / "r.h5", [fake_results()], command="t")
+    assert not stale.exists() and live.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == [other.name, live.name]
