@@ -187,3 +187,96 @@ def test_run_checks_the_output_path_before_simulating(tmp_path, monkeypatch, cap
     assert main(["run", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(line.startswith("jaxchute: error: --out") for line in err)
+
+
+def _fake_engine(monkeypatch, results=None, raises=None):
+    """A stand-in engine and writer: no jax. Returns the list of writes."""
+    writes = []
+
+    def simulate(config, angle_deg=None, seed=None, progress=True):
+        if raises is not None:
+            raise raises
+        return results or _FakeResults()
+
+    def write_results(path, results_list, command):
+        writes.append(path)
+        Path(path).write_text("new")
+
+    monkeypatch.setitem(sys.modules, "jaxchute.engine", types.SimpleNamespace(simulate=simulate))
+    monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=write_results))
+    return writes
+
+
+def test_existing_results_file_needs_overwrite(tmp_path, monkeypatch, capsys):
+    writes = _fake_engine(monkeypatch)
+    old = tmp_path / "r.h5"
+    old.write_text("old")
+    assert main(["run", "--out", str(old)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "exists" in err[0] and "--overwrite" in err[0]
+    assert old.read_text() == "old" and not writes
+    assert main(["run", "--out", str(old), "--overwrite"]) == 0
+    assert old.read_text() == "new"
+
+
+class _FaultyResults(_FakeResults):
+    message = "run stopped: particle 3 blew up at step 120 (t = 0.001200 s)"
+    extra_attrs = {"completed": False, "fault": True}
+    angle_deg, seed = 30.0, 0
+
+
+def test_a_numerical_fault_exits_3_after_writing(tmp_path, monkeypatch, capsys):
+    writes = _fake_engine(monkeypatch, results=_FaultyResults())
+    assert main(["run", "--out", str(tmp_path / "f.h5")]) == 3
+    assert writes == [str(tmp_path / "f.h5")]
+    err = capsys.readouterr().err
+    assert "numerical fault" in err and "blew up" in err and "Traceback" not in err
+
+
+def test_an_interrupt_exits_130_without_traceback(tmp_path, monkeypatch, capsys):
+    old = tmp_path / "r.h5"
+    old.write_text("old")
+    writes = _fake_engine(monkeypatch, raises=KeyboardInterrupt())
+    assert main(["run", "--out", str(old), "--overwrite"]) == 130
+    err = capsys.readouterr().err
+    assert "interrupted" in err and "Traceback" not in err and old.read_text() == "old" and not writes
+
+
+REPLAYS = {  # file content -> parts of the one line
+    "non-numeric": (b"t_release_s,diameter_m,x_m,y_m\n0.1,0.002,0,0\n0.2,abc,0,0\n", ["row 3", "diameter_m", "'abc'"]),
+    "short row": (b"t_release_s,diameter_m,x_m,y_m\n0.1,0.002,0\n", ["row 2", "3 cells", "4"]),
+    "binary": (bytes(range(256)) * 4, ["cannot read it", "UTF-8"]),
+    "NaN time": (b"t_release_s,diameter_m,x_m,y_m\nnan,0.002,0,0\n", ["row 2", "t_release_s", "not finite"]),
+    "off the face": (b"t_release_s,diameter_m,x_m,y_m\n0.1,0.002,0.5,0\n", ["row 2", "x_m", "0.5", "face_x"]),
+    "no such species": (b"t_release_s,diameter_m,x_m,y_m\n0.1,0.005,0,0\n", ["diameter_m", "0.005", "0.002, 0.003"]),
+    "no header": (b"", ["row 1", "t_release_s"]),
+    "negative time": (b"t_release_s,diameter_m,x_m,y_m\n-1,0.002,0,0\n", ["t_release_s", "negative"]),
+}
+
+
+@pytest.mark.parametrize("name", list(REPLAYS))
+def test_bad_replay_files_are_one_line_before_jax(name, tmp_path, monkeypatch, capsys):
+    content, parts = REPLAYS[name]
+    _fake_engine(monkeypatch, raises=AssertionError("must not simulate"))
+    (tmp_path / "in.csv").write_bytes(content)
+    assert main(["run", "--set", f"insertion.replay={tmp_path / 'in.csv'}", "--out", str(tmp_path / "r.h5")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    for part in ["jaxchute: error: insertion.replay", "in.csv", *parts]:
+        assert part in line, (part, line)
+    assert "np.float64" not in line
+
+
+def test_output_paths_are_checked_for_every_command(tmp_path, capsys):
+    (tmp_path / "afile").write_text("x")
+    bad = [["run", "--out", str(tmp_path / "afile" / "r.h5")],
+           ["sweep", "--out", str(tmp_path / "afile" / "r.h5")],
+           ["optimise", "--out", str(tmp_path / "afile" / "r.h5")],
+           ["run", "--out", "/proc/r.h5"],
+           ["export-liggghts", "--out", str(tmp_path / "afile")],
+           ["export-liggghts", "--out", str(tmp_path / "afile" / "deck")],
+           ["export-liggghts", "--out", "/proc/deck"],
+           ["sweep", "--figures", str(tmp_path / "afile"), "--out", str(tmp_path / "s.h5")]]
+    for argv in bad:
+        assert main(argv) == 2, argv
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("jaxchute: error: --") and "allowed:" in line, line
