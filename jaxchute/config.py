@@ -13,8 +13,8 @@ several keys are the functions in :data:`_CROSS_CHECKS`.  Bad input raises
 :class:`ConfigError` with one line that names the dotted key, the value and what is allowed.
 Nothing is ever clamped silently.
 
-Only the standard library is used here, so that the command line can report a bad config
-before it imports jax.
+Only the standard library (and numpy, through the observables' declarations) is used here,
+so that the command line can report a bad config before it imports jax.
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
+from jaxchute import observables as _observables  # numpy only: the observables' declarations
+
 try:  # Python 3.11+
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
@@ -38,7 +40,8 @@ __all__ = [
     "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis", "Optimise",
     "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
     "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
-    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of",
+    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of", "key",
+    "large_species_index", "MAX_STEPS", "memory_estimate", "check_memory", "machine_memory",
 ]
 
 DT_FRACTION = 0.2
@@ -47,111 +50,12 @@ DT_FRACTION = 0.2
 MASS_FRACTION_TOLERANCE = 1e-6
 """How far the species' mass fractions may sum away from 1."""
 
+MAX_STEPS = 2**31
+"""Steps of a run must stay below this: the engine's step counter is an int32."""
+
 
 class ConfigError(ValueError):
     """A bad config: the message (one line) names the key, the value and what is allowed."""
-
-
-# --------------------------------------------------------------------------------------------
-# The dataclasses.  Their defaults are the seed study's case (docs/interface.md).
-# --------------------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Material:
-    """Particle-particle material (paper Table I)."""
-    youngs_modulus: float = 5e6     # Pa
-    poisson_ratio: float = 0.45
-    restitution: float = 0.9
-    friction: float = 0.3
-    density: float = 2500.0         # kg/m^3
-
-
-@dataclass(frozen=True)
-class Wall:
-    """Particle-wall properties; in a file, every key left out takes [material]'s value."""
-    youngs_modulus: float = 5e6     # Pa
-    poisson_ratio: float = 0.45
-    restitution: float = 0.9
-    friction: float = 0.3
-
-
-@dataclass(frozen=True)
-class Species:
-    """One particle species; the last one listed is "large" for phi_large."""
-    name: str
-    diameter: float                 # m
-    mass_fraction: float
-
-
-@dataclass(frozen=True)
-class Chute:
-    length: float = 1.3             # m, exit at z = length
-    radius: float = 0.025           # m, half-pipe radius
-    angle_deg: float = 30.0         # deg, default angle; commands may override
-    insertion_z: float = 0.3        # m, the insertion face is the plane z = insertion_z
-
-
-@dataclass(frozen=True)
-class Insertion:
-    n_particles: int = 2000
-    mass_rate: float = 0.1                                  # kg/s
-    velocity: tuple[float, float, float] = (0.0, 0.0, 0.1)  # m/s
-    face_x: tuple[float, float] = (-0.021, 0.021)           # m
-    face_y: tuple[float, float] = (-0.010, 0.030)           # m
-    seed: int = 0
-    replay: str = ""                # a CSV of release times, positions, diameters ("" = none)
-
-
-@dataclass(frozen=True)
-class Run:
-    dt: float = 1e-5                # s
-    t_end: float = 4.0              # s, upper bound; a run ends early once all have left
-    record_every: int = 1000        # steps between recorded series samples
-    snapshot_every: int = 0         # steps between particle snapshots (0: none)
-    precision: str = "float32"      # or "float64"
-
-
-@dataclass(frozen=True)
-class Analysis:
-    bin_width: float = 0.05         # s, exit-time bins for phi and S
-    smoothing: float = 0.01         # s, width of the soft bins of the differentiable S
-
-
-OBJECTIVES = ("segregation_intensity_weighted", "segregation_intensity", "mean_exit_speed", "time_to_empty")
-"""The scalars `jaxchute optimise` can minimise (jaxchute.objective computes them)."""
-
-
-@dataclass(frozen=True)
-class Optimise:
-    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
-    objective: str = "segregation_intensity_weighted"   # one of OBJECTIVES
-    estimator: str = "smoothed"     # or "pathwise" (damped forward mode); see jaxchute/estimators.py
-    learning_rate: float = 2.0      # deg, Adam's step size on the angle
-    perturbation_deg: float = 5.0   # deg, std of the smoothed estimator's angle perturbations
-    n_perturbations: int = 2        # antithetic pairs of perturbations per seed and iteration
-    tangent_damping: float = 300.0  # 1/s, decay rate of the pathwise estimator's tangents (0: exact); above
-                                    # the ~200-260/s growth rate measured on the study's case
-    max_exit_speed: float = 0.0     # m/s, cap on the mean exit speed (0: no cap)
-    penalty: float = 10.0           # weight of (mean exit speed - cap)^2 above the cap, per (m/s)^2
-
-
-DEFAULT_SPECIES = (
-    Species(name="small", diameter=0.002, mass_fraction=0.3),
-    Species(name="large", diameter=0.003, mass_fraction=0.7),
-)
-
-
-@dataclass(frozen=True)
-class Config:
-    """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
-    material: Material = field(default_factory=Material)
-    wall: Wall = field(default_factory=Wall)
-    species: tuple[Species, ...] = DEFAULT_SPECIES
-    chute: Chute = field(default_factory=Chute)
-    insertion: Insertion = field(default_factory=Insertion)
-    run: Run = field(default_factory=Run)
-    analysis: Analysis = field(default_factory=Analysis)
-    optimise: Optimise = field(default_factory=Optimise)
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,64 +173,131 @@ class Spec:
     unit: str = ""
 
 
-_CONTACT = {
-    "youngs_modulus": Spec(REAL, POSITIVE, "Pa"),
-    "poisson_ratio": Spec(REAL, Range(0, 0.5, lo_inclusive=True)),
-    "restitution": Spec(REAL, Range(0, 1, hi_inclusive=True)),
-    "friction": Spec(REAL, NON_NEGATIVE),
-}
 
-SCHEMA: dict[str, dict[str, Spec]] = {
-    "material": {**_CONTACT, "density": Spec(REAL, POSITIVE, "kg/m^3")},
-    "wall": dict(_CONTACT),
-    "species": {  # an array of tables; every key is required in each entry
-        "name": Spec(STR, NonEmpty()),
-        "diameter": Spec(REAL, POSITIVE, "m"),
-        "mass_fraction": Spec(REAL, Range(0, 1, hi_inclusive=True)),
-    },
-    "chute": {
-        "length": Spec(REAL, POSITIVE, "m"),
-        "radius": Spec(REAL, POSITIVE, "m"),
-        "angle_deg": Spec(REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg"),
-        "insertion_z": Spec(REAL, POSITIVE, "m"),  # and < length: see _CROSS_CHECKS
-    },
-    "insertion": {
-        "n_particles": Spec(INT, Range(lo=1, lo_inclusive=True)),
-        "mass_rate": Spec(REAL, POSITIVE, "kg/s"),
-        "velocity": Spec(VEC3, None, "m/s"),
-        "face_x": Spec(PAIR, Increasing(), "m"),
-        "face_y": Spec(PAIR, Increasing(), "m"),
-        "seed": Spec(INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True)),
-        "replay": Spec(STR),  # "" or an existing file: see config_from_dict
-    },
-    "run": {
-        "dt": Spec(REAL, POSITIVE, "s"),
-        "t_end": Spec(REAL, POSITIVE, "s"),
-        "record_every": Spec(INT, Range(lo=1, lo_inclusive=True), "steps"),
-        "snapshot_every": Spec(INT, NON_NEGATIVE, "steps"),
-        "precision": Spec(STR, OneOf(("float32", "float64"))),
-    },
-    "analysis": {
-        "bin_width": Spec(REAL, POSITIVE, "s"),
-        "smoothing": Spec(REAL, POSITIVE, "s"),
-    },
-    "optimise": {
-        "objective": Spec(STR, OneOf(OBJECTIVES)),
-        "estimator": Spec(STR, OneOf(("smoothed", "pathwise"))),
-        "learning_rate": Spec(REAL, POSITIVE, "deg"),
-        "perturbation_deg": Spec(REAL, POSITIVE, "deg"),
-        "n_perturbations": Spec(INT, Range(lo=1, lo_inclusive=True)),
-        "tangent_damping": Spec(REAL, NON_NEGATIVE, "1/s"),
-        "max_exit_speed": Spec(REAL, NON_NEGATIVE, "m/s"),
-        "penalty": Spec(REAL, NON_NEGATIVE, "(m/s)^-2"),
-    },
-}
+def key(default: Any = dataclasses.MISSING, kind: Kind = REAL, check: Any = None, unit: str = ""):
+    """A config key: a dataclass field whose metadata carries its kind, check and unit (the one
+    declaration of the key; :data:`SCHEMA` is read from these)."""
+    return field(default=default, metadata={"spec": Spec(kind, check, unit)})
+
+
+# --------------------------------------------------------------------------------------------
+# The dataclasses.  Their defaults are the seed study's case (docs/interface.md); each field is
+# one key with its kind, check and unit.
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class _Contact:
+    """The keys of a contact law shared by [material] and [wall]."""
+    youngs_modulus: float = key(5e6, REAL, POSITIVE, "Pa")
+    poisson_ratio: float = key(0.45, REAL, Range(0, 0.5, lo_inclusive=True))
+    restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))
+    friction: float = key(0.3, REAL, NON_NEGATIVE)
+
+
+@dataclass(frozen=True)
+class Material(_Contact):
+    """Particle-particle material (paper Table I)."""
+    density: float = key(2500.0, REAL, POSITIVE, "kg/m^3")
+
+
+@dataclass(frozen=True)
+class Wall(_Contact):
+    """Particle-wall properties; in a file, every key left out takes [material]'s value."""
+
+
+@dataclass(frozen=True)
+class Species:
+    """One particle species (every key required in each [[species]])."""
+    name: str = key(kind=STR, check=NonEmpty())
+    diameter: float = key(kind=REAL, check=POSITIVE, unit="m")
+    mass_fraction: float = key(kind=REAL, check=Range(0, 1, hi_inclusive=True))
+
+
+@dataclass(frozen=True)
+class Chute:
+    length: float = key(1.3, REAL, POSITIVE, "m")            # exit at z = length
+    radius: float = key(0.025, REAL, POSITIVE, "m")          # half-pipe radius
+    angle_deg: float = key(30.0, REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg")
+    insertion_z: float = key(0.3, REAL, POSITIVE, "m")       # the insertion face z = insertion_z (< length)
+
+
+@dataclass(frozen=True)
+class Insertion:
+    n_particles: int = key(2000, INT, Range(lo=1, lo_inclusive=True))
+    mass_rate: float = key(0.1, REAL, POSITIVE, "kg/s")
+    velocity: tuple[float, float, float] = key((0.0, 0.0, 0.1), VEC3, None, "m/s")
+    face_x: tuple[float, float] = key((-0.021, 0.021), PAIR, Increasing(), "m")
+    face_y: tuple[float, float] = key((-0.010, 0.030), PAIR, Increasing(), "m")
+    seed: int = key(0, INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True))
+    replay: str = key("", STR)      # a CSV of release times, positions, diameters ("" = none)
+
+
+@dataclass(frozen=True)
+class Run:
+    dt: float = key(1e-5, REAL, POSITIVE, "s")
+    t_end: float = key(4.0, REAL, POSITIVE, "s")             # upper bound; a run ends once all have left
+    record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples (< 2^31)
+    snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none; < 2^31)
+    precision: str = key("float32", STR, OneOf(("float32", "float64")))
+
+
+@dataclass(frozen=True)
+class Analysis:
+    bin_width: float = key(0.05, REAL, POSITIVE, "s")        # exit-time bins for phi and S
+    smoothing: float = key(0.01, REAL, POSITIVE, "s")        # soft bins of the differentiable S
+    large_species: str = key("", STR)  # the species counted "large" in phi, S, S_w ("": the last listed)
+
+
+OBJECTIVES = _observables.OBJECTIVES
+"""The scalars `jaxchute optimise` can minimise: the observables declared with a smooth twin
+(jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
+
+
+@dataclass(frozen=True)
+class Optimise:
+    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
+    objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES))
+    estimator: str = key("smoothed", STR, OneOf(("smoothed", "pathwise")))  # jaxchute/estimators.py
+    learning_rate: float = key(2.0, REAL, POSITIVE, "deg")       # Adam's step size on the angle
+    perturbation_deg: float = key(5.0, REAL, POSITIVE, "deg")    # std of the smoothed estimator's perturbations
+    n_perturbations: int = key(2, INT, Range(lo=1, lo_inclusive=True))  # antithetic pairs per seed and iteration
+    # decay rate of the pathwise estimator's tangents (0: exact); above the ~200-260/s growth
+    # rate measured on the study's case
+    tangent_damping: float = key(300.0, REAL, NON_NEGATIVE, "1/s")
+    max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
+    penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")   # weight of (speed - cap)^2 above the cap
+
+
+DEFAULT_SPECIES = (
+    Species(name="small", diameter=0.002, mass_fraction=0.3),
+    Species(name="large", diameter=0.003, mass_fraction=0.7),
+)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
+    material: Material = field(default_factory=Material)
+    wall: Wall = field(default_factory=Wall)
+    species: tuple[Species, ...] = DEFAULT_SPECIES
+    chute: Chute = field(default_factory=Chute)
+    insertion: Insertion = field(default_factory=Insertion)
+    run: Run = field(default_factory=Run)
+    analysis: Analysis = field(default_factory=Analysis)
+    optimise: Optimise = field(default_factory=Optimise)
+
 
 _CLASSES = {
     "material": Material, "wall": Wall, "species": Species, "chute": Chute,
     "insertion": Insertion, "run": Run, "analysis": Analysis,
     "optimise": Optimise,
 }
+
+SCHEMA: dict[str, dict[str, Spec]] = {
+    section: {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)}
+    for section, cls in _CLASSES.items()
+}
+"""section -> key -> Spec (kind, check, unit), read from the dataclasses' fields."""
 SECTIONS = tuple(SCHEMA)
 
 
@@ -567,6 +538,11 @@ def _check_face(cfg: Config) -> None:
     if not -r <= y_lo:
         raise ConfigError(f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
                           f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}")
+    largest = max(s.diameter for s in cfg.species)
+    for name, (lo, hi) in (("face_x", cfg.insertion.face_x), ("face_y", cfg.insertion.face_y)):
+        if not hi - lo > largest:
+            raise ConfigError(f"insertion.{name} = {_show([lo, hi])} m is narrower than the largest "
+                              f"species diameter {_num(largest)} m; allowed: hi - lo > {_num(largest)}")
 
 
 MAX_STREAM_SOLID_FRACTION = 0.30
@@ -597,6 +573,32 @@ def _check_stream(cfg: Config) -> None:
             f"allowed: at most {MAX_STREAM_SOLID_FRACTION}")
 
 
+def n_steps_bound(cfg: Config) -> float:
+    """The most steps a run takes, run.t_end / run.dt (a float: inf where it overflows)."""
+    return cfg.run.t_end / cfg.run.dt
+
+
+def _check_step_count(cfg: Config) -> None:
+    for name in ("record_every", "snapshot_every"):
+        every = getattr(cfg.run, name)
+        if every >= MAX_STEPS:
+            raise ConfigError(f"run.{name} = {every} steps overflows the step counter (an int32); "
+                              f"allowed: run.{name} < 2^31 = {MAX_STEPS}")
+    n = n_steps_bound(cfg)
+    if not n < MAX_STEPS:
+        raise ConfigError(f"run.t_end = {_num(cfg.run.t_end)} s is {n:.4g} steps of run.dt = {_num(cfg.run.dt)} s; "
+                          f"allowed: fewer than 2^31 = {MAX_STEPS} steps (run.t_end < "
+                          f"{MAX_STEPS * cfg.run.dt:.6g} s at this dt; the step counter is an int32)")
+
+
+def _check_sideways(cfg: Config) -> None:
+    v = cfg.insertion.velocity
+    if not cfg.insertion.replay and (v[0] != 0 or v[1] != 0):
+        raise ConfigError(f"insertion.velocity = {_show(list(v))} m/s has a sideways component; allowed: "
+                          f"[0, 0, vz] with vz > 0 (the stream behind the face would drift off it; "
+                          f"a replay file may carry one, its positions are given on the face)")
+
+
 def _check_snapshot_every(cfg: Config) -> None:
     every, record = cfg.run.snapshot_every, cfg.run.record_every
     if every and every % record:
@@ -605,8 +607,132 @@ def _check_snapshot_every(cfg: Config) -> None:
                           f"(snapshots are taken at series samples)")
 
 
-_CROSS_CHECKS = (_check_mass_fractions, _check_chute_width, _check_time_step,
-                 _check_insertion_z, _check_face, _check_stream, _check_snapshot_every)
+def large_species_index(cfg: Config) -> int:
+    """The index of the species counted as "large" for phi, S and S_w: analysis.large_species,
+    or the last species listed where it is ""."""
+    name = cfg.analysis.large_species
+    names = [s.name for s in cfg.species]
+    return names.index(name) if name else len(names) - 1
+
+
+def _check_large_species(cfg: Config) -> None:
+    name, names = cfg.analysis.large_species, [s.name for s in cfg.species]
+    if name and name not in names:
+        raise ConfigError(f"analysis.large_species = {_show(name)} is not a species; allowed: \"\" "
+                          f"(the last species listed, {names[-1]!r}) or one of "
+                          + ", ".join(repr(n) for n in names))
+
+
+_CROSS_CHECKS = (_check_large_species, _check_mass_fractions, _check_chute_width, _check_time_step,
+                 _check_step_count, _check_insertion_z, _check_face, _check_sideways, _check_stream,
+                 _check_snapshot_every)
+
+
+# --------------------------------------------------------------------------------------------
+# The memory a case needs, from the config alone (checked by the CLI before a run starts).
+# --------------------------------------------------------------------------------------------
+
+PARTICLE_WORDS = 96
+"""Words (4 bytes in float32, 8 in float64) per particle: the state (position, velocity, spin,
+force, torque, wall history, exit time and velocity: 27), the fixed data (radius, mass, inertia,
+species, release, parking: 10), the list's reference positions (3), twice over for the step's
+new state, and room for the temporaries of a step."""
+PAIRS_PER_PARTICLE_BOUND = 16
+"""Neighbour-list pairs per particle the estimate allows for (the engine starts at 4 and grows
+the lists; 29 partners is the most crowded particle of the study, the mean is 3)."""
+PAIR_WORDS = 8
+"""Words per pair: its two indices, the tangential history (3) and the pair force (3)."""
+CELL_SOLID_FRACTION = 0.35
+"""Packing of the smallest spheres a cell row is sized for (as neighbors.row_capacity_estimate)."""
+BIN_BYTES = 64
+"""Bytes per exit-time bin on the host: edges, counts, volumes, large volumes, phi (float64),
+and the noise floor's permuted copies of them."""
+SNAPSHOT_WORDS = 14
+"""Float64 values per particle in a snapshot (position, velocity, spin, radius, species, id)."""
+
+
+SOFT_BIN_WORDS = 4
+"""Float64 values per particle and soft bin of the differentiable objective (membership, its
+CDF terms and their derivatives): an (N, bins) matrix each."""
+
+
+def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
+    """Bytes one case needs, by part, from the config alone:
+
+    particles   N * PARTICLE_WORDS * w                               (w = 4 or 8 bytes)
+    pairs       N * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * w
+    cells       rows * room * 8, rows = ceil(H / c) * ceil(Z / c) rows of cells of side
+                c = 2 r_max + r_min (the list cutoff) over the height H = R + 2c + max(face_y, 0)
+                + 0.03 m and the length Z = L + |insertion column| + 4c, room = ceil(0.35 * 3 c^3
+                / (4/3 pi r_min^3)) + 2 particles per row, an int32 index and its sort key each
+    bins        (t_end / bin_width + 1) * BIN_BYTES                  (host, float64)
+    snapshots   (t_end / dt / snapshot_every) * N * SNAPSHOT_WORDS * 8   (kept until written)
+    soft_bins   with `optimise`: N * (t_end / bin_width + 1) * SOFT_BIN_WORDS * 8
+
+    An estimate (the lists grow on overflow, compiled programs need more): it tells a case that
+    cannot fit from one that may; the keys of each part are in :data:`MEMORY_KEYS`.
+    """
+    n = cfg.insertion.n_particles
+    word = 8 if cfg.run.precision == "float64" else 4
+    r = [s.diameter / 2 for s in cfg.species]
+    cutoff = 2 * max(r) + min(r)
+    ins, chute = cfg.insertion, cfg.chute
+    # mean particle mass (kg) of the mix: 1 / sum_i (mass fraction_i / particle mass_i)
+    mean_mass = 1.0 / math.fsum(s.mass_fraction / (cfg.material.density * math.pi / 6 * s.diameter**3)
+                                for s in cfg.species)
+    column = ins.velocity[2] * n * mean_mass / ins.mass_rate if ins.velocity[2] > 0 else 0.0
+    height = chute.radius + 2 * cutoff + max(ins.face_y[1], 0.0) + 0.03
+    length = chute.length + max(column - chute.insertion_z, 0.0) + 4 * cutoff
+    rows = math.ceil(height / cutoff) * math.ceil(length / cutoff)
+    room = math.ceil(CELL_SOLID_FRACTION * 3 * cutoff**3 / (4 / 3 * math.pi * min(r) ** 3)) + 2
+    steps = n_steps_bound(cfg)
+    snapshots = steps / cfg.run.snapshot_every if cfg.run.snapshot_every else 0.0
+    return {
+        "particles": float(n * PARTICLE_WORDS * word),
+        "pairs": float(n * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * word),
+        "cells": float(rows * room * 8),
+        "bins": (cfg.run.t_end / cfg.analysis.bin_width + 1) * BIN_BYTES,
+        "snapshots": snapshots * n * SNAPSHOT_WORDS * 8,
+        "soft_bins": n * (cfg.run.t_end / cfg.analysis.bin_width + 1) * SOFT_BIN_WORDS * 8 if optimise else 0.0,
+    }
+
+
+MEMORY_KEYS = {"particles": ("insertion.n_particles",), "pairs": ("insertion.n_particles",),
+               "cells": ("chute.length", "insertion.n_particles"),
+               "bins": ("analysis.bin_width", "run.t_end"),
+               "snapshots": ("run.snapshot_every", "insertion.n_particles"),
+               "soft_bins": ("analysis.bin_width", "insertion.n_particles")}
+"""The keys that set each part of :func:`memory_estimate`."""
+
+
+def machine_memory() -> int | None:
+    """Physical memory of this machine in bytes (os.sysconf), None where unknown."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.3g} GiB"
+
+
+def check_memory(cfg: Config, available: int | None = None, optimise: bool = False) -> None:
+    """Refuse (ConfigError, one line) a case whose :func:`memory_estimate` exceeds `available`
+    bytes (default: this machine's physical memory; nothing is checked where it is unknown)."""
+    available = machine_memory() if available is None else available
+    parts = memory_estimate(cfg, optimise)
+    total = math.fsum(parts.values())
+    if available is None or total <= available:
+        return
+    part = max(parts, key=parts.get)
+    values = {"insertion.n_particles": cfg.insertion.n_particles, "chute.length": cfg.chute.length,
+              "analysis.bin_width": cfg.analysis.bin_width, "run.t_end": cfg.run.t_end,
+              "run.snapshot_every": cfg.run.snapshot_every}
+    named = ", ".join(f"{k} = {_num(values[k])}" for k in MEMORY_KEYS[part])
+    raise ConfigError(f"{named}: the case needs about {_gib(total)} of memory ({part}: {_gib(parts[part])}) "
+                      f"and this machine has {_gib(available)}; allowed: a case that fits (fewer "
+                      f"particles, a shorter chute, wider analysis.bin_width, rarer run.snapshot_every)")
 
 
 # --------------------------------------------------------------------------------------------

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr
 
-from jaxchute.config import OBJECTIVES
+from jaxchute.observables import OBJECTIVES, declared
 from jaxchute.state import EXITED, WAITING, Particles, State
 
 
@@ -53,11 +53,12 @@ class Exits(NamedTuple):
     phi_bar: jnp.ndarray
 
 
-def exits_of(state: State, particles: Particles, n_species: int) -> Exits:
-    """The exits of a run's state; the last species is "large", phi_bar as engine.collect has it."""
+def exits_of(state: State, particles: Particles, n_species: int, large_species: int | None = None) -> Exits:
+    """The exits of a run's state; `large_species` (index, default the last of `n_species`; pass
+    config.large_species_index(cfg)) is "large"; phi_bar as engine.collect has it."""
     exited = state.status == EXITED
     volume = 4.0 / 3.0 * jnp.pi * particles.radius**3
-    large = particles.species == n_species - 1
+    large = particles.species == (n_species - 1 if large_species is None else large_species)
     inserted = jnp.where(state.status != WAITING, volume, 0.0)
     phi_bar = jnp.sum(jnp.where(large, inserted, 0.0)) / jnp.maximum(jnp.sum(inserted), jnp.finfo(volume.dtype).tiny)
     return Exits(jnp.where(exited, state.exit_time, 0.0), jnp.where(exited[:, None], state.exit_velocity, 0.0),
@@ -143,17 +144,14 @@ def time_to_empty(exits: Exits, smoothing):
     return soft_max_time(exits, smoothing)
 
 
-
-
 def objective(name, bin_width, smoothing, n_bins: int, t0=None):
-    """f(exits) -> scalar for one of OBJECTIVES (default of the project: S_w), with the config's
-    analysis.bin_width and analysis.smoothing (s)."""
-    if name == "segregation_intensity_weighted":
-        return lambda exits: segregation_intensity_weighted(exits, bin_width, smoothing, n_bins, t0)
-    if name == "segregation_intensity":
-        return lambda exits: segregation_intensity(exits, bin_width, smoothing, n_bins, t0)
-    if name == "mean_exit_speed":
-        return mean_exit_speed
-    if name == "time_to_empty":
-        return lambda exits: time_to_empty(exits, smoothing)
-    raise ValueError(f"objective {name!r}: one of {', '.join(OBJECTIVES)}")
+    """f(exits) -> scalar: the smooth twin of the observable `name` (one of OBJECTIVES; the
+    project's default is S_w), with the config's analysis.bin_width and analysis.smoothing (s),
+    `n_bins` soft bins (static) from `t0` (s; default the soft first exit)."""
+    if name not in OBJECTIVES:
+        raise ValueError(f"objective {name!r}: one of {', '.join(OBJECTIVES)}")
+    o = declared(name)
+    given = {"bin_width": bin_width, "smoothing": smoothing, "n_bins": n_bins, "t0": t0}
+    fn = globals()[o.smooth]
+    args = [given[a] for a in o.smooth_args]
+    return lambda exits: fn(exits, *args)

@@ -2,7 +2,8 @@
 
 Layout: root attrs ``command``, ``jaxchute_version``, ``created`` (ISO time); one group
 ``/runs/NNNN`` per case with the attrs, datasets, ``series/<key>`` and ``segregation/...`` of
-the interface table (plus ``segregation/volume``, the exited volume per bin, m^3). Floating
+the interface table (plus ``segregation/volume``, the exited volume per bin, m^3, and
+``exit_diameter``, m, per exit; a file without it reads it from the config's species). Floating
 data is stored as float64, species as int32, counts as int64.
 
 Host-side (h5py + numpy, no jax). Writes are atomic: the file is built under a temporary name
@@ -12,25 +13,27 @@ write never leaves a truncated file there and never destroys an older file of th
 
 from __future__ import annotations
 
+import glob
 import math
 import os
 import sys
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from datetime import datetime
 from pathlib import Path
 
 import h5py
 import numpy as np
 
-from .observables import ExitBins
+from .observables import ExitBins, stored
 from .xdmf import write_xdmf
 
 __all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group",
            "jaxchute_version", "CORE_ATTRS"]
 
-#: run-group attributes taken from the Results object (name -> python type)
+#: run-group attributes taken from the Results object (name -> python type): the case, the
+#: counts and the required observables of jaxchute.observables.OBSERVABLES
 CORE_ATTRS = {
     "angle_deg": float,
     "seed": int,
@@ -38,24 +41,52 @@ CORE_ATTRS = {
     "n_inserted": int,
     "n_exited": int,
     "n_lost": int,
-    "segregation_intensity": float,
-    "segregation_intensity_weighted": float,
-    "segregation_noise_floor": float,
+    **{o.name: float for o in stored() if o.required},
 }
-#: written when the Results object has them (not part of the required contract)
-OPTIONAL_ATTRS = {"segregation_noise_floor_weighted": float}
+#: the stored observables a file may lack (older files): written when the Results object has
+#: them, read back as NaN when absent
+OPTIONAL_ATTRS = {o.name: float for o in stored() if not o.required}
 
-EXIT_DATASETS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
+EXIT_DATASETS = ("exit_time", "exit_species", "exit_diameter", "exit_velocity", "exit_release_time")
+
+
+def case_species(config_toml: str) -> tuple[np.ndarray, int]:
+    """(diameter (S,) m per species, index of the "large" species) of a run's config text: its
+    [[species]] (default: the paper case's) and analysis.large_species ("" or absent: the last).
+    Reads older files too (it needs only these two keys)."""
+    from .config import DEFAULT_SPECIES, ConfigError, tomllib
+
+    try:
+        d = tomllib.loads(config_toml or "")
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"the run's config_toml is not valid TOML: {e}") from None
+    species = d.get("species") or [{"name": s.name, "diameter": s.diameter} for s in DEFAULT_SPECIES]
+    names = [str(s.get("name", "")) for s in species]
+    large = str(d.get("analysis", {}).get("large_species", "") or "")
+    if large and large not in names:
+        raise ConfigError(f"analysis.large_species = {large!r} is not one of the run's species {names}")
+    return (np.array([float(s["diameter"]) for s in species], np.float64),
+            names.index(large) if large else len(names) - 1)
+
+
+def _diameters_of(config_toml: str, exit_species: np.ndarray, where: str) -> np.ndarray:
+    """exit_diameter (m) from the species of the run's config (for results without it)."""
+    diameters, _ = case_species(config_toml)
+    if exit_species.size and not (0 <= exit_species.min() and exit_species.max() < diameters.size):
+        raise ValueError(f"{where}: exit_species reaches species {int(exit_species.max())}, the config "
+                         f"has {diameters.size}")
+    return diameters[exit_species.astype(np.int64)]
 
 
 @dataclass
-class Results:
+class _Case:
     """One simulated case: what `jaxchute.simulate` returns and `load_results` reads back.
 
-    Times in s, velocities in m/s. ``extra_attrs`` holds the run's attributes beyond the
-    interface's (message, completed, n_steps, wall_time_s, n_rebuilds, ...); ``attrs`` (read back
-    only) every attribute of the run group; ``snapshots`` the ``snapshots/`` group as nested
-    dicts ({} when absent).
+    Times in s, velocities in m/s. Every stored observable of jaxchute.observables.OBSERVABLES
+    is an attribute too (a float, NaN where unknown), e.g. ``segregation_intensity``.
+    ``extra_attrs`` holds the run's attributes beyond the interface's (message, completed,
+    n_steps, wall_time_s, n_rebuilds, ...); ``attrs`` (read back only) every attribute of the
+    run group; ``snapshots`` the ``snapshots/`` group as nested dicts ({} when absent).
     """
 
     angle_deg: float
@@ -64,9 +95,6 @@ class Results:
     n_inserted: int
     n_exited: int
     n_lost: int
-    segregation_intensity: float
-    segregation_intensity_weighted: float
-    segregation_noise_floor: float
     exit_time: np.ndarray
     exit_species: np.ndarray
     exit_velocity: np.ndarray
@@ -75,9 +103,19 @@ class Results:
     bins: ExitBins
     extra_attrs: dict = field(default_factory=dict)
     attrs: dict = field(default_factory=dict)
-    segregation_noise_floor_weighted: float = math.nan
     snapshots: dict = field(default_factory=dict)
     name: str = ""
+    exit_diameter: np.ndarray | None = None  # (n,) m; None: taken from the config's species
+
+    def __post_init__(self):
+        if self.exit_diameter is None:
+            self.exit_diameter = _diameters_of(self.config_toml, np.asarray(self.exit_species),
+                                               f"run {self.name or self.seed}")
+
+    @property
+    def exit_is_large(self) -> np.ndarray:
+        """(n,) bool: the exit is of the species analysis.large_species (default the last)."""
+        return np.asarray(self.exit_species) == case_species(self.config_toml)[1]
 
     @property
     def message(self) -> str:
@@ -88,6 +126,14 @@ class Results:
     def completed(self) -> bool:
         """True if every particle left the chute before t_end and without a fault."""
         return bool(self.extra_attrs.get("completed", False))
+
+
+# the stored observables are fields (keyword arguments, NaN by default) taken from their
+# declarations, so that a new observable needs no edit here
+Results = make_dataclass("Results", [(o.name, float, field(default=math.nan)) for o in stored()],
+                         bases=(_Case,))
+Results.__doc__ = _Case.__doc__
+Results.__module__ = __name__
 
 
 @dataclass
@@ -242,7 +288,11 @@ def _prepare_run(r, i: int) -> dict:
     sp = sp.astype(np.int32)
     vel = np.asarray(_get(r, "exit_velocity"), dtype=np.float64).reshape(-1, 3)
     rel = np.asarray(_get(r, "exit_release_time"), dtype=np.float64).reshape(-1)
-    for name, a in (("exit_species", sp), ("exit_velocity", vel), ("exit_release_time", rel)):
+    diameter = _get(r, "exit_diameter", None)
+    diameter = (_diameters_of(attrs["config_toml"], sp, f"run {i}") if diameter is None
+                else np.asarray(diameter, dtype=np.float64).reshape(-1))
+    for name, a in (("exit_species", sp), ("exit_diameter", diameter), ("exit_velocity", vel),
+                    ("exit_release_time", rel)):
         if a.shape[0] != n:
             raise ValueError(f"run {i}: {name} has {a.shape[0]} rows, exit_time has {n}")
 
@@ -266,8 +316,8 @@ def _prepare_run(r, i: int) -> dict:
     snaps = _get(r, "snapshots", None) or {}
     return {
         "attrs": attrs,
-        "data": {"exit_time": t, "exit_species": sp, "exit_velocity": vel,
-                 "exit_release_time": rel},
+        "data": {"exit_time": t, "exit_species": sp, "exit_diameter": diameter,
+                 "exit_velocity": vel, "exit_release_time": rel},
         "series": series,
         "segregation": seg,
         "snapshots": snaps,
@@ -300,6 +350,32 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
         f.flush()
 
 
+def _tmp_prefix(path: Path) -> str:
+    """Hidden temporary files of a write of `path`: ``.NAME.PID.XXXXXXXX.tmp`` beside it."""
+    return f".{path.name}.{os.getpid()}."
+
+
+def _remove_stale_tmps(path: Path) -> None:
+    """Remove what killed writes of `path` left (SIGKILL runs no cleanup): temporary files of it
+    whose writing process no longer exists."""
+    directory = path.parent if str(path.parent) else Path(".")
+    for tmp in directory.glob(f".{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        if not pid.isdigit():
+            continue
+        try:
+            os.kill(int(pid), 0)
+            continue  # alive: another write of the same name, leave it
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue  # alive, another user's
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
 def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
     """Write the cases of ``results_list`` (engine Results objects, Resultss or mappings with
     the same names) to ``path`` as ``/runs/0000``, ``/runs/0001``, ... Atomic: the file appears
@@ -310,13 +386,15 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
     ``{"optimisation": {"angle_deg": [...], "objective": [...], "gradient": [...],
     "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
     Where a run holds snapshots, the XDMF file of `jaxchute.xdmf` is written beside it.
-    Returns the final path.
+    The temporary file is ``.NAME.PID.XXXXXXXX.tmp`` in the same directory; one left by a killed
+    write (its process gone) is removed at the next write of NAME. Returns the final path.
     """
     path = Path(path)
     prepared = [_prepare_run(r, i) for i, r in enumerate(results_list)]
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    _remove_stale_tmps(path)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=directory)
     os.close(fd)
     try:
         _write_file(tmp, prepared, command, extra_groups)
@@ -370,14 +448,14 @@ def _read_run(name: str, g) -> Results:
         **core,
         exit_time=ds("exit_time", np.float64, (0,)),
         exit_species=ds("exit_species", np.int32, (0,)),
+        exit_diameter=np.asarray(g["exit_diameter"][()], np.float64) if "exit_diameter" in g else None,
         exit_velocity=ds("exit_velocity", np.float64, (0, 3)),
         exit_release_time=ds("exit_release_time", np.float64, (0,)),
         series=series,
         bins=_bins_from(g.get("segregation")),
         extra_attrs=extra,
         attrs=attrs,
-        segregation_noise_floor_weighted=float(attrs.get("segregation_noise_floor_weighted",
-                                                         math.nan)),
+        **{k: float(attrs.get(k, math.nan)) for k in OPTIONAL_ATTRS},
         snapshots=_read_tree(g["snapshots"]) if "snapshots" in g else {},
         name=name,
     )

@@ -68,6 +68,9 @@ def assert_same(rec, res):
             assert a == b, k
             assert type(a) is R.CORE_ATTRS[k], k
     for k in R.EXIT_DATASETS:
+        if k == "exit_diameter" and not hasattr(res, k):  # a writer without it: from the species
+            np.testing.assert_array_equal(rec.exit_diameter, np.where(res.exit_species == 1, 0.003, 0.002))
+            continue
         np.testing.assert_array_equal(getattr(rec, k), np.asarray(getattr(res, k)), err_msg=k)
     assert rec.exit_time.dtype == np.float64
     assert rec.exit_species.dtype == np.int32
@@ -241,3 +244,57 @@ def test_bins_from_observables_round_trip(tmp_path):
     np.testing.assert_array_equal(rec.bins.count, [2, 0, 0, 2])
     assert np.isnan(rec.bins.phi_large[1:3]).all()
     np.testing.assert_array_equal(rec.bins.edges, bins.edges)
+
+
+def test_exit_diameter_written_and_computed_for_older_files(tmp_path):
+    res = fake_results(n=20)
+    res.exit_diameter = np.linspace(0.001, 0.004, 20)        # as the engine will give it
+    path = write_results(tmp_path / "d.h5", [res], command="t")
+    (rec,) = load_results(path).runs
+    np.testing.assert_array_equal(rec.exit_diameter, res.exit_diameter)
+    with h5py.File(path, "a") as f:                          # an older file: no exit_diameter
+        del f["runs/0000/exit_diameter"]
+        f["runs/0000"].attrs["config_toml"] = (
+            '[[species]]\nname = "a"\ndiameter = 0.001\nmass_fraction = 0.5\n'
+            '[[species]]\nname = "b"\ndiameter = 0.004\nmass_fraction = 0.5\n'
+            '[analysis]\nlarge_species = "a"\n')
+    (old,) = load_results(path).runs
+    np.testing.assert_array_equal(old.exit_diameter, np.where(res.exit_species == 1, 0.004, 0.001))
+    np.testing.assert_array_equal(old.exit_is_large, res.exit_species == 0)  # "a" named large
+
+
+def test_results_fields_follow_the_declared_observables():
+    from jaxchute.observables import stored
+
+    names = {o.name for o in stored()}
+    assert names <= set(R.Results.__dataclass_fields__)
+    assert {k for k in R.CORE_ATTRS if k.startswith("segregation")} | set(R.OPTIONAL_ATTRS) == names
+
+
+def test_xdmf_of_a_file_name_with_xml_characters_parses(tmp_path):
+    import xml.etree.ElementTree as ET
+
+    res = fake_results(n=10)
+    res.snapshots = {"time": np.array([0.1]), "step": np.array([10]),
+                     "00000": {"time": 0.1, "position": np.zeros((4, 3)), "radius": np.full(4, 0.001)}}
+    path = write_results(tmp_path / "a&b<c.h5", [res], command="t")
+    root = ET.parse(path.with_suffix(".xdmf")).getroot()
+    items = [e.text for e in root.iter("DataItem")]
+    assert items and all(t.startswith("a&b<c.h5:/runs/0000/snapshots/00000/") for t in items)
+
+
+def test_a_killed_write_leaves_no_tmp_for_long(tmp_path):
+    """SIGKILL runs no cleanup: a stale temporary file of a dead process is removed by the next
+    write of the same name; one of a live process (another write) is left alone."""
+    import subprocess
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = tmp_path / f".r.h5.{dead}.abcdefgh.tmp"
+    live = tmp_path / f".r.h5.{os.getpid()}.zzzzzzzz.tmp"
+    other = tmp_path / f".q.h5.{dead}.abcdefgh.tmp"
+    for f in (stale, live, other):
+        f.write_bytes(b"partial")
+    write_results(tmp_path / "r.h5", [fake_results()], command="t")
+    assert not stale.exists() and live.exists() and other.exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == [other.name, live.name]
