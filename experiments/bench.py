@@ -8,7 +8,7 @@ particles in play, jaxchute/in_play.py; the compilation cache starts empty), the
 them compiled; then LIGGGHTS (Debian's `liggghts`)
 runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
 particle-steps per second counted two ways (all N particles for every step; only the particles in
-the chute / domain, as LIGGGHTS's figure in ../shared/reference/README.md), and the ratio of times
+the chute / domain, as LIGGGHTS's figure in the reference data's README, tests/data/README.md), and the ratio of times
 to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster).
 """
 from __future__ import annotations
@@ -71,6 +71,9 @@ def main(argv=None):
     p.add_argument("--json", help="also write the rows here")
     a = p.parse_args(argv)
     os.environ["JAXCHUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_xla_")   # nothing compiled yet
+    import jaxchute
+
+    jaxchute.configure()  # float64 available; JAXCHUTE_REPRODUCIBLE=1 for reproducible mode
     rows = [row for prec in a.precisions.split(",") for row in bench_jaxchute(a.angle, a.seed, prec)]
     for row in rows:
         print(json.dumps(row), file=sys.stderr)

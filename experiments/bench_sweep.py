@@ -55,6 +55,7 @@ def liggghts_cases(angles, n_particles, t_end):
 _SHARDED = """
 import json, sys, time
 import jaxchute
+jaxchute.configure()
 from jaxchute.sweep import sweep
 angles, seeds, overrides = json.loads(sys.argv[1])
 cfg = jaxchute.load_config(None, overrides)
@@ -93,6 +94,7 @@ def main(argv=None):
     p.add_argument("--sharded-only", action="store_true",
                    help="skip the one-device rows (the vmapped sweep and the cases one after another)")
     a = p.parse_args(argv)
+    jaxchute.configure()  # JAXCHUTE_REPRODUCIBLE=1 for reproducible mode
     angles = [float(x) for x in a.angles.split(",")]
     seeds = [int(x) for x in a.seeds.split(",")]
     prec = f'run.precision="{a.precision}"'

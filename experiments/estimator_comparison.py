@@ -29,6 +29,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import jaxchute  # noqa: E402
+
+jaxchute.configure()
 from jaxchute import estimators as est  # noqa: E402
 from jaxchute.config import load_config  # noqa: E402
 from jaxchute.results import load_results, write_results  # noqa: E402

@@ -125,7 +125,6 @@ def compute_gradient() -> Item:
     `gradients.reverse` (grad_value)."""
     import jax.numpy as jnp
 
-    from jaxchute import engine as sim
     from jaxchute import gradients as gr
     from jaxchute import objective as obj
     from jaxchute.config import load_config
@@ -133,9 +132,12 @@ def compute_gradient() -> Item:
     from jaxchute.state import EXITED, FLOWING
 
     config = load_config(SMALL, GRADIENT_OVERRIDES)
-    engine = sim.engine_for(config)
+    from jaxchute.model import build
+
+    model = build(config)
     params = gr.params_of(config, GRADIENT_ANGLE)
-    particles, state, nbrs = gr.start(engine, make_inflow(config, seed=0), params, GRADIENT_START)
+    begin = gr.start(model, make_inflow(config, seed=0), params, GRADIENT_START)
+    state, nbrs = begin.state, begin.nbrs
     n_species = len(config.species)
 
     def scalars(final, particles):
@@ -146,7 +148,7 @@ def compute_gradient() -> Item:
             obj.mean_exit_speed(exits),
             jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)])
 
-    f = gr.scalar_of_run(engine, particles, GRADIENT_ROLLOUT, scalars, checkpoint_every=GRADIENT_CHECKPOINT)
+    f = gr.scalar_of_run(model, begin, GRADIENT_ROLLOUT, scalars, checkpoint_every=GRADIENT_CHECKPOINT)
     t0 = time.perf_counter()
     v_jvp, d_angle = gr.forward(f)(params, state, nbrs)
     v_grad, grads = gr.reverse(f)(params, state, nbrs)
@@ -600,6 +602,10 @@ def main(argv=None):
     p.add_argument("outdir")
     sub.add_parser("_env")           # internal: the environment as JSON
     args = ap.parse_args(argv)
+    if args.cmd in ("_job", "_env") or (args.cmd == "record" and args.in_process):
+        import jaxchute
+
+        jaxchute.configure()  # float64; reproducible mode where JAXCHUTE_REPRODUCIBLE=1
     if args.cmd == "_job":
         print(json.dumps(run_job(args.job, args.outdir)))
         return 0

@@ -28,11 +28,14 @@ ANGLE = 30.0
 
 
 def _setup(precision):
-    from jaxchute import engine as sim
+    import jaxchute
     from jaxchute import gradients as gr
     from jaxchute.config import load_config
+    from jaxchute.model import build
+
+    jaxchute.configure()
     config = load_config(CONFIG, [f'run.precision="{precision}"'])
-    return config, sim.engine_for(config), gr.params_of(config, ANGLE)
+    return config, build(config), gr.params_of(config, ANGLE)
 
 
 def make_start(path, n_steps, precision):
@@ -42,13 +45,15 @@ def make_start(path, n_steps, precision):
     from jaxchute import gradients as gr
     from jaxchute.insertion import make_inflow
     from jaxchute.state import FLOWING
-    config, engine, params = _setup(precision)
+    config, model, params = _setup(precision)
     t0 = time.perf_counter()
-    _, state, nbrs = gr.start(engine, make_inflow(config, seed=0), params, n_steps)
+    begin = gr.start(model, make_inflow(config, seed=0), params, n_steps)
+    state, nbrs = begin.state, begin.nbrs
     wall = time.perf_counter() - t0
     with open(path, "wb") as f:
         pickle.dump({"state": jax.device_get(state), "idx": np.asarray(nbrs.idx),
-                     "sizes": (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity))}, f)
+                     "sizes": (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+                     "capacities": begin.capacities}, f)
     return {"start_s": wall, "n_flowing": int(np.sum(np.asarray(state.status) == FLOWING))}
 
 
@@ -60,20 +65,23 @@ def measure(mode, path, n_steps, checkpoint, precision):
     from jaxchute import neighbors
     from jaxchute.insertion import make_inflow
     from jaxchute.state import FLOWING
-    config, engine, params = _setup(precision)
+    from jaxchute.model import make_particles
+
+    config, model, params = _setup(precision)
     with open(path, "rb") as f:
         saved = pickle.load(f)
-    particles = engine.particles(make_inflow(config, seed=0))
+    particles = make_particles(model, make_inflow(config, seed=0))
     state = jax.tree.map(jnp.asarray, saved["state"])
-    nbrs = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, *saved["sizes"])
-    state = state.set(pair_history=neighbors.remap_history(state.pair_history, jnp.asarray(saved["idx"]), nbrs.idx))
+    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *saved["sizes"])
+    state = state.set(pair=neighbors.remap_pairs(state.pair, jnp.asarray(saved["idx"]), nbrs.idx, model.n))
+    begin = gr.Start(particles, state, nbrs, saved["capacities"])
 
     def scalar(final, particles):
         flowing = final.status == FLOWING
         return jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)
 
     every = checkpoint if mode == "grad" else 0
-    f = gr.scalar_of_run(engine, particles, n_steps, scalar, checkpoint_every=every)
+    f = gr.scalar_of_run(model, begin, n_steps, scalar, checkpoint_every=every)
     if mode == "plain":
         fn, args = f, (params, state, nbrs)
     elif mode == "jvp":

@@ -4,7 +4,7 @@
 
 Runs the paper case to t_warm (a flowing bed), then, each inside one jitted `lax.fori_loop` (so
 that no dispatch from Python is counted): the step as a run takes it (rebuilding when it must),
-the step with no rebuild, a rebuild of the list with the history remap, and the list build
+the step with no rebuild, a rebuild of the list with the contact-state remap, and the list build
 alone. Then an op-level profile of the step: a `jax.profiler` trace of the loop, its XLA ops'
 time attributed to the jaxchute source line each comes from (the compiled program's stack
 frames), printed per op and per line. Also prints how many pairs and wall contacts touch, out of
@@ -26,13 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxchute import chute, neighbors
+import jaxchute
+from jaxchute import driver, neighbors
 from jaxchute.config import load_config
-from jaxchute.engine import engine_for, run_case, step_with_rebuild
 from jaxchute.insertion import make_inflow
+from jaxchute.model import build, case_inputs, contact_fields
 from jaxchute.state import FLOWING
+from jaxchute.step import step_parts, step_with_rebuild
 
-OUR_FILES = ("step.py", "contact.py", "chute.py", "neighbors.py", "engine.py")
+OUR_FILES = ("step.py", "contact.py", "walls.py", "neighbors.py", "chunk.py")
 
 
 def per_call_ms(body, carry, reps, repeat=3):
@@ -105,43 +107,46 @@ def main():
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--set", action="append", default=[])
     a = p.parse_args()
+    jaxchute.configure()
     cfg = load_config(None, [f'run.precision="{a.precision}"', f"run.t_end={a.t_warm}"] + a.set)
-    engine = engine_for(cfg)
-    inflow = make_inflow(cfg)
+    model = build(cfg)
+    inputs = case_inputs(model, a.angle)
     t0 = time.perf_counter()
-    state, particles, series, info = run_case(engine, inflow, a.angle)
+    (run,), capacities = driver.run(model, [driver.Case(inputs, make_inflow(cfg))])
     wall = time.perf_counter() - t0
-    n_steps, n = int(state.step), engine.n
+    state, particles = jax.tree_util.tree_map(jnp.asarray, (run.state, run.particles))
+    n_steps, n = int(state.step), model.n
+    sizes, contact_room = capacities.list_sizes(n), capacities.contact_room(n)
     print(f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
-          f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {info['capacity']}, "
-          f"contact lists {engine.contact_capacity}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}")
-    nbrs = neighbors.allocate(engine.neighbor_fn, engine.grid, state.position, *info["capacity"])
-    state = state.set(pair_history=jnp.zeros((nbrs.idx.shape[1], 3), engine.dtype))   # open contacts: none kept
-    gravity = chute.gravity(np.asarray(a.angle, engine.dtype))
-    advance, needs_rebuild, rebuild, interact = engine.step_parts(particles, gravity)
+          f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
+          f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}")
+    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes)
+    state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))   # open contacts: none kept
+    advance, needs_rebuild, rebuild, interact = step_parts(model, particles, inputs, contact_room)
 
     position = np.asarray(state.position, float)
     radius = np.asarray(particles.radius, float)
     flowing = np.asarray(state.status) == FLOWING
     gap = np.linalg.norm(position[:, None] - position[None], axis=-1)
     touching = np.triu(gap < radius[:, None] + radius[None], 1) & flowing[:, None] & flowing[None]
-    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > engine.model.pipe_radius - radius)
+    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.pipe_radius - radius)
     print(f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
-          f"(room {engine.contact_capacity} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}")
+          f"(room {contact_room} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}")
 
     def full_step(carry):
-        return engine.step(*carry, particles, gravity)
+        s, nb, _ = step_with_rebuild(*carry, advance, needs_rebuild, rebuild, interact)
+        return s, nb
 
     def step_no_rebuild(carry):
         s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.zeros((), bool), rebuild, interact)
         return s, nb
 
-    position_rel = state.position - engine.grid.origin
+    position_rel = state.position - model.grid.origin
     rows = [("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), 1000)),
             ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), 1000)),
-            ("rebuild + history remap", per_call_ms(
-                lambda c: rebuild(state.set(pair_history=c[1]), c[0]), (nbrs, state.pair_history), 50)),
-            ("  list build alone", per_call_ms(lambda nb: engine.neighbor_fn.update(position_rel, nb), nbrs, 50))]
+            ("rebuild + contact-state remap", per_call_ms(
+                lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), 50)),
+            ("  list build alone", per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, 50))]
     print(f"N = {n}, {a.precision}")
     for name, ms in rows:
         print(f"{name:32s} {ms:8.3f} ms   {n / ms * 1e3:10.3g} particle-steps/s")

@@ -180,6 +180,10 @@ class Programs:
         self._cache = weakref.WeakKeyDictionary()
         self._ran = weakref.WeakKeyDictionary()  # model -> keys of programs that have run (compiled)
 
+    def programs(self, model: Model) -> dict:
+        """The compiled chunks of `model`, by key."""
+        return dict(self._cache.get(model, {}))
+
     def ran(self, model: Model, key) -> bool:
         """Whether the program `key` of `model` has run before (is compiled)."""
         return key in self._ran.get(model, ())

@@ -187,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write DIR/validation.md and DIR/validation.csv")
     p.add_argument("--reference", default=None, metavar="DIR",
                    help="LIGGGHTS's results (collision.csv, incline.csv); default: "
-                        "../shared/reference/liggghts beside the repository or the current directory")
+                        "tests/data/liggghts of the source checkout or of the current directory")
     p.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)  # the tests' short path
     p.set_defaults(func=cmd_validate)
     return parser
@@ -318,6 +318,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg)
+    _start_jax()
     from jaxchute.results import write_results  # these import jax: only now
     from jaxchute.engine import simulate
 
@@ -345,6 +346,7 @@ def cmd_sweep(args, argv) -> int:
     if args.figures is not None:
         _check_out_dir("--figures", args.figures)
     _check_case(cfg)
+    _start_jax()
     from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
@@ -438,6 +440,7 @@ def cmd_optimise(args, argv) -> int:
                          f"allowed: an angle between them")
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg, optimise=True)
+    _start_jax()
     from jaxchute.optimise import optimise
     from jaxchute.results import write_results
 
@@ -517,12 +520,12 @@ def _reference_dir(arg: str | None) -> Path | None:
         path = Path(arg)
         if not path.is_dir():
             raise UsageError(f"--reference {arg}: no such directory; allowed: a directory with "
-                             f"LIGGGHTS's collision.csv and incline.csv (../shared/reference/liggghts)")
+                             f"LIGGGHTS's collision.csv and incline.csv (tests/data/liggghts)")
         return path
     repository = Path(__file__).resolve().parents[1]
-    for base in (repository, Path.cwd().resolve()):
-        path = base.parent / "shared" / "reference" / "liggghts"
-        if path.is_dir():
+    for base in (repository, Path.cwd().resolve()):  # a source checkout's copy (tests/data/README.md)
+        path = base / "tests" / "data" / "liggghts"
+        if (path / "collision.csv").is_file():
             return path
     return None
 
@@ -640,6 +643,7 @@ def cmd_validate(args, argv) -> int:
               f"{'found' if inclines is not None else 'missing'}): those columns stay empty",
               file=sys.stderr)
 
+    _start_jax()
     from jaxchute import validation  # imports jax: only now
 
     if args.quick:
@@ -699,6 +703,13 @@ def _command_line(argv: Sequence[str]) -> str:
 
 def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
+
+
+def _start_jax() -> None:
+    """jaxchute's process-wide JAX settings (runtime.configure), before the first jax import."""
+    from jaxchute.runtime import configure
+
+    configure()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

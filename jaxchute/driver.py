@@ -93,10 +93,9 @@ def _mesh(devices):
 
 
 def _placer(mesh):
-    """Puts a batched pytree on the devices of `mesh` (sharded along its first axis)."""
-    if mesh is None:
-        return lambda tree: tree
-    sharding = NamedSharding(mesh, PartitionSpec("cases"))
+    """Puts a batched pytree on the devices of `mesh` (sharded along its first axis), or on the
+    default device: every call of a chunk then sees arrays placed alike (one compilation)."""
+    sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec("cases"))
 
     def put(x):
         return x if getattr(x, "dtype", None) == jax.dtypes.float0 else jax.device_put(x, sharding)

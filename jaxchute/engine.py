@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from jaxchute import driver, observables
-from jaxchute.config import config_to_toml
+from jaxchute.config import config_to_toml, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs
@@ -52,13 +52,15 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     exited = exited[np.argsort(np.asarray(state.exit_time)[exited], kind="stable")]
     species = np.asarray(particles.species)
     diameters = np.array([s.diameter for s in config.species])
-    large = len(config.species) - 1
+    large = large_species_index(config)
     inserted = status != WAITING
     volume = diameters[species] ** 3
     phi_bar = float(volume[inserted & (species == large)].sum() / max(volume[inserted].sum(), 1e-300))
     exit_time = np.asarray(state.exit_time, np.float64)[exited]
+    exit_velocity = np.asarray(state.exit_velocity, np.float64)[exited]
     summary = observables.summarize_exits(exit_time, diameters[species[exited]], species[exited] == large,
-                                          phi_bar, config.analysis.bin_width)
+                                          phi_bar, config.analysis.bin_width, exit_velocity=exit_velocity)
+    bins = summary.pop("bins")
     n_steps = int(state.step)
     completed = run.fault is None and not np.any(status <= FLOWING)
     message = run.fault or ("completed: every particle has left the chute" if completed
@@ -67,18 +69,16 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     return Results(
         angle_deg=config.chute.angle_deg, seed=config.insertion.seed, config_toml=config_to_toml(config),
         n_inserted=int(inserted.sum()), n_exited=len(exited), n_lost=int((status == LOST).sum()),
-        segregation_intensity=float(summary["segregation_intensity"]),
-        segregation_intensity_weighted=float(summary["segregation_intensity_weighted"]),
-        segregation_noise_floor=float(summary["segregation_noise_floor"]),
-        segregation_noise_floor_weighted=float(summary["segregation_noise_floor_weighted"]),
-        exit_time=exit_time, exit_species=species[exited].astype(np.int32),
-        exit_velocity=np.asarray(state.exit_velocity, np.float64)[exited],
+        **{k: float(v) for k, v in summary.items()},
+        exit_time=exit_time, exit_species=species[exited].astype(np.int32), exit_velocity=exit_velocity,
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
-        series=run.series, bins=summary["bins"], snapshots=snapshot_tree(run.snapshots),
-        extra_attrs={"message": message, "completed": completed, "n_steps": n_steps,
-                     "simulated_time_s": n_steps * config.run.dt, "wall_time_s": run.wall_time_s,
-                     "n_rebuilds": int(state.n_rebuilds), "n_overflows": run.n_overflows,
-                     "neighbor_capacity": capacity[0], "cell_capacity": capacity[1],
+        exit_diameter=diameters[species[exited]],
+        series=run.series, bins=bins, snapshots=snapshot_tree(run.snapshots),
+        extra_attrs={"message": message, "completed": completed, "fault": run.fault is not None,
+                     "n_steps": n_steps, "simulated_time_s": n_steps * config.run.dt,
+                     "wall_time_s": run.wall_time_s, "n_rebuilds": int(state.n_rebuilds),
+                     "n_overflows": run.n_overflows, "neighbor_capacity": capacity[0],
+                     "cell_capacity": capacity[1],
                      "contact_capacity": capacities.contact_room(capacities.n) if capacities else 0,
                      "phi_bar": phi_bar, "precision": config.run.precision})
 

@@ -35,6 +35,7 @@ import numpy as np
 from jaxchute import driver
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
+from jaxchute.config import large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
 from jaxchute.insertion import make_inflow
@@ -65,7 +66,7 @@ def exits_of_results(results, config) -> obj.Exits:
                      velocity=jnp.asarray(results.exit_velocity, jnp.float64),
                      exited=jnp.ones(len(species), bool),
                      volume=jnp.asarray(np.pi / 6 * diameters[species] ** 3, jnp.float64),
-                     large=jnp.asarray(species == len(config.species) - 1),
+                     large=jnp.asarray(species == large_species_index(config)),
                      phi_bar=jnp.asarray(results.extra_attrs["phi_bar"], jnp.float64))
 
 

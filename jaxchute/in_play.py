@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jax_md import partition
+from jaxchute._jaxmd import partition
 
 from jaxchute import neighbors
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, map_pairs, open_contacts, waiting_position

@@ -34,7 +34,7 @@ EXIT_WINDOW = 0.03              # m, the exit dump records particles within this
 EXIT_DUMP_EVERY = 100           # steps between exit-window records (fewer if the window needs it)
 DOMAIN_MARGIN = 0.015           # m, around the pipe in x and y, and behind the insertion volume
 DOMAIN_TOP = 0.03               # m above the insertion face (and above jaxchute's grid top)
-PIPE_PIECE = 0.05               # m, facet length along z (the cylinder is straight along z: no error)
+WALL_MESHES = ("chute_pipe", "chute_end")   # the STL of each of chute.walls(), in order
 
 
 # --------------------------------------------------------------------------------------------
@@ -106,35 +106,6 @@ def _write_stl(path: Path, name: str, triangles: np.ndarray) -> int:
     return len(triangles)
 
 
-def _semicircle(radius: float, n: int) -> np.ndarray:
-    """(n+1, 2) points of the lower semicircle (y <= 0) from (-R, 0) to (R, 0), exact at the ends
-    and at the bottom (0, -R)."""
-    phi = np.linspace(np.pi, 2 * np.pi, n + 1)
-    xy = radius * np.column_stack([np.cos(phi), np.sin(phi)])
-    xy[[0, -1], 1] = 0.0
-    xy[n // 2] = (0.0, -radius)
-    return xy
-
-
-def _half_pipe(radius: float, length: float, n: int) -> np.ndarray:
-    """Triangles of the half-pipe x^2 + y^2 = R^2, y <= 0, 0 <= z <= L (normals towards the axis)."""
-    xy = _semicircle(radius, n)
-    zs = np.linspace(0.0, length, max(1, math.ceil(length / PIPE_PIECE)) + 1)
-    tris = []
-    for z0, z1 in zip(zs[:-1], zs[1:]):
-        for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:]):
-            p00, p10, p01, p11 = (x0, y0, z0), (x1, y1, z0), (x0, y0, z1), (x1, y1, z1)
-            tris += [(p00, p01, p11), (p00, p11, p10)]
-    return np.array(tris, dtype=float)
-
-
-def _half_disc(radius: float, z: float, n: int) -> np.ndarray:
-    """A fan of n triangles from the axis: the half-disc y <= 0, rho <= R in the plane z (normal +z)."""
-    xy = _semicircle(radius, n)
-    return np.array([((0.0, 0.0, z), (x0, y0, z), (x1, y1, z))
-                     for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:])], dtype=float)
-
-
 def _rectangle(z: float, xr, yr) -> np.ndarray:
     """Two triangles of the rectangle xr x yr in the plane z (normal +z)."""
     a, b, c, d = (xr[0], yr[0], z), (xr[1], yr[0], z), (xr[1], yr[1], z), (xr[0], yr[1], z)
@@ -201,16 +172,20 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     gy, gz = -math.cos(theta), math.sin(theta)
     chunk = run.record_every * max(1, round(CHUNK_STEPS / run.record_every))
 
+    from jaxchute import chute  # the walls (and jax) only now: this module reads LIGGGHTS's outputs without them
+    from jaxchute.walls import half_disc
+
     out.mkdir(parents=True, exist_ok=True)
     facets = {
-        "chute_pipe.stl": _write_stl(out / "chute_pipe.stl", "chute_pipe", _half_pipe(rc, length, n_seg)),
-        "chute_end.stl": _write_stl(out / "chute_end.stl", "chute_end", _half_disc(rc, 0.0, n_seg)),
+        # the chute's walls, each meshed by its own `triangles` (walls.py)
+        **{f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
+           for name, wall in zip(WALL_MESHES, chute.walls(rc, length))},
         "inface.stl": _write_stl(out / "inface.stl", "inface", _rectangle(ch.insertion_z, ins.face_x, ins.face_y)),
         # the chute's cross-section: the half-disc below the rim and the open rectangle above it
         # up to 1 mm under the box's top (a particle knocked over the rim, |x| > Rc, is lost in
         # jaxchute, not exited, also if it slides down the outside of the pipe here)
         "exitface.stl": _write_stl(out / "exitface.stl", "exitface", np.concatenate(
-            [_half_disc(rc, length, n_seg), _rectangle(length, (-rc, rc), (0.0, top - 0.001))])),
+            [half_disc(rc, length, n_seg), _rectangle(length, (-rc, rc), (0.0, top - 0.001))])),
     }
     (out / CASE).write_text(config_to_toml(cfg), encoding="utf-8")
 

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
+from jaxchute._jaxmd import partition
 
 from jaxchute import chute, contact, neighbors
 from jaxchute.config import Config, Optimise

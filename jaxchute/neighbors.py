@@ -35,7 +35,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition
+from jaxchute._jaxmd import partition
 
 from jaxchute.state import map_pairs, open_contacts
 

@@ -14,7 +14,16 @@ top of a script) calls :func:`configure` instead. It
   after the machine (:func:`machine_key`: CPU architecture, model and instruction-set flags), so a
   cache folder shared between machines of different kinds (a network home, a cluster of mixed
   nodes) never hands one machine code compiled for another;
-* silences XLA:CPU's false alarm on every load from that cache (see below).
+* silences XLA:CPU's false alarm on every load from that cache (see below);
+* with ``reproducible`` (or ``JAXCHUTE_REPRODUCIBLE=1``), makes a case give the same bits on a
+  CPU however it is run: alone, in a sweep's batch of any size and position, sharded or not,
+  or as the primal of a forward-mode run. XLA:CPU contracts ``a * b + c`` into fused
+  multiply-adds where its vectoriser chooses, and that choice follows the shapes of a
+  program: a batch of two cases rounds differently from a single run, and chaos amplifies the
+  last bit. ``--xla_cpu_max_isa=AVX`` leaves out the FMA instructions; with the canonical pair
+  order (neighbors.py), closed-form waiting particles (state.py) and host-side gravity
+  (model.case_inputs) nothing else depends on how a case is run. It costs about a quarter of
+  the speed of a step on this project's CPU (docs/measurements.md), so it is off by default.
 
 The false alarm. On x86 CPUs where LLVM prefers not to emit vector gathers and scatters (recent
 Intel cores), XLA:CPU records the tuning attributes ``+prefer-no-gather`` and
@@ -48,7 +57,9 @@ import sys
 import warnings
 from pathlib import Path
 
-__all__ = ["configure", "default_cache_dir", "machine_key"]
+__all__ = ["configure", "default_cache_dir", "machine_key", "REPRODUCIBLE_XLA_FLAG"]
+
+REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"  # no FMA instructions: see `reproducible` above
 
 # XLA's C++ log threshold: 0 all, 1 no INFO, 2 no WARNING, 3 no ERROR (FATAL stays).
 QUIET_XLA_LOG_LEVEL = "3"
@@ -84,7 +95,14 @@ def machine_key() -> str:
     return f"{arch}-{hashlib.sha256(chr(0).join(described).encode()).hexdigest()[:12]}"
 
 
-def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT) -> str | None:  # type: ignore[assignment]
+def _reproducible_requested(reproducible: bool | None) -> bool:
+    if reproducible is None:
+        return os.environ.get("JAXCHUTE_REPRODUCIBLE", "") not in ("", "0")
+    return bool(reproducible)
+
+
+def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT,  # type: ignore[assignment]
+              reproducible: bool | None = None) -> str | None:
     """Set jaxchute's process-wide JAX settings (see the module docstring); returns the folder
     compiled programs are kept in (None: no persistent cache, or JAX's own
     ``JAX_COMPILATION_CACHE_DIR``, left alone).
@@ -92,6 +110,8 @@ def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT) -> s
     precision_x64: switch on ``jax_enable_x64`` (float64 on request; float32 arrays stay float32).
     cache_dir: the cache's base folder (programs go to its subfolder :func:`machine_key`);
         None or "" turns the cache off; by default :func:`default_cache_dir`.
+    reproducible: the same bits however a case is run, on a CPU (the module docstring);
+        default: $JAXCHUTE_REPRODUCIBLE ("1": on).
 
     Call it before anything imports jax: XLA reads ``TF_CPP_MIN_LOG_LEVEL`` when jaxlib loads.
     Calling it again is harmless (JAX settings are simply set again)."""
@@ -110,6 +130,13 @@ def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT) -> s
             )
         else:
             os.environ["TF_CPP_MIN_LOG_LEVEL"] = QUIET_XLA_LOG_LEVEL
+
+    if _reproducible_requested(reproducible) and REPRODUCIBLE_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+        if "jaxlib" in sys.modules or "jax" in sys.modules:
+            warnings.warn("jaxchute.runtime.configure(reproducible=True) was called after jax was imported: "
+                          "XLA_FLAGS are read when jax starts (call configure() first)", RuntimeWarning, stacklevel=2)
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + REPRODUCIBLE_XLA_FLAG).strip()
+        os.environ["JAXCHUTE_REPRODUCIBLE"] = "1"  # processes started from this one do the same
 
     import jax  # only now: the environment above must be set before jaxlib loads
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax_md import dataclasses
+from jaxchute._jaxmd import dataclasses
 
 # Particle status. A WAITING particle moves at the insertion velocity, touches nothing and is
 # released (FLOWING) when it crosses the insertion face; EXITED and LOST particles are parked.

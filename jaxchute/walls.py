@@ -22,6 +22,7 @@ Frame (docs/physics.md): x cross-stream, y normal to the floor (up = +y), z down
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import jax.numpy as jnp
@@ -36,10 +37,24 @@ def _contact(position, radius, nearest):
     return radius - distance, gap / distance[..., None]
 
 
-def _semicircle(radius: float, n: int) -> np.ndarray:
-    """n + 1 points (x, y) of the lower half circle, from (-R, 0) to (R, 0)."""
+PIPE_PIECE = 0.05  # m, facet length along z of the half-pipe's mesh (it is straight along z: no error)
+
+
+def semicircle(radius: float, n: int) -> np.ndarray:
+    """(n+1, 2) points of the lower semicircle (y <= 0) from (-R, 0) to (R, 0), exact at the ends
+    and at the bottom (0, -R)."""
     phi = np.linspace(np.pi, 2 * np.pi, n + 1)
-    return np.stack([radius * np.cos(phi), radius * np.sin(phi)], axis=1)
+    xy = radius * np.column_stack([np.cos(phi), np.sin(phi)])
+    xy[[0, -1], 1] = 0.0
+    xy[n // 2] = (0.0, -radius)
+    return xy
+
+
+def half_disc(radius: float, z: float, n: int) -> np.ndarray:
+    """A fan of n triangles from the axis: the half-disc y <= 0, rho <= R in the plane z (normal +z)."""
+    xy = semicircle(radius, n)
+    return np.array([((0.0, 0.0, z), (x0, y0, z), (x1, y1, z)) for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:])],
+                    dtype=float)
 
 
 @dataclass(frozen=True)
@@ -67,14 +82,16 @@ class HalfPipe:
         return None
 
     def triangles(self, segments: int) -> np.ndarray:
-        """2 * segments triangles: `segments` flat facets around the half circle, along z."""
-        ring = _semicircle(self.radius, segments)
+        """The half-pipe as `segments` flat facets around the semicircle, in pieces of PIPE_PIECE
+        along z (normals towards the axis)."""
+        xy = semicircle(self.radius, segments)
+        zs = np.linspace(0.0, self.length, max(1, math.ceil(self.length / PIPE_PIECE)) + 1)
         tris = []
-        for (x0, y0), (x1, y1) in zip(ring[:-1], ring[1:]):
-            a, b = (x0, y0, 0.0), (x1, y1, 0.0)
-            c, d = (x1, y1, self.length), (x0, y0, self.length)
-            tris += [(a, b, c), (a, c, d)]
-        return np.asarray(tris, float)
+        for z0, z1 in zip(zs[:-1], zs[1:]):
+            for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:]):
+                p00, p10, p01, p11 = (x0, y0, z0), (x1, y1, z0), (x0, y0, z1), (x1, y1, z1)
+                tris += [(p00, p01, p11), (p00, p11, p10)]
+        return np.array(tris, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -97,8 +114,5 @@ class EndWall:
         return jnp.any(flowing & (position[:, 2] < radius))
 
     def triangles(self, segments: int) -> np.ndarray:
-        """`segments` triangles fanning out from the centre of the half-disc."""
-        ring = _semicircle(self.radius, segments)
-        centre = (0.0, 0.0, 0.0)
-        return np.asarray([(centre, (x0, y0, 0.0), (x1, y1, 0.0))
-                           for (x0, y0), (x1, y1) in zip(ring[:-1], ring[1:])], float)
+        """`segments` triangles fanning out from the axis (normal +z)."""
+        return half_disc(self.radius, 0.0, segments)

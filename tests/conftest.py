@@ -1,6 +1,27 @@
-"""Test session set-up: 64-bit JAX (the physics and gradient checks run in float64) and a
-compilation cache of the session's own, as the command line sets them."""
+"""Test session set-up, as the command line sets it: 64-bit JAX (the physics and gradient checks
+run in float64), the compilation cache, and reproducible mode, in which a case gives the same
+bits however it is run (runtime.configure): the tests of runs, sweeps and forward mode compare
+bit for bit. Subprocesses inherit it through JAXCHUTE_REPRODUCIBLE.
+
+`python -m pytest -q` runs the everyday suite; `python -m pytest -q --full` (what CI runs) adds
+the tests marked `slow`.
+"""
+
+import pytest
 
 import jaxchute
 
-jaxchute.configure()
+jaxchute.configure(reproducible=True)
+
+
+def pytest_addoption(parser):
+    parser.addoption("--full", action="store_true", help="also run the tests marked slow (what CI runs)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if config.getoption("--full"):
+        return
+    skip = pytest.mark.skip(reason="slow: run with --full")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from jaxchute import estimators as est
+from jaxchute.chunk import damp_tangent, zero_tangent
 from jaxchute.config import load_config
 from jaxchute.state import State
 from jaxchute.sweep import run_cases
@@ -63,13 +64,13 @@ def test_forward_mode_equals_central_differences(config, exact, differences):
 
 def test_damping_scales_the_tangent_and_not_the_state():
     x = jnp.arange(6.0).reshape(2, 3)
-    state = State(position=x, velocity=2 * x, spin=x, force=x, torque=x, pair_history=jnp.ones((2, 1, 3)),
-                  wall_history=jnp.ones((2, 2, 3)), status=jnp.zeros(2, jnp.int32), exit_time=jnp.zeros(2),
+    state = State(position=x, velocity=2 * x, spin=x, force=x, torque=x, pair={"history": jnp.ones((2, 1, 3))},
+                  wall={"history": jnp.ones((2, 2, 3))}, status=jnp.zeros(2, jnp.int32), exit_time=jnp.zeros(2),
                   exit_velocity=jnp.zeros((2, 3)), step=jnp.zeros((), jnp.int32), n_rebuilds=jnp.zeros((), jnp.int32),
                   fault_step=jnp.zeros((), jnp.int32), fault_particle=jnp.zeros((), jnp.int32),
                   fault_speed=jnp.zeros(()), contact_overflow=jnp.zeros((), bool))
     f = lambda s: damp_tangent(s, 0.25)
-    out, tangent = jax.jvp(f, (state,), (est._zero_tangent(state).set(velocity=jnp.ones((2, 3)),
+    out, tangent = jax.jvp(f, (state,), (zero_tangent(state).set(velocity=jnp.ones((2, 3)),
                                                                          exit_time=jnp.ones(2)),))
     np.testing.assert_array_equal(out.velocity, state.velocity)
     np.testing.assert_allclose(tangent.velocity, 0.25)
@@ -82,14 +83,14 @@ def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
     # Both rates in one batch: the undamped case of the batch is the run alone.
     undamped, damped = est.tangent_run(config, [(ANGLE, 0), (ANGLE, 0)], damping=[0.0, 1e4])
     np.testing.assert_array_equal(damped.results.exit_time, exact.results.exit_time)
-    np.testing.assert_allclose(undamped.d_exit_time, exact.d_exit_time, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(undamped.d_exit_time, exact.d_exit_time)   # a case alone or in a batch
     assert np.abs(damped.d_exit_time).max() < 0.1 * np.abs(exact.d_exit_time).max()
 
 
 def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypatch):
     # f(theta) = (theta - 40)^3 / 100: the smoothed curve's slope at theta is
     # f'(theta) + sigma^2 f'''(theta) / 2 = 3 (theta - 40)^2 / 100 + sigma^2 * 3 / 100
-    def fake_run_cases(config, cases, progress=False, batch_size=None):
+    def fake_run_cases(config, cases, progress=False, batch_size=None, **_):
         return [SimpleNamespace(angle=a) for a, _ in cases]
 
     monkeypatch.setattr(est.sw, "run_cases", fake_run_cases)

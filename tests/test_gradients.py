@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchute import engine as sim
+from jaxchute.model import build
 from jaxchute import gradients as gr
 from jaxchute import objective as obj
 from jaxchute.config import load_config
@@ -35,9 +35,10 @@ NAMES = ("S_w smooth", "mean exit speed", "mean downstream velocity")
 @pytest.fixture(scope="module")
 def case():
     config = load_config(SMALL, OVERRIDES)
-    engine = sim.engine_for(config)
+    model = build(config)
     params = gr.params_of(config, ANGLE)
-    particles, state, nbrs = gr.start(engine, make_inflow(config, seed=0), params, N_START)
+    begin = gr.start(model, make_inflow(config, seed=0), params, N_START)
+    particles, state, nbrs = begin.particles, begin.state, begin.nbrs
     n_species = len(config.species)
 
     def scalars(final, particles):
@@ -48,8 +49,9 @@ def case():
             obj.mean_exit_speed(exits),
             jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)])
 
-    f = gr.scalar_of_run(engine, particles, N_ROLLOUT, scalars, checkpoint_every=CHECKPOINT)
-    return dict(config=config, engine=engine, params=params, particles=particles, state=state, nbrs=nbrs, f=f)
+    f = gr.scalar_of_run(model, begin, N_ROLLOUT, scalars, checkpoint_every=CHECKPOINT)
+    return dict(config=config, model=model, begin=begin, params=params, particles=particles, state=state, nbrs=nbrs,
+                f=f)
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +100,8 @@ def test_forward_reverse_and_finite_differences_agree(derivatives, name):
 def test_the_scalars_are_what_they_say(case, derivatives):
     """S_w of the rollout's end equals observables' hard S_w in the limit, and the angle moves it."""
     params, state, nbrs = case["params"], case["state"], case["nbrs"]
-    final, _ = jax.jit(gr.rollout(case["engine"], case["particles"], N_ROLLOUT))(params, state, nbrs)
+    capacity = int(case["begin"].capacities.contact_room(case["model"].n) * gr.ROOM)
+    final, _ = jax.jit(gr.rollout(case["model"], case["particles"], N_ROLLOUT, capacity))(params, state, nbrs)
     exited = np.asarray(final.status) == EXITED
     assert exited.sum() - int(jnp.sum(state.status == EXITED)) >= 20      # exits inside the rollout
     exits = obj.exits_of(final, case["particles"], len(case["config"].species))
@@ -111,8 +114,8 @@ def test_the_scalars_are_what_they_say(case, derivatives):
 
 
 def test_a_list_without_room_raises_and_names_the_knob(case):
-    # room 0.005: no room for a touching pair in the contact list instead of the engine's 150
-    assert gr.contact_capacity(case["engine"], 0.005) == 0
-    f = gr.scalar_of_run(case["engine"], case["particles"], 200, lambda s, p: jnp.sum(s.velocity), room=0.005)
+    # room 0.005: no room for a touching pair in the contact list instead of the start's ~40
+    assert int(case["begin"].capacities.contact_room(case["model"].n) * 0.005) == 0
+    f = gr.scalar_of_run(case["model"], case["begin"], 200, lambda s, p: jnp.sum(s.velocity), room=0.005)
     with pytest.raises(gr.OutOfRoom, match="contact list .* room larger than 0.005"):
         gr.value(f)(case["params"], case["state"], case["nbrs"])

@@ -2,17 +2,19 @@
 a subset through gather and scatter, and runs on subsets equal to runs on every particle, also
 when a flowing particle reaches behind the particles in play and the chunk is rerun.
 """
+import dataclasses
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchute import engine as sim
-from jaxchute import in_play, neighbors
+from jaxchute import driver, in_play, neighbors
+from jaxchute.chunk import Programs
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
-from jaxchute.state import EXITED, FLOWING, LOST, WAITING
+from jaxchute.model import Capacities, build, case_inputs, initial_state
+from jaxchute.state import EXITED, FLOWING, LOST, WAITING, waiting_position
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 # tests/test_sweep.py's tiny float64 case run longer: 60 particles, 9 cm chute, face at 7 cm, 4000 steps
@@ -67,31 +69,32 @@ def config():
 
 
 def test_gather_then_scatter_gives_the_state_back(config):
-    engine = sim.Engine(config)
-    particles, state, nbrs = engine.init(make_inflow(config, seed=0))
-    n = engine.n
+    model = build(config)
+    capacities = Capacities.initial(model)
+    particles, state, nbrs = initial_state(model, make_inflow(config, seed=0), capacities)
+    n = model.n
     rng = np.random.default_rng(0)
     status = np.asarray(state.status).copy()
     status[rng.choice(n, 20, replace=False)] = FLOWING
     full_idx = np.asarray(nbrs.idx)
     entries = int(np.sum(full_idx[0] < n))
-    history = rng.normal(size=state.pair_history.shape)
+    history = rng.normal(size=state.pair["history"].shape)
     history[rng.random(len(history)) < 0.5] = 0.0                  # half the pairs are not touching
     history[entries:] = 0.0                                         # nor is the padding
     state = state.set(status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))),
-                      pair_history=jnp.asarray(history))
+                      pair={"history": jnp.asarray(history)})
     index = np.sort(rng.choice(n, 32, replace=False)).astype(np.int32)
     # the open contacts among the rows, renumbered into the subset
     held = {int(i): k for k, i in enumerate(index)}
     open_ = {(held[i], held[j]): history[p] for p, (i, j) in enumerate(full_idx.T)
              if i in held and j in held and np.any(history[p] != 0)}
     assert len(open_) >= 2
-    pairs, cells = engine.list_sizes(32)
+    pairs, cells = capacities.list_sizes(32)
     part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, jnp.asarray(index), pairs, cells)
     np.testing.assert_array_equal(np.asarray(part.position), np.asarray(state.position)[index])
     np.testing.assert_array_equal(np.asarray(part_particles.radius), np.asarray(particles.radius)[index])
-    assert part_nbrs.idx.shape == (2, pairs) and part.pair_history.shape == (pairs, 3)
-    got = {(int(i), int(j)): np.asarray(part.pair_history)[p] for p, (i, j) in enumerate(np.asarray(part_nbrs.idx).T)
+    assert part_nbrs.idx.shape == (2, pairs) and part.pair["history"].shape == (pairs, 3)
+    got = {(int(i), int(j)): np.asarray(part.pair["history"])[p] for p, (i, j) in enumerate(np.asarray(part_nbrs.idx).T)
            if i < 32}
     assert got.keys() == open_.keys()
     for pair, value in open_.items():
@@ -103,16 +106,20 @@ def test_gather_then_scatter_gives_the_state_back(config):
     assert neighbors.overflowed(small)
 
     part = part.set(step=part.step + 100)                              # the chunk did 100 steps
-    back, back_nbrs = in_play.scatter(state, nbrs, part, part_nbrs, jnp.asarray(index), config.run.dt)
+    back, back_nbrs = in_play.scatter(state, nbrs, part, part_nbrs, jnp.asarray(index), particles, config.run.dt)
     out = np.setdiff1d(np.arange(n), index)
     np.testing.assert_array_equal(np.asarray(back.spin), np.asarray(state.spin))
+    # the waiting particles not held are where 100 steps at the insertion velocity take them
+    # from t = 0: the closed form every step uses, to the bit
     waiting_out = out[status[out] == WAITING]
     moved = np.asarray(back.position)[waiting_out] - np.asarray(state.position)[waiting_out]
     np.testing.assert_allclose(moved, 100 * config.run.dt * np.asarray(state.velocity)[waiting_out], rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(back.position)[waiting_out],
+                                  np.asarray(waiting_position(particles, state.velocity, part.step, config.run.dt))[waiting_out])
     np.testing.assert_array_equal(np.asarray(back.position)[index], np.asarray(state.position)[index])
     # the list of all particles comes back with the subset's pairs in their numbers, and their histories
-    assert back_nbrs.idx.shape == nbrs.idx.shape and back.pair_history.shape == state.pair_history.shape
-    back_pairs = {(int(i), int(j)): np.asarray(back.pair_history)[p]
+    assert back_nbrs.idx.shape == nbrs.idx.shape and back.pair["history"].shape == state.pair["history"].shape
+    back_pairs = {(int(i), int(j)): np.asarray(back.pair["history"])[p]
                   for p, (i, j) in enumerate(np.asarray(back_nbrs.idx).T) if i < n}
     assert back_pairs.keys() == {(int(index[i]), int(index[j])) for i, j in open_}
     for (i, j), value in open_.items():
@@ -121,15 +128,18 @@ def test_gather_then_scatter_gives_the_state_back(config):
 
 
 def _run(config, fractions=None, slack=None, monkeypatch=None):
+    """A driver run at 45 degrees in chunks of one record (500 steps: the subsets follow the
+    flow closely), on a Model of its own (with its own compiled chunks)."""
     if fractions is not None:
         monkeypatch.setattr(in_play, "FRACTIONS", fractions)
     if slack is not None:
         monkeypatch.setattr(in_play, "SLACK", slack)
-    engine = sim.Engine(config)
-    engine.records_per_chunk = 1             # chunks of 500 steps: the subsets follow the flow closely
-    out = sim.run_case(engine, make_inflow(config, seed=0), 45.0)
+    model = dataclasses.replace(build(config), records_per_chunk=1)
+    programs = Programs()
+    (run,), _ = driver.run(model, [driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0))],
+                           programs=programs)
     monkeypatch.undo()
-    return engine, out
+    return model, programs, run
 
 
 @pytest.fixture(scope="module")
@@ -139,36 +149,34 @@ def all_particles(config):
 
 
 # Runs on subsets hold the same touching pairs as runs on every particle, but their lists are
-# rebuilt at other steps (the criterion watches only particles in play) and sum a particle's
-# contact forces in another order: round-off, ~1e-16 relative per step, that stays far below
-# 1e-9 over this short, dilute run (as tests/test_sweep.py argues). A contact missed, or one
-# with a particle out of play, changes a velocity by F dt / m ~ 1e-2 m/s within one step.
-ATOL = 1e-9
+# rebuilt at other steps (the criterion watches only particles in play) and hold other pairs:
+# with canonical lists every force is summed in the same order, so the runs are the same to the
+# last bit. A contact missed, or one with a particle out of play, would change a velocity by
+# F dt / m ~ 1e-2 m/s within one step.
 
 
 def _assert_same_run(a, b):
-    (s0, _, series0, _), (s1, _, series1, _) = a, b
+    s0, s1 = a.state, b.state
     np.testing.assert_array_equal(np.asarray(s1.status), np.asarray(s0.status))
     assert int(s1.step) == int(s0.step)
     for key in ("position", "velocity", "spin", "exit_time", "exit_velocity"):
-        np.testing.assert_allclose(np.asarray(getattr(s1, key)), np.asarray(getattr(s0, key)), rtol=0, atol=ATOL,
-                                   equal_nan=True, err_msg=key)
-    for key in series0:
-        np.testing.assert_allclose(series1[key], series0[key], rtol=0, atol=ATOL, equal_nan=True, err_msg=key)
+        np.testing.assert_array_equal(np.asarray(getattr(s1, key)), np.asarray(getattr(s0, key)), err_msg=key)
+    for key in a.series:
+        np.testing.assert_array_equal(b.series[key], a.series[key], err_msg=key)
 
 
 def test_runs_on_subsets_equal_the_run_on_every_particle(config, all_particles, monkeypatch):
-    engine, out = _run(config, monkeypatch=monkeypatch)
-    sizes = {key[0] for key in engine.compiled}
-    assert min(sizes) < engine.n, sizes                     # the run did hold fewer particles
-    assert {key[0] for key in all_particles[0].compiled} == {engine.n}
-    assert np.sum(np.asarray(out[0].status) == EXITED) > 0
-    _assert_same_run(all_particles[1], out)
+    model, programs, out = _run(config, monkeypatch=monkeypatch)
+    sizes = {key[0] for key in programs.programs(model)}
+    assert min(sizes) < model.n, sizes                     # the run did hold fewer particles
+    assert {key[0] for key in all_particles[1].programs(all_particles[0])} == {model.n}
+    assert np.sum(np.asarray(out.state.status) == EXITED) > 0
+    _assert_same_run(all_particles[2], out)
 
 
 def test_a_flowing_particle_within_reach_reruns_the_chunk(config, all_particles, monkeypatch):
     """With the cut 2 cm ahead of the flowing particles (SLACK < 0), waiting particles they
     touch are out of play: the chunk must see it and be rerun with every waiting one in play."""
-    engine, out = _run(config, slack=-0.02, monkeypatch=monkeypatch)
-    assert out[3]["n_reach_reruns"] > 0
-    _assert_same_run(all_particles[1], out)
+    _, _, out = _run(config, slack=-0.02, monkeypatch=monkeypatch)
+    assert out.n_reach_reruns > 0
+    _assert_same_run(all_particles[2], out)

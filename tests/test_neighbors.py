@@ -15,7 +15,7 @@ from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.state import FLOWING
 
 import jax.numpy as jnp
-from jax_md import partition
+from jaxchute._jaxmd import partition
 
 # The same small float64 case as tests/test_run.py, so that one pytest session builds (and, once
 # an engine's compiled chunk is reused across inflows, compiles) its cached engine once.

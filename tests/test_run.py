@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jaxchute import driver, in_play
 from jaxchute import engine as sim
-from jaxchute import in_play
+from jaxchute.chunk import PROGRAMS
+from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.state import EXITED, FLOWING
@@ -92,29 +94,42 @@ def test_different_seeds_differ(runs, config):
 
 
 def test_a_run_compiles_once_per_subset_size(runs, config):
-    """Seed and angle are data: the runs at another seed and angle reuse the compiled chunks,
-    one per subset size of particles in play (in_play.sizes) that the runs needed."""
-    engine = sim.engine_for(config)
-    assert engine is sim.engine_for(dataclasses.replace(
+    """Seed and angle are data: the runs at another seed and angle use the same Model and reuse
+    its compiled chunks, one per subset size of particles in play (in_play.sizes) that the runs
+    needed."""
+    model = build(config)
+    assert model is build(dataclasses.replace(
         config, chute=dataclasses.replace(config.chute, angle_deg=60.0),
         insertion=dataclasses.replace(config.insertion, seed=1)))
-    assert engine.compiled, "the runs compiled no chunk"
-    assert {size for size, *_ in engine.compiled} <= set(in_play.sizes(engine.n))
-    assert all(chunk._cache_size() == 1 for chunk in engine.compiled.values())
+    compiled = PROGRAMS.programs(model)
+    assert compiled, "the runs compiled no chunk"
+    assert {size for size, *_ in compiled} <= set(in_play.sizes(model.n))
+    assert all(chunk._cache_size() == 1 for chunk in compiled.values())
 
 
+def test_importing_jaxchute_changes_no_jax_setting():
+    """Only jaxchute.configure() (the command line calls it) switches on float64 and the cache."""
+    code = ("import jax, jaxchute, jaxchute.engine, jaxchute.sweep, jaxchute.gradients, jaxchute.estimators; "
+            "print(jax.config.jax_enable_x64, jax.config.jax_compilation_cache_dir)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"}, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.split() == ["False", "None"], out.stdout
+
+
+@pytest.mark.slow
 def test_compiled_chunks_are_kept_on_disk(tmp_path):
     """A run writes its compiled chunks to $JAXCHUTE_CACHE_DIR, so a later process loads them;
     an empty JAXCHUTE_CACHE_DIR writes nothing (not even under the default ~/.cache)."""
-    code = ("import sys, jaxchute; from jaxchute.config import load_config; "
+    code = ("import sys, jaxchute; jaxchute.configure(); from jaxchute.config import load_config; "
             "jaxchute.simulate(load_config(sys.argv[1], sys.argv[2:]))")
     argv = [sys.executable, "-c", code, str(SMALL), *OVERRIDES, "run.t_end=0.01"]
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(JAXCHUTE_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
-    subprocess.run(argv, env=env, check=True, capture_output=True)
-    assert any(p.name.startswith("jit_") for p in (tmp_path / "xla").iterdir())
+    cwd = Path(__file__).resolve().parents[1]
+    subprocess.run(argv, env=env, check=True, capture_output=True, cwd=cwd)
+    assert any(p.name.startswith("jit_") for p in (tmp_path / "xla").rglob("*"))
     env.update(JAXCHUTE_CACHE_DIR="", HOME=str(tmp_path / "home"))
-    subprocess.run(argv, env=env, check=True, capture_output=True)
+    subprocess.run(argv, env=env, check=True, capture_output=True, cwd=cwd)
     assert not (tmp_path / "home").exists()
 
 
@@ -204,8 +219,8 @@ def test_exit_times_are_interpolated_within_the_step(runs, config):
 
 
 def test_advance_interpolates_the_crossing(config):
-    engine = sim.engine_for(config)
-    particles, state, _ = engine.init(make_inflow(config, seed=0))
+    model = build(config)
+    particles, state, _ = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
     dt, length = config.run.dt, config.chute.length
     v = np.array([0.1, -0.2, 1.5])
     position = np.asarray(state.position).copy()
@@ -215,16 +230,16 @@ def test_advance_interpolates_the_crossing(config):
     position[1] = [0.0, -0.02, length - 1.2 * dt * v[2]]   # crosses in the next step
     velocity[:2] = v
     status[:2] = FLOWING
-    f = lambda a: jnp.asarray(a, engine.dtype)  # noqa: E731
+    f = lambda a: jnp.asarray(a, model.dtype)  # noqa: E731
     state = state.set(position=f(position), velocity=f(velocity), status=jnp.asarray(status),
                       step=jnp.asarray(7, jnp.int32))
-    one = advance(state, particles, engine.model)
+    one = advance(state, particles, model)
     assert int(one.status[0]) == EXITED and int(one.status[1]) == FLOWING
     assert float(one.exit_time[0]) == pytest.approx(7.3 * dt, rel=1e-9)
     assert 7 * dt < float(one.exit_time[0]) <= int(one.step) * dt
     np.testing.assert_allclose(np.asarray(one.exit_velocity[0]), v)
     np.testing.assert_allclose(np.asarray(one.position[0]), np.asarray(particles.parking[0]))
-    two = advance(one, particles, engine.model)
+    two = advance(one, particles, model)
     assert int(two.status[1]) == EXITED
     assert float(two.exit_time[1]) == pytest.approx(8.2 * dt, rel=1e-9)
     assert float(two.exit_time[0]) == float(one.exit_time[0])   # set once
@@ -234,22 +249,21 @@ def test_advance_interpolates_the_crossing(config):
 
 @pytest.mark.slow
 def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
-    engine = sim.Engine(config)   # a fresh engine, before its first chunk is traced
     # 0.6 m/s: twice the insertion speed, reached ~0.05 s after the first release (the fall to
     # the floor), so several samples come before the fault. Chunks of one record (500 steps)
     # keep the kept part long whatever STEPS_PER_CHUNK is.
-    engine.model = dataclasses.replace(engine.model, max_speed=0.6)
-    engine.records_per_chunk = 1
-    chunk_steps = engine.record_every
-    state, particles, series, info = sim.run_case(engine, make_inflow(config, seed=0), 30.0)
-    r = sim.collect(config, state, particles, series, info)
+    model = dataclasses.replace(build(config), max_speed=0.6, records_per_chunk=1)
+    chunk_steps = model.record_every
+    (run,), capacities = driver.run(model, [driver.Case(case_inputs(model, 30.0), make_inflow(config, seed=0))])
+    r = sim.collect(config, run, capacities)
+    state, particles, series = run.state, run.particles, run.series
 
     assert r.completed is False
-    assert info["fault"] and r.message == info["fault"]
+    assert run.fault and r.message == run.fault and r.extra_attrs["fault"]
     m = re.search(r"particle (\d+) blew up at step (\d+) \(t = ([0-9.eE+-]+) s\)", r.message)
     assert m, r.message
     particle, step, t = int(m.group(1)), int(m.group(2)), float(m.group(3))
-    assert 0 <= particle < engine.n
+    assert 0 <= particle < model.n
     assert t == pytest.approx(step * config.run.dt, abs=1e-6)
     assert t < config.run.t_end
     # the kept series is what came before the chunk with the fault

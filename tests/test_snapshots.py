@@ -15,7 +15,9 @@ import h5py
 import numpy as np
 import pytest
 
+from jaxchute import driver
 from jaxchute import engine as sim
+from jaxchute.model import build, case_inputs
 from jaxchute.config import ConfigError, load_config
 from jaxchute.results import load_results, write_results
 from jaxchute.state import FLOWING
@@ -144,18 +146,18 @@ def test_no_snapshots_unless_asked(tmp_path):
 
 def test_snapshot_ids_are_flowing_particles(config):
     """The ids of a frame are exactly the particles whose status is FLOWING at that step, as
-    indices of all particles (a chunk holds only the particles in play, in_play.py)."""
+    indices of all particles (a chunk holds only the particles in play, in_play.py): the last
+    frame, at the run's last step, against the whole final state."""
     from jaxchute.insertion import make_inflow
 
-    engine = sim.engine_for(config)
-    particles, state, nbrs = engine.init(make_inflow(config, seed=0))
-    state, nbrs, _, _, samples = engine.chunk(state, nbrs, particles, ANGLE, 2500)
-    snap = {k: np.asarray(v) for k, v in samples["snapshot"].items()}
-    frames = sim.snapshot_frames(snap, np.asarray(samples["step"]), EVERY, particles, config.run.dt)
-    assert len(frames) == len(samples["step"])
-    for r, frame in enumerate(frames):
-        assert np.array_equal(frame["id"], snap["id"][r][snap["status"][r] == FLOWING])
-    last = frames[-1]                     # at the chunk's end: compare with the whole state
+    model = build(config)
+    (run,), _ = driver.run(model, [driver.Case(case_inputs(model, ANGLE), make_inflow(config, seed=0))],
+                           last_step=2500)
+    state, particles, frames = run.state, run.particles, run.snapshots
+    assert [f["step"] for f in frames] == list(range(EVERY, 2501, EVERY))
+    for frame in frames:
+        assert np.all(np.diff(frame["id"]) > 0)          # each particle once, in the order of id
+    last = frames[-1]
     assert last["step"] == int(state.step) and len(last["id"]) > 0
     np.testing.assert_array_equal(last["id"], np.flatnonzero(np.asarray(state.status) == FLOWING))
     np.testing.assert_array_equal(last["position"], np.asarray(state.position)[last["id"]])

@@ -7,6 +7,7 @@ A tiny float64 case (tests/test_run.py's idea, cut further): 60 particles on the
 to 9 cm with the insertion face at 7 cm, 2500 steps of 2e-5 s; the first particles exit at
 about 0.046 s (26 of 60 at 60 degrees, 12 at 45 by t_end = 0.05 s).
 """
+import dataclasses
 import json
 import socket
 import os
@@ -21,6 +22,7 @@ import pytest
 from jaxchute import engine as sim, in_play
 from jaxchute.cli import main
 from jaxchute.config import load_config
+from jaxchute.model import Capacities, build
 from jaxchute.results import load_results
 from jaxchute.sweep import case_bytes, default_batch_size, pad_cases, run_cases, sweep
 
@@ -31,15 +33,10 @@ ANGLES, SEEDS = [45.0, 60.0], [0, 1]
 SCALARS = ("angle_deg", "seed", "n_inserted", "n_exited", "n_lost", "segregation_intensity",
            "segregation_intensity_weighted", "segregation_noise_floor")
 EXITS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
-# The batch rebuilds all its lists whenever any case needs it, so a case's list is rebuilt at
-# other steps than in its single run. A rebuild does not change which pairs are found (every
-# pair within the cutoff, and the list stays valid either way), only the order of the slots in
-# a row, and so the order in which a particle's contact forces are summed: round-off, 1e-16
-# relative per step. Over 2500 steps of a dilute flow it stays far below 1e-9 (measured: the
-# series and exit lists agree to the last bit or nearly); 1e-9 s on exit times, 1e-9 relative
-# on velocities leaves room for a little chaotic growth and still catches any real difference
-# (a step is 2e-5 s, and a missed or extra contact changes velocities by percents).
-RTOL, ATOL_T = 1e-9, 1e-9
+# A case must give the same bits in a batch as alone (driver.py): the batch rebuilds its lists
+# at other steps and holds its subsets in other sizes, but canonical lists sum every force in
+# one order, and reproducible mode (tests/conftest.py) leaves out the FMA contractions that
+# would round a batched program differently. So the comparisons below are exact.
 
 
 @pytest.fixture(scope="module")
@@ -57,20 +54,16 @@ def singles(config):
     return {(a, s): sim.simulate(config, angle_deg=a, seed=s) for a in ANGLES for s in SEEDS}
 
 
-def _assert_same(r, s, rtol=RTOL, atol_t=ATOL_T, what=""):
-    for key in SCALARS[:5]:
+def _assert_same(r, s, what=""):
+    """r and s are the same run, to the last bit."""
+    for key in SCALARS:
         assert getattr(r, key) == getattr(s, key), f"{what} {key}"
-    for key in SCALARS[5:]:
-        np.testing.assert_allclose(getattr(r, key), getattr(s, key), rtol=1e-6, atol=1e-9, err_msg=f"{what} {key}")
-    np.testing.assert_array_equal(r.exit_species, s.exit_species, err_msg=what)
-    np.testing.assert_allclose(r.exit_time, s.exit_time, rtol=0, atol=atol_t, err_msg=what)
-    np.testing.assert_allclose(r.exit_release_time, s.exit_release_time, rtol=0, atol=1e-15, err_msg=what)
-    np.testing.assert_allclose(r.exit_velocity, s.exit_velocity, rtol=rtol, atol=1e-12, err_msg=what)
+    for key in EXITS:
+        np.testing.assert_array_equal(getattr(r, key), getattr(s, key), err_msg=f"{what} {key}")
     assert r.series.keys() == s.series.keys(), what
     for key in s.series:
-        a, b = np.asarray(r.series[key]), np.asarray(s.series[key])
-        assert a.shape == b.shape, f"{what} series {key}"
-        np.testing.assert_allclose(a, b, rtol=rtol, atol=1e-12, equal_nan=True, err_msg=f"{what} series {key}")
+        np.testing.assert_array_equal(np.asarray(r.series[key]), np.asarray(s.series[key]),
+                                      err_msg=f"{what} series {key}")
 
 
 def test_order_and_each_case_equals_its_single_run(batch, singles):
@@ -101,6 +94,8 @@ def test_pad_cases():
 
 _SHARDED = """
 import json, sys
+import jaxchute
+jaxchute.configure()
 import jax
 from jaxchute.config import load_config
 from jaxchute.sweep import sweep
@@ -135,6 +130,7 @@ class _Loaded:
                                      dtype=np.float64) for k, v in d["series"].items()}
 
 
+@pytest.mark.slow
 def test_sharded_over_4_devices_equals_unsharded(batch, singles):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, "-c", _SHARDED, str(SMALL), json.dumps(OVERRIDES)],
@@ -188,7 +184,7 @@ def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, ca
             [(r.angle_deg, r.seed) for r in batch]
         assert f.attrs["command"].startswith("jaxchute sweep")
         for k, r in zip(runs, batch):
-            np.testing.assert_allclose(f["runs"][k]["exit_time"][()], r.exit_time, rtol=0, atol=ATOL_T)
+            np.testing.assert_array_equal(f["runs"][k]["exit_time"][()], r.exit_time)
 
 
 def test_two_slots_taking_the_cases_in_turn_equal_one_batch(batch, config):
@@ -200,6 +196,7 @@ def test_two_slots_taking_the_cases_in_turn_equal_one_batch(batch, config):
     assert all(r.extra_attrs["n_rebuilds"] <= batch[0].extra_attrs["n_rebuilds"] for r in parts)
 
 
+@pytest.mark.slow
 def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
     """One slot, three cases of different lengths: a case that empties its chute ends there and
     the next starts in its slot at once; each equals its single run."""
@@ -214,39 +211,39 @@ def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
         assert r.completed == s.completed
 
 
+@pytest.mark.slow
 def test_a_slot_takes_the_next_case_with_the_lists_grown(config):
     """One slot, two cases, lists that start too small (room for one pair, two particles per row
     of cells): the first case's lists grow, the second starts in the slot with the grown sizes,
     and each equals its single run."""
     tight = load_config(SMALL, OVERRIDES[:2] + ["run.t_end=0.06"] + OVERRIDES[3:] + ["insertion.n_particles=59"])
-    engine = sim.engine_for(tight)
-    engine.pair_rooms = {size: 1 for size in in_play.sizes(engine.n)}
-    engine.row_capacity = 2
+    model = build(tight)
+    small = dataclasses.replace(Capacities.initial(model), row=2, pairs=tuple((s, 1) for s in in_play.sizes(model.n)))
     cases = [(60.0, 0), (60.0, 1)]
-    got = run_cases(tight, cases, batch_size=1)
+    got = run_cases(tight, cases, batch_size=1, capacities=small)
     assert got[0].extra_attrs["n_overflows"] >= 2
-    assert engine.row_capacity > 2 and engine.list_sizes(engine.n)[0] > 8
+    assert got[1].extra_attrs["cell_capacity"] > 2 and got[1].extra_attrs["neighbor_capacity"] > 8
     for r, (a, s) in zip(got, cases):
         _assert_same(r, sim.simulate(tight, angle_deg=a, seed=s), what=f"grown lists, {a} deg seed {s}")
 
 
 def test_default_batch_size_is_what_fits_in_memory(config):
-    engine = sim.engine_for(config)
+    model = build(config)
 
     class Device:
         platform = "gpu"
 
         def memory_stats(self):
-            return {"bytes_limit": 10 * case_bytes(engine) + 1}
+            return {"bytes_limit": 10 * case_bytes(model) + 1}
 
-    assert default_batch_size(engine, [Device(), Device()]) == 20     # 10 per device, 2 devices
+    assert default_batch_size(model, [Device(), Device()]) == 20     # 10 per device, 2 devices
 
 
 def test_default_batch_on_cpu_holds_2000_particles_per_device(config):
     import jax
     cpus = jax.devices("cpu")
-    engine = sim.engine_for(config)                                    # 60 particles a case
-    assert default_batch_size(engine, cpus) == (2000 // 60) * len(cpus)
+    model = build(config)                                              # 60 particles a case
+    assert default_batch_size(model, cpus) == (2000 // 60) * len(cpus)
 
     class Paper:
         n = 2000
@@ -259,6 +256,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_cli_sweep_distributed_over_two_processes(batch, tmp_path):
     """Two local processes started with jax.distributed share the 4 cases; process 0 merges."""
     out = tmp_path / "d.h5"
