@@ -13,6 +13,7 @@ iteration in one vmapped sweep. It reports the found angles against the sweep's 
 simulations used, and draws the swept curve with its band and each optimiser's path on one
 figure: experiments/results/angle_optimisation.md and .png.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,12 +30,13 @@ sys.path.insert(0, str(ROOT / "experiments"))
 sys.path.insert(0, str(ROOT))
 
 from estimator_comparison import MIXTURES, RESULTS, RUNS, base_config, fine_sweep, seed_band, swept_curve  # noqa: E402
+
 from jaxchute.optimise import optimise  # noqa: E402
 
-CAP_ANGLE = 40.0        # deg: the cap is the swept mean exit speed here
-LEARNING_RATE = 5.0     # deg: Adam's first step (cosine-decayed to a tenth): 35 deg of travel in 6 steps
-SIGMA = 2.5             # deg, smoothed estimator
-PENALTY = 10.0          # per (m/s)^2, as the packaged default
+CAP_ANGLE = 40.0  # deg: the cap is the swept mean exit speed here
+LEARNING_RATE = 5.0  # deg: Adam's first step (cosine-decayed to a tenth): 35 deg of travel in 6 steps
+SIGMA = 2.5  # deg, smoothed estimator
+PENALTY = 10.0  # per (m/s)^2, as the packaged default
 
 
 def swept_optimum(angles, curve, cap):
@@ -63,9 +65,17 @@ def main(argv=None):
     out = {}
     for mixture in args.mixture:
         config = base_config(mixture, args.particles)
-        config = dataclasses.replace(config, optimise=dataclasses.replace(
-            config.optimise, estimator="smoothed", learning_rate=LEARNING_RATE, perturbation_deg=SIGMA,
-            n_perturbations=1, penalty=PENALTY))
+        config = dataclasses.replace(
+            config,
+            optimise=dataclasses.replace(
+                config.optimise,
+                estimator="smoothed",
+                learning_rate=LEARNING_RATE,
+                perturbation_deg=SIGMA,
+                n_perturbations=1,
+                penalty=PENALTY,
+            ),
+        )
         angles, curve = swept_curve(fine_sweep(config, mixture), config)
         speed = np.nanmean(curve["mean_exit_speed"], axis=1)
         cap = round(float(np.interp(CAP_ANGLE, angles, speed)), 2)
@@ -75,13 +85,33 @@ def main(argv=None):
         else:
             t0 = time.perf_counter()
             caps = [0.0] * len(starts) + [cap] * len(starts)
-            histories = optimise(config, starts * 2, (15.0, 60.0), args.steps, seeds, caps=caps,
-                                 rng=np.random.default_rng(11), progress=True)
+            histories = optimise(
+                config,
+                starts * 2,
+                (15.0, 60.0),
+                args.steps,
+                seeds,
+                caps=caps,
+                rng=np.random.default_rng(11),
+                progress=True,
+            )
             wall = time.perf_counter() - t0
-            tracks = [{"start": s, "cap": c, "angle": h.angle_deg, "J": h.objective, "dJ": h.gradient,
-                       "objective": h.scalars["value_objective"], "speed": h.scalars["value_mean_exit_speed"],
-                       "final": h.final_angle_deg, "best": h.best_angle_deg, "n_simulations": h.n_simulations,
-                       "wall_s": wall} for s, c, h in zip(starts * 2, caps, histories)]
+            tracks = [
+                {
+                    "start": s,
+                    "cap": c,
+                    "angle": h.angle_deg,
+                    "J": h.objective,
+                    "dJ": h.gradient,
+                    "objective": h.scalars["value_objective"],
+                    "speed": h.scalars["value_mean_exit_speed"],
+                    "final": h.final_angle_deg,
+                    "best": h.best_angle_deg,
+                    "n_simulations": h.n_simulations,
+                    "wall_s": wall,
+                }
+                for s, c, h in zip(starts * 2, caps, histories)
+            ]
             cache.write_text(json.dumps(tracks))
         out[mixture] = {"angles": angles, "curve": curve, "cap": cap, "tracks": tracks}
     report(args, out, seeds)
@@ -93,17 +123,23 @@ def report(args, out, seeds):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    lines = ["# The angle of least segregation: optimiser against a fine sweep", "",
-             f"Command: `python experiments/angle_optimisation.py --mixture {' '.join(out)} --particles {args.particles} "
-             f"--steps {args.steps} --seeds {args.seeds} --starts {args.starts}` (float32).", "",
-             f"Optimiser: projected Adam, first step {LEARNING_RATE:g}° cosine-decayed to a tenth, bounds 15–60°; "
-             f"smoothed estimator, one antithetic pair (σ = {SIGMA:g}°) per seed ({len(seeds)} seeds) and iteration, "
-             f"every track of an iteration in one vmapped sweep. With a cap: J = S_w + {PENALTY:g} max(0, v − cap)², "
-             f"the cap being the swept mean exit speed at {CAP_ANGLE:g}°.",
-             "Sweep: 15–60° by 2.5°, 3 seeds; its argmin of the seed-mean J, and the angles it cannot tell from it "
-             "(mean within 2 SE of the minimum's).", "",
-             "| mixture | start (deg) | cap (m/s) | final angle | least-J angle | sweep argmin | sweep's tied range | simulations |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# The angle of least segregation: optimiser against a fine sweep",
+        "",
+        f"Command: `python experiments/angle_optimisation.py --mixture {' '.join(out)} --particles {args.particles} "
+        f"--steps {args.steps} --seeds {args.seeds} --starts {args.starts}` (float32).",
+        "",
+        f"Optimiser: projected Adam, first step {LEARNING_RATE:g}° cosine-decayed to a tenth, bounds 15–60°; "
+        f"smoothed estimator, one antithetic pair (σ = {SIGMA:g}°) per seed ({len(seeds)} seeds) and iteration, "
+        f"every track of an iteration in one vmapped sweep. With a cap: J = S_w + {PENALTY:g} max(0, v − cap)², "
+        f"the cap being the swept mean exit speed at {CAP_ANGLE:g}°.",
+        "Sweep: 15–60° by 2.5°, 3 seeds; its argmin of the seed-mean J, and the angles it cannot tell from it "
+        "(mean within 2 SE of the minimum's).",
+        "",
+        "| mixture | start (deg) | cap (m/s) | final angle | least-J angle | sweep argmin "
+        "| sweep's tied range | simulations |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     fig, axes = plt.subplots(1, len(out), figsize=(6.5 * len(out), 4.5), squeeze=False)
     for ax, (mixture, d) in zip(axes[0], out.items()):
         angles, curve = d["angles"], d["curve"]
@@ -114,11 +150,19 @@ def report(args, out, seeds):
         ax.plot(angles, Jc, ":", color="k", label=f"swept J with cap {d['cap']:g} m/s")
         for i, tr in enumerate(d["tracks"]):
             best, tied, _, _ = swept_optimum(angles, curve, tr["cap"])
-            lines.append(f"| {mixture} | {tr['start']:g} | {tr['cap'] or 'none'} | {tr['final']:.1f} | {tr['best']:.1f} | "
-                         f"{best:g} | {tied.min():g}–{tied.max():g} | {tr['n_simulations']} |")
+            lines.append(
+                f"| {mixture} | {tr['start']:g} | {tr['cap'] or 'none'} | {tr['final']:.1f} | {tr['best']:.1f} | "
+                f"{best:g} | {tied.min():g}–{tied.max():g} | {tr['n_simulations']} |"
+            )
             style = "-" if tr["cap"] == 0 else "--"
-            ax.plot(tr["angle"] + [tr["final"]], tr["objective"] + [np.nan], style, marker=".", color=f"C{i + 1}",
-                    label=f"from {tr['start']:g}°" + (" capped" if tr["cap"] else ""))
+            ax.plot(
+                tr["angle"] + [tr["final"]],
+                tr["objective"] + [np.nan],
+                style,
+                marker=".",
+                color=f"C{i + 1}",
+                label=f"from {tr['start']:g}°" + (" capped" if tr["cap"] else ""),
+            )
             ax.plot([tr["final"]], [np.interp(tr["final"], angles, m)], "*", ms=12, color=f"C{i + 1}")
         ax.set(xlabel="angle (deg)", ylabel="smooth S_w (J dotted)", title=f"{mixture}, {args.particles} particles")
         ax.set_ylim(0, 2.5 * np.nanmax(m + 2 * se))
@@ -127,9 +171,14 @@ def report(args, out, seeds):
     figure = RESULTS / "angle_optimisation.png"
     fig.savefig(figure, dpi=120)
     wall = {mixture: d["tracks"][0]["wall_s"] for mixture, d in out.items()}
-    lines += ["", "Wall time of each mixture's optimisation (all its tracks together): "
-              + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items()) + ".", "",
-              f"![swept curve and optimiser paths]({figure.name})"]
+    lines += [
+        "",
+        "Wall time of each mixture's optimisation (all its tracks together): "
+        + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items())
+        + ".",
+        "",
+        f"![swept curve and optimiser paths]({figure.name})",
+    ]
     path = RESULTS / "angle_optimisation.md"
     path.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -11,6 +11,7 @@ particle-steps per second counted two ways (all N particles for every step; only
 the chute / domain, as LIGGGHTS's figure in the reference data's README, tests/data/README.md), and the ratio of times
 to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,6 +33,7 @@ def bench_jaxchute(angle, seed, precision):
     of particles in play; the compilation cache is an empty folder, see main), the second finds
     them compiled."""
     import jaxchute
+
     cfg = jaxchute.load_config(None, [f'run.precision="{precision}"'])
     rows = []
     for label in ("first run, compiling", "compiled"):
@@ -41,25 +43,42 @@ def bench_jaxchute(angle, seed, precision):
         steps = r.extra_attrs["n_steps"]
         n_in = np.asarray(r.series["n_in_chute"], float)
         in_chute_steps = float(np.sum(n_in) * cfg.run.record_every)
-        rows.append({"code": f"jaxchute {precision} ({label})", "steps": steps, "wall_s": wall,
-                     "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
-                     "in_domain_particle_steps_per_s": in_chute_steps / wall,
-                     "n_exited": r.n_exited, "n_lost": r.n_lost, "n_rebuilds": r.extra_attrs["n_rebuilds"],
-                     "capacities": [r.extra_attrs["neighbor_capacity"], r.extra_attrs["cell_capacity"],
-                                    r.extra_attrs["contact_capacity"]]})
+        rows.append(
+            {
+                "code": f"jaxchute {precision} ({label})",
+                "steps": steps,
+                "wall_s": wall,
+                "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
+                "in_domain_particle_steps_per_s": in_chute_steps / wall,
+                "n_exited": r.n_exited,
+                "n_lost": r.n_lost,
+                "n_rebuilds": r.extra_attrs["n_rebuilds"],
+                "capacities": [
+                    r.extra_attrs["neighbor_capacity"],
+                    r.extra_attrs["cell_capacity"],
+                    r.extra_attrs["contact_capacity"],
+                ],
+            }
+        )
     return rows
 
 
 def bench_liggghts(angle, n_particles):
     from bench_liggghts import run_liggghts_case
+
     work = Path(tempfile.mkdtemp(prefix="bench_liggghts_"))
     try:
         r = run_liggghts_case(angle, n_particles, 4.0, work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    return {"code": "LIGGGHTS serial", "steps": r["steps"], "wall_s": r["wall_s"], "cpu_s": r["cpu_s"],
-            "all_particle_steps_per_s": n_particles * r["steps"] / r["wall_s"],
-            "in_domain_particle_steps_per_s": r["particle_steps"] / r["wall_s"]}
+    return {
+        "code": "LIGGGHTS serial",
+        "steps": r["steps"],
+        "wall_s": r["wall_s"],
+        "cpu_s": r["cpu_s"],
+        "all_particle_steps_per_s": n_particles * r["steps"] / r["wall_s"],
+        "in_domain_particle_steps_per_s": r["particle_steps"] / r["wall_s"],
+    }
 
 
 def main(argv=None):
@@ -70,7 +89,7 @@ def main(argv=None):
     p.add_argument("--no-liggghts", action="store_true")
     p.add_argument("--json", help="also write the rows here")
     a = p.parse_args(argv)
-    os.environ["JAXCHUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_xla_")   # nothing compiled yet
+    os.environ["JAXCHUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_xla_")  # nothing compiled yet
     import jaxchute
 
     jaxchute.configure()  # float64 available; JAXCHUTE_REPRODUCIBLE=1 for reproducible mode
@@ -80,13 +99,17 @@ def main(argv=None):
     if not a.no_liggghts and shutil.which("liggghts"):
         rows.append(bench_liggghts(a.angle, 2000))
     reference = next((r for r in rows if r["code"].startswith("LIGGGHTS")), None)
-    print("| code | steps | wall s | particle-steps/s (all N) | particle-steps/s (in chute/domain) | "
-          "LIGGGHTS time / this time |")
+    print(
+        "| code | steps | wall s | particle-steps/s (all N) | particle-steps/s (in chute/domain) | "
+        "LIGGGHTS time / this time |"
+    )
     print("|---|---|---|---|---|---|")
     for r in rows:
         ratio = f"{reference['wall_s'] / r['wall_s']:.2f}" if reference else "n/a"
-        print(f"| {r['code']} | {r['steps']} | {r['wall_s']:.1f} | {r['all_particle_steps_per_s']:.3g} | "
-              f"{r['in_domain_particle_steps_per_s']:.3g} | {ratio} |")
+        print(
+            f"| {r['code']} | {r['steps']} | {r['wall_s']:.1f} | {r['all_particle_steps_per_s']:.3g} | "
+            f"{r['in_domain_particle_steps_per_s']:.3g} | {ratio} |"
+        )
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 

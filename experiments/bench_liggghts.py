@@ -145,8 +145,7 @@ def particle_steps(steps, atoms) -> float:
     return total
 
 
-def run_liggghts_case(angle, n_particles, t_max, workdir, seed_set="A", decks=DECKS,
-                      liggghts="liggghts") -> dict:
+def run_liggghts_case(angle, n_particles, t_max, workdir, seed_set="A", decks=DECKS, liggghts="liggghts") -> dict:
     """Run the reference chute deck once with LIGGGHTS and time it.
 
     angle: chute angle (deg); n_particles: particles inserted (deck's NP); t_max: hard stop (s,
@@ -172,15 +171,32 @@ def run_liggghts_case(angle, n_particles, t_max, workdir, seed_set="A", decks=DE
         p = os.path.join(rundir, name)
         if os.path.exists(p):
             os.remove(p)
-    subprocess.run([sys.executable, "make_stl.py"], cwd=deckdir, check=True,
-                   stdout=subprocess.DEVNULL)
+    subprocess.run([sys.executable, "make_stl.py"], cwd=deckdir, check=True, stdout=subprocess.DEVNULL)
 
     seeds = read_seed_sets(os.path.join(deckdir, "run_chute.sh"))
     if seed_set not in seeds:
         raise ValueError(f"seed set {seed_set!r} not in run_chute.sh (have {sorted(seeds)})")
     deck = os.path.join(deckdir, "in.chute")
-    cmd = [liggghts, "-in", deck, "-var", "ANG", str(angle), "-var", "NP", str(int(n_particles)),
-           "-var", "TMAX", str(t_max), "-var", "MDIR", deckdir, "-var", "ODIR", "."]
+    cmd = [
+        liggghts,
+        "-in",
+        deck,
+        "-var",
+        "ANG",
+        str(angle),
+        "-var",
+        "NP",
+        str(int(n_particles)),
+        "-var",
+        "TMAX",
+        str(t_max),
+        "-var",
+        "MDIR",
+        deckdir,
+        "-var",
+        "ODIR",
+        ".",
+    ]
     for k in _SEED_NAMES:
         cmd += ["-var", k, seeds[seed_set][k]]
     cmd += ["-log", "log.liggghts", "-echo", "none", "-nocite"]
@@ -223,8 +239,7 @@ def run_liggghts_case(angle, n_particles, t_max, workdir, seed_set="A", decks=DE
         "particle_steps": ps,
         "particle_steps_per_cpu_s": ps / cpu if cpu > 0 else float("nan"),
         "nominal_particle_steps": n_particles * n_steps,
-        "nominal_particle_steps_per_cpu_s": (n_particles * n_steps / cpu if cpu > 0
-                                             else float("nan")),
+        "nominal_particle_steps_per_cpu_s": (n_particles * n_steps / cpu if cpu > 0 else float("nan")),
         "cpu_s_per_sim_s": cpu / sim_time if sim_time > 0 else float("nan"),
         "atoms_max": max(atoms),
         "final": parse_finished(log),
@@ -254,22 +269,26 @@ def format_result(r: dict) -> str:
         f"for every step)",
     ]
     if fin:
-        lines.append(f"  end: t={fin.get('t', float('nan')):g} s, inserted {fin.get('nins', 0):.0f}, "
-                     f"in chute {fin.get('nin', 0):.0f}, exited {fin.get('nexit', 0):.0f}")
+        lines.append(
+            f"  end: t={fin.get('t', float('nan')):g} s, inserted {fin.get('nins', 0):.0f}, "
+            f"in chute {fin.get('nin', 0):.0f}, exited {fin.get('nexit', 0):.0f}"
+        )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--angle", type=float, default=30.0, help="chute angle, deg (default 30)")
-    ap.add_argument("--np", type=int, default=2000, dest="n_particles",
-                    help="particles inserted (default 2000)")
-    ap.add_argument("--tmax", type=float, default=4.0,
-                    help="hard stop, simulated s (default 4.0, the reference runs' value; the "
-                         "deck ends earlier once every particle has left)")
+    ap.add_argument("--np", type=int, default=2000, dest="n_particles", help="particles inserted (default 2000)")
+    ap.add_argument(
+        "--tmax",
+        type=float,
+        default=4.0,
+        help="hard stop, simulated s (default 4.0, the reference runs' value; the "
+        "deck ends earlier once every particle has left)",
+    )
     ap.add_argument("--seed-set", default="A", help="run_chute.sh seed set, A or B (default A)")
-    ap.add_argument("--workdir", default=None,
-                    help="work directory (default: a new temporary directory, kept)")
+    ap.add_argument("--workdir", default=None, help="work directory (default: a new temporary directory, kept)")
     ap.add_argument("--json", default=None, help="also write the result dict to this file")
     args = ap.parse_args(argv)
     if shutil.which("liggghts") is None:

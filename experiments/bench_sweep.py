@@ -22,6 +22,7 @@ earlier stops there; `--t-end 4` runs every case to its end), in one sitting on 
 Prints wall seconds, the neighbour rebuilds (the batch's and each case's alone) and the ratios
 of times.
 """
+
 import argparse
 import json
 import os
@@ -72,10 +73,19 @@ def sharded_sweep(angles, seeds, overrides, n_devices):
     """Wall seconds of the vmapped sweep sharded over `n_devices` CPU devices (a subprocess:
     XLA's device count is fixed when jax starts), twice: the first run compiles its chunks (the
     compilation cache starts empty), the second finds them compiled."""
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}", JAX_PLATFORMS="cpu",
-               JAXCHUTE_CACHE_DIR=tempfile.mkdtemp(prefix="bench_sweep_xla_"))
-    out = subprocess.run([sys.executable, "-c", _SHARDED, json.dumps([angles, seeds, overrides])], env=env,
-                         capture_output=True, text=True, check=True).stdout
+    env = dict(
+        os.environ,
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}",
+        JAX_PLATFORMS="cpu",
+        JAXCHUTE_CACHE_DIR=tempfile.mkdtemp(prefix="bench_sweep_xla_"),
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", _SHARDED, json.dumps([angles, seeds, overrides])],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     walls, used = json.loads(next(x for x in out.splitlines() if x.startswith("JSON"))[4:])
     assert used == n_devices, used
     return walls
@@ -88,11 +98,18 @@ def main(argv=None):
     p.add_argument("--t-end", type=float, default=0.5)
     p.add_argument("--precision", default="float32")
     p.add_argument("--no-liggghts", action="store_true")
-    p.add_argument("--cpu-devices", type=int, default=2,
-                   help="also time the sweep sharded over this many CPU devices (0: skip; default 2)")
+    p.add_argument(
+        "--cpu-devices",
+        type=int,
+        default=2,
+        help="also time the sweep sharded over this many CPU devices (0: skip; default 2)",
+    )
     p.add_argument("--json", help="also write the numbers here")
-    p.add_argument("--sharded-only", action="store_true",
-                   help="skip the one-device rows (the vmapped sweep and the cases one after another)")
+    p.add_argument(
+        "--sharded-only",
+        action="store_true",
+        help="skip the one-device rows (the vmapped sweep and the cases one after another)",
+    )
     a = p.parse_args(argv)
     jaxchute.configure()  # JAXCHUTE_REPRODUCIBLE=1 for reproducible mode
     angles = [float(x) for x in a.angles.split(",")]
@@ -103,7 +120,7 @@ def main(argv=None):
     cases, n = len(angles) * len(seeds), cfg.insertion.n_particles
     if not a.sharded_only:
         # compiled first: a short sweep and run compile the first subset sizes, a whole sweep the rest
-        side_by_side = len(angles) * len(seeds)             # every case in a slot of its own
+        side_by_side = len(angles) * len(seeds)  # every case in a slot of its own
         sweep(cfg, angles, seeds, batch_size=side_by_side)
         jaxchute.simulate(cfg, angle_deg=angles[0], seed=seeds[0])
         t0 = time.perf_counter()
@@ -114,20 +131,26 @@ def main(argv=None):
         singles = [jaxchute.simulate(cfg, angle_deg=an, seed=s) for an in angles for s in seeds]
         t_seq = time.perf_counter() - t0
         print(f"one after another: {t_seq:.1f} s", flush=True)
-        rows = [("jaxchute vmapped sweep, every case side by side, 1 device (compiled)", t_batch),
-                ("jaxchute one after another (compiled)", t_seq)]
+        rows = [
+            ("jaxchute vmapped sweep, every case side by side, 1 device (compiled)", t_batch),
+            ("jaxchute one after another (compiled)", t_seq),
+        ]
     if a.cpu_devices > 1:
         first, compiled = sharded_sweep(angles, seeds, [prec, f"run.t_end={a.t_end}"], a.cpu_devices)
         print(f"sharded sweep: first run {first:.1f} s, compiled {compiled:.1f} s", flush=True)
-        rows += [(f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (first run, compiling)", first),
-                 (f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (compiled)", compiled)]
+        rows += [
+            (f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (first run, compiling)", first),
+            (f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (compiled)", compiled),
+        ]
     lig = None
     if not a.no_liggghts and shutil.which("liggghts"):
         walls = liggghts_cases(angles, n, a.t_end)
         lig = sum(walls) * len(seeds)
         rows.append(("LIGGGHTS serial, one after another", lig))
-        print(f"LIGGGHTS per angle (s): {[round(w, 1) for w in walls]}"
-              + (f", times {len(seeds)} seeds" if len(seeds) > 1 else ""))
+        print(
+            f"LIGGGHTS per angle (s): {[round(w, 1) for w in walls]}"
+            + (f", times {len(seeds)} seeds" if len(seeds) > 1 else "")
+        )
     print(f"{cases} cases ({a.angles} deg x seeds {a.seeds}), t_end {a.t_end} s, {n} particles, {a.precision}")
     print("| run | wall s | one-after-another jaxchute / this | LIGGGHTS / this |")
     print("|---|---|---|---|")
@@ -137,8 +160,10 @@ def main(argv=None):
         print(f"| {name} | {wall:.1f} | {seq} | {ratio} |")
     rebuilds = {}
     if batch:
-        rebuilds = {"rebuilds_batch": batch[0].extra_attrs["n_rebuilds"],
-                    "rebuilds_alone": [r.extra_attrs["n_rebuilds"] for r in singles]}
+        rebuilds = {
+            "rebuilds_batch": batch[0].extra_attrs["n_rebuilds"],
+            "rebuilds_alone": [r.extra_attrs["n_rebuilds"] for r in singles],
+        }
         print(f"neighbour rebuilds: batch {rebuilds['rebuilds_batch']}, cases alone {rebuilds['rebuilds_alone']}")
     if a.json:
         Path(a.json).write_text(json.dumps({"rows": rows, "cases": cases, "t_end": a.t_end, "n": n, **rebuilds}))

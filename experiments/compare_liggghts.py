@@ -70,14 +70,15 @@ def _load_observables():
             getattr(obs, name)
         return obs
     except Exception as exc:  # a half-written package must not stop the comparison
-        print(f"compare_liggghts: jaxchute.observables not usable ({exc!r}); "
-              "using the local implementation", file=sys.stderr)
+        print(
+            f"compare_liggghts: jaxchute.observables not usable ({exc!r}); using the local implementation",
+            file=sys.stderr,
+        )
         return None
 
 
 _OBS = _load_observables()
-OBSERVABLES_SOURCE = ("jaxchute.observables" if _OBS is not None
-                      else "local numpy implementation in compare_liggghts.py")
+OBSERVABLES_SOURCE = "jaxchute.observables" if _OBS is not None else "local numpy implementation in compare_liggghts.py"
 
 
 def _local_segregation(t, vol, is_large, bin_width, phi_bar):
@@ -109,8 +110,7 @@ def segregation(t, diameter, is_large, bin_width, phi_bar):
     if t.size == 0:
         return math.nan, math.nan
     bins = _OBS.exit_bins(t, vol, lg, bin_width)
-    return (float(_OBS.segregation_intensity(bins, phi_bar)),
-            float(_OBS.segregation_intensity_weighted(bins, phi_bar)))
+    return (float(_OBS.segregation_intensity(bins, phi_bar)), float(_OBS.segregation_intensity_weighted(bins, phi_bar)))
 
 
 def noise_floor(t, diameter, is_large, bin_width, phi_bar, n_perm=200, seed=0):
@@ -122,8 +122,7 @@ def noise_floor(t, diameter, is_large, bin_width, phi_bar, n_perm=200, seed=0):
         return math.nan
     if _OBS is not None and hasattr(_OBS, "noise_floor"):
         vol = (np.pi / 6.0) * d**3
-        return float(_OBS.noise_floor(t, vol, lg, bin_width, phi_bar,
-                                      n_permutations=n_perm, seed=seed)[0])
+        return float(_OBS.noise_floor(t, vol, lg, bin_width, phi_bar, n_permutations=n_perm, seed=seed)[0])
     rng = np.random.default_rng(seed)
     vals = []
     for _ in range(n_perm):
@@ -160,8 +159,7 @@ def _mean_se(x):
     return float(np.mean(x)), se
 
 
-def run_quantities(t_exit, is_large, diameter, t_release, speed, n_inserted, bin_width,
-                   phi_bar):
+def run_quantities(t_exit, is_large, diameter, t_release, speed, n_inserted, bin_width, phi_bar):
     """Dict key -> (value, standard error or None) for one run's exit records.
 
     speed may be None (no per-particle speeds): the speed entries are then left out.
@@ -172,8 +170,7 @@ def run_quantities(t_exit, is_large, diameter, t_release, speed, n_inserted, bin
     # A count of rare independent events (a particle thrown over the rim) is Poisson:
     # its standard error is sqrt(count).
     n_lost = float(n_inserted - t_exit.size)
-    q = {"exited": (float(t_exit.size), np.sqrt(max(n_lost, 1.0))),
-         "lost": (n_lost, np.sqrt(max(n_lost, 1.0)))}
+    q = {"exited": (float(t_exit.size), np.sqrt(max(n_lost, 1.0))), "lost": (n_lost, np.sqrt(max(n_lost, 1.0)))}
     for name, m in (("small", ~lg), ("large", lg)):
         q[f"t_exit_{name}"] = _mean_se(t_exit[m])
         q[f"t_res_{name}"] = _mean_se(res[m])
@@ -189,6 +186,7 @@ def run_quantities(t_exit, is_large, diameter, t_release, speed, n_inserted, bin
 # jaxchute input
 # ---------------------------------------------------------------------------------------------
 
+
 def _species_diameters(config_toml):
     """Species diameters (m) from a run's resolved config; the defaults if unreadable."""
     if not config_toml:
@@ -198,8 +196,7 @@ def _species_diameters(config_toml):
     except ImportError:  # Python < 3.11
         return list(DEFAULT_DIAMETERS)
     try:
-        cfg = tomllib.loads(config_toml if isinstance(config_toml, str)
-                            else config_toml.decode())
+        cfg = tomllib.loads(config_toml if isinstance(config_toml, str) else config_toml.decode())
         d = [float(s["diameter"]) for s in cfg["species"]]
         return d if d else list(DEFAULT_DIAMETERS)
     except Exception:
@@ -237,23 +234,32 @@ def load_jaxchute(paths, angle, bin_width, phi_bar, tol=1e-6, speed="norm"):
                 n_ins = int(g.attrs["n_inserted"])
                 n_exit_attr = int(g.attrs.get("n_exited", t.size))
                 spd = np.linalg.norm(v, axis=1) if speed == "norm" else v[:, 2]
-                q = run_quantities(t, is_large, d, rel, spd, n_ins,
-                                   bin_width, phi_bar)
-                runs.append({
-                    "name": f"{os.path.basename(path)}:/runs/{key} (seed {g.attrs.get('seed', '?')})",
-                    "q": q,
-                    "attrs": {k: float(g.attrs[k]) for k in
-                              ("segregation_intensity", "segregation_intensity_weighted",
-                               "segregation_noise_floor", "n_lost") if k in g.attrs},
-                    "n_exited_attr": n_exit_attr,
-                    "noise_floor": noise_floor(t, d, is_large, bin_width, phi_bar),
-                })
+                q = run_quantities(t, is_large, d, rel, spd, n_ins, bin_width, phi_bar)
+                runs.append(
+                    {
+                        "name": f"{os.path.basename(path)}:/runs/{key} (seed {g.attrs.get('seed', '?')})",
+                        "q": q,
+                        "attrs": {
+                            k: float(g.attrs[k])
+                            for k in (
+                                "segregation_intensity",
+                                "segregation_intensity_weighted",
+                                "segregation_noise_floor",
+                                "n_lost",
+                            )
+                            if k in g.attrs
+                        },
+                        "n_exited_attr": n_exit_attr,
+                        "noise_floor": noise_floor(t, d, is_large, bin_width, phi_bar),
+                    }
+                )
     return runs, sorted(seen)
 
 
 # ---------------------------------------------------------------------------------------------
 # LIGGGHTS input
 # ---------------------------------------------------------------------------------------------
+
 
 def _angle_tag(angle):
     return f"{int(angle)}" if float(angle).is_integer() else f"{angle:g}"
@@ -276,7 +282,7 @@ def parse_readme_summary(readme_path):
         cells = [c.strip() for c in ln.strip("|").split("|")]
         if ln.startswith("|") and len(cells) > 2 and cells[0] == "angle" and cells[1] == "set":
             header = cells
-            for row in lines[i + 2:]:  # skip the |---| separator
+            for row in lines[i + 2 :]:  # skip the |---| separator
                 if not row.startswith("|"):
                     break
                 vals = [c.strip() for c in row.strip("|").split("|")]
@@ -314,8 +320,10 @@ def load_liggghts(reference, angle, bin_width, phi_bar):
     tag = _angle_tag(angle)
     ldir = os.path.join(reference, "liggghts")
     summary = parse_readme_summary(os.path.join(reference, "README.md"))
-    sets = sorted(re.match(rf"exit_{tag}_(\w+)\.csv$", os.path.basename(p)).group(1)
-                  for p in glob.glob(os.path.join(ldir, f"exit_{tag}_*.csv")))
+    sets = sorted(
+        re.match(rf"exit_{tag}_(\w+)\.csv$", os.path.basename(p)).group(1)
+        for p in glob.glob(os.path.join(ldir, f"exit_{tag}_*.csv"))
+    )
     if not sets:
         raise FileNotFoundError(f"no LIGGGHTS runs {ldir}/exit_{tag}_*.csv")
     runs = []
@@ -336,14 +344,22 @@ def load_liggghts(reference, angle, bin_width, phi_bar):
         if speed is not None:
             q["speed_small"] = (speed["small"], None)
             q["speed_large"] = (speed["large"], None)
-        runs.append({"name": f"LIGGGHTS {tag} {s}", "set": s, "q": q, "readme": row,
-                     "noise_floor": noise_floor(t, d, is_large, bin_width, phi_bar)})
+        runs.append(
+            {
+                "name": f"LIGGGHTS {tag} {s}",
+                "set": s,
+                "q": q,
+                "readme": row,
+                "noise_floor": noise_floor(t, d, is_large, bin_width, phi_bar),
+            }
+        )
     return runs
 
 
 # ---------------------------------------------------------------------------------------------
 # Comparison
 # ---------------------------------------------------------------------------------------------
+
 
 def _side(runs, key):
     """(mean over runs, SE of that mean or None, spread max-min) of quantity ``key``."""
@@ -380,9 +396,22 @@ def compare(jax_runs, lig_runs):
             verdict = "DEFECT" if not math.isfinite(j) else "n/a"
         else:
             verdict = "ok" if abs(diff) <= allowed * (1 + 1e-9) + 1e-12 else "DEFECT"
-        rows.append(dict(key=key, label=label, unit=unit, jax=j, jax_spread=sp_j, lig=lg,
-                         lig_spread=sp_l, se=se, allowed=allowed, diff=diff, verdict=verdict,
-                         se_note=note))
+        rows.append(
+            dict(
+                key=key,
+                label=label,
+                unit=unit,
+                jax=j,
+                jax_spread=sp_j,
+                lig=lg,
+                lig_spread=sp_l,
+                se=se,
+                allowed=allowed,
+                diff=diff,
+                verdict=verdict,
+                se_note=note,
+            )
+        )
     return rows
 
 
@@ -396,45 +425,57 @@ def _fmt(x, key=None):
     return f"{x:.4g}" if abs(x) < 1e-3 or abs(x) >= 1e4 else f"{x:.4f}"
 
 
-def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference,
-           speed="norm"):
+def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference, speed="norm"):
     """The markdown report (str)."""
     L = []
     L.append(f"# jaxchute vs LIGGGHTS, chute angle {angle:g} deg")
     L.append("")
     L.append(f"- jaxchute: {len(jax_runs)} run(s) from " + ", ".join(paths))
-    L.append(f"- LIGGGHTS: seed sets {', '.join(r['set'] for r in lig_runs)} from "
-             f"{reference}/liggghts (exit/insert/counts CSVs)")
-    L.append(f"- S and S_w: {bin_width:g} s bins from the first exit, phi_bar {phi_bar:g}, "
-             f"computed from the exit records on both sides with {OBSERVABLES_SOURCE}")
-    L.append("- LIGGGHTS's mean exit speeds are not in its exit CSVs: they are parsed from the "
-             f"summary table of {reference}/README.md; they have no standard error, so the "
-             "allowed difference for them uses the jaxchute standard error and the A/B spread. "
-             "jaxchute's exit speed here is "
-             + ("|v| at the exit (the deck's exit dump records only v_z: --speed vz compares like "
-                "with like)" if speed == "norm" else
-                "the downstream component v_z, as the deck's exit dump records it"))
-    L.append("- allowed = max(LIGGGHTS seed spread, 3 x combined standard error); combined SE = "
-             "sqrt(SE_jax^2 + SE_LIGGGHTS^2), SE of a side = sqrt(sum of per-run SE^2) / runs; per-run "
-             "SE = std/sqrt(n) for means, sqrt(lost) for the counts (particles are lost one by one, "
-             "Poisson); S and S_w have no SE (allowed = seed spread)")
+    L.append(
+        f"- LIGGGHTS: seed sets {', '.join(r['set'] for r in lig_runs)} from "
+        f"{reference}/liggghts (exit/insert/counts CSVs)"
+    )
+    L.append(
+        f"- S and S_w: {bin_width:g} s bins from the first exit, phi_bar {phi_bar:g}, "
+        f"computed from the exit records on both sides with {OBSERVABLES_SOURCE}"
+    )
+    L.append(
+        "- LIGGGHTS's mean exit speeds are not in its exit CSVs: they are parsed from the "
+        f"summary table of {reference}/README.md; they have no standard error, so the "
+        "allowed difference for them uses the jaxchute standard error and the A/B spread. "
+        "jaxchute's exit speed here is "
+        + (
+            "|v| at the exit (the deck's exit dump records only v_z: --speed vz compares like with like)"
+            if speed == "norm"
+            else "the downstream component v_z, as the deck's exit dump records it"
+        )
+    )
+    L.append(
+        "- allowed = max(LIGGGHTS seed spread, 3 x combined standard error); combined SE = "
+        "sqrt(SE_jax^2 + SE_LIGGGHTS^2), SE of a side = sqrt(sum of per-run SE^2) / runs; per-run "
+        "SE = std/sqrt(n) for means, sqrt(lost) for the counts (particles are lost one by one, "
+        "Poisson); S and S_w have no SE (allowed = seed spread)"
+    )
     L.append("")
-    L.append("| quantity | unit | jaxchute | jaxchute spread | LIGGGHTS | LIGGGHTS spread "
-             "| combined SE | allowed | difference | verdict |")
+    L.append(
+        "| quantity | unit | jaxchute | jaxchute spread | LIGGGHTS | LIGGGHTS spread "
+        "| combined SE | allowed | difference | verdict |"
+    )
     L.append("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         se = _fmt(r["se"]) + (" *" if r["se_note"] else "")
-        L.append(f"| {r['label']} | {r['unit']} | {_fmt(r['jax'], r['key'])} "
-                 f"| {_fmt(r['jax_spread'], r['key'])} | {_fmt(r['lig'], r['key'])} "
-                 f"| {_fmt(r['lig_spread'], r['key'])} | {se} | {_fmt(r['allowed'], r['key'])} "
-                 f"| {_fmt(r['diff'], r['key'])} | {r['verdict']} |")
+        L.append(
+            f"| {r['label']} | {r['unit']} | {_fmt(r['jax'], r['key'])} "
+            f"| {_fmt(r['jax_spread'], r['key'])} | {_fmt(r['lig'], r['key'])} "
+            f"| {_fmt(r['lig_spread'], r['key'])} | {se} | {_fmt(r['allowed'], r['key'])} "
+            f"| {_fmt(r['diff'], r['key'])} | {r['verdict']} |"
+        )
     if any(r["se_note"] for r in rows):
         L.append("")
         L.append("\\* SE of the jaxchute side only (no LIGGGHTS per-particle values).")
     n_def = sum(r["verdict"] == "DEFECT" for r in rows)
     L.append("")
-    L.append(f"**{n_def} DEFECT(s)** of {len(rows)} quantities." if n_def
-             else f"All {len(rows)} quantities ok.")
+    L.append(f"**{n_def} DEFECT(s)** of {len(rows)} quantities." if n_def else f"All {len(rows)} quantities ok.")
 
     # per-run values
     L.append("")
@@ -456,8 +497,7 @@ def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference
             L.append(f"- {r['name']}: no row in the README summary table")
             continue
         msgs = []
-        for key, head in (("S", "S"), ("S_w", "S_w"), ("exited", "exited"),
-                          ("lost", "lost over the rim")):
+        for key, head in (("S", "S"), ("S_w", "S_w"), ("exited", "exited"), ("lost", "lost over the rim")):
             ref = readme_number(row, head)
             mine = r["q"][key][0]
             if ref is not None:
@@ -477,17 +517,19 @@ def report(paths, angle, jax_runs, lig_runs, rows, bin_width, phi_bar, reference
         for key, attr in (("S", "segregation_intensity"), ("S_w", "segregation_intensity_weighted")):
             if attr in a:
                 mine = r["q"][key][0]
-                flag = "" if abs(mine - a[attr]) <= 1e-6 * max(1.0, abs(a[attr])) else \
-                    "  <-- differs from the stored attr"
+                flag = (
+                    "" if abs(mine - a[attr]) <= 1e-6 * max(1.0, abs(a[attr])) else "  <-- differs from the stored attr"
+                )
                 msgs.append(f"{key} recomputed {_fmt(mine)} vs stored {_fmt(a[attr])}{flag}")
         if "segregation_noise_floor" in a:
             msgs.append(f"stored noise floor {_fmt(a['segregation_noise_floor'])}")
         if "n_lost" in a and r["q"]["lost"][0] != a["n_lost"]:
-            msgs.append(f"n_lost attr {a['n_lost']:.0f} != inserted - exited "
-                        f"{r['q']['lost'][0]:.0f} (particles still in the chute at the end?)")
+            msgs.append(
+                f"n_lost attr {a['n_lost']:.0f} != inserted - exited "
+                f"{r['q']['lost'][0]:.0f} (particles still in the chute at the end?)"
+            )
         if r["n_exited_attr"] != int(r["q"]["exited"][0]):
-            msgs.append(f"n_exited attr {r['n_exited_attr']} != len(exit_time) "
-                        f"{int(r['q']['exited'][0])}")
+            msgs.append(f"n_exited attr {r['n_exited_attr']} != len(exit_time) {int(r['q']['exited'][0])}")
         L.append(f"- {r['name']}: " + ("; ".join(msgs) if msgs else "no stored S attrs"))
     return "\n".join(L) + "\n"
 
@@ -497,25 +539,31 @@ def main(argv=None) -> int:
     ap.add_argument("files", nargs="+", help="jaxchute HDF5 result files")
     ap.add_argument("--angle", type=float, required=True, help="chute angle, deg")
     ap.add_argument("--out", default=None, help="also write the markdown report here")
-    ap.add_argument("--reference", default=REFERENCE,
-                    help=f"reference folder with README.md and liggghts/ (default {REFERENCE})")
+    ap.add_argument(
+        "--reference", default=REFERENCE, help=f"reference folder with README.md and liggghts/ (default {REFERENCE})"
+    )
     ap.add_argument("--bin-width", type=float, default=0.05, help="exit-time bin, s (0.05)")
-    ap.add_argument("--speed", choices=("norm", "vz"), default="vz",
-                    help="jaxchute exit speed: the downstream v_z (default: LIGGGHTS's exit record, "
-                         "the deck's exit dump, holds v_z only) or |v| (norm)")
-    ap.add_argument("--phi-bar", type=float, default=0.7,
-                    help="inserted large volume fraction (0.7)")
+    ap.add_argument(
+        "--speed",
+        choices=("norm", "vz"),
+        default="vz",
+        help="jaxchute exit speed: the downstream v_z (default: LIGGGHTS's exit record, "
+        "the deck's exit dump, holds v_z only) or |v| (norm)",
+    )
+    ap.add_argument("--phi-bar", type=float, default=0.7, help="inserted large volume fraction (0.7)")
     args = ap.parse_args(argv)
 
     for p in args.files:
         if not os.path.isfile(p):
             print(f"compare_liggghts: no such file {p}", file=sys.stderr)
             return 2
-    jax_runs, seen = load_jaxchute(args.files, args.angle, args.bin_width, args.phi_bar,
-                                   speed=args.speed)
+    jax_runs, seen = load_jaxchute(args.files, args.angle, args.bin_width, args.phi_bar, speed=args.speed)
     if not jax_runs:
-        print(f"compare_liggghts: no /runs group with angle_deg = {args.angle:g} in "
-              f"{', '.join(args.files)} (angles present: {seen or 'none'})", file=sys.stderr)
+        print(
+            f"compare_liggghts: no /runs group with angle_deg = {args.angle:g} in "
+            f"{', '.join(args.files)} (angles present: {seen or 'none'})",
+            file=sys.stderr,
+        )
         return 2
     try:
         lig_runs = load_liggghts(args.reference, args.angle, args.bin_width, args.phi_bar)
@@ -523,8 +571,9 @@ def main(argv=None) -> int:
         print(f"compare_liggghts: {exc}", file=sys.stderr)
         return 2
     rows = compare(jax_runs, lig_runs)
-    text = report(args.files, args.angle, jax_runs, lig_runs, rows, args.bin_width,
-                  args.phi_bar, args.reference, speed=args.speed)
+    text = report(
+        args.files, args.angle, jax_runs, lig_runs, rows, args.bin_width, args.phi_bar, args.reference, speed=args.speed
+    )
     sys.stdout.write(text)
     if args.out:
         with open(args.out, "w") as f:

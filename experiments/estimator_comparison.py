@@ -15,6 +15,7 @@ against the slope of the seed-averaged S_w(theta) (and of the mean exit speed) o
 with its standard error. Writes experiments/results/estimator_comparison_<mixture>.md and a
 figure; runs are cached under runs/angle_optimisation/ (gitignored).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,11 +43,13 @@ RESULTS = ROOT / "experiments" / "results"
 SWEEP_ANGLES = [15.0 + 2.5 * i for i in range(19)]
 SWEEP_SEEDS = [0, 1, 2]
 # the denser, strongly dissipative mixture of issue 4, item 5: restitution and friction 0.5 everywhere
-MIXTURES = {"paper": [], "dissipative": ["material.restitution=0.5", "material.friction=0.5",
-                                         "wall.restitution=0.5", "wall.friction=0.5"]}
-DAMPING = [0.0, 30.0, 100.0, 300.0, 1000.0]     # 1/s; 0: exact
-SIGMAS = [2.5, 5.0]                             # deg, smoothed estimator widths
-FD_STEP = 0.5                                   # deg, central differences of the path's mean v_z
+MIXTURES = {
+    "paper": [],
+    "dissipative": ["material.restitution=0.5", "material.friction=0.5", "wall.restitution=0.5", "wall.friction=0.5"],
+}
+DAMPING = [0.0, 30.0, 100.0, 300.0, 1000.0]  # 1/s; 0: exact
+SIGMAS = [2.5, 5.0]  # deg, smoothed estimator widths
+FD_STEP = 0.5  # deg, central differences of the path's mean v_z
 
 
 def base_config(mixture, particles):
@@ -78,8 +81,10 @@ def swept_curve(runs, config):
 
 def seed_band(values):
     """Mean and standard error over the seeds (axis 1) of per-seed values (A, S)."""
-    return (np.nanmean(values, axis=1),
-            np.nanstd(values, axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(values), axis=1)))
+    return (
+        np.nanmean(values, axis=1),
+        np.nanstd(values, axis=1, ddof=1) / np.sqrt(np.sum(np.isfinite(values), axis=1)),
+    )
 
 
 def local_slope(angles, values, theta0, half_width=7.5):
@@ -113,8 +118,10 @@ def main(argv=None):
     sweep = fine_sweep(config, args.mixture)
     angles, curve = swept_curve(sweep, config)
     truth = {k: local_slope(angles, curve[k], theta0) for k in est.SCALARS}
-    print(f"swept slopes at {theta0:g} deg: " + ", ".join(f"{k} {s:.4g} +- {e:.2g}" for k, (s, e, _) in truth.items()),
-          flush=True)
+    print(
+        f"swept slopes at {theta0:g} deg: " + ", ".join(f"{k} {s:.4g} +- {e:.2g}" for k, (s, e, _) in truth.items()),
+        flush=True,
+    )
 
     # one plain run per seed at theta0 and the +-FD_STEP pairs: the plain cost, and the mean-v_z differences
     if "plain" not in found:
@@ -122,10 +129,19 @@ def main(argv=None):
         runs = run_cases(config, [(theta0 + d, s) for s in seeds for d in (0.0, FD_STEP, -FD_STEP)], progress=True)
         wall = time.perf_counter() - t
         series = [{"time": r.series["time"].tolist(), "vz": r.series["velocity_mean"][:, 2].tolist()} for r in runs]
-        found["plain"] = {"wall_s": wall, "n": len(runs), "series": series,
-                          "fd": {k: [(est.scalars_of(runs[3 * i + 1], config)[k] -
-                                      est.scalars_of(runs[3 * i + 2], config)[k]) / (2 * FD_STEP)
-                                     for i in range(len(seeds))] for k in est.SCALARS}}
+        found["plain"] = {
+            "wall_s": wall,
+            "n": len(runs),
+            "series": series,
+            "fd": {
+                k: [
+                    (est.scalars_of(runs[3 * i + 1], config)[k] - est.scalars_of(runs[3 * i + 2], config)[k])
+                    / (2 * FD_STEP)
+                    for i in range(len(seeds))
+                ]
+                for k in est.SCALARS
+            },
+        }
         cache.write_text(json.dumps(found))
 
     if "pathwise" not in found:
@@ -135,10 +151,17 @@ def main(argv=None):
         runs = est.tangent_run(config, cases, damping=rates, progress=True)
         wall = time.perf_counter() - t
         rows = []
-        for (a, s), rate, run in zip(cases, rates, runs):
+        for (_a, s), rate, run in zip(cases, rates, runs):
             value, derivative = est.derivatives_of(run, config)
-            rows.append({"seed": s, "damping": rate, "value": value, "derivative": derivative,
-                         "series": {k: np.asarray(v, float).tolist() for k, v in run.series.items()}})
+            rows.append(
+                {
+                    "seed": s,
+                    "damping": rate,
+                    "value": value,
+                    "derivative": derivative,
+                    "series": {k: np.asarray(v, float).tolist() for k, v in run.series.items()},
+                }
+            )
         found["pathwise"] = {"wall_s": wall, "n": len(runs), "rows": rows}
         cache.write_text(json.dumps(found, allow_nan=True))
 
@@ -147,9 +170,15 @@ def main(argv=None):
         if key not in found:
             t = time.perf_counter()
             e = est.smoothed(config, theta0, seeds, sigma=sigma, n_pairs=2, rng=np.random.default_rng(7), progress=True)
-            found[key] = {"wall_s": time.perf_counter() - t, "n": e.n_simulations, "gradient": e.gradient,
-                          "error": e.error, "value": e.value, "angles": [r.angle_deg for r in e.results],
-                          "values": [est.scalars_of(r, config) for r in e.results]}
+            found[key] = {
+                "wall_s": time.perf_counter() - t,
+                "n": e.n_simulations,
+                "gradient": e.gradient,
+                "error": e.error,
+                "value": e.value,
+                "angles": [r.angle_deg for r in e.results],
+                "values": [est.scalars_of(r, config) for r in e.results],
+            }
             cache.write_text(json.dumps(found, allow_nan=True))
 
     report(args, config, found, angles, curve, truth, theta0, seeds)
@@ -174,8 +203,10 @@ def _growth(t, grow):
     end = np.flatnonzero(~finite)[0] if not finite.all() else len(grow)
     span = np.arange(first, end)[ok[first:end]]
     rate = np.polyfit(t[span], np.log(grow[span]), 1)[0] if len(span) > 2 else math.nan
-    text = (f"it grows from {grow[first]:.2g} m/deg at t = {t[first]:.2f} s at an e-folding rate of {rate:.0f}/s "
-            f"(a log-linear fit up to t = {t[span[-1]]:.2f} s)")
+    text = (
+        f"it grows from {grow[first]:.2g} m/deg at t = {t[first]:.2f} s at an e-folding rate of {rate:.0f}/s "
+        f"(a log-linear fit up to t = {t[span[-1]]:.2f} s)"
+    )
     return text + (f" and is not finite from t = {t[end]:.2f} s on (float32)" if end < len(grow) else "")
 
 
@@ -213,24 +244,38 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
         add(name, grads, len(sel), len(sel) * per_case)
     for sigma in SIGMAS:
         f = found[f"smoothed_{sigma:g}"]
-        add(f"(c) smoothed σ = {sigma:g}°, least-squares secant (the default)", f["gradient"], f["n"], f["wall_s"],
-            f["error"])
+        add(
+            f"(c) smoothed σ = {sigma:g}°, least-squares secant (the default)",
+            f["gradient"],
+            f["n"],
+            f["wall_s"],
+            f["error"],
+        )
         # the same runs read as the plain Gaussian-smoothing estimator, mean of (f+ - f-) eps / (2 sigma)
         h = (np.array(f["angles"][0::2]) - np.array(f["angles"][1::2])) / 2
-        plain_form = {k: [(p[k] - m[k]) * (x / sigma) / (2 * sigma) for p, m, x in
-                          zip(f["values"][0::2], f["values"][1::2], h)] for k in est.SCALARS}
+        plain_form = {
+            k: [(p[k] - m[k]) * (x / sigma) / (2 * sigma) for p, m, x in zip(f["values"][0::2], f["values"][1::2], h)]
+            for k in est.SCALARS
+        }
         add(f"(c) smoothed σ = {sigma:g}°, plain mean of (f+ − f−) ε / 2σ", plain_form, f["n"], 0.0)
 
     header = ["estimator", "dS_w/dθ (per deg)", "z", "d v_exit/dθ (m/s/deg)", "z", "simulations", "cost (plain runs)"]
-    lines = [f"# Estimators of dS_w/dθ on the study's case ({args.mixture}, {args.particles} particles, {theta0:g}°)", "",
-             f"Command: `python experiments/estimator_comparison.py --mixture {args.mixture} --particles {args.particles} "
-             f"--angle {theta0:g} --seeds {len(seeds)}` (float32, seeds {seeds[0]}..{seeds[-1]}).", "",
-             f"Reference: the slope of the fine sweep ({SWEEP_ANGLES[0]:g} to {SWEEP_ANGLES[-1]:g}° by 2.5°, seeds "
-             f"{SWEEP_SEEDS}) by a least-squares line over ±7.5° of {theta0:g}°: "
-             + "; ".join(f"{k}: {s:.3g} ± {e:.2g} per deg" for k, (s, e, _) in truth.items()) + ".",
-             "z = (estimate − swept slope) / combined standard error. Cost in units of one plain run's wall time "
-             f"({plain_per_run:.1f} s per case in a batch of {plain['n']}).", "",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines = [
+        f"# Estimators of dS_w/dθ on the study's case ({args.mixture}, {args.particles} particles, {theta0:g}°)",
+        "",
+        f"Command: `python experiments/estimator_comparison.py --mixture {args.mixture} --particles {args.particles} "
+        f"--angle {theta0:g} --seeds {len(seeds)}` (float32, seeds {seeds[0]}..{seeds[-1]}).",
+        "",
+        f"Reference: the slope of the fine sweep ({SWEEP_ANGLES[0]:g} to {SWEEP_ANGLES[-1]:g}° by 2.5°, seeds "
+        f"{SWEEP_SEEDS}) by a least-squares line over ±7.5° of {theta0:g}°: "
+        + "; ".join(f"{k}: {s:.3g} ± {e:.2g} per deg" for k, (s, e, _) in truth.items())
+        + ".",
+        "z = (estimate − swept slope) / combined standard error. Cost in units of one plain run's wall time "
+        f"({plain_per_run:.1f} s per case in a batch of {plain['n']}).",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
 
     # (a) where it fails: the path's mean v_z derivative against central differences over time
@@ -251,10 +296,15 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
     bad = np.flatnonzero(compared & ~(rel < 0.1))
     fail_t = t[bad[0]] if len(bad) else math.nan
     grow = np.nanmax(tangent, axis=0)
-    lines += ["", "## (a) Where the exact pathwise derivative fails", "",
-              f"Seed-averaged d<v_z>/dθ of the particles in the chute along the path (forward mode) against the "
-              f"central difference (±{FD_STEP:g}°, same seeds): they first differ by more than 10 % at "
-              f"t = {fail_t:.3f} s. The largest |dx/dθ| of a particle in the chute: {_growth(t, grow)}.", ""]
+    lines += [
+        "",
+        "## (a) Where the exact pathwise derivative fails",
+        "",
+        f"Seed-averaged d<v_z>/dθ of the particles in the chute along the path (forward mode) against the "
+        f"central difference (±{FD_STEP:g}°, same seeds): they first differ by more than 10 % at "
+        f"t = {fail_t:.3f} s. The largest |dx/dθ| of a particle in the chute: {_growth(t, grow)}.",
+        "",
+    ]
     lines += ["| t (s) | pathwise d<v_z>/dθ | central difference | max abs dx/dθ (m/deg) |", "|---|---|---|---|"]
     for k in range(0, n, max(1, n // 12)):
         lines.append(f"| {t[k]:.2f} | {path_mean[k]:.3g} | {fd_mean[k]:.3g} | {grow[k]:.3g} |")
@@ -269,14 +319,21 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
     ax.plot(xs, c + s * (xs - theta0), "k--", label=f"swept slope {s:.2g}/deg")
     ax.set(xlabel="angle (deg)", ylabel="smooth S_w", title="fine sweep")
     ax.legend(fontsize=8)
-    for ax, k, label in ((axes[1], "objective", "dS_w/dθ (per deg)"), (axes[2], "mean_exit_speed", "d v_exit/dθ (m/s/deg)")):
+    for ax, k, label in (
+        (axes[1], "objective", "dS_w/dθ (per deg)"),
+        (axes[2], "mean_exit_speed", "d v_exit/dθ (m/s/deg)"),
+    ):
         s, e, _ = truth[k]
         lo, hi = (-20 * (abs(s) + 2 * e), 20 * (abs(s) + 2 * e)) if k == "objective" else (-0.5 * abs(s), 2 * abs(s))
         pts = [(name, mm, ss) for name, kk, mm, ss in points if kk == k]
         y = np.arange(len(pts))
         shown = [lo <= q[1] <= hi for q in pts]
-        ax.errorbar([q[1] if ok else np.nan for q, ok in zip(pts, shown)], y,
-                    xerr=[2 * q[2] if ok and np.isfinite(q[2]) else 0 for q, ok in zip(pts, shown)], fmt="o")
+        ax.errorbar(
+            [q[1] if ok else np.nan for q, ok in zip(pts, shown)],
+            y,
+            xerr=[2 * q[2] if ok and np.isfinite(q[2]) else 0 for q, ok in zip(pts, shown)],
+            fmt="o",
+        )
         ax.axvspan(s - 2 * e, s + 2 * e, alpha=0.25, color="k", label="swept slope ± 2 SE")
         ax.set_yticks(y, [q[0] + ("" if ok else " (off scale)") for q, ok in zip(pts, shown)], fontsize=7)
         ax.set(xlabel=label, xlim=(lo, hi))
@@ -293,7 +350,12 @@ def report(args, config, found, angles, curve, truth, theta0, seeds):
     fig2.tight_layout()
     figure2 = RESULTS / f"estimator_comparison_{args.mixture}_pathwise.png"
     fig2.savefig(figure2, dpi=120)
-    lines += ["", f"![estimates against the swept slope]({figure.name})", "", f"![exact pathwise over time]({figure2.name})"]
+    lines += [
+        "",
+        f"![estimates against the swept slope]({figure.name})",
+        "",
+        f"![exact pathwise over time]({figure2.name})",
+    ]
     out = RESULTS / f"estimator_comparison_{args.mixture}.md"
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -32,6 +32,7 @@ HOW EACH ITEM IS COMPUTED lives only in the adapter functions right below (one p
 which return plain `Item`s of numpy arrays and Python scalars. When the engine's API changes,
 adapt those functions and nothing else: the saving and comparing code below them uses no jaxchute.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -74,23 +75,44 @@ class Item:
 # ADAPTERS: how to compute each item with today's API. The only code here that calls jaxchute.
 # =================================================================================================
 
+
 def _small_config(precision, overrides=()):
     import jaxchute
+
     return jaxchute.load_config(SMALL, overrides=[f'run.precision="{precision}"', *overrides])
 
 
 def item_of_results(r) -> Item:
     """A `Results` (of `simulate` or of one case of `sweep`) as an Item: the exits, every series
     array, the exit-time bins, the scalar fields and the run's attributes."""
-    data = {"exit_time": r.exit_time, "exit_species": r.exit_species, "exit_velocity": r.exit_velocity,
-            "exit_release_time": r.exit_release_time}
+    data = {
+        "exit_time": r.exit_time,
+        "exit_species": r.exit_species,
+        "exit_velocity": r.exit_velocity,
+        "exit_release_time": r.exit_release_time,
+    }
     data.update({f"series.{k}": v for k, v in sorted(r.series.items())})
     data.update({f"bins.{k}": getattr(r.bins, k) for k in ("edges", "count", "volume", "phi_large")})
-    data.update(angle_deg=r.angle_deg, seed=r.seed, n_inserted=r.n_inserted, n_exited=r.n_exited, n_lost=r.n_lost,
-                S=r.segregation_intensity, S_w=r.segregation_intensity_weighted,
-                noise_floor=r.segregation_noise_floor, noise_floor_w=r.segregation_noise_floor_weighted)
-    internal_keys = {"n_overflows", "neighbor_capacity", "cell_capacity", "contact_capacity",
-                     "sweep_n_cases", "sweep_n_slots", "sweep_n_devices"}
+    data.update(
+        angle_deg=r.angle_deg,
+        seed=r.seed,
+        n_inserted=r.n_inserted,
+        n_exited=r.n_exited,
+        n_lost=r.n_lost,
+        S=r.segregation_intensity,
+        S_w=r.segregation_intensity_weighted,
+        noise_floor=r.segregation_noise_floor,
+        noise_floor_w=r.segregation_noise_floor_weighted,
+    )
+    internal_keys = {
+        "n_overflows",
+        "neighbor_capacity",
+        "cell_capacity",
+        "contact_capacity",
+        "sweep_n_cases",
+        "sweep_n_slots",
+        "sweep_n_devices",
+    }
     meta_keys = {"wall_time_s"}
     internal, meta = {"config_toml": r.config_toml}, {}
     for k, v in sorted(r.extra_attrs.items()):
@@ -101,20 +123,27 @@ def item_of_results(r) -> Item:
 def compute_run(precision, angle, seed) -> Item:
     """One case of configs/small.toml: `jaxchute.simulate(cfg, angle_deg=, seed=)`."""
     import jaxchute
+
     return item_of_results(jaxchute.simulate(_small_config(precision), angle_deg=angle, seed=seed))
 
 
 def compute_sweep(precision, angles, seeds) -> dict:
     """The grid as one `jaxchute.sweep.sweep(cfg, angles, seeds)`: {(angle, seed): Item}."""
     from jaxchute.sweep import sweep
+
     results = sweep(_small_config(precision), list(angles), list(seeds))
     return {(float(r.angle_deg), int(r.seed)): item_of_results(r) for r in results}
 
 
 # tests/test_gradients.py's case (9 cm chute, dt 2e-5 s, float64, 45 degrees, 4000 steps from
 # t = 0 to a flowing state), with a shorter rollout: 300 steps, checkpointed every 30.
-GRADIENT_OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500",
-                      "chute.length=0.09"]
+GRADIENT_OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.12",
+    "run.record_every=500",
+    "chute.length=0.09",
+]
 GRADIENT_ANGLE, GRADIENT_START, GRADIENT_ROLLOUT, GRADIENT_CHECKPOINT = 45.0, 4000, 300, 30
 
 
@@ -143,21 +172,29 @@ def compute_gradient() -> Item:
     def scalars(final, particles):
         exits = obj.exits_of(final, particles, n_species)
         flowing = final.status == FLOWING
-        return jnp.stack([
-            obj.segregation_intensity_weighted(exits, config.analysis.bin_width, config.analysis.smoothing, 8),
-            obj.mean_exit_speed(exits),
-            jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)])
+        return jnp.stack(
+            [
+                obj.segregation_intensity_weighted(exits, config.analysis.bin_width, config.analysis.smoothing, 8),
+                obj.mean_exit_speed(exits),
+                jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing),
+            ]
+        )
 
     f = gr.scalar_of_run(model, begin, GRADIENT_ROLLOUT, scalars, checkpoint_every=GRADIENT_CHECKPOINT)
     t0 = time.perf_counter()
     v_jvp, d_angle = gr.forward(f)(params, state, nbrs)
     v_grad, grads = gr.reverse(f)(params, state, nbrs)
-    data = {"scalar_names": "S_w smooth, mean exit speed, mean downstream velocity",
-            "start_step": int(state.step), "start_n_exited": int(jnp.sum(state.status == EXITED)),
-            "start_n_flowing": int(jnp.sum(state.status == FLOWING)),
-            "start_position": np.asarray(state.position), "start_velocity": np.asarray(state.velocity),
-            "jvp_value": np.asarray(v_jvp), "jvp_d_angle_deg": np.asarray(d_angle),
-            "grad_value": np.asarray(v_grad)}
+    data = {
+        "scalar_names": "S_w smooth, mean exit speed, mean downstream velocity",
+        "start_step": int(state.step),
+        "start_n_exited": int(jnp.sum(state.status == EXITED)),
+        "start_n_flowing": int(jnp.sum(state.status == FLOWING)),
+        "start_position": np.asarray(state.position),
+        "start_velocity": np.asarray(state.velocity),
+        "jvp_value": np.asarray(v_jvp),
+        "jvp_d_angle_deg": np.asarray(d_angle),
+        "grad_value": np.asarray(v_grad),
+    }
     data.update({f"grad_d_{name}": np.asarray(g) for name, g in zip(gr.Params._fields, grads)})
     return Item(data, meta={"derivatives_wall_s": time.perf_counter() - t0})
 
@@ -169,6 +206,7 @@ def compute_optimise(workdir) -> Item:
     """`python -m jaxchute optimise configs/small.toml --steps 2 --seeds 0 --out FILE.h5`: every
     dataset and attribute of the file's /optimisation group."""
     import h5py
+
     out = Path(workdir) / "optimise.h5"
     cmd = [sys.executable, "-m", "jaxchute", "optimise", str(SMALL), *OPTIMISE_ARGS, "--out", str(out)]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
@@ -183,6 +221,7 @@ def compute_optimise(workdir) -> Item:
                 data[name] = obj[()]
             for k, v in obj.attrs.items():
                 data[f"{name}@{k}"] = v
+
         for k, v in group.attrs.items():
             data[f"@{k}"] = v
         group.visititems(visit)
@@ -194,28 +233,40 @@ def compute_optimise(workdir) -> Item:
 def compute_collision(v_rel) -> Item:
     """`jaxchute.validation.collision(v_rel)` (float64)."""
     from jaxchute import validation
+
     return Item(dict(validation.collision(v_rel)))
 
 
 def compute_incline(angle_deg, friction) -> Item:
     """`jaxchute.validation.incline(angle_deg, friction)` (float64)."""
     from jaxchute import validation
+
     return Item(dict(validation.incline(angle_deg, friction)))
 
 
 def environment() -> dict:
     """Versions and devices (for the manifest; never compared)."""
     import jax
+
     import jaxchute
-    return {"jax": jax.__version__, "jaxlib": getattr(jax.lib, "__version__", ""), "numpy": np.__version__,
-            "python": platform.python_version(), "machine": platform.platform(),
-            "devices": [str(d) for d in jax.devices()], "jaxchute_file": jaxchute.__file__,
-            "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""), "JAXCHUTE_CACHE_DIR": os.environ.get("JAXCHUTE_CACHE_DIR")}
+
+    return {
+        "jax": jax.__version__,
+        "jaxlib": getattr(jax.lib, "__version__", ""),
+        "numpy": np.__version__,
+        "python": platform.python_version(),
+        "machine": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+        "jaxchute_file": jaxchute.__file__,
+        "XLA_FLAGS": os.environ.get("XLA_FLAGS", ""),
+        "JAXCHUTE_CACHE_DIR": os.environ.get("JAXCHUTE_CACHE_DIR"),
+    }
 
 
 # =================================================================================================
 # The fixed set, its names and jobs (one process each). No jaxchute below this line.
 # =================================================================================================
+
 
 def _short(precision):
     return {"float32": "f32", "float64": "f64"}[precision]
@@ -231,11 +282,13 @@ def jobs() -> dict:
     for p in PRECISIONS:
         for a in ANGLES:
             for s in SEEDS:
-                out[_case_name("run", p, a, s)] = (lambda w, p=p, a=a, s=s: {_case_name("run", p, a, s):
-                                                                              compute_run(p, a, s)})
+                out[_case_name("run", p, a, s)] = lambda w, p=p, a=a, s=s: {
+                    _case_name("run", p, a, s): compute_run(p, a, s)
+                }
     for p in PRECISIONS:
-        out[f"sweep_{_short(p)}"] = (lambda w, p=p: {_case_name("sweep", p, a, s): item
-                                                     for (a, s), item in compute_sweep(p, ANGLES, SEEDS).items()})
+        out[f"sweep_{_short(p)}"] = lambda w, p=p: {
+            _case_name("sweep", p, a, s): item for (a, s), item in compute_sweep(p, ANGLES, SEEDS).items()
+        }
     out["gradient_f64"] = lambda w: {"gradient_f64": compute_gradient()}
     out["optimise"] = lambda w: {"optimise": compute_optimise(w)}
 
@@ -243,11 +296,13 @@ def jobs() -> dict:
         items = {f"validation_collision_v{v:g}": compute_collision(v) for v in COLLISION_SPEEDS}
         items.update({f"validation_incline_a{a:g}_mu{mu:g}": compute_incline(a, mu) for a, mu in INCLINES})
         return items
+
     out["validation"] = validation
     return out
 
 
 # ------------------------------------------------------------------------------------------ saving
+
 
 def _json_value(x):
     if isinstance(x, float) and not math.isfinite(x):
@@ -285,8 +340,9 @@ def save_item(outdir, name, item: Item):
                 record["arrays"][prefix + k] = {"dtype": a.dtype.name, "shape": list(a.shape)}
             else:
                 record[section][k] = encode_scalar(v)
-    record["meta"] = {k: (v if isinstance(v, (str, int, float, bool, type(None))) else repr(v))
-                      for k, v in item.meta.items()}
+    record["meta"] = {
+        k: (v if isinstance(v, (str, int, float, bool, type(None))) else repr(v)) for k, v in item.meta.items()
+    }
     np.savez_compressed(outdir / f"{name}.npz", **arrays)
     (outdir / f"{name}.json").write_text(json.dumps(record, indent=1, sort_keys=False) + "\n")
 
@@ -298,7 +354,7 @@ def load_item(directory, name):
     with np.load(directory / f"{name}.npz", allow_pickle=False) as z:
         everything = {k: z[k] for k in z.files}
     arrays = {k: v for k, v in everything.items() if not k.startswith(INTERNAL_PREFIX)}
-    internal_arrays = {k[len(INTERNAL_PREFIX):]: v for k, v in everything.items() if k.startswith(INTERNAL_PREFIX)}
+    internal_arrays = {k[len(INTERNAL_PREFIX) :]: v for k, v in everything.items() if k.startswith(INTERNAL_PREFIX)}
     return arrays, record["scalars"], internal_arrays, record["internal"], record["meta"]
 
 
@@ -325,9 +381,13 @@ def cmd_record(args):
     outdir = Path(args.outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     selected = [j for j in jobs() if not args.only or any(s in j for s in args.only)]
-    manifest = {"created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "git_commit": _git("rev-parse", "HEAD"),
-                "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
-                "mode": "in-process" if args.in_process else "one process per job", "jobs": {}}
+    manifest = {
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "git_commit": _git("rev-parse", "HEAD"),
+        "git_dirty": bool(_git("status", "--porcelain", "--untracked-files=no")),
+        "mode": "in-process" if args.in_process else "one process per job",
+        "jobs": {},
+    }
     t_all = time.perf_counter()
     for job in selected:
         t0 = time.perf_counter()
@@ -335,8 +395,12 @@ def cmd_record(args):
         if args.in_process:
             names = run_job(job, outdir)
         else:
-            done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "_job", job, str(outdir)],
-                                  cwd=ROOT, capture_output=True, text=True)
+            done = subprocess.run(
+                [sys.executable, str(Path(__file__).resolve()), "_job", job, str(outdir)],
+                cwd=ROOT,
+                capture_output=True,
+                text=True,
+            )
             if done.returncode != 0:
                 sys.stderr.write(done.stderr[-5000:])
                 raise SystemExit(f"golden record: job {job} failed ({done.returncode})")
@@ -348,11 +412,12 @@ def cmd_record(args):
     if args.in_process:
         manifest["environment"] = environment()
     else:
-        done = subprocess.run([sys.executable, str(Path(__file__).resolve()), "_env"], cwd=ROOT,
-                              capture_output=True, text=True)
+        done = subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), "_env"], cwd=ROOT, capture_output=True, text=True
+        )
         manifest["environment"] = json.loads(done.stdout.strip().splitlines()[-1]) if done.returncode == 0 else {}
     path = outdir / "manifest.json"
-    if path.exists() and args.only:          # a partial record adds to the manifest of the full one
+    if path.exists() and args.only:  # a partial record adds to the manifest of the full one
         old = json.loads(path.read_text())
         old["jobs"].update(manifest["jobs"])
         manifest = old | {k: v for k, v in manifest.items() if k != "jobs"} | {"jobs": old["jobs"]}
@@ -362,6 +427,7 @@ def cmd_record(args):
 
 
 # ------------------------------------------------------------------------------------------ comparing
+
 
 def _decode(s):
     """A scalar's numpy value (None for str / none / repr)."""
@@ -412,20 +478,31 @@ def exit_summary(arrays_a, arrays_b):
     ta, tb = arrays_a["exit_time"], arrays_b["exit_time"]
     ra, rb = arrays_a.get("exit_release_time", ta), arrays_b.get("exit_release_time", tb)
     ia, ib, how = match_exits(ta, ra, tb, rb)
-    if ia is None:           # fall back to the common leading part, by order
+    if ia is None:  # fall back to the common leading part, by order
         n = min(len(ta), len(tb))
         pa = pb = np.arange(n)
         how = f"{how}; first {n} by exit order"
     else:
         pa, pb = ia, ib
     dt = float(np.max(np.abs(ta[pa] - tb[pb]))) if len(pa) else 0.0
-    dv = (float(np.max(np.abs(arrays_a["exit_velocity"][pa] - arrays_b["exit_velocity"][pb])))
-          if len(pa) and "exit_velocity" in arrays_a and "exit_velocity" in arrays_b else float("nan"))
+    dv = (
+        float(np.max(np.abs(arrays_a["exit_velocity"][pa] - arrays_b["exit_velocity"][pb])))
+        if len(pa) and "exit_velocity" in arrays_a and "exit_velocity" in arrays_b
+        else float("nan")
+    )
     n_both = len(pa) if ia is not None else None
-    return {"n_a": len(ta), "n_b": len(tb), "n_both": n_both if n_both is not None else "?",
-            "only_a": len(ta) - len(ia) if ia is not None else "?",
-            "only_b": len(tb) - len(ib) if ib is not None else "?", "max_dt": dt, "max_dv": dv, "how": how,
-            "ia": ia, "ib": ib}
+    return {
+        "n_a": len(ta),
+        "n_b": len(tb),
+        "n_both": n_both if n_both is not None else "?",
+        "only_a": len(ta) - len(ia) if ia is not None else "?",
+        "only_b": len(tb) - len(ib) if ib is not None else "?",
+        "max_dt": dt,
+        "max_dv": dv,
+        "how": how,
+        "ia": ia,
+        "ib": ib,
+    }
 
 
 def compare_arrays(a, b):
@@ -440,7 +517,7 @@ def compare_arrays(a, b):
     if a.shape != b.shape:
         notes.append(f"shape {a.shape} vs {b.shape}")
         if a.ndim == b.ndim and a.ndim >= 1 and a.shape[1:] == b.shape[1:]:
-            n = min(a.shape[0], b.shape[0])      # the common leading part
+            n = min(a.shape[0], b.shape[0])  # the common leading part
             a, b = a[:n], b[:n]
             notes.append(f"diffs over the first {n}")
         else:
@@ -478,17 +555,36 @@ def compare_items(dir_a, name_a, dir_b, name_b):
     arr_b, sc_b, iarr_b, isc_b, _ = load_item(dir_b, name_b)
     exits = exit_summary(arr_a, arr_b)
     rows = []
-    for kind, (xa, xb, fn) in (("data", (arr_a, arr_b, compare_arrays)), ("data", (sc_a, sc_b, compare_scalars)),
-                               ("internal", (iarr_a, iarr_b, compare_arrays)),
-                               ("internal", (isc_a, isc_b, compare_scalars))):
+    for kind, (xa, xb, fn) in (
+        ("data", (arr_a, arr_b, compare_arrays)),
+        ("data", (sc_a, sc_b, compare_scalars)),
+        ("internal", (iarr_a, iarr_b, compare_arrays)),
+        ("internal", (isc_a, isc_b, compare_scalars)),
+    ):
         for k in list(xa) + [k for k in xb if k not in xa]:
             a, b = xa.get(k), xb.get(k)
-            if (fn is compare_arrays and k in EXIT_FIELDS and a is not None and b is not None and a.shape != b.shape
-                    and exits is not None and exits["ia"] is not None):
+            if (
+                fn is compare_arrays
+                and k in EXIT_FIELDS
+                and a is not None
+                and b is not None
+                and a.shape != b.shape
+                and exits is not None
+                and exits["ia"] is not None
+            ):
                 # other exits: compare the particles that exit in both (matched by release time)
                 equal, d, r, note = compare_arrays(a[exits["ia"]], b[exits["ib"]])
-                rows.append((k, kind, False, d, r, f"shape {a.shape} vs {b.shape}; diffs over the {exits['n_both']} "
-                             f"particles exiting in both{'; ' + note if note else ''}"))
+                rows.append(
+                    (
+                        k,
+                        kind,
+                        False,
+                        d,
+                        r,
+                        f"shape {a.shape} vs {b.shape}; diffs over the {exits['n_both']} "
+                        f"particles exiting in both{'; ' + note if note else ''}",
+                    )
+                )
             else:
                 rows.append((k, kind, *fn(a, b)))
     return rows, exits
@@ -506,8 +602,10 @@ def cmd_compare(args):
         m = Path(d) / "manifest.json"
         if m.exists():
             m = json.loads(m.read_text())
-            lines.append(f"- {label}: commit {m.get('git_commit', '?')[:10]}{' (dirty)' if m.get('git_dirty') else ''}, "
-                         f"recorded {m.get('created', '?')}, {m.get('mode', '?')}, {m.get('total_wall_s', '?')} s")
+            lines.append(
+                f"- {label}: commit {m.get('git_commit', '?')[:10]}{' (dirty)' if m.get('git_dirty') else ''}, "
+                f"recorded {m.get('created', '?')}, {m.get('mode', '?')}, {m.get('total_wall_s', '?')} s"
+            )
     lines += ["", "| item | field | result | max abs diff | max rel diff | note |", "|---|---|---|---|---|---|"]
     n_items_diff = n_fields_diff = n_fields = n_internal_diff = 0
     for name in names:
@@ -525,13 +623,17 @@ def cmd_compare(args):
         n_items_diff += bool(bad)
         shown = rows if args.full else bad + bad_internal
         if not bad:
-            lines.append(f"| {name} | all {len(data_rows)} fields | bitwise equal | | | "
-                         f"{len(bad_internal)} internal differ |" if bad_internal else
-                         f"| {name} | all {len(data_rows)} fields | bitwise equal | | | |")
+            lines.append(
+                f"| {name} | all {len(data_rows)} fields | bitwise equal | | | {len(bad_internal)} internal differ |"
+                if bad_internal
+                else f"| {name} | all {len(data_rows)} fields | bitwise equal | | | |"
+            )
         if exits is not None and bad:
-            lines.append(f"| {name} | exits | counts {exits['n_a']} vs {exits['n_b']} | {_g(exits['max_dt'])} s | | "
-                         f"{exits['n_both']} in both ({exits['how']}), {exits['only_a']} only in A, "
-                         f"{exits['only_b']} only in B; max abs exit velocity diff {_g(exits['max_dv'])} m/s |")
+            lines.append(
+                f"| {name} | exits | counts {exits['n_a']} vs {exits['n_b']} | {_g(exits['max_dt'])} s | | "
+                f"{exits['n_both']} in both ({exits['how']}), {exits['only_a']} only in A, "
+                f"{exits['only_b']} only in B; max abs exit velocity diff {_g(exits['max_dv'])} m/s |"
+            )
         for field, kind, equal, d, r, note in shown:
             if equal and not args.full:
                 continue
@@ -539,21 +641,28 @@ def cmd_compare(args):
             lines.append(f"| {name} | {field} | {result} | {_g(d)} | {_g(r)} | {note} |")
     lines.append("")
     if n_items_diff:
-        lines.append(f"**{n_fields_diff} of {n_fields} fields differ, in {n_items_diff} of {len(names)} items**"
-                     + (f"; {n_internal_diff} internal fields differ (not counted)" if n_internal_diff else ""))
+        lines.append(
+            f"**{n_fields_diff} of {n_fields} fields differ, in {n_items_diff} of {len(names)} items**"
+            + (f"; {n_internal_diff} internal fields differ (not counted)" if n_internal_diff else "")
+        )
     else:
-        lines.append(f"**all {len(names)} items bitwise equal ({n_fields} fields)**"
-                     + (f"; {n_internal_diff} internal fields differ (not counted)" if n_internal_diff else ""))
+        lines.append(
+            f"**all {len(names)} items bitwise equal ({n_fields} fields)**"
+            + (f"; {n_internal_diff} internal fields differ (not counted)" if n_internal_diff else "")
+        )
     print("\n".join(lines))
     return 1 if n_items_diff else 0
 
 
 def cmd_consistency(args):
     names = set(item_names(args.dir))
-    lines = [f"# golden consistency: single runs against the same case in the sweep ({args.dir})", "",
-             "| precision | angle | seed | exits run / sweep | in both | only run / only sweep | "
-             "max abs exit time diff (s) | S run / sweep | n_rebuilds run / sweep | fields bitwise equal |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# golden consistency: single runs against the same case in the sweep ({args.dir})",
+        "",
+        "| precision | angle | seed | exits run / sweep | in both | only run / only sweep | "
+        "max abs exit time diff (s) | S run / sweep | n_rebuilds run / sweep | fields bitwise equal |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     all_equal = True
     for p in PRECISIONS:
         for a in ANGLES:
@@ -573,13 +682,21 @@ def cmd_consistency(args):
                 def v(sc, k):
                     x = sc.get(k, {}).get("value")
                     return f"{x:.6g}" if isinstance(x, float) else str(x)
-                lines.append(f"| {p} | {a:g} | {s} | {ex['n_a']} / {ex['n_b']} | {ex['n_both']} | "
-                             f"{ex['only_a']} / {ex['only_b']} | {_g(ex['max_dt'])} | {v(sc_r, 'S')} / {v(sc_s, 'S')} | "
-                             f"{v(sc_r, 'n_rebuilds')} / {v(sc_s, 'n_rebuilds')} | {n_eq} of {len(data)} |")
-    lines += ["", "Exits are matched by the particle's release time (unique within an inflow); max abs exit "
-              "time diff is over the particles exiting in both.", "",
-              "**every single run equals its sweep case bit for bit**" if all_equal else
-              "**single runs and sweep cases differ** (see the table)"]
+
+                lines.append(
+                    f"| {p} | {a:g} | {s} | {ex['n_a']} / {ex['n_b']} | {ex['n_both']} | "
+                    f"{ex['only_a']} / {ex['only_b']} | {_g(ex['max_dt'])} | {v(sc_r, 'S')} / {v(sc_s, 'S')} | "
+                    f"{v(sc_r, 'n_rebuilds')} / {v(sc_s, 'n_rebuilds')} | {n_eq} of {len(data)} |"
+                )
+    lines += [
+        "",
+        "Exits are matched by the particle's release time (unique within an inflow); max abs exit "
+        "time diff is over the particles exiting in both.",
+        "",
+        "**every single run equals its sweep case bit for bit**"
+        if all_equal
+        else "**single runs and sweep cases differ** (see the table)",
+    ]
     print("\n".join(lines))
     return 0
 
@@ -597,10 +714,10 @@ def main(argv=None):
     p.add_argument("--full", action="store_true", help="one row per field, equal or not")
     p = sub.add_parser("consistency", help="single runs against the same cases in the sweep, per precision")
     p.add_argument("dir")
-    p = sub.add_parser("_job")       # internal: one job in this process; prints its item names (JSON)
+    p = sub.add_parser("_job")  # internal: one job in this process; prints its item names (JSON)
     p.add_argument("job")
     p.add_argument("outdir")
-    sub.add_parser("_env")           # internal: the environment as JSON
+    sub.add_parser("_env")  # internal: the environment as JSON
     args = ap.parse_args(argv)
     if args.cmd in ("_job", "_env") or (args.cmd == "record" and args.in_process):
         import jaxchute

@@ -11,6 +11,7 @@ of the particles in the chute), reads XLA's memory_analysis() of the compiled pr
 outputs and temporaries: what the program itself holds at its peak), and times one call.
 Prints a markdown table and writes it to --out.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,18 +43,26 @@ def make_start(path, n_steps, precision):
     """Run the case from t = 0 for n_steps and pickle the state, the list's indices and sizes."""
     import jax
     import numpy as np
+
     from jaxchute import gradients as gr
     from jaxchute.insertion import make_inflow
     from jaxchute.state import FLOWING
+
     config, model, params = _setup(precision)
     t0 = time.perf_counter()
     begin = gr.start(model, make_inflow(config, seed=0), params, n_steps)
     state, nbrs = begin.state, begin.nbrs
     wall = time.perf_counter() - t0
     with open(path, "wb") as f:
-        pickle.dump({"state": jax.device_get(state), "idx": np.asarray(nbrs.idx),
-                     "sizes": (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
-                     "capacities": begin.capacities}, f)
+        pickle.dump(
+            {
+                "state": jax.device_get(state),
+                "idx": np.asarray(nbrs.idx),
+                "sizes": (int(nbrs.max_occupancy), int(nbrs.cell_list_capacity)),
+                "capacities": begin.capacities,
+            },
+            f,
+        )
     return {"start_s": wall, "n_flowing": int(np.sum(np.asarray(state.status) == FLOWING))}
 
 
@@ -61,11 +70,12 @@ def measure(mode, path, n_steps, checkpoint, precision):
     """Compile and time one mode from the saved state; returns a dict of its numbers."""
     import jax
     import jax.numpy as jnp
+
     from jaxchute import gradients as gr
     from jaxchute import neighbors
     from jaxchute.insertion import make_inflow
-    from jaxchute.state import FLOWING
     from jaxchute.model import make_particles
+    from jaxchute.state import FLOWING
 
     config, model, params = _setup(precision)
     with open(path, "rb") as f:
@@ -99,28 +109,39 @@ def measure(mode, path, n_steps, checkpoint, precision):
     report = out[-1] if mode != "grad" else out[0][1]
     gr.check_room(report)
     value = {"plain": lambda: out[0], "jvp": lambda: out[1], "grad": lambda: out[1].angle_deg}[mode]()
-    return {"mode": mode, "compile_s": compile_s, "run_s": run_s,
-            "program_bytes": int(memory.temp_size_in_bytes + memory.argument_size_in_bytes
-                                 + memory.output_size_in_bytes),
-            "temp_bytes": int(memory.temp_size_in_bytes),
-            "maxrss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-            "result": float(value)}
+    return {
+        "mode": mode,
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "program_bytes": int(memory.temp_size_in_bytes + memory.argument_size_in_bytes + memory.output_size_in_bytes),
+        "temp_bytes": int(memory.temp_size_in_bytes),
+        "maxrss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "result": float(value),
+    }
 
 
 def table(rows, args, start):
     plain = next(r for r in rows if r["mode"] == "plain")
-    label = {"plain": "plain rollout", "jvp": "forward (jvp, d/d angle)",
-             "grad": f"reverse (grad, 5 params, checkpoint every {args.checkpoint})"}
-    lines = [f"Paper case (configs/paper.toml, 2000 particles, {args.precision}, {ANGLE:g} deg), "
-             f"{args.steps} steps from the state at step {args.start_steps} "
-             f"({start['n_flowing']} particles in the chute); 2 CPU cores, one call after compiling.", "",
-             "| mode | run s | cost factor | compile s | XLA program memory (MB) | of which temporaries (MB) "
-             "| peak RSS of the process (MB) | derivative / value |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    label = {
+        "plain": "plain rollout",
+        "jvp": "forward (jvp, d/d angle)",
+        "grad": f"reverse (grad, 5 params, checkpoint every {args.checkpoint})",
+    }
+    lines = [
+        f"Paper case (configs/paper.toml, 2000 particles, {args.precision}, {ANGLE:g} deg), "
+        f"{args.steps} steps from the state at step {args.start_steps} "
+        f"({start['n_flowing']} particles in the chute); 2 CPU cores, one call after compiling.",
+        "",
+        "| mode | run s | cost factor | compile s | XLA program memory (MB) | of which temporaries (MB) "
+        "| peak RSS of the process (MB) | derivative / value |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for r in rows:
-        lines.append(f"| {label[r['mode']]} | {r['run_s']:.1f} | {r['run_s'] / plain['run_s']:.2f} | "
-                     f"{r['compile_s']:.0f} | {r['program_bytes'] / 2**20:.0f} | {r['temp_bytes'] / 2**20:.0f} | "
-                     f"{r['maxrss_bytes'] / 2**20:.0f} | {r['result']:.6g} |")
+        lines.append(
+            f"| {label[r['mode']]} | {r['run_s']:.1f} | {r['run_s'] / plain['run_s']:.2f} | "
+            f"{r['compile_s']:.0f} | {r['program_bytes'] / 2**20:.0f} | {r['temp_bytes'] / 2**20:.0f} | "
+            f"{r['maxrss_bytes'] / 2**20:.0f} | {r['result']:.6g} |"
+        )
     return "\n".join(lines)
 
 
@@ -131,7 +152,7 @@ def main(argv=None):
     parser.add_argument("--checkpoint", type=int, default=50)
     parser.add_argument("--precision", default="float32")
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "gradient_cost.md")
-    parser.add_argument("--measure", help=argparse.SUPPRESS)     # internal: one mode in a subprocess
+    parser.add_argument("--measure", help=argparse.SUPPRESS)  # internal: one mode in a subprocess
     parser.add_argument("--state", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args.measure:
@@ -143,9 +164,25 @@ def main(argv=None):
         print(f"flowing state after {args.start_steps} steps: {start['start_s']:.0f} s", file=sys.stderr)
         rows = []
         for mode in ("plain", "jvp", "grad"):
-            out = subprocess.run([sys.executable, __file__, "--measure", mode, "--state", path,
-                                  "--steps", str(args.steps), "--checkpoint", str(args.checkpoint),
-                                  "--precision", args.precision], capture_output=True, text=True, check=True)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--measure",
+                    mode,
+                    "--state",
+                    path,
+                    "--steps",
+                    str(args.steps),
+                    "--checkpoint",
+                    str(args.checkpoint),
+                    "--precision",
+                    args.precision,
+                ],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
             print(f"{mode}: {rows[-1]}", file=sys.stderr)
     text = table(rows, args, start)

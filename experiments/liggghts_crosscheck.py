@@ -28,6 +28,7 @@ A code difference is flagged when it exceeds the seed-to-seed spread of both cod
 (max over the two codes of the max - min over seeds; KS and RMS: the largest within-code value).
 The markdown report and overlay figures (PNG) are written to --out and --figures.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,12 +58,18 @@ DEFAULT_OVERRIDES = ["insertion.n_particles=484", "insertion.velocity=[0.0, 0.0,
 # the single-bead check: one bead dropped near the bottom of a 0.5 m chute (deterministic: no chaos)
 # (the face is as low and narrow as the deck allows; the mass rate is the least for which the
 # face's solid fraction passes the config check and insert/stream still inserts the bead at once)
-BEAD_OVERRIDES = ["insertion.n_particles=1", "insertion.mass_rate=2e-4", "insertion.face_x=[-0.0006, 0.0006]",
-                  "insertion.face_y=[-0.02349, -0.0222]", "insertion.velocity=[0.0, 0.0, 0.2]", "chute.length=0.5",
-                  "wall.restitution=0.2"]  # the bead settles after its drop instead of bouncing for 0.3 s
-BEAD_ANGLES = (15.0, 60.0)   # rolling (mu > 2/7 tan) and sliding (mu < 2/7 tan)
-MIN_FRACTION = 0.05      # the series are compared where both runs hold >= this fraction of N
-N_PERMUTATIONS = 200     # for the S noise floor
+BEAD_OVERRIDES = [
+    "insertion.n_particles=1",
+    "insertion.mass_rate=2e-4",
+    "insertion.face_x=[-0.0006, 0.0006]",
+    "insertion.face_y=[-0.02349, -0.0222]",
+    "insertion.velocity=[0.0, 0.0, 0.2]",
+    "chute.length=0.5",
+    "wall.restitution=0.2",
+]  # the bead settles after its drop instead of bouncing for 0.3 s
+BEAD_ANGLES = (15.0, 60.0)  # rolling (mu > 2/7 tan) and sliding (mu < 2/7 tan)
+MIN_FRACTION = 0.05  # the series are compared where both runs hold >= this fraction of N
+N_PERMUTATIONS = 200  # for the S noise floor
 KS_ALPHA = 0.05
 KS_C_ALPHA = math.sqrt(-0.5 * math.log(KS_ALPHA / 2))  # 1.358: D_crit = c sqrt((n+m)/(n m))
 CODES = ("liggghts", "replay", "own")
@@ -73,6 +80,7 @@ COLOR = {"liggghts": "k", "replay": "tab:red", "own": "tab:blue"}
 # --------------------------------------------------------------------------------------------
 # Running (cached).
 # --------------------------------------------------------------------------------------------
+
 
 def case_tag(cfg, overrides) -> str:
     """A readable, unique name of the case: the overrides plus a hash of the resolved config."""
@@ -94,8 +102,9 @@ def _timed(cmd, cwd, stdout_path, stderr_path=None, timeout=None):
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with open(stdout_path, "w") as out, open(stderr_path or os.devnull, "w") as err:
-        proc = subprocess.run(cmd, cwd=cwd, stdout=out, stderr=err if stderr_path else subprocess.STDOUT,
-                              timeout=timeout)
+        proc = subprocess.run(
+            cmd, cwd=cwd, stdout=out, stderr=err if stderr_path else subprocess.STDOUT, timeout=timeout
+        )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -106,8 +115,10 @@ def _log(msg):
     print(f"[crosscheck {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-PRIMITIVE_WALL = ("fix walls  all wall/gran model hertz tangential history primitive type {type} zcylinder {radius!r} 0.0 0.0\n"
-                  "fix endw2  all wall/gran model hertz tangential history primitive type {type} zplane 0.0")
+PRIMITIVE_WALL = (
+    "fix walls  all wall/gran model hertz tangential history primitive type {type} zcylinder {radius!r} 0.0 0.0\n"
+    "fix endw2  all wall/gran model hertz tangential history primitive type {type} zplane 0.0"
+)
 
 
 def run_liggghts(cfg, angle, seed, runs: Path, primitive=False) -> Path:
@@ -145,9 +156,20 @@ def run_jaxchute(config_path, overrides, angle, seed, runs: Path, replay: Path |
     if meta.is_file() and out.is_file():
         return out
     sets = list(overrides) + ([f'insertion.replay="{replay.resolve()}"'] if replay else [])
-    cmd = [sys.executable, "-m", "jaxchute", "run", *([str(config_path)] if config_path else []),
-           "--angle", f"{angle:g}", "--seed", str(seed), *itertools.chain(*(("--set", s) for s in sets)),
-           "--out", str(out.resolve())]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxchute",
+        "run",
+        *([str(config_path)] if config_path else []),
+        "--angle",
+        f"{angle:g}",
+        "--seed",
+        str(seed),
+        *itertools.chain(*(("--set", s) for s in sets)),
+        "--out",
+        str(out.resolve()),
+    ]
     _log(f"jaxchute {name} ...")
     rc, wall, cpu = _timed(cmd, ROOT, runs / f"{name}.log", runs / f"{name}.err")
     if rc != 0 or not out.is_file():
@@ -189,6 +211,7 @@ def run_beads(runs_root: Path) -> Path:
 # Loading: one dict per run, the same keys for both codes.
 # --------------------------------------------------------------------------------------------
 
+
 def _volume(d):
     return np.pi / 6 * np.asarray(d, dtype=float) ** 3
 
@@ -205,36 +228,52 @@ def load_liggghts(path: Path, cfg) -> dict:
     # lost(t): released by t, minus exited, minus in the chute
     released_t = np.searchsorted(np.sort(inflow["release_time"]), thermo["time"] + 1e-12, side="right")
     return {
-        "exit_time": exits["time"], "exit_species": exits["species"],
-        "exit_velocity": exits["velocity"], "exit_diameter": exits["diameter"],
+        "exit_time": exits["time"],
+        "exit_species": exits["species"],
+        "exit_velocity": exits["velocity"],
+        "exit_diameter": exits["diameter"],
         "exit_release": np.array([release[int(i)] for i in exits["id"]]),
-        "n_inserted": n_in, "n_exited": len(exits["time"]), "n_lost": lost,
+        "n_inserted": n_in,
+        "n_exited": len(exits["time"]),
+        "n_lost": lost,
         "n_left_in_chute": int(thermo["n_in_chute"][-1]),
         "phi_bar": float(vol[inflow["species"] == large].sum() / vol.sum()),
-        "release_time": inflow["release_time"], "release_species": inflow["species"],
+        "release_time": inflow["release_time"],
+        "release_species": inflow["species"],
         "release_position": inflow["release_position"],
-        "series_step": thermo["step"], "series_time": thermo["time"],
-        "series_n": thermo["n_in_chute"], "series_v": thermo["velocity_mean_by_species"],
+        "series_step": thermo["step"],
+        "series_time": thermo["time"],
+        "series_n": thermo["n_in_chute"],
+        "series_v": thermo["velocity_mean_by_species"],
         "series_lost": released_t - thermo["n_exited"] - thermo["n_in_chute"],
     }
 
 
 def load_jaxchute(path: Path, cfg, inflow_release=None) -> dict:
     from jaxchute.results import load_results
+
     r = load_results(path).runs[0]
     diameters = np.array([s.diameter for s in cfg.species])
     ser = r.series
     step = np.asarray(ser["step"], dtype=np.int64)
     out = {
-        "exit_time": np.asarray(r.exit_time), "exit_species": np.asarray(r.exit_species, dtype=int),
-        "exit_velocity": np.asarray(r.exit_velocity), "exit_diameter": diameters[np.asarray(r.exit_species)],
+        "exit_time": np.asarray(r.exit_time),
+        "exit_species": np.asarray(r.exit_species, dtype=int),
+        "exit_velocity": np.asarray(r.exit_velocity),
+        "exit_diameter": diameters[np.asarray(r.exit_species)],
         "exit_release": np.asarray(r.exit_release_time),
-        "n_inserted": r.n_inserted, "n_exited": r.n_exited, "n_lost": r.n_lost,
+        "n_inserted": r.n_inserted,
+        "n_exited": r.n_exited,
+        "n_lost": r.n_lost,
         "n_left_in_chute": r.n_inserted - r.n_exited - r.n_lost,
         "phi_bar": float(r.extra_attrs.get("phi_bar", math.nan)),
-        "series_step": step, "series_time": np.asarray(ser["time"]),
-        "series_n": np.asarray(ser["n_in_chute"]), "series_v": np.asarray(ser["velocity_mean_by_species"]),
-        "series_lost": np.asarray(ser["n_lost"]), "completed": r.completed, "message": r.message,
+        "series_step": step,
+        "series_time": np.asarray(ser["time"]),
+        "series_n": np.asarray(ser["n_in_chute"]),
+        "series_v": np.asarray(ser["velocity_mean_by_species"]),
+        "series_lost": np.asarray(ser["n_lost"]),
+        "completed": r.completed,
+        "message": r.message,
     }
     if inflow_release is not None:
         out.update(inflow_release)
@@ -244,10 +283,10 @@ def load_jaxchute(path: Path, cfg, inflow_release=None) -> dict:
 def own_inflow(cfg, angle, seed) -> dict:
     """jaxchute's own inflow of (angle, seed), regenerated (host-side numpy, seeded)."""
     from jaxchute.insertion import make_inflow
+
     c = replace(cfg, chute={"angle_deg": float(angle)}, insertion={"seed": int(seed)})
     inflow = make_inflow(c, seed=seed)
-    return {"release_time": inflow.release_time, "release_species": inflow.species,
-            "release_position": inflow.position}
+    return {"release_time": inflow.release_time, "release_species": inflow.species, "release_position": inflow.position}
 
 
 def load_all(cfg, angles, seeds, runs: Path) -> dict:
@@ -280,9 +319,11 @@ def load_all(cfg, angles, seeds, runs: Path) -> dict:
 # Statistics.
 # --------------------------------------------------------------------------------------------
 
+
 def ks(a, b) -> tuple[float, float, float]:
     """(D, p-value, 5% critical value) of the two-sample KS test of samples a, b."""
     from scipy.stats import ks_2samp
+
     a, b = np.asarray(a, float), np.asarray(b, float)
     if len(a) < 2 or len(b) < 2:
         return math.nan, math.nan, math.nan
@@ -314,10 +355,12 @@ def series_rms(a: dict, b: dict, k: int, axis: int, n_total: int, shift: float =
 
 def segregation(run: dict, cfg, seed=0) -> dict:
     from jaxchute import observables as obs
+
     large = len(cfg.species) - 1
     t, d, sp = run["exit_time"], run["exit_diameter"], run["exit_species"]
-    s = obs.summarize_exits(t, d, sp == large, run["phi_bar"], cfg.analysis.bin_width,
-                            n_permutations=N_PERMUTATIONS, seed=seed)
+    s = obs.summarize_exits(
+        t, d, sp == large, run["phi_bar"], cfg.analysis.bin_width, n_permutations=N_PERMUTATIONS, seed=seed
+    )
     # the sampling noise of S and S_w at this particle count: their sd over label permutations
     rng = np.random.default_rng(seed + 1)
     vol, lg, t0 = obs.sphere_volume(d), sp == large, float(np.min(t))
@@ -327,9 +370,15 @@ def segregation(run: dict, cfg, seed=0) -> dict:
         b = obs.exit_bins(t, vol[p], lg[p], cfg.analysis.bin_width, t0=t0)
         perm[i] = obs.segregation_intensity(b, run["phi_bar"]), obs.segregation_intensity_weighted(b, run["phi_bar"])
     sd = perm.std(axis=0, ddof=1)
-    return {"S": s["segregation_intensity"], "S_w": s["segregation_intensity_weighted"],
-            "S_floor": s["segregation_noise_floor"], "S_w_floor": s["segregation_noise_floor_weighted"],
-            "S_sd": float(sd[0]), "S_w_sd": float(sd[1]), "bins": s["bins"]}
+    return {
+        "S": s["segregation_intensity"],
+        "S_w": s["segregation_intensity_weighted"],
+        "S_floor": s["segregation_noise_floor"],
+        "S_w_floor": s["segregation_noise_floor_weighted"],
+        "S_sd": float(sd[0]),
+        "S_w_sd": float(sd[1]),
+        "bins": s["bins"],
+    }
 
 
 def per_run_scalars(run: dict, cfg) -> dict:
@@ -339,10 +388,12 @@ def per_run_scalars(run: dict, cfg) -> dict:
     se["exited"] = se["lost"] = math.sqrt(max(run["n_lost"], 1))
     for k, s in enumerate(cfg.species):
         m = run["exit_species"] == k
-        for key, values in ((f"t_exit_{s.name}", run["exit_time"][m]),
-                            (f"t_res_{s.name}", run["exit_time"][m] - run["exit_release"][m]),
-                            (f"speed_{s.name}", np.linalg.norm(run["exit_velocity"][m], axis=1)),
-                            (f"vz_{s.name}", run["exit_velocity"][m, 2])):
+        for key, values in (
+            (f"t_exit_{s.name}", run["exit_time"][m]),
+            (f"t_res_{s.name}", run["exit_time"][m] - run["exit_release"][m]),
+            (f"speed_{s.name}", np.linalg.norm(run["exit_velocity"][m], axis=1)),
+            (f"vz_{s.name}", run["exit_velocity"][m, 2]),
+        ):
             out[key] = float(np.mean(values)) if len(values) else math.nan
             se[key] = float(np.std(values, ddof=1) / math.sqrt(len(values))) if len(values) > 1 else math.nan
     seg = segregation(run, cfg)
@@ -363,13 +414,19 @@ def per_run_scalars(run: dict, cfg) -> dict:
 def quantities(cfg):
     q = [("exited", "particles exited", ""), ("lost", "lost over the rim", "")]
     for s in cfg.species:
-        q += [(f"t_exit_{s.name}", f"mean exit time, {s.name}", "s"),
-              (f"t_res_{s.name}", f"mean residence time (exit - release), {s.name}", "s"),
-              (f"speed_{s.name}", f"mean exit speed abs(v), {s.name}", "m/s"),
-              (f"vz_{s.name}", f"mean exit v_z, {s.name}", "m/s")]
-    q += [("S", "S (Eq. 5)", ""), ("S_w", "S_w (volume-weighted)", ""),
-          ("S_floor", "S noise floor (shuffled labels)", ""), ("S_w_floor", "S_w noise floor", ""),
-          ("phi_bar", "inserted large volume fraction", "")]
+        q += [
+            (f"t_exit_{s.name}", f"mean exit time, {s.name}", "s"),
+            (f"t_res_{s.name}", f"mean residence time (exit - release), {s.name}", "s"),
+            (f"speed_{s.name}", f"mean exit speed abs(v), {s.name}", "m/s"),
+            (f"vz_{s.name}", f"mean exit v_z, {s.name}", "m/s"),
+        ]
+    q += [
+        ("S", "S (Eq. 5)", ""),
+        ("S_w", "S_w (volume-weighted)", ""),
+        ("S_floor", "S noise floor (shuffled labels)", ""),
+        ("S_w_floor", "S_w noise floor", ""),
+        ("phi_bar", "inserted large volume fraction", ""),
+    ]
     q += [(f"t_release_{s.name}", f"mean release time, {s.name}", "s") for s in cfg.species]
     q += [(f"y_release_{s.name}", f"mean release height y, {s.name}", "m") for s in cfg.species]
     return q
@@ -395,8 +452,10 @@ def _pairs(data, angle, seeds):
 
 def compare_angle(data, cfg, angle, seeds) -> dict:
     """Everything of one angle: scalars per code and seed, KS tables, series RMS tables."""
-    sc = {code: {s: per_run_scalars(data[code, angle, s], cfg) for s in seeds if (code, angle, s) in data}
-          for code in CODES}
+    sc = {
+        code: {s: per_run_scalars(data[code, angle, s], cfg) for s in seeds if (code, angle, s) in data}
+        for code in CODES
+    }
     rows = []
     for key, label, unit in quantities(cfg):
         val = {code: [sc[code][s]["value"][key] for s in sc[code]] for code in CODES}
@@ -404,12 +463,16 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
         mean = {code: float(np.mean(v)) if v else math.nan for code, v in val.items()}
         spread = {code: _spread(v) for code, v in val.items()}
         # replay: paired with the LIGGGHTS run of the same seed
-        paired = [sc["replay"][s]["value"][key] - sc["liggghts"][s]["value"][key]
-                  for s in sc["replay"] if s in sc["liggghts"]]
+        paired = [
+            sc["replay"][s]["value"][key] - sc["liggghts"][s]["value"][key] for s in sc["replay"] if s in sc["liggghts"]
+        ]
         d_replay = float(np.mean(paired)) if paired else math.nan
         d_own = mean["own"] - mean["liggghts"]
-        allowed = np.nanmax([spread["liggghts"], spread["own"], 0.0]) if any(
-            np.isfinite([spread["liggghts"], spread["own"]])) else math.nan
+        allowed = (
+            np.nanmax([spread["liggghts"], spread["own"], 0.0])
+            if any(np.isfinite([spread["liggghts"], spread["own"]]))
+            else math.nan
+        )
 
         def side_se(code):
             v = [x for x in se[code] if np.isfinite(x)]
@@ -417,14 +480,27 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
 
         se_r = math.hypot(side_se("replay"), side_se("liggghts"))
         se_o = math.hypot(side_se("own"), side_se("liggghts"))
-        rows.append({"key": key, "label": label, "unit": unit, "mean": mean, "spread": spread,
-                     "d_replay": d_replay, "d_own": d_own, "allowed": allowed, "se_replay": se_r,
-                     "se_own": se_o, "values": val})
+        rows.append(
+            {
+                "key": key,
+                "label": label,
+                "unit": unit,
+                "mean": mean,
+                "spread": spread,
+                "d_replay": d_replay,
+                "d_own": d_own,
+                "allowed": allowed,
+                "se_replay": se_r,
+                "se_own": se_o,
+                "values": val,
+            }
+        )
     have, pairs = _pairs(data, angle, seeds)
     # KS on exit times and residence times, per species
     ks_rows = []
     for what in ("exit", "residence"):
         for k, s in enumerate(cfg.species):
+
             def sample(code, seed):
                 run = data[code, angle, seed]
                 m = run["exit_species"] == k
@@ -434,11 +510,16 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
             row = {"what": what, "species": s.name}
             for name, plist in pairs.items():
                 res = [ks(sample(*a), sample(*b)) for a, b in plist]
-                row[name] = (float(np.mean([r[0] for r in res])) if res else math.nan,
-                             float(np.min([r[1] for r in res])) if res else math.nan,
-                             float(np.mean([r[2] for r in res])) if res else math.nan, len(res))
-            pool = {code: np.concatenate([sample(code, x) for x in have[code]]) if have[code] else np.array([])
-                    for code in CODES}
+                row[name] = (
+                    float(np.mean([r[0] for r in res])) if res else math.nan,
+                    float(np.min([r[1] for r in res])) if res else math.nan,
+                    float(np.mean([r[2] for r in res])) if res else math.nan,
+                    len(res),
+                )
+            pool = {
+                code: np.concatenate([sample(code, x) for x in have[code]]) if have[code] else np.array([])
+                for code in CODES
+            }
             row["pooled_own_vs_liggghts"] = ks(pool["own"], pool["liggghts"])
             row["pooled_replay_vs_liggghts"] = ks(pool["replay"], pool["liggghts"])
             ks_rows.append(row)
@@ -449,16 +530,19 @@ def compare_angle(data, cfg, angle, seeds) -> dict:
         for axis, comp in enumerate("xyz"):
             row = {"species": s.name, "component": f"v{comp}"}
             for name, plist in pairs.items():
-                res = [series_rms(data[(*a[:1], angle, a[1])], data[(*b[:1], angle, b[1])], k, axis, n_total)
-                       for a, b in plist]
+                res = [
+                    series_rms(data[(*a[:1], angle, a[1])], data[(*b[:1], angle, b[1])], k, axis, n_total)
+                    for a, b in plist
+                ]
                 row[name] = float(np.mean([r[0] for r in res])) if res else math.nan
             # own against LIGGGHTS with own's series moved by the difference of the species' mean
             # release times (LIGGGHTS minus own): what is left once the inflow's timing is taken out
             res = []
             for (_, x), (_, y) in pairs["own_vs_liggghts"]:
                 lig, own = data["liggghts", angle, y], data["own", angle, x]
-                shift = (np.mean(lig["release_time"][lig["release_species"] == k])
-                         - np.mean(own["release_time"][own["release_species"] == k]))
+                shift = np.mean(lig["release_time"][lig["release_species"] == k]) - np.mean(
+                    own["release_time"][own["release_species"] == k]
+                )
                 res.append(series_rms(lig, own, k, axis, n_total, shift=shift)[0])
             row["own_vs_liggghts_shifted"] = float(np.mean(res)) if res else math.nan
             rms_rows.append(row)
@@ -475,6 +559,7 @@ LINESTYLES = ("-", "--", ":", "-.")
 def _figure(nrows, ncols, size):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+
     fig = Figure(figsize=size, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=False)
@@ -496,6 +581,7 @@ def _runs_of(data, angle, seeds):
 
 def _legend(ax, seeds):
     from matplotlib.lines import Line2D
+
     handles = [Line2D([], [], color=COLOR[c], label=LABEL[c]) for c in CODES]
     handles += [Line2D([], [], color="gray", ls=LINESTYLES[i % 4], label=f"seed {s}") for i, s in enumerate(seeds)]
     ax.legend(handles=handles, fontsize=7, loc="best")
@@ -509,7 +595,7 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
     for j, angle in enumerate(angles):
         for k, name in enumerate(names):
             ax = axes[k, j]
-            for code, seed, ls, run in _runs_of(data, angle, seeds):
+            for code, _seed, ls, run in _runs_of(data, angle, seeds):
                 t = np.sort(run["exit_time"][run["exit_species"] == k])
                 ax.step(t, np.arange(1, len(t) + 1) / max(len(t), 1), where="post", color=COLOR[code], ls=ls, lw=1)
             ax.set_title(f"{angle:g} deg, {name}", fontsize=9)
@@ -523,7 +609,7 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
         for k, name in enumerate(names):
             for a, comp in enumerate("xyz"):
                 ax = axes[k, a]
-                for code, seed, ls, run in _runs_of(data, angle, seeds):
+                for code, _seed, ls, run in _runs_of(data, angle, seeds):
                     ax.plot(run["series_time"], run["series_v"][:, k, a], color=COLOR[code], ls=ls, lw=1)
                 ax.set_title(f"{angle:g} deg, {name}: mean v{comp}", fontsize=9)
                 ax.set_xlabel("t (s)")
@@ -533,7 +619,7 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
     # particles in the chute and lost over the rim
     fig, axes = _figure(2, len(angles), (3.2 * len(angles), 5.4))
     for j, angle in enumerate(angles):
-        for code, seed, ls, run in _runs_of(data, angle, seeds):
+        for code, _seed, ls, run in _runs_of(data, angle, seeds):
             axes[0, j].plot(run["series_time"], run["series_n"], color=COLOR[code], ls=ls, lw=1)
             axes[1, j].plot(run["series_time"], run["series_lost"], color=COLOR[code], ls=ls, lw=1)
         axes[0, j].set_title(f"{angle:g} deg: particles in the chute", fontsize=9)
@@ -546,7 +632,7 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
     fig, axes = _figure(1, len(angles), (3.2 * len(angles), 3.0))
     for j, angle in enumerate(angles):
         ax = axes[0, j]
-        for code, seed, ls, run in _runs_of(data, angle, seeds):
+        for code, seed, ls, _run in _runs_of(data, angle, seeds):
             bins = results[angle]["scalars"][code][seed]["bins"]
             ok = np.asarray(bins.count) > 0
             ax.plot(bins.centers[ok], np.asarray(bins.phi_large)[ok], color=COLOR[code], ls=ls, lw=1, marker=".")
@@ -557,8 +643,11 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
     _legend(axes[0, 0], seeds)
     _save(fig, out / "phi_bins.png", written)
     # scalars against the angle
-    keys = [("S", "S"), ("S_w", "S_w")] + [(f"speed_{n}", f"exit speed {n} (m/s)") for n in names] + \
-           [(f"t_res_{n}", f"residence time {n} (s)") for n in names]
+    keys = (
+        [("S", "S"), ("S_w", "S_w")]
+        + [(f"speed_{n}", f"exit speed {n} (m/s)") for n in names]
+        + [(f"t_res_{n}", f"residence time {n} (s)") for n in names]
+    )
     fig, axes = _figure(2, math.ceil(len(keys) / 2), (3.3 * math.ceil(len(keys) / 2), 5.6))
     for i, (key, label) in enumerate(keys):
         ax = axes.flat[i]
@@ -567,17 +656,25 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
                 sc = results[angle]["scalars"][code]
                 v = [sc[s]["value"][key] for s in sc]
                 ax.plot([angle + 1.2 * (c - 1)] * len(v), v, "o", color=COLOR[code], ms=4, mfc="none")
-            means = [np.mean([x["value"][key] for x in results[a]["scalars"][code].values()])
-                     if results[a]["scalars"][code] else np.nan for a in angles]
+            means = [
+                np.mean([x["value"][key] for x in results[a]["scalars"][code].values()])
+                if results[a]["scalars"][code]
+                else np.nan
+                for a in angles
+            ]
             ax.plot(angles, means, "-", color=COLOR[code], lw=1, label=LABEL[code])  # points offset, lines not
             if key.startswith("S"):
-                floor = [np.mean([x["value"][key + "_floor"] for x in results[a]["scalars"][code].values()])
-                         if results[a]["scalars"][code] else np.nan for a in angles]
+                floor = [
+                    np.mean([x["value"][key + "_floor"] for x in results[a]["scalars"][code].values()])
+                    if results[a]["scalars"][code]
+                    else np.nan
+                    for a in angles
+                ]
                 ax.plot(angles, floor, ":", color=COLOR[code], lw=1)
         ax.set_xlabel("chute angle (deg)")
         ax.set_title(label + (" (dotted: noise floor)" if key.startswith("S") else ""), fontsize=9)
     axes.flat[0].legend(fontsize=7)
-    for ax in list(axes.flat)[len(keys):]:
+    for ax in list(axes.flat)[len(keys) :]:
         ax.set_visible(False)
     _save(fig, out / "scalars_vs_angle.png", written)
     # the inflows: LIGGGHTS's insert/stream against jaxchute's own insertion (first angle)
@@ -601,8 +698,14 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
     axes[0, 2].set_title("release y", fontsize=9)
     axes[0, 2].set_xlabel("y (mm)")
     from matplotlib.lines import Line2D
-    axes[0, 0].legend(handles=[Line2D([], [], color=COLOR[c], label=LABEL[c] if c == "own" else
-                                      "LIGGGHTS insert/stream (= replayed)") for c in ("liggghts", "own")], fontsize=7)
+
+    axes[0, 0].legend(
+        handles=[
+            Line2D([], [], color=COLOR[c], label=LABEL[c] if c == "own" else "LIGGGHTS insert/stream (= replayed)")
+            for c in ("liggghts", "own")
+        ],
+        fontsize=7,
+    )
     _save(fig, out / "inflow.png", written)
     return written
 
@@ -610,6 +713,7 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
 # --------------------------------------------------------------------------------------------
 # The report.
 # --------------------------------------------------------------------------------------------
+
 
 def _f(x, digits=4):
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
@@ -640,10 +744,12 @@ def _verdict(d, allowed, se):
 
 def _git_state():
     try:
-        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "jaxchute"], cwd=ROOT, capture_output=True,
-                               text=True).stdout.split("\n")
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "jaxchute"], cwd=ROOT, capture_output=True, text=True
+        ).stdout.split("\n")
         dirty = [line[3:] for line in dirty if line.strip()]
         return head, dirty
     except OSError:
@@ -660,23 +766,33 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
     L = ["## Single-bead check (deterministic)", ""]
     ins = cfg.insertion
     gap = (ins.face_y[1] + cfg.chute.radius) * 1e3
-    L.append(f"One bead (`{' '.join('--set ' + o for o in BEAD_OVERRIDES)}`: LIGGGHTS's insert/stream drops it "
-             f"from a {np.ptp(ins.face_x) * 1e3:.1f} x {np.ptp(ins.face_y) * 1e3:.2f} mm face whose top is {gap:.1f} mm "
-             f"above the bottom of a {cfg.chute.length:g} m chute, jaxchute replays the same release); without "
-             f"neighbours there is no chaos, so the two codes should agree up to round-off and the mesh's faceting; "
-             f"the wall's restitution is {cfg.wall.restitution:g} so that the bead settles at once after the drop. At {BEAD_ANGLES[0]:g} deg it rolls (mu > 2/7 tan theta: "
-             f"a = 5/7 g sin theta = {5 / 7 * 9.81 * math.sin(math.radians(BEAD_ANGLES[0])):.4f} m/s^2 on a plane), "
-             f"at {BEAD_ANGLES[-1]:g} deg it slides (a = g (sin - mu cos) = "
-             f"{9.81 * (math.sin(math.radians(BEAD_ANGLES[-1])) - cfg.wall.friction * math.cos(math.radians(BEAD_ANGLES[-1]))):.4f} m/s^2).")
+    steep = math.radians(BEAD_ANGLES[-1])
+    sliding = 9.81 * (math.sin(steep) - cfg.wall.friction * math.cos(steep))
+    L.append(
+        f"One bead (`{' '.join('--set ' + o for o in BEAD_OVERRIDES)}`: LIGGGHTS's insert/stream drops it "
+        f"from a {np.ptp(ins.face_x) * 1e3:.1f} x {np.ptp(ins.face_y) * 1e3:.2f} mm face whose top is {gap:.1f} mm "
+        f"above the bottom of a {cfg.chute.length:g} m chute, jaxchute replays the same release); without "
+        f"neighbours there is no chaos, so the two codes should agree up to round-off and the mesh's faceting; "
+        f"the wall's restitution is {cfg.wall.restitution:g} so that the bead settles at once after the drop. "
+        f"At {BEAD_ANGLES[0]:g} deg it rolls (mu > 2/7 tan theta: "
+        f"a = 5/7 g sin theta = {5 / 7 * 9.81 * math.sin(math.radians(BEAD_ANGLES[0])):.4f} m/s^2 on a plane), "
+        f"at {BEAD_ANGLES[-1]:g} deg it slides (a = g (sin - mu cos) = "
+        f"{sliding:.4f} m/s^2)."
+    )
     L.append("")
-    L.append("L = LIGGGHTS on the exported deck (STL half-pipe); P = the same deck with LIGGGHTS's exact "
-             "primitive cylinder (`" + PRIMITIVE_WALL.format(type=len(cfg.species) + 1, radius=cfg.chute.radius).replace("\n", "` and `")
-             + "`) instead of the meshes (a diagnostic; a full cylinder has no open rim, which a bead at the bottom "
-             "never meets); R = jaxchute replaying L's release (P releases the bead identically).")
+    L.append(
+        "L = LIGGGHTS on the exported deck (STL half-pipe); P = the same deck with LIGGGHTS's exact "
+        "primitive cylinder (`"
+        + PRIMITIVE_WALL.format(type=len(cfg.species) + 1, radius=cfg.chute.radius).replace("\n", "` and `")
+        + "`) instead of the meshes (a diagnostic; a full cylinder has no open rim, which a bead at the bottom "
+        "never meets); R = jaxchute replaying L's release (P releases the bead identically)."
+    )
     L.append("")
-    L.append("| angle | bead | released at (x, y) mm | exit time L / P / R (s) | R - L, R - P (s) | exit v_z L / P / R "
-             "(m/s) | R - L, R - P (m/s) | max abs(v_z R - v_z L), max abs(v_z R - v_z P) on the series (m/s) | "
-             "dv_z/dt over the second half of the series, L / P / R (m/s^2) |")
+    L.append(
+        "| angle | bead | released at (x, y) mm | exit time L / P / R (s) | R - L, R - P (s) | exit v_z L / P / R "
+        "(m/s) | R - L, R - P (m/s) | max abs(v_z R - v_z L), max abs(v_z R - v_z P) on the series (m/s) | "
+        "dv_z/dt over the second half of the series, L / P / R (m/s^2) |"
+    )
     L.append("|" + "---|" * 9)
     series = {}
     for angle in BEAD_ANGLES:
@@ -692,8 +808,10 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
         name = cfg.species[int(lg["release_species"][0])].name
         pos = lg["release_position"][0] * 1e3
         if not (lg["n_exited"] and jx["n_exited"]):
-            L.append(f"| {angle:g} | {name} | ({pos[0]:.2f}, {pos[1]:.2f}) | exited L {lg['n_exited']}, R "
-                     f"{jx['n_exited']} | | | | | |")
+            L.append(
+                f"| {angle:g} | {name} | ({pos[0]:.2f}, {pos[1]:.2f}) | exited L {lg['n_exited']}, R "
+                f"{jx['n_exited']} | | | | | |"
+            )
             continue
         common, ia, ib = np.intersect1d(lg["series_step"], jx["series_step"], return_indices=True)
         ok = (lg["series_n"][ia] > 0) & (jx["series_n"][ib] > 0)
@@ -706,7 +824,9 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
         series[angle] = (lg["series_time"][ia[ok]], lg["series_v"][ia[ok], k, 2], jx["series_v"][ib[ok], k, 2], vp_s)
         tl, tj = lg["exit_time"][0], jx["exit_time"][0]
         vl, vj = lg["exit_velocity"][0, 2], jx["exit_velocity"][0, 2]
-        tp, vp = (pr["exit_time"][0], pr["exit_velocity"][0, 2]) if pr is not None and pr["n_exited"] else (math.nan,) * 2
+        tp, vp = (
+            (pr["exit_time"][0], pr["exit_velocity"][0, 2]) if pr is not None and pr["n_exited"] else (math.nan,) * 2
+        )
         t_s, vl_s, vj_s, _ = series[angle]
         late = t_s >= t_s[0] + 0.5 * (t_s[-1] - t_s[0])
 
@@ -715,9 +835,11 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
             return np.polyfit(t_s[m], v[m], 1)[0] if m.sum() >= 3 else math.nan
 
         dvp = np.nanmax(np.abs(vj_s - vp_s)) if np.any(np.isfinite(vp_s)) else math.nan
-        L.append(f"| {angle:g} | {name} | ({pos[0]:.2f}, {pos[1]:.2f}) | {tl:.5f} / {tp:.5f} / {tj:.5f} | "
-                 f"{tj - tl:+.1e}, {tj - tp:+.1e} | {vl:.5f} / {vp:.5f} / {vj:.5f} | {vj - vl:+.1e}, {vj - vp:+.1e} | "
-                 f"{dv.max():.1e}, {dvp:.1e} | {slope(vl_s):.4f} / {slope(vp_s):.4f} / {slope(vj_s):.4f} |")
+        L.append(
+            f"| {angle:g} | {name} | ({pos[0]:.2f}, {pos[1]:.2f}) | {tl:.5f} / {tp:.5f} / {tj:.5f} | "
+            f"{tj - tl:+.1e}, {tj - tp:+.1e} | {vl:.5f} / {vp:.5f} / {vj:.5f} | {vj - vl:+.1e}, {vj - vp:+.1e} | "
+            f"{dv.max():.1e}, {dvp:.1e} | {slope(vl_s):.4f} / {slope(vp_s):.4f} / {slope(vj_s):.4f} |"
+        )
     L.append("")
     if series:
         fig, axes = _figure(1, len(series), (4.5 * len(series), 3.2))
@@ -751,49 +873,64 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
     L = []
     L.append("# jaxchute against LIGGGHTS on the same exported cases")
     L.append("")
-    L.append(f"Written by `{('python experiments/liggghts_crosscheck.py ' + ' '.join(argv)).strip()}` on "
-             f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; jaxchute at git {head}"
-             + (f" with uncommitted changes in {', '.join(dirty)}" if dirty else "") + ".")
+    L.append(
+        f"Written by `{('python experiments/liggghts_crosscheck.py ' + ' '.join(argv)).strip()}` on "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; jaxchute at git {head}"
+        + (f" with uncommitted changes in {', '.join(dirty)}" if dirty else "")
+        + "."
+    )
     L.append("")
     ins = cfg.insertion
-    L.append(f"**Case**: the packaged paper case (configs/paper.toml) with `{' '.join('--set ' + o for o in overrides)}`: "
-             f"{ins.n_particles} particles ({', '.join(f'{s.name} {s.diameter * 1e3:g} mm' for s in cfg.species)}, "
-             f"mass fractions {', '.join(f'{s.mass_fraction:g}' for s in cfg.species)}) at {ins.mass_rate:g} kg/s "
-             f"entering at {list(ins.velocity)} m/s through z = {cfg.chute.insertion_z:g} m; chute {cfg.chute.length:g} m "
-             f"long, radius {cfg.chute.radius:g} m; dt {cfg.run.dt:g} s, jaxchute in {cfg.run.precision}; angles "
-             f"{', '.join(f'{a:g}' for a in angles)} deg; seeds {', '.join(map(str, seeds))}. Runs cached in "
-             f"`{os.path.relpath(runs, ROOT)}/`.")
+    L.append(
+        f"**Case**: the packaged paper case (configs/paper.toml) with `{' '.join('--set ' + o for o in overrides)}`: "
+        f"{ins.n_particles} particles ({', '.join(f'{s.name} {s.diameter * 1e3:g} mm' for s in cfg.species)}, "
+        f"mass fractions {', '.join(f'{s.mass_fraction:g}' for s in cfg.species)}) at {ins.mass_rate:g} kg/s "
+        f"entering at {list(ins.velocity)} m/s through z = {cfg.chute.insertion_z:g} m; chute {cfg.chute.length:g} m "
+        f"long, radius {cfg.chute.radius:g} m; dt {cfg.run.dt:g} s, jaxchute in {cfg.run.precision}; angles "
+        f"{', '.join(f'{a:g}' for a in angles)} deg; seeds {', '.join(map(str, seeds))}. Runs cached in "
+        f"`{os.path.relpath(runs, ROOT)}/`."
+    )
     L.append("")
-    L.append("Three runs per angle and seed, one process at a time: **LIGGGHTS** 3.8 serial on the deck "
-             "`jaxchute export-liggghts` writes (`jaxchute.liggghts.write_deck`), **replay** = jaxchute "
-             "replaying the inflow that LIGGGHTS run recorded (`insertion.replay`, same particles, release "
-             "times and positions), **own** = jaxchute with its own seeded insertion (a different random inflow).")
+    L.append(
+        "Three runs per angle and seed, one process at a time: **LIGGGHTS** 3.8 serial on the deck "
+        "`jaxchute export-liggghts` writes (`jaxchute.liggghts.write_deck`), **replay** = jaxchute "
+        "replaying the inflow that LIGGGHTS run recorded (`insertion.replay`, same particles, release "
+        "times and positions), **own** = jaxchute with its own seeded insertion (a different random inflow)."
+    )
     L.append("")
     if missing:
         L.append(f"**Missing runs** (not in the cache; rerun without --report-only): {', '.join(missing)}")
         L.append("")
     L.append("How the codes are compared:")
     L.append("")
-    L.append(f"- per-run scalars; the yardstick is the **seed spread** (max - min over the seeds) of LIGGGHTS and of "
-             f"jaxchute's own insertion: *allowed* = the larger of the two. replay - LIGGGHTS is the mean over seeds "
-             f"of the paired difference (same inflow); own - LIGGGHTS the difference of the seed means. Verdict `ok` "
-             f"when abs(difference) <= allowed; `ok (> spread, < 3 SE)` when it is above the spread of {len(seeds)} "
-             f"seeds but within 3 combined standard errors (SE of a particle mean: std/sqrt(n) per run; of the "
-             f"counts: sqrt(lost); of S and S_w: their sd over {N_PERMUTATIONS} permutations of the species labels "
-             f"among the same exits, the statistic's sampling noise at this particle count; combined over the "
-             f"seeds and the two codes); `DIFFERS` otherwise.")
-    L.append(f"- exit times per species: two-sample KS statistic D (scipy `ks_2samp`, smallest p-value over the "
-             f"pairs, 5% critical value {KS_C_ALPHA:.3f} sqrt((n+m)/(nm))) for replay vs LIGGGHTS (same seed), own vs "
-             f"LIGGGHTS (all seed pairs), and within each code between seeds (the yardstick). The same for "
-             f"residence times (exit - release), which takes out the inflow's timing.")
-    L.append(f"- mean-velocity series (per species, per component, every {cfg.run.record_every} steps, the "
-             f"released particles in the chute): RMS difference over the samples where both runs hold at least "
-             f"{MIN_FRACTION:.0%} of the particles in the chute; yardstick: the seed-to-seed RMS of each code. "
-             f"For own vs LIGGGHTS also with own's series moved in time by the difference of the species' mean "
-             f"release times (the two insertions release at different times).")
-    L.append(f"- exit bins of {cfg.analysis.bin_width:g} s from each run's first exit: phi_large per bin, S (Eq. 5), "
-             f"S_w and their noise floors ({N_PERMUTATIONS} label permutations), with phi_bar = the run's inserted "
-             f"large volume fraction (LIGGGHTS draws species at random: it varies between its seeds).")
+    L.append(
+        f"- per-run scalars; the yardstick is the **seed spread** (max - min over the seeds) of LIGGGHTS and of "
+        f"jaxchute's own insertion: *allowed* = the larger of the two. replay - LIGGGHTS is the mean over seeds "
+        f"of the paired difference (same inflow); own - LIGGGHTS the difference of the seed means. Verdict `ok` "
+        f"when abs(difference) <= allowed; `ok (> spread, < 3 SE)` when it is above the spread of {len(seeds)} "
+        f"seeds but within 3 combined standard errors (SE of a particle mean: std/sqrt(n) per run; of the "
+        f"counts: sqrt(lost); of S and S_w: their sd over {N_PERMUTATIONS} permutations of the species labels "
+        f"among the same exits, the statistic's sampling noise at this particle count; combined over the "
+        f"seeds and the two codes); `DIFFERS` otherwise."
+    )
+    L.append(
+        f"- exit times per species: two-sample KS statistic D (scipy `ks_2samp`, smallest p-value over the "
+        f"pairs, 5% critical value {KS_C_ALPHA:.3f} sqrt((n+m)/(nm))) for replay vs LIGGGHTS (same seed), own vs "
+        f"LIGGGHTS (all seed pairs), and within each code between seeds (the yardstick). The same for "
+        f"residence times (exit - release), which takes out the inflow's timing."
+    )
+    L.append(
+        f"- mean-velocity series (per species, per component, every {cfg.run.record_every} steps, the "
+        f"released particles in the chute): RMS difference over the samples where both runs hold at least "
+        f"{MIN_FRACTION:.0%} of the particles in the chute; yardstick: the seed-to-seed RMS of each code. "
+        f"For own vs LIGGGHTS also with own's series moved in time by the difference of the species' mean "
+        f"release times (the two insertions release at different times)."
+    )
+    L.append(
+        f"- exit bins of {cfg.analysis.bin_width:g} s from each run's first exit: phi_large per bin, S (Eq. 5), "
+        f"S_w and their noise floors ({N_PERMUTATIONS} label permutations), with phi_bar = the run's inserted "
+        f"large volume fraction (LIGGGHTS draws species at random: it varies between its seeds)."
+    )
     L.append("")
     if not results:
         L.append("No angle has all its runs yet.")
@@ -833,40 +970,57 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
                 if row[f"{side}_vs_liggghts"] > yard:
                     note = ""
                     if side == "own":
-                        note = (" (within it once shifted by the release-time difference)"
-                                if row["own_vs_liggghts_shifted"] <= yard else " (also once shifted)")
-                    flags.append(f"{side}: series {row['component']} {row['species']} "
-                                 f"({row[f'{side}_vs_liggghts'] / yard:.2f} x the seed RMS){note}")
+                        note = (
+                            " (within it once shifted by the release-time difference)"
+                            if row["own_vs_liggghts_shifted"] <= yard
+                            else " (also once shifted)"
+                        )
+                    flags.append(
+                        f"{side}: series {row['component']} {row['species']} "
+                        f"({row[f'{side}_vs_liggghts'] / yard:.2f} x the seed RMS){note}"
+                    )
         all_flags[angle] = flags
 
         def three(key, fmt=_f):
             r = rows[key]
             return " / ".join(fmt(r["mean"][c]) for c in CODES)
 
-        cells = [f"{angle:g}", three("exited", lambda x: _f(x, 1) if not float(x).is_integer() else str(int(x))),
-                 three("lost", lambda x: _f(x, 1) if not float(x).is_integer() else str(int(x)))]
+        cells = [
+            f"{angle:g}",
+            three("exited", lambda x: _f(x, 1) if not float(x).is_integer() else str(int(x))),
+            three("lost", lambda x: _f(x, 1) if not float(x).is_integer() else str(int(x))),
+        ]
         for row in res["ks"]:
             if row["what"] != "exit":
                 continue
-            cells.append(f"{row['replay_vs_liggghts'][0]:.3f} / {row['own_vs_liggghts'][0]:.3f} / "
-                         f"{row['liggghts_seeds'][0]:.3f} / {row['own_seeds'][0]:.3f} ({row['replay_vs_liggghts'][2]:.3f})")
+            cells.append(
+                f"{row['replay_vs_liggghts'][0]:.3f} / {row['own_vs_liggghts'][0]:.3f} / "
+                f"{row['liggghts_seeds'][0]:.3f} / {row['own_seeds'][0]:.3f} ({row['replay_vs_liggghts'][2]:.3f})"
+            )
         for n in names:
             cells.append(three(f"speed_{n}", lambda x: f"{x:.3f}"))
-        cells += [three("S_w", lambda x: f"{x:.3f}"), three("S", lambda x: f"{x:.3f}"),
-                  str(len(flags)) if flags else "none"]
+        cells += [
+            three("S_w", lambda x: f"{x:.3f}"),
+            three("S", lambda x: f"{x:.3f}"),
+            str(len(flags)) if flags else "none",
+        ]
         L.append("| " + " | ".join(cells) + " |")
     L.append("")
-    L.append(f"L = LIGGGHTS, R = jaxchute replaying LIGGGHTS's inflow, O = jaxchute's own insertion; means over "
-             f"the {len(seeds)} seeds. KS D: R-L mean over seeds (paired), O-L mean over all seed pairs, L-L and O-O "
-             f"between the seeds of one code; crit: the 5% critical value of one pair. flags: differences larger "
-             f"than both codes' seed spread and (for particle means) than 3 SE, listed below the tables.")
+    L.append(
+        f"L = LIGGGHTS, R = jaxchute replaying LIGGGHTS's inflow, O = jaxchute's own insertion; means over "
+        f"the {len(seeds)} seeds. KS D: R-L mean over seeds (paired), O-L mean over all seed pairs, L-L and O-O "
+        f"between the seeds of one code; crit: the 5% critical value of one pair. flags: differences larger "
+        f"than both codes' seed spread and (for particle means) than 3 SE, listed below the tables."
+    )
     L.append("")
     # ---- per angle
     for angle, res in results.items():
         L.append(f"## {angle:g} degrees")
         L.append("")
-        L.append("| quantity | unit | LIGGGHTS | spread | replay | replay - LIGGGHTS (paired) | own | spread | "
-                 "own - LIGGGHTS | allowed | 3 SE (R / O) | verdict replay | verdict own |")
+        L.append(
+            "| quantity | unit | LIGGGHTS | spread | replay | replay - LIGGGHTS (paired) | own | spread | "
+            "own - LIGGGHTS | allowed | 3 SE (R / O) | verdict replay | verdict own |"
+        )
         L.append("|" + "---|" * 13)
         for r in res["rows"]:
             info = r["key"] in ("phi_bar",) or r["key"].startswith(("t_release_", "y_release_"))
@@ -874,29 +1028,69 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
             vo = "(inflow)" if info else _verdict(r["d_own"], r["allowed"], r["se_own"])
             if r["key"] in ("S_floor", "S_w_floor"):
                 vr = vo = "(reference)"
-            L.append(f"| {r['label']} | {r['unit']} | {_f(r['mean']['liggghts'])} | {_f(r['spread']['liggghts'])} | "
-                     f"{_f(r['mean']['replay'])} | {_f(r['d_replay'])} | {_f(r['mean']['own'])} | "
-                     f"{_f(r['spread']['own'])} | {_f(r['d_own'])} | {_f(r['allowed'])} | "
-                     f"{_f(3 * r['se_replay'])} / {_f(3 * r['se_own'])} | {vr} | {vo} |")
-        _captioned_table(L, "Exit and residence times, two-sample KS (D, smallest p over the pairs):",
-                         ["times", "species", "replay vs LIGGGHTS", "own vs LIGGGHTS", "LIGGGHTS seeds", "own seeds",
-                          "replay seeds", "5% crit (one pair)", "pooled own vs pooled LIGGGHTS"])
+            L.append(
+                f"| {r['label']} | {r['unit']} | {_f(r['mean']['liggghts'])} | {_f(r['spread']['liggghts'])} | "
+                f"{_f(r['mean']['replay'])} | {_f(r['d_replay'])} | {_f(r['mean']['own'])} | "
+                f"{_f(r['spread']['own'])} | {_f(r['d_own'])} | {_f(r['allowed'])} | "
+                f"{_f(3 * r['se_replay'])} / {_f(3 * r['se_own'])} | {vr} | {vo} |"
+            )
+        _captioned_table(
+            L,
+            "Exit and residence times, two-sample KS (D, smallest p over the pairs):",
+            [
+                "times",
+                "species",
+                "replay vs LIGGGHTS",
+                "own vs LIGGGHTS",
+                "LIGGGHTS seeds",
+                "own seeds",
+                "replay seeds",
+                "5% crit (one pair)",
+                "pooled own vs pooled LIGGGHTS",
+            ],
+        )
         for row in res["ks"]:
+
             def c(name):
                 d, p, _, n = row[name]
                 return "-" if not n else f"{d:.3f} (p {p:.2g})"
+
             pd, pp, pc = row["pooled_own_vs_liggghts"]
-            L.append(f"| {row['what']} | {row['species']} | {c('replay_vs_liggghts')} | {c('own_vs_liggghts')} | "
-                     f"{c('liggghts_seeds')} | {c('own_seeds')} | {c('replay_seeds')} | "
-                     f"{row['replay_vs_liggghts'][2]:.3f} | {pd:.3f} (p {pp:.2g}, crit {pc:.3f}) |")
-        _captioned_table(L, "Mean-velocity series, RMS difference (m/s):",
-                         ["species", "component", "replay vs LIGGGHTS", "own vs LIGGGHTS",
-                          "own vs LIGGGHTS, own shifted by the release-time difference", "LIGGGHTS seeds", "own seeds",
-                          "replay seeds"])
+            L.append(
+                f"| {row['what']} | {row['species']} | {c('replay_vs_liggghts')} | {c('own_vs_liggghts')} | "
+                f"{c('liggghts_seeds')} | {c('own_seeds')} | {c('replay_seeds')} | "
+                f"{row['replay_vs_liggghts'][2]:.3f} | {pd:.3f} (p {pp:.2g}, crit {pc:.3f}) |"
+            )
+        _captioned_table(
+            L,
+            "Mean-velocity series, RMS difference (m/s):",
+            [
+                "species",
+                "component",
+                "replay vs LIGGGHTS",
+                "own vs LIGGGHTS",
+                "own vs LIGGGHTS, own shifted by the release-time difference",
+                "LIGGGHTS seeds",
+                "own seeds",
+                "replay seeds",
+            ],
+        )
         for row in res["rms"]:
-            L.append(f"| {row['species']} | {row['component']} | " + " | ".join(
-                f"{row[k]:.4f}" for k in ("replay_vs_liggghts", "own_vs_liggghts", "own_vs_liggghts_shifted",
-                                          "liggghts_seeds", "own_seeds", "replay_seeds")) + " |")
+            L.append(
+                f"| {row['species']} | {row['component']} | "
+                + " | ".join(
+                    f"{row[k]:.4f}"
+                    for k in (
+                        "replay_vs_liggghts",
+                        "own_vs_liggghts",
+                        "own_vs_liggghts_shifted",
+                        "liggghts_seeds",
+                        "own_seeds",
+                        "replay_seeds",
+                    )
+                )
+                + " |"
+            )
         L.append("")
         if all_flags[angle]:
             L.append("Flagged (beyond both codes' seed spread): " + "; ".join(all_flags[angle]) + ".")
@@ -907,12 +1101,16 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
         L.append("")
     L.append("## Figures")
     L.append("")
-    for name, caption in (("exit_time_cdf.png", "exit-time distributions per species"),
-                          ("phi_bins.png", "phi_large per exit-time bin"),
-                          ("scalars_vs_angle.png", "S, S_w, exit speeds and residence times per run"),
-                          ("in_chute_and_lost.png", "particles in the chute and lost over the rim"),
-                          ("inflow.png", "the inflows: LIGGGHTS's insert/stream (also what the replay runs get) "
-                                         "and jaxchute's own insertion")):
+    for name, caption in (
+        ("exit_time_cdf.png", "exit-time distributions per species"),
+        ("phi_bins.png", "phi_large per exit-time bin"),
+        ("scalars_vs_angle.png", "S, S_w, exit speeds and residence times per run"),
+        ("in_chute_and_lost.png", "particles in the chute and lost over the rim"),
+        (
+            "inflow.png",
+            "the inflows: LIGGGHTS's insert/stream (also what the replay runs get) and jaxchute's own insertion",
+        ),
+    ):
         L.append(f"![{caption}]({rel(fig_dir / name)})")
         L.append("")
     if bead_runs is not None:
@@ -936,18 +1134,22 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
         L.append(f"| **all {LABEL[code]}** | {tot[code][0]:.0f} | {tot[code][1]:.0f} |")
     L.append(f"| **all runs** | {sum(v[0] for v in tot.values()):.0f} | {sum(v[1] for v in tot.values()):.0f} |")
     L.append("")
-    L.append("Wall times are on this 2-core machine while other jobs shared it; CPU s is user + system of the child "
-             "process (jaxchute's includes its start-up and compilation).")
+    L.append(
+        "Wall times are on this 2-core machine while other jobs shared it; CPU s is user + system of the child "
+        "process (jaxchute's includes its start-up and compilation)."
+    )
     L.append("")
     # the findings (written by hand after reading the numbers) survive a regeneration
     notes = ""
     if out.is_file():
         old = out.read_text(encoding="utf-8")
         if NOTES_BEGIN in old and NOTES_END in old:
-            notes = old[old.index(NOTES_BEGIN) + len(NOTES_BEGIN):old.index(NOTES_END)].strip("\n")
+            notes = old[old.index(NOTES_BEGIN) + len(NOTES_BEGIN) : old.index(NOTES_END)].strip("\n")
     L.append(NOTES_BEGIN)
-    L.append(notes or "## Findings\n\n(none written yet: this block between the markers is kept when the "
-                      "report is regenerated)")
+    L.append(
+        notes
+        or "## Findings\n\n(none written yet: this block between the markers is kept when the report is regenerated)"
+    )
     L.append(NOTES_END)
     L.append("")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -959,6 +1161,7 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
 # --------------------------------------------------------------------------------------------
 # Main.
 # --------------------------------------------------------------------------------------------
+
 
 def _floats(text):
     return [float(x) for x in text.split(",") if x.strip()]
@@ -973,8 +1176,14 @@ def main(argv=None) -> int:
     p.add_argument("config", nargs="?", default=None, help="a TOML case (default: the packaged paper case)")
     p.add_argument("--angles", type=_floats, default=[15.0, 30.0, 45.0, 60.0])
     p.add_argument("--seeds", type=_ints, default=[0, 1])
-    p.add_argument("--set", dest="overrides", action="append", default=None, metavar="K=V",
-                   help=f"config override (repeatable; default {' '.join(DEFAULT_OVERRIDES)})")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=None,
+        metavar="K=V",
+        help=f"config override (repeatable; default {' '.join(DEFAULT_OVERRIDES)})",
+    )
     p.add_argument("--runs", default=str(ROOT / "runs" / "crosscheck"), help="cache of the runs")
     p.add_argument("--out", default=str(ROOT / "experiments" / "results" / "liggghts_crosscheck.md"))
     p.add_argument("--figures", default=str(ROOT / "experiments" / "results" / "liggghts_crosscheck"))
@@ -1000,9 +1209,17 @@ def main(argv=None) -> int:
         _log(f"runs done in {time.perf_counter() - t0:.0f} s")
     if args.runs_only:
         return 0
-    from_report = report(cfg, overrides, args.angles, args.seeds, runs, Path(args.out), Path(args.figures),
-                         argv if argv is not None else sys.argv[1:],
-                         None if args.no_bead else Path(args.runs) / bead_case()[1])
+    from_report = report(
+        cfg,
+        overrides,
+        args.angles,
+        args.seeds,
+        runs,
+        Path(args.out),
+        Path(args.figures),
+        argv if argv is not None else sys.argv[1:],
+        None if args.no_bead else Path(args.runs) / bead_case()[1],
+    )
     return from_report
 
 

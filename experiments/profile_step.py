@@ -10,6 +10,7 @@ time attributed to the jaxchute source line each comes from (the compiled progra
 frames), printed per op and per line. Also prints how many pairs and wall contacts touch, out of
 the list's entries and the contact lists' room.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,8 +52,10 @@ def per_call_ms(body, carry, reps, repeat=3):
 
 def _frames(hlo_text):
     """stack_frame_id -> [(file, function, line), ...] innermost first, from a compiled module's text."""
+
     def section(name):
         return re.search(rf"\n{name}\n(.*?)\n\n", hlo_text, re.S).group(1).splitlines()
+
     files = {int(x.split()[0]): x.split(None, 1)[1].strip('"').split("/")[-1] for x in section("FileNames")}
     funcs = {int(x.split()[0]): x.split(None, 1)[1].strip('"') for x in section("FunctionNames")}
     locations, frames = {}, {}
@@ -72,6 +75,7 @@ def _frames(hlo_text):
                 break
             frame = parent
         return [x for x in out if x[0] in OUR_FILES]
+
     return chain
 
 
@@ -85,7 +89,8 @@ def op_profile(fn, carry, reps):
     with tempfile.TemporaryDirectory() as trace_dir:
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             jax.block_until_ready(loop(carry))
-        events = json.load(gzip.open(glob.glob(f"{trace_dir}/**/*.json.gz", recursive=True)[0]))
+        with gzip.open(glob.glob(f"{trace_dir}/**/*.json.gz", recursive=True)[0]) as trace:
+            events = json.load(trace)
     events = events["traceEvents"] if isinstance(events, dict) else events
     spent = collections.Counter()
     for e in events:
@@ -117,11 +122,13 @@ def main():
     state, particles = jax.tree_util.tree_map(jnp.asarray, (run.state, run.particles))
     n_steps, n = int(state.step), model.n
     sizes, contact_room = capacities.list_sizes(n), capacities.contact_room(n)
-    print(f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
-          f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
-          f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}")
+    print(
+        f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
+        f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
+        f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}"
+    )
     nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes)
-    state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))   # open contacts: none kept
+    state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
     advance, needs_rebuild, rebuild, interact = step_parts(model, particles, inputs, contact_room)
 
     position = np.asarray(state.position, float)
@@ -130,8 +137,10 @@ def main():
     gap = np.linalg.norm(position[:, None] - position[None], axis=-1)
     touching = np.triu(gap < radius[:, None] + radius[None], 1) & flowing[:, None] & flowing[None]
     on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.pipe_radius - radius)
-    print(f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
-          f"(room {contact_room} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}")
+    print(
+        f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
+        f"(room {contact_room} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}"
+    )
 
     def full_step(carry):
         s, nb, _ = step_with_rebuild(*carry, advance, needs_rebuild, rebuild, interact)
@@ -142,18 +151,22 @@ def main():
         return s, nb
 
     position_rel = state.position - model.grid.origin
-    rows = [("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), 1000)),
-            ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), 1000)),
-            ("rebuild + contact-state remap", per_call_ms(
-                lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), 50)),
-            ("  list build alone", per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, 50))]
+    rows = [
+        ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), 1000)),
+        ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), 1000)),
+        (
+            "rebuild + contact-state remap",
+            per_call_ms(lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), 50),
+        ),
+        ("  list build alone", per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, 50)),
+    ]
     print(f"N = {n}, {a.precision}")
     for name, ms in rows:
         print(f"{name:32s} {ms:8.3f} ms   {n / ms * 1e3:10.3g} particle-steps/s")
 
     total, ops, lines = op_profile(full_step, (state, nbrs), 500)
     print(f"\nop-level profile of the step (jax.profiler trace; {total:.0f} us per step in XLA ops)")
-    for us, op, where in ops[:a.top]:
+    for us, op, where in ops[: a.top]:
         print(f"{us:8.1f} us  {op[:30]:30s} {where}")
     print("\nby source line (innermost jaxchute frame of each op)")
     for where, us in lines.most_common(a.top):

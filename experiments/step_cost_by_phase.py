@@ -8,6 +8,7 @@ Runs the packaged case through the driver and prints, per kept chunk of ~2000 st
 waiting and flowing particles at its end (from the recorded series). The first chunk includes
 the compilation.
 """
+
 import argparse
 
 import numpy as np
@@ -35,12 +36,17 @@ def main():
         at = int(np.searchsorted(series["step"], chunk["step"]))
         flowing = int(series["n_in_chute"][at])
         waiting = model.n - int(series["n_inserted"][at])
-        print(f"t = {chunk['step'] * cfg.run.dt:.2f} s  {chunk['wall_s'] * 1e3 / (chunk['step'] - step):.3f} ms/step  "
-              f"rebuilds {chunk['n_rebuilds'] - rebuilds:3d}  waiting {waiting:4d}  flowing {flowing:4d}", flush=True)
+        print(
+            f"t = {chunk['step'] * cfg.run.dt:.2f} s  {chunk['wall_s'] * 1e3 / (chunk['step'] - step):.3f} ms/step  "
+            f"rebuilds {chunk['n_rebuilds'] - rebuilds:3d}  waiting {waiting:4d}  flowing {flowing:4d}",
+            flush=True,
+        )
         step, rebuilds = chunk["step"], chunk["n_rebuilds"]
-    print(f"total {run.wall_time_s:.1f} s, {run.n_overflows} overflow reruns and "
-          f"{run.n_reach_reruns} reach reruns (not listed); compiled subset sizes "
-          f"{sorted({key[0] for key in PROGRAMS.programs(model)})}")
+    print(
+        f"total {run.wall_time_s:.1f} s, {run.n_overflows} overflow reruns and "
+        f"{run.n_reach_reruns} reach reruns (not listed); compiled subset sizes "
+        f"{sorted({key[0] for key in PROGRAMS.programs(model)})}"
+    )
 
 
 if __name__ == "__main__":

@@ -52,8 +52,15 @@ def sample(model: Model, state: State, particles: Particles, subset):
     outside = jnp.asarray(subset.outside, jnp.int32)
     extra = {}
     if model.snapshot_every > 0:
-        extra = {"snapshot": {"status": state.status, "position": state.position, "velocity": state.velocity,
-                              "spin": state.spin, "id": subset.index}}
+        extra = {
+            "snapshot": {
+                "status": state.status,
+                "position": state.position,
+                "velocity": state.velocity,
+                "spin": state.spin,
+                "id": subset.index,
+            }
+        }
     return extra | {
         "time": state.step * model.dt,
         "step": state.step,
@@ -69,8 +76,13 @@ def sample(model: Model, state: State, particles: Particles, subset):
 def trajectory(model: Model, state: State, particles: Particles, subset):
     """An observation of every held particle's position, velocity, spin and force (N, 3) and the
     step: for runs that record every step (validation.py)."""
-    return {"step": state.step, "position": state.position, "velocity": state.velocity, "spin": state.spin,
-            "force": state.force}
+    return {
+        "step": state.step,
+        "position": state.position,
+        "velocity": state.velocity,
+        "spin": state.spin,
+        "force": state.force,
+    }
 
 
 def damp_tangent(state: State, keep):
@@ -87,6 +99,7 @@ def damp_tangent(state: State, keep):
 
 def _batched_parts(model, particles, inputs, capacity, play):
     """`step.step_parts` of every case, vmapped over the batch's leading axis."""
+
     def batched(i):
         def run(*args):
             def one(p, c, pl, *a):
@@ -118,8 +131,9 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
     samples: `observe` of each case at each record, (records, C, ...)."""
     v_observe = jax.vmap(lambda s, p, sub: observe(model, s, p, sub))
     v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *list_sizes))
-    v_scatter = jax.vmap(lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p,
-                                                                                  model.dt))
+    v_scatter = jax.vmap(
+        lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p, model.dt)
+    )
     v_reached = jax.vmap(in_play.reached)
 
     def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
@@ -149,6 +163,7 @@ def tangent(chunk):
     """The chunk under forward mode in the angle: chunk(n_steps, inputs, state, nbrs, particles,
     subset, keep, d_state) -> (state, nbrs, part_nbrs, reached, samples, d_state), d_state the
     tangent d state / d angle (per deg) carried along."""
+
     def run(n_steps, inputs, state, nbrs, particles, subset, keep, d_state):
         def f(angle, s):
             # the primal keeps the inputs' gravity bit for bit; the tangent is chute.gravity's
@@ -164,6 +179,7 @@ def tangent(chunk):
 
 def zero_tangent(tree):
     """Zero tangents of a pytree (float0 for its integer leaves)."""
+
     def zero(x):
         x = jnp.asarray(x)
         return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else jnp.zeros(x.shape, jax.dtypes.float0)
@@ -191,8 +207,16 @@ class Programs:
     def mark_ran(self, model: Model, key) -> None:
         self._ran.setdefault(model, set()).add(key)
 
-    def chunk(self, model: Model, size: int, contact_room: int, list_sizes, mesh=None, observe=sample,
-              transform: str = "plain"):
+    def chunk(
+        self,
+        model: Model,
+        size: int,
+        contact_room: int,
+        list_sizes,
+        mesh=None,
+        observe=sample,
+        transform: str = "plain",
+    ):
         key = (size, contact_room, tuple(list_sizes), mesh, observe, transform)
         cache = self._cache.setdefault(model, {})
         if key not in cache:
@@ -204,8 +228,15 @@ class Programs:
             else:
                 cases = PartitionSpec("cases")
                 out_specs = (cases,) * 4 + (PartitionSpec(None, "cases"),) + (cases,) * (n_extra // 2)
-                cache[key] = jax.jit(jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (cases,) * (5 + n_extra),
-                                                   out_specs=out_specs, check_vma=False))
+                cache[key] = jax.jit(
+                    jax.shard_map(
+                        fn,
+                        mesh=mesh,
+                        in_specs=(PartitionSpec(),) + (cases,) * (5 + n_extra),
+                        out_specs=out_specs,
+                        check_vma=False,
+                    )
+                )
         return key, cache[key]
 
 

@@ -29,8 +29,8 @@ import shlex
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from jaxchute.config import ConfigError, check_memory, load_config, replace
 
@@ -46,18 +46,19 @@ class UsageError(Exception):
 # Argument types.
 # --------------------------------------------------------------------------------------------
 
+
 def _list_of(convert, what: str):
     def parse(text: str):
         items = [x.strip() for x in text.split(",")]
         if not any(items):
             raise argparse.ArgumentTypeError(f"{text!r}: expected at least one of {what}")
         if not all(items):
-            raise argparse.ArgumentTypeError(f"{text!r} has an empty entry; allowed: a comma-separated "
-                                             f"list of {what}")
+            raise argparse.ArgumentTypeError(f"{text!r} has an empty entry; allowed: a comma-separated list of {what}")
         try:
             return [convert(x) for x in items]
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of {what}") from None
+
     return parse
 
 
@@ -76,7 +77,7 @@ def _positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer")
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 1")
     return value
@@ -85,6 +86,7 @@ def _positive_int(text: str) -> int:
 # --------------------------------------------------------------------------------------------
 # The parser.
 # --------------------------------------------------------------------------------------------
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with its errors as one line ``jaxchute: error: ...`` (exit 2), no usage block."""
@@ -96,98 +98,156 @@ class _Parser(argparse.ArgumentParser):
 
 _OVERWRITE_HELP = "replace FILE.h5 if it exists (without it an existing file is refused: exit 2)"
 
+
 def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", nargs="?", metavar="CONFIG",
-                   help="a TOML case (default: the packaged paper case, configs/paper.toml)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="K=V",
-                   help='override a config key, value in TOML syntax (repeatable), e.g. '
-                        '--set insertion.n_particles=500 --set run.precision="float64"')
+    p.add_argument(
+        "config", nargs="?", metavar="CONFIG", help="a TOML case (default: the packaged paper case, configs/paper.toml)"
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="override a config key, value in TOML syntax (repeatable), e.g. "
+        '--set insertion.n_particles=500 --set run.precision="float64"',
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
-        prog=PROG, epilog="exit status: 0 completed, 1 validate found a failing check, 2 bad input (nothing "
-                          "run), 3 a numerical fault (results written, run marked incomplete), 130 interrupted", description="Differentiable DEM of granular flow down a half-pipe chute.")
+        prog=PROG,
+        epilog="exit status: 0 completed, 1 validate found a failing check, 2 bad input (nothing "
+        "run), 3 a numerical fault (results written, run marked incomplete), 130 interrupted",
+        description="Differentiable DEM of granular flow down a half-pipe chute.",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("run", help="simulate one case", description="Simulate one case.")
     _add_config(p)
     p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
     p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
-    p.add_argument("--out", default="jaxchute_run.h5", metavar="FILE.h5",
-                   help="results file (default %(default)s)")
+    p.add_argument("--out", default="jaxchute_run.h5", metavar="FILE.h5", help="results file (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("sweep", help="simulate a grid of angles and seeds",
-                       description="Simulate every angle with every seed; print the S table.")
+    p = sub.add_parser(
+        "sweep",
+        help="simulate a grid of angles and seeds",
+        description="Simulate every angle with every seed; print the S table.",
+    )
     _add_config(p)
-    p.add_argument("--angles", type=_angles, default=[15.0, 30.0, 45.0, 60.0], metavar="A,B,...",
-                   help="angles in degrees (default 15,30,45,60)")
-    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,T,...",
-                   help="insertion seeds (default insertion.seed)")
-    p.add_argument("--out", default="jaxchute_sweep.h5", metavar="FILE.h5",
-                   help="results file (default %(default)s)")
+    p.add_argument(
+        "--angles",
+        type=_angles,
+        default=[15.0, 30.0, 45.0, 60.0],
+        metavar="A,B,...",
+        help="angles in degrees (default 15,30,45,60)",
+    )
+    p.add_argument(
+        "--seeds", type=_seeds, default=None, metavar="S,T,...", help="insertion seeds (default insertion.seed)"
+    )
+    p.add_argument("--out", default="jaxchute_sweep.h5", metavar="FILE.h5", help="results file (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
-    p.add_argument("--figures", default=None, metavar="DIR",
-                   help="also draw the figures of `jaxchute plot` into DIR")
-    p.add_argument("--batch-size", type=_positive_int, default=None, metavar="B",
-                   help="B slots in the vmapped batch, each running one case at a time (default: as many "
-                        "per CPU device as hold 2000 particles; on other devices as many as fit in memory)")
-    p.add_argument("--distributed", action="store_true",
-                   help="one of several processes (jax.distributed; JAXCHUTE_COORDINATOR, "
-                        "JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID or the cluster's own detection): "
-                        "each runs its share of the cases, process 0 merges the results")
+    p.add_argument("--figures", default=None, metavar="DIR", help="also draw the figures of `jaxchute plot` into DIR")
+    p.add_argument(
+        "--batch-size",
+        type=_positive_int,
+        default=None,
+        metavar="B",
+        help="B slots in the vmapped batch, each running one case at a time (default: as many "
+        "per CPU device as hold 2000 particles; on other devices as many as fit in memory)",
+    )
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one of several processes (jax.distributed; JAXCHUTE_COORDINATOR, "
+        "JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID or the cluster's own detection): "
+        "each runs its share of the cases, process 0 merges the results",
+    )
     p.set_defaults(func=cmd_sweep)
 
-    p = sub.add_parser("optimise", aliases=["optimize"], help="find the angle that minimises S_w",
-                       description="Projected Adam on the chute angle minimising [optimise] objective (default "
-                                   "S_w, plus a penalty above [optimise] max_exit_speed), its derivative from "
-                                   "[optimise] estimator (default: smoothed, antithetic angle perturbations as one "
-                                   "vmapped sweep per iteration). Writes every run and /optimisation.")
+    p = sub.add_parser(
+        "optimise",
+        aliases=["optimize"],
+        help="find the angle that minimises S_w",
+        description="Projected Adam on the chute angle minimising [optimise] objective (default "
+        "S_w, plus a penalty above [optimise] max_exit_speed), its derivative from "
+        "[optimise] estimator (default: smoothed, antithetic angle perturbations as one "
+        "vmapped sweep per iteration). Writes every run and /optimisation.",
+    )
     _add_config(p)
-    p.add_argument("--init", type=float, default=None, metavar="DEG",
-                   help="starting angle (default chute.angle_deg)")
-    p.add_argument("--bounds", type=_bounds, default=(15.0, 60.0), metavar="LO,HI",
-                   help="angle bounds in degrees (default 15,60)")
-    p.add_argument("--steps", type=_positive_int, default=10, metavar="K",
-                   help="optimiser iterations (default %(default)s)")
-    p.add_argument("--seeds", type=_seeds, default=None, metavar="S,T,...",
-                   help="seeds averaged in the objective (default insertion.seed)")
-    p.add_argument("--out", default="jaxchute_optimise.h5", metavar="FILE.h5",
-                   help="results file (default %(default)s)")
+    p.add_argument("--init", type=float, default=None, metavar="DEG", help="starting angle (default chute.angle_deg)")
+    p.add_argument(
+        "--bounds", type=_bounds, default=(15.0, 60.0), metavar="LO,HI", help="angle bounds in degrees (default 15,60)"
+    )
+    p.add_argument(
+        "--steps", type=_positive_int, default=10, metavar="K", help="optimiser iterations (default %(default)s)"
+    )
+    p.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=None,
+        metavar="S,T,...",
+        help="seeds averaged in the objective (default insertion.seed)",
+    )
+    p.add_argument(
+        "--out", default="jaxchute_optimise.h5", metavar="FILE.h5", help="results file (default %(default)s)"
+    )
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_optimise)
 
-    p = sub.add_parser("plot", help="the paper's figures from results files",
-                       description="Draw the paper's figures (PNG) from one or more results files; "
-                                   "runs are grouped by angle, seeds averaged. Prints the files "
-                                   "written, one per line.")
+    p = sub.add_parser(
+        "plot",
+        help="the paper's figures from results files",
+        description="Draw the paper's figures (PNG) from one or more results files; "
+        "runs are grouped by angle, seeds averaged. Prints the files "
+        "written, one per line.",
+    )
     p.add_argument("files", nargs="+", metavar="FILE.h5", help="results files written by jaxchute")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="figure directory (default: the first FILE's name without .h5, plus _plots)")
-    p.add_argument("--time", dest="snapshot_time", type=float, default=None, metavar="T",
-                   help="time (s) of the particle picture, where the file holds snapshots "
-                        "(default: the snapshot with the most particles)")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="figure directory (default: the first FILE's name without .h5, plus _plots)",
+    )
+    p.add_argument(
+        "--time",
+        dest="snapshot_time",
+        type=float,
+        default=None,
+        metavar="T",
+        help="time (s) of the particle picture, where the file holds snapshots "
+        "(default: the snapshot with the most particles)",
+    )
     p.set_defaults(func=cmd_plot)
 
-    p = sub.add_parser("export-liggghts", help="write a case as a LIGGGHTS deck",
-                       description="Write one case as a LIGGGHTS 3.8 input deck.")
+    p = sub.add_parser(
+        "export-liggghts",
+        help="write a case as a LIGGGHTS deck",
+        description="Write one case as a LIGGGHTS 3.8 input deck.",
+    )
     _add_config(p)
     p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
     p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
     p.add_argument("--out", required=True, metavar="DIR", help="deck directory")
     p.set_defaults(func=cmd_export_liggghts)
 
-    p = sub.add_parser("validate", help="the physics checks of physics.md, as a table",
-                       description="Run the physics checks of docs/physics.md (head-on collisions, a "
-                                   "sphere on an incline) against theory and LIGGGHTS; print a "
-                                   "markdown table. Exit status 0 if every check passes, 1 if not.")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="also write DIR/validation.md and DIR/validation.csv")
-    p.add_argument("--reference", default=None, metavar="DIR",
-                   help="LIGGGHTS's results (collision.csv, incline.csv); default: "
-                        "tests/data/liggghts of the source checkout or of the current directory")
+    p = sub.add_parser(
+        "validate",
+        help="the physics checks of physics.md, as a table",
+        description="Run the physics checks of docs/physics.md (head-on collisions, a "
+        "sphere on an incline) against theory and LIGGGHTS; print a "
+        "markdown table. Exit status 0 if every check passes, 1 if not.",
+    )
+    p.add_argument("--out", default=None, metavar="DIR", help="also write DIR/validation.md and DIR/validation.csv")
+    p.add_argument(
+        "--reference",
+        default=None,
+        metavar="DIR",
+        help="LIGGGHTS's results (collision.csv, incline.csv); default: "
+        "tests/data/liggghts of the source checkout or of the current directory",
+    )
     p.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)  # the tests' short path
     p.set_defaults(func=cmd_validate)
     return parser
@@ -196,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
 # --------------------------------------------------------------------------------------------
 # Commands.
 # --------------------------------------------------------------------------------------------
+
 
 def _case_overrides(args) -> list[str]:
     """--set values, then --angle and --seed (which win)."""
@@ -210,6 +271,7 @@ def _case_overrides(args) -> list[str]:
 # --------------------------------------------------------------------------------------------
 # Checks before anything runs: output paths, the case's memory, a replay file.
 # --------------------------------------------------------------------------------------------
+
 
 def _existing_ancestor(flag: str, path: str) -> Path:
     """The nearest existing directory above `path`; refused where that is a file."""
@@ -230,8 +292,9 @@ def _probe_writable(flag: str, path: str, directory: Path) -> None:
         os.unlink(probe)
     except OSError as e:
         reason = e.strerror or type(e).__name__
-        raise UsageError(f"{flag} {path}: cannot write in {directory} ({reason}); allowed: a path in "
-                         f"a writable directory") from None
+        raise UsageError(
+            f"{flag} {path}: cannot write in {directory} ({reason}); allowed: a path in a writable directory"
+        ) from None
 
 
 def _check_out_file(path: str, overwrite: bool = False, flag: str = "--out") -> None:
@@ -244,14 +307,14 @@ def _check_out_file(path: str, overwrite: bool = False, flag: str = "--out") -> 
     parent = os.path.dirname(os.path.abspath(path))
     ancestor = _existing_ancestor(flag, path)
     if str(ancestor) != parent:
-        raise UsageError(f"{flag} {path}: the directory {parent} does not exist; allowed: a file in an "
-                         f"existing directory")
+        raise UsageError(
+            f"{flag} {path}: the directory {parent} does not exist; allowed: a file in an existing directory"
+        )
     if os.path.lexists(path):
         if not os.path.isfile(path):
             raise UsageError(f"{flag} {path} exists and is not a regular file; allowed: a new file name")
         if not overwrite:
-            raise UsageError(f"{flag} {path} exists; allowed: a new file name, or --overwrite to "
-                             f"replace it")
+            raise UsageError(f"{flag} {path} exists; allowed: a new file name, or --overwrite to replace it")
     _probe_writable(flag, path, ancestor)
 
 
@@ -284,8 +347,7 @@ def _faulted(results) -> bool:
 def _fault_status(results_list) -> int:
     faulted = [r for r in results_list if _faulted(r)]
     for r in faulted:
-        print(f"{PROG}: numerical fault at angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}",
-              file=sys.stderr)
+        print(f"{PROG}: numerical fault at angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}", file=sys.stderr)
     return EXIT_FAULT if faulted else EXIT_OK
 
 
@@ -303,8 +365,7 @@ def _summary(results, cfg, out: str) -> str:
     n_in, n_ex, n_lost = int(results.n_inserted), int(results.n_exited), int(results.n_lost)
     lines = [
         f"angle {_fmt(cfg.chute.angle_deg)} deg, seed {cfg.insertion.seed}",
-        f"particles: inserted {n_in}, exited {n_ex}, lost {n_lost}, "
-        f"still in the chute {n_in - n_ex - n_lost}",
+        f"particles: inserted {n_in}, exited {n_ex}, lost {n_lost}, still in the chute {n_in - n_ex - n_lost}",
         ", ".join(f"{o.symbol} = {_fmt(getattr(results, o.name, math.nan))}" for o in stored()),
     ]
     message = getattr(results, "message", "")
@@ -319,8 +380,8 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
-    from jaxchute.results import write_results  # these import jax: only now
     from jaxchute.engine import simulate
+    from jaxchute.results import write_results  # these import jax: only now
 
     results = simulate(cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True)
     write_results(args.out, [results], command=_command_line(argv))
@@ -330,8 +391,10 @@ def cmd_run(args, argv: Sequence[str]) -> int:
 
 def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
     """Every angle and seed of a multi-case command must make a valid config."""
-    for flag, section, key, values in ((angle_flag, "chute", "angle_deg", angles),
-                                       (seed_flag, "insertion", "seed", seeds)):
+    for flag, section, key, values in (
+        (angle_flag, "chute", "angle_deg", angles),
+        (seed_flag, "insertion", "seed", seeds),
+    ):
         for value in values or ():
             try:
                 replace(cfg, **{section: {key: value}})
@@ -357,16 +420,23 @@ def cmd_sweep(args, argv) -> int:
     cases = [(a, s) for a in args.angles for s in seeds]
     mine = [cases[i] for i in distributed.share(len(cases), process, n_processes)]
     where = f" (process {process} of {n_processes}: {len(mine)} of them)" if n_processes > 1 else ""
-    batches = (f"a batch of {args.batch_size} slots" if args.batch_size
-               else "a batch of slots holding 2000 particles per CPU device, or as many as memory holds elsewhere")
-    print(f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {len(cases)} cases{where}, in {batches}",
-          file=sys.stderr, flush=True)
+    batches = (
+        f"a batch of {args.batch_size} slots"
+        if args.batch_size
+        else "a batch of slots holding 2000 particles per CPU device, or as many as memory holds elsewhere"
+    )
+    print(
+        f"{PROG} sweep: {len(args.angles)} angles x {len(seeds)} seeds = {len(cases)} cases{where}, in {batches}",
+        file=sys.stderr,
+        flush=True,
+    )
     t0 = time.perf_counter()
     results = run_cases(cfg, mine, progress=True, batch_size=args.batch_size)
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if n_processes > 1:
-        part = write_results(distributed.part_path(args.out, process, n_processes), results,
-                             command=_command_line(argv))
+        part = write_results(
+            distributed.part_path(args.out, process, n_processes), results, command=_command_line(argv)
+        )
         if process != 0:
             print(f"process {process}: wrote {part}; process 0 merges the parts into {args.out}")
             return 0
@@ -399,8 +469,9 @@ def _angle_table(results) -> str:
         return _fmt(row[name]) + ("" if spread != spread else f" +- {_fmt(spread)}")
 
     header = ("angle_deg", "seeds", *BY_ANGLE)
-    rows = [[_fmt(r["angle_deg"]), str(r["n_seeds"]), *(cell(r, symbol) for symbol in BY_ANGLE)]
-            for r in by_angle(results)]
+    rows = [
+        [_fmt(r["angle_deg"]), str(r["n_seeds"]), *(cell(r, symbol) for symbol in BY_ANGLE)] for r in by_angle(results)
+    ]
     return "mean +- spread (std) over seeds:\n" + _aligned(header, rows)
 
 
@@ -416,8 +487,16 @@ def _sweep_table(results) -> str:
     observables declared in_table: S, S_w, noise_floor), columns aligned."""
     shown = _table_observables()
     header = ("angle_deg", "seed", "n_exited", "n_lost", *(o.symbol for o in shown))
-    rows = [[_fmt(r.angle_deg), str(r.seed), str(r.n_exited), str(r.n_lost),
-             *(_fmt(getattr(r, o.name, math.nan)) for o in shown)] for r in results]
+    rows = [
+        [
+            _fmt(r.angle_deg),
+            str(r.seed),
+            str(r.n_exited),
+            str(r.n_lost),
+            *(_fmt(getattr(r, o.name, math.nan)) for o in shown),
+        ]
+        for r in results
+    ]
     return _aligned(header, rows)
 
 
@@ -436,8 +515,10 @@ def cmd_optimise(args, argv) -> int:
         init = cfg.chute.angle_deg if inside else 0.5 * (args.bounds[0] + args.bounds[1])
     _check_cases(cfg, "--init", [init], "--seeds", None)
     if not args.bounds[0] <= init <= args.bounds[1]:
-        raise UsageError(f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
-                         f"allowed: an angle between them")
+        raise UsageError(
+            f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
+            f"allowed: an angle between them"
+        )
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg, optimise=True)
     _start_jax()
@@ -446,21 +527,38 @@ def cmd_optimise(args, argv) -> int:
 
     seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
     o = cfg.optimise
-    how = (f"smoothed estimator: {o.n_perturbations} antithetic pairs per seed, sigma {_fmt(o.perturbation_deg)} deg"
-           if o.estimator == "smoothed" else f"pathwise estimator, tangents damped at {_fmt(o.tangent_damping)}/s")
+    how = (
+        f"smoothed estimator: {o.n_perturbations} antithetic pairs per seed, sigma {_fmt(o.perturbation_deg)} deg"
+        if o.estimator == "smoothed"
+        else f"pathwise estimator, tangents damped at {_fmt(o.tangent_damping)}/s"
+    )
     cap = f", mean exit speed capped at {_fmt(o.max_exit_speed)} m/s" if o.max_exit_speed > 0 else ""
-    print(f"{PROG} optimise: {o.objective} from {_fmt(init)} deg in [{_fmt(args.bounds[0])}, {_fmt(args.bounds[1])}], "
-          f"{args.steps} Adam steps of {_fmt(o.learning_rate)} deg, seeds {','.join(map(str, seeds))}; {how}{cap}",
-          file=sys.stderr, flush=True)
+    print(
+        f"{PROG} optimise: {o.objective} from {_fmt(init)} deg in [{_fmt(args.bounds[0])}, {_fmt(args.bounds[1])}], "
+        f"{args.steps} Adam steps of {_fmt(o.learning_rate)} deg, seeds {','.join(map(str, seeds))}; {how}{cap}",
+        file=sys.stderr,
+        flush=True,
+    )
     (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
     write_results(args.out, history.runs, command=_command_line(argv), extra_groups={"optimisation": history.group()})
     header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
-    rows = [[str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)] for k, (a, j, g, f, v) in enumerate(zip(
-        history.angle_deg, history.objective, history.gradient, history.scalars["value_objective"],
-        history.scalars["value_mean_exit_speed"]))]
+    rows = [
+        [str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)]
+        for k, (a, j, g, f, v) in enumerate(
+            zip(
+                history.angle_deg,
+                history.objective,
+                history.gradient,
+                history.scalars["value_objective"],
+                history.scalars["value_mean_exit_speed"],
+            )
+        )
+    ]
     print(_aligned(header, rows))
-    print(f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
-          f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations")
+    print(
+        f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
+        f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations"
+    )
     print(f"wrote {args.out}")
     return _fault_status(history.runs)
 
@@ -470,8 +568,11 @@ def cmd_plot(args, argv) -> int:
         if not os.path.isfile(f):
             raise UsageError(f"{f}: no such results file")
     first = Path(args.files[0])
-    out = Path(args.out) if args.out is not None else first.with_name(
-        (first.name[:-3] if first.name.endswith(".h5") else first.name) + "_plots")
+    out = (
+        Path(args.out)
+        if args.out is not None
+        else first.with_name((first.name[:-3] if first.name.endswith(".h5") else first.name) + "_plots")
+    )
     _check_out_dir("--out", str(out))
     from jaxchute.plots import PlotInputError, plot_files  # numpy, h5py, matplotlib: only now
 
@@ -505,10 +606,21 @@ def cmd_export_liggghts(args, argv) -> int:
 # tests/test_physics.py), as one table.
 # --------------------------------------------------------------------------------------------
 
-_VALIDATE_FIELDS = ("check", "quantity", "unit", "jaxchute", "theory", "liggghts", "rel_diff_theory",
-                    "rel_diff_liggghts", "tol_theory", "tol_liggghts", "result")
+_VALIDATE_FIELDS = (
+    "check",
+    "quantity",
+    "unit",
+    "jaxchute",
+    "theory",
+    "liggghts",
+    "rel_diff_theory",
+    "rel_diff_liggghts",
+    "tol_theory",
+    "tol_liggghts",
+    "result",
+)
 _RESTITUTION = 0.9
-_QUICK_INCLINE_T_END = 0.05   # s
+_QUICK_INCLINE_T_END = 0.05  # s
 # Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
 # yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
 # the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-6.
@@ -519,8 +631,10 @@ def _reference_dir(arg: str | None) -> Path | None:
     if arg is not None:
         path = Path(arg)
         if not path.is_dir():
-            raise UsageError(f"--reference {arg}: no such directory; allowed: a directory with "
-                             f"LIGGGHTS's collision.csv and incline.csv (tests/data/liggghts)")
+            raise UsageError(
+                f"--reference {arg}: no such directory; allowed: a directory with "
+                f"LIGGGHTS's collision.csv and incline.csv (tests/data/liggghts)"
+            )
         return path
     repository = Path(__file__).resolve().parents[1]
     for base in (repository, Path.cwd().resolve()):  # a source checkout's copy (tests/data/README.md)
@@ -537,39 +651,73 @@ def _read_reference(ref: Path | None, name: str) -> list[dict] | None:
         return list(csv.DictReader(f))
 
 
-def _check_row(check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None,
-               tol_liggghts=None, scale=None) -> dict:
+def _check_row(
+    check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None, tol_liggghts=None, scale=None
+) -> dict:
     """One row: relative differences (to |theory|, or to `scale` where theory is 0) and the result
     (pass: every comparison that can be made is within its tolerance; n/a: none can)."""
     value = float(value)
     rel_theory = None if theory is None else abs(value - theory) / (abs(theory) if scale is None else scale)
     rel_liggghts = None if liggghts is None else abs(value - liggghts) / abs(liggghts)
-    judged = [(r, tol) for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
-              if r is not None and tol is not None]
+    judged = [
+        (r, tol)
+        for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
+        if r is not None and tol is not None
+    ]
     result = "n/a" if not judged else ("pass" if all(r <= tol for r, tol in judged) else "FAIL")
-    return {"check": check, "quantity": quantity, "unit": unit, "jaxchute": value, "theory": theory,
-            "liggghts": liggghts, "rel_diff_theory": rel_theory, "rel_diff_liggghts": rel_liggghts,
-            "tol_theory": tol_theory if theory is not None else None,
-            "tol_liggghts": tol_liggghts if liggghts is not None else None, "result": result}
+    return {
+        "check": check,
+        "quantity": quantity,
+        "unit": unit,
+        "jaxchute": value,
+        "theory": theory,
+        "liggghts": liggghts,
+        "rel_diff_theory": rel_theory,
+        "rel_diff_liggghts": rel_liggghts,
+        "tol_theory": tol_theory if theory is not None else None,
+        "tol_liggghts": tol_liggghts if liggghts is not None else None,
+        "result": result,
+    }
 
 
 def _collision_rows(validation, v_rel, reference) -> list[dict]:
     dt = 1e-5
     r = validation.collision(v_rel, dt=dt)
     tol = validation.TOLERANCES
-    row = next((x for x in reference or () if math.isclose(float(x["v_rel_nominal_mps"]), v_rel)
-                and math.isclose(float(x["dt_s"]), dt)), None)
+    row = next(
+        (
+            x
+            for x in reference or ()
+            if math.isclose(float(x["v_rel_nominal_mps"]), v_rel) and math.isclose(float(x["dt_s"]), dt)
+        ),
+        None,
+    )
     name = f"collision {v_rel:g} m/s (e {_RESTITUTION:g}, dt {dt:g} s)"
     mass = 2500.0 * 4 / 3 * math.pi * validation.RADIUS**3
     return [
         # tolerances: validation.TOLERANCES, where each is justified
-        _check_row(name, "restitution", "", r["restitution"], _RESTITUTION, tol["restitution_vs_theory"],
-                   None if row is None else float(row["e_measured"]), tol["collision_vs_liggghts"]),
-        _check_row(name, "contact time", "s", r["contact_time"], None, None,
-                   None if row is None else float(row["t_contact_s"]), tol["collision_vs_liggghts"]),
+        _check_row(
+            name,
+            "restitution",
+            "",
+            r["restitution"],
+            _RESTITUTION,
+            tol["restitution_vs_theory"],
+            None if row is None else float(row["e_measured"]),
+            tol["collision_vs_liggghts"],
+        ),
+        _check_row(
+            name,
+            "contact time",
+            "s",
+            r["contact_time"],
+            None,
+            None,
+            None if row is None else float(row["t_contact_s"]),
+            tol["collision_vs_liggghts"],
+        ),
         # each pair force is computed once, added to one particle and subtracted from the other
-        _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15,
-                   scale=mass * v_rel),
+        _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15, scale=mass * v_rel),
     ]
 
 
@@ -578,10 +726,15 @@ def _elastic_rows(validation) -> list[dict]:
     name = "elastic collision 1 m/s (e 1, mu 0, dt 1e-06 s)"
     tol = validation.TOLERANCES
     return [
-        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"],
-                   tol["contact_time_vs_hertz"]),
-        _check_row(name, "kinetic energy after", "J", r["kinetic_energy_after"],
-                   r["kinetic_energy_before"], tol["elastic_energy"]),
+        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"], tol["contact_time_vs_hertz"]),
+        _check_row(
+            name,
+            "kinetic energy after",
+            "J",
+            r["kinetic_energy_after"],
+            r["kinetic_energy_before"],
+            tol["elastic_energy"],
+        ),
     ]
 
 
@@ -603,11 +756,29 @@ def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None
             liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
     name = f"incline {angle:g} deg, mu {mu:g} ({'rolling' if rolls else 'sliding'}, {t_end:g} s)"
     theory = r["rolling"] if rolls else r["sliding"]
-    out = [_check_row(name, "acceleration", "m/s^2", r["acceleration"], float(theory),
-                      tol["incline_vs_theory"], liggghts, tol_liggghts)]
+    out = [
+        _check_row(
+            name,
+            "acceleration",
+            "m/s^2",
+            r["acceleration"],
+            float(theory),
+            tol["incline_vs_theory"],
+            liggghts,
+            tol_liggghts,
+        )
+    ]
     if not rolls:
-        out.append(_check_row(name, "spin acceleration", "rad/s^2", r["spin_acceleration"],
-                              float(r["sliding_spin"]), tol["incline_vs_theory"]))
+        out.append(
+            _check_row(
+                name,
+                "spin acceleration",
+                "rad/s^2",
+                r["spin_acceleration"],
+                float(r["sliding_spin"]),
+                tol["incline_vs_theory"],
+            )
+        )
     return out
 
 
@@ -616,16 +787,19 @@ def _cell(x, fmt) -> str:
 
 
 def _markdown(rows) -> str:
-    lines = ["| check | jaxchute | theory | LIGGGHTS | rel. diff theory | rel. diff LIGGGHTS | "
-             "tolerance theory / LIGGGHTS | result |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    lines = [
+        "| check | jaxchute | theory | LIGGGHTS | rel. diff theory | rel. diff LIGGGHTS | "
+        "tolerance theory / LIGGGHTS | result |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
     for r in rows:
         unit = f" ({r['unit']})" if r["unit"] else ""
         lines.append(
             f"| {r['check']}: {r['quantity']}{unit} | {_cell(r['jaxchute'], '.7g')} | "
             f"{_cell(r['theory'], '.7g')} | {_cell(r['liggghts'], '.7g')} | "
             f"{_cell(r['rel_diff_theory'], '.1e')} | {_cell(r['rel_diff_liggghts'], '.1e')} | "
-            f"{_cell(r['tol_theory'], 'g')} / {_cell(r['tol_liggghts'], 'g')} | {r['result']} |")
+            f"{_cell(r['tol_theory'], 'g')} / {_cell(r['tol_liggghts'], 'g')} | {r['result']} |"
+        )
     return "\n".join(lines)
 
 
@@ -638,25 +812,35 @@ def cmd_validate(args, argv) -> int:
     inclines = _read_reference(reference, "incline.csv")
     if collisions is None or inclines is None:
         where = "no reference directory found" if reference is None else f"in {reference}"
-        print(f"{PROG} validate: LIGGGHTS reference incomplete ({where}; collision.csv "
-              f"{'found' if collisions is not None else 'missing'}, incline.csv "
-              f"{'found' if inclines is not None else 'missing'}): those columns stay empty",
-              file=sys.stderr)
+        print(
+            f"{PROG} validate: LIGGGHTS reference incomplete ({where}; collision.csv "
+            f"{'found' if collisions is not None else 'missing'}, incline.csv "
+            f"{'found' if inclines is not None else 'missing'}): those columns stay empty",
+            file=sys.stderr,
+        )
 
     _start_jax()
     from jaxchute import validation  # imports jax: only now
 
     if args.quick:
-        cases = [("collision 1 m/s", lambda: _collision_rows(validation, 1.0, collisions)),
-                 ("incline 30 deg, mu 0.3", lambda: _incline_rows(
-                     validation, 30, 0.3, inclines, t_end=_QUICK_INCLINE_T_END,
-                     tol_liggghts=_QUICK_INCLINE_LIGGGHTS_TOL))]
+        cases = [
+            ("collision 1 m/s", lambda: _collision_rows(validation, 1.0, collisions)),
+            (
+                "incline 30 deg, mu 0.3",
+                lambda: _incline_rows(
+                    validation, 30, 0.3, inclines, t_end=_QUICK_INCLINE_T_END, tol_liggghts=_QUICK_INCLINE_LIGGGHTS_TOL
+                ),
+            ),
+        ]
     else:
-        cases = [(f"collision {v:g} m/s", lambda v=v: _collision_rows(validation, v, collisions))
-                 for v in (0.1, 1.0, 3.0)]
+        cases = [
+            (f"collision {v:g} m/s", lambda v=v: _collision_rows(validation, v, collisions)) for v in (0.1, 1.0, 3.0)
+        ]
         cases.append(("elastic collision 1 m/s", lambda: _elastic_rows(validation)))
-        cases += [(f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: _incline_rows(validation, a, mu, inclines))
-                  for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))]
+        cases += [
+            (f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: _incline_rows(validation, a, mu, inclines))
+            for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))
+        ]
     rows = []
     for i, (label, run) in enumerate(cases, 1):
         t0 = time.perf_counter()
@@ -664,14 +848,18 @@ def cmd_validate(args, argv) -> int:
         new = run()
         rows += new
         results = ", ".join(f"{r['quantity']} {r['result']}" for r in new)
-        print(f"{PROG} validate: [{i}/{len(cases)}] {label}: {results} "
-              f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
+        print(
+            f"{PROG} validate: [{i}/{len(cases)}] {label}: {results} ({time.perf_counter() - t0:.1f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     failed = [r for r in rows if r["result"] == "FAIL"]
     judged = [r for r in rows if r["result"] != "n/a"]
     table = _markdown(rows)
-    summary = (f"{len(judged) - len(failed)} of {len(judged)} checks pass"
-               + (f"; FAILED: {', '.join(r['check'] + ': ' + r['quantity'] for r in failed)}" if failed else ""))
+    summary = f"{len(judged) - len(failed)} of {len(judged)} checks pass" + (
+        f"; FAILED: {', '.join(r['check'] + ': ' + r['quantity'] for r in failed)}" if failed else ""
+    )
     print(table)
     print()
     print(summary)
@@ -684,18 +872,25 @@ def cmd_validate(args, argv) -> int:
             "float64 through the engine's own step, against theory and LIGGGHTS 3.8 "
             f"(reference: {source}). Relative differences are to |theory| (to m v_rel for the "
             "momentum change) and to LIGGGHTS's value.\n\n"
-            f"{table}\n\n{summary}\n", encoding="utf-8")
+            f"{table}\n\n{summary}\n",
+            encoding="utf-8",
+        )
         with open(out / "validation.csv", "w", newline="", encoding="utf-8") as f:
             writer = csv.DictWriter(f, fieldnames=_VALIDATE_FIELDS, lineterminator="\n")
             writer.writeheader()
             for r in rows:
-                writer.writerow({k: "" if r[k] is None else (repr(r[k]) if isinstance(r[k], float) else r[k])
-                                 for k in _VALIDATE_FIELDS})
+                writer.writerow(
+                    {
+                        k: "" if r[k] is None else (repr(r[k]) if isinstance(r[k], float) else r[k])
+                        for k in _VALIDATE_FIELDS
+                    }
+                )
         print(f"wrote {out / 'validation.md'} and {out / 'validation.csv'}")
     return 1 if failed else 0
 
 
 # --------------------------------------------------------------------------------------------
+
 
 def _command_line(argv: Sequence[str]) -> str:
     return shlex.join([PROG, *argv])

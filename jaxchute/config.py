@@ -24,10 +24,11 @@ import math
 import numbers
 import os
 import re
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 from jaxchute import observables as _observables  # numpy only: the observables' declarations
 
@@ -37,11 +38,35 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
 __all__ = [
-    "ConfigError", "Material", "Wall", "Species", "Chute", "Insertion", "Run", "Analysis", "Optimise",
-    "Config", "SCHEMA", "DT_FRACTION", "MASS_FRACTION_TOLERANCE",
-    "load_config", "config_from_dict", "config_to_dict", "config_to_toml", "apply_overrides",
-    "parse_override", "replace", "validate", "rayleigh_time", "rayleigh_time_of", "key",
-    "large_species_index", "MAX_STEPS", "memory_estimate", "check_memory", "machine_memory",
+    "ConfigError",
+    "Material",
+    "Wall",
+    "Species",
+    "Chute",
+    "Insertion",
+    "Run",
+    "Analysis",
+    "Optimise",
+    "Config",
+    "SCHEMA",
+    "DT_FRACTION",
+    "MASS_FRACTION_TOLERANCE",
+    "load_config",
+    "config_from_dict",
+    "config_to_dict",
+    "config_to_toml",
+    "apply_overrides",
+    "parse_override",
+    "replace",
+    "validate",
+    "rayleigh_time",
+    "rayleigh_time_of",
+    "key",
+    "large_species_index",
+    "MAX_STEPS",
+    "memory_estimate",
+    "check_memory",
+    "machine_memory",
 ]
 
 DT_FRACTION = 0.2
@@ -62,6 +87,7 @@ class ConfigError(ValueError):
 # Value kinds (the type of a key) and checks (its allowed range).
 # --------------------------------------------------------------------------------------------
 
+
 def _is_number(v: Any) -> bool:
     """int or float, never bool (numpy numbers count too)."""
     return isinstance(v, numbers.Real) and not isinstance(v, bool) and type(v).__name__ != "bool_"
@@ -74,6 +100,7 @@ def _is_integer(v: Any) -> bool:
 @dataclass(frozen=True)
 class Kind:
     """How a raw TOML value becomes a typed one; ``convert`` returns None for a wrong type."""
+
     description: str
     convert: Callable[[Any], Any]
 
@@ -95,6 +122,7 @@ def _to_floats(n):
         if isinstance(v, (list, tuple)) and len(v) == n and all(_is_number(x) for x in v):
             return tuple(float(x) for x in v)
         return None
+
     return convert
 
 
@@ -112,6 +140,7 @@ def _num(x) -> str:
 @dataclass(frozen=True)
 class Range:
     """lo < x (or <=) and x < hi (or <=); None: unbounded."""
+
     lo: float | None = None
     hi: float | None = None
     lo_inclusive: bool = False
@@ -168,10 +197,10 @@ NON_NEGATIVE = Range(lo=0, lo_inclusive=True)
 @dataclass(frozen=True)
 class Spec:
     """One key: its kind, the check of its value (None: any) and its unit (for comments)."""
+
     kind: Kind
     check: Any = None
     unit: str = ""
-
 
 
 def key(default: Any = dataclasses.MISSING, kind: Kind = REAL, check: Any = None, unit: str = ""):
@@ -185,9 +214,11 @@ def key(default: Any = dataclasses.MISSING, kind: Kind = REAL, check: Any = None
 # one key with its kind, check and unit.
 # --------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class _Contact:
     """The keys of a contact law shared by [material] and [wall]."""
+
     youngs_modulus: float = key(5e6, REAL, POSITIVE, "Pa")
     poisson_ratio: float = key(0.45, REAL, Range(0, 0.5, lo_inclusive=True))
     restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))
@@ -197,6 +228,7 @@ class _Contact:
 @dataclass(frozen=True)
 class Material(_Contact):
     """Particle-particle material (paper Table I)."""
+
     density: float = key(2500.0, REAL, POSITIVE, "kg/m^3")
 
 
@@ -208,6 +240,7 @@ class Wall(_Contact):
 @dataclass(frozen=True)
 class Species:
     """One particle species (every key required in each [[species]])."""
+
     name: str = key(kind=STR, check=NonEmpty())
     diameter: float = key(kind=REAL, check=POSITIVE, unit="m")
     mass_fraction: float = key(kind=REAL, check=Range(0, 1, hi_inclusive=True))
@@ -215,10 +248,10 @@ class Species:
 
 @dataclass(frozen=True)
 class Chute:
-    length: float = key(1.3, REAL, POSITIVE, "m")            # exit at z = length
-    radius: float = key(0.025, REAL, POSITIVE, "m")          # half-pipe radius
+    length: float = key(1.3, REAL, POSITIVE, "m")  # exit at z = length
+    radius: float = key(0.025, REAL, POSITIVE, "m")  # half-pipe radius
     angle_deg: float = key(30.0, REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg")
-    insertion_z: float = key(0.3, REAL, POSITIVE, "m")       # the insertion face z = insertion_z (< length)
+    insertion_z: float = key(0.3, REAL, POSITIVE, "m")  # the insertion face z = insertion_z (< length)
 
 
 @dataclass(frozen=True)
@@ -229,13 +262,13 @@ class Insertion:
     face_x: tuple[float, float] = key((-0.021, 0.021), PAIR, Increasing(), "m")
     face_y: tuple[float, float] = key((-0.010, 0.030), PAIR, Increasing(), "m")
     seed: int = key(0, INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True))
-    replay: str = key("", STR)      # a CSV of release times, positions, diameters ("" = none)
+    replay: str = key("", STR)  # a CSV of release times, positions, diameters ("" = none)
 
 
 @dataclass(frozen=True)
 class Run:
     dt: float = key(1e-5, REAL, POSITIVE, "s")
-    t_end: float = key(4.0, REAL, POSITIVE, "s")             # upper bound; a run ends once all have left
+    t_end: float = key(4.0, REAL, POSITIVE, "s")  # upper bound; a run ends once all have left
     record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples (< 2^31)
     snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none; < 2^31)
     precision: str = key("float32", STR, OneOf(("float32", "float64")))
@@ -243,8 +276,8 @@ class Run:
 
 @dataclass(frozen=True)
 class Analysis:
-    bin_width: float = key(0.05, REAL, POSITIVE, "s")        # exit-time bins for phi and S
-    smoothing: float = key(0.01, REAL, POSITIVE, "s")        # soft bins of the differentiable S
+    bin_width: float = key(0.05, REAL, POSITIVE, "s")  # exit-time bins for phi and S
+    smoothing: float = key(0.01, REAL, POSITIVE, "s")  # soft bins of the differentiable S
     large_species: str = key("", STR)  # the species counted "large" in phi, S, S_w ("": the last listed)
 
 
@@ -256,16 +289,17 @@ OBJECTIVES = _observables.OBJECTIVES
 @dataclass(frozen=True)
 class Optimise:
     """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
+
     objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES))
     estimator: str = key("smoothed", STR, OneOf(("smoothed", "pathwise")))  # jaxchute/estimators.py
-    learning_rate: float = key(2.0, REAL, POSITIVE, "deg")       # Adam's step size on the angle
-    perturbation_deg: float = key(5.0, REAL, POSITIVE, "deg")    # std of the smoothed estimator's perturbations
+    learning_rate: float = key(2.0, REAL, POSITIVE, "deg")  # Adam's step size on the angle
+    perturbation_deg: float = key(5.0, REAL, POSITIVE, "deg")  # std of the smoothed estimator's perturbations
     n_perturbations: int = key(2, INT, Range(lo=1, lo_inclusive=True))  # antithetic pairs per seed and iteration
     # decay rate of the pathwise estimator's tangents (0: exact); above the ~200-260/s growth
     # rate measured on the study's case
     tangent_damping: float = key(300.0, REAL, NON_NEGATIVE, "1/s")
     max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
-    penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")   # weight of (speed - cap)^2 above the cap
+    penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")  # weight of (speed - cap)^2 above the cap
 
 
 DEFAULT_SPECIES = (
@@ -277,6 +311,7 @@ DEFAULT_SPECIES = (
 @dataclass(frozen=True)
 class Config:
     """One fully resolved case.  Hashable, so it can be a static argument of ``jax.jit``."""
+
     material: Material = field(default_factory=Material)
     wall: Wall = field(default_factory=Wall)
     species: tuple[Species, ...] = DEFAULT_SPECIES
@@ -288,14 +323,18 @@ class Config:
 
 
 _CLASSES = {
-    "material": Material, "wall": Wall, "species": Species, "chute": Chute,
-    "insertion": Insertion, "run": Run, "analysis": Analysis,
+    "material": Material,
+    "wall": Wall,
+    "species": Species,
+    "chute": Chute,
+    "insertion": Insertion,
+    "run": Run,
+    "analysis": Analysis,
     "optimise": Optimise,
 }
 
 SCHEMA: dict[str, dict[str, Spec]] = {
-    section: {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)}
-    for section, cls in _CLASSES.items()
+    section: {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)} for section, cls in _CLASSES.items()
 }
 """section -> key -> Spec (kind, check, unit), read from the dataclasses' fields."""
 SECTIONS = tuple(SCHEMA)
@@ -306,8 +345,7 @@ SECTIONS = tuple(SCHEMA)
 # --------------------------------------------------------------------------------------------
 
 _BARE_KEY = re.compile(r"^[A-Za-z0-9_-]+$")
-_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f",
-            "\r": "\\r"}
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
 
 
 def _toml_string(s: str) -> str:
@@ -357,20 +395,21 @@ def _type_name(v: Any) -> str:
         return "table"
     if isinstance(v, (list, tuple)):
         return "array"
-    return {"bool": "boolean", "str": "string", "int": "integer"}.get(type(v).__name__,
-                                                                        type(v).__name__)
+    return {"bool": "boolean", "str": "string", "int": "integer"}.get(type(v).__name__, type(v).__name__)
 
 
 # --------------------------------------------------------------------------------------------
 # Loading.
 # --------------------------------------------------------------------------------------------
 
+
 def _convert(key: str, raw: Any, spec: Spec) -> Any:
     value = spec.kind.convert(raw)
     name = key.rsplit(".", 1)[-1]
     if value is None:
-        raise ConfigError(f"{key} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
-                          f"allowed: {spec.kind.description}")
+        raise ConfigError(
+            f"{key} = {_show(raw)} has the wrong type ({_type_name(raw)}); allowed: {spec.kind.description}"
+        )
     floats = (value,) if isinstance(value, float) else value if isinstance(value, tuple) else ()
     if not all(math.isfinite(x) for x in floats):
         allowed = spec.check.allowed(name) if spec.check else spec.kind.description
@@ -382,24 +421,29 @@ def _convert(key: str, raw: Any, spec: Spec) -> Any:
 
 def _table(section: str, raw: Any, where: str) -> Mapping:
     if not isinstance(raw, Mapping):
-        raise ConfigError(f"{where} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
-                          f"allowed: a table [{section}] of keys " + ", ".join(SCHEMA[section]))
+        raise ConfigError(
+            f"{where} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+            f"allowed: a table [{section}] of keys " + ", ".join(SCHEMA[section])
+        )
     return raw
 
 
 def _reject_unknown(section: str, raw: Mapping, where: str, header: str) -> None:
     for key in raw:
         if key not in SCHEMA[section]:
-            raise ConfigError(f"unknown key {where}.{key} = {_show(raw[key])}; allowed keys in "
-                              f"{header}: " + ", ".join(SCHEMA[section]))
+            raise ConfigError(
+                f"unknown key {where}.{key} = {_show(raw[key])}; allowed keys in "
+                f"{header}: " + ", ".join(SCHEMA[section])
+            )
 
 
 def _load_section(section: str, raw: Any, defaults: Mapping[str, Any]) -> dict[str, Any]:
     """Typed, checked values of one [section]; keys left out take ``defaults``."""
     raw = _table(section, raw, section)
     _reject_unknown(section, raw, section, f"[{section}]")
-    return {key: _convert(f"{section}.{key}", raw.get(key, defaults[key]), spec)
-            for key, spec in SCHEMA[section].items()}
+    return {
+        key: _convert(f"{section}.{key}", raw.get(key, defaults[key]), spec) for key, spec in SCHEMA[section].items()
+    }
 
 
 def _defaults(cls) -> dict[str, Any]:
@@ -409,34 +453,37 @@ def _defaults(cls) -> dict[str, Any]:
 def _load_species(raw: Any) -> tuple[Species, ...]:
     keys = ", ".join(SCHEMA["species"])
     if not isinstance(raw, (list, tuple)):
-        raise ConfigError(f"species = {_show(raw)} has the wrong type ({_type_name(raw)}); "
-                          f"allowed: an array of tables [[species]] with keys {keys}")
+        raise ConfigError(
+            f"species = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+            f"allowed: an array of tables [[species]] with keys {keys}"
+        )
     if not raw:
-        raise ConfigError(f"species = []: no species; allowed: at least one [[species]] "
-                          f"with keys {keys}")
+        raise ConfigError(f"species = []: no species; allowed: at least one [[species]] with keys {keys}")
     out = []
     for i, entry in enumerate(raw):
         where = f"species.{i}"
         if not isinstance(entry, Mapping):
-            raise ConfigError(f"{where} = {_show(entry)} has the wrong type "
-                              f"({_type_name(entry)}); allowed: a table with keys {keys}")
+            raise ConfigError(
+                f"{where} = {_show(entry)} has the wrong type ({_type_name(entry)}); allowed: a table with keys {keys}"
+            )
         _reject_unknown("species", entry, where, "[[species]]")
         for key in SCHEMA["species"]:
             if key not in entry:
-                raise ConfigError(f"{where}.{key} is missing; allowed: each [[species]] "
-                                  f"needs all of {keys}")
-        out.append(Species(**{k: _convert(f"{where}.{k}", entry[k], spec)
-                              for k, spec in SCHEMA["species"].items()}))
+                raise ConfigError(f"{where}.{key} is missing; allowed: each [[species]] needs all of {keys}")
+        out.append(Species(**{k: _convert(f"{where}.{k}", entry[k], spec) for k, spec in SCHEMA["species"].items()}))
     names = [s.name for s in out]
     for i, name in enumerate(names):
         if name in names[:i]:
-            raise ConfigError(f"species.{i}.name = {_show(name)} repeats species."
-                              f"{names.index(name)}.name; allowed: unique species names")
+            raise ConfigError(
+                f"species.{i}.name = {_show(name)} repeats species."
+                f"{names.index(name)}.name; allowed: unique species names"
+            )
     return tuple(out)
 
 
-def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None,
-                     check_files: bool = True) -> Config:
+def config_from_dict(
+    d: Mapping[str, Any], *, base_dir: str | os.PathLike | None = None, check_files: bool = True
+) -> Config:
     """The validated :class:`Config` of a TOML-like dict (as ``tomllib`` gives it).
 
     Missing sections and keys take the paper case's defaults; missing [wall] keys take
@@ -445,16 +492,21 @@ def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None
     it must exist.
     """
     if not isinstance(d, Mapping):
-        raise ConfigError(f"config = {_show(d)} has the wrong type ({_type_name(d)}); "
-                          f"allowed: a table of sections " + ", ".join(SECTIONS))
+        raise ConfigError(
+            f"config = {_show(d)} has the wrong type ({_type_name(d)}); "
+            f"allowed: a table of sections " + ", ".join(SECTIONS)
+        )
     for section in d:
         if section not in SCHEMA:
-            raise ConfigError(f"unknown section {section} = {_show(d[section])}; "
-                              f"allowed sections: " + ", ".join(SECTIONS))
+            raise ConfigError(
+                f"unknown section {section} = {_show(d[section])}; allowed sections: " + ", ".join(SECTIONS)
+            )
     material = _load_section("material", d.get("material", {}), _defaults(Material))
     wall = _load_section("wall", d.get("wall", {}), material)
-    sections = {name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-                for name in ("chute", "insertion", "run", "analysis", "optimise")}
+    sections = {
+        name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
+        for name in ("chute", "insertion", "run", "analysis", "optimise")
+    }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
     replay = sections["insertion"].replay
@@ -464,8 +516,10 @@ def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None
             path = Path(base_dir if base_dir is not None else os.getcwd()) / path
         path = Path(os.path.abspath(path))
         if check_files and not path.is_file():
-            raise ConfigError(f"insertion.replay = {_show(replay)}: no such file ({path}); "
-                              f"allowed: \"\" (no replay) or an existing CSV file")
+            raise ConfigError(
+                f"insertion.replay = {_show(replay)}: no such file ({path}); "
+                f'allowed: "" (no replay) or an existing CSV file'
+            )
         sections["insertion"] = dataclasses.replace(sections["insertion"], replay=str(path))
 
     cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **sections)
@@ -478,8 +532,8 @@ def config_from_dict(d: Mapping[str, Any], *, base_dir: str | os.PathLike | None
 # Checks that involve several keys.
 # --------------------------------------------------------------------------------------------
 
-def rayleigh_time_of(radius: float, youngs_modulus: float, poisson_ratio: float,
-                     density: float) -> float:
+
+def rayleigh_time_of(radius: float, youngs_modulus: float, poisson_ratio: float, density: float) -> float:
     """t_R = pi r sqrt(rho / G) / (0.1631 nu + 0.8766), G = E / (2 (1 + nu))  [s]."""
     shear_modulus = youngs_modulus / (2.0 * (1.0 + poisson_ratio))
     return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
@@ -496,8 +550,10 @@ def _check_mass_fractions(cfg: Config) -> None:
     total = math.fsum(s.mass_fraction for s in cfg.species)
     if abs(total - 1.0) > MASS_FRACTION_TOLERANCE:
         terms = " + ".join(f"{_num(s.mass_fraction)} ({s.name})" for s in cfg.species)
-        raise ConfigError(f"species.*.mass_fraction = {terms} = {total:.9g} does not sum to 1; "
-                          f"allowed: a sum of 1 within {MASS_FRACTION_TOLERANCE:g}")
+        raise ConfigError(
+            f"species.*.mass_fraction = {terms} = {total:.9g} does not sum to 1; "
+            f"allowed: a sum of 1 within {MASS_FRACTION_TOLERANCE:g}"
+        )
 
 
 def _check_time_step(cfg: Config) -> None:
@@ -509,7 +565,8 @@ def _check_time_step(cfg: Config) -> None:
             f"run.dt <= {DT_FRACTION} * t_R = {DT_FRACTION * t_r:.4g} s, where t_R = {t_r:.4g} s "
             f"is the Rayleigh time of the smallest species ({smallest.name!r}, diameter "
             f"{_num(smallest.diameter)} m; E = {_num(cfg.material.youngs_modulus)} Pa, "
-            f"nu = {_num(cfg.material.poisson_ratio)}, density = {_num(cfg.material.density)} kg/m^3)")
+            f"nu = {_num(cfg.material.poisson_ratio)}, density = {_num(cfg.material.density)} kg/m^3)"
+        )
 
 
 def _check_chute_width(cfg: Config) -> None:
@@ -518,31 +575,40 @@ def _check_chute_width(cfg: Config) -> None:
         raise ConfigError(
             f"chute.radius = {_num(cfg.chute.radius)} m is too narrow for species.{i}.diameter = "
             f"{_num(largest.diameter)} m ({largest.name!r}); allowed: the largest diameter "
-            f"< chute.radius")
+            f"< chute.radius"
+        )
 
 
 def _check_insertion_z(cfg: Config) -> None:
     if not cfg.chute.insertion_z < cfg.chute.length:
-        raise ConfigError(f"chute.insertion_z = {_num(cfg.chute.insertion_z)} m is not inside "
-                          f"the chute; allowed: 0 < insertion_z < chute.length = "
-                          f"{_num(cfg.chute.length)} m")
+        raise ConfigError(
+            f"chute.insertion_z = {_num(cfg.chute.insertion_z)} m is not inside "
+            f"the chute; allowed: 0 < insertion_z < chute.length = "
+            f"{_num(cfg.chute.length)} m"
+        )
 
 
 def _check_face(cfg: Config) -> None:
     r = cfg.chute.radius
     (x_lo, x_hi), (y_lo, _) = cfg.insertion.face_x, cfg.insertion.face_y
     if not (-r <= x_lo and x_hi <= r):
-        raise ConfigError(f"insertion.face_x = {_show(cfg.insertion.face_x)} m is not inside the "
-                          f"chute's cross-section; allowed: within [-chute.radius, chute.radius]"
-                          f" = [{_num(-r)}, {_num(r)}]")
+        raise ConfigError(
+            f"insertion.face_x = {_show(cfg.insertion.face_x)} m is not inside the "
+            f"chute's cross-section; allowed: within [-chute.radius, chute.radius]"
+            f" = [{_num(-r)}, {_num(r)}]"
+        )
     if not -r <= y_lo:
-        raise ConfigError(f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
-                          f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}")
+        raise ConfigError(
+            f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
+            f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}"
+        )
     largest = max(s.diameter for s in cfg.species)
     for name, (lo, hi) in (("face_x", cfg.insertion.face_x), ("face_y", cfg.insertion.face_y)):
         if not hi - lo > largest:
-            raise ConfigError(f"insertion.{name} = {_show([lo, hi])} m is narrower than the largest "
-                              f"species diameter {_num(largest)} m; allowed: hi - lo > {_num(largest)}")
+            raise ConfigError(
+                f"insertion.{name} = {_show([lo, hi])} m is narrower than the largest "
+                f"species diameter {_num(largest)} m; allowed: hi - lo > {_num(largest)}"
+            )
 
 
 MAX_STREAM_SOLID_FRACTION = 0.30
@@ -562,15 +628,18 @@ def _check_stream(cfg: Config) -> None:
     if cfg.insertion.replay:
         return
     if not ins.velocity[2] > 0:
-        raise ConfigError(f"insertion.velocity = {_show(list(ins.velocity))}: allowed: a z component > 0, "
-                          f"so that particles cross the insertion face")
+        raise ConfigError(
+            f"insertion.velocity = {_show(list(ins.velocity))}: allowed: a z component > 0, "
+            f"so that particles cross the insertion face"
+        )
     phi = stream_solid_fraction(cfg)
     if phi > MAX_STREAM_SOLID_FRACTION:
         raise ConfigError(
             f"insertion.face_x = {_show(list(ins.face_x))}, insertion.face_y = {_show(list(ins.face_y))}: "
             f"the face is too small to carry insertion.mass_rate = {_num(ins.mass_rate)} kg/s at "
             f"{_num(ins.velocity[2])} m/s (the stream would need a solid fraction of {phi:.2f}); "
-            f"allowed: at most {MAX_STREAM_SOLID_FRACTION}")
+            f"allowed: at most {MAX_STREAM_SOLID_FRACTION}"
+        )
 
 
 def n_steps_bound(cfg: Config) -> float:
@@ -582,29 +651,37 @@ def _check_step_count(cfg: Config) -> None:
     for name in ("record_every", "snapshot_every"):
         every = getattr(cfg.run, name)
         if every >= MAX_STEPS:
-            raise ConfigError(f"run.{name} = {every} steps overflows the step counter (an int32); "
-                              f"allowed: run.{name} < 2^31 = {MAX_STEPS}")
+            raise ConfigError(
+                f"run.{name} = {every} steps overflows the step counter (an int32); "
+                f"allowed: run.{name} < 2^31 = {MAX_STEPS}"
+            )
     n = n_steps_bound(cfg)
     if not n < MAX_STEPS:
-        raise ConfigError(f"run.t_end = {_num(cfg.run.t_end)} s is {n:.4g} steps of run.dt = {_num(cfg.run.dt)} s; "
-                          f"allowed: fewer than 2^31 = {MAX_STEPS} steps (run.t_end < "
-                          f"{MAX_STEPS * cfg.run.dt:.6g} s at this dt; the step counter is an int32)")
+        raise ConfigError(
+            f"run.t_end = {_num(cfg.run.t_end)} s is {n:.4g} steps of run.dt = {_num(cfg.run.dt)} s; "
+            f"allowed: fewer than 2^31 = {MAX_STEPS} steps (run.t_end < "
+            f"{MAX_STEPS * cfg.run.dt:.6g} s at this dt; the step counter is an int32)"
+        )
 
 
 def _check_sideways(cfg: Config) -> None:
     v = cfg.insertion.velocity
     if not cfg.insertion.replay and (v[0] != 0 or v[1] != 0):
-        raise ConfigError(f"insertion.velocity = {_show(list(v))} m/s has a sideways component; allowed: "
-                          f"[0, 0, vz] with vz > 0 (the stream behind the face would drift off it; "
-                          f"a replay file may carry one, its positions are given on the face)")
+        raise ConfigError(
+            f"insertion.velocity = {_show(list(v))} m/s has a sideways component; allowed: "
+            f"[0, 0, vz] with vz > 0 (the stream behind the face would drift off it; "
+            f"a replay file may carry one, its positions are given on the face)"
+        )
 
 
 def _check_snapshot_every(cfg: Config) -> None:
     every, record = cfg.run.snapshot_every, cfg.run.record_every
     if every and every % record:
-        raise ConfigError(f"run.snapshot_every = {every} steps is not a multiple of run.record_every = "
-                          f"{record}; allowed: 0 (no snapshots) or a multiple of run.record_every "
-                          f"(snapshots are taken at series samples)")
+        raise ConfigError(
+            f"run.snapshot_every = {every} steps is not a multiple of run.record_every = "
+            f"{record}; allowed: 0 (no snapshots) or a multiple of run.record_every "
+            f"(snapshots are taken at series samples)"
+        )
 
 
 def large_species_index(cfg: Config) -> int:
@@ -618,14 +695,24 @@ def large_species_index(cfg: Config) -> int:
 def _check_large_species(cfg: Config) -> None:
     name, names = cfg.analysis.large_species, [s.name for s in cfg.species]
     if name and name not in names:
-        raise ConfigError(f"analysis.large_species = {_show(name)} is not a species; allowed: \"\" "
-                          f"(the last species listed, {names[-1]!r}) or one of "
-                          + ", ".join(repr(n) for n in names))
+        raise ConfigError(
+            f'analysis.large_species = {_show(name)} is not a species; allowed: "" '
+            f"(the last species listed, {names[-1]!r}) or one of " + ", ".join(repr(n) for n in names)
+        )
 
 
-_CROSS_CHECKS = (_check_large_species, _check_mass_fractions, _check_chute_width, _check_time_step,
-                 _check_step_count, _check_insertion_z, _check_face, _check_sideways, _check_stream,
-                 _check_snapshot_every)
+_CROSS_CHECKS = (
+    _check_large_species,
+    _check_mass_fractions,
+    _check_chute_width,
+    _check_time_step,
+    _check_step_count,
+    _check_insertion_z,
+    _check_face,
+    _check_sideways,
+    _check_stream,
+    _check_snapshot_every,
+)
 
 
 # --------------------------------------------------------------------------------------------
@@ -678,8 +765,9 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     cutoff = 2 * max(r) + min(r)
     ins, chute = cfg.insertion, cfg.chute
     # mean particle mass (kg) of the mix: 1 / sum_i (mass fraction_i / particle mass_i)
-    mean_mass = 1.0 / math.fsum(s.mass_fraction / (cfg.material.density * math.pi / 6 * s.diameter**3)
-                                for s in cfg.species)
+    mean_mass = 1.0 / math.fsum(
+        s.mass_fraction / (cfg.material.density * math.pi / 6 * s.diameter**3) for s in cfg.species
+    )
     column = ins.velocity[2] * n * mean_mass / ins.mass_rate if ins.velocity[2] > 0 else 0.0
     height = chute.radius + 2 * cutoff + max(ins.face_y[1], 0.0) + 0.03
     length = chute.length + max(column - chute.insertion_z, 0.0) + 4 * cutoff
@@ -697,11 +785,14 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     }
 
 
-MEMORY_KEYS = {"particles": ("insertion.n_particles",), "pairs": ("insertion.n_particles",),
-               "cells": ("chute.length", "insertion.n_particles"),
-               "bins": ("analysis.bin_width", "run.t_end"),
-               "snapshots": ("run.snapshot_every", "insertion.n_particles"),
-               "soft_bins": ("analysis.bin_width", "insertion.n_particles")}
+MEMORY_KEYS = {
+    "particles": ("insertion.n_particles",),
+    "pairs": ("insertion.n_particles",),
+    "cells": ("chute.length", "insertion.n_particles"),
+    "bins": ("analysis.bin_width", "run.t_end"),
+    "snapshots": ("run.snapshot_every", "insertion.n_particles"),
+    "soft_bins": ("analysis.bin_width", "insertion.n_particles"),
+}
 """The keys that set each part of :func:`memory_estimate`."""
 
 
@@ -726,18 +817,25 @@ def check_memory(cfg: Config, available: int | None = None, optimise: bool = Fal
     if available is None or total <= available:
         return
     part = max(parts, key=parts.get)
-    values = {"insertion.n_particles": cfg.insertion.n_particles, "chute.length": cfg.chute.length,
-              "analysis.bin_width": cfg.analysis.bin_width, "run.t_end": cfg.run.t_end,
-              "run.snapshot_every": cfg.run.snapshot_every}
+    values = {
+        "insertion.n_particles": cfg.insertion.n_particles,
+        "chute.length": cfg.chute.length,
+        "analysis.bin_width": cfg.analysis.bin_width,
+        "run.t_end": cfg.run.t_end,
+        "run.snapshot_every": cfg.run.snapshot_every,
+    }
     named = ", ".join(f"{k} = {_num(values[k])}" for k in MEMORY_KEYS[part])
-    raise ConfigError(f"{named}: the case needs about {_gib(total)} of memory ({part}: {_gib(parts[part])}) "
-                      f"and this machine has {_gib(available)}; allowed: a case that fits (fewer "
-                      f"particles, a shorter chute, wider analysis.bin_width, rarer run.snapshot_every)")
+    raise ConfigError(
+        f"{named}: the case needs about {_gib(total)} of memory ({part}: {_gib(parts[part])}) "
+        f"and this machine has {_gib(available)}; allowed: a case that fits (fewer "
+        f"particles, a shorter chute, wider analysis.bin_width, rarer run.snapshot_every)"
+    )
 
 
 # --------------------------------------------------------------------------------------------
 # Overrides ("section.key=value") and files.
 # --------------------------------------------------------------------------------------------
+
 
 def parse_override(text: str) -> tuple[list[str], Any]:
     """``"section.key=value"`` -> (["section", "key"], value).
@@ -748,8 +846,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     key, eq, raw = text.partition("=")
     key, raw = key.strip(), raw.strip()
     if not eq or not key:
-        raise ConfigError(f"--set {text!r} is not an override; allowed: section.key=value, "
-                          f"e.g. run.dt=2e-5 or run.precision=\"float64\"")
+        raise ConfigError(
+            f"--set {text!r} is not an override; allowed: section.key=value, "
+            f'e.g. run.dt=2e-5 or run.precision="float64"'
+        )
     try:
         parsed = tomllib.loads(f"v = {raw}")
         if set(parsed) != {"v"}:
@@ -757,8 +857,10 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = parsed["v"]
     except tomllib.TOMLDecodeError as e:
         if raw and raw[0] in "\"'[{" or "\n" in raw:
-            raise ConfigError(f"--set {key}={raw} is not a valid TOML value ({e}); allowed: "
-                              f"TOML values such as 2e-5, \"float64\", [0.0, 0.0, 0.2]") from None
+            raise ConfigError(
+                f"--set {key}={raw} is not a valid TOML value ({e}); allowed: "
+                f'TOML values such as 2e-5, "float64", [0.0, 0.0, 0.2]'
+            ) from None
         value = raw  # a bare word: a string
     return [p.strip() for p in key.split(".")], value
 
@@ -779,8 +881,7 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
         path, value = parse_override(text)
         section, where = path[0], ".".join(path)
         if section not in SCHEMA:
-            raise ConfigError(f"unknown section {where} (in --set {text}); allowed sections: "
-                              + ", ".join(SECTIONS))
+            raise ConfigError(f"unknown section {where} (in --set {text}); allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
             _override_species(out, path, value, text)
             continue
@@ -789,8 +890,10 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
         elif len(path) == 2:
             items = {path[1]: value}
         else:
-            raise ConfigError(f"--set {text}: {where} is not a key; allowed: {section}.KEY=value "
-                              f"with KEY one of " + ", ".join(SCHEMA[section]))
+            raise ConfigError(
+                f"--set {text}: {where} is not a key; allowed: {section}.KEY=value "
+                f"with KEY one of " + ", ".join(SCHEMA[section])
+            )
         if section == "insertion" and isinstance(items.get("replay"), str) and items["replay"]:
             items["replay"] = os.path.abspath(os.path.expanduser(items["replay"]))
         table = out.setdefault(section, {})
@@ -804,8 +907,10 @@ def _override_species(out: dict, path: list[str], value: Any, text: str) -> None
         out["species"] = value
         return
     if len(path) != 3:
-        raise ConfigError(f"--set {text}: allowed: species.N.KEY=value (N an index or a name, "
-                          f"KEY one of {', '.join(SCHEMA['species'])}) or species=[...]")
+        raise ConfigError(
+            f"--set {text}: allowed: species.N.KEY=value (N an index or a name, "
+            f"KEY one of {', '.join(SCHEMA['species'])}) or species=[...]"
+        )
     species = out.get("species")
     if species is None:
         species = out["species"] = [dataclasses.asdict(s) for s in DEFAULT_SPECIES]
@@ -819,8 +924,7 @@ def _override_species(out: dict, path: list[str], value: Any, text: str) -> None
         index = names.index(selector)
     else:
         listing = ", ".join(f"{i} ({n})" for i, n in enumerate(names))
-        raise ConfigError(f"--set {text}: no species {selector!r}; allowed: an index or a name "
-                          f"of {listing}")
+        raise ConfigError(f"--set {text}: no species {selector!r}; allowed: an index or a name of {listing}")
     species[index][path[2]] = value
 
 
@@ -855,8 +959,9 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
             text = p.read_text(encoding="utf-8")
         except (OSError, UnicodeDecodeError) as e:
             reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
-            raise ConfigError(f"config file {os.fspath(path)}: cannot read it ({reason}); "
-                              f"allowed: a readable TOML file") from None
+            raise ConfigError(
+                f"config file {os.fspath(path)}: cannot read it ({reason}); allowed: a readable TOML file"
+            ) from None
         source, base_dir = os.fspath(path), p.resolve().parent
     raw = apply_overrides(_read_toml(text, source), overrides)
     return config_from_dict(raw, base_dir=base_dir)
@@ -866,6 +971,7 @@ def load_config(path: str | os.PathLike | None = None, overrides: Iterable[str] 
 # Writing, and small conveniences.
 # --------------------------------------------------------------------------------------------
 
+
 def config_to_dict(cfg: Config) -> dict[str, Any]:
     """A plain dict (tables, lists, str, int, float) that ``config_from_dict`` turns back into cfg."""
     out: dict[str, Any] = {}
@@ -874,8 +980,7 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
         if f.name == "species":
             out["species"] = [dataclasses.asdict(s) for s in value]
         else:
-            out[f.name] = {k: list(v) if isinstance(v, tuple) else v
-                           for k, v in dataclasses.asdict(value).items()}
+            out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(value).items()}
     return out
 
 
@@ -919,8 +1024,7 @@ def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
         if section not in SCHEMA:
             raise ConfigError(f"unknown section {section}; allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
-            d["species"] = [dataclasses.asdict(s) if isinstance(s, Species) else dict(s)
-                            for s in updates]
+            d["species"] = [dataclasses.asdict(s) if isinstance(s, Species) else dict(s) for s in updates]
         else:
             d[section] = {**d[section], **_table(section, updates, section)}
     return config_from_dict(d)

@@ -21,6 +21,7 @@ centre, so the torque on body 1 is -c1 n x Ft (and -c2 n x Ft on a particle 2). 
 was read from LIGGGHTS-PUBLIC 3.8 (normal_model_hertz.h, tangential_model_history.h,
 surface_model_default.h) and is checked against LIGGGHTS's own runs in tests/.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -72,15 +73,15 @@ class ContactLaw(Protocol):
 
     state_sizes: dict
 
-    def __call__(self, contact: Contact, state: dict, material: "Material", dt: float): ...
+    def __call__(self, contact: Contact, state: dict, material: Material, dt: float): ...
 
 
 class Material(NamedTuple):
     """Effective properties of one kind of contact (arrays broadcast over contacts)."""
 
-    youngs: jnp.ndarray   # E* (Pa)
-    shear: jnp.ndarray    # G* (Pa)
-    beta: jnp.ndarray     # damping ratio of the restitution coefficient (<= 0)
+    youngs: jnp.ndarray  # E* (Pa)
+    shear: jnp.ndarray  # G* (Pa)
+    beta: jnp.ndarray  # damping ratio of the restitution coefficient (<= 0)
     friction: jnp.ndarray  # Coulomb coefficient mu
 
 
@@ -127,7 +128,7 @@ def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt
     xi = history + vt * dt
     xi = xi - _dot(xi, normal) * normal
     Ft = -kt[..., None] * xi
-    Ft_elastic = kt * _safe_sqrt(dot(xi, xi))      # xi = 0 in padding slots: no NaN in grad
+    Ft_elastic = kt * _safe_sqrt(dot(xi, xi))  # xi = 0 in padding slots: no NaN in grad
     Ft_coulomb = material.friction * jnp.abs(Fn)
     sliding = Ft_elastic > Ft_coulomb
     ratio = Ft_coulomb / jnp.where(sliding, Ft_elastic, 1.0)
@@ -135,9 +136,7 @@ def hertz_history(overlap, normal, velocity, history, radius, mass, material, dt
     xi = jnp.where(sliding[..., None], -Ft / jnp.where(kt > 0, kt, 1.0)[..., None], xi)
 
     mask = touching[..., None]
-    return (jnp.where(mask, Fn[..., None] * normal, 0.0),
-            jnp.where(mask, Ft, 0.0),
-            jnp.where(mask, xi, 0.0))
+    return (jnp.where(mask, Fn[..., None] * normal, 0.0), jnp.where(mask, Ft, 0.0), jnp.where(mask, xi, 0.0))
 
 
 @dataclass(frozen=True)
@@ -148,8 +147,16 @@ class HertzHistory:
     state_sizes: dict = field(default_factory=lambda: {"history": 3})
 
     def __call__(self, contact: Contact, state: dict, material: Material, dt: float):
-        f_normal, f_tangent, history = hertz_history(contact.overlap, contact.normal, contact.velocity,
-                                                     state["history"], contact.radius, contact.mass, material, dt)
+        f_normal, f_tangent, history = hertz_history(
+            contact.overlap,
+            contact.normal,
+            contact.velocity,
+            state["history"],
+            contact.radius,
+            contact.mass,
+            material,
+            dt,
+        )
         return f_normal, f_tangent, {"history": history}
 
     def __hash__(self):

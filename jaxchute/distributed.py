@@ -11,6 +11,7 @@ independent, so the processes never communicate beyond jax.distributed's start: 
 cases p, p + P, p + 2P, ... (angle-major order) as one vmapped batch sharded over its local
 devices. Part files are written atomically (results.py), so one that exists is complete.
 """
+
 from __future__ import annotations
 
 import os
@@ -30,10 +31,15 @@ def initialize():
     if ENV[0] in os.environ:
         missing = [k for k in ENV if k not in os.environ]
         if missing:
-            raise ValueError(f"{ENV[0]} is set but {', '.join(missing)} is not; allowed: all three "
-                             f"of {', '.join(ENV)}, or none (the cluster's own detection)")
-        jax.distributed.initialize(coordinator_address=os.environ[ENV[0]],
-                                   num_processes=int(os.environ[ENV[1]]), process_id=int(os.environ[ENV[2]]))
+            raise ValueError(
+                f"{ENV[0]} is set but {', '.join(missing)} is not; allowed: all three "
+                f"of {', '.join(ENV)}, or none (the cluster's own detection)"
+            )
+        jax.distributed.initialize(
+            coordinator_address=os.environ[ENV[0]],
+            num_processes=int(os.environ[ENV[1]]),
+            process_id=int(os.environ[ENV[2]]),
+        )
     else:
         jax.distributed.initialize()
     return jax.process_index(), jax.process_count()
@@ -60,8 +66,9 @@ def merge(out, n_cases, n_processes, command, timeout_s=24 * 3600, poll_s=2.0):
     while not all(p.exists() for p in parts):
         if time.monotonic() > deadline:
             missing = [str(p) for p in parts if not p.exists()]
-            raise TimeoutError(f"no part file from {len(missing)} process(es) after {timeout_s:.0f} s: "
-                               f"{', '.join(missing)}")
+            raise TimeoutError(
+                f"no part file from {len(missing)} process(es) after {timeout_s:.0f} s: {', '.join(missing)}"
+            )
         time.sleep(poll_s)
     runs = [None] * n_cases
     for p, path in enumerate(parts):

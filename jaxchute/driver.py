@@ -38,7 +38,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxchute import in_play, neighbors
 from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
-from jaxchute.model import CaseInputs, Capacities, Model, fit, initial_state, make_particles
+from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING
 
 
@@ -113,6 +113,7 @@ def _take(tree, i):
 
 def _put(batch, slot, tree):
     """The host batch `batch` with slot `slot` replaced by `tree` (one case's arrays)."""
+
     def put(b, x):
         b = np.array(b)
         b[slot] = x
@@ -140,11 +141,16 @@ def snapshot_frames(snapshot, steps, every, particles, dt):
     for r in np.flatnonzero(np.asarray(steps) % every == 0):
         flowing = np.flatnonzero(snapshot["status"][r] == FLOWING)
         ids = np.asarray(snapshot["id"][r])[flowing]
-        frames.append({
-            "time": int(steps[r]) * dt, "step": int(steps[r]), "id": ids.astype(np.int32),
-            **{k: np.asarray(snapshot[k][r])[flowing] for k in ("position", "velocity", "spin")},
-            "species": np.asarray(particles.species)[ids], "radius": np.asarray(particles.radius)[ids],
-        })
+        frames.append(
+            {
+                "time": int(steps[r]) * dt,
+                "step": int(steps[r]),
+                "id": ids.astype(np.int32),
+                **{k: np.asarray(snapshot[k][r])[flowing] for k in ("position", "velocity", "spin")},
+                "species": np.asarray(particles.species)[ids],
+                "radius": np.asarray(particles.radius)[ids],
+            }
+        )
     return frames
 
 
@@ -157,8 +163,7 @@ class _Progress:
         if enabled:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, mininterval=1.0,
-                            dynamic_ncols=True)
+            self.bar = tqdm(total=total, desc=label, unit="step", file=sys.stderr, mininterval=1.0, dynamic_ncols=True)
         self.label = label
 
     def compiling(self, size):
@@ -184,8 +189,12 @@ class _Progress:
 
 def _tangent_boundary(state, d_state, dt):
     """Per slot: time, mean v_z in the chute, its tangent and the largest |d position| (host)."""
-    status, velocity, d_velocity, d_position, step = (np.asarray(x) for x in jax.device_get(
-        (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position, state.step)))
+    status, velocity, d_velocity, d_position, step = (
+        np.asarray(x)
+        for x in jax.device_get(
+            (state.status, state.velocity[..., 2], d_state.velocity[..., 2], d_state.position, state.step)
+        )
+    )
     flowing = status == FLOWING
     n = np.maximum(flowing.sum(axis=1), 1)
     return {
@@ -196,9 +205,20 @@ def _tangent_boundary(state, d_state, dt):
     }
 
 
-def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", observe=sample,
-        capacities: Capacities | None = None, programs: Programs = PROGRAMS, last_step=None,
-        progress=False, label="jaxchute"):
+def run(
+    model: Model,
+    cases,
+    *,
+    n_slots=1,
+    devices=None,
+    transform="plain",
+    observe=sample,
+    capacities: Capacities | None = None,
+    programs: Programs = PROGRAMS,
+    last_step=None,
+    progress=False,
+    label="jaxchute",
+):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
     of `devices`, default one device) to their ends: every particle gone, `last_step` (default
     run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle);
@@ -258,8 +278,8 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
             host = _put(host, s, start(slot_case[s]))
             if tangent:
                 d_host = jax.tree_util.tree_map(
-                    lambda b: b if b.dtype == jax.dtypes.float0 else _put(b, s, np.zeros(b.shape[1:], b.dtype)),
-                    d_host)
+                    lambda b: b if b.dtype == jax.dtypes.float0 else _put(b, s, np.zeros(b.shape[1:], b.dtype)), d_host
+                )
         inputs, particles, state, nbrs, keep = place(host)
         d_state = place(d_host) if tangent else None
         host_particles = host[1]
@@ -271,11 +291,13 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
             at = np.asarray(jax.device_get(state.step))
             steps = int(min(chunk_steps_max, np.min(last - at[active])))
             status, z, velocity_z, radius = jax.device_get(
-                (state.status, state.position[..., 2], state.velocity[..., 2], particles.radius))
+                (state.status, state.position[..., 2], state.velocity[..., 2], particles.radius)
+            )
             subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
             size = subset.index.shape[1]
-            key, program = programs.chunk(model, size, capacities.contact_room(size), capacities.list_sizes(size),
-                                          mesh, observe, transform)
+            key, program = programs.chunk(
+                model, size, capacities.contact_room(size), capacities.list_sizes(size), mesh, observe, transform
+            )
             if not programs.ran(model, key):
                 bar.compiling(size)
             extra = (keep, d_state) if tangent else ()
@@ -310,8 +332,13 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
                 d_host = jax.device_get(d_state) if tangent else None
                 for s in faulty:
                     kept = _take(host_old, int(s))
-                    finish(int(s), kept, _take(host_nbrs, int(s)), _take(d_host, int(s)) if tangent else None,
-                           fault_message(_take(host_new, int(s)), kept, model.dt, model.max_speed))
+                    finish(
+                        int(s),
+                        kept,
+                        _take(host_nbrs, int(s)),
+                        _take(d_host, int(s)) if tangent else None,
+                        fault_message(_take(host_new, int(s)), kept, model.dt, model.max_speed),
+                    )
                 refill(faulty)
                 continue
             samples = jax.device_get(samples)
@@ -329,9 +356,13 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
                 records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
                 chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
                 if snapshot is not None:
-                    snapshots[c] += snapshot_frames({k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
-                                                    record_steps[keep_rows, s], model.snapshot_every,
-                                                    _take(host_particles, s), model.dt)
+                    snapshots[c] += snapshot_frames(
+                        {k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
+                        record_steps[keep_rows, s],
+                        model.snapshot_every,
+                        _take(host_particles, s),
+                        model.dt,
+                    )
                 if tangent:
                     for k, v in edge.items():
                         boundary[c].setdefault(k, []).append(v[s])
@@ -344,8 +375,10 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
                     finish(s, _take(host, s), _take(host_nbrs, s), _take(d_host, s) if tangent else None)
                 refill(ended)
             done = sum(f is not None for f in finals)
-            bar.advance(steps * int(active.sum()),
-                        f"cases done {done}/{n}" if n > 1 else f"t={int(np.max(record_steps[-1])) * model.dt:.3f}s")
+            bar.advance(
+                steps * int(active.sum()),
+                f"cases done {done}/{n}" if n > 1 else f"t={int(np.max(record_steps[-1])) * model.dt:.3f}s",
+            )
     finally:
         bar.close()
 
@@ -353,14 +386,24 @@ def run(model: Model, cases, *, n_slots=1, devices=None, transform="plain", obse
     for c in range(n):
         final, final_nbrs, d_final, fault, wall = finals[c]
         series = {k: np.concatenate([r[k] for r in records[c]]) for k in records[c][0]} if records[c] else {}
-        out.append(CaseRun(
-            state=final, particles=host_particles_of(model, cases[c]), series=series,
-            snapshots=snapshots[c], fault=fault, chunks=chunks[c], wall_time_s=wall, nbrs=final_nbrs, d_state=d_final,
-            boundary={k: np.asarray(v) for k, v in boundary[c].items()}, **counts[c]))
+        out.append(
+            CaseRun(
+                state=final,
+                particles=host_particles_of(model, cases[c]),
+                series=series,
+                snapshots=snapshots[c],
+                fault=fault,
+                chunks=chunks[c],
+                wall_time_s=wall,
+                nbrs=final_nbrs,
+                d_state=d_final,
+                boundary={k: np.asarray(v) for k, v in boundary[c].items()},
+                **counts[c],
+            )
+        )
     return out, capacities
 
 
 def host_particles_of(model: Model, case: Case):
     """The Particles of a case, on the host."""
     return jax.device_get(make_particles(model, case.inflow))
-

@@ -26,8 +26,11 @@ __all__ = ["simulate", "collect", "case_config", "SimulationFault"]
 
 def case_config(config, angle, seed):
     """`config` with chute.angle_deg and insertion.seed of one case."""
-    return dataclasses.replace(config, chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
-                               insertion=dataclasses.replace(config.insertion, seed=int(seed)))
+    return dataclasses.replace(
+        config,
+        chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
+        insertion=dataclasses.replace(config.insertion, seed=int(seed)),
+    )
 
 
 def simulate(config, angle_deg=None, seed=None, progress=False, capacities: Capacities | None = None) -> Results:
@@ -58,29 +61,55 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     phi_bar = float(volume[inserted & (species == large)].sum() / max(volume[inserted].sum(), 1e-300))
     exit_time = np.asarray(state.exit_time, np.float64)[exited]
     exit_velocity = np.asarray(state.exit_velocity, np.float64)[exited]
-    summary = observables.summarize_exits(exit_time, diameters[species[exited]], species[exited] == large,
-                                          phi_bar, config.analysis.bin_width, exit_velocity=exit_velocity)
+    summary = observables.summarize_exits(
+        exit_time,
+        diameters[species[exited]],
+        species[exited] == large,
+        phi_bar,
+        config.analysis.bin_width,
+        exit_velocity=exit_velocity,
+    )
     bins = summary.pop("bins")
     n_steps = int(state.step)
     completed = run.fault is None and not np.any(status <= FLOWING)
-    message = run.fault or ("completed: every particle has left the chute" if completed
-                            else f"stopped at t_end = {config.run.t_end} s with particles still in the chute")
+    message = run.fault or (
+        "completed: every particle has left the chute"
+        if completed
+        else f"stopped at t_end = {config.run.t_end} s with particles still in the chute"
+    )
     capacity = capacities.list_sizes(capacities.n) if capacities else (0, 0)
     return Results(
-        angle_deg=config.chute.angle_deg, seed=config.insertion.seed, config_toml=config_to_toml(config),
-        n_inserted=int(inserted.sum()), n_exited=len(exited), n_lost=int((status == LOST).sum()),
+        angle_deg=config.chute.angle_deg,
+        seed=config.insertion.seed,
+        config_toml=config_to_toml(config),
+        n_inserted=int(inserted.sum()),
+        n_exited=len(exited),
+        n_lost=int((status == LOST).sum()),
         **{k: float(v) for k, v in summary.items()},
-        exit_time=exit_time, exit_species=species[exited].astype(np.int32), exit_velocity=exit_velocity,
+        exit_time=exit_time,
+        exit_species=species[exited].astype(np.int32),
+        exit_velocity=exit_velocity,
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
         exit_diameter=diameters[species[exited]],
-        series=run.series, bins=bins, snapshots=snapshot_tree(run.snapshots),
-        extra_attrs={"message": message, "completed": completed, "fault": run.fault is not None,
-                     "n_steps": n_steps, "simulated_time_s": n_steps * config.run.dt,
-                     "wall_time_s": run.wall_time_s, "n_rebuilds": int(state.n_rebuilds),
-                     "n_overflows": run.n_overflows, "neighbor_capacity": capacity[0],
-                     "cell_capacity": capacity[1],
-                     "contact_capacity": capacities.contact_room(capacities.n) if capacities else 0,
-                     "phi_bar": phi_bar, "precision": config.run.precision})
+        series=run.series,
+        bins=bins,
+        snapshots=snapshot_tree(run.snapshots),
+        extra_attrs={
+            "message": message,
+            "completed": completed,
+            "fault": run.fault is not None,
+            "n_steps": n_steps,
+            "simulated_time_s": n_steps * config.run.dt,
+            "wall_time_s": run.wall_time_s,
+            "n_rebuilds": int(state.n_rebuilds),
+            "n_overflows": run.n_overflows,
+            "neighbor_capacity": capacity[0],
+            "cell_capacity": capacity[1],
+            "contact_capacity": capacities.contact_room(capacities.n) if capacities else 0,
+            "phi_bar": phi_bar,
+            "precision": config.run.precision,
+        },
+    )
 
 
 def snapshot_tree(frames):

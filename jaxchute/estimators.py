@@ -23,6 +23,7 @@ chaotic flow makes hard (docs/design.md).
 Both report the value and derivative of the config's objective ([optimise] objective) and of the
 mean exit speed (for the optimiser's speed cap), with the standard error over seeds (pairs).
 """
+
 from __future__ import annotations
 
 import math
@@ -62,12 +63,14 @@ def exits_of_results(results, config) -> obj.Exits:
     """objective.Exits of a finished run's Results (float64): its exited particles only."""
     diameters = np.array([s.diameter for s in config.species])
     species = np.asarray(results.exit_species)
-    return obj.Exits(time=jnp.asarray(results.exit_time, jnp.float64),
-                     velocity=jnp.asarray(results.exit_velocity, jnp.float64),
-                     exited=jnp.ones(len(species), bool),
-                     volume=jnp.asarray(np.pi / 6 * diameters[species] ** 3, jnp.float64),
-                     large=jnp.asarray(species == large_species_index(config)),
-                     phi_bar=jnp.asarray(results.extra_attrs["phi_bar"], jnp.float64))
+    return obj.Exits(
+        time=jnp.asarray(results.exit_time, jnp.float64),
+        velocity=jnp.asarray(results.exit_velocity, jnp.float64),
+        exited=jnp.ones(len(species), bool),
+        volume=jnp.asarray(np.pi / 6 * diameters[species] ** 3, jnp.float64),
+        large=jnp.asarray(species == large_species_index(config)),
+        phi_bar=jnp.asarray(results.extra_attrs["phi_bar"], jnp.float64),
+    )
 
 
 def scalar_fns(config, exit_time):
@@ -75,8 +78,10 @@ def scalar_fns(config, exit_time):
     host-side exit times) and the mean exit speed."""
     a = config.analysis
     n_bins = obj.bins_needed(exit_time, a.bin_width) + 2 if len(exit_time) else 1
-    return {"objective": obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins),
-            "mean_exit_speed": obj.mean_exit_speed}
+    return {
+        "objective": obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins),
+        "mean_exit_speed": obj.mean_exit_speed,
+    }
 
 
 def scalars_of(results, config) -> dict:
@@ -90,6 +95,7 @@ def scalars_of(results, config) -> dict:
 # ------------------------------------------------------------------------------------------
 # Smoothed: antithetic Gaussian perturbations of the angle, one vmapped sweep.
 # ------------------------------------------------------------------------------------------
+
 
 def secant_slope(differences, offsets):
     """(slope, standard error) of antithetic pairs, `differences` f(theta + h_j) - f(theta - h_j)
@@ -128,18 +134,19 @@ def smoothed_many(config, angles, seeds, sigma, n_pairs, rng, progress=False, ba
     values = [scalars_of(r, config) for r in results]
     out, per_angle = [], len(seeds) * n_pairs * 2
     for i, a in enumerate(angles):
-        block = values[i * per_angle:(i + 1) * per_angle]
+        block = values[i * per_angle : (i + 1) * per_angle]
         plus, minus = block[0::2], block[1::2]
         value, gradient, error = {}, {}, {}
-        offsets = np.array([cases[i * per_angle + 2 * m][0] - cases[i * per_angle + 2 * m + 1][0]
-                            for m in range(len(plus))]) / 2          # sigma eps of each pair (deg)
+        offsets = (
+            np.array([cases[i * per_angle + 2 * m][0] - cases[i * per_angle + 2 * m + 1][0] for m in range(len(plus))])
+            / 2
+        )  # sigma eps of each pair (deg)
         for name in SCALARS:
             fp = np.array([v[name] for v in plus])
             fm = np.array([v[name] for v in minus])
             value[name] = float(np.nanmean(np.concatenate([fp, fm])))
             gradient[name], error[name] = secant_slope(fp - fm, offsets)
-        out.append(Estimate(float(a), value, gradient, error, per_angle,
-                            results[i * per_angle:(i + 1) * per_angle]))
+        out.append(Estimate(float(a), value, gradient, error, per_angle, results[i * per_angle : (i + 1) * per_angle]))
     return out
 
 
@@ -147,14 +154,22 @@ def smoothed(config, angle, seeds, sigma=None, n_pairs=None, rng=None, progress=
     """The smoothed estimator at one angle (deg): `n_pairs` antithetic pairs theta +- sigma eps
     per seed (defaults: [optimise] perturbation_deg, n_perturbations)."""
     o = config.optimise
-    return smoothed_many(config, [angle], seeds, o.perturbation_deg if sigma is None else sigma,
-                         o.n_perturbations if n_pairs is None else n_pairs,
-                         rng if rng is not None else np.random.default_rng(0), progress, batch_size)[0]
+    return smoothed_many(
+        config,
+        [angle],
+        seeds,
+        o.perturbation_deg if sigma is None else sigma,
+        o.n_perturbations if n_pairs is None else n_pairs,
+        rng if rng is not None else np.random.default_rng(0),
+        progress,
+        batch_size,
+    )[0]
 
 
 # ------------------------------------------------------------------------------------------
 # Pathwise: forward mode through the whole run, tangents optionally damped.
 # ------------------------------------------------------------------------------------------
+
 
 class TangentRun(NamedTuple):
     """A run with its angle derivative (per deg): `results` (Results), the derivative of each
@@ -181,9 +196,15 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
     n_slots = len(cases) if batch_size is None else min(batch_size, len(cases))
     runs, capacities = driver.run(
         model,
-        [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}", float(np.exp(-r * model.dt)))
-         for (a, s), r in zip(cases, rates)],
-        n_slots=n_slots, transform="tangent", progress=progress, label=f"forward mode, {len(cases)} cases")
+        [
+            driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}", float(np.exp(-r * model.dt)))
+            for (a, s), r in zip(cases, rates)
+        ],
+        n_slots=n_slots,
+        transform="tangent",
+        progress=progress,
+        label=f"forward mode, {len(cases)} cases",
+    )
     out = []
     for (a, s), run in zip(cases, runs):
         if run.fault:
@@ -192,8 +213,14 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
         results = collect(sw.case_config(config, a, s), run, capacities)
         exited = np.flatnonzero(np.asarray(final.status) == EXITED)
         exited = exited[np.argsort(np.asarray(final.exit_time)[exited], kind="stable")]  # as collect orders them
-        out.append(TangentRun(results, np.asarray(run.d_state.exit_time, np.float64)[exited],
-                              np.asarray(run.d_state.exit_velocity, np.float64)[exited], run.boundary))
+        out.append(
+            TangentRun(
+                results,
+                np.asarray(run.d_state.exit_time, np.float64)[exited],
+                np.asarray(run.d_state.exit_velocity, np.float64)[exited],
+                run.boundary,
+            )
+        )
     return out
 
 
@@ -206,8 +233,11 @@ def derivatives_of(tangent: TangentRun, config) -> tuple[dict, dict]:
     exits = exits_of_results(r, config)
     value, derivative = {}, {}
     for name, f in scalar_fns(config, r.exit_time).items():
-        v, d = jax.jvp(lambda t, u: f(exits._replace(time=t, velocity=u)), (exits.time, exits.velocity),
-                       (jnp.asarray(tangent.d_exit_time), jnp.asarray(tangent.d_exit_velocity)))
+        v, d = jax.jvp(
+            lambda t, u: f(exits._replace(time=t, velocity=u)),
+            (exits.time, exits.velocity),
+            (jnp.asarray(tangent.d_exit_time), jnp.asarray(tangent.d_exit_velocity)),
+        )
         value[name], derivative[name] = float(v), float(d)
     return value, derivative
 
@@ -219,7 +249,7 @@ def pathwise_many(config, angles, seeds, damping=None, progress=False):
     runs = tangent_run(config, cases, damping, progress=progress)
     out = []
     for i, a in enumerate(angles):
-        block = runs[i * len(seeds):(i + 1) * len(seeds)]
+        block = runs[i * len(seeds) : (i + 1) * len(seeds)]
         pairs = [derivatives_of(t, config) for t in block]
         value, gradient, error = {}, {}, {}
         for name in SCALARS:

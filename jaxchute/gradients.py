@@ -27,6 +27,7 @@ A granular flow is chaotic (docs/design.md): these derivatives are exact for the
 path and agree with finite differences over some thousand steps; over a whole run they
 explode, which is the estimators' problem (estimators.py), not this module's.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -97,12 +98,17 @@ def inputs_of(model: Model, params: Params) -> CaseInputs:
     params = Params(*(jnp.asarray(p, model.dtype) for p in params))
 
     def material(table, restitution, friction):
-        return table._replace(beta=jnp.full_like(table.beta, contact.damping_beta(restitution)),
-                              friction=jnp.full_like(table.friction, friction))
+        return table._replace(
+            beta=jnp.full_like(table.beta, contact.damping_beta(restitution)),
+            friction=jnp.full_like(table.friction, friction),
+        )
 
-    return CaseInputs(params.angle_deg, chute.gravity(params.angle_deg),
-                      material(model.pair_material, params.restitution, params.friction),
-                      material(model.wall_material, params.wall_restitution, params.wall_friction))
+    return CaseInputs(
+        params.angle_deg,
+        chute.gravity(params.angle_deg),
+        material(model.pair_material, params.restitution, params.friction),
+        material(model.wall_material, params.wall_restitution, params.wall_friction),
+    )
 
 
 def rollout(model: Model, particles: Particles, n_steps: int, contact_capacity: int, checkpoint_every=0):
@@ -144,8 +150,10 @@ def check_room(room_report: Room, room=ROOM, dt=None):
     report = jax.device_get(room_report)
     for name, flag in (("neighbour list", report.neighbor_overflow), ("contact list", report.contact_overflow)):
         if bool(jnp.any(flag)):
-            raise OutOfRoom(f"the {name} of the differentiable rollout overflowed: rerun with room larger than "
-                            f"{room} (gradients.ROOM, the factor over the start's list sizes)")
+            raise OutOfRoom(
+                f"the {name} of the differentiable rollout overflowed: rerun with room larger than "
+                f"{room} (gradients.ROOM, the factor over the start's list sizes)"
+            )
     fault = int(jnp.max(report.fault_step))
     if fault >= 0:
         when = f" (t = {fault * dt:.6f} s)" if dt else ""
@@ -174,8 +182,7 @@ def scalar_of_run(model: Model, begin: Start, n_steps: int, scalar, room=ROOM, c
 
     def f(params, state, nbrs):
         final, final_nbrs = run(params, state, nbrs)
-        return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, final.contact_overflow,
-                                              final.fault_step)
+        return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, final.contact_overflow, final.fault_step)
 
     f.room, f.n_steps, f.dt = room, n_steps, model.dt
     return f
@@ -186,6 +193,7 @@ def _checked(fn, f):
         out, report = fn(*args)
         check_room(report, f.room, f.dt)
         return out
+
     return call
 
 
@@ -197,6 +205,7 @@ def value(f):
 def forward(f):
     """(params, state, nbrs, tangent=d/d angle) -> (value, directional derivative): jax.jvp,
     compiled once for every tangent; memory that of about two plain rollouts."""
+
     @jax.jit
     def jvp(params, tangent, state, nbrs):
         out, derivative, report = jax.jvp(lambda p: f(p, state, nbrs), (params,), (tangent,), has_aux=True)
@@ -204,13 +213,15 @@ def forward(f):
 
     call = _checked(jvp, f)
     return lambda params, state, nbrs, tangent=None: call(
-        params, angle_tangent(params) if tangent is None else tangent, state, nbrs)
+        params, angle_tangent(params) if tangent is None else tangent, state, nbrs
+    )
 
 
 def reverse(f):
     """(params, state, nbrs) -> (value, Params of derivatives): reverse mode (jax.vjp); a value of
     shape (m,) (a few scalars at once) gives derivatives of shape (m,). Build f with
     checkpoint_every > 0 (about sqrt(n_steps)) to keep the memory ~ sqrt of the steps."""
+
     @jax.jit
     def grad(params, state, nbrs):
         out, pullback, report = jax.vjp(lambda p: f(p, state, nbrs), params, has_aux=True)

@@ -28,6 +28,7 @@ contacts (the pairs with a contact state) are kept, in the list of every particl
 (`gather`, `scatter`). One build per chunk of ~2000 steps, against a rebuild every ~60 steps
 in a flow.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -36,15 +37,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute._jaxmd import partition
-
 from jaxchute import neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, map_pairs, open_contacts, waiting_position
 
-SLACK = 0.002                                 # m; flowing particles rarely go back 2 mm in a chunk
-FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 3 / 4, 1)   # compiled sizes, as fractions of all particles
-ALIGN = 32                                    # sizes are multiples of this (or all particles)
-STALE = 1e3                                   # m: spacing of the far references of `stale` rows
+SLACK = 0.002  # m; flowing particles rarely go back 2 mm in a chunk
+FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 3 / 4, 1)  # compiled sizes, as fractions of all particles
+ALIGN = 32  # sizes are multiples of this (or all particles)
+STALE = 1e3  # m: spacing of the far references of `stale` rows
 
 
 class Subset(NamedTuple):
@@ -97,8 +97,12 @@ def choose(status, z, velocity_z, radius, horizon, play, size):
     held[index] = True
     out = waiting & ~play
     limit = float(np.max(z_end[out] + radius[out], initial=-np.inf))
-    return Subset(index.astype(np.int32), play[index], limit,
-                  np.bincount(status[~held], minlength=4)[[WAITING, FLOWING, EXITED, LOST]])
+    return Subset(
+        index.astype(np.int32),
+        play[index],
+        limit,
+        np.bincount(status[~held], minlength=4)[[WAITING, FLOWING, EXITED, LOST]],
+    )
 
 
 def subsets(status, z, velocity_z, radius, horizon, face_z, everyone=False, active=None):
@@ -107,8 +111,7 @@ def subsets(status, z, velocity_z, radius, horizon, face_z, everyone=False, acti
     `active` (C,) bool: the cases whose results count (default all; the others have nothing
     in play). Returns a Subset of (C, ...) arrays."""
     active = np.ones(len(status), bool) if active is None else active
-    plays = [in_play(*case, horizon, face_z, everyone) & on
-             for *case, on in zip(status, z, velocity_z, radius, active)]
+    plays = [in_play(*case, horizon, face_z, everyone) & on for *case, on in zip(status, z, velocity_z, radius, active)]
     size = size_for(max(int(p.sum()) for p in plays), status.shape[1])
     chosen = [choose(*case, horizon, play, size) for *case, play in zip(status, z, velocity_z, radius, plays)]
     return Subset(*(np.stack(field) for field in zip(*chosen)))

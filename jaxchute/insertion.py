@@ -6,6 +6,7 @@ they cross the face (the plane z = chute.insertion_z), which is their release ti
 whole stream is one column behind the face, of depth v_z * (total mass / mass rate), so that the
 mean mass rate is exactly `insertion.mass_rate`; the species counts honour the mass fractions.
 """
+
 from __future__ import annotations
 
 import csv
@@ -69,8 +70,9 @@ def make_inflow(config, seed=None):
     velocity = np.asarray(ins.velocity, dtype=float)
     position = offsets[order] + release_time[order, None] * velocity  # where each crosses the face
     position[:, 2] = config.chute.insertion_z
-    return Inflow(species[order], diameter[order], release_time[order], position,
-                  np.broadcast_to(velocity, position.shape).copy())
+    return Inflow(
+        species[order], diameter[order], release_time[order], position, np.broadcast_to(velocity, position.shape).copy()
+    )
 
 
 def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
@@ -100,7 +102,8 @@ def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
             raise ConfigError(
                 "insertion.face_x/face_y: could not place particle "
                 f"{i} of {n} without overlap after {MAX_TRIES_PER_PARTICLE} tries; enlarge the face "
-                "or lower insertion.mass_rate")
+                "or lower insertion.mass_rate"
+            )
     return centres
 
 
@@ -128,8 +131,12 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
     header = [h.strip() for h in header or ()]
     missing = [c for c in REPLAY_COLUMNS if c not in header]
     if missing:
-        raise _replay_error(path, "row 1 (header)", f"no column {', '.join(missing)}",
-                            f"a header with the columns {', '.join(REPLAY_COLUMNS)}")
+        raise _replay_error(
+            path,
+            "row 1 (header)",
+            f"no column {', '.join(missing)}",
+            f"a header with the columns {', '.join(REPLAY_COLUMNS)}",
+        )
     rows = [(k, r) for k, r in enumerate(body, start=2) if any(c.strip() for c in r)]
     if not rows:
         raise _replay_error(path, "after the header", "no particle", "one row per particle")
@@ -137,17 +144,18 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
     data = {c: np.empty(len(rows)) for c in REPLAY_COLUMNS}
     for n, (k, row) in enumerate(rows):
         if len(row) < len(header):
-            raise _replay_error(path, f"row {k}", f"{len(row)} cells, the header has {len(header)}",
-                                "a cell in every column")
+            raise _replay_error(
+                path, f"row {k}", f"{len(row)} cells, the header has {len(header)}", "a cell in every column"
+            )
         for c, j in columns.items():
             try:
                 value = float(row[j])
             except ValueError:
-                raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not a number",
-                                    "finite numbers") from None
+                raise _replay_error(
+                    path, f"row {k}, column {c}", f"{row[j]!r} is not a number", "finite numbers"
+                ) from None
             if not np.isfinite(value):
-                raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not finite",
-                                    "finite numbers")
+                raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not finite", "finite numbers")
             data[c][n] = value
     rownum = [k for k, _ in rows]
     ins, diameters = config.insertion, np.array([s.diameter for s in config.species])
@@ -155,16 +163,25 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
     def refuse_where(bad, column, problem, allowed):
         if np.any(bad):
             n = int(np.flatnonzero(bad)[0])
-            raise _replay_error(path, f"row {rownum[n]}, column {column}",
-                                f"{float(data[column][n])!r} {problem}", allowed)
+            raise _replay_error(
+                path, f"row {rownum[n]}, column {column}", f"{float(data[column][n])!r} {problem}", allowed
+            )
 
     refuse_where(data["t_release_s"] < 0, "t_release_s", "is negative", "release times >= 0 s")
     nearest = np.min(np.abs(data["diameter_m"][:, None] - diameters[None, :]), axis=1)
-    refuse_where(nearest > 1e-3 * np.abs(data["diameter_m"]), "diameter_m", "m matches no species",
-                 "the species' diameters " + ", ".join(f"{float(d):g}" for d in diameters) + " m")
+    refuse_where(
+        nearest > 1e-3 * np.abs(data["diameter_m"]),
+        "diameter_m",
+        "m matches no species",
+        "the species' diameters " + ", ".join(f"{float(d):g}" for d in diameters) + " m",
+    )
     for column, (lo, hi), key in (("x_m", ins.face_x, "face_x"), ("y_m", ins.face_y, "face_y")):
-        refuse_where((data[column] < lo) | (data[column] > hi), column, "m lies off the insertion face",
-                     f"insertion.{key} = [{lo:g}, {hi:g}] m")
+        refuse_where(
+            (data[column] < lo) | (data[column] > hi),
+            column,
+            "m lies off the insertion face",
+            f"insertion.{key} = [{lo:g}, {hi:g}] m",
+        )
     return data
 
 

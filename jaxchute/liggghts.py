@@ -12,6 +12,7 @@ Species k (0-based) is atom type k+1; the walls have their own type, n_species+1
 particle-wall restitution and friction (LIGGGHTS takes them from the per-type-pair tables at
 (particle type, wall type)) and the wall's Young's modulus and Poisson ratio are [wall]'s.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,25 +22,37 @@ import numpy as np
 
 from jaxchute.config import Config, ConfigError, config_to_toml, load_config, replace
 
-__all__ = ["write_deck", "read_exits", "read_thermo", "read_inflow", "write_replay", "liggghts_seeds",
-           "pipe_segments", "resting_overlap", "DECK", "CASE", "MESHES"]
+__all__ = [
+    "write_deck",
+    "read_exits",
+    "read_thermo",
+    "read_inflow",
+    "write_replay",
+    "liggghts_seeds",
+    "pipe_segments",
+    "resting_overlap",
+    "DECK",
+    "CASE",
+    "MESHES",
+]
 
 DECK = "in.chute"
-CASE = "jaxchute.toml"          # the resolved config of the deck (with its angle and seed)
+CASE = "jaxchute.toml"  # the resolved config of the deck (with its angle and seed)
 MESHES = ("chute_pipe.stl", "chute_end.stl", "inface.stl", "exitface.stl")
-GRAVITY = 9.81                  # m/s^2, as jaxchute.chute.GRAVITY
-EXTRUDE_LENGTH = 0.01           # m, depth of each insert/stream packet behind the face (the reference's)
-CHUNK_STEPS = 5000              # steps per `run` between the deck's stop checks (the reference's)
-EXIT_WINDOW = 0.03              # m, the exit dump records particles within this distance of z = L
-EXIT_DUMP_EVERY = 100           # steps between exit-window records (fewer if the window needs it)
-DOMAIN_MARGIN = 0.015           # m, around the pipe in x and y, and behind the insertion volume
-DOMAIN_TOP = 0.03               # m above the insertion face (and above jaxchute's grid top)
-WALL_MESHES = ("chute_pipe", "chute_end")   # the STL of each of chute.walls(), in order
+GRAVITY = 9.81  # m/s^2, as jaxchute.chute.GRAVITY
+EXTRUDE_LENGTH = 0.01  # m, depth of each insert/stream packet behind the face (the reference's)
+CHUNK_STEPS = 5000  # steps per `run` between the deck's stop checks (the reference's)
+EXIT_WINDOW = 0.03  # m, the exit dump records particles within this distance of z = L
+EXIT_DUMP_EVERY = 100  # steps between exit-window records (fewer if the window needs it)
+DOMAIN_MARGIN = 0.015  # m, around the pipe in x and y, and behind the insertion volume
+DOMAIN_TOP = 0.03  # m above the insertion face (and above jaxchute's grid top)
+WALL_MESHES = ("chute_pipe", "chute_end")  # the STL of each of chute.walls(), in order
 
 
 # --------------------------------------------------------------------------------------------
 # Seeds and mesh resolution.
 # --------------------------------------------------------------------------------------------
+
 
 def _is_prime(n: int) -> bool:
     if n < 2 or n % 2 == 0:
@@ -92,6 +105,7 @@ def pipe_segments(config: Config) -> int:
 # STL meshes (frame of physics.md: x cross-stream, y up from the floor, z downstream).
 # --------------------------------------------------------------------------------------------
 
+
 def _write_stl(path: Path, name: str, triangles: np.ndarray) -> int:
     """An ASCII STL of triangles (n, 3, 3) (m); normals from the winding. Returns n."""
     normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
@@ -116,6 +130,7 @@ def _rectangle(z: float, xr, yr) -> np.ndarray:
 # The deck.
 # --------------------------------------------------------------------------------------------
 
+
 def _g(x: float) -> str:
     return repr(float(x))
 
@@ -125,19 +140,25 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
     ins, rc = cfg.insertion, cfg.chute.radius
     r_max = max(s.diameter for s in cfg.species) / 2
     if ins.replay:
-        raise ConfigError(f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
-                          f"insert/stream; allowed: \"\" for export-liggghts")
+        raise ConfigError(
+            f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
+            f'insert/stream; allowed: "" for export-liggghts'
+        )
     # insert/stream places centres anywhere on the face (jaxchute keeps spheres inside the pipe)
     x_far = max(abs(ins.face_x[0]), abs(ins.face_x[1]))
     if ins.face_y[0] < 0 and math.hypot(x_far, ins.face_y[0]) + r_max > rc:
-        raise ConfigError(f"insertion.face_x = {list(ins.face_x)}, insertion.face_y = {list(ins.face_y)}: "
-                          f"a sphere of radius {r_max} m centred at a lower corner reaches into the "
-                          f"half-pipe wall (radius {rc} m), where LIGGGHTS's insert/stream would put it; "
-                          f"allowed: hypot(corner) + largest radius <= chute.radius")
+        raise ConfigError(
+            f"insertion.face_x = {list(ins.face_x)}, insertion.face_y = {list(ins.face_y)}: "
+            f"a sphere of radius {r_max} m centred at a lower corner reaches into the "
+            f"half-pipe wall (radius {rc} m), where LIGGGHTS's insert/stream would put it; "
+            f"allowed: hypot(corner) + largest radius <= chute.radius"
+        )
     if cfg.chute.insertion_z - extrude - 2 * r_max < 0:
-        raise ConfigError(f"chute.insertion_z = {cfg.chute.insertion_z} m: LIGGGHTS's insertion volume "
-                          f"({extrude} m deep behind the face) reaches the end wall; allowed: "
-                          f"insertion_z >= {extrude + 2 * r_max:.4g} m")
+        raise ConfigError(
+            f"chute.insertion_z = {cfg.chute.insertion_z} m: LIGGGHTS's insertion volume "
+            f"({extrude} m deep behind the face) reaches the end wall; allowed: "
+            f"insertion_z >= {extrude + 2 * r_max:.4g} m"
+        )
 
 
 def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
@@ -178,14 +199,19 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     facets = {
         # the chute's walls, each meshed by its own `triangles` (walls.py)
-        **{f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
-           for name, wall in zip(WALL_MESHES, chute.walls(rc, length))},
+        **{
+            f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
+            for name, wall in zip(WALL_MESHES, chute.walls(rc, length))
+        },
         "inface.stl": _write_stl(out / "inface.stl", "inface", _rectangle(ch.insertion_z, ins.face_x, ins.face_y)),
         # the chute's cross-section: the half-disc below the rim and the open rectangle above it
         # up to 1 mm under the box's top (a particle knocked over the rim, |x| > Rc, is lost in
         # jaxchute, not exited, also if it slides down the outside of the pipe here)
-        "exitface.stl": _write_stl(out / "exitface.stl", "exitface", np.concatenate(
-            [half_disc(rc, length, n_seg), _rectangle(length, (-rc, rc), (0.0, top - 0.001))])),
+        "exitface.stl": _write_stl(
+            out / "exitface.stl",
+            "exitface",
+            np.concatenate([half_disc(rc, length, n_seg), _rectangle(length, (-rc, rc), (0.0, top - 0.001))]),
+        ),
     }
     (out / CASE).write_text(config_to_toml(cfg), encoding="utf-8")
 
@@ -198,25 +224,41 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
         rows = [[wall if wall_type in (i, j) else particle for j in types] for i in types]
         return " &\n    ".join(" ".join(_g(v) for v in row) for row in rows)
 
-    species_doc = "\n".join(f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction "
-                            f"{s.mass_fraction}" for k, s in enumerate(cfg.species))
+    species_doc = "\n".join(
+        f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction {s.mass_fraction}"
+        for k, s in enumerate(cfg.species)
+    )
     templates = "\n".join(
         f"fix pts{k + 1} all particletemplate/sphere {seed_templates[k]} atom_type {k + 1} "
         f"density constant {_g(m.density)} radius constant {_g(s.diameter / 2)}"
-        for k, s in enumerate(cfg.species))
+        for k, s in enumerate(cfg.species)
+    )
     distribution = " ".join(f"pts{k + 1} {_g(s.mass_fraction)}" for k, s in enumerate(cfg.species))
     fields = ["v_one", "v_flow", "v_fvx", "v_fvy", "v_fvz"]
     species_vars = []
-    thermo_cols = ["step", "atoms", "v_time", "v_nins", "v_nexit", "v_mexit", "v_nchute", "v_nflow",
-                   "v_vx", "v_vy", "v_vz"]
+    thermo_cols = [
+        "step",
+        "atoms",
+        "v_time",
+        "v_nins",
+        "v_nexit",
+        "v_mexit",
+        "v_nchute",
+        "v_nflow",
+        "v_vx",
+        "v_vy",
+        "v_vz",
+    ]
     for k in range(1, n_species + 1):
         c = len(fields)  # c_red[c+1] is this species' count
         fields += [f"v_f{k}", f"v_fvx{k}", f"v_fvy{k}", f"v_fvz{k}"]
         species_vars += [f"variable f{k} atom v_flow*(type=={k})"]
         species_vars += [f"variable fv{a}{k} atom v{a}*v_f{k}" for a in "xyz"]
         species_vars += [f"variable n{k} equal c_red[{c + 1}]"]
-        species_vars += [f"variable v{a}{k} equal c_red[{c + 2 + i}]/(c_red[{c + 1}]+(c_red[{c + 1}]==0))"
-                         for i, a in enumerate("xyz")]
+        species_vars += [
+            f"variable v{a}{k} equal c_red[{c + 2 + i}]/(c_red[{c + 1}]+(c_red[{c + 1}]==0))"
+            for i, a in enumerate("xyz")
+        ]
         thermo_cols += [f"v_n{k}", f"v_vx{k}", f"v_vy{k}", f"v_vz{k}"]
     species_vars = "\n".join(species_vars)
     insert_steps = f"floor((step-1)/{insert_every})*{insert_every}+{insert_every + 1}"
@@ -357,6 +399,7 @@ print "FINISHED t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
 # Readers.
 # --------------------------------------------------------------------------------------------
 
+
 def _read_dump(path: Path) -> dict[str, np.ndarray]:
     """A LAMMPS text dump as one array per column (all frames stacked) plus `step`."""
     columns, rows, steps = None, [], []
@@ -388,8 +431,9 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
     length, dt = cfg.chute.length, cfg.run.dt
     # exit_raw.txt: id, step time, diameter, x, y, z, vx, vy, vz, each to 4 digits
     lines = (out / "exit_raw.txt").read_text().splitlines()
-    raw = np.array([line.split() for line in lines if line.strip() and not line.startswith("#")],
-                   dtype=float).reshape(-1, 9)
+    raw = np.array([line.split() for line in lines if line.strip() and not line.startswith("#")], dtype=float).reshape(
+        -1, 9
+    )
     ids = raw[:, 0].astype(np.int64)
     time, velocity = raw[:, 1].copy(), raw[:, 6:9].copy()
     diameters = np.array([s.diameter for s in cfg.species])
@@ -410,8 +454,13 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
             velocity[j] = v[i] + frac * (v[i + 1] - v[i])
             species[j] = int(w["type"][i]) - 1
     order = np.argsort(time, kind="stable")
-    return {"time": time[order], "id": ids[order], "species": species[order],
-            "diameter": diameters[species][order], "velocity": velocity[order]}
+    return {
+        "time": time[order],
+        "id": ids[order],
+        "species": species[order],
+        "diameter": diameters[species][order],
+        "velocity": velocity[order],
+    }
 
 
 def read_thermo(log) -> dict[str, np.ndarray]:
@@ -447,9 +496,12 @@ def read_thermo(log) -> dict[str, np.ndarray]:
 
     species = range(1, n_species + 1)
     return {
-        "time": col["time"], "step": col["Step"].astype(np.int64),
-        "n_inserted": col["nins"].astype(np.int64), "n_exited": col["nexit"].astype(np.int64),
-        "n_in_chute": col["nflow"].astype(np.int64), "velocity_mean": mean(col["nflow"]),
+        "time": col["time"],
+        "step": col["Step"].astype(np.int64),
+        "n_inserted": col["nins"].astype(np.int64),
+        "n_exited": col["nexit"].astype(np.int64),
+        "n_in_chute": col["nflow"].astype(np.int64),
+        "velocity_mean": mean(col["nflow"]),
         "n_by_species": np.stack([col[f"n{k}"] for k in species], axis=1).astype(np.int64),
         "velocity_mean_by_species": np.stack([mean(col[f"n{k}"], str(k)) for k in species], axis=1),
     }
@@ -474,10 +526,15 @@ def read_inflow(out_dir) -> dict[str, np.ndarray]:
     v_normal = np.array([0.0, 0.0, cfg.insertion.velocity[2]])
     release_position = position + ((release_step - insert_step) * dt)[:, None] * v_normal
     order = np.argsort(release_step, kind="stable")
-    return {"id": ids[order], "species": (rec["type"][order] - 1).astype(np.int64),
-            "diameter": 2 * rec["radius"][order], "insert_time": insert_step[order] * dt,
-            "position": position[order], "release_time": release_step[order] * dt,
-            "release_position": release_position[order]}
+    return {
+        "id": ids[order],
+        "species": (rec["type"][order] - 1).astype(np.int64),
+        "diameter": 2 * rec["radius"][order],
+        "insert_time": insert_step[order] * dt,
+        "position": position[order],
+        "release_time": release_step[order] * dt,
+        "release_position": release_position[order],
+    }
 
 
 def write_replay(out_dir, path=None) -> Path:
@@ -487,9 +544,13 @@ def write_replay(out_dir, path=None) -> Path:
     path = Path(out_dir) / "insert.csv" if path is None else Path(path)
     lines = ["t_release_s,id,diameter_m,x_m,y_m,t_insert_s,z_insert_m"]
     for t, i, d, (x, y, _), t_ins, (_, _, z_ins) in zip(
-            inflow["release_time"], inflow["id"], inflow["diameter"], inflow["release_position"],
-            inflow["insert_time"], inflow["position"]):
-        lines.append(f"{float(t)!r},{int(i)},{float(d)!r},{float(x)!r},{float(y)!r},"
-                     f"{float(t_ins)!r},{float(z_ins)!r}")
+        inflow["release_time"],
+        inflow["id"],
+        inflow["diameter"],
+        inflow["release_position"],
+        inflow["insert_time"],
+        inflow["position"],
+    ):
+        lines.append(f"{float(t)!r},{int(i)},{float(d)!r},{float(x)!r},{float(y)!r},{float(t_ins)!r},{float(z_ins)!r}")
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return path

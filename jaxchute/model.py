@@ -21,9 +21,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxchute._jaxmd import partition
 
 from jaxchute import chute, contact, neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
 from jaxchute.state import WAITING, Particles, State
@@ -165,8 +165,9 @@ def build(config) -> Model:
 @functools.lru_cache(maxsize=16)
 def _build(case) -> Model:
     if case.run.precision == "float64" and not jax.config.jax_enable_x64:
-        raise RuntimeError('run.precision = "float64" needs 64-bit JAX: call jaxchute.configure() first '
-                           "(the command line does)")
+        raise RuntimeError(
+            'run.precision = "float64" needs 64-bit JAX: call jaxchute.configure() first (the command line does)'
+        )
     dtype = jnp.float64 if case.run.precision == "float64" else jnp.float32
     inflow = make_inflow(case, seed=0)
     n = len(inflow)
@@ -204,8 +205,9 @@ def case_inputs(model: Model, angle_deg) -> CaseInputs:
     case is then batched."""
     theta = np.deg2rad(float(angle_deg))
     gravity = chute.GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
-    return CaseInputs(jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), model.pair_material,
-                      model.wall_material)
+    return CaseInputs(
+        jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), model.pair_material, model.wall_material
+    )
 
 
 @dataclass(frozen=True)
@@ -225,7 +227,7 @@ class Capacities:
     contacts: tuple = ()
 
     @classmethod
-    def initial(cls, model: Model) -> "Capacities":
+    def initial(cls, model: Model) -> Capacities:
         return cls(n=model.n, row=model.row_capacity)
 
     def list_sizes(self, n_held: int) -> tuple[int, int]:
@@ -244,7 +246,7 @@ class Capacities:
         a subset near the insertion face is denser than the whole flow)."""
         return dict(self.contacts).get(n_held, math.ceil(CONTACTS_PER_PARTICLE * n_held))
 
-    def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> "Capacities":
+    def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> Capacities:
         """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
         a row of cells; a batch of lists counts as one)."""
         n_held = overflowed_nbrs.reference_position.shape[-2]
@@ -256,13 +258,13 @@ class Capacities:
             row = int(overflowed_nbrs.cell_list_capacity * factor) + 1
         return dataclasses.replace(self, pairs=tuple(sorted(pairs.items())), row=row)
 
-    def grown_contacts(self, n_held: int, factor=GROWTH) -> "Capacities":
+    def grown_contacts(self, n_held: int, factor=GROWTH) -> Capacities:
         """More room in the contact lists of steps holding `n_held` particles."""
         contacts = dict(self.contacts)
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
 
-    def scaled(self, factor: float) -> "Capacities":
+    def scaled(self, factor: float) -> Capacities:
         """Every room `factor` times larger (differentiable rollouts run without recovery)."""
         sizes = {*dict(self.pairs), *dict(self.contacts), self.n}
         return dataclasses.replace(
@@ -343,7 +345,10 @@ def fit(capacities: Capacities, state: State, nbrs, *tangents):
     def pad(s):
         if more <= 0:
             return s
-        return s.set(pair=jax.tree_util.tree_map(
-            lambda x: jnp.pad(x, ((0, 0),) * lead + ((0, more),) + ((0, 0),) * (x.ndim - lead - 1)), s.pair))
+        return s.set(
+            pair=jax.tree_util.tree_map(
+                lambda x: jnp.pad(x, ((0, 0),) * lead + ((0, more),) + ((0, 0),) * (x.ndim - lead - 1)), s.pair
+            )
+        )
 
     return (pad(state), nbrs.set(cell_list_capacity=cells), *(pad(t) for t in tangents))

@@ -28,6 +28,7 @@ The contact state of a pair (e.g. its tangential history, the displacement of i 
 lives at the pair's place p in the list; `remap_pairs` carries it to the pair's new place after
 a rebuild.
 """
+
 from __future__ import annotations
 
 from typing import NamedTuple
@@ -35,15 +36,15 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxchute._jaxmd import partition
 
+from jaxchute._jaxmd import partition
 from jaxchute.state import map_pairs, open_contacts
 
 # The half shell: of the 3 x 3 rows of cells (dz, dy) around a particle's cell, those with
 # dz > 0, or dz = 0 and dy > 0; in its own row (0, 0), only the particles after it in cell order.
 # A pair in two different rows is found from the one whose offset to the other is listed here.
 HALF_SHELL = ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1))
-COMPACT_ROW = 8     # `compact` cuts a flat mask into rows of this many entries
+COMPACT_ROW = 8  # `compact` cuts a flat mask into rows of this many entries
 
 
 class Grid(NamedTuple):
@@ -81,7 +82,7 @@ def neighbor_fn(grid: Grid):
     stays set until the list is allocated anew.
     """
     dims, cell = _cells(grid)
-    nx, ny, nz = (int(d) + 2 for d in dims)                         # one empty cell around the box
+    nx, ny, nz = (int(d) + 2 for d in dims)  # one empty cell around the box
     n_cells = nx * ny * nz
     offsets = np.array([(dz * ny + dy) * nx for dz, dy in HALF_SHELL])
     cutoff2 = grid.cutoff**2
@@ -89,11 +90,17 @@ def neighbor_fn(grid: Grid):
     def build(position, max_pairs, row_capacity, error):
         n, p, w = position.shape[0], max_pairs, row_capacity
         key_type = jnp.int32 if n_cells * n < 2**31 else jnp.int64
-        c = jnp.clip(jnp.floor(position / jnp.asarray(cell, position.dtype)).astype(jnp.int32), 0,
-                     jnp.asarray(dims - 1, jnp.int32)) + 1
+        c = (
+            jnp.clip(
+                jnp.floor(position / jnp.asarray(cell, position.dtype)).astype(jnp.int32),
+                0,
+                jnp.asarray(dims - 1, jnp.int32),
+            )
+            + 1
+        )
         cid = (c[:, 2] * ny + c[:, 1]) * nx + c[:, 0]
-        key = jnp.sort(cid.astype(key_type) * n + jnp.arange(n, dtype=key_type))   # one int sort
-        order = (key % n).astype(jnp.int32)                         # particle at each sorted place
+        key = jnp.sort(cid.astype(key_type) * n + jnp.arange(n, dtype=key_type))  # one int sort
+        order = (key % n).astype(jnp.int32)  # particle at each sorted place
         sorted_cid = (key // n).astype(jnp.int32)
         place = jnp.arange(n, dtype=jnp.int32)
         rank = jnp.zeros(n, jnp.int32).at[order].set(place)
@@ -101,26 +108,26 @@ def neighbor_fn(grid: Grid):
         # along x is the sorted range from its first cell's first place to its last cell's last
         first = jnp.full(n_cells, n, jnp.int32).at[sorted_cid].min(place)
         last = jnp.full(n_cells, -1, jnp.int32).at[sorted_cid].max(place)
-        row = cid[:, None] + jnp.asarray(offsets, jnp.int32)        # (N, 5): middle cell of each row
+        row = cid[:, None] + jnp.asarray(offsets, jnp.int32)  # (N, 5): middle cell of each row
         lo = jnp.minimum(jnp.minimum(first[row - 1], first[row]), first[row + 1])
         hi = jnp.maximum(jnp.maximum(last[row - 1], last[row]), last[row + 1]) + 1
-        lo = lo.at[:, 0].set(rank + 1)                              # own row: later particles only
+        lo = lo.at[:, 0].set(rank + 1)  # own row: later particles only
         window_overflow = jnp.any(hi - lo > w)
         # candidates (W, N, 5): the window axis first, so that the prefix below runs over whole
         # (N, 5) planes (as the minor axis it made the stack the build's slowest step)
         slot = lo[None] + jnp.arange(w, dtype=jnp.int32)[:, None, None]
         inside = slot < hi[None]
         table = jnp.concatenate([position, place[:, None].astype(position.dtype)], axis=1)[order]
-        other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])   # (W, N, 5, 4)
+        other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])  # (W, N, 5, 4)
         dist2 = sum((position[None, :, None, a] - other[..., a]) ** 2 for a in range(3))
         near = inside & (dist2 < cutoff2)
         # the place of each near candidate in the flat list: particle i's pairs follow those of
         # the particles before it; within them, prefix counts along the window of each of the 5
         # rows (W steps), then across the rows (5 steps)
-        within = _running_count(near, axis=0)                       # (W, N, 5)
+        within = _running_count(near, axis=0)  # (W, N, 5)
         per_row = within[-1]
         before = jnp.concatenate([jnp.zeros((n, 1), jnp.int32), jnp.cumsum(per_row, axis=1)[:, :-1]], axis=1)
-        occupancy = before[:, -1] + per_row[:, -1]                  # pairs of each particle i
+        occupancy = before[:, -1] + per_row[:, -1]  # pairs of each particle i
         start = jnp.cumsum(occupancy) - occupancy
         total = start[-1] + occupancy[-1]
         at = jnp.where(near, start[None, :, None] + before[None] + within - 1, p).ravel()
@@ -134,13 +141,19 @@ def neighbor_fn(grid: Grid):
         error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
         error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
         return partition.NeighborList(
-            idx=jnp.stack([i, j]), reference_position=position, error=error, cell_list_capacity=int(w),
-            max_occupancy=int(p), format=partition.OrderedSparse, cell_size=None,
-            cell_list_fn=None, update_fn=update)
+            idx=jnp.stack([i, j]),
+            reference_position=position,
+            error=error,
+            cell_list_capacity=int(w),
+            max_occupancy=int(p),
+            format=partition.OrderedSparse,
+            cell_size=None,
+            cell_list_fn=None,
+            update_fn=update,
+        )
 
     def allocate(position, max_pairs, row_capacity):
-        return build(position, int(max_pairs), int(row_capacity),
-                     partition.PartitionError(jnp.zeros((), jnp.uint8)))
+        return build(position, int(max_pairs), int(row_capacity), partition.PartitionError(jnp.zeros((), jnp.uint8)))
 
     def update(position, nbrs, **_):
         return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error)
@@ -197,7 +210,7 @@ def compact(mask, capacity):
         out, count = compact(padded, capacity)
         return jnp.minimum(out, size), count
     n, k = mask.shape
-    within = _running_count(mask, axis=1)                           # inclusive prefix per row
+    within = _running_count(mask, axis=1)  # inclusive prefix per row
     row_total = within[:, -1]
     row_start = jnp.cumsum(row_total) - row_total
     place = jnp.where(mask, row_start[:, None] + within - 1, capacity)

@@ -18,18 +18,19 @@ sigma -> 0), or a time given by the caller and held fixed (then the grid does no
 parameters at all). The bins are e_i = t0 + i bin_width, i = 0 .. n_bins, with the first bin
 open below (an exit before t0 counts in bin 0, where the hard convention's first exit is) and
 the last open above (an exit exactly on an inner edge is shared half and half where the hard
-convention gives it to the bin above: a set of measure zero); `n_bins` is static (a shape) and must exceed (t_last - t0) / bin_width for
-the last bin to be a real one (`bins_needed`). Extra bins are empty and weigh nothing.
+convention gives it to the bin above: a set of measure zero); `n_bins` is static (a shape) and
+must exceed (t_last - t0) / bin_width for the last bin to be a real one (`bins_needed`). Extra
+bins are empty and weigh nothing.
 
 The set of exited particles is held fixed by the caller's `exited` mask: a particle that crosses
 the exit just before or just after the end of a rollout changes it discontinuously; over a
 complete run (every particle out) the set is fixed apart from lost particles.
 """
+
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,8 +62,14 @@ def exits_of(state: State, particles: Particles, n_species: int, large_species: 
     large = particles.species == (n_species - 1 if large_species is None else large_species)
     inserted = jnp.where(state.status != WAITING, volume, 0.0)
     phi_bar = jnp.sum(jnp.where(large, inserted, 0.0)) / jnp.maximum(jnp.sum(inserted), jnp.finfo(volume.dtype).tiny)
-    return Exits(jnp.where(exited, state.exit_time, 0.0), jnp.where(exited[:, None], state.exit_velocity, 0.0),
-                 exited, volume, large, phi_bar)
+    return Exits(
+        jnp.where(exited, state.exit_time, 0.0),
+        jnp.where(exited[:, None], state.exit_velocity, 0.0),
+        exited,
+        volume,
+        large,
+        phi_bar,
+    )
 
 
 def bins_needed(exit_time, bin_width):
@@ -91,11 +98,11 @@ def soft_bins(exits: Exits, bin_width, smoothing, n_bins: int, t0=None):
     of the soft bins (module docstring); t0 (s) defaults to the soft first exit."""
     t = _masked_time(exits)
     start = soft_min_time(exits, smoothing) if t0 is None else t0
-    inner = start + bin_width * jnp.arange(1, n_bins, dtype=t.dtype)                 # (B-1,)
-    below = ndtr((inner[None, :] - t[:, None]) / smoothing)                           # P(t_p < e_i)
+    inner = start + bin_width * jnp.arange(1, n_bins, dtype=t.dtype)  # (B-1,)
+    below = ndtr((inner[None, :] - t[:, None]) / smoothing)  # P(t_p < e_i)
     n = t.shape[0]
     cdf = jnp.concatenate([jnp.zeros((n, 1), t.dtype), below, jnp.ones((n, 1), t.dtype)], axis=1)
-    member = jnp.diff(cdf, axis=1) * exits.exited[:, None]                            # m_pi, (N, B)
+    member = jnp.diff(cdf, axis=1) * exits.exited[:, None]  # m_pi, (N, B)
     member = jnp.clip(member, 0.0, 1.0)
     count = jnp.sum(member, axis=0)
     volume = exits.volume @ member

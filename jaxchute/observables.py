@@ -21,9 +21,9 @@ objective.py).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Callable
 
 import numpy as np
 
@@ -96,8 +96,7 @@ def _check_inputs(exit_time, volume, is_large, bin_width):
     lg = np.asarray(is_large).reshape(-1).astype(bool)
     if not (t.shape == v.shape == lg.shape):
         raise ValueError(
-            f"exit_time, volume and is_large must have the same length, got "
-            f"{t.shape[0]}, {v.shape[0]}, {lg.shape[0]}"
+            f"exit_time, volume and is_large must have the same length, got {t.shape[0]}, {v.shape[0]}, {lg.shape[0]}"
         )
     if not np.all(np.isfinite(t)):
         raise ValueError("exit_time must be finite (pass only the particles that exited)")
@@ -203,9 +202,7 @@ def segregation_intensity_weighted(bins: ExitBins, phi_bar: float) -> float:
 
     Empty bins carry no weight. NaN when no particle exited.
     """
-    return _sw(
-        np.asarray(bins.phi_large), np.asarray(bins.count), np.asarray(bins.volume), float(phi_bar)
-    )
+    return _sw(np.asarray(bins.phi_large), np.asarray(bins.count), np.asarray(bins.volume), float(phi_bar))
 
 
 def noise_floor(
@@ -276,8 +273,16 @@ class HostExits:
     @cached_property
     def noise_floors(self) -> tuple[float, float]:
         """(mean S, mean S_w) over label permutations (computed once for both)."""
-        return noise_floor(self.time, self.volume, self.is_large, self.bin_width, self.phi_bar,
-                           n_permutations=self.n_permutations, seed=self.seed, t0=self.t0)
+        return noise_floor(
+            self.time,
+            self.volume,
+            self.is_large,
+            self.bin_width,
+            self.phi_bar,
+            n_permutations=self.n_permutations,
+            seed=self.seed,
+            t0=self.t0,
+        )
 
 
 def _mean_speed(ex: HostExits) -> float:
@@ -327,25 +332,64 @@ class Observable:
 _BINNED = ("bin_width", "smoothing", "n_bins", "t0")
 
 OBSERVABLES: tuple[Observable, ...] = (
-    Observable("segregation_intensity", "S", "", "S (Eq. 5)",
-               lambda ex: segregation_intensity(ex.bins, ex.phi_bar),
-               stored=True, required=True, smooth="segregation_intensity", smooth_args=_BINNED,
-               in_table=True, per_angle=True, floor="segregation_noise_floor"),
-    Observable("segregation_intensity_weighted", "S_w", "", "volume-weighted S_w",
-               lambda ex: segregation_intensity_weighted(ex.bins, ex.phi_bar),
-               stored=True, required=True, smooth="segregation_intensity_weighted",
-               smooth_args=_BINNED, in_table=True, per_angle=True,
-               floor="segregation_noise_floor_weighted"),
-    Observable("segregation_noise_floor", "noise_floor", "", "noise floor of S (labels shuffled)",
-               lambda ex: ex.noise_floors[0], stored=True, required=True, in_table=True,
-               per_angle=True),
-    Observable("segregation_noise_floor_weighted", "noise_floor_w", "",
-               "noise floor of S_w (labels shuffled)", lambda ex: ex.noise_floors[1],
-               stored=True, per_angle=True),
-    Observable("mean_exit_speed", "v_exit", "m/s", "mean exit speed |v|", _mean_speed,
-               smooth="mean_exit_speed"),
-    Observable("time_to_empty", "t_empty", "s", "time to empty the chute (last exit)",
-               _last_exit, smooth="time_to_empty", smooth_args=("smoothing",)),
+    Observable(
+        "segregation_intensity",
+        "S",
+        "",
+        "S (Eq. 5)",
+        lambda ex: segregation_intensity(ex.bins, ex.phi_bar),
+        stored=True,
+        required=True,
+        smooth="segregation_intensity",
+        smooth_args=_BINNED,
+        in_table=True,
+        per_angle=True,
+        floor="segregation_noise_floor",
+    ),
+    Observable(
+        "segregation_intensity_weighted",
+        "S_w",
+        "",
+        "volume-weighted S_w",
+        lambda ex: segregation_intensity_weighted(ex.bins, ex.phi_bar),
+        stored=True,
+        required=True,
+        smooth="segregation_intensity_weighted",
+        smooth_args=_BINNED,
+        in_table=True,
+        per_angle=True,
+        floor="segregation_noise_floor_weighted",
+    ),
+    Observable(
+        "segregation_noise_floor",
+        "noise_floor",
+        "",
+        "noise floor of S (labels shuffled)",
+        lambda ex: ex.noise_floors[0],
+        stored=True,
+        required=True,
+        in_table=True,
+        per_angle=True,
+    ),
+    Observable(
+        "segregation_noise_floor_weighted",
+        "noise_floor_w",
+        "",
+        "noise floor of S_w (labels shuffled)",
+        lambda ex: ex.noise_floors[1],
+        stored=True,
+        per_angle=True,
+    ),
+    Observable("mean_exit_speed", "v_exit", "m/s", "mean exit speed |v|", _mean_speed, smooth="mean_exit_speed"),
+    Observable(
+        "time_to_empty",
+        "t_empty",
+        "s",
+        "time to empty the chute (last exit)",
+        _last_exit,
+        smooth="time_to_empty",
+        smooth_args=("smoothing",),
+    ),
 )
 
 _BY_NAME = {o.name: o for o in OBSERVABLES}
@@ -388,10 +432,17 @@ def summarize_exits(
     The keys are the names of :func:`stored` (segregation_intensity, ..._weighted,
     segregation_noise_floor (mean S over label permutations), ..._weighted) plus ``bins``.
     """
-    ex = HostExits(np.asarray(exit_time, np.float64).reshape(-1),
-                   np.asarray(exit_diameter, np.float64).reshape(-1),
-                   np.asarray(exit_is_large).reshape(-1).astype(bool), float(phi_bar),
-                   bin_width, exit_velocity, n_permutations, seed, t0)
+    ex = HostExits(
+        np.asarray(exit_time, np.float64).reshape(-1),
+        np.asarray(exit_diameter, np.float64).reshape(-1),
+        np.asarray(exit_is_large).reshape(-1).astype(bool),
+        float(phi_bar),
+        bin_width,
+        exit_velocity,
+        n_permutations,
+        seed,
+        t0,
+    )
     out = {o.name: o.hard(ex) for o in stored()}
     out["bins"] = ex.bins
     return out

@@ -14,6 +14,7 @@ bounds. (The smoothed estimator's perturbed runs may lie up to a few sigma outsi
 f is the objective (default S_w), v the mean exit speed (m/s); a cap on v gives the problem an
 interior optimum when S_w falls with the angle.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,7 +28,7 @@ from optax import projections
 
 from jaxchute import estimators
 
-FINAL_RATE = 0.1   # the step size decays (cosine) from learning_rate to this fraction of it
+FINAL_RATE = 0.1  # the step size decays (cosine) from learning_rate to this fraction of it
 
 
 @dataclasses.dataclass
@@ -52,10 +53,15 @@ class History:
 
     def group(self) -> dict:
         """The /optimisation group of interface.md (results.write_results' extra_groups)."""
-        tree = {"angle_deg": np.array(self.angle_deg), "objective": np.array(self.objective),
-                "gradient": np.array(self.gradient), "best_angle_deg": self.best_angle_deg,
-                "final_angle_deg": self.final_angle_deg, "n_simulations": self.n_simulations,
-                "max_exit_speed": self.max_exit_speed}
+        tree = {
+            "angle_deg": np.array(self.angle_deg),
+            "objective": np.array(self.objective),
+            "gradient": np.array(self.gradient),
+            "best_angle_deg": self.best_angle_deg,
+            "final_angle_deg": self.final_angle_deg,
+            "n_simulations": self.n_simulations,
+            "max_exit_speed": self.max_exit_speed,
+        }
         tree.update({k: np.array(v) for k, v in self.scalars.items()})
         return tree
 
@@ -113,8 +119,16 @@ def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progres
     def evaluate(angles):
         t0 = time.perf_counter()
         if o.estimator == "smoothed":
-            found = estimators.smoothed_many(config, list(angles), seeds, o.perturbation_deg, o.n_perturbations,
-                                             rng, progress=progress, batch_size=batch_size)
+            found = estimators.smoothed_many(
+                config,
+                list(angles),
+                seeds,
+                o.perturbation_deg,
+                o.n_perturbations,
+                rng,
+                progress=progress,
+                batch_size=batch_size,
+            )
         else:
             found = estimators.pathwise_many(config, list(angles), seeds, o.tangent_damping, progress=progress)
         J, dJ = [], []
@@ -134,9 +148,12 @@ def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progres
         if progress:
             for t, (a, j, d) in enumerate(zip(angles, J, dJ)):
                 track = f" track {t}" if len(angles) > 1 else ""
-                print(f"optimise: iteration {k + 1}/{n_steps}{track}: angle {a:.3f} deg, J {j:.5g}, dJ/dangle "
-                      f"{d:.4g} per deg ({histories[t].n_simulations} simulations, {evaluate.wall:.1f} s)",
-                      file=sys.stderr, flush=True)
+                print(
+                    f"optimise: iteration {k + 1}/{n_steps}{track}: angle {a:.3f} deg, J {j:.5g}, dJ/dangle "
+                    f"{d:.4g} per deg ({histories[t].n_simulations} simulations, {evaluate.wall:.1f} s)",
+                    file=sys.stderr,
+                    flush=True,
+                )
 
     angles, J, dJ, final = descend(evaluate, inits, bounds, n_steps, o.learning_rate, report)
     for t, h in enumerate(histories):

@@ -26,6 +26,7 @@ drawn, and only through its object API with the Agg canvas: no pyplot, no global
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import warnings
@@ -35,8 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PlotInputError", "Case", "load_cases", "group_by_angle", "plot_files", "plot_runs",
-           "angle_tag"]
+__all__ = ["PlotInputError", "Case", "load_cases", "group_by_angle", "plot_files", "plot_runs", "angle_tag"]
 
 
 class PlotInputError(ValueError):
@@ -48,19 +48,20 @@ class PlotInputError(ValueError):
 # Input.
 # ------------------------------------------------------------------------------------------
 
+
 @dataclass
 class Case:
     """One run of a results file with what the figures need from its config."""
 
-    run: object                      # jaxchute.results.Results
-    source: str                      # the file it came from
+    run: object  # jaxchute.results.Results
+    source: str  # the file it came from
     species_names: list = field(default_factory=list)
-    diameters: list = field(default_factory=list)   # m, per species (empty if unknown)
-    bin_width: float = 0.05          # s, analysis.bin_width
-    chute_length: float = math.nan   # m
-    chute_radius: float = math.nan   # m
-    phi_bar: float = math.nan        # inserted large volume fraction
-    large: int = -1                  # index of the "large" species (analysis.large_species)
+    diameters: list = field(default_factory=list)  # m, per species (empty if unknown)
+    bin_width: float = 0.05  # s, analysis.bin_width
+    chute_length: float = math.nan  # m
+    chute_radius: float = math.nan  # m
+    phi_bar: float = math.nan  # inserted large volume fraction
+    large: int = -1  # index of the "large" species (analysis.large_species)
 
     @property
     def angle(self) -> float:
@@ -98,8 +99,11 @@ def _case(run, source: str) -> Case:
     names = []
     for i in range(n_species):
         name = species[i].get("name") if i < len(species) and isinstance(species[i], dict) else None
-        names.append(str(name) if name else
-                     ({0: "small", 1: "large"}.get(i, f"species {i}") if n_species == 2 else f"species {i}"))
+        names.append(
+            str(name)
+            if name
+            else ({0: "small", 1: "large"}.get(i, f"species {i}") if n_species == 2 else f"species {i}")
+        )
     diameters = []
     if len(species) == n_species:
         try:
@@ -115,13 +119,20 @@ def _case(run, source: str) -> Case:
     large = _large_index(run)
     phi_bar = _float(run.extra_attrs.get("phi_bar"), math.nan)
     if not math.isfinite(phi_bar) and species:
-        try:  # one density for every species: the volume fraction is the mass fraction
+        # one density for every species: the volume fraction is the mass fraction
+        with contextlib.suppress(KeyError, TypeError, ValueError, IndexError):
             phi_bar = float(species[large]["mass_fraction"])
-        except (KeyError, TypeError, ValueError, IndexError):
-            pass
-    return Case(run=run, source=source, species_names=names, diameters=diameters,
-                bin_width=bin_width, chute_length=_float(chute.get("length"), math.nan),
-                chute_radius=_float(chute.get("radius"), math.nan), phi_bar=phi_bar, large=large)
+    return Case(
+        run=run,
+        source=source,
+        species_names=names,
+        diameters=diameters,
+        bin_width=bin_width,
+        chute_length=_float(chute.get("length"), math.nan),
+        chute_radius=_float(chute.get("radius"), math.nan),
+        phi_bar=phi_bar,
+        large=large,
+    )
 
 
 def _large_index(run) -> int:
@@ -167,7 +178,7 @@ def load_cases(paths: Iterable) -> list[Case]:
         except PlotInputError:
             raise
         except (KeyError, OSError, ValueError, TypeError) as e:
-            raise PlotInputError(f"{p}: not a jaxchute results file ({' '.join(str(e).split())})")
+            raise PlotInputError(f"{p}: not a jaxchute results file ({' '.join(str(e).split())})") from None
         if not runs:
             raise PlotInputError(f"{p}: the results file holds no runs")
         cases += [_case(r, p) for r in runs]
@@ -190,6 +201,7 @@ def angle_tag(angle: float) -> str:
 # ------------------------------------------------------------------------------------------
 # Seed statistics.
 # ------------------------------------------------------------------------------------------
+
 
 def _series_on_grid(cases: Sequence[Case], key: str, grid: np.ndarray, after_end=None):
     """(n_runs, len(grid), ...) of series[key], interpolated linearly onto ``grid`` within each
@@ -260,13 +272,14 @@ def _band_text(groups: dict) -> str:
 # matplotlib (imported here only).
 # ------------------------------------------------------------------------------------------
 
+
 def _matplotlib():
     try:
         import matplotlib  # noqa: F401
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
     except ImportError:
-        raise PlotInputError("matplotlib is needed for the figures: pip install 'jaxchute[plot]'")
+        raise PlotInputError("matplotlib is needed for the figures: pip install 'jaxchute[plot]'") from None
     return Figure, FigureCanvasAgg
 
 
@@ -304,14 +317,14 @@ def _line_with_band(ax, x, mean, sd, colour, label):
 
 def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
     seeds = [c.seed for c in cs]
-    s = f"{angle:g}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} " \
-        f"{','.join(map(str, seeds))})"
+    s = f"{angle:g}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} {','.join(map(str, seeds))})"
     return s + extra
 
 
 # ------------------------------------------------------------------------------------------
 # The figures.
 # ------------------------------------------------------------------------------------------
+
 
 def _fig_mean_speed(groups, colours, out_dir, written):
     fig, ax = _new_figure()
@@ -355,8 +368,11 @@ def _fig_components(groups, colours, out_dir, written):
         axes[k, 0].axhline(0, color="0.5", lw=0.6)
     axes[2, 0].set_xlabel("time t (s)")
     axes[0, 0].legend(title="chute angle", fontsize=8)
-    fig.suptitle(f"Mean velocity components of the particles in the chute\n{_angles_text(groups)}; "
-                 f"{_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    fig.suptitle(
+        f"Mean velocity components of the particles in the chute\n{_angles_text(groups)}; "
+        f"{_seeds_text(groups)}; {_band_text(groups)}",
+        fontsize=10,
+    )
     _save(fig, out_dir, "velocity_components.png", written)
 
 
@@ -375,8 +391,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
         d = cs[0].diameters[s] if s < len(cs[0].diameters) else None
         label = name + (f" ({d * 1e3:g} mm)" if d else "")
         for k in range(3):
-            _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k],
-                            colours[s % len(colours)], label)
+            _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k], colours[s % len(colours)], label)
     for k in range(3):
         axes[k, 0].set_ylabel(f"<{names[k].split()[0]}> (m/s)")
         axes[k, 0].set_title(f"mean {names[k]}", fontsize=9)
@@ -386,8 +401,10 @@ def _fig_components_by_species(a, cs, out_dir, written):
     axes[0, 0].legend(title="species", fontsize=8)
     seeds = ",".join(str(c.seed) for c in cs)
     band = "mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed"
-    fig.suptitle(f"Mean velocity per species, chute angle {a:g}°\n"
-                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}", fontsize=10)
+    fig.suptitle(
+        f"Mean velocity per species, chute angle {a:g}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}",
+        fontsize=10,
+    )
     _save(fig, out_dir, f"velocity_by_species_{angle_tag(a)}.png", written)
 
 
@@ -401,8 +418,14 @@ def _fig_in_chute(groups, colours, out_dir, written):
             continue
         mean, sd = _mean_sd(n)
         lost = np.mean([c.run.n_lost for c in cs])
-        _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(
-            a, cs, f", {lost:g} {'mean ' if len(cs) > 1 else ''}lost over the rim"))
+        _line_with_band(
+            ax,
+            grid,
+            mean,
+            sd,
+            colours[a],
+            _angle_label(a, cs, f", {lost:g} {'mean ' if len(cs) > 1 else ''}lost over the rim"),
+        )
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("particles in the chute")
     ax.set_ylim(bottom=0)
@@ -417,8 +440,7 @@ def _fig_phi(a, cs, out_dir, written):
     ax2 = ax.twinx()
     ax.set_zorder(ax2.get_zorder() + 1)
     ax.patch.set_visible(False)
-    cmap_seed = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink",
-                 "tab:olive", "tab:cyan"]
+    cmap_seed = ["tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"]
     many = len(cs) > 1
     counts_max = 0
     for i, c in enumerate(cs):
@@ -429,14 +451,21 @@ def _fig_phi(a, cs, out_dir, written):
         centres = 0.5 * (edges[:-1] + edges[1:])
         phi = np.asarray(b.phi_large, dtype=float)
         colour = cmap_seed[i % len(cmap_seed)]
-        ax.plot(centres, phi, "o" if many else "o-", ms=4, color=colour,
-                alpha=0.6 if many else 1.0, lw=1.2,
-                label=f"seed {c.seed}: " + ", ".join(
-                    f"{o.symbol} = {_float(getattr(c.run, o.name, math.nan), math.nan):.3f}"
-                    for o in OBSERVABLES if o.floor))
+        ax.plot(
+            centres,
+            phi,
+            "o" if many else "o-",
+            ms=4,
+            color=colour,
+            alpha=0.6 if many else 1.0,
+            lw=1.2,
+            label=f"seed {c.seed}: "
+            + ", ".join(
+                f"{o.symbol} = {_float(getattr(c.run, o.name, math.nan), math.nan):.3f}" for o in OBSERVABLES if o.floor
+            ),
+        )
         if not many:
-            ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0,
-                    label="exits per bin")
+            ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0, label="exits per bin")
             counts_max = max(counts_max, int(np.max(b.count)) if b.count.size else 0)
     if many and cs[0].diameters and all(c.diameters == cs[0].diameters for c in cs):
         from jaxchute.observables import exit_bins, sphere_volume
@@ -459,14 +488,21 @@ def _fig_phi(a, cs, out_dir, written):
         edges = t0 + bw * np.arange(n_bins + 1)
         centres = 0.5 * (edges[:-1] + edges[1:])
         mean, sd = _mean_sd(np.array(phis))
-        ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="s-", color="k", ms=4, lw=1.4,
-                    capsize=3, label=f"mean ± 1 s.d. over {len(cs)} seeds (common bins)")
+        ax.errorbar(
+            centres,
+            mean,
+            yerr=np.nan_to_num(sd),
+            fmt="s-",
+            color="k",
+            ms=4,
+            lw=1.4,
+            capsize=3,
+            label=f"mean ± 1 s.d. over {len(cs)} seeds (common bins)",
+        )
         cnt = np.mean(counts, axis=0)
-        ax2.bar(centres, cnt, width=bw * 0.9, color="0.85", lw=0,
-                label="exits per bin (mean over seeds)")
+        ax2.bar(centres, cnt, width=bw * 0.9, color="0.85", lw=0, label="exits per bin (mean over seeds)")
         counts_max = max(counts_max, float(np.max(cnt)) if cnt.size else 0)
-    phi_bar = np.nanmean([c.phi_bar for c in cs]) if any(math.isfinite(c.phi_bar) for c in cs) \
-        else math.nan
+    phi_bar = np.nanmean([c.phi_bar for c in cs]) if any(math.isfinite(c.phi_bar) for c in cs) else math.nan
     if math.isfinite(phi_bar):
         ax.axhline(phi_bar, color="k", ls="--", lw=1.2, label=f"inserted φ̄ = {phi_bar:.3f}")
     ax.set_ylim(0, 1.12)
@@ -480,9 +516,12 @@ def _fig_phi(a, cs, out_dir, written):
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper center", ncol=2)
     seeds = ",".join(str(c.seed) for c in cs)
-    ax.set_title(f"Large-particle volume fraction of the exiting particles, chute angle {a:g}°\n"
-                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; exit-time bins of "
-                 f"{cs[0].bin_width * 1e3:g} ms", fontsize=10)
+    ax.set_title(
+        f"Large-particle volume fraction of the exiting particles, chute angle {a:g}°\n"
+        f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; exit-time bins of "
+        f"{cs[0].bin_width * 1e3:g} ms",
+        fontsize=10,
+    )
     _save(fig, out_dir, f"phi_large_exit_{angle_tag(a)}.png", written)
 
 
@@ -491,8 +530,7 @@ def _fig_segregation(groups, colours, out_dir, written):
     n_seeds = [len(cs) for cs in groups.values()]
 
     def stat(attr):
-        vals = [np.array([_float(getattr(c.run, attr, math.nan), math.nan) for c in cs])
-                for cs in groups.values()]
+        vals = [np.array([_float(getattr(c.run, attr, math.nan), math.nan) for c in cs]) for cs in groups.values()]
         mean = np.array([np.nanmean(v) if np.any(np.isfinite(v)) else np.nan for v in vals])
         sd = np.array([np.nanstd(v, ddof=1) if np.sum(np.isfinite(v)) >= 2 else np.nan for v in vals])
         return vals, mean, sd
@@ -507,15 +545,32 @@ def _fig_segregation(groups, colours, out_dir, written):
         for a, v in zip(angles, vals):
             if v.size > 1:
                 ax.plot(np.full(v.size, a), v, ".", color="0.6", ms=5, zorder=1)
-        ax.errorbar(angles, mean, yerr=None if np.all(np.isnan(sd)) else np.nan_to_num(sd),
-                    fmt="o-", color="tab:blue", capsize=4, lw=1.5, ms=6, zorder=3,
-                    label=sym + (" (mean ± 1 s.d. over seeds; grey: each seed)"
-                                 if max(n_seeds) > 1 else ""))
+        ax.errorbar(
+            angles,
+            mean,
+            yerr=None if np.all(np.isnan(sd)) else np.nan_to_num(sd),
+            fmt="o-",
+            color="tab:blue",
+            capsize=4,
+            lw=1.5,
+            ms=6,
+            zorder=3,
+            label=sym + (" (mean ± 1 s.d. over seeds; grey: each seed)" if max(n_seeds) > 1 else ""),
+        )
         _, fmean, fsd = stat(floor_key)
         if np.any(np.isfinite(fmean)):
-            ax.errorbar(angles, fmean, yerr=None if np.all(np.isnan(fsd)) else np.nan_to_num(fsd),
-                        fmt="s--", color="tab:gray", capsize=3, lw=1.2, ms=5, zorder=2,
-                        label=f"noise floor of {sym} (labels shuffled)")
+            ax.errorbar(
+                angles,
+                fmean,
+                yerr=None if np.all(np.isnan(fsd)) else np.nan_to_num(fsd),
+                fmt="s--",
+                color="tab:gray",
+                capsize=3,
+                lw=1.2,
+                ms=5,
+                zorder=2,
+                label=f"noise floor of {sym} (labels shuffled)",
+            )
         else:
             ax.plot([], [], " ", label=f"noise floor of {sym}: not in the file")
         ax.set_xlabel("chute angle θ (°)")
@@ -548,30 +603,28 @@ def _fig_exit_hist(a, cs, out_dir, written):
     ax = ax[0, 0]
     names = cs[0].species_names
     colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
-    n_species = max(len(names), max(int(c.run.exit_species.max()) + 1 for c in cs
-                                    if c.run.exit_species.size))
+    n_species = max(len(names), max(int(c.run.exit_species.max()) + 1 for c in cs if c.run.exit_species.size))
     for s in range(n_species):
-        per_seed = np.array([np.histogram(c.run.exit_time[c.run.exit_species == s], edges)[0]
-                             for c in cs], dtype=float)
+        per_seed = np.array([np.histogram(c.run.exit_time[c.run.exit_species == s], edges)[0] for c in cs], dtype=float)
         mean, sd = _mean_sd(per_seed)
         all_t = np.concatenate([c.run.exit_time[c.run.exit_species == s] for c in cs])
         name = names[s] if s < len(names) else f"species {s}"
         med = f", median {np.median(all_t):.3f} s" if all_t.size else ""
         col = colours[s % len(colours)]
-        ax.stairs(mean, edges, color=col, lw=1.6,
-                  label=f"{name}: {all_t.size / len(cs):g} exits{med}")
+        ax.stairs(mean, edges, color=col, lw=1.6, label=f"{name}: {all_t.size / len(cs):g} exits{med}")
         if np.any(np.isfinite(sd)):
             centres = 0.5 * (edges[:-1] + edges[1:])
-            ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="none", ecolor=col,
-                        alpha=0.6, capsize=2)
+            ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="none", ecolor=col, alpha=0.6, capsize=2)
     ax.set_xlabel("exit time t (s)")
     ax.set_ylabel(f"particles exited per {bw * 1e3:g} ms" + (" (mean over seeds)" if len(cs) > 1 else ""))
     ax.grid(alpha=0.3)
     ax.legend(title="species", fontsize=8)
     seeds = ",".join(str(c.seed) for c in cs)
     band = "; error bars ±1 s.d. over seeds" if len(cs) > 1 else ""
-    ax.set_title(f"Exit-time distribution per species, chute angle {a:g}°\n"
-                 f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}{band}", fontsize=10)
+    ax.set_title(
+        f"Exit-time distribution per species, chute angle {a:g}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}{band}",
+        fontsize=10,
+    )
     _save(fig, out_dir, f"exit_time_hist_{angle_tag(a)}.png", written)
 
 
@@ -600,10 +653,11 @@ def _snapshot_frames(snap: dict) -> list:
     subs = [(k, v) for k, v in sorted(snap.items()) if isinstance(v, dict)]
     subs = [(k, v) for k, v in subs if _first(v, _POSITION_KEYS) is not None]
     if subs:
-        for k, v in subs:
+        for _k, v in subs:
             pos = np.asarray(_first(v, _POSITION_KEYS), dtype=float).reshape(-1, 3)
-            t = _float(np.asarray(v.get("time", np.nan)).reshape(-1)[0]
-                       if np.size(v.get("time", np.nan)) else np.nan, math.nan)
+            t = _float(
+                np.asarray(v.get("time", np.nan)).reshape(-1)[0] if np.size(v.get("time", np.nan)) else np.nan, math.nan
+            )
             sp = _first(v, _SPECIES_KEYS)
             rad = _first(v, _RADIUS_KEYS)
             frames.append(_clean(t, pos, sp, rad))
@@ -634,13 +688,18 @@ def _snapshot_frames(snap: dict) -> list:
         p = pos[i]
         keep = np.all(np.isfinite(p), axis=1)
         if mask is not None:
-            keep &= np.asarray(per_frame(mask, i), dtype=bool).reshape(-1)[:p.shape[0]]
+            keep &= np.asarray(per_frame(mask, i), dtype=bool).reshape(-1)[: p.shape[0]]
         if count is not None:
             keep &= np.arange(p.shape[0]) < int(np.asarray(count).reshape(-1)[i])
         s_i, r_i = per_frame(sp, i), per_frame(rad, i)
-        frames.append(_clean(times[i], p[keep],
-                             None if s_i is None else np.asarray(s_i).reshape(-1)[keep],
-                             None if r_i is None else np.asarray(r_i).reshape(-1)[keep]))
+        frames.append(
+            _clean(
+                times[i],
+                p[keep],
+                None if s_i is None else np.asarray(s_i).reshape(-1)[keep],
+                None if r_i is None else np.asarray(r_i).reshape(-1)[keep],
+            )
+        )
     return frames
 
 
@@ -661,21 +720,24 @@ def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
     fig, axes = _new_figure(2, 1, size=(11.0, 5.0), sharex=True)
     names = c.species_names
     colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
-    groups = [(None, np.ones(pos.shape[0], bool))] if sp is None else \
-        [(s, sp == s) for s in np.unique(sp)]
+    groups = [(None, np.ones(pos.shape[0], bool))] if sp is None else [(s, sp == s) for s in np.unique(sp)]
     L, R = c.chute_length, c.chute_radius
-    for ax, (k, ylab) in zip(axes[:, 0], ((1, "y, normal to the floor (m)"),
-                                         (0, "x, cross-stream (m)"))):
+    for ax, (k, ylab) in zip(axes[:, 0], ((1, "y, normal to the floor (m)"), (0, "x, cross-stream (m)"))):
         for s, m in groups:
             label = "particles" if s is None else (names[s] if s < len(names) else f"species {s}")
             size = 2.0 if rad is None else (rad[m] / np.nanmax(rad)) ** 2 * 4.0
-            ax.scatter(pos[m, 2], pos[m, k], s=size, color=colours[(s or 0) % len(colours)],
-                       lw=0, label=f"{label} ({int(m.sum())})")
+            ax.scatter(
+                pos[m, 2],
+                pos[m, k],
+                s=size,
+                color=colours[(s or 0) % len(colours)],
+                lw=0,
+                label=f"{label} ({int(m.sum())})",
+            )
         if math.isfinite(L) and math.isfinite(R):
-            lines = ((-R, 0.0) if k == 1 else (-R, R))
+            lines = (-R, 0.0) if k == 1 else (-R, R)
             for y in lines:
-                ax.plot([0, L], [y, y], color="0.4", lw=0.8,
-                        ls="-" if (k == 0 or y < 0) else ":")
+                ax.plot([0, L], [y, y], color="0.4", lw=0.8, ls="-" if (k == 0 or y < 0) else ":")
             ax.plot([L, L], [lines[0], lines[1]], color="0.4", lw=0.8, ls="--")
         ax.set_ylabel(ylab)
         ax.grid(alpha=0.3)
@@ -684,8 +746,9 @@ def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
     axes[1, 0].set_xlabel("z, downstream along the chute (m)")
     axes[0, 0].legend(title="species", fontsize=8, loc="upper right", markerscale=3)
     when = f"t = {t:.3f} s" if math.isfinite(t) else f"snapshot {i}"
-    fig.suptitle(f"Particles in the chute at {when}, chute angle {c.angle:g}°, seed {c.seed} "
-                 f"(chute frame)", fontsize=10)
+    fig.suptitle(
+        f"Particles in the chute at {when}, chute angle {c.angle:g}°, seed {c.seed} (chute frame)", fontsize=10
+    )
     _save(fig, out_dir, f"snapshot_{angle_tag(c.angle)}_s{c.seed}.png", written)
 
 
@@ -693,12 +756,14 @@ def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
 # Entry points.
 # ------------------------------------------------------------------------------------------
 
+
 def _stderr_note(msg: str) -> None:
     print(f"jaxchute plot: {msg}", file=sys.stderr)
 
 
-def plot_runs(cases: Sequence[Case], out_dir, *, snapshot_time: float | None = None,
-              note: Callable[[str], None] = _stderr_note) -> list[Path]:
+def plot_runs(
+    cases: Sequence[Case], out_dir, *, snapshot_time: float | None = None, note: Callable[[str], None] = _stderr_note
+) -> list[Path]:
     """Draw every figure for ``cases`` (see the module docstring) into ``out_dir`` (created);
     returns the written PNG paths. ``note`` receives one line per figure skipped."""
     if not cases:
@@ -713,8 +778,7 @@ def plot_runs(cases: Sequence[Case], out_dir, *, snapshot_time: float | None = N
         seeds = [c.seed for c in cs]
         dup = sorted({s for s in seeds if seeds.count(s) > 1})
         if dup:
-            note(f"angle {a:g}°: seed(s) {','.join(map(str, dup))} appear more than once; "
-                 "each copy counts as a seed")
+            note(f"angle {a:g}°: seed(s) {','.join(map(str, dup))} appear more than once; each copy counts as a seed")
     colours = _colours(groups)
     written: list[Path] = []
     _fig_mean_speed(groups, colours, out_dir, written)
@@ -737,16 +801,20 @@ def plot_runs(cases: Sequence[Case], out_dir, *, snapshot_time: float | None = N
         try:
             frames = [f for f in _snapshot_frames(c.run.snapshots) if f[1].shape[0]]
         except ValueError as e:
-            note(f"{c.source} run {getattr(c.run, 'name', '')}: snapshots not understood ({e}); "
-                 "skipped the picture of the chute")
+            note(
+                f"{c.source} run {getattr(c.run, 'name', '')}: snapshots not understood ({e}); "
+                "skipped the picture of the chute"
+            )
             continue
         if not frames:
             note(f"{c.source}: the snapshots of angle {a:g}° hold no particles; skipped")
             continue
         _fig_snapshot(c, frames, snapshot_time, out_dir, written)
     if with_snaps == 0:
-        note("no particle snapshots in the file(s) (run.snapshot_every = 0): "
-             "skipped the picture of the particles in the chute")
+        note(
+            "no particle snapshots in the file(s) (run.snapshot_every = 0): "
+            "skipped the picture of the particles in the chute"
+        )
     return written
 
 
@@ -758,8 +826,13 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
     k = np.arange(1, len(angle) + 1)
     ax = axes[0, 0]
     ax.plot(k, angle, "o-")
-    ax.axhline(float(group["final_angle_deg"]), ls="--", lw=1, color="k",
-               label=f"final iterate {float(group['final_angle_deg']):.2f}°")
+    ax.axhline(
+        float(group["final_angle_deg"]),
+        ls="--",
+        lw=1,
+        color="k",
+        label=f"final iterate {float(group['final_angle_deg']):.2f}°",
+    )
     ax.set(xlabel="iteration", ylabel="angle (deg)", title="optimiser path")
     ax.legend(fontsize=8)
     ax = axes[0, 1]
@@ -768,14 +841,18 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
         ax.plot(angle, np.asarray(group["value_objective"]), ".", label="objective alone")
     for a, j, g in zip(angle, J, np.asarray(group["gradient"])):
         ax.annotate("", xy=(a - np.sign(g) * 1.0, j), xytext=(a, j), arrowprops={"arrowstyle": "->", "lw": 0.8})
-    ax.set(xlabel="angle (deg)", ylabel="J", title=f"{path.name}: best {float(group['best_angle_deg']):.2f}°, "
-           f"{int(group['n_simulations'])} simulations")
+    ax.set(
+        xlabel="angle (deg)",
+        ylabel="J",
+        title=f"{path.name}: best {float(group['best_angle_deg']):.2f}°, {int(group['n_simulations'])} simulations",
+    )
     ax.legend(fontsize=8)
     _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
 
 
-def plot_files(paths, out_dir, *, snapshot_time: float | None = None,
-               note: Callable[[str], None] = _stderr_note) -> list[Path]:
+def plot_files(
+    paths, out_dir, *, snapshot_time: float | None = None, note: Callable[[str], None] = _stderr_note
+) -> list[Path]:
     """Load every run of the results files ``paths`` (one path or a list) and draw the figures
     into ``out_dir``; returns the written PNG paths. Raises :class:`PlotInputError` for a
     missing or unreadable file. A file of `jaxchute optimise` gives the optimiser's path

@@ -13,6 +13,7 @@ write never leaves a truncated file there and never destroys an older file of th
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import math
 import os
@@ -29,8 +30,7 @@ import numpy as np
 from .observables import ExitBins, stored
 from .xdmf import write_xdmf
 
-__all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group",
-           "jaxchute_version", "CORE_ATTRS"]
+__all__ = ["Results", "LoadedResults", "write_results", "load_results", "load_group", "jaxchute_version", "CORE_ATTRS"]
 
 #: run-group attributes taken from the Results object (name -> python type): the case, the
 #: counts and the required observables of jaxchute.observables.OBSERVABLES
@@ -65,16 +65,19 @@ def case_species(config_toml: str) -> tuple[np.ndarray, int]:
     large = str(d.get("analysis", {}).get("large_species", "") or "")
     if large and large not in names:
         raise ConfigError(f"analysis.large_species = {large!r} is not one of the run's species {names}")
-    return (np.array([float(s["diameter"]) for s in species], np.float64),
-            names.index(large) if large else len(names) - 1)
+    return (
+        np.array([float(s["diameter"]) for s in species], np.float64),
+        names.index(large) if large else len(names) - 1,
+    )
 
 
 def _diameters_of(config_toml: str, exit_species: np.ndarray, where: str) -> np.ndarray:
     """exit_diameter (m) from the species of the run's config (for results without it)."""
     diameters, _ = case_species(config_toml)
-    if exit_species.size and not (0 <= exit_species.min() and exit_species.max() < diameters.size):
-        raise ValueError(f"{where}: exit_species reaches species {int(exit_species.max())}, the config "
-                         f"has {diameters.size}")
+    if exit_species.size and not (exit_species.min() >= 0 and exit_species.max() < diameters.size):
+        raise ValueError(
+            f"{where}: exit_species reaches species {int(exit_species.max())}, the config has {diameters.size}"
+        )
     return diameters[exit_species.astype(np.int64)]
 
 
@@ -109,8 +112,9 @@ class _Case:
 
     def __post_init__(self):
         if self.exit_diameter is None:
-            self.exit_diameter = _diameters_of(self.config_toml, np.asarray(self.exit_species),
-                                               f"run {self.name or self.seed}")
+            self.exit_diameter = _diameters_of(
+                self.config_toml, np.asarray(self.exit_species), f"run {self.name or self.seed}"
+            )
 
     @property
     def exit_is_large(self) -> np.ndarray:
@@ -130,8 +134,7 @@ class _Case:
 
 # the stored observables are fields (keyword arguments, NaN by default) taken from their
 # declarations, so that a new observable needs no edit here
-Results = make_dataclass("Results", [(o.name, float, field(default=math.nan)) for o in stored()],
-                         bases=(_Case,))
+Results = make_dataclass("Results", [(o.name, float, field(default=math.nan)) for o in stored()], bases=(_Case,))
 Results.__doc__ = _Case.__doc__
 Results.__module__ = __name__
 
@@ -243,8 +246,7 @@ def _read_value(v):
     if isinstance(v, np.generic):
         return v.item()
     if isinstance(v, np.ndarray) and v.dtype.kind == "O":
-        return np.array([x.decode() if isinstance(x, bytes) else x for x in v.ravel()],
-                        dtype=object).reshape(v.shape)
+        return np.array([x.decode() if isinstance(x, bytes) else x for x in v.ravel()], dtype=object).reshape(v.shape)
     return v
 
 
@@ -289,10 +291,17 @@ def _prepare_run(r, i: int) -> dict:
     vel = np.asarray(_get(r, "exit_velocity"), dtype=np.float64).reshape(-1, 3)
     rel = np.asarray(_get(r, "exit_release_time"), dtype=np.float64).reshape(-1)
     diameter = _get(r, "exit_diameter", None)
-    diameter = (_diameters_of(attrs["config_toml"], sp, f"run {i}") if diameter is None
-                else np.asarray(diameter, dtype=np.float64).reshape(-1))
-    for name, a in (("exit_species", sp), ("exit_diameter", diameter), ("exit_velocity", vel),
-                    ("exit_release_time", rel)):
+    diameter = (
+        _diameters_of(attrs["config_toml"], sp, f"run {i}")
+        if diameter is None
+        else np.asarray(diameter, dtype=np.float64).reshape(-1)
+    )
+    for name, a in (
+        ("exit_species", sp),
+        ("exit_diameter", diameter),
+        ("exit_velocity", vel),
+        ("exit_release_time", rel),
+    ):
         if a.shape[0] != n:
             raise ValueError(f"run {i}: {name} has {a.shape[0]} rows, exit_time has {n}")
 
@@ -311,13 +320,20 @@ def _prepare_run(r, i: int) -> dict:
     ok = n_edges == nb + 1 or (nb == 0 and n_edges <= 1)
     ok = ok and all(seg[k].shape[0] == nb for k in ("phi_large", "volume") if k in seg)
     if not ok:
-        raise ValueError(f"run {i}: segregation bins are inconsistent "
-                         f"(edges {n_edges}, count {nb}, phi_large {seg['phi_large'].shape[0]})")
+        raise ValueError(
+            f"run {i}: segregation bins are inconsistent "
+            f"(edges {n_edges}, count {nb}, phi_large {seg['phi_large'].shape[0]})"
+        )
     snaps = _get(r, "snapshots", None) or {}
     return {
         "attrs": attrs,
-        "data": {"exit_time": t, "exit_species": sp, "exit_diameter": diameter,
-                 "exit_velocity": vel, "exit_release_time": rel},
+        "data": {
+            "exit_time": t,
+            "exit_species": sp,
+            "exit_diameter": diameter,
+            "exit_velocity": vel,
+            "exit_release_time": rel,
+        },
         "series": series,
         "segregation": seg,
         "snapshots": snaps,
@@ -360,7 +376,7 @@ def _remove_stale_tmps(path: Path) -> None:
     whose writing process no longer exists."""
     directory = path.parent if str(path.parent) else Path(".")
     for tmp in directory.glob(f".{glob.escape(path.name)}.*.tmp"):
-        pid = tmp.name[len(path.name) + 2:].split(".", 1)[0]
+        pid = tmp.name[len(path.name) + 2 :].split(".", 1)[0]
         if not pid.isdigit():
             continue
         try:
@@ -370,10 +386,8 @@ def _remove_stale_tmps(path: Path) -> None:
             pass
         except PermissionError:
             continue  # alive, another user's
-        try:
+        with contextlib.suppress(OSError):
             tmp.unlink()
-        except OSError:
-            pass
 
 
 def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
@@ -405,10 +419,8 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
         os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
     if any(p["snapshots"] for p in prepared):
         write_xdmf(path)

@@ -101,8 +101,11 @@ def _reproducible_requested(reproducible: bool | None) -> bool:
     return bool(reproducible)
 
 
-def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT,  # type: ignore[assignment]
-              reproducible: bool | None = None) -> str | None:
+def configure(
+    precision_x64: bool = True,
+    cache_dir: str | None = _DEFAULT,  # type: ignore[assignment]
+    reproducible: bool | None = None,
+) -> str | None:
     """Set jaxchute's process-wide JAX settings (see the module docstring); returns the folder
     compiled programs are kept in (None: no persistent cache, or JAX's own
     ``JAX_COMPILATION_CACHE_DIR``, left alone).
@@ -133,8 +136,12 @@ def configure(precision_x64: bool = True, cache_dir: str | None = _DEFAULT,  # t
 
     if _reproducible_requested(reproducible) and REPRODUCIBLE_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
         if "jaxlib" in sys.modules or "jax" in sys.modules:
-            warnings.warn("jaxchute.runtime.configure(reproducible=True) was called after jax was imported: "
-                          "XLA_FLAGS are read when jax starts (call configure() first)", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                "jaxchute.runtime.configure(reproducible=True) was called after jax was imported: "
+                "XLA_FLAGS are read when jax starts (call configure() first)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + REPRODUCIBLE_XLA_FLAG).strip()
         os.environ["JAXCHUTE_REPRODUCIBLE"] = "1"  # processes started from this one do the same
 

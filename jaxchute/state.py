@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
 from jaxchute._jaxmd import dataclasses
 
 # Particle status. A WAITING particle moves at the insertion velocity, touches nothing and is

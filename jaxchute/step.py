@@ -178,9 +178,11 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
             )
 
         def none():  # no contact, no state
-            return jnp.zeros_like(state.position), jnp.zeros_like(state.position), {
-                f: jnp.zeros_like(v[:, k]) for f, v in state.wall.items()
-            }
+            return (
+                jnp.zeros_like(state.position),
+                jnp.zeros_like(state.position),
+                {f: jnp.zeros_like(v[:, k]) for f, v in state.wall.items()},
+            )
 
         near = wall.near(state.position, radius, flowing)
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
@@ -195,7 +197,9 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
     return force, torque, wall, overflow
 
 
-def interact(state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int) -> State:
+def interact(
+    state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int
+) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
     `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
     touching pairs, and as many particles touching a listed wall."""

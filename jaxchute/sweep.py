@@ -11,6 +11,7 @@ slots is `default_batch_size` (or `batch_size`); over several machines,
 jaxchute/distributed.py gives each process its share of the cases. A case gives the same
 numbers here as in a single run (driver.py says why).
 """
+
 from __future__ import annotations
 
 import math
@@ -58,7 +59,7 @@ def device_bytes(device):
     return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") // 2
 
 
-CPU_SLOT_PARTICLES = 2000   # particles that one CPU device holds side by side in a batch
+CPU_SLOT_PARTICLES = 2000  # particles that one CPU device holds side by side in a batch
 
 
 def default_batch_size(model, devices):
@@ -93,9 +94,14 @@ def run_cases(config, cases, progress=False, batch_size=None, devices=None, capa
         if s not in inflows:
             inflows[s] = make_inflow(case_config(config, 0.0, s), seed=s)
     runs, capacities = driver.run(
-        model, [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}") for a, s in cases],
-        n_slots=n_slots, devices=devices, capacities=capacities, progress=progress,
-        label=f"sweep of {len(cases)} cases in {n_slots} slots")
+        model,
+        [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}") for a, s in cases],
+        n_slots=n_slots,
+        devices=devices,
+        capacities=capacities,
+        progress=progress,
+        label=f"sweep of {len(cases)} cases in {n_slots} slots",
+    )
     out = []
     for (a, s), run in zip(cases, runs):
         r = collect(case_config(config, a, s), run, capacities)

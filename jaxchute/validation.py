@@ -7,9 +7,11 @@ Both run the driver (driver.py: Verlet, contact law, walls, history, as every ru
 hand-placed particles inside the chute, far from any wall they should not touch, in float64
 unless asked otherwise, recording every step.
 """
+
 from __future__ import annotations
 
 import dataclasses
+
 import numpy as np
 
 from jaxchute import chute, contact, driver
@@ -47,9 +49,13 @@ def _config(n_particles, dt, restitution, friction, precision):
     material = dataclasses.replace(base.material, restitution=restitution, friction=friction)
     wall = dataclasses.replace(base.wall, restitution=restitution, friction=friction)
     return dataclasses.replace(
-        base, material=material, wall=wall, species=(Species("sphere", 2 * RADIUS, 1.0),),
+        base,
+        material=material,
+        wall=wall,
+        species=(Species("sphere", 2 * RADIUS, 1.0),),
         insertion=dataclasses.replace(base.insertion, n_particles=n_particles),
-        run=dataclasses.replace(base.run, dt=dt, precision=precision, record_every=1))
+        run=dataclasses.replace(base.run, dt=dt, precision=precision, record_every=1),
+    )
 
 
 def _trajectory(model, inflow, gravity, n_steps):
@@ -64,8 +70,9 @@ def _trajectory(model, inflow, gravity, n_steps):
 
 def _inflow(position, velocity):
     n = len(position)
-    return Inflow(np.zeros(n, int), np.full(n, 2 * RADIUS), np.zeros(n), np.asarray(position, float),
-                  np.asarray(velocity, float))
+    return Inflow(
+        np.zeros(n, int), np.full(n, 2 * RADIUS), np.zeros(n), np.asarray(position, float), np.asarray(velocity, float)
+    )
 
 
 def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"):
@@ -75,8 +82,8 @@ def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"
     within the step), Hertz's elastic contact time, kinetic energy before and after (J), the
     largest change of total momentum (kg m/s) and the trajectory's final velocities."""
     model = build(_config(2, dt, restitution, friction, precision))
-    centre = np.array([0.0, -0.01, 0.5])      # mid-chute: 13.5 mm from the floor
-    gap = 0.0002                              # initial surface gap (m), as the deck
+    centre = np.array([0.0, -0.01, 0.5])  # mid-chute: 13.5 mm from the floor
+    gap = 0.0002  # initial surface gap (m), as the deck
     half = RADIUS + gap / 2
     position = [centre - [half, 0, 0], centre + [half, 0, 0]]
     velocity = [[v_rel / 2, 0, 0], [-v_rel / 2, 0, 0]]
@@ -97,7 +104,8 @@ def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"
     v_after = v[-1, 1, 0] - v[-1, 0, 0]
     momentum = mass * (v[:, 0] + v[:, 1])
     return {
-        "v_rel": v_rel, "dt": dt,
+        "v_rel": v_rel,
+        "dt": dt,
         "restitution": v_after / v_rel,
         "contact_time": t_end - t_start,
         "hertz_contact_time": t_hertz,
@@ -116,8 +124,9 @@ def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
     model = build(_config(1, dt, 0.9, friction, precision))
     position = [[0.0, -model.pipe_radius + RADIUS, 0.3]]
     n_steps = int(round(t_end / dt))
-    _, v, w, _ = _trajectory(model, _inflow(position, [[0.0, 0.0, 0.0]]), case_inputs(model, angle_deg).gravity,
-                             n_steps)
+    _, v, w, _ = _trajectory(
+        model, _inflow(position, [[0.0, 0.0, 0.0]]), case_inputs(model, angle_deg).gravity, n_steps
+    )
     t = dt * np.arange(1, n_steps + 1)
     late = t > t_end / 4
     accel = np.polyfit(t[late], v[late, 0, 2], 1)[0]
@@ -125,8 +134,10 @@ def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
     theta = np.deg2rad(angle_deg)
     g = chute.GRAVITY
     return {
-        "angle_deg": angle_deg, "friction": friction,
-        "acceleration": accel, "spin_acceleration": spin_accel,
+        "angle_deg": angle_deg,
+        "friction": friction,
+        "acceleration": accel,
+        "spin_acceleration": spin_accel,
         "rolling": 5 / 7 * g * np.sin(theta),
         "sliding": g * (np.sin(theta) - friction * np.cos(theta)),
         "sliding_spin": 5 * friction * g * np.cos(theta) / (2 * RADIUS),

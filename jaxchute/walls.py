@@ -53,8 +53,9 @@ def semicircle(radius: float, n: int) -> np.ndarray:
 def half_disc(radius: float, z: float, n: int) -> np.ndarray:
     """A fan of n triangles from the axis: the half-disc y <= 0, rho <= R in the plane z (normal +z)."""
     xy = semicircle(radius, n)
-    return np.array([((0.0, 0.0, z), (x0, y0, z), (x1, y1, z)) for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:])],
-                    dtype=float)
+    return np.array(
+        [((0.0, 0.0, z), (x0, y0, z), (x1, y1, z)) for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:])], dtype=float
+    )
 
 
 @dataclass(frozen=True)

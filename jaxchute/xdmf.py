@@ -10,6 +10,7 @@ empty grid is not valid XDMF); they stay in the HDF5 file.
 
 Host-side (h5py only).
 """
+
 from __future__ import annotations
 
 import os
@@ -37,24 +38,30 @@ def xdmf_path(h5_path) -> Path:
 def _data_item(h5_name, dataset) -> str:
     kind = "Float" if dataset.dtype.kind == "f" else "Int"
     dims = " ".join(str(d) for d in dataset.shape)
-    return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{dataset.dtype.itemsize}" '
-            f'Format="HDF">{escape(f"{h5_name}:{dataset.name}")}</DataItem>')
+    return (
+        f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{dataset.dtype.itemsize}" '
+        f'Format="HDF">{escape(f"{h5_name}:{dataset.name}")}</DataItem>'
+    )
 
 
 def _frame_grid(h5_name, run, key, frame) -> list[str]:
     position = frame["position"]
     n = position.shape[0]
-    lines = [f'      <Grid Name={quoteattr(f"run_{run}_{key}")} GridType="Uniform">',
-             f'        <Time Value="{float(frame.attrs["time"]):.9g}"/>',
-             f'        <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>',
-             '        <Geometry GeometryType="XYZ">',
-             f'          {_data_item(h5_name, position)}',
-             '        </Geometry>']
+    lines = [
+        f'      <Grid Name={quoteattr(f"run_{run}_{key}")} GridType="Uniform">',
+        f'        <Time Value="{float(frame.attrs["time"]):.9g}"/>',
+        f'        <Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1"/>',
+        '        <Geometry GeometryType="XYZ">',
+        f"          {_data_item(h5_name, position)}",
+        "        </Geometry>",
+    ]
     for name, kind in POINT_DATA.items():
         if name in frame:
-            lines += [f'        <Attribute Name="{name}" AttributeType="{kind}" Center="Node">',
-                      f'          {_data_item(h5_name, frame[name])}',
-                      '        </Attribute>']
+            lines += [
+                f'        <Attribute Name="{name}" AttributeType="{kind}" Center="Node">',
+                f"          {_data_item(h5_name, frame[name])}",
+                "        </Attribute>",
+            ]
     return lines + ["      </Grid>"]
 
 
@@ -70,8 +77,11 @@ def write_xdmf(h5_path) -> Path | None:
             if "snapshots" not in group:
                 continue
             snapshots = group["snapshots"]
-            frames = [(k, snapshots[k]) for k in sorted(snapshots)
-                      if isinstance(snapshots[k], h5py.Group) and snapshots[k]["position"].shape[0] > 0]
+            frames = [
+                (k, snapshots[k])
+                for k in sorted(snapshots)
+                if isinstance(snapshots[k], h5py.Group) and snapshots[k]["position"].shape[0] > 0
+            ]
             if not frames:
                 continue
             label = f"run_{run} angle {float(group.attrs['angle_deg']):g} deg seed {int(group.attrs['seed'])}"
@@ -81,8 +91,9 @@ def write_xdmf(h5_path) -> Path | None:
             body.append("    </Grid>")
     if not body:
         return None
-    text = "\n".join(['<?xml version="1.0" ?>', '<Xdmf Version="3.0">', "  <Domain>", *body,
-                      "  </Domain>", "</Xdmf>", ""])
+    text = "\n".join(
+        ['<?xml version="1.0" ?>', '<Xdmf Version="3.0">', "  <Domain>", *body, "  </Domain>", "</Xdmf>", ""]
+    )
     path = xdmf_path(h5_path)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text, encoding="utf-8")

@@ -19,8 +19,9 @@ ROOT = Path(__file__).resolve().parents[1]
 def _jaxchute(*args, cwd):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
-    return subprocess.run([sys.executable, "-m", "jaxchute", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "jaxchute", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=120
+    )
 
 
 def _assert_one_line_error(proc, *parts):
@@ -64,8 +65,9 @@ def test_run_config_errors(name, tmp_path):
 
 
 def test_angle_and_seed_flags_are_validated(tmp_path):
-    _assert_one_line_error(_jaxchute("run", "--angle", "120", cwd=tmp_path),
-                           "chute.angle_deg", "120.0", "0 <= angle_deg <= 90")
+    _assert_one_line_error(
+        _jaxchute("run", "--angle", "120", cwd=tmp_path), "chute.angle_deg", "120.0", "0 <= angle_deg <= 90"
+    )
     _assert_one_line_error(_jaxchute("run", "--seed", "-1", cwd=tmp_path), "insertion.seed", "-1")
 
 
@@ -78,22 +80,26 @@ def test_config_file_errors(tmp_path):
 
 
 def test_other_commands_report_config_errors(tmp_path):
-    for args in (["sweep", "--set", "run.dt=1e-4"],
-                 ["optimise", "--set", "chute.radius=0.002"],
-                 ["export-liggghts", "--set", "run.dtt=1", "--out", "deck"]):
+    for args in (
+        ["sweep", "--set", "run.dt=1e-4"],
+        ["optimise", "--set", "chute.radius=0.002"],
+        ["export-liggghts", "--set", "run.dtt=1", "--out", "deck"],
+    ):
         _assert_one_line_error(_jaxchute(*args, cwd=tmp_path))
-    _assert_one_line_error(_jaxchute("sweep", "--angles", "30,95", cwd=tmp_path),
-                           "--angles", "95.0", "angle_deg")
+    _assert_one_line_error(_jaxchute("sweep", "--angles", "30,95", cwd=tmp_path), "--angles", "95.0", "angle_deg")
 
 
 def test_config_errors_do_not_import_jax(tmp_path):
     """A bad config is reported before jax (or the engine) is imported."""
-    code = ("import sys; from jaxchute.cli import main; "
-            "rc = main(['run', '--set', 'run.dt=1e-4', '--out', 'x.h5']); "
-            "print(rc, 'jax' in sys.modules, 'jaxchute.engine' in sys.modules)")
+    code = (
+        "import sys; from jaxchute.cli import main; "
+        "rc = main(['run', '--set', 'run.dt=1e-4', '--out', 'x.h5']); "
+        "print(rc, 'jax' in sys.modules, 'jaxchute.engine' in sys.modules)"
+    )
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
     assert proc.stdout.split() == ["2", "False", "False"], proc.stdout + proc.stderr
 
 
@@ -127,16 +133,25 @@ def test_argument_parsing():
     assert a.out == "checks"
 
 
-@pytest.mark.parametrize("argv", [
-    [], ["fly"], ["sweep", "--angles", "15,x"], ["optimise", "--bounds", "60,15"],
-    ["optimise", "--steps", "0"], ["export-liggghts"], ["run", "--angle", "steep"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],
+        ["fly"],
+        ["sweep", "--angles", "15,x"],
+        ["optimise", "--bounds", "60,15"],
+        ["optimise", "--steps", "0"],
+        ["export-liggghts"],
+        ["run", "--angle", "steep"],
+    ],
+)
 def test_argparse_errors_exit_2(argv, capsys):
     assert main(argv) == 2
     assert "Traceback" not in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------------------- run, with a fake engine
+
 
 class _FakeResults:
     n_inserted, n_exited, n_lost = 150, 140, 3
@@ -159,12 +174,24 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=write_results))
     monkeypatch.chdir(tmp_path)
     small = str(ROOT / "configs" / "small.toml")
-    argv = ["run", small, "--set", "chute.angle_deg=15", "--angle", "45", "--seed", "7",
-            "--set", "run.precision=float64", "--out", "r.h5"]
+    argv = [
+        "run",
+        small,
+        "--set",
+        "chute.angle_deg=15",
+        "--angle",
+        "45",
+        "--seed",
+        "7",
+        "--set",
+        "run.precision=float64",
+        "--out",
+        "r.h5",
+    ]
     assert main(argv) == 0
 
     config, angle, seed, progress = calls["simulate"]
-    assert (angle, seed, progress) == (45.0, 7, True)     # --angle beats --set
+    assert (angle, seed, progress) == (45.0, 7, True)  # --angle beats --set
     assert (config.chute.angle_deg, config.insertion.seed) == (45.0, 7)
     assert config.run.precision == "float64" and config.chute.length == 0.25
     path, results_list, command = calls["write"]
@@ -172,8 +199,19 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     assert command.startswith("jaxchute run ") and "--angle 45" in command
 
     out = capsys.readouterr().out
-    for part in ("angle 45 deg", "seed 7", "inserted 150", "exited 140", "lost 3",
-                 "S = 0.1235", "S_w = 0.0456", "noise_floor = 0.0789", "noise_floor_w = 0.0321", "ran 5000 steps", "r.h5"):
+    for part in (
+        "angle 45 deg",
+        "seed 7",
+        "inserted 150",
+        "exited 140",
+        "lost 3",
+        "S = 0.1235",
+        "S_w = 0.0456",
+        "noise_floor = 0.0789",
+        "noise_floor_w = 0.0321",
+        "ran 5000 steps",
+        "r.h5",
+    ):
         assert part in out, (part, out)
 
 
@@ -268,14 +306,16 @@ def test_bad_replay_files_are_one_line_before_jax(name, tmp_path, monkeypatch, c
 
 def test_output_paths_are_checked_for_every_command(tmp_path, capsys):
     (tmp_path / "afile").write_text("x")
-    bad = [["run", "--out", str(tmp_path / "afile" / "r.h5")],
-           ["sweep", "--out", str(tmp_path / "afile" / "r.h5")],
-           ["optimise", "--out", str(tmp_path / "afile" / "r.h5")],
-           ["run", "--out", "/proc/r.h5"],
-           ["export-liggghts", "--out", str(tmp_path / "afile")],
-           ["export-liggghts", "--out", str(tmp_path / "afile" / "deck")],
-           ["export-liggghts", "--out", "/proc/deck"],
-           ["sweep", "--figures", str(tmp_path / "afile"), "--out", str(tmp_path / "s.h5")]]
+    bad = [
+        ["run", "--out", str(tmp_path / "afile" / "r.h5")],
+        ["sweep", "--out", str(tmp_path / "afile" / "r.h5")],
+        ["optimise", "--out", str(tmp_path / "afile" / "r.h5")],
+        ["run", "--out", "/proc/r.h5"],
+        ["export-liggghts", "--out", str(tmp_path / "afile")],
+        ["export-liggghts", "--out", str(tmp_path / "afile" / "deck")],
+        ["export-liggghts", "--out", "/proc/deck"],
+        ["sweep", "--figures", str(tmp_path / "afile"), "--out", str(tmp_path / "s.h5")],
+    ]
     for argv in bad:
         assert main(argv) == 2, argv
         (line,) = capsys.readouterr().err.strip().splitlines()

@@ -4,6 +4,7 @@ The full command takes ~40 s (seven engine runs); here it runs once on its hidde
 subset (the 1 m/s collision and a short 30-degree incline, ~15 s), and the full case list, the
 tolerances and the exit status are checked with a stand-in for `jaxchute.validation`.
 """
+
 import csv
 import math
 import sys
@@ -15,12 +16,11 @@ import pytest
 import jaxchute
 from jaxchute.cli import build_parser, main
 
-REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"   # LIGGGHTS's runs (tests/data/README.md)
+REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"  # LIGGGHTS's runs (tests/data/README.md)
 
 
 def _table_rows(stdout):
-    return [line for line in stdout.splitlines()
-            if line.startswith("| ") and not line.startswith(("| check", "| ---"))]
+    return [line for line in stdout.splitlines() if line.startswith("| ") and not line.startswith(("| check", "| ---"))]
 
 
 @pytest.mark.slow
@@ -31,10 +31,12 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
     assert rc == 0, out + err
     rows = _table_rows(out)
     names = [row.split("|")[1].strip() for row in rows]
-    assert names == ["collision 1 m/s (e 0.9, dt 1e-05 s): restitution",
-                     "collision 1 m/s (e 0.9, dt 1e-05 s): contact time (s)",
-                     "collision 1 m/s (e 0.9, dt 1e-05 s): momentum change (kg m/s)",
-                     "incline 30 deg, mu 0.3 (rolling, 0.05 s): acceleration (m/s^2)"]
+    assert names == [
+        "collision 1 m/s (e 0.9, dt 1e-05 s): restitution",
+        "collision 1 m/s (e 0.9, dt 1e-05 s): contact time (s)",
+        "collision 1 m/s (e 0.9, dt 1e-05 s): momentum change (kg m/s)",
+        "incline 30 deg, mu 0.3 (rolling, 0.05 s): acceleration (m/s^2)",
+    ]
     # without the LIGGGHTS reference (tests/data/liggghts) the contact time has nothing to be
     # judged against ("n/a"); every check that can be made must pass
     have_reference = (REFERENCE / "collision.csv").is_file()
@@ -51,12 +53,15 @@ def test_quick_validate(tmp_path, monkeypatch, capsys):
     restitution = records[0]
     assert float(restitution["theory"]) == 0.9
     assert float(restitution["jaxchute"]) == pytest.approx(0.9, rel=1e-2)
-    if have_reference:   # judged against LIGGGHTS's results
+    if have_reference:  # judged against LIGGGHTS's results
         assert float(restitution["liggghts"]) == pytest.approx(0.90109536)
         assert float(restitution["rel_diff_liggghts"]) <= 1e-6
         assert records[3]["liggghts"] != ""
     md = (tmp_path / "checks" / "validation.md").read_text()
-    assert "| check | jaxchute | theory | LIGGGHTS |" in md and ("4 of 4 checks pass" if have_reference else "3 of 3 checks pass") in md
+    assert (
+        "| check | jaxchute | theory | LIGGGHTS |" in md
+        and ("4 of 4 checks pass" if have_reference else "3 of 3 checks pass") in md
+    )
 
 
 def test_quick_is_hidden_and_arguments_parse(capsys):
@@ -89,10 +94,17 @@ G = 9.81
 
 
 def _collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"):
-    return {"v_rel": v_rel, "dt": dt, "restitution": 0.9005 if restitution == 0.9 else 1.0,
-            "contact_time": 3.9e-4, "hertz_contact_time": 3.85e-4,
-            "kinetic_energy_before": 1e-5, "kinetic_energy_after": 1e-5 * (1 + 1e-6),
-            "momentum_change": 0.0, "max_overlap": 1e-4}
+    return {
+        "v_rel": v_rel,
+        "dt": dt,
+        "restitution": 0.9005 if restitution == 0.9 else 1.0,
+        "contact_time": 3.9e-4,
+        "hertz_contact_time": 3.85e-4,
+        "kinetic_energy_before": 1e-5,
+        "kinetic_energy_after": 1e-5 * (1 + 1e-6),
+        "momentum_change": 0.0,
+        "max_overlap": 1e-4,
+    }
 
 
 def _incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
@@ -100,15 +112,28 @@ def _incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
     rolls = friction > 2 / 7 * math.tan(theta)
     rolling, sliding = 5 / 7 * G * math.sin(theta), G * (math.sin(theta) - friction * math.cos(theta))
     spin = 5 * friction * G * math.cos(theta) / (2 * RADIUS)
-    return {"angle_deg": angle_deg, "friction": friction, "acceleration": rolling if rolls else sliding,
-            "spin_acceleration": 0.0 if rolls else spin, "rolling": rolling, "sliding": sliding,
-            "sliding_spin": spin, "rolls": rolls}
+    return {
+        "angle_deg": angle_deg,
+        "friction": friction,
+        "acceleration": rolling if rolls else sliding,
+        "spin_acceleration": 0.0 if rolls else spin,
+        "rolling": rolling,
+        "sliding": sliding,
+        "sliding_spin": spin,
+        "rolls": rolls,
+    }
 
 
 def _fake_validation(monkeypatch, collision=_collision, incline=_incline):
     # the stand-in's tolerances: the real module's values (validation.TOLERANCES)
-    tolerances = {"restitution_vs_theory": 1e-2, "collision_vs_liggghts": 1e-6, "contact_time_vs_hertz": 2e-2,
-                  "elastic_energy": 1e-4, "incline_vs_theory": 1e-2, "incline_vs_liggghts": 1e-6}
+    tolerances = {
+        "restitution_vs_theory": 1e-2,
+        "collision_vs_liggghts": 1e-6,
+        "contact_time_vs_hertz": 2e-2,
+        "elastic_energy": 1e-4,
+        "incline_vs_theory": 1e-2,
+        "incline_vs_liggghts": 1e-6,
+    }
     fake = types.SimpleNamespace(RADIUS=RADIUS, TOLERANCES=tolerances, collision=collision, incline=incline)
     monkeypatch.setitem(sys.modules, "jaxchute.validation", fake)
     monkeypatch.setattr(jaxchute, "validation", fake, raising=False)
@@ -152,7 +177,7 @@ def test_full_list_of_checks(tmp_path, monkeypatch, capsys):
         records = list(csv.DictReader(f))
     assert len(records) == 15
     slopes = [r for r in records if r["quantity"] == "acceleration"]
-    assert all(float(r["rel_diff_liggghts"]) < 1e-9 for r in slopes)   # LIGGGHTS's slope of vz
+    assert all(float(r["rel_diff_liggghts"]) < 1e-9 for r in slopes)  # LIGGGHTS's slope of vz
     assert [r["tol_theory"] for r in records[:3]] == ["0.01", "", "1e-15"]
     assert [r["tol_liggghts"] for r in records[:3]] == ["1e-06", "1e-06", ""]
 
@@ -161,7 +186,7 @@ def test_a_failed_check_exits_1(tmp_path, monkeypatch, capsys):
     def bad(v_rel, **kw):
         r = _collision(v_rel, **kw)
         if v_rel == 3.0 and kw.get("restitution", 0.9) == 0.9:
-            r["restitution"] = 0.8          # 11 % below e: beyond the 1 % bound
+            r["restitution"] = 0.8  # 11 % below e: beyond the 1 % bound
         return r
 
     _fake_validation(monkeypatch, collision=bad)
@@ -180,7 +205,7 @@ def test_without_liggghts_only_theory_is_judged(tmp_path, monkeypatch, capsys):
     out, err = capsys.readouterr()
     assert "LIGGGHTS reference incomplete" in err
     rows = _table_rows(out)
-    assert all(r.split("|")[4].strip() == "—" for r in rows)          # the LIGGGHTS column
+    assert all(r.split("|")[4].strip() == "—" for r in rows)  # the LIGGGHTS column
     contact = [r for r in rows if "(e 0.9" in r and "contact time" in r]
     assert len(contact) == 3 and all(r.rstrip().endswith("| n/a |") for r in contact)
     assert "12 of 12 checks pass" in out

@@ -1,6 +1,7 @@
 """The angle-derivative estimators of jaxchute.estimators: the forward-mode run from t = 0
 equals central finite differences of whole runs (float64), its damping shrinks the tangents and
 leaves the path alone, and the smoothed estimator is unbiased for the Gaussian-smoothed curve."""
+
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -19,10 +20,9 @@ from jaxchute.sweep import run_cases
 # dt 2e-5 s: the whole run takes ~3500 steps (0.07 s) and every particle leaves, so the set of
 # exits is fixed and the pathwise derivative of the run is short enough to be exact and finite.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.1", "chute.length=0.07",
-             "insertion.n_particles=60"]
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.1", "chute.length=0.07", "insertion.n_particles=60"]
 ANGLE = 45.0
-H = 1e-4   # deg; the central difference's relative error on this case is ~1e-7 (measured at h and h/10)
+H = 1e-4  # deg; the central difference's relative error on this case is ~1e-7 (measured at h and h/10)
 
 
 @pytest.fixture(scope="module")
@@ -57,24 +57,36 @@ def test_forward_mode_equals_central_differences(config, exact, differences):
     fp, fm = est.scalars_of(plus, config), est.scalars_of(minus, config)
     for name in est.SCALARS:
         fd = (fp[name] - fm[name]) / (2 * H)
-        assert abs(derivative[name]) > 1e-6, name          # a real slope, far above the FD noise
+        assert abs(derivative[name]) > 1e-6, name  # a real slope, far above the FD noise
         np.testing.assert_allclose(derivative[name], fd, rtol=1e-4, err_msg=name)
         np.testing.assert_allclose(value[name], est.scalars_of(exact.results, config)[name], rtol=1e-12)
 
 
 def test_damping_scales_the_tangent_and_not_the_state():
     x = jnp.arange(6.0).reshape(2, 3)
-    state = State(position=x, velocity=2 * x, spin=x, force=x, torque=x, pair={"history": jnp.ones((2, 1, 3))},
-                  wall={"history": jnp.ones((2, 2, 3))}, status=jnp.zeros(2, jnp.int32), exit_time=jnp.zeros(2),
-                  exit_velocity=jnp.zeros((2, 3)), step=jnp.zeros((), jnp.int32), n_rebuilds=jnp.zeros((), jnp.int32),
-                  fault_step=jnp.zeros((), jnp.int32), fault_particle=jnp.zeros((), jnp.int32),
-                  fault_speed=jnp.zeros(()), contact_overflow=jnp.zeros((), bool))
+    state = State(
+        position=x,
+        velocity=2 * x,
+        spin=x,
+        force=x,
+        torque=x,
+        pair={"history": jnp.ones((2, 1, 3))},
+        wall={"history": jnp.ones((2, 2, 3))},
+        status=jnp.zeros(2, jnp.int32),
+        exit_time=jnp.zeros(2),
+        exit_velocity=jnp.zeros((2, 3)),
+        step=jnp.zeros((), jnp.int32),
+        n_rebuilds=jnp.zeros((), jnp.int32),
+        fault_step=jnp.zeros((), jnp.int32),
+        fault_particle=jnp.zeros((), jnp.int32),
+        fault_speed=jnp.zeros(()),
+        contact_overflow=jnp.zeros((), bool),
+    )
     f = lambda s: damp_tangent(s, 0.25)
-    out, tangent = jax.jvp(f, (state,), (zero_tangent(state).set(velocity=jnp.ones((2, 3)),
-                                                                         exit_time=jnp.ones(2)),))
+    out, tangent = jax.jvp(f, (state,), (zero_tangent(state).set(velocity=jnp.ones((2, 3)), exit_time=jnp.ones(2)),))
     np.testing.assert_array_equal(out.velocity, state.velocity)
     np.testing.assert_allclose(tangent.velocity, 0.25)
-    np.testing.assert_allclose(tangent.exit_time, 1.0)   # exit records are never damped
+    np.testing.assert_allclose(tangent.exit_time, 1.0)  # exit records are never damped
 
 
 def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
@@ -83,7 +95,7 @@ def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
     # Both rates in one batch: the undamped case of the batch is the run alone.
     undamped, damped = est.tangent_run(config, [(ANGLE, 0), (ANGLE, 0)], damping=[0.0, 1e4])
     np.testing.assert_array_equal(damped.results.exit_time, exact.results.exit_time)
-    np.testing.assert_array_equal(undamped.d_exit_time, exact.d_exit_time)   # a case alone or in a batch
+    np.testing.assert_array_equal(undamped.d_exit_time, exact.d_exit_time)  # a case alone or in a batch
     assert np.abs(damped.d_exit_time).max() < 0.1 * np.abs(exact.d_exit_time).max()
 
 
@@ -94,8 +106,9 @@ def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypat
         return [SimpleNamespace(angle=a) for a, _ in cases]
 
     monkeypatch.setattr(est.sw, "run_cases", fake_run_cases)
-    monkeypatch.setattr(est, "scalars_of", lambda r, c: {"objective": (r.angle - 40) ** 3 / 100,
-                                                         "mean_exit_speed": 0.02 * r.angle})
+    monkeypatch.setattr(
+        est, "scalars_of", lambda r, c: {"objective": (r.angle - 40) ** 3 / 100, "mean_exit_speed": 0.02 * r.angle}
+    )
     sigma = 2.0
     e = est.smoothed(config, 30.0, seeds=range(50), sigma=sigma, n_pairs=200, rng=np.random.default_rng(1))
     expected = 3 * 10**2 / 100 + sigma**2 * 3 / 100

@@ -7,6 +7,7 @@ unknown key or section, or an argument argparse or the CLI refuses), so a case t
 fails the test. The CLI runs in-process (main()), with the engine, sweep and optimiser replaced
 by stand-ins that fail if called: the whole file runs in a few seconds.
 """
+
 import contextlib
 import io
 import math
@@ -22,11 +23,18 @@ from hypothesis import strategies as st  # noqa: E402
 from jaxchute.cli import main  # noqa: E402
 from jaxchute.config import INT, PAIR, REAL, SCHEMA, STR, VEC3, OneOf, Range, _toml_value  # noqa: E402
 
+
 def _fuzz(n: int):
     """Seeded (derandomized), n examples, no example database, no deadline."""
-    return settings(derandomize=True, deadline=None, database=None, max_examples=n,
-                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
-                                           HealthCheck.function_scoped_fixture])
+    return settings(
+        derandomize=True,
+        deadline=None,
+        database=None,
+        max_examples=n,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture],
+    )
+
+
 COMMANDS = ("run", "sweep", "optimise", "export-liggghts")
 
 
@@ -37,11 +45,13 @@ def _refuse_simulation(*args, **kwargs):
 @contextlib.contextmanager
 def _no_simulation():
     """The heavy modules replaced by stand-ins that fail if anything calls them."""
-    fakes = {"jaxchute.engine": types.SimpleNamespace(simulate=_refuse_simulation),
-             "jaxchute.sweep": types.SimpleNamespace(run_cases=_refuse_simulation),
-             "jaxchute.optimise": types.SimpleNamespace(optimise=_refuse_simulation),
-             "jaxchute.distributed": types.SimpleNamespace(initialize=_refuse_simulation, share=_refuse_simulation),
-             "jaxchute.liggghts": types.SimpleNamespace(write_deck=_refuse_simulation, CASE="", MESHES=())}
+    fakes = {
+        "jaxchute.engine": types.SimpleNamespace(simulate=_refuse_simulation),
+        "jaxchute.sweep": types.SimpleNamespace(run_cases=_refuse_simulation),
+        "jaxchute.optimise": types.SimpleNamespace(optimise=_refuse_simulation),
+        "jaxchute.distributed": types.SimpleNamespace(initialize=_refuse_simulation, share=_refuse_simulation),
+        "jaxchute.liggghts": types.SimpleNamespace(write_deck=_refuse_simulation, CASE="", MESHES=()),
+    }
     with pytest.MonkeyPatch.context() as mp:
         for name, fake in fakes.items():
             mp.setitem(sys.modules, name, fake)
@@ -73,6 +83,7 @@ def _refused(argv, *parts, tmp_out):
 
 # ------------------------------------------------------------------------------ bad config values
 
+
 def _outside(check, integers: bool):
     """Values of the right type outside a Range."""
     make = st.integers if integers else (lambda **k: st.floats(allow_nan=False, **k))
@@ -80,20 +91,23 @@ def _outside(check, integers: bool):
     if check.lo is not None:
         lo = math.ceil(check.lo) if integers else check.lo
         if integers:
-            parts.append(make(max_value=lo - (0 if not check.lo_inclusive else 1), min_value=-2**62))
+            parts.append(make(max_value=lo - (0 if not check.lo_inclusive else 1), min_value=-(2**62)))
         else:
             parts.append(make(max_value=lo, exclude_max=check.lo_inclusive))
     if check.hi is not None:
         if integers:
-            parts.append(make(min_value=math.floor(check.hi) + (1 if check.hi_inclusive else 0),
-                              max_value=2**62))
+            parts.append(make(min_value=math.floor(check.hi) + (1 if check.hi_inclusive else 0), max_value=2**62))
         else:
             parts.append(make(min_value=check.hi, exclude_min=check.hi_inclusive))
     return st.one_of(parts)
 
 
-_NOT_A_NUMBER = st.one_of(st.text(max_size=8), st.booleans(), st.lists(st.integers(), max_size=2),
-                          st.dictionaries(st.sampled_from("ab"), st.integers(), min_size=1, max_size=1))
+_NOT_A_NUMBER = st.one_of(
+    st.text(max_size=8),
+    st.booleans(),
+    st.lists(st.integers(), max_size=2),
+    st.dictionaries(st.sampled_from("ab"), st.integers(), min_size=1, max_size=1),
+)
 
 
 def _bad_values(spec):
@@ -114,9 +128,12 @@ def _bad_values(spec):
     elif kind in (VEC3, PAIR):
         n = 3 if kind is VEC3 else 2
         numbers = st.floats(allow_nan=False, allow_infinity=False, width=32)
-        bad = [st.lists(numbers, max_size=5).filter(lambda v: len(v) != n), _NOT_A_NUMBER.filter(
-            lambda v: not isinstance(v, list)), st.lists(st.text(max_size=2), min_size=n, max_size=n),
-            st.lists(st.sampled_from([math.nan, math.inf]), min_size=n, max_size=n)]
+        bad = [
+            st.lists(numbers, max_size=5).filter(lambda v: len(v) != n),
+            _NOT_A_NUMBER.filter(lambda v: not isinstance(v, list)),
+            st.lists(st.text(max_size=2), min_size=n, max_size=n),
+            st.lists(st.sampled_from([math.nan, math.inf]), min_size=n, max_size=n),
+        ]
         if kind is PAIR:
             bad.append(st.tuples(numbers, numbers).filter(lambda p: not p[0] < p[1]).map(list))
     else:  # pragma: no cover - a new kind needs its bad values here
@@ -139,7 +156,7 @@ def bad_override(draw):
     if section == "species":  # an entry chosen by index or by name; messages name the index
         selector = draw(st.sampled_from(["0", "1", "small", "large"]))
         dotted = f"species.{selector}.{key}"
-        named = f"species.{ {'small': '0', 'large': '1'}.get(selector, selector)}.{key}"
+        named = f"species.{ {'small': '0', 'large': '1'}.get(selector, selector) }.{key}"
     else:
         dotted = named = f"{section}.{key}"
     return f"{dotted}={_toml_value(value)}", named
@@ -150,15 +167,21 @@ def bad_override(draw):
 def test_bad_config_values_are_one_line(tmp_path_factory, command, override):
     text, named = override
     out = str(tmp_path_factory.getbasetemp() / "fuzz.h5")
-    line = _refused([command, "--set", text], named, tmp_out=out if command != "export-liggghts" else
-                    str(tmp_path_factory.getbasetemp() / "deck"))
+    line = _refused(
+        [command, "--set", text],
+        named,
+        tmp_out=out if command != "export-liggghts" else str(tmp_path_factory.getbasetemp() / "deck"),
+    )
     assert "allowed" in line
 
 
 @_fuzz(150)
-@given(st.sampled_from(COMMANDS),
-       st.sampled_from(list(SCHEMA)), st.from_regex(r"[a-z_]{1,12}", fullmatch=True),
-       st.integers(0, 9))
+@given(
+    st.sampled_from(COMMANDS),
+    st.sampled_from(list(SCHEMA)),
+    st.from_regex(r"[a-z_]{1,12}", fullmatch=True),
+    st.integers(0, 9),
+)
 def test_unknown_keys_and_sections_are_one_line(tmp_path_factory, command, section, key, value):
     out = str(tmp_path_factory.getbasetemp() / ("deck" if command == "export-liggghts" else "fuzz.h5"))
     if section == "species":
@@ -203,12 +226,36 @@ def bad_argument(draw):
     if choice == 5:
         return ["sweep", "--batch-size", draw(st.one_of(st.integers(-50, 0).map(str), _NOT_FLOAT))], "--batch-size"
     if choice == 6:
-        flag = "--" + draw(st.from_regex(r"[a-z]{3,9}", fullmatch=True).filter(
-            lambda f: f not in ("angle", "seed", "out", "set", "angles", "seeds", "init", "bounds", "steps",
-                                "figures", "overwrite", "distributed", "time", "reference", "quick")))
+        flag = "--" + draw(
+            st.from_regex(r"[a-z]{3,9}", fullmatch=True).filter(
+                lambda f: (
+                    f
+                    not in (
+                        "angle",
+                        "seed",
+                        "out",
+                        "set",
+                        "angles",
+                        "seeds",
+                        "init",
+                        "bounds",
+                        "steps",
+                        "figures",
+                        "overwrite",
+                        "distributed",
+                        "time",
+                        "reference",
+                        "quick",
+                    )
+                )
+            )
+        )
         return [draw(st.sampled_from(COMMANDS)), flag], flag
-    command = draw(st.from_regex(r"[a-z][a-z-]{0,10}", fullmatch=True).filter(
-        lambda c: c not in ("run", "sweep", "optimise", "optimize", "plot", "export-liggghts", "validate")))
+    command = draw(
+        st.from_regex(r"[a-z][a-z-]{0,10}", fullmatch=True).filter(
+            lambda c: c not in ("run", "sweep", "optimise", "optimize", "plot", "export-liggghts", "validate")
+        )
+    )
     return [command], command
 
 

@@ -1,6 +1,7 @@
 """Exact derivatives of a short rollout (jaxchute.gradients): forward mode, checkpointed reverse
 mode and central finite differences agree for the angle and every contact parameter, on the
 smooth S_w, the mean exit speed and the mean downstream velocity; lists that overflow raise."""
+
 from pathlib import Path
 
 import jax
@@ -8,11 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchute.model import build
 from jaxchute import gradients as gr
 from jaxchute import objective as obj
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
+from jaxchute.model import build
 from jaxchute.observables import exit_bins, segregation_intensity_weighted
 from jaxchute.state import EXITED, FLOWING
 
@@ -21,9 +22,8 @@ from jaxchute.state import EXITED, FLOWING
 # the 500-step rollout (0.01 s, ~4 Lyapunov times' worth of e-folding: tangents grow ~80x) sees
 # ~60 more exits and ~20 list rebuilds.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500",
-             "chute.length=0.09"]
-ANGLE, N_START, N_ROLLOUT, CHECKPOINT = 45.0, 4000, 500, 30   # 16 checkpointed chunks + 20 steps
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500", "chute.length=0.09"]
+ANGLE, N_START, N_ROLLOUT, CHECKPOINT = 45.0, 4000, 500, 30  # 16 checkpointed chunks + 20 steps
 # Central-difference steps: angle in degrees, the rest dimensionless. Measured on this case, the
 # relative error of the difference falls from ~4e-5 (h = 1e-4) to <= 4e-7 at these h for every
 # parameter and scalar, and rises again below them (round-off amplified by the flow, and kinks of
@@ -44,14 +44,18 @@ def case():
     def scalars(final, particles):
         exits = obj.exits_of(final, particles, n_species)
         flowing = final.status == FLOWING
-        return jnp.stack([
-            obj.segregation_intensity_weighted(exits, config.analysis.bin_width, config.analysis.smoothing, 8),
-            obj.mean_exit_speed(exits),
-            jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)])
+        return jnp.stack(
+            [
+                obj.segregation_intensity_weighted(exits, config.analysis.bin_width, config.analysis.smoothing, 8),
+                obj.mean_exit_speed(exits),
+                jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing),
+            ]
+        )
 
     f = gr.scalar_of_run(model, begin, N_ROLLOUT, scalars, checkpoint_every=CHECKPOINT)
-    return dict(config=config, model=model, begin=begin, params=params, particles=particles, state=state, nbrs=nbrs,
-                f=f)
+    return dict(
+        config=config, model=model, begin=begin, params=params, particles=particles, state=state, nbrs=nbrs, f=f
+    )
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +82,7 @@ def derivatives(case):
 def test_the_start_is_a_flowing_bed_with_exits(case):
     state = case["state"]
     assert int(state.step) == N_START
-    assert 20 <= int(jnp.sum(state.status == EXITED)) and int(jnp.sum(state.status == FLOWING)) >= 100
+    assert int(jnp.sum(state.status == EXITED)) >= 20 and int(jnp.sum(state.status == FLOWING)) >= 100
     # The stream is dilute and collisional (e = 0.9, 45 degrees): at any one step few particles
     # touch the pipe or each other, so "contacts are active" is shown by the rollout's nonzero
     # derivatives in each of the four contact parameters (test below), not by this state.
@@ -103,14 +107,16 @@ def test_the_scalars_are_what_they_say(case, derivatives):
     capacity = int(case["begin"].capacities.contact_room(case["model"].n) * gr.ROOM)
     final, _ = jax.jit(gr.rollout(case["model"], case["particles"], N_ROLLOUT, capacity))(params, state, nbrs)
     exited = np.asarray(final.status) == EXITED
-    assert exited.sum() - int(jnp.sum(state.status == EXITED)) >= 20      # exits inside the rollout
+    assert exited.sum() - int(jnp.sum(state.status == EXITED)) >= 20  # exits inside the rollout
     exits = obj.exits_of(final, case["particles"], len(case["config"].species))
     t = np.asarray(final.exit_time)[exited]
     volume = np.asarray(exits.volume)[exited]
     bins = exit_bins(t, volume, np.asarray(exits.large)[exited], 0.05)
     hard = segregation_intensity_weighted(bins, float(exits.phi_bar))
     assert float(obj.segregation_intensity_weighted(exits, 0.05, 1e-9, bins.n_bins)) == pytest.approx(hard, rel=1e-10)
-    assert derivatives["value"][1] == pytest.approx(np.linalg.norm(np.asarray(final.exit_velocity)[exited], axis=1).mean())
+    assert derivatives["value"][1] == pytest.approx(
+        np.linalg.norm(np.asarray(final.exit_velocity)[exited], axis=1).mean()
+    )
 
 
 def test_a_list_without_room_raises_and_names_the_knob(case):

@@ -2,6 +2,7 @@
 a subset through gather and scatter, and runs on subsets equal to runs on every particle, also
 when a flowing particle reaches behind the particles in play and the chunk is rerun.
 """
+
 import dataclasses
 from pathlib import Path
 
@@ -18,8 +19,15 @@ from jaxchute.state import EXITED, FLOWING, LOST, WAITING, waiting_position
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 # tests/test_sweep.py's tiny float64 case run longer: 60 particles, 9 cm chute, face at 7 cm, 4000 steps
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
-             "chute.length=0.09", "chute.insertion_z=0.07", "insertion.n_particles=60"]
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.08",
+    "run.record_every=500",
+    "chute.length=0.09",
+    "chute.insertion_z=0.07",
+    "insertion.n_particles=60",
+]
 
 
 def test_sizes_are_few_aligned_and_end_at_all_particles():
@@ -41,7 +49,7 @@ def _column():
 
 def test_in_play_holds_the_flowing_and_the_waiting_within_reach():
     status, z, velocity_z, radius = _column()
-    horizon = 0.01                                    # s: the column moves 1 mm
+    horizon = 0.01  # s: the column moves 1 mm
     play = in_play.in_play(status, z, velocity_z, radius, horizon, face_z=0.07)
     # cut = lowest flowing z - r (0.070) - SLACK (0.002) = 0.068; a waiting particle is in play
     # if z + 0.001 (the chunk's travel) + r >= 0.068: particles 3 and 4, not 5 (0.066)
@@ -53,12 +61,13 @@ def test_in_play_holds_the_flowing_and_the_waiting_within_reach():
     # nearest the face; the waiting 6-8 stay out
     np.testing.assert_array_equal(sub.index, [0, 1, 2, 3, 4, 5, 9, 10, 11])
     np.testing.assert_array_equal(sub.in_play, [1, 1, 1, 1, 1, 0, 0, 0, 0])
-    assert sub.limit == pytest.approx(0.064 + 0.001 + 0.001)         # particle 5 at the chunk's end
-    assert sub.limit < 0.070 - in_play.SLACK                          # below every flowing z - r
-    np.testing.assert_array_equal(sub.outside, [3, 0, 0, 0])         # waiting, flowing, exited, lost
+    assert sub.limit == pytest.approx(0.064 + 0.001 + 0.001)  # particle 5 at the chunk's end
+    assert sub.limit < 0.070 - in_play.SLACK  # below every flowing z - r
+    np.testing.assert_array_equal(sub.outside, [3, 0, 0, 0])  # waiting, flowing, exited, lost
     # a larger subset takes the waiting nearest the face next
-    np.testing.assert_array_equal(in_play.choose(status, z, velocity_z, radius, horizon, play, 10).index,
-                                  [0, 1, 2, 3, 4, 5, 6, 9, 10, 11])
+    np.testing.assert_array_equal(
+        in_play.choose(status, z, velocity_z, radius, horizon, play, 10).index, [0, 1, 2, 3, 4, 5, 6, 9, 10, 11]
+    )
     with pytest.raises(ValueError, match="5 particles in play do not fit a subset of 4"):
         in_play.choose(status, z, velocity_z, radius, horizon, play, 4)
 
@@ -79,33 +88,40 @@ def test_gather_then_scatter_gives_the_state_back(config):
     full_idx = np.asarray(nbrs.idx)
     entries = int(np.sum(full_idx[0] < n))
     history = rng.normal(size=state.pair["history"].shape)
-    history[rng.random(len(history)) < 0.5] = 0.0                  # half the pairs are not touching
-    history[entries:] = 0.0                                         # nor is the padding
-    state = state.set(status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))),
-                      pair={"history": jnp.asarray(history)})
+    history[rng.random(len(history)) < 0.5] = 0.0  # half the pairs are not touching
+    history[entries:] = 0.0  # nor is the padding
+    state = state.set(
+        status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))), pair={"history": jnp.asarray(history)}
+    )
     index = np.sort(rng.choice(n, 32, replace=False)).astype(np.int32)
     # the open contacts among the rows, renumbered into the subset
     held = {int(i): k for k, i in enumerate(index)}
-    open_ = {(held[i], held[j]): history[p] for p, (i, j) in enumerate(full_idx.T)
-             if i in held and j in held and np.any(history[p] != 0)}
+    open_ = {
+        (held[i], held[j]): history[p]
+        for p, (i, j) in enumerate(full_idx.T)
+        if i in held and j in held and np.any(history[p] != 0)
+    }
     assert len(open_) >= 2
     pairs, cells = capacities.list_sizes(32)
     part, part_particles, part_nbrs = in_play.gather(state, particles, nbrs, jnp.asarray(index), pairs, cells)
     np.testing.assert_array_equal(np.asarray(part.position), np.asarray(state.position)[index])
     np.testing.assert_array_equal(np.asarray(part_particles.radius), np.asarray(particles.radius)[index])
     assert part_nbrs.idx.shape == (2, pairs) and part.pair["history"].shape == (pairs, 3)
-    got = {(int(i), int(j)): np.asarray(part.pair["history"])[p] for p, (i, j) in enumerate(np.asarray(part_nbrs.idx).T)
-           if i < 32}
+    got = {
+        (int(i), int(j)): np.asarray(part.pair["history"])[p]
+        for p, (i, j) in enumerate(np.asarray(part_nbrs.idx).T)
+        if i < 32
+    }
     assert got.keys() == open_.keys()
     for pair, value in open_.items():
         np.testing.assert_array_equal(got[pair], value)
-    assert np.all(np.abs(np.asarray(part_nbrs.reference_position)) >= in_play.STALE)   # the first step rebuilds
+    assert np.all(np.abs(np.asarray(part_nbrs.reference_position)) >= in_play.STALE)  # the first step rebuilds
     assert not neighbors.overflowed(part_nbrs)
     # a list with less room than the open contacts overflows
     _, _, small = in_play.gather(state, particles, nbrs, jnp.asarray(index), len(open_) - 1, cells)
     assert neighbors.overflowed(small)
 
-    part = part.set(step=part.step + 100)                              # the chunk did 100 steps
+    part = part.set(step=part.step + 100)  # the chunk did 100 steps
     back, back_nbrs = in_play.scatter(state, nbrs, part, part_nbrs, jnp.asarray(index), particles, config.run.dt)
     out = np.setdiff1d(np.arange(n), index)
     np.testing.assert_array_equal(np.asarray(back.spin), np.asarray(state.spin))
@@ -114,13 +130,18 @@ def test_gather_then_scatter_gives_the_state_back(config):
     waiting_out = out[status[out] == WAITING]
     moved = np.asarray(back.position)[waiting_out] - np.asarray(state.position)[waiting_out]
     np.testing.assert_allclose(moved, 100 * config.run.dt * np.asarray(state.velocity)[waiting_out], rtol=1e-12)
-    np.testing.assert_array_equal(np.asarray(back.position)[waiting_out],
-                                  np.asarray(waiting_position(particles, state.velocity, part.step, config.run.dt))[waiting_out])
+    np.testing.assert_array_equal(
+        np.asarray(back.position)[waiting_out],
+        np.asarray(waiting_position(particles, state.velocity, part.step, config.run.dt))[waiting_out],
+    )
     np.testing.assert_array_equal(np.asarray(back.position)[index], np.asarray(state.position)[index])
     # the list of all particles comes back with the subset's pairs in their numbers, and their histories
     assert back_nbrs.idx.shape == nbrs.idx.shape and back.pair["history"].shape == state.pair["history"].shape
-    back_pairs = {(int(i), int(j)): np.asarray(back.pair["history"])[p]
-                  for p, (i, j) in enumerate(np.asarray(back_nbrs.idx).T) if i < n}
+    back_pairs = {
+        (int(i), int(j)): np.asarray(back.pair["history"])[p]
+        for p, (i, j) in enumerate(np.asarray(back_nbrs.idx).T)
+        if i < n
+    }
     assert back_pairs.keys() == {(int(index[i]), int(index[j])) for i, j in open_}
     for (i, j), value in open_.items():
         np.testing.assert_array_equal(back_pairs[(int(index[i]), int(index[j]))], value)
@@ -136,8 +157,9 @@ def _run(config, fractions=None, slack=None, monkeypatch=None):
         monkeypatch.setattr(in_play, "SLACK", slack)
     model = dataclasses.replace(build(config), records_per_chunk=1)
     programs = Programs()
-    (run,), _ = driver.run(model, [driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0))],
-                           programs=programs)
+    (run,), _ = driver.run(
+        model, [driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0))], programs=programs
+    )
     monkeypatch.undo()
     return model, programs, run
 
@@ -168,7 +190,7 @@ def _assert_same_run(a, b):
 def test_runs_on_subsets_equal_the_run_on_every_particle(config, all_particles, monkeypatch):
     model, programs, out = _run(config, monkeypatch=monkeypatch)
     sizes = {key[0] for key in programs.programs(model)}
-    assert min(sizes) < model.n, sizes                     # the run did hold fewer particles
+    assert min(sizes) < model.n, sizes  # the run did hold fewer particles
     assert {key[0] for key in all_particles[1].programs(all_particles[0])} == {model.n}
     assert np.sum(np.asarray(out.state.status) == EXITED) > 0
     _assert_same_run(all_particles[2], out)

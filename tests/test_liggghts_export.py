@@ -2,6 +2,7 @@
 
 The comparison with a real LIGGGHTS run (`test_liggghts_agrees_with_jaxchute`) runs only when
 asked for: JAXCHUTE_LIGGGHTS=1 and `liggghts` on PATH (about a minute on 2 cores)."""
+
 from __future__ import annotations
 
 import math
@@ -16,8 +17,17 @@ import pytest
 
 from jaxchute.cli import main
 from jaxchute.config import ConfigError, load_config, replace
-from jaxchute.liggghts import (CASE, MESHES, liggghts_seeds, pipe_segments, read_exits, read_thermo,
-                               resting_overlap, write_deck, write_replay)
+from jaxchute.liggghts import (
+    CASE,
+    MESHES,
+    liggghts_seeds,
+    pipe_segments,
+    read_exits,
+    read_thermo,
+    resting_overlap,
+    write_deck,
+    write_replay,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "configs" / "small.toml"
@@ -27,9 +37,12 @@ def read_stl(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(triangles (n, 3, 3), normals (n, 3)) of an ASCII STL, parsed strictly."""
     text = path.read_text()
     assert text.startswith("solid ") and text.rstrip().splitlines()[-1].startswith("endsolid")
-    facets = re.findall(r"facet normal (\S+) (\S+) (\S+)\s+outer loop\s+"
-                        r"vertex (\S+) (\S+) (\S+)\s+vertex (\S+) (\S+) (\S+)\s+vertex (\S+) (\S+) (\S+)\s+"
-                        r"endloop\s+endfacet", text)
+    facets = re.findall(
+        r"facet normal (\S+) (\S+) (\S+)\s+outer loop\s+"
+        r"vertex (\S+) (\S+) (\S+)\s+vertex (\S+) (\S+) (\S+)\s+vertex (\S+) (\S+) (\S+)\s+"
+        r"endloop\s+endfacet",
+        text,
+    )
     assert len(facets) == text.count("endfacet") > 0
     values = np.array(facets, dtype=float)
     return values[:, 3:].reshape(-1, 3, 3), values[:, :3]
@@ -51,6 +64,7 @@ def small_deck(tmp_path_factory):
 
 
 # ---------------------------------------------------------------------------- meshes
+
 
 def test_deck_and_meshes_are_written(small_deck):
     cfg, deck = small_deck
@@ -104,13 +118,20 @@ def test_end_wall_and_faces(small_deck):
 
 # ---------------------------------------------------------------------------- deck values
 
+
 def test_deck_carries_the_config(tmp_path):
-    species = [{"name": "fine", "diameter": 0.0015, "mass_fraction": 0.2},
-               {"name": "small", "diameter": 0.002, "mass_fraction": 0.3},
-               {"name": "large", "diameter": 0.003, "mass_fraction": 0.5}]
-    cfg = replace(load_config(SMALL), species=species, run={"dt": 5e-6, "t_end": 0.7, "record_every": 400},
-                  insertion={"n_particles": 321, "mass_rate": 0.08, "velocity": [0.0, 0.0, 0.25]},
-                  wall={"restitution": 0.6, "friction": 0.5, "youngs_modulus": 7e6, "poisson_ratio": 0.3})
+    species = [
+        {"name": "fine", "diameter": 0.0015, "mass_fraction": 0.2},
+        {"name": "small", "diameter": 0.002, "mass_fraction": 0.3},
+        {"name": "large", "diameter": 0.003, "mass_fraction": 0.5},
+    ]
+    cfg = replace(
+        load_config(SMALL),
+        species=species,
+        run={"dt": 5e-6, "t_end": 0.7, "record_every": 400},
+        insertion={"n_particles": 321, "mass_rate": 0.08, "velocity": [0.0, 0.0, 0.25]},
+        wall={"restitution": 0.6, "friction": 0.5, "youngs_modulus": 7e6, "poisson_ratio": 0.3},
+    )
     deck = write_deck(cfg, 45.0, 7, tmp_path).read_text()
     assert deck_command(deck, "timestep")[1] == "5e-06"
     assert deck_command(deck, "variable TMAX")[3] == "0.7"
@@ -121,7 +142,7 @@ def test_deck_carries_the_config(tmp_path):
     stream = deck_command(deck, "fix ins")
     assert stream[stream.index("nparticles") + 1] == "321"
     assert float(stream[stream.index("massrate") + 1]) == 0.08
-    assert [float(x) for x in stream[stream.index("constant") + 1:][:3]] == [0.0, 0.0, 0.25]
+    assert [float(x) for x in stream[stream.index("constant") + 1 :][:3]] == [0.0, 0.0, 0.25]
     assert deck_command(deck, "thermo ")[1] == "400"
 
     def table(name, n):
@@ -161,16 +182,31 @@ def test_what_insert_stream_cannot_do(tmp_path):
     with pytest.raises(ConfigError, match="insertion.replay"):
         write_deck(replace(cfg, insertion={"replay": str(replay)}), 30, 0, tmp_path / "d")
     with pytest.raises(ConfigError, match="reaches into the half-pipe wall"):
-        write_deck(replace(cfg, insertion={"face_x": [-0.024, 0.024], "face_y": [-0.02, 0.03]}), 30, 0,
-                   tmp_path / "d")
+        write_deck(replace(cfg, insertion={"face_x": [-0.024, 0.024], "face_y": [-0.02, 0.03]}), 30, 0, tmp_path / "d")
 
 
 # ---------------------------------------------------------------------------- CLI
 
+
 def test_cli_export(tmp_path, capsys):
     out = tmp_path / "deck"
-    assert main(["export-liggghts", str(SMALL), "--angle", "45", "--seed", "3",
-                 "--set", "wall.friction=0.4", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "export-liggghts",
+                str(SMALL),
+                "--angle",
+                "45",
+                "--seed",
+                "3",
+                "--set",
+                "wall.friction=0.4",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     for name in ("in.chute", CASE, *MESHES):
         assert f"wrote {out / name}" in printed
@@ -179,8 +215,9 @@ def test_cli_export(tmp_path, capsys):
     assert (cfg.chute.angle_deg, cfg.insertion.seed, cfg.wall.friction, cfg.material.friction) == (45.0, 3, 0.4, 0.3)
 
 
-@pytest.mark.parametrize("args", [["--set", "run.dt=1e-4"], ["--angle", "95"],
-                                  ["--set", "insertion.face_y=[-0.02, 0.03]"]])
+@pytest.mark.parametrize(
+    "args", [["--set", "run.dt=1e-4"], ["--angle", "95"], ["--set", "insertion.face_y=[-0.02, 0.03]"]]
+)
 def test_cli_export_errors(args, tmp_path, capsys):
     assert main(["export-liggghts", str(SMALL), *args, "--out", str(tmp_path / "deck")]) == 2
     err = capsys.readouterr().err
@@ -196,17 +233,26 @@ def test_cli_export_out_is_a_file(tmp_path, capsys):
 
 # ---------------------------------------------------------------------------- readers, on made-up outputs
 
+
 def test_read_thermo_keeps_repeated_steps_once(tmp_path):
-    header = ("Step Atoms time nins nexit mexit nchute nflow vx vy vz "
-              "n1 vx1 vy1 vz1 n2 vx2 vy2 vz2")
+    header = "Step Atoms time nins nexit mexit nchute nflow vx vy vz n1 vx1 vy1 vz1 n2 vx2 vy2 vz2"
     log = tmp_path / "log.liggghts"
-    log.write_text("\n".join([
-        header, "0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0",
-        "INFO: Particle insertion ins: inserted 3 particle templates",
-        "200 3 0.002 3 0 0 3 2 0.1 -0.2 0.3 2 0.1 -0.2 0.3 0 0 0 0",
-        "Loop time of 0.1 on 1 procs for 200 steps with 3 atoms", "CHECK t=0.002", header,
-        "200 3 0.002 3 0 0 3 2 0.1 -0.2 0.3 2 0.1 -0.2 0.3 0 0 0 0",
-        "400 2 0.004 3 1 0.001 2 2 0.0 -0.1 0.5 1 0.0 -0.1 0.4 1 0.0 -0.1 0.6", ""]))
+    log.write_text(
+        "\n".join(
+            [
+                header,
+                "0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0",
+                "INFO: Particle insertion ins: inserted 3 particle templates",
+                "200 3 0.002 3 0 0 3 2 0.1 -0.2 0.3 2 0.1 -0.2 0.3 0 0 0 0",
+                "Loop time of 0.1 on 1 procs for 200 steps with 3 atoms",
+                "CHECK t=0.002",
+                header,
+                "200 3 0.002 3 0 0 3 2 0.1 -0.2 0.3 2 0.1 -0.2 0.3 0 0 0 0",
+                "400 2 0.004 3 1 0.001 2 2 0.0 -0.1 0.5 1 0.0 -0.1 0.4 1 0.0 -0.1 0.6",
+                "",
+            ]
+        )
+    )
     th = read_thermo(log)
     assert list(th["step"]) == [0, 200, 400] and list(th["time"]) == [0.0, 0.002, 0.004]
     assert list(th["n_in_chute"]) == [0, 2, 2] and list(th["n_exited"]) == [0, 0, 1]
@@ -221,13 +267,16 @@ def test_read_exits_interpolates_the_crossing(small_deck, tmp_path):
     out = tmp_path / "run"
     shutil.copytree(deck.parent, out)
     length = cfg.chute.length
-    (out / "exit_raw.txt").write_text("# ID time  diameter x y z u v w  (ex ey ez, color)\n"
-                                      "7  0.2142  0.003 0.001 -0.02 0.25 0.0 0.0 1.4\n")
+    (out / "exit_raw.txt").write_text(
+        "# ID time  diameter x y z u v w  (ex ey ez, color)\n7  0.2142  0.003 0.001 -0.02 0.25 0.0 0.0 1.4\n"
+    )
     frames = []
     for step, z in ((21300, length - 0.001), (21400, length + 0.0003)):
-        frames.append(f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n1\nITEM: BOX BOUNDS ff ff ff\n"
-                      "-1 1\n-1 1\n-1 1\nITEM: ATOMS id type x y z vx vy vz\n"
-                      f"7 2 0.001 -0.02 {z!r} 0.0 0.0 1.3\n")
+        frames.append(
+            f"ITEM: TIMESTEP\n{step}\nITEM: NUMBER OF ATOMS\n1\nITEM: BOX BOUNDS ff ff ff\n"
+            "-1 1\n-1 1\n-1 1\nITEM: ATOMS id type x y z vx vy vz\n"
+            f"7 2 0.001 -0.02 {z!r} 0.0 0.0 1.3\n"
+        )
     (out / "exit_dump.txt").write_text("".join(frames))
     e = read_exits(out)
     assert list(e["id"]) == [7] and list(e["species"]) == [1] and list(e["diameter"]) == [0.003]
@@ -239,7 +288,8 @@ def test_read_exits_interpolates_the_crossing(small_deck, tmp_path):
 
 needs_liggghts = pytest.mark.skipif(
     os.environ.get("JAXCHUTE_LIGGGHTS") != "1" or shutil.which("liggghts") is None,
-    reason="set JAXCHUTE_LIGGGHTS=1 and put liggghts on PATH to run LIGGGHTS")
+    reason="set JAXCHUTE_LIGGGHTS=1 and put liggghts on PATH to run LIGGGHTS",
+)
 
 
 def _mean_se(x):
@@ -266,8 +316,13 @@ def test_liggghts_agrees_with_jaxchute(tmp_path):
 
     cfg = load_config(SMALL)
     deck = write_deck(cfg, 30.0, 0, tmp_path)
-    proc = subprocess.run(["liggghts", "-in", deck.name, "-echo", "none", "-nocite"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        ["liggghts", "-in", deck.name, "-echo", "none", "-nocite"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert "ERROR" not in proc.stdout
     lig_exits, lig = read_exits(tmp_path), read_thermo(tmp_path / "log.liggghts")
@@ -289,14 +344,20 @@ def test_liggghts_agrees_with_jaxchute(tmp_path):
     dt = cfg.run.dt
     for k, s in enumerate(cfg.species):
         for what, a, b, extra in (
-                ("exit time", jax.exit_time[jax.exit_species == k], lig_exits["time"][lig_exits["species"] == k],
-                 2 * dt),
-                ("exit v_z", jax.exit_velocity[jax.exit_species == k, 2],
-                 lig_exits["velocity"][lig_exits["species"] == k, 2], 0.0)):
+            ("exit time", jax.exit_time[jax.exit_species == k], lig_exits["time"][lig_exits["species"] == k], 2 * dt),
+            (
+                "exit v_z",
+                jax.exit_velocity[jax.exit_species == k, 2],
+                lig_exits["velocity"][lig_exits["species"] == k, 2],
+                0.0,
+            ),
+        ):
             (ma, sa), (mb, sb) = _mean_se(a), _mean_se(b)
             allowed = 3 * math.hypot(sa, sb) + extra
-            print(f"{s.name} mean {what}: jaxchute {ma:.5f}, LIGGGHTS {mb:.5f}, diff {ma - mb:+.5f}, "
-                  f"allowed {allowed:.5f}")
+            print(
+                f"{s.name} mean {what}: jaxchute {ma:.5f}, LIGGGHTS {mb:.5f}, diff {ma - mb:+.5f}, "
+                f"allowed {allowed:.5f}"
+            )
             assert abs(ma - mb) <= allowed
 
     interval = cfg.run.record_every * dt

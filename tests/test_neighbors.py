@@ -1,27 +1,25 @@
 """Neighbour lists: canonical order, the contact state's remap after a rebuild, overflow recovery
 (a run that overflowed and regrew its lists gives the same bits as one that never did), the
 rebuild test."""
+
+import dataclasses
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import dataclasses
-
 from jaxchute import driver, in_play, neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.state import FLOWING
 
-import jax.numpy as jnp
-from jaxchute._jaxmd import partition
-
 # The same small float64 case as tests/test_run.py, so that one pytest session builds (and, once
 # an engine's compiled chunk is reused across inflows, compiles) its cached engine once.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
-             "chute.length=0.09"]
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500", "chute.length=0.09"]
 
 
 @pytest.fixture(scope="module")
@@ -30,6 +28,7 @@ def config():
 
 
 # ---------------------------------------------------------------------------- remap_pairs
+
 
 def _history(idx, n, rng):
     """A distinct history vector per listed pair (2, P); garbage at the padding places, which
@@ -54,21 +53,27 @@ def _expected(history, old_idx, new_idx, n):
 def _flat(pairs, room, n):
     """A flat list (2, room) of `pairs`, padded with (n, n)."""
     idx = np.full((2, room), n, np.int32)
-    idx[:, :len(pairs)] = np.array(pairs, np.int32).T
+    idx[:, : len(pairs)] = np.array(pairs, np.int32).T
     return idx
 
 
 def _remap(history, old_idx, new_idx, n):
-    return np.asarray(neighbors.remap_pairs({"history": jnp.asarray(history)}, jnp.asarray(old_idx),
-                                            jnp.asarray(new_idx), n)["history"])
+    return np.asarray(
+        neighbors.remap_pairs({"history": jnp.asarray(history)}, jnp.asarray(old_idx), jnp.asarray(new_idx), n)[
+            "history"
+        ]
+    )
 
 
-@pytest.mark.parametrize("old_pairs, new_pairs, room", [
-    # (0, 2) moves to the front, (0, 1) disappears, (2, 3) moves on, (1, 3) is new
-    ([(0, 1), (0, 2), (2, 3)], [(0, 2), (1, 3), (2, 3)], 5),
-    # the room shrinks: the survivors change places, the rest disappear
-    ([(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)], [(0, 3), (1, 2)], 2),
-])
+@pytest.mark.parametrize(
+    "old_pairs, new_pairs, room",
+    [
+        # (0, 2) moves to the front, (0, 1) disappears, (2, 3) moves on, (1, 3) is new
+        ([(0, 1), (0, 2), (2, 3)], [(0, 2), (1, 3), (2, 3)], 5),
+        # the room shrinks: the survivors change places, the rest disappear
+        ([(0, 1), (0, 2), (0, 3), (1, 2), (2, 3)], [(0, 3), (1, 2)], 2),
+    ],
+)
 def test_remap_follows_each_pair(old_pairs, new_pairs, room):
     n = 4
     old_idx, new_idx = _flat(old_pairs, 6, n), _flat(new_pairs, room, n)
@@ -78,10 +83,10 @@ def test_remap_follows_each_pair(old_pairs, new_pairs, room):
     np.testing.assert_array_equal(got, _expected(history, old_idx, new_idx, n))
     # and spelled out for the first case
     if room == 5:
-        np.testing.assert_array_equal(got[0], history[1])        # (0, 2): place 1 -> 0
-        np.testing.assert_array_equal(got[1], 0.0)               # (1, 3) is new
-        np.testing.assert_array_equal(got[2], history[2])        # (2, 3): place 2 -> 2
-        np.testing.assert_array_equal(got[3:], 0.0)              # padding
+        np.testing.assert_array_equal(got[0], history[1])  # (0, 2): place 1 -> 0
+        np.testing.assert_array_equal(got[1], 0.0)  # (1, 3) is new
+        np.testing.assert_array_equal(got[2], history[2])  # (2, 3): place 2 -> 2
+        np.testing.assert_array_equal(got[3:], 0.0)  # padding
 
 
 def test_remap_carries_every_field_of_the_contact_state():
@@ -98,13 +103,14 @@ def test_a_pair_is_stored_the_same_way_whatever_its_cells():
     """Two particles side by side along x, before and after the one behind overtakes the other
     across a cell boundary: the list stores their pair as (0, 1) both times (canonical order),
     so the remap keeps its history as it is."""
-    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
-                          cutoff=0.004, skin=0.001)
+    grid = neighbors.Grid(
+        origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]), cutoff=0.004, skin=0.001
+    )
     fn = neighbors.neighbor_fn(grid)
     cell = grid.size[0] / np.floor(grid.size[0] / grid.cutoff)
-    edge = grid.origin[0] + 5 * cell                    # a cell boundary along x
-    before = np.array([[edge - 0.0005, 0.0, 0.0], [edge + 0.0015, 0.0, 0.0]])   # 0 in the cell before 1's
-    after = np.array([[edge + 0.0005, 0.0, 0.0], [edge - 0.0015, 0.0, 0.0]])    # and now 1 before 0
+    edge = grid.origin[0] + 5 * cell  # a cell boundary along x
+    before = np.array([[edge - 0.0005, 0.0, 0.0], [edge + 0.0015, 0.0, 0.0]])  # 0 in the cell before 1's
+    after = np.array([[edge + 0.0005, 0.0, 0.0], [edge - 0.0015, 0.0, 0.0]])  # and now 1 before 0
     old = neighbors.allocate(fn, grid, jnp.asarray(before), 4, 10)
     new = neighbors.allocate(fn, grid, jnp.asarray(after), 4, 10)
     assert tuple(np.asarray(old.idx)[:, 0]) == (0, 1) and tuple(np.asarray(new.idx)[:, 0]) == (0, 1)
@@ -123,8 +129,9 @@ def test_history_survives_a_regrown_list(config):
     n = model.n
     old_idx = np.asarray(nbrs.idx)
     assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
-    new = neighbors.allocate(model.neighbor_fn, model.grid, state.position, 2 * old_idx.shape[1] + 1,
-                             2 * int(nbrs.cell_list_capacity))
+    new = neighbors.allocate(
+        model.neighbor_fn, model.grid, state.position, 2 * old_idx.shape[1] + 1, 2 * int(nbrs.cell_list_capacity)
+    )
     new_idx = np.asarray(new.idx)
     assert not neighbors.overflowed(nbrs) and not neighbors.overflowed(new)
     assert _listed(old_idx, n) == _listed(new_idx, n)
@@ -134,6 +141,7 @@ def test_history_survives_a_regrown_list(config):
 
 
 # ---------------------------------------------------------------------------- overflow recovery
+
 
 @pytest.mark.slow
 def test_forced_overflow_gives_the_same_run(config):
@@ -152,8 +160,9 @@ def test_forced_overflow_gives_the_same_run(config):
     assert int(grown.state.step) == int(plain.state.step)
     assert np.sum(np.asarray(plain.state.status) == FLOWING) > 0
     for key in ("status", "position", "velocity", "spin", "exit_time", "exit_velocity"):
-        np.testing.assert_array_equal(np.asarray(getattr(grown.state, key)), np.asarray(getattr(plain.state, key)),
-                                      err_msg=key)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(grown.state, key)), np.asarray(getattr(plain.state, key)), err_msg=key
+        )
     assert grown.series.keys() == plain.series.keys()
     for key in plain.series:
         np.testing.assert_array_equal(grown.series[key], plain.series[key], err_msg=key)
@@ -161,12 +170,14 @@ def test_forced_overflow_gives_the_same_run(config):
 
 # ---------------------------------------------------------------------------- needs_rebuild
 
+
 def test_needs_rebuild_at_the_skin_apart():
-    grid = neighbors.Grid(origin=np.array([-0.05, -0.05, -0.1]), size=np.array([0.1, 0.1, 0.5]),
-                          cutoff=0.004, skin=0.001)
+    grid = neighbors.Grid(
+        origin=np.array([-0.05, -0.05, -0.1]), size=np.array([0.1, 0.1, 0.5]), cutoff=0.004, skin=0.001
+    )
     start = np.array([[0.0, -0.01, 0.1], [0.01, 0.0, 0.2], [0.0, 0.05, 0.3]])
-    reference = jnp.asarray(start - grid.origin)         # lists keep positions relative to the box
-    direction = np.array([1.0, -2.0, 2.0]) / 3.0          # a unit vector, not along an axis
+    reference = jnp.asarray(start - grid.origin)  # lists keep positions relative to the box
+    direction = np.array([1.0, -2.0, 2.0]) / 3.0  # a unit vector, not along an axis
 
     def need(displacement, movable):
         position = jnp.asarray(start + displacement)
@@ -214,8 +225,9 @@ def _clustered(rng, grid, n):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_list_holds_every_pair_once_and_flags_overflow(seed):
-    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
-                          cutoff=0.004, skin=0.001)
+    grid = neighbors.Grid(
+        origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]), cutoff=0.004, skin=0.001
+    )
     fn = neighbors.neighbor_fn(grid)
     rng = np.random.default_rng(seed)
     position = _clustered(rng, grid, 400)
@@ -224,10 +236,11 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
     nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 30 * len(position), 200)
     assert not neighbors.overflowed(nbrs)
     got, entries = _listed(np.asarray(nbrs.idx), len(position))
-    assert got == want and entries == len(want)       # every pair, and once only
+    assert got == want and entries == len(want)  # every pair, and once only
     # rebuilt on moved positions by update(), the list is that of the new positions
-    moved = np.clip(position + rng.normal(size=position.shape) * grid.skin, grid.origin,
-                    grid.origin + grid.size * (1 - 1e-9))
+    moved = np.clip(
+        position + rng.normal(size=position.shape) * grid.skin, grid.origin, grid.origin + grid.size * (1 - 1e-9)
+    )
     rebuilt = fn.update(jnp.asarray(moved) - grid.origin, nbrs)
     assert _listed(np.asarray(rebuilt.idx), len(moved))[0] == _pairs_within(moved, grid.cutoff)
     # canonical: each pair as (lower, higher), sorted by both, the padding (n, n) last
@@ -246,8 +259,9 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
 def test_list_stays_valid_until_a_rebuild_is_needed():
     """Between rebuilds the list must hold every pair that can touch (closer than 2 r_max =
     cutoff - skin): random common shifts plus random relative moves, checked against brute force."""
-    grid = neighbors.Grid(origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]),
-                          cutoff=0.004, skin=0.001)
+    grid = neighbors.Grid(
+        origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]), cutoff=0.004, skin=0.001
+    )
     fn = neighbors.neighbor_fn(grid)
     rng = np.random.default_rng(2)
     position = _clustered(rng, grid, 300)
@@ -255,14 +269,14 @@ def test_list_stays_valid_until_a_rebuild_is_needed():
     listed = _listed(np.asarray(nbrs.idx), len(position))[0]
     movable = jnp.ones(len(position), bool)
     valid_cases = 0
-    for trial in range(40):
+    for _trial in range(40):
         shift = rng.normal(size=3) * 3 * grid.skin
         jitter = rng.normal(size=position.shape) * grid.skin * rng.uniform(0.05, 0.4)
         moved = position + shift + jitter
         if not bool(neighbors.needs_rebuild(jnp.asarray(moved), nbrs.reference_position, movable, grid)):
             valid_cases += 1
             assert _pairs_within(moved, grid.cutoff - grid.skin) <= listed
-    assert valid_cases >= 5    # the loop did test lists that were kept
+    assert valid_cases >= 5  # the loop did test lists that were kept
 
 
 @pytest.mark.parametrize("density", [0.0, 0.05, 0.5, 1.0])

@@ -1,5 +1,6 @@
 """The smooth objectives of jaxchute.objective: each equals its hard version (observables.py) as
 the smoothing goes to zero, on hand-built exits and on a real small run's; they are smooth."""
+
 from pathlib import Path
 
 import jax
@@ -23,8 +24,14 @@ def _exits(t, diameter, large, exited=None, velocity=None):
     n = t.shape[0]
     exited = np.ones(n, bool) if exited is None else np.asarray(exited)
     velocity = np.zeros((n, 3)) if velocity is None else velocity
-    return obj.Exits(jnp.where(exited, t, jnp.nan), jnp.asarray(velocity, jnp.float64), jnp.asarray(exited),
-                     jnp.asarray(sphere_volume(diameter)), jnp.asarray(large), jnp.asarray(PHI_BAR))
+    return obj.Exits(
+        jnp.where(exited, t, jnp.nan),
+        jnp.asarray(velocity, jnp.float64),
+        jnp.asarray(exited),
+        jnp.asarray(sphere_volume(diameter)),
+        jnp.asarray(large),
+        jnp.asarray(PHI_BAR),
+    )
 
 
 def _hard(t, diameter, large, bin_width):
@@ -49,9 +56,9 @@ def hand_built():
 def test_smooth_equals_hard_in_the_limit_on_hand_built_exits(hand_built, bin_width):
     t, diameter, large = hand_built
     s_hard, sw_hard, n_bins = _hard(t, diameter, large, bin_width)
-    assert 0.05 < sw_hard < s_hard          # the single-particle bins weigh in S, not in S_w
+    assert 0.05 < sw_hard < s_hard  # the single-particle bins weigh in S, not in S_w
     exits = _exits(t, diameter, large)
-    for extra in (0, 3):                    # bins past the last exit are empty and weigh nothing
+    for extra in (0, 3):  # bins past the last exit are empty and weigh nothing
         s = obj.segregation_intensity(exits, bin_width, 1e-9, n_bins + extra)
         sw = obj.segregation_intensity_weighted(exits, bin_width, 1e-9, n_bins + extra)
         assert float(s) == pytest.approx(s_hard, rel=1e-12)
@@ -62,11 +69,12 @@ def test_the_smooth_values_converge_as_the_smoothing_shrinks(hand_built):
     t, diameter, large = hand_built
     s_hard, sw_hard, n_bins = _hard(t, diameter, large, 0.05)
     exits = _exits(t, diameter, large)
-    errors = [[abs(float(f(exits, 0.05, sigma, n_bins)) - hard)
-               for sigma in (1e-2, 1e-3, 1e-4, 1e-5)]
-              for f, hard in ((obj.segregation_intensity, s_hard), (obj.segregation_intensity_weighted, sw_hard))]
+    errors = [
+        [abs(float(f(exits, 0.05, sigma, n_bins)) - hard) for sigma in (1e-2, 1e-3, 1e-4, 1e-5)]
+        for f, hard in ((obj.segregation_intensity, s_hard), (obj.segregation_intensity_weighted, sw_hard))
+    ]
     for e in errors:
-        assert e[0] > 1e-3                  # the default smoothing visibly smooths
+        assert e[0] > 1e-3  # the default smoothing visibly smooths
         assert e[-1] < 1e-8 and all(a >= b for a, b in zip(e, e[1:]))
 
 
@@ -78,11 +86,13 @@ def test_a_fixed_start_holds_the_grid(hand_built):
     assert float(sw) == pytest.approx(sw_hard, rel=1e-12)
     # the grid of a given t0 does not move with the exits: d S_w / d t_p is the same with and
     # without moving the first exit only when t0 is fixed
-    g = jax.grad(lambda tt: obj.segregation_intensity_weighted(exits._replace(time=tt), 0.05, 1e-3, n_bins,
-                                                               t0=0.1))(exits.time)
+    g = jax.grad(lambda tt: obj.segregation_intensity_weighted(exits._replace(time=tt), 0.05, 1e-3, n_bins, t0=0.1))(
+        exits.time
+    )
     first = int(np.argmin(t))
-    g_soft = jax.grad(lambda tt: obj.segregation_intensity_weighted(exits._replace(time=tt), 0.05, 1e-3,
-                                                                    n_bins))(exits.time)
+    g_soft = jax.grad(lambda tt: obj.segregation_intensity_weighted(exits._replace(time=tt), 0.05, 1e-3, n_bins))(
+        exits.time
+    )
     assert abs(float(g[first] - g_soft[first])) > 1e-3
 
 
@@ -90,8 +100,12 @@ def test_particles_that_did_not_exit_count_nowhere(hand_built):
     t, diameter, large = hand_built
     s_hard, sw_hard, n_bins = _hard(t, diameter, large, 0.05)
     exited = np.concatenate([np.ones(t.size, bool), np.zeros(5, bool)])
-    exits = _exits(np.concatenate([t, np.full(5, np.nan)]), np.concatenate([diameter, np.full(5, 0.003)]),
-                   np.concatenate([large, np.ones(5, bool)]), exited)
+    exits = _exits(
+        np.concatenate([t, np.full(5, np.nan)]),
+        np.concatenate([diameter, np.full(5, 0.003)]),
+        np.concatenate([large, np.ones(5, bool)]),
+        exited,
+    )
     f = lambda tt: obj.segregation_intensity_weighted(exits._replace(time=tt), 0.05, 1e-9, n_bins)  # noqa: E731
     time = jnp.where(exits.exited, exits.time, 0.0)
     assert float(f(time)) == pytest.approx(sw_hard, rel=1e-12)
@@ -128,16 +142,29 @@ def test_speed_and_time_to_empty():
 
 def test_smooth_equals_hard_on_a_real_run():
     """The small chute of tests/test_run.py, one seed at 45 degrees: its S and S_w of engine.collect."""
-    config = load_config(SMALL, ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12",
-                                 "run.record_every=500", "chute.length=0.09", "analysis.bin_width=0.01"])
+    config = load_config(
+        SMALL,
+        [
+            'run.precision="float64"',
+            "run.dt=2e-5",
+            "run.t_end=0.12",
+            "run.record_every=500",
+            "chute.length=0.09",
+            "analysis.bin_width=0.01",
+        ],
+    )
     r = sim.simulate(config, angle_deg=45.0, seed=0)
     assert r.n_exited > 30
     diameters = np.array([s.diameter for s in config.species])
     large = r.exit_species == len(diameters) - 1
-    exits = _exits(r.exit_time, diameters[r.exit_species], large)._replace(phi_bar=jnp.asarray(r.extra_attrs["phi_bar"]))
+    exits = _exits(r.exit_time, diameters[r.exit_species], large)._replace(
+        phi_bar=jnp.asarray(r.extra_attrs["phi_bar"])
+    )
     n_bins = obj.bins_needed(r.exit_time, 0.01)
     assert n_bins >= 3
-    gap = np.min(np.abs((r.exit_time - r.exit_time.min()) / 0.01 - np.round((r.exit_time - r.exit_time.min()) / 0.01))[1:])
+    gap = np.min(
+        np.abs((r.exit_time - r.exit_time.min()) / 0.01 - np.round((r.exit_time - r.exit_time.min()) / 0.01))[1:]
+    )
     # sigma = 1e-9 s is far below the nearest exit's distance to an inner edge (gap * 0.01 s)
     assert gap * 0.01 > 1e-6
     s = obj.segregation_intensity(exits, 0.01, 1e-9, n_bins)

@@ -22,7 +22,7 @@ from jaxchute.observables import (
     summarize_exits,
 )
 
-REFERENCE = Path(__file__).resolve().parent / "data"   # LIGGGHTS's runs (tests/data/README.md)
+REFERENCE = Path(__file__).resolve().parent / "data"  # LIGGGHTS's runs (tests/data/README.md)
 
 
 # ---------------------------------------------------------------- bin edges
@@ -142,13 +142,11 @@ def test_all_large_first_then_all_small():
     np.testing.assert_array_equal(bins.phi_large, [1, 1, 0, 0])
     pb = 0.7
     assert segregation_intensity(bins, pb) == pytest.approx(math.sqrt((2 * 0.09 + 2 * 0.49) / 4))
-    assert segregation_intensity_weighted(bins, pb) == pytest.approx(
-        math.sqrt((48 * 0.09 + 2 * 0.49) / 50)
-    )
+    assert segregation_intensity_weighted(bins, pb) == pytest.approx(math.sqrt((48 * 0.09 + 2 * 0.49) / 50))
     # the perfectly segregated stream is far above the shuffled one
     nf, nf_w = noise_floor(t, v, lg, 0.1, pb, 200, seed=1)
     assert nf < segregation_intensity(bins, pb) + 1e-12
-    assert 0 < nf_w
+    assert nf_w > 0
 
 
 def test_empty_bins_in_the_middle_are_excluded():
@@ -164,9 +162,7 @@ def test_empty_bins_in_the_middle_are_excluded():
     np.testing.assert_array_equal(bins.nonempty, [True, False, False, True])
     pb = 0.5
     assert segregation_intensity(bins, pb) == pytest.approx(math.sqrt((0.25 + 0.0625) / 2))
-    assert segregation_intensity_weighted(bins, pb) == pytest.approx(
-        math.sqrt((2 * 0.25 + 4 * 0.0625) / 6)
-    )
+    assert segregation_intensity_weighted(bins, pb) == pytest.approx(math.sqrt((2 * 0.25 + 4 * 0.0625) / 6))
 
 
 def test_phi_is_a_volume_fraction():
@@ -246,8 +242,13 @@ def test_by_angle_means_and_spreads_over_seeds():
     from jaxchute.observables import by_angle
 
     def run(angle, s, sw):
-        return SimpleNamespace(angle_deg=angle, segregation_intensity=s, segregation_intensity_weighted=sw,
-                               segregation_noise_floor=0.1, segregation_noise_floor_weighted=0.05)
+        return SimpleNamespace(
+            angle_deg=angle,
+            segregation_intensity=s,
+            segregation_intensity_weighted=sw,
+            segregation_noise_floor=0.1,
+            segregation_noise_floor_weighted=0.05,
+        )
 
     rows = by_angle([run(60, 0.2, 0.04), run(30, 0.1, 0.02), run(30, 0.3, 0.06), run(60, 0.2, 0.08)])
     assert [(r["angle_deg"], r["n_seeds"]) for r in rows] == [(30.0, 2), (60.0, 2)]

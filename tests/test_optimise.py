@@ -1,5 +1,6 @@
 """jaxchute optimise: projected Adam stays inside its bounds and finds known minima of
 synthetic objectives; the penalty; the CLI writes /optimisation as interface.md says."""
+
 from pathlib import Path
 
 import h5py
@@ -30,18 +31,19 @@ def test_descend_finds_an_interior_minimum():
 def test_descend_never_leaves_its_bounds(noise):
     rng = np.random.default_rng(0)
 
-    def evaluate(a):   # S_w-like: falls with the angle, derivatives noisy (of either sign)
+    def evaluate(a):  # S_w-like: falls with the angle, derivatives noisy (of either sign)
         return -a / 100, -0.01 + noise * rng.standard_normal(a.shape)
 
     angles, J, dJ, final = descend(evaluate, [20.0, 50.0, 59.0], (15.0, 60.0), 80, 3.0)
     assert np.all((angles >= 15.0) & (angles <= 60.0)) and np.all((final >= 15.0) & (final <= 60.0))
-    if noise <= 0.01:   # signal-to-noise 1 per iteration: every track ends pressed to the upper bound
+    if noise <= 0.01:  # signal-to-noise 1 per iteration: every track ends pressed to the upper bound
         assert np.all(angles[-10:] > 55.0)
 
 
 def test_descend_holds_an_angle_with_no_derivative():
-    angles, *_ , final = descend(lambda a: (np.full_like(a, np.nan), np.full_like(a, np.nan)), [30.0], (15.0, 60.0),
-                                 3, 2.0)
+    angles, *_, final = descend(
+        lambda a: (np.full_like(a, np.nan), np.full_like(a, np.nan)), [30.0], (15.0, 60.0), 3, 2.0
+    )
     np.testing.assert_array_equal(final, [30.0])
 
 
@@ -55,16 +57,42 @@ def test_penalty_only_above_the_cap():
 
 
 # The short chute of tests/test_estimators.py: every particle leaves within ~0.07 s
-CASE = ["--set", "run.t_end=0.1", "--set", "chute.length=0.07", "--set", "insertion.n_particles=60",
-        "--set", "run.dt=2e-5"]
+CASE = [
+    "--set",
+    "run.t_end=0.1",
+    "--set",
+    "chute.length=0.07",
+    "--set",
+    "insertion.n_particles=60",
+    "--set",
+    "run.dt=2e-5",
+]
 
 
 @pytest.mark.parametrize("estimator, per_iteration", [("smoothed", 2 * 2), ("pathwise", 2)])
 def test_cli_writes_the_optimisation_group(estimator, per_iteration, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
-    argv = ["optimise", str(SMALL), "--init", "40", "--bounds", "35,55", "--steps", "2", "--seeds", "0,1",
-            "--out", "opt.h5", *CASE, "--set", f'optimise.estimator="{estimator}"',
-            "--set", "optimise.n_perturbations=1", "--set", "optimise.max_exit_speed=0.5"]
+    argv = [
+        "optimise",
+        str(SMALL),
+        "--init",
+        "40",
+        "--bounds",
+        "35,55",
+        "--steps",
+        "2",
+        "--seeds",
+        "0,1",
+        "--out",
+        "opt.h5",
+        *CASE,
+        "--set",
+        f'optimise.estimator="{estimator}"',
+        "--set",
+        "optimise.n_perturbations=1",
+        "--set",
+        "optimise.max_exit_speed=0.5",
+    ]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "best angle" in out and "wrote opt.h5" in out
@@ -89,9 +117,14 @@ def test_cli_rejects_an_init_outside_the_bounds(tmp_path, monkeypatch, capsys):
     assert "--init 70.0" in err and "15.0,60.0" in err
 
 
-@pytest.mark.parametrize("setting, allowed", [('optimise.estimator="adjoint"', '"smoothed", "pathwise"'),
-                                              ("optimise.learning_rate=0", "learning_rate > 0"),
-                                              ("optimise.n_perturbations=0", "n_perturbations >= 1")])
+@pytest.mark.parametrize(
+    "setting, allowed",
+    [
+        ('optimise.estimator="adjoint"', '"smoothed", "pathwise"'),
+        ("optimise.learning_rate=0", "learning_rate > 0"),
+        ("optimise.n_perturbations=0", "n_perturbations >= 1"),
+    ],
+)
 def test_cli_names_a_bad_optimise_setting(setting, allowed, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     assert main(["optimise", "--set", setting]) == 2

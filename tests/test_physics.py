@@ -1,5 +1,6 @@
 """The checks with known answers of physics.md, against theory and against LIGGGHTS 3.8's runs
 (tests/data/liggghts), all in float64 through the engine's own step."""
+
 import csv
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import pytest
 from jaxchute import validation
 from jaxchute.validation import TOLERANCES as TOL
 
-REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"   # LIGGGHTS's runs (tests/data/README.md)
+REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"  # LIGGGHTS's runs (tests/data/README.md)
 
 
 def _liggghts(name):
@@ -30,8 +31,9 @@ def test_restitution_matches_input_and_liggghts(collisions, v_rel):
     result = collisions[v_rel]
     # each tolerance is justified where it is defined, in validation.TOLERANCES
     assert result["restitution"] == pytest.approx(0.9, rel=TOL["restitution_vs_theory"])
-    row = next(r for r in _liggghts("collision.csv")
-               if float(r["v_rel_nominal_mps"]) == v_rel and float(r["dt_s"]) == 1e-5)
+    row = next(
+        r for r in _liggghts("collision.csv") if float(r["v_rel_nominal_mps"]) == v_rel and float(r["dt_s"]) == 1e-5
+    )
     assert result["restitution"] == pytest.approx(float(row["e_measured"]), rel=TOL["collision_vs_liggghts"])
     assert result["contact_time"] == pytest.approx(float(row["t_contact_s"]), rel=TOL["collision_vs_liggghts"])
 
@@ -51,8 +53,9 @@ def test_elastic_contact_time_matches_hertz(v_rel):
     assert abs(after - before) <= TOL["elastic_energy"] * before
 
 
-@pytest.mark.parametrize("angle, mu, case", [(15, 0.3, "a15_mu0.3_prim"), (30, 0.3, "a30_mu0.3_prim"),
-                                            (30, 0.05, "a30_mu0.05_prim")])
+@pytest.mark.parametrize(
+    "angle, mu, case", [(15, 0.3, "a15_mu0.3_prim"), (30, 0.3, "a30_mu0.3_prim"), (30, 0.05, "a30_mu0.05_prim")]
+)
 def test_sphere_on_incline(angle, mu, case):
     result = validation.incline(angle, mu)
     theory = result["rolling"] if result["rolls"] else result["sliding"]

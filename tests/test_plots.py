@@ -49,35 +49,40 @@ def fake_run(angle, seed, n=300, T=60, snapshots=False):
     d = np.where(species == 1, 0.003, 0.002)
     summary = summarize_exits(exit_time, d, species == 1, 0.7, 0.05, n_permutations=5)
     time = 0.01 * np.arange(1, T + 1) * (exit_time.max() / (0.01 * T))
-    v = np.stack([rng.normal(0, 0.01, T), -0.1 * np.exp(-time / 0.2),
-                  speed * time / time[-1]], axis=1)
+    v = np.stack([rng.normal(0, 0.01, T), -0.1 * np.exp(-time / 0.2), speed * time / time[-1]], axis=1)
     v[0] = np.nan  # nobody in the chute yet
     by_species = np.stack([v * 0.98, v * 1.02], axis=1)
     n_in = np.clip(np.interp(time, [0, 0.4, t_first, exit_time.max()], [0, n, n, 0]), 0, n)
     run = SimpleNamespace(
-        angle_deg=float(angle), seed=seed, config_toml=CONFIG.format(angle=float(angle)),
-        n_inserted=n + 2, n_exited=n, n_lost=2,
+        angle_deg=float(angle),
+        seed=seed,
+        config_toml=CONFIG.format(angle=float(angle)),
+        n_inserted=n + 2,
+        n_exited=n,
+        n_lost=2,
         segregation_intensity=summary["segregation_intensity"],
         segregation_intensity_weighted=summary["segregation_intensity_weighted"],
         segregation_noise_floor=summary["segregation_noise_floor"],
         segregation_noise_floor_weighted=summary["segregation_noise_floor_weighted"],
-        exit_time=exit_time, exit_species=species,
+        exit_time=exit_time,
+        exit_species=species,
         exit_velocity=np.c_[np.zeros(n), np.zeros(n), rng.normal(speed, 0.2, n)],
         exit_release_time=rng.uniform(0, 0.4, n),
-        series={"time": time, "n_in_chute": n_in.round(), "velocity_mean": v,
-                "velocity_mean_by_species": by_species},
+        series={"time": time, "n_in_chute": n_in.round(), "velocity_mean": v, "velocity_mean_by_species": by_species},
         bins=summary["bins"],
         extra_attrs={"message": "completed", "completed": True, "phi_bar": 0.7},
     )
     if snapshots:
         m = 120
-        run.snapshots = {f"{k:04d}": {"time": 0.2 * (k + 1),
-                                      "position": np.c_[rng.uniform(-0.02, 0.02, m),
-                                                        rng.uniform(-0.025, 0.0, m),
-                                                        rng.uniform(0.3, 1.0, m)],
-                                      "species": rng.integers(0, 2, m),
-                                      "radius": rng.choice([0.001, 0.0015], m)}
-                         for k in range(3)}
+        run.snapshots = {
+            f"{k:04d}": {
+                "time": 0.2 * (k + 1),
+                "position": np.c_[rng.uniform(-0.02, 0.02, m), rng.uniform(-0.025, 0.0, m), rng.uniform(0.3, 1.0, m)],
+                "species": rng.integers(0, 2, m),
+                "radius": rng.choice([0.001, 0.0015], m),
+            }
+            for k in range(3)
+        }
     return run
 
 
@@ -100,10 +105,18 @@ def assert_not_blank(path: Path):
     assert len(colours) > 20, f"{path.name}: only {len(colours)} colours"
 
 
-EXPECTED = ["mean_speed.png", "velocity_components.png", "velocity_by_species_30deg.png",
-            "velocity_by_species_60deg.png", "particles_in_chute.png", "phi_large_exit_30deg.png",
-            "phi_large_exit_60deg.png", "segregation_vs_angle.png", "exit_time_hist_30deg.png",
-            "exit_time_hist_60deg.png"]
+EXPECTED = [
+    "mean_speed.png",
+    "velocity_components.png",
+    "velocity_by_species_30deg.png",
+    "velocity_by_species_60deg.png",
+    "particles_in_chute.png",
+    "phi_large_exit_30deg.png",
+    "phi_large_exit_60deg.png",
+    "segregation_vs_angle.png",
+    "exit_time_hist_30deg.png",
+    "exit_time_hist_60deg.png",
+]
 
 
 def test_plot_files(results_file, tmp_path):
@@ -180,11 +193,12 @@ def test_angle_tag():
 
 
 def test_other_commands_do_not_import_matplotlib(tmp_path):
-    code = ("import sys; from jaxchute.cli import main; main(['plot', 'missing.h5']); "
-            "main(['run', '--set', 'no.such=1']); "
-            "print('matplotlib' in sys.modules, 'jax' in sys.modules)")
+    code = (
+        "import sys; from jaxchute.cli import main; main(['plot', 'missing.h5']); "
+        "main(['run', '--set', 'no.such=1']); "
+        "print('matplotlib' in sys.modules, 'jax' in sys.modules)"
+    )
     root = str(Path(__file__).resolve().parents[1])  # jaxchute need not be installed
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")])))
-    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
-                          text=True, env=env)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, env=env)
     assert proc.stdout.strip() == "False False", proc.stdout + proc.stderr

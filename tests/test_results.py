@@ -32,15 +32,14 @@ def fake_results(n=50, T=7, seed=0, angle=30.0, with_extra=True):
         "time": np.linspace(0, 0.01 * (T - 1), T),
         "n_in_chute": rng.integers(0, 2000, T),
         "velocity_mean": rng.normal(size=(T, 3)).astype(np.float32),
-        "velocity_mean_by_species": np.where(rng.random((T, 2, 3)) < 0.1, np.nan,
-                                             rng.normal(size=(T, 2, 3))),
+        "velocity_mean_by_species": np.where(rng.random((T, 2, 3)) < 0.1, np.nan, rng.normal(size=(T, 2, 3))),
     }
     if with_extra:
         series["kinetic_energy"] = rng.random(T)
     return SimpleNamespace(
         angle_deg=angle,
         seed=seed,
-        config_toml='[chute]\nangle_deg = %r\n# "quotes" and unicode: \u03c6\n' % angle,
+        config_toml=f'[chute]\nangle_deg = {angle!r}\n# "quotes" and unicode: \u03c6\n',
         n_inserted=n + 3,
         n_exited=n,
         n_lost=2,
@@ -53,9 +52,16 @@ def fake_results(n=50, T=7, seed=0, angle=30.0, with_extra=True):
         exit_release_time=rng.uniform(0, 0.4, n).astype(np.float32),
         series=series,
         bins=summary["bins"],
-        extra_attrs={"message": "finished", "n_steps": 140000, "wall_time_s": 12.5,
-                     "n_rebuilds": 37, "early_stop": True, "not_set": None}
-        if with_extra else {},
+        extra_attrs={
+            "message": "finished",
+            "n_steps": 140000,
+            "wall_time_s": 12.5,
+            "n_rebuilds": 37,
+            "early_stop": True,
+            "not_set": None,
+        }
+        if with_extra
+        else {},
     )
 
 
@@ -104,8 +110,13 @@ def test_round_trip(tmp_path):
     for rec, res in zip(recs, runs):
         assert isinstance(rec, Results)
         assert_same(rec, res)
-    assert recs[0].extra_attrs == {"message": "finished", "n_steps": 140000, "wall_time_s": 12.5,
-                                   "n_rebuilds": 37, "early_stop": True}
+    assert recs[0].extra_attrs == {
+        "message": "finished",
+        "n_steps": 140000,
+        "wall_time_s": 12.5,
+        "n_rebuilds": 37,
+        "early_stop": True,
+    }
     assert recs[0].attrs["message"] == "finished" and recs[0].attrs["angle_deg"] == 30.0
     assert recs[1].n_exited == 0 and recs[1].exit_velocity.shape == (0, 3)
     assert recs[1].bins.n_bins == 0
@@ -114,14 +125,32 @@ def test_round_trip(tmp_path):
     # the layout of interface.md, by name
     with h5py.File(path, "r") as f:
         g = f["runs/0000"]
-        for k in ("angle_deg", "seed", "config_toml", "n_inserted", "n_exited", "n_lost",
-                  "segregation_intensity", "segregation_intensity_weighted",
-                  "segregation_noise_floor"):
+        for k in (
+            "angle_deg",
+            "seed",
+            "config_toml",
+            "n_inserted",
+            "n_exited",
+            "n_lost",
+            "segregation_intensity",
+            "segregation_intensity_weighted",
+            "segregation_noise_floor",
+        ):
             assert k in g.attrs, k
-        for k in ("exit_time", "exit_species", "exit_velocity", "exit_release_time",
-                  "series/time", "series/n_in_chute", "series/velocity_mean",
-                  "series/velocity_mean_by_species", "series/kinetic_energy",
-                  "segregation/bin_edges", "segregation/phi_large", "segregation/count"):
+        for k in (
+            "exit_time",
+            "exit_species",
+            "exit_velocity",
+            "exit_release_time",
+            "series/time",
+            "series/n_in_chute",
+            "series/velocity_mean",
+            "series/velocity_mean_by_species",
+            "series/kinetic_energy",
+            "segregation/bin_edges",
+            "segregation/phi_large",
+            "segregation/count",
+        ):
             assert k in g, k
         assert g["exit_species"].dtype == np.int32
         assert g["series/velocity_mean"].dtype == np.float64
@@ -142,9 +171,15 @@ def test_record_is_a_results_and_rewrites_identically(tmp_path):
 
 def test_mapping_results_and_extra_groups(tmp_path):
     res = vars(fake_results())  # a plain dict with the same names
-    opt = {"optimisation": {"angle_deg": [30.0, 33.0, 34.1], "objective": np.array([.1, .08, .07]),
-                            "gradient": [-0.01, -0.004, 0.0001], "best_angle_deg": 34.1,
-                            "n_simulations": 12}}
+    opt = {
+        "optimisation": {
+            "angle_deg": [30.0, 33.0, 34.1],
+            "objective": np.array([0.1, 0.08, 0.07]),
+            "gradient": [-0.01, -0.004, 0.0001],
+            "best_angle_deg": 34.1,
+            "n_simulations": 12,
+        }
+    }
     write_results(tmp_path / "o.h5", [res], command="jaxchute optimise", extra_groups=opt)
     g = load_group(tmp_path / "o.h5", "optimisation")
     np.testing.assert_array_equal(g["angle_deg"], [30.0, 33.0, 34.1])
@@ -156,14 +191,16 @@ def test_mapping_results_and_extra_groups(tmp_path):
 
 def test_snapshots_are_written_when_present(tmp_path):
     res = fake_results()
-    res.snapshots = {"time": np.array([0.1]), "00000": {"time": 0.1, "position": np.zeros((4, 3)),
-                                                        "species": np.array([0, 1, 1, 0])}}
+    res.snapshots = {
+        "time": np.array([0.1]),
+        "00000": {"time": 0.1, "position": np.zeros((4, 3)), "species": np.array([0, 1, 1, 0])},
+    }
     write_results(tmp_path / "s.h5", [res], command="x")
     (rec,), _ = load_results(tmp_path / "s.h5")
     np.testing.assert_array_equal(rec.snapshots["time"], [0.1])
     assert rec.snapshots["00000"]["position"].shape == (4, 3)
     assert rec.snapshots["00000"]["time"] == 0.1
-    assert (tmp_path / "s.xdmf").exists()   # tests/test_snapshots.py checks its content
+    assert (tmp_path / "s.xdmf").exists()  # tests/test_snapshots.py checks its content
 
 
 def test_bad_results_are_rejected_before_writing(tmp_path):
@@ -248,16 +285,17 @@ def test_bins_from_observables_round_trip(tmp_path):
 
 def test_exit_diameter_written_and_computed_for_older_files(tmp_path):
     res = fake_results(n=20)
-    res.exit_diameter = np.linspace(0.001, 0.004, 20)        # as the engine will give it
+    res.exit_diameter = np.linspace(0.001, 0.004, 20)  # as the engine will give it
     path = write_results(tmp_path / "d.h5", [res], command="t")
     (rec,) = load_results(path).runs
     np.testing.assert_array_equal(rec.exit_diameter, res.exit_diameter)
-    with h5py.File(path, "a") as f:                          # an older file: no exit_diameter
+    with h5py.File(path, "a") as f:  # an older file: no exit_diameter
         del f["runs/0000/exit_diameter"]
         f["runs/0000"].attrs["config_toml"] = (
             '[[species]]\nname = "a"\ndiameter = 0.001\nmass_fraction = 0.5\n'
             '[[species]]\nname = "b"\ndiameter = 0.004\nmass_fraction = 0.5\n'
-            '[analysis]\nlarge_species = "a"\n')
+            '[analysis]\nlarge_species = "a"\n'
+        )
     (old,) = load_results(path).runs
     np.testing.assert_array_equal(old.exit_diameter, np.where(res.exit_species == 1, 0.004, 0.001))
     np.testing.assert_array_equal(old.exit_is_large, res.exit_species == 0)  # "a" named large
@@ -275,8 +313,11 @@ def test_xdmf_of_a_file_name_with_xml_characters_parses(tmp_path):
     import xml.etree.ElementTree as ET
 
     res = fake_results(n=10)
-    res.snapshots = {"time": np.array([0.1]), "step": np.array([10]),
-                     "00000": {"time": 0.1, "position": np.zeros((4, 3)), "radius": np.full(4, 0.001)}}
+    res.snapshots = {
+        "time": np.array([0.1]),
+        "step": np.array([10]),
+        "00000": {"time": 0.1, "position": np.zeros((4, 3)), "radius": np.full(4, 0.001)},
+    }
     path = write_results(tmp_path / "a&b<c.h5", [res], command="t")
     root = ET.parse(path.with_suffix(".xdmf")).getroot()
     items = [e.text for e in root.iter("DataItem")]
@@ -288,8 +329,9 @@ def test_a_killed_write_leaves_no_tmp_for_long(tmp_path):
     write of the same name; one of a live process (another write) is left alone."""
     import subprocess
 
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
-                          text=True).stdout.strip()
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    ).stdout.strip()
     stale = tmp_path / f".r.h5.{dead}.abcdefgh.tmp"
     live = tmp_path / f".r.h5.{os.getpid()}.zzzzzzzz.tmp"
     other = tmp_path / f".q.h5.{dead}.abcdefgh.tmp"

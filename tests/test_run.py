@@ -1,5 +1,6 @@
 """Whole runs on a small float64 case: particle accounting, determinism and seeds, the inflow,
 interpolated exits, a fault that stops a run, and one compilation per case shape."""
+
 import dataclasses
 import math
 import os
@@ -8,25 +9,23 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxchute import driver, in_play
 from jaxchute import engine as sim
 from jaxchute.chunk import PROGRAMS
-from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import make_inflow
+from jaxchute.model import Capacities, build, case_inputs, initial_state
 from jaxchute.state import EXITED, FLOWING
 from jaxchute.step import advance
-
-import jax.numpy as jnp
 
 # The same case as tests/test_neighbors.py (one cached engine per pytest session): the small
 # chute cut to 9 cm, 4000 steps of 2e-5 s; at 45 degrees about 20 of the 150 particles exit.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500",
-             "chute.length=0.09"]
+OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.08", "run.record_every=500", "chute.length=0.09"]
 COUNTS = ("n_inserted", "n_exited", "n_lost", "n_in_chute")
 
 
@@ -38,9 +37,11 @@ def config():
 @pytest.fixture(scope="module")
 def runs(config):
     """Seed 0 at 45 degrees twice, then seed 1 at 60 degrees, all through `simulate`."""
-    return {"a": sim.simulate(config, angle_deg=45.0, seed=0),
-            "a again": sim.simulate(config, angle_deg=45.0, seed=0),
-            "b": sim.simulate(config, angle_deg=60.0, seed=1)}
+    return {
+        "a": sim.simulate(config, angle_deg=45.0, seed=0),
+        "a again": sim.simulate(config, angle_deg=45.0, seed=0),
+        "b": sim.simulate(config, angle_deg=60.0, seed=1),
+    }
 
 
 def _mass_balance(series):
@@ -53,6 +54,7 @@ def _mass_balance(series):
 
 # ---------------------------------------------------------------------------- accounting
 
+
 @pytest.mark.parametrize("name", ["a", "b"])
 def test_mass_balance_at_every_sample(runs, config, name):
     r = runs[name]
@@ -63,15 +65,21 @@ def test_mass_balance_at_every_sample(runs, config, name):
     np.testing.assert_allclose(series["time"], series["step"] * config.run.dt, rtol=1e-12)
     # the results are those of the last sample's state
     assert (r.n_inserted, r.n_exited, r.n_lost) == tuple(int(series[k][-1]) for k in COUNTS[:3])
-    assert r.n_inserted == config.insertion.n_particles     # all in within ~0.03 s
+    assert r.n_inserted == config.insertion.n_particles  # all in within ~0.03 s
     assert r.n_exited > 0 and len(r.exit_time) == r.n_exited
     assert r.completed == (series["n_in_chute"][-1] == 0)
 
 
 def test_same_seed_gives_identical_numbers(runs):
     a, b = runs["a"], runs["a again"]
-    for key in ("n_inserted", "n_exited", "n_lost", "segregation_intensity",
-                "segregation_intensity_weighted", "segregation_noise_floor"):
+    for key in (
+        "n_inserted",
+        "n_exited",
+        "n_lost",
+        "segregation_intensity",
+        "segregation_intensity_weighted",
+        "segregation_noise_floor",
+    ):
         np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
     for key in ("exit_time", "exit_species", "exit_velocity", "exit_release_time"):
         np.testing.assert_array_equal(getattr(a, key), getattr(b, key), err_msg=key)
@@ -98,9 +106,13 @@ def test_a_run_compiles_once_per_subset_size(runs, config):
     its compiled chunks, one per subset size of particles in play (in_play.sizes) that the runs
     needed."""
     model = build(config)
-    assert model is build(dataclasses.replace(
-        config, chute=dataclasses.replace(config.chute, angle_deg=60.0),
-        insertion=dataclasses.replace(config.insertion, seed=1)))
+    assert model is build(
+        dataclasses.replace(
+            config,
+            chute=dataclasses.replace(config.chute, angle_deg=60.0),
+            insertion=dataclasses.replace(config.insertion, seed=1),
+        )
+    )
     compiled = PROGRAMS.programs(model)
     assert compiled, "the runs compiled no chunk"
     assert {size for size, *_ in compiled} <= set(in_play.sizes(model.n))
@@ -109,10 +121,18 @@ def test_a_run_compiles_once_per_subset_size(runs, config):
 
 def test_importing_jaxchute_changes_no_jax_setting():
     """Only jaxchute.configure() (the command line calls it) switches on float64 and the cache."""
-    code = ("import jax, jaxchute, jaxchute.engine, jaxchute.sweep, jaxchute.gradients, jaxchute.estimators; "
-            "print(jax.config.jax_enable_x64, jax.config.jax_compilation_cache_dir)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env={**os.environ, "JAX_PLATFORMS": "cpu"}, cwd=Path(__file__).resolve().parents[1])
+    code = (
+        "import jax, jaxchute, jaxchute.engine, jaxchute.sweep, jaxchute.gradients, jaxchute.estimators; "
+        "print(jax.config.jax_enable_x64, jax.config.jax_compilation_cache_dir)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "JAX_PLATFORMS": "cpu"},
+        cwd=Path(__file__).resolve().parents[1],
+    )
     assert out.stdout.split() == ["False", "None"], out.stdout
 
 
@@ -120,8 +140,10 @@ def test_importing_jaxchute_changes_no_jax_setting():
 def test_compiled_chunks_are_kept_on_disk(tmp_path):
     """A run writes its compiled chunks to $JAXCHUTE_CACHE_DIR, so a later process loads them;
     an empty JAXCHUTE_CACHE_DIR writes nothing (not even under the default ~/.cache)."""
-    code = ("import sys, jaxchute; jaxchute.configure(); from jaxchute.config import load_config; "
-            "jaxchute.simulate(load_config(sys.argv[1], sys.argv[2:]))")
+    code = (
+        "import sys, jaxchute; jaxchute.configure(); from jaxchute.config import load_config; "
+        "jaxchute.simulate(load_config(sys.argv[1], sys.argv[2:]))"
+    )
     argv = [sys.executable, "-c", code, str(SMALL), *OVERRIDES, "run.t_end=0.01"]
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env.update(JAXCHUTE_CACHE_DIR=str(tmp_path / "xla"), JAX_PLATFORMS="cpu")
@@ -134,6 +156,7 @@ def test_compiled_chunks_are_kept_on_disk(tmp_path):
 
 
 # ---------------------------------------------------------------------------- the inflow
+
 
 @pytest.fixture(scope="module")
 def paper():
@@ -151,7 +174,7 @@ def test_inflow_honours_the_mass_fractions(paper, paper_inflow):
     assert len(inflow) == 2000
     diameters = np.array([s.diameter for s in paper.species])
     np.testing.assert_array_equal(inflow.diameter, diameters[inflow.species])
-    mass = paper.material.density * np.pi / 6 * diameters**3       # one particle, by species
+    mass = paper.material.density * np.pi / 6 * diameters**3  # one particle, by species
     by_species = np.bincount(inflow.species, minlength=len(diameters)) * mass
     fractions = np.array([s.mass_fraction for s in paper.species])
     assert np.all(np.abs(by_species - fractions * by_species.sum()) <= mass.max())
@@ -163,17 +186,21 @@ def test_inflow_column_has_no_overlaps(paper, paper_inflow):
     assert np.all(np.diff(inflow.release_time) >= 0) and inflow.release_time[0] > 0
     np.testing.assert_allclose(inflow.position[:, 2], paper.chute.insertion_z)
     np.testing.assert_allclose(inflow.velocity, np.broadcast_to(ins.velocity, inflow.velocity.shape))
-    start = inflow.position - inflow.release_time[:, None] * inflow.velocity   # where each is at t = 0
+    start = inflow.position - inflow.release_time[:, None] * inflow.velocity  # where each is at t = 0
     radius = inflow.diameter / 2
     assert np.all(start[:, 2] <= paper.chute.insertion_z - radius + 1e-12)
-    assert np.all(start[:, 0] - radius >= ins.face_x[0] - 1e-12) and np.all(start[:, 0] + radius <= ins.face_x[1] + 1e-12)
-    assert np.all(start[:, 1] - radius >= ins.face_y[0] - 1e-12) and np.all(start[:, 1] + radius <= ins.face_y[1] + 1e-12)
+    assert np.all(start[:, 0] - radius >= ins.face_x[0] - 1e-12) and np.all(
+        start[:, 0] + radius <= ins.face_x[1] + 1e-12
+    )
+    assert np.all(start[:, 1] - radius >= ins.face_y[0] - 1e-12) and np.all(
+        start[:, 1] + radius <= ins.face_y[1] + 1e-12
+    )
     below_rim = start[:, 1] < 0
     assert np.all(np.hypot(start[below_rim, 0], start[below_rim, 1]) + radius[below_rim] <= paper.chute.radius + 1e-12)
     closest = np.inf
-    for lo in range(0, len(start), 250):                              # all pairs, in blocks
-        d = np.linalg.norm(start[lo:lo + 250, None, :] - start[None, :, :], axis=-1)
-        gap = d - radius[lo:lo + 250, None] - radius[None, :]
+    for lo in range(0, len(start), 250):  # all pairs, in blocks
+        d = np.linalg.norm(start[lo : lo + 250, None, :] - start[None, :, :], axis=-1)
+        gap = d - radius[lo : lo + 250, None] - radius[None, :]
         gap[np.arange(len(gap)), np.arange(lo, lo + len(gap))] = np.inf
         closest = min(closest, gap.min())
     assert closest >= 0.0
@@ -201,6 +228,7 @@ def test_a_face_too_small_for_the_mass_rate_is_a_config_error():
 
 # ---------------------------------------------------------------------------- exits
 
+
 def test_exit_times_are_interpolated_within_the_step(runs, config):
     r = runs["a"]
     dt = config.run.dt
@@ -226,13 +254,14 @@ def test_advance_interpolates_the_crossing(config):
     position = np.asarray(state.position).copy()
     velocity = np.asarray(state.velocity).copy()
     status = np.asarray(state.status).copy()
-    position[0] = [0.0, -0.02, length - 0.3 * dt * v[2]]   # crosses 0.3 of the way into the step
-    position[1] = [0.0, -0.02, length - 1.2 * dt * v[2]]   # crosses in the next step
+    position[0] = [0.0, -0.02, length - 0.3 * dt * v[2]]  # crosses 0.3 of the way into the step
+    position[1] = [0.0, -0.02, length - 1.2 * dt * v[2]]  # crosses in the next step
     velocity[:2] = v
     status[:2] = FLOWING
     f = lambda a: jnp.asarray(a, model.dtype)  # noqa: E731
-    state = state.set(position=f(position), velocity=f(velocity), status=jnp.asarray(status),
-                      step=jnp.asarray(7, jnp.int32))
+    state = state.set(
+        position=f(position), velocity=f(velocity), status=jnp.asarray(status), step=jnp.asarray(7, jnp.int32)
+    )
     one = advance(state, particles, model)
     assert int(one.status[0]) == EXITED and int(one.status[1]) == FLOWING
     assert float(one.exit_time[0]) == pytest.approx(7.3 * dt, rel=1e-9)
@@ -242,10 +271,11 @@ def test_advance_interpolates_the_crossing(config):
     two = advance(one, particles, model)
     assert int(two.status[1]) == EXITED
     assert float(two.exit_time[1]) == pytest.approx(8.2 * dt, rel=1e-9)
-    assert float(two.exit_time[0]) == float(one.exit_time[0])   # set once
+    assert float(two.exit_time[0]) == float(one.exit_time[0])  # set once
 
 
 # ---------------------------------------------------------------------------- a fault
+
 
 @pytest.mark.slow
 def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
@@ -284,5 +314,6 @@ def test_public_simulate_stays_the_function():
     """jaxchute.simulate is the function, also after the engine module has been imported."""
     import jaxchute
     import jaxchute.engine
+
     assert jaxchute.simulate is jaxchute.engine.simulate
     assert jaxchute.simulate is jaxchute.simulate

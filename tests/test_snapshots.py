@@ -5,6 +5,7 @@ installed), a sweep's frames equal to a single run's, and nothing written when n
 The tiny float64 case of tests/test_sweep.py (60 particles on a 9 cm chute, 2500 steps), with a
 snapshot every 500 steps (every series sample).
 """
+
 import shutil
 import subprocess
 import textwrap
@@ -17,16 +18,23 @@ import pytest
 
 from jaxchute import driver
 from jaxchute import engine as sim
-from jaxchute.model import build, case_inputs
 from jaxchute.config import ConfigError, load_config
+from jaxchute.model import build, case_inputs
 from jaxchute.results import load_results, write_results
 from jaxchute.state import FLOWING
 from jaxchute.sweep import sweep
 from jaxchute.xdmf import xdmf_path
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.05", "run.record_every=500",
-             "chute.length=0.09", "chute.insertion_z=0.07", "insertion.n_particles=60"]
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.05",
+    "run.record_every=500",
+    "chute.length=0.09",
+    "chute.insertion_z=0.07",
+    "insertion.n_particles=60",
+]
 EVERY = 500
 ANGLE = 60.0
 FIELDS = ("id", "position", "velocity", "spin", "species", "radius")
@@ -67,13 +75,13 @@ def test_frames_hold_the_particles_in_the_chute(run, config):
     for frame in frames:
         n = len(frame["id"])
         (at,) = np.flatnonzero(np.isclose(series_time, frame["time"], rtol=1e-12))
-        assert n == run.series["n_in_chute"][at]                  # every particle in the chute, no other
+        assert n == run.series["n_in_chute"][at]  # every particle in the chute, no other
         for key in ("position", "velocity", "spin"):
             assert frame[key].shape == (n, 3)
         assert np.all(np.isfinite(frame["position"]))
         assert np.allclose(frame["radius"], radius[frame["species"]])
         assert np.all(frame["position"][:, 2] < config.chute.length)
-    assert max(len(f["id"]) for f in frames) > 20                 # a real flow, not an empty chute
+    assert max(len(f["id"]) for f in frames) > 20  # a real flow, not an empty chute
 
 
 def test_round_trip_through_the_reader(run, written):
@@ -97,7 +105,7 @@ def test_xdmf_refers_to_every_frame_with_matching_shapes(run, written):
             assert grid.find("Topology").get("TopologyType") == "Polyvertex"
             assert int(grid.find("Topology").get("NumberOfElements")) == n
             items = grid.findall(".//DataItem")
-            assert len(items) == 1 + 5                            # geometry + 5 point arrays
+            assert len(items) == 1 + 5  # geometry + 5 point arrays
             for item in items:
                 file_name, dataset = item.text.split(":")
                 assert file_name == written.name
@@ -109,7 +117,7 @@ def test_xdmf_refers_to_every_frame_with_matching_shapes(run, written):
 def test_paraview_reads_the_time_series(run, written):
     script = textwrap.dedent(f"""
         from paraview.simple import Xdmf3ReaderS, UpdatePipeline, servermanager
-        reader = Xdmf3ReaderS(FileName=[{str(written.with_suffix('.xdmf').resolve())!r}])
+        reader = Xdmf3ReaderS(FileName=[{str(written.with_suffix(".xdmf").resolve())!r}])
         for t in reader.TimestepValues:
             UpdatePipeline(time=t, proxy=reader)
             data = servermanager.Fetch(reader)
@@ -151,12 +159,11 @@ def test_snapshot_ids_are_flowing_particles(config):
     from jaxchute.insertion import make_inflow
 
     model = build(config)
-    (run,), _ = driver.run(model, [driver.Case(case_inputs(model, ANGLE), make_inflow(config, seed=0))],
-                           last_step=2500)
+    (run,), _ = driver.run(model, [driver.Case(case_inputs(model, ANGLE), make_inflow(config, seed=0))], last_step=2500)
     state, particles, frames = run.state, run.particles, run.snapshots
     assert [f["step"] for f in frames] == list(range(EVERY, 2501, EVERY))
     for frame in frames:
-        assert np.all(np.diff(frame["id"]) > 0)          # each particle once, in the order of id
+        assert np.all(np.diff(frame["id"]) > 0)  # each particle once, in the order of id
     last = frames[-1]
     assert last["step"] == int(state.step) and len(last["id"]) > 0
     np.testing.assert_array_equal(last["id"], np.flatnonzero(np.asarray(state.status) == FLOWING))

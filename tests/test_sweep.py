@@ -7,10 +7,11 @@ A tiny float64 case (tests/test_run.py's idea, cut further): 60 particles on the
 to 9 cm with the insertion face at 7 cm, 2500 steps of 2e-5 s; the first particles exit at
 about 0.046 s (26 of 60 at 60 degrees, 12 at 45 by t_end = 0.05 s).
 """
+
 import dataclasses
 import json
-import socket
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +20,8 @@ import h5py
 import numpy as np
 import pytest
 
-from jaxchute import engine as sim, in_play
+from jaxchute import engine as sim
+from jaxchute import in_play
 from jaxchute.cli import main
 from jaxchute.config import load_config
 from jaxchute.model import Capacities, build
@@ -27,11 +29,26 @@ from jaxchute.results import load_results
 from jaxchute.sweep import case_bytes, default_batch_size, pad_cases, run_cases, sweep
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.05", "run.record_every=500",
-             "chute.length=0.09", "chute.insertion_z=0.07", "insertion.n_particles=60"]
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.05",
+    "run.record_every=500",
+    "chute.length=0.09",
+    "chute.insertion_z=0.07",
+    "insertion.n_particles=60",
+]
 ANGLES, SEEDS = [45.0, 60.0], [0, 1]
-SCALARS = ("angle_deg", "seed", "n_inserted", "n_exited", "n_lost", "segregation_intensity",
-           "segregation_intensity_weighted", "segregation_noise_floor")
+SCALARS = (
+    "angle_deg",
+    "seed",
+    "n_inserted",
+    "n_exited",
+    "n_lost",
+    "segregation_intensity",
+    "segregation_intensity_weighted",
+    "segregation_noise_floor",
+)
 EXITS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time")
 # A case must give the same bits in a batch as alone (driver.py): the batch rebuilds its lists
 # at other steps and holds its subsets in other sizes, but canonical lists sum every force in
@@ -46,7 +63,7 @@ def config():
 
 @pytest.fixture(scope="module")
 def batch(config):
-    return sweep(config, ANGLES, SEEDS, batch_size=4)      # the 4 cases side by side in one batch
+    return sweep(config, ANGLES, SEEDS, batch_size=4)  # the 4 cases side by side in one batch
 
 
 @pytest.fixture(scope="module")
@@ -62,13 +79,14 @@ def _assert_same(r, s, what=""):
         np.testing.assert_array_equal(getattr(r, key), getattr(s, key), err_msg=f"{what} {key}")
     assert r.series.keys() == s.series.keys(), what
     for key in s.series:
-        np.testing.assert_array_equal(np.asarray(r.series[key]), np.asarray(s.series[key]),
-                                      err_msg=f"{what} series {key}")
+        np.testing.assert_array_equal(
+            np.asarray(r.series[key]), np.asarray(s.series[key]), err_msg=f"{what} series {key}"
+        )
 
 
 def test_order_and_each_case_equals_its_single_run(batch, singles):
     assert [(r.angle_deg, r.seed) for r in batch] == [(a, s) for a in ANGLES for s in SEEDS]
-    assert sum(r.n_exited for r in batch) > 0          # the comparison covers exits
+    assert sum(r.n_exited for r in batch) > 0  # the comparison covers exits
     for r in batch:
         s = singles[(r.angle_deg, r.seed)]
         _assert_same(r, s, what=f"{r.angle_deg} deg seed {r.seed}")
@@ -123,18 +141,28 @@ class _Loaded:
         for k, v in d.items():
             setattr(self, k, v)
         for k in ("exit_time", "exit_velocity", "exit_release_time"):
-            setattr(self, k, np.asarray(d[k], np.float64).reshape(-1, 3) if k == "exit_velocity"
-                    else np.asarray(d[k], np.float64))
+            setattr(
+                self,
+                k,
+                np.asarray(d[k], np.float64).reshape(-1, 3) if k == "exit_velocity" else np.asarray(d[k], np.float64),
+            )
         self.exit_species = np.asarray(d["exit_species"])
-        self.series = {k: np.asarray([np.nan if x is None else x for x in v] if np.ndim(v) == 1 else v,
-                                     dtype=np.float64) for k, v in d["series"].items()}
+        self.series = {
+            k: np.asarray([np.nan if x is None else x for x in v] if np.ndim(v) == 1 else v, dtype=np.float64)
+            for k, v in d["series"].items()
+        }
 
 
 @pytest.mark.slow
 def test_sharded_over_4_devices_equals_unsharded(batch, singles):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-c", _SHARDED, str(SMALL), json.dumps(OVERRIDES)],
-                          env=env, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-c", _SHARDED, str(SMALL), json.dumps(OVERRIDES)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(x for x in proc.stdout.splitlines() if x.startswith("JSON"))
     out = json.loads(line[4:])
@@ -147,9 +175,10 @@ def test_sharded_over_4_devices_equals_unsharded(batch, singles):
         # one case per device, each deciding its own rebuilds: those of the case alone
         assert d["n_rebuilds"] == singles[(d["angle_deg"], d["seed"])].extra_attrs["n_rebuilds"]
         _assert_same(_Loaded(d), r, what=f"sharded {d['angle_deg']} deg seed {d['seed']}")
-    for d in out["padded"]:   # 2 cases padded to 4: the padding changes nothing and is dropped
-        _assert_same(_Loaded(d), by_case[(d["angle_deg"], d["seed"])],
-                     what=f"padded {d['angle_deg']} deg seed {d['seed']}")
+    for d in out["padded"]:  # 2 cases padded to 4: the padding changes nothing and is dropped
+        _assert_same(
+            _Loaded(d), by_case[(d["angle_deg"], d["seed"])], what=f"padded {d['angle_deg']} deg seed {d['seed']}"
+        )
 
 
 def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, capsys):
@@ -162,26 +191,28 @@ def test_cli_sweep_writes_runs_and_prints_table(batch, tmp_path, monkeypatch, ca
     lines = out.splitlines()
     assert lines[0].split() == ["angle_deg", "seed", "n_exited", "n_lost", "S", "S_w", "noise_floor"]
     rows = [x.split() for x in lines[1:5]]
-    assert [(float(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in rows] == \
-        [(r.angle_deg, r.seed, r.n_exited, r.n_lost) for r in batch]
+    assert [(float(r[0]), int(r[1]), int(r[2]), int(r[3])) for r in rows] == [
+        (r.angle_deg, r.seed, r.n_exited, r.n_lost) for r in batch
+    ]
     assert "wrote s.h5" in out and "4 cases" in err
     # the per-angle table: mean +- spread (sample std over the two seeds) of S, S_w, noise floor
     at = lines.index("mean +- spread (std) over seeds:")
     assert lines[at + 1].split() == ["angle_deg", "seeds", "S", "S_w", "noise_floor", "noise_floor_w"]
-    for row, angle in zip(lines[at + 2:at + 4], (45.0, 60.0)):
+    for row, angle in zip(lines[at + 2 : at + 4], (45.0, 60.0)):
         cells = row.split()
         runs = [r for r in batch if r.angle_deg == angle]
         assert float(cells[0]) == angle and int(cells[1]) == 2
         s = [r.segregation_intensity_weighted for r in runs]
-        assert float(cells[5]) == pytest.approx(np.mean(s), rel=1e-3)          # printed to 4 digits
+        assert float(cells[5]) == pytest.approx(np.mean(s), rel=1e-3)  # printed to 4 digits
         assert float(cells[7]) == pytest.approx(np.std(s, ddof=1), rel=1e-3, abs=1e-4)
     assert "figures to figs" in out
     assert (tmp_path / "figs" / "segregation_vs_angle.png").exists()
     with h5py.File(tmp_path / "s.h5") as f:
         runs = sorted(f["runs"])
         assert len(runs) == 4
-        assert [(float(f["runs"][k].attrs["angle_deg"]), int(f["runs"][k].attrs["seed"])) for k in runs] == \
-            [(r.angle_deg, r.seed) for r in batch]
+        assert [(float(f["runs"][k].attrs["angle_deg"]), int(f["runs"][k].attrs["seed"])) for k in runs] == [
+            (r.angle_deg, r.seed) for r in batch
+        ]
         assert f.attrs["command"].startswith("jaxchute sweep")
         for k, r in zip(runs, batch):
             np.testing.assert_array_equal(f["runs"][k]["exit_time"][()], r.exit_time)
@@ -204,7 +235,7 @@ def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
     cases = [(60.0, 0), (45.0, 1), (60.0, 1)]
     got = run_cases(short, cases, batch_size=1)
     alone = [sim.simulate(short, angle_deg=a, seed=s) for a, s in cases]
-    assert sum(r.completed for r in alone) >= 2            # cases that end early, so slots change hands
+    assert sum(r.completed for r in alone) >= 2  # cases that end early, so slots change hands
     for r, s in zip(got, alone):
         assert r.extra_attrs["sweep_n_slots"] == 1
         _assert_same(r, s, what=f"queued {r.angle_deg} deg seed {r.seed}")
@@ -236,17 +267,19 @@ def test_default_batch_size_is_what_fits_in_memory(config):
         def memory_stats(self):
             return {"bytes_limit": 10 * case_bytes(model) + 1}
 
-    assert default_batch_size(model, [Device(), Device()]) == 20     # 10 per device, 2 devices
+    assert default_batch_size(model, [Device(), Device()]) == 20  # 10 per device, 2 devices
 
 
 def test_default_batch_on_cpu_holds_2000_particles_per_device(config):
     import jax
+
     cpus = jax.devices("cpu")
-    model = build(config)                                              # 60 particles a case
+    model = build(config)  # 60 particles a case
     assert default_batch_size(model, cpus) == (2000 // 60) * len(cpus)
 
     class Paper:
         n = 2000
+
     assert default_batch_size(Paper(), cpus) == len(cpus) == default_batch_size(Paper(), cpus[:1]) * len(cpus)
 
 
@@ -260,14 +293,39 @@ def _free_port():
 def test_cli_sweep_distributed_over_two_processes(batch, tmp_path):
     """Two local processes started with jax.distributed share the 4 cases; process 0 merges."""
     out = tmp_path / "d.h5"
-    argv = [sys.executable, "-m", "jaxchute", "sweep", str(SMALL), "--angles", "45,60", "--seeds", "0,1",
-            "--out", str(out), "--distributed"] + [a for o in OVERRIDES for a in ("--set", o)]
+    argv = [
+        sys.executable,
+        "-m",
+        "jaxchute",
+        "sweep",
+        str(SMALL),
+        "--angles",
+        "45,60",
+        "--seeds",
+        "0,1",
+        "--out",
+        str(out),
+        "--distributed",
+    ] + [a for o in OVERRIDES for a in ("--set", o)]
     port = _free_port()
-    procs = [subprocess.Popen(argv, env=dict(os.environ, JAX_PLATFORMS="cpu", JAXCHUTE_COORDINATOR=f"localhost:{port}",
-                                             JAXCHUTE_NUM_PROCESSES="2", JAXCHUTE_PROCESS_ID=str(p)),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for p in (0, 1)]
+    procs = [
+        subprocess.Popen(
+            argv,
+            env=dict(
+                os.environ,
+                JAX_PLATFORMS="cpu",
+                JAXCHUTE_COORDINATOR=f"localhost:{port}",
+                JAXCHUTE_NUM_PROCESSES="2",
+                JAXCHUTE_PROCESS_ID=str(p),
+            ),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for p in (0, 1)
+    ]
     outputs = [p.communicate(timeout=900) for p in procs]
-    for p, (stdout, stderr) in zip(procs, outputs):
+    for p, (_stdout, stderr) in zip(procs, outputs):
         assert p.returncode == 0, stderr[-3000:]
     assert "process 1 of 2: 2 of them" in outputs[1][1]
     assert f"wrote {out}" in outputs[0][0]
@@ -275,4 +333,4 @@ def test_cli_sweep_distributed_over_two_processes(batch, tmp_path):
     assert [(r.angle_deg, r.seed) for r in runs] == [(r.angle_deg, r.seed) for r in batch]
     for r, s in zip(runs, batch):
         _assert_same(r, s, what=f"distributed {r.angle_deg} deg seed {r.seed}")
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["d.h5"]     # the part files are gone
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["d.h5"]  # the part files are gone
