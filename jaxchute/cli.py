@@ -30,6 +30,11 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 from pathlib import Path
 
 from jaxchute.config import ConfigError, check_memory, load_config, replace
@@ -234,6 +239,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export_liggghts)
 
     p = sub.add_parser(
+        "resume",
+        help="go on with an interrupted run or sweep from its checkpoint",
+        description="Go on with the run or sweep that wrote CHECKPOINT (run.checkpoint_every > 0) from where it "
+        "stopped, and write its results file; the results equal those of a run that never stopped.",
+    )
+    p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    p.set_defaults(func=cmd_resume)
+
+    p = sub.add_parser(
         "validate",
         help="the physics checks of physics.md, as a table",
         description="Run the physics checks of docs/physics.md (head-on collisions, a "
@@ -380,13 +395,89 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
-    from jaxchute.engine import simulate
-    from jaxchute.results import write_results  # these import jax: only now
+    from jaxchute.engine import simulate  # imports jax: only now
 
-    results = simulate(cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True)
-    write_results(args.out, [results], command=_command_line(argv))
-    print(_summary(results, cfg, args.out))
+    meta = {
+        "command": "run",
+        "cases": [(cfg.chute.angle_deg, cfg.insertion.seed)],
+        "out": args.out,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        results = simulate(
+            cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True, checkpoint=checkpoint
+        )
+    return _finish_run(results, cfg, args.out, meta["command_line"], checkpoint)
+
+
+def _finish_run(results, cfg, out, command, checkpoint) -> int:
+    from jaxchute.results import write_results
+
+    write_results(out, [results], command=command)
+    if checkpoint is not None:
+        checkpoint.done()
+    print(_summary(results, cfg, out))
     return _fault_status([results])
+
+
+def _checkpointer(cfg, out, meta):
+    """The Checkpointer of a run or sweep writing `out`: FILE.h5.checkpoint every
+    run.checkpoint_every s of wall time and on Ctrl-C (None where it is 0: no checkpoints)."""
+    if cfg.run.checkpoint_every <= 0:
+        return None
+    from jaxchute.checkpoint import Checkpointer
+    from jaxchute.config import config_to_toml
+
+    return Checkpointer(out + ".checkpoint", cfg.run.checkpoint_every, {**meta, "config_toml": config_to_toml(cfg)})
+
+
+class _ResumeHint:
+    """On Ctrl-C with checkpoints on: say how to go on (the driver wrote the checkpoint)."""
+
+    def __init__(self, checkpoint):
+        self.checkpoint = checkpoint
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, value, traceback):
+        if kind is KeyboardInterrupt and self.checkpoint is not None and self.checkpoint.path.exists():
+            print(
+                f"{PROG}: interrupted; what was computed is in {self.checkpoint.path}: "
+                f"go on with `{PROG} resume {self.checkpoint.path}`",
+                file=sys.stderr,
+            )
+        return False
+
+
+def cmd_resume(args, argv) -> int:
+    """Go on with the run or sweep of a checkpoint from where it stopped; write its results."""
+    from jaxchute.checkpoint import Checkpointer, CheckpointError, load
+    from jaxchute.config import config_from_dict
+
+    try:
+        meta, state = load(args.checkpoint)
+    except CheckpointError as e:
+        raise UsageError(str(e)) from None
+    cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
+    _check_out_file(meta["out"], args.overwrite, flag="the checkpoint's results file")
+    _start_jax()
+    checkpoint = Checkpointer(args.checkpoint, cfg.run.checkpoint_every, meta)
+    print(f"{PROG} resume: {meta['command_line']}", file=sys.stderr, flush=True)
+    with _ResumeHint(checkpoint):
+        if meta["command"] == "run":
+            from jaxchute.engine import simulate
+
+            ((angle, seed),) = meta["cases"]
+            results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
+            return _finish_run(results, cfg, meta["out"], meta["command_line"], checkpoint)
+        from jaxchute.sweep import run_cases
+
+        results = run_cases(
+            cfg, meta["cases"], progress=True, batch_size=meta["n_slots"], checkpoint=checkpoint, resume=state
+        )
+    return _finish_sweep(results, meta["out"], meta["figures"], meta["command_line"], checkpoint)
 
 
 def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
@@ -431,7 +522,21 @@ def cmd_sweep(args, argv) -> int:
         flush=True,
     )
     t0 = time.perf_counter()
-    results = run_cases(cfg, mine, progress=True, batch_size=args.batch_size)
+    checkpoint = None
+    if n_processes == 1:  # checkpoints of one process's sweep (a distributed one restarts whole)
+        from jaxchute.sweep import n_slots_for
+
+        meta = {
+            "command": "sweep",
+            "cases": mine,
+            "out": args.out,
+            "figures": args.figures,
+            "n_slots": n_slots_for(cfg, len(mine), args.batch_size),
+            "command_line": _command_line(argv),
+        }
+        checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        results = run_cases(cfg, mine, progress=True, batch_size=args.batch_size, checkpoint=checkpoint)
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if n_processes > 1:
         part = write_results(
@@ -441,8 +546,20 @@ def cmd_sweep(args, argv) -> int:
             print(f"process {process}: wrote {part}; process 0 merges the parts into {args.out}")
             return 0
         results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv))
-    else:
-        write_results(args.out, results, command=_command_line(argv))
+        return _report_sweep(results, args.out, args.figures)
+    return _finish_sweep(results, args.out, args.figures, _command_line(argv), checkpoint)
+
+
+def _finish_sweep(results, out, figures, command, checkpoint) -> int:
+    from jaxchute.results import write_results
+
+    write_results(out, results, command=command)
+    if checkpoint is not None:
+        checkpoint.done()
+    return _report_sweep(results, out, figures)
+
+
+def _report_sweep(results, out, figures) -> int:
     print(_sweep_table(results))
     print()
     print(_angle_table(results))
@@ -451,12 +568,12 @@ def cmd_sweep(args, argv) -> int:
             print(f"angle {_fmt(r.angle_deg)} seed {r.seed}: {r.message}")
     if results:
         print("neighbour-list rebuilds per case: " + ", ".join(str(r.extra_attrs.get("n_rebuilds")) for r in results))
-    print(f"wrote {args.out}")
-    if args.figures is not None:
+    print(f"wrote {out}")
+    if figures is not None:
         from jaxchute.plots import plot_files
 
-        written = plot_files([args.out], Path(args.figures))
-        print(f"wrote {len(written)} figures to {args.figures}")
+        written = plot_files([out], Path(figures))
+        print(f"wrote {len(written)} figures to {figures}")
     return _fault_status(results)
 
 

@@ -37,6 +37,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxchute import in_play, neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING
@@ -120,6 +121,33 @@ def _put(batch, slot, tree):
         return b
 
     return jax.tree_util.tree_map(put, batch, tree)
+
+
+def _portable(nbrs) -> dict:
+    """A host neighbour list as plain arrays and sizes (its update function is a closure that
+    cannot be pickled): for checkpoints."""
+    return {
+        "idx": np.asarray(nbrs.idx),
+        "reference_position": np.asarray(nbrs.reference_position),
+        "code": np.asarray(nbrs.error.code),
+        "max_occupancy": int(nbrs.max_occupancy),
+        "cell_list_capacity": int(nbrs.cell_list_capacity),
+    }
+
+
+def _restored(model: Model, portable: dict):
+    """The neighbour list of `_portable` again, with the model's update function."""
+    return partition.NeighborList(
+        idx=portable["idx"],
+        reference_position=portable["reference_position"],
+        error=partition.PartitionError(portable["code"]),
+        cell_list_capacity=portable["cell_list_capacity"],
+        max_occupancy=portable["max_occupancy"],
+        format=partition.OrderedSparse,
+        cell_size=None,
+        cell_list_fn=None,
+        update_fn=model.neighbor_fn.update,
+    )
 
 
 def fault_message(faulty, kept, dt, max_speed) -> str:
@@ -218,12 +246,17 @@ def run(
     last_step=None,
     progress=False,
     label="jaxchute",
+    checkpoint=None,
+    resume=None,
 ):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
     of `devices`, default one device) to their ends: every particle gone, `last_step` (default
     run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle);
     `observe`: the observation recorded every run.record_every steps (chunk.sample, or
-    chunk.trajectory). Returns (one CaseRun per case in order, the grown Capacities)."""
+    chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the loop's state is written
+    at chunk boundaries when it is due, and on an interrupt; `resume`: such a state (from
+    `checkpoint.load`) to go on from, as if the run had not stopped. Returns (one CaseRun per
+    case in order, the grown Capacities)."""
     if not cases:
         return [], capacities
     devices = list(devices or [jax.devices()[0]])
@@ -242,21 +275,60 @@ def run(
         keep = np.asarray(cases[c].keep, model.dtype)
         return jax.device_get((cases[c].inputs, particles, state, nbrs, keep))
 
-    queue = list(range(len(cases)))
-    slot_case = [queue.pop(0) if queue else None for _ in range(n_slots)]
-    batch = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
+    n = len(cases)
+    if resume is None:
+        queue = list(range(len(cases)))
+        slot_case = [queue.pop(0) if queue else None for _ in range(n_slots)]
+        batch = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
+        records, snapshots, chunks = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
+        boundary = [{} for _ in range(n)]
+        finals = [None] * n
+        counts = [{"n_overflows": 0, "n_reach_reruns": 0} for _ in range(n)]
+        elapsed = {c: 0.0 for c in slot_case if c is not None}
+        d_host = None
+    else:
+        if len(resume["slot_case"]) != n_slots or len(resume["finals"]) != n:
+            raise ValueError(
+                f"the checkpoint holds {len(resume['finals'])} cases in {len(resume['slot_case'])} slots, "
+                f"not {n} in {n_slots}"
+            )
+        queue, slot_case = list(resume["queue"]), list(resume["slot_case"])
+        saved_inputs, saved_particles, saved_state, saved_nbrs, saved_keep = resume["batch"]
+        batch = (saved_inputs, saved_particles, saved_state, _restored(model, saved_nbrs), saved_keep)
+        records, snapshots, chunks = resume["records"], resume["snapshots"], resume["chunks"]
+        boundary, counts, elapsed = resume["boundary"], resume["counts"], resume["elapsed"]
+        finals = [None if f is None else (f[0], _restored(model, f[1]), *f[2:]) for f in resume["finals"]]
+        capacities, d_host = resume["capacities"], resume["d_state"]
     inputs, particles, state, nbrs, keep = place(batch)
     host_particles = batch[1]
-    d_state = zero_tangent(state) if tangent else None
-
-    n = len(cases)
-    records, snapshots, chunks = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
-    boundary = [{} for _ in range(n)]
-    finals = [None] * n
-    counts = [{"n_overflows": 0, "n_reach_reruns": 0} for _ in range(n)]
-    started = {c: time.perf_counter() for c in slot_case if c is not None}
+    d_state = (zero_tangent(state) if d_host is None else place(d_host)) if tangent else None
+    now = time.perf_counter()
+    started = {c: now - t for c, t in elapsed.items()}
+    done_steps = sum(int(f[0].step) for f in finals if f is not None)
     bar = _Progress(progress, n * last, label)
+    bar.advance(done_steps + int(np.sum(np.asarray(batch[2].step)[[c is not None for c in slot_case]])), "")
     everyone = False  # after a chunk that `reached` out of play: rerun it with every waiting particle
+
+    def loop_state():
+        """What `resume` needs to go on from this chunk boundary (host arrays)."""
+        host = jax.device_get((inputs, particles, state, nbrs, keep))
+        t = time.perf_counter()
+        return {
+            "queue": list(queue),
+            "slot_case": list(slot_case),
+            "batch": (*host[:3], _portable(host[3]), host[4]),
+            "records": records,
+            "snapshots": snapshots,
+            "chunks": chunks,
+            "boundary": boundary,
+            "finals": [None if f is None else (f[0], _portable(f[1]), *f[2:]) for f in finals],
+            "counts": counts,
+            "elapsed": {c: t - t0 for c, t0 in started.items() if finals[c] is None},
+            "capacities": capacities,
+            "d_state": jax.device_get(d_state) if tangent else None,
+        }
+
+    at_boundary = True  # the loop's variables are those of an accepted chunk boundary
 
     def finish(s, final, final_nbrs, d_final, fault=None):
         c = slot_case[s]
@@ -286,6 +358,8 @@ def run(
 
     try:
         while any(c is not None for c in slot_case):
+            if checkpoint is not None and checkpoint.due():
+                checkpoint.save(loop_state())
             active = np.array([c is not None for c in slot_case])
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
@@ -342,6 +416,7 @@ def run(
                 refill(faulty)
                 continue
             samples = jax.device_get(samples)
+            at_boundary = False
             record_steps = np.asarray(samples["step"])  # (records, slots)
             fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
             state, nbrs, d_state = state_new, nbrs_new, d_new
@@ -374,11 +449,16 @@ def run(
                 for s in ended:
                     finish(s, _take(host, s), _take(host_nbrs, s), _take(d_host, s) if tangent else None)
                 refill(ended)
+            at_boundary = True
             done = sum(f is not None for f in finals)
             bar.advance(
                 steps * int(active.sum()),
                 f"cases done {done}/{n}" if n > 1 else f"t={int(np.max(record_steps[-1])) * model.dt:.3f}s",
             )
+    except KeyboardInterrupt:
+        if checkpoint is not None and at_boundary:
+            checkpoint.save(loop_state())  # nothing computed up to the last boundary is lost
+        raise
     finally:
         bar.close()
 

@@ -148,11 +148,13 @@ def _layout(config, n_particles, column_depth):
 
 
 def case_key(config) -> Config:
-    """The part of a config that a compiled program depends on: angle, seed and [optimise] reset."""
+    """The part of a config that a compiled program depends on: angle, seed, checkpoints and
+    [optimise] reset."""
     return dataclasses.replace(
         config,
         insertion=dataclasses.replace(config.insertion, seed=0),
         chute=dataclasses.replace(config.chute, angle_deg=0.0),
+        run=dataclasses.replace(config.run, checkpoint_every=0.0),
         optimise=Optimise(),
     )
 

@@ -7,14 +7,16 @@ them with a band of +-1 sample standard deviation, and S is shown with error bar
 Figures (``<a>`` is the angle in the file name, e.g. ``30deg``, ``22p5deg``):
 
 =================================  ==========================================================
-``mean_speed.png``                 \\|<v>\\| of the particles in the chute vs time, per angle
+``mean_speed.png``                 \\|<v>\\|, the magnitude of the mean velocity (not the mean
+                                   speed) of the particles in the chute vs time, per angle
 ``velocity_components.png``        <vx>, <vy>, <vz> vs time (three panels), per angle
 ``velocity_by_species_<a>.png``    the same per species (small vs large), one file per angle
 ``particles_in_chute.png``         number of particles in the chute vs time, per angle
 ``phi_large_exit_<a>.png``         large volume fraction of the exits vs exit time (the bins),
                                    the inserted fraction dashed, exits per bin behind
 ``segregation_vs_angle.png``       S and S_w vs angle, each with its noise floor
-``exit_time_hist_<a>.png``         exit-time histograms per species
+``exit_time_hist_<a>.png``         exit-time histograms per species, in bins of
+                                   analysis.bin_width (the bins S is computed on)
 ``snapshot_<a>_s<seed>.png``       side and top view of the particles, coloured by species;
                                    only where the file holds ``snapshots`` (else skipped with
                                    a note)
@@ -198,6 +200,28 @@ def angle_tag(angle: float) -> str:
     return f"{angle:g}".replace("-", "m").replace(".", "p") + "deg"
 
 
+def _num(x, digits: int = 3) -> str:
+    """A computed number as a label shows it: a whole number as such (2, 300), anything else
+    to ``digits`` significant digits (2.66667 -> '2.67'); 'n/a' for NaN."""
+    x = float(x)
+    if not math.isfinite(x):
+        return "n/a"
+    if x == round(x) and abs(x) < 1e6:
+        return str(int(round(x)))
+    return f"{x:.{digits}g}"
+
+
+def _fixed(x, decimals: int = 3) -> str:
+    """A fraction or intensity in [0, 1] in a label: 0.2915 -> '0.292'; 'n/a' for NaN."""
+    x = _float(x, math.nan)
+    return f"{x:.{decimals}f}" if math.isfinite(x) else "n/a"
+
+
+def _deg(angle: float) -> str:
+    """An angle in a label: 30 -> '30', 22.5 -> '22.5', 23.333333 -> '23.33'."""
+    return _num(angle, 4)
+
+
 # ------------------------------------------------------------------------------------------
 # Seed statistics.
 # ------------------------------------------------------------------------------------------
@@ -256,11 +280,11 @@ def _seeds_text(groups: dict) -> str:
     if len(distinct) == 1:
         seeds = next(iter(distinct))
         return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
-    return "seeds " + "; ".join(f"{a:g}°: {','.join(map(str, v))}" for a, v in sets.items())
+    return "seeds " + "; ".join(f"{_deg(a)}°: {','.join(map(str, v))}" for a, v in sets.items())
 
 
 def _angles_text(groups: dict) -> str:
-    return ("angle " if len(groups) == 1 else "angles ") + ", ".join(f"{a:g}°" for a in groups)
+    return ("angle " if len(groups) == 1 else "angles ") + ", ".join(f"{_deg(a)}°" for a in groups)
 
 
 def _band_text(groups: dict) -> str:
@@ -317,7 +341,7 @@ def _line_with_band(ax, x, mean, sd, colour, label):
 
 def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
     seeds = [c.seed for c in cs]
-    s = f"{angle:g}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} {','.join(map(str, seeds))})"
+    s = f"{_deg(angle)}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} {','.join(map(str, seeds))})"
     return s + extra
 
 
@@ -337,8 +361,17 @@ def _fig_mean_speed(groups, colours, out_dir, written):
         mean, sd = _mean_sd(np.linalg.norm(v, axis=-1))
         _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(a, cs))
     ax.set_xlabel("time t (s)")
-    ax.set_ylabel("mean speed |<v>| (m/s)")
-    _finish_by_angle(fig, ax, "Mean speed of the particles in the chute", groups, out_dir, "mean_speed.png", written)
+    # |<v>|, the magnitude of the mean velocity (the series holds <v>), not the mean speed <|v|>
+    ax.set_ylabel("|mean velocity| (m/s)")
+    _finish_by_angle(
+        fig,
+        ax,
+        "Magnitude of the mean velocity |<v>| of the particles in the chute",
+        groups,
+        out_dir,
+        "mean_speed.png",
+        written,
+    )
 
 
 def _finish_by_angle(fig, ax, title, groups, out_dir, name, written):
@@ -389,7 +422,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
     for s in range(v.shape[2]):
         name = species[s] if s < len(species) else f"species {s}"
         d = cs[0].diameters[s] if s < len(cs[0].diameters) else None
-        label = name + (f" ({d * 1e3:g} mm)" if d else "")
+        label = name + (f" ({_num(d * 1e3)} mm)" if d else "")
         for k in range(3):
             _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k], colours[s % len(colours)], label)
     for k in range(3):
@@ -402,7 +435,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
     seeds = ",".join(str(c.seed) for c in cs)
     band = "mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed"
     fig.suptitle(
-        f"Mean velocity per species, chute angle {a:g}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}",
+        f"Mean velocity per species, chute angle {_deg(a)}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}",
         fontsize=10,
     )
     _save(fig, out_dir, f"velocity_by_species_{angle_tag(a)}.png", written)
@@ -424,7 +457,7 @@ def _fig_in_chute(groups, colours, out_dir, written):
             mean,
             sd,
             colours[a],
-            _angle_label(a, cs, f", {lost:g} {'mean ' if len(cs) > 1 else ''}lost over the rim"),
+            _angle_label(a, cs, f", {_num(lost)} lost over the rim" + (" on average" if len(cs) > 1 else "")),
         )
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("particles in the chute")
@@ -461,17 +494,18 @@ def _fig_phi(a, cs, out_dir, written):
             lw=1.2,
             label=f"seed {c.seed}: "
             + ", ".join(
-                f"{o.symbol} = {_float(getattr(c.run, o.name, math.nan), math.nan):.3f}" for o in OBSERVABLES if o.floor
+                f"{o.symbol} = {_fixed(getattr(c.run, o.name, math.nan))}" for o in OBSERVABLES if o.floor
             ),
         )
         if not many:
             ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0, label="exits per bin")
             counts_max = max(counts_max, int(np.max(b.count)) if b.count.size else 0)
-    if many and cs[0].diameters and all(c.diameters == cs[0].diameters for c in cs):
+    with_exits = [c for c in cs if c.run.exit_time.size]
+    if many and with_exits and cs[0].diameters and all(c.diameters == cs[0].diameters for c in cs):
         from jaxchute.observables import exit_bins, sphere_volume
 
-        t0 = min(float(c.run.exit_time.min()) for c in cs if c.run.exit_time.size)
-        t_end = max(float(c.run.exit_time.max()) for c in cs if c.run.exit_time.size)
+        t0 = min(float(c.run.exit_time.min()) for c in with_exits)
+        t_end = max(float(c.run.exit_time.max()) for c in with_exits)
         bw = cs[0].bin_width
         n_bins = int(math.floor((t_end - t0) / bw)) + 1
         phis, counts = [], []
@@ -504,22 +538,23 @@ def _fig_phi(a, cs, out_dir, written):
         counts_max = max(counts_max, float(np.max(cnt)) if cnt.size else 0)
     phi_bar = np.nanmean([c.phi_bar for c in cs]) if any(math.isfinite(c.phi_bar) for c in cs) else math.nan
     if math.isfinite(phi_bar):
-        ax.axhline(phi_bar, color="k", ls="--", lw=1.2, label=f"inserted φ̄ = {phi_bar:.3f}")
-    ax.set_ylim(0, 1.12)
+        ax.axhline(phi_bar, color="k", ls="--", lw=1.2, label=f"inserted φ̄ = {_fixed(phi_bar)}")
+    ax.set_ylim(0, 1.05)
     ax2.set_ylim(0, max(counts_max, 1) * 2.5)  # bars in the lower part, behind the points
     ax.set_xlabel("exit time t (s)")
     ax.set_ylabel("large volume fraction φ_large at the exit (–)")
-    ax2.set_ylabel("particles exited per bin", color="0.4")
+    ax2.set_ylabel(f"particles exited per {_num(cs[0].bin_width * 1e3)} ms bin", color="0.4")
     ax2.tick_params(axis="y", colors="0.4")
     ax.grid(alpha=0.3)
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
-    ax.legend(h1 + h2, l1 + l2, fontsize=8, loc="upper center", ncol=2)
+    # below the axes: phi reaches 1, and inside the legend would cover points there
+    fig.legend(h1 + h2, l1 + l2, fontsize=8, loc="outside lower center", ncol=2)
     seeds = ",".join(str(c.seed) for c in cs)
     ax.set_title(
-        f"Large-particle volume fraction of the exiting particles, chute angle {a:g}°\n"
+        f"Large-particle volume fraction of the exiting particles, chute angle {_deg(a)}°\n"
         f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; exit-time bins of "
-        f"{cs[0].bin_width * 1e3:g} ms",
+        f"{_num(cs[0].bin_width * 1e3)} ms (analysis.bin_width, as for S)",
         fontsize=10,
     )
     _save(fig, out_dir, f"phi_large_exit_{angle_tag(a)}.png", written)
@@ -577,8 +612,7 @@ def _fig_segregation(groups, colours, out_dir, written):
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3)
         ax.set_xticks(angles)
-        ax.set_xticklabels([f"{a:g}" for a in angles])
-        ax.legend(fontsize=8)
+        ax.set_xticklabels([_deg(a) for a in angles])
     axes[0, 0].set_ylabel("segregation intensity (dimensionless)")
     axes[0, 0].set_ylim(bottom=0)
     if max(n_seeds) == 1:
@@ -587,23 +621,30 @@ def _fig_segregation(groups, colours, out_dir, written):
         bars = "error bars: ±1 s.d. over seeds (none where an angle has one seed)"
     else:
         bars = "error bars: ±1 s.d. over seeds"
+    # below the panels: inside, a legend can cover the points of an angle or their error bars
+    fig.legend(fontsize=8, loc="outside lower center", ncol=2)
     fig.suptitle(f"Segregation intensity vs chute angle; {_seeds_text(groups)}\n{bars}", fontsize=10)
     _save(fig, out_dir, "segregation_vs_angle.png", written)
 
 
 def _fig_exit_hist(a, cs, out_dir, written):
+    from jaxchute.observables import exit_bins
+
     times = [c.run.exit_time for c in cs if c.run.exit_time.size]
     if not times:
         return
-    t0 = min(float(t.min()) for t in times)
-    t1 = max(float(t.max()) for t in times)
-    bw = cs[0].bin_width / 2
-    edges = t0 + bw * np.arange(int(math.floor((t1 - t0) / bw)) + 2)
+    # The bins S is computed on (observables.exit_bins): analysis.bin_width wide, from the first
+    # exit; with several seeds one grid of that width from the earliest first exit of any seed.
+    bw = cs[0].bin_width
+    pooled = np.concatenate(times).astype(float)
+    edges = np.asarray(exit_bins(pooled, np.ones(pooled.size), np.zeros(pooled.size, bool), bw).edges)
     fig, ax = _new_figure()
     ax = ax[0, 0]
     names = cs[0].species_names
     colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
     n_species = max(len(names), max(int(c.run.exit_species.max()) + 1 for c in cs if c.run.exit_species.size))
+    many = len(cs) > 1
+    centres = 0.5 * (edges[:-1] + edges[1:])
     for s in range(n_species):
         per_seed = np.array([np.histogram(c.run.exit_time[c.run.exit_species == s], edges)[0] for c in cs], dtype=float)
         mean, sd = _mean_sd(per_seed)
@@ -611,18 +652,21 @@ def _fig_exit_hist(a, cs, out_dir, written):
         name = names[s] if s < len(names) else f"species {s}"
         med = f", median {np.median(all_t):.3f} s" if all_t.size else ""
         col = colours[s % len(colours)]
-        ax.stairs(mean, edges, color=col, lw=1.6, label=f"{name}: {all_t.size / len(cs):g} exits{med}")
-        if np.any(np.isfinite(sd)):
-            centres = 0.5 * (edges[:-1] + edges[1:])
-            ax.errorbar(centres, mean, yerr=np.nan_to_num(sd), fmt="none", ecolor=col, alpha=0.6, capsize=2)
+        n_exits = _num(all_t.size / len(cs))
+        ax.stairs(mean, edges, color=col, lw=1.6, label=f"{name}: {n_exits} exits{' per seed' if many else ''}{med}")
+        if np.any(np.isfinite(sd)):  # side by side, so that one species' bars do not hide the other's
+            dodge = (s - (n_species - 1) / 2) * 0.12 * bw
+            ax.errorbar(centres + dodge, mean, yerr=np.nan_to_num(sd), fmt="none", ecolor=col, alpha=0.6, capsize=2)
     ax.set_xlabel("exit time t (s)")
-    ax.set_ylabel(f"particles exited per {bw * 1e3:g} ms" + (" (mean over seeds)" if len(cs) > 1 else ""))
+    ax.set_ylabel(f"particles exited per {_num(bw * 1e3)} ms bin" + (" (mean over seeds)" if many else ""))
+    ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    ax.legend(title="species", fontsize=8)
+    fig.legend(title="species", fontsize=8, loc="outside lower center", ncol=min(n_species, 3))
     seeds = ",".join(str(c.seed) for c in cs)
-    band = "; error bars ±1 s.d. over seeds" if len(cs) > 1 else ""
+    band = "; error bars ±1 s.d. over seeds" if many else ""
     ax.set_title(
-        f"Exit-time distribution per species, chute angle {a:g}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}{band}",
+        f"Exit-time distribution per species, chute angle {_deg(a)}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}; "
+        f"bins of {_num(bw * 1e3)} ms (analysis.bin_width, as for S){band}",
         fontsize=10,
     )
     _save(fig, out_dir, f"exit_time_hist_{angle_tag(a)}.png", written)
@@ -744,10 +788,11 @@ def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
     axes[0, 0].set_title("side view (floor solid, rim dotted, exit dashed)", fontsize=9)
     axes[1, 0].set_title("top view", fontsize=9)
     axes[1, 0].set_xlabel("z, downstream along the chute (m)")
-    axes[0, 0].legend(title="species", fontsize=8, loc="upper right", markerscale=3)
+    # beside the views: particles are inserted high up and can be anywhere along the chute
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), title="species", fontsize=8, loc="outside right upper", markerscale=3)
     when = f"t = {t:.3f} s" if math.isfinite(t) else f"snapshot {i}"
     fig.suptitle(
-        f"Particles in the chute at {when}, chute angle {c.angle:g}°, seed {c.seed} (chute frame)", fontsize=10
+        f"Particles in the chute at {when}, chute angle {_deg(c.angle)}°, seed {c.seed} (chute frame)", fontsize=10
     )
     _save(fig, out_dir, f"snapshot_{angle_tag(c.angle)}_s{c.seed}.png", written)
 
@@ -778,7 +823,7 @@ def plot_runs(
         seeds = [c.seed for c in cs]
         dup = sorted({s for s in seeds if seeds.count(s) > 1})
         if dup:
-            note(f"angle {a:g}°: seed(s) {','.join(map(str, dup))} appear more than once; each copy counts as a seed")
+            note(f"angle {_deg(a)}°: seed(s) {','.join(map(str, dup))} appear more than once; each copy counts as a seed")
     colours = _colours(groups)
     written: list[Path] = []
     _fig_mean_speed(groups, colours, out_dir, written)
@@ -786,10 +831,14 @@ def plot_runs(
     for a, cs in groups.items():
         _fig_components_by_species(a, cs, out_dir, written)
     _fig_in_chute(groups, colours, out_dir, written)
-    for a, cs in groups.items():
+    exited = {a: cs for a, cs in groups.items() if any(c.run.exit_time.size for c in cs)}
+    for a in groups:
+        if a not in exited:
+            note(f"angle {_deg(a)}°: no particle left the chute (run.t_end too short?); skipped its exit figures")
+    for a, cs in exited.items():
         _fig_phi(a, cs, out_dir, written)
     _fig_segregation(groups, colours, out_dir, written)
-    for a, cs in groups.items():
+    for a, cs in exited.items():
         _fig_exit_hist(a, cs, out_dir, written)
 
     with_snaps = 0
@@ -807,7 +856,7 @@ def plot_runs(
             )
             continue
         if not frames:
-            note(f"{c.source}: the snapshots of angle {a:g}° hold no particles; skipped")
+            note(f"{c.source}: the snapshots of angle {_deg(a)}° hold no particles; skipped")
             continue
         _fig_snapshot(c, frames, snapshot_time, out_dir, written)
     if with_snaps == 0:
@@ -833,8 +882,7 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
         color="k",
         label=f"final iterate {float(group['final_angle_deg']):.2f}°",
     )
-    ax.set(xlabel="iteration", ylabel="angle (deg)", title="optimiser path")
-    ax.legend(fontsize=8)
+    ax.set(xlabel="iteration", ylabel="chute angle (°)", title="optimiser path")
     ax = axes[0, 1]
     ax.plot(angle, J, "o-", label="J (objective + cap penalty), arrows: downhill")
     if "value_objective" in group:
@@ -842,11 +890,12 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
     for a, j, g in zip(angle, J, np.asarray(group["gradient"])):
         ax.annotate("", xy=(a - np.sign(g) * 1.0, j), xytext=(a, j), arrowprops={"arrowstyle": "->", "lw": 0.8})
     ax.set(
-        xlabel="angle (deg)",
+        xlabel="chute angle (°)",
         ylabel="J",
         title=f"{path.name}: best {float(group['best_angle_deg']):.2f}°, {int(group['n_simulations'])} simulations",
     )
-    ax.legend(fontsize=8)
+    # below the panels: inside, a legend can cover the evaluated points
+    fig.legend(fontsize=8, loc="outside lower center", ncol=3)
     _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
 
 

@@ -75,20 +75,31 @@ def default_batch_size(model, devices):
     return per_device * len(devices)
 
 
-def run_cases(config, cases, progress=False, batch_size=None, devices=None, capacities=None):
+def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
+    """The slots of the batch of a sweep of `n_cases`: `batch_size` (default
+    `default_batch_size`), rounded to a multiple of the device count, at most the cases padded
+    to one."""
+    devices = list(devices or jax.local_devices())
+    if batch_size is None:
+        batch_size = default_batch_size(build(config), devices)
+    return len(pad_cases(min(max(batch_size, 1), n_cases), len(devices)))
+
+
+def run_cases(
+    config, cases, progress=False, batch_size=None, devices=None, capacities=None, checkpoint=None, resume=None
+):
     """Run the (angle, seed) `cases` through one vmapped batch of `batch_size` slots (default
     `default_batch_size`; rounded to a multiple of the device count, at most the cases padded
     to one), sharded over `devices` (default this process's devices, `jax.local_devices()`):
     each slot runs one case at a time and takes the next case waiting when its case ends.
-    Returns one `Results` per case, in order."""
+    `checkpoint`, `resume`: as `driver.run` (checkpoint.py). Returns one `Results` per case, in
+    order."""
     cases = [(float(a), int(s)) for a, s in cases]
     if not cases:
         return []
     model = build(config)
     devices = list(devices or jax.local_devices())
-    if batch_size is None:
-        batch_size = default_batch_size(model, devices)
-    n_slots = len(pad_cases(min(max(batch_size, 1), len(cases)), len(devices)))
+    n_slots = n_slots_for(config, len(cases), batch_size, devices)
     inflows = {}
     for _, s in cases:
         if s not in inflows:
@@ -101,6 +112,8 @@ def run_cases(config, cases, progress=False, batch_size=None, devices=None, capa
         capacities=capacities,
         progress=progress,
         label=f"sweep of {len(cases)} cases in {n_slots} slots",
+        checkpoint=checkpoint,
+        resume=resume,
     )
     out = []
     for (a, s), run in zip(cases, runs):

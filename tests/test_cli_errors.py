@@ -163,7 +163,7 @@ class _FakeResults:
 def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     calls = {}
 
-    def simulate(config, angle_deg=None, seed=None, progress=True):
+    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None):
         calls["simulate"] = (config, angle_deg, seed, progress)
         return _FakeResults()
 
@@ -231,7 +231,7 @@ def _fake_engine(monkeypatch, results=None, raises=None):
     """A stand-in engine and writer: no jax. Returns the list of writes."""
     writes = []
 
-    def simulate(config, angle_deg=None, seed=None, progress=True):
+    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None):
         if raises is not None:
             raise raises
         return results or _FakeResults()
