@@ -14,8 +14,9 @@ boundaries (about every 2000 steps), where it:
   caller for its next runs);
 - reruns the chunk with every waiting particle in play when a particle out of play came
   within reach (in_play.py);
-- ends a case that faulted (NaN, blow-up) at its last good chunk boundary, with the fault's
-  message, and reruns the chunk for the others;
+- ends a case that faulted (NaN, blow-up) at its last record before the fault, with the
+  fault's message: the chunk is rerun up to that record for every case, then the faulty case
+  ends there and the others go on;
 - ends a case whose chute is empty, or that reached its last step, and puts the next case
   waiting into its slot (a slot with none left runs on without a case, its results dropped).
 
@@ -308,6 +309,7 @@ def run(
     bar = _Progress(progress, n * last, label)
     bar.advance(done_steps + int(np.sum(np.asarray(batch[2].step)[[c is not None for c in slot_case]])), "")
     everyone = False  # after a chunk that `reached` out of play: rerun it with every waiting particle
+    good_steps = None  # after a fault: the next chunk's steps, up to the last record before it
 
     def loop_state():
         """What `resume` needs to go on from this chunk boundary (host arrays)."""
@@ -363,7 +365,7 @@ def run(
             active = np.array([c is not None for c in slot_case])
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
-            steps = int(min(chunk_steps_max, np.min(last - at[active])))
+            steps = int(min(chunk_steps_max, np.min(last - at[active]), good_steps or chunk_steps_max))
             status, z, velocity_z, radius = jax.device_get(
                 (state.status, state.position[..., 2], state.velocity[..., 2], particles.radius)
             )
@@ -401,7 +403,14 @@ def run(
             everyone = False
             fault_step = np.asarray(jax.device_get(state_new.fault_step))
             faulty = list(np.flatnonzero(active & (fault_step >= 0)))
-            if faulty:  # those cases end at the last good boundary; the chunk is rerun for the others
+            # a fault: first rerun the chunk up to the last record before it (every case keeps its
+            # records up to there), then end the faulty cases at that boundary
+            good = [(int(fault_step[s]) - 1 - int(at[s])) // model.record_every * model.record_every for s in faulty]
+            if faulty and min(good) > 0:
+                good_steps = min(good)
+                continue
+            good_steps = None
+            if faulty:  # those cases end at this boundary (their last good record); rerun for the others
                 host_new, host_old, host_nbrs = jax.device_get((state_new, state, nbrs))
                 d_host = jax.device_get(d_state) if tangent else None
                 for s in faulty:

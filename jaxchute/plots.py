@@ -287,9 +287,13 @@ def _angles_text(groups: dict) -> str:
     return ("angle " if len(groups) == 1 else "angles ") + ", ".join(f"{_deg(a)}°" for a in groups)
 
 
-def _band_text(groups: dict) -> str:
+def _band_text(groups: dict, dotted: bool = False) -> str:
     n = max(len(cs) for cs in groups.values())
-    return "mean ± 1 s.d. over seeds" if n > 1 else "one seed per angle"
+    text = "mean ± 1 s.d. over seeds" if n > 1 else "one seed per angle"
+    return text + ("\n" + _DOTTED if dotted else "")
+
+
+_DOTTED = "dotted: the mean of fewer seeds (the others' chutes already empty)"
 
 
 # ------------------------------------------------------------------------------------------
@@ -333,10 +337,23 @@ def _save(fig, out_dir: Path, name: str, written: list) -> None:
     written.append(path)
 
 
-def _line_with_band(ax, x, mean, sd, colour, label):
-    ax.plot(x, mean, color=colour, lw=1.6, label=label)
+def _line_with_band(ax, x, mean, sd, colour, label, n=None) -> bool:
+    """The mean with its band; ``n``, the number of seeds behind each point: where it is fewer
+    than the most (some seeds' chutes already empty), the mean is drawn dotted, as its jumps
+    there are a change of seeds, not of the flow. Returns whether anything was drawn dotted."""
+    mean = np.asarray(mean, dtype=float)
+    fewer = np.zeros(mean.shape, bool) if n is None else (np.asarray(n) < np.max(n)) & np.isfinite(mean)
+    ax.plot(x, np.where(fewer, np.nan, mean), color=colour, lw=1.6, label=label)
+    if fewer.any():  # from the last full point on, so that the two parts join
+        ax.plot(x, np.where(fewer | np.r_[fewer[1:], False], mean, np.nan), color=colour, lw=1.2, ls=":")
     if np.any(np.isfinite(sd)):
         ax.fill_between(x, mean - sd, mean + sd, color=colour, alpha=0.25, lw=0)
+    return bool(fewer.any())
+
+
+def _n_finite(a: np.ndarray) -> np.ndarray:
+    """How many runs (axis 0) have a value at each point."""
+    return np.sum(np.isfinite(a), axis=0)
 
 
 def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
@@ -353,13 +370,15 @@ def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
 def _fig_mean_speed(groups, colours, out_dir, written):
     fig, ax = _new_figure()
     ax = ax[0, 0]
+    dotted = False
     for a, cs in groups.items():
         grid = _time_grid(cs)
         v = _series_on_grid(cs, "velocity_mean", grid)
         if v is None:
             continue
-        mean, sd = _mean_sd(np.linalg.norm(v, axis=-1))
-        _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(a, cs))
+        speed = np.linalg.norm(v, axis=-1)
+        mean, sd = _mean_sd(speed)
+        dotted |= _line_with_band(ax, grid, mean, sd, colours[a], _angle_label(a, cs), _n_finite(speed))
     ax.set_xlabel("time t (s)")
     # |<v>|, the magnitude of the mean velocity (the series holds <v>), not the mean speed <|v|>
     ax.set_ylabel("|mean velocity| (m/s)")
@@ -371,13 +390,14 @@ def _fig_mean_speed(groups, colours, out_dir, written):
         out_dir,
         "mean_speed.png",
         written,
+        dotted,
     )
 
 
-def _finish_by_angle(fig, ax, title, groups, out_dir, name, written):
+def _finish_by_angle(fig, ax, title, groups, out_dir, name, written, dotted=False):
     """Title (with the angles, seeds and band shown), grid and angle legend of a one-panel
     figure of series by angle; then save it as `name`."""
-    ax.set_title(f"{title}\n{_angles_text(groups)}; {_seeds_text(groups)}; {_band_text(groups)}", fontsize=10)
+    ax.set_title(f"{title}\n{_angles_text(groups)}; {_seeds_text(groups)}; {_band_text(groups, dotted)}", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(title="chute angle", fontsize=8)
     _save(fig, out_dir, name, written)
@@ -386,14 +406,17 @@ def _finish_by_angle(fig, ax, title, groups, out_dir, name, written):
 def _fig_components(groups, colours, out_dir, written):
     fig, axes = _new_figure(3, 1, size=(7.0, 8.0), sharex=True)
     names = ("vx (cross-stream)", "vy (normal to the floor)", "vz (downstream)")
+    dotted = False
     for a, cs in groups.items():
         grid = _time_grid(cs)
         v = _series_on_grid(cs, "velocity_mean", grid)
         if v is None:
             continue
         mean, sd = _mean_sd(v)
+        n = _n_finite(v)
         for k in range(3):
-            _line_with_band(axes[k, 0], grid, mean[:, k], sd[:, k], colours[a], _angle_label(a, cs))
+            label = _angle_label(a, cs)
+            dotted |= _line_with_band(axes[k, 0], grid, mean[:, k], sd[:, k], colours[a], label, n[:, k])
     for k in range(3):
         axes[k, 0].set_ylabel(f"<{names[k].split()[0]}> (m/s)")
         axes[k, 0].set_title(f"mean {names[k]}", fontsize=9)
@@ -403,7 +426,7 @@ def _fig_components(groups, colours, out_dir, written):
     axes[0, 0].legend(title="chute angle", fontsize=8)
     fig.suptitle(
         f"Mean velocity components of the particles in the chute\n{_angles_text(groups)}; "
-        f"{_seeds_text(groups)}; {_band_text(groups)}",
+        f"{_seeds_text(groups)}; {_band_text(groups, dotted)}",
         fontsize=10,
     )
     _save(fig, out_dir, "velocity_components.png", written)
@@ -417,14 +440,17 @@ def _fig_components_by_species(a, cs, out_dir, written):
     fig, axes = _new_figure(3, 1, size=(7.0, 8.0), sharex=True)
     names = ("vx (cross-stream)", "vy (normal to the floor)", "vz (downstream)")
     mean, sd = _mean_sd(v)
+    n = _n_finite(v)
     species = cs[0].species_names
     colours = ["tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange"]
+    dotted = False
     for s in range(v.shape[2]):
         name = species[s] if s < len(species) else f"species {s}"
         d = cs[0].diameters[s] if s < len(cs[0].diameters) else None
         label = name + (f" ({_num(d * 1e3)} mm)" if d else "")
+        col = colours[s % len(colours)]
         for k in range(3):
-            _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k], colours[s % len(colours)], label)
+            dotted |= _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k], col, label, n[:, s, k])
     for k in range(3):
         axes[k, 0].set_ylabel(f"<{names[k].split()[0]}> (m/s)")
         axes[k, 0].set_title(f"mean {names[k]}", fontsize=9)
@@ -433,7 +459,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
     axes[2, 0].set_xlabel("time t (s)")
     axes[0, 0].legend(title="species", fontsize=8)
     seeds = ",".join(str(c.seed) for c in cs)
-    band = "mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed"
+    band = ("mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed") + ("\n" + _DOTTED if dotted else "")
     fig.suptitle(
         f"Mean velocity per species, chute angle {_deg(a)}°\n{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {band}",
         fontsize=10,
@@ -493,9 +519,7 @@ def _fig_phi(a, cs, out_dir, written):
             alpha=0.6 if many else 1.0,
             lw=1.2,
             label=f"seed {c.seed}: "
-            + ", ".join(
-                f"{o.symbol} = {_fixed(getattr(c.run, o.name, math.nan))}" for o in OBSERVABLES if o.floor
-            ),
+            + ", ".join(f"{o.symbol} = {_fixed(getattr(c.run, o.name, math.nan))}" for o in OBSERVABLES if o.floor),
         )
         if not many:
             ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0, label="exits per bin")
@@ -789,7 +813,9 @@ def _fig_snapshot(c: Case, frames, snapshot_time, out_dir, written):
     axes[1, 0].set_title("top view", fontsize=9)
     axes[1, 0].set_xlabel("z, downstream along the chute (m)")
     # beside the views: particles are inserted high up and can be anywhere along the chute
-    fig.legend(*axes[0, 0].get_legend_handles_labels(), title="species", fontsize=8, loc="outside right upper", markerscale=3)
+    fig.legend(
+        *axes[0, 0].get_legend_handles_labels(), title="species", fontsize=8, loc="outside right upper", markerscale=3
+    )
     when = f"t = {t:.3f} s" if math.isfinite(t) else f"snapshot {i}"
     fig.suptitle(
         f"Particles in the chute at {when}, chute angle {_deg(c.angle)}°, seed {c.seed} (chute frame)", fontsize=10
@@ -823,7 +849,9 @@ def plot_runs(
         seeds = [c.seed for c in cs]
         dup = sorted({s for s in seeds if seeds.count(s) > 1})
         if dup:
-            note(f"angle {_deg(a)}°: seed(s) {','.join(map(str, dup))} appear more than once; each copy counts as a seed")
+            note(
+                f"angle {_deg(a)}°: seed(s) {','.join(map(str, dup))} appear more than once; each copy counts as a seed"
+            )
     colours = _colours(groups)
     written: list[Path] = []
     _fig_mean_speed(groups, colours, out_dir, written)

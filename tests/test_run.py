@@ -279,11 +279,11 @@ def test_advance_interpolates_the_crossing(config):
 
 @pytest.mark.slow
 def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
-    # 0.6 m/s: twice the insertion speed, reached ~0.05 s after the first release (the fall to
-    # the floor), so several samples come before the fault. Chunks of one record (500 steps)
-    # keep the kept part long whatever STEPS_PER_CHUNK is.
-    model = dataclasses.replace(build(config), max_speed=0.6, records_per_chunk=1)
-    chunk_steps = model.record_every
+    # 0.7 m/s: more than twice the insertion speed, reached ~0.055 s after the first release
+    # (the fall to the floor), so several samples come before the fault; chunks of 4 records
+    # (2000 steps), so that the last record before the fault is inside a chunk.
+    model = dataclasses.replace(build(config), max_speed=0.7)
+    record_every = model.record_every
     (run,), capacities = driver.run(model, [driver.Case(case_inputs(model, 30.0), make_inflow(config, seed=0))])
     r = sim.collect(config, run, capacities)
     state, particles, series = run.state, run.particles, run.series
@@ -296,18 +296,20 @@ def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
     assert 0 <= particle < model.n
     assert t == pytest.approx(step * config.run.dt, abs=1e-6)
     assert t < config.run.t_end
-    # the kept series is what came before the chunk with the fault
+    # the kept series and state are those of the last record before the fault (not of the last
+    # chunk boundary before it: 4 records a chunk)
     assert len(series["time"]) >= 2
     last = int(series["step"][-1])
-    assert last < step <= last + chunk_steps
+    assert last < step <= last + record_every
+    assert last % (model.records_per_chunk * record_every) != 0  # not a chunk boundary
     assert int(state.step) == last
-    np.testing.assert_array_equal(series["step"], chunk_steps * np.arange(1, len(series["step"]) + 1))
+    np.testing.assert_array_equal(series["step"], record_every * np.arange(1, len(series["step"]) + 1))
     _mass_balance(series)
     assert (r.n_inserted, r.n_exited, r.n_lost) == tuple(int(series[k][-1]) for k in COUNTS[:3])
     # the particle had been released; before the fault every speed was within the limit
     assert float(particles.release_time[particle]) < t
     flowing = np.asarray(state.status) == FLOWING
-    assert np.all(np.linalg.norm(np.asarray(state.velocity)[flowing], axis=1) <= 0.6)
+    assert np.all(np.linalg.norm(np.asarray(state.velocity)[flowing], axis=1) <= 0.7)
 
 
 def test_public_simulate_stays_the_function():
