@@ -44,11 +44,14 @@ def sample(model: Model, state: State, particles: Particles, subset):
     particle's status, position (m), velocity (m/s), spin (rad/s) and index `id` under
     "snapshot". The counts include the particles the chunk's `subset` does not hold."""
     flowing = state.status == FLOWING
-    by_species = (particles.species[:, None] == jnp.arange(model.n_species)[None, :]) & flowing[:, None]
-    count = jnp.sum(by_species, axis=0)
-    v_sum = jnp.einsum("ns,nd->sd", by_species.astype(state.velocity.dtype), state.velocity)
+    # sums in particle order (scatter-adds, one after another on a CPU): the same bits whatever
+    # else the subset holds (a reduction's order would follow the subset's size)
+    group = jnp.where(flowing, particles.species, model.n_species)  # the particles not in the chute apart
+    v_sum = jax.ops.segment_sum(state.velocity, group, num_segments=model.n_species + 1)[: model.n_species]
+    count = jax.ops.segment_sum(flowing.astype(jnp.int32), group, num_segments=model.n_species + 1)[: model.n_species]
     n_flowing = jnp.sum(flowing)
-    total = jnp.sum(jnp.where(flowing[:, None], state.velocity, 0.0), axis=0)
+    moving = jnp.where(flowing[:, None], state.velocity, 0.0)
+    total = jax.ops.segment_sum(moving, jnp.zeros_like(state.status), num_segments=1)[0]
     outside = jnp.asarray(subset.outside, jnp.int32)
     extra = {}
     if model.snapshot_every > 0:

@@ -296,6 +296,23 @@ def _band_text(groups: dict, dotted: bool = False) -> str:
 _DOTTED = "dotted: the mean of fewer seeds (the others' chutes already empty)"
 
 
+def _subtitle(groups: dict, dotted: bool = False) -> str:
+    """Angles, seeds and band of a figure by angle, on as many lines as they need."""
+    return _lines([_angles_text(groups), _seeds_text(groups), *_band_text(groups, dotted).split("\n")])
+
+
+def _lines(parts, width: int = 80) -> str:
+    """``parts`` joined by '; ' in lines of at most about ``width`` characters (a title wider
+    than its figure is cut off at both sides)."""
+    lines = [parts[0]]
+    for part in parts[1:]:
+        if len(lines[-1]) + 2 + len(part) <= width:
+            lines[-1] += "; " + part
+        else:
+            lines.append(part)
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------------
 # matplotlib (imported here only).
 # ------------------------------------------------------------------------------------------
@@ -356,6 +373,22 @@ def _n_finite(a: np.ndarray) -> np.ndarray:
     return np.sum(np.isfinite(a), axis=0)
 
 
+def _legend_below(fig, handles=None, labels=None, **kw):
+    """The figure's legend below its axes, where it covers no data (inside, even loc="best"
+    puts it on points and curves where they fill the axes); as many columns as fit."""
+    if handles is None:
+        handles, labels = [], []
+        for ax in fig.axes:  # each label once
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                if lab not in labels:
+                    handles.append(h)
+                    labels.append(lab)
+    width = max((len(lab) for lab in labels), default=1) + 6  # characters, with the handle
+    fit = int(fig.get_figwidth() * 14 // width)  # about 14 characters of 8 pt text per inch
+    ncol = max(1, min(len(labels), fit, kw.pop("ncol", 3)))
+    return fig.legend(handles, labels, fontsize=8, loc="outside lower center", ncol=ncol, **kw)
+
+
 def _angle_label(angle, cs: Sequence[Case], extra: str = "") -> str:
     seeds = [c.seed for c in cs]
     s = f"{_deg(angle)}° ({'seed' if len(seeds) == 1 else f'{len(seeds)} seeds'} {','.join(map(str, seeds))})"
@@ -397,9 +430,9 @@ def _fig_mean_speed(groups, colours, out_dir, written):
 def _finish_by_angle(fig, ax, title, groups, out_dir, name, written, dotted=False):
     """Title (with the angles, seeds and band shown), grid and angle legend of a one-panel
     figure of series by angle; then save it as `name`."""
-    ax.set_title(f"{title}\n{_angles_text(groups)}; {_seeds_text(groups)}; {_band_text(groups, dotted)}", fontsize=10)
+    ax.set_title(f"{title}\n{_subtitle(groups, dotted)}", fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(title="chute angle", fontsize=8)
+    _legend_below(fig, title="chute angle")
     _save(fig, out_dir, name, written)
 
 
@@ -423,10 +456,9 @@ def _fig_components(groups, colours, out_dir, written):
         axes[k, 0].grid(alpha=0.3)
         axes[k, 0].axhline(0, color="0.5", lw=0.6)
     axes[2, 0].set_xlabel("time t (s)")
-    axes[0, 0].legend(title="chute angle", fontsize=8)
+    _legend_below(fig, *axes[0, 0].get_legend_handles_labels(), title="chute angle")
     fig.suptitle(
-        f"Mean velocity components of the particles in the chute\n{_angles_text(groups)}; "
-        f"{_seeds_text(groups)}; {_band_text(groups, dotted)}",
+        f"Mean velocity components of the particles in the chute\n{_subtitle(groups, dotted)}",
         fontsize=10,
     )
     _save(fig, out_dir, "velocity_components.png", written)
@@ -457,7 +489,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
         axes[k, 0].grid(alpha=0.3)
         axes[k, 0].axhline(0, color="0.5", lw=0.6)
     axes[2, 0].set_xlabel("time t (s)")
-    axes[0, 0].legend(title="species", fontsize=8)
+    _legend_below(fig, *axes[0, 0].get_legend_handles_labels(), title="species")
     seeds = ",".join(str(c.seed) for c in cs)
     band = ("mean ± 1 s.d. over seeds" if len(cs) > 1 else "one seed") + ("\n" + _DOTTED if dotted else "")
     fig.suptitle(
@@ -573,7 +605,7 @@ def _fig_phi(a, cs, out_dir, written):
     h1, l1 = ax.get_legend_handles_labels()
     h2, l2 = ax2.get_legend_handles_labels()
     # below the axes: phi reaches 1, and inside the legend would cover points there
-    fig.legend(h1 + h2, l1 + l2, fontsize=8, loc="outside lower center", ncol=2)
+    _legend_below(fig, h1 + h2, l1 + l2, ncol=2)
     seeds = ",".join(str(c.seed) for c in cs)
     ax.set_title(
         f"Large-particle volume fraction of the exiting particles, chute angle {_deg(a)}°\n"
@@ -646,8 +678,8 @@ def _fig_segregation(groups, colours, out_dir, written):
     else:
         bars = "error bars: ±1 s.d. over seeds"
     # below the panels: inside, a legend can cover the points of an angle or their error bars
-    fig.legend(fontsize=8, loc="outside lower center", ncol=2)
-    fig.suptitle(f"Segregation intensity vs chute angle; {_seeds_text(groups)}\n{bars}", fontsize=10)
+    _legend_below(fig, ncol=2)
+    fig.suptitle(_lines(["Segregation intensity vs chute angle", _seeds_text(groups)], 110) + f"\n{bars}", fontsize=10)
     _save(fig, out_dir, "segregation_vs_angle.png", written)
 
 
@@ -685,7 +717,7 @@ def _fig_exit_hist(a, cs, out_dir, written):
     ax.set_ylabel(f"particles exited per {_num(bw * 1e3)} ms bin" + (" (mean over seeds)" if many else ""))
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
-    fig.legend(title="species", fontsize=8, loc="outside lower center", ncol=min(n_species, 3))
+    _legend_below(fig, title="species")
     seeds = ",".join(str(c.seed) for c in cs)
     band = "; error bars ±1 s.d. over seeds" if many else ""
     ax.set_title(
@@ -911,6 +943,9 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
         label=f"final iterate {float(group['final_angle_deg']):.2f}°",
     )
     ax.set(xlabel="iteration", ylabel="chute angle (°)", title="optimiser path")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # iterations are whole numbers
     ax = axes[0, 1]
     ax.plot(angle, J, "o-", label="J (objective + cap penalty), arrows: downhill")
     if "value_objective" in group:
@@ -923,7 +958,7 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
         title=f"{path.name}: best {float(group['best_angle_deg']):.2f}°, {int(group['n_simulations'])} simulations",
     )
     # below the panels: inside, a legend can cover the evaluated points
-    fig.legend(fontsize=8, loc="outside lower center", ncol=3)
+    _legend_below(fig)
     _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
 
 

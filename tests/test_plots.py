@@ -310,6 +310,28 @@ def test_no_unrounded_numbers_in_labels(tmp_path, monkeypatch):
     assert all(" exits per seed, median " in t for t in hist if t != "species"), hist
 
 
+def test_titles_fit_in_their_figure(tmp_path, monkeypatch):
+    """Angles with different seeds make long title lines: they are wrapped, not cut off."""
+    runs = [fake_run(70.0 / 3.0, s) for s in (0, 1, 2)] + [fake_run(a, 0) for a in (30.0, 40.0, 50.0, 60.0)]
+    path = write_results(tmp_path / "r.h5", runs, command="test")
+    figures, _ = drawn_figures(monkeypatch, path, tmp_path / "f")
+    for name, fig in figures.items():
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        titles = [fig._suptitle] + [t for ax in fig.axes for t in (ax.title, ax.xaxis.label, ax.yaxis.label)]
+        for t in titles:
+            if t is not None and t.get_text():
+                box = t.get_window_extent(renderer)
+                assert box.x0 >= -0.5 and box.x1 <= fig.bbox.width + 0.5, (name, t.get_text())
+
+
+def test_optimisation_iterations_are_whole_numbers(tmp_path, monkeypatch):
+    figures, _ = drawn_figures(monkeypatch, _optimisation_file(tmp_path / "opt.h5"), tmp_path / "f")
+    ax = figures["optimisation_opt.png"].axes[0]
+    ticks = [x for x in ax.get_xticks() if ax.get_xlim()[0] <= x <= ax.get_xlim()[1]]
+    assert len(ticks) >= 2 and all(float(x).is_integer() for x in ticks), ticks
+
+
 def _data_points(ax):
     """Display coordinates of the points drawn in ``ax``: markers, the vertices of lines,
     scatter offsets and the ends of error bars; those outside the axes are left out."""

@@ -93,6 +93,16 @@ def test_order_and_each_case_equals_its_single_run(batch, singles):
         assert r.completed == s.completed and r.extra_attrs["n_steps"] == s.extra_attrs["n_steps"]
 
 
+def test_the_small_case_in_a_batch_equals_its_single_run_to_the_bit():
+    """configs/small.toml (150 particles, float32) at two angles: the two cases side by side hold
+    subsets of other sizes, with other fillers, and rebuild at other steps than alone; every
+    number, the series' means included, is the same to the last bit."""
+    small = load_config(SMALL, ["run.t_end=0.15"])
+    together = run_cases(small, [(20.0, 0), (40.0, 1)], batch_size=2)
+    for r in together:
+        _assert_same(r, sim.simulate(small, angle_deg=r.angle_deg, seed=r.seed), what=f"small {r.angle_deg} deg")
+
+
 def test_batch_rebuilds_no_more_than_its_cases_together(batch, singles):
     counts = [s.extra_attrs["n_rebuilds"] for s in singles.values()]
     n_batch = batch[0].extra_attrs["n_rebuilds"]
