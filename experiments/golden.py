@@ -701,6 +701,38 @@ def cmd_consistency(args):
     return 0
 
 
+def cmd_spread(args):
+    """Per precision and kind (single runs, sweep cases): mean and spread over the 4 cases of the
+    scalars that chaos leaves to statistics, in two recordings: are their differences within the
+    spread between cases?"""
+    lines = [
+        f"# golden spread: A = {args.dir_a}, B = {args.dir_b}",
+        "",
+        "Mean +- standard deviation over the 4 cases (2 angles x 2 seeds); |A - B| is the difference of "
+        "the means, beside the standard error of that difference (sqrt(sd_A^2 + sd_B^2) / 2).",
+        "",
+        "| precision | kind | quantity | A | B | abs(A - B) | SE of the difference |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for p in PRECISIONS:
+        for kind in ("run", "sweep"):
+            names = [_case_name(kind, p, a, s) for a in ANGLES for s in SEEDS]
+            for q in ("n_exited", "S", "S_w", "mean exit time (s)"):
+                vals = []
+                for d in (args.dir_a, args.dir_b):
+                    row = []
+                    for name in names:
+                        arrays, scalars, _, _, _ = load_item(d, name)
+                        row.append(float(np.mean(arrays["exit_time"])) if q.startswith("mean exit")
+                                   else float(scalars[q]["value"]))
+                    vals.append(np.array(row))
+                (ma, sa), (mb, sb) = ((v.mean(), v.std(ddof=1)) for v in vals)
+                lines.append(f"| {p} | {kind} | {q} | {ma:.4g} +- {sa:.2g} | {mb:.4g} +- {sb:.2g} | "
+                             f"{abs(ma - mb):.2g} | {np.hypot(sa, sb) / 2:.2g} |")
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -714,6 +746,9 @@ def main(argv=None):
     p.add_argument("--full", action="store_true", help="one row per field, equal or not")
     p = sub.add_parser("consistency", help="single runs against the same cases in the sweep, per precision")
     p.add_argument("dir")
+    p = sub.add_parser("spread", help="means and spreads of the runs' statistics in two recordings")
+    p.add_argument("dir_a")
+    p.add_argument("dir_b")
     p = sub.add_parser("_job")  # internal: one job in this process; prints its item names (JSON)
     p.add_argument("job")
     p.add_argument("outdir")
@@ -729,7 +764,8 @@ def main(argv=None):
     if args.cmd == "_env":
         print(json.dumps(environment()))
         return 0
-    return {"record": cmd_record, "compare": cmd_compare, "consistency": cmd_consistency}[args.cmd](args)
+    commands = {"record": cmd_record, "compare": cmd_compare, "consistency": cmd_consistency, "spread": cmd_spread}
+    return commands[args.cmd](args)
 
 
 if __name__ == "__main__":

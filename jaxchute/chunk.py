@@ -100,10 +100,13 @@ def damp_tangent(state: State, keep):
     return state.set(**{k: jax.tree_util.tree_map(damp, getattr(state, k)) for k in DAMPED_FIELDS})
 
 
-def _batched_parts(model, particles, inputs, capacity, play):
-    """`step.step_parts` of every case, vmapped over the batch's leading axis."""
+def _parts(model, particles, inputs, capacity, play, batched):
+    """`step.step_parts` of every case of a batch, vmapped over its leading axis (`batched`), or
+    of one case."""
+    if not batched:
+        return step_parts(model, particles, inputs, capacity, play)
 
-    def batched(i):
+    def vmapped(i):
         def run(*args):
             def one(p, c, pl, *a):
                 return step_parts(model, p, c, capacity, pl)[i](*a)
@@ -112,7 +115,7 @@ def _batched_parts(model, particles, inputs, capacity, play):
 
         return run
 
-    return tuple(batched(i) for i in range(4))
+    return tuple(vmapped(i) for i in range(4))
 
 
 def batched_step(parts):
@@ -131,33 +134,59 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
     started at different steps). `damped`: the state's tangents are multiplied by `keep` (C,)
     before every step. part_nbrs: the subsets' lists (their overflow codes); reached: (C,) a
     particle out of play came within reach (rerun with every waiting particle in play);
-    samples: `observe` of each case at each record, (records, C, ...)."""
-    v_observe = jax.vmap(lambda s, p, sub: observe(model, s, p, sub))
-    v_gather = jax.vmap(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *list_sizes))
-    v_scatter = jax.vmap(
-        lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p, model.dt)
-    )
-    v_reached = jax.vmap(in_play.reached)
+    samples: `observe` of each case at each record, (records, C, ...).
+
+    A batch of one runs the same functions without vmap (a vmapped batch of one costs ~40 % more
+    on a CPU: its gathers and scatters carry the batch axis), its arrays' leading axis taken off
+    and put back."""
+
+    def body(batched):
+        over = jax.vmap if batched else (lambda f: f)
+        v_observe = over(lambda s, p, sub: observe(model, s, p, sub))
+        v_gather = over(lambda s, p, nb, index: in_play.gather(s, p, nb, index, *list_sizes))
+        v_scatter = over(
+            lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p, model.dt)
+        )
+        v_reached = over(in_play.reached)
+
+        def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
+            part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
+            step = batched_step(_parts(model, part_particles, inputs, contact_room, subset.in_play, batched))
+
+            def one_step(carry):
+                part, part_nbrs, done, reached = carry
+                if damped:
+                    part = damp_tangent(part, keep)
+                part, part_nbrs, _ = step(part, part_nbrs)
+                return part, part_nbrs, done + 1, reached | v_reached(part, part_particles, subset.limit)
+
+            def one_record(carry, _):
+                carry = steps_until(one_step, lambda c: c[2], carry, model.record_every, n_steps)
+                return carry, v_observe(carry[0], part_particles, subset)
+
+            carry = (part, part_nbrs, jnp.zeros((), jnp.int32), jnp.zeros(inputs.angle_deg.shape, bool))
+            (part, part_nbrs, _, reached), samples = lax.scan(one_record, carry, None, length=model.records_per_chunk)
+            state, nbrs = v_scatter(state, nbrs, part, part_nbrs, subset.index, particles)
+            return state, nbrs, part_nbrs, reached, samples
+
+        return chunk
+
+    of_batch, of_one = body(True), body(False)
 
     def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
-        part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
-        step = batched_step(_batched_parts(model, part_particles, inputs, contact_room, subset.in_play))
-
-        def one_step(carry):
-            part, part_nbrs, done, reached = carry
-            if damped:
-                part = damp_tangent(part, keep)
-            part, part_nbrs, _ = step(part, part_nbrs)
-            return part, part_nbrs, done + 1, reached | v_reached(part, part_particles, subset.limit)
-
-        def one_record(carry, _):
-            carry = steps_until(one_step, lambda c: c[2], carry, model.record_every, n_steps)
-            return carry, v_observe(carry[0], part_particles, subset)
-
-        carry = (part, part_nbrs, jnp.zeros((), jnp.int32), jnp.zeros(inputs.angle_deg.shape, bool))
-        (part, part_nbrs, _, reached), samples = lax.scan(one_record, carry, None, length=model.records_per_chunk)
-        state, nbrs = v_scatter(state, nbrs, part, part_nbrs, subset.index, particles)
-        return state, nbrs, part_nbrs, reached, samples
+        if inputs.angle_deg.shape[0] > 1:
+            return of_batch(n_steps, inputs, state, nbrs, particles, subset, keep)
+        first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+        out = of_one(n_steps, *(first(t) for t in (inputs, state, nbrs, particles, subset, keep)))
+        state, nbrs, part_nbrs, reached, samples = out
+        lead = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
+        return (
+            lead(state),
+            lead(nbrs),
+            lead(part_nbrs),
+            reached[None],
+            jax.tree_util.tree_map(lambda x: x[:, None], samples),
+        )
 
     return chunk
 

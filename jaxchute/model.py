@@ -122,8 +122,8 @@ def materials(config, dtype):
     return pair, wall
 
 
-def _layout(config, n_particles, column_depth):
-    """The grid box (covering chute, waiting column and parking) and the parking places.
+def _layout(config, walls, n_particles, column_depth):
+    """The grid box (covering the walls, the waiting column and parking) and the parking places.
 
     Particles that have left are parked on a lattice past the exit, one list cutoff apart,
     where they have no neighbours and fill no cell of the flow; the box's top is 3 cm above
@@ -132,18 +132,20 @@ def _layout(config, n_particles, column_depth):
     radii = np.array([s.diameter / 2 for s in config.species])
     skin = SKIN_PER_RADIUS * radii.min()
     cutoff = 2 * radii.max() + skin
-    rc, length = config.chute.radius, config.chute.length
+    wall_lo = np.min([w.bounds()[0] for w in walls], axis=0)
+    wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)
     margin = 2 * cutoff
-    top = max(config.insertion.face_y[1], 0.0) + 0.03
-    lo = np.array([-rc - margin, -rc - margin, min(0.0, config.chute.insertion_z - column_depth) - margin])
+    top = max(config.insertion.face_y[1], wall_hi[1]) + 0.03
+    lo = np.array([wall_lo[0] - margin, wall_lo[1] - margin,
+                   min(wall_lo[2], config.chute.insertion_z - column_depth) - margin])
     spacing = PARKING_SPACING * cutoff
-    xs = np.arange(lo[0] + spacing / 2, rc + margin - spacing / 2, spacing)
+    xs = np.arange(lo[0] + spacing / 2, wall_hi[0] + margin - spacing / 2, spacing)
     ys = np.arange(lo[1] + spacing / 2, top - spacing / 2, spacing)
     layers = math.ceil(n_particles / (len(xs) * len(ys)))
-    zs = length + margin + spacing * np.arange(layers)
+    zs = wall_hi[2] + margin + spacing * np.arange(layers)
     x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
     parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
-    hi = np.array([rc + margin, top, zs[-1] + margin])
+    hi = np.array([wall_hi[0] + margin, top, zs[-1] + margin])
     return neighbors.Grid(lo, hi - lo, float(cutoff), float(skin)), parking
 
 
@@ -174,7 +176,8 @@ def _build(case) -> Model:
     inflow = make_inflow(case, seed=0)
     n = len(inflow)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
-    grid, parking = _layout(case, n, depth)
+    walls = chute.walls(case.chute.radius, case.chute.length)
+    grid, parking = _layout(case, walls, n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
     radii = np.array([s.diameter / 2 for s in case.species])
@@ -187,7 +190,7 @@ def _build(case) -> Model:
         length=case.chute.length,
         grid=grid,
         parking=parking,
-        walls=chute.walls(case.chute.radius, case.chute.length),
+        walls=walls,
         law=contact.HertzHistory(),
         pair_material=pair,
         wall_material=wall,

@@ -16,6 +16,7 @@ Every wall gives
                               -- a cheap test whether any particle can touch it this step
                                  (the wall is skipped otherwise); None: always evaluated
     triangles(segments) -> (T, 3, 3) m  -- a mesh of the surface, for STL export
+    bounds() -> (lower (3,), upper (3,)) m -- the box the surface lies in (the lists' box covers it)
 
 Frame (docs/physics.md): x cross-stream, y normal to the floor (up = +y), z downstream.
 """
@@ -82,6 +83,9 @@ class HalfPipe:
     def near(self, position, radius, flowing):
         return None
 
+    def bounds(self):
+        return np.array([-self.radius, -self.radius, 0.0]), np.array([self.radius, 0.0, self.length])
+
     def triangles(self, segments: int) -> np.ndarray:
         """The half-pipe as `segments` flat facets around the semicircle, in pieces of PIPE_PIECE
         along z (normals towards the axis)."""
@@ -113,6 +117,9 @@ class EndWall:
     def near(self, position, radius, flowing):
         """Only a flowing particle within its radius of z = 0 can touch it."""
         return jnp.any(flowing & (position[:, 2] < radius))
+
+    def bounds(self):
+        return np.array([-self.radius, -self.radius, 0.0]), np.array([self.radius, 0.0, 0.0])
 
     def triangles(self, segments: int) -> np.ndarray:
         """`segments` triangles fanning out from the axis (normal +z)."""
