@@ -32,6 +32,7 @@ from jax.sharding import PartitionSpec
 
 from jaxchute import chute, in_play
 from jaxchute.model import CaseInputs, Model
+from jaxchute.runtime import reproducible_mode
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
 from jaxchute.step import step_parts, step_with_rebuild, steps_until
 
@@ -136,9 +137,10 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
     particle out of play came within reach (rerun with every waiting particle in play);
     samples: `observe` of each case at each record, (records, C, ...).
 
-    A batch of one runs the same functions without vmap (a vmapped batch of one costs ~40 % more
-    on a CPU: its gathers and scatters carry the batch axis), its arrays' leading axis taken off
-    and put back."""
+    By default a batch of one runs the same functions without vmap (a vmapped batch of one cost
+    45 % more on this project's CPU: its gathers and scatters carry the batch axis), its arrays'
+    leading axis taken off and put back. That program rounds differently from a batched one, so
+    in reproducible mode (runtime.py) every batch, of one too, is vmapped."""
 
     def body(batched):
         over = jax.vmap if batched else (lambda f: f)
@@ -172,9 +174,10 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
         return chunk
 
     of_batch, of_one = body(True), body(False)
+    always_vmapped = reproducible_mode()
 
     def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
-        if inputs.angle_deg.shape[0] > 1:
+        if always_vmapped or inputs.angle_deg.shape[0] > 1:
             return of_batch(n_steps, inputs, state, nbrs, particles, subset, keep)
         first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
         out = of_one(n_steps, *(first(t) for t in (inputs, state, nbrs, particles, subset, keep)))

@@ -136,8 +136,9 @@ def _layout(config, walls, n_particles, column_depth):
     wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)
     margin = 2 * cutoff
     top = max(config.insertion.face_y[1], wall_hi[1]) + 0.03
-    lo = np.array([wall_lo[0] - margin, wall_lo[1] - margin,
-                   min(wall_lo[2], config.chute.insertion_z - column_depth) - margin])
+    lo = np.array(
+        [wall_lo[0] - margin, wall_lo[1] - margin, min(wall_lo[2], config.chute.insertion_z - column_depth) - margin]
+    )
     spacing = PARKING_SPACING * cutoff
     xs = np.arange(lo[0] + spacing / 2, wall_hi[0] + margin - spacing / 2, spacing)
     ys = np.arange(lo[1] + spacing / 2, top - spacing / 2, spacing)

@@ -95,6 +95,11 @@ def machine_key() -> str:
     return f"{arch}-{hashlib.sha256(chr(0).join(described).encode()).hexdigest()[:12]}"
 
 
+def reproducible_mode() -> bool:
+    """Whether this process runs in reproducible mode (XLA_FLAGS carry REPRODUCIBLE_XLA_FLAG)."""
+    return REPRODUCIBLE_XLA_FLAG in os.environ.get("XLA_FLAGS", "")
+
+
 def _reproducible_requested(reproducible: bool | None) -> bool:
     if reproducible is None:
         return os.environ.get("JAXCHUTE_REPRODUCIBLE", "") not in ("", "0")

@@ -74,7 +74,7 @@ def singles(config):
 def _assert_same(r, s, what=""):
     """r and s are the same run, to the last bit."""
     for key in SCALARS:
-        assert getattr(r, key) == getattr(s, key), f"{what} {key}"
+        np.testing.assert_array_equal(getattr(r, key), getattr(s, key), err_msg=f"{what} {key}")  # NaN == NaN
     for key in EXITS:
         np.testing.assert_array_equal(getattr(r, key), getattr(s, key), err_msg=f"{what} {key}")
     assert r.series.keys() == s.series.keys(), what
@@ -94,11 +94,12 @@ def test_order_and_each_case_equals_its_single_run(batch, singles):
 
 
 def test_the_small_case_in_a_batch_equals_its_single_run_to_the_bit():
-    """configs/small.toml (150 particles, float32) at two angles: the two cases side by side hold
+    """configs/small.toml (150 particles, float32, 0.3 s) at two angles: the two cases side by side hold
     subsets of other sizes, with other fillers, and rebuild at other steps than alone; every
     number, the series' means included, is the same to the last bit."""
-    small = load_config(SMALL, ["run.t_end=0.15"])
-    together = run_cases(small, [(20.0, 0), (40.0, 1)], batch_size=2)
+    small = load_config(SMALL, ["run.t_end=0.3"])
+    together = run_cases(small, [(30.0, 0), (45.0, 1)], batch_size=2)
+    assert all(r.n_exited > 50 for r in together)
     for r in together:
         _assert_same(r, sim.simulate(small, angle_deg=r.angle_deg, seed=r.seed), what=f"small {r.angle_deg} deg")
 
