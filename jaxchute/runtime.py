@@ -22,8 +22,9 @@ top of a script) calls :func:`configure` instead. It
   program: a batch of two cases rounds differently from a single run, and chaos amplifies the
   last bit. ``--xla_cpu_max_isa=AVX`` leaves out the FMA instructions; with the canonical pair
   order (neighbors.py), closed-form waiting particles (state.py) and host-side gravity
-  (model.case_inputs) nothing else depends on how a case is run. It costs about a quarter of
-  the speed of a step on this project's CPU (docs/measurements.md), so it is off by default.
+  (model.case_inputs) nothing else depends on how a case is run; the chunk then vmaps every
+  batch, a single run's too (chunk.make_chunk). It costs speed (docs/measurements.md), so it is
+  off by default.
 
 The false alarm. On x86 CPUs where LLVM prefers not to emit vector gathers and scatters (recent
 Intel cores), XLA:CPU records the tuning attributes ``+prefer-no-gather`` and

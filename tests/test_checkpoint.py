@@ -62,7 +62,10 @@ def _assert_same_file(a, b):
 
 @pytest.mark.parametrize(
     "command, extra",
-    [("run", ["--angle", "25"]), ("sweep", ["--angles", "25,60", "--seeds", "0,1", "--batch-size", "2"])],
+    [
+        ("run", ["--angle", "25"]),
+        pytest.param("sweep", ["--angles", "25,60", "--seeds", "0,1", "--batch-size", "2"], marks=pytest.mark.slow),
+    ],
 )
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, capsys, command, extra):
     monkeypatch.chdir(tmp_path)

@@ -89,6 +89,7 @@ def test_damping_scales_the_tangent_and_not_the_state():
     np.testing.assert_allclose(tangent.exit_time, 1.0)  # exit records are never damped
 
 
+@pytest.mark.slow
 def test_damped_run_keeps_the_path_and_shrinks_the_derivative(config, exact):
     # damping at 1e4/s forgets the angle after ~0.1 ms (5 steps): the exit times' derivatives
     # (built over the ~0.07 s of flight) must shrink by far more than 10x; the path is the same.

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -32,6 +34,7 @@ def test_light_import_first_then_jax_md():
     assert out == ["0", "True", "True", "True", "True", "True", "False"]
 
 
+@pytest.mark.slow
 def test_jax_md_first_then_light_import():
     out = _python(
         "import jax_md\n"

@@ -223,7 +223,7 @@ def _clustered(rng, grid, n):
     return np.concatenate([spread, np.clip(ball, lo, lo + size * (1 - 1e-9))])
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [pytest.param(0, marks=pytest.mark.slow), 1])
 def test_list_holds_every_pair_once_and_flags_overflow(seed):
     grid = neighbors.Grid(
         origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]), cutoff=0.004, skin=0.001

@@ -69,7 +69,9 @@ CASE = [
 ]
 
 
-@pytest.mark.parametrize("estimator, per_iteration", [("smoothed", 2 * 2), ("pathwise", 2)])
+@pytest.mark.parametrize(
+    "estimator, per_iteration", [("smoothed", 2 * 2), pytest.param("pathwise", 2, marks=pytest.mark.slow)]
+)
 def test_cli_writes_the_optimisation_group(estimator, per_iteration, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     argv = [

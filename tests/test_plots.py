@@ -120,6 +120,7 @@ EXPECTED = [
 ]
 
 
+@pytest.mark.slow
 def test_plot_files(results_file, tmp_path):
     notes = []
     written = plot_files(results_file, tmp_path / "figs", note=notes.append)
@@ -310,6 +311,7 @@ def test_no_unrounded_numbers_in_labels(tmp_path, monkeypatch):
     assert all(" exits per seed, median " in t for t in hist if t != "species"), hist
 
 
+@pytest.mark.slow
 def test_titles_fit_in_their_figure(tmp_path, monkeypatch):
     """Angles with different seeds make long title lines: they are wrapped, not cut off."""
     runs = [fake_run(70.0 / 3.0, s) for s in (0, 1, 2)] + [fake_run(a, 0) for a in (30.0, 40.0, 50.0, 60.0)]

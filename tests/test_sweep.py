@@ -93,6 +93,7 @@ def test_order_and_each_case_equals_its_single_run(batch, singles):
         assert r.completed == s.completed and r.extra_attrs["n_steps"] == s.extra_attrs["n_steps"]
 
 
+@pytest.mark.slow
 def test_the_small_case_in_a_batch_equals_its_single_run_to_the_bit():
     """configs/small.toml (150 particles, float32, 0.3 s) at two angles: the two cases side by side hold
     subsets of other sizes, with other fillers, and rebuild at other steps than alone; every
