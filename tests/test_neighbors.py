@@ -256,6 +256,7 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
     assert int(fn.update(jnp.asarray(position) - grid.origin, short).error.code) & partition.PEC.NEIGHBOR_LIST_OVERFLOW
 
 
+@pytest.mark.slow
 def test_list_stays_valid_until_a_rebuild_is_needed():
     """Between rebuilds the list must hold every pair that can touch (closer than 2 r_max =
     cutoff - skin): random common shifts plus random relative moves, checked against brute force."""

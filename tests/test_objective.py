@@ -78,6 +78,7 @@ def test_the_smooth_values_converge_as_the_smoothing_shrinks(hand_built):
         assert e[-1] < 1e-8 and all(a >= b for a, b in zip(e, e[1:]))
 
 
+@pytest.mark.slow
 def test_a_fixed_start_holds_the_grid(hand_built):
     t, diameter, large = hand_built
     s_hard, sw_hard, n_bins = _hard(t, diameter, large, 0.05)
@@ -140,6 +141,7 @@ def test_speed_and_time_to_empty():
         obj.objective("segregation", 0.05, 0.01, 4)
 
 
+@pytest.mark.slow
 def test_smooth_equals_hard_on_a_real_run():
     """The small chute of tests/test_run.py, one seed at 45 degrees: its S and S_w of engine.collect."""
     config = load_config(
