@@ -366,9 +366,8 @@ def run(
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
             steps = int(min(chunk_steps_max, np.min(last - at[active]), good_steps or chunk_steps_max))
-            status, z, velocity_z, radius = jax.device_get(
-                (state.status, state.position[..., 2], state.velocity[..., 2], particles.radius)
-            )
+            status, z, velocity_z = jax.device_get((state.status, state.position[..., 2], state.velocity[..., 2]))
+            radius = host_particles.radius  # fixed per case: no copy from the device
             subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
             size = subset.index.shape[1]
             key, program = programs.chunk(

@@ -39,7 +39,6 @@ from jaxchute import sweep as sw
 from jaxchute.config import large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
-from jaxchute.insertion import make_inflow
 from jaxchute.model import build, case_inputs
 from jaxchute.state import EXITED
 
@@ -192,7 +191,7 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
     cases = [(float(a), int(s)) for a, s in cases]
     model = build(config)
     rates = np.broadcast_to(np.asarray(damping, np.float64), (len(cases),))
-    inflows = {s: make_inflow(sw.case_config(config, 0.0, s), seed=s) for s in {s for _, s in cases}}
+    inflows = sw.inflows_of(config, cases)
     n_slots = len(cases) if batch_size is None else min(batch_size, len(cases))
     runs, capacities = driver.run(
         model,

@@ -187,9 +187,9 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
 
 def replay_inflow(config, path):
     """The inflow of a CSV with columns t_release_s, diameter_m, x_m, y_m (as in LIGGGHTS's
-    insert_*.csv of ../shared/reference; checked by `read_replay`): each particle appears at
-    (x, y, insertion_z) at its release time with `insertion.velocity`. Species are matched by
-    diameter."""
+    insert_*.csv, which `liggghts.write_replay` writes from a deck's run; checked by
+    `read_replay`): each particle appears at (x, y, insertion_z) at its release time with
+    `insertion.velocity`. Species are matched by diameter."""
     data = read_replay(config, path)
     t, d = data["t_release_s"], data["diameter_m"]
     xy = np.column_stack([data["x_m"], data["y_m"]])

@@ -5,7 +5,7 @@
     series = read_thermo("deck30/log.liggghts")     # per-species mean velocities in the chute
     write_replay("deck30")                          # LIGGGHTS's inflow as a CSV for insertion.replay
 
-The deck is the reference deck's (../shared/reference/decks/in.chute) recipe with every value
+The deck follows the study's LIGGGHTS deck (its origin: tests/data/README.md), every value
 taken from the config: `pair_style gran model hertz tangential history`, mesh walls of the same
 model, `fix insert/stream` through the insertion face, `fix massflow/mesh` on the exit face.
 Species k (0-based) is atom type k+1; the walls have their own type, n_species+1, so that the

@@ -270,16 +270,6 @@ class Capacities:
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
 
-    def scaled(self, factor: float) -> Capacities:
-        """Every room `factor` times larger (differentiable rollouts run without recovery)."""
-        sizes = {*dict(self.pairs), *dict(self.contacts), self.n}
-        return dataclasses.replace(
-            self,
-            row=int(self.row * factor),
-            pairs=tuple((s, int(self.list_sizes(s)[0] * factor)) for s in sorted(sizes)),
-            contacts=tuple((s, int(self.contact_room(s) * factor)) for s in sorted(sizes)),
-        )
-
 
 def make_particles(model: Model, inflow) -> Particles:
     """The Particles of an inflow (insertion.Inflow) in the model's precision."""

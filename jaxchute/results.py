@@ -367,7 +367,8 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
 
 
 def _tmp_prefix(path: Path) -> str:
-    """Hidden temporary files of a write of `path`: ``.NAME.PID.XXXXXXXX.tmp`` beside it."""
+    """The name prefix of a write's temporary file beside `path`: ``.NAME.PID.``, to which
+    `tempfile.mkstemp` adds a random part and ``.tmp``."""
     return f".{path.name}.{os.getpid()}."
 
 
@@ -400,7 +401,7 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
     ``{"optimisation": {"angle_deg": [...], "objective": [...], "gradient": [...],
     "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
     Where a run holds snapshots, the XDMF file of `jaxchute.xdmf` is written beside it.
-    The temporary file is ``.NAME.PID.XXXXXXXX.tmp`` in the same directory; one left by a killed
+    The temporary file is ``.NAME.PID.<random>.tmp`` in the same directory; one left by a killed
     write (its process gone) is removed at the next write of NAME. Returns the final path.
     """
     path = Path(path)

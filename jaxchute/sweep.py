@@ -75,6 +75,11 @@ def default_batch_size(model, devices):
     return per_device * len(devices)
 
 
+def inflows_of(config, cases) -> dict:
+    """{seed: its inflow} of the (angle, seed) `cases`: one inflow per distinct seed."""
+    return {s: make_inflow(case_config(config, 0.0, s), seed=s) for s in dict.fromkeys(s for _, s in cases)}
+
+
 def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
     """The slots of the batch of a sweep of `n_cases`: `batch_size` (default
     `default_batch_size`), rounded to a multiple of the device count, at most the cases padded
@@ -100,10 +105,7 @@ def run_cases(
     model = build(config)
     devices = list(devices or jax.local_devices())
     n_slots = n_slots_for(config, len(cases), batch_size, devices)
-    inflows = {}
-    for _, s in cases:
-        if s not in inflows:
-            inflows[s] = make_inflow(case_config(config, 0.0, s), seed=s)
+    inflows = inflows_of(config, cases)
     runs, capacities = driver.run(
         model,
         [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}") for a, s in cases],
