@@ -37,8 +37,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxchute import _partition as partition
 from jaxchute import in_play, neighbors
-from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING

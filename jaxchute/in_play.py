@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxchute import _partition as partition
 from jaxchute import neighbors
-from jaxchute._jaxmd import partition
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, map_pairs, open_contacts, waiting_position
 
 SLACK = 0.002  # m; flowing particles rarely go back 2 mm in a chunk

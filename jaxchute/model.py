@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxchute import _partition as partition
 from jaxchute import chute, contact, neighbors
-from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
 from jaxchute.state import WAITING, Particles, State

@@ -11,14 +11,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxchute._jaxmd import dataclasses
+from jaxchute._partition import dataclass
 
 # Particle status. A WAITING particle moves at the insertion velocity, touches nothing and is
 # released (FLOWING) when it crosses the insertion face; EXITED and LOST particles are parked.
 WAITING, FLOWING, EXITED, LOST = 0, 1, 2, 3
 
 
-@dataclasses.dataclass
+@dataclass
 class Particles:
     """Per particle (N,): radius (m), mass (kg), moment of inertia (kg m^2), species index,
     the step at which it is released and its release time (s), its place at t = 0 (N, 3) (m)
@@ -34,7 +34,7 @@ class Particles:
     parking: jnp.ndarray
 
 
-@dataclasses.dataclass
+@dataclass
 class State:
     """Everything that changes from step to step.
 
