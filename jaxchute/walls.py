@@ -38,7 +38,10 @@ def _contact(position, radius, nearest):
     return radius - distance, gap / distance[..., None]
 
 
-PIPE_PIECE = 0.05  # m, facet length along z of the half-pipe's mesh (it is straight along z: no error)
+PIPE_PIECE = 0.05  # m, the longest triangle side along z in the half-pipe's mesh (straight along z: no error)
+# The smallest angle of a triangle of the half-pipe's mesh (deg): LIGGGHTS 3.8 warns below 0.5 deg
+# ("N elements have high aspect ratio", src/surface_mesh_I.h) and refuses a mesh below 0.057 deg.
+MIN_TRIANGLE_ANGLE = 1.0
 
 
 def semicircle(radius: float, n: int) -> np.ndarray:
@@ -87,15 +90,31 @@ class HalfPipe:
         return np.array([-self.radius, -self.radius, 0.0]), np.array([self.radius, 0.0, self.length])
 
     def triangles(self, segments: int) -> np.ndarray:
-        """The half-pipe as `segments` flat facets around the semicircle, in pieces of PIPE_PIECE
-        along z (normals towards the axis)."""
+        """The half-pipe as `segments` flat facets around the semicircle (normals towards the
+        axis). A facet, a strip of chord w along z, is cut into isosceles triangles of base
+        b <= PIPE_PIECE alternately on its two long sides (half-triangles at the ends), whose
+        smallest angle atan(2 w / b) is at least MIN_TRIANGLE_ANGLE: half as many triangles as
+        cutting rectangles of length b/2 along their diagonals. The vertices along every other
+        edge between facets are offset by b/2, so that both facets meeting there share them."""
         xy = semicircle(self.radius, segments)
-        zs = np.linspace(0.0, self.length, max(1, math.ceil(self.length / PIPE_PIECE)) + 1)
+        width = 2 * self.radius * math.sin(math.pi / (2 * segments))  # m, a facet's chord
+        base = min(PIPE_PIECE, 2 * width / math.tan(math.radians(MIN_TRIANGLE_ANGLE)))
+        whole = np.linspace(0.0, self.length, max(1, math.ceil(self.length / base)) + 1)
+        halves = np.concatenate([[0.0], (whole[:-1] + whole[1:]) / 2, [self.length]])
         tris = []
-        for z0, z1 in zip(zs[:-1], zs[1:]):
-            for (x0, y0), (x1, y1) in zip(xy[:-1], xy[1:]):
-                p00, p10, p01, p11 = (x0, y0, z0), (x1, y1, z0), (x0, y0, z1), (x1, y1, z1)
-                tris += [(p00, p01, p11), (p00, p11, p10)]
+        for k, ((x0, y0), (x1, y1)) in enumerate(zip(xy[:-1], xy[1:])):
+            za, zb = (whole, halves) if k % 2 == 0 else (halves, whole)
+            # the last vertex reached along each side; the next triangle takes the lower next one
+            # (at the end, where both are z = L, that of the side that lags behind)
+            i = j = 0
+            while i < len(za) - 1 or j < len(zb) - 1:
+                a, b = (x0, y0, za[i]), (x1, y1, zb[j])
+                if j == len(zb) - 1 or (i < len(za) - 1 and (za[i + 1], za[i]) <= (zb[j + 1], zb[j])):
+                    tris.append((a, (x0, y0, za[i + 1]), b))
+                    i += 1
+                else:
+                    tris.append((a, (x1, y1, zb[j + 1]), b))
+                    j += 1
         return np.array(tris, dtype=float)
 
 

@@ -28,6 +28,7 @@ from jaxchute.liggghts import (
     write_deck,
     write_replay,
 )
+from jaxchute.walls import MIN_TRIANGLE_ANGLE, PIPE_PIECE, HalfPipe
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ROOT / "configs" / "small.toml"
@@ -88,11 +89,51 @@ def test_half_pipe_mesh(small_deck):
     assert area == pytest.approx(math.pi * rc * length, rel=1e-4)  # a half-cylinder, up to the sagitta
     centroid = tris.mean(axis=1)
     assert np.all(np.sum(normals[:, :2] * centroid[:, :2], axis=1) < 0)  # normals point to the axis
-    # the facet count: the sagitta stays below a bead's resting overlap
+    # the facet count around: the sagitta stays below a bead's resting overlap; along z, LIGGGHTS's
+    # mesh check passes (smallest angles: test_half_pipe_triangles)
     n = pipe_segments(cfg)
-    assert len(tris) == 2 * n * math.ceil(length / 0.05)
+    assert smallest_angle(tris) >= MIN_TRIANGLE_ANGLE
     assert rc * (1 - math.cos(math.pi / (2 * n))) <= resting_overlap(cfg)
     assert 5e-7 < resting_overlap(cfg) < 2e-6  # Hertz under the weight of a 2 mm bead, E 5 MPa
+
+
+def _chord(radius, segments):
+    return 2 * radius * math.sin(math.pi / (2 * segments))
+
+
+def smallest_angle(tris):
+    """The smallest interior angle (deg) of triangles (n, 3, 3)."""
+    angles = []
+    for k in range(3):
+        u, v = tris[:, (k + 1) % 3] - tris[:, k], tris[:, (k + 2) % 3] - tris[:, k]
+        cos = np.sum(u * v, axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    return float(np.min(angles))
+
+
+@pytest.mark.parametrize(("radius", "length", "segments"), [(0.025, 1.3, 192), (0.025, 0.3, 64), (0.04, 0.07, 8)])
+def test_half_pipe_triangles(radius, length, segments):
+    """The half-pipe's mesh: no angle below MIN_TRIANGLE_ANGLE (LIGGGHTS 3.8 warns below 0.5 deg:
+    'N elements have high aspect ratio'), no side along z longer than PIPE_PIECE, conforming
+    (every edge is shared by two triangles, except those on the rims and the two ends: no vertex
+    of one triangle in the middle of another's edge), and the facets' exact area."""
+    tris = HalfPipe(radius, length).triangles(segments)
+    assert smallest_angle(tris) >= MIN_TRIANGLE_ANGLE
+    assert np.max(np.abs(np.diff(tris[:, :, 2], axis=1, append=tris[:, :1, 2]))) <= PIPE_PIECE + 1e-15
+    edges = {}
+    for t in np.round(tris / 1e-12).astype(np.int64):  # vertices are computed once each: exact keys
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            key = tuple(sorted((tuple(t[a]), tuple(t[b]))))
+            edges[key] = edges.get(key, 0) + 1
+    assert set(edges.values()) == {1, 2}
+    for (p, q), count in edges.items():
+        if count == 1:  # on a rim line (x = +-R, y = 0) or an end (z = 0 or L)
+            p, q = np.array(p) * 1e-12, np.array(q) * 1e-12
+            on_rim = p[1] == q[1] == 0 and abs(p[0]) == abs(q[0]) == pytest.approx(radius, abs=1e-12)
+            on_end = p[2] == q[2] and (p[2] == 0 or p[2] == pytest.approx(length, abs=1e-12))
+            assert on_rim or on_end
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1).sum()
+    assert area == pytest.approx(segments * _chord(radius, segments) * length, rel=1e-12)  # flat strips
 
 
 def test_end_wall_and_faces(small_deck):
@@ -325,6 +366,7 @@ def test_liggghts_agrees_with_jaxchute(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-2000:]
     assert "ERROR" not in proc.stdout
+    assert "high aspect ratio" not in proc.stdout  # LIGGGHTS's mesh check (test_half_pipe_triangles)
     lig_exits, lig = read_exits(tmp_path), read_thermo(tmp_path / "log.liggghts")
     n = cfg.insertion.n_particles
     assert lig["n_inserted"][-1] == n and lig["n_in_chute"][-1] == 0  # finished before t_end
