@@ -15,21 +15,20 @@
 # Modified for jaxchute (2026-12-16): a copy of the neighbour-list types of jax-md 0.2.29
 # (`jax_md/partition.py`: PartitionErrorCode, PartitionError, NeighborListFormat, NeighborList,
 # NeighborListFns) and of its pytree dataclass decorator (`jax_md/dataclasses.py`: dataclass,
-# static_field), reformatted; nothing else of jax-md (its cell lists, neighbour-list builders,
-# the deprecated `NeighborListFns.__call__`) is copied. Source: https://github.com/jax-md/jax-md
-# (jax-md 0.2.29 from PyPI).
+# static_field), docstrings shortened, code reformatted; nothing else of jax-md (its cell lists,
+# neighbour-list builders, the deprecated `NeighborListFns.__call__`) is copied.
+# Source: https://github.com/jax-md/jax-md (jax-md 0.2.29 from PyPI).
 
 """jax-md's neighbour-list format, without jax-md.
 
 jaxchute builds its own lists (`neighbors.py`) in jax-md's `NeighborList` pytree of format
 `OrderedSparse`, with jax-md's error codes and `NeighborListFns(allocate, update)`. Those types
-are all it uses of jax-md, and jax-md's release requires flax and pymatgen (83 more
-distributions, ~530 MB: docs/measurements.md, "Install"), so they are copied here and jax-md is
-an optional extra (`pip install ".[jaxmd]"`). tests/test_partition.py checks, where jax-md is
+are all it uses of jax-md, and jax-md's release requires flax and pymatgen (82 more
+distributions, 532 MB: docs/measurements.md, "Install"), so they are copied here and jax-md is
+an optional extra (`pip install ".[jaxmd]"`). tests/test_jaxmd.py checks, where jax-md is
 installed, that these types have jax-md's fields, static fields, pytree leaves, codes and
-methods, and that a list converts to jax-md's class field by field and back:
-`jax_md.partition.NeighborList(**{f.name: getattr(nbrs, f.name) for f in fields(nbrs)} |
-{"format": jax_md.partition.OrderedSparse})`.
+methods, and that a list converted to jax-md's class field by field (`_to_jax_md` there: the
+error and the format as jax-md's) is read by jax-md's own functions.
 """
 
 from __future__ import annotations
