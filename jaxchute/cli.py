@@ -737,6 +737,15 @@ _VALIDATE_FIELDS = (
     "result",
 )
 _RESTITUTION = 0.9
+# The rolling-resistance inclines of `validate` (model, angle, mu, mu_r): LIGGGHTS's runs of
+# tests/data/liggghts/decks/in.incline_rolling (run_incline_rolling.sh) give incline_rolling.csv.
+ROLLING_INCLINES = (
+    ("epsd2", 15, 0.3, 0.05),
+    ("epsd2", 30, 0.3, 0.1),
+    ("epsd2", 15, 0.3, 0.3),
+    ("cdt", 15, 0.3, 0.05),
+    ("cdt", 30, 0.3, 0.1),
+)
 _QUICK_INCLINE_T_END = 0.05  # s
 # Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
 # yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
@@ -771,11 +780,12 @@ def _read_reference(ref: Path | None, name: str) -> list[dict] | None:
 def _check_row(
     check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None, tol_liggghts=None, scale=None
 ) -> dict:
-    """One row: relative differences (to |theory|, or to `scale` where theory is 0) and the result
-    (pass: every comparison that can be made is within its tolerance; n/a: none can)."""
+    """One row: relative differences (to |theory| and |liggghts|, or both to `scale` where the
+    expected value is 0) and the result (pass: every comparison that can be made is within its
+    tolerance; n/a: none can)."""
     value = float(value)
     rel_theory = None if theory is None else abs(value - theory) / (abs(theory) if scale is None else scale)
-    rel_liggghts = None if liggghts is None else abs(value - liggghts) / abs(liggghts)
+    rel_liggghts = None if liggghts is None else abs(value - liggghts) / (abs(liggghts) if scale is None else scale)
     judged = [
         (r, tol)
         for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
@@ -855,13 +865,18 @@ def _elastic_rows(validation) -> list[dict]:
     ]
 
 
-def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None) -> list[dict]:
-    r = validation.incline(angle, mu, t_end=t_end)
+def _incline_case(angle, mu, mu_r=0.0, model="none") -> str:
+    """The case name of LIGGGHTS's rows (incline.csv; incline_rolling.csv with a rolling model)."""
+    return f"a{angle:g}_mu{mu:g}_prim" if model == "none" else f"{model}_a{angle:g}_mu{mu:g}_mur{mu_r:g}"
+
+
+def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None, mu_r=0.0, model="none") -> list[dict]:
+    r = validation.incline(angle, mu, t_end=t_end, rolling_friction=mu_r, rolling_model=model)
     tol = validation.TOLERANCES
     tol_liggghts = tol["incline_vs_liggghts"] if tol_liggghts is None else tol_liggghts
     rolls = bool(r["rolls"])
     liggghts = None
-    rows = [x for x in reference or () if x["case"] == f"a{angle:g}_mu{mu:g}_prim"]
+    rows = [x for x in reference or () if x["case"] == _incline_case(angle, mu, mu_r, model)]
     if rows:
         import numpy as np
 
@@ -871,10 +886,12 @@ def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None
         late = (t > t_end / 4) & (t <= t_end + 1e-12)
         if late.sum() >= 2:
             liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
-    name = f"incline {angle:g} deg, mu {mu:g} ({'rolling' if rolls else 'sliding'}, {t_end:g} s)"
+    motion = ("rolling" if r["rolling"] > 0 else "at rest") if rolls else "sliding"
+    resistance = "" if model == "none" else f", {model} mu_r {mu_r:g}"
+    name = f"incline {angle:g} deg, mu {mu:g}{resistance} ({motion}, {t_end:g} s)"
     theory = r["rolling"] if rolls else r["sliding"]
-    out = [
-        _check_row(
+    if theory > 0:
+        row = _check_row(
             name,
             "acceleration",
             "m/s^2",
@@ -884,7 +901,11 @@ def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None
             liggghts,
             tol_liggghts,
         )
-    ]
+    else:  # held by rolling resistance: both differences relative to the free g sin(theta)
+        scale = float(r["g"] * math.sin(math.radians(angle)))
+        tol_rest = tol["incline_at_rest"]
+        row = _check_row(name, "acceleration", "m/s^2", r["acceleration"], 0.0, tol_rest, liggghts, tol_rest, scale)
+    out = [row]
     if not rolls:
         out.append(
             _check_row(
@@ -927,6 +948,7 @@ def cmd_validate(args, argv) -> int:
         _check_out_dir("--out", args.out)
     collisions = _read_reference(reference, "collision.csv")
     inclines = _read_reference(reference, "incline.csv")
+    rolling = _read_reference(reference, "incline_rolling.csv")
     if collisions is None or inclines is None:
         where = "no reference directory found" if reference is None else f"in {reference}"
         print(
@@ -957,6 +979,15 @@ def cmd_validate(args, argv) -> int:
         cases += [
             (f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: _incline_rows(validation, a, mu, inclines))
             for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))
+        ]
+        cases += [
+            (
+                f"incline {a:g} deg, mu {mu:g}, {model} mu_r {mu_r:g}",
+                lambda a=a, mu=mu, mu_r=mu_r, model=model: _incline_rows(
+                    validation, a, mu, rolling, mu_r=mu_r, model=model
+                ),
+            )
+            for model, a, mu, mu_r in ROLLING_INCLINES
         ]
     rows = []
     for i, (label, run) in enumerate(cases, 1):

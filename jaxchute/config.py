@@ -223,6 +223,12 @@ class _Contact:
     poisson_ratio: float = key(0.45, REAL, Range(0, 0.5, lo_inclusive=True))
     restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))
     friction: float = key(0.3, REAL, NON_NEGATIVE)
+    rolling_friction: float = key(0.0, REAL, NON_NEGATIVE)  # mu_r of material.rolling_model
+
+
+ROLLING_MODELS = ("none", "epsd2", "cdt")
+"""`material.rolling_model`: no rolling resistance, or LIGGGHTS 3.8's `rolling_friction` model of
+that name (jaxchute/contact.py)."""
 
 
 @dataclass(frozen=True)
@@ -230,6 +236,7 @@ class Material(_Contact):
     """Particle-particle material (paper Table I)."""
 
     density: float = key(2500.0, REAL, POSITIVE, "kg/m^3")
+    rolling_model: str = key("none", STR, OneOf(ROLLING_MODELS))  # for particle-particle and particle-wall contacts
 
 
 @dataclass(frozen=True)
@@ -702,7 +709,21 @@ def _check_large_species(cfg: Config) -> None:
         )
 
 
+def _check_rolling_model(cfg: Config) -> None:
+    if cfg.material.rolling_model != "none":
+        return
+    for section in ("material", "wall"):
+        mu_r = getattr(cfg, section).rolling_friction
+        if mu_r > 0:
+            raise ConfigError(
+                f"{section}.rolling_friction = {_num(mu_r)} needs a rolling model, but "
+                f'material.rolling_model = "none"; allowed: material.rolling_model = "epsd2" or "cdt", '
+                f"or {section}.rolling_friction = 0"
+            )
+
+
 _CROSS_CHECKS = (
+    _check_rolling_model,
     _check_large_species,
     _check_mass_fractions,
     _check_chute_width,

@@ -47,13 +47,17 @@ ROOM = 2.0  # list sizes of a rollout, in units of the sizes learned by its star
 
 class Params(NamedTuple):
     """The continuous inputs of a run: chute angle (deg), particle-particle friction and
-    restitution, particle-wall friction and restitution (dimensionless)."""
+    restitution, particle-wall friction and restitution, and the rolling resistance
+    coefficients particle-particle and particle-wall (dimensionless; they act only with a
+    `material.rolling_model`)."""
 
     angle_deg: jnp.ndarray
     friction: jnp.ndarray
     restitution: jnp.ndarray
     wall_friction: jnp.ndarray
     wall_restitution: jnp.ndarray
+    rolling_friction: jnp.ndarray
+    wall_rolling_friction: jnp.ndarray
 
 
 class Room(NamedTuple):
@@ -83,7 +87,8 @@ def params_of(config, angle_deg=None) -> Params:
     """The Params of a config (float64 scalars), at `angle_deg` (default chute.angle_deg)."""
     angle = config.chute.angle_deg if angle_deg is None else angle_deg
     m, w = config.material, config.wall
-    return Params(*(jnp.asarray(v, jnp.float64) for v in (angle, m.friction, m.restitution, w.friction, w.restitution)))
+    values = (angle, m.friction, m.restitution, w.friction, w.restitution, m.rolling_friction, w.rolling_friction)
+    return Params(*(jnp.asarray(v, jnp.float64) for v in values))
 
 
 def angle_tangent(params: Params) -> Params:
@@ -93,21 +98,22 @@ def angle_tangent(params: Params) -> Params:
 
 def inputs_of(model: Model, params: Params) -> CaseInputs:
     """The CaseInputs of `params` (traced): gravity of the angle, the contact damping and
-    friction from `params` (one material for every species pair, as config.py has it); E* and
+    friction and rolling friction from `params` (one material for every species pair, as config.py has it); E* and
     G* stay the model's."""
     params = Params(*(jnp.asarray(p, model.dtype) for p in params))
 
-    def material(table, restitution, friction):
+    def material(table, restitution, friction, rolling_friction):
         return table._replace(
             beta=jnp.full_like(table.beta, contact.damping_beta(restitution)),
             friction=jnp.full_like(table.friction, friction),
+            rolling_friction=jnp.full_like(table.rolling_friction, rolling_friction),
         )
 
     return CaseInputs(
         params.angle_deg,
         chute.gravity(params.angle_deg),
-        material(model.pair_material, params.restitution, params.friction),
-        material(model.wall_material, params.wall_restitution, params.wall_friction),
+        material(model.pair_material, params.restitution, params.friction, params.rolling_friction),
+        material(model.wall_material, params.wall_restitution, params.wall_friction, params.wall_rolling_friction),
     )
 
 

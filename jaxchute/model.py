@@ -112,14 +112,23 @@ def materials(config, dtype):
         table(G_pp, (n_species,) * 2),
         table(contact.damping_beta(m.restitution), (n_species,) * 2),
         table(m.friction, (n_species,) * 2),
+        table(m.rolling_friction, (n_species,) * 2),
     )
     wall = contact.Material(
         table(E_pw, n_species),
         table(G_pw, n_species),
         table(contact.damping_beta(w.restitution), n_species),
         table(w.friction, n_species),
+        table(w.rolling_friction, n_species),
     )
     return pair, wall
+
+
+def law_of(config) -> contact.HertzHistory:
+    """The contact law of a config: Hertz with history and `material.rolling_model`'s rolling
+    resistance (none, epsd2 or cdt)."""
+    name = config.material.rolling_model
+    return contact.HertzHistory(None if name == "none" else contact.ROLLING_MODELS[name]())
 
 
 def _layout(config, walls, n_particles, column_depth):
@@ -192,7 +201,7 @@ def _build(case) -> Model:
         grid=grid,
         parking=parking,
         walls=walls,
-        law=contact.HertzHistory(),
+        law=law_of(case),
         pair_material=pair,
         wall_material=wall,
         max_speed=max_speed(case),

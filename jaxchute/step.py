@@ -106,25 +106,27 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     lever_j = r_j - 0.5 * overlap
     rolling = lever_i[:, None] * w_i + lever_j[:, None] * w_j
     velocity = v_i - v_j - jnp.cross(rolling, normal)
-    geometry = Contact(overlap, normal, velocity, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j))
-    f_normal, f_tangent, new = model.law(
+    geometry = Contact(overlap, normal, velocity, r_i * r_j / (r_i + r_j), m_i * m_j / (m_i + m_j), w_i - w_j)
+    response = model.law(
         geometry,
         {k: v[slot] for k, v in state.pair.items()},
         _pick(material, particles.species[i], particles.species[j]),
         model.dt,
     )
     # On j the force is -F, at the lever arm lever_j along +normal: its torque is -lever_j n x Ft.
-    f_pair = f_normal + f_tangent
-    n_cross_t = jnp.cross(normal, f_tangent)
+    f_pair = response.normal + response.tangent
+    n_cross_t = jnp.cross(normal, response.tangent)
     force = jax.ops.segment_sum(f_pair, i, num_segments=n, indices_are_sorted=True) - jax.ops.segment_sum(
         f_pair, j, num_segments=n
     )
-    torque = -(
-        jax.ops.segment_sum(lever_i[:, None] * n_cross_t, i, num_segments=n, indices_are_sorted=True)
-        + jax.ops.segment_sum(lever_j[:, None] * n_cross_t, j, num_segments=n)
+    torque_i, torque_j = -lever_i[:, None] * n_cross_t, -lever_j[:, None] * n_cross_t
+    if response.torque is not None:  # the law's own torque: +M on i, -M on j
+        torque_i, torque_j = torque_i + response.torque, torque_j - response.torque
+    torque = jax.ops.segment_sum(torque_i, i, num_segments=n, indices_are_sorted=True) + jax.ops.segment_sum(
+        torque_j, j, num_segments=n
     )
     where = jnp.where(live, slot, p)
-    pair = {k: jnp.zeros((p, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for k, v in new.items()}
+    pair = {k: jnp.zeros((p, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for k, v in response.state.items()}
     return force, torque, pair, n_touching > capacity
 
 
@@ -146,13 +148,17 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
         velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
-        f_normal, f_tangent, new = model.law(
-            Contact(overlap, normal, velocity, r, particles.mass[who]),
+        centre_to_wall = r - jnp.maximum(overlap, 0.0)
+        response = model.law(
+            Contact(overlap, normal, velocity, r, particles.mass[who], (lever / centre_to_wall)[:, None] * spin),
             wall_state,
             _pick(material, particles.species[who]),
             model.dt,
         )
-        return f_normal + f_tangent, -lever[:, None] * jnp.cross(normal, f_tangent), new
+        torque = -lever[:, None] * jnp.cross(normal, response.tangent)
+        if response.torque is not None:
+            torque = torque + response.torque
+        return response.normal + response.tangent, torque, response.state
 
     def listed(wall, k):
         overlap, normal = wall.contact(state.position, radius)

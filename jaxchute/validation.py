@@ -41,13 +41,24 @@ TOLERANCES = {
     # the same law and lever arm as LIGGGHTS, least-squares slopes of v_z over t > 0.05 s of the
     # same motion (measured: 5e-8); 1e-6 keeps a 20x margin and still sees the 3e-4 lever-arm effect
     "incline_vs_liggghts": 1e-6,
+    # a sphere held by rolling resistance (epsd2, mu_r >= tan theta): epsd2 has no rolling
+    # dashpot, so the sphere keeps rocking on its rolling spring and the fitted slope of v_z is
+    # that oscillation's, ~1e-7 of g sin theta (measured: 8e-8 here, 5e-7 in LIGGGHTS, which
+    # samples every 1 ms); both differences relative to g sin theta, 1e-5 keeps a 20x margin
+    "incline_at_rest": 1e-5,
 }
 
 
-def _config(n_particles, dt, restitution, friction, precision):
+def _config(n_particles, dt, restitution, friction, precision, rolling_friction=0.0, rolling_model="none"):
     base = Config()
-    material = dataclasses.replace(base.material, restitution=restitution, friction=friction)
-    wall = dataclasses.replace(base.wall, restitution=restitution, friction=friction)
+    material = dataclasses.replace(
+        base.material,
+        restitution=restitution,
+        friction=friction,
+        rolling_friction=rolling_friction,
+        rolling_model=rolling_model,
+    )
+    wall = dataclasses.replace(base.wall, restitution=restitution, friction=friction, rolling_friction=rolling_friction)
     return dataclasses.replace(
         base,
         material=material,
@@ -116,12 +127,20 @@ def collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64"
     }
 
 
-def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
+def incline(
+    angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64", rolling_friction=0.0, rolling_model="none"
+):
     """A sphere released at rest, just touching the chute floor, with gravity rotated by the
-    angle (as LIGGGHTS's in.incline). The floor under the sphere is the half-pipe's straight
-    bottom line. Returns the measured acceleration (least-squares slope of v_z over the last
-    three quarters of the run), the angular acceleration and the theories for rolling and sliding."""
-    model = build(_config(1, dt, 0.9, friction, precision))
+    angle (as LIGGGHTS's in.incline), optionally with rolling resistance mu_r of `rolling_model`
+    (as tests/data/liggghts/decks/in.incline_rolling). The floor under the sphere is the
+    half-pipe's straight bottom line. Returns the measured acceleration (least-squares slope of
+    v_z over the last three quarters of the run), the angular acceleration and the theories:
+
+        rolling:  a = 5/7 g (sin theta - mu_r cos theta)      (0 if mu_r >= tan theta: it stays)
+        sliding:  a = g (sin theta - mu cos theta),  spin acceleration 5 mu g cos theta / (2 R)
+
+    It rolls where the friction can hold the contact: mu >= 2/7 tan theta + 5/7 mu_r."""
+    model = build(_config(1, dt, 0.9, friction, precision, rolling_friction, rolling_model))
     position = [[0.0, -model.pipe_radius + RADIUS, 0.3]]
     n_steps = int(round(t_end / dt))
     _, v, w, _ = _trajectory(
@@ -133,13 +152,17 @@ def incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
     spin_accel = np.polyfit(t[late], w[late, 0, 0], 1)[0]
     theta = np.deg2rad(angle_deg)
     g = chute.GRAVITY
+    mu_r = rolling_friction if rolling_model != "none" else 0.0
     return {
         "angle_deg": angle_deg,
         "friction": friction,
+        "rolling_friction": mu_r,
+        "rolling_model": rolling_model,
         "acceleration": accel,
         "spin_acceleration": spin_accel,
-        "rolling": 5 / 7 * g * np.sin(theta),
+        "rolling": 5 / 7 * g * max(np.sin(theta) - mu_r * np.cos(theta), 0.0),
         "sliding": g * (np.sin(theta) - friction * np.cos(theta)),
         "sliding_spin": 5 * friction * g * np.cos(theta) / (2 * RADIUS),
-        "rolls": friction > 2 / 7 * np.tan(theta),
+        "rolls": friction >= 2 / 7 * np.tan(theta) + 5 / 7 * mu_r,
+        "g": g,
     }

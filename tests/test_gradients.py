@@ -22,13 +22,26 @@ from jaxchute.state import EXITED, FLOWING
 # the 500-step rollout (0.01 s, ~4 Lyapunov times' worth of e-folding: tangents grow ~80x) sees
 # ~60 more exits and ~20 list rebuilds.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500", "chute.length=0.09"]
+# With rolling resistance (epsd2, mu_r 0.05 on beads and walls), so that its two coefficients
+# are differentiated too.
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.12",
+    "run.record_every=500",
+    "chute.length=0.09",
+    'material.rolling_model="epsd2"',
+    "material.rolling_friction=0.05",
+]
 ANGLE, N_START, N_ROLLOUT, CHECKPOINT = 45.0, 4000, 500, 30  # 16 checkpointed chunks + 20 steps
-# Central-difference steps: angle in degrees, the rest dimensionless. Measured on this case, the
-# relative error of the difference falls from ~4e-5 (h = 1e-4) to <= 4e-7 at these h for every
-# parameter and scalar, and rises again below them (round-off amplified by the flow, and kinks of
-# the contact law: Coulomb slip and contact onsets, which a smaller interval does not avoid).
-STEP = {"angle_deg": 1e-4, "friction": 1e-5, "restitution": 1e-5, "wall_friction": 1e-5, "wall_restitution": 1e-5}
+# Central-difference steps: angle in degrees, the rest dimensionless. Measured on this case
+# without rolling resistance, the relative error of the difference falls from ~4e-5 (h = 1e-4)
+# to <= 4e-7 at these h for every parameter and scalar, and rises again below them (round-off
+# amplified by the flow, and kinks of the contact law: Coulomb slip, the rolling torque's cap
+# and contact onsets, which a smaller interval does not avoid). With it, the test below checks
+# at each h that the difference's own noise (its change from h to h/10) is 100x below the
+# derivative.
+STEP = {"angle_deg": 1e-4, **dict.fromkeys(gr.Params._fields[1:], 1e-5)}
 NAMES = ("S_w smooth", "mean exit speed", "mean downstream velocity")
 
 
@@ -85,7 +98,7 @@ def test_the_start_is_a_flowing_bed_with_exits(case):
     assert int(jnp.sum(state.status == EXITED)) >= 20 and int(jnp.sum(state.status == FLOWING)) >= 100
     # The stream is dilute and collisional (e = 0.9, 45 degrees): at any one step few particles
     # touch the pipe or each other, so "contacts are active" is shown by the rollout's nonzero
-    # derivatives in each of the four contact parameters (test below), not by this state.
+    # derivatives in each of the six contact parameters (test below), not by this state.
 
 
 @pytest.mark.parametrize("name", gr.Params._fields)

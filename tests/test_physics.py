@@ -68,3 +68,40 @@ def test_sphere_on_incline(angle, mu, case):
     late = t > 0.05
     liggghts = np.polyfit(t[late], vz[late], 1)[0]
     assert result["acceleration"] == pytest.approx(liggghts, rel=TOL["incline_vs_liggghts"])
+
+
+def _liggghts_slope(name, case, t_after=0.05):
+    rows = [r for r in _liggghts(name) if r["case"] == case]
+    assert rows, f"{case} not in {name}"
+    t = np.array([float(r["t_s"]) for r in rows])
+    vz = np.array([float(r["vz_mps"]) for r in rows])
+    return np.polyfit(t[t > t_after], vz[t > t_after], 1)[0]
+
+
+@pytest.mark.parametrize(
+    "model, angle, mu, mu_r",
+    [("epsd2", 15, 0.3, 0.05), ("epsd2", 30, 0.3, 0.1), ("cdt", 15, 0.3, 0.05), ("cdt", 30, 0.3, 0.1)],
+)
+def test_sphere_rolls_against_rolling_resistance(model, angle, mu, mu_r):
+    """Once the resisting torque mu_r R |Fn| is mobilised, a = 5/7 g (sin theta - mu_r cos theta)
+    (validation.incline); LIGGGHTS 3.8's own runs of in.incline_rolling give the same slope."""
+    result = validation.incline(angle, mu, rolling_friction=mu_r, rolling_model=model)
+    assert result["rolls"]
+    assert result["acceleration"] == pytest.approx(result["rolling"], rel=TOL["incline_vs_theory"])
+    # and not the free rolling: the resistance is seen (it takes 17-19 % of the acceleration
+    # here, against the 1 % tolerance above)
+    free = 5 / 7 * result["g"] * np.sin(np.deg2rad(angle))
+    assert abs(result["acceleration"] - free) > 3 * TOL["incline_vs_theory"] * free
+    liggghts = _liggghts_slope("incline_rolling.csv", f"{model}_a{angle}_mu{mu}_mur{mu_r}")
+    assert result["acceleration"] == pytest.approx(liggghts, rel=TOL["incline_vs_liggghts"])
+
+
+def test_rolling_resistance_holds_a_sphere_where_mu_r_exceeds_tan_theta():
+    """epsd2 with mu_r = 0.3 > tan 15 deg: the torque never reaches its cap and the sphere stays."""
+    angle = 15
+    result = validation.incline(angle, 0.3, rolling_friction=0.3, rolling_model="epsd2")
+    scale = result["g"] * np.sin(np.deg2rad(angle))  # the free acceleration down the slope
+    assert result["rolling"] == 0.0
+    assert abs(result["acceleration"]) <= TOL["incline_at_rest"] * scale
+    liggghts = _liggghts_slope("incline_rolling.csv", "epsd2_a15_mu0.3_mur0.3")
+    assert abs(result["acceleration"] - liggghts) <= TOL["incline_at_rest"] * scale
