@@ -263,6 +263,13 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     species_vars = "\n".join(species_vars)
     insert_steps = f"floor((step-1)/{insert_every})*{insert_every}+{insert_every + 1}"
 
+    rolling, rolling_property = "", ""
+    if m.rolling_model != "none":  # the same model on the pair style and the walls, as jaxchute's law
+        rolling = f" rolling_friction {m.rolling_model}"
+        rolling_property = (
+            f"fix m5 all property/global coefficientRollingFriction peratomtypepair {wall_type} &\n"
+            f"    {per_pair(m.rolling_friction, w.rolling_friction)}\n"
+        )
     deck = f"""\
 # LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
 # Run it from this directory:   liggghts -in in.chute
@@ -303,8 +310,8 @@ fix m3 all property/global coefficientRestitution peratomtypepair {wall_type} &
     {per_pair(m.restitution, w.restitution)}
 fix m4 all property/global coefficientFriction peratomtypepair {wall_type} &
     {per_pair(m.friction, w.friction)}
-
-pair_style      gran model hertz tangential history
+{rolling_property}
+pair_style      gran model hertz tangential history{rolling}
 pair_coeff      * *
 
 timestep        {_g(run.dt)}
@@ -314,7 +321,7 @@ fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 # walls: the half-pipe ({n_seg} facets around, see jaxchute.liggghts.pipe_segments) and the end half-disc
 fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}
 fix endw   all mesh/surface file chute_end.stl  type {wall_type}
-fix walls  all wall/gran model hertz tangential history mesh n_meshes 2 meshes pipe endw
+fix walls  all wall/gran model hertz tangential history{rolling} mesh n_meshes 2 meshes pipe endw
 
 # faces for insertion and exit counting (not walls)
 fix inface   all mesh/surface/planar file inface.stl   type {wall_type}

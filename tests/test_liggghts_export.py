@@ -164,6 +164,25 @@ def test_deck_carries_the_config(tmp_path):
     assert {deck_command(deck, f"fix {m} ")[-1] for m in ("pipe", "endw", "inface", "exitface")} == {"4"}
 
 
+@pytest.mark.parametrize("model", ["epsd2", "cdt"])
+def test_deck_carries_rolling_resistance(tmp_path, model):
+    cfg = replace(
+        load_config(SMALL),
+        material={"rolling_model": model, "rolling_friction": 0.05},
+        wall={"rolling_friction": 0.2},
+    )
+    deck = write_deck(cfg, 30.0, 0, tmp_path).read_text()
+    assert deck_command(deck, "pair_style")[-2:] == ["rolling_friction", model]
+    walls = deck_command(deck, "fix walls")
+    assert walls[walls.index("rolling_friction") + 1] == model and walls.index("rolling_friction") < walls.index("mesh")
+    words = deck_command(deck, "fix m5")
+    assert words[4] == "coefficientRollingFriction"
+    pairs = np.array(words[-9:], dtype=float).reshape(3, 3)  # two species and the walls
+    assert np.all(pairs[:2, :2] == 0.05) and np.all(pairs[:2, 2] == 0.2) and np.all(pairs[2, :2] == 0.2)
+    plain = write_deck(load_config(SMALL), 30.0, 0, tmp_path / "plain").read_text()
+    assert "rolling_friction" not in plain and "coefficientRollingFriction" not in plain
+
+
 def test_seeds_are_primes_derived_from_the_seed(tmp_path):
     seeds = liggghts_seeds(7, 6)
     assert len(set(seeds)) == 6 and all(p > 10000 for p in seeds)
