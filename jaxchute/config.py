@@ -751,6 +751,9 @@ PAIRS_PER_PARTICLE_BOUND = 16
 the lists; 29 partners is the most crowded particle of the study, the mean is 3)."""
 PAIR_WORDS = 8
 """Words per pair: its two indices, the tangential history (3) and the pair force (3)."""
+ROLLING_STATE_WORDS = 3
+"""Words of contact state per pair and per particle and wall that `rolling_model = "epsd2"`
+adds (its rolling torque)."""
 CELL_SOLID_FRACTION = 0.35
 """Packing of the smallest spheres a cell row is sized for (as neighbors.row_capacity_estimate)."""
 BIN_BYTES = 64
@@ -769,7 +772,8 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     """Bytes one case needs, by part, from the config alone:
 
     particles   N * PARTICLE_WORDS * w                               (w = 4 or 8 bytes)
-    pairs       N * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * w
+    pairs       N * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * w  (+ ROLLING_STATE_WORDS per pair
+                and per particle and wall with epsd2)
     cells       rows * room * 8, rows = ceil(H / c) * ceil(Z / c) rows of cells of side
                 c = 2 r_max + r_min (the list cutoff) over the height H = R + 2c + max(face_y, 0)
                 + 0.03 m and the length Z = L + |insertion column| + 4c, room = ceil(0.35 * 3 c^3
@@ -797,9 +801,10 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     room = math.ceil(CELL_SOLID_FRACTION * 3 * cutoff**3 / (4 / 3 * math.pi * min(r) ** 3)) + 2
     steps = n_steps_bound(cfg)
     snapshots = steps / cfg.run.snapshot_every if cfg.run.snapshot_every else 0.0
+    rolling = ROLLING_STATE_WORDS if cfg.material.rolling_model == "epsd2" else 0
     return {
-        "particles": float(n * PARTICLE_WORDS * word),
-        "pairs": float(n * PAIRS_PER_PARTICLE_BOUND * PAIR_WORDS * word),
+        "particles": float(n * (PARTICLE_WORDS + 2 * rolling) * word),  # two walls
+        "pairs": float(n * PAIRS_PER_PARTICLE_BOUND * (PAIR_WORDS + rolling) * word),
         "cells": float(rows * room * 8),
         "bins": (cfg.run.t_end / cfg.analysis.bin_width + 1) * BIN_BYTES,
         "snapshots": snapshots * n * SNAPSHOT_WORDS * 8,

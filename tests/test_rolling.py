@@ -3,6 +3,7 @@ formulas on hand-made contacts, its config checks, and conservation in a run. Th
 checks against theory and LIGGGHTS's runs are in tests/test_physics.py."""
 
 import dataclasses
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -135,3 +136,35 @@ def test_rolling_torques_conserve_angular_momentum():
     assert np.abs(w).max() > 1.0  # the beads do spin
     scale = mass * r * 0.05  # the orbital angular momentum at the start
     assert np.abs(angular - angular[0]).max() <= 1e-12 * scale
+
+
+def test_a_chute_run_carries_rolling_state_within_its_cap():
+    """The small chute with epsd2 (mu_r 0.05): open contacts carry a rolling torque, none above
+    the largest cap mu_r R* |Fn| any contact of the run could have had, and the resistance
+    changes the flow (the same inflow without it ends elsewhere)."""
+    from jaxchute import driver
+    from jaxchute.config import load_config
+    from jaxchute.insertion import make_inflow
+    from jaxchute.model import build, case_inputs
+
+    small = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+    common = ['run.precision="float64"']  # 0.1 s: 150 beads on the floor, a few touching
+    finals = {}
+    for model_name in ("epsd2", "none"):
+        mu_r = 0.05 if model_name == "epsd2" else 0.0
+        config = load_config(
+            small, [*common, f"material.rolling_model={model_name}", f"material.rolling_friction={mu_r}"]
+        )
+        model = build(config)
+        (run,), _ = driver.run(model, [driver.Case(case_inputs(model, 30.0), make_inflow(config))], last_step=10000)
+        finals[model_name] = run.state
+    state = finals["epsd2"]
+    pair, wall = np.asarray(state.pair["rolling_torque"]), np.asarray(state.wall["rolling_torque"])
+    assert np.all(np.isfinite(pair)) and np.all(np.isfinite(wall))
+    assert np.count_nonzero(np.linalg.norm(pair, axis=-1)) > 0 and np.count_nonzero(np.linalg.norm(wall, axis=-1)) > 0
+    # a generous bound of every cap: mu_r R |Fn| with R the large bead's radius and |Fn| below
+    # the weight of the whole bed (150 beads of at most 3 mm) times 100 for collisions
+    mass = 2500.0 * np.pi / 6 * 0.003**3
+    bound = 0.05 * 0.0015 * 100 * 150 * mass * 9.81
+    assert np.abs(pair).max() < bound and np.abs(wall).max() < bound
+    assert not np.array_equal(np.asarray(state.position), np.asarray(finals["none"].position))
