@@ -949,12 +949,12 @@ def cmd_validate(args, argv) -> int:
     collisions = _read_reference(reference, "collision.csv")
     inclines = _read_reference(reference, "incline.csv")
     rolling = _read_reference(reference, "incline_rolling.csv")
-    if collisions is None or inclines is None:
+    found = {"collision.csv": collisions, "incline.csv": inclines, "incline_rolling.csv": rolling}
+    if any(v is None for v in found.values()):
         where = "no reference directory found" if reference is None else f"in {reference}"
+        status = ", ".join(f"{name} {'found' if v is not None else 'missing'}" for name, v in found.items())
         print(
-            f"{PROG} validate: LIGGGHTS reference incomplete ({where}; collision.csv "
-            f"{'found' if collisions is not None else 'missing'}, incline.csv "
-            f"{'found' if inclines is not None else 'missing'}): those columns stay empty",
+            f"{PROG} validate: LIGGGHTS reference incomplete ({where}; {status}): those columns stay empty",
             file=sys.stderr,
         )
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 import jaxchute
-from jaxchute.cli import build_parser, main
+from jaxchute.cli import ROLLING_INCLINES, build_parser, main
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"  # LIGGGHTS's runs (tests/data/README.md)
 
@@ -107,10 +107,14 @@ def _collision(v_rel, dt=1e-5, restitution=0.9, friction=0.3, precision="float64
     }
 
 
-def _incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
+def _incline(
+    angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64", rolling_friction=0.0, rolling_model="none"
+):
     theta = math.radians(angle_deg)
-    rolls = friction > 2 / 7 * math.tan(theta)
-    rolling, sliding = 5 / 7 * G * math.sin(theta), G * (math.sin(theta) - friction * math.cos(theta))
+    mu_r = rolling_friction if rolling_model != "none" else 0.0
+    rolls = friction >= 2 / 7 * math.tan(theta) + 5 / 7 * mu_r
+    rolling = 5 / 7 * G * max(math.sin(theta) - mu_r * math.cos(theta), 0.0)
+    sliding = G * (math.sin(theta) - friction * math.cos(theta))
     spin = 5 * friction * G * math.cos(theta) / (2 * RADIUS)
     return {
         "angle_deg": angle_deg,
@@ -121,6 +125,7 @@ def _incline(angle_deg, friction=0.3, t_end=0.2, dt=1e-5, precision="float64"):
         "sliding": sliding,
         "sliding_spin": spin,
         "rolls": rolls,
+        "g": G,
     }
 
 
@@ -133,6 +138,7 @@ def _fake_validation(monkeypatch, collision=_collision, incline=_incline):
         "elastic_energy": 1e-4,
         "incline_vs_theory": 1e-2,
         "incline_vs_liggghts": 1e-6,
+        "incline_at_rest": 1e-5,
     }
     fake = types.SimpleNamespace(RADIUS=RADIUS, TOLERANCES=tolerances, collision=collision, incline=incline)
     monkeypatch.setitem(sys.modules, "jaxchute.validation", fake)
@@ -154,6 +160,12 @@ def _reference(tmp_path):
             for k in range(1, 201):
                 f.write(f"a{angle}_mu{mu}_prim,{k * 1e-3:.3f},{a * k * 1e-3!r}\n")
                 f.write(f"a{angle}_mu{mu}_mesh,{k * 1e-3:.3f},0.0\n")
+    with open(ref / "incline_rolling.csv", "w") as f:
+        f.write("case,t_s,vz_mps\n")
+        for model, angle, mu, mu_r in ROLLING_INCLINES:
+            a = _incline(angle, mu, rolling_friction=mu_r, rolling_model=model)["acceleration"]
+            for k in range(1, 201):
+                f.write(f"{model}_a{angle}_mu{mu}_mur{mu_r},{k * 1e-3:.3f},{a * k * 1e-3!r}\n")
     return ref
 
 
@@ -164,18 +176,21 @@ def test_full_list_of_checks(tmp_path, monkeypatch, capsys):
     out, err = capsys.readouterr()
     assert rc == 0, out + err
     rows = _table_rows(out)
-    assert len(rows) == 3 * 3 + 2 + 1 + 1 + 2
+    assert len(rows) == 3 * 3 + 2 + 1 + 1 + 2 + len(ROLLING_INCLINES)
     for v in ("0.1", "1", "3"):
         assert sum(f"collision {v} m/s (e 0.9" in r for r in rows) == 3
     assert sum("elastic collision 1 m/s" in r for r in rows) == 2
     assert sum("incline 15 deg, mu 0.3 (rolling" in r for r in rows) == 1
     assert sum("incline 30 deg, mu 0.3 (rolling" in r for r in rows) == 1
     assert sum("incline 30 deg, mu 0.05 (sliding" in r for r in rows) == 2
+    assert sum("incline 15 deg, mu 0.3, epsd2 mu_r 0.05 (rolling" in r for r in rows) == 1
+    assert sum("incline 15 deg, mu 0.3, epsd2 mu_r 0.3 (at rest" in r for r in rows) == 1
+    assert sum("incline 30 deg, mu 0.3, cdt mu_r 0.1 (rolling" in r for r in rows) == 1
     assert all(r.rstrip().endswith("| pass |") for r in rows)
-    assert "15 of 15 checks pass" in out
+    assert "20 of 20 checks pass" in out
     with open(tmp_path / "v" / "validation.csv", newline="") as f:
         records = list(csv.DictReader(f))
-    assert len(records) == 15
+    assert len(records) == 20
     slopes = [r for r in records if r["quantity"] == "acceleration"]
     assert all(float(r["rel_diff_liggghts"]) < 1e-9 for r in slopes)  # LIGGGHTS's slope of vz
     assert [r["tol_theory"] for r in records[:3]] == ["0.01", "", "1e-15"]
@@ -194,7 +209,7 @@ def test_a_failed_check_exits_1(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     failed = [r for r in _table_rows(out) if "FAIL" in r]
     assert len(failed) == 1 and "collision 3 m/s" in failed[0] and "restitution" in failed[0]
-    assert "14 of 15 checks pass; FAILED: collision 3 m/s" in out
+    assert "19 of 20 checks pass; FAILED: collision 3 m/s" in out
 
 
 def test_without_liggghts_only_theory_is_judged(tmp_path, monkeypatch, capsys):
@@ -208,4 +223,4 @@ def test_without_liggghts_only_theory_is_judged(tmp_path, monkeypatch, capsys):
     assert all(r.split("|")[4].strip() == "—" for r in rows)  # the LIGGGHTS column
     contact = [r for r in rows if "(e 0.9" in r and "contact time" in r]
     assert len(contact) == 3 and all(r.rstrip().endswith("| n/a |") for r in contact)
-    assert "12 of 12 checks pass" in out
+    assert "17 of 17 checks pass" in out
