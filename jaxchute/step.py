@@ -119,12 +119,16 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     force = jax.ops.segment_sum(f_pair, i, num_segments=n, indices_are_sorted=True) - jax.ops.segment_sum(
         f_pair, j, num_segments=n
     )
-    torque_i, torque_j = -lever_i[:, None] * n_cross_t, -lever_j[:, None] * n_cross_t
-    if response.torque is not None:  # the law's own torque: +M on i, -M on j
-        torque_i, torque_j = torque_i + response.torque, torque_j - response.torque
-    torque = jax.ops.segment_sum(torque_i, i, num_segments=n, indices_are_sorted=True) + jax.ops.segment_sum(
-        torque_j, j, num_segments=n
-    )
+    lever_torque_i, lever_torque_j = lever_i[:, None] * n_cross_t, lever_j[:, None] * n_cross_t
+    if response.torque is None:
+        torque = -(
+            jax.ops.segment_sum(lever_torque_i, i, num_segments=n, indices_are_sorted=True)
+            + jax.ops.segment_sum(lever_torque_j, j, num_segments=n)
+        )
+    else:  # and the law's own torque M: +M on i, -M on j
+        torque = jax.ops.segment_sum(
+            response.torque - lever_torque_i, i, num_segments=n, indices_are_sorted=True
+        ) - jax.ops.segment_sum(response.torque + lever_torque_j, j, num_segments=n)
     where = jnp.where(live, slot, p)
     pair = {k: jnp.zeros((p, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for k, v in response.state.items()}
     return force, torque, pair, n_touching > capacity
