@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from jaxchute import observables as _observables  # numpy only: the observables' declarations
+from jaxchute import sizes  # numpy only: the species' size distributions
 
 try:  # Python 3.11+
     import tomllib
@@ -63,6 +64,8 @@ __all__ = [
     "rayleigh_time_of",
     "key",
     "large_species_index",
+    "is_large",
+    "species_table",
     "MAX_STEPS",
     "memory_estimate",
     "check_memory",
@@ -239,11 +242,18 @@ class Wall(_Contact):
 
 @dataclass(frozen=True)
 class Species:
-    """One particle species (every key required in each [[species]])."""
+    """One particle species: its name, its share of the mass and its diameters: one `diameter`
+    (distribution "constant", the default) or a distribution by mass (jaxchute/sizes.py):
+    "normal" and "lognormal" of mean `diameter` and standard deviation `sigma` by mass,
+    "uniform" over `bounds`; `bounds` truncates each (resolved: the normal's and log-normal's
+    default is 3 sigma, a uniform's `diameter` is the middle of its bounds)."""
 
     name: str = key(kind=STR, check=NonEmpty())
     diameter: float = key(kind=REAL, check=POSITIVE, unit="m")
     mass_fraction: float = key(kind=REAL, check=Range(0, 1, hi_inclusive=True))
+    distribution: str = key("constant", STR, OneOf(sizes.DISTRIBUTIONS))
+    sigma: float = key(0.0, REAL, POSITIVE, "m")  # normal, lognormal: standard deviation by mass
+    bounds: tuple[float, float] | tuple[()] = key((), PAIR, Increasing(), "m")  # [lo, hi] (() where constant)
 
 
 @dataclass(frozen=True)
@@ -280,6 +290,7 @@ class Analysis:
     bin_width: float = key(0.05, REAL, POSITIVE, "s")  # exit-time bins for phi and S
     smoothing: float = key(0.01, REAL, POSITIVE, "s")  # soft bins of the differentiable S
     large_species: str = key("", STR)  # the species counted "large" in phi, S, S_w ("": the last listed)
+    large_diameter: float = key(0.0, REAL, NON_NEGATIVE, "m")  # or: particles at least this big are large (0: unset)
 
 
 OBJECTIVES = _observables.OBJECTIVES
@@ -451,6 +462,70 @@ def _defaults(cls) -> dict[str, Any]:
     return {f.name: f.default for f in dataclasses.fields(cls)}
 
 
+_SPECIES_REQUIRED = {
+    "constant": ("name", "diameter", "mass_fraction"),
+    "normal": ("name", "diameter", "mass_fraction", "sigma"),
+    "lognormal": ("name", "diameter", "mass_fraction", "sigma"),
+    "uniform": ("name", "mass_fraction", "bounds"),
+}
+"""The keys each [[species]] needs, by distribution (the others of SCHEMA["species"] may be left out)."""
+_SPECIES_REFUSED = {"constant": ("sigma", "bounds"), "uniform": ("sigma",)}
+"""Keys that have no meaning for a distribution (refused rather than ignored)."""
+MIDPOINT_TOLERANCE = 1e-9
+"""How far a uniform species' `diameter` may lie from the middle of its bounds (relative)."""
+
+
+def _load_one_species(where: str, entry: Mapping) -> Species:
+    """The Species of one [[species]] table, its size distribution checked and resolved."""
+    keys = ", ".join(SCHEMA["species"])
+    _reject_unknown("species", entry, where, "[[species]]")
+    spec = SCHEMA["species"]
+    distribution = _convert(f"{where}.distribution", entry.get("distribution", "constant"), spec["distribution"])
+    for k in _SPECIES_REQUIRED[distribution]:
+        if k not in entry:
+            raise ConfigError(
+                f"{where}.{k} is missing; allowed: a [[species]] of distribution {_show(distribution)} needs "
+                + ", ".join(_SPECIES_REQUIRED[distribution])
+                + f" (keys: {keys})"
+            )
+    for k in _SPECIES_REFUSED.get(distribution, ()):
+        if k in entry:
+            raise ConfigError(
+                f"{where}.{k} = {_show(entry[k])} has no meaning for distribution {_show(distribution)}; "
+                f"allowed: leave it out, or a distribution that has it ("
+                + ", ".join(d for d in sizes.DISTRIBUTIONS if k not in _SPECIES_REFUSED.get(d, ()))
+                + ")"
+            )
+    v = {k: _convert(f"{where}.{k}", entry[k], spec[k]) for k in spec if k in entry}
+    v["distribution"] = distribution
+    if distribution == "uniform":
+        lo, hi = v["bounds"]
+        middle = (lo + hi) / 2
+        if "diameter" in v and not abs(v["diameter"] - middle) <= MIDPOINT_TOLERANCE * middle:
+            raise ConfigError(
+                f"{where}.diameter = {_show(v['diameter'])} m is not the mean by mass of the uniform "
+                f"{where}.bounds = {_show(list(v['bounds']))}; allowed: leave it out, or (lo + hi) / 2 = {_num(middle)}"
+            )
+        v["diameter"] = v.get("diameter", middle)
+    elif distribution != "constant" and "bounds" not in v:
+        v["bounds"] = sizes.default_bounds(distribution, v["diameter"], v["sigma"])
+        if not v["bounds"][0] > 0:
+            raise ConfigError(
+                f"{where}.sigma = {_show(v['sigma'])} m: the default lower bound diameter - "
+                f"{sizes.BOUND_SIGMAS:g} sigma = {_num(v['bounds'][0])} m is not positive; allowed: "
+                f"sigma < diameter / {sizes.BOUND_SIGMAS:g} = {_num(v['diameter'] / sizes.BOUND_SIGMAS)} m, "
+                f"or {where}.bounds = [lo, hi] with 0 < lo"
+            )
+    if "bounds" in v:
+        lo, hi = v["bounds"]
+        if not (lo > 0 and lo <= v["diameter"] <= hi):
+            raise ConfigError(
+                f"{where}.bounds = {_show(list(v['bounds']))} m: allowed: 0 < lo <= diameter = "
+                f"{_num(v['diameter'])} m <= hi"
+            )
+    return Species(**v)
+
+
 def _load_species(raw: Any) -> tuple[Species, ...]:
     keys = ", ".join(SCHEMA["species"])
     if not isinstance(raw, (list, tuple)):
@@ -467,11 +542,7 @@ def _load_species(raw: Any) -> tuple[Species, ...]:
             raise ConfigError(
                 f"{where} = {_show(entry)} has the wrong type ({_type_name(entry)}); allowed: a table with keys {keys}"
             )
-        _reject_unknown("species", entry, where, "[[species]]")
-        for key in SCHEMA["species"]:
-            if key not in entry:
-                raise ConfigError(f"{where}.{key} is missing; allowed: each [[species]] needs all of {keys}")
-        out.append(Species(**{k: _convert(f"{where}.{k}", entry[k], spec) for k, spec in SCHEMA["species"].items()}))
+        out.append(_load_one_species(where, entry))
     names = [s.name for s in out]
     for i, name in enumerate(names):
         if name in names[:i]:
@@ -480,6 +551,18 @@ def _load_species(raw: Any) -> tuple[Species, ...]:
                 f"{names.index(name)}.name; allowed: unique species names"
             )
     return tuple(out)
+
+
+def species_table(s: Species) -> dict[str, Any]:
+    """The [[species]] table of `s`: name, diameter, mass_fraction, and for a distribution its
+    distribution, sigma (normal, lognormal) and bounds."""
+    table = {"name": s.name, "diameter": s.diameter, "mass_fraction": s.mass_fraction}
+    if s.distribution != "constant":
+        table["distribution"] = s.distribution
+        if s.distribution != "uniform":
+            table["sigma"] = s.sigma
+        table["bounds"] = list(s.bounds)
+    return table
 
 
 def config_from_dict(
@@ -541,9 +624,10 @@ def rayleigh_time_of(radius: float, youngs_modulus: float, poisson_ratio: float,
 
 
 def rayleigh_time(cfg: Config) -> float:
-    """The Rayleigh time of the smallest species, with [material]'s properties [s]."""
+    """The Rayleigh time of the smallest particle a species can have, with [material]'s
+    properties [s]."""
     m = cfg.material
-    r = min(s.diameter for s in cfg.species) / 2.0
+    r = sizes.smallest(cfg.species) / 2.0
     return rayleigh_time_of(r, m.youngs_modulus, m.poisson_ratio, m.density)
 
 
@@ -560,22 +644,25 @@ def _check_mass_fractions(cfg: Config) -> None:
 def _check_time_step(cfg: Config) -> None:
     t_r = rayleigh_time(cfg)
     if not cfg.run.dt <= DT_FRACTION * t_r:
-        smallest = min(cfg.species, key=lambda s: s.diameter)
+        i, smallest = min(enumerate(cfg.species), key=lambda t: sizes.diameter_range(t[1])[0])
+        where = "diameter" if smallest.distribution == "constant" else "bounds[0]"
         raise ConfigError(
             f"run.dt = {_num(cfg.run.dt)} s is too large for the contact stiffness; allowed: "
             f"run.dt <= {DT_FRACTION} * t_R = {DT_FRACTION * t_r:.4g} s, where t_R = {t_r:.4g} s "
-            f"is the Rayleigh time of the smallest species ({smallest.name!r}, diameter "
-            f"{_num(smallest.diameter)} m; E = {_num(cfg.material.youngs_modulus)} Pa, "
+            f"is the Rayleigh time of the smallest particle (species.{i}.{where} = "
+            f"{_num(sizes.diameter_range(smallest)[0])} m, {smallest.name!r}; E = {_num(cfg.material.youngs_modulus)} Pa, "
             f"nu = {_num(cfg.material.poisson_ratio)}, density = {_num(cfg.material.density)} kg/m^3)"
         )
 
 
 def _check_chute_width(cfg: Config) -> None:
-    i, largest = max(enumerate(cfg.species), key=lambda t: t[1].diameter)
-    if not largest.diameter < cfg.chute.radius:
+    i, largest = max(enumerate(cfg.species), key=lambda t: sizes.diameter_range(t[1])[1])
+    d = sizes.diameter_range(largest)[1]
+    if not d < cfg.chute.radius:
+        where = "diameter" if largest.distribution == "constant" else "bounds[1]"
         raise ConfigError(
-            f"chute.radius = {_num(cfg.chute.radius)} m is too narrow for species.{i}.diameter = "
-            f"{_num(largest.diameter)} m ({largest.name!r}); allowed: the largest diameter "
+            f"chute.radius = {_num(cfg.chute.radius)} m is too narrow for species.{i}.{where} = "
+            f"{_num(d)} m ({largest.name!r}); allowed: the largest diameter "
             f"< chute.radius"
         )
 
@@ -603,7 +690,7 @@ def _check_face(cfg: Config) -> None:
             f"insertion.face_y = {_show(cfg.insertion.face_y)} m reaches below the "
             f"chute's floor; allowed: face_y[0] >= -chute.radius = {_num(-r)}"
         )
-    largest = max(s.diameter for s in cfg.species)
+    largest = sizes.largest(cfg.species)
     for name, (lo, hi) in (("face_x", cfg.insertion.face_x), ("face_y", cfg.insertion.face_y)):
         if not hi - lo > largest:
             raise ConfigError(
@@ -687,18 +774,43 @@ def _check_snapshot_every(cfg: Config) -> None:
 
 def large_species_index(cfg: Config) -> int:
     """The index of the species counted as "large" for phi, S and S_w: analysis.large_species,
-    or the last species listed where it is ""."""
+    or the last species listed where it is "" (analysis.large_diameter, where set, overrides
+    it: see :func:`is_large`)."""
     name = cfg.analysis.large_species
     names = [s.name for s in cfg.species]
     return names.index(name) if name else len(names) - 1
 
 
+def is_large(cfg: Config, species, diameter):
+    """(n,) bool: which of the particles of species index `species` (n,) and `diameter` (n,) m
+    are "large" in phi, S and S_w: those at least analysis.large_diameter big where it is set,
+    else those of the species :func:`large_species_index`."""
+    import numpy as np
+
+    if cfg.analysis.large_diameter > 0:
+        return np.asarray(diameter) >= cfg.analysis.large_diameter
+    return np.asarray(species) == large_species_index(cfg)
+
+
 def _check_large_species(cfg: Config) -> None:
-    name, names = cfg.analysis.large_species, [s.name for s in cfg.species]
+    a = cfg.analysis
+    name, names = a.large_species, [s.name for s in cfg.species]
+    if name and a.large_diameter > 0:
+        raise ConfigError(
+            f"analysis.large_species = {_show(name)} and analysis.large_diameter = {_num(a.large_diameter)} m "
+            f'are both set; allowed: one of them (large_species = "" or large_diameter = 0)'
+        )
     if name and name not in names:
         raise ConfigError(
             f'analysis.large_species = {_show(name)} is not a species; allowed: "" '
             f"(the last species listed, {names[-1]!r}) or one of " + ", ".join(repr(n) for n in names)
+        )
+    lo, hi = sizes.smallest(cfg.species), sizes.largest(cfg.species)
+    if a.large_diameter > 0 and not lo < a.large_diameter <= hi:
+        raise ConfigError(
+            f"analysis.large_diameter = {_num(a.large_diameter)} m leaves no particle small or none large; "
+            f"allowed: 0 (unset) or smallest < large_diameter <= largest possible diameter, "
+            f"{_num(lo)} < large_diameter <= {_num(hi)} m"
         )
 
 
@@ -762,12 +874,12 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     """
     n = cfg.insertion.n_particles
     word = 8 if cfg.run.precision == "float64" else 4
-    r = [s.diameter / 2 for s in cfg.species]
+    r = [sizes.smallest(cfg.species) / 2, sizes.largest(cfg.species) / 2]
     cutoff = 2 * max(r) + min(r)
     ins, chute = cfg.insertion, cfg.chute
-    # mean particle mass (kg) of the mix: 1 / sum_i (mass fraction_i / particle mass_i)
+    # mean particle mass (kg) of the mix: 1 / sum_i (mass fraction_i / mean particle mass_i)
     mean_mass = 1.0 / math.fsum(
-        s.mass_fraction / (cfg.material.density * math.pi / 6 * s.diameter**3) for s in cfg.species
+        s.mass_fraction / (cfg.material.density * math.pi / 6 * sizes.mean_cube(s)) for s in cfg.species
     )
     column = ins.velocity[2] * n * mean_mass / ins.mass_rate if ins.velocity[2] > 0 else 0.0
     height = chute.radius + 2 * cutoff + max(ins.face_y[1], 0.0) + 0.03
@@ -914,7 +1026,7 @@ def _override_species(out: dict, path: list[str], value: Any, text: str) -> None
         )
     species = out.get("species")
     if species is None:
-        species = out["species"] = [dataclasses.asdict(s) for s in DEFAULT_SPECIES]
+        species = out["species"] = [species_table(s) for s in DEFAULT_SPECIES]
     if not isinstance(species, list) or not all(isinstance(s, Mapping) for s in species):
         _load_species(species)  # raises the type error
     names = [s.get("name") for s in species]
@@ -979,7 +1091,7 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if f.name == "species":
-            out["species"] = [dataclasses.asdict(s) for s in value]
+            out["species"] = [species_table(s) for s in value]
         else:
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(value).items()}
     return out
@@ -1025,7 +1137,7 @@ def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
         if section not in SCHEMA:
             raise ConfigError(f"unknown section {section}; allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
-            d["species"] = [dataclasses.asdict(s) if isinstance(s, Species) else dict(s) for s in updates]
+            d["species"] = [species_table(s) if isinstance(s, Species) else dict(s) for s in updates]
         else:
             d[section] = {**d[section], **_table(section, updates, section)}
     return config_from_dict(d)

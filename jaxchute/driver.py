@@ -65,7 +65,8 @@ class CaseRun:
     """What a run of one case gave (host arrays): its final state and particles, the series of
     its observations (concatenated records), its snapshot frames, the fault message (None:
     none), per kept chunk its last step, wall seconds and rebuilds so far, and the final list
-    of every particle `nbrs` (its open contacts). Forward mode
+    of every particle `nbrs` (its open contacts), and the case's `inflow` (insertion.Inflow: the
+    particles' diameters in float64, whatever the run's precision). Forward mode
     adds the final tangent `d_state` and `boundary`: at each chunk boundary the time (s), mean
     v_z of the particles in the chute (m/s), its tangent (m/s/deg) and the largest
     |d position / d angle| among them (m/deg)."""
@@ -80,6 +81,7 @@ class CaseRun:
     n_overflows: int
     n_reach_reruns: int
     nbrs: object = None
+    inflow: object = None
     d_state: object = None
     boundary: dict = field(default_factory=dict)
 
@@ -484,6 +486,7 @@ def run(
                 chunks=chunks[c],
                 wall_time_s=wall,
                 nbrs=final_nbrs,
+                inflow=cases[c].inflow,
                 d_state=d_final,
                 boundary={k: np.asarray(v) for k, v in boundary[c].items()},
                 **counts[c],

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from jaxchute import driver, observables
-from jaxchute.config import config_to_toml, large_species_index
+from jaxchute.config import config_to_toml, is_large
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs
@@ -65,17 +65,17 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     exited = np.flatnonzero(status == EXITED)
     exited = exited[np.argsort(np.asarray(state.exit_time)[exited], kind="stable")]
     species = np.asarray(particles.species)
-    diameters = np.array([s.diameter for s in config.species])
-    large = large_species_index(config)
+    diameter = np.asarray(run.inflow.diameter, np.float64)  # the inflow's, in float64
+    large = is_large(config, species, diameter)
     inserted = status != WAITING
-    volume = diameters[species] ** 3
-    phi_bar = float(volume[inserted & (species == large)].sum() / max(volume[inserted].sum(), 1e-300))
+    volume = diameter**3
+    phi_bar = float(volume[inserted & large].sum() / max(volume[inserted].sum(), 1e-300))
     exit_time = np.asarray(state.exit_time, np.float64)[exited]
     exit_velocity = np.asarray(state.exit_velocity, np.float64)[exited]
     summary = observables.summarize_exits(
         exit_time,
-        diameters[species[exited]],
-        species[exited] == large,
+        diameter[exited],
+        large[exited],
         phi_bar,
         config.analysis.bin_width,
         exit_velocity=exit_velocity,
@@ -101,7 +101,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         exit_species=species[exited].astype(np.int32),
         exit_velocity=exit_velocity,
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
-        exit_diameter=diameters[species[exited]],
+        exit_diameter=diameter[exited],
         series=run.series,
         bins=bins,
         snapshots=snapshot_tree(run.snapshots),

@@ -36,7 +36,7 @@ import numpy as np
 from jaxchute import driver
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
-from jaxchute.config import large_species_index
+from jaxchute.config import is_large
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
 from jaxchute.model import build, case_inputs
@@ -60,14 +60,14 @@ class Estimate(NamedTuple):
 
 def exits_of_results(results, config) -> obj.Exits:
     """objective.Exits of a finished run's Results (float64): its exited particles only."""
-    diameters = np.array([s.diameter for s in config.species])
     species = np.asarray(results.exit_species)
+    diameter = np.asarray(results.exit_diameter, np.float64)
     return obj.Exits(
         time=jnp.asarray(results.exit_time, jnp.float64),
         velocity=jnp.asarray(results.exit_velocity, jnp.float64),
         exited=jnp.ones(len(species), bool),
-        volume=jnp.asarray(np.pi / 6 * diameters[species] ** 3, jnp.float64),
-        large=jnp.asarray(species == large_species_index(config)),
+        volume=jnp.asarray(np.pi / 6 * diameter**3, jnp.float64),
+        large=jnp.asarray(is_large(config, species, diameter)),
         phi_bar=jnp.asarray(results.extra_attrs["phi_bar"], jnp.float64),
     )
 

@@ -4,7 +4,10 @@ Like LIGGGHTS's `fix insert/stream`, particles are placed at random, without ove
 volume swept behind the insertion face; they move at `insertion.velocity` with no forces until
 they cross the face (the plane z = chute.insertion_z), which is their release time. Here the
 whole stream is one column behind the face, of depth v_z * (total mass / mass rate), so that the
-mean mass rate is exactly `insertion.mass_rate`; the species counts honour the mass fractions.
+mean mass rate is exactly `insertion.mass_rate` (in expectation where a species has a size
+distribution: the column's depth then follows the expected mass, as LIGGGHTS's insert/stream
+sets its rate from the expected particle mass); the species counts honour the mass fractions
+and each particle's diameter is drawn from its species' distribution (`draw_particles`).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxchute import sizes
 from jaxchute.config import ConfigError
 
 MAX_TRIES_PER_PARTICLE = 2000
@@ -35,10 +39,11 @@ class Inflow:
         return len(self.species)
 
 
-def species_counts(config):
-    """Numbers of particles per species whose masses best match the mass fractions."""
-    n = config.insertion.n_particles
-    masses = np.array([s.diameter**3 for s in config.species])  # proportional to mass
+def species_counts(config, n=None):
+    """Numbers of particles per species (of `n`, default insertion.n_particles) whose (expected)
+    masses best match the mass fractions."""
+    n = config.insertion.n_particles if n is None else n
+    masses = np.array([sizes.mean_cube(s) for s in config.species])  # proportional to the mean mass
     fractions = np.array([s.mass_fraction for s in config.species])
     share = fractions / masses
     exact = n * share / share.sum()
@@ -46,6 +51,30 @@ def species_counts(config):
     for k in np.argsort(-(exact - counts))[: n - counts.sum()]:
         counts[k] += 1
     return counts
+
+
+def draw_particles(config, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(species index (n,), diameter (n,) m) of `n` particles in random order: the species counts
+    best match the mass fractions (`species_counts`), each particle's diameter is drawn by
+    number from its species' distribution by mass (sizes.draw_diameters; species in the order
+    listed). Species of one diameter draw nothing from `rng` beyond the permutation."""
+    counts = species_counts(config, n)
+    species = rng.permutation(np.repeat(np.arange(len(counts)), counts))
+    diameter = np.array([s.diameter for s in config.species])[species]
+    for k, s in enumerate(config.species):
+        if s.distribution != "constant":
+            diameter[species == k] = sizes.draw_diameters(s, rng, int(counts[k]))
+    return species, diameter
+
+
+def stream_mass(config, species, diameter) -> float:
+    """The mass (kg) that sets the depth of the stream's column: the particles' own where every
+    species has one diameter, else their expected mass (counts times mean particle masses)."""
+    if all(s.distribution == "constant" for s in config.species):
+        return float(config.material.density * np.pi / 6 * np.sum(diameter**3))
+    counts = np.bincount(species, minlength=len(config.species))
+    cubes = np.array([sizes.mean_cube(s) for s in config.species])
+    return float(config.material.density * np.pi / 6 * np.sum(counts * cubes))
 
 
 def make_inflow(config, seed=None):
@@ -56,10 +85,8 @@ def make_inflow(config, seed=None):
     ins = config.insertion
     seed = ins.seed if seed is None else seed
     rng = np.random.default_rng(seed)
-    counts = species_counts(config)
-    species = rng.permutation(np.repeat(np.arange(len(counts)), counts))
-    diameter = np.array([s.diameter for s in config.species])[species]
-    total_mass = config.material.density * np.pi / 6 * np.sum(diameter**3)
+    species, diameter = draw_particles(config, rng, ins.n_particles)
+    total_mass = stream_mass(config, species, diameter)
     # a column at least one large diameter deep (only a stream of a handful of particles is shorter)
     depth = max(ins.velocity[2] * total_mass / ins.mass_rate, 2 * diameter.max())
     lo = np.array([ins.face_x[0], ins.face_y[0], -depth])
@@ -108,6 +135,27 @@ def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
 
 
 REPLAY_COLUMNS = ("t_release_s", "diameter_m", "x_m", "y_m")
+REPLAY_DIAMETER_TOLERANCE = 1e-3
+"""How far (relative) a replayed diameter may lie from its species' diameter or bounds (the
+LIGGGHTS outputs it replays carry 4 to 6 digits)."""
+
+
+def species_of_diameters(config, diameter) -> tuple[np.ndarray, np.ndarray]:
+    """(species index, relative gap) of particles of `diameter` (m): the species whose diameters
+    (its one diameter, or its bounds) lie nearest, and how far outside them the diameter lies,
+    relative to it (0 inside a distribution's bounds)."""
+    d = np.asarray(diameter, np.float64)
+    lo, hi = np.array([sizes.diameter_range(s) for s in config.species]).T
+    gap = np.maximum(np.maximum(lo[None, :] - d[:, None], d[:, None] - hi[None, :]), 0.0)
+    species = np.argmin(gap, axis=1)
+    return species, gap[np.arange(d.size), species] / np.abs(d)
+
+
+def replay_diameters(config, species, diameter) -> np.ndarray:
+    """The diameters (m) replayed particles get: their species' one diameter, or their own
+    (within the bounds) for a species with a size distribution."""
+    lo, hi = np.array([sizes.diameter_range(s) for s in config.species]).T
+    return np.clip(np.asarray(diameter, np.float64), lo[species], hi[species])
 
 
 def _replay_error(path, where: str, problem: str, allowed: str) -> ConfigError:
@@ -116,7 +164,7 @@ def _replay_error(path, where: str, problem: str, allowed: str) -> ConfigError:
 
 def read_replay(config, path=None) -> dict[str, np.ndarray]:
     """The columns t_release_s (s), diameter_m, x_m, y_m (m) of a replay CSV, checked: every cell
-    a finite number, release times >= 0, each diameter one species', each centre (x, y) on the
+    a finite number, release times >= 0, each diameter one species' (or within its bounds), each centre (x, y) on the
     insertion face. A bad file raises ConfigError naming the file, the row (1 = the header) and
     the column. numpy only, so the CLI checks it before jax loads."""
     path = Path(config.insertion.replay if path is None else path)
@@ -158,7 +206,7 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
                 raise _replay_error(path, f"row {k}, column {c}", f"{row[j]!r} is not finite", "finite numbers")
             data[c][n] = value
     rownum = [k for k, _ in rows]
-    ins, diameters = config.insertion, np.array([s.diameter for s in config.species])
+    ins = config.insertion
 
     def refuse_where(bad, column, problem, allowed):
         if np.any(bad):
@@ -168,12 +216,15 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
             )
 
     refuse_where(data["t_release_s"] < 0, "t_release_s", "is negative", "release times >= 0 s")
-    nearest = np.min(np.abs(data["diameter_m"][:, None] - diameters[None, :]), axis=1)
+    _, gap = species_of_diameters(config, data["diameter_m"])
+    ranges = [sizes.diameter_range(s) for s in config.species]
     refuse_where(
-        nearest > 1e-3 * np.abs(data["diameter_m"]),
+        gap > REPLAY_DIAMETER_TOLERANCE,
         "diameter_m",
         "m matches no species",
-        "the species' diameters " + ", ".join(f"{float(d):g}" for d in diameters) + " m",
+        "the species' diameters "
+        + ", ".join(f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}" for lo, hi in ranges)
+        + " m",
     )
     for column, (lo, hi), key in (("x_m", ins.face_x, "face_x"), ("y_m", ins.face_y, "face_y")):
         refuse_where(
@@ -189,13 +240,13 @@ def replay_inflow(config, path):
     """The inflow of a CSV with columns t_release_s, diameter_m, x_m, y_m (as in LIGGGHTS's
     insert_*.csv, which `liggghts.write_replay` writes from a deck's run; checked by
     `read_replay`): each particle appears at (x, y, insertion_z) at its release time with
-    `insertion.velocity`. Species are matched by diameter."""
+    `insertion.velocity`. Species are matched by diameter (`species_of_diameters`)."""
     data = read_replay(config, path)
     t, d = data["t_release_s"], data["diameter_m"]
     xy = np.column_stack([data["x_m"], data["y_m"]])
-    diameters = np.array([s.diameter for s in config.species])
-    species = np.argmin(np.abs(d[:, None] - diameters[None, :]), axis=1)
+    species, _ = species_of_diameters(config, d)
+    diameter = replay_diameters(config, species, d)
     order = np.argsort(t, kind="stable")
     position = np.column_stack([xy, np.full(len(t), config.chute.insertion_z)])[order]
     velocity = np.broadcast_to(np.asarray(config.insertion.velocity, float), position.shape).copy()
-    return Inflow(species[order], diameters[species][order], t[order], position, velocity)
+    return Inflow(species[order], diameter[order], t[order], position, velocity)

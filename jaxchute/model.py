@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, contact, neighbors
+from jaxchute import chute, contact, neighbors, sizes
 from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
@@ -128,10 +128,11 @@ def _layout(config, walls, n_particles, column_depth):
     Particles that have left are parked on a lattice past the exit, one list cutoff apart,
     where they have no neighbours and fill no cell of the flow; the box's top is 3 cm above
     the insertion face, as the reference deck's domain (a particle thrown higher is lost).
+    The cutoff is two of the largest radii a particle can have plus the skin, SKIN_PER_RADIUS
+    of the smallest.
     """
-    radii = np.array([s.diameter / 2 for s in config.species])
-    skin = SKIN_PER_RADIUS * radii.min()
-    cutoff = 2 * radii.max() + skin
+    skin = SKIN_PER_RADIUS * sizes.smallest(config.species) / 2
+    cutoff = 2 * (sizes.largest(config.species) / 2) + skin
     wall_lo = np.min([w.bounds()[0] for w in walls], axis=0)
     wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)
     margin = 2 * cutoff
@@ -181,7 +182,6 @@ def _build(case) -> Model:
     grid, parking = _layout(case, walls, n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
-    radii = np.array([s.diameter / 2 for s in case.species])
     return Model(
         case=case,
         dtype=dtype,
@@ -199,7 +199,7 @@ def _build(case) -> Model:
         record_every=case.run.record_every,
         records_per_chunk=max(1, round(STEPS_PER_CHUNK / case.run.record_every)),
         face_z=case.chute.insertion_z,
-        row_capacity=neighbors.row_capacity_estimate(grid, radii.min()),
+        row_capacity=neighbors.row_capacity_estimate(grid, sizes.smallest(case.species) / 2),
         n_species=len(case.species),
         snapshot_every=case.run.snapshot_every,
     )

@@ -54,12 +54,19 @@ class Exits(NamedTuple):
     phi_bar: jnp.ndarray
 
 
-def exits_of(state: State, particles: Particles, n_species: int, large_species: int | None = None) -> Exits:
-    """The exits of a run's state; `large_species` (index, default the last of `n_species`; pass
-    config.large_species_index(cfg)) is "large"; phi_bar as engine.collect has it."""
+def exits_of(
+    state: State, particles: Particles, n_species: int, large_species: int | None = None, large_diameter: float = 0.0
+) -> Exits:
+    """The exits of a run's state; "large" are the particles of `large_species` (index, default
+    the last of `n_species`; pass config.large_species_index(cfg)), or where `large_diameter` > 0
+    (m, analysis.large_diameter) those at least that big (compared in the run's precision);
+    phi_bar as engine.collect has it."""
     exited = state.status == EXITED
     volume = 4.0 / 3.0 * jnp.pi * particles.radius**3
-    large = particles.species == (n_species - 1 if large_species is None else large_species)
+    if large_diameter > 0:
+        large = 2 * particles.radius >= jnp.asarray(large_diameter, particles.radius.dtype)
+    else:
+        large = particles.species == (n_species - 1 if large_species is None else large_species)
     inserted = jnp.where(state.status != WAITING, volume, 0.0)
     phi_bar = jnp.sum(jnp.where(large, inserted, 0.0)) / jnp.maximum(jnp.sum(inserted), jnp.finfo(volume.dtype).tiny)
     return Exits(

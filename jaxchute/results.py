@@ -71,6 +71,17 @@ def case_species(config_toml: str) -> tuple[np.ndarray, int]:
     )
 
 
+def large_diameter_of(config_toml: str) -> float:
+    """analysis.large_diameter (m) of a run's config text (0: unset, "large" is a species)."""
+    from .config import tomllib
+
+    try:
+        d = tomllib.loads(config_toml or "")
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"the run's config_toml is not valid TOML: {e}") from None
+    return float(d.get("analysis", {}).get("large_diameter", 0.0) or 0.0)
+
+
 def _diameters_of(config_toml: str, exit_species: np.ndarray, where: str) -> np.ndarray:
     """exit_diameter (m) from the species of the run's config (for results without it)."""
     diameters, _ = case_species(config_toml)
@@ -118,7 +129,11 @@ class _Case:
 
     @property
     def exit_is_large(self) -> np.ndarray:
-        """(n,) bool: the exit is of the species analysis.large_species (default the last)."""
+        """(n,) bool: the exit is at least analysis.large_diameter big where that is set, else of
+        the species analysis.large_species (default the last)."""
+        threshold = large_diameter_of(self.config_toml)
+        if threshold > 0:
+            return np.asarray(self.exit_diameter) >= threshold
         return np.asarray(self.exit_species) == case_species(self.config_toml)[1]
 
     @property

@@ -176,11 +176,15 @@ def test_toml_round_trip(cfg):
 
 
 def test_toml_output_lists_every_key():
-    d = tomllib.loads(config_to_toml(Config()))
+    normal = {"name": "n", "distribution": "normal", "diameter": 0.004, "sigma": 0.0002, "mass_fraction": 0.5}
+    one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
+    d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
-        tables = d[section] if section == "species" else [d[section]]
-        for table in tables:
-            assert set(table) == set(keys)
+        if section != "species":
+            assert set(d[section]) == set(keys)
+    # a species of one diameter lists its three keys, a distribution every key (bounds resolved)
+    assert [set(t) for t in d["species"]] == [{"name", "diameter", "mass_fraction"}, set(SCHEMA["species"])]
+    assert d["species"][1]["bounds"] == pytest.approx([0.004 - 3 * 0.0002, 0.004 + 3 * 0.0002], rel=1e-15)
 
 
 # ---------------------------------------------------------------------------- overrides
