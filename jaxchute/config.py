@@ -650,7 +650,8 @@ def _check_time_step(cfg: Config) -> None:
             f"run.dt = {_num(cfg.run.dt)} s is too large for the contact stiffness; allowed: "
             f"run.dt <= {DT_FRACTION} * t_R = {DT_FRACTION * t_r:.4g} s, where t_R = {t_r:.4g} s "
             f"is the Rayleigh time of the smallest particle (species.{i}.{where} = "
-            f"{_num(sizes.diameter_range(smallest)[0])} m, {smallest.name!r}; E = {_num(cfg.material.youngs_modulus)} Pa, "
+            f"{_num(sizes.diameter_range(smallest)[0])} m, {smallest.name!r}; "
+            f"E = {_num(cfg.material.youngs_modulus)} Pa, "
             f"nu = {_num(cfg.material.poisson_ratio)}, density = {_num(cfg.material.density)} kg/m^3)"
         )
 

@@ -222,9 +222,7 @@ def read_replay(config, path=None) -> dict[str, np.ndarray]:
         gap > REPLAY_DIAMETER_TOLERANCE,
         "diameter_m",
         "m matches no species",
-        "the species' diameters "
-        + ", ".join(f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}" for lo, hi in ranges)
-        + " m",
+        "the species' diameters " + ", ".join(f"{lo:g}" if lo == hi else f"{lo:g}..{hi:g}" for lo, hi in ranges) + " m",
     )
     for column, (lo, hi), key in (("x_m", ins.face_x, "face_x"), ("y_m", ins.face_y, "face_y")):
         refuse_where(
