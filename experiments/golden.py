@@ -723,17 +723,12 @@ def cmd_spread(args):
                     row = []
                     for name in names:
                         arrays, scalars, _, _, _ = load_item(d, name)
-                        row.append(
-                            float(np.mean(arrays["exit_time"]))
-                            if q.startswith("mean exit")
-                            else float(scalars[q]["value"])
-                        )
+                        row.append(float(np.mean(arrays["exit_time"])) if q.startswith("mean exit")
+                                   else float(scalars[q]["value"]))
                     vals.append(np.array(row))
                 (ma, sa), (mb, sb) = ((v.mean(), v.std(ddof=1)) for v in vals)
-                lines.append(
-                    f"| {p} | {kind} | {q} | {ma:.4g} +- {sa:.2g} | {mb:.4g} +- {sb:.2g} | "
-                    f"{abs(ma - mb):.2g} | {np.hypot(sa, sb) / 2:.2g} |"
-                )
+                lines.append(f"| {p} | {kind} | {q} | {ma:.4g} +- {sa:.2g} | {mb:.4g} +- {sb:.2g} | "
+                             f"{abs(ma - mb):.2g} | {np.hypot(sa, sb) / 2:.2g} |")
     print("\n".join(lines))
     return 0
 
