@@ -91,7 +91,17 @@ def make_inflow(config, seed=None):
     depth = max(ins.velocity[2] * total_mass / ins.mass_rate, 2 * diameter.max())
     lo = np.array([ins.face_x[0], ins.face_y[0], -depth])
     hi = np.array([ins.face_x[1], ins.face_y[1], 0.0])
-    offsets = _random_sequential_packing(rng, diameter / 2, lo, hi, config.chute.radius)
+    # with size distributions the largest are placed first, as LIGGGHTS inserts them: a random
+    # order jams (a 3 mm +- 10 % and a 3.5 mm +- 17 % species with 2 mm ones at the paper's
+    # solid fraction 0.24 left a third of the particles unplaced); species of one diameter
+    # keep the random order of their draw
+    placing = (
+        np.arange(len(diameter))
+        if all(s.distribution == "constant" for s in config.species)
+        else np.argsort(-diameter, kind="stable")
+    )
+    offsets = np.empty((len(diameter), 3))
+    offsets[placing] = _random_sequential_packing(rng, diameter[placing] / 2, lo, hi, config.chute.radius)
     release_time = -offsets[:, 2] / ins.velocity[2]
     order = np.argsort(release_time, kind="stable")
     velocity = np.asarray(ins.velocity, dtype=float)
