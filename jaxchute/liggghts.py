@@ -11,6 +11,11 @@ model, `fix insert/stream` through the insertion face, `fix massflow/mesh` on th
 Species k (0-based) is atom type k+1; the walls have their own type, n_species+1, so that the
 particle-wall restitution and friction (LIGGGHTS takes them from the per-type-pair tables at
 (particle type, wall type)) and the wall's Young's modulus and Poisson ratio are [wall]'s.
+
+A species with a size distribution is exported as SIZE_CLASSES templates of type k+1, one per
+size class (sizes.size_classes), in `particledistribution/discrete` by mass: LIGGGHTS 3.8's
+`particletemplate/sphere` accepts only `radius constant` (fix_template_sphere.cpp refuses any
+other style; its manual: "any kind of distribution can be approximated" by several templates).
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxchute import sizes
 from jaxchute.config import Config, ConfigError, config_to_toml, load_config, replace
 
 __all__ = [
@@ -47,6 +53,17 @@ EXIT_DUMP_EVERY = 100  # steps between exit-window records (fewer if the window 
 DOMAIN_MARGIN = 0.015  # m, around the pipe in x and y, and behind the insertion volume
 DOMAIN_TOP = 0.03  # m above the insertion face (and above jaxchute's grid top)
 WALL_MESHES = ("chute_pipe", "chute_end")  # the STL of each of chute.walls(), in order
+SIZE_CLASSES = 12  # templates per species with a size distribution (0.5 sigma wide for a normal's 6 sigma)
+
+
+def templates_of(config: Config) -> list[tuple[int, float, float]]:
+    """The deck's particle templates: (species index, diameter m, mass fraction of the whole
+    inflow) each, species in order, a species of one diameter one template."""
+    out = []
+    for k, s in enumerate(config.species):
+        diameters, shares = sizes.size_classes(s, SIZE_CLASSES)
+        out += [(k, float(d), s.mass_fraction * float(w)) for d, w in zip(diameters, shares)]
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -76,7 +93,7 @@ def liggghts_seeds(seed: int, n: int) -> list[int]:
 def resting_overlap(config: Config) -> float:
     """Hertz overlap (m) of the smallest particle resting on the wall under its own weight."""
     m, w = config.material, config.wall
-    r = min(s.diameter for s in config.species) / 2
+    r = sizes.smallest(config.species) / 2
     youngs = 1.0 / ((1 - m.poisson_ratio**2) / m.youngs_modulus + (1 - w.poisson_ratio**2) / w.youngs_modulus)
     weight = m.density * 4 / 3 * math.pi * r**3 * GRAVITY
     return (3 * weight / (4 * youngs * math.sqrt(r))) ** (2 / 3)
@@ -138,7 +155,7 @@ def _g(x: float) -> str:
 def _check_exportable(cfg: Config, extrude: float) -> None:
     """What insert/stream cannot do as jaxchute's inflow does: raise ConfigError."""
     ins, rc = cfg.insertion, cfg.chute.radius
-    r_max = max(s.diameter for s in cfg.species) / 2
+    r_max = sizes.largest(cfg.species) / 2
     if ins.replay:
         raise ConfigError(
             f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
@@ -161,6 +178,18 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
         )
 
 
+def _species_doc(k: int, s, n_templates: int) -> str:
+    """The deck's comment line on atom type k+1."""
+    if s.distribution == "constant":
+        return f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction {s.mass_fraction}"
+    spread = "" if s.distribution == "uniform" else f", sigma {s.sigma} m"
+    return (
+        f"#   type {k + 1}: species {k} {s.name!r}, {s.distribution} by mass, diameter {s.diameter} m{spread}, "
+        f"bounds {list(s.bounds)} m, mass fraction {s.mass_fraction}: {n_templates} size classes, "
+        f"templates pts{k + 1}_*\n#     (particletemplate/sphere has only 'radius constant' in LIGGGHTS 3.8)"
+    )
+
+
 def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     """Write the LIGGGHTS deck of `config` at `angle_deg` with seeds derived from `seed` into
     out_dir (created): in.chute, the STL meshes and jaxchute.toml (the resolved case). Returns
@@ -170,8 +199,9 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     ch, ins, run, m, w = cfg.chute, cfg.insertion, cfg.run, cfg.material, cfg.wall
     n_species = len(cfg.species)
     wall_type = n_species + 1
-    r_min = min(s.diameter for s in cfg.species) / 2
-    r_max = max(s.diameter for s in cfg.species) / 2
+    r_min = sizes.smallest(cfg.species) / 2
+    r_max = sizes.largest(cfg.species) / 2
+    templates = templates_of(cfg)
     # packets every insert_every steps, each extrude = (insert_every + 1/2) v_z dt deep, so that
     # LIGGGHTS's int(extrude / (v_z dt)) is insert_every whatever the rounding; >= 3 radii needed
     step_length = ins.velocity[2] * run.dt
@@ -188,7 +218,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     lo = (-rc - DOMAIN_MARGIN, -rc - DOMAIN_MARGIN, min(0.0, ch.insertion_z - extrude - 2 * r_max) - DOMAIN_MARGIN)
     hi = (rc + DOMAIN_MARGIN, top, length + EXIT_WINDOW + 0.01)
     n_seg = pipe_segments(cfg)
-    seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + n_species)
+    seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + len(templates))
     theta = math.radians(ch.angle_deg)
     gy, gz = -math.cos(theta), math.sin(theta)
     chunk = run.record_every * max(1, round(CHUNK_STEPS / run.record_every))
@@ -224,16 +254,18 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
         rows = [[wall if wall_type in (i, j) else particle for j in types] for i in types]
         return " &\n    ".join(" ".join(_g(v) for v in row) for row in rows)
 
-    species_doc = "\n".join(
-        f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction {s.mass_fraction}"
-        for k, s in enumerate(cfg.species)
+    per_species = [sum(t[0] == k for t in templates) for k in range(n_species)]
+    species_doc = "\n".join(_species_doc(k, s, per_species[k]) for k, s in enumerate(cfg.species))
+    names = []  # pts{k+1} for a species of one template, pts{k+1}_{j} for its j-th size class
+    for k, _, _ in templates:
+        j = sum(name.startswith(f"pts{k + 1}_") for name in names) + 1
+        names.append(f"pts{k + 1}" if per_species[k] == 1 else f"pts{k + 1}_{j}")
+    template_fixes = "\n".join(
+        f"fix {name} all particletemplate/sphere {seed} atom_type {k + 1} "
+        f"density constant {_g(m.density)} radius constant {_g(d / 2)}"
+        for name, seed, (k, d, _) in zip(names, seed_templates, templates)
     )
-    templates = "\n".join(
-        f"fix pts{k + 1} all particletemplate/sphere {seed_templates[k]} atom_type {k + 1} "
-        f"density constant {_g(m.density)} radius constant {_g(s.diameter / 2)}"
-        for k, s in enumerate(cfg.species)
-    )
-    distribution = " ".join(f"pts{k + 1} {_g(s.mass_fraction)}" for k, s in enumerate(cfg.species))
+    distribution = " &\n    ".join(f"{name} {_g(w)}" for name, (_, _, w) in zip(names, templates))
     fields = ["v_one", "v_flow", "v_fvx", "v_fvy", "v_fvz"]
     species_vars = []
     thermo_cols = [
@@ -320,8 +352,8 @@ fix walls  all wall/gran model hertz tangential history mesh n_meshes 2 meshes p
 fix inface   all mesh/surface/planar file inface.stl   type {wall_type}
 fix exitface all mesh/surface/planar file exitface.stl type {wall_type}
 
-{templates}
-fix pdd all particledistribution/discrete {seed_distribution} {n_species} {distribution}
+{template_fixes}
+fix pdd all particledistribution/discrete {seed_distribution} {len(templates)} {distribution}
 
 # packets of {_g(extrude)} m depth behind the face every {insert_every} steps, moving at the insertion
 # velocity with no forces until they cross the face
@@ -436,8 +468,10 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
     )
     ids = raw[:, 0].astype(np.int64)
     time, velocity = raw[:, 1].copy(), raw[:, 6:9].copy()
-    diameters = np.array([s.diameter for s in cfg.species])
-    species = np.argmin(np.abs(raw[:, 2, None] - diameters[None, :]), axis=1)
+    # the templates' diameters: the nearest to exit_raw's 4 digits is the particle's
+    template_species, diameters = (np.array(c) for c in zip(*[(k, d) for k, d, _ in templates_of(cfg)]))
+    template = np.argmin(np.abs(raw[:, 2, None] - diameters[None, :]), axis=1)
+    species = template_species[template]
     window = _read_dump(out / "exit_dump.txt")
     if window:
         order = np.lexsort((window["step"], window["id"]))
@@ -458,7 +492,7 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
         "time": time[order],
         "id": ids[order],
         "species": species[order],
-        "diameter": diameters[species][order],
+        "diameter": diameters[template][order],
         "velocity": velocity[order],
     }
 

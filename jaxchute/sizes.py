@@ -127,3 +127,23 @@ def draw_diameters(species, rng: np.random.Generator, n: int) -> np.ndarray:
         out = np.concatenate([out, d])
         batch = int(min(1.2 * (n - out.size) / rate, 1e7)) + 16
     return out[:n]
+
+
+def size_classes(species, n_classes: int) -> tuple[np.ndarray, np.ndarray]:
+    """`species` as discrete sizes: (diameters (k,) m, mass shares (k,) summing to 1) of `n_classes`
+    equal-width classes over its bounds (classes without mass left out). Each class's diameter
+    keeps its number of particles per mass, d_j = (mean by mass of d^-3 over the class)^(-1/3),
+    so that the classes have the species' mass and particle count (LIGGGHTS 3.8's templates have
+    one radius each: its way to a distribution is many templates). One diameter: itself."""
+    if species.distribution == "constant":
+        return np.array([species.diameter]), np.array([1.0])
+    lo, hi = species.bounds
+    edges = np.linspace(lo, hi, n_classes + 1)
+    x, w = np.polynomial.legendre.leggauss(QUADRATURE_NODES // n_classes + 8)
+    mass, inverse_cube = np.empty(n_classes), np.empty(n_classes)
+    for j, (a, b) in enumerate(zip(edges[:-1], edges[1:])):
+        d = 0.5 * (b - a) * x + 0.5 * (b + a)
+        q = 0.5 * (b - a) * w * mass_density(species, d)
+        mass[j], inverse_cube[j] = np.sum(q), np.sum(q * d**-3.0)
+    keep = mass > 0
+    return (mass[keep] / inverse_cube[keep]) ** (1 / 3), mass[keep] / mass[keep].sum()

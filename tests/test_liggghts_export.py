@@ -164,6 +164,50 @@ def test_deck_carries_the_config(tmp_path):
     assert {deck_command(deck, f"fix {m} ")[-1] for m in ("pipe", "endw", "inface", "exitface")} == {"4"}
 
 
+def test_deck_with_size_distributions(tmp_path):
+    """A species with a distribution is SIZE_CLASSES templates of one atom type (LIGGGHTS 3.8's
+    particletemplate/sphere has only `radius constant`), weighted by mass; the classes carry the
+    species' mass and its particles per mass (the mean of d^-3 by mass), against theory."""
+    from jaxchute.liggghts import SIZE_CLASSES
+
+    species = [
+        {"name": "small", "diameter": 0.002, "mass_fraction": 0.3},
+        {"name": "n", "distribution": "normal", "diameter": 0.003, "sigma": 0.0003, "mass_fraction": 0.4},
+        {"name": "ln", "distribution": "lognormal", "diameter": 0.0035, "sigma": 0.0004, "mass_fraction": 0.3},
+    ]
+    cfg = replace(load_config(SMALL), species=species, insertion={"face_x": [-0.019, 0.019]})
+    deck = write_deck(cfg, 30.0, 0, tmp_path).read_text()
+    assert deck_command(deck, "create_box")[1] == "4"  # one atom type per species, and the walls
+    assert float(deck_command(deck, "fix pts1 ")[-1]) == 0.001  # one diameter: one template, as before
+    assert "radius gaussian" not in deck and "radius lognormal" not in deck
+    distribution = deck_command(deck, "fix pdd")
+    names, weights = distribution[6::2], np.array(distribution[7::2], dtype=float)
+    assert int(distribution[5]) == len(names) == 1 + 2 * SIZE_CLASSES
+    assert weights.sum() == pytest.approx(1.0, abs=1e-12)
+    Phi = lambda x: 0.5 * (1 + math.erf(x / math.sqrt(2)))
+    for k, s in ((2, cfg.species[1]), (3, cfg.species[2])):
+        lines = [deck_command(deck, f"fix pts{k}_{j} ") for j in range(1, SIZE_CLASSES + 1)]
+        assert {w[w.index("atom_type") + 1] for w in lines} == {str(k)}
+        d = np.array([2 * float(w[-1]) for w in lines])
+        w = np.array([weights[names.index(f"pts{k}_{j}")] for j in range(1, SIZE_CLASSES + 1)])
+        lo, hi = s.bounds
+        edges = np.linspace(lo, hi, SIZE_CLASSES + 1)
+        assert np.all((edges[:-1] < d) & (d < edges[1:]))  # each class's diameter within its class
+        assert w.sum() == pytest.approx(s.mass_fraction, rel=1e-12)
+        if s.distribution == "normal":  # the mass in each class: the truncated normal's
+            z = (edges - 0.003) / 0.0003
+            share = np.diff([Phi(x) for x in z]) / (Phi(3) - Phi(-3))
+            np.testing.assert_allclose(w / s.mass_fraction, share, rtol=1e-10)
+        else:  # particles per mass: E_mass[d^-3] of the truncated log-normal, in closed form
+            s2 = math.log1p((0.0004 / 0.0035) ** 2)
+            mu, sd = math.log(0.0035) - s2 / 2, math.sqrt(s2)
+            a, b = (math.log(lo) - mu) / sd, (math.log(hi) - mu) / sd
+            inverse_cube = math.exp(-3 * mu + 4.5 * s2) * (Phi(b + 3 * sd) - Phi(a + 3 * sd)) / (Phi(b) - Phi(a))
+            assert np.sum(w / s.mass_fraction * d**-3.0) == pytest.approx(inverse_cube, rel=1e-10)
+    # the smallest possible radius is the skin, as jaxchute's lists
+    assert float(deck_command(deck, "neighbor ")[1]) == 0.001
+
+
 def test_seeds_are_primes_derived_from_the_seed(tmp_path):
     seeds = liggghts_seeds(7, 6)
     assert len(set(seeds)) == 6 and all(p > 10000 for p in seeds)

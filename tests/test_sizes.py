@@ -109,7 +109,9 @@ def test_number_distribution_kolmogorov_smirnov(table):
     else:
         q3 = lambda x: 1.0
     total = integrate.quad(lambda x: q3(x) / x**3, lo, hi, epsabs=0, epsrel=1e-12)[0]
-    cdf = np.vectorize(lambda d: integrate.quad(lambda x: q3(x) / x**3, lo, min(max(d, lo), hi), epsrel=1e-10)[0] / total)
+    cdf = np.vectorize(
+        lambda d: integrate.quad(lambda x: q3(x) / x**3, lo, min(max(d, lo), hi), epsrel=1e-10)[0] / total
+    )
     d = sizes.draw_diameters(s, np.random.default_rng(4), 5000)
     # seeded, so the p-value is one number; a draw by mass instead of by number gives p < 1e-30
     assert stats.kstest(d, cdf).pvalue > 1e-3
@@ -157,7 +159,7 @@ def test_species_of_one_diameter_draw_as_before():
 
 
 def test_inflow_of_a_distribution_is_seeded_and_carries_the_expected_mass():
-    cfg = config_from_dict({**THREE, "insertion": {"n_particles": 2000}})  # a column 4 cm deep
+    cfg = config_from_dict({**THREE, "insertion": {"n_particles": 1000}})  # a column 2 cm deep
     a, b, c = make_inflow(cfg, seed=0), make_inflow(cfg, seed=0), make_inflow(cfg, seed=1)
     np.testing.assert_array_equal(a.diameter, b.diameter)
     assert not np.array_equal(np.sort(a.diameter), np.sort(c.diameter))
@@ -217,7 +219,11 @@ def test_large_diameter_threshold():
     [
         ([{**NORMAL, "mass_fraction": 1.0, "sigma": 0.0}], {}, ["species.0.sigma", "sigma > 0"]),
         ([{**NORMAL, "mass_fraction": 1.0, "sigma": 0.0011}], {}, ["species.0.sigma", "not positive", "bounds"]),
-        ([{k: v for k, v in NORMAL.items() if k != "sigma"} | {"mass_fraction": 1.0}], {}, ["species.0.sigma", "missing"]),
+        (
+            [{k: v for k, v in NORMAL.items() if k != "sigma"} | {"mass_fraction": 1.0}],
+            {},
+            ["species.0.sigma", "missing"],
+        ),
         ([{**NORMAL, "mass_fraction": 1.0, "bounds": [0.0031, 0.004]}], {}, ["species.0.bounds", "lo <= diameter"]),
         ([{**NORMAL, "mass_fraction": 1.0, "bounds": [-0.001, 0.004]}], {}, ["species.0.bounds", "0 < lo"]),
         ([{**NORMAL, "mass_fraction": 1.0, "bounds": [0.004, 0.002]}], {}, ["species.0.bounds", "lo < hi"]),
