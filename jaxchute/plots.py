@@ -10,7 +10,7 @@ Figures (``<a>`` is the angle in the file name, e.g. ``30deg``, ``22p5deg``):
 ``mean_speed.png``                 \\|<v>\\|, the magnitude of the mean velocity (not the mean
                                    speed) of the particles in the chute vs time, per angle
 ``velocity_components.png``        <vx>, <vy>, <vz> vs time (three panels), per angle
-``velocity_by_species_<a>.png``    the same per species (small vs large), one file per angle
+``velocity_by_species_<a>.png``    the same per species (any number), one file per angle
 ``particles_in_chute.png``         number of particles in the chute vs time, per angle
 ``phi_large_exit_<a>.png``         large volume fraction of the exits vs exit time (the bins),
                                    the inserted fraction dashed, exits per bin behind
@@ -58,12 +58,22 @@ class Case:
     run: object  # jaxchute.results.Results
     source: str  # the file it came from
     species_names: list = field(default_factory=list)
-    diameters: list = field(default_factory=list)  # m, per species (empty if unknown)
     bin_width: float = 0.05  # s, analysis.bin_width
     chute_length: float = math.nan  # m
     chute_radius: float = math.nan  # m
     phi_bar: float = math.nan  # inserted large volume fraction
     large: int = -1  # index of the "large" species (analysis.large_species)
+    sizes: list = field(default_factory=list)  # per species its diameters in words ("3 mm", "normal 3 ± 0.3 mm")
+    large_diameter: float = 0.0  # m, analysis.large_diameter (0: "large" is the species `large`)
+
+    @property
+    def large_text(self) -> str:
+        """What counts as large, in words."""
+        if self.large_diameter > 0:
+            return f"large: d ≥ {_num(self.large_diameter * 1e3)} mm"
+        if self.species_names:
+            return f"large: {self.species_names[self.large % len(self.species_names)]}"
+        return "large: the last species"
 
     @property
     def angle(self) -> float:
@@ -106,12 +116,12 @@ def _case(run, source: str) -> Case:
             if name
             else ({0: "small", 1: "large"}.get(i, f"species {i}") if n_species == 2 else f"species {i}")
         )
-    diameters = []
+    sizes = []
     if len(species) == n_species:
         try:
-            diameters = [float(s["diameter"]) for s in species]
-        except (KeyError, TypeError, ValueError):
-            diameters = []
+            sizes = [_size_text(s) for s in species]
+        except (KeyError, TypeError, ValueError, IndexError):
+            sizes = []
     chute = cfg.get("chute", {}) if isinstance(cfg.get("chute"), dict) else {}
     analysis = cfg.get("analysis", {}) if isinstance(cfg.get("analysis"), dict) else {}
     bin_width = _float(analysis.get("bin_width"), math.nan)
@@ -119,8 +129,9 @@ def _case(run, source: str) -> Case:
     if not bin_width > 0:
         bin_width = float(np.median(np.diff(edges))) if edges.size >= 2 else 0.05
     large = _large_index(run)
+    large_diameter = _float(analysis.get("large_diameter"), 0.0)
     phi_bar = _float(run.extra_attrs.get("phi_bar"), math.nan)
-    if not math.isfinite(phi_bar) and species:
+    if not math.isfinite(phi_bar) and species and not large_diameter > 0:
         # one density for every species: the volume fraction is the mass fraction
         with contextlib.suppress(KeyError, TypeError, ValueError, IndexError):
             phi_bar = float(species[large]["mass_fraction"])
@@ -128,13 +139,26 @@ def _case(run, source: str) -> Case:
         run=run,
         source=source,
         species_names=names,
-        diameters=diameters,
         bin_width=bin_width,
         chute_length=_float(chute.get("length"), math.nan),
         chute_radius=_float(chute.get("radius"), math.nan),
         phi_bar=phi_bar,
         large=large,
+        sizes=sizes,
+        large_diameter=large_diameter if large_diameter > 0 else 0.0,
     )
+
+
+def _size_text(species: dict) -> str:
+    """A [[species]] table's diameters in words: "3 mm", "normal 3 ± 0.3 mm", "uniform 1.5-2.5 mm"."""
+    mm = lambda x: _num(float(x) * 1e3)
+    kind = species.get("distribution", "constant")
+    if kind == "constant":
+        return f"{mm(species['diameter'])} mm"
+    if kind == "uniform":
+        lo, hi = species["bounds"]
+        return f"uniform {mm(lo)}-{mm(hi)} mm"
+    return f"{kind} {mm(species['diameter'])} ± {mm(species['sigma'])} mm"
 
 
 def _large_index(run) -> int:
@@ -478,8 +502,7 @@ def _fig_components_by_species(a, cs, out_dir, written):
     dotted = False
     for s in range(v.shape[2]):
         name = species[s] if s < len(species) else f"species {s}"
-        d = cs[0].diameters[s] if s < len(cs[0].diameters) else None
-        label = name + (f" ({_num(d * 1e3)} mm)" if d else "")
+        label = name + (f" ({cs[0].sizes[s]})" if s < len(cs[0].sizes) else "")
         col = colours[s % len(colours)]
         for k in range(3):
             dotted |= _line_with_band(axes[k, 0], grid, mean[:, s, k], sd[:, s, k], col, label, n[:, s, k])
@@ -557,7 +580,7 @@ def _fig_phi(a, cs, out_dir, written):
             ax2.bar(centres, b.count, width=np.diff(edges) * 0.9, color="0.85", lw=0, label="exits per bin")
             counts_max = max(counts_max, int(np.max(b.count)) if b.count.size else 0)
     with_exits = [c for c in cs if c.run.exit_time.size]
-    if many and with_exits and cs[0].diameters and all(c.diameters == cs[0].diameters for c in cs):
+    if many and with_exits and all((c.sizes, c.large_text) == (cs[0].sizes, cs[0].large_text) for c in cs):
         from jaxchute.observables import exit_bins, sphere_volume
 
         t0 = min(float(c.run.exit_time.min()) for c in with_exits)
@@ -565,10 +588,8 @@ def _fig_phi(a, cs, out_dir, written):
         bw = cs[0].bin_width
         n_bins = int(math.floor((t_end - t0) / bw)) + 1
         phis, counts = [], []
-        large = cs[0].large % len(cs[0].diameters)
         for c in cs:
-            d = np.asarray(cs[0].diameters)[c.run.exit_species]
-            b = exit_bins(c.run.exit_time, sphere_volume(d), c.run.exit_species == large, bw, t0=t0)
+            b = exit_bins(c.run.exit_time, sphere_volume(c.run.exit_diameter), c.run.exit_is_large, bw, t0=t0)
             phi = np.full(n_bins, np.nan)
             cnt = np.zeros(n_bins)
             m = min(n_bins, b.count.size)
@@ -609,7 +630,7 @@ def _fig_phi(a, cs, out_dir, written):
     seeds = ",".join(str(c.seed) for c in cs)
     ax.set_title(
         f"Large-particle volume fraction of the exiting particles, chute angle {_deg(a)}°\n"
-        f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; exit-time bins of "
+        f"{'seed' if len(cs) == 1 else 'seeds'} {seeds}; {cs[0].large_text}; exit-time bins of "
         f"{_num(cs[0].bin_width * 1e3)} ms (analysis.bin_width, as for S)",
         fontsize=10,
     )
