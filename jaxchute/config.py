@@ -561,7 +561,8 @@ def species_table(s: Species) -> dict[str, Any]:
         table["distribution"] = s.distribution
         if s.distribution != "uniform":
             table["sigma"] = s.sigma
-        table["bounds"] = list(s.bounds)
+        if s.bounds:  # a Species built by hand may leave them to their default
+            table["bounds"] = list(s.bounds)
     return table
 
 

@@ -10,7 +10,17 @@ import numpy as np
 import pytest
 
 from jaxchute import sizes
-from jaxchute.config import ConfigError, config_from_dict, config_to_toml, is_large, load_config, memory_estimate
+from jaxchute.config import (
+    Config,
+    ConfigError,
+    Species,
+    config_from_dict,
+    config_to_toml,
+    is_large,
+    load_config,
+    memory_estimate,
+    validate,
+)
 from jaxchute.config import tomllib as toml
 from jaxchute.insertion import draw_particles, make_inflow, species_counts
 from jaxchute.model import build
@@ -194,6 +204,11 @@ def test_largest_possible_diameter_sets_the_cutoff_and_smallest_the_skin():
 def test_round_trip_and_overrides():
     cfg = config_from_dict(THREE)
     assert config_from_dict(toml.loads(config_to_toml(cfg))) == cfg
+    by_hand = Species("n", 0.003, 1.0, distribution="normal", sigma=0.0003)  # bounds left to their default
+    assert (
+        validate(Config(species=(by_hand,))).species
+        == config_from_dict({"species": [{**NORMAL, "mass_fraction": 1.0}]}).species
+    )
     c = load_config(
         overrides=[
             'species.1.distribution="lognormal"',
