@@ -28,13 +28,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def bench_jaxchute(angle, seed, precision):
+def bench_jaxchute(angle, seed, precision, overrides=()):
     """Two runs of the case in this process: the first compiles its chunks (one per subset size
     of particles in play; the compilation cache is an empty folder, see main), the second finds
-    them compiled."""
+    them compiled. `overrides`: config `--set` values on top of the paper case."""
     import jaxchute
 
-    cfg = jaxchute.load_config(None, [f'run.precision="{precision}"'])
+    cfg = jaxchute.load_config(None, [f'run.precision="{precision}"', *overrides])
     rows = []
     for label in ("first run, compiling", "compiled"):
         t0 = time.perf_counter()
@@ -88,12 +88,15 @@ def main(argv=None):
     p.add_argument("--precisions", default="float32,float64")
     p.add_argument("--no-liggghts", action="store_true")
     p.add_argument("--json", help="also write the rows here")
+    p.add_argument("--set", action="append", default=[], metavar="K=V", help="config override (with --no-liggghts)")
     a = p.parse_args(argv)
+    if a.set and not a.no_liggghts:
+        p.error("--set changes the case, but LIGGGHTS runs the paper case: add --no-liggghts")
     os.environ["JAXCHUTE_CACHE_DIR"] = tempfile.mkdtemp(prefix="bench_xla_")  # nothing compiled yet
     import jaxchute
 
     jaxchute.configure()  # float64 available; JAXCHUTE_REPRODUCIBLE=1 for reproducible mode
-    rows = [row for prec in a.precisions.split(",") for row in bench_jaxchute(a.angle, a.seed, prec)]
+    rows = [row for prec in a.precisions.split(",") for row in bench_jaxchute(a.angle, a.seed, prec, a.set)]
     for row in rows:
         print(json.dumps(row), file=sys.stderr)
     if not a.no_liggghts and shutil.which("liggghts"):
