@@ -254,6 +254,10 @@ class Chute:
     insertion_z: float = key(0.3, REAL, POSITIVE, "m")  # the insertion face z = insertion_z (< length)
 
 
+INFLOW_MODES = ("column", "stream")
+"""The values of insertion.mode (jaxchute/insertion.py: the column, or LIGGGHTS's insert/stream)."""
+
+
 @dataclass(frozen=True)
 class Insertion:
     n_particles: int = key(2000, INT, Range(lo=1, lo_inclusive=True))
@@ -263,6 +267,10 @@ class Insertion:
     face_y: tuple[float, float] = key((-0.010, 0.030), PAIR, Increasing(), "m")
     seed: int = key(0, INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True))
     replay: str = key("", STR)  # a CSV of release times, positions, diameters ("" = none)
+    # the inflow: "column" (one random column behind the face) or "stream" (insert/stream's packets)
+    mode: str = key("column", STR, OneOf(INFLOW_MODES))
+    # depth behind the face of each stream packet (stream mode and export-liggghts's insert/stream)
+    extrude_length: float = key(0.01, REAL, POSITIVE, "m")
 
 
 @dataclass(frozen=True)
@@ -643,6 +651,18 @@ def _check_stream(cfg: Config) -> None:
         )
 
 
+def _check_extrude_length(cfg: Config) -> None:
+    ins = cfg.insertion
+    r_max = max(s.diameter for s in cfg.species) / 2
+    step_length = ins.velocity[2] * cfg.run.dt
+    if not (ins.extrude_length >= 3 * r_max and ins.extrude_length >= step_length):
+        raise ConfigError(
+            f"insertion.extrude_length = {_num(ins.extrude_length)} m is too short; allowed: at least 3 "
+            f"largest radii ({3 * r_max:.6g} m, LIGGGHTS's limit for insert/stream) and at least one "
+            f"step's travel insertion.velocity z * run.dt = {step_length:.6g} m"
+        )
+
+
 def n_steps_bound(cfg: Config) -> float:
     """The most steps a run takes, run.t_end / run.dt (a float: inf where it overflows)."""
     return cfg.run.t_end / cfg.run.dt
@@ -712,6 +732,7 @@ _CROSS_CHECKS = (
     _check_face,
     _check_sideways,
     _check_stream,
+    _check_extrude_length,
     _check_snapshot_every,
 )
 

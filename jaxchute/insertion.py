@@ -1,10 +1,19 @@
 """The inflow: which particle enters when, where and how big (host-side numpy, seeded).
 
-Like LIGGGHTS's `fix insert/stream`, particles are placed at random, without overlap, in the
-volume swept behind the insertion face; they move at `insertion.velocity` with no forces until
-they cross the face (the plane z = chute.insertion_z), which is their release time. Here the
-whole stream is one column behind the face, of depth v_z * (total mass / mass rate), so that the
-mean mass rate is exactly `insertion.mass_rate`; the species counts honour the mass fractions.
+Particles wait behind the insertion face (the plane z = chute.insertion_z), moving at
+`insertion.velocity` with no forces, and are released when their centre crosses it: their
+release time. `insertion.mode` chooses how they are placed behind it, at random and without
+overlap:
+
+- "column": the whole stream is one column behind the face, of depth v_z * (total mass / mass
+  rate), so that the mean mass rate is exactly `insertion.mass_rate`; the species counts honour
+  the mass fractions (`species_counts`), in random order;
+- "stream": LIGGGHTS's `fix insert/stream` (docs/physics.md, "Inflow"): a packet every
+  insert_every steps (`stream_packets`), of mass_rate * insert_every * dt on average, its
+  particles placed largest species first at depths r .. extrude + r behind the face, clear of
+  the packets before it; each is released in the step its centre reaches the face.
+
+`insertion.replay` replays a recorded inflow instead (e.g. LIGGGHTS's insert_*.csv).
 """
 
 from __future__ import annotations
@@ -18,6 +27,10 @@ import numpy as np
 from jaxchute.config import ConfigError
 
 MAX_TRIES_PER_PARTICLE = 2000
+MAX_ATTEMPTS_PER_PARTICLE = 50
+"""insert/stream's `maxattempt` default: tries per particle of a packet, pooled over the packet."""
+RELEASE_TINY = 1e-14
+"""m, insert/stream's FIX_INSERT_STREAM_TINY: the round-off guard of its release step counts."""
 
 
 @dataclass(frozen=True)
@@ -48,17 +61,31 @@ def species_counts(config):
     return counts
 
 
+def draw_particles(config, counts):
+    """Species index and diameter (m) of counts[k] particles of each species k, species after
+    species: the one draw of particles of both modes."""
+    species = np.repeat(np.arange(len(counts)), counts)
+    return species, np.array([s.diameter for s in config.species])[species]
+
+
 def make_inflow(config, seed=None):
-    """The seeded random inflow of `config` (or the replayed one if `insertion.replay` is set).
-    The config's validation has checked that the face can carry the mass rate."""
+    """The seeded random inflow of `config` in its `insertion.mode` (or the replayed one if
+    `insertion.replay` is set). The config's validation has checked that the face can carry the
+    mass rate."""
     if config.insertion.replay:
         return replay_inflow(config, config.insertion.replay)
+    rng = np.random.default_rng(config.insertion.seed if seed is None else seed)
+    if config.insertion.mode == "stream":
+        return stream_inflow(config, rng)
+    return column_inflow(config, rng)
+
+
+def column_inflow(config, rng):
+    """The whole stream as one column behind the face (mode "column")."""
     ins = config.insertion
-    seed = ins.seed if seed is None else seed
-    rng = np.random.default_rng(seed)
-    counts = species_counts(config)
-    species = rng.permutation(np.repeat(np.arange(len(counts)), counts))
-    diameter = np.array([s.diameter for s in config.species])[species]
+    species, diameter = draw_particles(config, species_counts(config))
+    shuffle = rng.permutation(len(species))
+    species, diameter = species[shuffle], diameter[shuffle]
     total_mass = config.material.density * np.pi / 6 * np.sum(diameter**3)
     # a column at least one large diameter deep (only a stream of a handful of particles is shorter)
     depth = max(ins.velocity[2] * total_mass / ins.mass_rate, 2 * diameter.max())
@@ -73,6 +100,138 @@ def make_inflow(config, seed=None):
     return Inflow(
         species[order], diameter[order], release_time[order], position, np.broadcast_to(velocity, position.shape).copy()
     )
+
+
+def stream_packets(config):
+    """(insert_every, extrude): the steps between insert/stream's packets and the depth (m) of
+    the volume behind the face that each fills: insert_every = round(extrude_length / (v_z dt))
+    and extrude = (insert_every + 1/2) v_z dt, so that LIGGGHTS's own int(extrude / (v_z dt)) is
+    insert_every whatever the rounding (`liggghts.write_deck` writes this extrude)."""
+    step_length = config.insertion.velocity[2] * config.run.dt
+    insert_every = round(config.insertion.extrude_length / step_length)
+    return insert_every, (insert_every + 0.5) * step_length
+
+
+def number_fractions(config):
+    """(fractions, mean mass): the number fraction of each species in the mix of the mass
+    fractions and the mean particle mass (kg), as particledistribution/discrete computes them
+    (mass fraction / particle mass, normalised)."""
+    mass = config.material.density * np.pi / 6 * np.array([s.diameter for s in config.species]) ** 3
+    fractions = np.array([s.mass_fraction for s in config.species]) / mass
+    fractions /= fractions.sum()
+    return fractions, float(fractions @ mass)
+
+
+def packet_counts(rng, fractions, n):
+    """Particles per species in a packet of n, as particledistribution/discrete's exact count:
+    floor(n w_k) of species k, then each of the remaining ones to a species drawn with
+    probability proportional to its remainder n w_k - floor(n w_k)."""
+    exact = n * fractions
+    counts = np.floor(exact).astype(int)
+    remainders = np.cumsum(exact - counts)
+    gap = n - int(counts.sum())
+    for _ in range(gap):
+        counts[min(int(np.searchsorted(remainders, rng.uniform() * gap)), len(counts) - 1)] += 1
+    return counts
+
+
+@dataclass(frozen=True)
+class Insertions:
+    """insert/stream's packets as inserted, per particle in the order of insertion: species
+    index, diameter (m), insertion step, centre (x, y, -depth behind the face) (m) at it."""
+
+    species: np.ndarray
+    diameter: np.ndarray
+    insert_step: np.ndarray
+    centre: np.ndarray
+
+
+def insert_stream(config, rng) -> Insertions:
+    """insert/stream's packets (docs/physics.md, "Inflow"). Packet k enters at step
+    1 + k insert_every with int(mean count + u) particles (u uniform in [0, 1); the last packet
+    takes what is left of insertion.n_particles), species by `packet_counts`, placed largest
+    species first by `_place_packet` clear of the particles of earlier packets near the
+    insertion volume (those moved on at the insertion velocity: insert/stream checks against
+    the particles that are there, the released ones included)."""
+    ins, dt = config.insertion, config.run.dt
+    v_step = ins.velocity[2] * dt  # m per step
+    insert_every, extrude = stream_packets(config)
+    fractions, mean_mass = number_fractions(config)
+    per_packet = ins.mass_rate / mean_mass * insert_every * dt
+    rank = np.argsort(np.argsort([-s.diameter for s in config.species], kind="stable"))  # 0: largest
+    r_max = max(s.diameter for s in config.species) / 2
+    species, diameter = np.empty(0, dtype=np.int64), np.empty(0)
+    centre, insert_step = np.empty((0, 3)), np.empty(0, dtype=np.int64)
+    n_left, step = ins.n_particles, 1
+    while n_left > 0:
+        n = min(int(per_packet + rng.uniform()), n_left)
+        s, d = draw_particles(config, packet_counts(rng, fractions, n))
+        largest_first = np.argsort(rank[s], kind="stable")
+        # the earlier particles where insert/stream looks, at their depth now (centre z = -depth):
+        # from r_max in front of the face to extrude + 3 r_max behind it
+        now = centre + np.outer(step - insert_step, [0.0, 0.0, v_step])
+        near = (now[:, 2] <= r_max) & (now[:, 2] >= -(extrude + 3 * r_max))
+        placed = _place_packet(rng, d[largest_first] / 2, now[near], diameter[near] / 2, config, extrude)
+        species = np.concatenate([species, s[largest_first]])
+        diameter = np.concatenate([diameter, d[largest_first]])
+        centre = np.vstack([centre, placed])
+        insert_step = np.concatenate([insert_step, np.full(n, step)])
+        n_left -= n
+        step += insert_every
+    return Insertions(species, diameter, insert_step, centre)
+
+
+def release_step(config, insertions: Insertions) -> np.ndarray:
+    """The step insert/stream releases each inserted particle: its insertion step plus
+    int(depth / (v_z dt)), the steps its centre takes to reach the face."""
+    v_step = config.insertion.velocity[2] * config.run.dt
+    return insertions.insert_step + ((RELEASE_TINY - insertions.centre[:, 2]) / v_step).astype(np.int64)
+
+
+def stream_inflow(config, rng):
+    """The inflow of insert/stream (mode "stream"): `insert_stream`'s particles, each on the face
+    at its `release_step`."""
+    inserted = insert_stream(config, rng)
+    release_time = release_step(config, inserted) * config.run.dt
+    order = np.argsort(release_time, kind="stable")
+    position = np.column_stack([inserted.centre[order, :2], np.full(len(order), config.chute.insertion_z)])
+    velocity = np.broadcast_to(np.asarray(config.insertion.velocity, dtype=float), position.shape).copy()
+    return Inflow(inserted.species[order], inserted.diameter[order], release_time[order], position, velocity)
+
+
+def _place_packet(rng, radius, near, near_radius, config, extrude):
+    """Centres (x, y, -depth) (m) of one packet's spheres of `radius`, placed one after another
+    as insert/stream places them: the centre uniform on the face, the depth uniform in
+    [r, extrude + r], drawn again while the sphere touches or overlaps one placed before it or
+    one of `near` (centres, radii `near_radius`), or reaches through the half-pipe below the rim
+    (which insert/stream does not check: the exported deck refuses a face where it could);
+    MAX_ATTEMPTS_PER_PARTICLE tries per particle, pooled over the packet."""
+    ins = config.insertion
+    m, n = len(near), len(radius)
+    centres = np.vstack([near, np.empty((n, 3))])
+    radii = np.concatenate([near_radius, radius])
+    lo = np.array([ins.face_x[0], ins.face_y[0], 0.0])
+    span = np.array([ins.face_x[1] - ins.face_x[0], ins.face_y[1] - ins.face_y[0], extrude])
+    tries = 0
+    for i, r in enumerate(radius):
+        while True:
+            if tries >= n * MAX_ATTEMPTS_PER_PARTICLE:
+                raise ConfigError(
+                    f"insertion.face_x/face_y: insert/stream placed only {i} of a packet's {n} particles "
+                    f"in {tries} tries; enlarge the face, lower insertion.mass_rate or lengthen "
+                    "insertion.extrude_length"
+                )
+            tries += 1
+            c = lo + rng.uniform(size=3) * span
+            c[2] = -(c[2] + r)
+            if c[1] < 0 and np.hypot(c[0], c[1]) + r > config.chute.radius:
+                continue
+            k = m + i
+            if np.any(np.sum((centres[:k] - c) ** 2, axis=1) <= (radii[:k] + r) ** 2):
+                continue
+            centres[k] = c
+            break
+    return centres[m:]
 
 
 def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):

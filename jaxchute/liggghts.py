@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxchute.config import Config, ConfigError, config_to_toml, load_config, replace
+from jaxchute.insertion import stream_packets
 
 __all__ = [
     "write_deck",
@@ -40,7 +41,6 @@ DECK = "in.chute"
 CASE = "jaxchute.toml"  # the resolved config of the deck (with its angle and seed)
 MESHES = ("chute_pipe.stl", "chute_end.stl", "inface.stl", "exitface.stl")
 GRAVITY = 9.81  # m/s^2, as jaxchute.chute.GRAVITY
-EXTRUDE_LENGTH = 0.01  # m, depth of each insert/stream packet behind the face (the reference's)
 CHUNK_STEPS = 5000  # steps per `run` between the deck's stop checks (the reference's)
 EXIT_WINDOW = 0.03  # m, the exit dump records particles within this distance of z = L
 EXIT_DUMP_EVERY = 100  # steps between exit-window records (fewer if the window needs it)
@@ -172,11 +172,9 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     wall_type = n_species + 1
     r_min = min(s.diameter for s in cfg.species) / 2
     r_max = max(s.diameter for s in cfg.species) / 2
-    # packets every insert_every steps, each extrude = (insert_every + 1/2) v_z dt deep, so that
-    # LIGGGHTS's int(extrude / (v_z dt)) is insert_every whatever the rounding; >= 3 radii needed
-    step_length = ins.velocity[2] * run.dt
-    insert_every = max(round(EXTRUDE_LENGTH / step_length), math.ceil(4 * r_max / step_length))
-    extrude = (insert_every + 0.5) * step_length
+    # packets every insert_every steps, each extrude deep (insertion.extrude_length): as the
+    # stream mode of jaxchute's own inflow (insertion.stream_packets)
+    insert_every, extrude = stream_packets(cfg)
     _check_exportable(cfg, extrude)
     rc, length = ch.radius, ch.length
     # an upper bound of any speed: free fall over the chute from the inflow speed
