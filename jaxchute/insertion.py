@@ -36,7 +36,8 @@ RELEASE_TINY = 1e-14
 @dataclass(frozen=True)
 class Inflow:
     """Per particle, sorted by release time: species index, diameter (m), release time (s),
-    position at release (m, on the face), velocity (m/s)."""
+    position at release (m, on the face; in the stream mode up to one step's travel behind it),
+    velocity (m/s)."""
 
     species: np.ndarray
     diameter: np.ndarray
@@ -189,14 +190,19 @@ def release_step(config, insertions: Insertions) -> np.ndarray:
 
 
 def stream_inflow(config, rng):
-    """The inflow of insert/stream (mode "stream"): `insert_stream`'s particles, each on the face
-    at its `release_step`."""
+    """The inflow of insert/stream (mode "stream"): `insert_stream`'s particles, each released
+    at its `release_step` where insert/stream releases it: at its inserted (x, y), behind the
+    face by what is left of its depth after the whole steps (less than v_z dt), so that no two
+    particles overlap while they wait."""
     inserted = insert_stream(config, rng)
-    release_time = release_step(config, inserted) * config.run.dt
-    order = np.argsort(release_time, kind="stable")
-    position = np.column_stack([inserted.centre[order, :2], np.full(len(order), config.chute.insertion_z)])
-    velocity = np.broadcast_to(np.asarray(config.insertion.velocity, dtype=float), position.shape).copy()
-    return Inflow(inserted.species[order], inserted.diameter[order], release_time[order], position, velocity)
+    steps = release_step(config, inserted)
+    v = np.asarray(config.insertion.velocity, dtype=float)
+    position = inserted.centre + np.outer(steps - inserted.insert_step, v * config.run.dt)
+    position[:, 2] += config.chute.insertion_z
+    order = np.argsort(steps, kind="stable")
+    velocity = np.broadcast_to(v, position.shape).copy()
+    release_time = steps[order] * config.run.dt
+    return Inflow(inserted.species[order], inserted.diameter[order], release_time, position[order], velocity)
 
 
 def _place_packet(rng, radius, near, near_radius, config, extrude):
