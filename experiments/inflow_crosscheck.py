@@ -167,6 +167,11 @@ def over_seeds(values) -> tuple[float, float]:
     return float(v.mean()), float(v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else math.nan
 
 
+def pooled_se(run_ses) -> float:
+    """The particles' SE of a mean over seeds: sqrt(sum of each run's SE^2) / seeds."""
+    return math.sqrt(sum(se**2 for se in run_ses)) / len(run_ses)
+
+
 # --------------------------------------------------------------------------------------------
 # The report.
 # --------------------------------------------------------------------------------------------
@@ -302,26 +307,36 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
         fms = [flows[code, s][1] for s in seeds if (code, s) in flows]
         if fms:
             summary[code] = {
-                (q, k): over_seeds([fm[k][q][0] for fm in fms]) for q in ("res", "exit") for k in range(ns)
+                (q, k): (*over_seeds([fm[k][q][0] for fm in fms]), pooled_se([fm[k][q][1] for fm in fms]))
+                for q in ("res", "exit")
+                for k in range(ns)
             } | {"n": len(fms)}
     if "liggghts" in summary:
         lig = summary["liggghts"]
         cols = ["quantity", "species"] + [f"{LABEL[c]} ({summary[c]['n']} seeds)" for c in summary]
-        cols += [f"{LABEL[c]} - LIGGGHTS (SE units)" for c in MODES if c in summary]
-        L.append("Over the seeds:")
+        cols += [f"{LABEL[c]} - LIGGGHTS (seed SE units; particle SE units)" for c in MODES if c in summary]
+        L.append(
+            "Over the seeds: mean +- the SE of the mean over seeds [+- the particles' SE of that mean, "
+            "sqrt(sum of the runs' SE^2) / seeds, which leaves out the seed-to-seed variation of the inflow]:"
+        )
         L.append("")
         L.append("| " + " | ".join(cols) + " |")
         L.append("|" + "---|" * len(cols))
         for q, qname in (("res", "mean residence time (s)"), ("exit", "mean exit time (s)")):
             for k in range(ns):
                 cells = [qname, names[k]]
-                cells += [f"{summary[c][q, k][0]:.4f} +- {summary[c][q, k][1]:.4f}" for c in summary]
+                cells += [
+                    f"{summary[c][q, k][0]:.4f} +- {summary[c][q, k][1]:.4f} [{summary[c][q, k][2]:.4f}]"
+                    for c in summary
+                ]
                 for c in MODES:
                     if c not in summary:
                         continue
-                    (m, se), (m0, se0) = summary[c][q, k], lig[q, k]
+                    (m, se, pse), (m0, se0, pse0) = summary[c][q, k], lig[q, k]
                     diff = m - m0
-                    cells.append(f"{diff * 1e3:+.1f} ms ({diff / math.hypot(se, se0):+.1f})")
+                    cells.append(
+                        f"{diff * 1e3:+.1f} ms ({diff / math.hypot(se, se0):+.1f}; {diff / math.hypot(pse, pse0):+.1f})"
+                    )
                 L.append("| " + " | ".join(cells) + " |")
         L.append("")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -354,8 +369,8 @@ def main(argv=None) -> int:
     if not args.report_only:
         for seed in args.seeds:
             xc.run_liggghts(cfg, args.angle, seed, runs)
-        for mode in MODES:
-            for seed in args.seeds:
+        for seed in args.seeds:  # seed by seed: an interrupted study has both modes of its first seeds
+            for mode in MODES:
                 run_mode(args.config, overrides, mode, args.angle, seed, runs)
     if not args.runs_only:
         ref = Path(args.reference) if args.reference else None

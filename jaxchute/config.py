@@ -254,8 +254,8 @@ class Chute:
     insertion_z: float = key(0.3, REAL, POSITIVE, "m")  # the insertion face z = insertion_z (< length)
 
 
-INFLOW_MODES = ("column", "stream")
-"""The values of insertion.mode (jaxchute/insertion.py: the column, or LIGGGHTS's insert/stream)."""
+INFLOW_MODES = ("stream", "column")
+"""The values of insertion.mode (jaxchute/insertion.py: LIGGGHTS's insert/stream, or one column)."""
 
 
 @dataclass(frozen=True)
@@ -267,8 +267,8 @@ class Insertion:
     face_y: tuple[float, float] = key((-0.010, 0.030), PAIR, Increasing(), "m")
     seed: int = key(0, INT, Range(0, 2**32 - 1, lo_inclusive=True, hi_inclusive=True))
     replay: str = key("", STR)  # a CSV of release times, positions, diameters ("" = none)
-    # the inflow: "column" (one random column behind the face) or "stream" (insert/stream's packets)
-    mode: str = key("column", STR, OneOf(INFLOW_MODES))
+    # the inflow: "stream" (insert/stream's packets) or "column" (one random column behind the face)
+    mode: str = key("stream", STR, OneOf(INFLOW_MODES))
     # depth behind the face of each stream packet (stream mode and export-liggghts's insert/stream)
     extrude_length: float = key(0.01, REAL, POSITIVE, "m")
 

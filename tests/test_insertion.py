@@ -15,7 +15,7 @@ from jaxchute.liggghts import write_deck
 DATA = Path(__file__).resolve().parent / "data" / "liggghts"
 LIGGGHTS_INFLOWS = sorted(DATA.glob("insert_*.csv"))  # independent LIGGGHTS runs (tests/data/README.md)
 SEEDS = range(5)
-STREAM = load_config(None, ['insertion.mode="stream"'])
+STREAM = load_config(None)  # the default inflow: the stream
 COLUMN = load_config(None, ['insertion.mode="column"'])
 DIAMETERS = np.array([s.diameter for s in STREAM.species])
 MASS = STREAM.material.density * np.pi / 6 * DIAMETERS**3  # one particle of each species (kg)
@@ -195,10 +195,14 @@ def test_the_column_does_not_match_liggghts(liggghts):
 # ---------------------------------------------------------------------------- the keys
 
 
+def test_the_stream_is_the_default_inflow():
+    assert STREAM.insertion.mode == "stream" and STREAM.insertion.extrude_length == 0.01
+
+
 @pytest.mark.parametrize(
     "override, words",
     [
-        ('insertion.mode="packets"', ("insertion.mode", "packets", '"column", "stream"')),
+        ('insertion.mode="packets"', ("insertion.mode", "packets", '"stream", "column"')),
         ("insertion.extrude_length=0.004", ("insertion.extrude_length", "0.004", "3 largest radii")),
         ("insertion.extrude_length=-0.01", ("insertion.extrude_length", "-0.01", "> 0")),
     ],

@@ -160,7 +160,8 @@ def test_compiled_chunks_are_kept_on_disk(tmp_path):
 
 @pytest.fixture(scope="module")
 def paper():
-    return load_config(None)
+    """The paper case with the column inflow (the stream's tests: tests/test_insertion.py)."""
+    return load_config(None, ['insertion.mode="column"'])
 
 
 @pytest.fixture(scope="module")
