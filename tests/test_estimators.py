@@ -20,7 +20,15 @@ from jaxchute.sweep import run_cases
 # dt 2e-5 s: the whole run takes ~3500 steps (0.07 s) and every particle leaves, so the set of
 # exits is fixed and the pathwise derivative of the run is short enough to be exact and finite.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.1", "chute.length=0.07", "insertion.n_particles=60"]
+# The column inflow: the case (and the central difference's error below) was measured with it.
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.1",
+    "chute.length=0.07",
+    "insertion.n_particles=60",
+    'insertion.mode="column"',
+]
 ANGLE = 45.0
 H = 1e-4  # deg; the central difference's relative error on this case is ~1e-7 (measured at h and h/10)
 
