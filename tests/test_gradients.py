@@ -22,7 +22,15 @@ from jaxchute.state import EXITED, FLOWING
 # the 500-step rollout (0.01 s, ~4 Lyapunov times' worth of e-folding: tangents grow ~80x) sees
 # ~60 more exits and ~20 list rebuilds.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500", "chute.length=0.09"]
+# The column inflow: the case's counts and the difference steps below were measured with it.
+OVERRIDES = [
+    'run.precision="float64"',
+    "run.dt=2e-5",
+    "run.t_end=0.12",
+    "run.record_every=500",
+    "chute.length=0.09",
+    'insertion.mode="column"',
+]
 ANGLE, N_START, N_ROLLOUT, CHECKPOINT = 45.0, 4000, 500, 30  # 16 checkpointed chunks + 20 steps
 # Central-difference steps: angle in degrees, the rest dimensionless. Measured on this case, the
 # relative error of the difference falls from ~4e-5 (h = 1e-4) to <= 4e-7 at these h for every
