@@ -12,7 +12,9 @@ from jaxchute.cli import main
 from jaxchute.results import load_results
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-# tests/test_run.py's small float64 case (150 particles), 6000 steps: three chunks of 2000 steps
+# tests/test_run.py's small float64 case (150 particles), 6000 steps: three chunks of 2000 steps;
+# the column inflow, with which beads touch the pipe and each other at the checkpoint (with the
+# stream's later releases none touches the pipe at that instant: they are falling or bouncing)
 OVERRIDES = [
     'run.precision="float64"',
     "run.dt=2e-5",
@@ -20,6 +22,7 @@ OVERRIDES = [
     "run.record_every=500",
     "chute.length=0.09",
     "insertion.n_particles=150",
+    'insertion.mode="column"',
 ]
 FIELDS = ("n_inserted", "n_exited", "n_lost", "segregation_intensity", "segregation_intensity_weighted")
 EXITS = ("exit_time", "exit_species", "exit_velocity", "exit_release_time", "exit_diameter")
