@@ -128,7 +128,8 @@ def jaxchute_inflow(cfg, mode, seed) -> dict:
     if mode == "stream":
         ins = insert_stream(c, np.random.default_rng(seed))
         assert np.array_equal(np.sort(release_step(c, ins) * c.run.dt), inflow.release_time)
-        out |= {"insert": ins.insert_step * c.run.dt, "depth": -ins.centre[:, 2]}
+        # the packets in insertion order (the inflow's arrays are in release order)
+        out |= {"insert": ins.insert_step * c.run.dt, "depth": -ins.centre[:, 2], "inserted_species": ins.species}
     return out
 
 
@@ -267,7 +268,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
     for (code, seed), f in inflows.items():
         if "insert" not in f:
             continue
-        for row in packets(f["insert"], f["depth"], f["species"], ns):
+        for row in packets(f["insert"], f["depth"], f.get("inserted_species", f["species"]), ns):
             cells = [LABEL.get(code, code), str(seed), f"{row['t']:.5f}", str(row["n"])]
             cells += [f"{row[k][0]}, {1e3 * row[k][1]:.2f}" for k in range(ns)]
             L.append("| " + " | ".join(cells) + " |")
