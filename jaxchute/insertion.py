@@ -5,13 +5,13 @@ Particles wait behind the insertion face (the plane z = chute.insertion_z), movi
 release time. `insertion.mode` chooses how they are placed behind it, at random and without
 overlap:
 
+- "stream" (the default): LIGGGHTS's `fix insert/stream` (docs/physics.md, "Inflow"): a packet
+  every insert_every steps (`stream_packets`), of mass_rate * insert_every * dt on average, its
+  particles placed largest species first at depths r .. extrude + r behind the face, clear of
+  the packets before it; each is released in the step its centre reaches the face;
 - "column": the whole stream is one column behind the face, of depth v_z * (total mass / mass
   rate), so that the mean mass rate is exactly `insertion.mass_rate`; the species counts honour
-  the mass fractions (`species_counts`), in random order;
-- "stream": LIGGGHTS's `fix insert/stream` (docs/physics.md, "Inflow"): a packet every
-  insert_every steps (`stream_packets`), of mass_rate * insert_every * dt on average, its
-  particles placed largest species first at depths r .. extrude + r behind the face, clear of
-  the packets before it; each is released in the step its centre reaches the face.
+  the mass fractions (`species_counts`), in random order.
 
 `insertion.replay` replays a recorded inflow instead (e.g. LIGGGHTS's insert_*.csv).
 """
@@ -27,6 +27,7 @@ import numpy as np
 from jaxchute.config import ConfigError
 
 MAX_TRIES_PER_PARTICLE = 2000
+"""The column's tries per particle before the packing gives up."""
 MAX_ATTEMPTS_PER_PARTICLE = 50
 """insert/stream's `maxattempt` default: tries per particle of a packet, pooled over the packet."""
 RELEASE_TINY = 1e-14
