@@ -1,13 +1,23 @@
 """The inflow: which particle enters when, where and how big (host-side numpy, seeded).
 
-Like LIGGGHTS's `fix insert/stream`, particles are placed at random, without overlap, in the
-volume swept behind the insertion face; they move at `insertion.velocity` with no forces until
-they cross the face (the plane z = chute.insertion_z), which is their release time. Here the
-whole stream is one column behind the face, of depth v_z * (total mass / mass rate), so that the
-mean mass rate is exactly `insertion.mass_rate` (in expectation where a species has a size
-distribution: the column's depth then follows the expected mass, as LIGGGHTS's insert/stream
-sets its rate from the expected particle mass); the species counts honour the mass fractions
-and each particle's diameter is drawn from its species' distribution (`draw_particles`).
+Particles wait behind the insertion face (the plane z = chute.insertion_z), moving at
+`insertion.velocity` with no forces, and are released when their centre crosses it: their
+release time. `insertion.mode` chooses how they are placed behind it, at random and without
+overlap:
+
+- "stream" (the default): LIGGGHTS's `fix insert/stream` (docs/physics.md, "Inflow"): a packet
+  every insert_every steps (`stream_packets`), of mass_rate * insert_every * dt on average, its
+  particles placed largest species first at depths r .. extrude + r behind the face, clear of
+  the packets before it; each is released in the step its centre reaches the face;
+- "column": the whole stream is one column behind the face, of depth v_z * (total mass / mass
+  rate), so that the mean mass rate is exactly `insertion.mass_rate`; the species counts honour
+  the mass fractions (`species_counts`), in random order.
+
+Each particle's diameter is its species' or, for a species with a size distribution, drawn from
+it (`diameters_of`); the mass rate then holds in expectation (the column's depth and the
+packets' counts follow the expected particle masses, as insert/stream sets its rate).
+
+`insertion.replay` replays a recorded inflow instead (e.g. LIGGGHTS's insert_*.csv).
 """
 
 from __future__ import annotations
@@ -22,12 +32,18 @@ from jaxchute import sizes
 from jaxchute.config import ConfigError
 
 MAX_TRIES_PER_PARTICLE = 2000
+"""The column's tries per particle before the packing gives up."""
+MAX_ATTEMPTS_PER_PARTICLE = 50
+"""insert/stream's `maxattempt` default: tries per particle of a packet, pooled over the packet."""
+RELEASE_TINY = 1e-14
+"""m, insert/stream's FIX_INSERT_STREAM_TINY: the round-off guard of its release step counts."""
 
 
 @dataclass(frozen=True)
 class Inflow:
     """Per particle, sorted by release time: species index, diameter (m), release time (s),
-    position at release (m, on the face), velocity (m/s)."""
+    position at release (m, on the face; in the stream mode up to one step's travel behind it),
+    velocity (m/s)."""
 
     species: np.ndarray
     diameter: np.ndarray
@@ -53,18 +69,23 @@ def species_counts(config, n=None):
     return counts
 
 
-def draw_particles(config, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(species index (n,), diameter (n,) m) of `n` particles in random order: the species counts
-    best match the mass fractions (`species_counts`), each particle's diameter is drawn by
-    number from its species' distribution by mass (sizes.draw_diameters; species in the order
-    listed). Species of one diameter draw nothing from `rng` beyond the permutation."""
-    counts = species_counts(config, n)
-    species = rng.permutation(np.repeat(np.arange(len(counts)), counts))
+def diameters_of(config, rng: np.random.Generator, species: np.ndarray) -> np.ndarray:
+    """Diameters (m) of particles of these `species`: each species' one diameter, or drawn by
+    number from its distribution by mass (sizes.draw_diameters; species in the order listed).
+    Species of one diameter draw nothing from `rng`."""
     diameter = np.array([s.diameter for s in config.species])[species]
     for k, s in enumerate(config.species):
         if s.distribution != "constant":
-            diameter[species == k] = sizes.draw_diameters(s, rng, int(counts[k]))
-    return species, diameter
+            diameter[species == k] = sizes.draw_diameters(s, rng, int(np.sum(species == k)))
+    return diameter
+
+
+def draw_particles(config, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(species index (n,), diameter (n,) m) of `n` particles in random order: the species counts
+    best match the mass fractions (`species_counts`), each diameter by `diameters_of`."""
+    counts = species_counts(config, n)
+    species = rng.permutation(np.repeat(np.arange(len(counts)), counts))
+    return species, diameters_of(config, rng, species)
 
 
 def stream_mass(config, species, diameter) -> float:
@@ -78,13 +99,20 @@ def stream_mass(config, species, diameter) -> float:
 
 
 def make_inflow(config, seed=None):
-    """The seeded random inflow of `config` (or the replayed one if `insertion.replay` is set).
-    The config's validation has checked that the face can carry the mass rate."""
+    """The seeded random inflow of `config` in its `insertion.mode` (or the replayed one if
+    `insertion.replay` is set). The config's validation has checked that the face can carry the
+    mass rate."""
     if config.insertion.replay:
         return replay_inflow(config, config.insertion.replay)
+    rng = np.random.default_rng(config.insertion.seed if seed is None else seed)
+    if config.insertion.mode == "stream":
+        return stream_inflow(config, rng)
+    return column_inflow(config, rng)
+
+
+def column_inflow(config, rng):
+    """The whole stream as one column behind the face (mode "column")."""
     ins = config.insertion
-    seed = ins.seed if seed is None else seed
-    rng = np.random.default_rng(seed)
     species, diameter = draw_particles(config, rng, ins.n_particles)
     total_mass = stream_mass(config, species, diameter)
     # a column at least one large diameter deep (only a stream of a handful of particles is shorter)
@@ -110,6 +138,144 @@ def make_inflow(config, seed=None):
     return Inflow(
         species[order], diameter[order], release_time[order], position, np.broadcast_to(velocity, position.shape).copy()
     )
+
+
+def stream_packets(config):
+    """(insert_every, extrude): the steps between insert/stream's packets and the depth (m) of
+    the volume behind the face that each fills: insert_every = round(extrude_length / (v_z dt))
+    and extrude = (insert_every + 1/2) v_z dt, so that LIGGGHTS's own int(extrude / (v_z dt)) is
+    insert_every whatever the rounding (`liggghts.write_deck` writes this extrude)."""
+    step_length = config.insertion.velocity[2] * config.run.dt
+    insert_every = round(config.insertion.extrude_length / step_length)
+    return insert_every, (insert_every + 0.5) * step_length
+
+
+def number_fractions(config):
+    """(fractions, mean mass): the number fraction of each species in the mix of the mass
+    fractions and the mean particle mass (kg), as particledistribution/discrete computes them
+    (mass fraction / particle mass, normalised; a species' expected particle mass where it has a
+    size distribution)."""
+    mass = config.material.density * np.pi / 6 * np.array([sizes.mean_cube(s) for s in config.species])
+    fractions = np.array([s.mass_fraction for s in config.species]) / mass
+    fractions /= fractions.sum()
+    return fractions, float(fractions @ mass)
+
+
+def packet_counts(rng, fractions, n):
+    """Particles per species in a packet of n, as particledistribution/discrete's exact count:
+    floor(n w_k) of species k, then each of the remaining ones to a species drawn with
+    probability proportional to its remainder n w_k - floor(n w_k)."""
+    exact = n * fractions
+    counts = np.floor(exact).astype(int)
+    remainders = np.cumsum(exact - counts)
+    gap = n - int(counts.sum())
+    for _ in range(gap):
+        counts[min(int(np.searchsorted(remainders, rng.uniform() * gap)), len(counts) - 1)] += 1
+    return counts
+
+
+@dataclass(frozen=True)
+class Insertions:
+    """insert/stream's packets as inserted, per particle in the order of insertion: species
+    index, diameter (m), insertion step, centre (x, y, -depth behind the face) (m) at it."""
+
+    species: np.ndarray
+    diameter: np.ndarray
+    insert_step: np.ndarray
+    centre: np.ndarray
+
+
+def insert_stream(config, rng) -> Insertions:
+    """insert/stream's packets (docs/physics.md, "Inflow"). Packet k enters at step
+    1 + k insert_every with int(mean count + u) particles (u uniform in [0, 1); the last packet
+    takes what is left of insertion.n_particles), species by `packet_counts`, placed largest
+    species first by `_place_packet` clear of the particles of earlier packets near the
+    insertion volume (those moved on at the insertion velocity: insert/stream checks against
+    the particles that are there, the released ones included)."""
+    ins, dt = config.insertion, config.run.dt
+    v_step = ins.velocity[2] * dt  # m per step
+    insert_every, extrude = stream_packets(config)
+    fractions, mean_mass = number_fractions(config)
+    per_packet = ins.mass_rate / mean_mass * insert_every * dt
+    r_max = sizes.largest(config.species) / 2
+    species, diameter = np.empty(0, dtype=np.int64), np.empty(0)
+    centre, insert_step = np.empty((0, 3)), np.empty(0, dtype=np.int64)
+    n_left, step = ins.n_particles, 1
+    while n_left > 0:
+        n = min(int(per_packet + rng.uniform()), n_left)
+        s = np.repeat(np.arange(len(fractions)), packet_counts(rng, fractions, n))  # species after species
+        d = diameters_of(config, rng, s)
+        largest_first = np.argsort(-d, kind="stable")
+        # the earlier particles where insert/stream looks, at their depth now (centre z = -depth):
+        # from r_max in front of the face to extrude + 3 r_max behind it
+        now = centre + np.outer(step - insert_step, [0.0, 0.0, v_step])
+        near = (now[:, 2] <= r_max) & (now[:, 2] >= -(extrude + 3 * r_max))
+        placed = _place_packet(rng, d[largest_first] / 2, now[near], diameter[near] / 2, config, extrude)
+        species = np.concatenate([species, s[largest_first]])
+        diameter = np.concatenate([diameter, d[largest_first]])
+        centre = np.vstack([centre, placed])
+        insert_step = np.concatenate([insert_step, np.full(n, step)])
+        n_left -= n
+        step += insert_every
+    return Insertions(species, diameter, insert_step, centre)
+
+
+def release_step(config, insertions: Insertions) -> np.ndarray:
+    """The step insert/stream releases each inserted particle: its insertion step plus
+    int(depth / (v_z dt)), the steps its centre takes to reach the face."""
+    v_step = config.insertion.velocity[2] * config.run.dt
+    return insertions.insert_step + ((RELEASE_TINY - insertions.centre[:, 2]) / v_step).astype(np.int64)
+
+
+def stream_inflow(config, rng):
+    """The inflow of insert/stream (mode "stream"): `insert_stream`'s particles, each released
+    at its `release_step` where insert/stream releases it: at its inserted (x, y), behind the
+    face by what is left of its depth after the whole steps (less than v_z dt), so that no two
+    particles overlap while they wait."""
+    inserted = insert_stream(config, rng)
+    steps = release_step(config, inserted)
+    v = np.asarray(config.insertion.velocity, dtype=float)
+    position = inserted.centre + np.outer(steps - inserted.insert_step, v * config.run.dt)
+    position[:, 2] += config.chute.insertion_z
+    order = np.argsort(steps, kind="stable")
+    velocity = np.broadcast_to(v, position.shape).copy()
+    release_time = steps[order] * config.run.dt
+    return Inflow(inserted.species[order], inserted.diameter[order], release_time, position[order], velocity)
+
+
+def _place_packet(rng, radius, near, near_radius, config, extrude):
+    """Centres (x, y, -depth) (m) of one packet's spheres of `radius`, placed one after another
+    as insert/stream places them: the centre uniform on the face, the depth uniform in
+    [r, extrude + r], drawn again while the sphere touches or overlaps one placed before it or
+    one of `near` (centres, radii `near_radius`), or reaches through the half-pipe below the rim
+    (which insert/stream does not check: the exported deck refuses a face where it could);
+    MAX_ATTEMPTS_PER_PARTICLE tries per particle, pooled over the packet."""
+    ins = config.insertion
+    m, n = len(near), len(radius)
+    centres = np.vstack([near, np.empty((n, 3))])
+    radii = np.concatenate([near_radius, radius])
+    lo = np.array([ins.face_x[0], ins.face_y[0], 0.0])
+    span = np.array([ins.face_x[1] - ins.face_x[0], ins.face_y[1] - ins.face_y[0], extrude])
+    tries = 0
+    for i, r in enumerate(radius):
+        while True:
+            if tries >= n * MAX_ATTEMPTS_PER_PARTICLE:
+                raise ConfigError(
+                    f"insertion.face_x/face_y: insert/stream placed only {i} of a packet's {n} particles "
+                    f"in {tries} tries; enlarge the face, lower insertion.mass_rate or lengthen "
+                    "insertion.extrude_length"
+                )
+            tries += 1
+            c = lo + rng.uniform(size=3) * span
+            c[2] = -(c[2] + r)
+            if c[1] < 0 and np.hypot(c[0], c[1]) + r > config.chute.radius:
+                continue
+            k = m + i
+            if np.any(np.sum((centres[:k] - c) ** 2, axis=1) <= (radii[:k] + r) ** 2):
+                continue
+            centres[k] = c
+            break
+    return centres[m:]
 
 
 def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):

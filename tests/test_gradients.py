@@ -23,7 +23,7 @@ from jaxchute.state import EXITED, FLOWING
 # ~60 more exits and ~20 list rebuilds.
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 # With rolling resistance (epsd2, mu_r 0.05 on beads and walls), so that its two coefficients
-# are differentiated too.
+# are differentiated too; the column inflow: the case's counts were measured with it.
 OVERRIDES = [
     'run.precision="float64"',
     "run.dt=2e-5",
@@ -32,6 +32,7 @@ OVERRIDES = [
     "chute.length=0.09",
     'material.rolling_model="epsd2"',
     "material.rolling_friction=0.05",
+    'insertion.mode="column"',
 ]
 ANGLE, N_START, N_ROLLOUT, CHECKPOINT = 45.0, 4000, 500, 30  # 16 checkpointed chunks + 20 steps
 # Central-difference steps: angle in degrees, the rest dimensionless. Measured on this case
