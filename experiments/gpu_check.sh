@@ -13,12 +13,13 @@
 #      exact derivatives (forward and reverse mode), the driver's recovery (overflow, faults);
 #   3. one study case (2000 beads at 30 degrees), compiled and then from its compiled programs,
 #      with its particle-steps per second (experiments/bench.py);
-#   4. the four-angle sweep's first 0.5 s in one vmapped program (experiments/bench_sweep.py);
+#   4. the four-angle sweep's first 0.5 s as one vmapped program on one device, and its cases one
+#      after another (experiments/bench_sweep.py);
 #   5. a forward-mode (jvp) run of the small case through the driver;
 #   6. the periodic chute at 32k and 128k particles: not built yet (issue 17, item 1).
 # It writes REPORT_DIR/gpu_<platform>_<date>.md (default experiments/results) and the logs beside
 # it in REPORT_DIR/gpu_<platform>_<date>_logs/. --quick: a CPU trial of the same steps at a
-# fraction of the size (a 0.3 s case, a 0.2 s sweep, the everyday tests), to know that it works.
+# fraction of the size (a 0.3 s case, a 0.1 s sweep) with 4x the time limits, to know that it works.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 quick=0
@@ -41,29 +42,32 @@ step() {
   local rc=$?
   local t=$(( $(date +%s) - t0 ))
   local verdict="ok"; [ $rc -eq 124 ] && verdict="timed out (${limit} s)"; [ $rc -ne 0 ] && [ $rc -ne 124 ] && verdict="exit $rc"
-  rows+=("| $name | $verdict | $t s | \`$*\` |")
+  local command="$*"
+  rows+=("| $name | $verdict | $t s | \`${command%%$'\n'*}\` |")
   echo "[gpu_check $(date -u +%H:%M:%S)] $name: $verdict in $t s"
 }
 
 if [ $quick = 1 ]; then
   tests=(tests/test_run.py tests/test_sweep.py tests/test_gradients.py tests/test_in_play.py)
   case_args=(--angle 30 --precisions float32 --no-liggghts --set run.t_end=0.3)
-  sweep_args=(--t-end 0.2 --sharded-only --no-liggghts --cpu-devices 0)
+  sweep_args=(--t-end 0.1 --no-liggghts --cpu-devices 0)
+  slow=4  # the CPU's time limits: 4x the GPU's
 else
   tests=(tests/test_run.py tests/test_sweep.py tests/test_gradients.py tests/test_in_play.py)
   case_args=(--angle 30 --precisions float32 --no-liggghts)
-  sweep_args=(--t-end 0.5 --sharded-only --no-liggghts --cpu-devices 0)
+  sweep_args=(--t-end 0.5 --no-liggghts --cpu-devices 0)
+  slow=1
 fi
 
-step device 30 python3 -c "
+step device $((30 * slow)) python3 -c "
 import jax
 for d in jax.devices():
     print(d.platform, d.device_kind, d.id, (d.memory_stats() or {}).get('bytes_limit', 'n/a'))
 print('jax', jax.__version__)"
-step tests 150 python3 -m pytest -q -x -p no:cacheprovider "${tests[@]}"
-step study_case 150 python3 experiments/bench.py "${case_args[@]}" --json "$logs/study_case.json"
-step sweep 90 python3 experiments/bench_sweep.py "${sweep_args[@]}" --json "$logs/sweep.json"
-step jvp 40 python3 -c "
+step tests $((120 * slow)) python3 -m pytest -q -x -p no:cacheprovider "${tests[@]}"
+step study_case $((150 * slow)) python3 experiments/bench.py "${case_args[@]}" --json "$logs/study_case.json"
+step sweep $((120 * slow)) python3 experiments/bench_sweep.py "${sweep_args[@]}" --json "$logs/sweep.json"
+step jvp $((40 * slow)) python3 -c "
 import time, jaxchute
 jaxchute.configure()
 from jaxchute import estimators
@@ -72,7 +76,7 @@ cfg = load_config('configs/small.toml', ['run.t_end=0.3'])
 t0 = time.perf_counter()
 (run,) = estimators.tangent_run(cfg, [(30.0, 0)], damping=300.0)
 print('forward-mode run of configs/small.toml to 0.3 s:', round(time.perf_counter() - t0, 1), 's')
-print(run)"
+print('exited', run.results.n_exited, '; mean d exit time / d angle', float(run.d_exit_time.mean()), 's/deg')"
 rows+=("| periodic chute, 32k and 128k particles | not built yet (issue 17, item 1) | — | — |")
 
 {

@@ -31,6 +31,9 @@ OVERRIDES = [
     "chute.length=0.09",
     "chute.insertion_z=0.07",
     "insertion.n_particles=60",
+    # the column releases all 60 within 17 ms; the stream's second packet comes at 33 ms, too late
+    # for enough of them to leave in the 0.05 s
+    'insertion.mode="column"',
 ]
 THREE = (
     'species=[{name = "small", diameter = 0.002, mass_fraction = 0.3}, '

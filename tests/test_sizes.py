@@ -169,7 +169,7 @@ def test_species_of_one_diameter_draw_as_before():
 
 
 def test_inflow_of_a_distribution_is_seeded_and_carries_the_expected_mass():
-    cfg = config_from_dict({**THREE, "insertion": {"n_particles": 1000}})  # a column 2 cm deep
+    cfg = config_from_dict({**THREE, "insertion": {"n_particles": 1000, "mode": "column"}})  # a column 2 cm deep
     a, b, c = make_inflow(cfg, seed=0), make_inflow(cfg, seed=0), make_inflow(cfg, seed=1)
     np.testing.assert_array_equal(a.diameter, b.diameter)
     assert not np.array_equal(np.sort(a.diameter), np.sort(c.diameter))
@@ -178,6 +178,22 @@ def test_inflow_of_a_distribution_is_seeded_and_carries_the_expected_mass():
     depth = 0.1 * expected_mass / 0.1
     for f in (a, c):
         assert depth - 2 * f.diameter.max() < f.release_time.max() * 0.1 < depth
+
+
+def test_stream_packets_of_a_distribution_carry_the_mass_rate():
+    """insert/stream's packets hold mass_rate * period on average (its counts follow the expected
+    particle masses): the full packets' mean mass against it, within 4 standard errors of that
+    mean (packet to packet, ~20 packets)."""
+    from jaxchute.insertion import insert_stream, stream_packets
+
+    cfg = config_from_dict({**THREE, "insertion": {"n_particles": 10000}})
+    inserted = insert_stream(cfg, np.random.default_rng(3))
+    steps, where = np.unique(inserted.insert_step, return_inverse=True)
+    mass = np.bincount(where, weights=2500 * math.pi / 6 * inserted.diameter**3)[:-1]  # the last is partial
+    insert_every, _ = stream_packets(cfg)
+    expected = cfg.insertion.mass_rate * insert_every * cfg.run.dt
+    assert len(mass) >= 15
+    assert abs(mass.mean() - expected) <= 4 * mass.std(ddof=1) / math.sqrt(len(mass))
 
 
 def test_largest_possible_diameter_sets_the_cutoff_and_smallest_the_skin():
