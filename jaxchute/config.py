@@ -47,6 +47,7 @@ __all__ = [
     "Run",
     "Analysis",
     "Optimise",
+    "Collection",
     "Config",
     "SCHEMA",
     "DT_FRACTION",
@@ -126,7 +127,12 @@ def _to_floats(n):
     return convert
 
 
+def _to_bool(v):
+    return v if isinstance(v, bool) else None
+
+
 REAL = Kind("a number (int or float)", _to_float)
+BOOL = Kind("a boolean (true or false)", _to_bool)
 INT = Kind("an integer", _to_int)
 STR = Kind("a string", _to_str)
 VEC3 = Kind("a list of 3 numbers [x, y, z]", _to_floats(3))
@@ -303,6 +309,27 @@ class Optimise:
     penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")  # weight of (speed - cap)^2 above the cap
 
 
+@dataclass(frozen=True)
+class Collection:
+    """The study's experiment (docs/physics.md, "The experiment"): beads fly past the chute's end
+    into an open box standing level in the lab, whose floor is cut into partitions by dividers;
+    a run ends when every bead is at rest (or lost). Disabled (the default): beads leave the
+    chute at z = L and are parked there."""
+
+    enabled: bool = key(False, BOOL)
+    drop: float = key(0.10, REAL, POSITIVE, "m")  # the box floor below the exit's lowest point (lab vertical)
+    start: float = key(-0.02, REAL, None, "m")  # the box's upstream wall, downstream of the exit (lab horizontal)
+    length: float = key(0.30, REAL, POSITIVE, "m")  # the box floor along the flow (lab horizontal)
+    width: float = key(0.10, REAL, POSITIVE, "m")  # the box floor across the flow (x), centred on the chute axis
+    wall_height: float = key(0.10, REAL, POSITIVE, "m")  # the box's side walls above its floor
+    n_partitions: int = key(10, INT, Range(lo=1, lo_inclusive=True))  # equal partitions of the floor
+    direction: str = key("along", STR, OneOf(("along", "across")))  # partitions follow one another along or across
+    divider_height: float = key(0.02, REAL, NON_NEGATIVE, "m")  # dividers between partitions (0: lines on the floor)
+    rest_speed: float = key(0.02, REAL, POSITIVE, "m/s")  # every bead slower than this, past the exit: the run ends
+    restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))  # bead-box (E, nu: [wall]'s)
+    friction: float = key(0.3, REAL, NON_NEGATIVE)  # bead-box
+
+
 DEFAULT_SPECIES = (
     Species(name="small", diameter=0.002, mass_fraction=0.3),
     Species(name="large", diameter=0.003, mass_fraction=0.7),
@@ -321,6 +348,7 @@ class Config:
     run: Run = field(default_factory=Run)
     analysis: Analysis = field(default_factory=Analysis)
     optimise: Optimise = field(default_factory=Optimise)
+    collection: Collection = field(default_factory=Collection)
 
 
 _CLASSES = {
@@ -332,6 +360,7 @@ _CLASSES = {
     "run": Run,
     "analysis": Analysis,
     "optimise": Optimise,
+    "collection": Collection,
 }
 
 SCHEMA: dict[str, dict[str, Spec]] = {
@@ -506,7 +535,7 @@ def config_from_dict(
     wall = _load_section("wall", d.get("wall", {}), material)
     sections = {
         name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-        for name in ("chute", "insertion", "run", "analysis", "optimise")
+        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection")
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
@@ -702,6 +731,40 @@ def _check_large_species(cfg: Config) -> None:
         )
 
 
+def _check_collection(cfg: Config) -> None:
+    box = cfg.collection
+    if not box.enabled:
+        return
+    largest = max(s.diameter for s in cfg.species)
+    if not box.start + box.length > 0:
+        raise ConfigError(
+            f"collection.start = {_num(box.start)} m, collection.length = {_num(box.length)} m: the box "
+            f"ends before the chute's exit; allowed: start + length > 0"
+        )
+    if not box.wall_height <= box.drop:
+        raise ConfigError(
+            f"collection.wall_height = {_num(box.wall_height)} m rises above the chute's exit "
+            f"(collection.drop = {_num(box.drop)} m) and would cut the chute; allowed: wall_height <= drop"
+        )
+    if not box.divider_height <= box.wall_height:
+        raise ConfigError(
+            f"collection.divider_height = {_num(box.divider_height)} m is taller than the box; "
+            f"allowed: 0 <= divider_height <= collection.wall_height = {_num(box.wall_height)} m"
+        )
+    side = box.length if box.direction == "along" else box.width
+    if not side / box.n_partitions > largest:
+        raise ConfigError(
+            f"collection.n_partitions = {box.n_partitions}: partitions of {side / box.n_partitions:.4g} m "
+            f"({box.direction} the flow) are narrower than the largest diameter {_num(largest)} m; allowed: "
+            f"n_partitions < {side / largest:.4g}"
+        )
+    if not box.width > largest:
+        raise ConfigError(
+            f"collection.width = {_num(box.width)} m is narrower than the largest diameter {_num(largest)} m; "
+            f"allowed: width > {_num(largest)}"
+        )
+
+
 _CROSS_CHECKS = (
     _check_large_species,
     _check_mass_fractions,
@@ -713,6 +776,7 @@ _CROSS_CHECKS = (
     _check_sideways,
     _check_stream,
     _check_snapshot_every,
+    _check_collection,
 )
 
 
@@ -978,6 +1042,8 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
+        if f.name == "collection" and value == Collection():
+            continue  # no experiment: the config text of a case without one is unchanged
         if f.name == "species":
             out["species"] = [dataclasses.asdict(s) for s in value]
         else:

@@ -17,7 +17,8 @@ boundaries (about every 2000 steps), where it:
 - ends a case that faulted (NaN, blow-up) at its last record before the fault, with the
   fault's message: the chunk is rerun up to that record for every case, then the faulty case
   ends there and the others go on;
-- ends a case whose chute is empty, or that reached its last step, and puts the next case
+- ends a case whose chute is empty (with the collection box: whose beads all rest in it,
+  collection.at_rest), or that reached its last step, and puts the next case
   waiting into its slot (a slot with none left runs on without a case, its results dropped).
 
 With canonical lists (neighbors.py), closed-form waiting particles (state.py) and gravity
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxchute import in_play, neighbors
+from jaxchute import collection, in_play, neighbors
 from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
@@ -429,6 +430,8 @@ def run(
             fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
             state, nbrs, d_state = state_new, nbrs_new, d_new
             host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
+            if model.collecting:  # the experiment ends once its beads rest in the box
+                host_position, host_velocity = (np.asarray(x) for x in jax.device_get((state.position, state.velocity)))
             snapshot = samples.pop("snapshot", None)
             edge = _tangent_boundary(state, d_state, model.dt) if tangent else None
             wall = time.perf_counter() - t_chunk
@@ -449,7 +452,10 @@ def run(
                 if tangent:
                     for k, v in edge.items():
                         boundary[c].setdefault(k, []).append(v[s])
-                if not np.any(host_status[s] <= FLOWING) or record_steps[-1, s] >= last:
+                rest = model.collecting and collection.at_rest(
+                    host_status[s], host_position[s], host_velocity[s], model.length, model.rest_speed
+                )
+                if not np.any(host_status[s] <= FLOWING) or rest or record_steps[-1, s] >= last:
                     ended.append(int(s))
             if ended:
                 host, host_nbrs = jax.device_get((state, nbrs))

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from jaxchute import driver, observables
+from jaxchute import collection, driver, observables
 from jaxchute.config import config_to_toml, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
@@ -62,7 +62,9 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     """Results of a finished (or stopped) run of `config`'s case from the driver's CaseRun."""
     state, particles = run.state, run.particles
     status = np.asarray(state.status)
-    exited = np.flatnonzero(status == EXITED)
+    collecting = config.collection.enabled
+    # with the collection box a bead that left the chute flies on (FLOWING): its exit time tells
+    exited = np.flatnonzero(np.isfinite(np.asarray(state.exit_time)) if collecting else status == EXITED)
     exited = exited[np.argsort(np.asarray(state.exit_time)[exited], kind="stable")]
     species = np.asarray(particles.species)
     diameters = np.array([s.diameter for s in config.species])
@@ -82,12 +84,31 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
     )
     bins = summary.pop("bins")
     n_steps = int(state.step)
-    completed = run.fault is None and not np.any(status <= FLOWING)
-    message = run.fault or (
-        "completed: every particle has left the chute"
-        if completed
-        else f"stopped at t_end = {config.run.t_end} s with particles still in the chute"
-    )
+    if collecting:
+        box = collection.summary(
+            config, np.asarray(state.position), species, diameters[species], status, np.asarray(state.velocity)
+        )
+        rest = collection.at_rest(
+            status, state.position, state.velocity, config.chute.length, config.collection.rest_speed
+        )
+        completed = run.fault is None and rest
+        message = run.fault or (
+            f"completed: every bead rests (slower than {config.collection.rest_speed} m/s) past the chute's end"
+            if completed
+            else f"stopped at t_end = {config.run.t_end} s with beads still moving (or in the chute)"
+        )
+        experiment = {
+            "segregation_intensity_expt": float(box["segregation_intensity"][large]),
+            "n_collected": box["n_collected"],
+        }
+    else:
+        box, experiment = {}, {}
+        completed = run.fault is None and not np.any(status <= FLOWING)
+        message = run.fault or (
+            "completed: every particle has left the chute"
+            if completed
+            else f"stopped at t_end = {config.run.t_end} s with particles still in the chute"
+        )
     capacity = capacities.list_sizes(capacities.n) if capacities else (0, 0)
     return Results(
         angle_deg=config.chute.angle_deg,
@@ -105,7 +126,9 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         series=run.series,
         bins=bins,
         snapshots=snapshot_tree(run.snapshots),
+        collection=box,
         extra_attrs={
+            **experiment,
             "message": message,
             "completed": completed,
             "fault": run.fault is not None,

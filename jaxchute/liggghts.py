@@ -26,6 +26,7 @@ __all__ = [
     "write_deck",
     "read_exits",
     "read_thermo",
+    "read_final",
     "read_inflow",
     "write_replay",
     "liggghts_seeds",
@@ -47,6 +48,7 @@ EXIT_DUMP_EVERY = 100  # steps between exit-window records (fewer if the window 
 DOMAIN_MARGIN = 0.015  # m, around the pipe in x and y, and behind the insertion volume
 DOMAIN_TOP = 0.03  # m above the insertion face (and above jaxchute's grid top)
 WALL_MESHES = ("chute_pipe", "chute_end")  # the STL of each of chute.walls(), in order
+FINAL_DUMP = "final_dump.txt"  # with the collection box: every bead's place at the end
 
 
 # --------------------------------------------------------------------------------------------
@@ -170,6 +172,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     ch, ins, run, m, w = cfg.chute, cfg.insertion, cfg.run, cfg.material, cfg.wall
     n_species = len(cfg.species)
     wall_type = n_species + 1
+    box_type = n_species + 2  # the collection box's walls, where there is one
     r_min = min(s.diameter for s in cfg.species) / 2
     r_max = max(s.diameter for s in cfg.species) / 2
     # packets every insert_every steps, each extrude = (insert_every + 1/2) v_z dt deep, so that
@@ -187,6 +190,15 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     # window, so that every crossing has a record on both sides (v_max * exit_every * dt <= window)
     lo = (-rc - DOMAIN_MARGIN, -rc - DOMAIN_MARGIN, min(0.0, ch.insertion_z - extrude - 2 * r_max) - DOMAIN_MARGIN)
     hi = (rc + DOMAIN_MARGIN, top, length + EXIT_WINDOW + 0.01)
+    box_walls = ()
+    if cfg.collection.enabled:  # the experiment's box (collection.py), level in the lab at this angle
+        from jaxchute import collection
+        from jaxchute.walls import up_of
+
+        box_walls, up = collection.walls(cfg), up_of(ch.angle_deg)
+        corners = np.concatenate([w.corners(up) for w in box_walls])
+        lo = tuple(np.minimum(lo, corners.min(axis=0) - DOMAIN_MARGIN))
+        hi = tuple(np.maximum(hi, corners.max(axis=0) + DOMAIN_MARGIN))
     n_seg = pipe_segments(cfg)
     seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + n_species)
     theta = math.radians(ch.angle_deg)
@@ -203,6 +215,8 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
             f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
             for name, wall in zip(WALL_MESHES, chute.walls(rc, length))
         },
+        # the collection box's walls, each a rectangle at this angle
+        **{f"{w.name}.stl": _write_stl(out / f"{w.name}.stl", w.name, w.triangles(n_seg, up)) for w in box_walls},
         "inface.stl": _write_stl(out / "inface.stl", "inface", _rectangle(ch.insertion_z, ins.face_x, ins.face_y)),
         # the chute's cross-section: the half-disc below the rim and the open rectangle above it
         # up to 1 mm under the box's top (a particle knocked over the rim, |x| > Rc, is lost in
@@ -215,14 +229,35 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
     }
     (out / CASE).write_text(config_to_toml(cfg), encoding="utf-8")
 
-    types = range(1, wall_type + 1)
+    n_types = box_type if box_walls else wall_type
+    types = range(1, n_types + 1)
+    box = cfg.collection
 
     def per_type(particle, wall):
-        return " ".join(_g(particle) for _ in range(n_species)) + " " + _g(wall)
+        return (
+            " ".join(_g(particle) for _ in range(n_species))
+            + " "
+            + " ".join(_g(wall) for _ in range(n_types - n_species))
+        )
 
-    def per_pair(particle, wall):
-        rows = [[wall if wall_type in (i, j) else particle for j in types] for i in types]
+    def per_pair(particle, wall, box_value=None):
+        def value(i, j):
+            if box_type in (i, j) and box_walls:
+                return box_value
+            return wall if wall_type in (i, j) else particle
+
+        rows = [[value(i, j) for j in types] for i in types]
         return " &\n    ".join(" ".join(_g(v) for v in row) for row in rows)
+
+    box_doc = (
+        f"#   type {box_type}: the collection box (its floor {box.drop} m below the exit's lowest point, level in "
+        f"the lab;\n#   restitution {box.restitution}, friction {box.friction}; jaxchute/collection.py)\n"
+        if box_walls
+        else ""
+    )
+    box_fixes = "".join(f"fix {w.name} all mesh/surface file {w.name}.stl type {box_type}\n" for w in box_walls)
+    wall_meshes = " ".join(["pipe", "endw", *(w.name for w in box_walls)])
+    n_meshes = 2 + len(box_walls)
 
     species_doc = "\n".join(
         f"#   type {k + 1}: species {k} {s.name!r}, diameter {s.diameter} m, mass fraction {s.mass_fraction}"
@@ -262,6 +297,19 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
         thermo_cols += [f"v_n{k}", f"v_vx{k}", f"v_vy{k}", f"v_vz{k}"]
     species_vars = "\n".join(species_vars)
     insert_steps = f"floor((step-1)/{insert_every})*{insert_every}+{insert_every + 1}"
+    rest_vars, rest_test, final_dump = "", "", ""
+    if box_walls:  # the experiment ends when every bead rests past the chute's end: where they rest
+        rest_vars = (
+            "variable speed atom sqrt(vx*vx+vy*vy+vz*vz)\n"
+            "compute vmax all reduce update_on_run_end yes max v_speed\n"
+            "variable vmax equal c_vmax\n"
+        )
+        rest_test = f"*(v_vmax<{_g(box.rest_speed)})"
+        final_dump = (
+            f"# where the beads rest (or are at TMAX): read by jaxchute.liggghts.read_final\n"
+            f"write_dump all custom {FINAL_DUMP} id type radius x y z vx vy vz modify sort id &\n"
+            f'    format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g %.17g"\n'
+        )
 
     deck = f"""\
 # LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
@@ -278,7 +326,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
 # Atom types:
 {species_doc}
 #   type {wall_type}: the walls (half-pipe, end wall; the faces use it too but touch nothing)
-# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
+{box_doc}# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
 # Meshes: {", ".join(f"{name} {n} facets" for name, n in facets.items())}.
 
 variable TMAX index {_g(run.t_end)}
@@ -291,7 +339,7 @@ communicate     single vel yes
 units           si
 
 region          domain block {_g(lo[0])} {_g(hi[0])} {_g(lo[1])} {_g(hi[1])} {_g(lo[2])} {_g(hi[2])} units box
-create_box      {wall_type} domain
+create_box      {n_types} domain
 
 neighbor        {_g(r_min)} bin
 neigh_modify    delay 0
@@ -299,10 +347,10 @@ neigh_modify    delay 0
 # materials: particle-particle from [material], particle-wall (type {wall_type}) from [wall]
 fix m1 all property/global youngsModulus peratomtype {per_type(m.youngs_modulus, w.youngs_modulus)}
 fix m2 all property/global poissonsRatio peratomtype {per_type(m.poisson_ratio, w.poisson_ratio)}
-fix m3 all property/global coefficientRestitution peratomtypepair {wall_type} &
-    {per_pair(m.restitution, w.restitution)}
-fix m4 all property/global coefficientFriction peratomtypepair {wall_type} &
-    {per_pair(m.friction, w.friction)}
+fix m3 all property/global coefficientRestitution peratomtypepair {n_types} &
+    {per_pair(m.restitution, w.restitution, box.restitution)}
+fix m4 all property/global coefficientFriction peratomtypepair {n_types} &
+    {per_pair(m.friction, w.friction, box.friction)}
 
 pair_style      gran model hertz tangential history
 pair_coeff      * *
@@ -314,7 +362,7 @@ fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 # walls: the half-pipe ({n_seg} facets around, see jaxchute.liggghts.pipe_segments) and the end half-disc
 fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}
 fix endw   all mesh/surface file chute_end.stl  type {wall_type}
-fix walls  all wall/gran model hertz tangential history mesh n_meshes 2 meshes pipe endw
+{box_fixes}fix walls  all wall/gran model hertz tangential history mesh n_meshes {n_meshes} meshes {wall_meshes}
 
 # faces for insertion and exit counting (not walls)
 fix inface   all mesh/surface/planar file inface.stl   type {wall_type}
@@ -379,7 +427,7 @@ dump_modify dexit thresh z > {_g(length - EXIT_WINDOW)} sort id format "%d %d %.
 variable nstepmax equal round(${{TMAX}}/{_g(run.dt)})
 variable left equal v_nstepmax-step
 variable nrun equal v_left+({chunk}<v_left)*({chunk}-v_left)
-variable done equal (v_nins>={ins.n_particles})*(v_nchute==0)
+{rest_vars}variable done equal (v_nins>={ins.n_particles})*(v_nchute==0){rest_test}
 variable over equal step>=v_nstepmax
 label runloop
 run ${{nrun}} pre no post no
@@ -389,7 +437,7 @@ if "${{over}} == 1" then "jump SELF finished"
 jump SELF runloop
 label finished
 print "FINISHED t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
-"""
+{final_dump}"""
     path = out / DECK
     path.write_text(deck, encoding="utf-8")
     return path
@@ -460,6 +508,23 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
         "species": species[order],
         "diameter": diameters[species][order],
         "velocity": velocity[order],
+    }
+
+
+def read_final(out_dir) -> dict[str, np.ndarray]:
+    """Where the beads of an experiment deck's run ended (final_dump.txt), sorted by id: `id`,
+    `species` (0-based), `diameter` (m), `position` (n, 3) m and `velocity` (n, 3) m/s in the
+    chute frame. Beads that left LIGGGHTS's domain are not in it."""
+    dump = _read_dump(Path(out_dir) / FINAL_DUMP)
+    if not dump:
+        raise ValueError(f"{Path(out_dir) / FINAL_DUMP}: no beads recorded")
+    order = np.argsort(dump["id"], kind="stable")
+    return {
+        "id": dump["id"][order].astype(np.int64),
+        "species": (dump["type"][order] - 1).astype(np.int64),
+        "diameter": 2 * dump["radius"][order],
+        "position": np.stack([dump[a][order] for a in "xyz"], axis=1),
+        "velocity": np.stack([dump[f"v{a}"][order] for a in "xyz"], axis=1),
     }
 
 

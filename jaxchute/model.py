@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, contact, neighbors
+from jaxchute import chute, collection, contact, neighbors
 from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
@@ -44,7 +44,9 @@ class Model:
     grid: the neighbour lists' box; parking (N, 3) m; walls (walls.py); law (contact.py);
     pair_material (S, S) and wall_material (S,): the config's effective contact properties;
     max_speed (m/s): faster means a blow-up; record_every: steps per series sample;
-    records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells.
+    records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells;
+    collecting: the experiment's box is there ([collection]): beads fly on past z = L and a run ends
+    when they rest slower than rest_speed (m/s).
     """
 
     case: Config
@@ -66,6 +68,9 @@ class Model:
     row_capacity: int
     n_species: int
     snapshot_every: int
+    collecting: bool = False
+    rest_speed: float = 0.0
+    box_material: contact.Material | None = None
 
     @functools.cached_property
     def neighbor_fn(self):
@@ -91,7 +96,10 @@ def max_speed(config) -> float:
     energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
     particles out at speeds of overlap/dt, orders of magnitude beyond it.
     """
-    fall = math.sqrt(2 * chute.GRAVITY * (config.chute.length + 2 * config.chute.radius))
+    height = config.chute.length + 2 * config.chute.radius
+    if config.collection.enabled:  # and on into the box below the exit
+        height += config.collection.drop
+    fall = math.sqrt(2 * chute.GRAVITY * height)
     return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
 
 
@@ -122,12 +130,32 @@ def materials(config, dtype):
     return pair, wall
 
 
+def box_material(config, dtype) -> contact.Material:
+    """Effective contact properties of the beads against the collection box by species (S,):
+    [wall]'s E and nu, [collection]'s restitution and friction."""
+    m, w, box = config.material, config.wall, config.collection
+    n_species = len(config.species)
+    youngs = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    shear = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    return contact.Material(
+        *(jnp.full(n_species, v, dtype) for v in (youngs, shear, contact.damping_beta(box.restitution), box.friction))
+    )
+
+
+ALL_PAIRS_MAX = 64  # with the collection box, up to this many particles share one list of all pairs
+
+
 def _layout(config, walls, n_particles, column_depth):
     """The grid box (covering the walls, the waiting column and parking) and the parking places.
 
     Particles that have left are parked on a lattice past the exit, one list cutoff apart,
     where they have no neighbours and fill no cell of the flow; the box's top is 3 cm above
     the insertion face, as the reference deck's domain (a particle thrown higher is lost).
+
+    With the collection box the grid covers the box at every angle (chute length x box height:
+    ~1e6 cells, each rebuild clearing them); for the experiment's few dozen beads
+    (<= ALL_PAIRS_MAX) the cutoff is the grid's diagonal instead: one cell, a list of all
+    N (N-1)/2 pairs that never needs a rebuild.
     """
     radii = np.array([s.diameter / 2 for s in config.species])
     skin = SKIN_PER_RADIUS * radii.min()
@@ -147,6 +175,9 @@ def _layout(config, walls, n_particles, column_depth):
     x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
     parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
     hi = np.array([wall_hi[0] + margin, top, zs[-1] + margin])
+    if config.collection.enabled and n_particles <= ALL_PAIRS_MAX:
+        cutoff = 1.01 * float(np.linalg.norm(hi - lo))
+        skin = cutoff - 2 * radii.max()
     return neighbors.Grid(lo, hi - lo, float(cutoff), float(skin)), parking
 
 
@@ -178,10 +209,15 @@ def _build(case) -> Model:
     n = len(inflow)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
     walls = chute.walls(case.chute.radius, case.chute.length)
+    if case.collection.enabled:
+        walls += collection.walls(case)
     grid, parking = _layout(case, walls, n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
     radii = np.array([s.diameter / 2 for s in case.species])
+    row_capacity = neighbors.row_capacity_estimate(grid, radii.min())
+    if case.collection.enabled:
+        row_capacity = min(row_capacity, n + 2)  # a row never holds more than every particle
     return Model(
         case=case,
         dtype=dtype,
@@ -199,9 +235,12 @@ def _build(case) -> Model:
         record_every=case.run.record_every,
         records_per_chunk=max(1, round(STEPS_PER_CHUNK / case.run.record_every)),
         face_z=case.chute.insertion_z,
-        row_capacity=neighbors.row_capacity_estimate(grid, radii.min()),
+        row_capacity=row_capacity,
         n_species=len(case.species),
         snapshot_every=case.run.snapshot_every,
+        collecting=case.collection.enabled,
+        rest_speed=case.collection.rest_speed,
+        box_material=box_material(case, dtype) if case.collection.enabled else None,
     )
 
 

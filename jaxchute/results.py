@@ -109,6 +109,7 @@ class _Case:
     snapshots: dict = field(default_factory=dict)
     name: str = ""
     exit_diameter: np.ndarray | None = None  # (n,) m; None: taken from the config's species
+    collection: dict = field(default_factory=dict)  # the experiment's box (collection.summary); {} without
 
     def __post_init__(self):
         if self.exit_diameter is None:
@@ -325,7 +326,9 @@ def _prepare_run(r, i: int) -> dict:
             f"(edges {n_edges}, count {nb}, phi_large {seg['phi_large'].shape[0]})"
         )
     snaps = _get(r, "snapshots", None) or {}
+    box = _get(r, "collection", None) or {}
     return {
+        "collection": box,
         "attrs": attrs,
         "data": {
             "exit_time": t,
@@ -359,6 +362,8 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
                 seg.create_dataset(k, data=a)
             if p["snapshots"]:
                 _write_tree(g.create_group("snapshots"), p["snapshots"], f"runs/{i:04d}/snapshots")
+            if p["collection"]:
+                _write_tree(g.create_group("collection"), p["collection"], f"runs/{i:04d}/collection")
         for name, tree in (extra_groups or {}).items():
             if name == "runs":
                 raise ValueError("extra_groups may not be named 'runs'")
@@ -470,6 +475,7 @@ def _read_run(name: str, g) -> Results:
         attrs=attrs,
         **{k: float(attrs.get(k, math.nan)) for k in OPTIONAL_ATTRS},
         snapshots=_read_tree(g["snapshots"]) if "snapshots" in g else {},
+        collection=_read_tree(g["collection"]) if "collection" in g else {},
         name=name,
     )
 

@@ -38,16 +38,21 @@ def advance(state: State, particles: Particles, model: Model) -> State:
     flowing = status == FLOWING
     z_old, z_new = state.position[:, 2], position[:, 2]
     exits = flowing & (z_new >= model.length)
+    if model.collecting:  # the first crossing of z = L is the exit; the bead flies on into the box
+        exits = exits & (z_old < model.length) & jnp.isnan(state.exit_time)
     fraction = (model.length - z_old) / jnp.where(exits, z_new - z_old, 1.0)
     exit_time = jnp.where(exits, (state.step + fraction) * dt, state.exit_time)
     exit_velocity = jnp.where(exits[:, None], velocity, state.exit_velocity)
     lo = model.grid.origin
     hi = model.grid.origin + model.grid.size
     outside = jnp.any((position < lo) | (position >= hi), axis=-1)
-    lost = flowing & ~exits & (chute.over_the_rim(position, model.pipe_radius) | outside)
-    status = jnp.where(exits, EXITED, jnp.where(lost, LOST, status))
+    # over the rim of the chute (z < L: past its end there is no rim)
+    rim = chute.over_the_rim(position, model.pipe_radius) & (z_new < model.length)
+    lost = flowing & ~exits & (rim | outside)
+    left = lost if model.collecting else exits | lost
+    status = jnp.where(left & exits, EXITED, jnp.where(lost, LOST, status))
 
-    gone = (exits | lost)[:, None]
+    gone = left[:, None]
     return state.set(
         position=jnp.where(gone, particles.parking, position),
         velocity=jnp.where(gone, 0.0, velocity),
@@ -128,9 +133,10 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     return force, torque, pair, n_touching > capacity
 
 
-def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int):
+def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int, up):
     """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, and
-    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species.
+    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species;
+    `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
     paper case's flow at 30 degrees) is evaluated on a contact list of the touching particles,
@@ -141,26 +147,26 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
     flowing = state.status == FLOWING
     radius = particles.radius
 
-    def law(overlap, normal, wall_state, who):
-        """The law on the contacts of particles `who` (normal: wall -> particle)."""
+    def law(overlap, normal, wall_state, who, wall):
+        """The law on the contacts of particles `who` (normal: wall -> particle) with `wall`."""
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
         velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
         f_normal, f_tangent, new = model.law(
             Contact(overlap, normal, velocity, r, particles.mass[who]),
             wall_state,
-            _pick(material, particles.species[who]),
+            _pick(model.box_material if wall.material == "box" else material, particles.species[who]),
             model.dt,
         )
         return f_normal + f_tangent, -lever[:, None] * jnp.cross(normal, f_tangent), new
 
     def listed(wall, k):
-        overlap, normal = wall.contact(state.position, radius)
+        overlap, normal = wall.contact(state.position, radius, up)
         who, n_touching = compact((flowing & (overlap > 0))[:, None], capacity)  # (capacity,) particle indices
         live = who < n
         who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
         force, torque, new = law(
-            jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who, k] for f, v in state.wall.items()}, who
+            jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who, k] for f, v in state.wall.items()}, who, wall
         )
         where = jnp.where(live, who, n)
         return (
@@ -172,9 +178,13 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
 
     def gated(wall, k):
         def evaluate():
-            overlap, normal = wall.contact(state.position, radius)
+            overlap, normal = wall.contact(state.position, radius, up)
             return law(
-                jnp.where(flowing, overlap, 0.0), normal, {f: v[:, k] for f, v in state.wall.items()}, jnp.arange(n)
+                jnp.where(flowing, overlap, 0.0),
+                normal,
+                {f: v[:, k] for f, v in state.wall.items()},
+                jnp.arange(n),
+                wall,
             )
 
         def none():  # no contact, no state
@@ -205,7 +215,8 @@ def interact(
     touching pairs, and as many particles touching a listed wall."""
     flowing = (state.status == FLOWING)[:, None]
     f_pair, t_pair, pair, overflow = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
-    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity)
+    up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
+    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity, up)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt

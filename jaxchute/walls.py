@@ -1,4 +1,5 @@
-"""Walls behind one interface: the half-pipe and the closed top end of the chute.
+"""Walls behind one interface: the half-pipe and the closed top end of the chute, and the
+rectangles of the experiment's collection box, which stands level in the lab.
 
 A wall is a surface; a sphere of radius r centred at p touches it when the distance d from p to
 the nearest point q of the surface is below r. The contact's overlap is r - d and its normal
@@ -9,14 +10,20 @@ mesh's boundary edges.
 
 Every wall gives
 
-    contact(position, radius) -> (overlap (...,) m, normal (..., 3))
+    contact(position, radius, up) -> (overlap (...,) m, normal (..., 3))
+                              -- up (3,): the unit vector against gravity in the chute frame,
+                                 (0, cos theta, -sin theta); a wall fixed in the lab (LabRectangle)
+                                 turns with it, the chute's walls ignore it
     listed: bool              -- few particles touch it at a time: evaluate it on a contact
                                  list of the touching particles (room grown on overflow)
     near(position, radius, flowing) -> scalar bool, or None
                               -- a cheap test whether any particle can touch it this step
                                  (the wall is skipped otherwise); None: always evaluated
-    triangles(segments) -> (T, 3, 3) m  -- a mesh of the surface, for STL export
-    bounds() -> (lower (3,), upper (3,)) m -- the box the surface lies in (the lists' box covers it)
+    triangles(segments, up) -> (T, 3, 3) m  -- a mesh of the surface, for STL export
+    bounds() -> (lower (3,), upper (3,)) m -- the box the surface lies in at any angle of
+                                 0-90 degrees (the lists' box covers it)
+    material: "wall" ([wall]'s contact properties) or "box" ([collection]'s restitution and
+                                 friction, [wall]'s E and nu)
 
 Frame (docs/physics.md): x cross-stream, y normal to the floor (up = +y), z downstream.
 """
@@ -67,8 +74,9 @@ class HalfPipe:
     length: float
     name: str = "half_pipe"
     listed: bool = True
+    material: str = "wall"
 
-    def contact(self, position, radius):
+    def contact(self, position, radius, up=None):
         """The nearest point: for y <= 0 the point on the circle below the centre, for y > 0 the
         nearer rim edge (+-Rc, 0)."""
         x, y, z = position[..., 0], position[..., 1], position[..., 2]
@@ -86,7 +94,7 @@ class HalfPipe:
     def bounds(self):
         return np.array([-self.radius, -self.radius, 0.0]), np.array([self.radius, 0.0, self.length])
 
-    def triangles(self, segments: int) -> np.ndarray:
+    def triangles(self, segments: int, up=None) -> np.ndarray:
         """The half-pipe as `segments` flat facets around the semicircle, in pieces of PIPE_PIECE
         along z (normals towards the axis)."""
         xy = semicircle(self.radius, segments)
@@ -106,8 +114,9 @@ class EndWall:
     radius: float
     name: str = "end_wall"
     listed: bool = False
+    material: str = "wall"
 
-    def contact(self, position, radius):
+    def contact(self, position, radius, up=None):
         x, y = position[..., 0], jnp.minimum(position[..., 1], 0.0)
         rho = jnp.sqrt(jnp.maximum(x * x + y * y, 1e-30))
         shrink = jnp.minimum(1.0, self.radius / rho)
@@ -121,6 +130,77 @@ class EndWall:
     def bounds(self):
         return np.array([-self.radius, -self.radius, 0.0]), np.array([self.radius, 0.0, 0.0])
 
-    def triangles(self, segments: int) -> np.ndarray:
+    def triangles(self, segments: int, up=None) -> np.ndarray:
         """`segments` triangles fanning out from the axis (normal +z)."""
         return half_disc(self.radius, 0.0, segments)
+
+
+def lab_axes(up):
+    """The lab's axes in the chute frame, (3, 3) rows e_x (across), e_h (horizontal,
+    downstream), e_v (vertical, up), from up = (0, cos theta, -sin theta)."""
+    up = jnp.asarray(up)
+    zero, one = jnp.zeros_like(up[1]), jnp.ones_like(up[1])
+    return jnp.stack([jnp.stack([one, zero, zero]), jnp.stack([zero, -up[2], up[1]]), jnp.stack([zero, up[1], up[2]])])
+
+
+def up_of(angle_deg: float) -> np.ndarray:
+    """up (3,) of a chute inclined by angle_deg: the unit vector against gravity, chute frame."""
+    theta = math.radians(angle_deg)
+    return np.array([0.0, math.cos(theta), -math.sin(theta)])
+
+
+@dataclass(frozen=True)
+class LabRectangle:
+    """A rectangle fixed in the lab, given in lab coordinates (X across, H horizontal downstream,
+    V vertical up; m) about `pivot`, a point of the chute frame (the exit's lowest point
+    (0, -Rc, L): the lab frame turns about it with the angle). It is perpendicular to the lab
+    axis `normal_axis` (0: X, 1: H, 2: V) at centre[normal_axis] and spans centre +- half along
+    the other two axes (in their order). Two-sided, zero thickness; its edges act as edges."""
+
+    pivot: tuple
+    centre: tuple
+    normal_axis: int
+    half: tuple
+    name: str = "box"
+    listed: bool = True
+    material: str = "box"
+
+    def _in_plane(self):
+        return [a for a in range(3) if a != self.normal_axis]
+
+    def contact(self, position, radius, up):
+        axes = lab_axes(up).astype(position.dtype)  # (3, 3): rows e_x, e_h, e_v
+        offset = position - jnp.asarray(self.pivot, position.dtype)
+        lab = [sum(offset[..., k] * axes[a, k] for k in range(3)) for a in range(3)]
+        nearest_lab = [None, None, None]
+        nearest_lab[self.normal_axis] = jnp.full_like(lab[0], self.centre[self.normal_axis])
+        for a, h in zip(self._in_plane(), self.half):
+            nearest_lab[a] = jnp.clip(lab[a], self.centre[a] - h, self.centre[a] + h)
+        nearest = jnp.asarray(self.pivot, position.dtype) + sum(nearest_lab[a][..., None] * axes[a] for a in range(3))
+        return _contact(position, radius, nearest)
+
+    def near(self, position, radius, flowing):
+        return None
+
+    def corners(self, up) -> np.ndarray:
+        """(4, 3) m: the corners in the chute frame, in order around the rectangle."""
+        (a, b), (ha, hb) = self._in_plane(), self.half
+        axes = np.asarray(lab_axes(np.asarray(up, float)))
+        out = []
+        for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1)):
+            lab = np.array(self.centre, float)
+            lab[a] += sa * ha
+            lab[b] += sb * hb
+            out.append(np.asarray(self.pivot, float) + lab @ axes)
+        return np.array(out)
+
+    def bounds(self):
+        """Over every angle of 0-90 degrees (sampled every 0.25 degree, within 1e-5 of exact
+        for sides below 1 m; the lists' box has a margin of cutoffs around it)."""
+        points = np.concatenate([self.corners(up_of(a)) for a in np.linspace(0.0, 90.0, 361)])
+        return points.min(axis=0), points.max(axis=0)
+
+    def triangles(self, segments: int, up) -> np.ndarray:
+        """Two triangles at the angle of `up`."""
+        c = self.corners(up)
+        return np.array([(c[0], c[1], c[2]), (c[0], c[2], c[3])], dtype=float)
