@@ -383,6 +383,16 @@ def _summary(results, cfg, out: str) -> str:
         f"particles: inserted {n_in}, exited {n_ex}, lost {n_lost}, still in the chute {n_in - n_ex - n_lost}",
         ", ".join(f"{o.symbol} = {_fmt(getattr(results, o.name, math.nan))}" for o in stored()),
     ]
+    box = getattr(results, "collection", None)
+    if box:  # the experiment: where the beads rest
+        import numpy as np  # loaded with the config already
+
+        counts = " ".join(str(int(c)) for c in np.asarray(box["counts"]).sum(axis=1))
+        lines[1] = f"beads: inserted {n_in}, exited {n_ex}, lost {n_lost}, in the box {box['n_collected']}"
+        lines.append(
+            f"S_expt (Eq. 1) = {_fmt(results.extra_attrs['segregation_intensity_expt'])}; "
+            f"beads per partition ({box['direction']} the flow): {counts}"
+        )
     message = getattr(results, "message", "")
     if message:
         lines.append(str(message))
@@ -712,7 +722,12 @@ def cmd_export_liggghts(args, argv) -> int:
     from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
 
     deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out)
-    for name in (deck.name, CASE, *MESHES):
+    box = ()
+    if cfg.collection.enabled:
+        from jaxchute.collection import walls
+
+        box = tuple(f"{w.name}.stl" for w in walls(cfg))
+    for name in (deck.name, CASE, *MESHES, *box):
         print(f"wrote {deck.parent / name}")
     print(f"run it with: cd {shlex.quote(str(deck.parent))} && liggghts -in {deck.name}")
     return 0

@@ -325,7 +325,7 @@ class Collection:
     n_partitions: int = key(10, INT, Range(lo=1, lo_inclusive=True))  # equal partitions of the floor
     direction: str = key("along", STR, OneOf(("along", "across")))  # partitions follow one another along or across
     divider_height: float = key(0.02, REAL, NON_NEGATIVE, "m")  # dividers between partitions (0: lines on the floor)
-    rest_speed: float = key(0.02, REAL, POSITIVE, "m/s")  # every bead slower than this, past the exit: the run ends
+    rest_speed: float = key(0.1, REAL, POSITIVE, "m/s")  # every bead slower than this, past the exit: the run ends
     restitution: float = key(0.9, REAL, Range(0, 1, hi_inclusive=True))  # bead-box (E, nu: [wall]'s)
     friction: float = key(0.3, REAL, NON_NEGATIVE)  # bead-box
 

@@ -22,11 +22,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, collection, contact, neighbors
+from jaxchute import chute, collection, contact, in_play, neighbors
 from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
 from jaxchute.state import WAITING, Particles, State
+from jaxchute.walls import LabBox
 
 STEPS_PER_CHUNK = 2000  # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
@@ -143,6 +144,7 @@ def box_material(config, dtype) -> contact.Material:
 
 
 ALL_PAIRS_MAX = 64  # with the collection box, up to this many particles share one list of all pairs
+CONTACTS_ALL_PAIRS = 4  # touching pairs per particle a heap of beads has room for (~3 in a random pile)
 
 
 def _layout(config, walls, n_particles, column_depth):
@@ -210,7 +212,7 @@ def _build(case) -> Model:
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
     walls = chute.walls(case.chute.radius, case.chute.length)
     if case.collection.enabled:
-        walls += collection.walls(case)
+        walls += (LabBox(collection.walls(case)),)
     grid, parking = _layout(case, walls, n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
@@ -273,7 +275,18 @@ class Capacities:
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
-        return cls(n=model.n, row=model.row_capacity)
+        """The first guess; for the experiment's list of all pairs (`_layout`) room for every
+        pair and CONTACTS_ALL_PAIRS contacts per particle, so that its runs do not grow (each
+        growth is a compilation of its program)."""
+        if not (model.collecting and model.n <= ALL_PAIRS_MAX):
+            return cls(n=model.n, row=model.row_capacity)
+        held = in_play.sizes(model.n)
+        return cls(
+            n=model.n,
+            row=model.row_capacity,
+            pairs=tuple((m, m * (m - 1) // 2) for m in held),
+            contacts=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
+        )
 
     def list_sizes(self, n_held: int) -> tuple[int, int]:
         """(room for pairs, particles per row of cells) of the lists of a step holding `n_held`
@@ -350,7 +363,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         force=zeros,
         torque=zeros,
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
-        wall=contact_fields(model.law, n, dtype, len(model.walls)),
+        wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls)),
         status=jnp.full((n,), WAITING, jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),

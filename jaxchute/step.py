@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxchute import chute, neighbors
 from jaxchute.contact import Contact, Material, dot
@@ -161,18 +162,43 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         return f_normal + f_tangent, -lever[:, None] * jnp.cross(normal, f_tangent), new
 
     def listed(wall, k):
+        """A wall evaluated on the contact list of the particles touching it; a wall of K > 1
+        surfaces (walls.LabBox) lists (particle, surface) pairs, its state in slots k .. k+K-1."""
         overlap, normal = wall.contact(state.position, radius, up)
-        who, n_touching = compact((flowing & (overlap > 0))[:, None], capacity)  # (capacity,) particle indices
-        live = who < n
-        who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
-        force, torque, new = law(
-            jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who, k] for f, v in state.wall.items()}, who, wall
-        )
-        where = jnp.where(live, who, n)
+        surfaces = wall.surfaces
+        if surfaces > 1:
+            touching = flowing[:, None] & (overlap > 0)  # (N, K)
+        else:
+            touching = (flowing & (overlap > 0))[:, None]
+        flat, n_touching = compact(touching, capacity)  # (capacity,) indices row * K + surface
+        live = flat < n * surfaces
+        if surfaces > 1:
+            flat = jnp.where(live, flat, n * surfaces - 1)  # padding last: who stays sorted
+            who, surface = flat // surfaces, flat % surfaces
+            wall_state = {f: v[who, k + surface] for f, v in state.wall.items()}
+            force, torque, new = law(
+                jnp.where(live, overlap[who, surface], 0.0), normal[who, surface], wall_state, who, wall
+            )
+            where = jnp.where(live, who, n)
+            new_state = {
+                f: jnp.zeros((n, surfaces, *v.shape[1:]), v.dtype).at[where, surface].set(v, mode="drop")
+                for f, v in new.items()
+            }
+        else:
+            who = jnp.where(live, flat, n - 1)  # padding last: who stays sorted
+            force, torque, new = law(
+                jnp.where(live, overlap[who], 0.0),
+                normal[who],
+                {f: v[who, k] for f, v in state.wall.items()},
+                who,
+                wall,
+            )
+            where = jnp.where(live, who, n)
+            new_state = {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()}
         return (
             jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
             jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
-            {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()},
+            new_state,
             n_touching > capacity,
         )
 
@@ -198,11 +224,18 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
         return force, torque, new, jnp.zeros((), bool)
 
-    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in enumerate(model.walls)]
+    slots = [0, *np.cumsum([w.surfaces for w in model.walls])[:-1].tolist()]  # each wall's first state slot
+    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
     force, torque = parts[0][0], parts[0][1]
     for f, t, _, _ in parts[1:]:
         force, torque = force + f, torque + t
-    wall = {f: jnp.stack([part[2][f] for part in parts], axis=1) for f in state.wall}
+    # each wall's new state (N, ...) or, with K surfaces, (N, K, ...), into the slots (N, W, ...)
+    wall = {
+        f: jnp.concatenate(
+            [p[2][f] if w.surfaces > 1 else p[2][f][:, None] for p, w in zip(parts, model.walls)], axis=1
+        )
+        for f in state.wall
+    }
     overflow = jnp.any(jnp.stack([part[3] for part in parts]))
     return force, torque, wall, overflow
 

@@ -24,6 +24,9 @@ Every wall gives
                                  0-90 degrees (the lists' box covers it)
     material: "wall" ([wall]'s contact properties) or "box" ([collection]'s restitution and
                                  friction, [wall]'s E and nu)
+    surfaces: int             -- contacts a particle may have with it at once (LabBox: one per
+                                 rectangle); with more than one, `contact` gives (..., K) and
+                                 (..., K, 3) and the wall keeps K histories per particle
 
 Frame (docs/physics.md): x cross-stream, y normal to the floor (up = +y), z downstream.
 """
@@ -75,6 +78,7 @@ class HalfPipe:
     name: str = "half_pipe"
     listed: bool = True
     material: str = "wall"
+    surfaces: int = 1
 
     def contact(self, position, radius, up=None):
         """The nearest point: for y <= 0 the point on the circle below the centre, for y > 0 the
@@ -115,6 +119,7 @@ class EndWall:
     name: str = "end_wall"
     listed: bool = False
     material: str = "wall"
+    surfaces: int = 1
 
     def contact(self, position, radius, up=None):
         x, y = position[..., 0], jnp.minimum(position[..., 1], 0.0)
@@ -164,6 +169,7 @@ class LabRectangle:
     name: str = "box"
     listed: bool = True
     material: str = "box"
+    surfaces: int = 1
 
     def _in_plane(self):
         return [a for a in range(3) if a != self.normal_axis]
@@ -204,3 +210,33 @@ class LabRectangle:
         """Two triangles at the angle of `up`."""
         c = self.corners(up)
         return np.array([(c[0], c[1], c[2]), (c[0], c[2], c[3])], dtype=float)
+
+
+@dataclass(frozen=True)
+class LabBox:
+    """Several LabRectangles as one wall (the collection box: floor, sides, dividers): their
+    contacts are found together, (..., K), and evaluated on one contact list, where K walls of
+    their own would each gather, evaluate and scatter a list per step."""
+
+    rectangles: tuple
+    name: str = "box"
+    listed: bool = True
+    material: str = "box"
+
+    @property
+    def surfaces(self) -> int:
+        return len(self.rectangles)
+
+    def contact(self, position, radius, up):
+        parts = [r.contact(position, radius, up) for r in self.rectangles]
+        return jnp.stack([o for o, _ in parts], axis=-1), jnp.stack([n for _, n in parts], axis=-2)
+
+    def near(self, position, radius, flowing):
+        return None
+
+    def bounds(self):
+        lo, hi = zip(*(r.bounds() for r in self.rectangles))
+        return np.min(lo, axis=0), np.max(hi, axis=0)
+
+    def triangles(self, segments: int, up) -> np.ndarray:
+        return np.concatenate([r.triangles(segments, up) for r in self.rectangles])

@@ -161,3 +161,28 @@ def test_experiment_run_reports_eq1_and_reads_back(experiment_run):
     assert loaded.extra_attrs["segregation_intensity_expt"] == results.extra_attrs["segregation_intensity_expt"]
     assert np.array_equal(loaded.collection["counts"], counts)
     assert np.array_equal(loaded.collection["partition"], box["partition"])
+
+
+def _stl_vertices(path):
+    return np.array(
+        [[float(v) for v in line.split()[1:]] for line in path.read_text().splitlines() if "vertex" in line]
+    )
+
+
+def test_export_liggghts_writes_the_box_level_at_the_angle(tmp_path):
+    from jaxchute.liggghts import write_deck
+
+    cfg = load_config(EXPERIMENT)
+    angle = 50.0
+    deck = write_deck(cfg, angle, 0, tmp_path).read_text()
+    walls = collection.walls(cfg)
+    assert len(walls) == 5 + cfg.collection.n_partitions - 1  # floor, 4 sides, the dividers
+    assert f"n_meshes {2 + len(walls)}" in deck
+    assert "write_dump all custom final_dump.txt" in deck
+    floor = collection.lab_coordinates(_stl_vertices(tmp_path / "box_floor.stl"), cfg, angle)
+    # the STL's 12-digit vertices: level to 1e-12 m, at the floor's height, over the box's extent
+    assert floor[:, 2] == pytest.approx(-cfg.collection.drop, abs=1e-12)
+    box = cfg.collection
+    assert floor[:, 1].min() == pytest.approx(box.start, abs=1e-12)
+    assert floor[:, 1].max() == pytest.approx(box.start + box.length, abs=1e-12)
+    assert np.abs(floor[:, 0]).max() == pytest.approx(box.width / 2, abs=1e-12)
