@@ -135,7 +135,8 @@ def cmd_liggghts(args) -> None:
 
     cfg = load_config(args.config, args.set)
     out = Path(args.out)
-    rows = []
+    previous = out / "liggghts.json"  # earlier cases are kept (a case run again replaces its row)
+    rows = json.loads(previous.read_text())["cases"] if previous.is_file() else []
     for angle in (float(a) for a in args.angles.split(",")):
         for seed in seeds_of(args.seeds):
             deck_dir = Path(args.decks) / f"a{angle:g}_s{seed}"
@@ -152,6 +153,7 @@ def cmd_liggghts(args) -> None:
             where = dict(zip(final["id"], collection.partition_of(final["position"], case_cfg, angle)))
             partition = np.array([where.get(int(i), -1) for i in inflow["id"]])
             finished = (deck_dir / "liggghts.out").read_text().split("FINISHED t=")[-1].split()[0]
+            rows = [r for r in rows if (r["angle"], r["seed"]) != (angle, seed)]
             rows.append(
                 case_row(
                     cfg,

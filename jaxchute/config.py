@@ -1093,5 +1093,5 @@ def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
         if section == "species":
             d["species"] = [dataclasses.asdict(s) if isinstance(s, Species) else dict(s) for s in updates]
         else:
-            d[section] = {**d[section], **_table(section, updates, section)}
+            d[section] = {**d.get(section, {}), **_table(section, updates, section)}
     return config_from_dict(d)

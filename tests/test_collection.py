@@ -130,6 +130,7 @@ def test_a_config_without_collection_writes_no_collection_section():
 
 @pytest.fixture(scope="module")
 def experiment_run(tmp_path_factory):
+    """configs/experiment.toml at 45 degrees, seed 1 (float32, about a minute here)."""
     import jaxchute
     from jaxchute.results import load_results, write_results
 
@@ -139,6 +140,7 @@ def experiment_run(tmp_path_factory):
     return cfg, results, load_results(path).runs[0]
 
 
+@pytest.mark.slow
 def test_experiment_run_ends_with_the_beads_at_rest_in_the_box(experiment_run):
     cfg, results, _ = experiment_run
     box = results.collection
@@ -152,6 +154,7 @@ def test_experiment_run_ends_with_the_beads_at_rest_in_the_box(experiment_run):
     assert np.all(v < -cfg.collection.drop + cfg.collection.divider_height + 0.006)
 
 
+@pytest.mark.slow
 def test_experiment_run_reports_eq1_and_reads_back(experiment_run):
     cfg, results, loaded = experiment_run
     box = results.collection

@@ -178,9 +178,14 @@ def test_toml_round_trip(cfg):
 def test_toml_output_lists_every_key():
     d = tomllib.loads(config_to_toml(Config()))
     for section, keys in SCHEMA.items():
+        if section == "collection":
+            assert section not in d  # no experiment: left out, the config text of such a case is unchanged
+            continue
         tables = d[section] if section == "species" else [d[section]]
         for table in tables:
             assert set(table) == set(keys)
+    with_box = tomllib.loads(config_to_toml(replace(Config(), collection={"enabled": True})))
+    assert set(with_box["collection"]) == set(SCHEMA["collection"])
 
 
 # ---------------------------------------------------------------------------- overrides
