@@ -81,6 +81,12 @@ def case_row(cfg, angle, seed, partition, species, diameter, n_lost, extra) -> d
     }
 
 
+def _centre(row) -> float:
+    """The mean partition index of the beads in the box."""
+    per_partition = np.asarray(row["counts"]).sum(axis=1)
+    return float(np.sum(np.arange(len(per_partition)) * per_partition) / max(per_partition.sum(), 1))
+
+
 def _volume_of(cfg, species):
     """Volume (d^3, m^3 up to pi/6) of beads of the given species."""
     return np.array([s.diameter for s in cfg.species])[np.asarray(species)] ** 3
@@ -231,6 +237,7 @@ def cmd_report(args) -> None:
         "(what a well-mixed heap with the same occupancy of the partitions gives).",
         "",
     ]
+    summaries = {}
     fig, ax = plt.subplots(figsize=(6, 4.2))
     colours = {"jaxchute": "C0", "liggghts": "C3"}
     for name, doc in sides.items():
@@ -238,7 +245,8 @@ def cmd_report(args) -> None:
         table = per_angle(rows)
         b, se = slope(rows)
         be, see = slope(rows, "excess")
-        lines += [f"## {name}", "", f"`{doc['command']}` ({doc['date']}"]
+        commands = doc["command"] if isinstance(doc["command"], list) else [doc["command"]]
+        lines += [f"## {name}", "", ", ".join(f"`{c}`" for c in commands) + f" ({doc['date']}"]
         if "wall_s" in doc:
             lines[-1] += f", {doc['wall_s']:.0f} s wall on this 2-core machine, shared"
         lines[-1] += ")"
@@ -264,6 +272,9 @@ def cmd_report(args) -> None:
                 + " (their beads' places at t_end are used).",
                 "",
             ]
+        lost = {t["angle"]: np.mean([r["n_lost"] for r in rows if r["angle"] == t["angle"]]) for t in table}
+        centre = {t["angle"]: np.mean([_centre(r) for r in rows if r["angle"] == t["angle"]]) for t in table}
+        summaries[name] = {t["angle"]: (t, lost[t["angle"]], centre[t["angle"]], rows) for t in table}
         x = np.array([t["angle"] for t in table])
         offset = 0.6 if name == "liggghts" else -0.6
         ax.plot([r["angle"] + offset for r in rows], [r["s_expt"] for r in rows], ".", color=colours[name], alpha=0.35)
@@ -283,6 +294,31 @@ def cmd_report(args) -> None:
     ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     fig.tight_layout()
     fig.savefig(out / "experiment_sweep.png", dpi=130)
+    if len(summaries) == 2:
+        lines += [
+            "## jaxchute against LIGGGHTS",
+            "",
+            "Per angle: S_expt (jaxchute: mean and seed std over its seeds; LIGGGHTS: each seed), the beads "
+            "lost (out of the box or over the rim) and the mean partition of the beads in the box (0 = upstream). "
+            "A LIGGGHTS case is consistent when it lies within 2 seed std of jaxchute's mean (different seeds "
+            "on both sides: the comparison is of distributions).",
+            "",
+            "| angle (deg) | jaxchute S_expt (std) | LIGGGHTS S_expt | within 2 std | lost jaxchute / LIGGGHTS | "
+            "mean partition jaxchute / LIGGGHTS |",
+            "| ---: | ---: | ---: | :---: | ---: | ---: |",
+        ]
+        for angle, (t, lost_j, centre_j, rows_j) in summaries["jaxchute"].items():
+            if angle not in summaries["liggghts"]:
+                continue
+            _, lost_l, centre_l, rows_l = summaries["liggghts"][angle]
+            std = float(np.std([r["s_expt"] for r in rows_j if r["angle"] == angle], ddof=1))
+            values = [r["s_expt"] for r in rows_l if r["angle"] == angle]
+            ok = all(abs(v - t["mean"]) <= 2 * std for v in values)
+            lines.append(
+                f"| {angle:g} | {t['mean']:.4f} ({std:.4f}) | {', '.join(f'{v:.4f}' for v in values)} | "
+                f"{'yes' if ok else 'no'} | {lost_j:.1f} / {lost_l:.1f} | {centre_j:.2f} / {centre_l:.2f} |"
+            )
+        lines.append("")
     lines += ["![S_expt against the angle](experiment_sweep.png)", ""]
     (out / "experiment_sweep.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

@@ -284,7 +284,7 @@ class Capacities:
         return cls(
             n=model.n,
             row=model.row_capacity,
-            pairs=tuple((m, m * (m - 1) // 2) for m in held),
+            pairs=tuple((m, max(m * (m - 1) // 2, 1)) for m in held),
             contacts=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
         )
 

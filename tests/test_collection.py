@@ -81,13 +81,15 @@ def test_bead_resting_on_the_box_floor_has_the_hertz_overlap(angle):
     model = build(cfg)
     radius = 0.0015
     up = up_of(angle)
-    start = [0.0, 0.1, -cfg.collection.drop + radius]  # lab (X, H, V): just touching the floor
+    box = cfg.collection
+    # lab (X, H, V): just touching the floor, amid partition 4 (1.5 cm from its dividers)
+    start = [0.0, box.start + 4.5 * box.length / box.n_partitions, -box.drop + radius]
     position = np.array(collection.pivot(cfg)) + np.asarray(lab_axes(up)).T @ start
     inflow = Inflow(np.array([1]), np.array([2 * radius]), np.zeros(1), position[None], np.zeros((1, 3)))
     n_steps = 5000  # 0.05 s: 25 periods of the contact's oscillation (2 ms), damped by e = 0.3
     x, v, _, _ = validation._trajectory(model, inflow, case_inputs(model, angle).gravity, n_steps)
     lab = collection.lab_coordinates(x[-1, 0], cfg, angle)
-    overlap = radius - (lab[2] + cfg.collection.drop)
+    overlap = radius - (lab[2] + box.drop)
 
     m, w = cfg.material, cfg.wall
     youngs = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
@@ -145,7 +147,9 @@ def test_experiment_run_ends_with_the_beads_at_rest_in_the_box(experiment_run):
     cfg, results, _ = experiment_run
     box = results.collection
     assert results.completed, results.message
-    assert results.n_exited == 49  # every bead crossed z = L (its exit time is kept)
+    # every bead in the box crossed z = L (its exit time is kept); the others were lost, over
+    # the rim in the chute or out of the box
+    assert results.n_exited >= box["n_collected"]
     assert box["n_collected"] + results.n_lost == 49
     assert box["counts"].sum() == box["n_collected"]
     assert box["resting"].sum() == box["n_collected"]
