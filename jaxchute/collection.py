@@ -30,7 +30,8 @@ def pivot(config) -> tuple:
 
 def walls(config) -> tuple:
     """The box's walls (LabRectangle): floor, upstream and downstream walls, the two sides, then
-    the dividers (none where divider_height is 0 or there is one partition)."""
+    the dividers (none where divider_height is 0 or there is one partition). The model runs them
+    as one walls.LabBox; the LIGGGHTS deck writes one STL each."""
     box, p = config.collection, pivot(config)
     h_mid, h_half = box.start + box.length / 2, box.length / 2
     x_half, v_floor = box.width / 2, -box.drop
