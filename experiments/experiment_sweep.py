@@ -300,23 +300,24 @@ def cmd_report(args) -> None:
             "",
             "Per angle: S_expt (jaxchute: mean and seed std over its seeds; LIGGGHTS: each seed), the beads "
             "lost (out of the box or over the rim) and the mean partition of the beads in the box (0 = upstream). "
-            "A LIGGGHTS case is consistent when it lies within 2 seed std of jaxchute's mean (different seeds "
-            "on both sides: the comparison is of distributions).",
+            "Different seeds on both sides: the means are compared, the difference LIGGGHTS - jaxchute in "
+            "units of its combined standard error sqrt(SE_j^2 + SE_L^2) (|z| < 2: consistent).",
             "",
-            "| angle (deg) | jaxchute S_expt (std) | LIGGGHTS S_expt | within 2 std | lost jaxchute / LIGGGHTS | "
-            "mean partition jaxchute / LIGGGHTS |",
-            "| ---: | ---: | ---: | :---: | ---: | ---: |",
+            "| angle (deg) | jaxchute S_expt mean (SE) | LIGGGHTS S_expt per seed | LIGGGHTS mean (SE) | z | "
+            "lost jaxchute / LIGGGHTS | mean partition jaxchute / LIGGGHTS |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
-        for angle, (t, lost_j, centre_j, rows_j) in summaries["jaxchute"].items():
+        for angle, (t, lost_j, centre_j, _) in summaries["jaxchute"].items():
             if angle not in summaries["liggghts"]:
                 continue
             _, lost_l, centre_l, rows_l = summaries["liggghts"][angle]
-            std = float(np.std([r["s_expt"] for r in rows_j if r["angle"] == angle], ddof=1))
             values = [r["s_expt"] for r in rows_l if r["angle"] == angle]
-            ok = all(abs(v - t["mean"]) <= 2 * std for v in values)
+            t_l = summaries["liggghts"][angle][0]
+            z = (t_l["mean"] - t["mean"]) / math.hypot(t["se"], t_l["se"])
             lines.append(
-                f"| {angle:g} | {t['mean']:.4f} ({std:.4f}) | {', '.join(f'{v:.4f}' for v in values)} | "
-                f"{'yes' if ok else 'no'} | {lost_j:.1f} / {lost_l:.1f} | {centre_j:.2f} / {centre_l:.2f} |"
+                f"| {angle:g} | {t['mean']:.4f} ({t['se']:.4f}) | {', '.join(f'{v:.4f}' for v in values)} | "
+                f"{t_l['mean']:.4f} ({t_l['se']:.4f}) | {z:+.2f} | {lost_j:.1f} / {lost_l:.1f} | "
+                f"{centre_j:.2f} / {centre_l:.2f} |"
             )
         lines.append("")
     lines += ["![S_expt against the angle](experiment_sweep.png)", ""]
