@@ -23,10 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute import _partition as partition
-from jaxchute import chute, contact, neighbors, sizes
+from jaxchute import chute, collection, contact, in_play, neighbors, sizes
 from jaxchute.config import Config, Optimise
 from jaxchute.insertion import make_inflow
 from jaxchute.state import WAITING, Particles, State
+from jaxchute.walls import LabBox
 
 STEPS_PER_CHUNK = 2000  # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
@@ -44,7 +45,9 @@ class Model:
     grid: the neighbour lists' box; parking (N, 3) m; walls (walls.py); law (contact.py);
     pair_material (S, S) and wall_material (S,): the config's effective contact properties;
     max_speed (m/s): faster means a blow-up; record_every: steps per series sample;
-    records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells.
+    records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells;
+    collecting: the experiment's box is there ([collection]): beads fly on past z = L and a run ends
+    when they rest slower than rest_speed (m/s).
     """
 
     case: Config
@@ -66,6 +69,9 @@ class Model:
     row_capacity: int
     n_species: int
     snapshot_every: int
+    collecting: bool = False
+    rest_speed: float = 0.0
+    box_material: contact.Material | None = None
 
     @functools.cached_property
     def neighbor_fn(self):
@@ -91,7 +97,10 @@ def max_speed(config) -> float:
     energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
     particles out at speeds of overlap/dt, orders of magnitude beyond it.
     """
-    fall = math.sqrt(2 * chute.GRAVITY * (config.chute.length + 2 * config.chute.radius))
+    height = config.chute.length + 2 * config.chute.radius
+    if config.collection.enabled:  # and on into the box below the exit
+        height += config.collection.drop
+    fall = math.sqrt(2 * chute.GRAVITY * height)
     return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
 
 
@@ -131,6 +140,25 @@ def law_of(config) -> contact.HertzHistory:
     return contact.HertzHistory(None if name == "none" else contact.ROLLING_MODELS[name]())
 
 
+def box_material(config, dtype) -> contact.Material:
+    """Effective contact properties of the beads against the collection box by species (S,):
+    [wall]'s E, nu and rolling friction, [collection]'s restitution and friction."""
+    m, w, box = config.material, config.wall, config.collection
+    n_species = len(config.species)
+    youngs = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    shear = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
+    return contact.Material(
+        *(
+            jnp.full(n_species, v, dtype)
+            for v in (youngs, shear, contact.damping_beta(box.restitution), box.friction, w.rolling_friction)
+        )
+    )
+
+
+ALL_PAIRS_MAX = 64  # with the collection box, up to this many particles share one list of all pairs
+CONTACTS_ALL_PAIRS = 4  # touching pairs per particle a heap of beads has room for (~3 in a random pile)
+
+
 def _layout(config, walls, n_particles, column_depth):
     """The grid box (covering the walls, the waiting column and parking) and the parking places.
 
@@ -139,6 +167,11 @@ def _layout(config, walls, n_particles, column_depth):
     the insertion face, as the reference deck's domain (a particle thrown higher is lost).
     The cutoff is two of the largest radii a particle can have plus the skin, SKIN_PER_RADIUS
     of the smallest.
+
+    With the collection box the grid covers the box at every angle (chute length x box height:
+    ~1e6 cells, each rebuild clearing them); for the experiment's few dozen beads
+    (<= ALL_PAIRS_MAX) the cutoff is the grid's diagonal instead: one cell, a list of all
+    N (N-1)/2 pairs that never needs a rebuild.
     """
     skin = SKIN_PER_RADIUS * sizes.smallest(config.species) / 2
     cutoff = 2 * (sizes.largest(config.species) / 2) + skin
@@ -157,6 +190,9 @@ def _layout(config, walls, n_particles, column_depth):
     x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
     parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n_particles]
     hi = np.array([wall_hi[0] + margin, top, zs[-1] + margin])
+    if config.collection.enabled and n_particles <= ALL_PAIRS_MAX:
+        cutoff = 1.01 * float(np.linalg.norm(hi - lo))
+        skin = cutoff - sizes.largest(config.species)
     return neighbors.Grid(lo, hi - lo, float(cutoff), float(skin)), parking
 
 
@@ -188,9 +224,14 @@ def _build(case) -> Model:
     n = len(inflow)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
     walls = chute.walls(case.chute.radius, case.chute.length)
+    if case.collection.enabled:
+        walls += (LabBox(collection.walls(case)),)
     grid, parking = _layout(case, walls, n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
+    row_capacity = neighbors.row_capacity_estimate(grid, sizes.smallest(case.species) / 2)
+    if case.collection.enabled:
+        row_capacity = min(row_capacity, n + 2)  # a row never holds more than every particle
     return Model(
         case=case,
         dtype=dtype,
@@ -208,9 +249,12 @@ def _build(case) -> Model:
         record_every=case.run.record_every,
         records_per_chunk=max(1, round(STEPS_PER_CHUNK / case.run.record_every)),
         face_z=case.chute.insertion_z,
-        row_capacity=neighbors.row_capacity_estimate(grid, sizes.smallest(case.species) / 2),
+        row_capacity=row_capacity,
         n_species=len(case.species),
         snapshot_every=case.run.snapshot_every,
+        collecting=case.collection.enabled,
+        rest_speed=case.collection.rest_speed,
+        box_material=box_material(case, dtype) if case.collection.enabled else None,
     )
 
 
@@ -243,7 +287,18 @@ class Capacities:
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
-        return cls(n=model.n, row=model.row_capacity)
+        """The first guess; for the experiment's list of all pairs (`_layout`) room for every
+        pair and CONTACTS_ALL_PAIRS contacts per particle, so that its runs do not grow (each
+        growth is a compilation of its program)."""
+        if not (model.collecting and model.n <= ALL_PAIRS_MAX):
+            return cls(n=model.n, row=model.row_capacity)
+        held = in_play.sizes(model.n)
+        return cls(
+            n=model.n,
+            row=model.row_capacity,
+            pairs=tuple((m, max(m * (m - 1) // 2, 1)) for m in held),
+            contacts=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
+        )
 
     def list_sizes(self, n_held: int) -> tuple[int, int]:
         """(room for pairs, particles per row of cells) of the lists of a step holding `n_held`
@@ -320,7 +375,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         force=zeros,
         torque=zeros,
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
-        wall=contact_fields(model.law, n, dtype, len(model.walls)),
+        wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls)),
         status=jnp.full((n,), WAITING, jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxchute import chute, neighbors
 from jaxchute.contact import Contact, Material, dot
@@ -38,16 +39,21 @@ def advance(state: State, particles: Particles, model: Model) -> State:
     flowing = status == FLOWING
     z_old, z_new = state.position[:, 2], position[:, 2]
     exits = flowing & (z_new >= model.length)
+    if model.collecting:  # the first crossing of z = L is the exit; the bead flies on into the box
+        exits = exits & (z_old < model.length) & jnp.isnan(state.exit_time)
     fraction = (model.length - z_old) / jnp.where(exits, z_new - z_old, 1.0)
     exit_time = jnp.where(exits, (state.step + fraction) * dt, state.exit_time)
     exit_velocity = jnp.where(exits[:, None], velocity, state.exit_velocity)
     lo = model.grid.origin
     hi = model.grid.origin + model.grid.size
     outside = jnp.any((position < lo) | (position >= hi), axis=-1)
-    lost = flowing & ~exits & (chute.over_the_rim(position, model.pipe_radius) | outside)
-    status = jnp.where(exits, EXITED, jnp.where(lost, LOST, status))
+    # over the rim of the chute (z < L: past its end there is no rim)
+    rim = chute.over_the_rim(position, model.pipe_radius) & (z_new < model.length)
+    lost = flowing & ~exits & (rim | outside)
+    left = lost if model.collecting else exits | lost
+    status = jnp.where(left & exits, EXITED, jnp.where(lost, LOST, status))
 
-    gone = (exits | lost)[:, None]
+    gone = left[:, None]
     return state.set(
         position=jnp.where(gone, particles.parking, position),
         velocity=jnp.where(gone, 0.0, velocity),
@@ -134,9 +140,10 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     return force, torque, pair, n_touching > capacity
 
 
-def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int):
+def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int, up):
     """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, and
-    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species.
+    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species;
+    `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
     paper case's flow at 30 degrees) is evaluated on a contact list of the touching particles,
@@ -147,8 +154,8 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
     flowing = state.status == FLOWING
     radius = particles.radius
 
-    def law(overlap, normal, wall_state, who):
-        """The law on the contacts of particles `who` (normal: wall -> particle)."""
+    def law(overlap, normal, wall_state, who, wall):
+        """The law on the contacts of particles `who` (normal: wall -> particle) with `wall`."""
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
         velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
@@ -156,7 +163,7 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         response = model.law(
             Contact(overlap, normal, velocity, r, particles.mass[who], (lever / centre_to_wall)[:, None] * spin),
             wall_state,
-            _pick(material, particles.species[who]),
+            _pick(model.box_material if wall.material == "box" else material, particles.species[who]),
             model.dt,
         )
         torque = -lever[:, None] * jnp.cross(normal, response.tangent)
@@ -165,26 +172,55 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         return response.normal + response.tangent, torque, response.state
 
     def listed(wall, k):
-        overlap, normal = wall.contact(state.position, radius)
-        who, n_touching = compact((flowing & (overlap > 0))[:, None], capacity)  # (capacity,) particle indices
-        live = who < n
-        who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
-        force, torque, new = law(
-            jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who, k] for f, v in state.wall.items()}, who
-        )
-        where = jnp.where(live, who, n)
+        """A wall evaluated on the contact list of the particles touching it; a wall of K > 1
+        surfaces (walls.LabBox) lists (particle, surface) pairs, its state in slots k .. k+K-1."""
+        overlap, normal = wall.contact(state.position, radius, up)
+        surfaces = wall.surfaces
+        if surfaces > 1:
+            touching = flowing[:, None] & (overlap > 0)  # (N, K)
+        else:
+            touching = (flowing & (overlap > 0))[:, None]
+        flat, n_touching = compact(touching, capacity)  # (capacity,) indices row * K + surface
+        live = flat < n * surfaces
+        if surfaces > 1:
+            flat = jnp.where(live, flat, n * surfaces - 1)  # padding last: who stays sorted
+            who, surface = flat // surfaces, flat % surfaces
+            wall_state = {f: v[who, k + surface] for f, v in state.wall.items()}
+            force, torque, new = law(
+                jnp.where(live, overlap[who, surface], 0.0), normal[who, surface], wall_state, who, wall
+            )
+            where = jnp.where(live, who, n)
+            new_state = {
+                f: jnp.zeros((n, surfaces, *v.shape[1:]), v.dtype).at[where, surface].set(v, mode="drop")
+                for f, v in new.items()
+            }
+        else:
+            who = jnp.where(live, flat, n - 1)  # padding last: who stays sorted
+            force, torque, new = law(
+                jnp.where(live, overlap[who], 0.0),
+                normal[who],
+                {f: v[who, k] for f, v in state.wall.items()},
+                who,
+                wall,
+            )
+            where = jnp.where(live, who, n)
+            new_state = {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()}
         return (
             jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
             jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
-            {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()},
+            new_state,
             n_touching > capacity,
         )
 
     def gated(wall, k):
         def evaluate():
-            overlap, normal = wall.contact(state.position, radius)
+            overlap, normal = wall.contact(state.position, radius, up)
             return law(
-                jnp.where(flowing, overlap, 0.0), normal, {f: v[:, k] for f, v in state.wall.items()}, jnp.arange(n)
+                jnp.where(flowing, overlap, 0.0),
+                normal,
+                {f: v[:, k] for f, v in state.wall.items()},
+                jnp.arange(n),
+                wall,
             )
 
         def none():  # no contact, no state
@@ -198,11 +234,18 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
         return force, torque, new, jnp.zeros((), bool)
 
-    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in enumerate(model.walls)]
+    slots = [0, *np.cumsum([w.surfaces for w in model.walls])[:-1].tolist()]  # each wall's first state slot
+    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
     force, torque = parts[0][0], parts[0][1]
     for f, t, _, _ in parts[1:]:
         force, torque = force + f, torque + t
-    wall = {f: jnp.stack([part[2][f] for part in parts], axis=1) for f in state.wall}
+    # each wall's new state (N, ...) or, with K surfaces, (N, K, ...), into the slots (N, W, ...)
+    wall = {
+        f: jnp.concatenate(
+            [p[2][f] if w.surfaces > 1 else p[2][f][:, None] for p, w in zip(parts, model.walls)], axis=1
+        )
+        for f in state.wall
+    }
     overflow = jnp.any(jnp.stack([part[3] for part in parts]))
     return force, torque, wall, overflow
 
@@ -215,7 +258,8 @@ def interact(
     touching pairs, and as many particles touching a listed wall."""
     flowing = (state.status == FLOWING)[:, None]
     f_pair, t_pair, pair, overflow = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
-    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity)
+    up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
+    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity, up)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt

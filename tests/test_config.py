@@ -180,11 +180,16 @@ def test_toml_output_lists_every_key():
     one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
     d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
+        if section == "collection":
+            assert section not in d  # no experiment: left out, the config text of such a case is unchanged
+            continue
         if section != "species":
             assert set(d[section]) == set(keys)
     # a species of one diameter lists its three keys, a distribution every key (bounds resolved)
     assert [set(t) for t in d["species"]] == [{"name", "diameter", "mass_fraction"}, set(SCHEMA["species"])]
     assert d["species"][1]["bounds"] == pytest.approx([0.004 - 3 * 0.0002, 0.004 + 3 * 0.0002], rel=1e-15)
+    with_box = tomllib.loads(config_to_toml(replace(Config(), collection={"enabled": True})))
+    assert set(with_box["collection"]) == set(SCHEMA["collection"])
 
 
 # ---------------------------------------------------------------------------- overrides
