@@ -10,8 +10,10 @@ For each seed it runs, one process at a time (cached under RUNS/<case>/, a rerun
 what is missing, with a `<run>.json` of wall and CPU seconds beside each):
   * LIGGGHTS on the deck `jaxchute export-liggghts` writes (its own insert/stream inflow);
   * jaxchute with insertion.mode = "column" (one random column behind the face);
-  * jaxchute with insertion.mode = "stream" (insert/stream's packets, jaxchute/insertion.py).
-Each code has its own inflow: the seeds are independent draws, not the same particles.
+  * jaxchute with insertion.mode = "stream" (insert/stream's packets, jaxchute/insertion.py);
+  * with --replay, jaxchute replaying each LIGGGHTS run's recorded inflow (the same particles),
+    which separates the flow from the inflow.
+Each code but the replay has its own inflow: the seeds are independent draws, not the same particles.
 
 It reports:
   * the inflows: per species the first, last and mean release time, and the packets (count,
@@ -49,8 +51,14 @@ from jaxchute.liggghts import read_inflow  # noqa: E402
 
 DENSE = ["material.restitution=0.5", "material.friction=0.5", "wall.restitution=0.5", "wall.friction=0.5"]
 MODES = ("column", "stream")
-CODES = ("liggghts", *MODES)
-LABEL = {"liggghts": "LIGGGHTS insert/stream", "column": "jaxchute column", "stream": "jaxchute stream"}
+JAXCHUTE = (*MODES, "replay")  # "replay": jaxchute replaying the LIGGGHTS run's own inflow (--replay)
+CODES = ("liggghts", *JAXCHUTE)
+LABEL = {
+    "liggghts": "LIGGGHTS insert/stream",
+    "column": "jaxchute column",
+    "stream": "jaxchute stream",
+    "replay": "jaxchute replaying LIGGGHTS's inflow",
+}
 REFERENCE = Path("/work/shared/reference/liggghts")
 
 
@@ -315,7 +323,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
     if "liggghts" in summary:
         lig = summary["liggghts"]
         cols = ["quantity", "species"] + [f"{LABEL[c]} ({summary[c]['n']} seeds)" for c in summary]
-        cols += [f"{LABEL[c]} - LIGGGHTS (seed SE units; particle SE units)" for c in MODES if c in summary]
+        cols += [f"{LABEL[c]} - LIGGGHTS (seed SE units; particle SE units)" for c in JAXCHUTE if c in summary]
         L.append(
             "Over the seeds: mean +- the SE of the mean over seeds [+- the particles' SE of that mean, "
             "sqrt(sum of the runs' SE^2) / seeds, which leaves out the seed-to-seed variation of the inflow]:"
@@ -330,7 +338,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
                     f"{summary[c][q, k][0]:.4f} +- {summary[c][q, k][1]:.4f} [{summary[c][q, k][2]:.4f}]"
                     for c in summary
                 ]
-                for c in MODES:
+                for c in JAXCHUTE:
                     if c not in summary:
                         continue
                     (m, se, pse), (m0, se0, pse0) = summary[c][q, k], lig[q, k]
@@ -358,6 +366,7 @@ def main(argv=None) -> int:
     p.add_argument("--runs", default=str(ROOT / "runs" / "inflow"))
     p.add_argument("--reference", default=str(REFERENCE), help="the reference runs' insert_*.csv ('' for none)")
     p.add_argument("--out", default=str(ROOT / "experiments" / "results" / "inflow_crosscheck.md"))
+    p.add_argument("--replay", action="store_true", help="also run jaxchute replaying each LIGGGHTS run's inflow")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--runs-only", action="store_true")
     g.add_argument("--report-only", action="store_true")
@@ -373,6 +382,9 @@ def main(argv=None) -> int:
         for seed in args.seeds:  # seed by seed: an interrupted study has both modes of its first seeds
             for mode in MODES:
                 run_mode(args.config, overrides, mode, args.angle, seed, runs)
+            if args.replay:  # the same seed's LIGGGHTS inflow, replayed: the flow alone
+                lig = runs / xc.run_name("liggghts", args.angle, seed)
+                xc.run_jaxchute(args.config, overrides, args.angle, seed, runs, lig / "insert.csv")
     if not args.runs_only:
         ref = Path(args.reference) if args.reference else None
         report(

@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 
 from jaxchute import collection, driver, observables
-from jaxchute.config import config_to_toml, is_large
+from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs
@@ -98,7 +98,8 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
             else f"stopped at t_end = {config.run.t_end} s with beads still moving (or in the chute)"
         )
         experiment = {
-            "segregation_intensity_expt": float(box["segregation_intensity"][large]),
+            # Eq. 1 is per species: the large species' (the last listed, or analysis.large_species)
+            "segregation_intensity_expt": float(box["segregation_intensity"][large_species_index(config)]),
             "n_collected": box["n_collected"],
         }
     else:
