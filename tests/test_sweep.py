@@ -259,7 +259,12 @@ def test_a_slot_takes_the_next_case_with_the_lists_grown(config):
     """One slot, two cases, lists that start too small (room for one pair, two particles per row
     of cells): the first case's lists grow, the second starts in the slot with the grown sizes,
     and each equals its single run."""
-    tight = load_config(SMALL, OVERRIDES[:2] + ["run.t_end=0.06"] + OVERRIDES[3:] + ["insertion.n_particles=59"])
+    # the column inflow, with which this case was sized: its lists overflow twice (with the
+    # stream's packets, once)
+    tight = load_config(
+        SMALL,
+        OVERRIDES[:2] + ["run.t_end=0.06"] + OVERRIDES[3:] + ["insertion.n_particles=59", 'insertion.mode="column"'],
+    )
     model = build(tight)
     small = dataclasses.replace(Capacities.initial(model), row=2, pairs=tuple((s, 1) for s in in_play.sizes(model.n)))
     cases = [(60.0, 0), (60.0, 1)]
