@@ -140,18 +140,14 @@ def law_of(config) -> contact.HertzHistory:
     return contact.HertzHistory(None if name == "none" else contact.ROLLING_MODELS[name]())
 
 
-def box_material(config, dtype) -> contact.Material:
+def box_material(config, wall: contact.Material) -> contact.Material:
     """Effective contact properties of the beads against the collection box by species (S,):
-    [wall]'s E, nu and rolling friction, [collection]'s restitution and friction."""
-    m, w, box = config.material, config.wall, config.collection
-    n_species = len(config.species)
-    youngs = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
-    shear = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
-    return contact.Material(
-        *(
-            jnp.full(n_species, v, dtype)
-            for v in (youngs, shear, contact.damping_beta(box.restitution), box.friction, w.rolling_friction)
-        )
+    the walls' (`wall`, from `materials`: [wall]'s E, nu and rolling friction) with
+    [collection]'s restitution and friction."""
+    box = config.collection
+    return wall._replace(
+        beta=jnp.full_like(wall.beta, contact.damping_beta(box.restitution)),
+        friction=jnp.full_like(wall.friction, box.friction),
     )
 
 
@@ -254,7 +250,7 @@ def _build(case) -> Model:
         snapshot_every=case.run.snapshot_every,
         collecting=case.collection.enabled,
         rest_speed=case.collection.rest_speed,
-        box_material=box_material(case, dtype) if case.collection.enabled else None,
+        box_material=box_material(case, wall) if case.collection.enabled else None,
     )
 
 

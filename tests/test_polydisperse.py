@@ -1,16 +1,15 @@
 """Three species with size distributions end to end, and the "large" class as a diameter
 threshold.
 
-A tiny float64 case (tests/test_sweep.py's): 60 particles on the small chute cut to 9 cm with
+A tiny float64 case (tests/cases.py's TINY): 60 particles on the small chute cut to 9 cm with
 the insertion face at 7 cm, 2500 steps of 2e-5 s. Its species: 2 mm beads, a normal 3 +- 0.3 mm
 and a log-normal 3.5 +- 0.4 mm by mass (smallest 2 mm, so that dt = 2e-5 s stays below a fifth
 of the Rayleigh time).
 """
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from cases import SMALL, TINY
 
 from jaxchute import driver, observables
 from jaxchute import engine as sim
@@ -22,15 +21,8 @@ from jaxchute.insertion import make_inflow
 from jaxchute.model import build, case_inputs
 from jaxchute.results import load_results
 
-SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 OVERRIDES = [
-    'run.precision="float64"',
-    "run.dt=2e-5",
-    "run.t_end=0.05",
-    "run.record_every=500",
-    "chute.length=0.09",
-    "chute.insertion_z=0.07",
-    "insertion.n_particles=60",
+    *TINY,
     # the column releases all 60 within 17 ms; the stream's second packet comes at 33 ms, too late
     # for enough of them to leave in the 0.05 s
     'insertion.mode="column"',

@@ -10,11 +10,11 @@ import shutil
 import subprocess
 import textwrap
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from cases import SMALL, TINY
 
 from jaxchute import driver
 from jaxchute import engine as sim
@@ -25,16 +25,7 @@ from jaxchute.state import FLOWING
 from jaxchute.sweep import sweep
 from jaxchute.xdmf import xdmf_path
 
-SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = [
-    'run.precision="float64"',
-    "run.dt=2e-5",
-    "run.t_end=0.05",
-    "run.record_every=500",
-    "chute.length=0.09",
-    "chute.insertion_z=0.07",
-    "insertion.n_particles=60",
-]
+OVERRIDES = TINY
 EVERY = 500
 ANGLE = 60.0
 FIELDS = ("id", "position", "velocity", "spin", "species", "radius")

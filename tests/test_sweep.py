@@ -14,11 +14,11 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
+from cases import SMALL, TINY
 
 from jaxchute import engine as sim
 from jaxchute import in_play
@@ -28,16 +28,7 @@ from jaxchute.model import Capacities, build
 from jaxchute.results import load_results
 from jaxchute.sweep import case_bytes, default_batch_size, pad_cases, run_cases, sweep
 
-SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
-OVERRIDES = [
-    'run.precision="float64"',
-    "run.dt=2e-5",
-    "run.t_end=0.05",
-    "run.record_every=500",
-    "chute.length=0.09",
-    "chute.insertion_z=0.07",
-    "insertion.n_particles=60",
-]
+OVERRIDES = TINY
 ANGLES, SEEDS = [45.0, 60.0], [0, 1]
 SCALARS = (
     "angle_deg",
