@@ -405,6 +405,8 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     _check_out_file(args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
+    if cfg.periodic.enabled:
+        return _run_periodic(cfg, args.out, _command_line(argv))
     from jaxchute.engine import simulate  # imports jax: only now
 
     meta = {
@@ -419,6 +421,31 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True, checkpoint=checkpoint
         )
     return _finish_run(results, cfg, args.out, meta["command_line"], checkpoint)
+
+
+def _run_periodic(cfg, out, command) -> int:
+    """`run` of a periodic chute ([periodic]): /periodic in the results file, a summary."""
+    import numpy as np
+
+    from jaxchute import periodic
+
+    results, _ = periodic.simulate(cfg, progress=True)
+    periodic.write(out, results, command)
+    s, steady = results.series, results.steady
+    flowing = steady["solid_fraction"] > 0.1  # the bed's bins
+    print(
+        f"periodic chute at {_fmt(results.angle_deg)} deg, seed {results.seed}: {results.n_particles} particles "
+        f"on {results.n_base} base spheres, lost {results.n_lost}\n"
+        f"at t = {_fmt(s['time'][-1])} s: flux {_fmt(s['flux'][-1])} kg/s, mean velocity along the flow "
+        f"{_fmt(s['velocity_mean'][-1][2])} m/s, segregation index {_fmt(s['segregation_index'][-1])}\n"
+        f"steady profiles (from t = {_fmt(steady['from_time'])} s): bed {int(flowing.sum())} bins deep, "
+        f"surface velocity {_fmt(np.nanmax(steady['velocity'][:, 2]))} m/s\n"
+        f"results: {out} (/periodic)"
+    )
+    if not results.completed:
+        print(f"{PROG}: numerical fault: {results.message}", file=sys.stderr)
+        return EXIT_FAULT
+    return EXIT_OK
 
 
 def _finish_run(results, cfg, out, command, checkpoint) -> int:

@@ -356,6 +356,27 @@ class Collection:
     friction: float = key(0.3, REAL, NON_NEGATIVE)  # bead-box
 
 
+MAX_BASE_COVERAGE = 0.54
+"""Random sequential addition of discs on a plane jams at a coverage of 0.547."""
+
+
+@dataclass(frozen=True)
+class Periodic:
+    """A steady chute flow (docs/physics.md, "The periodic chute"): a bed of `n_particles` of the
+    mixture on a rough base of frozen spheres, inclined by chute.angle_deg, periodic along the
+    flow (z, period `length`) and across it (x, period `width`); no inflow, no exit. Disabled
+    (the default): the study's half-pipe chute."""
+
+    enabled: bool = key(False, BOOL)
+    length: float = key(0.04, REAL, POSITIVE, "m")  # the period along the flow (z)
+    width: float = key(0.02, REAL, POSITIVE, "m")  # the period across the flow (x)
+    n_particles: int = key(2000, INT, Range(lo=1, lo_inclusive=True))  # flowing particles of the mixture
+    base_diameter: float = key(0.002, REAL, POSITIVE, "m")  # the frozen spheres of the rough base
+    # the base spheres' share of the floor's area (random sequential addition; at most MAX_BASE_COVERAGE)
+    base_coverage: float = key(0.5, REAL, Range(0, MAX_BASE_COVERAGE, hi_inclusive=True))
+    profile_bin: float = key(0.001, REAL, POSITIVE, "m")  # depth bins of the profiles
+
+
 DEFAULT_SPECIES = (
     Species(name="small", diameter=0.002, mass_fraction=0.3),
     Species(name="large", diameter=0.003, mass_fraction=0.7),
@@ -375,6 +396,7 @@ class Config:
     analysis: Analysis = field(default_factory=Analysis)
     optimise: Optimise = field(default_factory=Optimise)
     collection: Collection = field(default_factory=Collection)
+    periodic: Periodic = field(default_factory=Periodic)
 
 
 _CLASSES = {
@@ -387,6 +409,7 @@ _CLASSES = {
     "analysis": Analysis,
     "optimise": Optimise,
     "collection": Collection,
+    "periodic": Periodic,
 }
 
 SCHEMA: dict[str, dict[str, Spec]] = {
@@ -634,7 +657,7 @@ def config_from_dict(
     wall = _load_section("wall", d.get("wall", {}), material)
     sections = {
         name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection")
+        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection", "periodic")
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
@@ -919,6 +942,36 @@ def _check_collection(cfg: Config) -> None:
         )
 
 
+def list_cutoff(cfg: Config) -> float:
+    """The neighbour lists' cutoff (m): two of the largest radii plus the skin, one smallest radius
+    (model.SKIN_PER_RADIUS)."""
+    return sizes.largest(cfg.species) + sizes.smallest(cfg.species) / 2
+
+
+def _check_periodic(cfg: Config) -> None:
+    box = cfg.periodic
+    if not box.enabled:
+        return
+    if cfg.collection.enabled:
+        raise ConfigError(
+            "periodic.enabled = true with collection.enabled = true: the periodic chute has no exit "
+            "and no collection box; allowed: one of them"
+        )
+    cutoff = max(list_cutoff(cfg), box.base_diameter / 2 + sizes.largest(cfg.species) / 2)
+    for name in ("length", "width"):
+        if not getattr(box, name) >= 3 * cutoff:
+            raise ConfigError(
+                f"periodic.{name} = {_num(getattr(box, name))} m is shorter than three neighbour-list "
+                f"cutoffs; allowed: at least {3 * cutoff:.6g} m (the cutoff is the largest diameter "
+                f"plus the smallest radius, {cutoff:.6g} m)"
+            )
+    if not box.profile_bin < 10 * sizes.largest(cfg.species):
+        raise ConfigError(
+            f"periodic.profile_bin = {_num(box.profile_bin)} m is coarser than ten largest diameters; "
+            f"allowed: profile_bin < {_num(10 * sizes.largest(cfg.species))} m"
+        )
+
+
 _CROSS_CHECKS = (
     _check_rolling_model,
     _check_large_species,
@@ -933,6 +986,7 @@ _CROSS_CHECKS = (
     _check_extrude_length,
     _check_snapshot_every,
     _check_collection,
+    _check_periodic,
 )
 
 
@@ -984,7 +1038,7 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     An estimate (the lists grow on overflow, compiled programs need more): it tells a case that
     cannot fit from one that may; the keys of each part are in :data:`MEMORY_KEYS`.
     """
-    n = cfg.insertion.n_particles
+    n = _particles_of(cfg)
     word = 8 if cfg.run.precision == "float64" else 4
     r = [sizes.smallest(cfg.species) / 2, sizes.largest(cfg.species) / 2]
     cutoff = 2 * max(r) + min(r)
@@ -997,6 +1051,8 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
     height = chute.radius + 2 * cutoff + max(ins.face_y[1], 0.0) + 0.03
     length = chute.length + max(column - chute.insertion_z, 0.0) + 4 * cutoff
     rows = math.ceil(height / cutoff) * math.ceil(length / cutoff)
+    if cfg.periodic.enabled:  # rows along y over the box's floor, as deep as the bed's lattice
+        rows = math.ceil(cfg.periodic.width / cutoff) * math.ceil(cfg.periodic.length / cutoff)
     room = math.ceil(CELL_SOLID_FRACTION * 3 * cutoff**3 / (4 / 3 * math.pi * min(r) ** 3)) + 2
     steps = n_steps_bound(cfg)
     snapshots = steps / cfg.run.snapshot_every if cfg.run.snapshot_every else 0.0
@@ -1009,6 +1065,15 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
         "snapshots": snapshots * n * SNAPSHOT_WORDS * 8,
         "soft_bins": n * (cfg.run.t_end / cfg.analysis.bin_width + 1) * SOFT_BIN_WORDS * 8 if optimise else 0.0,
     }
+
+
+def _particles_of(cfg: Config) -> int:
+    """The particles of a case: the stream's, or the periodic bed's with its base (at most
+    MAX_BASE_COVERAGE of the floor in spheres of base_diameter)."""
+    if not cfg.periodic.enabled:
+        return cfg.insertion.n_particles
+    p = cfg.periodic
+    return p.n_particles + math.ceil(p.base_coverage * p.length * p.width / (math.pi * p.base_diameter**2 / 4))
 
 
 MEMORY_KEYS = {
@@ -1050,7 +1115,10 @@ def check_memory(cfg: Config, available: int | None = None, optimise: bool = Fal
         "run.t_end": cfg.run.t_end,
         "run.snapshot_every": cfg.run.snapshot_every,
     }
-    named = ", ".join(f"{k} = {_num(values[k])}" for k in MEMORY_KEYS[part])
+    values["periodic.n_particles"] = cfg.periodic.n_particles
+    renamed = {"insertion.n_particles": "periodic.n_particles"} if cfg.periodic.enabled else {}
+    keys = [renamed.get(k, k) for k in MEMORY_KEYS[part]]
+    named = ", ".join(f"{k} = {_num(values[k])}" for k in keys)
     raise ConfigError(
         f"{named}: the case needs about {_gib(total)} of memory ({part}: {_gib(parts[part])}) "
         f"and this machine has {_gib(available)}; allowed: a case that fits (fewer "
@@ -1203,8 +1271,8 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        if f.name == "collection" and value == Collection():
-            continue  # no experiment: the config text of a case without one is unchanged
+        if (f.name, value) in (("collection", Collection()), ("periodic", Periodic())):
+            continue  # no experiment, no periodic chute: the config text of the study's case is unchanged
         if f.name == "species":
             out["species"] = [species_table(s) for s in value]
         else:

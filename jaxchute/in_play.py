@@ -6,7 +6,7 @@ A step costs in proportion to the particles it holds, whether they flow or not: 
 time: early on they wait far behind the insertion face, at the end they are parked past the
 exit. So each chunk runs on a subset:
 
-- in play: every FLOWING particle, and every WAITING one that a flowing particle could reach
+- in play: every FLOWING and FROZEN particle, and every WAITING one that a flowing particle could reach
   during the chunk (below);
 - the subset: those, filled up with other particles (parked ones first, then waiting ones) to
   the smallest of a few sizes (`sizes`) that holds them, so that a run compiles a chunk once per
@@ -39,7 +39,18 @@ import numpy as np
 
 from jaxchute import _partition as partition
 from jaxchute import neighbors
-from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, map_pairs, open_contacts, waiting_position
+from jaxchute.state import (
+    EXITED,
+    FLOWING,
+    FROZEN,
+    LOST,
+    WAITING,
+    Particles,
+    State,
+    map_pairs,
+    open_contacts,
+    waiting_position,
+)
 
 SLACK = 0.002  # m; flowing particles rarely go back 2 mm in a chunk
 FRACTIONS = (1 / 8, 1 / 4, 1 / 2, 3 / 4, 1)  # compiled sizes, as fractions of all particles
@@ -75,11 +86,12 @@ def in_play(status, z, velocity_z, radius, horizon, face_z, everyone=False):
     """(N,) bool: the particles a chunk of `horizon` s must simulate; `everyone`: every waiting one
     too (the rerun after `reached`). Host arrays: status, z (m), v_z (m/s), radius (m) per particle."""
     flowing, waiting = status == FLOWING, status == WAITING
+    touchable = flowing | (status == FROZEN)
     if everyone or np.any(velocity_z[waiting] <= 0):
-        return flowing | waiting
+        return touchable | waiting
     z_end = z + velocity_z * horizon
     cut = min(face_z, np.min(z[flowing] - radius[flowing], initial=np.inf)) - SLACK
-    return flowing | (waiting & (z_end + radius >= cut))
+    return touchable | (waiting & (z_end + radius >= cut))
 
 
 def choose(status, z, velocity_z, radius, horizon, play, size):

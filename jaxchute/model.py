@@ -23,11 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute import _partition as partition
-from jaxchute import chute, collection, contact, in_play, neighbors, sizes
-from jaxchute.config import Config, Optimise
+from jaxchute import chute, collection, contact, in_play, neighbors, periodic, sizes
+from jaxchute.config import Config, Optimise, list_cutoff
 from jaxchute.insertion import make_inflow
-from jaxchute.state import WAITING, Particles, State
-from jaxchute.walls import LabBox
+from jaxchute.state import FROZEN, WAITING, Particles, State
+from jaxchute.walls import Floor, LabBox
 
 STEPS_PER_CHUNK = 2000  # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
@@ -35,6 +35,7 @@ PARKING_SPACING = 1.05  # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5  # capacity factor after an overflow
 CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
 PAIRS_PER_PARTICLE = 4.0  # initial room of the neighbour lists (pairs closer than the cutoff)
+FROZEN_MASS = 1e20  # a frozen particle's mass, in units of its own
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,7 +48,9 @@ class Model:
     max_speed (m/s): faster means a blow-up; record_every: steps per series sample;
     records_per_chunk; face_z (m): the insertion face; row_capacity: the first room per row of cells;
     collecting: the experiment's box is there ([collection]): beads fly on past z = L and a run ends
-    when they rest slower than rest_speed (m/s).
+    when they rest slower than rest_speed (m/s). n_frozen: the first n_frozen particles are
+    FROZEN (the periodic chute's base; periodic.py), whose chute has no exit and no rim
+    (length and pipe_radius infinite) and a grid periodic along x and z.
     """
 
     case: Config
@@ -72,6 +75,7 @@ class Model:
     collecting: bool = False
     rest_speed: float = 0.0
     box_material: contact.Material | None = None
+    n_frozen: int = 0
 
     @functools.cached_property
     def neighbor_fn(self):
@@ -216,6 +220,8 @@ def _build(case) -> Model:
             'run.precision = "float64" needs 64-bit JAX: call jaxchute.configure() first (the command line does)'
         )
     dtype = jnp.float64 if case.run.precision == "float64" else jnp.float32
+    if case.periodic.enabled:
+        return _build_periodic(case, dtype)
     inflow = make_inflow(case, seed=0)
     n = len(inflow)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
@@ -251,6 +257,50 @@ def _build(case) -> Model:
         collecting=case.collection.enabled,
         rest_speed=case.collection.rest_speed,
         box_material=box_material(case, wall) if case.collection.enabled else None,
+    )
+
+
+def _build_periodic(case, dtype) -> Model:
+    """The Model of a periodic chute (periodic.py): a grid of one period along x and z, the
+    floor, the base's spheres frozen, parking above the box."""
+    n_base = periodic.n_base(case)
+    n = n_base + case.periodic.n_particles
+    lo, hi, floor = periodic.box(case)
+    walls = (Floor(floor, (lo[0], hi[0], lo[2], hi[2])),)
+    cutoff = list_cutoff(case)
+    skin = SKIN_PER_RADIUS * sizes.smallest(case.species) / 2
+    spacing = PARKING_SPACING * cutoff
+    xs = lo[0] + spacing * (np.arange(max(1, math.floor((hi[0] - lo[0]) / spacing))) + 0.5)
+    zs = lo[2] + spacing * (np.arange(max(1, math.floor((hi[2] - lo[2]) / spacing))) + 0.5)
+    layers = math.ceil(n / (len(xs) * len(zs)))
+    ys = hi[1] + 2 * cutoff + spacing * np.arange(layers)
+    x, y, z = np.meshgrid(xs, ys, zs, indexing="ij")
+    parking = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)[:n]
+    top = ys[-1] + 2 * cutoff
+    size = np.array([hi[0] - lo[0], top - lo[1], hi[2] - lo[2]], dtype)
+    grid = neighbors.Grid(lo.astype(dtype), size, cutoff, skin, periodic=(True, False, True))
+    pair, wall = materials(case, dtype)
+    return Model(
+        case=case,
+        dtype=dtype,
+        n=n,
+        dt=case.run.dt,
+        pipe_radius=math.inf,
+        length=math.inf,
+        grid=grid,
+        parking=parking,
+        walls=walls,
+        law=law_of(case),
+        pair_material=pair,
+        wall_material=wall,
+        max_speed=3.0 * chute.GRAVITY * case.run.t_end + 1.0,  # no faster than a free fall for the whole run
+        record_every=case.run.record_every,
+        records_per_chunk=max(1, round(STEPS_PER_CHUNK / case.run.record_every)),
+        face_z=0.0,
+        row_capacity=neighbors.row_capacity_estimate(grid, sizes.smallest(case.species) / 2, solid_fraction=0.6),
+        n_species=len(case.species),
+        snapshot_every=case.run.snapshot_every,
+        n_frozen=n_base,
     )
 
 
@@ -336,6 +386,9 @@ def make_particles(model: Model, inflow) -> Particles:
     cfg, dt = model.case, model.dt
     radius = inflow.diameter / 2
     mass = cfg.material.density * 4.0 / 3.0 * np.pi * radius**3
+    # a frozen sphere's mass: infinite in a contact's reduced mass m_i m_j / (m_i + m_j) to the
+    # last bit (as a frozen atom's in LAMMPS), finite in float32
+    mass[: model.n_frozen] *= FROZEN_MASS
     f = functools.partial(jnp.asarray, dtype=model.dtype)
     return Particles(
         radius=f(radius),
@@ -372,7 +425,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         torque=zeros,
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
         wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls)),
-        status=jnp.full((n,), WAITING, jnp.int32),
+        status=jnp.asarray(np.where(np.arange(n) < model.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),
         step=jnp.zeros((), jnp.int32),

@@ -16,7 +16,7 @@ The lists are built here by a sort over cells instead of jax-md's cell list: jax
 scans 27 cells of fixed capacity per particle, computes each distance twice and packs the rows
 with a cumsum, XLA's slowest operation on CPU; it took 7-16 ms per rebuild of the paper case, a
 third of a run (experiments/profile_step.py). `build` sorts the particles by cell (z, then y,
-then x), so that each row of three cells along x is one contiguous range of the sorted
+then x; with periodic axes, `_axes`), so that each row of three cells along x is one contiguous range of the sorted
 particles, and scans only half of the 3 x 3 rows around a particle's cell (the half shell: each
 pair found once).
 
@@ -48,12 +48,52 @@ COMPACT_ROW = 8  # `compact` cuts a flat mask into rows of this many entries
 
 
 class Grid(NamedTuple):
-    """The box the list's cells cover (m): lower corner and size; cutoff and skin (m)."""
+    """The box the list's cells cover (m): lower corner and size; cutoff and skin (m);
+    `periodic` (3,) bool: the axes along which the box is one period (the periodic chute's x and
+    z; never y, which `needs_rebuild`'s stale references rely on)."""
 
     origin: np.ndarray
     size: np.ndarray
     cutoff: float
     skin: float
+    periodic: tuple = (False, False, False)
+
+
+def minimum_image(gap, grid: Grid):
+    """`gap` (..., 3) m between two points, wrapped to the nearest image along the periodic axes."""
+    if not any(grid.periodic):
+        return gap
+    return jnp.stack([_wrapped(gap[..., a], grid, a) for a in range(3)], axis=-1)
+
+
+def component_gap(a, b, grid: Grid, axis: int):
+    """a - b (m) along `axis`, to the nearest image if the axis is periodic."""
+    return _wrapped(a - b, grid, axis)
+
+
+def _wrapped(d, grid: Grid, axis: int):
+    """One component of a gap, to the nearest image if `axis` is periodic."""
+    if not grid.periodic[axis]:
+        return d
+    period = jnp.asarray(grid.size[axis], d.dtype)
+    return d - period * jnp.round(d / period)
+
+
+def wrap(position, grid: Grid):
+    """Positions (..., 3) m moved into the box along its periodic axes."""
+    if not any(grid.periodic):
+        return position
+    lo, size = jnp.asarray(grid.origin, position.dtype), jnp.asarray(grid.size, position.dtype)
+    inside = lo + jnp.mod(position - lo, size)
+    return jnp.where(jnp.asarray(grid.periodic), inside, position)
+
+
+def _axes(grid: Grid):
+    """(fast, middle, slow): the cells' order. Rows of three cells along the fast axis are
+    contiguous ranges of the sorted particles, which a periodic axis would break at its ends: the
+    fast axis is the first that is not periodic (x in the study's chute, y in the periodic one)."""
+    fast = next(a for a in range(3) if not grid.periodic[a])
+    return (fast, *(a for a in range(3) if a != fast))
 
 
 def _cells(grid: Grid):
@@ -82,10 +122,25 @@ def neighbor_fn(grid: Grid):
     stays set until the list is allocated anew.
     """
     dims, cell = _cells(grid)
-    nx, ny, nz = (int(d) + 2 for d in dims)  # one empty cell around the box
-    n_cells = nx * ny * nz
-    offsets = np.array([(dz * ny + dy) * nx for dz, dy in HALF_SHELL])
+    fast, mid, slow = _axes(grid)
+    n_fast, n_mid, n_slow = (int(dims[a]) + 2 for a in (fast, mid, slow))  # one empty cell around the box
+    n_cells = n_fast * n_mid * n_slow
+    if any(grid.periodic[a] and dims[a] < 3 for a in range(3)):
+        raise ValueError(f"a periodic axis of the grid needs at least 3 cells, not {dims}")
     cutoff2 = grid.cutoff**2
+
+    def shell_rows(c):
+        """(N, 5) the middle cell of each row of the half shell around cells c (N, 3): the offsets
+        (d_slow, d_mid) of HALF_SHELL, wrapped around along periodic axes."""
+        rows = []
+        for d_slow, d_mid in HALF_SHELL:
+            r_slow, r_mid = c[:, slow] + d_slow, c[:, mid] + d_mid
+            if grid.periodic[slow]:
+                r_slow = (r_slow - 1) % int(dims[slow]) + 1
+            if grid.periodic[mid]:
+                r_mid = (r_mid - 1) % int(dims[mid]) + 1
+            rows.append((r_slow * n_mid + r_mid) * n_fast + c[:, fast])
+        return jnp.stack(rows, axis=1)
 
     def build(position, max_pairs, row_capacity, error):
         n, p, w = position.shape[0], max_pairs, row_capacity
@@ -98,7 +153,7 @@ def neighbor_fn(grid: Grid):
             )
             + 1
         )
-        cid = (c[:, 2] * ny + c[:, 1]) * nx + c[:, 0]
+        cid = (c[:, slow] * n_mid + c[:, mid]) * n_fast + c[:, fast]
         key = jnp.sort(cid.astype(key_type) * n + jnp.arange(n, dtype=key_type))  # one int sort
         order = (key % n).astype(jnp.int32)  # particle at each sorted place
         sorted_cid = (key // n).astype(jnp.int32)
@@ -108,7 +163,7 @@ def neighbor_fn(grid: Grid):
         # along x is the sorted range from its first cell's first place to its last cell's last
         first = jnp.full(n_cells, n, jnp.int32).at[sorted_cid].min(place)
         last = jnp.full(n_cells, -1, jnp.int32).at[sorted_cid].max(place)
-        row = cid[:, None] + jnp.asarray(offsets, jnp.int32)  # (N, 5): middle cell of each row
+        row = shell_rows(c)  # (N, 5): middle cell of each row
         lo = jnp.minimum(jnp.minimum(first[row - 1], first[row]), first[row + 1])
         hi = jnp.maximum(jnp.maximum(last[row - 1], last[row]), last[row + 1]) + 1
         lo = lo.at[:, 0].set(rank + 1)  # own row: later particles only
@@ -119,7 +174,7 @@ def neighbor_fn(grid: Grid):
         inside = slot < hi[None]
         table = jnp.concatenate([position, place[:, None].astype(position.dtype)], axis=1)[order]
         other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])  # (W, N, 5, 4)
-        dist2 = sum((position[None, :, None, a] - other[..., a]) ** 2 for a in range(3))
+        dist2 = sum(_wrapped(position[None, :, None, a] - other[..., a], grid, a) ** 2 for a in range(3))
         near = inside & (dist2 < cutoff2)
         # the place of each near candidate in the flat list: particle i's pairs follow those of
         # the particles before it; within them, prefix counts along the window of each of the 5
@@ -184,9 +239,9 @@ def needs_rebuild(position, reference, movable, grid: Grid):
     |d_i - d_j| <= |d_i - c| + |d_j - c| for the displacements d since the build and any vector c.
     Here c is the midrange of the displacements (per component), so a chute flow that moves as
     a whole rebuilds only when it shears or spreads by the skin, not whenever it has advanced
-    by half of it.
+    by half of it. Along periodic axes a displacement is taken to its nearest image.
     """
-    moved = position - grid.origin - reference
+    moved = minimum_image(position - grid.origin - reference, grid)
     big = jnp.asarray(jnp.inf, moved.dtype)
     low = jnp.min(jnp.where(movable[:, None], moved, big), axis=0)
     high = jnp.max(jnp.where(movable[:, None], moved, -big), axis=0)

@@ -14,8 +14,10 @@ import jax.numpy as jnp
 from jaxchute._partition import dataclass
 
 # Particle status. A WAITING particle moves at the insertion velocity, touches nothing and is
-# released (FLOWING) when it crosses the insertion face; EXITED and LOST particles are parked.
-WAITING, FLOWING, EXITED, LOST = 0, 1, 2, 3
+# released (FLOWING) when it crosses the insertion face; EXITED and LOST particles are parked;
+# a FROZEN particle (the periodic chute's rough base) never moves: FLOWING particles touch it
+# as a sphere of infinite mass.
+WAITING, FLOWING, EXITED, LOST, FROZEN = 0, 1, 2, 3, 4
 
 
 @dataclass
@@ -43,7 +45,7 @@ class State:
         (Hertz with history: "history", the tangential displacement (m) of the pair's first
         particle relative to its second).
     wall: the same per particle and wall, {name: (N, W, ...)}.
-    status: (N,) WAITING / FLOWING / EXITED / LOST.
+    status: (N,) WAITING / FLOWING / EXITED / LOST / FROZEN.
     exit_time (s), exit_velocity (m/s): set when a particle crosses z = L.
     step: steps done. n_rebuilds: neighbour-list builds so far.
     fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN

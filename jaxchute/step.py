@@ -21,7 +21,7 @@ from jaxchute import chute, neighbors
 from jaxchute.contact import Contact, Material, dot
 from jaxchute.model import CaseInputs, Model
 from jaxchute.neighbors import compact
-from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State, waiting_position
+from jaxchute.state import EXITED, FLOWING, FROZEN, LOST, WAITING, Particles, State, waiting_position
 
 
 def advance(state: State, particles: Particles, model: Model) -> State:
@@ -34,6 +34,7 @@ def advance(state: State, particles: Particles, model: Model) -> State:
     step = state.step + 1
     was_waiting = (state.status == WAITING)[:, None]
     position = jnp.where(was_waiting, waiting_position(particles, velocity, step, dt), state.position + dt * velocity)
+    position = neighbors.wrap(position, model.grid)  # into the box along periodic axes (periodic.py)
 
     status = jnp.where((state.status == WAITING) & (step >= particles.release_step), FLOWING, state.status)
     flowing = status == FLOWING
@@ -78,17 +79,19 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     into a list of `capacity` contacts and the contact law runs on that list.
     A WAITING particle is an obstacle moving at the insertion velocity, as in LIGGGHTS's
     insert/stream: it pushes FLOWING particles and is not pushed (`interact` drops its force);
-    two waiting particles never interact.
+    two waiting particles never interact. A FROZEN particle is such an obstacle at rest.
     """
     n, p = state.position.shape[0], idx.shape[1]
-    # 1 waiting, 2 flowing, 0 gone: a pair interacts where the product is at least 2
-    kind = jnp.where(state.status == WAITING, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
+    # 1 waiting or frozen, 2 flowing, 0 gone: a pair interacts where the product is at least 2
+    obstacle = (state.status == WAITING) | (state.status == FROZEN)
+    kind = jnp.where(obstacle, 1.0, jnp.where(state.status == FLOWING, 2.0, 0.0))
     reach_table = jnp.concatenate([state.position, particles.radius[:, None], kind[:, None]], axis=1)
     valid = idx[0] < n
     end_i, end_j = jax.lax.optimization_barrier(
         (reach_table[jnp.minimum(idx[0], n - 1)], reach_table[jnp.minimum(idx[1], n - 1)])
     )  # (P, 5) each
-    dist2 = sum((end_i[:, a] - end_j[:, a]) ** 2 for a in range(3))  # by component: faster on CPU
+    # by component: faster on CPU
+    dist2 = sum(neighbors.component_gap(end_i[:, a], end_j[:, a], model.grid, a) ** 2 for a in range(3))
     reach = end_i[:, 3] + end_j[:, 3]
     touching = valid & (end_i[:, 4] * end_j[:, 4] >= 2.0) & (dist2 < reach**2)
 
@@ -103,7 +106,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))  # one gather of rows per side
     p_i, v_i, w_i, r_i, m_i = t_i[:, 0:3], t_i[:, 3:6], t_i[:, 6:9], t_i[:, 9], t_i[:, 10]
     p_j, v_j, w_j, r_j, m_j = t_j[:, 0:3], t_j[:, 3:6], t_j[:, 6:9], t_j[:, 9], t_j[:, 10]
-    gap = p_i - p_j  # from j to i
+    gap = neighbors.minimum_image(p_i - p_j, model.grid)  # from j to i
     dist2 = dot(gap, gap)
     dist = jnp.sqrt(jnp.where(live, dist2, 1.0))
     normal = gap / dist[:, None]

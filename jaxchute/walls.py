@@ -1,5 +1,6 @@
-"""Walls behind one interface: the half-pipe and the closed top end of the chute, and the
-rectangles of the experiment's collection box, which stands level in the lab.
+"""Walls behind one interface: the half-pipe and the closed top end of the chute, the
+rectangles of the experiment's collection box, which stands level in the lab, and the periodic
+chute's floor.
 
 A wall is a surface; a sphere of radius r centred at p touches it when the distance d from p to
 the nearest point q of the surface is below r. The contact's overlap is r - d and its normal
@@ -157,6 +158,38 @@ class EndWall:
     def triangles(self, segments: int, up=None) -> np.ndarray:
         """`segments` triangles fanning out from the axis (normal +z)."""
         return half_disc(self.radius, 0.0, segments)
+
+
+@dataclass(frozen=True)
+class Floor:
+    """The periodic chute's flat floor y = `height` (m), unbounded in x and z: it holds up any
+    particle that slips between the frozen spheres of the rough base."""
+
+    height: float
+    extent: tuple  # (x_lo, x_hi, z_lo, z_hi) m: the periodic box, for bounds and triangles
+    name: str = "floor"
+    listed: bool = False
+    material: str = "wall"
+    surfaces: int = 1
+
+    def contact(self, position, radius, up=None):
+        nearest = position.at[..., 1].set(self.height)
+        return _contact(position, radius, nearest)
+
+    def near(self, position, radius, flowing):
+        """Only a flowing particle within its radius of the floor can touch it."""
+        return jnp.any(flowing & (position[:, 1] - radius < self.height))
+
+    def bounds(self):
+        x_lo, x_hi, z_lo, z_hi = self.extent
+        return np.array([x_lo, self.height, z_lo]), np.array([x_hi, self.height, z_hi])
+
+    def triangles(self, segments: int = 1, up=None) -> np.ndarray:
+        """Two triangles over the periodic box (normal +y)."""
+        x_lo, x_hi, z_lo, z_hi = self.extent
+        y = self.height
+        a, b, c, d = (x_lo, y, z_lo), (x_hi, y, z_lo), (x_hi, y, z_hi), (x_lo, y, z_hi)
+        return np.array([(a, c, b), (a, d, c)], dtype=float)
 
 
 def lab_axes(up):

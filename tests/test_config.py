@@ -180,8 +180,8 @@ def test_toml_output_lists_every_key():
     one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
     d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
-        if section == "collection":
-            assert section not in d  # no experiment: left out, the config text of such a case is unchanged
+        if section in ("collection", "periodic"):
+            assert section not in d  # no experiment, no periodic chute: left out, the case's text is unchanged
             continue
         if section != "species":
             assert set(d[section]) == set(keys)
@@ -190,6 +190,8 @@ def test_toml_output_lists_every_key():
     assert d["species"][1]["bounds"] == pytest.approx([0.004 - 3 * 0.0002, 0.004 + 3 * 0.0002], rel=1e-15)
     with_box = tomllib.loads(config_to_toml(replace(Config(), collection={"enabled": True})))
     assert set(with_box["collection"]) == set(SCHEMA["collection"])
+    periodic = tomllib.loads(config_to_toml(replace(Config(), periodic={"enabled": True})))
+    assert set(periodic["periodic"]) == set(SCHEMA["periodic"])
 
 
 # ---------------------------------------------------------------------------- overrides
