@@ -239,6 +239,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export_liggghts)
 
     p = sub.add_parser(
+        "export-lammps",
+        help="write a periodic chute as a LAMMPS deck",
+        description="Write a periodic chute ([periodic]) as a LAMMPS deck of its GRANULAR package (in.periodic, "
+        "data.periodic): the same bed, floor and Hertz-Mindlin law (jaxchute/lammps.py).",
+    )
+    _add_config(p)
+    p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
+    p.add_argument("--seed", type=int, metavar="N", help="the bed's seed (default insertion.seed)")
+    p.add_argument("--out", required=True, metavar="DIR", help="deck directory")
+    p.add_argument(
+        "--start", metavar="FILE.h5", help="start from the bed a periodic run ended with (its /periodic/final)"
+    )
+    p.add_argument("--dump-every", type=int, default=0, metavar="N", help="dump the flow every N steps (0: none)")
+    p.set_defaults(func=cmd_export_lammps)
+
+    p = sub.add_parser(
         "resume",
         help="go on with an interrupted run or sweep from its checkpoint",
         description="Go on with the run or sweep that wrote CHECKPOINT (run.checkpoint_every > 0) from where it "
@@ -758,6 +774,43 @@ def cmd_export_liggghts(args, argv) -> int:
         print(f"wrote {deck.parent / name}")
     print(f"run it with: cd {shlex.quote(str(deck.parent))} && liggghts -in {deck.name}")
     return 0
+
+
+def cmd_export_lammps(args, argv) -> int:
+    cfg = load_config(args.config, _case_overrides(args))
+    _check_out_dir("--out", args.out)
+    if args.dump_every < 0:
+        raise ConfigError(f"--dump-every {args.dump_every}: allowed: 0 (no dump) or a number of steps > 0")
+    from jaxchute import lammps, periodic  # numpy only
+
+    lammps.check_exportable(cfg)
+    if args.start:
+        from jaxchute.results import load_group
+
+        bed = periodic.bed_of(_start_bed(args.start, load_group))
+    else:
+        bed = periodic.bed(cfg, cfg.insertion.seed)
+    if len(bed) != periodic.n_base(cfg) + cfg.periodic.n_particles:
+        raise ConfigError(
+            f"--start {args.start}: its bed has {len(bed)} spheres, the config's {periodic.n_base(cfg)} + "
+            f"{cfg.periodic.n_particles}; allowed: the results of this config"
+        )
+    n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+    deck = lammps.write_deck(cfg, bed, args.out, n_steps, args.dump_every)
+    for name in (deck.name, "data.periodic"):
+        print(f"wrote {deck.parent / name}")
+    print(f"run it with: cd {shlex.quote(str(deck.parent))} && lmp -in {deck.name}")
+    return 0
+
+
+def _start_bed(path, load_group) -> dict:
+    """/periodic/final of a results file, or a clear error."""
+    if not os.path.isfile(path):
+        raise ConfigError(f"--start {path}: no such file; allowed: the results file of a periodic run")
+    try:
+        return load_group(path, "periodic")["final"]
+    except (KeyError, OSError) as e:
+        raise ConfigError(f"--start {path}: not the results of a periodic run ({e}); allowed: such a file") from None
 
 
 # --------------------------------------------------------------------------------------------

@@ -195,7 +195,9 @@ class PeriodicResults:
     segregation index); `profiles` (depth y of the bins' centres above the base plane (B,) m and
     per record velocity (T, B, 3) m/s, solid_fraction (T, B), concentration (T, B, S): each
     species' share of the solid volume); `steady`: the profiles averaged over the second half of
-    the run; counts; whether it completed, and the fault's message."""
+    the run; counts; whether it completed, and the fault's message; `final`: every particle at
+    the end (position m, velocity m/s, diameter m, species, frozen), from which a run can go on
+    (`bed_of`, `simulate(..., bed=...)`) or LAMMPS can start (lammps.py)."""
 
     config: object
     angle_deg: float
@@ -210,6 +212,7 @@ class PeriodicResults:
     message: str
     wall_time_s: float
     n_rebuilds: int
+    final: dict = dataclasses.field(default_factory=dict)
 
 
 def segregation_index(height_by_species, large: int, small: int, bed_height):
@@ -272,12 +275,77 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
         message=run.fault or "",
         wall_time_s=float(run.wall_time_s),
         n_rebuilds=int(np.asarray(run.state.n_rebuilds)),
+        final={
+            "position": np.asarray(run.state.position, float),
+            "velocity": np.asarray(run.state.velocity, float),
+            "diameter": np.asarray(run.inflow.diameter, float),
+            "species": np.asarray(run.inflow.species, np.int32),
+            "frozen": np.arange(len(status)) < n_base(config),
+        },
     )
 
 
-def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None):
+def bed_of(final: dict) -> Inflow:
+    """The bed a run ended with (PeriodicResults.final, or /periodic/final of a results file) as
+    an Inflow to start another run from: same particles, places and velocities (spins and
+    contact histories start at zero)."""
+    n = len(final["diameter"])
+    return Inflow(
+        species=np.asarray(final["species"], int),
+        diameter=np.asarray(final["diameter"], float),
+        release_time=np.zeros(n),
+        position=np.asarray(final["position"], float),
+        velocity=np.where(np.asarray(final["frozen"])[:, None], 0.0, np.asarray(final["velocity"], float)),
+    )
+
+
+def tiled(config, bed: Inflow, across: int, along: int):
+    """(config, bed) of a box `across` x `along` times as wide and long, the bed repeated
+    periodically: the same flow, more particles (for scaling studies). The base comes first."""
+    p = config.periodic
+    frozen = np.arange(len(bed)) < n_base(config)
+    shifts = [(i * p.width, k * p.length) for i in range(across) for k in range(along)]
+
+    def repeat(mask):
+        position = np.concatenate([bed.position[mask] + [dx, 0.0, dz] for dx, dz in shifts])
+        position[:, 0] = position[:, 0] - p.width / 2 * (across - 1)  # the box stays centred on x = 0
+        return position
+
+    def part(mask):
+        return (
+            np.tile(bed.species[mask], len(shifts)),
+            np.tile(bed.diameter[mask], len(shifts)),
+            repeat(mask),
+            np.tile(bed.velocity[mask], (len(shifts), 1)),
+        )
+
+    base, flow = part(frozen), part(~frozen)
+    n = len(bed) * len(shifts)
+    big = dataclasses.replace(
+        config,
+        periodic=dataclasses.replace(
+            p,
+            width=p.width * across,
+            length=p.length * along,
+            n_particles=p.n_particles * len(shifts),
+            base_coverage=n_base(config) * math.pi * p.base_diameter**2 / 4 / (p.width * p.length),  # the actual
+        ),
+    )
+    if n_base(big) != len(base[0]):
+        raise ValueError(f"the tiled base has {len(base[0])} spheres, its config {n_base(big)}")
+    return big, Inflow(
+        species=np.concatenate([base[0], flow[0]]),
+        diameter=np.concatenate([base[1], flow[1]]),
+        release_time=np.zeros(n),
+        position=np.concatenate([base[2], flow[2]]),
+        velocity=np.concatenate([base[3], flow[3]]),
+    )
+
+
+def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None, start=None):
     """Run the periodic chute of `config` at `angle_deg` (default chute.angle_deg) with the bed of
-    `seed` (default insertion.seed) to run.t_end; returns (PeriodicResults, the grown Capacities)."""
+    `seed` (default insertion.seed), or from the bed `start` (an Inflow: `bed_of`, `tiled`), for
+    run.t_end; returns (PeriodicResults, the grown Capacities)."""
     from jaxchute import driver
     from jaxchute.engine import case_config
     from jaxchute.model import build, case_inputs
@@ -286,7 +354,10 @@ def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None)
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
-    case = driver.Case(case_inputs(model, angle), bed(config, seed), f"periodic {angle:g} deg seed {seed}")
+    inflow = bed(config, seed) if start is None else start
+    if len(inflow) != model.n:
+        raise ValueError(f"the bed has {len(inflow)} particles, the config {model.n}")
+    case = driver.Case(case_inputs(model, angle), inflow, f"periodic {angle:g} deg seed {seed}")
     (run,), capacities = driver.run(
         model, [case], observe=profiles, capacities=capacities, progress=progress, label=case.label
     )
@@ -309,6 +380,7 @@ def tree(results: PeriodicResults) -> dict:
         "series": results.series,
         "profiles": results.profiles,
         "steady": results.steady,
+        "final": results.final,
     }
 
 
