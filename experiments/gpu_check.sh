@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU check: what a session lent a GPU runs on it, in one call of at most 8 minutes (the
-# steps' limits add up to 460 s).
+# steps' limits add up to 470 s).
 #
 #     experiments/gpu_check.sh [--quick] [REPORT_DIR]      (from the repository root)
 #
@@ -16,7 +16,8 @@
 #   4. the four-angle sweep's first 0.5 s as one vmapped program on one device, and its cases one
 #      after another (experiments/bench_sweep.py);
 #   5. a forward-mode (jvp) run of the small case through the driver;
-#   6. the periodic chute at 32k and 128k particles: not built yet (issue 17, item 1).
+#   6. the periodic chute at 32k and 128k particles (experiments/bench_lammps.py without LAMMPS:
+#      configs/periodic.toml settled for 0.1 s, tiled 4 x 4 and 8 x 8, 500 steps each).
 # It writes REPORT_DIR/gpu_<platform>_<date>.md (default experiments/results) and the logs beside
 # it in REPORT_DIR/gpu_<platform>_<date>_logs/. --quick: a CPU trial of the same steps at a
 # fraction of the size (a 0.3 s case, a 0.1 s sweep) with 4x the time limits, to know that it works.
@@ -51,11 +52,13 @@ if [ $quick = 1 ]; then
   tests=(tests/test_run.py tests/test_sweep.py tests/test_gradients.py tests/test_in_play.py)
   case_args=(--angle 30 --precisions float32 --no-liggghts --set run.t_end=0.3)
   sweep_args=(--t-end 0.1 --no-liggghts --cpu-devices 0)
+  periodic_args=(--settle 0.01 --tiles 1,2 --steps 100 --procs "" --physics 0)
   slow=4  # the CPU's time limits: 4x the GPU's
 else
   tests=(tests/test_run.py tests/test_sweep.py tests/test_gradients.py tests/test_in_play.py)
   case_args=(--angle 30 --precisions float32 --no-liggghts)
   sweep_args=(--t-end 0.5 --no-liggghts --cpu-devices 0)
+  periodic_args=(--settle 0.1 --tiles 4,8 --steps 500 --procs "" --physics 0)
   slow=1
 fi
 
@@ -64,9 +67,9 @@ import jax
 for d in jax.devices():
     print(d.platform, d.device_kind, d.id, (d.memory_stats() or {}).get('bytes_limit', 'n/a'))
 print('jax', jax.__version__)"
-step tests $((120 * slow)) python3 -m pytest -q -x -p no:cacheprovider "${tests[@]}"
-step study_case $((150 * slow)) python3 experiments/bench.py "${case_args[@]}" --json "$logs/study_case.json"
-step sweep $((120 * slow)) python3 experiments/bench_sweep.py "${sweep_args[@]}" --json "$logs/sweep.json"
+step tests $((90 * slow)) python3 -m pytest -q -x -p no:cacheprovider "${tests[@]}"
+step study_case $((120 * slow)) python3 experiments/bench.py "${case_args[@]}" --json "$logs/study_case.json"
+step sweep $((100 * slow)) python3 experiments/bench_sweep.py "${sweep_args[@]}" --json "$logs/sweep.json"
 step jvp $((40 * slow)) python3 -c "
 import time, jaxchute
 jaxchute.configure()
@@ -77,7 +80,7 @@ t0 = time.perf_counter()
 (run,) = estimators.tangent_run(cfg, [(30.0, 0)], damping=300.0)
 print('forward-mode run of configs/small.toml to 0.3 s:', round(time.perf_counter() - t0, 1), 's')
 print('exited', run.results.n_exited, '; mean d exit time / d angle', float(run.d_exit_time.mean()), 's/deg')"
-rows+=("| periodic chute, 32k and 128k particles | not built yet (issue 17, item 1) | — | — |")
+step periodic $((90 * slow)) python3 experiments/bench_lammps.py "${periodic_args[@]}" --runs "$logs/periodic_runs" --out "$logs/periodic.md"
 
 {
   echo "# GPU check on ${platform}, $(date -u '+%Y-%m-%d %H:%M') UTC"
@@ -103,6 +106,11 @@ rows+=("| periodic chute, 32k and 128k particles | not built yet (issue 17, item
     grep -E "particle-steps|wall|ratio|jaxchute|^\|" "$logs/$name.log" | tail -n 20
     echo '```'
   done
+  echo
+  echo "## periodic chute"
+  echo '```'
+  grep -E "^\|" "$logs/periodic.md" 2>/dev/null || tail -n 5 "$logs/periodic.log"
+  echo '```'
   echo
   echo "## jvp"
   echo '```'

@@ -1,6 +1,7 @@
 """Where a step's time goes, on a flowing paper-size state.
 
     python experiments/profile_step.py [--t-warm 0.5] [--precision float32] [--angle 30] [--top 25]
+    python experiments/profile_step.py --periodic FILE.h5 [--tile K] [--t-warm 0.02]   # a periodic bed
 
 Runs the paper case to t_warm (a flowing bed), then, each inside one jitted `lax.fori_loop` (so
 that no dispatch from Python is counted): the step as a run takes it (rebuilding when it must),
@@ -28,11 +29,13 @@ import numpy as np
 from jax import lax
 
 import jaxchute
-from jaxchute import driver, neighbors
-from jaxchute.config import load_config
+from jaxchute import driver, neighbors, periodic
+from jaxchute.chunk import sample
+from jaxchute.config import config_from_dict, load_config, replace, tomllib
 from jaxchute.insertion import make_inflow
 from jaxchute.model import build, case_inputs, contact_fields
-from jaxchute.state import FLOWING
+from jaxchute.results import load_group
+from jaxchute.state import FLOWING, FROZEN
 from jaxchute.step import step_parts, step_with_rebuild
 
 OUR_FILES = ("step.py", "contact.py", "walls.py", "neighbors.py", "chunk.py")
@@ -111,13 +114,27 @@ def main():
     p.add_argument("--angle", type=float, default=30.0)
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--periodic", metavar="FILE.h5", help="a periodic run's results: warm up from its final bed")
+    p.add_argument("--tile", type=int, default=1, help="with --periodic: k x k copies of its box")
     a = p.parse_args()
     jaxchute.configure()
-    cfg = load_config(None, [f'run.precision="{a.precision}"', f"run.t_end={a.t_warm}"] + a.set)
+    if a.periodic:
+        saved = load_group(a.periodic, "periodic")
+        cfg = config_from_dict(tomllib.loads(saved["config_toml"]))
+        cfg = replace(cfg, run={"precision": a.precision, "t_end": a.t_warm})
+        bed = periodic.bed_of(saved["final"])
+        if a.tile > 1:
+            cfg, bed = periodic.tiled(cfg, bed, a.tile, a.tile)
+        angle = cfg.chute.angle_deg
+    else:
+        cfg = load_config(None, [f'run.precision="{a.precision}"', f"run.t_end={a.t_warm}"] + a.set)
+        bed, angle = make_inflow(cfg), a.angle
     model = build(cfg)
-    inputs = case_inputs(model, a.angle)
+    inputs = case_inputs(model, angle)
     t0 = time.perf_counter()
-    (run,), capacities = driver.run(model, [driver.Case(inputs, make_inflow(cfg))])
+    (run,), capacities = driver.run(
+        model, [driver.Case(inputs, bed)], capacities=None, observe=periodic.profiles if a.periodic else sample
+    )
     wall = time.perf_counter() - t0
     state, particles = jax.tree_util.tree_map(jnp.asarray, (run.state, run.particles))
     n_steps, n = int(state.step), model.n
@@ -133,13 +150,16 @@ def main():
 
     position = np.asarray(state.position, float)
     radius = np.asarray(particles.radius, float)
+    kind = np.isin(np.asarray(state.status), (FLOWING, FROZEN))
+    i, j = (np.asarray(x) for x in nbrs.idx)
+    i, j = i[i < n], j[i < n]
+    gap = np.asarray(neighbors.minimum_image(jnp.asarray(position[i] - position[j]), model.grid))
+    touching = (np.linalg.norm(gap, axis=-1) < radius[i] + radius[j]) & kind[i] & kind[j]
     flowing = np.asarray(state.status) == FLOWING
-    gap = np.linalg.norm(position[:, None] - position[None], axis=-1)
-    touching = np.triu(gap < radius[:, None] + radius[None], 1) & flowing[:, None] & flowing[None]
     on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.pipe_radius - radius)
     print(
         f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
-        f"(room {contact_room} each); list entries {int(jnp.sum(nbrs.idx[0] < n))} in room for {nbrs.idx.shape[1]}"
+        f"(room {contact_room} each); list entries {len(i)} in room for {nbrs.idx.shape[1]}"
     )
 
     def full_step(carry):

@@ -155,6 +155,10 @@ def box_material(config, wall: contact.Material) -> contact.Material:
     )
 
 
+# a settled periodic bed (configs/periodic.toml: its lists grew to 9 pairs and 1.3 touching pairs
+# per particle, the base included): each growth is a compilation
+BED_PAIRS = 10.0
+BED_CONTACTS = 2.0
 ALL_PAIRS_MAX = 64  # with the collection box, up to this many particles share one list of all pairs
 CONTACTS_ALL_PAIRS = 4  # touching pairs per particle a heap of beads has room for (~3 in a random pile)
 
@@ -335,7 +339,15 @@ class Capacities:
     def initial(cls, model: Model) -> Capacities:
         """The first guess; for the experiment's list of all pairs (`_layout`) room for every
         pair and CONTACTS_ALL_PAIRS contacts per particle, so that its runs do not grow (each
-        growth is a compilation of its program)."""
+        growth is a compilation of its program); for a periodic bed, a dense bed's."""
+        if model.n_frozen:  # a periodic bed is dense from its first steps: room for it, not for a stream
+            n = model.n
+            return cls(
+                n=n,
+                row=model.row_capacity,
+                pairs=((n, math.ceil(BED_PAIRS * n)),),
+                contacts=((n, math.ceil(BED_CONTACTS * n)),),
+            )
         if not (model.collecting and model.n <= ALL_PAIRS_MAX):
             return cls(n=model.n, row=model.row_capacity)
         held = in_play.sizes(model.n)

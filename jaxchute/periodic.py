@@ -267,7 +267,7 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
         seed=int(seed),
         series=series,
         profiles={"depth": depth, "time": series["time"], **per_record},
-        steady={"depth": depth, **steady, "from_time": float(series["time"][n_rec // 2])},
+        steady={"depth": depth, **steady, "from_time": float(series["time"][n_rec // 2]) if n_rec else math.nan},
         n_particles=p.n_particles,
         n_base=n_base(config),
         n_lost=int(np.sum(status == LOST)),
