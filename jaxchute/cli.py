@@ -3,6 +3,8 @@
     jaxchute run      [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--out FILE.h5]
     jaxchute sweep    [CONFIG] --angles 15,30,45,60 [--seeds 0,1,2,3] [--set K=V]... [--out FILE.h5]
     jaxchute optimise [CONFIG] [--init DEG] [--bounds LO,HI] [--steps K] [--seeds ...] [--out FILE.h5]
+    jaxchute calibrate [CONFIG] --exits EXIT.csv [--inflow INSERT.csv] [--series VEL.csv] --angle DEG
+                      --params KEY[,KEY...] [--bounds KEY=LO,HI]... [--steps N] [--seeds ...] [--out FILE.h5]
     jaxchute plot     FILE.h5 [--out DIR]
     jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
 import shlex
@@ -76,6 +79,19 @@ def _bounds(text: str) -> tuple[float, float]:
     if len(values) != 2 or not values[0] < values[1]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected LO,HI with LO < HI, e.g. 15,60")
     return values[0], values[1]
+
+
+def _key_bounds(text: str) -> tuple[str, tuple[float, float]]:
+    key, sep, rest = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=LO,HI, e.g. wall.friction=0.05,0.8")
+    values = _list_of(float, "two numbers LO,HI")(rest)
+    if len(values) != 2 or not values[0] < values[1]:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=LO,HI with LO < HI, e.g. wall.friction=0.05,0.8")
+    return key.strip(), (values[0], values[1])
+
+
+_keys = _list_of(str, "config keys, e.g. wall.friction,material.restitution")
 
 
 def _positive_int(text: str) -> int:
@@ -201,6 +217,46 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_optimise)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="fit material parameters to observed exits",
+        description="Fit material parameters (--params) to observed exit times (LIGGGHTS's exit_*.csv "
+        "layout): projected Adam on the energy distance between the simulated and observed exit-time "
+        "distributions per species (plus the mean-velocity series with --series), its gradient from the "
+        "smoothed estimator (antithetic perturbations of the parameters, common seeds, one vmapped "
+        "batch per iteration). Writes /calibration, the runs at the fitted values and a figure "
+        "calibration_FILE.png beside FILE.h5.",
+    )
+    _add_config(p)
+    p.add_argument("--exits", required=True, metavar="EXIT.csv", help="observed exits: t_exit_s, id, diameter_m")
+    p.add_argument(
+        "--inflow", default=None, metavar="INSERT.csv", help="observed inflow to replay (insertion.replay; one seed)"
+    )
+    p.add_argument("--series", default=None, metavar="VEL.csv", help="observed mean-velocity series: t_s, vz_m_s")
+    p.add_argument("--angle", type=float, required=True, metavar="DEG", help="chute angle of the observations")
+    p.add_argument(
+        "--params", type=_keys, required=True, metavar="KEY[,KEY...]", help="config keys to fit, e.g. wall.friction"
+    )
+    p.add_argument(
+        "--bounds",
+        type=_key_bounds,
+        action="append",
+        default=[],
+        metavar="KEY=LO,HI",
+        help="bounds of a fitted key (repeatable; default per key, see docs/interface.md)",
+    )
+    p.add_argument(
+        "--steps", type=_positive_int, default=10, metavar="N", help="optimiser iterations (default %(default)s)"
+    )
+    p.add_argument(
+        "--seeds", type=_seeds, default=None, metavar="S,T,...", help="seeds of the simulations (default 0,1)"
+    )
+    p.add_argument(
+        "--out", default="jaxchute_calibrate.h5", metavar="FILE.h5", help="results file (default %(default)s)"
+    )
+    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser(
         "plot",
@@ -688,6 +744,71 @@ def cmd_optimise(args, argv) -> int:
     )
     print(f"wrote {args.out}")
     return _fault_status(history.runs)
+
+
+def cmd_calibrate(args, argv) -> int:
+    from jaxchute import calibrate as cal  # numpy only until a run
+
+    overrides = list(args.overrides)
+    if args.inflow is not None:
+        if not os.path.isfile(args.inflow):
+            raise UsageError(f"--inflow {args.inflow}: no such file; allowed: an insert_*.csv of release times")
+        overrides.append(f"insertion.replay={json.dumps(os.path.abspath(args.inflow))}")
+    cfg = load_config(args.config, overrides)
+    seeds = args.seeds if args.seeds is not None else ([cfg.insertion.seed] if args.inflow else [0, 1])
+    if args.inflow is not None and len(seeds) > 1:
+        raise UsageError(
+            f"--seeds {','.join(map(str, seeds))} with --inflow: a replayed inflow is the same for every seed; "
+            "allowed: one seed"
+        )
+    _check_cases(cfg, "--angle", [args.angle], "--seeds", seeds)
+    cfg = replace(cfg, chute={"angle_deg": args.angle})
+    bounds = {}
+    for key, b in args.bounds:
+        if key in bounds:
+            raise UsageError(f"--bounds {key} given twice; allowed: one --bounds per key")
+        bounds[key] = b
+    bounds = cal.check_parameters(cfg, args.params, bounds)
+    for path, flag in ((args.exits, "--exits"), (args.series, "--series")):
+        if path is not None and not os.path.isfile(path):
+            raise UsageError(f"{flag} {path}: no such file; allowed: a CSV file")
+    observed = cal.read_observed(cfg, args.exits, args.series)
+    _check_out_file(args.out, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    from jaxchute.plots import plot_files
+    from jaxchute.results import write_results
+
+    print(
+        f"{PROG} calibrate: {','.join(args.params)} at {_fmt(args.angle)} deg against {observed.exit_time.size} "
+        f"observed exits, {args.steps} Adam steps, seeds {','.join(map(str, seeds))}",
+        file=sys.stderr,
+        flush=True,
+    )
+    fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True)
+    final = fit.last.results[:: fit.last.n_simulations // len(seeds)]  # each seed's run at the fitted values
+    write_results(args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()})
+    header = ("iteration", "simulations", *args.params, "objective")
+    rows = [
+        [str(k + 1), str(n), *(_fmt(x) for x in row), _fmt(j)]
+        for k, (n, row, j) in enumerate(zip(fit.simulations, fit.path, fit.objective))
+    ]
+    print(_aligned(header, rows))
+    print()
+    print(
+        _aligned(
+            ("parameter", "start", "fitted", "SE", "bounds"),
+            [
+                [k, _fmt(x0), _fmt(v), _fmt(e), f"[{_fmt(bounds[k][0])}, {_fmt(bounds[k][1])}]"]
+                for k, x0, v, e in zip(args.params, fit.path[0], fit.values, fit.errors)
+            ],
+        )
+    )
+    print(f"{fit.n_simulations} simulations")
+    for png in plot_files([args.out], os.path.dirname(os.path.abspath(args.out)), note=lambda m: None):
+        print(f"wrote {png}")
+    print(f"wrote {args.out}")
+    return _fault_status(final)
 
 
 def cmd_plot(args, argv) -> int:

@@ -983,35 +983,60 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
     _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
 
 
+def _fig_calibration(path: Path, group: dict, out_dir: Path, written: list) -> None:
+    """`jaxchute calibrate`'s path: each fitted parameter against the simulations used (its
+    fitted value and +-1 SE as a band), and the objective."""
+    keys = str(group["keys"]).split(",")
+    path_values, sims = np.atleast_2d(np.asarray(group["path"])), np.asarray(group["n_simulations_after"])
+    fig, axes = _new_figure(1, len(keys) + 1, size=(4.2 * (len(keys) + 1), 3.8))
+    for i, key in enumerate(keys):
+        ax = axes[0, i]
+        fitted, se = float(group[key]), float(group[f"{key}.se"])
+        ax.plot(sims, path_values[:, i], "o-", label="iterate")
+        if math.isfinite(se):
+            ax.axhspan(fitted - se, fitted + se, color="0.85", label=f"fitted {fitted:.4g} +- {se:.2g} (SE)")
+        ax.axhline(fitted, ls="--", lw=1, color="k")
+        ax.set(xlabel="simulations", ylabel=key, title=key)
+        ax.legend(fontsize=8)
+    ax = axes[0, len(keys)]
+    ax.plot(sims, np.asarray(group["objective"]), "o-")
+    ax.set(xlabel="simulations", ylabel="objective (energy distance)", yscale="log", title=path.name)
+    _save(fig, out_dir, f"calibration_{path.stem}.png", written)
+
+
 def plot_files(
     paths, out_dir, *, snapshot_time: float | None = None, note: Callable[[str], None] = _stderr_note
 ) -> list[Path]:
     """Load every run of the results files ``paths`` (one path or a list) and draw the figures
     into ``out_dir``; returns the written PNG paths. Raises :class:`PlotInputError` for a
     missing or unreadable file. A file of `jaxchute optimise` gives the optimiser's path
-    (`optimisation_FILE.png`) instead: its runs are at perturbed angles, one per angle."""
+    (`optimisation_FILE.png`) instead: its runs are at perturbed angles, one per angle; a file of
+    `jaxchute calibrate` the calibration's path (`calibration_FILE.png`) instead."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = [Path(p) for p in paths]
     cases = load_cases(paths)
     optimised = {p: g for p in paths if (g := _optimisation_group(p)) is not None}
+    calibrated = {p: g for p in paths if (g := _optimisation_group(p, "calibration")) is not None}
     written: list[Path] = []
-    if optimised:
+    if optimised or calibrated:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for p, group in optimised.items():
             _fig_optimisation(p, group, out, written)
-    rest = [c for c in cases if Path(c.source) not in optimised]
-    if rest or not optimised:
+        for p, group in calibrated.items():
+            _fig_calibration(p, group, out, written)
+    rest = [c for c in cases if Path(c.source) not in optimised and Path(c.source) not in calibrated]
+    if rest or not (optimised or calibrated):
         written += plot_runs(rest, out_dir, snapshot_time=snapshot_time, note=note)
     return written
 
 
-def _optimisation_group(path: Path):
-    """The file's /optimisation group as a dict, or None."""
+def _optimisation_group(path: Path, name: str = "optimisation"):
+    """The file's /optimisation (or other `name`) group as a dict, or None."""
     from jaxchute.results import load_group
 
     try:
-        return load_group(path, "optimisation")
+        return load_group(path, name)
     except KeyError:
         return None
