@@ -11,7 +11,7 @@ simulations, and say which parameters the chute's exits identify at which angle.
 3. Recovery: for each case of FITS, the "observed" exits are one jaxchute run at the true value
    with a seed the fit never uses (OBSERVED_SEED), written to and read back from an exit CSV;
    calibrate starts from START and runs --steps iterations; CMA-ES (popsize 4 in one dimension,
-   bounds [0, 1] in the same normalised coordinates, each evaluation the same objective
+   bounds [0, 1] in the same normalised coordinates, from the same start, each evaluation the same objective
    averaged over the same seeds, all of a generation one vmapped batch) runs until it has used
    as many simulations, and we count the simulations its mean needed to come as close to the
    true value as calibrate's fitted value did.
@@ -22,6 +22,7 @@ Writes experiments/results/calibration.md and calibration.png.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -101,13 +102,15 @@ def derivative_check(n_particles):
     return rows
 
 
-def cma_baseline(cfg, observed, key, bounds, seeds, budget, truth, target_error, rng_seed=1):
-    """CMA-ES on the normalised value; returns (sims used, the mean's error after each
-    generation, sims after each generation, the sims at which the error first reached target)."""
+def cma_baseline(cfg, observed, key, bounds, seeds, budget, truth, target_error, start, rng_seed=1):
+    """CMA-ES on the normalised value from calibrate's start, step size a quarter of the range;
+    returns (the mean's error after each generation, sims after each generation, the sims at
+    which the error first reached target)."""
     import cma
 
     lo, hi = bounds[key]
-    es = cma.CMAEvolutionStrategy([0.5], 0.25, {"bounds": [0.0, 1.0], "popsize": 4, "seed": rng_seed, "verbose": -9})
+    x0 = [(start - lo) / (hi - lo)]
+    es = cma.CMAEvolutionStrategy(x0, 0.25, {"bounds": [0.0, 1.0], "popsize": 4, "seed": rng_seed, "verbose": -9})
     used, errors, counts = 0, [], []
     while used < budget:
         us = es.ask()
@@ -122,19 +125,94 @@ def cma_baseline(cfg, observed, key, bounds, seeds, budget, truth, target_error,
     return errors, counts, reached
 
 
+# The LIGGGHTS case: the wall friction of the exported deck is drawn here and written to a file
+# the fit never reads; the report shows it only after the fit.
+LIGGGHTS_DRAW = (20261218, 0.15, 0.45)  # seed, range of the drawn wall friction
+LIGGGHTS_ANGLE = 60.0
+
+
+def liggghts_fit(args, seeds):
+    """Calibrate wall.friction against a LIGGGHTS run of the exported deck at a drawn value."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from liggghts_crosscheck import run_liggghts
+
+    from jaxchute.liggghts import read_exits
+
+    rng = np.random.default_rng(LIGGGHTS_DRAW[0])
+    hidden = float(np.round(rng.uniform(*LIGGGHTS_DRAW[1:]), 3))
+    runs = RESULTS / "calibration_runs" / "liggghts"
+    runs.mkdir(parents=True, exist_ok=True)
+    (runs / "hidden_wall_friction.txt").write_text(f"{hidden!r}\n")
+    cfg = case_config(args.particles, LIGGGHTS_ANGLE)
+    deck_cfg = cal.with_values(cfg, {"wall.friction": hidden})
+    t0 = time.perf_counter()
+    out = run_liggghts(deck_cfg, LIGGGHTS_ANGLE, OBSERVED_SEED, runs)
+    lig_wall = time.perf_counter() - t0
+    exits = read_exits(out)
+    csv_path = cal.write_exits(runs / "exit_liggghts.csv", exits["time"], exits["id"], exits["diameter"])
+    observed = cal.read_observed(cfg, csv_path)
+    start = 0.7
+    fit = cal.calibrate(cfg, observed, ["wall.friction"], None, args.steps, seeds, init=[start], progress=True)
+    truth = float((runs / "hidden_wall_friction.txt").read_text())  # read back only now
+    return dict(
+        name=f"wall friction, {LIGGGHTS_ANGLE:g} deg, LIGGGHTS deck",
+        key="wall.friction",
+        truth=truth,
+        start=start,
+        fit=fit,
+        error=abs(fit.values[0] - truth),
+        liggghts_wall=lig_wall,
+        n_exits=len(exits["time"]),
+    )
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--particles", type=int, default=60)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--skip-scan", action="store_true")
+    p.add_argument("--liggghts-only", action="store_true", help="only the LIGGGHTS case; appended to the report")
     args = p.parse_args(argv)
+    if args.liggghts_only:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        f = liggghts_fit(args, seeds)
+        fit = f["fit"]
+        L = [
+            "",
+            "## Against LIGGGHTS",
+            "",
+            f"`python experiments/calibration_study.py --liggghts-only --particles {args.particles} --steps "
+            f"{args.steps} --seeds {args.seeds}`: the deck of the {LIGGGHTS_ANGLE:g} deg case exported "
+            "(`liggghts.write_deck`, as experiments/liggghts_crosscheck.py) with a wall friction drawn by the "
+            f"script (uniform in [{LIGGGHTS_DRAW[1]}, {LIGGGHTS_DRAW[2]}], written to a file the fit does not "
+            f"read), run by LIGGGHTS 3.8 ({f['liggghts_wall']:.0f} s, {f['n_exits']} exits, seed "
+            f"{OBSERVED_SEED}); calibrate fits jaxchute's wall.friction to its exits (own inflow, seeds "
+            f"{args.seeds}).",
+            "",
+            "| case | parameter | drawn (hidden) | start | fitted +- SE | error | simulations |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            f"| {f['name']} | `{f['key']}` | {f['truth']:g} | {f['start']:g} | {fit.values[0]:.4f} +- "
+            f"{fit.errors[0]:.4f} | {f['error']:.4f} | {fit.n_simulations} |",
+            "",
+        ]
+        with open(RESULTS / "calibration.md", "a", encoding="utf-8") as fh:
+            fh.write("\n".join(L))
+        return
     seeds = [int(s) for s in args.seeds.split(",")]
     t_start = time.perf_counter()
-    scan = [] if args.skip_scan else identifiability(args.particles)
-    print("scan done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
-    check = [] if args.skip_scan else derivative_check(args.particles)
-    print("derivative check done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
+    cache = RESULTS / "calibration_runs" / f"scan_{args.particles}.json"  # the slow part, kept between runs
+    if args.skip_scan:
+        scan, check = [], []
+    elif cache.is_file():
+        scan, check = json.loads(cache.read_text())
+    else:
+        scan = identifiability(args.particles)
+        print("scan done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
+        check = derivative_check(args.particles)
+        print("derivative check done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps([scan, check]))
     fits = []
     for name, angle, key, truth, start in FITS:
         cfg = case_config(args.particles, angle, ())
@@ -148,7 +226,9 @@ def main(argv=None):
         fit = cal.calibrate(cfg, observed, [key], None, args.steps, seeds, init=[start], progress=True)
         wall = time.perf_counter() - t0
         error = abs(fit.values[0] - truth)
-        errors, counts, reached = cma_baseline(cfg, observed, key, fit.bounds, seeds, fit.n_simulations, truth, error)
+        errors, counts, reached = cma_baseline(
+            cfg, observed, key, fit.bounds, seeds, fit.n_simulations, truth, error, start
+        )
         fits.append(
             dict(
                 name=name,

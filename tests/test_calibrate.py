@@ -235,9 +235,12 @@ def test_calibration_group_attributes(tmp_path):
     np.testing.assert_array_equal(g["lower"], [0.05])
 
 
-# small.toml's 0.2 m of chute at 60 degrees, where the beads slide (mu < 2/7 tan 60 = 0.49) and
-# the wall friction sets their deceleration: 40 particles, all out by ~0.25 s; float32.
-TINY_60 = ["run.dt=2e-5", "run.t_end=0.35", "insertion.n_particles=40"]
+# The first case of experiments/calibration_study.py: small.toml's 0.2 m of chute at 60 degrees,
+# where the beads slide (mu < 2/7 tan 60 = 0.49) and the wall friction sets their deceleration;
+# 60 particles, all out by ~0.25 s; float32. (With dt = 2e-5 s, or 40 particles, the seed-to-seed
+# scatter of the exit times was as large as the change from 0.3 to 0.5 and 8 steps ended 0.2
+# away, with an SE of 0.46 that said so.)
+TINY_60 = ['material.rolling_model="epsd2"', "run.t_end=0.4", "insertion.n_particles=60"]
 
 
 @pytest.mark.slow
@@ -259,14 +262,14 @@ def test_cli_recovers_the_wall_friction(tmp_path, monkeypatch, capsys):
         "--bounds",
         "wall.friction=0.05,1.0",
         "--steps",
-        "6",
+        "8",
         "--seeds",
         "0,1",
         "--out",
         "cal.h5",
         *sets,
         "--set",
-        "wall.friction=0.8",
+        "wall.friction=0.7",
     ]
     assert main(argv) == 0
     out = capsys.readouterr().out
@@ -274,9 +277,10 @@ def test_cli_recovers_the_wall_friction(tmp_path, monkeypatch, capsys):
     with h5py.File(tmp_path / "cal.h5") as f:
         g = f["calibration"]
         fitted, se = g.attrs["wall.friction"], g.attrs["wall.friction.se"]
-        assert g.attrs["n_simulations"] == 6 * 2 * 5 and len(f["runs"]) == 2
-        assert g["path"].shape == (6, 1) and g["path"][0, 0] == pytest.approx(0.8)
-    # from 0.8, 0.5 away: within a tenth of the truth after 6 steps (the step is 0.15 of the
-    # range decaying to 0.015, so the optimiser can travel the way but not much further)
-    assert abs(fitted - 0.3) < 0.1, (fitted, se)
+        assert g.attrs["n_simulations"] == 8 * 2 * 5 and len(f["runs"]) == 2
+        assert g["path"].shape == (8, 1) and g["path"][0, 0] == pytest.approx(0.7)
+    # from 0.7, 0.4 away: within a tenth of the truth after 8 steps (the step is 0.15 of the
+    # range, 0.14 in mu, decaying to a tenth: the optimiser can travel the way and settle; the
+    # observation's own noise, the SE, is ~0.06 on this case)
+    assert abs(fitted - 0.3) < 0.1 and math.isfinite(se), (fitted, se)
     assert (tmp_path / "calibration_cal.png").is_file()
