@@ -2,12 +2,13 @@
 `jaxchute.calibrate`, against a gradient-free baseline (CMA-ES, the `cma` package) on the same
 simulations, and say which parameters the chute's exits identify at which angle.
 
-    python experiments/calibration_study.py [--particles 60] [--steps 10] [--seeds 0,1]
+    python experiments/calibration_study.py [--particles 60] [--steps 10] [--seeds 0,1] [--no-liggghts]
 
 1. Identifiability: per (angle, parameter), the change of the mean exit time between the
    parameter's low and high value against its seed-to-seed standard error (3 seeds).
 2. The derivative: the whole run's reverse-mode derivative of the objective (and of the mean
-   exit time) against central differences of the same runs, on the dilute 60 degree case.
+   exit time) against central differences of the same runs, at 60 degrees with 60 particles and
+   with 10 dilute beads.
 3. Recovery: for each case of FITS, the "observed" exits are one jaxchute run at the true value
    with a seed the fit never uses (OBSERVED_SEED), written to and read back from an exit CSV;
    calibrate starts from START and runs --steps iterations; CMA-ES (popsize 4 in one dimension,
@@ -15,6 +16,10 @@ simulations, and say which parameters the chute's exits identify at which angle.
    averaged over the same seeds, all of a generation one vmapped batch) runs until it has used
    as many simulations, and we count the simulations its mean needed to come as close to the
    true value as calibrate's fitted value did.
+4. Against LIGGGHTS: the 60 degree case's deck exported with a wall friction the script draws
+   and keeps in a file the fit does not read, run by LIGGGHTS 3.8 (as
+   experiments/liggghts_crosscheck.py runs decks); calibrate fits jaxchute's wall friction to
+   LIGGGHTS's exits.
 
 Writes experiments/results/calibration.md and calibration.png.
 """
@@ -41,6 +46,7 @@ from jaxchute import calibrate as cal
 from jaxchute.config import load_config
 
 RESULTS = ROOT / "experiments" / "results"
+RUNS = RESULTS / "calibration_runs"
 SMALL = ROOT / "configs" / "small.toml"
 BASE = ['material.rolling_model="epsd2"', "run.t_end=0.4"]
 OBSERVED_SEED = 100
@@ -140,18 +146,19 @@ def liggghts_fit(args, seeds):
 
     rng = np.random.default_rng(LIGGGHTS_DRAW[0])
     hidden = float(np.round(rng.uniform(*LIGGGHTS_DRAW[1:]), 3))
-    runs = RESULTS / "calibration_runs" / "liggghts"
+    runs = RUNS / "liggghts"
     runs.mkdir(parents=True, exist_ok=True)
     (runs / "hidden_wall_friction.txt").write_text(f"{hidden!r}\n")
     cfg = case_config(args.particles, LIGGGHTS_ANGLE)
     deck_cfg = cal.with_values(cfg, {"wall.friction": hidden})
     t0 = time.perf_counter()
     out = run_liggghts(deck_cfg, LIGGGHTS_ANGLE, OBSERVED_SEED, runs)
-    lig_wall = time.perf_counter() - t0
+    lig_wall = json.loads((runs / f"liggghts_a{LIGGGHTS_ANGLE:g}_s{OBSERVED_SEED}.json").read_text())["wall_s"]
     exits = read_exits(out)
     csv_path = cal.write_exits(runs / "exit_liggghts.csv", exits["time"], exits["id"], exits["diameter"])
     observed = cal.read_observed(cfg, csv_path)
     start = 0.7
+    t0 = time.perf_counter()
     fit = cal.calibrate(cfg, observed, ["wall.friction"], None, args.steps, seeds, init=[start], progress=True)
     truth = float((runs / "hidden_wall_friction.txt").read_text())  # read back only now
     return dict(
@@ -159,11 +166,66 @@ def liggghts_fit(args, seeds):
         key="wall.friction",
         truth=truth,
         start=start,
-        fit=fit,
-        error=abs(fit.values[0] - truth),
+        **fit_record(fit),
+        wall=time.perf_counter() - t0,
+        error=abs(float(fit.values[0]) - truth),
         liggghts_wall=lig_wall,
         n_exits=len(exits["time"]),
     )
+
+
+def fit_record(fit) -> dict:
+    """What the report needs of a calibrate.Fit, as JSON-able lists."""
+    return {
+        "values": [float(v) for v in fit.values],
+        "errors": [float(e) for e in fit.errors],
+        "path": fit.path[:, 0].tolist(),
+        "simulations": [int(n) for n in fit.simulations],
+        "objective": [float(j) for j in fit.objective],
+        "n_simulations": int(fit.n_simulations),
+    }
+
+
+def recovery(args, seeds, name, angle, key, truth, start):
+    """calibrate against a jaxchute run at `truth` (seed OBSERVED_SEED), then CMA-ES on as many runs."""
+    cfg = case_config(args.particles, angle, ())
+    obs_run = cal.run_points(cfg, [key], [[truth]], [OBSERVED_SEED])[0]
+    csv_path = RUNS / f"exit_{key.replace('.', '_')}_{angle:g}.csv"
+    r = obs_run.results
+    cal.write_exits(csv_path, np.asarray(r.exit_time), np.arange(r.n_exited), np.asarray(r.exit_diameter))
+    observed = cal.read_observed(cfg, csv_path)
+    t0 = time.perf_counter()
+    fit = cal.calibrate(cfg, observed, [key], None, args.steps, seeds, init=[start], progress=True)
+    wall = time.perf_counter() - t0
+    error = abs(float(fit.values[0]) - truth)
+    errors, counts, reached = cma_baseline(
+        cfg, observed, key, fit.bounds, seeds, fit.n_simulations, truth, error, start
+    )
+    print(
+        f"{name}: {fit.values[0]:.4f} +- {fit.errors[0]:.4f} (true {truth}); CMA-ES reached {reached}", file=sys.stderr
+    )
+    return dict(
+        name=name,
+        key=key,
+        truth=truth,
+        start=start,
+        **fit_record(fit),
+        wall=wall,
+        error=error,
+        cma_errors=[float(e) for e in errors],
+        cma_counts=[int(c) for c in counts],
+        cma_reached=reached,
+    )
+
+
+def cached(path: Path, compute):
+    """The JSON at `path`, or compute() written there: each part of the study is kept between runs
+    (delete experiments/results/calibration_runs/ to redo them)."""
+    if path.is_file():
+        return json.loads(path.read_text())
+    value = compute()
+    path.write_text(json.dumps(value))
+    return value
 
 
 def main(argv=None):
@@ -171,147 +233,152 @@ def main(argv=None):
     p.add_argument("--particles", type=int, default=60)
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--seeds", default="0,1")
-    p.add_argument("--skip-scan", action="store_true")
-    p.add_argument("--liggghts-only", action="store_true", help="only the LIGGGHTS case; appended to the report")
+    p.add_argument("--no-liggghts", action="store_true", help="leave out the fit to a LIGGGHTS run")
     args = p.parse_args(argv)
-    if args.liggghts_only:
-        seeds = [int(s) for s in args.seeds.split(",")]
-        f = liggghts_fit(args, seeds)
-        fit = f["fit"]
-        L = [
-            "",
-            "## Against LIGGGHTS",
-            "",
-            f"`python experiments/calibration_study.py --liggghts-only --particles {args.particles} --steps "
-            f"{args.steps} --seeds {args.seeds}`: the deck of the {LIGGGHTS_ANGLE:g} deg case exported "
-            "(`liggghts.write_deck`, as experiments/liggghts_crosscheck.py) with a wall friction drawn by the "
-            f"script (uniform in [{LIGGGHTS_DRAW[1]}, {LIGGGHTS_DRAW[2]}], written to a file the fit does not "
-            f"read), run by LIGGGHTS 3.8 ({f['liggghts_wall']:.0f} s, {f['n_exits']} exits, seed "
-            f"{OBSERVED_SEED}); calibrate fits jaxchute's wall.friction to its exits (own inflow, seeds "
-            f"{args.seeds}).",
-            "",
-            "| case | parameter | drawn (hidden) | start | fitted +- SE | error | simulations |",
-            "| --- | --- | --- | --- | --- | --- | --- |",
-            f"| {f['name']} | `{f['key']}` | {f['truth']:g} | {f['start']:g} | {fit.values[0]:.4f} +- "
-            f"{fit.errors[0]:.4f} | {f['error']:.4f} | {fit.n_simulations} |",
-            "",
-        ]
-        with open(RESULTS / "calibration.md", "a", encoding="utf-8") as fh:
-            fh.write("\n".join(L))
-        return
     seeds = [int(s) for s in args.seeds.split(",")]
+    RUNS.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-    cache = RESULTS / "calibration_runs" / f"scan_{args.particles}.json"  # the slow part, kept between runs
-    if args.skip_scan:
-        scan, check = [], []
-    elif cache.is_file():
-        scan, check = json.loads(cache.read_text())
-    else:
-        scan = identifiability(args.particles)
-        print("scan done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
-        check = derivative_check(args.particles)
-        print("derivative check done", time.perf_counter() - t_start, file=sys.stderr, flush=True)
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        cache.write_text(json.dumps([scan, check]))
-    fits = []
-    for name, angle, key, truth, start in FITS:
-        cfg = case_config(args.particles, angle, ())
-        obs_run = cal.run_points(cfg, [key], [[truth]], [OBSERVED_SEED])[0]
-        csv_path = RESULTS / "calibration_runs" / f"exit_{key.replace('.', '_')}_{angle:g}.csv"
-        csv_path.parent.mkdir(parents=True, exist_ok=True)
-        r = obs_run.results
-        cal.write_exits(csv_path, np.asarray(r.exit_time), np.arange(r.n_exited), np.asarray(r.exit_diameter))
-        observed = cal.read_observed(cfg, csv_path)
-        t0 = time.perf_counter()
-        fit = cal.calibrate(cfg, observed, [key], None, args.steps, seeds, init=[start], progress=True)
-        wall = time.perf_counter() - t0
-        error = abs(fit.values[0] - truth)
-        errors, counts, reached = cma_baseline(
-            cfg, observed, key, fit.bounds, seeds, fit.n_simulations, truth, error, start
+    tag = f"{args.particles}p_{args.steps}steps_seeds{'-'.join(map(str, seeds))}"
+    scan, check = cached(
+        RUNS / f"scan_{args.particles}.json",
+        lambda: [identifiability(args.particles), derivative_check(args.particles)],
+    )
+    mean_check = cached(RUNS / "mean_exit_check.json", mean_exit_time_check)
+    fits = [
+        cached(
+            RUNS / f"fit_{key}_{angle:g}_{tag}.json",
+            lambda c=(name, angle, key, truth, start): recovery(args, seeds, *c),
         )
-        fits.append(
-            dict(
-                name=name,
-                key=key,
-                truth=truth,
-                start=start,
-                fit=fit,
-                wall=wall,
-                error=error,
-                cma_errors=errors,
-                cma_counts=counts,
-                cma_reached=reached,
-                csv=csv_path,
-            )
-        )
-        print(
-            f"{name}: {fit.values[0]:.4f} +- {fit.errors[0]:.4f} (true {truth}), {fit.n_simulations} sims; "
-            f"CMA-ES reached {reached}",
-            file=sys.stderr,
-            flush=True,
-        )
-    write_report(scan, check, fits, args, time.perf_counter() - t_start)
+        for name, angle, key, truth, start in FITS
+    ]
+    lig = None if args.no_liggghts else cached(RUNS / f"liggghts_{tag}.json", lambda: liggghts_fit(args, seeds))
+    write_report(scan, check, mean_check, fits, lig, args, time.perf_counter() - t_start)
 
 
-def write_report(scan, check, fits, args, wall):
+def mean_exit_time_check():
+    """The whole run's reverse-mode derivative of the mean exit time (censored at t_end) of 10
+    dilute beads at 60 deg in wall.friction at 0.4, against central differences of the rollout."""
+    import jax.numpy as jnp
+
+    from jaxchute import gradients
+    from jaxchute.insertion import make_inflow
+    from jaxchute.model import build
+    from jaxchute.state import EXITED
+
+    cfg = case_config(10, 60.0, ('run.precision="float64"', "insertion.mass_rate=0.002", "run.t_end=0.6"))
+    cfg = cal.with_values(cfg, {"wall.friction": 0.4})
+    model, params = build(cfg), gradients.params_of(cfg, 60.0)
+    n_total = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)
+    begin = gradients.start(model, make_inflow(cfg, seed=0), params, cal.EXACT_START_STEPS)
+    mean_time = lambda final, particles: jnp.mean(jnp.where(final.status == EXITED, final.exit_time, cfg.run.t_end))  # noqa: E731
+    f = gradients.scalar_of_run(
+        model, begin, n_total - cal.EXACT_START_STEPS, mean_time, checkpoint_every=cal.EXACT_CHECKPOINT
+    )
+    _, grads = gradients.reverse(f)(params, begin.state, begin.nbrs)
+    value = gradients.value(f)
+    rows = []
+    for h in (1e-3, 1e-4, 1e-5, 1e-6):
+        plus = float(value(params._replace(wall_friction=params.wall_friction + h), begin.state, begin.nbrs))
+        minus = float(value(params._replace(wall_friction=params.wall_friction - h), begin.state, begin.nbrs))
+        rows.append((h, (plus - minus) / (2 * h)))
+    return {"ad": float(grads.wall_friction), "cd": rows}
+
+
+def write_report(scan, check, mean_check, fits, lig, args, wall):
     L = [
-        "# Calibration: recovering known material parameters from jaxchute's own runs",
+        "# Calibration: recovering known material parameters",
         "",
         "Generated by `python experiments/calibration_study.py "
         f"--particles {args.particles} --steps {args.steps} --seeds {args.seeds}` "
-        f"({wall / 60:.0f} min on 2 shared CPU cores). The case: configs/small.toml (0.2 m of chute), "
-        f"{args.particles} particles, `{'`, `'.join(BASE)}`.",
+        f"(each part kept in experiments/results/calibration_runs/; this pass {wall / 60:.0f} min on 2 shared "
+        f"CPU cores). The case: configs/small.toml (0.2 m of chute), {args.particles} particles, "
+        f"`{'`, `'.join(BASE)}` (rolling resistance 0 unless fitted).",
         "",
+        "## Which parameters the exits identify",
+        "",
+        "Change of the mean exit time from the low to the high value (the other parameters at small.toml's: "
+        "friction and restitution 0.3 and 0.9), 3 seeds, each seed at both values, against its standard error:",
+        "",
+        "| angle | parameter | low -> high | d mean exit time (ms) | SE (ms) | abs(d) / SE |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
-    if scan:
-        L += [
-            "## Which parameters the exits identify",
-            "",
-            "Change of the mean exit time from the low to the high value (others at small.toml's), "
-            "3 seeds (common seeds), against its standard error:",
-            "",
-            "| angle | parameter | low -> high | d mean exit time (ms) | SE (ms) | |d| / SE |",
-            "| --- | --- | --- | --- | --- | --- |",
-        ]
-        L += [
-            f"| {a:g} | `{k}` | {lo:g} -> {hi:g} | {d:+.2f} | {se:.2f} | {r:.1f} |" for a, k, lo, hi, d, se, r in scan
-        ]
-        L += [""]
-    if check:
-        L += [
-            "## Exact derivatives against central differences (60 deg, float64)",
-            "",
-            "d objective / d wall.friction at 0.4 against exits observed at 0.3: the whole run's "
-            "reverse-mode derivative (`calibrate.exact_gradients`) and central differences of the same runs:",
-            "",
-            "| particles | AD | CD h = 1e-3 | CD h = 1e-4 | CD h = 1e-5 |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        L += [f"| {n} | {g:.4g} | {a:.4g} | {b:.4g} | {c:.4g} |" for n, g, a, b, c in check]
-        L += [""]
+    L += [f"| {a:g} | `{k}` | {lo:g} -> {hi:g} | {d:+.2f} | {se:.2f} | {r:.1f} |" for a, k, lo, hi, d, se, r in scan]
     L += [
-        "## Recovery",
+        "",
+        "## Exact derivatives against central differences (60 deg, float64)",
+        "",
+        "d objective / d wall.friction at 0.4 against exits observed at 0.3 (seed 100): the whole run's "
+        "reverse-mode derivative (`calibrate.exact_gradients`) and central differences of the same runs "
+        "(seed 0); 10 particles: `insertion.mass_rate=0.002`, `run.t_end=0.6`, a few beads per packet:",
+        "",
+        "| particles | AD | CD h = 1e-3 | CD h = 1e-4 | CD h = 1e-5 |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    L += [f"| {n} | {g:.4g} | {a:.4g} | {b:.4g} | {c:.4g} |" for n, g, a, b, c in check]
+    cds = ", ".join(f"{cd:.5g} (h = {h:g})" for h, cd in mean_check["cd"])
+    L += [
+        "",
+        f"The mean exit time of the 10 beads alone: AD {mean_check['ad']:.5g} s per unit friction, central "
+        f"differences {cds}.",
+        "",
+        "## Recovery from jaxchute's own runs",
         "",
         "Observed: one run at the true value with seed "
-        f"{OBSERVED_SEED} (not among the fit's seeds {args.seeds}), via an exit CSV. calibrate: projected Adam, "
-        f"{args.steps} iterations, smoothed estimator (per seed 1 + 2 x 2 runs). CMA-ES: `cma` 4.5.0, "
-        "popsize 4, same objective and seeds, as many simulations; 'CMA-ES to the same error' counts the "
-        "simulations after which the CMA-ES mean first lay as close to the true value as calibrate's fit.",
+        f"{OBSERVED_SEED} (not among the fit's seeds {args.seeds}), through an exit CSV. calibrate: projected Adam, "
+        f"{args.steps} iterations, smoothed estimator (per seed 1 + 2 x 2 runs a iteration). CMA-ES: `cma` 4.5.0, "
+        "popsize 4, the same objective (mean over the same seeds), start and bounds, as many simulations; "
+        "'CMA-ES to the same error' counts the simulations after which the CMA-ES mean first lay as close to "
+        "the true value as calibrate's fit.",
         "",
         "| case | parameter | true | start | fitted +- SE | error | simulations "
         "| CMA-ES simulations to the same error | CMA-ES error at the same budget |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for f in fits:
-        fit = f["fit"]
         reached = f["cma_reached"] if f["cma_reached"] is not None else f"not within {f['cma_counts'][-1]}"
         L.append(
-            f"| {f['name']} | `{f['key']}` | {f['truth']:g} | {f['start']:g} | {fit.values[0]:.4f} +- "
-            f"{fit.errors[0]:.4f} | {f['error']:.4f} | {fit.n_simulations} | {reached} | {f['cma_errors'][-1]:.4f} |"
+            f"| {f['name']} | `{f['key']}` | {f['truth']:g} | {f['start']:g} | {f['values'][0]:.4f} +- "
+            f"{f['errors'][0]:.4f} | {f['error']:.4f} | {f['n_simulations']} | {reached} | {f['cma_errors'][-1]:.4f} |"
         )
-    L += [""]
+    L += [
+        "",
+        "Where calibrate's error lies well inside its SE it is partly luck; the simulations each method "
+        "needed to first come within calibrate's SE of the true value:",
+        "",
+        "| case | SE | calibrate | CMA-ES |",
+        "| --- | --- | --- | --- |",
+    ]
+    for f in fits:
+        se = f["errors"][0]
+        a = first_within(f["simulations"], np.abs(np.array(f["path"]) - f["truth"]), se)
+        b = first_within(f["cma_counts"], f["cma_errors"], se)
+        L.append(f"| {f['name']} | {se:.4f} | {a or 'not reached'} | {b or 'not reached'} |")
+    if lig is not None:
+        L += [
+            "",
+            "## Against LIGGGHTS",
+            "",
+            f"The deck of the {LIGGGHTS_ANGLE:g} deg case exported (`liggghts.write_deck`, run as "
+            "experiments/liggghts_crosscheck.py runs it) with a wall friction drawn by the script (uniform in "
+            f"[{LIGGGHTS_DRAW[1]}, {LIGGGHTS_DRAW[2]}], written to a file the fit does not read), run by LIGGGHTS "
+            f"3.8 ({lig['liggghts_wall']:.0f} s, {lig['n_exits']} exits, its seed {OBSERVED_SEED}); calibrate fits "
+            f"jaxchute's wall.friction to its exits (jaxchute's own inflow, seeds {args.seeds}).",
+            "",
+            "| case | parameter | drawn (hidden while fitting) | start | fitted +- SE | error | simulations |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+            f"| {lig['name']} | `{lig['key']}` | {lig['truth']:g} | {lig['start']:g} | {lig['values'][0]:.4f} +- "
+            f"{lig['errors'][0]:.4f} | {lig['error']:.4f} | {lig['n_simulations']} |",
+        ]
+    L += ["", "![calibration](calibration.png)", ""]
     (RESULTS / "calibration.md").write_text("\n".join(L) + "\n", encoding="utf-8")
-    figure(fits)
+    figure(fits + ([lig] if lig else []))
+
+
+def first_within(counts, errors, tolerance):
+    """The simulations after which the error first lay within `tolerance` (None: never)."""
+    if not math.isfinite(tolerance):
+        return None
+    return next((int(c) for c, e in zip(counts, errors) if e <= tolerance), None)
 
 
 def figure(fits):
@@ -319,10 +386,12 @@ def figure(fits):
 
     fig, axes = _new_figure(1, len(fits), size=(4.2 * len(fits), 3.8))
     for ax, f in zip(axes[0], fits):
-        fit = f["fit"]
-        ax.plot(fit.simulations, np.abs(fit.path[:, 0] - f["truth"]), "o-", label="calibrate (Adam, smoothed)")
-        ax.plot(f["cma_counts"], f["cma_errors"], "s-", label="CMA-ES mean")
+        ax.plot(f["simulations"], np.abs(np.array(f["path"]) - f["truth"]), "o-", label="calibrate (Adam, smoothed)")
+        if "cma_counts" in f:
+            ax.plot(f["cma_counts"], f["cma_errors"], "s-", label="CMA-ES mean")
+        ax.axhline(f["errors"][0], ls="--", lw=1, color="k", label="calibrate's SE")
         ax.set(yscale="log", xlabel="simulations", ylabel=f"|{f['key']} - true|", title=f["name"])
+        ax.title.set_fontsize(9)
     axes[0, 0].legend(fontsize=8)
     _save(fig, RESULTS, "calibration.png", [])
 

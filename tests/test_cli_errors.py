@@ -106,7 +106,7 @@ def test_config_errors_do_not_import_jax(tmp_path):
 def test_help_exits_zero(tmp_path):
     proc = _jaxchute("--help", cwd=tmp_path)
     assert proc.returncode == 0
-    for command in ("run", "sweep", "optimise", "plot", "export-liggghts", "validate"):
+    for command in ("run", "sweep", "optimise", "calibrate", "plot", "export-liggghts", "validate"):
         assert command in proc.stdout
 
 
