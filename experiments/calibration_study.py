@@ -50,6 +50,7 @@ RUNS = RESULTS / "calibration_runs"
 SMALL = ROOT / "configs" / "small.toml"
 BASE = ['material.rolling_model="epsd2"', "run.t_end=0.4"]
 OBSERVED_SEED = 100
+SE_CHECK_SEEDS = (101, 102, 103)  # more observations of the first case: the scatter of the fits against their SE
 # (name, angle, key, true value, start): the sliding angle for the wall friction, the rolling
 # angle for the rolling resistance (mu > 2/7 tan 30 = 0.165: the beads roll, and friction drops out)
 FITS = [
@@ -116,7 +117,10 @@ def cma_baseline(cfg, observed, key, bounds, seeds, budget, truth, target_error,
 
     lo, hi = bounds[key]
     x0 = [(start - lo) / (hi - lo)]
-    es = cma.CMAEvolutionStrategy(x0, 0.25, {"bounds": [0.0, 1.0], "popsize": 4, "seed": rng_seed, "verbose": -9})
+    # maxstd_boundrange: cma 4.5.0's cap on the step (a third of the bounds' range) raises "not yet
+    # initialized (dimension needed)" in one dimension, so it is off; the start step is a quarter
+    options = {"bounds": [0.0, 1.0], "popsize": 4, "seed": rng_seed, "verbose": -9, "maxstd_boundrange": math.inf}
+    es = cma.CMAEvolutionStrategy(x0, 0.25, options)
     used, errors, counts = 0, [], []
     while used < budget:
         us = es.ask()
@@ -186,11 +190,11 @@ def fit_record(fit) -> dict:
     }
 
 
-def recovery(args, seeds, name, angle, key, truth, start):
-    """calibrate against a jaxchute run at `truth` (seed OBSERVED_SEED), then CMA-ES on as many runs."""
+def recovery(args, seeds, name, angle, key, truth, start, observed_seed=OBSERVED_SEED, baseline=True):
+    """calibrate against a jaxchute run at `truth` (seed `observed_seed`), then CMA-ES on as many runs."""
     cfg = case_config(args.particles, angle, ())
-    obs_run = cal.run_points(cfg, [key], [[truth]], [OBSERVED_SEED])[0]
-    csv_path = RUNS / f"exit_{key.replace('.', '_')}_{angle:g}.csv"
+    obs_run = cal.run_points(cfg, [key], [[truth]], [observed_seed])[0]
+    csv_path = RUNS / f"exit_{key.replace('.', '_')}_{angle:g}_s{observed_seed}.csv"
     r = obs_run.results
     cal.write_exits(csv_path, np.asarray(r.exit_time), np.arange(r.n_exited), np.asarray(r.exit_diameter))
     observed = cal.read_observed(cfg, csv_path)
@@ -252,7 +256,16 @@ def main(argv=None):
         for name, angle, key, truth, start in FITS
     ]
     lig = None if args.no_liggghts else cached(RUNS / f"liggghts_{tag}.json", lambda: liggghts_fit(args, seeds))
-    write_report(scan, check, mean_check, fits, lig, args, time.perf_counter() - t_start)
+    # is the SE the scatter? the first case against observations of other seeds
+    name, angle, key, truth, start = FITS[0]
+    repeats = [fits[0]] + [
+        cached(
+            RUNS / f"fit_{key}_{angle:g}_{tag}_obs{s}.json",
+            lambda s=s: recovery(args, seeds, name, angle, key, truth, start, observed_seed=s, baseline=False),
+        )
+        for s in SE_CHECK_SEEDS
+    ]
+    write_report(scan, check, mean_check, fits, lig, repeats, args, time.perf_counter() - t_start)
 
 
 def mean_exit_time_check():
@@ -284,7 +297,7 @@ def mean_exit_time_check():
     return {"ad": float(grads.wall_friction), "cd": rows}
 
 
-def write_report(scan, check, mean_check, fits, lig, args, wall):
+def write_report(scan, check, mean_check, fits, lig, repeats, args, wall):
     L = [
         "# Calibration: recovering known material parameters",
         "",
@@ -353,6 +366,25 @@ def write_report(scan, check, mean_check, fits, lig, args, wall):
         a = first_within(f["simulations"], np.abs(np.array(f["path"]) - f["truth"]), se)
         b = first_within(f["cma_counts"], f["cma_errors"], se)
         L.append(f"| {f['name']} | {se:.4f} | {a or 'not reached'} | {b or 'not reached'} |")
+    fitted = np.array([r["values"][0] for r in repeats])
+    L += [
+        "",
+        f"The standard error against the scatter: {fits[0]['name']} fitted to observations of seeds "
+        f"{OBSERVED_SEED}, {', '.join(map(str, SE_CHECK_SEEDS))} (the same fit seeds {args.seeds}):",
+        "",
+        "| observed seed | fitted +- SE |",
+        "| --- | --- |",
+    ]
+    L += [
+        f"| {s} | {r['values'][0]:.4f} +- {r['errors'][0]:.4f} |"
+        for s, r in zip((OBSERVED_SEED, *SE_CHECK_SEEDS), repeats)
+    ]
+    L += [
+        "",
+        f"Standard deviation of the {len(fitted)} fitted values {np.std(fitted, ddof=1):.4f}, mean of their "
+        f"distances from the true {fits[0]['truth']:g}: {np.mean(np.abs(fitted - fits[0]['truth'])):.4f}; "
+        f"mean SE {np.nanmean([r['errors'][0] for r in repeats]):.4f}.",
+    ]
     if lig is not None:
         L += [
             "",

@@ -12,12 +12,15 @@ the observed exit times,
 
 divided by the observed species' exit-time standard deviation, summed over species; with a
 mean-velocity series, plus the mean over the observed times of (v_sim - v_obs)^2 / mean(v_obs^2)
-(z component). D^2 is >= 0, zero only for equal distributions, defined for samples of any sizes,
-and smooth in the samples wherever no two exits coincide; near a match it is quadratic in a shift
-of the simulated times (d^2 D^2 / d shift^2 = 4 f_{X-Y}(0)), so a minimum has a curvature. A
-particle still in the chute at run.t_end counts as exiting at t_end (censored): a parameter that
-slows the flow is penalised, not rewarded by losing its slow particles. Written in jnp (a few
-lines): differentiable, and equal to scipy.stats.energy_distance(x, y) ** 2.
+(z component). D^2 is >= 0, zero only for equal distributions and defined for samples of any
+sizes. For distributions it is quadratic in a shift of the simulated times near a match
+(d^2 D^2 / d shift^2 = 4 f_{X-Y}(0)), so a minimum has a curvature; a finite sample's D^2 (the
+V-statistic) is piecewise linear in the exit times, with kinks of slope O(1/n) where two exits
+cross, which the smoothed estimator's perturbations average over. A particle still in the chute
+at run.t_end counts as exiting at t_end (censored): a parameter that slows the flow is
+penalised, not rewarded by losing its slow particles. A few lines of numpy or jax.numpy (to
+differentiate), equal to scipy.stats.energy_distance(x, y) ** 2: POT or ott-jax would add a
+dependency for what 1-D samples do not need.
 
 The derivative: the smoothed estimator, as estimators.smoothed does for the angle. In the
 normalised coordinates u = (x - lo) / (hi - lo) of the parameters within their bounds, per seed
