@@ -51,12 +51,18 @@ SMALL = ROOT / "configs" / "small.toml"
 BASE = ['material.rolling_model="epsd2"', "run.t_end=0.4"]
 OBSERVED_SEED = 100
 SE_CHECK_SEEDS = (101, 102, 103)  # more observations of the first case: the scatter of the fits against their SE
-# (name, angle, key, true value, start): the sliding angle for the wall friction, the rolling
-# angle for the rolling resistance (mu > 2/7 tan 30 = 0.165: the beads roll, and friction drops out)
+# (name, angle, key, true value, start, bounds or None for calibrate's): the sliding angle for
+# the wall friction, the rolling angle for the rolling resistance (mu > 2/7 tan 30 = 0.165: the
+# beads roll, and friction drops out). A bead at 30 deg rolls against mu_r only while that is
+# slower than sliding at the wall friction 0.3: 5/7 (sin - mu_r cos) < sin - 0.3 cos, i.e.
+# mu_r < 0.19 (estimated for a sphere, not measured); above it the exits do not depend on mu_r (a
+# plateau), so the second case, started at 0.2, shows the plateau; from 0.15 within (0, 0.18) the
+# fit went up as well (a first try), so the third bounds mu_r to (0, 0.1), where the scan sees it.
 FITS = [
-    ("wall friction, 60 deg (sliding)", 60.0, "wall.friction", 0.3, 0.7),
-    ("wall rolling resistance, 30 deg (rolling)", 30.0, "wall.rolling_friction", 0.05, 0.2),
-    ("restitution, 60 deg", 60.0, "material.restitution", 0.6, 0.9),
+    ("wall friction, 60 deg (sliding)", 60.0, "wall.friction", 0.3, 0.7, None),
+    ("wall rolling resistance, 30 deg, from the plateau", 30.0, "wall.rolling_friction", 0.05, 0.2, None),
+    ("wall rolling resistance, 30 deg (rolling)", 30.0, "wall.rolling_friction", 0.05, 0.1, (0.0, 0.1)),
+    ("restitution, 60 deg", 60.0, "material.restitution", 0.6, 0.9, None),
 ]
 SCAN = {  # the low and high values of the identifiability scan
     "material.friction": (0.1, 0.6),
@@ -129,10 +135,11 @@ def cma_baseline(cfg, observed, key, bounds, seeds, budget, truth, target_error,
         f = np.array([cal.run_distance(r, cfg, observed) for r in runs]).reshape(len(us), len(seeds)).mean(axis=1)
         es.tell(us, list(f))
         used += len(runs)
-        errors.append(abs(lo + float(es.mean[0]) * (hi - lo) - truth))
+        # xfavorite: the distribution's mean mapped into the bounds (es.mean is the unbounded one)
+        errors.append(abs(lo + float(es.result.xfavorite[0]) * (hi - lo) - truth))
         counts.append(used)
     reached = next((c for c, e in zip(counts, errors) if e <= target_error), None)
-    return errors, counts, reached
+    return {"cma_errors": errors, "cma_counts": counts, "cma_reached": reached}
 
 
 # The LIGGGHTS case: the wall friction of the exported deck is drawn here and written to a file
@@ -190,36 +197,40 @@ def fit_record(fit) -> dict:
     }
 
 
-def recovery(args, seeds, name, angle, key, truth, start, observed_seed=OBSERVED_SEED, baseline=True):
-    """calibrate against a jaxchute run at `truth` (seed `observed_seed`), then CMA-ES on as many runs."""
+def recovery(args, seeds, name, angle, key, truth, start, bounds=None, observed_seed=OBSERVED_SEED, baseline=True):
+    """calibrate against a jaxchute run at `truth` (seed `observed_seed`) within `bounds` (None:
+    calibrate's), then (`baseline`) CMA-ES on as many runs; each part cached."""
     cfg = case_config(args.particles, angle, ())
-    obs_run = cal.run_points(cfg, [key], [[truth]], [observed_seed])[0]
-    csv_path = RUNS / f"exit_{key.replace('.', '_')}_{angle:g}_s{observed_seed}.csv"
-    r = obs_run.results
-    cal.write_exits(csv_path, np.asarray(r.exit_time), np.arange(r.n_exited), np.asarray(r.exit_diameter))
-    observed = cal.read_observed(cfg, csv_path)
-    t0 = time.perf_counter()
-    fit = cal.calibrate(cfg, observed, [key], None, args.steps, seeds, init=[start], progress=True)
-    wall = time.perf_counter() - t0
-    error = abs(float(fit.values[0]) - truth)
-    errors, counts, reached = cma_baseline(
-        cfg, observed, key, fit.bounds, seeds, fit.n_simulations, truth, error, start
-    )
-    print(
-        f"{name}: {fit.values[0]:.4f} +- {fit.errors[0]:.4f} (true {truth}); CMA-ES reached {reached}", file=sys.stderr
-    )
-    return dict(
-        name=name,
-        key=key,
-        truth=truth,
-        start=start,
-        **fit_record(fit),
-        wall=wall,
-        error=error,
-        cma_errors=[float(e) for e in errors],
-        cma_counts=[int(c) for c in counts],
-        cma_reached=reached,
-    )
+    tag = f"{key}_{angle:g}_{args.particles}p_{args.steps}steps_seeds{args.seeds.replace(',', '-')}_obs{observed_seed}"
+    tag += f"_bounds{bounds[0]:g}-{bounds[1]:g}" if bounds else ""
+    bounds = cal.check_parameters(cfg, [key], {key: bounds} if bounds else None)
+
+    def observed():
+        obs_run = cal.run_points(cfg, [key], [[truth]], [observed_seed])[0]
+        csv_path = RUNS / f"exit_{key.replace('.', '_')}_{angle:g}_s{observed_seed}.csv"
+        if not csv_path.is_file():
+            r = obs_run.results
+            cal.write_exits(csv_path, np.asarray(r.exit_time), np.arange(r.n_exited), np.asarray(r.exit_diameter))
+        return cal.read_observed(cfg, csv_path)
+
+    def fit():
+        t0 = time.perf_counter()
+        found = cal.calibrate(cfg, observed(), [key], bounds, args.steps, seeds, init=[start], progress=True)
+        return {**fit_record(found), "wall": time.perf_counter() - t0}
+
+    out = dict(name=name, key=key, truth=truth, start=start, **cached(RUNS / f"calibrate_{tag}.json", fit))
+    out["error"] = abs(out["values"][0] - truth)
+    out["bounds"] = list(bounds[key])
+    if baseline:
+        out.update(
+            cached(
+                RUNS / f"cma_{tag}.json",
+                lambda: cma_baseline(
+                    cfg, observed(), key, bounds, seeds, out["n_simulations"], truth, out["error"], start
+                ),
+            )
+        )
+    return out
 
 
 def cached(path: Path, compute):
@@ -248,23 +259,10 @@ def main(argv=None):
         lambda: [identifiability(args.particles), derivative_check(args.particles)],
     )
     mean_check = cached(RUNS / "mean_exit_check.json", mean_exit_time_check)
-    fits = [
-        cached(
-            RUNS / f"fit_{key}_{angle:g}_{tag}.json",
-            lambda c=(name, angle, key, truth, start): recovery(args, seeds, *c),
-        )
-        for name, angle, key, truth, start in FITS
-    ]
+    fits = [recovery(args, seeds, *case) for case in FITS]
     lig = None if args.no_liggghts else cached(RUNS / f"liggghts_{tag}.json", lambda: liggghts_fit(args, seeds))
     # is the SE the scatter? the first case against observations of other seeds
-    name, angle, key, truth, start = FITS[0]
-    repeats = [fits[0]] + [
-        cached(
-            RUNS / f"fit_{key}_{angle:g}_{tag}_obs{s}.json",
-            lambda s=s: recovery(args, seeds, name, angle, key, truth, start, observed_seed=s, baseline=False),
-        )
-        for s in SE_CHECK_SEEDS
-    ]
+    repeats = [fits[0]] + [recovery(args, seeds, *FITS[0], observed_seed=s, baseline=False) for s in SE_CHECK_SEEDS]
     write_report(scan, check, mean_check, fits, lig, repeats, args, time.perf_counter() - t_start)
 
 
@@ -295,6 +293,10 @@ def mean_exit_time_check():
         minus = float(value(params._replace(wall_friction=params.wall_friction - h), begin.state, begin.nbrs))
         rows.append((h, (plus - minus) / (2 * h)))
     return {"ad": float(grads.wall_friction), "cd": rows}
+
+
+NOTES_BEGIN = "<!-- findings: kept on regeneration -->"
+NOTES_END = "<!-- end of findings -->"
 
 
 def write_report(scan, check, mean_check, fits, lig, repeats, args, wall):
@@ -343,14 +345,15 @@ def write_report(scan, check, mean_check, fits, lig, repeats, args, wall):
         "'CMA-ES to the same error' counts the simulations after which the CMA-ES mean first lay as close to "
         "the true value as calibrate's fit.",
         "",
-        "| case | parameter | true | start | fitted +- SE | error | simulations "
+        "| case | parameter | bounds | true | start | fitted +- SE | error | simulations "
         "| CMA-ES simulations to the same error | CMA-ES error at the same budget |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for f in fits:
         reached = f["cma_reached"] if f["cma_reached"] is not None else f"not within {f['cma_counts'][-1]}"
         L.append(
-            f"| {f['name']} | `{f['key']}` | {f['truth']:g} | {f['start']:g} | {f['values'][0]:.4f} +- "
+            f"| {f['name']} | `{f['key']}` | {f['bounds'][0]:g}, {f['bounds'][1]:g} | {f['truth']:g} | "
+            f"{f['start']:g} | {f['values'][0]:.4f} +- "
             f"{f['errors'][0]:.4f} | {f['error']:.4f} | {f['n_simulations']} | {reached} | {f['cma_errors'][-1]:.4f} |"
         )
     L += [
@@ -402,7 +405,11 @@ def write_report(scan, check, mean_check, fits, lig, repeats, args, wall):
             f"{lig['errors'][0]:.4f} | {lig['error']:.4f} | {lig['n_simulations']} |",
         ]
     L += ["", "![calibration](calibration.png)", ""]
-    (RESULTS / "calibration.md").write_text("\n".join(L) + "\n", encoding="utf-8")
+    report = RESULTS / "calibration.md"
+    notes = [NOTES_BEGIN, "(findings: written by hand, kept when the report is regenerated)", NOTES_END]
+    if report.is_file() and NOTES_BEGIN in (old := report.read_text(encoding="utf-8")):
+        notes = [old[old.index(NOTES_BEGIN) : old.index(NOTES_END) + len(NOTES_END)]]
+    report.write_text("\n".join(L[:2] + notes + [""] + L[2:]) + "\n", encoding="utf-8")
     figure(fits + ([lig] if lig else []))
 
 
