@@ -162,8 +162,11 @@ def main(argv=None):
         "flow, tiled in the plane; both codes start from the same bed (zero spins, no contact history) and run "
         f"{args.steps} steps of {config.run.dt:g} s. Particle-steps per second count every sphere (the base too).",
         "",
-        "| spheres | flowing | jaxchute first run (s) | jaxchute compiled (s) | jaxchute (M particle-steps/s) | "
-        + " | ".join(f"LAMMPS {p} proc (s) | LAMMPS {p} proc (M/s) | jaxchute / LAMMPS {p}" for p in procs)
+        "| "
+        + " | ".join(
+            ["spheres", "flowing", "jaxchute first run (s)", "jaxchute compiled (s)", "jaxchute (M particle-steps/s)"]
+            + [f"LAMMPS {p} proc (s) | LAMMPS {p} proc (M/s) | jaxchute / LAMMPS {p}" for p in procs]
+        )
         + " |",
         "|" + "---|" * (5 + 3 * len(procs)),
     ]
