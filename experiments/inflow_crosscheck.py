@@ -4,11 +4,13 @@
     python experiments/inflow_crosscheck.py [CONFIG] [--angle 30] [--seeds 0,1,2]
         [--set material.restitution=0.5 ...] [--runs runs/inflow]
         [--reference /work/shared/reference/liggghts] [--out experiments/results/inflow_crosscheck.md]
-        [--runs-only | --report-only]
+        [--pipe-segments N] [--runs-only | --report-only]
 
 For each seed it runs, one process at a time (cached under RUNS/<case>/, a rerun redoes only
 what is missing, with a `<run>.json` of wall and CPU seconds beside each):
-  * LIGGGHTS on the deck `jaxchute export-liggghts` writes (its own insert/stream inflow);
+  * LIGGGHTS on the deck `jaxchute export-liggghts` writes (its own insert/stream inflow; with
+    --pipe-segments N, N facets around the half-pipe, runs liggghts_n<N>_*, instead of
+    jaxchute.liggghts.pipe_segments');
   * jaxchute with insertion.mode = "column" (one random column behind the face);
   * jaxchute with insertion.mode = "stream" (insert/stream's packets, jaxchute/insertion.py);
   * with --replay, jaxchute replaying each LIGGGHTS run's recorded inflow (the same particles),
@@ -146,9 +148,9 @@ def jaxchute_inflow(cfg, mode, seed) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def load_run(code, angle, seed, cfg, runs: Path):
+def load_run(code, angle, seed, cfg, runs: Path, segments=None):
     if code == "liggghts":
-        path = runs / xc.run_name("liggghts", angle, seed)
+        path = runs / xc.run_name(xc.liggghts_code(segments), angle, seed)
         return xc.load_liggghts(path, cfg) if (runs / f"{path.name}.json").is_file() else None
     path = runs / f"{xc.run_name(code, angle, seed)}.h5"
     return xc.load_jaxchute(path, cfg) if (runs / f"{path.stem}.json").is_file() else None
@@ -195,7 +197,7 @@ def _ms(x):
     return f"{1e3 * x:.1f}"
 
 
-def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path, argv) -> None:
+def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path, argv, segments=None) -> None:
     names = [s.name for s in cfg.species]
     ns = len(names)
     insert_every, extrude = stream_packets(cfg)
@@ -220,7 +222,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
     # ---- inflows
     inflows = {}
     for seed in seeds:
-        path = runs / xc.run_name("liggghts", angle, seed)
+        path = runs / xc.run_name(xc.liggghts_code(segments), angle, seed)
         if (runs / f"{path.name}.json").is_file():
             inflows["liggghts", seed] = liggghts_inflow(path, cfg)
         for mode in MODES:
@@ -286,7 +288,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
     flows = {}
     for code in CODES:
         for seed in seeds:
-            run = load_run(code, angle, seed, cfg, runs)
+            run = load_run(code, angle, seed, cfg, runs, segments)
             if run is not None:
                 flows[code, seed] = (run, flow_means(run, ns))
     L.append(f"## The flow at {angle:g} degrees: residence and exit times, each code with its own inflow")
@@ -304,7 +306,7 @@ def report(cfg, overrides, angle, seeds, runs: Path, reference: Path, out: Path,
     L.append("|" + "---|" * len(cols))
     for (code, seed), (run, fm) in flows.items():
         cells = [LABEL[code], str(seed), str(run["n_exited"]), str(run["n_lost"]), f"{run.get('wall_s', math.nan):.0f}"]
-        meta = runs / f"{xc.run_name(code, angle, seed)}.json"
+        meta = runs / f"{xc.run_name(xc.liggghts_code(segments) if code == 'liggghts' else code, angle, seed)}.json"
         if meta.is_file():
             cells[4] = f"{json.loads(meta.read_text())['wall_s']:.0f}"
         cells += [f"{fm[k]['res'][0]:.4f} +- {fm[k]['res'][1]:.4f}" for k in range(ns)]
@@ -367,10 +369,18 @@ def main(argv=None) -> int:
     p.add_argument("--reference", default=str(REFERENCE), help="the reference runs' insert_*.csv ('' for none)")
     p.add_argument("--out", default=str(ROOT / "experiments" / "results" / "inflow_crosscheck.md"))
     p.add_argument("--replay", action="store_true", help="also run jaxchute replaying each LIGGGHTS run's inflow")
+    p.add_argument(
+        "--pipe-segments",
+        type=int,
+        metavar="N",
+        help="facets around LIGGGHTS's half-pipe (default: jaxchute.liggghts.pipe_segments, 192 for the paper case)",
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--runs-only", action="store_true")
     g.add_argument("--report-only", action="store_true")
     args = p.parse_args(argv)
+    if args.replay and args.pipe_segments is not None:  # the replays' cache names hold no facet count
+        p.error("--replay with --pipe-segments: run the replays with the default facets")
     overrides = DENSE if args.overrides is None else args.overrides
     cfg = load_config(args.config, overrides)
     runs = Path(args.runs)
@@ -378,12 +388,12 @@ def main(argv=None) -> int:
     (runs / "case.toml").write_text(config_to_toml(cfg), encoding="utf-8")
     if not args.report_only:
         for seed in args.seeds:
-            xc.run_liggghts(cfg, args.angle, seed, runs)
+            xc.run_liggghts(cfg, args.angle, seed, runs, segments=args.pipe_segments)
         for seed in args.seeds:  # seed by seed: an interrupted study has both modes of its first seeds
             for mode in MODES:
                 run_mode(args.config, overrides, mode, args.angle, seed, runs)
             if args.replay:  # the same seed's LIGGGHTS inflow, replayed: the flow alone
-                lig = runs / xc.run_name("liggghts", args.angle, seed)
+                lig = runs / xc.run_name(xc.liggghts_code(args.pipe_segments), args.angle, seed)
                 xc.run_jaxchute(args.config, overrides, args.angle, seed, runs, lig / "insert.csv")
     if not args.runs_only:
         ref = Path(args.reference) if args.reference else None
@@ -396,6 +406,7 @@ def main(argv=None) -> int:
             ref,
             Path(args.out),
             argv if argv is not None else sys.argv[1:],
+            args.pipe_segments,
         )
     return 0
 

@@ -116,36 +116,47 @@ def _log(msg):
 
 
 PRIMITIVE_WALL = (
-    "fix walls  all wall/gran model hertz tangential history primitive type {type} zcylinder {radius!r} 0.0 0.0\n"
-    "fix endw2  all wall/gran model hertz tangential history primitive type {type} zplane 0.0"
+    "fix walls  all wall/gran {model} primitive type {type} zcylinder {radius!r} 0.0 0.0\n"
+    "fix endw2  all wall/gran {model} primitive type {type} zplane 0.0"
 )
+# the deck's mesh-wall command, continued on its next line (write_deck's)
+MESH_WALL = re.compile(r"^fix walls +all wall/gran (model .*?) mesh &\n +n_meshes \d+ meshes [^\n]*$", re.M)
 
 
-def run_liggghts(cfg, angle, seed, runs: Path, primitive=False) -> Path:
-    """The LIGGGHTS run of (angle, seed) in runs/liggghts_a*_s*/ (its deck and outputs). With
-    `primitive` (a diagnostic of the single-bead check only), the exported mesh walls are replaced
-    by LIGGGHTS's exact primitive cylinder (a full cylinder: no open rim) and a plane at z = 0 in
-    runs/liggghtsprim_a*_s*/."""
-    name = run_name("liggghtsprim" if primitive else "liggghts", angle, seed)
+def liggghts_code(segments=None, primitive=False) -> str:
+    """The run-name prefix of a LIGGGHTS run: liggghts, liggghts_n<segments> (an explicit facet
+    count around the half-pipe) or liggghtsprim."""
+    return "liggghtsprim" if primitive else "liggghts" if segments is None else f"liggghts_n{segments}"
+
+
+def run_liggghts(cfg, angle, seed, runs: Path, primitive=False, segments=None) -> Path:
+    """The LIGGGHTS run of (angle, seed) in runs/liggghts_a*_s*/ (its deck and outputs); with
+    `segments` facets around the half-pipe (write_deck's; default pipe_segments) in
+    runs/liggghts_n<segments>_a*_s*/. With `primitive` (a diagnostic of the single-bead check
+    only), the exported mesh walls are replaced by LIGGGHTS's exact primitive cylinder (a full
+    cylinder: no open rim) and a plane at z = 0 in runs/liggghtsprim_a*_s*/."""
+    name = run_name(liggghts_code(segments, primitive), angle, seed)
     out, meta = runs / name, runs / f"{name}.json"
     if meta.is_file() and (out / "exit_raw.txt").is_file():
         return out
     if out.exists():
         shutil.rmtree(out)
-    deck = write_deck(cfg, angle, seed, out)
+    deck = write_deck(cfg, angle, seed, out, segments=segments)
     if primitive:
-        lines = deck.read_text().splitlines()
-        i = next(k for k, line in enumerate(lines) if line.startswith("fix walls"))
-        lines[i] = PRIMITIVE_WALL.format(type=len(cfg.species) + 1, radius=cfg.chute.radius)
-        deck.write_text("\n".join(lines) + "\n")
-    _log(f"LIGGGHTS {angle:g} deg seed {seed} ...")
+        text = deck.read_text()
+        wall = MESH_WALL.search(text)
+        if wall is None:
+            raise RuntimeError(f"{deck}: no mesh-wall command to replace by the primitive cylinder")
+        primitive_walls = PRIMITIVE_WALL.format(model=wall[1], type=len(cfg.species) + 1, radius=cfg.chute.radius)
+        deck.write_text(text[: wall.start()] + primitive_walls + text[wall.end() :])
+    _log(f"LIGGGHTS {name} ...")
     rc, wall, cpu = _timed(["liggghts", "-in", "in.chute", "-echo", "none", "-nocite"], out, out / "screen.txt")
     text = (out / "screen.txt").read_text(errors="replace")
     if rc != 0 or "ERROR" in text or "FINISHED" not in text:
         raise RuntimeError(f"LIGGGHTS failed in {out} (status {rc}); see screen.txt:\n{text[-1500:]}")
     write_replay(out)
     meta.write_text(json.dumps({"wall_s": wall, "cpu_s": cpu, "command": "liggghts -in in.chute"}))
-    _log(f"LIGGGHTS {angle:g} deg seed {seed}: {wall:.0f} s wall, {cpu:.0f} s CPU")
+    _log(f"LIGGGHTS {name}: {wall:.0f} s wall, {cpu:.0f} s CPU")
     return out
 
 

@@ -4,7 +4,7 @@
     jaxchute sweep    [CONFIG] --angles 15,30,45,60 [--seeds 0,1,2,3] [--set K=V]... [--out FILE.h5]
     jaxchute optimise [CONFIG] [--init DEG] [--bounds LO,HI] [--steps K] [--seeds ...] [--out FILE.h5]
     jaxchute plot     FILE.h5 [--out DIR]
-    jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... --out DIR
+    jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--pipe-segments N] --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
 
 A bad config (or a bad argument value, output path, replay file, or a case too big for this
@@ -235,6 +235,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
     p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
+    p.add_argument(
+        "--pipe-segments",
+        type=int,
+        metavar="N",
+        help="facets around the half-pipe's semicircle, even (default: jaxchute.liggghts.pipe_segments, "
+        "192 for the paper case)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="deck directory")
     p.set_defaults(func=cmd_export_liggghts)
 
@@ -714,6 +721,10 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
+    if args.pipe_segments is not None and (args.pipe_segments < 2 or args.pipe_segments % 2):
+        raise UsageError(
+            f"--pipe-segments {args.pipe_segments}: facets around the half-pipe; allowed: an even integer >= 2"
+        )
     _check_out_dir("--out", args.out)
     if cfg.insertion.replay:
         from jaxchute.insertion import read_replay
@@ -721,7 +732,7 @@ def cmd_export_liggghts(args, argv) -> int:
         read_replay(cfg)
     from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
 
-    deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out)
+    deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out, segments=args.pipe_segments)
     box = ()
     if cfg.collection.enabled:
         from jaxchute.collection import walls

@@ -182,6 +182,13 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
         )
 
 
+def _check_segments(segments) -> int:
+    """An explicit facet count: an even integer >= 2 (a vertex at the pipe's bottom), else ConfigError."""
+    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 2 or segments % 2:
+        raise ConfigError(f"segments = {segments!r}: facets around the half-pipe; allowed: an even integer >= 2")
+    return int(segments)
+
+
 def _species_doc(k: int, s, n_templates: int) -> str:
     """The deck's comment line on atom type k+1."""
     if s.distribution == "constant":
@@ -194,10 +201,12 @@ def _species_doc(k: int, s, n_templates: int) -> str:
     )
 
 
-def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
+def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: int | None = None) -> Path:
     """Write the LIGGGHTS deck of `config` at `angle_deg` with seeds derived from `seed` into
-    out_dir (created): in.chute, the STL meshes and jaxchute.toml (the resolved case). Returns
-    the path of in.chute; run it with `liggghts -in in.chute` from out_dir."""
+    out_dir (created): in.chute, the STL meshes and jaxchute.toml (the resolved case). `segments`:
+    facets around the half-pipe's semicircle (and the end wall's and exit face's half-discs),
+    an even number >= 2; default pipe_segments(config). Returns the path of in.chute; run it with
+    `liggghts -in in.chute` from out_dir."""
     cfg = replace(config, chute={"angle_deg": float(angle_deg)}, insertion={"seed": int(seed)})
     out = Path(out_dir)
     ch, ins, run, m, w = cfg.chute, cfg.insertion, cfg.run, cfg.material, cfg.wall
@@ -229,7 +238,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir) -> Path:
         corners = np.concatenate([w.corners(up) for w in box_walls])
         lo = tuple(np.minimum(lo, corners.min(axis=0) - DOMAIN_MARGIN))
         hi = tuple(np.maximum(hi, corners.max(axis=0) + DOMAIN_MARGIN))
-    n_seg = pipe_segments(cfg)
+    n_seg = pipe_segments(cfg) if segments is None else _check_segments(segments)
     seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + len(templates))
     theta = math.radians(ch.angle_deg)
     gy, gz = -math.cos(theta), math.sin(theta)
@@ -398,7 +407,8 @@ timestep        {_g(run.dt)}
 
 fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 
-# walls: the half-pipe ({n_seg} facets around, see jaxchute.liggghts.pipe_segments) and the end half-disc
+# walls: the half-pipe ({n_seg} facets around: export-liggghts --pipe-segments, default jaxchute.liggghts.pipe_segments)
+# and the end half-disc
 fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}
 fix endw   all mesh/surface file chute_end.stl  type {wall_type}
 {box_fixes}fix walls  all wall/gran model hertz tangential history{rolling} mesh &

@@ -97,6 +97,35 @@ def test_half_pipe_mesh(small_deck):
     assert 5e-7 < resting_overlap(cfg) < 2e-6  # Hertz under the weight of a 2 mm bead, E 5 MPa
 
 
+def facets_around(tris: np.ndarray) -> int:
+    """The flat facets a half-pipe mesh's triangles make: their distinct normals (to 1e-9)."""
+    normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return len(np.unique(np.round(normals, 9), axis=0))
+
+
+@pytest.mark.parametrize("segments", [None, 8, 64])
+def test_deck_has_the_facet_count_asked_for(segments, tmp_path):
+    """write_deck(segments=N): N flat facets around the half-pipe (default pipe_segments), the
+    end wall and the exit face's half-disc in N triangles, and the deck's comment says N."""
+    cfg = load_config(SMALL)
+    deck = write_deck(cfg, 30.0, 0, tmp_path, segments=segments)
+    n = pipe_segments(cfg) if segments is None else segments
+    tris, _ = read_stl(tmp_path / "chute_pipe.stl")
+    assert facets_around(tris) == n
+    assert len(read_stl(tmp_path / "chute_end.stl")[0]) == n
+    exit_face, _ = read_stl(tmp_path / "exitface.stl")
+    assert np.sum(exit_face[:, :, 1].max(axis=1) <= 0.0) == n  # the half-disc's fan (the rest: the rectangle above)
+    assert f"the half-pipe ({n} facets around" in deck.read_text()
+
+
+@pytest.mark.parametrize("segments", [0, 7, -2, 2.0, True])
+def test_deck_refuses_a_bad_facet_count(segments, tmp_path):
+    with pytest.raises(ConfigError, match=r"segments = .*allowed: an even integer >= 2"):
+        write_deck(load_config(SMALL), 30.0, 0, tmp_path / "deck", segments=segments)
+    assert not (tmp_path / "deck").exists()
+
+
 def _chord(radius, segments):
     return 2 * radius * math.sin(math.pi / (2 * segments))
 
@@ -319,8 +348,21 @@ def test_cli_export(tmp_path, capsys):
     assert (cfg.chute.angle_deg, cfg.insertion.seed, cfg.wall.friction, cfg.material.friction) == (45.0, 3, 0.4, 0.3)
 
 
+def test_cli_export_pipe_segments(tmp_path, capsys):
+    out = tmp_path / "deck"
+    assert main(["export-liggghts", str(SMALL), "--pipe-segments", "24", "--out", str(out)]) == 0
+    assert facets_around(read_stl(out / "chute_pipe.stl")[0]) == 24
+
+
 @pytest.mark.parametrize(
-    "args", [["--set", "run.dt=1e-4"], ["--angle", "95"], ["--set", "insertion.face_y=[-0.02, 0.03]"]]
+    "args",
+    [
+        ["--set", "run.dt=1e-4"],
+        ["--angle", "95"],
+        ["--set", "insertion.face_y=[-0.02, 0.03]"],
+        ["--pipe-segments", "5"],
+        ["--pipe-segments", "0"],
+    ],
 )
 def test_cli_export_errors(args, tmp_path, capsys):
     assert main(["export-liggghts", str(SMALL), *args, "--out", str(tmp_path / "deck")]) == 2
