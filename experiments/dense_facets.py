@@ -3,7 +3,7 @@
 (issue 15, the last item).
 
     python experiments/dense_facets.py [CONFIG] [--angle 30] [--seeds 0,1,2] [--segments 64,192,384]
-        [--set material.restitution=0.5 ...] [--runs runs/dense_facets]
+        [--primitive] [--replay] [--set material.restitution=0.5 ...] [--runs runs/dense_facets]
         [--out experiments/results/dense_facets.md] [--runs-only | --report-only]
 
 LIGGGHTS's half-pipe is a faceted mesh (export-liggghts's --pipe-segments N facets around the
@@ -17,6 +17,12 @@ times, over the seeds their mean and SE, each facet count's paired difference fr
 against N and against the facets' sagitta Rc (1 - cos(pi / 2N)), and jaxchute's difference from
 each facet count. The default case is the dense one: 30 degrees, e = mu = 0.5 for particles and
 walls, 2000 particles.
+
+--primitive: also LIGGGHTS with its exact primitive cylinder instead of the mesh (a full cylinder,
+closed above the rim: only for a case whose insertion face lies inside the circle, which the
+paper case's does not; it is refused otherwise). --replay: also jaxchute replaying the inflow of
+each seed's LIGGGHTS run at the first facet count (the same particles: the flow alone), compared
+with every LIGGGHTS run of that seed, paired.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ for p in (ROOT, ROOT / "experiments"):
 import inflow_crosscheck as ic  # noqa: E402
 import liggghts_crosscheck as xc  # noqa: E402
 
+from jaxchute import sizes  # noqa: E402
 from jaxchute.config import config_to_toml, load_config  # noqa: E402
 from jaxchute.liggghts import pipe_segments, read_inflow  # noqa: E402
 
@@ -47,25 +54,49 @@ def _ints(text):
 
 
 EXACT = "LIGGGHTS exact cylinder"
+EMULATED_OVERLAPS = (1e-6, 5e-6, 20e-6, 60e-6)  # m: a small bead at rest (0.85 um) to impacts (pipe_segments)
 JAX = "jaxchute stream"
 
 
-def codes_of(segments, primitive) -> list[tuple[str, str, int | None]]:
-    """(label, run-name prefix, facet count: None for an exact cylinder) of every code compared."""
+def replay_label(segments) -> str:
+    return f"jaxchute replaying LIGGGHTS {segments[0]}'s inflow"
+
+
+def codes_of(segments, primitive, replay=False) -> list[tuple[str, str, int | None]]:
+    """(label, run-name prefix, facet count: None for an exact cylinder) of every code compared,
+    LIGGGHTS's first, jaxchute's stream inflow last."""
     out = [(f"LIGGGHTS {n} facets", xc.liggghts_code(n), n) for n in segments]
     out += [(EXACT, xc.liggghts_code(primitive=True), None)] if primitive else []
+    out += [(replay_label(segments), "replay", None)] if replay else []
     return out + [(JAX, "stream", None)]
 
 
-def run_all(config, overrides, cfg, angle, seeds, segments, primitive, runs: Path) -> None:
+def check_primitive(cfg) -> None:
+    """LIGGGHTS's primitive cylinder is whole: a bead inserted outside its circle is lost."""
+    ins, rc = cfg.insertion, cfg.chute.radius
+    reach = max(math.hypot(x, y) for x in ins.face_x for y in ins.face_y) + sizes.largest(cfg.species) / 2
+    if reach > rc:
+        raise SystemExit(
+            f"--primitive: insertion.face_x = {list(ins.face_x)}, insertion.face_y = {list(ins.face_y)} reach "
+            f"{reach:.4g} m from the axis, outside LIGGGHTS's whole primitive cylinder (radius {rc} m); "
+            "allowed: a face whose corners plus the largest radius lie inside it"
+        )
+
+
+def run_all(config, overrides, cfg, angle, seeds, segments, primitive, replay, stream, runs: Path) -> None:
     """Seed by seed (an interrupted study has every code of its first seeds): LIGGGHTS at each
-    facet count and with the exact cylinder, then jaxchute's stream inflow."""
+    facet count and with the exact cylinder, jaxchute replaying the first one's inflow, then
+    jaxchute's stream inflow."""
     for seed in seeds:
         for n in segments:
             xc.run_liggghts(cfg, angle, seed, runs, segments=n)
         if primitive:
             xc.run_liggghts(cfg, angle, seed, runs, primitive=True)
-        ic.run_mode(config, overrides, "stream", angle, seed, runs)
+        if replay:
+            lig = runs / xc.run_name(xc.liggghts_code(segments[0]), angle, seed)
+            xc.run_jaxchute(config, overrides, angle, seed, runs, lig / "insert.csv")
+        if stream:
+            ic.run_mode(config, overrides, "stream", angle, seed, runs)
 
 
 def load(prefix, angle, seed, cfg, runs: Path):
@@ -123,6 +154,47 @@ def sagitta(radius, n) -> float:
     return radius * (1 - math.cos(math.pi / (2 * n)))
 
 
+def mesh_contacts(rc, r, delta, n, samples=4001):
+    """LIGGGHTS's contacts of a sphere (radius r, m) with the half-pipe in n facets, emulated in the
+    cross-section (the facets are exact along z), read from LIGGGHTS-PUBLIC's tri_mesh_I.h,
+    surface_mesh_I.h and fix_contact_history_mesh_I.h: each triangle gives one contact at its
+    feature nearest the centre (face, edge or corner); an edge shared by two facets is active on
+    the one later in the STL (higher id: facet k+1 of k, k+1), the other returns no contact there;
+    edges and corners inside a facet (coplanar triangles) are inactive; a second face contact is
+    dropped only with a coplanar neighbour (normals within acos(1 - 1e-5) = 0.26 deg, never the
+    case here: pi / n is 0.47 deg at n = 384). The centre is swept across the two facets at the
+    bottom at the distance rc - r + delta from the axis (exact-cylinder overlap delta, m). Returns
+    the mean number of contacts, the fraction of positions with two or more, and the mean ratio
+    of the Hertz force (sum over contacts of overlap^1.5 along each contact's normal) to that of
+    one contact at the sphere's deepest overlap with the faceted surface (the polygon)."""
+    a = math.pi / n
+    phi = np.linspace(-a, a, samples)  # the bottom vertex (a facet edge) at phi = 0
+    d = rc - r + delta
+    centre = np.stack([d * np.sin(phi), -d * np.cos(phi)], axis=1)
+    theta = np.pi + np.arange(n + 1) * np.pi / n  # the vertices around the semicircle, in STL order
+    vertex = np.stack([rc * np.cos(theta), rc * np.sin(theta)], axis=1)
+    force, count, deepest = np.zeros_like(centre), np.zeros(samples, int), np.zeros(samples)
+    for f in range(n):
+        p, q = vertex[f], vertex[f + 1]
+        width = np.linalg.norm(q - p)
+        along = (q - p) / width
+        t = (centre - p) @ along
+        face = (t >= 0) & (t <= width)
+        # beyond its lower vertex: facet f owns that edge (the rim's edge at f = 0 is its own);
+        # beyond its upper vertex: facet f + 1 owns it, except the far rim's (f = n - 1)
+        nearest = np.where(face[:, None], p + np.clip(t, 0, width)[:, None] * along, np.where((t < 0)[:, None], p, q))
+        active = face | (t < 0) | (f == n - 1)
+        gap = centre - nearest
+        dist = np.linalg.norm(gap, axis=1)
+        overlap = r - dist
+        deepest = np.maximum(deepest, overlap)  # the polygon's own penetration (any feature, active or not)
+        on = active & (overlap > 0)
+        force += np.where(on[:, None], (np.clip(overlap, 0, None) ** 1.5 / dist)[:, None] * gap, 0.0)
+        count += on
+    ratio = np.linalg.norm(force, axis=1) / np.clip(deepest, 1e-30, None) ** 1.5
+    return float(count.mean()), float((count >= 2).mean()), float(ratio.mean())
+
+
 def slope(xs_by_seed: dict, ys_by_seed: dict) -> tuple[float, float, int]:
     """Least-squares slope of y on x with one intercept per seed (the paired design: each seed's
     values centred on their mean), its SE from the residuals, and the residual degrees of freedom."""
@@ -143,12 +215,12 @@ def slope(xs_by_seed: dict, ys_by_seed: dict) -> tuple[float, float, int]:
     return b, se, dof
 
 
-def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: Path, argv) -> None:
+def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path, out: Path, argv) -> None:
     names = [s.name for s in cfg.species]
     ns = len(names)
     rc = cfg.chute.radius
     head, dirty = xc._git_state()
-    codes = codes_of(segments, primitive)
+    codes = codes_of(segments, primitive, replay)
     flows = {}  # (label, seed) -> (run, flow means, wall s)
     for label, prefix, _ in codes:
         for seed in seeds:
@@ -186,6 +258,29 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
     L.append("|---|---|---|")
     for n in segments:
         L.append(f"| {n} | {1e3 * math.pi * rc / n:.3f} | {1e6 * sagitta(rc, n):.2f} |")
+    L.append("")
+    L.append("## How LIGGGHTS meets a faceted wall (emulated from its source)")
+    L.append("")
+    L.append(
+        "`mesh_contacts`: a sphere at the pipe's bottom pressed delta into the exact cylinder, its centre swept "
+        "across the two facets there. LIGGGHTS computes one contact per triangle (face, or an active edge or corner) "
+        "and drops a second face contact only with a coplanar neighbour, which adjacent facets never are here: a "
+        "sphere reaching across a facet edge gets the face contact of its facet and an edge contact with the next "
+        "one, each with nearly the whole overlap. Columns: mean contacts; fraction of positions with two or more; "
+        "mean ratio of the summed Hertz force to one contact at the sphere's deepest overlap with the faceted "
+        "surface (1: no double counting)."
+    )
+    L.append("")
+    cols = ["N", "bead diameter (mm)"] + [f"delta {1e6 * d:g} um" for d in EMULATED_OVERLAPS]
+    L.append("| " + " | ".join(cols) + " |")
+    L.append("|" + "---|" * len(cols))
+    for n in segments:
+        for s in cfg.species:
+            cells = [str(n), f"{1e3 * s.diameter:g}"]
+            for delta in EMULATED_OVERLAPS:
+                mean, two, ratio = mesh_contacts(rc, s.diameter / 2, delta, n)
+                cells.append(f"{mean:.2f}; {two:.2f}; {ratio:.2f}")
+            L.append("| " + " | ".join(cells) + " |")
     L.append("")
     L.append("## The inflows")
     L.append("")
@@ -244,9 +339,11 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
             L.append("| " + " | ".join(cells) + " |")
     L.append("")
 
-    # ---- the facet counts, paired by seed
+    # ---- the facet counts (and the replay), paired by seed
+    ligs = [c for c in codes if c[1].startswith("liggghts")]
+    paired = ligs[1:] + [c for c in codes if c[1] == "replay"]
     base = codes[0][0]
-    L.append(f"## LIGGGHTS's facet counts, paired by seed (each minus {base})")
+    L.append(f"## Paired by seed: each minus {base}")
     L.append("")
     L.append(
         "Per seed the difference of the means (same inflow where the table above says identical, so the seeds' "
@@ -256,7 +353,7 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
         "intercept per seed, +- its SE from the residuals (dof in parentheses)."
     )
     L.append("")
-    cols = ["quantity", "species"] + [f"{label} - {base} (ms)" for label, _, _ in codes[1:-1]]
+    cols = ["quantity", "species"] + [f"{label} - {base} (ms)" for label, _, _ in paired]
     cols += [
         "slope (ms per 100 facets)",
         "slope (ms per um of sagitta" + (", exact cylinder at 0)" if primitive else ")"),
@@ -267,7 +364,7 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
         for k in range(ns):
             cells = [qname, names[k]]
             v0 = values(base, q, k)
-            for label, _, _ in codes[1:-1]:
+            for label, _, _ in paired:
                 v = values(label, q, k)
                 both = [s for s in v if s in v0]
                 if not both:
@@ -281,7 +378,7 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
             # against N: the meshes; against the sagitta: the meshes and the exact cylinder (sagitta 0)
             for with_exact, x_of in ((False, lambda n: n / 100), (True, lambda n: 1e6 * sagitta(rc, n) if n else 0.0)):
                 xs, ys = {}, {}
-                for label, _, n in codes[:-1]:
+                for label, _, n in ligs:
                     if n is None and not with_exact:
                         continue
                     for s, val in values(label, q, k).items():
@@ -301,16 +398,14 @@ def report(cfg, overrides, angle, seeds, segments, primitive, runs: Path, out: P
         "seeds, in units of the combined seed SE sqrt(SE_a^2 + SE_b^2) and of the combined particle SE."
     )
     L.append("")
-    cols = ["quantity", "species"] + [
-        f"{jax} - {label} (ms; seed SE units; particle SE units)" for label, _, _ in codes[:-1]
-    ]
+    cols = ["quantity", "species"] + [f"{jax} - {label} (ms; seed SE units; particle SE units)" for label, _, _ in ligs]
     L.append("| " + " | ".join(cols) + " |")
     L.append("|" + "---|" * len(cols))
     for q, qname in (("res", "mean residence time"), ("exit", "mean exit time")):
         for k in range(ns):
             cells = [qname, names[k]]
             vj = values(jax, q, k)
-            for label, _, _ in codes[:-1]:
+            for label, _, _ in ligs:
                 v = values(label, q, k)
                 if not v or not vj:
                     cells.append("")
@@ -337,9 +432,15 @@ def main(argv=None) -> int:
     p.add_argument("--segments", type=_ints, default=[64, 192, 384], help="facet counts around the half-pipe")
     p.add_argument(
         "--primitive",
+        action="store_true",
+        help="also LIGGGHTS with its exact (whole) primitive cylinder: for a face inside the circle only",
+    )
+    p.add_argument("--replay", action="store_true", help="also jaxchute replaying the first facet count's inflow")
+    p.add_argument(
+        "--stream",
         action=argparse.BooleanOptionalAction,
         default=True,
-        help="also LIGGGHTS with its exact primitive cylinder (the limit of many facets; default: yes)",
+        help="run jaxchute's stream inflow (default: yes; the report shows what is cached)",
     )
     p.add_argument("--set", dest="overrides", action="append", default=None, metavar="K=V")
     p.add_argument("--runs", default=str(ROOT / "runs" / "dense_facets"))
@@ -354,10 +455,34 @@ def main(argv=None) -> int:
     runs.mkdir(parents=True, exist_ok=True)
     (runs / "case.toml").write_text(config_to_toml(cfg), encoding="utf-8")
     if not args.report_only:
-        run_all(args.config, overrides, cfg, args.angle, args.seeds, args.segments, args.primitive, runs)
+        if args.primitive:
+            check_primitive(cfg)
+        run_all(
+            args.config,
+            overrides,
+            cfg,
+            args.angle,
+            args.seeds,
+            args.segments,
+            args.primitive,
+            args.replay,
+            args.stream,
+            runs,
+        )
     if not args.runs_only:
         argv = argv if argv is not None else sys.argv[1:]
-        report(cfg, overrides, args.angle, args.seeds, args.segments, args.primitive, runs, Path(args.out), argv)
+        report(
+            cfg,
+            overrides,
+            args.angle,
+            args.seeds,
+            args.segments,
+            args.primitive,
+            args.replay,
+            runs,
+            Path(args.out),
+            argv,
+        )
     return 0
 
 
