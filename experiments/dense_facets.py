@@ -341,9 +341,12 @@ def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path
 
     # ---- the facet counts (and the replay), paired by seed
     ligs = [c for c in codes if c[1].startswith("liggghts")]
-    paired = ligs[1:] + [c for c in codes if c[1] == "replay"]
     base = codes[0][0]
-    L.append(f"## Paired by seed: each minus {base}")
+    # (a, b): a - b of the same seed: each LIGGGHTS run against the first facet count's, the replay
+    # (of the first's inflow, which every LIGGGHTS run of the seed shares) against each
+    paired = [(label, base) for label, _, _ in ligs[1:]]
+    paired += [(label, lig) for label, prefix, _ in codes if prefix == "replay" for lig, _, _ in ligs]
+    L.append("## Paired by seed (the same inflow)")
     L.append("")
     L.append(
         "Per seed the difference of the means (same inflow where the table above says identical, so the seeds' "
@@ -353,7 +356,7 @@ def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path
         "intercept per seed, +- its SE from the residuals (dof in parentheses)."
     )
     L.append("")
-    cols = ["quantity", "species"] + [f"{label} - {base} (ms)" for label, _, _ in paired]
+    cols = ["quantity", "species"] + [f"{a} - {b} (ms)" for a, b in paired]
     cols += [
         "slope (ms per 100 facets)",
         "slope (ms per um of sagitta" + (", exact cylinder at 0)" if primitive else ")"),
@@ -363,9 +366,8 @@ def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path
     for q, qname in (("res", "mean residence time"), ("exit", "mean exit time")):
         for k in range(ns):
             cells = [qname, names[k]]
-            v0 = values(base, q, k)
-            for label, _, _ in paired:
-                v = values(label, q, k)
+            for a, b in paired:
+                v, v0 = values(a, q, k), values(b, q, k)
                 both = [s for s in v if s in v0]
                 if not both:
                     cells.append("")
@@ -385,12 +387,14 @@ def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path
                         xs.setdefault(s, []).append(x_of(n))
                         ys.setdefault(s, []).append(1e3 * val[0])
                 b, se, dof = slope(xs, ys)
-                cells.append(f"{b:+.2f} +- {se:.2f} ({dof})")
+                cells.append(f"{b:+.2f} +- {se:.2f} ({dof})" if dof > 0 else "")
             L.append("| " + " | ".join(cells) + " |")
     L.append("")
 
     # ---- jaxchute against each facet count
     jax = codes[-1][0]
+    if not any(label == jax for label, _ in flows):  # run with --no-stream
+        return _write(out, L)
     L.append(f"## {jax} minus LIGGGHTS at each facet count")
     L.append("")
     L.append(
@@ -419,8 +423,12 @@ def report(cfg, overrides, angle, seeds, segments, primitive, replay, runs: Path
                 cells.append(f"{1e3 * d:+.1f} ({d / math.hypot(sej, se):+.1f}; {d / math.hypot(pj, p):+.1f})")
             L.append("| " + " | ".join(cells) + " |")
     L.append("")
+    _write(out, L)
+
+
+def _write(out: Path, lines) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(L) + "\n", encoding="utf-8")
+    out.write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"wrote {out}", file=sys.stderr)
 
 
