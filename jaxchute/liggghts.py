@@ -115,6 +115,9 @@ def pipe_segments(config: Config) -> int:
     facets 0.41 mm wide (pi Rc / n); the reference deck's 64 facets have a sagitta of 7.5 um, 9 resting
     overlaps. The finer mesh costs LIGGGHTS about 2.2x the time of the 64-facet one (measured on
     configs/small.toml and on the first 0.25 s of the paper case, where most beads touch the wall).
+    More facets are not closer to an exact cylinder in LIGGGHTS: a bead reaching across an edge
+    between two facets gets a contact with each (adjacent facets are not coplanar to LIGGGHTS), and
+    the more facets, the more often (experiments/dense_facets.py; export-liggghts --pipe-segments).
     """
     sagitta = resting_overlap(config)
     half_angle = math.acos(max(1.0 - sagitta / config.chute.radius, -1.0))
