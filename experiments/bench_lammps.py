@@ -157,7 +157,7 @@ def main(argv=None):
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; {os.cpu_count()} cores, load average "
         f"{os.getloadavg()[0]:.1f} at the start; LAMMPS `{shutil.which('lmp')}`.",
         "",
-        f"The case: `{args.config}` ({config.periodic.n_particles} spheres of the mixture on "
+        f"The case: `{os.path.relpath(args.config, ROOT)}` ({config.periodic.n_particles} spheres of the mixture on "
         f"{periodic.n_base(config)} base spheres, {config.chute.angle_deg:g} deg), after {args.settle:g} s of "
         "flow, tiled in the plane; both codes start from the same bed (zero spins, no contact history) and run "
         f"{args.steps} steps of {config.run.dt:g} s. Particle-steps per second count every sphere (the base too).",
