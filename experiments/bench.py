@@ -3,13 +3,16 @@
     python experiments/bench.py [--angle 30] [--seed 0] [--precisions float32,float64] [--no-liggghts]
 
 For each precision, jaxchute runs the whole packaged case (2000 particles, until every particle
-has left) twice in one process: the first run compiles its chunks (one per subset size of the
-particles in play, jaxchute/in_play.py; the compilation cache starts empty), the second finds
-them compiled; then LIGGGHTS (Debian's `liggghts`)
+has left) twice in one process, as `jaxchute run` does (its larger subset sizes compiled in the
+background, the lists' room kept beside the compilation cache): the first run compiles its chunks
+(one per subset size of the particles in play, jaxchute/in_play.py; the compilation cache starts
+empty) and learns the room of its lists, the second finds them compiled and its room known; then
+LIGGGHTS (Debian's `liggghts`)
 runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
 particle-steps per second counted two ways (all N particles for every step; only the particles in
 the chute / domain, as LIGGGHTS's figure in the reference data's README, tests/data/README.md), and the ratio of times
-to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster).
+to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster), and a
+first run's compile overhead: its extra time over the compiled run, in % of the compiled run.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ def bench_jaxchute(angle, seed, precision, overrides=()):
     rows = []
     for label in ("first run, compiling", "compiled"):
         t0 = time.perf_counter()
-        r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed)
+        r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed, remember=True, compile_ahead=True)
         wall = time.perf_counter() - t0
         steps = r.extra_attrs["n_steps"]
         n_in = np.asarray(r.series["n_in_chute"], float)
@@ -113,6 +116,11 @@ def main(argv=None):
             f"| {r['code']} | {r['steps']} | {r['wall_s']:.1f} | {r['all_particle_steps_per_s']:.3g} | "
             f"{r['in_domain_particle_steps_per_s']:.3g} | {ratio} |"
         )
+    for first, compiled in zip(rows[::2], rows[1::2]):
+        if "first run" in first["code"]:
+            extra = first["wall_s"] - compiled["wall_s"]
+            share = 100 * extra / compiled["wall_s"]
+            print(f"{first['code']}: compile overhead {extra:.1f} s, {share:.0f} % of the compiled run")
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
 

@@ -23,6 +23,7 @@ chunk).
 
 from __future__ import annotations
 
+import concurrent.futures
 import weakref
 
 import jax
@@ -153,6 +154,7 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
 
         def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
             part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
+            part = part.set(contact_peak=jnp.zeros_like(part.contact_peak))  # this chunk's need
             step = batched_step(_parts(model, part_particles, inputs, contact_room, subset.in_play, batched))
 
             def one_step(carry):
@@ -225,11 +227,14 @@ def zero_tangent(tree):
 class Programs:
     """The compiled chunks of a process, by model and shape: (model, subset size, contact room,
     list sizes, mesh, observation, transform) -> a jitted chunk. A driver takes one (by default
-    the process's `PROGRAMS`); models are held weakly."""
+    the process's `PROGRAMS`); models are held weakly. `compile_ahead` compiles a program in a
+    background thread before a run needs it (a run's larger subset sizes while its first chunks
+    run: on a CPU a single run keeps one core busy, and XLA compiles on another)."""
 
     def __init__(self):
         self._cache = weakref.WeakKeyDictionary()
         self._ran = weakref.WeakKeyDictionary()  # model -> keys of programs that have run (compiled)
+        self._ahead = weakref.WeakKeyDictionary()  # model -> {key: Future of a compiled program}
 
     def programs(self, model: Model) -> dict:
         """The compiled chunks of `model`, by key."""
@@ -242,6 +247,11 @@ class Programs:
     def mark_ran(self, model: Model, key) -> None:
         self._ran.setdefault(model, set()).add(key)
 
+    @staticmethod
+    def key(size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain"):
+        """The key of a program: what its shape and code depend on."""
+        return (size, contact_room, tuple(list_sizes), mesh, observe, transform)
+
     def chunk(
         self,
         model: Model,
@@ -252,27 +262,80 @@ class Programs:
         observe=sample,
         transform: str = "plain",
     ):
-        key = (size, contact_room, tuple(list_sizes), mesh, observe, transform)
+        key = self.key(size, contact_room, list_sizes, mesh, observe, transform)
         cache = self._cache.setdefault(model, {})
         if key not in cache:
-            body = make_chunk(model, tuple(list_sizes), contact_room, observe, damped=transform == "tangent")
-            fn = tangent(body) if transform == "tangent" else body
-            n_extra = 2 if transform == "tangent" else 0
-            if mesh is None:
-                cache[key] = jax.jit(fn)
-            else:
-                cases = PartitionSpec("cases")
-                out_specs = (cases,) * 4 + (PartitionSpec(None, "cases"),) + (cases,) * (n_extra // 2)
-                cache[key] = jax.jit(
-                    jax.shard_map(
-                        fn,
-                        mesh=mesh,
-                        in_specs=(PartitionSpec(),) + (cases,) * (5 + n_extra),
-                        out_specs=out_specs,
-                        check_vma=False,
-                    )
-                )
+            ahead = self._ahead.get(model, {}).pop(key, None)
+            jitted = _jitted(model, key)
+            cache[key] = jitted if ahead is None else _CompiledAhead(ahead, jitted)
         return key, cache[key]
+
+    def compile_ahead(self, model: Model, key, args) -> None:
+        """Start compiling the program `key` of `model` for arguments shaped as `args` (arrays or
+        jax.ShapeDtypeStruct, with their shardings) in the background; `chunk` then hands it out."""
+        if key in self._cache.get(model, {}) or key in self._ahead.get(model, {}):
+            return
+        jitted = _jitted(model, key)
+        self._ahead.setdefault(model, {})[key] = _background().submit(lambda: jitted.lower(*args).compile())
+
+    def cancel_ahead(self, model: Model) -> None:
+        """Drop the programs of `model` not yet compiled ahead (one being compiled finishes)."""
+        for future in self._ahead.pop(model, {}).values():
+            future.cancel()
+
+
+def _jitted(model: Model, key):
+    """The jitted chunk of `key` (Programs.key)."""
+    size, contact_room, list_sizes, mesh, observe, transform = key
+    body = make_chunk(model, list_sizes, contact_room, observe, damped=transform == "tangent")
+    fn = tangent(body) if transform == "tangent" else body
+    n_extra = 2 if transform == "tangent" else 0
+    if mesh is None:
+        return jax.jit(fn)
+    cases = PartitionSpec("cases")
+    out_specs = (cases,) * 4 + (PartitionSpec(None, "cases"),) + (cases,) * (n_extra // 2)
+    return jax.jit(
+        jax.shard_map(
+            fn,
+            mesh=mesh,
+            in_specs=(PartitionSpec(),) + (cases,) * (5 + n_extra),
+            out_specs=out_specs,
+            check_vma=False,
+        )
+    )
+
+
+_executor = None
+
+
+def _background():
+    """The one background thread that compiles programs ahead."""
+    global _executor
+    if _executor is None:
+        _executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxchute-compile")
+    return _executor
+
+
+class _CompiledAhead:
+    """A chunk compiled ahead (a Future of a jax Compiled), called as the jitted chunk is; if
+    compiling it failed, or it does not take the arguments it is given, the jitted chunk runs."""
+
+    def __init__(self, future, jitted):
+        self.future, self.jitted = future, jitted
+
+    def __call__(self, *args):
+        try:
+            compiled = self.future.result()
+        except Exception:  # noqa: BLE001 - the jitted chunk compiles it again, and raises what it raises
+            return self.jitted(*args)
+        try:
+            return compiled(*args)
+        except (TypeError, ValueError):  # arguments not as foreseen (shapes, shardings)
+            return self.jitted(*args)
+
+    def _cache_size(self):
+        """Compilations of this program: the one ahead, and any by the jitted chunk."""
+        return int(self.future.done() and self.future.exception() is None) + self.jitted._cache_size()
 
 
 PROGRAMS = Programs()

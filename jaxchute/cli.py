@@ -497,7 +497,13 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
-            cfg, angle_deg=cfg.chute.angle_deg, seed=cfg.insertion.seed, progress=True, checkpoint=checkpoint
+            cfg,
+            angle_deg=cfg.chute.angle_deg,
+            seed=cfg.insertion.seed,
+            progress=True,
+            checkpoint=checkpoint,
+            remember=True,
+            compile_ahead=True,
         )
     return _finish_run(results, cfg, args.out, meta["command_line"], checkpoint)
 
@@ -652,7 +658,15 @@ def cmd_sweep(args, argv) -> int:
         }
         checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
-        results = run_cases(cfg, mine, progress=True, batch_size=args.batch_size, checkpoint=checkpoint)
+        results = run_cases(
+            cfg,
+            mine,
+            progress=True,
+            batch_size=args.batch_size,
+            checkpoint=checkpoint,
+            remember=True,
+            compile_ahead=True,
+        )
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if n_processes > 1:
         part = write_results(

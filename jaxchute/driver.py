@@ -36,10 +36,10 @@ from dataclasses import dataclass, field
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
 from jaxchute import _partition as partition
-from jaxchute import collection, in_play, neighbors
+from jaxchute import collection, in_play, neighbors, room, runtime
 from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING
@@ -92,15 +92,34 @@ def last_step_of(model: Model) -> int:
     return math.ceil(model.case.run.t_end / model.dt - 1e-9)
 
 
+def spread(n_slots, n_devices):
+    """The slots of a batch in the order its first cases fill them: one slot of each device in
+    turn (device d holds the slots d * n_slots / n_devices onwards), so that neighbouring cases of
+    a sweep (the seeds of one angle, which last about as long) go to different devices."""
+    per = n_slots // n_devices
+    return [d * per + k for k in range(per) for d in range(n_devices)]
+
+
+def _subset_like(subset, size):
+    """The shapes of a placed batch of `Subset`s of `size` particles each, as `subset`'s (for
+    compiling ahead)."""
+
+    def like(x):
+        return jax.ShapeDtypeStruct((*x.shape[:-1], size), x.dtype, sharding=x.sharding)
+
+    return subset._replace(index=like(subset.index), in_play=like(subset.in_play))
+
+
 def _mesh(devices):
     """The 1-D mesh ("cases") of `devices`; None for one device."""
     return Mesh(np.array(devices), ("cases",)) if len(devices) > 1 else None
 
 
-def _placer(mesh):
-    """Puts a batched pytree on the devices of `mesh` (sharded along its first axis), or on the
-    default device: every call of a chunk then sees arrays placed alike (one compilation)."""
-    sharding = None if mesh is None else NamedSharding(mesh, PartitionSpec("cases"))
+def _placer(mesh, device):
+    """Puts a batched pytree on the devices of `mesh` (sharded along its first axis), or on
+    `device` (committed to it, as a chunk's outputs are, also those of a chunk compiled ahead):
+    every call of a chunk then sees arrays placed alike (one compilation)."""
+    sharding = SingleDeviceSharding(device) if mesh is None else NamedSharding(mesh, PartitionSpec("cases"))
 
     def put(x):
         return x if getattr(x, "dtype", None) == jax.dtypes.float0 else jax.device_put(x, sharding)
@@ -252,6 +271,8 @@ def run(
     label="jaxchute",
     checkpoint=None,
     resume=None,
+    remember=False,
+    compile_ahead=False,
 ):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
     of `devices`, default one device) to their ends: every particle gone, `last_step` (default
@@ -259,18 +280,24 @@ def run(
     `observe`: the observation recorded every run.record_every steps (chunk.sample, or
     chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the loop's state is written
     at chunk boundaries when it is due, and on an interrupt; `resume`: such a state (from
-    `checkpoint.load`) to go on from, as if the run had not stopped. Returns (one CaseRun per
-    case in order, the grown Capacities)."""
+    `checkpoint.load`) to go on from, as if the run had not stopped. `remember`: start from the
+    lists' room the last run of these cases kept beside the compilation cache (room.py; where
+    `capacities` is not given), and keep this run's. `compile_ahead`: compile the programs of
+    the larger subset sizes in the background while the first chunks run (chunk.Programs).
+    Returns (one CaseRun per case in order, the
+    grown Capacities)."""
     if not cases:
         return [], capacities
     devices = list(devices or [jax.devices()[0]])
     n_slots = max(n_slots, 1)
     if n_slots % len(devices):
         raise ValueError(f"{n_slots} slots do not divide over {len(devices)} devices")
-    capacities = capacities or Capacities.initial(model)
+    folder = runtime.cache_folder() if remember else None
+    angles = [float(np.ravel(c.inputs.angle_deg)[0]) for c in cases]
+    capacities = capacities or room.recall(folder, model.case, angles) or Capacities.initial(model)
     last = last_step_of(model) if last_step is None else int(last_step)
     tangent = transform == "tangent"
-    mesh, place = _mesh(devices), _placer(_mesh(devices))
+    mesh, place = _mesh(devices), _placer(_mesh(devices), devices[0])
     chunk_steps_max = model.records_per_chunk * model.record_every
 
     def start(c):
@@ -282,7 +309,9 @@ def run(
     n = len(cases)
     if resume is None:
         queue = list(range(len(cases)))
-        slot_case = [queue.pop(0) if queue else None for _ in range(n_slots)]
+        slot_case = [None] * n_slots
+        for s in spread(n_slots, len(devices)):
+            slot_case[s] = queue.pop(0) if queue else None
         batch = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
         records, snapshots, chunks = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
         boundary = [{} for _ in range(n)]
@@ -379,7 +408,22 @@ def run(
             if not programs.ran(model, key):
                 bar.compiling(size)
             extra = (keep, d_state) if tangent else ()
-            out = program(jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
+            args = (jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
+            if compile_ahead:  # the larger sizes' programs, while this one runs
+                for larger in (m for m in in_play.sizes(model.n) if m > size):
+                    programs.compile_ahead(
+                        model,
+                        programs.key(
+                            larger,
+                            capacities.contact_room(larger),
+                            capacities.list_sizes(larger),
+                            mesh,
+                            observe,
+                            transform,
+                        ),
+                        (*args[:5], _subset_like(args[5], larger), *extra),
+                    )
+            out = program(*args)
             programs.mark_ran(model, key)
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
             d_new = out[5] if tangent else None
@@ -426,6 +470,8 @@ def run(
                     )
                 refill(faulty)
                 continue
+            peak = np.asarray(jax.device_get(state_new.contact_peak))[active]
+            capacities = capacities.seen_contacts(size, int(peak.max()))  # an accepted chunk's need
             samples = jax.device_get(samples)
             at_boundary = False
             record_steps = np.asarray(samples["step"])  # (records, slots)
@@ -477,7 +523,9 @@ def run(
         raise
     finally:
         bar.close()
+        programs.cancel_ahead(model)
 
+    room.remember(folder, model.case, angles, capacities)
     out = []
     for c in range(n):
         final, final_nbrs, d_final, fault, wall = finals[c]

@@ -41,19 +41,29 @@ def simulate(
     capacities: Capacities | None = None,
     checkpoint=None,
     resume=None,
+    remember=False,
+    compile_ahead=False,
 ) -> Results:
     """Run the case of `config` at `angle_deg` (default chute.angle_deg) with the inflow of
     `seed` (default insertion.seed); returns `Results`. A fault (NaN, blow-up) stops the run:
     the results up to there are returned with `completed = False` and the reason in `message`.
     `capacities`: the lists' room to start from (default: the model's first guess);
-    `checkpoint`, `resume`: as `driver.run` (checkpoint.py)."""
+    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py)."""
     angle = config.chute.angle_deg if angle_deg is None else float(angle_deg)
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
     case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), f"{angle:g} deg seed {seed}")
     (run,), capacities = driver.run(
-        model, [case], capacities=capacities, progress=progress, label=case.label, checkpoint=checkpoint, resume=resume
+        model,
+        [case],
+        capacities=capacities,
+        progress=progress,
+        label=case.label,
+        checkpoint=checkpoint,
+        resume=resume,
+        remember=remember,
+        compile_ahead=compile_ahead,
     )
     return collect(config, run, capacities)
 

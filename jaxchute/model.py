@@ -32,8 +32,13 @@ from jaxchute.walls import Floor, LabBox
 STEPS_PER_CHUNK = 2000  # about; a chunk is a whole number of records
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
 PARKING_SPACING = 1.05  # parking lattice spacing, in units of the list cutoff
-GROWTH = 1.5  # capacity factor after an overflow
+GROWTH = 1.5  # neighbour-list capacity factor after an overflow (its need is known: max_occupancy)
+CONTACT_GROWTH = 2.0  # contact-list capacity factor after an overflow (its need past the room is not known)
+CONTACT_MARGIN = 1.25  # room kept for a later run (room.py) above the most contacts a run's steps needed
 CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
+# ... and at least one contact per particle up to this many: a few particles in play are a dense
+# packet or clump (the README's 100-particle cases need ~0.9 per particle), and cost little a step
+CONTACTS_AT_LEAST = 128
 PAIRS_PER_PARTICLE = 4.0  # initial room of the neighbour lists (pairs closer than the cutoff)
 FROZEN_MASS = 1e20  # a frozen particle's mass, in units of its own
 
@@ -326,14 +331,17 @@ class Capacities:
 
     pairs: ((size, room for pairs), ...) once grown (else PAIRS_PER_PARTICLE per particle);
     contacts: ((size, room for touching pairs and particles on a listed wall), ...) once grown
-    (else CONTACTS_PER_PARTICLE per particle); row: particles per row of three cells;
-    n: particles of the case.
+    (else CONTACTS_PER_PARTICLE per particle, and one per particle up to CONTACTS_AT_LEAST);
+    row: particles per row of three cells; n: particles of the case; peaks: ((size, most
+    contacts a step of that size needed), ...), seen by the runs so far (`seen_contacts`), from
+    which `fitted` sizes the lists of later runs.
     """
 
     n: int
     row: int
     pairs: tuple = ()
     contacts: tuple = ()
+    peaks: tuple = ()
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
@@ -372,7 +380,8 @@ class Capacities:
     def contact_room(self, n_held: int) -> int:
         """Room of the contact lists of a step holding `n_held` particles (each size on its own:
         a subset near the insertion face is denser than the whole flow)."""
-        return dict(self.contacts).get(n_held, math.ceil(CONTACTS_PER_PARTICLE * n_held))
+        first_guess = max(math.ceil(CONTACTS_PER_PARTICLE * n_held), min(n_held, CONTACTS_AT_LEAST))
+        return dict(self.contacts).get(n_held, first_guess)
 
     def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> Capacities:
         """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
@@ -386,10 +395,25 @@ class Capacities:
             row = int(overflowed_nbrs.cell_list_capacity * factor) + 1
         return dataclasses.replace(self, pairs=tuple(sorted(pairs.items())), row=row)
 
-    def grown_contacts(self, n_held: int, factor=GROWTH) -> Capacities:
+    def grown_contacts(self, n_held: int, factor=CONTACT_GROWTH) -> Capacities:
         """More room in the contact lists of steps holding `n_held` particles."""
         contacts = dict(self.contacts)
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
+        return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def seen_contacts(self, n_held: int, peak: int) -> Capacities:
+        """These capacities, having seen steps holding `n_held` particles need room for `peak` contacts."""
+        peaks = dict(self.peaks)
+        peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
+        return dataclasses.replace(self, peaks=tuple(sorted(peaks.items())))
+
+    def fitted(self, margin=CONTACT_MARGIN) -> Capacities:
+        """The capacities for a later run of the case: the contact lists of each size seen with
+        `margin` above the most contacts it needed (room grown past the need shrinks back), the
+        others' as they are."""
+        contacts = dict(self.contacts)
+        for size, peak in self.peaks:
+            contacts[size] = max(1, math.ceil(margin * peak))
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
 
 
@@ -446,6 +470,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         fault_particle=jnp.full((), -1, jnp.int32),
         fault_speed=jnp.zeros((), dtype),
         contact_overflow=jnp.zeros((), bool),
+        contact_peak=jnp.zeros((), jnp.int32),
     )
     return particles, state, nbrs
 

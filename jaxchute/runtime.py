@@ -15,6 +15,12 @@ top of a script) calls :func:`configure` instead. It
   cache folder shared between machines of different kinds (a network home, a cluster of mixed
   nodes) never hands one machine code compiled for another;
 * silences XLA:CPU's false alarm on every load from that cache (see below);
+* splits the host's CPU into ``cpu_devices`` XLA devices (by default one per core this process
+  may run on, or ``$JAXCHUTE_CPU_DEVICES``), so that a sweep shards its cases over every core
+  (sweep.py) as it shards them over GPUs: XLA:CPU runs one program on one core, apart from the
+  few large operations it splits over threads. It sets ``--xla_force_host_platform_device_count``,
+  which only the CPU backend reads (a GPU's devices are unchanged), unless ``XLA_FLAGS`` already
+  carry it. A single run takes the first device;
 * with ``reproducible`` (or ``JAXCHUTE_REPRODUCIBLE=1``), makes a case give the same bits on a
   CPU however it is run: alone, in a sweep's batch of any size and position, sharded or not,
   or as the primal of a forward-mode run. XLA:CPU contracts ``a * b + c`` into fused
@@ -58,21 +64,49 @@ import sys
 import warnings
 from pathlib import Path
 
-__all__ = ["configure", "default_cache_dir", "machine_key", "REPRODUCIBLE_XLA_FLAG"]
+__all__ = [
+    "configure",
+    "cache_folder",
+    "default_cache_dir",
+    "default_cpu_devices",
+    "machine_key",
+    "REPRODUCIBLE_XLA_FLAG",
+]
 
 REPRODUCIBLE_XLA_FLAG = "--xla_cpu_max_isa=AVX"  # no FMA instructions: see `reproducible` above
+CPU_DEVICES_XLA_FLAG = "--xla_force_host_platform_device_count"
 
 # XLA's C++ log threshold: 0 all, 1 no INFO, 2 no WARNING, 3 no ERROR (FATAL stays).
 QUIET_XLA_LOG_LEVEL = "3"
 MIN_COMPILE_TIME_S = 1.0  # programs that compile faster than this are not worth a file
 
 _DEFAULT = object()  # configure(cache_dir=...) not given: $JAXCHUTE_CACHE_DIR or ~/.cache/...
+_folder: str | None = None  # where configure() keeps compiled programs (None: no cache of its own)
+
+
+def cache_folder() -> str | None:
+    """The folder :func:`configure` keeps compiled programs in, and runs their lists' room
+    (room.py); None before it is called, or with no cache of its own."""
+    return _folder
 
 
 def default_cache_dir() -> str | None:
     """$JAXCHUTE_CACHE_DIR (empty: no cache), else ~/.cache/jaxchute/xla."""
     folder = os.environ.get("JAXCHUTE_CACHE_DIR", str(Path.home() / ".cache" / "jaxchute" / "xla"))
     return folder or None
+
+
+def default_cpu_devices() -> int:
+    """$JAXCHUTE_CPU_DEVICES, else the number of cores this process may run on."""
+    text = os.environ.get("JAXCHUTE_CPU_DEVICES", "")
+    if text:
+        if not text.isdigit() or int(text) < 1:
+            raise ValueError(f"JAXCHUTE_CPU_DEVICES = {text!r}: expected a whole number of devices, at least 1")
+        return int(text)
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
 
 
 def machine_key() -> str:
@@ -111,6 +145,7 @@ def configure(
     precision_x64: bool = True,
     cache_dir: str | None = _DEFAULT,  # type: ignore[assignment]
     reproducible: bool | None = None,
+    cpu_devices: int | None = None,
 ) -> str | None:
     """Set jaxchute's process-wide JAX settings (see the module docstring); returns the folder
     compiled programs are kept in (None: no persistent cache, or JAX's own
@@ -121,6 +156,8 @@ def configure(
         None or "" turns the cache off; by default :func:`default_cache_dir`.
     reproducible: the same bits however a case is run, on a CPU (the module docstring);
         default: $JAXCHUTE_REPRODUCIBLE ("1": on).
+    cpu_devices: XLA devices the host CPU is split into (default :func:`default_cpu_devices`);
+        left as it is where ``XLA_FLAGS`` already set it.
 
     Call it before anything imports jax: XLA reads ``TF_CPP_MIN_LOG_LEVEL`` when jaxlib loads.
     Calling it again is harmless (JAX settings are simply set again)."""
@@ -151,12 +188,27 @@ def configure(
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + REPRODUCIBLE_XLA_FLAG).strip()
         os.environ["JAXCHUTE_REPRODUCIBLE"] = "1"  # processes started from this one do the same
 
+    devices = default_cpu_devices() if cpu_devices is None else int(cpu_devices)
+    if devices > 1 and CPU_DEVICES_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+        if "jaxlib" in sys.modules or "jax" in sys.modules:
+            if cpu_devices is not None:
+                warnings.warn(
+                    f"jaxchute.runtime.configure(cpu_devices={cpu_devices}) was called after jax was imported: "
+                    "XLA_FLAGS are read when jax starts (call configure() first)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        else:
+            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {CPU_DEVICES_XLA_FLAG}={devices}").strip()
+
     import jax  # only now: the environment above must be set before jaxlib loads
 
+    global _folder
     jax.config.update("jax_enable_x64", bool(precision_x64))
     if own_jax_cache or not cache_dir:
+        _folder = None
         return None
-    folder = str(Path(cache_dir).expanduser() / machine_key())
+    folder = _folder = str(Path(cache_dir).expanduser() / machine_key())
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_TIME_S)
     return folder

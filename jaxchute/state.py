@@ -51,6 +51,8 @@ class State:
     fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN
         or a runaway speed (-1: none).
     contact_overflow: True once more slots touched than the contact list holds.
+    contact_peak: the most touching pairs, or particles touching one listed wall, in a step
+        since the chunk began (up to an overflow): the room the contact lists need.
     """
 
     position: jnp.ndarray
@@ -69,6 +71,7 @@ class State:
     fault_particle: jnp.ndarray
     fault_speed: jnp.ndarray
     contact_overflow: jnp.ndarray
+    contact_peak: jnp.ndarray
 
 
 def map_pairs(fn, pair: dict) -> dict:

@@ -72,8 +72,8 @@ def _pick(material: Material, *index) -> Material:
 
 def pair_forces(state: State, particles: Particles, idx, model: Model, material: Material, capacity: int):
     """Force (N, 3), torque (N, 3) and new contact state {name: (P, ...)} of the
-    particle-particle contacts of the pairs idx (2, P) (neighbors.py), and whether more than
-    `capacity` pairs were touching. `material`: (S, S) by species pair.
+    particle-particle contacts of the pairs idx (2, P) (neighbors.py), and how many pairs
+    touch (those past the first `capacity` are left out: an overflow). `material`: (S, S) by species pair.
 
     Only a few of the listed pairs touch at any time, so the touching pairs are first gathered
     into a list of `capacity` contacts and the contact law runs on that list.
@@ -140,13 +140,13 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
         ) - jax.ops.segment_sum(response.torque + lever_torque_j, j, num_segments=n)
     where = jnp.where(live, slot, p)
     pair = {k: jnp.zeros((p, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for k, v in response.state.items()}
-    return force, torque, pair, n_touching > capacity
+    return force, torque, pair, n_touching
 
 
 def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int, up):
     """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, and
-    whether more than `capacity` particles touched a listed wall. `material`: (S,) by species;
-    `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
+    the most particles touching one listed wall (those past the first `capacity` are left out).
+    `material`: (S,) by species; `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
     paper case's flow at 30 degrees) is evaluated on a contact list of the touching particles,
@@ -212,7 +212,7 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
             jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
             jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
             new_state,
-            n_touching > capacity,
+            n_touching,
         )
 
     def gated(wall, k):
@@ -235,7 +235,7 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
 
         near = wall.near(state.position, radius, flowing)
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
-        return force, torque, new, jnp.zeros((), bool)
+        return force, torque, new, jnp.zeros((), jnp.int32)
 
     slots = [0, *np.cumsum([w.surfaces for w in model.walls])[:-1].tolist()]  # each wall's first state slot
     parts = [listed(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
@@ -249,8 +249,8 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         )
         for f in state.wall
     }
-    overflow = jnp.any(jnp.stack([part[3] for part in parts]))
-    return force, torque, wall, overflow
+    n_touching = jnp.max(jnp.stack([part[3] for part in parts]))
+    return force, torque, wall, n_touching
 
 
 def interact(
@@ -260,9 +260,10 @@ def interact(
     `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
     touching pairs, and as many particles touching a listed wall."""
     flowing = (state.status == FLOWING)[:, None]
-    f_pair, t_pair, pair, overflow = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
+    f_pair, t_pair, pair, n_pairs = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
     up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
-    f_wall, t_wall, wall, wall_overflow = wall_forces(state, particles, model, inputs.wall_material, capacity, up)
+    f_wall, t_wall, wall, n_walls = wall_forces(state, particles, model, inputs.wall_material, capacity, up)
+    n_contacts = jnp.maximum(n_pairs, n_walls).astype(jnp.int32)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt
@@ -280,7 +281,9 @@ def interact(
         torque=torque,
         pair=pair,
         wall=wall,
-        contact_overflow=state.contact_overflow | overflow | wall_overflow,
+        contact_overflow=state.contact_overflow | (n_contacts > capacity),
+        # the need of the steps with every contact in the lists (a step past an overflow misses some)
+        contact_peak=jnp.where(state.contact_overflow, state.contact_peak, jnp.maximum(state.contact_peak, n_contacts)),
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad

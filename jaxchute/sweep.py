@@ -91,14 +91,23 @@ def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
 
 
 def run_cases(
-    config, cases, progress=False, batch_size=None, devices=None, capacities=None, checkpoint=None, resume=None
+    config,
+    cases,
+    progress=False,
+    batch_size=None,
+    devices=None,
+    capacities=None,
+    checkpoint=None,
+    resume=None,
+    remember=False,
+    compile_ahead=False,
 ):
     """Run the (angle, seed) `cases` through one vmapped batch of `batch_size` slots (default
     `default_batch_size`; rounded to a multiple of the device count, at most the cases padded
     to one), sharded over `devices` (default this process's devices, `jax.local_devices()`):
     each slot runs one case at a time and takes the next case waiting when its case ends.
-    `checkpoint`, `resume`: as `driver.run` (checkpoint.py). Returns one `Results` per case, in
-    order."""
+    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py,
+    room.py). Returns one `Results` per case, in order."""
     cases = [(float(a), int(s)) for a, s in cases]
     if not cases:
         return []
@@ -116,6 +125,8 @@ def run_cases(
         label=f"sweep of {len(cases)} cases in {n_slots} slots",
         checkpoint=checkpoint,
         resume=resume,
+        remember=remember,
+        compile_ahead=compile_ahead,
     )
     out = []
     for (a, s), run in zip(cases, runs):

@@ -1,7 +1,9 @@
 """Test session set-up, as the command line sets it: 64-bit JAX (the physics and gradient checks
 run in float64), the compilation cache, and reproducible mode, in which a case gives the same
 bits however it is run (runtime.configure): the tests of runs, sweeps and forward mode compare
-bit for bit. Subprocesses inherit it through JAXCHUTE_REPRODUCIBLE.
+bit for bit. Subprocesses inherit it through JAXCHUTE_REPRODUCIBLE. The host stays one XLA
+device (`cpu_devices=1`), as the suite was sized; the tests that shard over several CPU devices
+set XLA_FLAGS in a subprocess of their own.
 
 `python -m pytest -q` runs the everyday suite; `python -m pytest -q --full` (what CI runs) adds
 the tests marked `slow`.
@@ -11,7 +13,7 @@ import pytest
 
 import jaxchute
 
-jaxchute.configure(reproducible=True)
+jaxchute.configure(reproducible=True, cpu_devices=1)
 
 
 def pytest_addoption(parser):

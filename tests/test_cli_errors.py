@@ -163,8 +163,9 @@ class _FakeResults:
 def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     calls = {}
 
-    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None):
+    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None, **options):
         calls["simulate"] = (config, angle_deg, seed, progress)
+        calls["options"] = options
         return _FakeResults()
 
     def write_results(path, results_list, command):
@@ -194,6 +195,8 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
     assert (angle, seed, progress) == (45.0, 7, True)  # --angle beats --set
     assert (config.chute.angle_deg, config.insertion.seed) == (45.0, 7)
     assert config.run.precision == "float64" and config.chute.length == 0.25
+    # the room kept beside the compilation cache, the larger subset sizes compiled ahead
+    assert calls["options"] == {"remember": True, "compile_ahead": True}
     path, results_list, command = calls["write"]
     assert path == "r.h5" and len(results_list) == 1 and isinstance(results_list[0], _FakeResults)
     assert command.startswith("jaxchute run ") and "--angle 45" in command
@@ -231,7 +234,7 @@ def _fake_engine(monkeypatch, results=None, raises=None):
     """A stand-in engine and writer: no jax. Returns the list of writes."""
     writes = []
 
-    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None):
+    def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None, **options):
         if raises is not None:
             raise raises
         return results or _FakeResults()

@@ -89,6 +89,7 @@ def test_damping_scales_the_tangent_and_not_the_state():
         fault_particle=jnp.zeros((), jnp.int32),
         fault_speed=jnp.zeros(()),
         contact_overflow=jnp.zeros((), bool),
+        contact_peak=jnp.zeros((), jnp.int32),
     )
     f = lambda s: damp_tangent(s, 0.25)
     out, tangent = jax.jvp(f, (state,), (zero_tangent(state).set(velocity=jnp.ones((2, 3)), exit_time=jnp.ones(2)),))

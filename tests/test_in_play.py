@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from jaxchute import driver, in_play, neighbors
-from jaxchute.chunk import Programs
+from jaxchute.chunk import Programs, _CompiledAhead
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs, initial_state
@@ -31,9 +31,10 @@ OVERRIDES = [
 
 
 def test_sizes_are_few_aligned_and_end_at_all_particles():
-    assert in_play.sizes(2000) == (256, 512, 1024, 1504, 2000)
+    assert in_play.sizes(2000) == (512, 1024, 2000)
+    assert in_play.sizes(100) == (32, 64, 100)
     assert in_play.sizes(60) == (32, 60)
-    assert in_play.size_for(1, 2000) == 256 and in_play.size_for(257, 2000) == 512
+    assert in_play.size_for(1, 2000) == 512 and in_play.size_for(513, 2000) == 1024
     assert in_play.size_for(2000, 2000) == 2000
 
 
@@ -148,7 +149,7 @@ def test_gather_then_scatter_gives_the_state_back(config):
     assert np.all(np.abs(np.asarray(back_nbrs.reference_position)) >= in_play.STALE)
 
 
-def _run(config, fractions=None, slack=None, monkeypatch=None):
+def _run(config, fractions=None, slack=None, monkeypatch=None, compile_ahead=False):
     """A driver run at 45 degrees in chunks of one record (500 steps: the subsets follow the
     flow closely), on a Model of its own (with its own compiled chunks)."""
     if fractions is not None:
@@ -158,7 +159,10 @@ def _run(config, fractions=None, slack=None, monkeypatch=None):
     model = dataclasses.replace(build(config), records_per_chunk=1)
     programs = Programs()
     (run,), _ = driver.run(
-        model, [driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0))], programs=programs
+        model,
+        [driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0))],
+        programs=programs,
+        compile_ahead=compile_ahead,
     )
     monkeypatch.undo()
     return model, programs, run
@@ -193,6 +197,16 @@ def test_runs_on_subsets_equal_the_run_on_every_particle(config, all_particles, 
     assert min(sizes) < model.n, sizes  # the run did hold fewer particles
     assert {key[0] for key in all_particles[1].programs(all_particles[0])} == {model.n}
     assert np.sum(np.asarray(out.state.status) == EXITED) > 0
+    _assert_same_run(all_particles[2], out)
+
+
+def test_programs_compiled_ahead_give_the_same_run(config, all_particles, monkeypatch):
+    """With the larger sizes' programs compiled in the background the run is the same, and
+    each program is compiled once."""
+    model, programs, out = _run(config, monkeypatch=monkeypatch, compile_ahead=True)
+    compiled = programs.programs(model)
+    assert any(isinstance(p, _CompiledAhead) for p in compiled.values())  # one was ready when needed
+    assert all(p._cache_size() == 1 for p in compiled.values())
     _assert_same_run(all_particles[2], out)
 
 

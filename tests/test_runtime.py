@@ -86,3 +86,37 @@ def test_no_cache_and_machine_key():
     assert p.returncode == 0, p.stderr
     folder, level = p.stdout.split()
     assert folder == "None" and level != runtime.QUIET_XLA_LOG_LEVEL  # no cache: XLA's log level left to jax
+
+
+DEVICES = r"""
+import sys
+from jaxchute import runtime
+runtime.configure(cache_dir=None)
+import jax
+print("devices", len(jax.devices()), jax.devices()[0].platform)
+"""
+
+
+def _devices(**env):
+    environ = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAXCHUTE_CPU_DEVICES")}
+    environ.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT) + os.pathsep + environ.get("PYTHONPATH", ""), **env)
+    return subprocess.run(
+        [sys.executable, "-c", DEVICES], capture_output=True, text=True, env=environ, cwd=ROOT, timeout=300
+    )
+
+
+def test_the_cpu_is_split_into_devices_one_per_core_by_default():
+    p = _devices()
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split()[1] == str(len(os.sched_getaffinity(0)))
+    p = _devices(JAXCHUTE_CPU_DEVICES="3")
+    assert p.stdout.split()[1:] == ["3", "cpu"], p.stderr
+    # a count the user gave XLA is kept
+    p = _devices(JAXCHUTE_CPU_DEVICES="3", XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    assert p.stdout.split()[1] == "2", p.stderr
+
+
+def test_a_bad_device_count_is_named():
+    p = _devices(JAXCHUTE_CPU_DEVICES="two")
+    assert p.returncode != 0
+    assert "JAXCHUTE_CPU_DEVICES = 'two'" in p.stderr and "at least 1" in p.stderr

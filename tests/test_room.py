@@ -1,0 +1,104 @@
+"""The lists' room a case learned, kept for its next runs (jaxchute/room.py), the contact
+lists' need seen by a run (`State.contact_peak`, `Capacities.seen_contacts` and `fitted`), and
+how a sweep's first cases spread over the devices (`driver.spread`)."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxchute import driver, periodic, room, runtime
+from jaxchute.chunk import Programs
+from jaxchute.config import load_config
+from jaxchute.model import Capacities, build, case_inputs
+
+SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
+PERIODIC = Path(__file__).resolve().parents[1] / "configs" / "periodic.toml"
+# a small periodic bed in float64: 60 beads falling onto the 286 spheres of the base, 5000 steps
+BED = ["periodic.n_particles=60", "run.t_end=0.05", "run.record_every=500", 'run.precision="float64"']
+
+
+@pytest.fixture(scope="module")
+def bed():
+    return load_config(PERIODIC, BED)
+
+
+def _run(config, capacities=None, remember=False):
+    """A driver run of the periodic bed on a Model of its own (its own compiled chunks)."""
+    model = build(config)
+    case = driver.Case(case_inputs(model, config.chute.angle_deg), periodic.bed(config, 0))
+    (run,), grown = driver.run(
+        model, [case], observe=periodic.profiles, capacities=capacities, programs=Programs(), remember=remember
+    )
+    return model, run, grown
+
+
+@pytest.fixture(scope="module")
+def learned(bed, tmp_path_factory):
+    """A run from the first guess, its room kept in a cache folder of its own: (folder, model, run, capacities)."""
+    folder = tmp_path_factory.mktemp("cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(runtime, "_folder", str(folder))
+        return (folder, *_run(bed, remember=True))
+
+
+def test_a_run_sees_the_contacts_its_steps_needed(learned):
+    _, model, run, grown = learned
+    assert run.fault is None and run.n_overflows == 0
+    ((size, peak),) = grown.peaks  # a periodic bed: every particle in play, one size
+    assert size == model.n and 0 < peak <= grown.contact_room(size)
+
+
+def test_the_room_kept_is_the_fitted_room(bed, learned):
+    folder, model, _, grown = learned
+    assert room.recall(folder, bed, [bed.chute.angle_deg]) == dataclasses.replace(grown.fitted(), peaks=())
+
+
+def test_room_for_the_peak_suffices_and_one_less_overflows(bed, learned):
+    """The peak is the need: with exactly that room nothing overflows and every number is the
+    same; with one place less the contact list overflows."""
+    _, model, run, grown = learned
+    ((size, peak),) = grown.peaks
+    tight = dataclasses.replace(grown, contacts=((size, peak),))
+    _, again, _ = _run(bed, tight)
+    assert again.n_overflows == 0
+    np.testing.assert_array_equal(again.state.position, run.state.position)
+    np.testing.assert_array_equal(again.state.velocity, run.state.velocity)
+    _, short, regrown = _run(bed, dataclasses.replace(grown, contacts=((size, peak - 1),)))
+    assert short.n_overflows >= 1 and regrown.contact_room(size) > peak - 1
+    np.testing.assert_array_equal(short.state.position, run.state.position)
+
+
+def test_fitted_keeps_sizes_not_seen_and_shrinks_grown_ones():
+    caps = Capacities(n=100, row=8, contacts=((32, 64), (100, 400))).seen_contacts(100, 40).seen_contacts(100, 30)
+    assert caps.peaks == ((100, 40),)
+    fitted = caps.fitted(margin=1.25)
+    assert fitted.contact_room(100) == 50 and fitted.contact_room(32) == 64
+
+
+def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
+    config = load_config(SMALL)
+    caps = Capacities(n=60, row=7, pairs=((60, 300),), contacts=((32, 9), (60, 20))).seen_contacts(60, 8)
+    room.remember(tmp_path, config, [45.0, 60.0], caps)
+    other_seed = dataclasses.replace(config, insertion=dataclasses.replace(config.insertion, seed=7))
+    got = room.recall(tmp_path, other_seed, [60.0, 45.0])
+    assert got == Capacities(n=60, row=7, pairs=((60, 300),), contacts=((32, 9), (60, 10)))
+    assert room.recall(tmp_path, config, [45.0]) is None  # other angles: another case
+    assert room.recall(None, config, [45.0, 60.0]) is None  # no cache folder: nothing kept
+    longer = load_config(SMALL, ["run.t_end=1.5"])
+    assert room.recall(tmp_path, longer, [45.0, 60.0]) is None
+
+
+def test_a_file_that_cannot_be_read_is_ignored(tmp_path):
+    config = load_config(SMALL)
+    path = tmp_path / room.SUBFOLDER / f"{room.case_key(config, [45.0])}.json"
+    path.parent.mkdir(parents=True)
+    path.write_text('{"n": 60, "row": ')
+    assert room.recall(tmp_path, config, [45.0]) is None
+
+
+def test_first_cases_alternate_over_the_devices():
+    assert driver.spread(6, 2) == [0, 3, 1, 4, 2, 5]
+    assert driver.spread(4, 1) == [0, 1, 2, 3]
+    assert sorted(driver.spread(8, 4)) == list(range(8))
