@@ -34,7 +34,8 @@ SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
 PARKING_SPACING = 1.05  # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5  # neighbour-list capacity factor after an overflow (its need is known: max_occupancy)
 CONTACT_GROWTH = 2.0  # contact-list capacity factor after an overflow (its need past the room is not known)
-CONTACT_MARGIN = 1.25  # room kept for a later run (room.py) above the most contacts a run's steps needed
+CONTACT_MARGIN = 1.25  # room kept for a later run (room.py) above the most contacts a run's steps needed,
+CONTACT_SLACK = 2.0  # where its room was more than this many times that (else its room: its programs are compiled)
 CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
 # ... and at least one contact per particle up to this many: a few particles in play are a dense
 # packet or clump (the README's 100-particle cases need ~0.9 per particle), and cost little a step
@@ -407,13 +408,15 @@ class Capacities:
         peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
         return dataclasses.replace(self, peaks=tuple(sorted(peaks.items())))
 
-    def fitted(self, margin=CONTACT_MARGIN) -> Capacities:
-        """The capacities for a later run of the case: the contact lists of each size seen with
-        `margin` above the most contacts it needed (room grown past the need shrinks back), the
-        others' as they are."""
-        contacts = dict(self.contacts)
+    def fitted(self, margin=CONTACT_MARGIN, slack=CONTACT_SLACK) -> Capacities:
+        """The capacities for a later run of the case: the room of each size's contact lists as
+        it is where it held the most contacts the size needed with less than `slack` times that
+        to spare (its programs are compiled: a later run loads them), else `margin` above that
+        need; the sizes not seen as they are."""
+        contacts = {size: self.contact_room(size) for size, _ in self.peaks} | dict(self.contacts)
         for size, peak in self.peaks:
-            contacts[size] = max(1, math.ceil(margin * peak))
+            if not peak <= contacts[size] <= slack * peak:
+                contacts[size] = max(1, math.ceil(margin * peak))
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
 
 

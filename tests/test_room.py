@@ -70,11 +70,15 @@ def test_room_for_the_peak_suffices_and_one_less_overflows(bed, learned):
     np.testing.assert_array_equal(short.state.position, run.state.position)
 
 
-def test_fitted_keeps_sizes_not_seen_and_shrinks_grown_ones():
-    caps = Capacities(n=100, row=8, contacts=((32, 64), (100, 400))).seen_contacts(100, 40).seen_contacts(100, 30)
-    assert caps.peaks == ((100, 40),)
-    fitted = caps.fitted(margin=1.25)
-    assert fitted.contact_room(100) == 50 and fitted.contact_room(32) == 64
+def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
+    caps = Capacities(n=300, row=8, contacts=((32, 64), (100, 400), (300, 60)))
+    caps = caps.seen_contacts(100, 40).seen_contacts(100, 30).seen_contacts(300, 50).seen_contacts(128, 100)
+    assert caps.peaks == ((100, 40), (128, 100), (300, 50))
+    fitted = caps.fitted(margin=1.25, slack=2.0)
+    assert fitted.contact_room(100) == 50  # 10 times its need: shrunk to a quarter above it
+    assert fitted.contact_room(300) == 60  # within twice its need: kept (its programs are compiled)
+    assert fitted.contact_room(128) == 128  # a first guess that held its need: kept
+    assert fitted.contact_room(32) == 64  # not seen: as it was
 
 
 def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
@@ -83,7 +87,7 @@ def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
     room.remember(tmp_path, config, [45.0, 60.0], caps)
     other_seed = dataclasses.replace(config, insertion=dataclasses.replace(config.insertion, seed=7))
     got = room.recall(tmp_path, other_seed, [60.0, 45.0])
-    assert got == Capacities(n=60, row=7, pairs=((60, 300),), contacts=((32, 9), (60, 10)))
+    assert got == Capacities(n=60, row=7, pairs=((60, 300),), contacts=((32, 9), (60, 10)))  # 20 > 2 x 8: refitted
     assert room.recall(tmp_path, config, [45.0]) is None  # other angles: another case
     assert room.recall(None, config, [45.0, 60.0]) is None  # no cache folder: nothing kept
     longer = load_config(SMALL, ["run.t_end=1.5"])
