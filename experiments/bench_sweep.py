@@ -2,7 +2,7 @@
 
     python experiments/bench_sweep.py [--angles 15,30,45,60] [--seeds 0] [--t-end 0.5]
                                       [--precision float32] [--cpu-devices 2] [--sharded-only]
-                                      [--no-liggghts] [--json FILE]
+                                      [--no-liggghts] [--liggghts-at-a-time 2] [--json FILE]
 
 All on the packaged case (2000 particles) cut at `--t-end` s of simulated time (a case that ends
 earlier stops there; `--t-end 4` runs every case to its end), in one sitting on one machine:
@@ -15,7 +15,8 @@ earlier stops there; `--t-end 4` runs every case to its end), in one sitting on 
   one slot per device, each slot taking the next case when its case ends; timed on its first
   run (compiling, from an empty compilation cache) and again once compiled;
 - where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the same
-  angles with the same particle count and stop time, one after another
+  angles with the same particle count and stop time, `--liggghts-at-a-time` processes side by
+  side (default 2: both cores busy, as the sharded sweep keeps them; 1: one after another)
   (experiments/bench_liggghts.py; its deck checks the stop time every 0.05 s, so keep --t-end a
   multiple of 0.05).
 
@@ -31,6 +32,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jaxchute
@@ -39,18 +41,22 @@ from jaxchute.sweep import sweep
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
-def liggghts_cases(angles, n_particles, t_end):
-    """Wall seconds of LIGGGHTS running each angle, one after another."""
+def liggghts_cases(angles, n_particles, t_end, at_a_time=1):
+    """Wall seconds of LIGGGHTS running each angle, `at_a_time` processes side by side, and of
+    them all."""
     from bench_liggghts import run_liggghts_case
 
-    walls = []
-    for angle in angles:
+    def one(angle):
         work = Path(tempfile.mkdtemp(prefix="bench_sweep_liggghts_"))
         try:
-            walls.append(run_liggghts_case(angle, n_particles, t_end, work)["wall_s"])
+            return run_liggghts_case(angle, n_particles, t_end, work)["wall_s"]
         finally:
             shutil.rmtree(work, ignore_errors=True)
-    return walls
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(max_workers=at_a_time) as pool:
+        walls = list(pool.map(one, angles))
+    return walls, time.perf_counter() - t0
 
 
 _SHARDED = """
@@ -63,7 +69,7 @@ cfg = jaxchute.load_config(None, overrides)
 walls = []
 for _ in range(2):
     t0 = time.perf_counter()
-    batch = sweep(cfg, angles, seeds)
+    batch = sweep(cfg, angles, seeds, remember=True, compile_ahead=True)  # as `jaxchute sweep` runs it
     walls.append(time.perf_counter() - t0)
 print("JSON" + json.dumps([walls, batch[0].extra_attrs["sweep_n_devices"]]))
 """
@@ -98,6 +104,7 @@ def main(argv=None):
     p.add_argument("--t-end", type=float, default=0.5)
     p.add_argument("--precision", default="float32")
     p.add_argument("--no-liggghts", action="store_true")
+    p.add_argument("--liggghts-at-a-time", type=int, default=2, help="LIGGGHTS processes side by side (default 2)")
     p.add_argument(
         "--cpu-devices",
         type=int,
@@ -144,9 +151,10 @@ def main(argv=None):
         ]
     lig = None
     if not a.no_liggghts and shutil.which("liggghts"):
-        walls = liggghts_cases(angles, n, a.t_end)
-        lig = sum(walls) * len(seeds)
-        rows.append(("LIGGGHTS serial, one after another", lig))
+        walls, lig = liggghts_cases(angles, n, a.t_end, a.liggghts_at_a_time)
+        lig *= len(seeds)
+        at = "one after another" if a.liggghts_at_a_time == 1 else f"{a.liggghts_at_a_time} cases at a time"
+        rows.append((f"LIGGGHTS serial, {at}", lig))
         print(
             f"LIGGGHTS per angle (s): {[round(w, 1) for w in walls]}"
             + (f", times {len(seeds)} seeds" if len(seeds) > 1 else "")

@@ -34,11 +34,12 @@ def pad_cases(n_cases, n_devices):
     return list(range(n_cases)) + [n_cases - 1] * (padded - n_cases)
 
 
-def sweep(config, angles, seeds=None, progress=False, batch_size=None):
+def sweep(config, angles, seeds=None, progress=False, batch_size=None, **options):
     """Run every (angle, seed) of the grid; returns one `Results` per case, angle-major:
-    [(a0, s0), (a0, s1), ..., (a1, s0), ...]. `seeds` defaults to insertion.seed. See `run_cases`."""
+    [(a0, s0), (a0, s1), ..., (a1, s0), ...]. `seeds` defaults to insertion.seed. `options`:
+    those of `run_cases` (remember, compile_ahead, ...)."""
     seeds = [config.insertion.seed] if seeds is None else [int(s) for s in seeds]
-    return run_cases(config, [(float(a), s) for a in angles for s in seeds], progress, batch_size)
+    return run_cases(config, [(float(a), s) for a in angles for s in seeds], progress, batch_size, **options)
 
 
 def case_bytes(model):
