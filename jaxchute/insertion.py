@@ -249,11 +249,15 @@ def _place_packet(rng, radius, near, near_radius, config, extrude):
     [r, extrude + r], drawn again while the sphere touches or overlaps one placed before it or
     one of `near` (centres, radii `near_radius`), or reaches through the half-pipe below the rim
     (which insert/stream does not check: the exported deck refuses a face where it could);
-    MAX_ATTEMPTS_PER_PARTICLE tries per particle, pooled over the packet."""
+    MAX_ATTEMPTS_PER_PARTICLE tries per particle, pooled over the packet. The overlap test
+    looks only at the spheres in the 27 cells around a candidate (`_Cells`)."""
     ins = config.insertion
     m, n = len(near), len(radius)
     centres = np.vstack([near, np.empty((n, 3))])
     radii = np.concatenate([near_radius, radius])
+    cells = _Cells(CELL_MARGIN * 2 * float(radii.max()) if len(radii) else 1.0)
+    for k in range(m):
+        cells.add(k, centres[k])
     lo = np.array([ins.face_x[0], ins.face_y[0], 0.0])
     span = np.array([ins.face_x[1] - ins.face_x[0], ins.face_y[1] - ins.face_y[0], extrude])
     tries = 0
@@ -271,20 +275,22 @@ def _place_packet(rng, radius, near, near_radius, config, extrude):
             if c[1] < 0 and np.hypot(c[0], c[1]) + r > config.chute.radius:
                 continue
             k = m + i
-            if np.any(np.sum((centres[:k] - c) ** 2, axis=1) <= (radii[:k] + r) ** 2):
+            close = cells.around(c)
+            if close and np.any(np.sum((centres[close] - c) ** 2, axis=1) <= (radii[close] + r) ** 2):
                 continue
             centres[k] = c
+            cells.add(k, c)
             break
     return centres[m:]
 
 
 def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
     """Non-overlapping centres for spheres of `radius` inside the box [lo, hi], each sphere also
-    inside the half-pipe where it is below the rim. Bins along z keep the overlap test local."""
+    inside the half-pipe where it is below the rim. Cells of two largest radii (`_Cells`) keep
+    the overlap test local."""
     n = len(radius)
     centres = np.empty((n, 3))
-    bin_size = 2 * radius.max()
-    bins: dict[int, list[int]] = {}
+    cells = _Cells(CELL_MARGIN * 2 * float(radius.max()))
     for i, r in enumerate(radius):
         for _ in range(MAX_TRIES_PER_PARTICLE):
             c = rng.uniform(lo + r, hi - r) if np.all(hi - lo > 2 * r) else None
@@ -292,14 +298,13 @@ def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
                 raise ConfigError(f"insertion face: smaller than a particle of diameter {2 * r} m")
             if c[1] < 0 and np.hypot(c[0], c[1]) + r > pipe_radius:
                 continue
-            b = int(np.floor(c[2] / bin_size))
-            near = [j for k in (b - 1, b, b + 1) for j in bins.get(k, ())]
+            near = cells.around(c)
             if near:
                 d = np.linalg.norm(centres[near] - c, axis=1)
                 if np.any(d < radius[near] + r):
                     continue
             centres[i] = c
-            bins.setdefault(b, []).append(i)
+            cells.add(i, c)
             break
         else:
             raise ConfigError(
@@ -308,6 +313,40 @@ def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):
                 "or lower insertion.mass_rate"
             )
     return centres
+
+
+CELL_MARGIN = 1.001
+"""`_Cells`' side, in largest diameters: a little more than one, so that a sphere in a cell not
+next to a candidate's is farther than any two radii, rounding included."""
+
+
+class _Cells:
+    """A spatial hash of sphere centres in cubic cells of `side` (m): `around(c)` lists the
+    spheres in the 3 x 3 x 3 cells around point c, every sphere closer than `side` to it among
+    them. With spheres no larger than side / 2, the overlap tests of random sequential addition
+    need no others: placing N spheres costs O(N), where bins along z alone cost O(N x the face's
+    area), O(N^2) for a face that grows with N (experiments/scaling.py)."""
+
+    def __init__(self, side: float):
+        self.side = side
+        self.cells: dict[tuple[int, int, int], list[int]] = {}
+
+    def _key(self, c):
+        return tuple(int(v) for v in np.floor(np.asarray(c) / self.side))
+
+    def add(self, index: int, c) -> None:
+        self.cells.setdefault(self._key(c), []).append(index)
+
+    def around(self, c) -> list[int]:
+        x, y, z = self._key(c)
+        get = self.cells.get
+        return [
+            j
+            for dx in (-1, 0, 1)
+            for dy in (-1, 0, 1)
+            for dz in (-1, 0, 1)
+            for j in get((x + dx, y + dy, z + dz), ())
+        ]
 
 
 REPLAY_COLUMNS = ("t_release_s", "diameter_m", "x_m", "y_m")

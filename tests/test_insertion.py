@@ -221,3 +221,22 @@ def test_the_deck_inserts_with_the_same_packets(tmp_path):
     deck = write_deck(cfg, 30.0, 0, tmp_path).read_text()
     assert f"extrude_length {extrude!r}" in deck
     assert f"dump dins all custom {insert_every} ins_dump.txt" in deck
+
+
+def test_cells_around_holds_every_sphere_within_a_side():
+    """The spatial hash of the overlap tests: every centre closer than `side` to a point is among
+    `around(point)` (else random sequential addition would let spheres overlap), and far ones are
+    left out (else it would not be local)."""
+    from jaxchute.insertion import _Cells
+
+    rng = np.random.default_rng(5)
+    side = 0.003
+    centres = rng.uniform(-0.02, 0.02, (3000, 3))
+    cells = _Cells(side)
+    for k, c in enumerate(centres):
+        cells.add(k, c)
+    for point in rng.uniform(-0.02, 0.02, (200, 3)):
+        around = set(cells.around(point))
+        distance = np.linalg.norm(centres - point, axis=1)
+        assert set(np.flatnonzero(distance < side)) <= around
+        assert not around & set(np.flatnonzero(distance > 2 * np.sqrt(3) * side))
