@@ -2,6 +2,7 @@
 
     python experiments/profile_step.py [--t-warm 0.5] [--precision float32] [--angle 30] [--top 25]
     python experiments/profile_step.py --periodic FILE.h5 [--tile K] [--t-warm 0.02]   # a periodic bed
+    python experiments/profile_step.py ... [--reps 1000]   # steps per timing (fewer for large N)
 
 Runs the paper case to t_warm (a flowing bed), then, each inside one jitted `lax.fori_loop` (so
 that no dispatch from Python is counted): the step as a run takes it (rebuilding when it must),
@@ -116,6 +117,7 @@ def main():
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--periodic", metavar="FILE.h5", help="a periodic run's results: warm up from its final bed")
     p.add_argument("--tile", type=int, default=1, help="with --periodic: k x k copies of its box")
+    p.add_argument("--reps", type=int, default=1000, help="steps per timing (a twentieth for the rebuild rows)")
     a = p.parse_args()
     jaxchute.configure()
     if a.periodic:
@@ -172,19 +174,22 @@ def main():
 
     position_rel = state.position - model.grid.origin
     rows = [
-        ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), 1000)),
-        ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), 1000)),
+        ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), a.reps)),
+        ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), a.reps)),
         (
             "rebuild + contact-state remap",
-            per_call_ms(lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), 50),
+            per_call_ms(lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), max(1, a.reps // 20)),
         ),
-        ("  list build alone", per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, 50)),
+        (
+            "  list build alone",
+            per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, max(1, a.reps // 20)),
+        ),
     ]
     print(f"N = {n}, {a.precision}")
     for name, ms in rows:
         print(f"{name:32s} {ms:8.3f} ms   {n / ms * 1e3:10.3g} particle-steps/s")
 
-    total, ops, lines = op_profile(full_step, (state, nbrs), 500)
+    total, ops, lines = op_profile(full_step, (state, nbrs), max(1, a.reps // 2))
     print(f"\nop-level profile of the step (jax.profiler trace; {total:.0f} us per step in XLA ops)")
     for us, op, where in ops[: a.top]:
         print(f"{us:8.1f} us  {op[:30]:30s} {where}")
