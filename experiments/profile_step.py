@@ -173,16 +173,21 @@ def main():
         return s, nb
 
     position_rel = state.position - model.grid.origin
+    # the state and positions as arguments: closed over, XLA constant-folds the build's sort (11 s at 146k)
     rows = [
         ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), a.reps)),
         ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), a.reps)),
         (
             "rebuild + contact-state remap",
-            per_call_ms(lambda c: rebuild(state.set(pair=c[1]), c[0]), (nbrs, state.pair), max(1, a.reps // 20)),
+            per_call_ms(
+                lambda c: (*rebuild(c[2].set(pair=c[1]), c[0]), c[2]), (nbrs, state.pair, state), max(1, a.reps // 20)
+            ),
         ),
         (
             "  list build alone",
-            per_call_ms(lambda nb: model.neighbor_fn.update(position_rel, nb), nbrs, max(1, a.reps // 20)),
+            per_call_ms(
+                lambda c: (model.neighbor_fn.update(c[1], c[0]), c[1]), (nbrs, position_rel), max(1, a.reps // 20)
+            ),
         ),
     ]
     print(f"N = {n}, {a.precision}")

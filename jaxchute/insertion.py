@@ -341,11 +341,7 @@ class _Cells:
         x, y, z = self._key(c)
         get = self.cells.get
         return [
-            j
-            for dx in (-1, 0, 1)
-            for dy in (-1, 0, 1)
-            for dz in (-1, 0, 1)
-            for j in get((x + dx, y + dy, z + dz), ())
+            j for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) for j in get((x + dx, y + dy, z + dz), ())
         ]
 
 
