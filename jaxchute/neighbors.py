@@ -192,7 +192,7 @@ def neighbor_fn(grid: Grid):
         i = jnp.where(flat < total, jnp.searchsorted(start, flat, side="right").astype(jnp.int32) - 1, n)
         # canonical order: each pair as (lower id, higher id), sorted by both; so the touching
         # pairs, and with them every force sum, come in one order whenever the list was built
-        i, j = jax.lax.sort((jnp.minimum(i, j), jnp.maximum(i, j)), num_keys=2)
+        i, j = canonical(i, j, n)
         error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
         error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
         return partition.NeighborList(
@@ -274,6 +274,15 @@ def compact(mask, capacity):
     return out, row_start[-1] + row_total[-1]
 
 
+def canonical(i, j, n):
+    """Pairs (i, j) (P,) of n particles, the padding (n, n), as (lower, higher), sorted by both:
+    one sort of one integer per pair, lower * (n + 1) + higher. (A sort on the two keys,
+    lax.sort(num_keys=2), cost 5-27 times more on this project's CPU: experiments/list_build_cost.py.)"""
+    key_type = jnp.int32 if (n + 1) ** 2 < 2**31 else jnp.int64
+    key = jnp.sort(jnp.minimum(i, j).astype(key_type) * (n + 1) + jnp.maximum(i, j))
+    return (key // (n + 1)).astype(jnp.int32), (key % (n + 1)).astype(jnp.int32)
+
+
 def _pair_key(i, j, n):
     """One integer per unordered pair {i, j} of n particles."""
     key_type = jnp.int32 if n * n < 2**31 else jnp.int64
@@ -285,27 +294,27 @@ def remap_pairs(pair, old_idx, new_idx, n, capacity=None):
     with new_idx (2, P_new) instead, lists of n particles in canonical order (i < j).
 
     A pair found in both lists keeps its values; a new pair starts from zero. Only places with
-    a non-zero state (open contacts, at most `capacity`; default all) are carried: sorted by
-    pair, and each new pair looks itself up among them (O(P_new log capacity)).
+    a non-zero state (open contacts, at most `capacity`; default all) are carried, in the old
+    list's order, which is that of their pairs (canonical: `build`, `in_play.gather` and
+    `scatter` and `model.fit` keep it), and each new pair looks itself up among them
+    (O(P_new log capacity); no sort).
     """
     p_old = old_idx.shape[1]
     capacity = max(1, p_old if capacity is None else min(capacity, p_old))  # at least one place to look up
-    slot, _ = compact(open_contacts(pair), capacity)
+    slot, _ = compact(open_contacts(pair), capacity)  # ascending places: ascending pairs, then padding
     live = slot < p_old
     slot = jnp.where(live, slot, 0)
     i, j = old_idx[0, slot], old_idx[1, slot]
     live = live & (i < n) & (j < n)
     key = _pair_key(i, j, n)
     key = jnp.where(live, key, jnp.iinfo(key.dtype).max)
-    order = jnp.argsort(key)
-    key = key[order]
     new_i, new_j = new_idx
     new_key = _pair_key(new_i, new_j, n)
     at = jnp.minimum(jnp.searchsorted(key, new_key), capacity - 1)
     found = (key[at] == new_key) & (new_i < n) & (new_j < n)
 
     def carry(x):
-        value = x[slot][order][at]
+        value = x[slot][at]
         return jnp.where(found.reshape(found.shape + (1,) * (x.ndim - 1)), value, 0.0)
 
     return map_pairs(carry, pair)

@@ -292,3 +292,19 @@ def test_compact_equals_nonzero(density, shape):
         (want,) = jnp.nonzero(mask.ravel(), size=capacity, fill_value=mask.size)
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         assert int(count) == int(mask.sum())
+
+
+@pytest.mark.parametrize("n", [50, 60_000])  # one int32 key per pair, and int64 ((n + 1)^2 >= 2^31)
+def test_canonical_order_is_the_lexicographic_order_of_lower_higher(n):
+    """`canonical` (one integer key per pair) orders pairs as a sort on (lower, higher) does,
+    the padding (n, n) last."""
+    rng = np.random.default_rng(n)
+    a, b = rng.integers(0, n, 500), rng.integers(0, n, 500)
+    keep = a != b
+    a, b = np.concatenate([a[keep], np.full(40, n)]), np.concatenate([b[keep], np.full(40, n)])
+    shuffle = rng.permutation(len(a))
+    i, j = neighbors.canonical(jnp.asarray(a[shuffle], jnp.int32), jnp.asarray(b[shuffle], jnp.int32), n)
+    lower, higher = np.minimum(a, b), np.maximum(a, b)
+    order = np.lexsort((higher, lower))
+    np.testing.assert_array_equal(np.asarray(i), lower[order])
+    np.testing.assert_array_equal(np.asarray(j), higher[order])
