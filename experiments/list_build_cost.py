@@ -46,9 +46,10 @@ def main():
     base = config_from_dict(tomllib.loads(saved["config_toml"]))
     bed = periodic.bed_of(saved["final"])
     print(
-        "| spheres | pairs listed | build (ms) | build us/sphere | rebuild + remap (ms) | rebuild + remap us/sphere |"
+        "| spheres | pairs listed | build (ms) | build us/sphere | rebuild + remap (ms) | rebuild + remap us/sphere "
+        "| sort, one key (ms) | sort, two keys (ms) |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for k in [int(t) for t in a.tiles.split(",")]:
         cfg, tiled_bed = periodic.tiled(base, bed, k, k) if k > 1 else (base, bed)
         model = build(cfg)
