@@ -32,7 +32,7 @@ frozen base too, as LAMMPS's atom-steps).
   sheared, bouncing stream; run B starts from A's final places and velocities (spins and contact
   histories zero, as a periodic bed's start) and is timed: every particle flows, none has left,
   so the subset of the particles in play is all of them. Two ways to scale it:
-  - study ("longer"): the in-flight stretch of the chute x N / 2000 (1.3 m at 2000, 64 m at
+  - study ("longer"): the in-flight stretch of the chute x N / 2000 (1.3 m at 2000, 45 m at
     128k), the study's cross-section: the same stream, more of it, as the periodic chute's
     tiles: what grows faster than N here is the engine's;
   - study-wider: the radius and the insertion face x sqrt(N / 2000), the mass rate x N / 2000
@@ -300,25 +300,31 @@ def child(chute, n, args, runs: Path) -> dict:
     return row
 
 
-def million_fits(rows, n_million) -> tuple[bool, str]:
-    """Whether the periodic chute of n_million flowing particles (and its base) fits this machine's free memory: the
-    largest run's peak extrapolated per particle, and the config's memory_estimate."""
-    big = max((r for r in rows if r["chute"] == "periodic"), key=lambda r: r["n"])
-    per = (big["rss_peak"] - big["rss_start"]) / big["n"]
-    projected = big["rss_start"] + per * n_million
+def million_fits(rows, tiles) -> tuple[int, bool, str]:
+    """(spheres, whether they fit, why) of the periodic chute tiled `tiles` x `tiles`: the peak
+    of the largest run measured, plus the growth of the peak per sphere between the two largest
+    (the compiler's and the runtime's fixed memory left out), against this machine's available
+    memory now; and memory_estimate's prediction beside it."""
+    periodic_rows = sorted((r for r in rows if r["chute"] == "periodic"), key=lambda r: r["n"])
+    small, big = periodic_rows[0], periodic_rows[-1]
+    per_tile = small["n"]  # the untiled bed: 2286 spheres
+    n = tiles**2 * per_tile
+    below = periodic_rows[-2]
+    slope = (big["rss_peak"] - below["rss_peak"]) / (big["n"] - below["n"])
+    projected = big["rss_peak"] + slope * (n - big["n"])
     available = None
     for line in Path("/proc/meminfo").read_text().splitlines():
         if line.startswith("MemAvailable:"):
             available = int(line.split()[1]) * 1024
-    scale = n_million / big["n"]
-    estimate = big["estimate"] * scale
+    estimate = big["estimate"] * n / big["n"]
     fits = available is not None and projected < 0.6 * available
     why = (
-        f"{n_million} spheres: {projected / 2**30:.1f} GiB projected from the {big['n']}-sphere run's peak "
-        f"({per / 1024:.1f} kB per sphere over its start), memory_estimate {estimate / 2**30:.1f} GiB; "
-        f"{(available or 0) / 2**30:.1f} GiB available now"
+        f"{n} spheres: {projected / 2**30:.1f} GiB projected (the {big['n']}-sphere run's peak plus "
+        f"{slope / 1024:.1f} kB per sphere, the peak's growth from {below['n']} to {big['n']}), "
+        f"memory_estimate {estimate / 2**30:.2f} GiB; {(available or 0) / 2**30:.1f} GiB available now "
+        "(run if under 60 % of it)"
     )
-    return fits, why
+    return n, fits, why
 
 
 def figure(rows, path: Path):
@@ -391,26 +397,29 @@ def write_between_markers(path: Path, lines):
 
 def table(rows, note: str) -> list[str]:
     lines = [
-        "| chute | N | steps | wall s (run B) | M particle-steps/s | / smallest N | peak RSS GiB | kB/particle "
+        "| chute | N | steps | wall s (run B) | M particle-steps/s | / smallest N | M particle-steps per CPU s | "
+        "peak RSS GiB | kB/particle "
         "(peak - start) | kB/particle (marginal) | memory_estimate kB/particle | compile s (run A) | "
         "rebuilds per 1000 steps (B) | overflow reruns A / B | pairs room / used per particle | "
-        "contacts room / open per particle | row room (initial -> grown) | cells |",
-        "|" + "---|" * 17,
+        "contacts room / open per particle | row room (initial -> grown) | cells | load average at the end |",
+        "|" + "---|" * 19,
     ]
     for chute in LABELS:
         r = sorted((x for x in rows if x["chute"] == chute), key=lambda x: x["n"])
         for k, x in enumerate(r):
             marginal = f"{(x['rss_peak'] - r[k - 1]['rss_peak']) / (x['n'] - r[k - 1]['n']) / 1024:.2f}" if k else "-"
+            cpu_rate = f"{x['n'] * x['steps'] / x['cpu_b_s'] / 1e6:.2f}" if x.get("cpu_b_s") else "-"
             lines.append(
                 f"| {chute} | {x['n']} | {x['steps']} | {x['wall_b_s']:.1f} | {x['rate'] / 1e6:.2f} | "
-                f"{x['rate'] / r[0]['rate']:.2f} | {x['rss_peak'] / 2**30:.2f} | "
+                f"{x['rate'] / r[0]['rate']:.2f} | {cpu_rate} | {x['rss_peak'] / 2**30:.2f} | "
                 f"{(x['rss_peak'] - x['rss_start']) / x['n'] / 1024:.2f} | {marginal} | "
                 f"{x['estimate'] / x['n'] / 1024:.2f} | "
                 f"{x['compile_a_s']:.1f} | {1000 * x['rebuilds_b'] / x['steps']:.1f} | "
                 f"{x['overflows_a']} / {'+'.join(map(str, np.atleast_1d(x['overflows_b'])))} | "
                 f"{x['pairs_room'] / x['n']:.1f} / "
                 f"{x['pairs_used'] / x['n']:.1f} | {x['contacts_room'] / x['n']:.2f} / "
-                f"{x['contacts_open'] / x['n']:.2f} | {x['row_room_initial']} -> {x['row_room']} | {x['n_cells']} |"
+                f"{x['contacts_open'] / x['n']:.2f} | {x['row_room_initial']} -> {x['row_room']} | {x['n_cells']} | "
+                f"{x.get('load', math.nan):.1f} |"
             )
     return lines + ["", note] if note else lines
 
@@ -449,7 +458,6 @@ def main(argv=None):
         print(json.dumps(one(args.one[0], int(args.one[1]), args.settle, runs, args.particle_steps)))
         return
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    load = os.getloadavg()[0]
     note = ""
     if not args.table_only:
         sizes = [int(s) for s in args.sizes.split(",") if s]
@@ -462,8 +470,8 @@ def main(argv=None):
                 child(chute, n, args, runs)
         if "periodic" in args.chutes and args.million != "no":
             rows = [json.loads(p.read_text()) for p in sorted(runs.glob("*_*.json"))]
-            n_million = MILLION_TILES**2 * load_config(str(PERIODIC_CONFIG)).periodic.n_particles
-            fits, why = million_fits(rows, n_million)
+            _, fits, why = million_fits(rows, MILLION_TILES)
+            n_million = MILLION_TILES**2 * load_config(str(PERIODIC_CONFIG)).periodic.n_particles  # flowing
             print(why, flush=True)
             note = f"10^6: {why}: " + ("run." if fits or args.million == "yes" else "not run.")
             (runs / "million.txt").write_text(note)
@@ -474,9 +482,8 @@ def main(argv=None):
         note = (runs / "million.txt").read_text()
     lines = [
         f"Written by `python experiments/scaling.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
-        f"({started}; {os.cpu_count()} cores, load average {load:.1f} at the start, "
-        f"{np.mean([r.get('load', math.nan) for r in rows]):.1f} on average at the end of each run: the "
-        "machine is shared, each N ran under `nice -n 15`). Method: the script's docstring.",
+        f"({started}) from {runs.name}/*.json; {os.cpu_count()} cores, shared (the last column: the 1-minute "
+        "load average when each N's run ended); each N ran under `nice -n 15`. Method: the script's docstring.",
         "",
         *table(rows, note),
     ]

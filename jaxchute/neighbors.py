@@ -277,7 +277,7 @@ def compact(mask, capacity):
 def canonical(i, j, n):
     """Pairs (i, j) (P,) of n particles, the padding (n, n), as (lower, higher), sorted by both:
     one sort of one integer per pair, lower * (n + 1) + higher. (A sort on the two keys,
-    lax.sort(num_keys=2), cost 5-27 times more on this project's CPU: experiments/list_build_cost.py.)"""
+    lax.sort(num_keys=2), cost 5-6 times more on this project's CPU: experiments/list_build_cost.py.)"""
     key_type = jnp.int32 if (n + 1) ** 2 < 2**31 else jnp.int64
     key = jnp.sort(jnp.minimum(i, j).astype(key_type) * (n + 1) + jnp.maximum(i, j))
     return (key // (n + 1)).astype(jnp.int32), (key % (n + 1)).astype(jnp.int32)
