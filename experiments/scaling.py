@@ -482,8 +482,9 @@ def main(argv=None):
         note = (runs / "million.txt").read_text()
     lines = [
         f"Written by `python experiments/scaling.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
-        f"({started}) from {runs.name}/*.json; {os.cpu_count()} cores, shared (the last column: the 1-minute "
-        "load average when each N's run ended); each N ran under `nice -n 15`. Method: the script's docstring.",
+        f"({started}) from {os.path.relpath(runs, ROOT)}/*.json; {os.cpu_count()} cores, shared (the last column: "
+        "the 1-minute load average when each N's run ended); each N ran under `nice -n 15`. Method: the script's "
+        "docstring.",
         "",
         *table(rows, note),
     ]
