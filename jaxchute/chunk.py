@@ -23,7 +23,9 @@ chunk).
 
 from __future__ import annotations
 
+import math
 import weakref
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +39,7 @@ from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
 from jaxchute.step import step_parts, step_with_rebuild, steps_until
 
 DAMPED_FIELDS = ("position", "velocity", "spin", "force", "torque", "pair", "wall")
+PARTICLE_FIELDS = ("position", "velocity", "spin", "force", "torque")  # (M, 3) each
 
 
 def sample(model: Model, state: State, particles: Particles, subset):
@@ -89,16 +92,65 @@ def trajectory(model: Model, state: State, particles: Particles, subset):
     }
 
 
-def damp_tangent(state: State, keep):
+DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")
+
+
+class TangentDamping(NamedTuple):
+    """How a forward-mode run damps its tangents at every step ([optimise] tangent_damping_mode,
+    tangent_damping_bin; estimators.py). "uniform": the whole tangent; "fluctuation": only each
+    flowing particle's deviation from the mean tangent of the flowing particles in its bin along
+    the chute (z), the mean kept (the mean-flow response); "species_fluctuation": the same with
+    one mean per bin and species (keeps the species' relative drift, the segregation's
+    response). `bin_length` (m): the bins' length from z = 0 (0: one bin, the whole chute)."""
+
+    mode: str = "uniform"
+    bin_length: float = 0.0
+
+
+UNIFORM = TangentDamping()
+
+
+def local_groups(damping: TangentDamping, model: Model, state: State, particles: Particles):
+    """(group, n_groups) of one case: the group (M,) of each held particle whose mean tangent
+    `damp_tangent` keeps, n_groups for a particle not flowing (no mean kept)."""
+    if damping.bin_length > 0:
+        n_bins = max(1, math.ceil(model.length / damping.bin_length))
+        z = lax.stop_gradient(state.position[:, 2])
+        bin_ = jnp.clip(jnp.floor(z / damping.bin_length), 0, n_bins - 1).astype(jnp.int32)
+    else:
+        n_bins, bin_ = 1, jnp.zeros(state.status.shape, jnp.int32)
+    if damping.mode == "species_fluctuation":
+        group, n_groups = bin_ * model.n_species + particles.species, n_bins * model.n_species
+    else:
+        group, n_groups = bin_, n_bins
+    return jnp.where(state.status == FLOWING, group, n_groups), n_groups
+
+
+def damp_tangent(state: State, keep, group=None, n_groups=0):
     """`state` unchanged, its tangent (jvp) or cotangent (vjp) times `keep` in the dynamic fields;
-    `keep` a scalar or one factor per case of a batched state (leading axis)."""
+    `keep` a scalar or one factor per case of a batched state (leading axis). With `group` (one
+    case's, from `local_groups`) only each particle's deviation from its group's mean tangent
+    (an unweighted mean) is multiplied in its position, velocity, spin, force and torque, the
+    mean kept; the contact histories (relative motion) and the particles of group n_groups (not
+    flowing) are damped whole."""
     keep = jnp.asarray(keep)
 
     def damp(x):
         fixed = lax.stop_gradient(x)
         return fixed + keep.reshape(keep.shape + (1,) * (x.ndim - keep.ndim)).astype(x.dtype) * (x - fixed)
 
-    return state.set(**{k: jax.tree_util.tree_map(damp, getattr(state, k)) for k in DAMPED_FIELDS})
+    def damp_fluctuation(x):
+        fixed = lax.stop_gradient(x)
+        d = x - fixed  # 0 in the primal; the tangent in the jvp
+        total = jax.ops.segment_sum(d, group, num_segments=n_groups + 1)
+        count = jax.ops.segment_sum(jnp.ones_like(group, x.dtype), group, num_segments=n_groups + 1)
+        mean = (total / jnp.maximum(count, 1)[:, None]).at[n_groups].set(0.0)[group]
+        return fixed + mean + keep.astype(x.dtype) * (d - mean)
+
+    fields = {k: jax.tree_util.tree_map(damp, getattr(state, k)) for k in DAMPED_FIELDS}
+    if group is not None:
+        fields |= {k: damp_fluctuation(getattr(state, k)) for k in PARTICLE_FIELDS}
+    return state.set(**fields)
 
 
 def _parts(model, particles, inputs, capacity, play, batched):
@@ -128,14 +180,14 @@ def batched_step(parts):
     )
 
 
-def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=False):
+def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=False, damping=UNIFORM):
     """chunk(n_steps, inputs, state, nbrs, particles, subset[, keep]) -> (state, nbrs, part_nbrs,
     reached, samples) of a batch (leading axis C on every argument but `n_steps`): `n_steps`
     steps of every case (at most records_per_chunk records), counted here (the cases may have
     started at different steps). `damped`: the state's tangents are multiplied by `keep` (C,)
-    before every step. part_nbrs: the subsets' lists (their overflow codes); reached: (C,) a
-    particle out of play came within reach (rerun with every waiting particle in play);
-    samples: `observe` of each case at each record, (records, C, ...).
+    before every step, as `damping` (TangentDamping) says. part_nbrs: the subsets' lists (their
+    overflow codes); reached: (C,) a particle out of play came within reach (rerun with every
+    waiting particle in play); samples: `observe` of each case at each record, (records, C, ...).
 
     By default a batch of one runs the same functions without vmap (a vmapped batch of one cost
     45 % more on this project's CPU: its gathers and scatters carry the batch axis), its arrays'
@@ -150,6 +202,10 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
             lambda s, nb, part, part_nb, index, p: in_play.scatter(s, nb, part, part_nb, index, p, model.dt)
         )
         v_reached = over(in_play.reached)
+        if damping.mode == "uniform":
+            v_damp = lambda s, k, p: damp_tangent(s, k)  # noqa: E731
+        else:
+            v_damp = over(lambda s, k, p: damp_tangent(s, k, *local_groups(damping, model, s, p)))
 
         def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
             part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
@@ -158,7 +214,7 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
             def one_step(carry):
                 part, part_nbrs, done, reached = carry
                 if damped:
-                    part = damp_tangent(part, keep)
+                    part = v_damp(part, keep, part_particles)
                 part, part_nbrs, _ = step(part, part_nbrs)
                 return part, part_nbrs, done + 1, reached | v_reached(part, part_particles, subset.limit)
 
@@ -224,7 +280,7 @@ def zero_tangent(tree):
 
 class Programs:
     """The compiled chunks of a process, by model and shape: (model, subset size, contact room,
-    list sizes, mesh, observation, transform) -> a jitted chunk. A driver takes one (by default
+    list sizes, mesh, observation, transform, tangent damping) -> a jitted chunk. A driver takes one (by default
     the process's `PROGRAMS`); models are held weakly."""
 
     def __init__(self):
@@ -251,11 +307,14 @@ class Programs:
         mesh=None,
         observe=sample,
         transform: str = "plain",
+        damping: TangentDamping = UNIFORM,
     ):
-        key = (size, contact_room, tuple(list_sizes), mesh, observe, transform)
+        key = (size, contact_room, tuple(list_sizes), mesh, observe, transform, damping)
         cache = self._cache.setdefault(model, {})
         if key not in cache:
-            body = make_chunk(model, tuple(list_sizes), contact_room, observe, damped=transform == "tangent")
+            body = make_chunk(
+                model, tuple(list_sizes), contact_room, observe, damped=transform == "tangent", damping=damping
+            )
             fn = tangent(body) if transform == "tangent" else body
             n_extra = 2 if transform == "tangent" else 0
             if mesh is None:

@@ -331,6 +331,11 @@ class Optimise:
     # decay rate of the pathwise estimator's tangents (0: exact); above the ~200-260/s growth
     # rate measured on the study's case
     tangent_damping: float = key(300.0, REAL, NON_NEGATIVE, "1/s")
+    # what is damped: "uniform" the whole tangent; "fluctuation" each particle's deviation from
+    # the mean over the flowing particles of its bin along z (the mean kept); "species_fluctuation"
+    # from the mean of its bin and species (jaxchute/chunk.py, TangentDamping)
+    tangent_damping_mode: str = key("uniform", STR, OneOf(("uniform", "fluctuation", "species_fluctuation")))
+    tangent_damping_bin: float = key(0.0, REAL, NON_NEGATIVE, "m")  # the bins' length along z (0: the whole chute)
     max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
     penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")  # weight of (speed - cap)^2 above the cap
 

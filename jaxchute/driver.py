@@ -40,7 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxchute import _partition as partition
 from jaxchute import collection, in_play, neighbors
-from jaxchute.chunk import PROGRAMS, Programs, sample, zero_tangent
+from jaxchute.chunk import PROGRAMS, UNIFORM, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING
 
@@ -244,6 +244,7 @@ def run(
     n_slots=1,
     devices=None,
     transform="plain",
+    tangent_damping=UNIFORM,
     observe=sample,
     capacities: Capacities | None = None,
     programs: Programs = PROGRAMS,
@@ -255,7 +256,8 @@ def run(
 ):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
     of `devices`, default one device) to their ends: every particle gone, `last_step` (default
-    run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle);
+    run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle, its
+    tangents damped by each case's `keep` as `tangent_damping` says, chunk.TangentDamping);
     `observe`: the observation recorded every run.record_every steps (chunk.sample, or
     chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the loop's state is written
     at chunk boundaries when it is due, and on an interrupt; `resume`: such a state (from
@@ -374,7 +376,14 @@ def run(
             subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
             size = subset.index.shape[1]
             key, program = programs.chunk(
-                model, size, capacities.contact_room(size), capacities.list_sizes(size), mesh, observe, transform
+                model,
+                size,
+                capacities.contact_room(size),
+                capacities.list_sizes(size),
+                mesh,
+                observe,
+                transform,
+                tangent_damping,
             )
             if not programs.ran(model, key):
                 bar.compiling(size)

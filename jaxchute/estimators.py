@@ -12,7 +12,10 @@ chaotic flow makes hard (docs/design.md).
   past a few thousand steps. With `damping` = r > 0 every step multiplies the carried tangent by
   exp(-r dt) (the state itself is unchanged): what the angle did more than ~1/r ago is forgotten,
   so the tangent stays bounded, at the price of a bias (the slow, mean-flow response that builds
-  up over the whole run is damped too); the exit records are not damped.
+  up over the whole run is damped too); the exit records are not damped. [optimise]
+  tangent_damping_mode = "fluctuation" damps only each particle's deviation from the mean tangent
+  of the flowing particles in its bin along the chute (tangent_damping_bin), keeping that mean
+  (the mean-flow response); "species_fluctuation" keeps one mean per bin and species.
 - `smoothed`: the slope of the objective smoothed over Gaussian angle perturbations,
   d/d theta E[f(theta + sigma eps)], from antithetic pairs theta +- sigma eps of plain runs with
   the same seed (common random numbers), all of them one vmapped sweep (sweep.run_cases), read
@@ -36,6 +39,7 @@ import numpy as np
 from jaxchute import driver
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
+from jaxchute.chunk import TangentDamping
 from jaxchute.config import is_large
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
@@ -187,7 +191,8 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
     """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) in
     forward mode, through the driver (a batch of slots, as a sweep): one TangentRun per case.
     `damping` (1/s): the tangents' decay rate (0: the exact pathwise derivative), one for all
-    cases or one per case. A fault (NaN, blow-up) raises SimulationFault."""
+    cases or one per case, applied as [optimise] tangent_damping_mode and tangent_damping_bin
+    say (chunk.TangentDamping). A fault (NaN, blow-up) raises SimulationFault."""
     cases = [(float(a), int(s)) for a, s in cases]
     model = build(config)
     rates = np.broadcast_to(np.asarray(damping, np.float64), (len(cases),))
@@ -201,6 +206,7 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
         ],
         n_slots=n_slots,
         transform="tangent",
+        tangent_damping=TangentDamping(config.optimise.tangent_damping_mode, config.optimise.tangent_damping_bin),
         progress=progress,
         label=f"forward mode, {len(cases)} cases",
     )

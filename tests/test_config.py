@@ -346,6 +346,8 @@ def test_int_is_accepted_for_float():
         ("run", "precision", "float16", '"float32", "float64"'),
         ("analysis", "bin_width", 0, "bin_width > 0"),
         ("analysis", "smoothing", -0.01, "smoothing > 0"),
+        ("optimise", "tangent_damping_mode", "mean", '"uniform", "fluctuation", "species_fluctuation"'),
+        ("optimise", "tangent_damping_bin", -0.1, "tangent_damping_bin >= 0"),
     ],
 )
 def test_out_of_range(section, key, value, allowed):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from jaxchute import estimators as est
-from jaxchute.chunk import damp_tangent, zero_tangent
+from jaxchute.chunk import TangentDamping, damp_tangent, local_groups, zero_tangent
 from jaxchute.config import load_config
-from jaxchute.state import State
+from jaxchute.state import FLOWING, WAITING, State
 from jaxchute.sweep import run_cases
 
 # A very short chute (2 cm from the insertion face to the exit) at 45 degrees, 60 particles,
@@ -95,6 +95,75 @@ def test_damping_scales_the_tangent_and_not_the_state():
     np.testing.assert_array_equal(out.velocity, state.velocity)
     np.testing.assert_allclose(tangent.velocity, 0.25)
     np.testing.assert_allclose(tangent.exit_time, 1.0)  # exit records are never damped
+
+
+def test_fluctuation_damping_keeps_the_local_mean_tangent():
+    # six particles, two species, bins of 0.1 m along z: bin 0 holds particles 0, 1 (species 0)
+    # and 2 (species 1), bin 1 holds 3 and 4 (species 0); particle 5 waits (not flowing)
+    rng = np.random.default_rng(0)
+    z = jnp.array([0.01, 0.05, 0.09, 0.12, 0.18, 0.02])
+    position = jnp.stack([jnp.zeros(6), jnp.zeros(6), z], axis=1)
+    status = jnp.array([FLOWING] * 5 + [WAITING], jnp.int32)
+    zeros = jnp.zeros((6, 3))
+    state = State(
+        position=position,
+        velocity=zeros,
+        spin=zeros,
+        force=zeros,
+        torque=zeros,
+        pair={"history": jnp.ones((6, 2, 3))},
+        wall={"history": jnp.ones((6, 1, 3))},
+        status=status,
+        exit_time=jnp.zeros(6),
+        exit_velocity=zeros,
+        step=jnp.zeros((), jnp.int32),
+        n_rebuilds=jnp.zeros((), jnp.int32),
+        fault_step=jnp.zeros((), jnp.int32),
+        fault_particle=jnp.zeros((), jnp.int32),
+        fault_speed=jnp.zeros(()),
+        contact_overflow=jnp.zeros((), bool),
+    )
+    model = SimpleNamespace(length=0.2, n_species=2)
+    particles = SimpleNamespace(species=jnp.array([0, 0, 1, 0, 0, 1]))
+    d = {k: jnp.asarray(rng.standard_normal((6, 3))) for k in ("position", "velocity", "spin", "force", "torque")}
+    d_state = zero_tangent(state).set(**d, pair={"history": jnp.ones((6, 2, 3))})
+    keep = 0.3
+    members = {"fluctuation": [[0, 1, 2], [3, 4]], "species_fluctuation": [[0, 1], [2], [3, 4]]}
+    for mode, groups in members.items():
+        damping = TangentDamping(mode, 0.1)
+        out, tangent = jax.jvp(
+            lambda s: damp_tangent(s, keep, *local_groups(damping, model, s, particles)), (state,), (d_state,)
+        )
+        for k in d:
+            np.testing.assert_array_equal(getattr(out, k), getattr(state, k))  # the state itself unchanged
+            before, after = np.asarray(d[k]), np.asarray(getattr(tangent, k))
+            for g in groups:
+                mean = before[g].mean(axis=0)
+                np.testing.assert_allclose(after[g].mean(axis=0), mean, rtol=1e-12, atol=1e-15)  # kept
+                np.testing.assert_allclose(after[g] - mean, keep * (before[g] - mean), rtol=1e-12, atol=1e-15)
+            np.testing.assert_allclose(after[5], keep * before[5], rtol=1e-12)  # not flowing: damped whole
+        np.testing.assert_allclose(tangent.pair["history"], keep)  # contact histories: damped whole
+    # one bin (bin length 0): the whole chute's flowing particles share one mean
+    damping = TangentDamping("fluctuation", 0.0)
+    _, tangent = jax.jvp(
+        lambda s: damp_tangent(s, keep, *local_groups(damping, model, s, particles)), (state,), (d_state,)
+    )
+    v, after = np.asarray(d["velocity"]), np.asarray(tangent.velocity)
+    np.testing.assert_allclose(after[:5] - v[:5].mean(0), keep * (v[:5] - v[:5].mean(0)), rtol=1e-12, atol=1e-15)
+
+
+def test_fluctuation_mode_without_damping_is_the_exact_derivative(config, exact):
+    # at damping 0 (keep = 1) the local means change nothing: the exact jvp, to rounding
+    local = load_config(
+        SMALL, [*OVERRIDES, 'optimise.tangent_damping_mode="species_fluctuation"', "optimise.tangent_damping_bin=0.01"]
+    )
+    (run,) = est.tangent_run(local, [(ANGLE, 0)], damping=0.0)
+    np.testing.assert_array_equal(run.results.exit_time, exact.results.exit_time)
+    scale = np.abs(exact.d_exit_time).max()
+    np.testing.assert_allclose(run.d_exit_time, exact.d_exit_time, rtol=1e-9, atol=1e-9 * scale)
+    np.testing.assert_allclose(
+        run.d_exit_velocity, exact.d_exit_velocity, rtol=1e-9, atol=1e-9 * np.abs(exact.d_exit_velocity).max()
+    )
 
 
 @pytest.mark.slow
