@@ -271,3 +271,23 @@ def pathwise(config, angle, seeds, damping=None, progress=False):
     """The (damped) pathwise estimator at one angle (deg), averaged over `seeds` (one vmapped
     batch); `damping` (1/s) defaults to [optimise] tangent_damping, 0 is the exact derivative."""
     return pathwise_many(config, [angle], seeds, damping, progress)[0]
+
+
+# ------------------------------------------------------------------------------------------
+# Blend: first- and zero-order estimates weighted by their measured variances.
+# ------------------------------------------------------------------------------------------
+
+
+def alpha_blend(first, zero, agreement=2.0):
+    """(gradient, standard error, alpha) of Suh et al. (ICML 2022)'s alpha-order estimator from a
+    first-order (pathwise) estimate `first` and a zero-order (smoothed) one `zero`, each
+    (gradient, standard error): alpha g1 + (1 - alpha) g0 with the inverse-variance weight
+    alpha = s0^2 / (s0^2 + s1^2), the least variance of independent estimates. Their bias check:
+    where the two differ by more than `agreement` combined standard errors the first-order one is
+    taken as biased (chaos, damping) and alpha = 0 (the zero-order estimate alone); so too where
+    either error is unknown."""
+    (g1, s1), (g0, s0) = first, zero
+    if not np.all(np.isfinite([g1, s1, g0, s0])) or abs(g1 - g0) > agreement * math.hypot(s0, s1):
+        return float(g0), float(s0), 0.0
+    alpha = s0**2 / (s0**2 + s1**2) if s0**2 + s1**2 > 0 else 0.5
+    return float(alpha * g1 + (1 - alpha) * g0), float(math.hypot(alpha * s1, (1 - alpha) * s0)), float(alpha)

@@ -199,3 +199,15 @@ def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypat
     few = est.smoothed(config, 30.0, seeds=[0], sigma=sigma, n_pairs=3, rng=np.random.default_rng(2))
     np.testing.assert_allclose(few.gradient["mean_exit_speed"], 0.02, rtol=1e-9)
     assert few.error["mean_exit_speed"] < 1e-9
+
+
+def test_alpha_blend_weights_by_variance_and_falls_back_when_biased():
+    # agreeing estimates: inverse-variance weights (alpha = 4 / (4 + 1) for errors 1 and 2)
+    g, se, alpha = est.alpha_blend((1.0, 1.0), (2.0, 2.0))
+    assert alpha == pytest.approx(0.8)
+    assert g == pytest.approx(0.8 * 1.0 + 0.2 * 2.0)
+    assert se == pytest.approx(np.sqrt(0.8**2 * 1 + 0.2**2 * 4))  # 0.894: below either error
+    # a first-order estimate 10 combined errors away (a damped, biased one): the zero-order alone
+    assert est.alpha_blend((0.0, 0.001), (0.03, 0.003)) == (0.03, 0.003, 0.0)
+    # no error measured for the first-order one (one seed): the zero-order alone
+    assert est.alpha_blend((0.03, float("nan")), (0.03, 0.003)) == (0.03, 0.003, 0.0)

@@ -1,0 +1,249 @@
+"""Issue 16, part 2: estimators of the angle derivative that use the derivatives over a whole run,
+against the smoothed estimator and the slope of a fine sweep.
+
+    python experiments/estimator_blend.py [--mixture paper] [--angle 30] [--seeds 4] [--rate 300]
+
+At one angle of the study's case (100 particles; `--mixture dissipative`: restitution and friction
+0.5 everywhere, estimator_comparison.MIXTURES) it measures
+  (1) the pathwise derivative with mean-preserving tangent damping ([optimise]
+      tangent_damping_mode, chunk.TangentDamping): only each flowing particle's deviation from
+      the chute's mean tangent ("fluctuation") or from its species' mean ("species_fluctuation")
+      decays at `--rate`; the mean (the mean-flow response, and with species the species' drift)
+      is kept. One forward-mode run per seed and mode.
+  (2) the smoothed estimator (sigma = 5 deg, 2 antithetic pairs per seed: the default), and the
+      same with only the first pair of each seed (half the simulations);
+  (3) Suh et al. (ICML 2022)'s alpha-order blend of a first-order (pathwise) estimate g1 and a
+      zero-order (smoothed) one g0: g = alpha g1 + (1 - alpha) g0 with the inverse-variance weight
+      alpha = s0^2 / (s0^2 + s1^2) (s: their measured standard errors), kept only when the two
+      agree, |g1 - g0| <= 2 sqrt(s0^2 + s1^2) (their bias check); else alpha = 0, the smoothed one.
+Each against the slope of the fine sweep (estimator_comparison's: 2.5 deg steps, seeds 0-2, a
+least-squares line over +-7.5 deg; only the angles of that window are run, each cached alone under
+runs/estimators/), as z = (estimate - slope) / combined SE. Writes
+experiments/results/estimator_<mixture>.md (with the angle in the name unless it is 30).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import jaxchute  # noqa: E402
+
+jaxchute.configure()
+import estimator_comparison as ec  # noqa: E402
+
+from jaxchute import estimators as est  # noqa: E402
+from jaxchute.results import load_results, write_results  # noqa: E402
+from jaxchute.sweep import run_cases  # noqa: E402
+
+RUNS = ROOT / "runs" / "estimators"
+RESULTS = ROOT / "experiments" / "results"
+PARTICLES = 100
+SIGMA = 5.0  # deg, the smoothed estimator's default width
+N_PAIRS = 2  # antithetic pairs per seed (the default)
+MODES = ("fluctuation", "species_fluctuation")
+AGREEMENT = 2.0  # the blend's bias check: |g1 - g0| within this many combined SE
+LABELS = {"objective": "dS_w/dθ (per deg)", "mean_exit_speed": "d v_exit/dθ (m/s/deg)"}
+
+
+def window_sweep(config, mixture, theta0):
+    """The fine sweep's Results at the angles within +-7.5 deg of theta0 (seeds SWEEP_SEEDS), each
+    angle cached in RUNS/sweep_<mixture>_<particles>_<angle>.h5, with the wall time of the runs
+    made now (0 when all were cached)."""
+    angles = [a for a in ec.SWEEP_ANGLES if abs(a - theta0) <= 7.5 + 1e-9]
+    path = lambda a: RUNS / f"sweep_{mixture}_{PARTICLES}_{a:g}.h5"  # noqa: E731
+    todo = [a for a in angles if not path(a).exists()]
+    t = time.perf_counter()
+    if todo:
+        runs = run_cases(config, [(a, s) for a in todo for s in ec.SWEEP_SEEDS], progress=True, batch_size=7)
+        n = len(ec.SWEEP_SEEDS)
+        for i, a in enumerate(todo):
+            write_results(path(a), runs[n * i : n * (i + 1)], command=f"estimator_blend fine sweep {mixture} {a:g}")
+    wall = time.perf_counter() - t
+    return [r for a in angles for r in load_results(path(a)).runs], wall
+
+
+def swept_slopes(runs, config, theta0):
+    """{scalar: (slope, SE)} of the window's per-seed values (estimator_comparison.local_slope)."""
+    angles = sorted({float(r.angle_deg) for r in runs})
+    values = {k: np.full((len(angles), len(ec.SWEEP_SEEDS)), np.nan) for k in est.SCALARS}
+    for r in runs:
+        i, j = angles.index(float(r.angle_deg)), ec.SWEEP_SEEDS.index(int(r.seed))
+        for k, v in est.scalars_of(r, config).items():
+            values[k][i, j] = v
+    return {k: ec.local_slope(np.array(angles), values[k], theta0)[:2] for k in est.SCALARS}
+
+
+def smoothed_pairs(config, theta0, seeds, found, cache):
+    """The smoothed estimator's runs at theta0: per pair its seed, offset sigma eps (deg) and the
+    scalars at theta0 +- offset (cached in `found`)."""
+    if "smoothed" not in found:
+        t = time.perf_counter()
+        e = est.smoothed(
+            config, theta0, seeds, sigma=SIGMA, n_pairs=N_PAIRS, rng=np.random.default_rng(7), progress=True
+        )
+        runs = e.results
+        found["smoothed"] = {
+            "wall_s": time.perf_counter() - t,
+            "pairs": [
+                {
+                    "seed": int(runs[2 * m].seed),
+                    "offset": (runs[2 * m].angle_deg - runs[2 * m + 1].angle_deg) / 2,
+                    "plus": est.scalars_of(runs[2 * m], config),
+                    "minus": est.scalars_of(runs[2 * m + 1], config),
+                }
+                for m in range(len(runs) // 2)
+            ],
+        }
+        cache.write_text(json.dumps(found, allow_nan=True))
+    return found["smoothed"]
+
+
+def smoothed_estimate(pairs):
+    """{scalar: (slope, SE)} of antithetic pairs (estimators.secant_slope)."""
+    h = np.array([p["offset"] for p in pairs])
+    return {k: est.secant_slope(np.array([p["plus"][k] - p["minus"][k] for p in pairs]), h) for k in est.SCALARS}
+
+
+def pathwise_runs(config, theta0, seeds, mode, rate, found, cache):
+    """Per seed the derivatives of the SCALARS of a forward-mode run with `mode` damping at `rate`
+    (1/s), the wall time of the batch, and the largest tangent over the run (cached in `found`)."""
+    key = f"pathwise_{mode}_{rate:g}"
+    if key not in found:
+        local = dataclasses.replace(
+            config,
+            optimise=dataclasses.replace(config.optimise, tangent_damping_mode=mode, tangent_damping_bin=0.0),
+        )
+        t = time.perf_counter()
+        try:
+            runs = est.tangent_run(local, [(theta0, s) for s in seeds], damping=rate, progress=True)
+            rows = [est.derivatives_of(r, config)[1] for r in runs]
+            tangent_max = [float(np.nanmax(np.asarray(r.series["tangent_max"], float))) for r in runs]
+            fault = None
+        except est.SimulationFault as e:
+            rows, tangent_max, fault = [], [], str(e)
+        found[key] = {"wall_s": time.perf_counter() - t, "rows": rows, "tangent_max": tangent_max, "fault": fault}
+        cache.write_text(json.dumps(found, allow_nan=True))
+    return found[key]
+
+
+def mean_se(x):
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return (float(x.mean()) if len(x) else math.nan), math.nan
+    return float(x.mean()), float(x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--mixture", choices=sorted(ec.MIXTURES), default="paper")
+    p.add_argument("--angle", type=float, default=30.0)
+    p.add_argument("--seeds", type=int, default=4, help="seeds of the estimators (0..N-1)")
+    p.add_argument("--rate", type=float, default=300.0, help="tangent damping rate (1/s)")
+    args = p.parse_args(argv)
+    RUNS.mkdir(parents=True, exist_ok=True)
+    config = ec.base_config(args.mixture, PARTICLES)
+    theta0, seeds = args.angle, list(range(args.seeds))
+    cache = RUNS / f"blend_{args.mixture}_{theta0:g}.json"
+    found = json.loads(cache.read_text()) if cache.exists() else {}
+    t0 = time.perf_counter()
+
+    smooth = smoothed_pairs(config, theta0, seeds, found, cache)
+    paths = {m: pathwise_runs(config, theta0, seeds, m, args.rate, found, cache) for m in MODES}
+    sweep, sweep_wall = window_sweep(config, args.mixture, theta0)
+    truth = swept_slopes(sweep, config, theta0)
+    print("swept slopes: " + ", ".join(f"{k} {s:.4g} ± {e:.2g}" for k, (s, e) in truth.items()), flush=True)
+    plain_s = smooth["wall_s"] / (2 * len(smooth["pairs"]))  # one plain run's wall time in its batch
+
+    pairs = smooth["pairs"]
+    first_pairs = [q for i, q in enumerate(pairs) if i % N_PAIRS == 0]  # one pair per seed
+    zero_full, zero_half = smoothed_estimate(pairs), smoothed_estimate(first_pairs)
+    rows = []
+
+    def add(name, estimate, n_sims, cost, note=""):
+        cells = []
+        for k in est.SCALARS:
+            g, s = estimate[k][:2]
+            z = (g - truth[k][0]) / math.hypot(s, truth[k][1]) if np.isfinite(g) and np.isfinite(s) else math.nan
+            cells += [f"{g:.3g} ± {s:.2g}" if np.isfinite(g) else "not finite", f"{z:+.1f}" if np.isfinite(z) else "-"]
+        rows.append([name, *cells, str(n_sims), f"{cost:.1f}", note])
+
+    add(f"smoothed σ = {SIGMA:g}°, {N_PAIRS} pairs per seed (the default)", zero_full, 2 * len(pairs), 2 * len(pairs))
+    add(f"smoothed σ = {SIGMA:g}°, 1 pair per seed", zero_half, 2 * len(first_pairs), 2 * len(first_pairs))
+    for m in MODES:
+        pw = paths[m]
+        if pw["fault"]:
+            rows.append(
+                [f"pathwise, {m} damped {args.rate:g}/s", "fault", "-", "fault", "-", str(len(seeds)), "-", pw["fault"]]
+            )
+            continue
+        first = {k: mean_se([r[k] for r in pw["rows"]]) for k in est.SCALARS}
+        cost = pw["wall_s"] / plain_s
+        add(
+            f"(1) pathwise, {m} damped {args.rate:g}/s",
+            first,
+            len(seeds),
+            cost,
+            f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg",
+        )
+        for label, zero, n_zero in (
+            ("1 pair", zero_half, 2 * len(first_pairs)),
+            (f"{N_PAIRS} pairs", zero_full, 2 * len(pairs)),
+        ):
+            mixed = {k: est.alpha_blend(first[k], zero[k], AGREEMENT) for k in est.SCALARS}
+            alphas = ", ".join(f"{k}: α = {mixed[k][2]:.2f}" for k in est.SCALARS)
+            add(
+                f"(2) blend of (1) {m} and smoothed ({label} per seed)",
+                mixed,
+                len(seeds) + n_zero,
+                cost + n_zero,
+                alphas,
+            )
+
+    header = [
+        "estimator",
+        LABELS["objective"],
+        "z",
+        LABELS["mean_exit_speed"],
+        "z",
+        "simulations",
+        "cost (plain runs)",
+        "note",
+    ]
+    suffix = "" if theta0 == 30 else f"_{theta0:g}"
+    lines = [
+        f"# Whole-run estimators of the angle derivative ({args.mixture} mixture, {PARTICLES} particles, {theta0:g}°)",
+        "",
+        f"Command: `python experiments/estimator_blend.py --mixture {args.mixture} --angle {theta0:g} "
+        f"--seeds {len(seeds)} "
+        f"--rate {args.rate:g}` (float32, seeds {seeds[0]}..{seeds[-1]}; runs cached under runs/estimators/).",
+        "",
+        f"Reference: the slope of the fine sweep (2.5° steps, seeds {ec.SWEEP_SEEDS}, least-squares line over ±7.5° "
+        f"of {theta0:g}°): " + "; ".join(f"{k}: {s:.3g} ± {e:.2g} per deg" for k, (s, e) in truth.items()) + ".",
+        f"z = (estimate − swept slope) / combined standard error. Cost in plain runs of {plain_s:.1f} s each "
+        f"(the smoothed batch's wall time per run, machine shared); a blend costs its two parts.",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    out = RESULTS / f"estimator_{args.mixture}{suffix}.md"
+    out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {out}; sweep {sweep_wall:.0f} s; done in {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
