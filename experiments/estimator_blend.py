@@ -44,6 +44,7 @@ jaxchute.configure()
 import estimator_comparison as ec  # noqa: E402
 
 from jaxchute import estimators as est  # noqa: E402
+from jaxchute.config import TANGENT_DAMPING_MODES  # noqa: E402
 from jaxchute.results import load_results, write_results  # noqa: E402
 from jaxchute.sweep import run_cases  # noqa: E402
 
@@ -52,7 +53,7 @@ RESULTS = ROOT / "experiments" / "results"
 PARTICLES = 100
 SIGMA = 5.0  # deg, the smoothed estimator's default width
 N_PAIRS = 2  # antithetic pairs per seed (the default)
-MODES = ("fluctuation", "species_fluctuation")
+MODES = ("fluctuation", "species_fluctuation")  # the default --modes
 AGREEMENT = 2.0  # the blend's bias check: |g1 - g0| within this many combined SE
 LABELS = {"objective": "dS_w/dθ (per deg)", "mean_exit_speed": "d v_exit/dθ (m/s/deg)"}
 
@@ -152,6 +153,9 @@ def main(argv=None):
     p.add_argument("--angle", type=float, default=30.0)
     p.add_argument("--seeds", type=int, default=4, help="seeds of the estimators (0..N-1)")
     p.add_argument("--rate", type=float, default=300.0, help="tangent damping rate (1/s)")
+    p.add_argument(
+        "--modes", nargs="+", default=list(MODES), choices=TANGENT_DAMPING_MODES, help="tangent damping modes"
+    )
     args = p.parse_args(argv)
     RUNS.mkdir(parents=True, exist_ok=True)
     config = ec.base_config(args.mixture, PARTICLES)
@@ -161,7 +165,7 @@ def main(argv=None):
     t0 = time.perf_counter()
 
     smooth = smoothed_pairs(config, theta0, seeds, found, cache)
-    paths = {m: pathwise_runs(config, theta0, seeds, m, args.rate, found, cache) for m in MODES}
+    paths = {m: pathwise_runs(config, theta0, seeds, m, args.rate, found, cache) for m in args.modes}
     sweep, sweep_wall = window_sweep(config, args.mixture, theta0)
     truth = swept_slopes(sweep, config, theta0)
     print("swept slopes: " + ", ".join(f"{k} {s:.4g} ± {e:.2g}" for k, (s, e) in truth.items()), flush=True)
@@ -182,7 +186,7 @@ def main(argv=None):
 
     add(f"smoothed σ = {SIGMA:g}°, {N_PAIRS} pairs per seed (the default)", zero_full, 2 * len(pairs), 2 * len(pairs))
     add(f"smoothed σ = {SIGMA:g}°, 1 pair per seed", zero_half, 2 * len(first_pairs), 2 * len(first_pairs))
-    for m in MODES:
+    for m in args.modes:
         pw = paths[m]
         if pw["fault"]:
             rows.append(

@@ -33,6 +33,7 @@ from jax import lax
 from jax.sharding import PartitionSpec
 
 from jaxchute import chute, in_play
+from jaxchute.config import TANGENT_DAMPING_MODES
 from jaxchute.model import CaseInputs, Model
 from jaxchute.runtime import reproducible_mode
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
@@ -90,9 +91,6 @@ def trajectory(model: Model, state: State, particles: Particles, subset):
         "spin": state.spin,
         "force": state.force,
     }
-
-
-DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")
 
 
 class TangentDamping(NamedTuple):
@@ -193,6 +191,9 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
     45 % more on this project's CPU: its gathers and scatters carry the batch axis), its arrays'
     leading axis taken off and put back. That program rounds differently from a batched one, so
     in reproducible mode (runtime.py) every batch, of one too, is vmapped."""
+
+    if damping.mode not in TANGENT_DAMPING_MODES:
+        raise ValueError(f"tangent damping mode {damping.mode!r}: allowed {', '.join(TANGENT_DAMPING_MODES)}")
 
     def body(batched):
         over = jax.vmap if batched else (lambda f: f)

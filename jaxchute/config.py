@@ -319,6 +319,9 @@ OBJECTIVES = _observables.OBJECTIVES
 (jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
 
 
+TANGENT_DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")  # chunk.TangentDamping
+
+
 @dataclass(frozen=True)
 class Optimise:
     """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
@@ -334,7 +337,7 @@ class Optimise:
     # what is damped: "uniform" the whole tangent; "fluctuation" each particle's deviation from
     # the mean over the flowing particles of its bin along z (the mean kept); "species_fluctuation"
     # from the mean of its bin and species (jaxchute/chunk.py, TangentDamping)
-    tangent_damping_mode: str = key("uniform", STR, OneOf(("uniform", "fluctuation", "species_fluctuation")))
+    tangent_damping_mode: str = key("uniform", STR, OneOf(TANGENT_DAMPING_MODES))
     tangent_damping_bin: float = key(0.0, REAL, NON_NEGATIVE, "m")  # the bins' length along z (0: the whole chute)
     max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
     penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")  # weight of (speed - cap)^2 above the cap
