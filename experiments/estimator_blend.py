@@ -1,15 +1,16 @@
 """Issue 16, part 2: estimators of the angle derivative that use the derivatives over a whole run,
 against the smoothed estimator and the slope of a fine sweep.
 
-    python experiments/estimator_blend.py [--mixture paper] [--angle 30] [--seeds 4] [--rate 300]
+    python experiments/estimator_blend.py [--mixture paper] [--angle 30] [--seeds 4] \\
+        [--modes fluctuation species_fluctuation] [--rates 300]
 
 At one angle of the study's case (100 particles; `--mixture dissipative`: restitution and friction
 0.5 everywhere, estimator_comparison.MIXTURES) it measures
   (1) the pathwise derivative with mean-preserving tangent damping ([optimise]
       tangent_damping_mode, chunk.TangentDamping): only each flowing particle's deviation from
       the chute's mean tangent ("fluctuation") or from its species' mean ("species_fluctuation")
-      decays at `--rate`; the mean (the mean-flow response, and with species the species' drift)
-      is kept. One forward-mode run per seed and mode.
+      decays at each of `--rates`; the mean (the mean-flow response, and with species the
+      species' drift) is kept. One forward-mode run per seed, mode and rate.
   (2) the smoothed estimator (sigma = 5 deg, 2 antithetic pairs per seed: the default), and the
       same with only the first pair of each seed (half the simulations);
   (3) Suh et al. (ICML 2022)'s alpha-order blend of a first-order (pathwise) estimate g1 and a
@@ -28,6 +29,7 @@ import argparse
 import dataclasses
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -117,26 +119,61 @@ def smoothed_estimate(pairs):
     return {k: est.secant_slope(np.array([p["plus"][k] - p["minus"][k] for p in pairs]), h) for k in est.SCALARS}
 
 
-def pathwise_runs(config, theta0, seeds, mode, rate, found, cache):
-    """Per seed the derivatives of the SCALARS of a forward-mode run with `mode` damping at `rate`
-    (1/s), the wall time of the batch, and the largest tangent over the run (cached in `found`)."""
-    key = f"pathwise_{mode}_{rate:g}"
-    if key not in found:
-        local = dataclasses.replace(
-            config,
-            optimise=dataclasses.replace(config.optimise, tangent_damping_mode=mode, tangent_damping_bin=0.0),
-        )
+def pathwise_runs(config, theta0, seeds, mode, rates, found, cache):
+    """{rate: entry} of forward-mode runs with `mode` damping at each of `rates` (1/s), one per
+    seed, the rates not cached in `found` as one batch (one alone each when the batch faults).
+    An entry: per seed the SCALARS' derivatives, the wall time of its cases (its share of the
+    batch) and per seed the largest |dx/dθ| over the run (m/deg), or the fault."""
+    local = dataclasses.replace(
+        config, optimise=dataclasses.replace(config.optimise, tangent_damping_mode=mode, tangent_damping_bin=0.0)
+    )
+    key = lambda rate: f"pathwise_{mode}_{rate:g}"  # noqa: E731
+
+    def run(todo):
+        cases = [(theta0, s) for _ in todo for s in seeds]
         t = time.perf_counter()
+        runs = est.tangent_run(local, cases, damping=[r for r in todo for _ in seeds], progress=True)
+        wall = (time.perf_counter() - t) / len(todo)
+        for i, rate in enumerate(todo):
+            block = runs[i * len(seeds) : (i + 1) * len(seeds)]
+            found[key(rate)] = {
+                "wall_s": wall,
+                "rows": [est.derivatives_of(r, config)[1] for r in block],
+                "tangent_max": [float(np.nanmax(np.asarray(r.series["tangent_max"], float))) for r in block],
+                "fault": None,
+            }
+
+    todo = [r for r in rates if key(r) not in found]
+    if todo:
         try:
-            runs = est.tangent_run(local, [(theta0, s) for s in seeds], damping=rate, progress=True)
-            rows = [est.derivatives_of(r, config)[1] for r in runs]
-            tangent_max = [float(np.nanmax(np.asarray(r.series["tangent_max"], float))) for r in runs]
-            fault = None
-        except est.SimulationFault as e:
-            rows, tangent_max, fault = [], [], str(e)
-        found[key] = {"wall_s": time.perf_counter() - t, "rows": rows, "tangent_max": tangent_max, "fault": fault}
+            run(todo)
+        except est.SimulationFault:
+            for rate in todo:
+                try:
+                    run([rate])
+                except est.SimulationFault as e:
+                    found[key(rate)] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
         cache.write_text(json.dumps(found, allow_nan=True))
-    return found[key]
+    return {r: found[key(r)] for r in rates}
+
+
+def made_runs(found):
+    """The (mode, rate) of every pathwise entry cached in `found`, in the order of the modes and
+    rates: the table holds them all, whichever command made them."""
+    made = []
+    for key in found:
+        for m in TANGENT_DAMPING_MODES:
+            rate = key.removeprefix(f"pathwise_{m}_")
+            if rate != key and re.fullmatch(r"[0-9.e+-]+", rate):
+                made.append((m, float(rate)))
+    return sorted(made, key=lambda mr: (TANGENT_DAMPING_MODES.index(mr[0]), mr[1]))
+
+
+def free_acceleration(runs, theta0):
+    """d v_exit/dθ (m/s/deg) if only gravity's pull along the chute answered the angle: g cos θ
+    (π/180) times the mean time from release to exit of the runs' particles."""
+    transit = np.concatenate([np.asarray(r.exit_time) - np.asarray(r.exit_release_time) for r in runs])
+    return 9.81 * math.cos(math.radians(theta0)) * math.pi / 180 * float(np.mean(transit))
 
 
 def mean_se(x):
@@ -152,7 +189,7 @@ def main(argv=None):
     p.add_argument("--mixture", choices=sorted(ec.MIXTURES), default="paper")
     p.add_argument("--angle", type=float, default=30.0)
     p.add_argument("--seeds", type=int, default=4, help="seeds of the estimators (0..N-1)")
-    p.add_argument("--rate", type=float, default=300.0, help="tangent damping rate (1/s)")
+    p.add_argument("--rates", type=float, nargs="+", default=[300.0], help="tangent damping rates (1/s)")
     p.add_argument(
         "--modes", nargs="+", default=list(MODES), choices=TANGENT_DAMPING_MODES, help="tangent damping modes"
     )
@@ -165,7 +202,8 @@ def main(argv=None):
     t0 = time.perf_counter()
 
     smooth = smoothed_pairs(config, theta0, seeds, found, cache)
-    paths = {m: pathwise_runs(config, theta0, seeds, m, args.rate, found, cache) for m in args.modes}
+    for m in args.modes:
+        pathwise_runs(config, theta0, seeds, m, args.rates, found, cache)
     sweep, sweep_wall = window_sweep(config, args.mixture, theta0)
     truth = swept_slopes(sweep, config, theta0)
     print("swept slopes: " + ", ".join(f"{k} {s:.4g} ± {e:.2g}" for k, (s, e) in truth.items()), flush=True)
@@ -186,22 +224,15 @@ def main(argv=None):
 
     add(f"smoothed σ = {SIGMA:g}°, {N_PAIRS} pairs per seed (the default)", zero_full, 2 * len(pairs), 2 * len(pairs))
     add(f"smoothed σ = {SIGMA:g}°, 1 pair per seed", zero_half, 2 * len(first_pairs), 2 * len(first_pairs))
-    for m in args.modes:
-        pw = paths[m]
+    for m, rate in made_runs(found):
+        pw = found[f"pathwise_{m}_{rate:g}"]
+        name = f"pathwise, {m} damped {rate:g}/s"
         if pw["fault"]:
-            rows.append(
-                [f"pathwise, {m} damped {args.rate:g}/s", "fault", "-", "fault", "-", str(len(seeds)), "-", pw["fault"]]
-            )
+            rows.append([f"(1) {name}", "fault", "-", "fault", "-", str(len(seeds)), "-", pw["fault"]])
             continue
         first = {k: mean_se([r[k] for r in pw["rows"]]) for k in est.SCALARS}
         cost = pw["wall_s"] / plain_s
-        add(
-            f"(1) pathwise, {m} damped {args.rate:g}/s",
-            first,
-            len(seeds),
-            cost,
-            f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg",
-        )
+        add(f"(1) {name}", first, len(seeds), cost, f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg")
         for label, zero, n_zero in (
             ("1 pair", zero_half, 2 * len(first_pairs)),
             (f"{N_PAIRS} pairs", zero_full, 2 * len(pairs)),
@@ -209,7 +240,7 @@ def main(argv=None):
             mixed = {k: est.alpha_blend(first[k], zero[k], AGREEMENT) for k in est.SCALARS}
             alphas = ", ".join(f"{k}: α = {mixed[k][2]:.2f}" for k in est.SCALARS)
             add(
-                f"(2) blend of (1) {m} and smoothed ({label} per seed)",
+                f"(2) blend of (1) and smoothed ({label} per seed)",
                 mixed,
                 len(seeds) + n_zero,
                 cost + n_zero,
@@ -231,8 +262,9 @@ def main(argv=None):
         f"# Whole-run estimators of the angle derivative ({args.mixture} mixture, {PARTICLES} particles, {theta0:g}°)",
         "",
         f"Command: `python experiments/estimator_blend.py --mixture {args.mixture} --angle {theta0:g} "
-        f"--seeds {len(seeds)} "
-        f"--rate {args.rate:g}` (float32, seeds {seeds[0]}..{seeds[-1]}; runs cached under runs/estimators/).",
+        f"--seeds {len(seeds)} --modes MODE... --rates RATE...` for the pathwise rows' modes and rates "
+        f"(float32, seeds {seeds[0]}..{seeds[-1]}; runs cached under runs/estimators/, the table holds every "
+        "mode and rate run so far).",
         "",
         f"Reference: the slope of the fine sweep (2.5° steps, seeds {ec.SWEEP_SEEDS}, least-squares line over ±7.5° "
         f"of {theta0:g}°): " + "; ".join(f"{k}: {s:.3g} ± {e:.2g} per deg" for k, (s, e) in truth.items()) + ".",
@@ -243,6 +275,13 @@ def main(argv=None):
         "|" + "---|" * len(header),
     ]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
+    at = [r for r in sweep if abs(float(r.angle_deg) - theta0) < 1e-9]
+    lines += [
+        "",
+        f"Free acceleration: were gravity's pull along the chute the only thing to answer the angle, "
+        f"d v_exit/dθ would be g cos θ (π/180) × the mean time from release to exit "
+        f"({theta0:g}° sweep runs) = {free_acceleration(at, theta0):.3g} m/s/deg.",
+    ]
     out = RESULTS / f"estimator_{args.mixture}{suffix}.md"
     out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
