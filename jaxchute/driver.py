@@ -346,7 +346,7 @@ def run(
     def refill(slots):
         """Put the next cases waiting into the free `slots` (a host round trip)."""
         nonlocal inputs, particles, state, nbrs, keep, d_state, host_particles
-        free = [s for s in slots if queue]
+        free = list(slots)[: len(queue)]  # more slots may have ended than cases wait
         if not free:
             return
         host = jax.device_get((inputs, particles, state, nbrs, keep))

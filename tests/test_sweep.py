@@ -245,6 +245,17 @@ def test_a_slot_takes_the_next_case_when_its_case_ends(config, singles):
         assert r.completed == s.completed
 
 
+def test_two_slots_ending_together_with_one_case_waiting():
+    """Two slots whose cases end at the same chunk boundary (the same case twice) with one case
+    left to take: it takes one slot and the other runs on empty (the driver used to pop from the
+    empty queue for the second slot); the queued case equals its run alone."""
+    short = load_config(SMALL, OVERRIDES[:2] + ["run.t_end=0.08"] + OVERRIDES[3:] + ["insertion.n_particles=20"])
+    cases = [(60.0, 0), (60.0, 0), (45.0, 1)]
+    got = run_cases(short, cases, batch_size=2)
+    _assert_same(got[0], got[1], what="the same case in two slots")
+    _assert_same(got[2], sim.simulate(short, angle_deg=45.0, seed=1), what="the queued case")
+
+
 @pytest.mark.slow
 def test_a_slot_takes_the_next_case_with_the_lists_grown(config):
     """One slot, two cases, lists that start too small (room for one pair, two particles per row
