@@ -12,7 +12,10 @@ chaotic flow makes hard (docs/design.md).
   past a few thousand steps. With `damping` = r > 0 every step multiplies the carried tangent by
   exp(-r dt) (the state itself is unchanged): what the angle did more than ~1/r ago is forgotten,
   so the tangent stays bounded, at the price of a bias (the slow, mean-flow response that builds
-  up over the whole run is damped too); the exit records are not damped.
+  up over the whole run is damped too); the exit records are not damped. [optimise]
+  tangent_damping_mode = "fluctuation" damps only each particle's deviation from the mean tangent
+  of the flowing particles in its bin along the chute (tangent_damping_bin), keeping that mean
+  (the mean-flow response); "species_fluctuation" keeps one mean per bin and species.
 - `smoothed`: the slope of the objective smoothed over Gaussian angle perturbations,
   d/d theta E[f(theta + sigma eps)], from antithetic pairs theta +- sigma eps of plain runs with
   the same seed (common random numbers), all of them one vmapped sweep (sweep.run_cases), read
@@ -36,6 +39,7 @@ import numpy as np
 from jaxchute import driver
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
+from jaxchute.chunk import TangentDamping
 from jaxchute.config import is_large
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
@@ -187,7 +191,8 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
     """Run the (angle, seed) `cases` from t = 0 to the end (every particle gone, or t_end) in
     forward mode, through the driver (a batch of slots, as a sweep): one TangentRun per case.
     `damping` (1/s): the tangents' decay rate (0: the exact pathwise derivative), one for all
-    cases or one per case. A fault (NaN, blow-up) raises SimulationFault."""
+    cases or one per case, applied as [optimise] tangent_damping_mode and tangent_damping_bin
+    say (chunk.TangentDamping). A fault (NaN, blow-up) raises SimulationFault."""
     cases = [(float(a), int(s)) for a, s in cases]
     model = build(config)
     rates = np.broadcast_to(np.asarray(damping, np.float64), (len(cases),))
@@ -201,6 +206,7 @@ def tangent_run(config, cases, damping=0.0, progress=False, batch_size=None):
         ],
         n_slots=n_slots,
         transform="tangent",
+        tangent_damping=TangentDamping(config.optimise.tangent_damping_mode, config.optimise.tangent_damping_bin),
         progress=progress,
         label=f"forward mode, {len(cases)} cases",
     )
@@ -265,3 +271,23 @@ def pathwise(config, angle, seeds, damping=None, progress=False):
     """The (damped) pathwise estimator at one angle (deg), averaged over `seeds` (one vmapped
     batch); `damping` (1/s) defaults to [optimise] tangent_damping, 0 is the exact derivative."""
     return pathwise_many(config, [angle], seeds, damping, progress)[0]
+
+
+# ------------------------------------------------------------------------------------------
+# Blend: first- and zero-order estimates weighted by their measured variances.
+# ------------------------------------------------------------------------------------------
+
+
+def alpha_blend(first, zero, agreement=2.0):
+    """(gradient, standard error, alpha) of Suh et al. (ICML 2022)'s alpha-order estimator from a
+    first-order (pathwise) estimate `first` and a zero-order (smoothed) one `zero`, each
+    (gradient, standard error): alpha g1 + (1 - alpha) g0 with the inverse-variance weight
+    alpha = s0^2 / (s0^2 + s1^2), the least variance of independent estimates. Their bias check:
+    where the two differ by more than `agreement` combined standard errors the first-order one is
+    taken as biased (chaos, damping) and alpha = 0 (the zero-order estimate alone); so too where
+    either error is unknown."""
+    (g1, s1), (g0, s0) = first, zero
+    if not np.all(np.isfinite([g1, s1, g0, s0])) or abs(g1 - g0) > agreement * math.hypot(s0, s1):
+        return float(g0), float(s0), 0.0
+    alpha = s0**2 / (s0**2 + s1**2) if s0**2 + s1**2 > 0 else 0.5
+    return float(alpha * g1 + (1 - alpha) * g0), float(math.hypot(alpha * s1, (1 - alpha) * s0)), float(alpha)
