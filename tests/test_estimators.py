@@ -123,6 +123,7 @@ def test_fluctuation_damping_keeps_the_local_mean_tangent():
         fault_particle=jnp.zeros((), jnp.int32),
         fault_speed=jnp.zeros(()),
         contact_overflow=jnp.zeros((), bool),
+        contact_peak=jnp.zeros((), jnp.int32),
     )
     model = SimpleNamespace(length=0.2, n_species=2)
     particles = SimpleNamespace(species=jnp.array([0, 0, 1, 0, 0, 1]))
