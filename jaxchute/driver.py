@@ -404,16 +404,20 @@ def run(
             radius = host_particles.radius  # fixed per case: no copy from the device
             subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
             size = subset.index.shape[1]
-            key, program = programs.chunk(
-                model,
-                size,
-                capacities.contact_room(size),
-                capacities.list_sizes(size),
-                mesh,
-                observe,
-                transform,
-                tangent_damping,
-            )
+
+            def shape(m):
+                """What the program of a subset of m particles is compiled for (Programs.key)."""
+                return (
+                    m,
+                    capacities.contact_room(m),
+                    capacities.list_sizes(m),
+                    mesh,
+                    observe,
+                    transform,
+                    tangent_damping,
+                )
+
+            key, program = programs.chunk(model, *shape(size))
             if not programs.ran(model, key):
                 bar.compiling(size)
             extra = (keep, d_state) if tangent else ()
@@ -421,17 +425,7 @@ def run(
             if compile_ahead:  # the larger sizes' programs, while this one runs
                 for larger in (m for m in in_play.sizes(model.n) if m > size):
                     programs.compile_ahead(
-                        model,
-                        programs.key(
-                            larger,
-                            capacities.contact_room(larger),
-                            capacities.list_sizes(larger),
-                            mesh,
-                            observe,
-                            transform,
-                            tangent_damping,
-                        ),
-                        (*args[:5], _subset_like(args[5], larger), *extra),
+                        model, programs.key(*shape(larger)), (*args[:5], _subset_like(args[5], larger), *extra)
                     )
             out = program(*args)
             programs.mark_ran(model, key)
@@ -446,7 +440,8 @@ def run(
                 state, nbrs = place(fitted[0]), place(fitted[1])
                 d_state = place(fitted[2]) if tangent else None
                 continue
-            if np.any(np.asarray(jax.device_get(state_new.contact_overflow))[active]):
+            peak = np.asarray(jax.device_get(state_new.contact_peak))[active]  # the contacts the chunk needed
+            if np.any(peak > capacities.contact_room(size)):
                 for c in live:
                     counts[c]["n_overflows"] += 1
                 capacities = capacities.grown_contacts(size)
@@ -480,7 +475,6 @@ def run(
                     )
                 refill(faulty)
                 continue
-            peak = np.asarray(jax.device_get(state_new.contact_peak))[active]
             capacities = capacities.seen_contacts(size, int(peak.max()))  # an accepted chunk's need
             samples = jax.device_get(samples)
             at_boundary = False

@@ -62,7 +62,7 @@ class Params(NamedTuple):
 
 class Room(NamedTuple):
     """What a rollout reports of its lists at the end: whether the neighbour (or cell) list or the
-    contact list ran out of room, and the first faulty step (-1: none)."""
+    contact list ran out of room (its peak above its room), and the first faulty step (-1: none)."""
 
     neighbor_overflow: jnp.ndarray
     contact_overflow: jnp.ndarray
@@ -188,7 +188,8 @@ def scalar_of_run(model: Model, begin: Start, n_steps: int, scalar, room=ROOM, c
 
     def f(params, state, nbrs):
         final, final_nbrs = run(params, state, nbrs)
-        return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, final.contact_overflow, final.fault_step)
+        overflow = final.contact_peak > capacity
+        return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, overflow, final.fault_step)
 
     f.room, f.n_steps, f.dt = room, n_steps, model.dt
     return f

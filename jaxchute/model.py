@@ -472,7 +472,6 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         fault_step=jnp.full((), -1, jnp.int32),
         fault_particle=jnp.full((), -1, jnp.int32),
         fault_speed=jnp.zeros((), dtype),
-        contact_overflow=jnp.zeros((), bool),
         contact_peak=jnp.zeros((), jnp.int32),
     )
     return particles, state, nbrs

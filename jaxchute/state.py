@@ -50,9 +50,9 @@ class State:
     step: steps done. n_rebuilds: neighbour-list builds so far.
     fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN
         or a runaway speed (-1: none).
-    contact_overflow: True once more slots touched than the contact list holds.
     contact_peak: the most touching pairs, or particles touching one listed wall, in a step
-        since the chunk began (up to an overflow): the room the contact lists need.
+        since the chunk began: the room the contact lists need. Above their room the lists
+        overflowed (it stays at the first such step's count: the steps past it miss contacts).
     """
 
     position: jnp.ndarray
@@ -70,7 +70,6 @@ class State:
     fault_step: jnp.ndarray
     fault_particle: jnp.ndarray
     fault_speed: jnp.ndarray
-    contact_overflow: jnp.ndarray
     contact_peak: jnp.ndarray
 
 

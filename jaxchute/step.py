@@ -281,9 +281,10 @@ def interact(
         torque=torque,
         pair=pair,
         wall=wall,
-        contact_overflow=state.contact_overflow | (n_contacts > capacity),
         # the need of the steps with every contact in the lists (a step past an overflow misses some)
-        contact_peak=jnp.where(state.contact_overflow, state.contact_peak, jnp.maximum(state.contact_peak, n_contacts)),
+        contact_peak=jnp.where(
+            state.contact_peak > capacity, state.contact_peak, jnp.maximum(state.contact_peak, n_contacts)
+        ),
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad

@@ -70,27 +70,33 @@ def test_forward_mode_equals_central_differences(config, exact, differences):
         np.testing.assert_allclose(value[name], est.scalars_of(exact.results, config)[name], rtol=1e-12)
 
 
-def test_damping_scales_the_tangent_and_not_the_state():
-    x = jnp.arange(6.0).reshape(2, 3)
-    state = State(
-        position=x,
-        velocity=2 * x,
-        spin=x,
-        force=x,
-        torque=x,
-        pair={"history": jnp.ones((2, 1, 3))},
-        wall={"history": jnp.ones((2, 2, 3))},
-        status=jnp.zeros(2, jnp.int32),
-        exit_time=jnp.zeros(2),
-        exit_velocity=jnp.zeros((2, 3)),
+def _state(position, velocity, rest, status, pairs, walls):
+    """A State of N particles (position, velocity (N, 3)); spin, force and torque `rest`; contact
+    histories of ones, `pairs` per particle row and `walls` per particle."""
+    n = position.shape[0]
+    return State(
+        position=position,
+        velocity=velocity,
+        spin=rest,
+        force=rest,
+        torque=rest,
+        pair={"history": jnp.ones((n, pairs, 3))},
+        wall={"history": jnp.ones((n, walls, 3))},
+        status=status,
+        exit_time=jnp.zeros(n),
+        exit_velocity=jnp.zeros((n, 3)),
         step=jnp.zeros((), jnp.int32),
         n_rebuilds=jnp.zeros((), jnp.int32),
         fault_step=jnp.zeros((), jnp.int32),
         fault_particle=jnp.zeros((), jnp.int32),
         fault_speed=jnp.zeros(()),
-        contact_overflow=jnp.zeros((), bool),
         contact_peak=jnp.zeros((), jnp.int32),
     )
+
+
+def test_damping_scales_the_tangent_and_not_the_state():
+    x = jnp.arange(6.0).reshape(2, 3)
+    state = _state(x, 2 * x, x, jnp.zeros(2, jnp.int32), pairs=1, walls=2)
     f = lambda s: damp_tangent(s, 0.25)
     out, tangent = jax.jvp(f, (state,), (zero_tangent(state).set(velocity=jnp.ones((2, 3)), exit_time=jnp.ones(2)),))
     np.testing.assert_array_equal(out.velocity, state.velocity)
@@ -106,25 +112,7 @@ def test_fluctuation_damping_keeps_the_local_mean_tangent():
     position = jnp.stack([jnp.zeros(6), jnp.zeros(6), z], axis=1)
     status = jnp.array([FLOWING] * 5 + [WAITING], jnp.int32)
     zeros = jnp.zeros((6, 3))
-    state = State(
-        position=position,
-        velocity=zeros,
-        spin=zeros,
-        force=zeros,
-        torque=zeros,
-        pair={"history": jnp.ones((6, 2, 3))},
-        wall={"history": jnp.ones((6, 1, 3))},
-        status=status,
-        exit_time=jnp.zeros(6),
-        exit_velocity=zeros,
-        step=jnp.zeros((), jnp.int32),
-        n_rebuilds=jnp.zeros((), jnp.int32),
-        fault_step=jnp.zeros((), jnp.int32),
-        fault_particle=jnp.zeros((), jnp.int32),
-        fault_speed=jnp.zeros(()),
-        contact_overflow=jnp.zeros((), bool),
-        contact_peak=jnp.zeros((), jnp.int32),
-    )
+    state = _state(position, zeros, zeros, status, pairs=2, walls=1)
     model = SimpleNamespace(length=0.2, n_species=2)
     particles = SimpleNamespace(species=jnp.array([0, 0, 1, 0, 0, 1]))
     d = {k: jnp.asarray(rng.standard_normal((6, 3))) for k in ("position", "velocity", "spin", "force", "torque")}
