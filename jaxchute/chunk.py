@@ -284,9 +284,9 @@ def zero_tangent(tree):
 class Programs:
     """The compiled chunks of a process, by model and shape: (model, subset size, contact room,
     list sizes, mesh, observation, transform, tangent damping) -> a jitted chunk. A driver takes
-    one (by default the process's `PROGRAMS`); models are held weakly. `compile_ahead` compiles a program in a
-    background thread before a run needs it (a run's larger subset sizes while its first chunks
-    run: on a CPU a single run keeps one core busy, and XLA compiles on another)."""
+    one (by default the process's `PROGRAMS`); models are held weakly. `compile_ahead` compiles
+    a program in a background thread before a run needs it (a run's larger subset sizes while
+    its first chunks run: on a CPU a single run keeps one core busy, and XLA compiles on another)."""
 
     def __init__(self):
         self._cache = weakref.WeakKeyDictionary()
