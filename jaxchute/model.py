@@ -454,7 +454,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
     particles = make_particles(model, inflow)
     n, dtype = model.n, model.dtype
     pairs, cells = capacities.list_sizes(n)
-    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, particles.origin, pairs, cells)
+    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, particles.origin, pairs, cells, particles.radius)
     zeros = jnp.zeros((n, 3), dtype)
     state = State(
         position=particles.origin,

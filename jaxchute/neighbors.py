@@ -1,11 +1,13 @@
 """Neighbour lists (jax-md `NeighborList`s of format OrderedSparse: a flat list of pairs, each
 pair once) and the tangential history that rides on them.
 
-The list holds every pair closer than `cutoff = 2 r_max + skin` once, as idx[:, p] = (i, j),
-i < j, sorted by (i, j), padded at the end with (N, N); it stays valid while no particle that can still
-touch anything has moved more than skin / 2 since the last build, relative to their common
-shift. The rebuild decision (`needs_rebuild`) is taken outside the list so that a batch of cases
-can decide once for all of them (docs/design.md).
+The list holds every pair closer than its reach once, as idx[:, p] = (i, j), i < j, sorted by
+(i, j), padded at the end with (N, N). The reach is r_i + r_j + skin given the radii, else the
+grid's cutoff 2 r_max + skin (a 2 mm / 3 mm mixture's list is about half as long with the radii:
+a step tests every entry). The list stays valid while no particle that can still touch anything
+has moved more than skin / 2 since the last build, relative to their common shift. The rebuild
+decision (`needs_rebuild`) is taken outside the list so that a batch of cases can decide once
+for all of them (docs/design.md).
 
 A flat list, not a Dense (N, K) one: a step tests every entry for contact, and K must hold the
 most crowded particle's partners (29 in the 15 degree paper case, where the mean is 3), so a
@@ -114,7 +116,9 @@ def _running_count(mask, axis):
 
 def neighbor_fn(grid: Grid):
     """(allocate, update) of each-pair-once flat lists for positions given relative to
-    grid.origin (m): `allocate(position, max_pairs, row_capacity)`, `update(position, nbrs)`.
+    grid.origin (m): `allocate(position, max_pairs, row_capacity, radius=None)`,
+    `update(position, nbrs, radius=None)`; with `radius` (N,) m, a pair's reach is its radii
+    plus the skin, else the grid's cutoff.
 
     A list's `max_occupancy` is its room for pairs and its `cell_list_capacity` the most
     particles a row of three cells may hold (the window scanned per row of the half shell);
@@ -142,7 +146,7 @@ def neighbor_fn(grid: Grid):
             rows.append((r_slow * n_mid + r_mid) * n_fast + c[:, fast])
         return jnp.stack(rows, axis=1)
 
-    def build(position, max_pairs, row_capacity, error):
+    def build(position, max_pairs, row_capacity, error, radius):
         n, p, w = position.shape[0], max_pairs, row_capacity
         key_type = jnp.int32 if n_cells * n < 2**31 else jnp.int64
         c = (
@@ -172,10 +176,16 @@ def neighbor_fn(grid: Grid):
         # (N, 5) planes (as the minor axis it made the stack the build's slowest step)
         slot = lo[None] + jnp.arange(w, dtype=jnp.int32)[:, None, None]
         inside = slot < hi[None]
-        table = jnp.concatenate([position, place[:, None].astype(position.dtype)], axis=1)[order]
-        other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])  # (W, N, 5, 4)
+        columns = [position, place[:, None].astype(position.dtype)]
+        if radius is not None:
+            columns.append(radius[:, None].astype(position.dtype))
+        table = jnp.concatenate(columns, axis=1)[order]
+        other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])  # (W, N, 5, 4 or 5)
         dist2 = sum(_wrapped(position[None, :, None, a] - other[..., a], grid, a) ** 2 for a in range(3))
-        near = inside & (dist2 < cutoff2)
+        if radius is None:
+            near = inside & (dist2 < cutoff2)
+        else:
+            near = inside & (dist2 < (radius.astype(position.dtype)[None, :, None] + other[..., 4] + grid.skin) ** 2)
         # the place of each near candidate in the flat list: particle i's pairs follow those of
         # the particles before it; within them, prefix counts along the window of each of the 5
         # rows (W steps), then across the rows (5 steps)
@@ -207,20 +217,22 @@ def neighbor_fn(grid: Grid):
             update_fn=update,
         )
 
-    def allocate(position, max_pairs, row_capacity):
-        return build(position, int(max_pairs), int(row_capacity), partition.PartitionError(jnp.zeros((), jnp.uint8)))
+    def allocate(position, max_pairs, row_capacity, radius=None):
+        error = partition.PartitionError(jnp.zeros((), jnp.uint8))
+        return build(position, int(max_pairs), int(row_capacity), error, radius)
 
-    def update(position, nbrs, **_):
-        return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error)
+    def update(position, nbrs, radius=None, **_):
+        return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error, radius)
 
     return partition.NeighborListFns(allocate, update)
 
 
-def allocate(fn, grid: Grid, position, max_pairs, row_capacity):
+def allocate(fn, grid: Grid, position, max_pairs, row_capacity, radius=None):
     """A list with room for `max_pairs` pairs and `row_capacity` particles per row of three
-    cells, built on `position` (m). The sizes are set, not inferred from the start (which is
-    sparse): see `row_capacity_estimate`; overflow recovery handles the rest."""
-    return fn.allocate(jnp.asarray(position) - grid.origin, max_pairs, row_capacity)
+    cells, built on `position` (m) (with `radius` (N,) m: each pair's reach its radii plus the
+    skin). The sizes are set, not inferred from the start (which is sparse): see
+    `row_capacity_estimate`; overflow recovery handles the rest."""
+    return fn.allocate(jnp.asarray(position) - grid.origin, max_pairs, row_capacity, radius)
 
 
 def row_capacity_estimate(grid: Grid, smallest_radius, solid_fraction=0.35):
@@ -320,10 +332,10 @@ def remap_pairs(pair, old_idx, new_idx, n, capacity=None):
     return map_pairs(carry, pair)
 
 
-def rebuild(fn_update, nbrs, pair, position, grid: Grid, capacity=None):
-    """Rebuild `nbrs` on `position` and carry the contact state `pair` (at most `capacity` open
-    contacts) to the new places."""
-    new = fn_update(position - grid.origin, nbrs)
+def rebuild(fn_update, nbrs, pair, position, grid: Grid, capacity=None, radius=None):
+    """Rebuild `nbrs` on `position` (with `radius`: reach by pair, see `allocate`) and carry the
+    contact state `pair` (at most `capacity` open contacts) to the new places."""
+    new = fn_update(position - grid.origin, nbrs, radius=radius)
     return new, remap_pairs(pair, nbrs.idx, new.idx, position.shape[0], capacity)
 
 

@@ -308,7 +308,7 @@ def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity:
         lambda state: advance(state, particles, model),
         lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position, movable(state), grid),
         lambda state, nbrs: neighbors.rebuild(
-            model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity
+            model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity, particles.radius
         ),
         lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity),
     )

@@ -94,7 +94,10 @@ def test_gather_then_scatter_gives_the_state_back(config):
     state = state.set(
         status=jnp.asarray(status), spin=jnp.asarray(rng.normal(size=(n, 3))), pair={"history": jnp.asarray(history)}
     )
-    index = np.sort(rng.choice(n, 32, replace=False)).astype(np.int32)
+    # the ends of some listed pairs, and others at random
+    ends = np.unique(full_idx[:, : min(entries, 10)])
+    others = rng.choice(np.setdiff1d(np.arange(n), ends), 32 - len(ends), replace=False)
+    index = np.sort(np.concatenate([ends, others])).astype(np.int32)
     # the open contacts among the rows, renumbered into the subset
     held = {int(i): k for k, i in enumerate(index)}
     open_ = {

@@ -125,12 +125,17 @@ def test_history_survives_a_regrown_list(config):
     """What overflow recovery does: a larger list built on the same positions and the history
     remapped onto it keeps every pair's value."""
     model = build(config)
-    _, state, nbrs = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
+    particles, state, nbrs = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
     n = model.n
     old_idx = np.asarray(nbrs.idx)
     assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
     new = neighbors.allocate(
-        model.neighbor_fn, model.grid, state.position, 2 * old_idx.shape[1] + 1, 2 * int(nbrs.cell_list_capacity)
+        model.neighbor_fn,
+        model.grid,
+        state.position,
+        2 * old_idx.shape[1] + 1,
+        2 * int(nbrs.cell_list_capacity),
+        particles.radius,
     )
     new_idx = np.asarray(new.idx)
     assert not neighbors.overflowed(nbrs) and not neighbors.overflowed(new)
@@ -254,6 +259,35 @@ def test_list_holds_every_pair_once_and_flags_overflow(seed):
     assert int(narrow.error.code) & partition.PEC.CELL_LIST_OVERFLOW
     # the codes stay set through later updates, until a list is allocated anew
     assert int(fn.update(jnp.asarray(position) - grid.origin, short).error.code) & partition.PEC.NEIGHBOR_LIST_OVERFLOW
+
+
+def test_list_with_radii_holds_each_pair_within_its_radii_plus_the_skin():
+    """Given the radii (a 2 mm / 3 mm mixture), the list holds exactly the pairs closer than
+    r_i + r_j + skin, once each, on a first build and on a rebuild of moved positions."""
+    grid = neighbors.Grid(
+        origin=np.array([-0.03, -0.03, -0.1]), size=np.array([0.06, 0.05, 0.3]), cutoff=0.004, skin=0.001
+    )
+    fn = neighbors.neighbor_fn(grid)
+    rng = np.random.default_rng(3)
+    position = _clustered(rng, grid, 400)
+    radius = np.where(rng.random(400) < 0.5, 0.001, 0.0015)
+
+    def within_reach(x):
+        gap = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        i, j = np.nonzero(np.triu(gap < radius[:, None] + radius[None] + grid.skin, 1))
+        return set(zip(i.tolist(), j.tolist()))
+
+    want = within_reach(position)
+    assert 0 < len(want) < 0.8 * len(_pairs_within(position, grid.cutoff))  # shorter than the cutoff's
+    nbrs = neighbors.allocate(fn, grid, jnp.asarray(position), 30 * len(position), 200, jnp.asarray(radius))
+    assert not neighbors.overflowed(nbrs)
+    got, entries = _listed(np.asarray(nbrs.idx), len(position))
+    assert got == want and entries == len(want)
+    moved = np.clip(
+        position + rng.normal(size=position.shape) * grid.skin, grid.origin, grid.origin + grid.size * (1 - 1e-9)
+    )
+    rebuilt = fn.update(jnp.asarray(moved) - grid.origin, nbrs, radius=jnp.asarray(radius))
+    assert _listed(np.asarray(rebuilt.idx), len(moved))[0] == within_reach(moved)
 
 
 @pytest.mark.slow
