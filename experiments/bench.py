@@ -3,10 +3,11 @@
     python experiments/bench.py [--angle 30] [--seed 0] [--precisions float32,float64] [--no-liggghts]
 
 For each precision, jaxchute runs the whole packaged case (2000 particles, until every particle
-has left) twice in one process, as `jaxchute run` does (its larger subset sizes compiled in the
-background, the lists' room kept beside the compilation cache): the first run compiles its chunks
-(one per subset size of the particles in play, jaxchute/in_play.py; the compilation cache starts
-empty) and learns the room of its lists, the second finds them compiled and its room known; then
+has left) three times in one process, as `jaxchute run` does (its larger subset sizes compiled in
+the background, the lists' room kept beside the compilation cache): the first run compiles its
+chunks (one per subset size of the particles in play, jaxchute/in_play.py; the compilation cache
+starts empty) and learns the room of its lists; "compiled" is the faster of the next two (the
+second compiles the sizes whose fitted room changed, the third finds everything compiled); then
 LIGGGHTS (Debian's `liggghts`)
 runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
 particle-steps per second counted two ways (all N particles for every step; only the particles in
@@ -32,17 +33,23 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def bench_jaxchute(angle, seed, precision, overrides=()):
-    """Two runs of the case in this process: the first compiles its chunks (one per subset size
-    of particles in play; the compilation cache is an empty folder, see main), the second finds
-    them compiled. `overrides`: config `--set` values on top of the paper case."""
+    """Three runs of the case in this process: the first compiles its chunks (one per subset size
+    of particles in play; the compilation cache is an empty folder, see main) and learns the room
+    of its lists; the second starts from the room fitted to that need (room.py), which compiles
+    the sizes whose room changed; the third finds everything compiled. Rows: the first run and
+    the faster of the other two ("compiled", both walls kept in "walls_s"). `overrides`: config
+    `--set` values on top of the paper case."""
     import jaxchute
 
     cfg = jaxchute.load_config(None, [f'run.precision="{precision}"', *overrides])
     rows = []
-    for label in ("first run, compiling", "compiled"):
-        t0 = time.perf_counter()
-        r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed, remember=True, compile_ahead=True)
-        wall = time.perf_counter() - t0
+    for label, runs in (("first run, compiling", 1), ("compiled", 2)):
+        walls = []
+        for _ in range(runs):
+            t0 = time.perf_counter()
+            r = jaxchute.simulate(cfg, angle_deg=angle, seed=seed, remember=True, compile_ahead=True)
+            walls.append(time.perf_counter() - t0)
+        wall = min(walls)
         steps = r.extra_attrs["n_steps"]
         n_in = np.asarray(r.series["n_in_chute"], float)
         in_chute_steps = float(np.sum(n_in) * cfg.run.record_every)
@@ -51,6 +58,7 @@ def bench_jaxchute(angle, seed, precision, overrides=()):
                 "code": f"jaxchute {precision} ({label})",
                 "steps": steps,
                 "wall_s": wall,
+                "walls_s": walls,
                 "all_particle_steps_per_s": cfg.insertion.n_particles * steps / wall,
                 "in_domain_particle_steps_per_s": in_chute_steps / wall,
                 "n_exited": r.n_exited,

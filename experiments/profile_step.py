@@ -6,11 +6,12 @@
 
 Runs the paper case to t_warm (a flowing bed), then, each inside one jitted `lax.fori_loop` (so
 that no dispatch from Python is counted): the step as a run takes it (rebuilding when it must),
-the step with no rebuild, a rebuild of the list with the contact-state remap, and the list build
-alone. Then an op-level profile of the step: a `jax.profiler` trace of the loop, its XLA ops'
-time attributed to the jaxchute source line each comes from (the compiled program's stack
-frames), printed per op and per line. Also prints how many pairs and wall contacts touch, out of
-the list's entries and the contact lists' room.
+the step with no rebuild and the step rebuilding every time (their difference: a rebuild of the
+list with the contact-state remap), with the lists' room fitted to the warm-up run's need as a
+later run's is (`Capacities.fitted`). Then an op-level profile of the step: a `jax.profiler`
+trace of the loop, its XLA ops' time attributed to the jaxchute source line each comes from (the
+compiled program's stack frames), printed per op and per line. Also prints how many pairs and
+wall contacts touch, out of the list's entries and the contact lists' room.
 """
 
 from __future__ import annotations
@@ -140,13 +141,14 @@ def main():
     wall = time.perf_counter() - t0
     state, particles = jax.tree_util.tree_map(jnp.asarray, (run.state, run.particles))
     n_steps, n = int(state.step), model.n
-    sizes, contact_room = capacities.list_sizes(n), capacities.contact_room(n)
+    later = capacities.fitted()  # the room of a later run of the case
+    sizes, contact_room = later.list_sizes(n), later.contact_room(n)
     print(
         f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
         f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
         f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}"
     )
-    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes)
+    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes, particles.radius)
     state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
     advance, needs_rebuild, rebuild, interact = step_parts(model, particles, inputs, contact_room)
 
@@ -172,23 +174,19 @@ def main():
         s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.zeros((), bool), rebuild, interact)
         return s, nb
 
-    position_rel = state.position - model.grid.origin
-    # the state and positions as arguments: closed over, XLA constant-folds the build's sort (11 s at 146k)
+    def step_always_rebuild(carry):
+        s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.ones((), bool), rebuild, interact)
+        return s, nb
+
+    # A rebuild timed on its own in a loop is loop-invariant (the same positions every time) and
+    # XLA hoists it out of the loop: its cost is the step that always rebuilds less the step that never does.
+    never = per_call_ms(step_no_rebuild, (state, nbrs), a.reps)
+    always = per_call_ms(step_always_rebuild, (state, nbrs), max(1, a.reps // 20))
     rows = [
         ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), a.reps)),
-        ("step with no rebuild", per_call_ms(step_no_rebuild, (state, nbrs), a.reps)),
-        (
-            "rebuild + contact-state remap",
-            per_call_ms(
-                lambda c: (*rebuild(c[2].set(pair=c[1]), c[0]), c[2]), (nbrs, state.pair, state), max(1, a.reps // 20)
-            ),
-        ),
-        (
-            "  list build alone",
-            per_call_ms(
-                lambda c: (model.neighbor_fn.update(c[1], c[0]), c[1]), (nbrs, position_rel), max(1, a.reps // 20)
-            ),
-        ),
+        ("step with no rebuild", never),
+        ("step rebuilding every time", always),
+        ("  a rebuild (the difference)", always - never),
     ]
     print(f"N = {n}, {a.precision}")
     for name, ms in rows:

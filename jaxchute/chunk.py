@@ -211,7 +211,9 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
 
         def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
             part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
-            part = part.set(contact_peak=jnp.zeros_like(part.contact_peak))  # this chunk's need
+            part = part.set(  # this chunk's need
+                contact_peak=jnp.zeros_like(part.contact_peak), list_peak=jnp.zeros_like(part.list_peak)
+            )
             step = batched_step(_parts(model, part_particles, inputs, contact_room, subset.in_play, batched))
 
             def one_step(carry):

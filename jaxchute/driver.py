@@ -475,7 +475,10 @@ def run(
                     )
                 refill(faulty)
                 continue
-            capacities = capacities.seen_contacts(size, int(peak.max()))  # an accepted chunk's need
+            # an accepted chunk's need
+            capacities = capacities.seen_contacts(size, int(peak.max())).seen_pairs(
+                size, int(np.asarray(jax.device_get(state_new.list_peak))[active].max())
+            )
             samples = jax.device_get(samples)
             at_boundary = False
             record_steps = np.asarray(samples["step"])  # (records, slots)

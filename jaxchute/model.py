@@ -334,8 +334,9 @@ class Capacities:
     contacts: ((size, room for touching pairs and particles on a listed wall), ...) once grown
     (else CONTACTS_PER_PARTICLE per particle, and one per particle up to CONTACTS_AT_LEAST);
     row: particles per row of three cells; n: particles of the case; peaks: ((size, most
-    contacts a step of that size needed), ...), seen by the runs so far (`seen_contacts`), from
-    which `fitted` sizes the lists of later runs.
+    contacts a step of that size needed), ...) and pair_peaks: ((size, most pairs its lists
+    held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
+    sizes the lists of later runs.
     """
 
     n: int
@@ -343,6 +344,7 @@ class Capacities:
     pairs: tuple = ()
     contacts: tuple = ()
     peaks: tuple = ()
+    pair_peaks: tuple = ()
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
@@ -408,16 +410,32 @@ class Capacities:
         peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
         return dataclasses.replace(self, peaks=tuple(sorted(peaks.items())))
 
+    def seen_pairs(self, n_held: int, peak: int) -> Capacities:
+        """These capacities, having seen the lists of steps holding `n_held` particles hold `peak` pairs."""
+        if peak <= 0:  # no rebuild: nothing seen
+            return self
+        peaks = dict(self.pair_peaks)
+        peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
+        return dataclasses.replace(self, pair_peaks=tuple(sorted(peaks.items())))
+
     def fitted(self, margin=CONTACT_MARGIN, slack=CONTACT_SLACK) -> Capacities:
-        """The capacities for a later run of the case: the room of each size's contact lists as
-        it is where it held the most contacts the size needed with less than `slack` times that
-        to spare (its programs are compiled: a later run loads them), else `margin` above that
-        need; the sizes not seen as they are."""
-        contacts = {size: self.contact_room(size) for size, _ in self.peaks} | dict(self.contacts)
-        for size, peak in self.peaks:
-            if not peak <= contacts[size] <= slack * peak:
-                contacts[size] = max(1, math.ceil(margin * peak))
-        return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+        """The capacities for a later run of the case: the room of each size's contact lists
+        and neighbour lists as it is where it held the most the size needed with less than
+        `slack` times that to spare (its programs are compiled: a later run loads them), else
+        `margin` above that need; the sizes not seen as they are."""
+
+        def fit(rooms, peaks, room_of):
+            rooms = dict(rooms)
+            for size, peak in peaks:
+                room = room_of(size)
+                rooms[size] = room if peak <= room <= slack * peak else max(1, math.ceil(margin * peak))
+            return tuple(sorted(rooms.items()))
+
+        return dataclasses.replace(
+            self,
+            contacts=fit(self.contacts, self.peaks, self.contact_room),
+            pairs=fit(self.pairs, self.pair_peaks, lambda size: self.list_sizes(size)[0]),
+        )
 
 
 def make_particles(model: Model, inflow) -> Particles:
@@ -473,6 +491,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         fault_particle=jnp.full((), -1, jnp.int32),
         fault_speed=jnp.zeros((), dtype),
         contact_peak=jnp.zeros((), jnp.int32),
+        list_peak=jnp.zeros((), jnp.int32),
     )
     return particles, state, nbrs
 

@@ -53,6 +53,8 @@ class State:
     contact_peak: the most touching pairs, or particles touching one listed wall, in a step
         since the chunk began: the room the contact lists need. Above their room the lists
         overflowed (it stays at the first such step's count: the steps past it miss contacts).
+    list_peak: the most pairs a neighbour list held after a rebuild since the chunk began: the
+        room the lists need (an overflowing list sets its error code instead).
     """
 
     position: jnp.ndarray
@@ -71,6 +73,7 @@ class State:
     fault_particle: jnp.ndarray
     fault_speed: jnp.ndarray
     contact_peak: jnp.ndarray
+    list_peak: jnp.ndarray
 
 
 def map_pairs(fn, pair: dict) -> dict:

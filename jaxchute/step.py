@@ -316,11 +316,18 @@ def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity:
 
 def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, interact_fn):
     """advance; rebuild the list (and carry the contact state) if `needs_rebuild_fn` says so,
-    in one `lax.cond` on a scalar; interact. Returns (state, nbrs, whether it rebuilt)."""
+    in one `lax.cond` on a scalar, counting the pairs it holds (`State.list_peak`); interact.
+    Returns (state, nbrs, whether it rebuilt). A batch's arrays carry a leading case axis."""
     state = advance_fn(state)
     need = needs_rebuild_fn(state, nbrs)
-    nbrs, pair = jax.lax.cond(need, lambda: rebuild_fn(state, nbrs), lambda: (nbrs, state.pair))
-    state = state.set(pair=pair, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
+
+    def rebuilt():
+        new, pair = rebuild_fn(state, nbrs)
+        held = jnp.sum(new.idx[..., 0, :] < state.position.shape[-2], axis=-1).astype(jnp.int32)
+        return new, pair, jnp.maximum(state.list_peak, held)
+
+    nbrs, pair, list_peak = jax.lax.cond(need, rebuilt, lambda: (nbrs, state.pair, state.list_peak))
+    state = state.set(pair=pair, list_peak=list_peak, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
     return interact_fn(state, nbrs), nbrs, need
 
 

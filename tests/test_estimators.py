@@ -91,6 +91,7 @@ def _state(position, velocity, rest, status, pairs, walls):
         fault_particle=jnp.zeros((), jnp.int32),
         fault_speed=jnp.zeros(()),
         contact_peak=jnp.zeros((), jnp.int32),
+        list_peak=jnp.zeros((), jnp.int32),
     )
 
 

@@ -1,5 +1,6 @@
 """The lists' room a case learned, kept for its next runs (jaxchute/room.py), the contact
-lists' need seen by a run (`State.contact_peak`, `Capacities.seen_contacts` and `fitted`), and
+and neighbour lists' need seen by a run (`State.contact_peak` and `list_peak`,
+`Capacities.seen_contacts`, `seen_pairs` and `fitted`), and
 how a sweep's first cases spread over the devices (`driver.spread`)."""
 
 import dataclasses
@@ -8,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxchute import driver, periodic, room, runtime
+from jaxchute import driver, neighbors, periodic, room, runtime
 from jaxchute.chunk import Programs
 from jaxchute.config import load_config
 from jaxchute.model import Capacities, build, case_inputs
@@ -48,11 +49,14 @@ def test_a_run_sees_the_contacts_its_steps_needed(learned):
     assert run.fault is None and run.n_overflows == 0
     ((size, peak),) = grown.peaks  # a periodic bed: every particle in play, one size
     assert size == model.n and 0 < peak <= grown.contact_room(size)
+    ((size, pairs),) = grown.pair_peaks
+    assert size == model.n and peak <= pairs <= grown.list_sizes(size)[0]  # every touching pair is listed
 
 
 def test_the_room_kept_is_the_fitted_room(bed, learned):
     folder, model, _, grown = learned
-    assert room.recall(folder, bed, [bed.chute.angle_deg]) == dataclasses.replace(grown.fitted(), peaks=())
+    kept = room.recall(folder, bed, [bed.chute.angle_deg])
+    assert kept == dataclasses.replace(grown.fitted(), peaks=(), pair_peaks=())
 
 
 def test_room_for_the_peak_suffices_and_one_less_overflows(bed, learned):
@@ -70,6 +74,23 @@ def test_room_for_the_peak_suffices_and_one_less_overflows(bed, learned):
     np.testing.assert_array_equal(short.state.position, run.state.position)
 
 
+def test_room_for_the_list_peak_suffices_and_one_less_overflows(bed, learned):
+    """The same for the neighbour lists: room for exactly the most pairs they held changes no
+    number; less room (a room is whole rows of neighbors.COMPACT_ROW) overflows, regrows and
+    still changes no number."""
+    _, model, run, grown = learned
+    ((size, pairs),) = grown.pair_peaks
+    _, again, _ = _run(bed, dataclasses.replace(grown, pairs=((size, pairs),)))
+    assert again.n_overflows == 0
+    np.testing.assert_array_equal(again.state.position, run.state.position)
+    less = dataclasses.replace(grown, pairs=((size, pairs - neighbors.COMPACT_ROW),))
+    assert less.list_sizes(size)[0] < pairs
+    _, short, regrown = _run(bed, less)
+    assert short.n_overflows >= 1 and regrown.list_sizes(size)[0] >= pairs
+    np.testing.assert_array_equal(short.state.position, run.state.position)
+    np.testing.assert_array_equal(short.state.velocity, run.state.velocity)
+
+
 def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
     caps = Capacities(n=300, row=8, contacts=((32, 64), (100, 400), (300, 60)))
     caps = caps.seen_contacts(100, 40).seen_contacts(100, 30).seen_contacts(300, 50).seen_contacts(128, 100)
@@ -79,6 +100,14 @@ def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
     assert fitted.contact_room(300) == 60  # within twice its need: kept (its programs are compiled)
     assert fitted.contact_room(128) == 128  # a first guess that held its need: kept
     assert fitted.contact_room(32) == 64  # not seen: as it was
+    # the neighbour lists likewise (default room PAIRS_PER_PARTICLE per particle)
+    caps = Capacities(n=300, row=8, pairs=((100, 1000),)).seen_pairs(100, 200).seen_pairs(300, 900)
+    caps = caps.seen_pairs(32, 0)  # a chunk with no rebuild saw nothing
+    assert caps.pair_peaks == ((100, 200), (300, 900))
+    fitted = caps.fitted(margin=1.25, slack=2.0)
+    assert dict(fitted.pairs)[100] == 250  # 5 times its need: a quarter above it
+    assert fitted.list_sizes(300)[0] == 1200  # the first guess, 4 per particle, held its need within 2x
+    assert fitted.list_sizes(32)[0] == 128  # not seen: the first guess
 
 
 def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
