@@ -40,7 +40,9 @@ CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pair
 # ... and at least one contact per particle up to this many: a few particles in play are a dense
 # packet or clump (the README's 100-particle cases need ~0.9 per particle), and cost little a step
 CONTACTS_AT_LEAST = 128
-PAIRS_PER_PARTICLE = 4.0  # initial room of the neighbour lists (pairs closer than the cutoff)
+# initial room of the neighbour lists (pairs within their radii plus the skin): the paper case
+# holds at most 1.2-1.8 per particle at 30-60 degrees, 3.1 in the dense bed at 15
+PAIRS_PER_PARTICLE = 2.5
 FROZEN_MASS = 1e20  # a frozen particle's mass, in units of its own
 
 

@@ -4,6 +4,7 @@ and neighbour lists' need seen by a run (`State.contact_peak` and `list_peak`,
 how a sweep's first cases spread over the devices (`driver.spread`)."""
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from jaxchute import driver, neighbors, periodic, room, runtime
 from jaxchute.chunk import Programs
 from jaxchute.config import load_config
-from jaxchute.model import Capacities, build, case_inputs
+from jaxchute.model import PAIRS_PER_PARTICLE, Capacities, build, case_inputs
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 PERIODIC = Path(__file__).resolve().parents[1] / "configs" / "periodic.toml"
@@ -101,13 +102,15 @@ def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
     assert fitted.contact_room(128) == 128  # a first guess that held its need: kept
     assert fitted.contact_room(32) == 64  # not seen: as it was
     # the neighbour lists likewise (default room PAIRS_PER_PARTICLE per particle)
-    caps = Capacities(n=300, row=8, pairs=((100, 1000),)).seen_pairs(100, 200).seen_pairs(300, 900)
+    caps = Capacities(n=320, row=8, pairs=((100, 1000),)).seen_pairs(100, 200).seen_pairs(320, 600)
     caps = caps.seen_pairs(32, 0)  # a chunk with no rebuild saw nothing
-    assert caps.pair_peaks == ((100, 200), (300, 900))
+    assert caps.pair_peaks == ((100, 200), (320, 600))
     fitted = caps.fitted(margin=1.25, slack=2.0)
     assert dict(fitted.pairs)[100] == 250  # 5 times its need: a quarter above it
-    assert fitted.list_sizes(300)[0] == 1200  # the first guess, 4 per particle, held its need within 2x
-    assert fitted.list_sizes(32)[0] == 128  # not seen: the first guess
+    # the list of every particle had room for the largest subset's list (1000 > the first guess),
+    # which held its need within 2x: kept
+    assert math.ceil(PAIRS_PER_PARTICLE * 320) < 1000 and fitted.list_sizes(320)[0] == 1000
+    assert fitted.list_sizes(32)[0] == Capacities(n=320, row=8).list_sizes(32)[0]  # not seen: the first guess
 
 
 def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
