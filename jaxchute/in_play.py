@@ -54,9 +54,10 @@ from jaxchute.state import (
 
 SLACK = 0.002  # m; flowing particles rarely go back 2 mm in a chunk
 # compiled sizes, as fractions of all particles: each costs a compilation (~5 s on this
-# project's 2-core CPU), more than sizes of 1/8 and 3/4 saved on the study's case (1 and 2 s of
-# its steps at 30 degrees; docs/measurements.md, "First results fast")
-FRACTIONS = (1 / 4, 1 / 2, 1)
+# project's 2-core CPU), more than a size of 1/4 saved on the study's case (2.3 s of its steps at
+# 30 degrees, against 6.3 s of its first run), and sizes of 1/8 and 3/4 before it
+# (docs/measurements.md, "First results fast")
+FRACTIONS = (1 / 2, 1)
 ALIGN = 32  # sizes are multiples of this (or all particles)
 STALE = 1e3  # m: spacing of the far references of `stale` rows
 

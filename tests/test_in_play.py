@@ -31,10 +31,10 @@ OVERRIDES = [
 
 
 def test_sizes_are_few_aligned_and_end_at_all_particles():
-    assert in_play.sizes(2000) == (512, 1024, 2000)
-    assert in_play.sizes(100) == (32, 64, 100)
+    assert in_play.sizes(2000) == (1024, 2000)
+    assert in_play.sizes(100) == (64, 100)
     assert in_play.sizes(60) == (32, 60)
-    assert in_play.size_for(1, 2000) == 512 and in_play.size_for(513, 2000) == 1024
+    assert in_play.size_for(1, 2000) == 1024 and in_play.size_for(1025, 2000) == 2000
     assert in_play.size_for(2000, 2000) == 2000
 
 
