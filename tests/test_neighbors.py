@@ -154,12 +154,12 @@ def test_forced_overflow_gives_the_same_run(config):
     case = driver.Case(case_inputs(model, 30.0), inflow)
     (plain,), _ = driver.run(model, [case])
     assert plain.n_overflows == 0
-    # Room for one pair per two particles in every subset's list: the dense inflow overflows it
-    # (a sure overflow, and a few regrowths, each a new compilation).
-    tight = dataclasses.replace(Capacities.initial(model), pairs=tuple((s, s // 2) for s in in_play.sizes(model.n)))
+    # Room for 8 pairs in every subset's list: the dense inflow overflows it (a sure overflow, and
+    # a few regrowths, each a new compilation).
+    tight = dataclasses.replace(Capacities.initial(model), pairs=tuple((s, 8) for s in in_play.sizes(model.n)))
     (grown,), capacities = driver.run(model, [case], capacities=tight)
     assert grown.n_overflows > 0
-    assert any(capacities.list_sizes(size)[0] > size // 2 for size in in_play.sizes(model.n))
+    assert any(capacities.list_sizes(size)[0] > 8 for size in in_play.sizes(model.n))
     # The lists hold the same touching pairs in canonical order (and are rebuilt at other
     # steps): every force sum runs in the same order, so the runs are the same to the last bit.
     assert int(grown.state.step) == int(plain.state.step)
