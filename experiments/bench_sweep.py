@@ -13,7 +13,8 @@ earlier stops there; `--t-end 4` runs every case to its end), in one sitting on 
 - the sweep sharded over `--cpu-devices` XLA CPU devices (one per core: what
   XLA_FLAGS=--xla_force_host_platform_device_count=2 gives `jaxchute sweep` on this machine),
   one slot per device, each slot taking the next case when its case ends; timed on its first
-  run (compiling, from an empty compilation cache) and again once compiled;
+  run (compiling, from an empty compilation cache) and "compiled": the faster of two more runs
+  (the second may compile the sizes whose fitted room changed);
 - where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the same
   angles with the same particle count and stop time, `--liggghts-at-a-time` processes side by
   side (default 2: both cores busy, as the sharded sweep keeps them; 1: one after another)
@@ -67,7 +68,7 @@ from jaxchute.sweep import sweep
 angles, seeds, overrides = json.loads(sys.argv[1])
 cfg = jaxchute.load_config(None, overrides)
 walls = []
-for _ in range(2):
+for _ in range(3):
     t0 = time.perf_counter()
     batch = sweep(cfg, angles, seeds, remember=True, compile_ahead=True)  # as `jaxchute sweep` runs it
     walls.append(time.perf_counter() - t0)
@@ -77,8 +78,10 @@ print("JSON" + json.dumps([walls, batch[0].extra_attrs["sweep_n_devices"]]))
 
 def sharded_sweep(angles, seeds, overrides, n_devices):
     """Wall seconds of the vmapped sweep sharded over `n_devices` CPU devices (a subprocess:
-    XLA's device count is fixed when jax starts), twice: the first run compiles its chunks (the
-    compilation cache starts empty), the second finds them compiled."""
+    XLA's device count is fixed when jax starts), three times: the first run compiles its chunks
+    (the compilation cache starts empty) and learns its lists' room, the second starts from the
+    room fitted to that need (compiling the sizes whose room changed), the third finds everything
+    compiled. Returns the three walls."""
     env = dict(
         os.environ,
         XLA_FLAGS=f"--xla_force_host_platform_device_count={n_devices}",
@@ -143,8 +146,9 @@ def main(argv=None):
             ("jaxchute one after another (compiled)", t_seq),
         ]
     if a.cpu_devices > 1:
-        first, compiled = sharded_sweep(angles, seeds, [prec, f"run.t_end={a.t_end}"], a.cpu_devices)
-        print(f"sharded sweep: first run {first:.1f} s, compiled {compiled:.1f} s", flush=True)
+        walls = sharded_sweep(angles, seeds, [prec, f"run.t_end={a.t_end}"], a.cpu_devices)
+        first, compiled = walls[0], min(walls[1:])  # compiled: the faster of the two later runs
+        print(f"sharded sweep: runs {', '.join(f'{w:.1f}' for w in walls)} s", flush=True)
         rows += [
             (f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (first run, compiling)", first),
             (f"jaxchute vmapped sweep sharded over {a.cpu_devices} CPU devices (compiled)", compiled),
