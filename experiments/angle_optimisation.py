@@ -2,16 +2,18 @@
 against a fine sweep.
 
     python experiments/angle_optimisation.py [--mixture paper dissipative] [--particles 100]
-        [--steps 6] [--seeds 0,1] [--starts 25,50]
+        [--steps 6] [--seeds 0,1] [--starts 25,50] [--tracks uncapped capped]
+        [--sweep-step 2.5] [--sweep-seeds 0,1,2]
 
 For each mixture (the study's case, and a denser one with restitution and friction 0.5 for
-particles and walls) it sweeps the smooth S_w(theta) from 15 to 60 deg by 2.5 over 3 seeds
-(cached, shared with estimator_comparison.py), then runs the optimiser (projected Adam, the
-smoothed estimator) from each starting angle, without and with a cap on the mean exit speed (the
-swept speed at CAP_ANGLE, so the capped problem has an interior optimum), every track of an
-iteration in one vmapped sweep. It reports the found angles against the sweep's argmin and the
-simulations used, and draws the swept curve with its band and each optimiser's path on one
-figure: experiments/results/angle_optimisation.md and .png.
+particles and walls) it sweeps the smooth S_w(theta) from 15 to 60 deg by `--sweep-step` over
+`--sweep-seeds` (each angle cached by estimator_comparison.cached_sweep, shared with
+estimator_blend.py), then runs the optimiser (projected Adam, the smoothed estimator) from each
+starting angle, without and with a cap on the mean exit speed (the swept speed at CAP_ANGLE, so
+the capped problem has an interior optimum; `--tracks` picks either), every track of an iteration
+in one vmapped sweep. It reports the found angles against the sweep's argmin and the simulations
+used, and draws the swept curve with its band and each optimiser's path on one figure:
+experiments/results/angle_optimisation.md and .png (with the size in the name unless it is 100).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 sys.path.insert(0, str(ROOT))
 
-from estimator_comparison import MIXTURES, RESULTS, RUNS, base_config, fine_sweep, seed_band, swept_curve  # noqa: E402
+from estimator_comparison import MIXTURES, RESULTS, RUNS, base_config, cached_sweep, seed_band, swept_curve  # noqa: E402
 
 from jaxchute.optimise import optimise  # noqa: E402
 
@@ -37,6 +39,7 @@ CAP_ANGLE = 40.0  # deg: the cap is the swept mean exit speed here
 LEARNING_RATE = 5.0  # deg: Adam's first step (cosine-decayed to a tenth): 35 deg of travel in 6 steps
 SIGMA = 2.5  # deg, smoothed estimator
 PENALTY = 10.0  # per (m/s)^2, as the packaged default
+BOUNDS = (15.0, 60.0)  # deg, the optimiser's and the sweep's range
 
 
 def swept_optimum(angles, curve, cap):
@@ -58,9 +61,18 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=6)
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--starts", default="25,50")
+    tracks = ["uncapped", "capped"]
+    p.add_argument("--tracks", nargs="+", choices=tracks, default=tracks, help="J without, with the speed cap")
+    p.add_argument("--sweep-step", type=float, default=2.5, help="deg between the sweep's angles")
+    p.add_argument("--sweep-seeds", default="0,1,2")
     args = p.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     starts = [float(s) for s in args.starts.split(",")]
+    n_angles = round((BOUNDS[1] - BOUNDS[0]) / args.sweep_step) + 1
+    sweep_angles = [BOUNDS[0] + args.sweep_step * i for i in range(n_angles)]
+    if sweep_angles[-1] != BOUNDS[1]:
+        p.error(f"--sweep-step {args.sweep_step:g}: must divide {BOUNDS[0]:g}-{BOUNDS[1]:g} deg into whole steps")
+    sweep_seeds = [int(s) for s in args.sweep_seeds.split(",")]
     RUNS.mkdir(parents=True, exist_ok=True)
     out = {}
     for mixture in args.mixture:
@@ -76,19 +88,22 @@ def main(argv=None):
                 penalty=PENALTY,
             ),
         )
-        angles, curve = swept_curve(fine_sweep(config, mixture), config)
+        runs, sweep_wall = cached_sweep(config, mixture, sweep_angles, sweep_seeds)
+        angles, curve = swept_curve(runs, config, sweep_angles, sweep_seeds)
         speed = np.nanmean(curve["mean_exit_speed"], axis=1)
         cap = round(float(np.interp(CAP_ANGLE, angles, speed)), 2)
-        cache = RUNS / f"optimisation_{mixture}_{args.particles}_{args.steps}_{args.seeds}_{args.starts}.json"
+        kept = "" if args.tracks == ["uncapped", "capped"] else "_" + "_".join(args.tracks)
+        name = f"optimisation_{mixture}_{args.particles}_{args.steps}_{args.seeds}_{args.starts}{kept}.json"
+        cache = RUNS / name
         if cache.exists():
             tracks = json.loads(cache.read_text())
         else:
             t0 = time.perf_counter()
-            caps = [0.0] * len(starts) + [cap] * len(starts)
+            caps = [c for track, c in (("uncapped", 0.0), ("capped", cap)) if track in args.tracks for _ in starts]
             histories = optimise(
                 config,
-                starts * 2,
-                (15.0, 60.0),
+                starts * len(args.tracks),
+                BOUNDS,
                 args.steps,
                 seeds,
                 caps=caps,
@@ -110,14 +125,14 @@ def main(argv=None):
                     "n_simulations": h.n_simulations,
                     "wall_s": wall,
                 }
-                for s, c, h in zip(starts * 2, caps, histories)
+                for s, c, h in zip(starts * len(args.tracks), caps, histories)
             ]
             cache.write_text(json.dumps(tracks))
-        out[mixture] = {"angles": angles, "curve": curve, "cap": cap, "tracks": tracks}
-    report(args, out, seeds)
+        out[mixture] = {"angles": angles, "curve": curve, "cap": cap, "tracks": tracks, "sweep_wall_s": sweep_wall}
+    report(args, out, seeds, sweep_seeds)
 
 
-def report(args, out, seeds):
+def report(args, out, seeds, sweep_seeds):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -127,13 +142,15 @@ def report(args, out, seeds):
         "# The angle of least segregation: optimiser against a fine sweep",
         "",
         f"Command: `python experiments/angle_optimisation.py --mixture {' '.join(out)} --particles {args.particles} "
-        f"--steps {args.steps} --seeds {args.seeds} --starts {args.starts}` (float32).",
+        f"--steps {args.steps} --seeds {args.seeds} --starts {args.starts} --tracks {' '.join(args.tracks)} "
+        f"--sweep-step {args.sweep_step:g} --sweep-seeds {args.sweep_seeds}` (float32).",
         "",
         f"Optimiser: projected Adam, first step {LEARNING_RATE:g}° cosine-decayed to a tenth, bounds 15–60°; "
         f"smoothed estimator, one antithetic pair (σ = {SIGMA:g}°) per seed ({len(seeds)} seeds) and iteration, "
         f"every track of an iteration in one vmapped sweep. With a cap: J = S_w + {PENALTY:g} max(0, v − cap)², "
         f"the cap being the swept mean exit speed at {CAP_ANGLE:g}°.",
-        "Sweep: 15–60° by 2.5°, 3 seeds; its argmin of the seed-mean J, and the angles it cannot tell from it "
+        f"Sweep: {BOUNDS[0]:g}–{BOUNDS[1]:g}° by {args.sweep_step:g}°, seeds {args.sweep_seeds} "
+        f"({len(sweep_seeds)} runs an angle); its argmin of the seed-mean J, and the angles it cannot tell from it "
         "(mean within 2 SE of the minimum's).",
         "",
         "| mixture | start (deg) | cap (m/s) | final angle | least-J angle | sweep argmin "
@@ -168,18 +185,27 @@ def report(args, out, seeds):
         ax.set_ylim(0, 2.5 * np.nanmax(m + 2 * se))
         ax.legend(fontsize=7)
     fig.tight_layout()
-    figure = RESULTS / "angle_optimisation.png"
+    size = "" if args.particles == 100 else f"_{args.particles}"
+    figure = RESULTS / f"angle_optimisation{size}.png"
     fig.savefig(figure, dpi=120)
+    for mixture, d in out.items():
+        m, se = seed_band(d["curve"]["objective"])
+        vm, vse = seed_band(d["curve"]["mean_exit_speed"])
+        lines += ["", f"The sweep ({mixture}):", "", "| angle (deg) | S_w | mean exit speed (m/s) |", "|---|---|---|"]
+        rows = zip(d["angles"], m, se, vm, vse)
+        lines += [f"| {a:g} | {f:.4f} ± {e:.4f} | {v:.3f} ± {ve:.3f} |" for a, f, e, v, ve in rows]
     wall = {mixture: d["tracks"][0]["wall_s"] for mixture, d in out.items()}
     lines += [
         "",
         "Wall time of each mixture's optimisation (all its tracks together): "
         + ", ".join(f"{k} {v:.0f} s" for k, v in wall.items())
+        + "; of the sweep's runs made by this command (0: all cached): "
+        + ", ".join(f"{k} {d['sweep_wall_s']:.0f} s" for k, d in out.items())
         + ".",
         "",
         f"![swept curve and optimiser paths]({figure.name})",
     ]
-    path = RESULTS / "angle_optimisation.md"
+    path = RESULTS / f"angle_optimisation{size}.md"
     path.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {path}")

@@ -1,11 +1,11 @@
 """Issue 16, part 2: estimators of the angle derivative that use the derivatives over a whole run,
 against the smoothed estimator and the slope of a fine sweep.
 
-    python experiments/estimator_blend.py [--mixture paper] [--angle 30] [--seeds 4] \\
+    python experiments/estimator_blend.py [--mixture paper] [--particles 100] [--angle 30] [--seeds 4] \\
         [--modes fluctuation species_fluctuation] [--rates 300]
 
-At one angle of the study's case (100 particles; `--mixture dissipative`: restitution and friction
-0.5 everywhere, estimator_comparison.MIXTURES) it measures
+At one angle of the study's case (`--particles`, default 100; `--mixture dissipative`: restitution
+and friction 0.5 everywhere, estimator_comparison.MIXTURES) it measures
   (1) the pathwise derivative with mean-preserving tangent damping ([optimise]
       tangent_damping_mode, chunk.TangentDamping): only each flowing particle's deviation from
       the chute's mean tangent ("fluctuation") or from its species' mean ("species_fluctuation")
@@ -19,8 +19,9 @@ At one angle of the study's case (100 particles; `--mixture dissipative`: restit
       agree, |g1 - g0| <= 2 sqrt(s0^2 + s1^2) (their bias check); else alpha = 0, the smoothed one.
 Each against the slope of the fine sweep (estimator_comparison's: 2.5 deg steps, seeds 0-2, a
 least-squares line over +-7.5 deg; only the angles of that window are run, each cached alone under
-runs/estimators/), as z = (estimate - slope) / combined SE. Writes
-experiments/results/estimator_<mixture>.md (with the angle in the name unless it is 30).
+runs/estimators/, estimator_comparison.cached_sweep), as z = (estimate - slope) / combined SE.
+Writes experiments/results/estimator_<mixture>.md (with the size in the name unless it is 100,
+and the angle unless it is 30).
 """
 
 from __future__ import annotations
@@ -47,12 +48,10 @@ import estimator_comparison as ec  # noqa: E402
 
 from jaxchute import estimators as est  # noqa: E402
 from jaxchute.config import TANGENT_DAMPING_MODES  # noqa: E402
-from jaxchute.results import load_results, write_results  # noqa: E402
-from jaxchute.sweep import run_cases  # noqa: E402
 
 RUNS = ROOT / "runs" / "estimators"
 RESULTS = ROOT / "experiments" / "results"
-PARTICLES = 100
+PARTICLES = 100  # the default --particles
 SIGMA = 5.0  # deg, the smoothed estimator's default width
 N_PAIRS = 2  # antithetic pairs per seed (the default)
 MODES = ("fluctuation", "species_fluctuation")  # the default --modes
@@ -61,20 +60,11 @@ LABELS = {"objective": "dS_w/dθ (per deg)", "mean_exit_speed": "d v_exit/dθ (m
 
 
 def window_sweep(config, mixture, theta0):
-    """The fine sweep's Results at the angles within +-7.5 deg of theta0 (seeds SWEEP_SEEDS), each
-    angle cached in RUNS/sweep_<mixture>_<particles>_<angle>.h5, with the wall time of the runs
-    made now (0 when all were cached)."""
+    """The fine sweep's Results at the angles within +-7.5 deg of theta0 (seeds SWEEP_SEEDS, each
+    angle cached by estimator_comparison.cached_sweep), with the wall time of the runs made now
+    (0 when all were cached)."""
     angles = [a for a in ec.SWEEP_ANGLES if abs(a - theta0) <= 7.5 + 1e-9]
-    path = lambda a: RUNS / f"sweep_{mixture}_{PARTICLES}_{a:g}.h5"  # noqa: E731
-    todo = [a for a in angles if not path(a).exists()]
-    t = time.perf_counter()
-    if todo:
-        runs = run_cases(config, [(a, s) for a in todo for s in ec.SWEEP_SEEDS], progress=True, batch_size=7)
-        n = len(ec.SWEEP_SEEDS)
-        for i, a in enumerate(todo):
-            write_results(path(a), runs[n * i : n * (i + 1)], command=f"estimator_blend fine sweep {mixture} {a:g}")
-    wall = time.perf_counter() - t
-    return [r for a in angles for r in load_results(path(a)).runs], wall
+    return ec.cached_sweep(config, mixture, angles, ec.SWEEP_SEEDS)
 
 
 def swept_slopes(runs, config, theta0):
@@ -187,6 +177,7 @@ def mean_se(x):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--mixture", choices=sorted(ec.MIXTURES), default="paper")
+    p.add_argument("--particles", type=int, default=PARTICLES)
     p.add_argument("--angle", type=float, default=30.0)
     p.add_argument("--seeds", type=int, default=4, help="seeds of the estimators (0..N-1)")
     p.add_argument("--rates", type=float, nargs="+", default=[300.0], help="tangent damping rates (1/s)")
@@ -195,9 +186,10 @@ def main(argv=None):
     )
     args = p.parse_args(argv)
     RUNS.mkdir(parents=True, exist_ok=True)
-    config = ec.base_config(args.mixture, PARTICLES)
+    config = ec.base_config(args.mixture, args.particles)
     theta0, seeds = args.angle, list(range(args.seeds))
-    cache = RUNS / f"blend_{args.mixture}_{theta0:g}.json"
+    size = "" if args.particles == PARTICLES else f"_{args.particles}"  # the 100-particle files keep their names
+    cache = RUNS / f"blend_{args.mixture}{size}_{theta0:g}.json"
     found = json.loads(cache.read_text()) if cache.exists() else {}
     t0 = time.perf_counter()
 
@@ -257,11 +249,13 @@ def main(argv=None):
         "cost (plain runs)",
         "note",
     ]
-    suffix = "" if theta0 == 30 else f"_{theta0:g}"
+    suffix = size + ("" if theta0 == 30 else f"_{theta0:g}")
     lines = [
-        f"# Whole-run estimators of the angle derivative ({args.mixture} mixture, {PARTICLES} particles, {theta0:g}°)",
+        f"# Whole-run estimators of the angle derivative ({args.mixture} mixture, {args.particles} particles, "
+        f"{theta0:g}°)",
         "",
-        f"Command: `python experiments/estimator_blend.py --mixture {args.mixture} --angle {theta0:g} "
+        f"Command: `python experiments/estimator_blend.py --mixture {args.mixture} "
+        f"--particles {args.particles} --angle {theta0:g} "
         f"--seeds {len(seeds)} --modes MODE... --rates RATE...` for the pathwise rows' modes and rates "
         f"(float32, seeds {seeds[0]}..{seeds[-1]}; runs cached under runs/estimators/, the table holds every "
         "mode and rate run so far).",

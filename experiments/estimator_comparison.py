@@ -39,6 +39,7 @@ from jaxchute.results import load_results, write_results  # noqa: E402
 from jaxchute.sweep import run_cases  # noqa: E402
 
 RUNS = ROOT / "runs" / "angle_optimisation"
+SWEEP_RUNS = ROOT / "runs" / "estimators"  # cached_sweep's files, one per mixture, size and angle
 RESULTS = ROOT / "experiments" / "results"
 SWEEP_ANGLES = [15.0 + 2.5 * i for i in range(19)]
 SWEEP_SEEDS = [0, 1, 2]
@@ -69,14 +70,40 @@ def fine_sweep(config, mixture, progress=True):
     return runs
 
 
-def swept_curve(runs, config):
-    """{scalar: (angles, per-seed values (A, S))} of the fine sweep (the config's objective)."""
-    values = {k: np.full((len(SWEEP_ANGLES), len(SWEEP_SEEDS)), np.nan) for k in est.SCALARS}
+def cached_sweep(config, mixture, angles, seeds, cases_per_batch=6):
+    """The runs of every (angle, seed) case, angle-major, with the wall time of the runs made now
+    (0 when all were cached). Each angle's runs are kept in
+    SWEEP_RUNS/sweep_<mixture>_<particles>_<angle>.h5, whichever seeds were run so far (a later
+    call adds the seeds it lacks); the missing cases run `cases_per_batch` at a time, each
+    batch's angles written when it ends, so a stopped sweep loses one batch at most."""
+    particles = config.insertion.n_particles
+    path = lambda a: SWEEP_RUNS / f"sweep_{mixture}_{particles}_{a:g}.h5"  # noqa: E731
+    SWEEP_RUNS.mkdir(parents=True, exist_ok=True)
+    held = {a: (load_results(path(a)).runs if path(a).exists() else []) for a in angles}
+    todo = [(a, s) for a in angles for s in seeds if s not in {int(r.seed) for r in held[a]}]
+    t = time.perf_counter()
+    for b in range(0, len(todo), cases_per_batch):
+        batch = todo[b : b + cases_per_batch]
+        runs = run_cases(config, batch, progress=True)
+        for (a, _s), r in zip(batch, runs):
+            held[a].append(r)
+        for a in sorted({a for a, _s in batch}):
+            write_results(path(a), held[a], command=f"experiments fine sweep {mixture} {particles} {a:g}")
+    wall = time.perf_counter() - t
+    by_case = {(a, int(r.seed)): r for a in angles for r in held[a]}
+    return [by_case[(a, s)] for a in angles for s in seeds], wall
+
+
+def swept_curve(runs, config, angles=SWEEP_ANGLES, seeds=SWEEP_SEEDS):
+    """{scalar: (angles, per-seed values (A, S))} of a sweep's runs over `angles` and `seeds`
+    (default the fine sweep's; the config's objective)."""
+    angles, seeds = [float(a) for a in angles], [int(s) for s in seeds]
+    values = {k: np.full((len(angles), len(seeds)), np.nan) for k in est.SCALARS}
     for r in runs:
-        i, j = SWEEP_ANGLES.index(float(r.angle_deg)), SWEEP_SEEDS.index(int(r.seed))
+        i, j = angles.index(float(r.angle_deg)), seeds.index(int(r.seed))
         for k, v in est.scalars_of(r, config).items():
             values[k][i, j] = v
-    return np.array(SWEEP_ANGLES), values
+    return np.array(angles), values
 
 
 def seed_band(values):
