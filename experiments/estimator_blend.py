@@ -59,20 +59,20 @@ AGREEMENT = 2.0  # the blend's bias check: |g1 - g0| within this many combined S
 LABELS = {"objective": "dS_w/dθ (per deg)", "mean_exit_speed": "d v_exit/dθ (m/s/deg)"}
 
 
-def window_sweep(config, mixture, theta0):
-    """The fine sweep's Results at the angles within +-7.5 deg of theta0 (seeds SWEEP_SEEDS, each
-    angle cached by estimator_comparison.cached_sweep), with the wall time of the runs made now
-    (0 when all were cached)."""
+def window_sweep(config, mixture, theta0, seeds):
+    """The fine sweep's Results at the angles within +-7.5 deg of theta0 (`seeds`, each angle
+    cached by estimator_comparison.cached_sweep), with the wall time of the runs made now (0 when
+    all were cached)."""
     angles = [a for a in ec.SWEEP_ANGLES if abs(a - theta0) <= 7.5 + 1e-9]
-    return ec.cached_sweep(config, mixture, angles, ec.SWEEP_SEEDS)
+    return ec.cached_sweep(config, mixture, angles, seeds)
 
 
-def swept_slopes(runs, config, theta0):
+def swept_slopes(runs, config, theta0, seeds):
     """{scalar: (slope, SE)} of the window's per-seed values (estimator_comparison.local_slope)."""
     angles = sorted({float(r.angle_deg) for r in runs})
-    values = {k: np.full((len(angles), len(ec.SWEEP_SEEDS)), np.nan) for k in est.SCALARS}
+    values = {k: np.full((len(angles), len(seeds)), np.nan) for k in est.SCALARS}
     for r in runs:
-        i, j = angles.index(float(r.angle_deg)), ec.SWEEP_SEEDS.index(int(r.seed))
+        i, j = angles.index(float(r.angle_deg)), seeds.index(int(r.seed))
         for k, v in est.scalars_of(r, config).items():
             values[k][i, j] = v
     return {k: ec.local_slope(np.array(angles), values[k], theta0)[:2] for k in est.SCALARS}
@@ -111,7 +111,7 @@ def smoothed_estimate(pairs):
 
 def pathwise_runs(config, theta0, seeds, mode, rates, found, cache):
     """{rate: entry} of forward-mode runs with `mode` damping at each of `rates` (1/s), one per
-    seed, the rates not cached in `found` as one batch (one alone each when the batch faults).
+    seed, the rates not cached in `found` as one batch (one alone each when a batch of several faults).
     An entry: per seed the SCALARS' derivatives, the wall time of its cases (its share of the
     batch) and per seed the largest |dx/dθ| over the run (m/deg), or the fault."""
     local = dataclasses.replace(
@@ -137,12 +137,15 @@ def pathwise_runs(config, theta0, seeds, mode, rates, found, cache):
     if todo:
         try:
             run(todo)
-        except est.SimulationFault:
-            for rate in todo:
-                try:
-                    run([rate])
-                except est.SimulationFault as e:
-                    found[key(rate)] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
+        except est.SimulationFault as e:
+            if len(todo) == 1:  # run alone already: its fault is the answer
+                found[key(todo[0])] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
+            else:
+                for rate in todo:
+                    try:
+                        run([rate])
+                    except est.SimulationFault as e:
+                        found[key(rate)] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
         cache.write_text(json.dumps(found, allow_nan=True))
     return {r: found[key(r)] for r in rates}
 
@@ -180,6 +183,7 @@ def main(argv=None):
     p.add_argument("--particles", type=int, default=PARTICLES)
     p.add_argument("--angle", type=float, default=30.0)
     p.add_argument("--seeds", type=int, default=4, help="seeds of the estimators (0..N-1)")
+    p.add_argument("--sweep-seeds", default=",".join(map(str, ec.SWEEP_SEEDS)), help="seeds of the fine sweep")
     p.add_argument("--rates", type=float, nargs="+", default=[300.0], help="tangent damping rates (1/s)")
     p.add_argument(
         "--modes", nargs="+", default=list(MODES), choices=TANGENT_DAMPING_MODES, help="tangent damping modes"
@@ -196,8 +200,9 @@ def main(argv=None):
     smooth = smoothed_pairs(config, theta0, seeds, found, cache)
     for m in args.modes:
         pathwise_runs(config, theta0, seeds, m, args.rates, found, cache)
-    sweep, sweep_wall = window_sweep(config, args.mixture, theta0)
-    truth = swept_slopes(sweep, config, theta0)
+    sweep_seeds = [int(s) for s in args.sweep_seeds.split(",")]
+    sweep, sweep_wall = window_sweep(config, args.mixture, theta0, sweep_seeds)
+    truth = swept_slopes(sweep, config, theta0, sweep_seeds)
     print("swept slopes: " + ", ".join(f"{k} {s:.4g} ± {e:.2g}" for k, (s, e) in truth.items()), flush=True)
     plain_s = smooth["wall_s"] / (2 * len(smooth["pairs"]))  # one plain run's wall time in its batch
 
@@ -256,11 +261,12 @@ def main(argv=None):
         "",
         f"Command: `python experiments/estimator_blend.py --mixture {args.mixture} "
         f"--particles {args.particles} --angle {theta0:g} "
-        f"--seeds {len(seeds)} --modes MODE... --rates RATE...` for the pathwise rows' modes and rates "
+        f"--seeds {len(seeds)} --sweep-seeds {args.sweep_seeds} --modes MODE... --rates RATE...` for the "
+        "pathwise rows' modes and rates "
         f"(float32, seeds {seeds[0]}..{seeds[-1]}; runs cached under runs/estimators/, the table holds every "
         "mode and rate run so far).",
         "",
-        f"Reference: the slope of the fine sweep (2.5° steps, seeds {ec.SWEEP_SEEDS}, least-squares line over ±7.5° "
+        f"Reference: the slope of the fine sweep (2.5° steps, seeds {sweep_seeds}, least-squares line over ±7.5° "
         f"of {theta0:g}°): " + "; ".join(f"{k}: {s:.3g} ± {e:.2g} per deg" for k, (s, e) in truth.items()) + ".",
         f"z = (estimate − swept slope) / combined standard error. Cost in plain runs of {plain_s:.1f} s each "
         f"(the smoothed batch's wall time per run, machine shared); a blend costs its two parts.",
