@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import threading
 import weakref
 from typing import NamedTuple
 
@@ -306,6 +307,17 @@ class Programs:
     def mark_ran(self, model: Model, key) -> None:
         self._ran.setdefault(model, set()).add(key)
 
+    def call(self, model: Model, key, program, args):
+        """program(*args); a first call of a program not compiled ahead (it compiles, or loads
+        from the compilation cache) waits for a compilation in the background to finish."""
+        if self.ran(model, key) or isinstance(program, _CompiledAhead):
+            out = program(*args)
+        else:
+            with _COMPILING:
+                out = program(*args)
+        self.mark_ran(model, key)
+        return out
+
     @staticmethod
     def key(size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM):
         """The key of a program: what its shape and code depend on."""
@@ -336,7 +348,12 @@ class Programs:
         if key in self._cache.get(model, {}) or key in self._ahead.get(model, {}):
             return
         jitted = _jitted(model, key)
-        self._ahead.setdefault(model, {})[key] = _background().submit(lambda: jitted.lower(*args).compile())
+
+        def compile_it():
+            with _COMPILING:
+                return jitted.lower(*args).compile()
+
+        self._ahead.setdefault(model, {})[key] = _background().submit(compile_it)
 
     def cancel_ahead(self, model: Model) -> None:
         """Drop the programs of `model` not yet compiled ahead (one being compiled finishes)."""
@@ -366,6 +383,10 @@ def _jitted(model: Model, key):
 
 
 _executor = None
+# One program compiles (or loads from the compilation cache) at a time: a cache read on the main
+# thread beside a compilation in the background thread crashed XLA (jax 0.10.1, a segfault in
+# compilation_cache.get_executable_and_time), and two compilations at a time were no faster.
+_COMPILING = threading.Lock()
 
 
 def _background():
@@ -387,11 +408,13 @@ class _CompiledAhead:
         try:
             compiled = self.future.result()
         except Exception:  # noqa: BLE001 - the jitted chunk compiles it again, and raises what it raises
-            return self.jitted(*args)
+            with _COMPILING:
+                return self.jitted(*args)
         try:
             return compiled(*args)
         except (TypeError, ValueError):  # arguments not as foreseen (shapes, shardings)
-            return self.jitted(*args)
+            with _COMPILING:
+                return self.jitted(*args)
 
     def _cache_size(self):
         """Compilations of this program: the one ahead, and any by the jitted chunk."""

@@ -422,13 +422,12 @@ def run(
                 bar.compiling(size)
             extra = (keep, d_state) if tangent else ()
             args = (jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
-            out = program(*args)  # compiled here on its first call (or loaded), then dispatched
+            out = programs.call(model, key, program, args)  # compiled or loaded on a first call
             if compile_ahead:  # the larger sizes' programs, while this one runs (not while it compiles)
                 for larger in (m for m in in_play.sizes(model.n) if m > size):
                     programs.compile_ahead(
                         model, programs.key(*shape(larger)), (*args[:5], _subset_like(args[5], larger), *extra)
                     )
-            programs.mark_ran(model, key)
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
             d_new = out[5] if tangent else None
             live = [c for c in slot_case if c is not None]
