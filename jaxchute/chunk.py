@@ -24,6 +24,7 @@ chunk).
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import math
 import threading
 import weakref
@@ -287,25 +288,27 @@ def zero_tangent(tree):
 class Programs:
     """The compiled chunks of a process, by model and shape: (model, subset size, contact room,
     list sizes, mesh, observation, transform, tangent damping) -> a jitted chunk. A driver takes
-    one (by default the process's `PROGRAMS`); models are held weakly. `compile_ahead` compiles
-    a program in a background thread before a run needs it (a run's larger subset sizes while
-    its first chunks run: on a CPU a single run keeps one core busy, and XLA compiles on another)."""
+    one (by default the process's `PROGRAMS`). `compile_ahead` compiles a program in a background
+    thread before a run needs it (a run's larger subset sizes while its first chunks run: on a CPU
+    a single run keeps one core busy, and XLA compiles on another).
 
-    def __init__(self):
-        self._cache = weakref.WeakKeyDictionary()
-        self._ran = weakref.WeakKeyDictionary()  # model -> keys of programs that have run (compiled)
-        self._ahead = weakref.WeakKeyDictionary()  # model -> {key: Future of a compiled program}
+    A model's programs are kept on the model (`_Table`), not here: they close over it, so a table
+    here, even one keyed weakly, would keep every model alive, and with it each program's compiled
+    code (on a CPU, memory maps: a process that built some sixty cases crashed in XLA at the
+    kernel's limit of 65530 maps). A model that is dropped takes its programs with it."""
+
+    def _table(self, model: Model) -> "_Table":
+        """This Programs' record of `model`, on the model (next to its cached neighbor_fn)."""
+        tables = vars(model).setdefault("_programs", weakref.WeakKeyDictionary())  # Programs -> _Table
+        return tables.setdefault(self, _Table())
 
     def programs(self, model: Model) -> dict:
         """The compiled chunks of `model`, by key."""
-        return dict(self._cache.get(model, {}))
+        return dict(self._table(model).cache)
 
     def ran(self, model: Model, key) -> bool:
         """Whether the program `key` of `model` has run before (is compiled)."""
-        return key in self._ran.get(model, ())
-
-    def mark_ran(self, model: Model, key) -> None:
-        self._ran.setdefault(model, set()).add(key)
+        return key in self._table(model).ran
 
     def call(self, model: Model, key, program, args):
         """program(*args); a first call of a program not compiled ahead (it compiles, or loads
@@ -315,7 +318,7 @@ class Programs:
         else:
             with _COMPILING:
                 out = program(*args)
-        self.mark_ran(model, key)
+        self._table(model).ran.add(key)
         return out
 
     @staticmethod
@@ -335,17 +338,18 @@ class Programs:
         damping: TangentDamping = UNIFORM,
     ):
         key = self.key(size, contact_room, list_sizes, mesh, observe, transform, damping)
-        cache = self._cache.setdefault(model, {})
-        if key not in cache:
-            ahead = self._ahead.get(model, {}).pop(key, None)
+        table = self._table(model)
+        if key not in table.cache:
+            ahead = table.ahead.pop(key, None)
             jitted = _jitted(model, key)
-            cache[key] = jitted if ahead is None else _CompiledAhead(ahead, jitted)
-        return key, cache[key]
+            table.cache[key] = jitted if ahead is None else _CompiledAhead(ahead, jitted)
+        return key, table.cache[key]
 
     def compile_ahead(self, model: Model, key, args) -> None:
         """Start compiling the program `key` of `model` for arguments shaped as `args` (arrays or
         jax.ShapeDtypeStruct, with their shardings) in the background; `chunk` then hands it out."""
-        if key in self._cache.get(model, {}) or key in self._ahead.get(model, {}):
+        table = self._table(model)
+        if key in table.cache or key in table.ahead:
             return
         jitted = _jitted(model, key)
 
@@ -353,12 +357,24 @@ class Programs:
             with _COMPILING:
                 return jitted.lower(*args).compile()
 
-        self._ahead.setdefault(model, {})[key] = _background().submit(compile_it)
+        table.ahead[key] = _background().submit(compile_it)
 
     def cancel_ahead(self, model: Model) -> None:
         """Drop the programs of `model` not yet compiled ahead (one being compiled finishes)."""
-        for future in self._ahead.pop(model, {}).values():
+        table = self._table(model)
+        for future in table.ahead.values():
             future.cancel()
+        table.ahead.clear()
+
+
+@dataclasses.dataclass
+class _Table:
+    """One model's programs in one Programs: key -> jitted chunk, the keys that have run
+    (compiled), and key -> Future of a program compiled ahead."""
+
+    cache: dict = dataclasses.field(default_factory=dict)
+    ran: set = dataclasses.field(default_factory=set)
+    ahead: dict = dataclasses.field(default_factory=dict)
 
 
 def _jitted(model: Model, key):

@@ -119,6 +119,23 @@ def test_a_run_compiles_once_per_subset_size(runs, config):
     assert all(chunk._cache_size() == 1 for chunk in compiled.values())
 
 
+def test_a_dropped_model_takes_its_programs_with_it(config):
+    """The process's programs do not keep a model alive: its compiled chunks close over it, and
+    on a CPU each holds memory maps (a process keeping every model it ran reached the kernel's
+    limit of 65530 maps and crashed in XLA)."""
+    import gc
+    import weakref
+
+    model = dataclasses.replace(build(config))  # a Model of its own, outside build's cache
+    case = driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0), "45 deg")
+    (run,), _ = driver.run(model, [case], last_step=1000)
+    assert run.fault is None and PROGRAMS.programs(model), "the run compiled no chunk"
+    dropped = weakref.ref(model)
+    del model, case, run
+    gc.collect()
+    assert dropped() is None, "a dropped Model is still alive"
+
+
 def test_importing_jaxchute_changes_no_jax_setting():
     """Only jaxchute.configure() (the command line calls it) switches on float64 and the cache."""
     code = (
