@@ -186,6 +186,7 @@ def report(args, out, seeds, sweep_seeds):
         ax.legend(fontsize=7)
     fig.tight_layout()
     size = "" if args.particles == 100 else f"_{args.particles}"
+    size += "" if args.tracks == ["uncapped", "capped"] else "_" + "_".join(args.tracks)  # the tracks run
     figure = RESULTS / f"angle_optimisation{size}.png"
     fig.savefig(figure, dpi=120)
     for mixture, d in out.items():

@@ -26,7 +26,6 @@ from __future__ import annotations
 import concurrent.futures
 import dataclasses
 import math
-import threading
 import weakref
 from typing import NamedTuple
 
@@ -294,10 +293,10 @@ class Programs:
 
     A model's programs are kept on the model (`_Table`), not here: they close over it, so a table
     here, even one keyed weakly, would keep every model alive, and with it each program's compiled
-    code (on a CPU, memory maps: a process that built some sixty cases crashed in XLA at the
-    kernel's limit of 65530 maps). A model that is dropped takes its programs with it."""
+    code (on a CPU, memory maps: the test suite's process reached the kernel's limit of 65530
+    and crashed in XLA). A model that is dropped takes its programs with it."""
 
-    def _table(self, model: Model) -> "_Table":
+    def _table(self, model: Model) -> _Table:
         """This Programs' record of `model`, on the model (next to its cached neighbor_fn)."""
         tables = vars(model).setdefault("_programs", weakref.WeakKeyDictionary())  # Programs -> _Table
         return tables.setdefault(self, _Table())
@@ -311,13 +310,9 @@ class Programs:
         return key in self._table(model).ran
 
     def call(self, model: Model, key, program, args):
-        """program(*args); a first call of a program not compiled ahead (it compiles, or loads
-        from the compilation cache) waits for a compilation in the background to finish."""
-        if self.ran(model, key) or isinstance(program, _CompiledAhead):
-            out = program(*args)
-        else:
-            with _COMPILING:
-                out = program(*args)
+        """program(*args), the program `key` of `model` (a first call compiles it, or loads it
+        from the compilation cache)."""
+        out = program(*args)
         self._table(model).ran.add(key)
         return out
 
@@ -353,11 +348,7 @@ class Programs:
             return
         jitted = _jitted(model, key)
 
-        def compile_it():
-            with _COMPILING:
-                return jitted.lower(*args).compile()
-
-        table.ahead[key] = _background().submit(compile_it)
+        table.ahead[key] = _background().submit(lambda: jitted.lower(*args).compile())
 
     def cancel_ahead(self, model: Model) -> None:
         """Drop the programs of `model` not yet compiled ahead (one being compiled finishes)."""
@@ -399,10 +390,6 @@ def _jitted(model: Model, key):
 
 
 _executor = None
-# One program compiles (or loads from the compilation cache) at a time: a cache read on the main
-# thread beside a compilation in the background thread crashed XLA (jax 0.10.1, a segfault in
-# compilation_cache.get_executable_and_time), and two compilations at a time were no faster.
-_COMPILING = threading.Lock()
 
 
 def _background():
@@ -424,13 +411,11 @@ class _CompiledAhead:
         try:
             compiled = self.future.result()
         except Exception:  # noqa: BLE001 - the jitted chunk compiles it again, and raises what it raises
-            with _COMPILING:
-                return self.jitted(*args)
+            return self.jitted(*args)
         try:
             return compiled(*args)
         except (TypeError, ValueError):  # arguments not as foreseen (shapes, shardings)
-            with _COMPILING:
-                return self.jitted(*args)
+            return self.jitted(*args)
 
     def _cache_size(self):
         """Compilations of this program: the one ahead, and any by the jitted chunk."""

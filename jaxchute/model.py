@@ -408,17 +408,13 @@ class Capacities:
 
     def seen_contacts(self, n_held: int, peak: int) -> Capacities:
         """These capacities, having seen steps holding `n_held` particles need room for `peak` contacts."""
-        peaks = dict(self.peaks)
-        peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
-        return dataclasses.replace(self, peaks=tuple(sorted(peaks.items())))
+        return dataclasses.replace(self, peaks=_raised(self.peaks, n_held, peak))
 
     def seen_pairs(self, n_held: int, peak: int) -> Capacities:
         """These capacities, having seen the lists of steps holding `n_held` particles hold `peak` pairs."""
         if peak <= 0:  # no rebuild: nothing seen
             return self
-        peaks = dict(self.pair_peaks)
-        peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
-        return dataclasses.replace(self, pair_peaks=tuple(sorted(peaks.items())))
+        return dataclasses.replace(self, pair_peaks=_raised(self.pair_peaks, n_held, peak))
 
     def fitted(self, margin=CONTACT_MARGIN, slack=CONTACT_SLACK) -> Capacities:
         """The capacities for a later run of the case: the room of each size's contact lists
@@ -438,6 +434,13 @@ class Capacities:
             contacts=fit(self.contacts, self.peaks, self.contact_room),
             pairs=fit(self.pairs, self.pair_peaks, lambda size: self.list_sizes(size)[0]),
         )
+
+
+def _raised(peaks: tuple, n_held: int, peak: int) -> tuple:
+    """`peaks` ((size, peak), ...) with the peak of size `n_held` raised to at least `peak`."""
+    peaks = dict(peaks)
+    peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
+    return tuple(sorted(peaks.items()))
 
 
 def make_particles(model: Model, inflow) -> Particles:

@@ -184,9 +184,10 @@ def neighbor_fn(grid: Grid):
         other = jax.lax.optimization_barrier(table[jnp.minimum(slot, n - 1)])  # (W, N, 5, 4 or 5)
         dist2 = sum(_wrapped(position[None, :, None, a] - other[..., a], grid, a) ** 2 for a in range(3))
         if radius is None:
-            near = inside & (dist2 < cutoff2)
-        else:
-            near = inside & (dist2 < (radius.astype(position.dtype)[None, :, None] + other[..., 4] + grid.skin) ** 2)
+            reach2 = cutoff2
+        else:  # each pair's radii plus the skin
+            reach2 = (radius.astype(position.dtype)[None, :, None] + other[..., 4] + grid.skin) ** 2
+        near = inside & (dist2 < reach2)
         # the place of each near candidate in the flat list: particle i's pairs follow those of
         # the particles before it; within them, prefix counts along the window of each of the 5
         # rows (W steps), then across the rows (5 steps)
