@@ -54,6 +54,11 @@ def swept_optimum(angles, curve, cap):
     return float(angles[best]), tied, mean, se
 
 
+def kept(args) -> str:
+    """The tracks run, as the names of their files take them: "" for both, else "_<track>"."""
+    return "" if args.tracks == ["uncapped", "capped"] else "_" + "_".join(args.tracks)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--mixture", nargs="+", choices=sorted(MIXTURES), default=["paper", "dissipative"])
@@ -92,8 +97,7 @@ def main(argv=None):
         angles, curve = swept_curve(runs, config, sweep_angles, sweep_seeds)
         speed = np.nanmean(curve["mean_exit_speed"], axis=1)
         cap = round(float(np.interp(CAP_ANGLE, angles, speed)), 2)
-        kept = "" if args.tracks == ["uncapped", "capped"] else "_" + "_".join(args.tracks)
-        name = f"optimisation_{mixture}_{args.particles}_{args.steps}_{args.seeds}_{args.starts}{kept}.json"
+        name = f"optimisation_{mixture}_{args.particles}_{args.steps}_{args.seeds}_{args.starts}{kept(args)}.json"
         cache = RUNS / name
         if cache.exists():
             tracks = json.loads(cache.read_text())
@@ -186,7 +190,7 @@ def report(args, out, seeds, sweep_seeds):
         ax.legend(fontsize=7)
     fig.tight_layout()
     size = "" if args.particles == 100 else f"_{args.particles}"
-    size += "" if args.tracks == ["uncapped", "capped"] else "_" + "_".join(args.tracks)  # the tracks run
+    size += kept(args)
     figure = RESULTS / f"angle_optimisation{size}.png"
     fig.savefig(figure, dpi=120)
     for mixture, d in out.items():

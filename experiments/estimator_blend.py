@@ -133,19 +133,22 @@ def pathwise_runs(config, theta0, seeds, mode, rates, found, cache):
                 "fault": None,
             }
 
+    def faulted(rate, fault):
+        found[key(rate)] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(fault)}
+
     todo = [r for r in rates if key(r) not in found]
     if todo:
         try:
             run(todo)
         except est.SimulationFault as e:
             if len(todo) == 1:  # run alone already: its fault is the answer
-                found[key(todo[0])] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
+                faulted(todo[0], e)
             else:
                 for rate in todo:
                     try:
                         run([rate])
                     except est.SimulationFault as e:
-                        found[key(rate)] = {"wall_s": math.nan, "rows": [], "tangent_max": [], "fault": str(e)}
+                        faulted(rate, e)
         cache.write_text(json.dumps(found, allow_nan=True))
     return {r: found[key(r)] for r in rates}
 
