@@ -13,7 +13,8 @@ starting angle, without and with a cap on the mean exit speed (the swept speed a
 the capped problem has an interior optimum; `--tracks` picks either), every track of an iteration
 in one vmapped sweep. It reports the found angles against the sweep's argmin and the simulations
 used, and draws the swept curve with its band and each optimiser's path on one figure:
-experiments/results/angle_optimisation.md and .png (with the size in the name unless it is 100).
+experiments/results/angle_optimisation.md and .png (with the size in the name unless it is 100,
+and the track unless both ran).
 """
 
 from __future__ import annotations
@@ -189,9 +190,8 @@ def report(args, out, seeds, sweep_seeds):
         ax.set_ylim(0, 2.5 * np.nanmax(m + 2 * se))
         ax.legend(fontsize=7)
     fig.tight_layout()
-    size = "" if args.particles == 100 else f"_{args.particles}"
-    size += kept(args)
-    figure = RESULTS / f"angle_optimisation{size}.png"
+    suffix = ("" if args.particles == 100 else f"_{args.particles}") + kept(args)
+    figure = RESULTS / f"angle_optimisation{suffix}.png"
     fig.savefig(figure, dpi=120)
     for mixture, d in out.items():
         m, se = seed_band(d["curve"]["objective"])
@@ -210,7 +210,7 @@ def report(args, out, seeds, sweep_seeds):
         "",
         f"![swept curve and optimiser paths]({figure.name})",
     ]
-    path = RESULTS / f"angle_optimisation{size}.md"
+    path = RESULTS / f"angle_optimisation{suffix}.md"
     path.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     print(f"wrote {path}")

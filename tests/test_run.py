@@ -2,11 +2,13 @@
 interpolated exits, a fault that stops a run, and one compilation per case shape."""
 
 import dataclasses
+import gc
 import math
 import os
 import re
 import subprocess
 import sys
+import weakref
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -123,9 +125,6 @@ def test_a_dropped_model_takes_its_programs_with_it(config):
     """The process's programs do not keep a model alive: its compiled chunks close over it, and
     on a CPU each holds memory maps (a process keeping every model it ran reached the kernel's
     limit of 65530 maps and crashed in XLA)."""
-    import gc
-    import weakref
-
     model = dataclasses.replace(build(config))  # a Model of its own, outside build's cache
     case = driver.Case(case_inputs(model, 45.0), make_inflow(config, seed=0), "45 deg")
     (run,), _ = driver.run(model, [case], last_step=1000)
