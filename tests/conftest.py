@@ -5,8 +5,9 @@ bit for bit. Subprocesses inherit it through JAXCHUTE_REPRODUCIBLE. The host sta
 device (`cpu_devices=1`), as the suite was sized; the tests that shard over several CPU devices
 set XLA_FLAGS in a subprocess of their own.
 
-`python -m pytest -q` runs the everyday suite; `python -m pytest -q --full` (what CI runs) adds
-the tests marked `slow`.
+`python -m pytest -q` runs the everyday suite; `python -m pytest -q --full` adds the tests marked
+`slow`; CI runs `python -m pytest -q --full -n auto`, one pytest-xdist worker per core, each
+taking whole test files (pyproject's `--dist loadfile`), each its own process with one XLA device.
 """
 
 import pytest
