@@ -231,8 +231,13 @@ def main(argv=None):
             rows.append([f"(1) {name}", "fault", "-", "fault", "-", str(len(seeds)), "-", pw["fault"]])
             continue
         first = {k: mean_se([r[k] for r in pw["rows"]]) for k in est.SCALARS}
+        overflowed = sum(not math.isfinite(t) for t in pw["tangent_max"])
+        note = f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg"
+        if overflowed:  # a mean over the seeds that did not overflow would pick the tamer paths
+            first = {k: (math.nan, math.nan) for k in est.SCALARS}
+            note += f" (tangents overflowed in {overflowed} of {len(pw['tangent_max'])} seeds)"
         cost = pw["wall_s"] / plain_s
-        add(f"(1) {name}", first, len(seeds), cost, f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg")
+        add(f"(1) {name}", first, len(seeds), cost, note)
         for label, zero, n_zero in (
             ("1 pair", zero_half, 2 * len(first_pairs)),
             (f"{N_PAIRS} pairs", zero_full, 2 * len(pairs)),
