@@ -10,7 +10,8 @@ and friction 0.5 everywhere, estimator_comparison.MIXTURES) it measures
       tangent_damping_mode, chunk.TangentDamping): only each flowing particle's deviation from
       the chute's mean tangent ("fluctuation") or from its species' mean ("species_fluctuation")
       decays at each of `--rates`; the mean (the mean-flow response, and with species the
-      species' drift) is kept. One forward-mode run per seed, mode and rate.
+      species' drift) is kept. One forward-mode run per seed, mode and rate; where the tangents
+      of any seed overflow, the estimate is reported as not finite.
   (2) the smoothed estimator (sigma = 5 deg, 2 antithetic pairs per seed: the default), and the
       same with only the first pair of each seed (half the simulations);
   (3) Suh et al. (ICML 2022)'s alpha-order blend of a first-order (pathwise) estimate g1 and a
