@@ -236,7 +236,7 @@ def main(argv=None):
         note = f"largest abs dx/dθ {max(pw['tangent_max']):.2g} m/deg"
         if overflowed:  # a mean over the seeds that did not overflow would pick the tamer paths
             first = {k: (math.nan, math.nan) for k in est.SCALARS}
-            note += f" (tangents overflowed in {overflowed} of {len(pw['tangent_max'])} seeds)"
+            note += f" (tangents overflowed in {overflowed} of {len(seeds)} seeds)"
         cost = pw["wall_s"] / plain_s
         add(f"(1) {name}", first, len(seeds), cost, note)
         for label, zero, n_zero in (
