@@ -171,10 +171,29 @@ def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capac
     return part.set(pair=contacts), jax.tree_util.tree_map(rows, particles), part_nbrs
 
 
-def stale(n, dtype):
+def stale(n, dtype, xp=jnp):
     """Reference positions (N, 3) that make every row they are given rebuild at the next
-    step: rows STALE m apart, far beyond any skin (neighbors.needs_rebuild)."""
-    return -STALE * jnp.arange(1, n + 1, dtype=dtype)[:, None] * jnp.ones(3, dtype)
+    step: rows STALE m apart, far beyond any skin (neighbors.needs_rebuild). `xp`: jax.numpy
+    (traced) or numpy (on the host, no compilation)."""
+    return -STALE * xp.arange(1, n + 1, dtype=dtype)[:, None] * xp.ones(3, dtype)
+
+
+def no_pairs(update_fn, n, max_pairs, row_capacity, dtype):
+    """The list of every particle at a run's start (host arrays): room for `max_pairs` pairs and
+    `row_capacity` particles per row of cells, no pair in it (no contact is open yet: each
+    chunk builds its subset's list at its first step, `gather`), `stale` references. Nothing
+    to compile or build (a built list of 10^6 particles took most of a run's start-up)."""
+    return partition.NeighborList(
+        idx=np.full((2, int(max_pairs)), n, np.int32),
+        reference_position=stale(n, dtype, np),
+        error=partition.PartitionError(np.zeros((), np.uint8)),
+        cell_list_capacity=int(row_capacity),
+        max_occupancy=int(max_pairs),
+        format=partition.OrderedSparse,
+        cell_size=None,
+        cell_list_fn=None,
+        update_fn=update_fn,
+    )
 
 
 def scatter(state: State, nbrs, part: State, part_nbrs, index, particles: Particles, dt):

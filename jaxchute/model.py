@@ -471,13 +471,14 @@ def contact_fields(law, rows: int, dtype, walls: int | None = None) -> dict:
 
 
 def initial_state(model: Model, inflow, capacities: Capacities):
-    """Particles, the state at t = 0 (every particle waiting behind the face) and its list."""
+    """Particles, the state at t = 0 (every particle waiting behind the face, the frozen ones
+    in place) and its list, of no pair yet (in_play.no_pairs)."""
     if len(inflow) != model.n:
         raise ValueError(f"inflow has {len(inflow)} particles, the model was built for {model.n}")
     particles = make_particles(model, inflow)
     n, dtype = model.n, model.dtype
     pairs, cells = capacities.list_sizes(n)
-    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, particles.origin, pairs, cells, particles.radius)
+    nbrs = in_play.no_pairs(model.neighbor_fn.update, n, pairs, cells, dtype)
     zeros = jnp.zeros((n, 3), dtype)
     state = State(
         position=particles.origin,

@@ -81,8 +81,12 @@ def config():
 def test_gather_then_scatter_gives_the_state_back(config):
     model = build(config)
     capacities = Capacities.initial(model)
-    particles, state, nbrs = initial_state(model, make_inflow(config, seed=0), capacities)
+    particles, state, _ = initial_state(model, make_inflow(config, seed=0), capacities)
     n = model.n
+    # a list built on the waiting column: pairs to carry (a run starts with none, in_play.no_pairs)
+    nbrs = neighbors.allocate(
+        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(n), particles.radius
+    )
     rng = np.random.default_rng(0)
     status = np.asarray(state.status).copy()
     status[rng.choice(n, 20, replace=False)] = FLOWING
@@ -218,4 +222,26 @@ def test_a_flowing_particle_within_reach_reruns_the_chunk(config, all_particles,
     touch are out of play: the chunk must see it and be rerun with every waiting one in play."""
     _, _, out = _run(config, slack=-0.02, monkeypatch=monkeypatch)
     assert out.n_reach_reruns > 0
+    _assert_same_run(all_particles[2], out)
+
+
+def test_a_run_starts_from_a_list_of_no_pairs(config, all_particles, monkeypatch):
+    """A run's first list holds no pair (in_play.no_pairs): each chunk builds its subset's list
+    at its first step, so starting from a list built on the waiting column gives the same run
+    to the last bit."""
+    model = build(config)
+    _, state, nbrs = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
+    assert np.all(np.asarray(nbrs.idx) == model.n)
+    assert np.all(np.abs(np.asarray(nbrs.reference_position)) >= in_play.STALE)
+
+    def built(model, inflow, capacities):
+        particles, state, nbrs = initial_state(model, inflow, capacities)
+        listed = neighbors.allocate(
+            model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(model.n), particles.radius
+        )
+        assert np.any(np.asarray(listed.idx[0]) < model.n), "the waiting column should have neighbours"
+        return particles, state, listed
+
+    monkeypatch.setattr(driver, "initial_state", built)
+    _, _, out = _run(config, fractions=(1,), monkeypatch=monkeypatch)
     _assert_same_run(all_particles[2], out)

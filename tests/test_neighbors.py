@@ -125,8 +125,12 @@ def test_history_survives_a_regrown_list(config):
     """What overflow recovery does: a larger list built on the same positions and the history
     remapped onto it keeps every pair's value."""
     model = build(config)
-    particles, state, nbrs = initial_state(model, make_inflow(config, seed=0), Capacities.initial(model))
+    capacities = Capacities.initial(model)
+    particles, state, _ = initial_state(model, make_inflow(config, seed=0), capacities)
     n = model.n
+    nbrs = neighbors.allocate(
+        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(n), particles.radius
+    )
     old_idx = np.asarray(nbrs.idx)
     assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
     new = neighbors.allocate(
