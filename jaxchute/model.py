@@ -35,7 +35,11 @@ PARKING_SPACING = 1.05  # parking lattice spacing, in units of the list cutoff
 GROWTH = 1.5  # neighbour-list capacity factor after an overflow (its need is known: max_occupancy)
 CONTACT_GROWTH = 2.0  # contact-list capacity factor after an overflow (its need past the room is not known)
 CONTACT_MARGIN = 1.25  # room kept for a later run (room.py) above the most contacts a run's steps needed,
-CONTACT_SLACK = 2.0  # where its room was more than this many times that (else its room: its programs are compiled)
+# where its room was more than CONTACT_SLACK times that (else its room: its programs are compiled).
+# The contact law runs on every row of the room (~0.24 us a row a step on this project's CPU): at
+# 15 degrees a room of 1001 for a need of 541 (grown 2x from the first guess) made a step 15 % slower
+# than the refitted 677, far more over a run than the one compilation the refit costs.
+CONTACT_SLACK = 1.5
 CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
 # ... and at least one contact per particle up to this many: a few particles in play are a dense
 # packet or clump (the README's 100-particle cases need ~0.9 per particle), and cost little a step

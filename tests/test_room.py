@@ -113,6 +113,16 @@ def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
     assert fitted.list_sizes(32)[0] == Capacities(n=320, row=8).list_sizes(32)[0]  # not seen: the first guess
 
 
+def test_a_room_grown_past_one_and_a_half_times_its_need_is_refitted():
+    """A contact list grows 2x on an overflow, so its room may end up to 2x its need; the contact
+    law runs on every row, so a later run refits a room more than 1.5x its need (the paper case at
+    15 degrees: 1001 for 541) and keeps one within it (its program is compiled)."""
+    caps = Capacities(n=2000, row=29, contacts=((1024, 513), (2000, 1001)))
+    fitted = caps.seen_contacts(1024, 443).seen_contacts(2000, 541).fitted()
+    assert fitted.contact_room(2000) == math.ceil(1.25 * 541)
+    assert fitted.contact_room(1024) == 513
+
+
 def test_recall_what_was_remembered_whatever_the_seed(tmp_path):
     config = load_config(SMALL)
     caps = Capacities(n=60, row=7, pairs=((60, 300),), contacts=((32, 9), (60, 20))).seen_contacts(60, 8)
