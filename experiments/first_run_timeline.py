@@ -63,7 +63,8 @@ def main(argv=None):
     cfg = jaxchute.load_config(None, [f'run.precision="{a.precision}"', *a.set])
     for angle in (float(x) for x in a.angles.split(",")):
         for run in range(a.runs):
-            calls.clear(), kept.clear()
+            calls.clear()
+            kept.clear()
             ahead = []
             t0 = time.perf_counter()
             jaxchute.simulate(cfg, angle_deg=angle, seed=0, remember=True, compile_ahead=True)

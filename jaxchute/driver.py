@@ -160,16 +160,13 @@ def _portable(nbrs) -> dict:
 
 def _restored(model: Model, portable: dict):
     """The neighbour list of `_portable` again, with the model's update function."""
-    return partition.NeighborList(
-        idx=portable["idx"],
-        reference_position=portable["reference_position"],
-        error=partition.PartitionError(portable["code"]),
-        cell_list_capacity=portable["cell_list_capacity"],
-        max_occupancy=portable["max_occupancy"],
-        format=partition.OrderedSparse,
-        cell_size=None,
-        cell_list_fn=None,
-        update_fn=model.neighbor_fn.update,
+    return neighbors.flat_list(
+        portable["idx"],
+        portable["reference_position"],
+        partition.PartitionError(portable["code"]),
+        portable["cell_list_capacity"],
+        portable["max_occupancy"],
+        model.neighbor_fn.update,
     )
 
 

@@ -183,16 +183,13 @@ def no_pairs(update_fn, n, max_pairs, row_capacity, dtype):
     `row_capacity` particles per row of cells, no pair in it (no contact is open yet: each
     chunk builds its subset's list at its first step, `gather`), `stale` references. Nothing
     to compile or build (a built list of 10^6 particles took most of a run's start-up)."""
-    return partition.NeighborList(
-        idx=np.full((2, int(max_pairs)), n, np.int32),
-        reference_position=stale(n, dtype, np),
-        error=partition.PartitionError(np.zeros((), np.uint8)),
-        cell_list_capacity=int(row_capacity),
-        max_occupancy=int(max_pairs),
-        format=partition.OrderedSparse,
-        cell_size=None,
-        cell_list_fn=None,
-        update_fn=update_fn,
+    return neighbors.flat_list(
+        np.full((2, int(max_pairs)), n, np.int32),
+        stale(n, dtype, np),
+        partition.PartitionError(np.zeros((), np.uint8)),
+        int(row_capacity),
+        int(max_pairs),
+        update_fn,
     )
 
 

@@ -207,17 +207,7 @@ def neighbor_fn(grid: Grid):
         i, j = canonical(i, j, n)
         error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
         error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
-        return partition.NeighborList(
-            idx=jnp.stack([i, j]),
-            reference_position=position,
-            error=error,
-            cell_list_capacity=int(w),
-            max_occupancy=int(p),
-            format=partition.OrderedSparse,
-            cell_size=None,
-            cell_list_fn=None,
-            update_fn=update,
-        )
+        return flat_list(jnp.stack([i, j]), position, error, int(w), int(p), update)
 
     # jitted: run op by op, a first build of the paper case took 5.4 s, most of a short run's setup
     @functools.partial(jax.jit, static_argnums=(1, 2))
@@ -229,6 +219,23 @@ def neighbor_fn(grid: Grid):
         return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error, radius)
 
     return partition.NeighborListFns(allocate, update)
+
+
+def flat_list(idx, reference_position, error, row_capacity: int, max_pairs: int, update_fn):
+    """A list of pairs idx (2, P) in this module's flat format (jax-md's OrderedSparse, no cell
+    list kept), built at `reference_position` (N, 3) m, with room for `max_pairs` pairs and
+    `row_capacity` particles per row of cells; `update_fn` rebuilds it."""
+    return partition.NeighborList(
+        idx=idx,
+        reference_position=reference_position,
+        error=error,
+        cell_list_capacity=row_capacity,
+        max_occupancy=max_pairs,
+        format=partition.OrderedSparse,
+        cell_size=None,
+        cell_list_fn=None,
+        update_fn=update_fn,
+    )
 
 
 def allocate(fn, grid: Grid, position, max_pairs, row_capacity, radius=None):

@@ -78,15 +78,19 @@ def config():
     return load_config(SMALL, OVERRIDES)
 
 
+def _listed(model, state, particles, capacities):
+    """A list built on the waiting column of `state` (in_play.no_pairs starts a run with none)."""
+    return neighbors.allocate(
+        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(model.n), particles.radius
+    )
+
+
 def test_gather_then_scatter_gives_the_state_back(config):
     model = build(config)
     capacities = Capacities.initial(model)
     particles, state, _ = initial_state(model, make_inflow(config, seed=0), capacities)
     n = model.n
-    # a list built on the waiting column: pairs to carry (a run starts with none, in_play.no_pairs)
-    nbrs = neighbors.allocate(
-        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(n), particles.radius
-    )
+    nbrs = _listed(model, state, particles, capacities)  # pairs to carry (a run starts with none)
     rng = np.random.default_rng(0)
     status = np.asarray(state.status).copy()
     status[rng.choice(n, 20, replace=False)] = FLOWING
@@ -235,10 +239,8 @@ def test_a_run_starts_from_a_list_of_no_pairs(config, all_particles, monkeypatch
     assert np.all(np.abs(np.asarray(nbrs.reference_position)) >= in_play.STALE)
 
     def built(model, inflow, capacities):
-        particles, state, nbrs = initial_state(model, inflow, capacities)
-        listed = neighbors.allocate(
-            model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(model.n), particles.radius
-        )
+        particles, state, _ = initial_state(model, inflow, capacities)
+        listed = _listed(model, state, particles, capacities)
         assert np.any(np.asarray(listed.idx[0]) < model.n), "the waiting column should have neighbours"
         return particles, state, listed
 
