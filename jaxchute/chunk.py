@@ -39,7 +39,7 @@ from jaxchute.config import TANGENT_DAMPING_MODES
 from jaxchute.model import CaseInputs, Model
 from jaxchute.runtime import reproducible_mode
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
-from jaxchute.step import step_parts, step_with_rebuild, steps_until
+from jaxchute.step import StepParts, step_parts, step_with_rebuild, steps_until
 
 DAMPED_FIELDS = ("position", "velocity", "spin", "force", "torque", "pair", "wall")
 PARTICLE_FIELDS = ("position", "velocity", "spin", "force", "torque")  # (M, 3) each
@@ -153,13 +153,16 @@ def damp_tangent(state: State, keep, group=None, n_groups=0):
     return state.set(**fields)
 
 
-def _parts(model, particles, inputs, capacity, play, batched):
+def _parts(model, particles, inputs, capacity, play, batched) -> StepParts:
     """`step.step_parts` of every case of a batch, vmapped over its leading axis (`batched`), or
     of one case."""
     if not batched:
         return step_parts(model, particles, inputs, capacity, play)
 
     def vmapped(i):
+        if model.mesh is None and StepParts._fields[i] in ("needs_facets", "find_facets"):
+            return None
+
         def run(*args):
             def one(p, c, pl, *a):
                 return step_parts(model, p, c, capacity, pl)[i](*a)
@@ -168,16 +171,16 @@ def _parts(model, particles, inputs, capacity, play, batched):
 
         return run
 
-    return tuple(vmapped(i) for i in range(4))
+    return StepParts(*(vmapped(i) for i in range(len(StepParts._fields))))
 
 
-def batched_step(parts):
+def batched_step(parts: StepParts):
     """step(state, nbrs) -> (state, nbrs, rebuilt) of a batch from its vmapped parts: one
-    rebuild decision for the whole batch (any case that needs it)."""
-    advance_fn, needs_fn, rebuild_fn, interact_fn = parts
-    return lambda state, nbrs: step_with_rebuild(
-        state, nbrs, advance_fn, lambda s, nb: jnp.any(needs_fn(s, nb)), rebuild_fn, interact_fn
-    )
+    rebuild decision for the whole batch (any case that needs it), and one for the facets."""
+    whole = parts._replace(needs_rebuild=lambda s, nb: jnp.any(parts.needs_rebuild(s, nb)))
+    if parts.needs_facets is not None:
+        whole = whole._replace(needs_facets=lambda s: jnp.any(parts.needs_facets(s)))
+    return lambda state, nbrs: step_with_rebuild(state, nbrs, whole)
 
 
 def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=False, damping=UNIFORM):
@@ -213,7 +216,9 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
         def chunk(n_steps, inputs: CaseInputs, state, nbrs, particles, subset, keep=None):
             part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
             part = part.set(  # this chunk's need
-                contact_peak=jnp.zeros_like(part.contact_peak), list_peak=jnp.zeros_like(part.list_peak)
+                contact_peak=jnp.zeros_like(part.contact_peak),
+                list_peak=jnp.zeros_like(part.list_peak),
+                facet_peak=jnp.zeros_like(part.facet_peak),
             )
             step = batched_step(_parts(model, part_particles, inputs, contact_room, subset.in_play, batched))
 
@@ -317,9 +322,10 @@ class Programs:
         return out
 
     @staticmethod
-    def key(size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM):
-        """The key of a program: what its shape and code depend on."""
-        return (size, contact_room, tuple(list_sizes), mesh, observe, transform, damping)
+    def key(size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM, facets=0):
+        """The key of a program: what its shape and code depend on (`facets`: a mesh wall's
+        candidate facets per particle)."""
+        return (size, contact_room, tuple(list_sizes), mesh, observe, transform, damping, facets)
 
     def chunk(
         self,
@@ -331,8 +337,9 @@ class Programs:
         observe=sample,
         transform: str = "plain",
         damping: TangentDamping = UNIFORM,
+        facets: int = 0,
     ):
-        key = self.key(size, contact_room, list_sizes, mesh, observe, transform, damping)
+        key = self.key(size, contact_room, list_sizes, mesh, observe, transform, damping, facets)
         table = self._table(model)
         if key not in table.cache:
             ahead = table.ahead.pop(key, None)
@@ -370,7 +377,7 @@ class _Table:
 
 def _jitted(model: Model, key):
     """The jitted chunk of `key` (Programs.key)."""
-    size, contact_room, list_sizes, mesh, observe, transform, damping = key
+    size, contact_room, list_sizes, mesh, observe, transform, damping, _ = key
     body = make_chunk(model, list_sizes, contact_room, observe, damped=transform == "tangent", damping=damping)
     fn = tangent(body) if transform == "tangent" else body
     n_extra = 2 if transform == "tangent" else 0

@@ -44,6 +44,7 @@ __all__ = [
     "Wall",
     "Species",
     "Chute",
+    "WALL_KINDS",
     "Insertion",
     "Run",
     "Analysis",
@@ -140,6 +141,15 @@ INT = Kind("an integer", _to_int)
 STR = Kind("a string", _to_str)
 VEC3 = Kind("a list of 3 numbers [x, y, z]", _to_floats(3))
 PAIR = Kind("a list of 2 numbers [lo, hi]", _to_floats(2))
+
+
+def _to_strs(v):
+    if isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v):
+        return tuple(v)
+    return None
+
+
+STRS = Kind("a list of strings", _to_strs)
 
 
 def _num(x) -> str:
@@ -269,12 +279,19 @@ class Species:
     bounds: tuple[float, float] | tuple[()] = key((), PAIR, Increasing(), "m")  # [lo, hi] (() where constant)
 
 
+WALL_KINDS = ("half-pipe", "mesh")
+"""The values of chute.walls: the analytic half-pipe (walls.py) or the facets of chute.mesh (mesh.py)."""
+
+
 @dataclass(frozen=True)
 class Chute:
     length: float = key(1.3, REAL, POSITIVE, "m")  # exit at z = length
     radius: float = key(0.025, REAL, POSITIVE, "m")  # half-pipe radius
     angle_deg: float = key(30.0, REAL, Range(0, 90, lo_inclusive=True, hi_inclusive=True), "deg")
     insertion_z: float = key(0.3, REAL, POSITIVE, "m")  # the insertion face z = insertion_z (< length)
+    # the walls: "half-pipe" (the analytic half-pipe of `radius` and its closed top) or "mesh"
+    walls: str = key("half-pipe", STR, OneOf(WALL_KINDS))
+    mesh: tuple[str, ...] = key((), STRS)  # with walls = "mesh": STL files (m, chute frame), relative to the config
 
 
 INFLOW_MODES = ("stream", "column")
@@ -498,6 +515,7 @@ def _convert(key: str, raw: Any, spec: Spec) -> Any:
             f"{key} = {_show(raw)} has the wrong type ({_type_name(raw)}); allowed: {spec.kind.description}"
         )
     floats = (value,) if isinstance(value, float) else value if isinstance(value, tuple) else ()
+    floats = tuple(x for x in floats if isinstance(x, float))  # not a list of strings
     if not all(math.isfinite(x) for x in floats):
         allowed = spec.check.allowed(name) if spec.check else spec.kind.description
         raise ConfigError(f"{key} = {_show(raw)} is not finite; allowed: finite values, {allowed}")
@@ -682,6 +700,21 @@ def config_from_dict(
             )
         sections["insertion"] = dataclasses.replace(sections["insertion"], replay=str(path))
 
+    meshes = sections["chute"].mesh
+    if meshes:
+        resolved = []
+        for name in meshes:
+            path = Path(name).expanduser()
+            if not path.is_absolute():
+                path = Path(base_dir if base_dir is not None else os.getcwd()) / path
+            path = Path(os.path.abspath(path))
+            if check_files and not path.is_file():
+                raise ConfigError(
+                    f"chute.mesh = {_show(list(meshes))}: no such file {str(path)!r}; allowed: paths of STL files"
+                )
+            resolved.append(str(path))
+        sections["chute"] = dataclasses.replace(sections["chute"], mesh=tuple(resolved))
+
     cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **sections)
     for check in _CROSS_CHECKS:
         check(cfg)
@@ -732,7 +765,22 @@ def _check_time_step(cfg: Config) -> None:
         )
 
 
+def _check_walls(cfg: Config) -> None:
+    ch = cfg.chute
+    if ch.walls == "mesh" and not ch.mesh:
+        raise ConfigError('chute.mesh = []: no STL file; allowed: with chute.walls = "mesh", a list of STL files')
+    if ch.walls != "mesh" and ch.mesh:
+        raise ConfigError(
+            f"chute.mesh = {_show(list(ch.mesh))} is given but chute.walls = {_show(ch.walls)}; "
+            'allowed: chute.walls = "mesh" with chute.mesh, or no chute.mesh'
+        )
+    if ch.walls == "mesh" and cfg.periodic.enabled:
+        raise ConfigError('chute.walls = "mesh" with periodic.enabled = true; allowed: one of them')
+
+
 def _check_chute_width(cfg: Config) -> None:
+    if cfg.chute.walls == "mesh":  # the mesh's own width; its insertion face is checked against its facets
+        return
     i, largest = max(enumerate(cfg.species), key=lambda t: sizes.diameter_range(t[1])[1])
     d = sizes.diameter_range(largest)[1]
     if not d < cfg.chute.radius:
@@ -754,7 +802,7 @@ def _check_insertion_z(cfg: Config) -> None:
 
 
 def _check_face(cfg: Config) -> None:
-    r = cfg.chute.radius
+    r = math.inf if cfg.chute.walls == "mesh" else cfg.chute.radius
     (x_lo, x_hi), (y_lo, _) = cfg.insertion.face_x, cfg.insertion.face_y
     if not (-r <= x_lo and x_hi <= r):
         raise ConfigError(
@@ -981,6 +1029,7 @@ def _check_periodic(cfg: Config) -> None:
 
 
 _CROSS_CHECKS = (
+    _check_walls,
     _check_rolling_model,
     _check_large_species,
     _check_mass_fractions,
@@ -1198,6 +1247,9 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
             )
         if section == "insertion" and isinstance(items.get("replay"), str) and items["replay"]:
             items["replay"] = os.path.abspath(os.path.expanduser(items["replay"]))
+        meshes = items.get("mesh") if section == "chute" else None
+        if isinstance(meshes, list) and all(isinstance(m, str) for m in meshes):
+            items["mesh"] = [os.path.abspath(os.path.expanduser(m)) for m in meshes]
         table = out.setdefault(section, {})
         _table(section, table, section)
         table.update(items)

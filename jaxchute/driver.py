@@ -412,6 +412,7 @@ def run(
                     observe,
                     transform,
                     tangent_damping,
+                    capacities.facets,
                 )
 
             key, program = programs.chunk(model, *shape(size))
@@ -433,6 +434,16 @@ def run(
                     counts[c]["n_overflows"] += 1
                 capacities = capacities.grown_lists(part_nbrs)
                 fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []))
+                state, nbrs = place(fitted[0]), place(fitted[1])
+                d_state = place(fitted[2]) if tangent else None
+                continue
+            facet_peak = int(np.max(np.asarray(jax.device_get(state_new.facet_peak))[active], initial=0))
+            if facet_peak > capacities.facets:  # a particle had more candidate facets than its room
+                for c in live:
+                    counts[c]["n_overflows"] += 1
+                capacities = capacities.grown_facets(facet_peak)
+                n_facets = model.mesh.mesh.n if model.mesh is not None else 0
+                fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []), n_facets=n_facets)
                 state, nbrs = place(fitted[0]), place(fitted[1])
                 d_state = place(fitted[2]) if tangent else None
                 continue

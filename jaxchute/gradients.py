@@ -128,7 +128,7 @@ def rollout(model: Model, particles: Particles, n_steps: int, contact_capacity: 
 
         def steps(carry, length):
             def one(carry, _):
-                state, nbrs, _ = step_with_rebuild(*carry, *parts)
+                state, nbrs, _ = step_with_rebuild(*carry, parts)
                 return (state, nbrs), None
 
             return lax.scan(one, carry, None, length=length)[0]

@@ -158,6 +158,8 @@ def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capac
         return x[index] if x.ndim else x
 
     part = jax.tree_util.tree_map(rows, state.set(pair=None))
+    # a held particle out of play may have moved on since its facets were found: find them again
+    part = part.set(facet_reference=stale(m, state.facet_reference.dtype))
     error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(
         partition.PEC.NEIGHBOR_LIST_OVERFLOW, count > max_pairs
     )

@@ -23,6 +23,7 @@ packets' counts follow the expected particle masses, as insert/stream sets its r
 from __future__ import annotations
 
 import csv
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -129,7 +130,7 @@ def column_inflow(config, rng):
         else np.argsort(-diameter, kind="stable")
     )
     offsets = np.empty((len(diameter), 3))
-    offsets[placing] = _random_sequential_packing(rng, diameter[placing] / 2, lo, hi, config.chute.radius)
+    offsets[placing] = _random_sequential_packing(rng, diameter[placing] / 2, lo, hi, pipe_radius(config))
     release_time = -offsets[:, 2] / ins.velocity[2]
     order = np.argsort(release_time, kind="stable")
     velocity = np.asarray(ins.velocity, dtype=float)
@@ -272,7 +273,7 @@ def _place_packet(rng, radius, near, near_radius, config, extrude):
             tries += 1
             c = lo + rng.uniform(size=3) * span
             c[2] = -(c[2] + r)
-            if c[1] < 0 and np.hypot(c[0], c[1]) + r > config.chute.radius:
+            if c[1] < 0 and np.hypot(c[0], c[1]) + r > pipe_radius(config):
                 continue
             k = m + i
             close = cells.around(c)
@@ -282,6 +283,12 @@ def _place_packet(rng, radius, near, near_radius, config, extrude):
             cells.add(k, c)
             break
     return centres[m:]
+
+
+def pipe_radius(config) -> float:
+    """The half-pipe's radius (m) that inserted spheres must stay within below the rim; a mesh
+    chute's face is checked against its facets instead (infinite here)."""
+    return config.chute.radius if config.chute.walls == "half-pipe" else math.inf
 
 
 def _random_sequential_packing(rng, radius, lo, hi, pipe_radius):

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute import _partition as partition
-from jaxchute import chute, collection, contact, in_play, neighbors, periodic, sizes
+from jaxchute import chute, collection, contact, in_play, mesh, neighbors, periodic, sizes
 from jaxchute.config import Config, Optimise, list_cutoff
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FROZEN, WAITING, Particles, State
@@ -62,7 +62,10 @@ class Model:
     collecting: the experiment's box is there ([collection]): beads fly on past z = L and a run ends
     when they rest slower than rest_speed (m/s). n_frozen: the first n_frozen particles are
     FROZEN (the periodic chute's base; periodic.py), whose chute has no exit and no rim
-    (length and pipe_radius infinite) and a grid periodic along x and z.
+    (length and pipe_radius infinite) and a grid periodic along x and z. mesh: the facets of
+    chute.mesh (chute.walls = "mesh"; then `walls` holds only the collection box, if any, and
+    pipe_radius is infinite: a particle is lost once it leaves the grid's box, the meshes'
+    bounds plus two list cutoffs).
     """
 
     case: Config
@@ -88,6 +91,7 @@ class Model:
     rest_speed: float = 0.0
     box_material: contact.Material | None = None
     n_frozen: int = 0
+    mesh: mesh.MeshWall | None = None  # chute.walls = "mesh": the facets (mesh.py), after `walls`
 
     @functools.cached_property
     def neighbor_fn(self):
@@ -241,10 +245,17 @@ def _build(case) -> Model:
     inflow = make_inflow(case, seed=0)
     n = len(inflow)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
-    walls = chute.walls(case.chute.radius, case.chute.length)
+    facets = None
+    if case.chute.walls == "mesh":
+        walls = ()
+        skin = SKIN_PER_RADIUS * sizes.smallest(case.species) / 2
+        facets = mesh.MeshWall.of(mesh.load_meshes(case.chute.mesh), sizes.largest(case.species) / 2 + skin)
+        mesh.check_face(facets.mesh, case)
+    else:
+        walls = chute.walls(case.chute.radius, case.chute.length)
     if case.collection.enabled:
         walls += (LabBox(collection.walls(case)),)
-    grid, parking = _layout(case, walls, n, depth)
+    grid, parking = _layout(case, walls + ((facets,) if facets else ()), n, depth)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     pair, wall = materials(case, dtype)
     row_capacity = neighbors.row_capacity_estimate(grid, sizes.smallest(case.species) / 2)
@@ -255,7 +266,7 @@ def _build(case) -> Model:
         dtype=dtype,
         n=n,
         dt=case.run.dt,
-        pipe_radius=case.chute.radius,
+        pipe_radius=math.inf if facets else case.chute.radius,
         length=case.chute.length,
         grid=grid,
         parking=parking,
@@ -273,6 +284,7 @@ def _build(case) -> Model:
         collecting=case.collection.enabled,
         rest_speed=case.collection.rest_speed,
         box_material=box_material(case, wall) if case.collection.enabled else None,
+        mesh=facets,
     )
 
 
@@ -342,7 +354,8 @@ class Capacities:
     row: particles per row of three cells; n: particles of the case; peaks: ((size, most
     contacts a step of that size needed), ...) and pair_peaks: ((size, most pairs its lists
     held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
-    sizes the lists of later runs.
+    sizes the lists of later runs. facets: candidate facets per particle (K) of a mesh wall
+    (0: none), grown as the lists are.
     """
 
     n: int
@@ -351,12 +364,15 @@ class Capacities:
     contacts: tuple = ()
     peaks: tuple = ()
     pair_peaks: tuple = ()
+    facets: int = 0
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
         """The first guess; for the experiment's list of all pairs (`_layout`) room for every
         pair and CONTACTS_ALL_PAIRS contacts per particle, so that its runs do not grow (each
         growth is a compilation of its program); for a periodic bed, a dense bed's."""
+        if model.mesh is not None:
+            return cls(n=model.n, row=model.row_capacity, facets=mesh.first_room(model.mesh))
         if model.n_frozen:  # a periodic bed is dense from its first steps: room for it, not for a stream
             n = model.n
             return cls(
@@ -409,6 +425,10 @@ class Capacities:
         contacts = dict(self.contacts)
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def grown_facets(self, peak: int, factor=GROWTH) -> Capacities:
+        """Room for more candidate facets per particle, where a particle had `peak` within reach."""
+        return dataclasses.replace(self, facets=max(int(peak * factor) + 1, self.facets + 1))
 
     def seen_contacts(self, n_held: int, peak: int) -> Capacities:
         """These capacities, having seen steps holding `n_held` particles need room for `peak` contacts."""
@@ -491,7 +511,10 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         force=zeros,
         torque=zeros,
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
-        wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls)),
+        wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls) + capacities.facets),
+        facets=jnp.full((n, capacities.facets), model.mesh.mesh.n if model.mesh else 0, jnp.int32),
+        facet_reference=in_play.stale(n, dtype, np),
+        facet_peak=jnp.zeros((), jnp.int32),
         status=jnp.asarray(np.where(np.arange(n) < model.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),
@@ -506,13 +529,15 @@ def initial_state(model: Model, inflow, capacities: Capacities):
     return particles, state, nbrs
 
 
-def fit(capacities: Capacities, state: State, nbrs, *tangents):
+def fit(capacities: Capacities, state: State, nbrs, *tangents, n_facets: int = 0):
     """`state` (and `tangents` of it) and the list of every particle `nbrs` (a batch: leading
     axes) with the sizes of `capacities`: its pairs padded to the room of every size (the
-    contact state with zeros), and the room per row of cells. For overflow recovery."""
+    contact state with zeros), the room per row of cells and the candidate facets per particle
+    (padded with `n_facets`, the mesh's facet count: none). For overflow recovery."""
     pairs, cells = capacities.list_sizes(capacities.n)
     more = pairs - nbrs.idx.shape[-1]
     lead = nbrs.idx.ndim - 2
+    facets_more = capacities.facets - state.facets.shape[-1]
     if more > 0:
         nbrs = nbrs.set(
             idx=jnp.pad(nbrs.idx, ((0, 0),) * (lead + 1) + ((0, more),), constant_values=capacities.n),
@@ -520,6 +545,11 @@ def fit(capacities: Capacities, state: State, nbrs, *tangents):
         )
 
     def pad(s):
+        if facets_more > 0:  # more candidate slots per particle: empty ones (facet T, zero state) at the end
+            slots = lambda x: ((0, 0),) * (lead + 1) + ((0, facets_more),) + ((0, 0),) * (x.ndim - lead - 2)  # noqa: E731
+            s = s.set(wall=jax.tree_util.tree_map(lambda x: jnp.pad(x, slots(x)), s.wall))
+            if s.facets.dtype != jax.dtypes.float0:  # a tangent's integer fields have no values
+                s = s.set(facets=jnp.pad(s.facets, slots(s.facets), constant_values=n_facets))
         if more <= 0:
             return s
         return s.set(

@@ -52,6 +52,7 @@ def recall(folder, config, angles) -> Capacities | None:
             row=int(d["row"]),
             pairs=tuple((int(m), int(r)) for m, r in d["pairs"]),
             contacts=tuple((int(m), int(r)) for m, r in d["contacts"]),
+            facets=int(d.get("facets", 0)),
         )
     except (OSError, ValueError, KeyError, TypeError):
         return None
@@ -64,7 +65,9 @@ def remember(folder, config, angles, capacities: Capacities) -> None:
     fitted = capacities.fitted()
     path = _path(folder, config, angles)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps({"n": fitted.n, "row": fitted.row, "pairs": fitted.pairs, "contacts": fitted.contacts})
+    text = json.dumps(
+        {"n": fitted.n, "row": fitted.row, "pairs": fitted.pairs, "contacts": fitted.contacts, "facets": fitted.facets}
+    )
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")  # written whole, then renamed
     with os.fdopen(fd, "w") as f:
         f.write(text)

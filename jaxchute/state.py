@@ -55,6 +55,11 @@ class State:
         overflowed (it stays at the first such step's count: the steps past it miss contacts).
     list_peak: the most pairs a neighbour list held after a rebuild since the chunk began: the
         room the lists need (an overflowing list sets its error code instead).
+    facets: (N, K) int32, a mesh wall's candidate facets per particle, ascending, padded with
+        the facet count T (mesh.py; K = 0 without a mesh); their contact state is the last K
+        slots of `wall`. facet_reference: (N, 3) m, the positions they were found at.
+    facet_peak: the most facets one particle had within reach at a build since the chunk
+        began (above K: the candidates overflowed).
     """
 
     position: jnp.ndarray
@@ -74,6 +79,9 @@ class State:
     fault_speed: jnp.ndarray
     contact_peak: jnp.ndarray
     list_peak: jnp.ndarray
+    facets: jnp.ndarray
+    facet_reference: jnp.ndarray
+    facet_peak: jnp.ndarray
 
 
 def map_pairs(fn, pair: dict) -> dict:

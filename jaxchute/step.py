@@ -13,11 +13,14 @@ touching pairs in one order, whatever else the list holds.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, neighbors
+from jaxchute import chute, mesh, neighbors
 from jaxchute.contact import Contact, Material, dot
 from jaxchute.model import CaseInputs, Model
 from jaxchute.neighbors import compact
@@ -174,23 +177,27 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
             torque = torque + response.torque
         return response.normal + response.tangent, torque, response.state
 
-    def listed(wall, k):
-        """A wall evaluated on the contact list of the particles touching it; a wall of K > 1
-        surfaces (walls.LabBox) lists (particle, surface) pairs, its state in slots k .. k+K-1."""
-        overlap, normal = wall.contact(state.position, radius, up)
-        surfaces = wall.surfaces
-        if surfaces > 1:
+    def listed(wall, overlap, normal, wall_state):
+        """A wall evaluated on the contact list of the particles touching it: overlap (N,) and
+        normal (N, 3) with its state {name: (N, ...)}, or for a wall of K > 1 surfaces
+        (walls.LabBox, a mesh's K candidate facets) (N, K), (N, K, 3) and (N, K, ...), whose
+        contact list holds (particle, surface) pairs."""
+        surfaces = overlap.shape[1] if overlap.ndim == 2 else 1
+        if overlap.ndim == 2:
             touching = flowing[:, None] & (overlap > 0)  # (N, K)
         else:
             touching = (flowing & (overlap > 0))[:, None]
         flat, n_touching = compact(touching, capacity)  # (capacity,) indices row * K + surface
         live = flat < n * surfaces
-        if surfaces > 1:
+        if overlap.ndim == 2:
             flat = jnp.where(live, flat, n * surfaces - 1)  # padding last: who stays sorted
             who, surface = flat // surfaces, flat % surfaces
-            wall_state = {f: v[who, k + surface] for f, v in state.wall.items()}
             force, torque, new = law(
-                jnp.where(live, overlap[who, surface], 0.0), normal[who, surface], wall_state, who, wall
+                jnp.where(live, overlap[who, surface], 0.0),
+                normal[who, surface],
+                {f: v[who, surface] for f, v in wall_state.items()},
+                who,
+                wall,
             )
             where = jnp.where(live, who, n)
             new_state = {
@@ -200,11 +207,7 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         else:
             who = jnp.where(live, flat, n - 1)  # padding last: who stays sorted
             force, torque, new = law(
-                jnp.where(live, overlap[who], 0.0),
-                normal[who],
-                {f: v[who, k] for f, v in state.wall.items()},
-                who,
-                wall,
+                jnp.where(live, overlap[who], 0.0), normal[who], {f: v[who] for f, v in wall_state.items()}, who, wall
             )
             where = jnp.where(live, who, n)
             new_state = {f: jnp.zeros((n, *v.shape[1:]), v.dtype).at[where].set(v, mode="drop") for f, v in new.items()}
@@ -214,6 +217,24 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
             new_state,
             n_touching,
         )
+
+    def analytic(wall, k):
+        overlap, normal = wall.contact(state.position, radius, up)
+        k_end = k + wall.surfaces
+        slots = {f: (v[:, k:k_end] if wall.surfaces > 1 else v[:, k]) for f, v in state.wall.items()}
+        return listed(wall, overlap, normal, slots)
+
+    def facets(k):
+        """The mesh: its candidate facets' contacts (mesh.contacts), a new face contact taking
+        the history of the coplanar facet it slid from, on the contact list."""
+        slots = {f: v[:, k:] for f, v in state.wall.items()}
+        was_open = jnp.zeros(state.facets.shape, bool)
+        for v in slots.values():
+            was_open |= jnp.any(v != 0, axis=-1)
+        overlap, normal, carry = mesh.contacts(model.mesh, state.position, radius, state.facets, was_open)
+        rows = jnp.arange(n)[:, None]
+        slots = {f: jnp.where((carry >= 0)[..., None], v[rows, jnp.maximum(carry, 0)], v) for f, v in slots.items()}
+        return listed(model.mesh, overlap, normal, slots)
 
     def gated(wall, k):
         def evaluate():
@@ -237,16 +258,16 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
         return force, torque, new, jnp.zeros((), jnp.int32)
 
-    slots = [0, *np.cumsum([w.surfaces for w in model.walls])[:-1].tolist()]  # each wall's first state slot
-    parts = [listed(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
+    slots = [0, *np.cumsum([w.surfaces for w in model.walls]).tolist()]  # each wall's first state slot
+    parts = [analytic(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
+    if model.mesh is not None:  # the mesh's slots are the last K
+        parts.append(facets(slots[-1]))
     force, torque = parts[0][0], parts[0][1]
     for f, t, _, _ in parts[1:]:
         force, torque = force + f, torque + t
     # each wall's new state (N, ...) or, with K surfaces, (N, K, ...), into the slots (N, W, ...)
     wall = {
-        f: jnp.concatenate(
-            [p[2][f] if w.surfaces > 1 else p[2][f][:, None] for p, w in zip(parts, model.walls)], axis=1
-        )
+        f: jnp.concatenate([p[2][f] if p[2][f].ndim == 3 else p[2][f][:, None] for p in parts], axis=1)
         for f in state.wall
     }
     n_touching = jnp.max(jnp.stack([part[3] for part in parts]))
@@ -292,9 +313,21 @@ def interact(
     )
 
 
-def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None):
-    """advance(state), needs_rebuild(state, nbrs), rebuild(state, nbrs), interact(state, nbrs)
-    of one case, for `step_with_rebuild` (a batch vmaps them). `capacity`: the contact lists'
+class StepParts(NamedTuple):
+    """The parts of one case's step (`step_parts`), each a function of (state) or (state, nbrs):
+    advance; needs_rebuild and rebuild of the neighbour list; needs_facets and find_facets of a
+    mesh wall's candidate facets (None without a mesh); interact. A batch vmaps each."""
+
+    advance: Callable
+    needs_rebuild: Callable
+    rebuild: Callable
+    needs_facets: Callable | None
+    find_facets: Callable | None
+    interact: Callable
+
+
+def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None) -> StepParts:
+    """The StepParts of one case, for `step_with_rebuild`. `capacity`: the contact lists'
     room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
     for a rebuild."""
     grid = model.grid
@@ -304,31 +337,52 @@ def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity:
         moving = state.status <= FLOWING
         return moving if play is None else moving & (play | (state.status == FLOWING))
 
-    return (
+    def find_facets(state):
+        """The candidate facets at the current positions, the mesh slots' state carried to them."""
+        found, most = mesh.candidates(model.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1])
+        k = sum(w.surfaces for w in model.walls)  # the mesh's slots come after the other walls'
+        moved = mesh.remap({f: v[:, k:] for f, v in state.wall.items()}, state.facets, found)
+        return state.set(
+            facets=found,
+            facet_reference=state.position,
+            facet_peak=jnp.maximum(state.facet_peak, most),
+            wall={f: jnp.concatenate([v[:, :k], moved[f]], axis=1) for f, v in state.wall.items()},
+        )
+
+    has_mesh = model.mesh is not None
+    return StepParts(
         lambda state: advance(state, particles, model),
         lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position, movable(state), grid),
         lambda state, nbrs: neighbors.rebuild(
             model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity, particles.radius
         ),
+        (lambda state: mesh.needs_rebuild(state.position, state.facet_reference, movable(state), grid.skin))
+        if has_mesh
+        else None,
+        find_facets if has_mesh else None,
         lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity),
     )
 
 
-def step_with_rebuild(state, nbrs, advance_fn, needs_rebuild_fn, rebuild_fn, interact_fn):
-    """advance; rebuild the list (and carry the contact state) if `needs_rebuild_fn` says so,
-    in one `lax.cond` on a scalar, counting the pairs it holds (`State.list_peak`); interact.
-    Returns (state, nbrs, whether it rebuilt). A batch's arrays carry a leading case axis."""
-    state = advance_fn(state)
-    need = needs_rebuild_fn(state, nbrs)
+def step_with_rebuild(state, nbrs, parts: StepParts):
+    """advance; rebuild the list (and carry the contact state) if `parts.needs_rebuild` says
+    so, in one `lax.cond` on a scalar, counting the pairs it holds (`State.list_peak`); find a
+    mesh's candidate facets again if `parts.needs_facets` says so (another scalar cond);
+    interact. Returns (state, nbrs, whether it rebuilt). A batch's arrays carry a leading case
+    axis; its parts decide for the whole batch."""
+    state = parts.advance(state)
+    need = parts.needs_rebuild(state, nbrs)
 
     def rebuilt():
-        new, pair = rebuild_fn(state, nbrs)
+        new, pair = parts.rebuild(state, nbrs)
         held = jnp.sum(new.idx[..., 0, :] < state.position.shape[-2], axis=-1).astype(jnp.int32)
         return new, pair, jnp.maximum(state.list_peak, held)
 
     nbrs, pair, list_peak = jax.lax.cond(need, rebuilt, lambda: (nbrs, state.pair, state.list_peak))
     state = state.set(pair=pair, list_peak=list_peak, n_rebuilds=state.n_rebuilds + need.astype(jnp.int32))
-    return interact_fn(state, nbrs), nbrs, need
+    if parts.needs_facets is not None:
+        state = jax.lax.cond(parts.needs_facets(state), parts.find_facets, lambda s: s, state)
+    return parts.interact(state, nbrs), nbrs, need
 
 
 def steps_until(step_fn, step_of, carry, n, last_step):

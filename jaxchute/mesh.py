@@ -1,0 +1,484 @@
+"""Triangle-mesh walls from STL files, with the sphere-facet contact of LIGGGHTS 3.8.
+
+    mesh = load_meshes(["walls.stl", "end.stl"])       # Mesh: facets of every file, welded
+    wall = MeshWall.of(mesh, reach)                     # a wall of the model (walls.py)
+
+The contact of a sphere (centre p, radius r) with a facet is its nearest point q on the
+triangle, classified as on the face, on an edge or at a corner (`nearest`); the overlap is
+r - |p - q| and the normal (p - q) / |p - q| (facets are two-sided). The rules that decide
+which facet contacts count are LIGGGHTS 3.8's (tri_mesh_I.h `resolveTriSphereContactBary`,
+surface_mesh_I.h `buildNeighbours` / `handleSharedEdge` / `handleCorner`,
+fix_contact_history_mesh_I.h `handleContact`), precomputed per facet here:
+
+- an edge shared by facets that are not coplanar (|n_a . n_b| <= COPLANAR) is active on the
+  facet of the highest index only, a shared edge between coplanar facets on neither, a
+  boundary edge on its facet; a corner is active on the facet of the highest index among
+  those around it, unless two of its edges are colinear or none of them is active. A contact
+  on an inactive edge or corner does not count (another facet holds it, or the surface is
+  smooth there);
+- face contacts always count, except a new face contact next to a coplanar facet that
+  already touches the sphere (the contact just moved across the flat seam: one contact);
+- a new face contact takes the history of the sphere's open contact with a coplanar facet
+  sharing a node (the contact slid onto the next facet of a flat region); a contact that
+  moves across a fold starts afresh, as in LIGGGHTS.
+
+LIGGGHTS classifies a corner region by its vertex unless the angle there is obtuse (and its
+test keeps only the last vertex's obtuseness); here the nearest point is always exact, which
+differs only where the nearest point lies on an edge next to a corner region.
+
+Each particle carries the facets within its radius plus the list skin, `facets` (N, K), built
+from a table of the facets near each cell of a grid over the mesh (`FacetCells`): a rebuild
+tests every particle against the facets of its cell only, never every facet; a step tests
+its K candidates. The candidates stay valid while no particle has moved more than the skin
+since their build (`needs_rebuild`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxchute.config import ConfigError
+
+COPLANAR = 1.0 - 1e-5  # |n_a . n_b| above this: coplanar facets (LIGGGHTS's default curvature, ~0.26 deg)
+WELD = 1e-9  # m: vertices closer than this are one node
+FACE_EPS = 1e-8  # barycentric tolerance of a face contact, as LIGGGHTS's mesh precision (1e-8)
+MAX_CELLS = 2_000_000  # the facet table's grid: cells grow until there are at most this many
+MAX_FACETS = 2_000_000  # facets of all meshes together
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """Facets of one or more STL files in the chute frame (m).
+
+    triangles (T, 3, 3); nodes (T, 3): the welded vertex index of each corner; part (T,): the
+    file each facet came from; files: their paths; sha256, counts, lower, upper: per file."""
+
+    triangles: np.ndarray
+    nodes: np.ndarray
+    part: np.ndarray
+    files: tuple
+    sha256: tuple
+    counts: tuple
+    lower: tuple
+    upper: tuple
+
+    @property
+    def n(self) -> int:
+        return len(self.triangles)
+
+    def bounds(self):
+        return self.triangles.reshape(-1, 3).min(axis=0), self.triangles.reshape(-1, 3).max(axis=0)
+
+    def provenance(self) -> list[dict]:
+        """Per file: path, sha256, facet count and bounds (m), for the results file."""
+        return [
+            {"file": str(f), "sha256": s, "n_triangles": int(c), "lower": [*map(float, lo)], "upper": [*map(float, hi)]}
+            for f, s, c, lo, hi in zip(self.files, self.sha256, self.counts, self.lower, self.upper)
+        ]
+
+
+def read_stl(path, key: str = "chute.mesh") -> np.ndarray:
+    """(T, 3, 3) float64 facets of an ASCII or binary STL file (numpy-stl's reader). Bad files
+    raise ConfigError naming `key` and the path: missing, not STL, no facets, non-finite or
+    degenerate (zero-area) triangles."""
+    from stl import mesh as stl_mesh  # numpy-stl: reads both ASCII and binary STL
+
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{key}: {str(path)!r} is not a file; allowed: paths of STL files")
+    try:
+        triangles = np.asarray(stl_mesh.Mesh.from_file(str(path)).vectors, dtype=np.float64)
+    except Exception as error:  # numpy-stl raises several kinds on a file that is not STL
+        raise ConfigError(f"{key}: {str(path)!r} is not an STL file ({type(error).__name__}: {error})") from None
+    if triangles.size == 0:
+        raise ConfigError(f"{key}: {str(path)!r} has no facets; allowed: an STL file of at least one triangle")
+    if not np.all(np.isfinite(triangles)):
+        bad = int(np.flatnonzero(~np.all(np.isfinite(triangles), axis=(1, 2)))[0])
+        raise ConfigError(f"{key}: {str(path)!r} facet {bad} has a non-finite vertex; allowed: finite coordinates (m)")
+    area2 = np.linalg.norm(np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]), axis=1)
+    longest = np.max(np.linalg.norm(triangles - np.roll(triangles, 1, axis=1), axis=2), axis=1)
+    degenerate = area2 <= 1e-12 * np.maximum(longest, 1e-300) ** 2
+    if np.any(degenerate):
+        bad = int(np.flatnonzero(degenerate)[0])
+        raise ConfigError(
+            f"{key}: {str(path)!r} facet {bad} is degenerate (its corners are colinear or coincide); "
+            "allowed: triangles of non-zero area"
+        )
+    return triangles
+
+
+def load_meshes(paths, key: str = "chute.mesh") -> Mesh:
+    """The facets of every STL file in `paths`, their nodes welded across files."""
+    parts, digests, counts, lowers, uppers = [], [], [], [], []
+    for path in paths:
+        triangles = read_stl(path, key)
+        parts.append(triangles)
+        digests.append(hashlib.sha256(Path(path).read_bytes()).hexdigest())
+        counts.append(len(triangles))
+        lowers.append(triangles.reshape(-1, 3).min(axis=0))
+        uppers.append(triangles.reshape(-1, 3).max(axis=0))
+    triangles = np.concatenate(parts)
+    if len(triangles) > MAX_FACETS:
+        raise ConfigError(f"{key}: {len(triangles)} facets in all; allowed: at most {MAX_FACETS}")
+    return Mesh(
+        triangles=triangles,
+        nodes=weld(triangles),
+        part=np.repeat(np.arange(len(parts)), counts).astype(np.int32),
+        files=tuple(str(p) for p in paths),
+        sha256=tuple(digests),
+        counts=tuple(counts),
+        lower=tuple(lowers),
+        upper=tuple(uppers),
+    )
+
+
+def weld(triangles: np.ndarray) -> np.ndarray:
+    """(T, 3) node index of each corner: corners within WELD (m) of each other are one node
+    (rounded to a lattice of WELD, then matched)."""
+    keys = np.round(triangles.reshape(-1, 3) / WELD).astype(np.int64)
+    _, nodes = np.unique(keys, axis=0, return_inverse=True)
+    return nodes.reshape(-1, 3).astype(np.int32)
+
+
+def unit_normals(triangles: np.ndarray) -> np.ndarray:
+    n = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def active_features(triangles: np.ndarray, nodes: np.ndarray):
+    """(edge_active (T, 3), corner_active (T, 3)) bool by LIGGGHTS 3.8's rules (module doc).
+    Edge k of a facet runs from its corner k to corner k+1."""
+    t = len(triangles)
+    normal = unit_normals(triangles)
+    edge_active = np.ones((t, 3), bool)
+    a, b = nodes, np.roll(nodes, -1, axis=1)
+    lo, hi = np.minimum(a, b).ravel(), np.maximum(a, b).ravel()
+    facet = np.repeat(np.arange(t), 3)
+    order = np.lexsort((facet, hi, lo))
+    lo, hi, facet_sorted, flat = lo[order], hi[order], facet[order], order
+    start = np.flatnonzero(np.r_[True, (lo[1:] != lo[:-1]) | (hi[1:] != hi[:-1])])
+    end = np.r_[start[1:], len(lo)]
+    for s, e in zip(start, end):
+        if e - s < 2:
+            continue  # a boundary edge: active on its facet
+        members = facet_sorted[s:e]
+        cosines = np.abs(normal[members] @ normal[members].T)
+        np.fill_diagonal(cosines, 0.0)
+        coplanar = np.any(cosines > COPLANAR)
+        keep = None if coplanar else members.max()
+        for m, f in zip(members, flat[s:e]):
+            edge_active[m, f % 3] = m == keep
+    corner_active = np.zeros((t, 3), bool)
+    node_facets: dict[int, list] = {}
+    for f in range(t):
+        for k in range(3):
+            node_facets.setdefault(int(nodes[f, k]), []).append((f, k))
+    for around in node_facets.values():
+        directions, any_active = [], False
+        for f, k in around:
+            tri = triangles[f]
+            for other, edge in ((k + 1) % 3, k), ((k + 2) % 3, (k + 2) % 3):  # the two edges at corner k
+                d = tri[other] - tri[k]
+                directions.append(d / np.linalg.norm(d))
+                any_active |= bool(edge_active[f, edge])
+        d = np.array(directions)
+        cos = d @ d.T
+        np.fill_diagonal(cos, 0.0)
+        colinear = np.any(cos < -COPLANAR)  # two edges along one line, opposite ways: a flat node
+        if any_active and not colinear:
+            f_max, k_max = max(around)
+            corner_active[f_max, k_max] = True
+    return edge_active, corner_active
+
+
+def nearest(p, a, ab, ac, face_eps=FACE_EPS, xp=jnp):
+    """Nearest point q (..., 3) of the triangles (a, a + ab, a + ac) to points p (..., 3), and
+    its feature (...,) int: 0 on the face, 1 + k on edge k (corner k to k+1), 4 + k at corner k.
+
+    The face when the projection's barycentric coordinates are all >= -face_eps, else the
+    nearest of the three edges' nearest points (clamped to their ends: a corner). `xp`: jax.numpy
+    (traced) or numpy (on the host)."""
+    _dot = lambda x, y: xp.sum(x * y, axis=-1)  # noqa: E731
+    ap = p - a
+    d00, d01, d11 = _dot(ab, ab), _dot(ab, ac), _dot(ac, ac)
+    d20, d21 = _dot(ap, ab), _dot(ap, ac)
+    denom = d00 * d11 - d01 * d01
+    v = (d11 * d20 - d01 * d21) / denom
+    w = (d00 * d21 - d01 * d20) / denom
+    u = 1.0 - v - w
+    inside = (u >= -face_eps) & (v >= -face_eps) & (w >= -face_eps)
+    q_face = a + v[..., None] * ab + w[..., None] * ac
+    corners = (a, a + ab, a + ac)
+    best_q = best_d2 = best_feature = None
+    for k in range(3):
+        s0, s1 = corners[k], corners[(k + 1) % 3]
+        e = s1 - s0
+        t = xp.clip(_dot(p - s0, e) / _dot(e, e), 0.0, 1.0)
+        q = s0 + t[..., None] * e
+        d2 = _dot(p - q, p - q)
+        feature = xp.where(t <= 0.0, 4 + k, xp.where(t >= 1.0, 4 + (k + 1) % 3, 1 + k)).astype(xp.int32)
+        if best_d2 is None:
+            best_q, best_d2, best_feature = q, d2, feature
+        else:
+            closer = d2 < best_d2
+            best_q = xp.where(closer[..., None], q, best_q)
+            best_d2 = xp.where(closer, d2, best_d2)
+            best_feature = xp.where(closer, feature, best_feature)
+    q = xp.where(inside[..., None], q_face, best_q)
+    return q, xp.where(inside, 0, best_feature)
+
+
+@dataclass(frozen=True, eq=False)
+class FacetCells:
+    """A grid of cubic cells (m) over the mesh's box grown by `reach`, and per cell the facets
+    within `reach` of some point of it (padded with T), found from each facet's distance to the
+    cell's centre (within reach plus half the cell's diagonal)."""
+
+    origin: np.ndarray
+    cell: float
+    shape: tuple
+    table: np.ndarray  # (n_cells + 1, C) int32; the last row (outside the grid) holds none
+
+
+def facet_cells(triangles: np.ndarray, reach: float) -> FacetCells:
+    lo, hi = triangles.reshape(-1, 3).min(axis=0) - reach, triangles.reshape(-1, 3).max(axis=0) + reach
+    cell = 2.0 * reach
+    while np.prod(np.ceil((hi - lo) / cell)) > MAX_CELLS:
+        cell *= 1.25
+    shape = tuple(int(s) for s in np.maximum(1, np.ceil((hi - lo) / cell)))
+    within = reach + 0.5 * math.sqrt(3.0) * cell
+    a, ab, ac = triangles[:, 0], triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
+    cells_of, facets_of = [], []
+    t_lo = np.floor((triangles.min(axis=1) - within - lo) / cell).astype(int)
+    t_hi = np.floor((triangles.max(axis=1) + within - lo) / cell).astype(int)
+    t_lo, t_hi = np.maximum(t_lo, 0), np.minimum(t_hi, np.array(shape) - 1)
+    for f in range(len(triangles)):
+        ix, iy, iz = (np.arange(t_lo[f, d], t_hi[f, d] + 1) for d in range(3))
+        gx, gy, gz = np.meshgrid(ix, iy, iz, indexing="ij")
+        idx = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+        centre = lo + (idx + 0.5) * cell
+        q, _ = nearest(centre, a[f], ab[f], ac[f], xp=np)
+        near = np.linalg.norm(centre - q, axis=1) <= within
+        flat = np.ravel_multi_index(tuple(idx[near].T), shape)
+        cells_of.append(flat)
+        facets_of.append(np.full(len(flat), f))
+    cells_of, facets_of = np.concatenate(cells_of), np.concatenate(facets_of)
+    n_cells = int(np.prod(shape))
+    order = np.lexsort((facets_of, cells_of))
+    cells_of, facets_of = cells_of[order], facets_of[order]
+    count = np.bincount(cells_of, minlength=n_cells)
+    width = max(1, int(count.max(initial=0)))
+    start = np.cumsum(count) - count
+    rank = np.arange(len(cells_of)) - start[cells_of]
+    table = np.full((n_cells + 1, width), len(triangles), np.int32)
+    table[cells_of, rank] = facets_of
+    return FacetCells(lo, float(cell), shape, table)
+
+
+@dataclass(frozen=True, eq=False)
+class MeshWall:
+    """The facets of a Mesh as one wall of the model (walls.py's interface, with the state of
+    K candidate facets per particle: `surfaces` is set by the run's room, `Capacities.facets`).
+
+    Arrays on the host (float64), cast to the run's precision where used: corner a, edges ab
+    and ac (T, 3, 3 together), unit normal (T, 3), nodes (T, 3), part (T,), the active edges
+    and corners (T, 3) bool; cells: the facet table; reach (m): the largest radius plus the
+    skin, what the table covers."""
+
+    mesh: Mesh
+    cells: FacetCells
+    normal: np.ndarray
+    edge_active: np.ndarray
+    corner_active: np.ndarray
+    reach: float
+    name: str = "mesh"
+    listed: bool = True
+    material: str = "mesh"
+    surfaces: int = 0  # its slots are the state's last K (state.facets.shape[-1])
+
+    @classmethod
+    def of(cls, mesh: Mesh, reach: float) -> MeshWall:
+        edge_active, corner_active = active_features(mesh.triangles, mesh.nodes)
+        cells = facet_cells(mesh.triangles, reach)
+        return cls(mesh, cells, unit_normals(mesh.triangles), edge_active, corner_active, reach)
+
+    def bounds(self):
+        return self.mesh.bounds()
+
+    def near(self, position, radius, flowing):
+        return None
+
+    def triangles(self, segments: int = 0, up=None) -> np.ndarray:
+        return self.mesh.triangles
+
+    def arrays(self, dtype):
+        """The per-facet arrays a step reads, padded with one far facet at index T (never
+        touched): corner, edges, normal, nodes, part, active (T + 1, 7) bool of
+        [face, edge 0-2, corner 0-2]."""
+        tri = self.mesh.triangles
+        far = np.full((1, 3), 1e6)
+        a = np.concatenate([tri[:, 0], far])
+        ab = np.concatenate([tri[:, 1] - tri[:, 0], [[1.0, 0.0, 0.0]]])
+        ac = np.concatenate([tri[:, 2] - tri[:, 0], [[0.0, 1.0, 0.0]]])
+        active = np.concatenate([np.ones((len(tri), 1), bool), self.edge_active, self.corner_active], axis=1)
+        return {
+            "a": jnp.asarray(a, dtype),
+            "ab": jnp.asarray(ab, dtype),
+            "ac": jnp.asarray(ac, dtype),
+            "normal": jnp.asarray(np.concatenate([self.normal, [[0.0, 0.0, 1.0]]]), dtype),
+            "nodes": jnp.asarray(np.concatenate([self.mesh.nodes, [[-1, -2, -3]]]), jnp.int32),
+            "part": jnp.asarray(np.concatenate([self.mesh.part, [0]]), jnp.int32),
+            "active": jnp.asarray(np.concatenate([active, np.zeros((1, 7), bool)]), bool),
+        }
+
+
+def candidates(wall: MeshWall, position, radius, skin, room: int):
+    """(facets (N, room) int32, the most facets one particle had within reach): per particle
+    the facets within its radius plus `skin` (m) of `position`, ascending, padded with T; those
+    past `room` are left out (an overflow when the count exceeds `room`)."""
+    cells, t = wall.cells, wall.mesh.n
+    table = jnp.asarray(cells.table)
+    index = jnp.floor((position - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
+    shape = jnp.asarray(cells.shape, jnp.int32)
+    inside = jnp.all((index >= 0) & (index < shape), axis=-1)
+    flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
+    flat = jnp.where(inside, flat, table.shape[0] - 1)
+    near = table[flat]  # (N, C)
+    f = wall.arrays(position.dtype)
+    q, _ = nearest(position[:, None, :], f["a"][near], f["ab"][near], f["ac"][near])
+    gap = position[:, None, :] - q
+    reach = radius[:, None] + skin
+    within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
+    ranked = jnp.sort(jnp.where(within, near, t), axis=1)
+    count = jnp.max(jnp.sum(within, axis=1), initial=0).astype(jnp.int32)
+    if ranked.shape[1] < room:
+        ranked = jnp.pad(ranked, ((0, 0), (0, room - ranked.shape[1])), constant_values=t)
+    return ranked[:, :room].astype(jnp.int32), count
+
+
+def remap(wall_state: dict, old_facets, new_facets) -> dict:
+    """The mesh slots' contact state {name: (N, K, ...)} moved from `old_facets` (N, K) to the
+    slots of the same facets in `new_facets` (N, K); zero where a facet is new."""
+    same = old_facets[:, None, :] == new_facets[:, :, None]  # (N, new, old); padding slots carry zeros
+
+    def move(x):
+        return jnp.einsum("nko,no...->nk...", same.astype(x.dtype), x)
+
+    return jax.tree_util.tree_map(move, wall_state)
+
+
+def contacts(wall: MeshWall, position, radius, facets, was_open):
+    """Overlap (N, K) m and normal (N, K, 3) of each particle with its candidate facets, the
+    contacts that do not count (inactive edge or corner, a new face contact beside a touching
+    coplanar facet) at overlap <= 0; and carry (N, K) int: the slot whose history a new face
+    contact takes (a coplanar node-neighbour's open contact), -1 for none. `was_open` (N, K):
+    the slots with contact state from the last step."""
+    f = wall.arrays(position.dtype)
+    t = wall.mesh.n
+    q, feature = nearest(position[:, None, :], f["a"][facets], f["ab"][facets], f["ac"][facets])
+    gap = position[:, None, :] - q
+    distance = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, axis=-1), 1e-30))
+    overlap = radius[:, None] - distance
+    active = jnp.take_along_axis(f["active"][facets], feature[..., None], axis=-1)[..., 0]
+    real = facets < t
+    touching = real & active & (overlap > 0)
+    face = feature == 0
+    # coplanar node-neighbours among a particle's candidates: (N, K, K)
+    nodes = f["nodes"][facets]  # (N, K, 3)
+    share = jnp.any(nodes[:, :, None, :, None] == nodes[:, None, :, None, :], axis=(-1, -2))
+    normal_f = f["normal"][facets]
+    cosine = jnp.abs(jnp.sum(normal_f[:, :, None, :] * normal_f[:, None, :, :], axis=-1))
+    k = facets.shape[1]
+    other = ~jnp.eye(k, dtype=bool)[None]
+    beside = share & (cosine > COPLANAR) & other & real[:, :, None] & real[:, None, :]
+    # a new face contact next to a coplanar facet already in touch (an open one, or a new one of lower index)
+    new = touching & face & ~was_open
+    ahead = (was_open[:, None, :] | (facets[:, None, :] < facets[:, :, None])) & touching[:, None, :] & face[:, None, :]
+    dropped = new & jnp.any(beside & ahead, axis=-1)
+    counted = touching & ~dropped
+    # the history a new face contact takes: a coplanar node-neighbour's open contact (the highest slot)
+    source = beside & was_open[:, None, :]
+    slot = jnp.arange(k, dtype=jnp.int32)
+    carry = jnp.max(jnp.where(source, slot[None, None, :], -1), axis=-1)
+    carry = jnp.where(counted & face & ~was_open, carry, -1)
+    normal = gap / distance[..., None]
+    return jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0), normal, carry
+
+
+def needs_rebuild(position, reference, movable, skin):
+    """True once a movable particle has moved more than the skin (m) since its facets were
+    found: those within r + skin of the reference cover every facet it can touch until then."""
+    moved = jnp.sum((position - reference) ** 2, axis=-1)
+    return jnp.any(movable & (moved > skin * skin))
+
+
+def first_room(wall: MeshWall) -> int:
+    """A first guess of the candidate facets per particle: 1.25x the 99th percentile of the
+    facets within reach of the facets' centroids and edge midpoints (a run grows it where a
+    particle has more, as near a node where many facets meet)."""
+    tri = wall.mesh.triangles
+    points = np.concatenate([tri.mean(axis=1), 0.5 * (tri + np.roll(tri, -1, axis=1)).reshape(-1, 3)])
+    cells = wall.cells
+    index = np.clip(np.floor((points - cells.origin) / cells.cell).astype(int), 0, np.array(cells.shape) - 1)
+    near = cells.table[np.ravel_multi_index(tuple(index.T), cells.shape)]  # (S, C)
+    t = wall.mesh.n
+    safe = np.minimum(near, t - 1)
+    q, _ = nearest(points[:, None, :], tri[safe, 0], tri[safe, 1] - tri[safe, 0], tri[safe, 2] - tri[safe, 0], xp=np)
+    within = (near < t) & (np.linalg.norm(points[:, None, :] - q, axis=-1) < wall.reach)
+    return max(4, math.ceil(1.25 * np.quantile(np.sum(within, axis=1), 0.99)))
+
+
+def check_face(mesh: Mesh, config) -> None:
+    """ConfigError if a facet cuts the insertion face: the box of insertion.face_x x face_y
+    within the largest diameter of z = chute.insertion_z, where particles are released."""
+    from jaxchute import sizes
+
+    ins, z = config.insertion, config.chute.insertion_z
+    d = sizes.largest(config.species)
+    lo = np.array([ins.face_x[0], ins.face_y[0], z - d])
+    hi = np.array([ins.face_x[1], ins.face_y[1], z + d])
+    cut = np.flatnonzero(triangles_meet_box(mesh.triangles, lo, hi))
+    if len(cut):
+        f = int(cut[0])
+        part = int(mesh.part[f])
+        raise ConfigError(
+            f"insertion.face_x = {list(ins.face_x)}, face_y = {list(ins.face_y)} at chute.insertion_z = {z}: "
+            f"facet {f - sum(mesh.counts[:part])} of {mesh.files[part]!r} cuts the insertion face; "
+            "allowed: a face clear of every facet by the largest diameter along z"
+        )
+
+
+def triangles_meet_box(triangles: np.ndarray, lo, hi) -> np.ndarray:
+    """(T,) bool: the triangles that meet the box [lo, hi] (separating axes: the box's three
+    axes, the triangle's normal and the nine cross products of their edges)."""
+    centre, half = 0.5 * (np.asarray(lo) + np.asarray(hi)), 0.5 * (np.asarray(hi) - np.asarray(lo))
+    v = triangles - centre  # (T, 3, 3)
+    edges = np.roll(v, -1, axis=1) - v
+    axes = [np.broadcast_to(np.eye(3)[k], (len(v), 3)) for k in range(3)]
+    axes.append(np.cross(edges[:, 0], edges[:, 1]))
+    axes += [np.cross(np.eye(3)[k], edges[:, e]) for k in range(3) for e in range(3)]
+    meets = np.ones(len(v), bool)
+    for axis in axes:
+        p = np.einsum("tkc,tc->tk", v, axis)
+        r = np.abs(axis) @ half
+        meets &= ~((p.min(axis=1) > r) | (p.max(axis=1) < -r))
+    return meets
+
+
+def write_stl(path, triangles, name: str = "mesh", ascii: bool = True) -> None:
+    """Write facets (T, 3, 3) m as an STL file (numpy-stl's writer; normals from the winding)."""
+    from stl import Mode
+    from stl import mesh as stl_mesh
+
+    data = np.zeros(len(triangles), dtype=stl_mesh.Mesh.dtype)
+    data["vectors"] = np.asarray(triangles, dtype=np.float64)
+    out = stl_mesh.Mesh(data, remove_empty_areas=False, calculate_normals=True)
+    out.name = name
+    out.save(str(path), mode=Mode.ASCII if ascii else Mode.BINARY)
