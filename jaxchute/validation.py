@@ -141,7 +141,7 @@ def incline(
 
     It rolls where the friction can hold the contact: mu >= 2/7 tan theta + 5/7 mu_r."""
     model = build(_config(1, dt, 0.9, friction, precision, rolling_friction, rolling_model))
-    position = [[0.0, -model.pipe_radius + RADIUS, 0.3]]
+    position = [[0.0, -model.case.chute.radius + RADIUS, 0.3]]
     n_steps = int(round(t_end / dt))
     _, v, w, _ = _trajectory(
         model, _inflow(position, [[0.0, 0.0, 0.0]]), case_inputs(model, angle_deg).gravity, n_steps

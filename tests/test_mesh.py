@@ -1,0 +1,269 @@
+"""Triangle-mesh walls (jaxchute/mesh.py): STL reading and its errors, the nearest point of a
+facet, LIGGGHTS 3.8's active edges and corners, one contact where a sphere touches a shared
+edge, the history carried onto a coplanar facet, the candidate facets against a brute-force
+search, a sphere on the study's mesh half-pipe against theory and the analytic wall, and
+derivatives through mesh walls against central differences."""
+
+import dataclasses
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxchute
+from jaxchute import mesh, validation, walls
+from jaxchute.config import ConfigError, load_config
+
+jaxchute.configure()  # float64 for the physics and gradient checks
+
+DATA = Path(__file__).parent / "data" / "meshes"
+PIPE, END = DATA / "chute_pipe.stl", DATA / "chute_end.stl"  # LIGGGHTS's reference meshes (README there)
+
+
+def square_and_ridge():
+    """Two coplanar facets (a unit square in z = 0, split on its diagonal), and two facets
+    folded along the line x = 0 (a ridge, 90 degrees): (T, 3, 3)."""
+    square = np.array([[[0, 0, 0], [1, 0, 0], [1, 1, 0]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]]], float)
+    ridge = np.array([[[0, 0, 0], [0, 1, 0], [-1, 0, -1]], [[0, 0, 0], [1, 0, -1], [0, 1, 0]]], float)
+    return square, ridge
+
+
+def test_ascii_and_binary_stl_read_the_same(tmp_path):
+    pipe = walls.HalfPipe(0.025, 0.1).triangles(16)
+    mesh.write_stl(tmp_path / "a.stl", pipe, ascii=True)
+    mesh.write_stl(tmp_path / "b.stl", pipe, ascii=False)
+    a, b = mesh.read_stl(tmp_path / "a.stl"), mesh.read_stl(tmp_path / "b.stl")
+    assert (tmp_path / "a.stl").read_bytes()[:5] == b"solid" and (tmp_path / "b.stl").read_bytes()[:5] != b"solid"
+    np.testing.assert_allclose(a, pipe, rtol=0, atol=1e-7)  # ASCII keeps ~7 significant digits
+    np.testing.assert_array_equal(b, pipe.astype(np.float32))  # binary STL is float32
+
+
+def test_the_reference_meshes_load_with_their_provenance():
+    m = mesh.load_meshes([PIPE, END])
+    assert m.counts == (3328, 64) and m.n == 3392  # make_stl.py: 64 segments x 26 pieces x 2, a fan of 64
+    lower, upper = m.bounds()
+    np.testing.assert_allclose(lower, [-0.025, -0.025, 0.0], atol=1e-12)
+    np.testing.assert_allclose(upper, [0.025, 0.0, 1.3], atol=1e-12)
+    first = m.provenance()[0]
+    assert first["n_triangles"] == 3328 and len(first["sha256"]) == 64
+
+
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (b"", "not an STL file"),
+        (b"solid x\nendsolid x\n", "no facets"),
+        (b"hello, this is not a mesh at all" * 3, "not an STL file"),
+        (
+            b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 2 0 0\nendloop\nendfacet\n"
+            b"endsolid x\n",
+            "degenerate",
+        ),
+        (
+            b"solid x\nfacet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex nan 1 0\nendloop\nendfacet\n"
+            b"endsolid x\n",
+            "non-finite",
+        ),
+    ],
+)
+def test_bad_meshes_are_one_line_naming_the_key_and_file(tmp_path, content, words):
+    path = tmp_path / "bad.stl"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError) as error:
+        mesh.read_stl(path)
+    message = str(error.value)
+    assert "\n" not in message and "chute.mesh" in message and "bad.stl" in message and words in message
+
+
+def test_a_bad_mesh_on_the_command_line_exits_2_with_one_line(tmp_path):
+    (tmp_path / "bad.stl").write_bytes(b"garbage" * 20)
+    cmd = [sys.executable, "-m", "jaxchute", "run", "configs/small.toml", "--set", 'chute.walls="mesh"']
+    cmd += ["--set", f'chute.mesh=["{tmp_path / "bad.stl"}"]', "--out", str(tmp_path / "x.h5")]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.strip().splitlines() if line]
+    assert len(lines) == 1 and "chute.mesh" in lines[0] and "not an STL file" in lines[0]
+
+
+def test_mesh_keys_are_checked_together(tmp_path):
+    with pytest.raises(ConfigError, match=r"chute\.mesh = \[\]"):
+        load_config("configs/small.toml", ['chute.walls="mesh"'])
+    with pytest.raises(ConfigError, match='chute.walls = "half-pipe"'):
+        load_config("configs/small.toml", [f'chute.mesh=["{PIPE}"]'])
+    with pytest.raises(ConfigError, match="no such file"):
+        load_config("configs/small.toml", ['chute.walls="mesh"', 'chute.mesh=["nowhere.stl"]'])
+
+
+def test_an_insertion_face_that_cuts_a_mesh_is_refused():
+    from jaxchute.model import build
+
+    # the reference pipe with the face lowered into its floor (y from -0.030: below the bottom at -0.025)
+    sets = ['chute.walls="mesh"', f'chute.mesh=["{PIPE}", "{END}"]', "insertion.face_y=[-0.030, 0.030]"]
+    with pytest.raises(ConfigError, match="cuts the insertion face"):
+        build(load_config(None, sets))
+
+
+def test_nearest_point_is_the_nearest_of_a_dense_sampling():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        tri = rng.normal(size=(3, 3))
+        p = rng.normal(size=(200, 3)) * 2
+        q, feature = mesh.nearest(p, tri[0], tri[1] - tri[0], tri[2] - tri[0], xp=np)
+        u, v = np.meshgrid(np.linspace(0, 1, 301), np.linspace(0, 1, 301))
+        keep = u + v <= 1
+        samples = tri[0] + u[keep, None] * (tri[1] - tri[0]) + v[keep, None] * (tri[2] - tri[0])
+        brute = np.min(np.linalg.norm(p[:, None] - samples[None], axis=-1), axis=1)
+        exact = np.linalg.norm(p - q, axis=1)
+        # the sampling's spacing (1/300 of an edge, ~1e-2 here) bounds how far it can lie above the exact distance
+        assert np.all(exact <= brute + 1e-12) and np.all(brute - exact < 2e-2)
+        # a face point lies in the facet's plane over it; a corner point is a corner
+        corner = feature >= 4
+        np.testing.assert_allclose(q[corner], tri[feature[corner] - 4], atol=1e-12)
+
+
+def test_active_edges_and_corners_follow_liggghts():
+    square, ridge = square_and_ridge()
+    both = np.concatenate([square, ridge + [5.0, 0, 0]])
+    edges, corners = mesh.active_features(both, mesh.weld(both))
+    # the square's diagonal (facet 0 edge 2: corner 2 -> 0, facet 1 edge 0) is shared by coplanar facets: on neither
+    assert not edges[0, 2] and not edges[1, 0]
+    assert edges[0, 0] and edges[0, 1] and edges[1, 1] and edges[1, 2]  # boundary edges
+    # the ridge's shared edge (facet 2 edge 0, facet 3 edge 2) is active on the higher index only
+    assert not edges[2, 0] and edges[3, 2]
+    # a corner on the highest facet around it: the square's corner (0, 0, 0) on facet 1
+    assert corners[1, 0] and not corners[0, 0]
+
+
+def _contacts(triangles, position, radius, was_open=None):
+    wall = mesh.MeshWall.of(
+        mesh.Mesh(
+            triangles,
+            mesh.weld(triangles),
+            np.zeros(len(triangles), np.int32),
+            ("t",),
+            ("",),
+            (len(triangles),),
+            (),
+            (),
+        ),
+        reach=2 * radius,
+    )
+    position = jnp.asarray([position], float)
+    facets = jnp.arange(len(triangles), dtype=jnp.int32)[None]
+    was_open = jnp.zeros((1, len(triangles)), bool) if was_open is None else jnp.asarray([was_open])
+    overlap, normal, carry = mesh.contacts(wall, position, jnp.asarray([radius]), facets, was_open)
+    return np.asarray(overlap[0]), np.asarray(normal[0]), np.asarray(carry[0])
+
+
+def test_a_sphere_on_a_ridge_touches_it_once():
+    _, ridge = square_and_ridge()
+    # above the ridge line x = 0, y = 0.5, z = 0: both facets' nearest point is on the shared edge
+    overlap, normal, _ = _contacts(ridge, [0.0, 0.5, 0.05], 0.1)
+    assert (overlap > 0).sum() == 1 and overlap[1] == pytest.approx(0.05)
+    np.testing.assert_allclose(normal[1], [0, 0, 1], atol=1e-12)
+
+
+def test_a_sphere_over_the_flat_seam_touches_once_and_carries_its_history():
+    square, _ = square_and_ridge()
+    on_diagonal = [0.5, 0.5, 0.05]  # over the shared diagonal: two face contacts of coplanar facets
+    overlap, _, _ = _contacts(square, on_diagonal, 0.1)
+    assert (overlap > 0).sum() == 1 and overlap[0] == pytest.approx(0.05)  # the lower index, both new
+    overlap, _, carry = _contacts(square, on_diagonal, 0.1, was_open=[False, True])
+    assert (overlap > 0).tolist() == [False, True]  # the open contact stays, the new one beside it does not count
+    # over facet 1 only, its contact new, facet 0's contact open last step: facet 1 takes facet 0's history
+    overlap, _, carry = _contacts(square, [0.2, 0.7, 0.05], 0.1, was_open=[True, False])
+    assert overlap[1] > 0 and carry[1] == 0
+
+
+def test_candidates_are_every_facet_within_reach():
+    m = mesh.load_meshes([PIPE, END])
+    wall = mesh.MeshWall.of(m, reach=0.0025)
+    rng = np.random.default_rng(0)
+    n = 300
+    position = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.01, n), rng.uniform(-0.01, 1.31, n)])
+    radius = rng.uniform(0.001, 0.0015, n)
+    skin = 0.0025 - 0.0015
+    found, most = mesh.candidates(wall, jnp.asarray(position), jnp.asarray(radius), skin, room=64)
+    tri = m.triangles
+    q, _ = mesh.nearest(
+        position[:, None], tri[None, :, 0], tri[None, :, 1] - tri[None, :, 0], tri[None, :, 2] - tri[None, :, 0], xp=np
+    )
+    within = np.linalg.norm(position[:, None] - q, axis=-1) < (radius + skin)[:, None]
+    expected = [np.flatnonzero(w) for w in within]
+    assert int(most) == max(len(e) for e in expected) and int(most) <= 64
+    for row, e in zip(np.asarray(found), expected):
+        np.testing.assert_array_equal(row[row < m.n], e)
+
+
+def _mesh_config(precision_config):
+    return dataclasses.replace(
+        precision_config, chute=dataclasses.replace(precision_config.chute, walls="mesh", mesh=(str(PIPE), str(END)))
+    )
+
+
+@pytest.mark.parametrize("friction, rolling", [(0.3, True), (0.05, False)])
+def test_a_sphere_on_the_mesh_half_pipe_rolls_and_slides_as_on_the_analytic_one(monkeypatch, friction, rolling):
+    """The study's mesh pipe's bottom is a shallow valley of two facets (1.4 degrees each
+    way): a sphere rolling along it touches both, whose contact points turn its no-slip radius
+    to R cos(1.4 deg) and its normal force to N / cos(1.4 deg); both move the acceleration by
+    less than 2e-4 of itself against the analytic cylinder's straight bottom line."""
+    analytic = validation.incline(30.0, friction=friction, t_end=0.05)
+    monkeypatch.setattr(validation, "_config", lambda *a, **k: _mesh_config(_base_config(*a, **k)))
+    on_mesh = validation.incline(30.0, friction=friction, t_end=0.05)
+    theory = analytic["rolling"] if rolling else analytic["sliding"]
+    assert on_mesh["acceleration"] == pytest.approx(theory, rel=1e-2)  # validation.py's tolerance against theory
+    assert on_mesh["acceleration"] == pytest.approx(analytic["acceleration"], rel=1e-3)  # 5x the geometric 2e-4
+
+
+_base_config = validation._config
+
+
+def test_derivatives_through_mesh_walls_match_central_differences(tmp_path):
+    """The small chute of tests/test_gradients.py as a mesh: d/d angle and d/d wall friction of
+    the mean downstream velocity over a 200-step rollout, forward mode against central
+    differences (h as there: 1e-4 degree, 1e-5), to 1e-4 (that test's tolerance)."""
+    from jaxchute import gradients as gr
+    from jaxchute.insertion import make_inflow
+    from jaxchute.model import build
+    from jaxchute.state import FLOWING
+
+    length = 0.09
+    mesh.write_stl(tmp_path / "pipe.stl", walls.HalfPipe(0.025, length).triangles(64), ascii=False)
+    mesh.write_stl(tmp_path / "end.stl", walls.EndWall(0.025).triangles(64), ascii=False)
+    sets = ['run.precision="float64"', "run.dt=2e-5", "run.t_end=0.12", "run.record_every=500"]
+    sets += [f"chute.length={length}", 'insertion.mode="column"', 'chute.walls="mesh"']
+    sets += [f'chute.mesh=["{tmp_path / "pipe.stl"}", "{tmp_path / "end.stl"}"]']
+    config = load_config("configs/small.toml", sets)
+    model = build(config)
+    params = gr.params_of(config, 45.0)
+    begin = gr.start(model, make_inflow(config, seed=0), params, 3000)
+    state, nbrs = begin.state, begin.nbrs
+    assert int(jnp.sum(state.status == FLOWING)) >= 50
+
+    def scalars(final, particles):
+        flowing = final.status == FLOWING
+        return jnp.stack([jnp.sum(jnp.where(flowing, final.velocity[:, 2], 0.0)) / jnp.sum(flowing)])
+
+    f = gr.scalar_of_run(model, begin, 200, scalars, checkpoint_every=20)
+    value, forward = gr.value(f), gr.forward(f)
+    for name, h in (("angle_deg", 1e-4), ("wall_friction", 1e-5)):
+        i = gr.Params._fields.index(name)
+        tangent = gr.Params(*(jnp.asarray(float(j == i)) for j in range(len(params))))
+        _, d = forward(params, state, nbrs, tangent)
+        shift = gr.Params(*(p + (h if j == i else 0.0) for j, p in enumerate(params)))
+        back = gr.Params(*(p - (h if j == i else 0.0) for j, p in enumerate(params)))
+        fd = (value(shift, state, nbrs) - value(back, state, nbrs)) / (2 * h)
+        assert abs(float(d[0])) > 1e-6, name
+        np.testing.assert_allclose(np.asarray(d), np.asarray(fd), rtol=1e-4, err_msg=name)
+
+
+def test_jax_sees_the_mesh_as_constants():
+    """The facet arrays enter a jitted step as constants of the program, not as arguments."""
+    m = mesh.load_meshes([END])
+    wall = mesh.MeshWall.of(m, reach=0.0025)
+    f = jax.jit(lambda p: mesh.candidates(wall, p, jnp.full((1,), 0.001), 0.001, 8)[1])
+    assert int(f(jnp.asarray([[0.0, -0.01, 0.0005]]))) > 0
