@@ -22,6 +22,10 @@ fix_contact_history_mesh_I.h `handleContact`), precomputed per facet here:
   sharing a node (the contact slid onto the next facet of a flat region); a contact that
   moves across a fold starts afresh, as in LIGGGHTS.
 
+"Coplanar facets sharing a node" is taken here as "facets of one flat region" (`flat_groups`,
+joined through such neighbours): among the few facets within one sphere's reach the two differ
+only where one step carries a contact across a whole facet of a flat region.
+
 LIGGGHTS classifies a corner region by its vertex unless the angle there is obtuse (and its
 test keeps only the last vertex's obtuseness); here the nearest point is always exact, which
 differs only where the nearest point lies on an edge next to a corner region.
@@ -198,6 +202,33 @@ def active_features(triangles: np.ndarray, nodes: np.ndarray):
     return edge_active, corner_active
 
 
+def flat_groups(triangles: np.ndarray, nodes: np.ndarray) -> np.ndarray:
+    """(T,) int32: the flat region of each facet, facets joined where they share a node and are
+    coplanar (|n_a . n_b| > COPLANAR), as LIGGGHTS's coplanar node-neighbours, taken transitively."""
+    t = len(triangles)
+    normal = unit_normals(triangles)
+    parent = np.arange(t)
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    order = np.argsort(nodes.ravel(), kind="stable")
+    facet = (order // 3)[None]
+    node = nodes.ravel()[order]
+    start = np.flatnonzero(np.r_[True, node[1:] != node[:-1]])
+    for s, e in zip(start, np.r_[start[1:], len(node)]):
+        around = facet[0, s:e]
+        cosine = np.abs(normal[around] @ normal[around].T)
+        for a, b in zip(*np.nonzero(np.triu(cosine > COPLANAR, 1))):
+            ra, rb = root(around[a]), root(around[b])
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    return np.array([root(i) for i in range(t)], np.int32)
+
+
 def nearest(p, a, ab, ac, face_eps=FACE_EPS, xp=jnp):
     """Nearest point q (..., 3) of the triangles (a, a + ab, a + ac) to points p (..., 3), and
     its feature (...,) int: 0 on the face, 1 + k on edge k (corner k to k+1), 4 + k at corner k.
@@ -289,14 +320,15 @@ class MeshWall:
 
     Arrays on the host (float64), cast to the run's precision where used: corner a, edges ab
     and ac (T, 3, 3 together), unit normal (T, 3), nodes (T, 3), part (T,), the active edges
-    and corners (T, 3) bool; cells: the facet table; reach (m): the largest radius plus the
-    skin, what the table covers."""
+    and corners (T, 3) bool, group (T,): each facet's flat region (`flat_groups`); cells: the
+    facet table; reach (m): the largest radius plus the skin, what the table covers."""
 
     mesh: Mesh
     cells: FacetCells
     normal: np.ndarray
     edge_active: np.ndarray
     corner_active: np.ndarray
+    group: np.ndarray
     reach: float
     name: str = "mesh"
     listed: bool = True
@@ -307,7 +339,8 @@ class MeshWall:
     def of(cls, mesh: Mesh, reach: float) -> MeshWall:
         edge_active, corner_active = active_features(mesh.triangles, mesh.nodes)
         cells = facet_cells(mesh.triangles, reach)
-        return cls(mesh, cells, unit_normals(mesh.triangles), edge_active, corner_active, reach)
+        group = flat_groups(mesh.triangles, mesh.nodes)
+        return cls(mesh, cells, unit_normals(mesh.triangles), edge_active, corner_active, group, reach)
 
     def bounds(self):
         return self.mesh.bounds()
@@ -335,6 +368,7 @@ class MeshWall:
             "normal": jnp.asarray(np.concatenate([self.normal, [[0.0, 0.0, 1.0]]]), dtype),
             "nodes": jnp.asarray(np.concatenate([self.mesh.nodes, [[-1, -2, -3]]]), jnp.int32),
             "part": jnp.asarray(np.concatenate([self.mesh.part, [0]]), jnp.int32),
+            "group": jnp.asarray(np.concatenate([self.group, [-1]]), jnp.int32),
             "active": jnp.asarray(np.concatenate([active, np.zeros((1, 7), bool)]), bool),
         }
 
@@ -390,14 +424,12 @@ def contacts(wall: MeshWall, position, radius, facets, was_open):
     real = facets < t
     touching = real & active & (overlap > 0)
     face = feature == 0
-    # coplanar node-neighbours among a particle's candidates: (N, K, K)
-    nodes = f["nodes"][facets]  # (N, K, 3)
-    share = jnp.any(nodes[:, :, None, :, None] == nodes[:, None, :, None, :], axis=(-1, -2))
-    normal_f = f["normal"][facets]
-    cosine = jnp.abs(jnp.sum(normal_f[:, :, None, :] * normal_f[:, None, :, :], axis=-1))
+    # facets of one flat region among a particle's candidates (N, K, K): within a sphere's reach,
+    # LIGGGHTS's coplanar node-neighbours
+    group = jnp.where(real, f["group"][facets], -1)
     k = facets.shape[1]
     other = ~jnp.eye(k, dtype=bool)[None]
-    beside = share & (cosine > COPLANAR) & other & real[:, :, None] & real[:, None, :]
+    beside = (group[:, :, None] == group[:, None, :]) & other & real[:, :, None]
     # a new face contact next to a coplanar facet already in touch (an open one, or a new one of lower index)
     new = touching & face & ~was_open
     ahead = (was_open[:, None, :] | (facets[:, None, :] < facets[:, :, None])) & touching[:, None, :] & face[:, None, :]

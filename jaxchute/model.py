@@ -513,7 +513,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
         wall=contact_fields(model.law, n, dtype, sum(w.surfaces for w in model.walls) + capacities.facets),
         facets=jnp.full((n, capacities.facets), model.mesh.mesh.n if model.mesh else 0, jnp.int32),
-        facet_reference=in_play.stale(n, dtype, np),
+        facet_reference=jnp.asarray(in_play.stale(n, dtype, np)),
         facet_peak=jnp.zeros((), jnp.int32),
         status=jnp.asarray(np.where(np.arange(n) < model.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
