@@ -15,10 +15,13 @@ anything heavy is imported: jax is imported only once a command has a valid conf
 to simulate.
 
 Exit status: 0 completed; 1 `validate` found a failing check; 2 bad input (nothing simulated,
-nothing written); 3 a numerical fault in a run (the results file is written, the faulty run
+nothing written), or a results file that appeared at the path during the run (the results kept
+beside it: outputs.py); 3 a numerical fault in a run (the results file is written, the faulty run
 marked completed = false with the fault in its message); 130 interrupted (Ctrl-C: no traceback,
-an earlier results file of that name intact). An existing results file is never replaced
-unless --overwrite is given (run, sweep, optimise).
+an earlier results file of that name intact), 143 terminated (SIGTERM); both write a checkpoint
+of a run or sweep. An existing results file is never replaced unless --overwrite is given, a
+file that appears during the run never (outputs.py), and two commands writing one path cannot
+both run (the second refuses at its start).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 
 try:  # Python 3.11+
     import tomllib
@@ -40,10 +44,13 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 from pathlib import Path
 
+from jaxchute import interrupts
 from jaxchute.config import ConfigError, check_memory, load_config, replace
+from jaxchute.outputs import Output, OutputError
 
 PROG = "jaxchute"
-EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT = 0, 2, 3
+EXIT_INTERRUPTED, EXIT_TERMINATED = interrupts.EXIT_SIGINT, interrupts.EXIT_SIGTERM  # 130, 143
 
 
 class UsageError(Exception):
@@ -139,7 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
         epilog="exit status: 0 completed, 1 validate found a failing check, 2 bad input (nothing "
-        "run), 3 a numerical fault (results written, run marked incomplete), 130 interrupted",
+        "run) or a results file that appeared during the run (results kept beside it), 3 a numerical "
+        "fault (results written, run marked incomplete), 130 interrupted, 143 terminated (SIGTERM)",
         description="Differentiable DEM of granular flow down a half-pipe chute.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -412,6 +420,21 @@ def _check_out_file(path: str, overwrite: bool = False, flag: str = "--out") -> 
     _probe_writable(flag, path, ancestor)
 
 
+def _claim_out(args, path: str, overwrite: bool = False, flag: str = "--out") -> Output:
+    """`_check_out_file`, then the claim on `path` for the whole command (outputs.Output: its
+    lock, and what is there now): the results move onto it only if that is still there."""
+    _check_out_file(path, overwrite, flag)
+    return args.claims.enter_context(_claimed(lambda: Output(path, overwrite, flag)))
+
+
+def _claimed(claim):
+    """`claim()`, its OutputError as a UsageError (one line, exit status 2)."""
+    try:
+        return claim()
+    except OutputError as e:
+        raise UsageError(str(e)) from None
+
+
 def _check_out_dir(flag: str, path: str) -> None:
     """A directory that exists or can be created at `path`, writable."""
     if not path.strip():
@@ -481,11 +504,11 @@ def _summary(results, cfg, out: str) -> str:
 
 def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
     if cfg.periodic.enabled:
-        return _run_periodic(cfg, args.out, _command_line(argv))
+        return _run_periodic(cfg, output, _command_line(argv))
     from jaxchute.engine import simulate  # imports jax: only now
 
     meta = {
@@ -505,17 +528,18 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             remember=True,
             compile_ahead=True,
         )
-    return _finish_run(results, cfg, args.out, meta["command_line"], checkpoint)
+    return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
 
 
-def _run_periodic(cfg, out, command) -> int:
+def _run_periodic(cfg, output, command) -> int:
     """`run` of a periodic chute ([periodic]): /periodic in the results file, a summary."""
     import numpy as np
 
     from jaxchute import periodic
 
     results, _ = periodic.simulate(cfg, progress=True)
-    periodic.write(out, results, command)
+    out = output.path
+    periodic.write(out, results, command, output=output)
     s, steady = results.series, results.steady
     flowing = steady["solid_fraction"] > 0.1  # the bed's bins
     print(
@@ -533,13 +557,13 @@ def _run_periodic(cfg, out, command) -> int:
     return EXIT_OK
 
 
-def _finish_run(results, cfg, out, command, checkpoint) -> int:
+def _finish_run(results, cfg, output, command, checkpoint) -> int:
     from jaxchute.results import write_results
 
-    write_results(out, [results], command=command)
+    write_results(output.path, [results], command=command, output=output)
     if checkpoint is not None:
         checkpoint.done()
-    print(_summary(results, cfg, out))
+    print(_summary(results, cfg, output.path))
     return _fault_status([results])
 
 
@@ -626,6 +650,8 @@ def cmd_sweep(args, argv) -> int:
     from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
+    # the results file is process 0's (checked by every process above, claimed by process 0)
+    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite))) if process == 0 else None
     from jaxchute.results import write_results
     from jaxchute.sweep import run_cases
 
@@ -675,18 +701,18 @@ def cmd_sweep(args, argv) -> int:
         if process != 0:
             print(f"process {process}: wrote {part}; process 0 merges the parts into {args.out}")
             return 0
-        results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv))
+        results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv), output=output)
         return _report_sweep(results, args.out, args.figures)
-    return _finish_sweep(results, args.out, args.figures, _command_line(argv), checkpoint)
+    return _finish_sweep(results, output, args.figures, _command_line(argv), checkpoint)
 
 
-def _finish_sweep(results, out, figures, command, checkpoint) -> int:
+def _finish_sweep(results, output, figures, command, checkpoint) -> int:
     from jaxchute.results import write_results
 
-    write_results(out, results, command=command)
+    write_results(output.path, results, command=command, output=output)
     if checkpoint is not None:
         checkpoint.done()
-    return _report_sweep(results, out, figures)
+    return _report_sweep(results, output.path, figures)
 
 
 def _report_sweep(results, out, figures) -> int:
@@ -766,7 +792,7 @@ def cmd_optimise(args, argv) -> int:
             f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
             f"allowed: an angle between them"
         )
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg, optimise=True)
     _start_jax()
     from jaxchute.optimise import optimise
@@ -787,7 +813,13 @@ def cmd_optimise(args, argv) -> int:
         flush=True,
     )
     (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
-    write_results(args.out, history.runs, command=_command_line(argv), extra_groups={"optimisation": history.group()})
+    write_results(
+        args.out,
+        history.runs,
+        command=_command_line(argv),
+        extra_groups={"optimisation": history.group()},
+        output=output,
+    )
     header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
     rows = [
         [str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)]
@@ -837,7 +869,7 @@ def cmd_calibrate(args, argv) -> int:
         if path is not None and not os.path.isfile(path):
             raise UsageError(f"{flag} {path}: no such file; allowed: a CSV file")
     observed = cal.read_observed(cfg, args.exits, args.series)
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
     from jaxchute.plots import plot_files
@@ -851,7 +883,9 @@ def cmd_calibrate(args, argv) -> int:
     )
     fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True)
     final = fit.last.results[:: fit.last.n_simulations // len(seeds)]  # each seed's run at the fitted values
-    write_results(args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()})
+    write_results(
+        args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()}, output=output
+    )
     header = ("iteration", "simulations", *args.params, "objective")
     rows = [
         [str(k + 1), str(n), *(_fmt(x) for x in row), _fmt(j)]
@@ -1289,11 +1323,15 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
 
 
-def _start_jax() -> None:
-    """jaxchute's process-wide JAX settings (runtime.configure), before the first jax import."""
+def _start_jax(**settings) -> None:
+    """jaxchute's process-wide JAX settings (runtime.configure, with `settings`), before the first
+    jax import; a bad environment variable (JAXCHUTE_CACHE_DIR, ...) is a UsageError."""
     from jaxchute.runtime import configure
 
-    configure()
+    try:
+        configure(**settings)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1304,11 +1342,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse's own errors (status 2, one line) and --help (status 0)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_BAD_INPUT)
+    previous = interrupts.install()  # SIGTERM: as Ctrl-C (a checkpoint), exit status 143
     try:
-        return args.func(args, argv)
-    except (ConfigError, UsageError) as e:
+        with ExitStack() as claims:  # the output files' claims (outputs.py), held to the end
+            args.claims = claims
+            return args.func(args, argv)
+    except (ConfigError, UsageError, OutputError) as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (an earlier results file of that name is intact)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as e:
+        what = "terminated (SIGTERM)" if isinstance(e, interrupts.Terminated) else "interrupted"
+        after = e.args[0] if e.args else "an earlier results file of that name is intact"
+        print(f"{PROG}: {what} ({after})", file=sys.stderr)
+        return interrupts.exit_status(e)
+    finally:
+        interrupts.restore(previous)

@@ -56,9 +56,10 @@ def part_path(out, process, n_processes) -> Path:
     return out.with_name(f".{out.name}.part{process}of{n_processes}.h5")
 
 
-def merge(out, n_cases, n_processes, command, timeout_s=24 * 3600, poll_s=2.0):
-    """Wait for every process's part file, write their runs to `out` in case order, remove the
-    parts; returns the merged Results. Raises TimeoutError naming the parts still missing."""
+def merge(out, n_cases, n_processes, command, timeout_s=24 * 3600, poll_s=2.0, output=None):
+    """Wait for every process's part file, write their runs to `out` in case order (`output`: as
+    results.write_results), remove the parts; returns the merged Results. Raises TimeoutError
+    naming the parts still missing."""
     from jaxchute.results import load_results, write_results
 
     parts = [part_path(out, p, n_processes) for p in range(n_processes)]
@@ -76,7 +77,7 @@ def merge(out, n_cases, n_processes, command, timeout_s=24 * 3600, poll_s=2.0):
             runs[i] = r
     if any(r is None for r in runs):
         raise ValueError(f"the part files of {out} hold fewer runs than the {n_cases} cases")
-    write_results(out, runs, command=command)
+    write_results(out, runs, command=command, output=output)
     for path in parts:
         path.unlink()
         path.with_suffix(".xdmf").unlink(missing_ok=True)

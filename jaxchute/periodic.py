@@ -384,8 +384,9 @@ def tree(results: PeriodicResults) -> dict:
     }
 
 
-def write(path, results: PeriodicResults, command: str):
-    """Write `results` to `path` (HDF5, atomic) as the group /periodic."""
+def write(path, results: PeriodicResults, command: str, output=None):
+    """Write `results` to `path` (HDF5, atomic; `output`: as results.write_results) as the group
+    /periodic."""
     from jaxchute.results import write_results
 
-    return write_results(path, [], command=command, extra_groups={"periodic": tree(results)})
+    return write_results(path, [], command=command, extra_groups={"periodic": tree(results)}, output=output)

@@ -7,8 +7,11 @@ the interface table (plus ``segregation/volume``, the exited volume per bin, m^3
 data is stored as float64, species as int32, counts as int64.
 
 Host-side (h5py + numpy, no jax). Writes are atomic: the file is built under a temporary name
-in the target directory and moved onto the final name only once complete, so an interrupted
-write never leaves a truncated file there and never destroys an older file of that name.
+in the target directory, fsync-ed and moved onto the final name only once complete, so an
+interrupted write never leaves a truncated file there and never destroys an older file of that
+name. A Ctrl-C or SIGTERM during the write is held until the file is in place (interrupts.py).
+With `output` (outputs.Output, claimed at the start of a command) the move happens only onto
+what was at the path when the command started; else the results are kept beside it.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from .interrupts import deferred
 from .observables import ExitBins, stored
 from .xdmf import write_xdmf
 
@@ -411,7 +415,7 @@ def _remove_stale_tmps(path: Path) -> None:
             tmp.unlink()
 
 
-def write_results(path, results_list, command: str, extra_groups: Mapping | None = None) -> Path:
+def write_results(path, results_list, command: str, extra_groups: Mapping | None = None, output=None) -> Path:
     """Write the cases of ``results_list`` (engine Results objects, Resultss or mappings with
     the same names) to ``path`` as ``/runs/0000``, ``/runs/0001``, ... Atomic: the file appears
     under ``path`` complete or not at all (an existing file there survives a failed write).
@@ -422,29 +426,37 @@ def write_results(path, results_list, command: str, extra_groups: Mapping | None
     "best_angle_deg": 31.2, "n_simulations": 12}}``. Attribute values of None are skipped.
     Where a run holds snapshots, the XDMF file of `jaxchute.xdmf` is written beside it.
     The temporary file is ``.NAME.PID.<random>.tmp`` in the same directory; one left by a killed
-    write (its process gone) is removed at the next write of NAME. Returns the final path.
+    write (its process gone) is removed at the next write of NAME. `output` (outputs.Output of
+    ``path``): move the file only onto what was there when it was claimed (outputs.py; else
+    OutputError, the results kept under a sibling name). Returns the final path.
     """
     path = Path(path)
+    if output is not None and Path(output.path) != path:
+        raise ValueError(f"write_results: the claimed output {output.path} is not {path}")
     prepared = [_prepare_run(r, i) for i, r in enumerate(results_list)]
     directory = path.parent if str(path.parent) else Path(".")
     directory.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmps(path)
-    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=directory)
-    os.close(fd)
-    try:
-        _write_file(tmp, prepared, command, extra_groups)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    if any(p["snapshots"] for p in prepared):
-        write_xdmf(path)
+    with deferred(f"after the results were written to {path}"):
+        fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=directory)
+        os.close(fd)
+        try:
+            _write_file(tmp, prepared, command, extra_groups)
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file ordinary permissions
+            if output is None:
+                os.replace(tmp, path)
+            else:
+                output.commit(tmp)  # the file there is the one seen at the start, or OutputError
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+        if any(p["snapshots"] for p in prepared):
+            write_xdmf(path)
     return path
 
 

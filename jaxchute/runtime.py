@@ -96,6 +96,22 @@ def default_cache_dir() -> str | None:
     return folder or None
 
 
+def check_cache_dir(folder: str | None, name: str = "JAXCHUTE_CACHE_DIR") -> None:
+    """Refuse a cache folder that cannot be one (ValueError, one line naming `name` and it): a
+    file at it or above it, or an existing folder this process cannot write in. None or "": no
+    cache, nothing to check."""
+    if not folder:
+        return
+    here = Path(folder).expanduser()
+    while not here.exists() and here != here.parent:
+        here = here.parent
+    what = f"{name} = {folder!r}"
+    if not here.is_dir():
+        raise ValueError(f'{what}: {here} is a file; allowed: a directory (made if missing), or "" for no cache')
+    if not os.access(here, os.W_OK | os.X_OK):
+        raise ValueError(f'{what}: cannot write in {here}; allowed: a writable directory, or "" for no cache')
+
+
 def default_cpu_devices() -> int:
     """$JAXCHUTE_CPU_DEVICES, else the number of cores this process may run on."""
     text = os.environ.get("JAXCHUTE_CPU_DEVICES", "")
@@ -153,7 +169,8 @@ def configure(
 
     precision_x64: switch on ``jax_enable_x64`` (float64 on request; float32 arrays stay float32).
     cache_dir: the cache's base folder (programs go to its subfolder :func:`machine_key`);
-        None or "" turns the cache off; by default :func:`default_cache_dir`.
+        None or "" turns the cache off; by default :func:`default_cache_dir`. A file there (or
+        above it) is refused with a ValueError before jax starts (:func:`check_cache_dir`).
     reproducible: the same bits however a case is run, on a CPU (the module docstring);
         default: $JAXCHUTE_REPRODUCIBLE ("1": on).
     cpu_devices: XLA devices the host CPU is split into (default :func:`default_cpu_devices`);
@@ -161,9 +178,12 @@ def configure(
 
     Call it before anything imports jax: XLA reads ``TF_CPP_MIN_LOG_LEVEL`` when jaxlib loads.
     Calling it again is harmless (JAX settings are simply set again)."""
-    if cache_dir is _DEFAULT:
+    from_environment = cache_dir is _DEFAULT
+    if from_environment:
         cache_dir = default_cache_dir()
     own_jax_cache = bool(os.environ.get("JAX_COMPILATION_CACHE_DIR"))
+    if not own_jax_cache:
+        check_cache_dir(cache_dir, "JAXCHUTE_CACHE_DIR" if from_environment else "cache_dir")
     cached = bool(cache_dir) or own_jax_cache
     if cached and "TF_CPP_MIN_LOG_LEVEL" not in os.environ:
         if "jaxlib" in sys.modules or "jax" in sys.modules:

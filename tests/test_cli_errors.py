@@ -168,8 +168,8 @@ def test_run_calls_the_engine(tmp_path, monkeypatch, capsys):
         calls["options"] = options
         return _FakeResults()
 
-    def write_results(path, results_list, command):
-        calls["write"] = (path, results_list, command)
+    def write_results(path, results_list, command, output=None):
+        calls["write"] = (str(path), results_list, command)
 
     monkeypatch.setitem(sys.modules, "jaxchute.engine", types.SimpleNamespace(simulate=simulate))
     monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=write_results))
@@ -230,18 +230,24 @@ def test_run_checks_the_output_path_before_simulating(tmp_path, monkeypatch, cap
     assert len(err) == 2 and all(line.startswith("jaxchute: error: --out") for line in err)
 
 
-def _fake_engine(monkeypatch, results=None, raises=None):
-    """A stand-in engine and writer: no jax. Returns the list of writes."""
+def _fake_engine(monkeypatch, results=None, raises=None, during=None):
+    """A stand-in engine and writer: no jax; `during()` is called while the "run" runs. The
+    writer moves its file into place as the real one does (through the command's claim).
+    Returns the list of writes."""
     writes = []
 
     def simulate(config, angle_deg=None, seed=None, progress=True, checkpoint=None, **options):
+        if during is not None:
+            during()
         if raises is not None:
             raise raises
         return results or _FakeResults()
 
-    def write_results(path, results_list, command):
-        writes.append(path)
-        Path(path).write_text("new")
+    def write_results(path, results_list, command, output=None):
+        writes.append(str(path))
+        tmp = Path(path).with_name(f".{Path(path).name}.tmp")
+        tmp.write_text("new")
+        output.commit(tmp)
 
     monkeypatch.setitem(sys.modules, "jaxchute.engine", types.SimpleNamespace(simulate=simulate))
     monkeypatch.setitem(sys.modules, "jaxchute.results", types.SimpleNamespace(write_results=write_results))
@@ -281,6 +287,57 @@ def test_an_interrupt_exits_130_without_traceback(tmp_path, monkeypatch, capsys)
     assert main(["run", "--out", str(old), "--overwrite"]) == 130
     err = capsys.readouterr().err
     assert "interrupted" in err and "Traceback" not in err and old.read_text() == "old" and not writes
+
+
+def test_a_file_that_appears_at_out_during_the_run_is_not_replaced(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "r.h5"
+    writes = _fake_engine(monkeypatch, during=lambda: out.write_text("theirs"))
+    assert main(["run", "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    kept = tmp_path / "r.kept-1.h5"
+    assert line.startswith("jaxchute: error: --out") and str(out) in line and str(kept) in line, line
+    assert writes and out.read_text() == "theirs" and kept.read_text() == "new"
+    assert not (tmp_path / "r.h5.lock").exists()
+
+
+def test_two_commands_writing_one_path_cannot_both_run(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "r.h5"
+    second = {}
+
+    def start_another():  # a second command on the same --out while the first one runs
+        second["status"] = main(["run", "--out", str(out)])
+        second["err"] = capsys.readouterr().err
+
+    _fake_engine(monkeypatch, during=start_another)
+    assert main(["run", "--out", str(out)]) == 0
+    assert second["status"] == 2
+    (line,) = second["err"].strip().splitlines()
+    assert "another jaxchute command" in line and str(out) in line, line
+    assert out.read_text() == "new"
+
+
+def test_cache_dir_that_is_a_file_is_refused_before_the_run(tmp_path, monkeypatch, capsys):
+    _fake_engine(monkeypatch, raises=AssertionError("must not simulate"))
+    (tmp_path / "afile").write_text("x")
+    for folder in (tmp_path / "afile", tmp_path / "afile" / "below"):
+        monkeypatch.setenv("JAXCHUTE_CACHE_DIR", str(folder))
+        assert main(["run", "--out", str(tmp_path / "r.h5")]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("jaxchute: error: JAXCHUTE_CACHE_DIR") and str(tmp_path / "afile") in line, line
+        assert "allowed: a directory" in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]
+
+
+def test_sigterm_exits_143_without_traceback(tmp_path, monkeypatch, capsys):
+    import signal
+
+    old = tmp_path / "r.h5"
+    old.write_text("old")
+    writes = _fake_engine(monkeypatch, during=lambda: os.kill(os.getpid(), signal.SIGTERM))
+    assert main(["run", "--out", str(old), "--overwrite"]) == 143
+    err = capsys.readouterr().err
+    assert "terminated (SIGTERM)" in err and "Traceback" not in err and old.read_text() == "old" and not writes
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # main puts the handler back
 
 
 REPLAYS = {  # file content -> parts of the one line

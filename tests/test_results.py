@@ -18,6 +18,7 @@ except ImportError:  # not installed: run from the source tree
 
 from jaxchute import results as R
 from jaxchute.observables import exit_bins, sphere_volume, summarize_exits
+from jaxchute.outputs import Output, OutputError
 from jaxchute.results import Results, load_group, load_results, write_results
 
 
@@ -340,3 +341,78 @@ def test_a_killed_write_leaves_no_tmp_for_long(tmp_path):
     write_results(tmp_path / "r.h5", [fake_results()], command="t")
     assert not stale.exists() and live.exists() and other.exists()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")) == [other.name, live.name]
+
+
+# ------------------------------------------------------------------ the claim on the path (outputs.py)
+def test_a_file_that_appeared_during_the_run_is_not_replaced(tmp_path):
+    path = tmp_path / "r.h5"
+    with Output(path) as output:  # claimed at the start: nothing there
+        path.write_text("another program's file")  # appears during the run
+        with pytest.raises(OutputError, match="appeared") as e:
+            write_results(path, [fake_results()], command="mine", output=output)
+    assert path.read_text() == "another program's file"
+    kept = tmp_path / "r.kept-1.h5"
+    assert str(path) in str(e.value) and str(kept) in str(e.value) and "\n" not in str(e.value)
+    assert load_results(kept).attrs["command"] == "mine"  # nothing lost
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5", "r.kept-1.h5"]  # no lock, no tmp left
+
+
+def test_overwrite_replaces_only_the_file_seen_at_the_start(tmp_path):
+    path = tmp_path / "r.h5"
+    write_results(path, [fake_results()], command="old")
+    with Output(path, overwrite=True) as output:
+        write_results(path, [fake_results()], command="new", output=output)
+    assert load_results(path).attrs["command"] == "new"
+    (tmp_path / "r.kept-1.h5").write_text("taken")  # the kept name moves on to a free one
+    with Output(path, overwrite=True) as output:
+        write_results(tmp_path / "other.h5", [fake_results()], command="someone else's")
+        os.replace(tmp_path / "other.h5", path)  # replaced during the run
+        with pytest.raises(OutputError, match="changed"):
+            write_results(path, [fake_results()], command="mine", output=output)
+    assert load_results(path).attrs["command"] == "someone else's"
+    assert load_results(tmp_path / "r.kept-2.h5").attrs["command"] == "mine"
+
+
+def test_two_writers_of_one_path_cannot_both_hold_it(tmp_path):
+    path = tmp_path / "r.h5"
+    first = Output(path)
+    with pytest.raises(OutputError, match="another jaxchute command") as e:
+        Output(path)
+    assert str(path) in str(e.value) and "r.h5.lock" in str(e.value)
+    first.release()
+    assert not (tmp_path / "r.h5.lock").exists()
+    Output(path).release()  # free again once released
+
+
+def test_a_lock_of_a_killed_process_does_not_block(tmp_path):
+    import subprocess
+
+    path = tmp_path / "r.h5"
+    code = f"from jaxchute.outputs import Output; o = Output({str(path)!r}); import os; os._exit(9)"
+    subprocess.run([sys.executable, "-c", code], check=False)
+    assert (tmp_path / "r.h5.lock").exists()  # left behind, but no longer locked
+    Output(path).release()
+
+
+def test_ctrl_c_during_the_write_completes_it_then_interrupts(tmp_path, monkeypatch):
+    import signal
+
+    path = tmp_path / "r.h5"
+    write_results(path, [fake_results()], command="old")
+    real = h5py.Group.create_dataset
+    calls = {"n": 0}
+
+    def create_dataset(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C in the middle of the write
+        return real(self, *a, **k)
+
+    monkeypatch.setattr(h5py.Group, "create_dataset", create_dataset)
+    with pytest.raises(KeyboardInterrupt, match="after the results were written"):
+        write_results(path, [fake_results(), fake_results(seed=1)], command="new")
+    assert calls["n"] > 3  # the write went on past the signal
+    runs, attrs = load_results(path)
+    assert attrs["command"] == "new" and len(runs) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own again

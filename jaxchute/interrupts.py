@@ -1,0 +1,78 @@
+"""The signals that stop a command: SIGINT (Ctrl-C) and SIGTERM (what a batch scheduler sends)
+as exceptions that a run handles alike, and sections that they cannot cut.
+
+    install()                  # SIGTERM raises Terminated (a KeyboardInterrupt) from now on
+    with deferred("the results are in r.h5"):
+        write()                # a signal now is held, then raised once the block is done
+
+The driver writes its checkpoint on a KeyboardInterrupt, so a SIGTERM writes one too. A write
+of a results file or a checkpoint runs `deferred`: a signal arriving in it (where it would be
+raised inside h5py's C callbacks and come out as "Exception ignored ...") is raised after the
+write completed, so the file is the old one or the new one, never half of one. Standard library
+only (the CLI imports it before jax).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+
+__all__ = ["Terminated", "install", "restore", "deferred", "exit_status"]
+
+EXIT_SIGINT, EXIT_SIGTERM = 128 + signal.SIGINT, 128 + signal.SIGTERM  # 130, 143: the shells' convention
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived: handled as Ctrl-C (a checkpoint is written), exit status 143."""
+
+
+def exit_status(interrupt: BaseException) -> int:
+    """130 for Ctrl-C, 143 for SIGTERM."""
+    return EXIT_SIGTERM if isinstance(interrupt, Terminated) else EXIT_SIGINT
+
+
+def _terminate(signum, frame):
+    raise Terminated()
+
+
+def _in_main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
+
+
+def install():
+    """From now on SIGTERM raises `Terminated` in the main thread (SIGINT keeps Python's
+    KeyboardInterrupt); returns the handler it replaced (None outside the main thread, where it
+    does nothing: signals go to the main one)."""
+    return signal.signal(signal.SIGTERM, _terminate) if _in_main_thread() else None
+
+
+def restore(previous) -> None:
+    """Put back the SIGTERM handler `install` returned."""
+    if previous is not None and _in_main_thread():
+        signal.signal(signal.SIGTERM, previous)
+
+
+_held: list | None = None  # while a deferred section runs: the signals that arrived in it
+
+
+@contextlib.contextmanager
+def deferred(done: str = ""):
+    """Run the block with SIGINT and SIGTERM held: one that arrives is raised (KeyboardInterrupt,
+    or Terminated for SIGTERM; with `done` as its message, what the block completed) once the
+    block has ended without an error. Nested sections hold until the outermost one ends."""
+    global _held
+    if _held is not None or not _in_main_thread():
+        yield
+        return
+    held: list = []
+    previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
+    _held = held
+    try:
+        yield
+    finally:
+        _held = None
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if held:
+        raise (Terminated if signal.SIGTERM in held else KeyboardInterrupt)(*([done] if done else []))
