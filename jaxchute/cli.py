@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import json
 import math
 import os
@@ -46,7 +47,7 @@ from pathlib import Path
 
 from jaxchute import interrupts
 from jaxchute.config import ConfigError, check_memory, load_config, replace
-from jaxchute.outputs import Output, OutputError
+from jaxchute.outputs import Output, OutputError, PathLock
 
 PROG = "jaxchute"
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT = 0, 2, 3
@@ -332,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
         "stopped, and write its results file; the results equal those of a run that never stopped.",
     )
     p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="FILE.h5",
+        help="results file (default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint)",
+    )
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_resume)
 
@@ -517,7 +524,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
-    checkpoint = _checkpointer(cfg, args.out, meta)
+    checkpoint = _checkpointer(cfg, args.out, meta, args.overwrite)
     with _ResumeHint(checkpoint):
         results = simulate(
             cfg,
@@ -567,19 +574,42 @@ def _finish_run(results, cfg, output, command, checkpoint) -> int:
     return _fault_status([results])
 
 
-def _checkpointer(cfg, out, meta):
+CHECKPOINT_SUFFIX = ".checkpoint"
+
+
+def _check_checkpoint_path(path: str, overwrite: bool) -> None:
+    """A run's checkpoint FILE.h5.checkpoint: an earlier interrupted run's is not replaced
+    unless `overwrite` (it holds that run's work)."""
+    if os.path.lexists(path) and not overwrite:
+        raise UsageError(
+            f"{path} exists (the checkpoint of an interrupted run); allowed: `{PROG} resume {path}`, "
+            "or --overwrite to start again"
+        )
+
+
+def _checkpointer(cfg, out, meta, overwrite):
     """The Checkpointer of a run or sweep writing `out`: FILE.h5.checkpoint every
-    run.checkpoint_every s of wall time and on Ctrl-C (None where it is 0: no checkpoints)."""
-    if cfg.run.checkpoint_every <= 0:
-        return None
+    run.checkpoint_every s of wall time (0: none on a timer) and on Ctrl-C or SIGTERM, with the
+    devices and mode of this process (so that `resume` keeps them). Call it once jax is set up."""
+    import jax
+
     from jaxchute.checkpoint import Checkpointer
     from jaxchute.config import config_to_toml
+    from jaxchute.runtime import reproducible_mode
 
-    return Checkpointer(out + ".checkpoint", cfg.run.checkpoint_every, {**meta, "config_toml": config_to_toml(cfg)})
+    path = out + CHECKPOINT_SUFFIX
+    _check_checkpoint_path(path, overwrite)
+    meta = {
+        **meta,
+        "config_toml": config_to_toml(cfg),
+        "devices": {"platform": jax.devices()[0].platform, "count": len(jax.local_devices())},
+        "reproducible": reproducible_mode(),
+    }
+    return Checkpointer(path, cfg.run.checkpoint_every, meta)
 
 
 class _ResumeHint:
-    """On Ctrl-C with checkpoints on: say how to go on (the driver wrote the checkpoint)."""
+    """On Ctrl-C or SIGTERM: say where the checkpoint the driver wrote is, and how to go on."""
 
     def __init__(self, checkpoint):
         self.checkpoint = checkpoint
@@ -588,42 +618,139 @@ class _ResumeHint:
         return self
 
     def __exit__(self, kind, value, traceback):
-        if kind is KeyboardInterrupt and self.checkpoint is not None and self.checkpoint.path.exists():
+        interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
+        if interrupted and self.checkpoint is not None and self.checkpoint.path.exists():
+            what = "terminated (SIGTERM)" if issubclass(kind, interrupts.Terminated) else "interrupted"
             print(
-                f"{PROG}: interrupted; what was computed is in {self.checkpoint.path}: "
+                f"{PROG}: {what}; what was computed is in the checkpoint {self.checkpoint.path}: "
                 f"go on with `{PROG} resume {self.checkpoint.path}`",
                 file=sys.stderr,
             )
         return False
 
 
+def _results_of_checkpoint(path: str) -> str:
+    """Where `resume` writes by default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint."""
+    if not path.endswith(CHECKPOINT_SUFFIX) or path.endswith("/" + CHECKPOINT_SUFFIX) or path == CHECKPOINT_SUFFIX:
+        raise UsageError(
+            f"{path}: its name does not end in {CHECKPOINT_SUFFIX}, so the results file's name is not known; "
+            "allowed: --out FILE.h5"
+        )
+    return path[: -len(CHECKPOINT_SUFFIX)]
+
+
+def _check_replaceable(path: str) -> None:
+    """The checkpoint can be rewritten and removed by the resumed run (its folder writable, the
+    file not immutable): checked before the run, not at its first save."""
+    folder = Path(os.path.abspath(path)).parent
+    _probe_writable("the checkpoint", path, folder)
+    probe = folder / f".{Path(path).name}.{os.getpid()}.probe"
+    try:
+        os.link(path, probe)  # refused for an immutable or append-only file
+    except OSError as e:
+        if e.errno in (errno.EPERM, errno.EACCES, errno.EROFS):
+            raise UsageError(
+                f"the checkpoint {path} cannot be replaced ({e.strerror}); allowed: a checkpoint the resumed "
+                "run may rewrite and remove (not immutable, in a writable folder)"
+            ) from None
+        return  # no hard links on this file system: the folder's probe is what can be known
+    os.unlink(probe)
+
+
+def _resume_settings(meta, path) -> dict:
+    """runtime.configure's settings that keep the devices and the mode of the checkpoint's run;
+    a UsageError before jax starts where this environment forbids them."""
+    from jaxchute.runtime import CPU_DEVICES_XLA_FLAG, REPRODUCIBLE_XLA_FLAG
+
+    devices, reproducible = meta["devices"], bool(meta["reproducible"])
+    flags = os.environ.get("XLA_FLAGS", "")
+    if reproducible is False and REPRODUCIBLE_XLA_FLAG in flags:
+        raise UsageError(
+            f"{path}: its run was not in reproducible mode, and XLA_FLAGS here set {REPRODUCIBLE_XLA_FLAG}; "
+            "allowed: XLA_FLAGS without it"
+        )
+    settings = {"reproducible": reproducible}
+    if devices["platform"] == "cpu":
+        count = int(devices["count"])
+        given = [f for f in flags.split() if f.startswith(CPU_DEVICES_XLA_FLAG + "=")]
+        if given and given[-1] != f"{CPU_DEVICES_XLA_FLAG}={count}":
+            raise UsageError(
+                f"{path}: its run had {count} CPU device(s), and XLA_FLAGS here set {given[-1]}; allowed: "
+                f"XLA_FLAGS without it, or with {CPU_DEVICES_XLA_FLAG}={count}"
+            )
+        settings["cpu_devices"] = count
+    return settings
+
+
+def _check_devices(meta, path) -> None:
+    """Once jax is started: the devices and the mode are those of the checkpoint's run."""
+    import jax
+
+    from jaxchute.runtime import reproducible_mode
+
+    want = meta["devices"]
+    have = {"platform": jax.devices()[0].platform, "count": len(jax.local_devices())}
+    if (have["platform"], have["count"]) != (want["platform"], int(want["count"])):
+        raise UsageError(
+            f"{path}: its run had {want['count']} {want['platform']} device(s), this process has {have['count']} "
+            f"{have['platform']} device(s), and the results would differ; allowed: resume it where its run ran"
+        )
+    if reproducible_mode() != bool(meta["reproducible"]):
+        raise UsageError(f"{path}: reproducible mode cannot be set as its run had it; allowed: resume it elsewhere")
+
+
 def cmd_resume(args, argv) -> int:
-    """Go on with the run or sweep of a checkpoint from where it stopped; write its results."""
-    from jaxchute.checkpoint import Checkpointer, CheckpointError, load
+    """Go on with the run or sweep of a checkpoint from where it stopped, on the devices and in
+    the mode it ran; write its results beside the checkpoint (or at --out)."""
+    from jaxchute.checkpoint import Checkpointer, CheckpointError, read
     from jaxchute.config import config_from_dict
 
+    path = args.checkpoint
     try:
-        meta, state = load(args.checkpoint)
+        saved = read(path)
     except CheckpointError as e:
         raise UsageError(str(e)) from None
-    cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
-    _check_out_file(meta["out"], args.overwrite, flag="the checkpoint's results file")
-    _start_jax()
-    checkpoint = Checkpointer(args.checkpoint, cfg.run.checkpoint_every, meta)
-    print(f"{PROG} resume: {meta['command_line']}", file=sys.stderr, flush=True)
+    meta = saved.meta
+    if meta["command"] not in ("run", "sweep"):
+        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run` or `sweep`")
+    try:
+        cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
+    except (tomllib.TOMLDecodeError, ConfigError) as e:
+        raise UsageError(f"{path}: its config is not one this jaxchute reads ({_one_line(e)})") from None
+    # every output before anything runs: the results, the figures, the checkpoint itself
+    out = args.out if args.out is not None else _results_of_checkpoint(path)
+    args.claims.enter_context(_claimed(lambda: PathLock(path, "the checkpoint")))
+    output = _claim_out(args, out, args.overwrite, "--out" if args.out is not None else "the results file")
+    figures = meta.get("figures")
+    if figures is not None:
+        _check_out_dir("the sweep's --figures", figures)
+    _check_replaceable(path)
+    _start_jax(**_resume_settings(meta, path))
+    _check_devices(meta, path)
+    try:
+        state = saved.state()
+    except CheckpointError as e:
+        raise UsageError(str(e)) from None
+    checkpoint = Checkpointer(path, cfg.run.checkpoint_every, meta)
+    devices = meta["devices"]
+    print(
+        f"{PROG} resume: {meta['command_line']} (on {devices['count']} {devices['platform']} device(s)"
+        f"{', reproducible mode' if meta['reproducible'] else ''}), results to {out}",
+        file=sys.stderr,
+        flush=True,
+    )
     with _ResumeHint(checkpoint):
         if meta["command"] == "run":
             from jaxchute.engine import simulate
 
             ((angle, seed),) = meta["cases"]
             results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
-            return _finish_run(results, cfg, meta["out"], meta["command_line"], checkpoint)
+            return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
-        results = run_cases(
-            cfg, meta["cases"], progress=True, batch_size=meta["n_slots"], checkpoint=checkpoint, resume=state
-        )
-    return _finish_sweep(results, meta["out"], meta["figures"], meta["command_line"], checkpoint)
+        cases = [tuple(c) for c in meta["cases"]]
+        results = run_cases(cfg, cases, progress=True, batch_size=meta["n_slots"], checkpoint=checkpoint, resume=state)
+    return _finish_sweep(results, output, figures, meta["command_line"], checkpoint)
 
 
 def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
@@ -678,11 +805,11 @@ def cmd_sweep(args, argv) -> int:
             "command": "sweep",
             "cases": mine,
             "out": args.out,
-            "figures": args.figures,
+            "figures": None if args.figures is None else os.path.abspath(args.figures),
             "n_slots": n_slots_for(cfg, len(mine), args.batch_size),
             "command_line": _command_line(argv),
         }
-        checkpoint = _checkpointer(cfg, args.out, meta)
+        checkpoint = _checkpointer(cfg, args.out, meta, args.overwrite)
     with _ResumeHint(checkpoint):
         results = run_cases(
             cfg,
