@@ -133,9 +133,14 @@ def _flatten(x, name: str, arrays: dict):
             raise TypeError(f"checkpoint: {name} is an array of dtype {a.dtype}; allowed: numbers and bools")
         if name in arrays:
             raise ValueError(f"checkpoint: two arrays of the loop state are named {name}")
-        arrays[name] = np.ascontiguousarray(a)
+        arrays[name] = _contiguous(a)
         return {"scalar" if isinstance(x, np.generic) else "array": name}
     raise TypeError(f"checkpoint: {name} is a {type(x).__name__}; allowed: arrays, numbers, strings, containers")
+
+
+def _contiguous(a: np.ndarray) -> np.ndarray:
+    """`a` in C order, of its own shape (np.ascontiguousarray makes a 0-d array 1-d)."""
+    return a if a.flags.c_contiguous else a.copy(order="C")
 
 
 def _class(node_kind: str, name: str, where: str):
@@ -200,7 +205,7 @@ def _digest(arrays: dict, *texts: str) -> str:
     """sha256 over every array (name, dtype, shape, bytes; in name order), then `texts`."""
     h = hashlib.sha256()
     for name in sorted(arrays):
-        a = np.ascontiguousarray(arrays[name])
+        a = _contiguous(np.asarray(arrays[name]))
         h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
         h.update(a.tobytes())
     for t in texts:

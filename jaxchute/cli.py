@@ -512,6 +512,7 @@ def _summary(results, cfg, out: str) -> str:
 def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg)
     _start_jax()
     if cfg.periodic.enabled:
@@ -524,7 +525,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
-    checkpoint = _checkpointer(cfg, args.out, meta, args.overwrite)
+    checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
             cfg,
@@ -587,7 +588,7 @@ def _check_checkpoint_path(path: str, overwrite: bool) -> None:
         )
 
 
-def _checkpointer(cfg, out, meta, overwrite):
+def _checkpointer(cfg, out, meta):
     """The Checkpointer of a run or sweep writing `out`: FILE.h5.checkpoint every
     run.checkpoint_every s of wall time (0: none on a timer) and on Ctrl-C or SIGTERM, with the
     devices and mode of this process (so that `resume` keeps them). Call it once jax is set up."""
@@ -598,7 +599,6 @@ def _checkpointer(cfg, out, meta, overwrite):
     from jaxchute.runtime import reproducible_mode
 
     path = out + CHECKPOINT_SUFFIX
-    _check_checkpoint_path(path, overwrite)
     meta = {
         **meta,
         "config_toml": config_to_toml(cfg),
@@ -770,6 +770,8 @@ def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out, args.overwrite)
+    if not args.distributed:  # (a distributed sweep writes no checkpoint)
+        _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     if args.figures is not None:
         _check_out_dir("--figures", args.figures)
     _check_case(cfg)
@@ -809,7 +811,7 @@ def cmd_sweep(args, argv) -> int:
             "n_slots": n_slots_for(cfg, len(mine), args.batch_size),
             "command_line": _command_line(argv),
         }
-        checkpoint = _checkpointer(cfg, args.out, meta, args.overwrite)
+        checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = run_cases(
             cfg,
