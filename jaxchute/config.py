@@ -303,7 +303,8 @@ class Run:
     record_every: int = key(1000, INT, Range(lo=1, lo_inclusive=True), "steps")  # series samples (< 2^31)
     snapshot_every: int = key(0, INT, NON_NEGATIVE, "steps")  # particle snapshots (0: none; < 2^31)
     precision: str = key("float32", STR, OneOf(("float32", "float64")))
-    checkpoint_every: float = key(0.0, REAL, NON_NEGATIVE, "s")  # wall time between checkpoints (0: none)
+    # wall time between checkpoints (0: none on a timer; an interrupt always writes one)
+    checkpoint_every: float = key(0.0, REAL, NON_NEGATIVE, "s")
 
 
 @dataclass(frozen=True)
