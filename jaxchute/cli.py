@@ -15,16 +15,20 @@ anything heavy is imported: jax is imported only once a command has a valid conf
 to simulate.
 
 Exit status: 0 completed; 1 `validate` found a failing check; 2 bad input (nothing simulated,
-nothing written); 3 a numerical fault in a run (the results file is written, the faulty run
+nothing written), or a results file that appeared at the path during the run (the results kept
+beside it: outputs.py); 3 a numerical fault in a run (the results file is written, the faulty run
 marked completed = false with the fault in its message); 130 interrupted (Ctrl-C: no traceback,
-an earlier results file of that name intact). An existing results file is never replaced
-unless --overwrite is given (run, sweep, optimise).
+an earlier results file of that name intact), 143 terminated (SIGTERM); both write a checkpoint
+of a run or sweep. An existing results file is never replaced unless --overwrite is given, a
+file that appears during the run never (outputs.py), and two commands writing one path cannot
+both run (the second refuses at its start).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import json
 import math
 import os
@@ -33,6 +37,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from contextlib import ExitStack
 
 try:  # Python 3.11+
     import tomllib
@@ -40,10 +45,13 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 from pathlib import Path
 
+from jaxchute import interrupts
 from jaxchute.config import ConfigError, check_memory, load_config, replace
+from jaxchute.outputs import Output, OutputError, PathLock
 
 PROG = "jaxchute"
-EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_BAD_INPUT, EXIT_FAULT = 0, 2, 3
+EXIT_INTERRUPTED, EXIT_TERMINATED = interrupts.EXIT_SIGINT, interrupts.EXIT_SIGTERM  # 130, 143
 
 
 class UsageError(Exception):
@@ -139,7 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
         epilog="exit status: 0 completed, 1 validate found a failing check, 2 bad input (nothing "
-        "run), 3 a numerical fault (results written, run marked incomplete), 130 interrupted",
+        "run) or a results file that appeared during the run (results kept beside it), 3 a numerical "
+        "fault (results written, run marked incomplete), 130 interrupted, 143 terminated (SIGTERM)",
         description="Differentiable DEM of granular flow down a half-pipe chute.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -324,6 +333,12 @@ def build_parser() -> argparse.ArgumentParser:
         "stopped, and write its results file; the results equal those of a run that never stopped.",
     )
     p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="FILE.h5",
+        help="results file (default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint)",
+    )
     p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
     p.set_defaults(func=cmd_resume)
 
@@ -412,6 +427,21 @@ def _check_out_file(path: str, overwrite: bool = False, flag: str = "--out") -> 
     _probe_writable(flag, path, ancestor)
 
 
+def _claim_out(args, path: str, overwrite: bool = False, flag: str = "--out") -> Output:
+    """`_check_out_file`, then the claim on `path` for the whole command (outputs.Output: its
+    lock, and what is there now): the results move onto it only if that is still there."""
+    _check_out_file(path, overwrite, flag)
+    return args.claims.enter_context(_claimed(lambda: Output(path, overwrite, flag)))
+
+
+def _claimed(claim):
+    """`claim()`, its OutputError as a UsageError (one line, exit status 2)."""
+    try:
+        return claim()
+    except OutputError as e:
+        raise UsageError(str(e)) from None
+
+
 def _check_out_dir(flag: str, path: str) -> None:
     """A directory that exists or can be created at `path`, writable."""
     if not path.strip():
@@ -481,11 +511,12 @@ def _summary(results, cfg, out: str) -> str:
 
 def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg)
     _start_jax()
     if cfg.periodic.enabled:
-        return _run_periodic(cfg, args.out, _command_line(argv))
+        return _run_periodic(cfg, output, _command_line(argv))
     from jaxchute.engine import simulate  # imports jax: only now
 
     meta = {
@@ -505,17 +536,18 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             remember=True,
             compile_ahead=True,
         )
-    return _finish_run(results, cfg, args.out, meta["command_line"], checkpoint)
+    return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
 
 
-def _run_periodic(cfg, out, command) -> int:
+def _run_periodic(cfg, output, command) -> int:
     """`run` of a periodic chute ([periodic]): /periodic in the results file, a summary."""
     import numpy as np
 
     from jaxchute import periodic
 
     results, _ = periodic.simulate(cfg, progress=True)
-    periodic.write(out, results, command)
+    out = output.path
+    periodic.write(out, results, command, output=output)
     s, steady = results.series, results.steady
     flowing = steady["solid_fraction"] > 0.1  # the bed's bins
     print(
@@ -533,29 +565,51 @@ def _run_periodic(cfg, out, command) -> int:
     return EXIT_OK
 
 
-def _finish_run(results, cfg, out, command, checkpoint) -> int:
+def _finish_run(results, cfg, output, command, checkpoint) -> int:
     from jaxchute.results import write_results
 
-    write_results(out, [results], command=command)
+    write_results(output.path, [results], command=command, output=output)
     if checkpoint is not None:
         checkpoint.done()
-    print(_summary(results, cfg, out))
+    print(_summary(results, cfg, output.path))
     return _fault_status([results])
+
+
+CHECKPOINT_SUFFIX = ".checkpoint"
+
+
+def _check_checkpoint_path(path: str, overwrite: bool) -> None:
+    """A run's checkpoint FILE.h5.checkpoint: an earlier interrupted run's is not replaced
+    unless `overwrite` (it holds that run's work)."""
+    if os.path.lexists(path) and not overwrite:
+        raise UsageError(
+            f"{path} exists (the checkpoint of an interrupted run); allowed: `{PROG} resume {path}`, "
+            "or --overwrite to start again"
+        )
 
 
 def _checkpointer(cfg, out, meta):
     """The Checkpointer of a run or sweep writing `out`: FILE.h5.checkpoint every
-    run.checkpoint_every s of wall time and on Ctrl-C (None where it is 0: no checkpoints)."""
-    if cfg.run.checkpoint_every <= 0:
-        return None
+    run.checkpoint_every s of wall time (0: none on a timer) and on Ctrl-C or SIGTERM, with the
+    devices and mode of this process (so that `resume` keeps them). Call it once jax is set up."""
+    import jax
+
     from jaxchute.checkpoint import Checkpointer
     from jaxchute.config import config_to_toml
+    from jaxchute.runtime import reproducible_mode
 
-    return Checkpointer(out + ".checkpoint", cfg.run.checkpoint_every, {**meta, "config_toml": config_to_toml(cfg)})
+    path = out + CHECKPOINT_SUFFIX
+    meta = {
+        **meta,
+        "config_toml": config_to_toml(cfg),
+        "devices": {"platform": jax.devices()[0].platform, "count": len(jax.local_devices())},
+        "reproducible": reproducible_mode(),
+    }
+    return Checkpointer(path, cfg.run.checkpoint_every, meta)
 
 
 class _ResumeHint:
-    """On Ctrl-C with checkpoints on: say how to go on (the driver wrote the checkpoint)."""
+    """On Ctrl-C or SIGTERM: say where the checkpoint the driver wrote is, and how to go on."""
 
     def __init__(self, checkpoint):
         self.checkpoint = checkpoint
@@ -564,42 +618,139 @@ class _ResumeHint:
         return self
 
     def __exit__(self, kind, value, traceback):
-        if kind is KeyboardInterrupt and self.checkpoint is not None and self.checkpoint.path.exists():
+        interrupted = kind is not None and issubclass(kind, KeyboardInterrupt)
+        if interrupted and self.checkpoint is not None and self.checkpoint.path.exists():
+            what = "terminated (SIGTERM)" if issubclass(kind, interrupts.Terminated) else "interrupted"
             print(
-                f"{PROG}: interrupted; what was computed is in {self.checkpoint.path}: "
+                f"{PROG}: {what}; what was computed is in the checkpoint {self.checkpoint.path}: "
                 f"go on with `{PROG} resume {self.checkpoint.path}`",
                 file=sys.stderr,
             )
         return False
 
 
+def _results_of_checkpoint(path: str) -> str:
+    """Where `resume` writes by default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint."""
+    if not path.endswith(CHECKPOINT_SUFFIX) or path.endswith("/" + CHECKPOINT_SUFFIX) or path == CHECKPOINT_SUFFIX:
+        raise UsageError(
+            f"{path}: its name does not end in {CHECKPOINT_SUFFIX}, so the results file's name is not known; "
+            "allowed: --out FILE.h5"
+        )
+    return path[: -len(CHECKPOINT_SUFFIX)]
+
+
+def _check_replaceable(path: str) -> None:
+    """The checkpoint can be rewritten and removed by the resumed run (its folder writable, the
+    file not immutable): checked before the run, not at its first save."""
+    folder = Path(os.path.abspath(path)).parent
+    _probe_writable("the checkpoint", path, folder)
+    probe = folder / f".{Path(path).name}.{os.getpid()}.probe"
+    try:
+        os.link(path, probe)  # refused for an immutable or append-only file
+    except OSError as e:
+        if e.errno in (errno.EPERM, errno.EACCES, errno.EROFS):
+            raise UsageError(
+                f"the checkpoint {path} cannot be replaced ({e.strerror}); allowed: a checkpoint the resumed "
+                "run may rewrite and remove (not immutable, in a writable folder)"
+            ) from None
+        return  # no hard links on this file system: the folder's probe is what can be known
+    os.unlink(probe)
+
+
+def _resume_settings(meta, path) -> dict:
+    """runtime.configure's settings that keep the devices and the mode of the checkpoint's run;
+    a UsageError before jax starts where this environment forbids them."""
+    from jaxchute.runtime import CPU_DEVICES_XLA_FLAG, REPRODUCIBLE_XLA_FLAG
+
+    devices, reproducible = meta["devices"], bool(meta["reproducible"])
+    flags = os.environ.get("XLA_FLAGS", "")
+    if reproducible is False and REPRODUCIBLE_XLA_FLAG in flags:
+        raise UsageError(
+            f"{path}: its run was not in reproducible mode, and XLA_FLAGS here set {REPRODUCIBLE_XLA_FLAG}; "
+            "allowed: XLA_FLAGS without it"
+        )
+    settings = {"reproducible": reproducible}
+    if devices["platform"] == "cpu":
+        count = int(devices["count"])
+        given = [f for f in flags.split() if f.startswith(CPU_DEVICES_XLA_FLAG + "=")]
+        if given and given[-1] != f"{CPU_DEVICES_XLA_FLAG}={count}":
+            raise UsageError(
+                f"{path}: its run had {count} CPU device(s), and XLA_FLAGS here set {given[-1]}; allowed: "
+                f"XLA_FLAGS without it, or with {CPU_DEVICES_XLA_FLAG}={count}"
+            )
+        settings["cpu_devices"] = count
+    return settings
+
+
+def _check_devices(meta, path) -> None:
+    """Once jax is started: the devices and the mode are those of the checkpoint's run."""
+    import jax
+
+    from jaxchute.runtime import reproducible_mode
+
+    want = meta["devices"]
+    have = {"platform": jax.devices()[0].platform, "count": len(jax.local_devices())}
+    if (have["platform"], have["count"]) != (want["platform"], int(want["count"])):
+        raise UsageError(
+            f"{path}: its run had {want['count']} {want['platform']} device(s), this process has {have['count']} "
+            f"{have['platform']} device(s), and the results would differ; allowed: resume it where its run ran"
+        )
+    if reproducible_mode() != bool(meta["reproducible"]):
+        raise UsageError(f"{path}: reproducible mode cannot be set as its run had it; allowed: resume it elsewhere")
+
+
 def cmd_resume(args, argv) -> int:
-    """Go on with the run or sweep of a checkpoint from where it stopped; write its results."""
-    from jaxchute.checkpoint import Checkpointer, CheckpointError, load
+    """Go on with the run or sweep of a checkpoint from where it stopped, on the devices and in
+    the mode it ran; write its results beside the checkpoint (or at --out)."""
+    from jaxchute.checkpoint import Checkpointer, CheckpointError, read
     from jaxchute.config import config_from_dict
 
+    path = args.checkpoint
     try:
-        meta, state = load(args.checkpoint)
+        saved = read(path)
     except CheckpointError as e:
         raise UsageError(str(e)) from None
-    cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
-    _check_out_file(meta["out"], args.overwrite, flag="the checkpoint's results file")
-    _start_jax()
-    checkpoint = Checkpointer(args.checkpoint, cfg.run.checkpoint_every, meta)
-    print(f"{PROG} resume: {meta['command_line']}", file=sys.stderr, flush=True)
+    meta = saved.meta
+    if meta["command"] not in ("run", "sweep"):
+        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run` or `sweep`")
+    try:
+        cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
+    except (tomllib.TOMLDecodeError, ConfigError) as e:
+        raise UsageError(f"{path}: its config is not one this jaxchute reads ({_one_line(e)})") from None
+    # every output before anything runs: the results, the figures, the checkpoint itself
+    out = args.out if args.out is not None else _results_of_checkpoint(path)
+    args.claims.enter_context(_claimed(lambda: PathLock(path, "the checkpoint")))
+    output = _claim_out(args, out, args.overwrite, "--out" if args.out is not None else "the results file")
+    figures = meta.get("figures")
+    if figures is not None:
+        _check_out_dir("the sweep's --figures", figures)
+    _check_replaceable(path)
+    _start_jax(**_resume_settings(meta, path))
+    _check_devices(meta, path)
+    try:
+        state = saved.state()
+    except CheckpointError as e:
+        raise UsageError(str(e)) from None
+    checkpoint = Checkpointer(path, cfg.run.checkpoint_every, meta)
+    devices = meta["devices"]
+    print(
+        f"{PROG} resume: {meta['command_line']} (on {devices['count']} {devices['platform']} device(s)"
+        f"{', reproducible mode' if meta['reproducible'] else ''}), results to {out}",
+        file=sys.stderr,
+        flush=True,
+    )
     with _ResumeHint(checkpoint):
         if meta["command"] == "run":
             from jaxchute.engine import simulate
 
             ((angle, seed),) = meta["cases"]
             results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
-            return _finish_run(results, cfg, meta["out"], meta["command_line"], checkpoint)
+            return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
-        results = run_cases(
-            cfg, meta["cases"], progress=True, batch_size=meta["n_slots"], checkpoint=checkpoint, resume=state
-        )
-    return _finish_sweep(results, meta["out"], meta["figures"], meta["command_line"], checkpoint)
+        cases = [tuple(c) for c in meta["cases"]]
+        results = run_cases(cfg, cases, progress=True, batch_size=meta["n_slots"], checkpoint=checkpoint, resume=state)
+    return _finish_sweep(results, output, figures, meta["command_line"], checkpoint)
 
 
 def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
@@ -619,6 +770,8 @@ def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out, args.overwrite)
+    if not args.distributed:  # (a distributed sweep writes no checkpoint)
+        _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     if args.figures is not None:
         _check_out_dir("--figures", args.figures)
     _check_case(cfg)
@@ -626,6 +779,8 @@ def cmd_sweep(args, argv) -> int:
     from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
+    # the results file is process 0's (checked by every process above, claimed by process 0)
+    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite))) if process == 0 else None
     from jaxchute.results import write_results
     from jaxchute.sweep import run_cases
 
@@ -652,7 +807,7 @@ def cmd_sweep(args, argv) -> int:
             "command": "sweep",
             "cases": mine,
             "out": args.out,
-            "figures": args.figures,
+            "figures": None if args.figures is None else os.path.abspath(args.figures),
             "n_slots": n_slots_for(cfg, len(mine), args.batch_size),
             "command_line": _command_line(argv),
         }
@@ -675,18 +830,18 @@ def cmd_sweep(args, argv) -> int:
         if process != 0:
             print(f"process {process}: wrote {part}; process 0 merges the parts into {args.out}")
             return 0
-        results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv))
+        results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv), output=output)
         return _report_sweep(results, args.out, args.figures)
-    return _finish_sweep(results, args.out, args.figures, _command_line(argv), checkpoint)
+    return _finish_sweep(results, output, args.figures, _command_line(argv), checkpoint)
 
 
-def _finish_sweep(results, out, figures, command, checkpoint) -> int:
+def _finish_sweep(results, output, figures, command, checkpoint) -> int:
     from jaxchute.results import write_results
 
-    write_results(out, results, command=command)
+    write_results(output.path, results, command=command, output=output)
     if checkpoint is not None:
         checkpoint.done()
-    return _report_sweep(results, out, figures)
+    return _report_sweep(results, output.path, figures)
 
 
 def _report_sweep(results, out, figures) -> int:
@@ -766,7 +921,7 @@ def cmd_optimise(args, argv) -> int:
             f"--init {init!r} lies outside --bounds {args.bounds[0]!r},{args.bounds[1]!r}; "
             f"allowed: an angle between them"
         )
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg, optimise=True)
     _start_jax()
     from jaxchute.optimise import optimise
@@ -787,7 +942,13 @@ def cmd_optimise(args, argv) -> int:
         flush=True,
     )
     (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
-    write_results(args.out, history.runs, command=_command_line(argv), extra_groups={"optimisation": history.group()})
+    write_results(
+        args.out,
+        history.runs,
+        command=_command_line(argv),
+        extra_groups={"optimisation": history.group()},
+        output=output,
+    )
     header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
     rows = [
         [str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)]
@@ -837,7 +998,7 @@ def cmd_calibrate(args, argv) -> int:
         if path is not None and not os.path.isfile(path):
             raise UsageError(f"{flag} {path}: no such file; allowed: a CSV file")
     observed = cal.read_observed(cfg, args.exits, args.series)
-    _check_out_file(args.out, args.overwrite)
+    output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
     from jaxchute.plots import plot_files
@@ -851,7 +1012,9 @@ def cmd_calibrate(args, argv) -> int:
     )
     fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True)
     final = fit.last.results[:: fit.last.n_simulations // len(seeds)]  # each seed's run at the fitted values
-    write_results(args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()})
+    write_results(
+        args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()}, output=output
+    )
     header = ("iteration", "simulations", *args.params, "objective")
     rows = [
         [str(k + 1), str(n), *(_fmt(x) for x in row), _fmt(j)]
@@ -1289,11 +1452,15 @@ def _one_line(e: BaseException) -> str:
     return " ".join(str(e).split())
 
 
-def _start_jax() -> None:
-    """jaxchute's process-wide JAX settings (runtime.configure), before the first jax import."""
+def _start_jax(**settings) -> None:
+    """jaxchute's process-wide JAX settings (runtime.configure, with `settings`), before the first
+    jax import; a bad environment variable (JAXCHUTE_CACHE_DIR, ...) is a UsageError."""
     from jaxchute.runtime import configure
 
-    configure()
+    try:
+        configure(**settings)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1304,11 +1471,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse's own errors (status 2, one line) and --help (status 0)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else EXIT_BAD_INPUT)
+    previous = interrupts.install()  # SIGTERM: as Ctrl-C (a checkpoint), exit status 143
     try:
-        return args.func(args, argv)
-    except (ConfigError, UsageError) as e:
+        with ExitStack() as claims:  # the output files' claims (outputs.py), held to the end
+            args.claims = claims
+            return args.func(args, argv)
+    except (ConfigError, UsageError, OutputError) as e:
         print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted (an earlier results file of that name is intact)", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as e:
+        what = "terminated (SIGTERM)" if isinstance(e, interrupts.Terminated) else "interrupted"
+        after = e.args[0] if e.args else "an earlier results file of that name is intact"
+        print(f"{PROG}: {what} ({after})", file=sys.stderr)
+        return interrupts.exit_status(e)
+    finally:
+        interrupts.restore(previous)
