@@ -21,6 +21,7 @@ other style; its manual: "any kind of distribution can be approximated" by sever
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -163,6 +164,12 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
     """What insert/stream cannot do as jaxchute's inflow does: raise ConfigError."""
     ins, rc = cfg.insertion, cfg.chute.radius
     r_max = sizes.largest(cfg.species) / 2
+    if cfg.periodic.enabled:
+        raise ConfigError(
+            "periodic.enabled = true: export-liggghts writes a chute deck; allowed: export-lammps for a periodic chute"
+        )
+    if cfg.chute.walls == "mesh":
+        rc = math.inf  # the meshes' own insertion check (mesh.check_face) holds
     if ins.replay:
         raise ConfigError(
             f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
@@ -224,6 +231,12 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
     insert_every, extrude = stream_packets(cfg)
     _check_exportable(cfg, extrude)
     rc, length = ch.radius, ch.length
+    user_meshes = ch.mesh if ch.walls == "mesh" else ()
+    if user_meshes:  # the domain around the meshes: their bounds stand for the half-pipe's radius
+        from jaxchute.mesh import load_meshes
+
+        lower, upper = load_meshes(user_meshes).bounds()
+        rc = float(max(np.max(np.abs(lower[:2])), np.max(np.abs(upper[:2]))))
     # an upper bound of any speed: free fall over the chute from the inflow speed
     v_max = math.sqrt(float(np.dot(ins.velocity, ins.velocity)) + 2 * GRAVITY * length)
     exit_every = max(1, min(EXIT_DUMP_EVERY, math.floor(EXIT_WINDOW / (v_max * run.dt))))
@@ -251,12 +264,27 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
     from jaxchute.walls import half_disc
 
     out.mkdir(parents=True, exist_ok=True)
-    facets = {
-        # the chute's walls, each meshed by its own `triangles` (walls.py)
-        **{
+    if user_meshes:  # the user's STL files, copied as they are (chute.walls = "mesh")
+        from jaxchute.mesh import read_stl
+
+        names = [f"mesh{k}_{Path(p).stem}" for k, p in enumerate(user_meshes)]
+        chute_walls = {}
+        for name, source in zip(names, user_meshes):
+            shutil.copyfile(source, out / f"{name}.stl")
+            chute_walls[f"{name}.stl"] = len(read_stl(source))
+        wall_fixes = "".join(f"fix {name} all mesh/surface file {name}.stl type {wall_type}\n" for name in names)
+    else:  # the chute's walls, each meshed by its own `triangles` (walls.py)
+        names = ["pipe", "endw"]
+        chute_walls = {
             f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
             for name, wall in zip(WALL_MESHES, chute.walls(rc, length))
-        },
+        }
+        wall_fixes = (
+            f"fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}\n"
+            f"fix endw   all mesh/surface file chute_end.stl  type {wall_type}\n"
+        )
+    facets = {
+        **chute_walls,
         # the collection box's walls, each a rectangle at this angle
         **{f"{w.name}.stl": _write_stl(out / f"{w.name}.stl", w.name, w.triangles(n_seg, up)) for w in box_walls},
         "inface.stl": _write_stl(out / "inface.stl", "inface", _rectangle(ch.insertion_z, ins.face_x, ins.face_y)),
@@ -271,6 +299,12 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
     }
     (out / CASE).write_text(config_to_toml(cfg), encoding="utf-8")
 
+    walls_doc = (
+        "the meshes of chute.mesh, as given"
+        if user_meshes
+        else f"the half-pipe ({n_seg} facets around: export-liggghts --pipe-segments, default "
+        "jaxchute.liggghts.pipe_segments)\n# and the end half-disc"
+    )
     n_types = box_type if box_walls else wall_type
     types = range(1, n_types + 1)
     box = cfg.collection
@@ -298,8 +332,8 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         else ""
     )
     box_fixes = "".join(f"fix {w.name} all mesh/surface file {w.name}.stl type {box_type}\n" for w in box_walls)
-    wall_meshes = " ".join(["pipe", "endw", *(w.name for w in box_walls)])
-    n_meshes = 2 + len(box_walls)
+    wall_meshes = " ".join([*names, *(w.name for w in box_walls)])
+    n_meshes = len(names) + len(box_walls)
 
     per_species = [sum(t[0] == k for t in templates) for k in range(n_species)]
     species_doc = "\n".join(_species_doc(k, s, per_species[k]) for k, s in enumerate(cfg.species))
@@ -410,11 +444,8 @@ timestep        {_g(run.dt)}
 
 fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 
-# walls: the half-pipe ({n_seg} facets around: export-liggghts --pipe-segments, default jaxchute.liggghts.pipe_segments)
-# and the end half-disc
-fix pipe   all mesh/surface file chute_pipe.stl type {wall_type}
-fix endw   all mesh/surface file chute_end.stl  type {wall_type}
-{box_fixes}fix walls  all wall/gran model hertz tangential history{rolling} mesh &
+# walls: {walls_doc}
+{wall_fixes}{box_fixes}fix walls  all wall/gran model hertz tangential history{rolling} mesh &
     n_meshes {n_meshes} meshes {wall_meshes}
 
 # faces for insertion and exit counting (not walls)

@@ -383,11 +383,29 @@ def _write_file(h5path: str, prepared: list, command: str, extra_groups):
                 _write_tree(g.create_group("snapshots"), p["snapshots"], f"runs/{i:04d}/snapshots")
             if p["collection"]:
                 _write_tree(g.create_group("collection"), p["collection"], f"runs/{i:04d}/collection")
+            for k, facts in enumerate(mesh_provenance(p["attrs"].get("config_toml", ""))):
+                _set_attrs(g.require_group("mesh").create_group(f"{k:02d}"), facts)
         for name, tree in (extra_groups or {}).items():
             if name == "runs":
                 raise ValueError("extra_groups may not be named 'runs'")
             _write_tree(f.require_group(str(name)), tree, str(name))
         f.flush()
+
+
+def mesh_provenance(config_toml: str) -> list[dict]:
+    """Per STL file of a run's mesh walls (chute.walls = "mesh"): its path, sha256, facet count
+    and bounds (m), so that a result names the geometry that made it; [] for other walls."""
+    from .config import tomllib
+
+    try:
+        chute = tomllib.loads(config_toml or "").get("chute", {})
+    except tomllib.TOMLDecodeError:
+        return []
+    if chute.get("walls") != "mesh":
+        return []
+    from jaxchute.mesh import load_meshes
+
+    return load_meshes(chute.get("mesh", [])).provenance()
 
 
 def _tmp_prefix(path: Path) -> str:

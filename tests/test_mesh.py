@@ -267,3 +267,40 @@ def test_jax_sees_the_mesh_as_constants():
     wall = mesh.MeshWall.of(m, reach=0.0025)
     f = jax.jit(lambda p: mesh.candidates(wall, p, jnp.full((1,), 0.001), 0.001, 8)[1])
     assert int(f(jnp.asarray([[0.0, -0.01, 0.0005]]))) > 0
+
+
+def _small_mesh_chute(tmp_path, length=0.25):
+    mesh.write_stl(tmp_path / "pipe.stl", walls.HalfPipe(0.025, length).triangles(64), ascii=False)
+    mesh.write_stl(tmp_path / "end.stl", walls.EndWall(0.025).triangles(64), ascii=False)
+    return ['chute.walls="mesh"', f'chute.mesh=["{tmp_path / "pipe.stl"}", "{tmp_path / "end.stl"}"]']
+
+
+def test_export_liggghts_writes_the_meshes_it_was_given(tmp_path):
+    from jaxchute.liggghts import write_deck
+
+    config = load_config("configs/small.toml", _small_mesh_chute(tmp_path))
+    deck = write_deck(config, 30.0, 0, tmp_path / "deck").read_text()
+    assert "fix mesh0_pipe all mesh/surface file mesh0_pipe.stl" in deck
+    assert (
+        "fix mesh1_end all mesh/surface file mesh1_end.stl" in deck and "n_meshes 2 meshes mesh0_pipe mesh1_end" in deck
+    )
+    assert (tmp_path / "deck" / "mesh0_pipe.stl").read_bytes() == (tmp_path / "pipe.stl").read_bytes()
+    assert "chute_pipe.stl" not in deck
+
+
+def test_a_mesh_run_records_its_geometry(tmp_path):
+    import h5py
+
+    out = tmp_path / "r.h5"
+    cmd = [sys.executable, "-m", "jaxchute", "run", "configs/small.toml", "--out", str(out)]
+    for s in [*_small_mesh_chute(tmp_path), "run.t_end=0.02", "insertion.n_particles=30"]:
+        cmd += ["--set", s]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert done.returncode == 0, done.stderr
+    with h5py.File(out) as f:
+        facts = [dict(f["runs/0000/mesh"][k].attrs) for k in sorted(f["runs/0000/mesh"])]
+    assert [a["n_triangles"] for a in facts] == [len(walls.HalfPipe(0.025, 0.25).triangles(64)), 64]
+    import hashlib
+
+    assert facts[0]["sha256"] == hashlib.sha256((tmp_path / "pipe.stl").read_bytes()).hexdigest()
+    np.testing.assert_allclose(facts[0]["upper"], [0.025, 0.0, 0.25], atol=1e-6)
