@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
-from jaxchute import _partition as partition
 from jaxchute import collection, in_play, neighbors, room, runtime
+from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, UNIFORM, Programs, sample, zero_tangent
 from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
 from jaxchute.state import FLOWING

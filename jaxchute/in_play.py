@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import _partition as partition
 from jaxchute import neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.state import (
     EXITED,
     FLOWING,

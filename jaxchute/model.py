@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import _partition as partition
 from jaxchute import chute, collection, contact, in_play, neighbors, periodic, sizes
+from jaxchute._jaxmd import partition
 from jaxchute.config import Config, Optimise, list_cutoff
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FROZEN, WAITING, Particles, State

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import _partition as partition
+from jaxchute._jaxmd import partition
 from jaxchute.state import map_pairs, open_contacts
 
 # The half shell: of the 3 x 3 rows of cells (dz, dy) around a particle's cell, those with

@@ -8,10 +8,23 @@ state variable of a contact law is one more entry of its `state_sizes`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 
-from jaxchute._partition import dataclass
+
+def pytree(cls):
+    """`cls` as a frozen dataclass registered as a JAX pytree whose leaves are its fields, in
+    order, with `set(**changes)`: a copy with those fields replaced (`dataclasses.replace`).
+    The project's own (jax-md's decorator would import all of jax-md, ~7 s: docs/measurements.md)."""
+
+    def replaced(self, **changes):
+        return dataclasses.replace(self, **changes)
+
+    cls.set = replaced
+    return jax.tree_util.register_dataclass(dataclasses.dataclass(frozen=True)(cls))
+
 
 # Particle status. A WAITING particle moves at the insertion velocity, touches nothing and is
 # released (FLOWING) when it crosses the insertion face; EXITED and LOST particles are parked;
@@ -20,7 +33,7 @@ from jaxchute._partition import dataclass
 WAITING, FLOWING, EXITED, LOST, FROZEN = 0, 1, 2, 3, 4
 
 
-@dataclass
+@pytree
 class Particles:
     """Per particle (N,): radius (m), mass (kg), moment of inertia (kg m^2), species index,
     the step at which it is released and its release time (s), its place at t = 0 (N, 3) (m)
@@ -36,7 +49,7 @@ class Particles:
     parking: jnp.ndarray
 
 
-@dataclass
+@pytree
 class State:
     """Everything that changes from step to step.
 

@@ -9,8 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchute import _partition as partition
 from jaxchute import driver, in_play, neighbors
+from jaxchute._jaxmd import partition
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
 from jaxchute.model import Capacities, build, case_inputs, initial_state
