@@ -40,7 +40,7 @@ from jaxchute.results import load_group
 from jaxchute.state import FLOWING, FROZEN
 from jaxchute.step import step_parts, step_with_rebuild
 
-OUR_FILES = ("step.py", "contact.py", "walls.py", "neighbors.py", "chunk.py")
+OUR_FILES = ("step.py", "contact.py", "walls.py", "mesh.py", "neighbors.py", "chunk.py")
 
 
 def per_call_ms(body, carry, reps, repeat=3):
@@ -150,7 +150,7 @@ def main():
     )
     nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes, particles.radius)
     state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
-    advance, needs_rebuild, rebuild, interact = step_parts(model, particles, inputs, contact_room)
+    parts = step_parts(model, particles, inputs, contact_room, facet_room=later.facet_pair_room(n))
 
     position = np.asarray(state.position, float)
     radius = np.asarray(particles.radius, float)
@@ -166,16 +166,23 @@ def main():
         f"(room {contact_room} each); list entries {len(i)} in room for {nbrs.idx.shape[1]}"
     )
 
+    def with_rebuilds(answer):
+        """The step with the lists' (and a mesh's facets') rebuild decision fixed to `answer`."""
+        fixed = parts._replace(needs_rebuild=lambda s, nb: jnp.asarray(answer))
+        if parts.needs_facets is not None:
+            fixed = fixed._replace(needs_facets=lambda s: jnp.asarray(answer))
+        return fixed
+
     def full_step(carry):
-        s, nb, _ = step_with_rebuild(*carry, advance, needs_rebuild, rebuild, interact)
+        s, nb, _ = step_with_rebuild(*carry, parts)
         return s, nb
 
     def step_no_rebuild(carry):
-        s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.zeros((), bool), rebuild, interact)
+        s, nb, _ = step_with_rebuild(*carry, with_rebuilds(False))
         return s, nb
 
     def step_always_rebuild(carry):
-        s, nb, _ = step_with_rebuild(*carry, advance, lambda s, nb: jnp.ones((), bool), rebuild, interact)
+        s, nb, _ = step_with_rebuild(*carry, with_rebuilds(True))
         return s, nb
 
     # A rebuild timed on its own in a loop is loop-invariant (the same positions every time) and

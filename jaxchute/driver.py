@@ -412,7 +412,7 @@ def run(
                     observe,
                     transform,
                     tangent_damping,
-                    capacities.facets,
+                    (capacities.facets, capacities.facet_pair_room(m)),
                 )
 
             key, program = programs.chunk(model, *shape(size))
@@ -446,6 +446,12 @@ def run(
                 fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []), n_facets=n_facets)
                 state, nbrs = place(fitted[0]), place(fitted[1])
                 d_state = place(fitted[2]) if tangent else None
+                continue
+            pair_peak = int(np.max(np.asarray(jax.device_get(state_new.facet_pair_peak))[active], initial=0))
+            if pair_peak > capacities.facet_pair_room(size):  # more candidate pairs of a mesh than their room
+                for c in live:
+                    counts[c]["n_overflows"] += 1
+                capacities = capacities.grown_facet_pairs(size, pair_peak)
                 continue
             peak = np.asarray(jax.device_get(state_new.contact_peak))[active]  # the contacts the chunk needed
             if np.any(peak > capacities.contact_room(size)):

@@ -43,6 +43,7 @@ import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -408,40 +409,70 @@ def remap(wall_state: dict, old_facets, new_facets) -> dict:
     return jax.tree_util.tree_map(move, wall_state)
 
 
-def contacts(wall: MeshWall, position, radius, facets, was_open):
-    """Overlap (N, K) m and normal (N, K, 3) of each particle with its candidate facets, the
-    contacts that do not count (inactive edge or corner, a new face contact beside a touching
-    coplanar facet) at overlap <= 0; and carry (N, K) int: the slot whose history a new face
-    contact takes (a coplanar node-neighbour's open contact), -1 for none. `was_open` (N, K):
-    the slots with contact state from the last step."""
-    f = wall.arrays(position.dtype)
+class Touches(NamedTuple):
+    """A step's candidate pairs (particle, slot of its facets) in a flat list of `room` entries,
+    row-major (by particle, then by facet): who, slot (P,) int32, live (P,) bool; overlap (P,) m
+    and normal (P, 3) of each, those that do not count at overlap <= 0; carry (P,) int32, the
+    slot whose history a new face contact takes (-1: none); count: the live pairs (above the
+    room: an overflow)."""
+
+    who: jnp.ndarray
+    slot: jnp.ndarray
+    live: jnp.ndarray
+    overlap: jnp.ndarray
+    normal: jnp.ndarray
+    carry: jnp.ndarray
+    count: jnp.ndarray
+
+
+def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: int) -> Touches:
+    """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
+    of the real candidates (their count follows the particles near the mesh, not N K).
+    `was_open` (N, K): the slots with contact state from the last step.
+
+    A contact on an inactive edge or corner does not count, nor a new face contact beside a
+    coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
+    history of an open contact of its flat region. Those rules compare a particle's entries,
+    which lie next to each other in the list, within K - 1 places."""
+    from jaxchute.neighbors import compact
+
+    n, k = facets.shape
     t = wall.mesh.n
-    q, feature = nearest(position[:, None, :], f["a"][facets], f["ab"][facets], f["ac"][facets])
-    gap = position[:, None, :] - q
+    flat, count = compact((facets < t) & flowing[:, None], room)
+    live = flat < n * k
+    flat = jnp.where(live, flat, n * k - 1)
+    who, slot = flat // k, flat % k
+    facet = jnp.where(live, facets[who, slot], t)
+    f = wall.arrays(position.dtype)
+    p = position[who]
+    q, feature = nearest(p, f["a"][facet], f["ab"][facet], f["ac"][facet])
+    gap = p - q
     distance = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, axis=-1), 1e-30))
-    overlap = radius[:, None] - distance
-    active = jnp.take_along_axis(f["active"][facets], feature[..., None], axis=-1)[..., 0]
-    real = facets < t
-    touching = real & active & (overlap > 0)
-    face = feature == 0
-    # facets of one flat region among a particle's candidates (N, K, K): within a sphere's reach,
-    # LIGGGHTS's coplanar node-neighbours
-    group = jnp.where(real, f["group"][facets], -1)
-    k = facets.shape[1]
-    other = ~jnp.eye(k, dtype=bool)[None]
-    beside = (group[:, :, None] == group[:, None, :]) & other & real[:, :, None]
-    # a new face contact next to a coplanar facet already in touch (an open one, or a new one of lower index)
-    new = touching & face & ~was_open
-    ahead = (was_open[:, None, :] | (facets[:, None, :] < facets[:, :, None])) & touching[:, None, :] & face[:, None, :]
-    dropped = new & jnp.any(beside & ahead, axis=-1)
+    overlap = radius[who] - distance
+    active = jnp.take_along_axis(f["active"][facet], feature[:, None], axis=-1)[:, 0]
+    touching = live & active & (overlap > 0)
+    face = touching & (feature == 0)
+    opened = live & was_open[who, slot]
+    group = jnp.where(live, f["group"][facet], -1)
+    new_face = face & ~opened
+    dropped = jnp.zeros_like(live)
+    carry = jnp.full(who.shape, -1, jnp.int32)
+    # a particle's entries lie within k - 1 places of each other: compare each with those
+    for d in range(1, k):
+        for before in (True, False):  # the entry d places before (a lower facet) or after
+
+            def near(x, fill):
+                pad = jnp.full((d, *x.shape[1:]), fill, x.dtype)
+                return jnp.concatenate([pad, x[:-d]]) if before else jnp.concatenate([x[d:], pad])
+
+            beside = (near(who, -1) == who) & (near(group, -2) == group) & live
+            ahead = near(face, False) & (near(opened, False) | before)
+            dropped |= new_face & beside & ahead
+            carry = jnp.maximum(carry, jnp.where(beside & near(opened, False), near(slot, -1), -1))
     counted = touching & ~dropped
-    # the history a new face contact takes: a coplanar node-neighbour's open contact (the highest slot)
-    source = beside & was_open[:, None, :]
-    slot = jnp.arange(k, dtype=jnp.int32)
-    carry = jnp.max(jnp.where(source, slot[None, None, :], -1), axis=-1)
-    carry = jnp.where(counted & face & ~was_open, carry, -1)
-    normal = gap / distance[..., None]
-    return jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0), normal, carry
+    carry = jnp.where(counted & new_face, carry, -1)
+    overlap = jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0)
+    return Touches(who, slot, live, overlap, gap / distance[:, None], carry, count)
 
 
 def needs_rebuild(position, reference, movable, skin):

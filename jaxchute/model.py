@@ -47,6 +47,10 @@ CONTACTS_AT_LEAST = 128
 # initial room of the neighbour lists (pairs within their radii plus the skin): the paper case
 # holds at most 1.2-1.8 per particle at 30-60 degrees, 3.1 in the dense bed at 15
 PAIRS_PER_PARTICLE = 2.5
+# first room of a mesh's candidate pairs: the study's flow at 30 degrees holds ~0.6 per particle
+# (those within their radius plus the skin of a facet, ~8 facets each)
+FACET_PAIRS_PER_PARTICLE = 1.0
+FACET_PAIRS_AT_LEAST = 512
 FROZEN_MASS = 1e20  # a frozen particle's mass, in units of its own
 
 
@@ -355,7 +359,8 @@ class Capacities:
     contacts a step of that size needed), ...) and pair_peaks: ((size, most pairs its lists
     held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
     sizes the lists of later runs. facets: candidate facets per particle (K) of a mesh wall
-    (0: none), grown as the lists are.
+    (0: none), grown as the lists are; facet_pairs: ((size, room for candidate pairs of
+    flowing particles), ...) once grown (else FACET_PAIRS_PER_PARTICLE per particle).
     """
 
     n: int
@@ -365,6 +370,7 @@ class Capacities:
     peaks: tuple = ()
     pair_peaks: tuple = ()
     facets: int = 0
+    facet_pairs: tuple = ()
 
     @classmethod
     def initial(cls, model: Model) -> Capacities:
@@ -425,6 +431,19 @@ class Capacities:
         contacts = dict(self.contacts)
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def facet_pair_room(self, n_held: int) -> int:
+        """Room of a mesh's candidate pairs (particle, facet) in a step holding `n_held` particles."""
+        if not self.facets:
+            return 0
+        first_guess = max(math.ceil(FACET_PAIRS_PER_PARTICLE * n_held), min(n_held * self.facets, FACET_PAIRS_AT_LEAST))
+        return dict(self.facet_pairs).get(n_held, first_guess)
+
+    def grown_facet_pairs(self, n_held: int, peak: int, factor=GROWTH) -> Capacities:
+        """Room for `peak` candidate pairs and more (`factor`), in steps holding `n_held` particles."""
+        rooms = dict(self.facet_pairs)
+        rooms[n_held] = max(int(peak * factor) + 1, self.facet_pair_room(n_held) + 1)
+        return dataclasses.replace(self, facet_pairs=tuple(sorted(rooms.items())))
 
     def grown_facets(self, peak: int, factor=GROWTH) -> Capacities:
         """Room for more candidate facets per particle, where a particle had `peak` within reach."""
@@ -515,6 +534,7 @@ def initial_state(model: Model, inflow, capacities: Capacities):
         facets=jnp.full((n, capacities.facets), model.mesh.mesh.n if model.mesh else 0, jnp.int32),
         facet_reference=jnp.asarray(in_play.stale(n, dtype, np)),
         facet_peak=jnp.zeros((), jnp.int32),
+        facet_pair_peak=jnp.zeros((), jnp.int32),
         status=jnp.asarray(np.where(np.arange(n) < model.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),

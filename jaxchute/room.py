@@ -53,6 +53,7 @@ def recall(folder, config, angles) -> Capacities | None:
             pairs=tuple((int(m), int(r)) for m, r in d["pairs"]),
             contacts=tuple((int(m), int(r)) for m, r in d["contacts"]),
             facets=int(d.get("facets", 0)),
+            facet_pairs=tuple((int(m), int(r)) for m, r in d.get("facet_pairs", [])),
         )
     except (OSError, ValueError, KeyError, TypeError):
         return None
@@ -66,7 +67,14 @@ def remember(folder, config, angles, capacities: Capacities) -> None:
     path = _path(folder, config, angles)
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(
-        {"n": fitted.n, "row": fitted.row, "pairs": fitted.pairs, "contacts": fitted.contacts, "facets": fitted.facets}
+        {
+            "n": fitted.n,
+            "row": fitted.row,
+            "pairs": fitted.pairs,
+            "contacts": fitted.contacts,
+            "facets": fitted.facets,
+            "facet_pairs": fitted.facet_pairs,
+        }
     )
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")  # written whole, then renamed
     with os.fdopen(fd, "w") as f:

@@ -72,7 +72,9 @@ class State:
         the facet count T (mesh.py; K = 0 without a mesh); their contact state is the last K
         slots of `wall`. facet_reference: (N, 3) m, the positions they were found at.
     facet_peak: the most facets one particle had within reach at a build since the chunk
-        began (above K: the candidates overflowed).
+        began (above K: the candidates overflowed). facet_pair_peak: the most candidate pairs
+        (particle, facet) of flowing particles in a step since the chunk began (their room:
+        `Capacities.facet_pair_room`).
     """
 
     position: jnp.ndarray
@@ -95,6 +97,7 @@ class State:
     facets: jnp.ndarray
     facet_reference: jnp.ndarray
     facet_peak: jnp.ndarray
+    facet_pair_peak: jnp.ndarray
 
 
 def map_pairs(fn, pair: dict) -> dict:

@@ -146,9 +146,12 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     return force, torque, pair, n_touching
 
 
-def wall_forces(state: State, particles: Particles, model: Model, material: Material, capacity: int, up):
-    """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, and
-    the most particles touching one listed wall (those past the first `capacity` are left out).
+def wall_forces(
+    state: State, particles: Particles, model: Model, material: Material, capacity: int, up, facet_room: int = 0
+):
+    """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, the
+    most particles touching one listed wall (those past the first `capacity` are left out), and
+    the candidate pairs of a mesh (those past `facet_room` are left out: an overflow).
     `material`: (S,) by species; `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
@@ -225,16 +228,36 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         return listed(wall, overlap, normal, slots)
 
     def facets(k):
-        """The mesh: its candidate facets' contacts (mesh.contacts), a new face contact taking
-        the history of the coplanar facet it slid from, on the contact list."""
+        """The mesh: its candidate pairs' contacts (mesh.contacts), a new face contact taking the
+        history of the coplanar facet it slid from, on the contact list; the state of the
+        pairs scattered back into the particles' facet slots (N, K, ...)."""
         slots = {f: v[:, k:] for f, v in state.wall.items()}
         was_open = jnp.zeros(state.facets.shape, bool)
         for v in slots.values():
             was_open |= jnp.any(v != 0, axis=-1)
-        overlap, normal, carry = mesh.contacts(model.mesh, state.position, radius, state.facets, was_open)
-        rows = jnp.arange(n)[:, None]
-        slots = {f: jnp.where((carry >= 0)[..., None], v[rows, jnp.maximum(carry, 0)], v) for f, v in slots.items()}
-        return listed(model.mesh, overlap, normal, slots)
+        touch = mesh.contacts(model.mesh, state.position, radius, state.facets, was_open, flowing, facet_room)
+        source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
+        flat, n_touching = compact(touch.overlap > 0, capacity)
+        live = flat < touch.who.shape[0]
+        flat = jnp.where(live, flat, touch.who.shape[0] - 1)  # padding last: who stays sorted
+        who, slot = touch.who[flat], touch.slot[flat]
+        force, torque, new = law(
+            jnp.where(live, touch.overlap[flat], 0.0),
+            touch.normal[flat],
+            {f: v[who, source[flat]] for f, v in slots.items()},
+            who,
+            model.mesh,
+        )
+        where = jnp.where(live, who, n)
+        new_state = {
+            f: jnp.zeros((n, *slots[f].shape[1:]), v.dtype).at[where, slot].set(v, mode="drop") for f, v in new.items()
+        }
+        return (
+            jax.ops.segment_sum(force, who, num_segments=n, indices_are_sorted=True),
+            jax.ops.segment_sum(torque, who, num_segments=n, indices_are_sorted=True),
+            new_state,
+            n_touching,
+        ), touch.count
 
     def gated(wall, k):
         def evaluate():
@@ -260,8 +283,10 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
 
     slots = [0, *np.cumsum([w.surfaces for w in model.walls]).tolist()]  # each wall's first state slot
     parts = [analytic(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
+    facet_pairs = jnp.zeros((), jnp.int32)
     if model.mesh is not None:  # the mesh's slots are the last K
-        parts.append(facets(slots[-1]))
+        part, facet_pairs = facets(slots[-1])
+        parts.append(part)
     force, torque = parts[0][0], parts[0][1]
     for f, t, _, _ in parts[1:]:
         force, torque = force + f, torque + t
@@ -271,19 +296,22 @@ def wall_forces(state: State, particles: Particles, model: Model, material: Mate
         for f in state.wall
     }
     n_touching = jnp.max(jnp.stack([part[3] for part in parts]))
-    return force, torque, wall, n_touching
+    return force, torque, wall, n_touching, facet_pairs
 
 
 def interact(
-    state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int
+    state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int, facet_room=0
 ) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
     `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
-    touching pairs, and as many particles touching a listed wall."""
+    touching pairs, and as many particles touching a listed wall; `facet_room`: for this many
+    candidate pairs of a mesh."""
     flowing = (state.status == FLOWING)[:, None]
     f_pair, t_pair, pair, n_pairs = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
     up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
-    f_wall, t_wall, wall, n_walls = wall_forces(state, particles, model, inputs.wall_material, capacity, up)
+    f_wall, t_wall, wall, n_walls, facet_pairs = wall_forces(
+        state, particles, model, inputs.wall_material, capacity, up, facet_room
+    )
     n_contacts = jnp.maximum(n_pairs, n_walls).astype(jnp.int32)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
@@ -306,6 +334,7 @@ def interact(
         contact_peak=jnp.where(
             state.contact_peak > capacity, state.contact_peak, jnp.maximum(state.contact_peak, n_contacts)
         ),
+        facet_pair_peak=jnp.maximum(state.facet_pair_peak, facet_pairs),
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad
@@ -326,10 +355,12 @@ class StepParts(NamedTuple):
     interact: Callable
 
 
-def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None) -> StepParts:
+def step_parts(
+    model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None, facet_room: int = 0
+) -> StepParts:
     """The StepParts of one case, for `step_with_rebuild`. `capacity`: the contact lists'
     room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
-    for a rebuild."""
+    for a rebuild; `facet_room`: the room of a mesh's candidate pairs."""
     grid = model.grid
     gravity = inputs.gravity
 
@@ -360,7 +391,7 @@ def step_parts(model: Model, particles: Particles, inputs: CaseInputs, capacity:
         if has_mesh
         else None,
         find_facets if has_mesh else None,
-        lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity),
+        lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity, facet_room),
     )
 
 

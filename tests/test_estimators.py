@@ -95,6 +95,7 @@ def _state(position, velocity, rest, status, pairs, walls):
         facets=jnp.zeros((n, 0), jnp.int32),
         facet_reference=jnp.zeros((n, 3)),
         facet_peak=jnp.zeros((), jnp.int32),
+        facet_pair_peak=jnp.zeros((), jnp.int32),
     )
 
 

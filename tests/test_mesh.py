@@ -139,24 +139,17 @@ def test_active_edges_and_corners_follow_liggghts():
 
 
 def _contacts(triangles, position, radius, was_open=None):
-    wall = mesh.MeshWall.of(
-        mesh.Mesh(
-            triangles,
-            mesh.weld(triangles),
-            np.zeros(len(triangles), np.int32),
-            ("t",),
-            ("",),
-            (len(triangles),),
-            (),
-            (),
-        ),
-        reach=2 * radius,
+    """(overlap, normal, carry) per facet of one sphere against `triangles`, every facet a candidate."""
+    t = len(triangles)
+    m = mesh.Mesh(triangles, mesh.weld(triangles), np.zeros(t, np.int32), ("t",), ("",), (t,), (), ())
+    wall = mesh.MeshWall.of(m, reach=2 * radius)
+    facets = jnp.arange(t, dtype=jnp.int32)[None]
+    was_open = jnp.zeros((1, t), bool) if was_open is None else jnp.asarray([was_open])
+    touch = mesh.contacts(
+        wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, was_open, jnp.ones(1, bool), t
     )
-    position = jnp.asarray([position], float)
-    facets = jnp.arange(len(triangles), dtype=jnp.int32)[None]
-    was_open = jnp.zeros((1, len(triangles)), bool) if was_open is None else jnp.asarray([was_open])
-    overlap, normal, carry = mesh.contacts(wall, position, jnp.asarray([radius]), facets, was_open)
-    return np.asarray(overlap[0]), np.asarray(normal[0]), np.asarray(carry[0])
+    assert int(touch.count) == t and np.all(np.asarray(touch.slot) == np.arange(t))  # one entry per facet, in order
+    return np.asarray(touch.overlap), np.asarray(touch.normal), np.asarray(touch.carry)
 
 
 def test_a_sphere_on_a_ridge_touches_it_once():
