@@ -4,9 +4,10 @@
 #
 #     experiments/gpu_check.sh [--quick] [REPORT_DIR]      (from the repository root)
 #
-# It needs jax (with its GPU plugin where there is a GPU), numpy, h5py, optax, pytest, hypothesis
-# and matplotlib, and runs jaxchute from the checkout (PYTHONPATH=.), so it needs no install:
-# the GPU machines' image has all of these and jax-md is not needed. Steps, each with its own time
+# It needs jax (with its GPU plugin where there is a GPU), jax-md (since 2026-12-23 a requirement:
+# the neighbour lists are its NeighborList values; jaxchute imports only jax_md.partition, which
+# needs absl-py and jraph), numpy, h5py, optax, pytest, hypothesis and matplotlib, and runs
+# jaxchute from the checkout (PYTHONPATH=.), so it needs no install of jaxchute. Steps, each with its own time
 # limit so that one hang does not take the rest:
 #   1. the device jax sees and its memory;
 #   2. the tests that exercise the device: runs, sweeps (sharded over the devices there are),

@@ -1,7 +1,7 @@
 """What an install of jaxchute brings: the distributions of the running environment that its
 requirements pull in, and which of them come only through one requirement (by default jax-md).
 
-Run it with the Python of the environment to measure, after `pip install .` (or ".[jaxmd]"):
+Run it with the Python of the environment to measure, after `pip install .`:
 
     python3 -m venv /tmp/v && /tmp/v/bin/pip install . && /tmp/v/bin/python experiments/install_size.py
 
@@ -52,7 +52,7 @@ def size_mb(name: str) -> float:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--without", default="jax-md", help="the requirement to single out (default jax-md)")
-    parser.add_argument("--extras", default="", help="jaxchute's extras installed, e.g. jaxmd,test")
+    parser.add_argument("--extras", default="", help="jaxchute's extras installed, e.g. test,dev")
     args = parser.parse_args()
     extras = frozenset(e for e in args.extras.split(",") if e)
     top = requirements("jaxchute", extras)
