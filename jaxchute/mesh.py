@@ -425,15 +425,16 @@ class Touches(NamedTuple):
     count: jnp.ndarray
 
 
-def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: int) -> Touches:
+def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: int, settle_room: int) -> Touches:
     """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
     `was_open` (N, K): the slots with contact state from the last step.
 
     A contact on an inactive edge or corner does not count, nor a new face contact beside a
     coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
-    history of an open contact of its flat region. Those rules compare a particle's entries,
-    which lie next to each other in the list, within K - 1 places."""
+    history of an open contact of its flat region. Those rules compare a particle's face and
+    open contacts, gathered in a list of `settle_room` (twice the contact lists' room: they are
+    the contacts of this step and the last), in which one particle's lie within K - 1 places."""
     from jaxchute.neighbors import compact
 
     n, k = facets.shape
@@ -455,20 +456,30 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     opened = live & was_open[who, slot]
     group = jnp.where(live, f["group"][facet], -1)
     new_face = face & ~opened
-    dropped = jnp.zeros_like(live)
-    carry = jnp.full(who.shape, -1, jnp.int32)
+    # the rules compare only face contacts and open contacts (of the last step): a short list
+    picked, _ = compact(face | opened, settle_room)
+    held = picked < who.shape[0]
+    picked = jnp.where(held, picked, who.shape[0] - 1)
+    r_who, r_group, r_slot = jnp.where(held, who[picked], -1), group[picked], slot[picked]
+    r_face, r_opened = held & face[picked], held & opened[picked]
+    r_new_face = r_face & ~r_opened
+    r_dropped = jnp.zeros_like(held)
+    r_carry = jnp.full(held.shape, -1, jnp.int32)
     # a particle's entries lie within k - 1 places of each other: compare each with those
-    for d in range(1, k):
+    for d in range(1, min(k, settle_room)):
         for before in (True, False):  # the entry d places before (a lower facet) or after
 
             def near(x, fill):
                 pad = jnp.full((d, *x.shape[1:]), fill, x.dtype)
                 return jnp.concatenate([pad, x[:-d]]) if before else jnp.concatenate([x[d:], pad])
 
-            beside = (near(who, -1) == who) & (near(group, -2) == group) & live
-            ahead = near(face, False) & (near(opened, False) | before)
-            dropped |= new_face & beside & ahead
-            carry = jnp.maximum(carry, jnp.where(beside & near(opened, False), near(slot, -1), -1))
+            beside = (near(r_who, -2) == r_who) & (near(r_group, -2) == r_group) & held
+            ahead = near(r_face, False) & (near(r_opened, False) | before)
+            r_dropped |= r_new_face & beside & ahead
+            r_carry = jnp.maximum(r_carry, jnp.where(beside & near(r_opened, False), near(r_slot, -1), -1))
+    back = jnp.where(held, picked, who.shape[0])
+    dropped = jnp.zeros_like(live).at[back].set(r_dropped, mode="drop")
+    carry = jnp.full(who.shape, -1, jnp.int32).at[back].set(r_carry, mode="drop")
     counted = touching & ~dropped
     carry = jnp.where(counted & new_face, carry, -1)
     overlap = jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0)

@@ -235,7 +235,9 @@ def wall_forces(
         was_open = jnp.zeros(state.facets.shape, bool)
         for v in slots.values():
             was_open |= jnp.any(v != 0, axis=-1)
-        touch = mesh.contacts(model.mesh, state.position, radius, state.facets, was_open, flowing, facet_room)
+        touch = mesh.contacts(
+            model.mesh, state.position, radius, state.facets, was_open, flowing, facet_room, 2 * capacity
+        )
         source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
         flat, n_touching = compact(touch.overlap > 0, capacity)
         live = flat < touch.who.shape[0]

@@ -146,7 +146,7 @@ def _contacts(triangles, position, radius, was_open=None):
     facets = jnp.arange(t, dtype=jnp.int32)[None]
     was_open = jnp.zeros((1, t), bool) if was_open is None else jnp.asarray([was_open])
     touch = mesh.contacts(
-        wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, was_open, jnp.ones(1, bool), t
+        wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, was_open, jnp.ones(1, bool), t, t
     )
     assert int(touch.count) == t and np.all(np.asarray(touch.slot) == np.arange(t))  # one entry per facet, in order
     return np.asarray(touch.overlap), np.asarray(touch.normal), np.asarray(touch.carry)
