@@ -439,10 +439,16 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
 
     n, k = facets.shape
     t = wall.mesh.n
-    flat, count = compact((facets < t) & flowing[:, None], room)
-    live = flat < n * k
-    flat = jnp.where(live, flat, n * k - 1)
-    who, slot = flat // k, flat % k
+    # a row's real candidates come first (ascending, then T): entry e of the list is slot
+    # e - start[who] of the particle `who` whose entries span it
+    per_row = jnp.where(flowing, jnp.sum(facets < t, axis=1), 0).astype(jnp.int32)
+    end = jnp.cumsum(per_row)
+    count = end[-1]
+    entry = jnp.arange(room, dtype=jnp.int32)
+    live = entry < count
+    who = jnp.minimum(jnp.searchsorted(end, entry, side="right"), n - 1).astype(jnp.int32)
+    who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
+    slot = jnp.where(live, entry - (end[who] - per_row[who]), k - 1)
     facet = jnp.where(live, facets[who, slot], t)
     f = wall.arrays(position.dtype)
     p = position[who]
