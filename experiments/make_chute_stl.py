@@ -83,9 +83,7 @@ def rectangular(segment: float = SEGMENT) -> dict[str, np.ndarray]:
 def v_chute(segment: float = SEGMENT) -> dict[str, np.ndarray]:
     b, t = V_BOTTOM, V_TOP
     h = t - b  # the half-width at the top: 45-degree planes
-    walls = np.concatenate(
-        [strips((-h, t), (0.0, b), segment=segment), strips((0.0, b), (h, t), segment=segment)]
-    )
+    walls = np.concatenate([strips((-h, t), (0.0, b), segment=segment), strips((0.0, b), (h, t), segment=segment)])
     end = np.array([[(0.0, b, 0), (h, t, 0), (-h, t, 0)]], dtype=np.float64)
     return {"v_walls": walls, "v_end": end}
 
