@@ -422,8 +422,14 @@ def per_run_scalars(run: dict, cfg) -> dict:
     return {"value": out, "se": se, "bins": seg["bins"]}
 
 
+def lost_label(cfg) -> str:
+    """What a lost particle is: over the half-pipe's rim, or (mesh walls: no rim rule) out of the
+    chute's box, jaxchute's grid around the meshes and LIGGGHTS's thermo region."""
+    return "lost out of the chute's box" if cfg.chute.walls == "mesh" else "lost over the rim"
+
+
 def quantities(cfg):
-    q = [("exited", "particles exited", ""), ("lost", "lost over the rim", "")]
+    q = [("exited", "particles exited", ""), ("lost", lost_label(cfg), "")]
     for s in cfg.species:
         q += [
             (f"t_exit_{s.name}", f"mean exit time, {s.name}", "s"),
@@ -627,14 +633,14 @@ def figures(data, cfg, angles, seeds, results, out: Path) -> list:
                 ax.set_ylabel(f"v{comp} (m/s)")
         _legend(axes[0, 2], seeds)
         _save(fig, out / f"velocity_{angle:g}deg.png", written)
-    # particles in the chute and lost over the rim
+    # particles in the chute and lost (over the rim, or out of a mesh chute's box)
     fig, axes = _figure(2, len(angles), (3.2 * len(angles), 5.4))
     for j, angle in enumerate(angles):
         for code, _seed, ls, run in _runs_of(data, angle, seeds):
             axes[0, j].plot(run["series_time"], run["series_n"], color=COLOR[code], ls=ls, lw=1)
             axes[1, j].plot(run["series_time"], run["series_lost"], color=COLOR[code], ls=ls, lw=1)
         axes[0, j].set_title(f"{angle:g} deg: particles in the chute", fontsize=9)
-        axes[1, j].set_title(f"{angle:g} deg: lost over the rim (cumulative)", fontsize=9)
+        axes[1, j].set_title(f"{angle:g} deg: {lost_label(cfg)} (cumulative)", fontsize=9)
         for ax in axes[:, j]:
             ax.set_xlabel("t (s)")
     _legend(axes[0, 0], seeds)
@@ -872,7 +878,30 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
     return L
 
 
-def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, argv, bead_runs=None) -> int:
+def _case_name(config_path) -> str:
+    if config_path is None:
+        return "the packaged paper case (configs/paper.toml)"
+    return f"`{os.path.relpath(Path(config_path).resolve(), ROOT)}`"
+
+
+def _walls_text(cfg) -> str:
+    """The chute's walls, for the report's case line: the half-pipe's radius, or each mesh file
+    (path from the repository, facets, bounds, the first 12 hex digits of its sha256)."""
+    if cfg.chute.walls != "mesh":
+        return f"radius {cfg.chute.radius:g} m"
+    from jaxchute.mesh import load_meshes
+
+    parts = []
+    for p in load_meshes(cfg.chute.mesh).provenance():
+        path = os.path.relpath(p["file"], ROOT)
+        lo, hi = (", ".join(f"{v:.4g}" for v in b) for b in (p["lower"], p["upper"]))
+        parts.append(f"`{path}` ({p['n_triangles']} facets, ({lo}) .. ({hi}) m, sha256 {p['sha256'][:12]})")
+    return "mesh walls " + ", ".join(parts) + "; no rim rule: lost = out of the chute's box"
+
+
+def report(
+    cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, argv, bead_runs=None, config_path=None
+) -> int:
     data = load_all(cfg, angles, seeds, runs)
     missing = [run_name(c, a, s) for a in angles for s in seeds for c in CODES if (c, a, s) not in data]
     have_angles = [a for a in angles if all((c, a, s) in data for c in CODES for s in seeds)]
@@ -893,11 +922,11 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
     L.append("")
     ins = cfg.insertion
     L.append(
-        f"**Case**: the packaged paper case (configs/paper.toml) with `{' '.join('--set ' + o for o in overrides)}`: "
+        f"**Case**: {_case_name(config_path)} with `{' '.join('--set ' + o for o in overrides)}`: "
         f"{ins.n_particles} particles ({', '.join(f'{s.name} {s.diameter * 1e3:g} mm' for s in cfg.species)}, "
         f"mass fractions {', '.join(f'{s.mass_fraction:g}' for s in cfg.species)}) at {ins.mass_rate:g} kg/s "
         f"entering at {list(ins.velocity)} m/s through z = {cfg.chute.insertion_z:g} m; chute {cfg.chute.length:g} m "
-        f"long, radius {cfg.chute.radius:g} m; dt {cfg.run.dt:g} s, jaxchute in {cfg.run.precision}; angles "
+        f"long, {_walls_text(cfg)}; dt {cfg.run.dt:g} s, jaxchute in {cfg.run.precision}; angles "
         f"{', '.join(f'{a:g}' for a in angles)} deg; seeds {', '.join(map(str, seeds))}. Runs cached in "
         f"`{os.path.relpath(runs, ROOT)}/`."
     )
@@ -1116,7 +1145,7 @@ def report(cfg, overrides, angles, seeds, runs: Path, out: Path, fig_dir: Path, 
         ("exit_time_cdf.png", "exit-time distributions per species"),
         ("phi_bins.png", "phi_large per exit-time bin"),
         ("scalars_vs_angle.png", "S, S_w, exit speeds and residence times per run"),
-        ("in_chute_and_lost.png", "particles in the chute and lost over the rim"),
+        ("in_chute_and_lost.png", f"particles in the chute and {lost_label(cfg)}"),
         (
             "inflow.png",
             "the inflows: LIGGGHTS's insert/stream (also what the replay runs get) and jaxchute's own insertion",
@@ -1230,6 +1259,7 @@ def main(argv=None) -> int:
         Path(args.figures),
         argv if argv is not None else sys.argv[1:],
         None if args.no_bead else Path(args.runs) / bead_case()[1],
+        config_path=args.config,
     )
     return from_report
 
