@@ -878,6 +878,34 @@ def bead_section(runs: Path, fig_dir: Path, rel) -> list:
     return L
 
 
+SHORT_KEYS = ("t_res_{}", "t_exit_{}", "speed_{}")  # per species, then S and S_w
+
+
+def short_table(cfg, results, seeds) -> list:
+    """The short table (markdown lines): per angle, residence and exit time per species, exit
+    speed |v| per species, S and S_w; each code's mean over the seeds with the seed spread."""
+    names = [s.name for s in cfg.species]
+    keys = [k.format(n) for k in SHORT_KEYS for n in names] + ["S", "S_w"]
+    L = ["## Short table", ""]
+    L.append("| angle | quantity | " + " | ".join(f"{LABEL[c]} (spread)" for c in CODES) + " |")
+    L.append("|---|---|" + "---|" * len(CODES))
+    for angle, res in results.items():
+        rows = {r["key"]: r for r in res["rows"]}
+        for key in keys:
+            r = rows[key]
+            unit = f" ({r['unit']})" if r["unit"] else ""
+            digits = 3 if key.startswith(("speed_", "S")) else 4
+            cells = [f"{r['mean'][c]:.{digits}f} ({r['spread'][c]:.{digits}f})" for c in CODES]
+            L.append(f"| {angle:g} | {r['label']}{unit} | " + " | ".join(cells) + " |")
+    L.append("")
+    L.append(
+        f"Means over seeds {', '.join(map(str, seeds))}, in brackets the seed spread (max - min); the replay "
+        "runs take LIGGGHTS's inflow of the same seed. Residence time = exit - release."
+    )
+    L.append("")
+    return L
+
+
 def _case_name(config_path) -> str:
     if config_path is None:
         return "the packaged paper case (configs/paper.toml)"
@@ -1053,6 +1081,7 @@ def report(
         f"than both codes' seed spread and (for particle means) than 3 SE, listed below the tables."
     )
     L.append("")
+    L += short_table(cfg, results, seeds)
     # ---- per angle
     for angle, res in results.items():
         L.append(f"## {angle:g} degrees")
