@@ -894,7 +894,7 @@ def short_table(cfg, results, seeds) -> list:
         for key in keys:
             r = rows[key]
             unit = f" ({r['unit']})" if r["unit"] else ""
-            digits = 3 if key.startswith(("speed_", "S")) else 4
+            digits = 3 if key.startswith("speed_") or key == "S" else 4
             cells = [f"{r['mean'][c]:.{digits}f} ({r['spread'][c]:.{digits}f})" for c in CODES]
             L.append(f"| {angle:g} | {r['label']}{unit} | " + " | ".join(cells) + " |")
     L.append("")
