@@ -305,6 +305,15 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         else f"the half-pipe ({n_seg} facets around: export-liggghts --pipe-segments, default "
         "jaxchute.liggghts.pipe_segments)\n# and the end half-disc"
     )
+    if user_meshes:
+        chute_doc = f"The chute: the meshes of chute.mesh, exit at z = {length} m."
+        wall_names = ", ".join(names)
+    else:
+        chute_doc = (
+            f"The half-pipe\n# (y <= 0, radius {rc} m, 0 <= z <= {length} m) is closed at z = 0, "
+            "open at the exit and the rim."
+        )
+        wall_names = "half-pipe, end wall"
     n_types = box_type if box_walls else wall_type
     types = range(1, n_types + 1)
     box = cfg.collection
@@ -405,12 +414,11 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
 # and ins_dump.txt (each inserted particle's insertion and release step); jaxchute.liggghts's
 # read_exits, read_thermo and write_replay read them.
 #
-# Frame: x cross-stream, y normal to the chute floor (up = +y), z downstream. The half-pipe
-# (y <= 0, radius {rc} m, 0 <= z <= {length} m) is closed at z = 0, open at the exit and the rim.
+# Frame: x cross-stream, y normal to the chute floor (up = +y), z downstream. {chute_doc}
 # Chute angle {ch.angle_deg} deg, entering through gravity only: g = 9.81 * (0, -cos, sin).
 # Atom types:
 {species_doc}
-#   type {wall_type}: the walls (half-pipe, end wall; the faces use it too but touch nothing)
+#   type {wall_type}: the walls ({wall_names}; the faces use it too but touch nothing)
 {box_doc}# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
 # Meshes: {", ".join(f"{name} {n} facets" for name, n in facets.items())}.
 
