@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from jaxchute.cli import main  # noqa: E402
-from jaxchute.config import BOOL, INT, PAIR, REAL, SCHEMA, STR, VEC3, OneOf, Range, _toml_value  # noqa: E402
+from jaxchute.config import BOOL, INT, PAIR, REAL, SCHEMA, STR, STRS, VEC3, OneOf, Range, _toml_value  # noqa: E402
 
 
 def _fuzz(n: int):
@@ -138,6 +138,14 @@ def _bad_values(spec):
             bad.append(st.tuples(numbers, numbers).filter(lambda p: not p[0] < p[1]).map(list))
     elif kind is BOOL:
         bad = [st.integers(), st.floats(allow_nan=False), st.text(max_size=5), st.lists(st.booleans(), max_size=2)]
+    elif kind is STRS:
+        bad = [
+            st.lists(st.integers(), min_size=1, max_size=3),
+            st.integers(),
+            st.floats(allow_nan=False),
+            st.text(max_size=5),
+            st.booleans(),
+        ]
     else:  # pragma: no cover - a new kind needs its bad values here
         raise AssertionError(f"no bad values for {kind.description}")
     return st.one_of(bad)

@@ -397,22 +397,28 @@ def test_a_lock_of_a_killed_process_does_not_block(tmp_path):
 def test_ctrl_c_during_the_write_completes_it_then_interrupts(tmp_path, monkeypatch):
     import signal
 
-    path = tmp_path / "r.h5"
-    write_results(path, [fake_results()], command="old")
-    real = h5py.Group.create_dataset
-    calls = {"n": 0}
+    found = signal.getsignal(signal.SIGINT)
+    # a shell that starts the tests in the background ignores SIGINT: give this test Python's own
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        path = tmp_path / "r.h5"
+        write_results(path, [fake_results()], command="old")
+        real = h5py.Group.create_dataset
+        calls = {"n": 0}
 
-    def create_dataset(self, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C in the middle of the write
-        return real(self, *a, **k)
+        def create_dataset(self, *a, **k):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C in the middle of the write
+            return real(self, *a, **k)
 
-    monkeypatch.setattr(h5py.Group, "create_dataset", create_dataset)
-    with pytest.raises(KeyboardInterrupt, match="after the results were written"):
-        write_results(path, [fake_results(), fake_results(seed=1)], command="new")
-    assert calls["n"] > 3  # the write went on past the signal
-    runs, attrs = load_results(path)
-    assert attrs["command"] == "new" and len(runs) == 2
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # Python's own again
+        monkeypatch.setattr(h5py.Group, "create_dataset", create_dataset)
+        with pytest.raises(KeyboardInterrupt, match="after the results were written"):
+            write_results(path, [fake_results(), fake_results(seed=1)], command="new")
+        assert calls["n"] > 3  # the write went on past the signal
+        runs, attrs = load_results(path)
+        assert attrs["command"] == "new" and len(runs) == 2
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["r.h5"]
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the handler of before the write
+    finally:
+        signal.signal(signal.SIGINT, found)
