@@ -688,12 +688,16 @@ def config_from_dict(
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
-    replay = sections["insertion"].replay
-    if replay:
-        path = Path(replay).expanduser()
+    def resolved(name: str) -> Path:
+        """A file's absolute path, a relative one taken from base_dir (default: the current directory)."""
+        path = Path(name).expanduser()
         if not path.is_absolute():
             path = Path(base_dir if base_dir is not None else os.getcwd()) / path
-        path = Path(os.path.abspath(path))
+        return Path(os.path.abspath(path))
+
+    replay = sections["insertion"].replay
+    if replay:
+        path = resolved(replay)
         if check_files and not path.is_file():
             raise ConfigError(
                 f"insertion.replay = {_show(replay)}: no such file ({path}); "
@@ -703,18 +707,13 @@ def config_from_dict(
 
     meshes = sections["chute"].mesh
     if meshes:
-        resolved = []
-        for name in meshes:
-            path = Path(name).expanduser()
-            if not path.is_absolute():
-                path = Path(base_dir if base_dir is not None else os.getcwd()) / path
-            path = Path(os.path.abspath(path))
+        paths = [resolved(name) for name in meshes]
+        for path in paths:
             if check_files and not path.is_file():
                 raise ConfigError(
                     f"chute.mesh = {_show(list(meshes))}: no such file {str(path)!r}; allowed: paths of STL files"
                 )
-            resolved.append(str(path))
-        sections["chute"] = dataclasses.replace(sections["chute"], mesh=tuple(resolved))
+        sections["chute"] = dataclasses.replace(sections["chute"], mesh=tuple(str(p) for p in paths))
 
     cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **sections)
     for check in _CROSS_CHECKS:

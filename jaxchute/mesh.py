@@ -1,7 +1,7 @@
 """Triangle-mesh walls from STL files, with the sphere-facet contact of LIGGGHTS 3.8.
 
     mesh = load_meshes(["walls.stl", "end.stl"])       # Mesh: facets of every file, welded
-    wall = MeshWall.of(mesh, reach)                     # a wall of the model (walls.py)
+    wall = MeshWall.of(mesh, reach)                     # the model's mesh wall (Model.mesh)
 
 The contact of a sphere (centre p, radius r) with a facet is its nearest point q on the
 triangle, classified as on the face, on an edge or at a corner (`nearest`); the overlap is
@@ -316,46 +316,34 @@ def facet_cells(triangles: np.ndarray, reach: float) -> FacetCells:
 
 @dataclass(frozen=True, eq=False)
 class MeshWall:
-    """The facets of a Mesh as one wall of the model (walls.py's interface, with the state of
-    K candidate facets per particle: `surfaces` is set by the run's room, `Capacities.facets`).
+    """The facets of a Mesh as the model's mesh wall (Model.mesh; its contact state the last K
+    slots of State.wall, K = Capacities.facets).
 
-    Arrays on the host (float64), cast to the run's precision where used: corner a, edges ab
-    and ac (T, 3, 3 together), unit normal (T, 3), nodes (T, 3), part (T,), the active edges
-    and corners (T, 3) bool, group (T,): each facet's flat region (`flat_groups`); cells: the
-    facet table; reach (m): the largest radius plus the skin, what the table covers."""
+    Arrays on the host: the active edges and corners (T, 3) bool, group (T,): each facet's flat
+    region (`flat_groups`); cells: the facet table; reach (m): the largest radius plus the
+    skin, what the table covers; material: [wall]'s contact properties (step.wall_forces)."""
 
     mesh: Mesh
     cells: FacetCells
-    normal: np.ndarray
     edge_active: np.ndarray
     corner_active: np.ndarray
     group: np.ndarray
     reach: float
-    name: str = "mesh"
-    listed: bool = True
     material: str = "mesh"
-    surfaces: int = 0  # its slots are the state's last K (state.facets.shape[-1])
 
     @classmethod
     def of(cls, mesh: Mesh, reach: float) -> MeshWall:
         edge_active, corner_active = active_features(mesh.triangles, mesh.nodes)
         cells = facet_cells(mesh.triangles, reach)
-        group = flat_groups(mesh.triangles, mesh.nodes)
-        return cls(mesh, cells, unit_normals(mesh.triangles), edge_active, corner_active, group, reach)
+        return cls(mesh, cells, edge_active, corner_active, flat_groups(mesh.triangles, mesh.nodes), reach)
 
     def bounds(self):
         return self.mesh.bounds()
 
-    def near(self, position, radius, flowing):
-        return None
-
-    def triangles(self, segments: int = 0, up=None) -> np.ndarray:
-        return self.mesh.triangles
-
     def arrays(self, dtype):
-        """The per-facet arrays a step reads, padded with one far facet at index T (never
-        touched): corner, edges, normal, nodes, part, active (T + 1, 7) bool of
-        [face, edge 0-2, corner 0-2]."""
+        """The per-facet arrays a step reads (in the run's precision), padded with one far
+        facet at index T (never touched): corner a, edges ab and ac (T + 1, 3), group (T + 1,),
+        active (T + 1, 7) bool of [face, edge 0-2, corner 0-2]."""
         tri = self.mesh.triangles
         far = np.full((1, 3), 1e6)
         a = np.concatenate([tri[:, 0], far])
@@ -366,9 +354,6 @@ class MeshWall:
             "a": jnp.asarray(a, dtype),
             "ab": jnp.asarray(ab, dtype),
             "ac": jnp.asarray(ac, dtype),
-            "normal": jnp.asarray(np.concatenate([self.normal, [[0.0, 0.0, 1.0]]]), dtype),
-            "nodes": jnp.asarray(np.concatenate([self.mesh.nodes, [[-1, -2, -3]]]), jnp.int32),
-            "part": jnp.asarray(np.concatenate([self.mesh.part, [0]]), jnp.int32),
             "group": jnp.asarray(np.concatenate([self.group, [-1]]), jnp.int32),
             "active": jnp.asarray(np.concatenate([active, np.zeros((1, 7), bool)]), bool),
         }
