@@ -40,7 +40,7 @@ import jaxchute  # noqa: E402
 
 jaxchute.configure()
 
-from jaxchute import lammps, periodic  # noqa: E402
+from jaxchute import lammps, periodic, periodic_bed  # noqa: E402
 from jaxchute.config import load_config, replace  # noqa: E402
 from jaxchute.results import load_group  # noqa: E402
 
@@ -148,7 +148,7 @@ def main(argv=None):
     runs.mkdir(parents=True, exist_ok=True)
     config = load_config(args.config)
     settled = settle(config, args.settle, runs / f"settle_{config.chute.angle_deg:g}_{args.settle:g}.h5")
-    bed = periodic.bed_of(settled["final"])
+    bed = periodic_bed.continued(settled["final"])
     procs = [int(p) for p in args.procs.split(",") if p]
     lines = [
         "# The periodic chute: jaxchute against LAMMPS",
@@ -158,7 +158,7 @@ def main(argv=None):
         f"{os.getloadavg()[0]:.1f} at the start; LAMMPS `{shutil.which('lmp')}`.",
         "",
         f"The case: `{os.path.relpath(args.config, ROOT)}` ({config.periodic.n_particles} spheres of the mixture on "
-        f"{periodic.n_base(config)} base spheres, {config.chute.angle_deg:g} deg), after {args.settle:g} s of "
+        f"{periodic_bed.n_base(config)} base spheres, {config.chute.angle_deg:g} deg), after {args.settle:g} s of "
         "flow, tiled in the plane; both codes start from the same bed (zero spins, no contact history) and run "
         f"{args.steps} steps of {config.run.dt:g} s. Particle-steps per second count every sphere (the base too).",
         "",
@@ -172,7 +172,7 @@ def main(argv=None):
     ]
     record = []
     for k in [int(t) for t in args.tiles.split(",") if t]:
-        big, big_bed = periodic.tiled(config, bed, k, k) if k > 1 else (config, bed)
+        big, big_bed = periodic_bed.tiled(config, bed, k, k) if k > 1 else (config, bed)
         n = len(big_bed)
         wall, first, _ = run_jaxchute(big, big_bed, args.steps)
         rate = n * args.steps / wall / 1e6

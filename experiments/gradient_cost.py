@@ -82,7 +82,7 @@ def measure(mode, path, n_steps, checkpoint, precision):
         saved = pickle.load(f)
     particles = make_particles(model, make_inflow(config, seed=0))
     state = jax.tree.map(jnp.asarray, saved["state"])
-    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *saved["sizes"])
+    nbrs = neighbors.allocate(model.neighbor_fn, model.domain.grid, state.position, *saved["sizes"])
     state = state.set(pair=neighbors.remap_pairs(state.pair, jnp.asarray(saved["idx"]), nbrs.idx, model.n))
     begin = gr.Start(particles, state, nbrs, saved["capacities"])
 

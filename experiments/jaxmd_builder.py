@@ -31,9 +31,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import jaxchute
-from jaxchute import neighbors, periodic
+from jaxchute import neighbors, periodic_bed
 from jaxchute.config import load_config
-from jaxchute.model import Capacities, build
+from jaxchute.model import build
+from jaxchute.room import Capacities
 
 
 def seconds(f, *args):
@@ -82,14 +83,14 @@ def main():
     from jax_md import partition, space  # after configure(): float64 and the cache set first
 
     base = load_config(a.config)
-    start = periodic.bed(base, seed=0)
+    start = periodic_bed.inflow(base, seed=0)
     print(f"jax {jax.__version__}, jax-md {metadata.version('jax-md')}, run.precision {base.run.precision}")
     print("| spheres | builder | pairs | allocate (s) | first update (s) | update (ms) | us/sphere | overflow |")
     print("|---|---|---|---|---|---|---|---|")
     for k in [int(t) for t in a.tiles.split(",")]:
-        cfg, bed = periodic.tiled(base, start, k, k) if k > 1 else (base, start)
+        cfg, bed = periodic_bed.tiled(base, start, k, k) if k > 1 else (base, start)
         model = build(cfg)
-        grid, n, dtype = model.grid, model.n, model.dtype
+        grid, n, dtype = model.domain.grid, model.n, model.dtype
         pair_room, row_room = Capacities.initial(model).list_sizes(n)
         pair_room *= 4  # room for every pair within the cutoff, not only within the radii
         origin, size = jnp.asarray(grid.origin, dtype), np.asarray(grid.size)

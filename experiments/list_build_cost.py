@@ -19,10 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxchute
-from jaxchute import neighbors, periodic
+from jaxchute import neighbors, periodic_bed
 from jaxchute.config import config_from_dict, tomllib
-from jaxchute.model import Capacities, build, contact_fields, initial_state
+from jaxchute.model import build, contact_fields, initial_state
 from jaxchute.results import load_group
+from jaxchute.room import Capacities
 
 
 def best_ms(f, args, repeat):
@@ -44,19 +45,19 @@ def main():
     jaxchute.configure()
     saved = load_group(a.settled, "periodic")
     base = config_from_dict(tomllib.loads(saved["config_toml"]))
-    bed = periodic.bed_of(saved["final"])
+    bed = periodic_bed.continued(saved["final"])
     print(
         "| spheres | pairs listed | build (ms) | build us/sphere | rebuild + remap (ms) | rebuild + remap us/sphere "
         "| sort, one key (ms) | sort, two keys (ms) |"
     )
     print("|---|---|---|---|---|---|---|---|")
     for k in [int(t) for t in a.tiles.split(",")]:
-        cfg, tiled_bed = periodic.tiled(base, bed, k, k) if k > 1 else (base, bed)
+        cfg, tiled_bed = periodic_bed.tiled(base, bed, k, k) if k > 1 else (base, bed)
         model = build(cfg)
         capacities = Capacities.initial(model)
         _, state, nbrs = initial_state(model, tiled_bed, capacities)
         position = jnp.asarray(tiled_bed.position, model.dtype)
-        grid = model.grid
+        grid = model.domain.grid
         update = model.neighbor_fn.update
         nbrs = update(position - grid.origin, nbrs)
         listed = int(np.sum(np.asarray(nbrs.idx[0]) < model.n))

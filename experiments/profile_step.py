@@ -31,7 +31,7 @@ import numpy as np
 from jax import lax
 
 import jaxchute
-from jaxchute import driver, neighbors, periodic
+from jaxchute import driver, neighbors, periodic, periodic_bed
 from jaxchute.chunk import sample
 from jaxchute.config import config_from_dict, load_config, replace, tomllib
 from jaxchute.insertion import make_inflow
@@ -125,9 +125,9 @@ def main():
         saved = load_group(a.periodic, "periodic")
         cfg = config_from_dict(tomllib.loads(saved["config_toml"]))
         cfg = replace(cfg, run={"precision": a.precision, "t_end": a.t_warm})
-        bed = periodic.bed_of(saved["final"])
+        bed = periodic_bed.continued(saved["final"])
         if a.tile > 1:
-            cfg, bed = periodic.tiled(cfg, bed, a.tile, a.tile)
+            cfg, bed = periodic_bed.tiled(cfg, bed, a.tile, a.tile)
         angle = cfg.chute.angle_deg
     else:
         cfg = load_config(None, [f'run.precision="{a.precision}"', f"run.t_end={a.t_warm}"] + a.set)
@@ -148,7 +148,7 @@ def main():
         f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
         f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}"
     )
-    nbrs = neighbors.allocate(model.neighbor_fn, model.grid, state.position, *sizes, particles.radius)
+    nbrs = neighbors.allocate(model.neighbor_fn, model.domain.grid, state.position, *sizes, particles.radius)
     state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
     parts = step_parts(model, particles, inputs, contact_room, facet_room=later.facet_pair_room(n))
 
@@ -157,10 +157,10 @@ def main():
     kind = np.isin(np.asarray(state.status), (FLOWING, FROZEN))
     i, j = (np.asarray(x) for x in nbrs.idx)
     i, j = i[i < n], j[i < n]
-    gap = np.asarray(neighbors.minimum_image(jnp.asarray(position[i] - position[j]), model.grid))
+    gap = np.asarray(neighbors.minimum_image(jnp.asarray(position[i] - position[j]), model.domain.grid))
     touching = (np.linalg.norm(gap, axis=-1) < radius[i] + radius[j]) & kind[i] & kind[j]
     flowing = np.asarray(state.status) == FLOWING
-    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.pipe_radius - radius)
+    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.domain.rim_radius - radius)
     print(
         f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
         f"(room {contact_room} each); list entries {len(i)} in room for {nbrs.idx.shape[1]}"

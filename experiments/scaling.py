@@ -177,19 +177,20 @@ def one(chute: str, n: int, settle_s: float, runs: Path, particle_steps: float) 
     )
     from bench_lammps import settle
 
-    from jaxchute import driver, neighbors, periodic
+    from jaxchute import driver, neighbors, periodic, periodic_bed
     from jaxchute.chunk import sample
     from jaxchute.config import load_config, memory_estimate
     from jaxchute.insertion import Inflow
-    from jaxchute.model import Capacities, build, case_inputs
+    from jaxchute.model import build, case_inputs
+    from jaxchute.room import Capacities
     from jaxchute.state import EXITED, FLOWING, LOST, open_contacts
 
     t_setup = time.perf_counter()
     if chute == "periodic":
         base = load_config(str(PERIODIC_CONFIG))
-        bed = periodic.bed_of(settle(base, settle_s, settled_path(base, settle_s, runs))["final"])
+        bed = periodic_bed.continued(settle(base, settle_s, settled_path(base, settle_s, runs))["final"])
         k = max(1, round(math.sqrt(n / base.periodic.n_particles)))  # n: the flowing spheres asked for
-        config, start = periodic.tiled(base, bed, k, k) if k > 1 else (base, bed)
+        config, start = periodic_bed.tiled(base, bed, k, k) if k > 1 else (base, bed)
         observe = periodic.profiles
     else:
         config = study_config(n, wider=chute == "study-wider")
@@ -238,7 +239,7 @@ def one(chute: str, n: int, settle_s: float, runs: Path, particle_steps: float) 
     idx = np.asarray(run_b.nbrs.idx)
     pairs_used = int(np.sum(idx[0] < n))
     contacts_open = int(np.sum(np.asarray(open_contacts(jax.tree_util.tree_map(np.asarray, run_b.state.pair)))))
-    dims, _ = neighbors._cells(model.grid)
+    dims, _ = neighbors._cells(model.domain.grid)
     n_cells = int(np.prod(dims + 2))
     estimate = memory_estimate(config)
     return {

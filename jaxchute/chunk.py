@@ -114,7 +114,7 @@ def local_groups(damping: TangentDamping, model: Model, state: State, particles:
     """(group, n_groups) of one case: the group (M,) of each held particle whose mean tangent
     `damp_tangent` keeps, n_groups for a particle not flowing (no mean kept)."""
     if damping.bin_length > 0:
-        n_bins = max(1, math.ceil(model.length / damping.bin_length))
+        n_bins = max(1, math.ceil(model.domain.exit_z / damping.bin_length))
         z = lax.stop_gradient(state.position[:, 2])
         bin_ = jnp.clip(jnp.floor(z / damping.bin_length), 0, n_bins - 1).astype(jnp.int32)
     else:
@@ -160,7 +160,7 @@ def _parts(model, particles, inputs, capacity, play, batched, facet_room=0) -> S
         return step_parts(model, particles, inputs, capacity, play, facet_room)
 
     def vmapped(i):
-        if model.mesh is None and StepParts._fields[i] in ("needs_facets", "find_facets"):
+        if model.domain.mesh is None and StepParts._fields[i] in ("needs_facets", "find_facets"):
             return None
 
         def run(*args):

@@ -1,13 +1,22 @@
-"""The chute: a half-pipe of radius Rc about the z axis from z = 0 to z = L, closed at z = 0,
-inclined by an angle that enters only through gravity (the walls never move).
+"""The chute as a domain: the study's half-pipe of radius Rc about the z axis from z = 0 to
+z = L, closed at z = 0 (walls.py), or the meshes of `chute.mesh` (mesh.py), inclined by an angle
+that enters only through gravity (the walls never move); particles enter through the insertion
+face and leave through the exit plane z = L.
+
+    domain = chute.domain(config, dtype, n, depth)
 
 Frame (docs/physics.md): x cross-stream, y normal to the floor (up = +y), z downstream.
 """
 
 from __future__ import annotations
 
-import jax.numpy as jnp
+import math
 
+import jax.numpy as jnp
+import numpy as np
+
+from jaxchute import mesh, neighbors, sizes
+from jaxchute.domain import ALL_PAIRS_MAX, Domain, chute_layout, list_reach
 from jaxchute.walls import EndWall, HalfPipe
 
 GRAVITY = 9.81  # m/s^2, as in the reference decks
@@ -24,6 +33,55 @@ def walls(radius: float, length: float) -> tuple:
     return (HalfPipe(radius, length), EndWall(radius))
 
 
-def over_the_rim(position, pipe_radius):
-    """True for particles knocked over the open rim (y > 0 and |x| > Rc): lost to the chute."""
-    return (position[..., 1] > 0) & (jnp.abs(position[..., 0]) > pipe_radius)
+def max_speed(config) -> float:
+    """Speed (m/s) above which a particle has blown up.
+
+    No particle can gain more than the potential energy of a fall over the chute's length and
+    height, v_fall = sqrt(2 g (L + 2 Rc)), plus its insertion speed. Collisions can concentrate
+    energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
+    particles out at speeds of overlap/dt, orders of magnitude beyond it.
+    """
+    height = config.chute.length + 2 * config.chute.radius
+    if config.collection.enabled:  # and on into the box below the exit
+        height += config.collection.drop
+    fall = math.sqrt(2 * GRAVITY * height)
+    return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
+
+
+def chute_walls(config) -> tuple:
+    """(analytic walls, mesh.MeshWall or None) of `chute.walls`: the half-pipe and its end, or
+    the meshes of chute.mesh (checked against the insertion face)."""
+    if config.chute.walls != "mesh":
+        return walls(config.chute.radius, config.chute.length), None
+    _, skin = list_reach(config.species)
+    facets = mesh.MeshWall.of(mesh.load_meshes(config.chute.mesh), sizes.largest(config.species) / 2 + skin)
+    mesh.check_face(facets.mesh, config)
+    return (), facets
+
+
+def domain(config, dtype, n: int, column_depth: float, box=None) -> Domain:
+    """The chute's Domain for `n` particles waiting in a column `column_depth` (m) deep behind the
+    insertion face, its grid in `dtype`; `box`: the experiment's box below the exit
+    (collection.Box), or None. A particle is lost over the half-pipe's rim; with a mesh, once it
+    leaves the grid's box (the meshes' bounds plus two list cutoffs)."""
+    chute_walls_, facets = chute_walls(config)
+    all_walls = chute_walls_ + (box.walls if box else ())
+    all_pairs = bool(box) and n <= ALL_PAIRS_MAX
+    grid, parking = chute_layout(config, all_walls + ((facets,) if facets else ()), n, column_depth, all_pairs)
+    grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
+    row_capacity = neighbors.row_capacity_estimate(grid, sizes.smallest(config.species) / 2)
+    if box:
+        row_capacity = min(row_capacity, n + 2)  # a row never holds more than every particle
+    return Domain(
+        kind="collection" if box else "mesh" if facets else "half-pipe",
+        walls=all_walls,
+        mesh=facets,
+        grid=grid,
+        parking=parking,
+        face_z=config.chute.insertion_z,
+        max_speed=max_speed(config),
+        row_capacity=row_capacity,
+        exit_z=config.chute.length,
+        rim_radius=math.inf if facets else config.chute.radius,
+        rest_speed=box.rest_speed if box else None,
+    )

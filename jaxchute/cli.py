@@ -1090,18 +1090,18 @@ def cmd_export_lammps(args, argv) -> int:
     _check_out_dir("--out", args.out)
     if args.dump_every < 0:
         raise ConfigError(f"--dump-every {args.dump_every}: allowed: 0 (no dump) or a number of steps > 0")
-    from jaxchute import lammps, periodic  # numpy only
+    from jaxchute import lammps, periodic_bed
 
     lammps.check_exportable(cfg)
     if args.start:
         from jaxchute.results import load_group
 
-        bed = periodic.bed_of(_start_bed(args.start, load_group))
+        bed = periodic_bed.continued(_start_bed(args.start, load_group))
     else:
-        bed = periodic.bed(cfg, cfg.insertion.seed)
-    if len(bed) != periodic.n_base(cfg) + cfg.periodic.n_particles:
+        bed = periodic_bed.inflow(cfg, cfg.insertion.seed)
+    if len(bed) != periodic_bed.n_base(cfg) + cfg.periodic.n_particles:
         raise ConfigError(
-            f"--start {args.start}: its bed has {len(bed)} spheres, the config's {periodic.n_base(cfg)} + "
+            f"--start {args.start}: its bed has {len(bed)} spheres, the config's {periodic_bed.n_base(cfg)} + "
             f"{cfg.periodic.n_particles}; allowed: the results of this config"
         )
     n_steps = math.ceil(cfg.run.t_end / cfg.run.dt - 1e-9)

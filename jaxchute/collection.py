@@ -14,13 +14,32 @@ length; four side walls of `wall_height` stand on it, its top is open; dividers 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
-from jaxchute.state import FLOWING, WAITING
-from jaxchute.walls import LabRectangle, lab_axes, up_of
+from jaxchute import chute
+from jaxchute.domain import Domain
+from jaxchute.state import FLOWING
+from jaxchute.walls import LabBox, LabRectangle, lab_axes, up_of
 
-__all__ = ["pivot", "walls", "lab_coordinates", "partition_of", "segregation_intensity_expt", "at_rest", "summary"]
+__all__ = ["pivot", "walls", "domain", "lab_coordinates", "partition_of", "segregation_intensity_expt", "summary"]
+
+
+class Box(NamedTuple):
+    """The box as a chute's domain takes it (chute.domain): its walls, and the speed (m/s) below
+    which its beads rest."""
+
+    walls: tuple
+    rest_speed: float
+
+
+def domain(config, dtype, n: int, column_depth: float) -> Domain:
+    """The chute's domain (chute.domain) with the box below its exit: a bead's exit is its first
+    crossing of z = L, it flies on into the box, and a run ends once every bead rests in it
+    (domain.at_rest)."""
+    box = Box((LabBox(walls(config)),), config.collection.rest_speed)
+    return chute.domain(config, dtype, n, column_depth, box)
 
 
 def pivot(config) -> tuple:
@@ -95,16 +114,6 @@ def segregation_intensity_expt(partition, species, volume, n_partitions: int, n_
     phi = np.where(total > 0, volumes / np.where(total > 0, total, 1.0), np.nan)
     s = np.sqrt(np.mean((phi[full] - phi0) ** 2, axis=0)) if full.any() else np.full(n_species, np.nan)
     return s, counts, phi, phi0
-
-
-def at_rest(status, position, velocity, length: float, rest_speed: float) -> bool:
-    """True when a run of the experiment is over: no bead waiting, and every bead still in play
-    (FLOWING) past the chute's end (z > L) and slower than rest_speed (m/s). Host arrays (N, ...)."""
-    status = np.asarray(status)
-    flowing = status == FLOWING
-    speed2 = np.sum(np.asarray(velocity, np.float64) ** 2, axis=-1)
-    past = np.asarray(position)[:, 2] > length
-    return bool(not np.any(status == WAITING) and np.all(~flowing | (past & (speed2 < rest_speed**2))))
 
 
 def summary(config, position, species, diameter, status, velocity) -> dict:

@@ -1000,7 +1000,7 @@ def _check_collection(cfg: Config) -> None:
 
 def list_cutoff(cfg: Config) -> float:
     """The neighbour lists' cutoff (m): two of the largest radii plus the skin, one smallest radius
-    (model.SKIN_PER_RADIUS)."""
+    (domain.SKIN_PER_RADIUS)."""
     return sizes.largest(cfg.species) + sizes.smallest(cfg.species) / 2
 
 

@@ -17,8 +17,8 @@ boundaries (about every 2000 steps), where it:
 - ends a case that faulted (NaN, blow-up) at its last record before the fault, with the
   fault's message: the chunk is rerun up to that record for every case, then the faulty case
   ends there and the others go on;
-- ends a case whose chute is empty (with the collection box: whose beads all rest in it,
-  collection.at_rest), or that reached its last step, and puts the next case
+- ends a case whose domain says it has ended (domain.ended: its chute is empty, or with the
+  collection box its beads all rest in it), or that reached its last step, and puts the next case
   waiting into its slot (a slot with none left runs on without a case, its results dropped).
 
 With canonical lists (neighbors.py), closed-form waiting particles (state.py) and gravity
@@ -32,16 +32,18 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
-from jaxchute import collection, in_play, neighbors, room, runtime
+from jaxchute import domain, in_play, neighbors, room, runtime
 from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, UNIFORM, Programs, sample, zero_tangent
-from jaxchute.model import Capacities, CaseInputs, Model, fit, initial_state, make_particles
+from jaxchute.model import CaseInputs, Model, fit, initial_state, make_particles
+from jaxchute.room import Capacities
 from jaxchute.state import FLOWING
 
 
@@ -253,6 +255,215 @@ def _tangent_boundary(state, d_state, dt):
     }
 
 
+class Slots:
+    """Which case each slot of the batch holds (`slot_case`, None: none) and the cases waiting
+    for a slot (`queue`, in order)."""
+
+    def __init__(self, slot_case, queue):
+        self.slot_case, self.queue = list(slot_case), list(queue)
+
+    @classmethod
+    def first(cls, n_cases: int, n_slots: int, n_devices: int) -> Slots:
+        """The first cases in the slots, one slot of each device in turn (`spread`)."""
+        queue, slot_case = list(range(n_cases)), [None] * n_slots
+        for s in spread(n_slots, n_devices):
+            slot_case[s] = queue.pop(0) if queue else None
+        return cls(slot_case, queue)
+
+    def busy(self) -> bool:
+        return any(c is not None for c in self.slot_case)
+
+    def active(self) -> np.ndarray:
+        """(slots,) bool: the slots that hold a case."""
+        return np.array([c is not None for c in self.slot_case])
+
+    def live(self) -> list:
+        """The cases in the slots."""
+        return [c for c in self.slot_case if c is not None]
+
+    def fill(self, free) -> list:
+        """Put the next waiting cases into the `free` slots; returns the (slot, case) filled (more
+        slots may have ended than cases wait)."""
+        filled = []
+        for s in list(free)[: len(self.queue)]:
+            self.slot_case[s] = self.queue.pop(0)
+            filled.append((s, self.slot_case[s]))
+        return filled
+
+
+@dataclass
+class Ledger:
+    """What a run keeps of each case (host values, by case): its records, snapshot frames,
+    chunks (last step, wall s, rebuilds), forward-mode boundary values, overflow and reach-rerun
+    counts, and once it has ended its final (state, list, tangent, fault, wall s); `started`:
+    when each case still running started (time.perf_counter)."""
+
+    records: list
+    snapshots: list
+    chunks: list
+    boundary: list
+    counts: list
+    finals: list
+    started: dict
+
+    @classmethod
+    def fresh(cls, n: int, running) -> Ledger:
+        now = time.perf_counter()
+        return cls(
+            records=[[] for _ in range(n)],
+            snapshots=[[] for _ in range(n)],
+            chunks=[[] for _ in range(n)],
+            boundary=[{} for _ in range(n)],
+            counts=[{"n_overflows": 0, "n_reach_reruns": 0} for _ in range(n)],
+            finals=[None] * n,
+            started={c: now for c in running},
+        )
+
+    @classmethod
+    def resumed(cls, model: Model, saved: dict) -> Ledger:
+        """The ledger of a checkpoint's loop state (`saved`, as `checkpoint_state` wrote it)."""
+        now = time.perf_counter()
+        return cls(
+            records=saved["records"],
+            snapshots=saved["snapshots"],
+            chunks=saved["chunks"],
+            boundary=saved["boundary"],
+            counts=saved["counts"],
+            finals=[None if f is None else (f[0], _restored(model, f[1]), *f[2:]) for f in saved["finals"]],
+            started={c: now - t for c, t in saved["elapsed"].items()},
+        )
+
+    def count(self, cases, what: str) -> None:
+        for c in cases:
+            self.counts[c][what] += 1
+
+    def finish(self, c: int, final, final_nbrs, d_final, fault=None) -> None:
+        self.finals[c] = (final, final_nbrs, d_final, fault, time.perf_counter() - self.started[c])
+
+    def done(self) -> int:
+        return sum(f is not None for f in self.finals)
+
+    def steps_done(self) -> int:
+        return sum(int(f[0].step) for f in self.finals if f is not None)
+
+    def case_runs(self, model: Model, cases) -> list:
+        """One CaseRun per case, in order (every case has ended)."""
+        out = []
+        for c, case in enumerate(cases):
+            final, final_nbrs, d_final, fault, wall = self.finals[c]
+            records = self.records[c]
+            series = {k: np.concatenate([r[k] for r in records]) for k in records[0]} if records else {}
+            out.append(
+                CaseRun(
+                    state=final,
+                    particles=host_particles_of(model, case),
+                    series=series,
+                    snapshots=self.snapshots[c],
+                    fault=fault,
+                    chunks=self.chunks[c],
+                    wall_time_s=wall,
+                    nbrs=final_nbrs,
+                    inflow=case.inflow,
+                    d_state=d_final,
+                    boundary={k: np.asarray(v) for k, v in self.boundary[c].items()},
+                    **self.counts[c],
+                )
+            )
+        return out
+
+
+class Verdict(NamedTuple):
+    """What to do with a chunk just run (`judge`). action: "grow" (the lists' room is
+    `capacities`; the state and list refitted to it where `refit`), "everyone" (rerun with every
+    waiting particle in play), "truncate" (rerun only `steps`, up to the last record before a
+    fault), "end" (the cases in the `faulty` slots end at this boundary, the others rerun) or
+    "accept" (`capacities`: with the chunk's needs seen). `count`: the counter it adds to
+    every live case (Ledger.counts), if any."""
+
+    action: str
+    capacities: object
+    refit: bool = False
+    steps: int = 0
+    faulty: tuple = ()
+    count: str | None = None
+
+
+def judge(capacities: Capacities, size: int, active, at, record_every: int, state_new, part_nbrs, reached) -> Verdict:
+    """The verdict on a chunk of subsets of `size` particles from the steps `at` (slots,) of the
+    `active` slots: its new state `state_new`, the lists of its subsets `part_nbrs` and whether
+    a particle out of play came within `reached` (a batch each). Checked in this order: the
+    lists' room (pairs and rows, candidate facets per particle, candidate facet pairs, contacts),
+    the reach, faults. Reads device values; changes nothing."""
+
+    def most(x):
+        return np.asarray(jax.device_get(x))[active]
+
+    if np.any(np.asarray(neighbors.overflowed(part_nbrs))[active]):
+        return Verdict("grow", capacities.grown_lists(part_nbrs), refit=True, count="n_overflows")
+    facet_peak = int(np.max(most(state_new.facet_peak), initial=0))
+    if facet_peak > capacities.facets:  # a particle had more candidate facets than its room
+        return Verdict("grow", capacities.grown_facets(facet_peak), refit=True, count="n_overflows")
+    pair_peak = int(np.max(most(state_new.facet_pair_peak), initial=0))
+    if pair_peak > capacities.facet_pair_room(size):  # more candidate pairs of a mesh than their room
+        return Verdict("grow", capacities.grown_facet_pairs(size, pair_peak), count="n_overflows")
+    peak = most(state_new.contact_peak)  # the contacts the chunk needed
+    if np.any(peak > capacities.contact_room(size)):
+        return Verdict("grow", capacities.grown_contacts(size), count="n_overflows")
+    if np.any(most(reached)):
+        return Verdict("everyone", capacities, count="n_reach_reruns")
+    fault_step = np.asarray(jax.device_get(state_new.fault_step))
+    faulty = tuple(int(s) for s in np.flatnonzero(active & (fault_step >= 0)))
+    # a fault: first rerun the chunk up to the last record before it (every case keeps its
+    # records up to there), then end the faulty cases at that boundary
+    good = [(int(fault_step[s]) - 1 - int(at[s])) // record_every * record_every for s in faulty]
+    if faulty and min(good) > 0:
+        return Verdict("truncate", capacities, steps=min(good))
+    if faulty:
+        return Verdict("end", capacities, faulty=faulty)
+    seen = capacities.seen_contacts(size, int(peak.max())).seen_pairs(size, int(most(state_new.list_peak).max()))
+    return Verdict("accept", seen)
+
+
+def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk):
+    """Keep an accepted chunk in the ledger, for each case in the slots: its new records (those
+    past its steps `at`), snapshot frames, chunk entry and forward-mode boundary values.
+    `samples`: the chunk's records (host); `state`, `d_state`: the batch after it. Returns (the
+    slots whose cases have ended, by their domain or at `last`; the last step recorded)."""
+    record_steps = np.asarray(samples["step"])  # (records, slots)
+    fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
+    host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
+    if model.domain.rest_speed is not None:  # a case ends once its particles rest (domain.ended)
+        host_position, host_velocity = (np.asarray(x) for x in jax.device_get((state.position, state.velocity)))
+    else:
+        host_position = host_velocity = np.zeros((len(slots.slot_case), 0))
+    snapshot = samples.pop("snapshot", None)
+    edge = _tangent_boundary(state, d_state, model.dt) if d_state is not None else None
+    wall = time.perf_counter() - t_chunk
+    ended = []
+    for s in np.flatnonzero(slots.active()):
+        c = slots.slot_case[s]
+        keep_rows = fresh[:, s]
+        ledger.records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
+        ledger.chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
+        if snapshot is not None:
+            ledger.snapshots[c] += snapshot_frames(
+                {k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
+                record_steps[keep_rows, s],
+                model.snapshot_every,
+                _take(host_particles, s),
+                model.dt,
+            )
+        if edge is not None:
+            for k, v in edge.items():
+                ledger.boundary[c].setdefault(k, []).append(v[s])
+        if (
+            domain.ended(model.domain, host_status[s], host_position[s], host_velocity[s])
+            or record_steps[-1, s] >= last
+        ):
+            ended.append(int(s))
+    return ended, int(np.max(record_steps[-1]))
+
+
 def run(
     model: Model,
     cases,
@@ -273,18 +484,18 @@ def run(
     compile_ahead=False,
 ):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
-    of `devices`, default one device) to their ends: every particle gone, `last_step` (default
-    run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode in the angle, its
-    tangents damped by each case's `keep` as `tangent_damping` says, chunk.TangentDamping);
-    `observe`: the observation recorded every run.record_every steps (chunk.sample, or
-    chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the loop's state is written
-    at chunk boundaries when it is due, and on an interrupt; `resume`: such a state (from
-    `checkpoint.load`) to go on from, as if the run had not stopped. `remember`: start from the
-    lists' room the last run of these cases kept beside the compilation cache (room.py; where
-    `capacities` is not given), and keep this run's. `compile_ahead`: compile the programs of
-    the larger subset sizes in the background while the first chunks run (chunk.Programs).
-    Returns (one CaseRun per case in order, the
-    grown Capacities)."""
+    of `devices`, default one device) to their ends: the domain's end (domain.ended),
+    `last_step` (default run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode
+    in the angle, its tangents damped by each case's `keep` as `tangent_damping` says,
+    chunk.TangentDamping); `observe`: the observation recorded every run.record_every steps
+    (chunk.sample, or chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the
+    loop's state is written at chunk boundaries when it is due, and on an interrupt; `resume`:
+    such a state (from `checkpoint.load`) to go on from, as if the run had not stopped.
+    `remember`: start from the lists' room the last run of these cases kept beside the
+    compilation cache (room.py; where `capacities` is not given), and keep this run's.
+    `compile_ahead`: compile the programs of the larger subset sizes in the background while
+    the first chunks run (chunk.Programs). Returns (one CaseRun per case in order, the grown
+    Capacities)."""
     if not cases:
         return [], capacities
     devices = list(devices or [jax.devices()[0]])
@@ -298,6 +509,7 @@ def run(
     tangent = transform == "tangent"
     mesh, place = _mesh(devices), _placer(_mesh(devices), devices[0])
     chunk_steps_max = model.records_per_chunk * model.record_every
+    n_facets = model.domain.mesh.mesh.n if model.domain.mesh is not None else 0  # the padding facet
 
     def start(c):
         """(inputs, particles, state, nbrs, keep) of case c at t = 0, on the host."""
@@ -307,16 +519,9 @@ def run(
 
     n = len(cases)
     if resume is None:
-        queue = list(range(len(cases)))
-        slot_case = [None] * n_slots
-        for s in spread(n_slots, len(devices)):
-            slot_case[s] = queue.pop(0) if queue else None
-        batch = _stack([start(c if c is not None else len(cases) - 1) for c in slot_case])
-        records, snapshots, chunks = [[] for _ in range(n)], [[] for _ in range(n)], [[] for _ in range(n)]
-        boundary = [{} for _ in range(n)]
-        finals = [None] * n
-        counts = [{"n_overflows": 0, "n_reach_reruns": 0} for _ in range(n)]
-        elapsed = {c: 0.0 for c in slot_case if c is not None}
+        slots = Slots.first(n, n_slots, len(devices))
+        ledger = Ledger.fresh(n, slots.live())
+        batch = _stack([start(c if c is not None else n - 1) for c in slots.slot_case])
         d_host = None
     else:
         if len(resume["slot_case"]) != n_slots or len(resume["finals"]) != n:
@@ -324,63 +529,58 @@ def run(
                 f"the checkpoint holds {len(resume['finals'])} cases in {len(resume['slot_case'])} slots, "
                 f"not {n} in {n_slots}"
             )
-        queue, slot_case = list(resume["queue"]), list(resume["slot_case"])
+        slots, ledger = Slots(resume["slot_case"], resume["queue"]), Ledger.resumed(model, resume)
         saved_inputs, saved_particles, saved_state, saved_nbrs, saved_keep = resume["batch"]
         batch = (saved_inputs, saved_particles, saved_state, _restored(model, saved_nbrs), saved_keep)
-        records, snapshots, chunks = resume["records"], resume["snapshots"], resume["chunks"]
-        boundary, counts, elapsed = resume["boundary"], resume["counts"], resume["elapsed"]
-        finals = [None if f is None else (f[0], _restored(model, f[1]), *f[2:]) for f in resume["finals"]]
         capacities, d_host = resume["capacities"], resume["d_state"]
     inputs, particles, state, nbrs, keep = place(batch)
     host_particles = batch[1]
     d_state = (zero_tangent(state) if d_host is None else place(d_host)) if tangent else None
-    now = time.perf_counter()
-    started = {c: now - t for c, t in elapsed.items()}
-    done_steps = sum(int(f[0].step) for f in finals if f is not None)
     bar = _Progress(progress, n * last, label)
-    bar.advance(done_steps + int(np.sum(np.asarray(batch[2].step)[[c is not None for c in slot_case]])), "")
+    bar.advance(ledger.steps_done() + int(np.sum(np.asarray(batch[2].step)[slots.active()])), "")
     everyone = False  # after a chunk that `reached` out of play: rerun it with every waiting particle
     good_steps = None  # after a fault: the next chunk's steps, up to the last record before it
 
-    def loop_state():
+    def checkpoint_state():
         """What `resume` needs to go on from this chunk boundary (host arrays)."""
         host = jax.device_get((inputs, particles, state, nbrs, keep))
         t = time.perf_counter()
         return {
-            "queue": list(queue),
-            "slot_case": list(slot_case),
+            "queue": list(slots.queue),
+            "slot_case": list(slots.slot_case),
             "batch": (*host[:3], _portable(host[3]), host[4]),
-            "records": records,
-            "snapshots": snapshots,
-            "chunks": chunks,
-            "boundary": boundary,
-            "finals": [None if f is None else (f[0], _portable(f[1]), *f[2:]) for f in finals],
-            "counts": counts,
-            "elapsed": {c: t - t0 for c, t0 in started.items() if finals[c] is None},
+            "records": ledger.records,
+            "snapshots": ledger.snapshots,
+            "chunks": ledger.chunks,
+            "boundary": ledger.boundary,
+            "finals": [None if f is None else (f[0], _portable(f[1]), *f[2:]) for f in ledger.finals],
+            "counts": ledger.counts,
+            "elapsed": {c: t - t0 for c, t0 in ledger.started.items() if ledger.finals[c] is None},
             "capacities": capacities,
             "d_state": jax.device_get(d_state) if tangent else None,
         }
 
     at_boundary = True  # the loop's variables are those of an accepted chunk boundary
 
-    def finish(s, final, final_nbrs, d_final, fault=None):
-        c = slot_case[s]
-        finals[c] = (final, final_nbrs, d_final, fault, time.perf_counter() - started[c])
-        bar.shrink(last - int(final.step))
-        slot_case[s] = None
-
-    def refill(slots):
-        """Put the next cases waiting into the free `slots` (a host round trip)."""
+    def end(ended, host_state, host_nbrs, faults=None):
+        """End the cases of the `ended` slots with their states in the host batch `host_state`
+        (and `faults`: a fault's message by slot), and put the next waiting cases into their
+        slots (a host round trip)."""
         nonlocal inputs, particles, state, nbrs, keep, d_state, host_particles
-        free = list(slots)[: len(queue)]  # more slots may have ended than cases wait
-        if not free:
+        d_host = jax.device_get(d_state) if tangent else None
+        for s in ended:
+            c = slots.slot_case[s]
+            final = _take(host_state, s)
+            ledger.finish(c, final, _take(host_nbrs, s), _take(d_host, s) if tangent else None, (faults or {}).get(s))
+            bar.shrink(last - int(final.step))
+            slots.slot_case[s] = None
+        filled = slots.fill(ended)
+        if not filled:
             return
         host = jax.device_get((inputs, particles, state, nbrs, keep))
-        d_host = jax.device_get(d_state) if tangent else None
-        for s in free:
-            slot_case[s] = queue.pop(0)
-            started[slot_case[s]] = time.perf_counter()
-            host = _put(host, s, start(slot_case[s]))
+        for s, c in filled:
+            ledger.started[c] = time.perf_counter()
+            host = _put(host, s, start(c))
             if tangent:
                 d_host = jax.tree_util.tree_map(
                     lambda b: b if b.dtype == jax.dtypes.float0 else _put(b, s, np.zeros(b.shape[1:], b.dtype)), d_host
@@ -390,16 +590,18 @@ def run(
         host_particles = host[1]
 
     try:
-        while any(c is not None for c in slot_case):
+        while slots.busy():
             if checkpoint is not None and checkpoint.due():
-                checkpoint.save(loop_state())
-            active = np.array([c is not None for c in slot_case])
+                checkpoint.save(checkpoint_state())
+            active = slots.active()
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
             steps = int(min(chunk_steps_max, np.min(last - at[active]), good_steps or chunk_steps_max))
             status, z, velocity_z = jax.device_get((state.status, state.position[..., 2], state.velocity[..., 2]))
             radius = host_particles.radius  # fixed per case: no copy from the device
-            subset = in_play.subsets(status, z, velocity_z, radius, steps * model.dt, model.face_z, everyone, active)
+            subset = in_play.subsets(
+                status, z, velocity_z, radius, steps * model.dt, model.domain.face_z, everyone, active
+            )
             size = subset.index.shape[1]
 
             def shape(m):
@@ -427,146 +629,50 @@ def run(
                         model, programs.key(*shape(larger)), (*args[:5], _subset_like(args[5], larger), *extra)
                     )
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
-            d_new = out[5] if tangent else None
-            live = [c for c in slot_case if c is not None]
-            if np.any(np.asarray(neighbors.overflowed(part_nbrs))[active]):
-                for c in live:
-                    counts[c]["n_overflows"] += 1
-                capacities = capacities.grown_lists(part_nbrs)
-                fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []))
-                state, nbrs = place(fitted[0]), place(fitted[1])
-                d_state = place(fitted[2]) if tangent else None
-                continue
-            facet_peak = int(np.max(np.asarray(jax.device_get(state_new.facet_peak))[active], initial=0))
-            if facet_peak > capacities.facets:  # a particle had more candidate facets than its room
-                for c in live:
-                    counts[c]["n_overflows"] += 1
-                capacities = capacities.grown_facets(facet_peak)
-                n_facets = model.mesh.mesh.n if model.mesh is not None else 0
+            verdict = judge(capacities, size, active, at, model.record_every, state_new, part_nbrs, reached)
+            if verdict.count:
+                ledger.count(slots.live(), verdict.count)
+            capacities = verdict.capacities
+            if verdict.action == "everyone":
+                everyone = True
+            elif verdict.action != "grow":  # a grown room reruns the chunk as it was
+                everyone = False
+                good_steps = verdict.steps if verdict.action == "truncate" else None
+            if verdict.refit:
                 fitted = fit(capacities, state, nbrs, *([d_state] if tangent else []), n_facets=n_facets)
                 state, nbrs = place(fitted[0]), place(fitted[1])
                 d_state = place(fitted[2]) if tangent else None
-                continue
-            pair_peak = int(np.max(np.asarray(jax.device_get(state_new.facet_pair_peak))[active], initial=0))
-            if pair_peak > capacities.facet_pair_room(size):  # more candidate pairs of a mesh than their room
-                for c in live:
-                    counts[c]["n_overflows"] += 1
-                capacities = capacities.grown_facet_pairs(size, pair_peak)
-                continue
-            peak = np.asarray(jax.device_get(state_new.contact_peak))[active]  # the contacts the chunk needed
-            if np.any(peak > capacities.contact_room(size)):
-                for c in live:
-                    counts[c]["n_overflows"] += 1
-                capacities = capacities.grown_contacts(size)
-                continue
-            if np.any(np.asarray(jax.device_get(reached))[active]):
-                for c in live:
-                    counts[c]["n_reach_reruns"] += 1
-                everyone = True
-                continue
-            everyone = False
-            fault_step = np.asarray(jax.device_get(state_new.fault_step))
-            faulty = list(np.flatnonzero(active & (fault_step >= 0)))
-            # a fault: first rerun the chunk up to the last record before it (every case keeps its
-            # records up to there), then end the faulty cases at that boundary
-            good = [(int(fault_step[s]) - 1 - int(at[s])) // model.record_every * model.record_every for s in faulty]
-            if faulty and min(good) > 0:
-                good_steps = min(good)
-                continue
-            good_steps = None
-            if faulty:  # those cases end at this boundary (their last good record); rerun for the others
+            if verdict.action == "end":  # those cases end at this boundary (their last good record)
                 host_new, host_old, host_nbrs = jax.device_get((state_new, state, nbrs))
-                d_host = jax.device_get(d_state) if tangent else None
-                for s in faulty:
-                    kept = _take(host_old, int(s))
-                    finish(
-                        int(s),
-                        kept,
-                        _take(host_nbrs, int(s)),
-                        _take(d_host, int(s)) if tangent else None,
-                        fault_message(_take(host_new, int(s)), kept, model.dt, model.max_speed),
-                    )
-                refill(faulty)
+                faults = {
+                    s: fault_message(_take(host_new, s), _take(host_old, s), model.dt, model.domain.max_speed)
+                    for s in verdict.faulty
+                }
+                end(verdict.faulty, host_old, host_nbrs, faults)
+            if verdict.action != "accept":
                 continue
-            # an accepted chunk's need
-            capacities = capacities.seen_contacts(size, int(peak.max())).seen_pairs(
-                size, int(np.asarray(jax.device_get(state_new.list_peak))[active].max())
-            )
-            samples = jax.device_get(samples)
             at_boundary = False
-            record_steps = np.asarray(samples["step"])  # (records, slots)
-            fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
-            state, nbrs, d_state = state_new, nbrs_new, d_new
-            host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
-            if model.collecting:  # the experiment ends once its beads rest in the box
-                host_position, host_velocity = (np.asarray(x) for x in jax.device_get((state.position, state.velocity)))
-            snapshot = samples.pop("snapshot", None)
-            edge = _tangent_boundary(state, d_state, model.dt) if tangent else None
-            wall = time.perf_counter() - t_chunk
-            ended = []
-            for s in np.flatnonzero(active):
-                c = slot_case[s]
-                keep_rows = fresh[:, s]
-                records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
-                chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
-                if snapshot is not None:
-                    snapshots[c] += snapshot_frames(
-                        {k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
-                        record_steps[keep_rows, s],
-                        model.snapshot_every,
-                        _take(host_particles, s),
-                        model.dt,
-                    )
-                if tangent:
-                    for k, v in edge.items():
-                        boundary[c].setdefault(k, []).append(v[s])
-                rest = model.collecting and collection.at_rest(
-                    host_status[s], host_position[s], host_velocity[s], model.length, model.rest_speed
-                )
-                if not np.any(host_status[s] <= FLOWING) or rest or record_steps[-1, s] >= last:
-                    ended.append(int(s))
+            state, nbrs, d_state = state_new, nbrs_new, (out[5] if tangent else None)
+            ended, reached_step = _keep_chunk(
+                model, ledger, slots, at, jax.device_get(samples), state, d_state, host_particles, last, t_chunk
+            )
             if ended:
-                host, host_nbrs = jax.device_get((state, nbrs))
-                d_host = jax.device_get(d_state) if tangent else None
-                for s in ended:
-                    finish(s, _take(host, s), _take(host_nbrs, s), _take(d_host, s) if tangent else None)
-                refill(ended)
+                end(ended, *jax.device_get((state, nbrs)))
             at_boundary = True
-            done = sum(f is not None for f in finals)
             bar.advance(
                 steps * int(active.sum()),
-                f"cases done {done}/{n}" if n > 1 else f"t={int(np.max(record_steps[-1])) * model.dt:.3f}s",
+                f"cases done {ledger.done()}/{n}" if n > 1 else f"t={reached_step * model.dt:.3f}s",
             )
     except KeyboardInterrupt:
         if checkpoint is not None and at_boundary:
-            checkpoint.save(loop_state())  # nothing computed up to the last boundary is lost
+            checkpoint.save(checkpoint_state())  # nothing computed up to the last boundary is lost
         raise
     finally:
         bar.close()
         programs.cancel_ahead(model)
 
     room.remember(folder, model.case, angles, capacities)
-    out = []
-    for c in range(n):
-        final, final_nbrs, d_final, fault, wall = finals[c]
-        series = {k: np.concatenate([r[k] for r in records[c]]) for k in records[c][0]} if records[c] else {}
-        out.append(
-            CaseRun(
-                state=final,
-                particles=host_particles_of(model, cases[c]),
-                series=series,
-                snapshots=snapshots[c],
-                fault=fault,
-                chunks=chunks[c],
-                wall_time_s=wall,
-                nbrs=final_nbrs,
-                inflow=cases[c].inflow,
-                d_state=d_final,
-                boundary={k: np.asarray(v) for k, v in boundary[c].items()},
-                **counts[c],
-            )
-        )
-    return out, capacities
+    return ledger.case_runs(model, cases), capacities
 
 
 def host_particles_of(model: Model, case: Case):

@@ -13,12 +13,13 @@ import dataclasses
 
 import numpy as np
 
-from jaxchute import collection, driver, observables
+from jaxchute import collection, domain, driver, observables
 from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
-from jaxchute.model import Capacities, build, case_inputs
+from jaxchute.model import build, case_inputs
 from jaxchute.results import Results
+from jaxchute.room import Capacities
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING
 
 __all__ = ["simulate", "collect", "case_config", "SimulationFault"]
@@ -98,9 +99,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         box = collection.summary(
             config, np.asarray(state.position), species, diameter, status, np.asarray(state.velocity)
         )
-        rest = collection.at_rest(
-            status, state.position, state.velocity, config.chute.length, config.collection.rest_speed
-        )
+        rest = domain.at_rest(status, state.position, state.velocity, config.chute.length, config.collection.rest_speed)
         completed = run.fault is None and rest
         message = run.fault or (
             f"completed: every bead rests (slower than {config.collection.rest_speed} m/s) past the chute's end"

@@ -38,7 +38,8 @@ from jax import lax
 
 from jaxchute import chute, contact, driver, neighbors
 from jaxchute.driver import SimulationFault
-from jaxchute.model import Capacities, CaseInputs, Model
+from jaxchute.model import CaseInputs, Model
+from jaxchute.room import Capacities
 from jaxchute.state import Particles, State
 from jaxchute.step import step_parts, step_with_rebuild
 
@@ -147,7 +148,7 @@ def with_room(model: Model, state: State, nbrs, capacities: Capacities, room=ROO
     """(state, nbrs) with a list `room` times the sizes of `capacities` built on state (the
     contact state carried)."""
     pairs, cells = capacities.list_sizes(model.n)
-    new = neighbors.allocate(model.neighbor_fn, model.grid, state.position, int(pairs * room), int(cells * room))
+    new = neighbors.allocate(model.neighbor_fn, model.domain.grid, state.position, int(pairs * room), int(cells * room))
     return state.set(pair=neighbors.remap_pairs(state.pair, nbrs.idx, new.idx, model.n)), new
 
 

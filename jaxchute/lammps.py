@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxchute import chute, contact, periodic, sizes
+from jaxchute import chute, contact, periodic_bed, sizes
 from jaxchute.config import Config, ConfigError
 
 TSUJI = (1.2728, -4.2783, 11.087, -22.348, 27.467, -18.022, 4.8218)  # alpha(e), LAMMPS pair_granular.cpp
@@ -93,9 +93,9 @@ def check_exportable(config: Config) -> None:
 
 def write_data(path, config: Config, bed) -> Path:
     """data.periodic: the box, the bed's spheres (base first, type S + 1) and their velocities."""
-    lo, hi, _ = periodic.box(config)
+    lo, hi, _ = periodic_bed.box(config)
     n_species = len(config.species)
-    frozen = np.arange(len(bed)) < periodic.n_base(config)
+    frozen = np.arange(len(bed)) < periodic_bed.n_base(config)
     types = np.where(frozen, n_species + 1, np.asarray(bed.species) + 1)
     lines = [
         "LAMMPS data file of a jaxchute periodic chute (jaxchute export-lammps)",
@@ -124,16 +124,16 @@ def write_data(path, config: Config, bed) -> Path:
 
 def write_deck(config: Config, bed, out_dir, n_steps: int, dump_every: int = 0) -> Path:
     """in.periodic and data.periodic in `out_dir` for `n_steps` steps of the bed `bed` (an Inflow:
-    periodic.bed, bed_of, tiled); with `dump_every`, dump.periodic holds the flowing spheres'
+    periodic_bed.inflow, continued, tiled); with `dump_every`, dump.periodic holds the flowing spheres'
     id, type, diameter, position and velocity every that many steps."""
     check_exportable(config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_data(out / "data.periodic", config, bed)
-    _, _, floor = periodic.box(config)
+    _, _, floor = periodic_bed.box(config)
     theta = math.radians(config.chute.angle_deg)
     n_species = len(config.species)
-    skin = sizes.smallest(config.species) / 2  # as jaxchute's (model.SKIN_PER_RADIUS)
+    skin = sizes.smallest(config.species) / 2  # as jaxchute's (domain.SKIN_PER_RADIUS)
     dump = (
         [
             f"dump flow flow custom {dump_every} dump.periodic id type diameter x y z vx vy vz",
@@ -142,8 +142,9 @@ def write_deck(config: Config, bed, out_dir, n_steps: int, dump_every: int = 0) 
         if dump_every
         else []
     )
+    n_base = periodic_bed.n_base(config)
     deck = [
-        f"# The periodic chute of jaxchute (export-lammps): {len(bed)} spheres, {periodic.n_base(config)} of them the",
+        f"# The periodic chute of jaxchute (export-lammps): {len(bed)} spheres, {n_base} of them the",
         f"# frozen base (type {n_species + 1}), at {config.chute.angle_deg:g} deg; x across the flow, y normal to the",
         "# floor, z along the flow, as jaxchute's frame. The law: see jaxchute/lammps.py.",
         "units si",

@@ -1,33 +1,211 @@
-"""The lists' room a case's runs learned (model.Capacities), kept beside the compilation cache.
+"""The lists' room: how much the neighbour, contact and facet lists of a case hold
+(`Capacities`, an immutable value that runs grow and return), and the room a case's runs
+learned, kept beside the compilation cache.
 
+    capacities = Capacities.initial(model)             # the first guess
+    capacities = capacities.grown_contacts(n_held)     # after an overflow: a new value
     capacities = recall(folder, config, angles)        # None: no run of this case kept one
     remember(folder, config, angles, capacities)       # after a run: its fitted room
 
-A run learns the room of its neighbour and contact lists by overflowing them: each growth
-reruns a chunk and compiles a program for the new shape (model.Capacities). A later run of the
-same case that starts from the room the earlier one ended with (its contact lists fitted to
-the most contacts its steps needed, `Capacities.fitted`) reruns nothing and compiles, or loads
-from the cache, only the programs of those shapes. The room is kept per case: the config
-(fully resolved, its seed and angle left out: seeds share their statistics) and the angles run
-together (a 15 degree bed needs more room than a 60 degree stream), as one small JSON file in
-``<cache folder>/capacities/``. A file that cannot be read is ignored (a run learns its room
-again); a run that needs more than it recalled grows it as before.
+A run learns the room of its lists by overflowing them: each growth reruns a chunk and compiles
+a program for the new shape. A later run of the same case that starts from the room the earlier
+one ended with (its contact lists fitted to the most contacts its steps needed,
+`Capacities.fitted`) reruns nothing and compiles, or loads from the cache, only the programs of
+those shapes. The room is kept per case: the config (fully resolved, its seed and angle left
+out: seeds share their statistics) and the angles run together (a 15 degree bed needs more room
+than a 60 degree stream), as one small JSON file in ``<cache folder>/capacities/``. A file that
+cannot be read is ignored (a run learns its room again); a run that needs more than it recalled
+grows it as before.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
-from jaxchute.config import config_to_toml, replace
-from jaxchute.model import Capacities
+import jax
+import numpy as np
 
-__all__ = ["recall", "remember", "case_key"]
+from jaxchute import in_play, mesh, neighbors
+from jaxchute._jaxmd import partition
+from jaxchute.config import config_to_toml, replace
+
+__all__ = ["Capacities", "recall", "remember", "case_key"]
 
 SUBFOLDER = "capacities"
+
+GROWTH = 1.5  # neighbour-list capacity factor after an overflow (its need is known: max_occupancy)
+CONTACT_GROWTH = 2.0  # contact-list capacity factor after an overflow (its need past the room is not known)
+CONTACT_MARGIN = 1.25  # room kept for a later run (room.py) above the most contacts a run's steps needed,
+# where its room was more than CONTACT_SLACK times that (else its room: its programs are compiled).
+# The contact law runs on every row of the room (~0.24 us a row a step on this project's CPU): at
+# 15 degrees a room of 1001 for a need of 541 (grown 2x from the first guess) made a step 15 % slower
+# than the refitted 677, far more over a run than the one compilation the refit costs.
+CONTACT_SLACK = 1.5
+CONTACTS_PER_PARTICLE = 0.25  # initial room of the contact lists (touching pairs, particles on a listed wall)
+# ... and at least one contact per particle up to this many: a few particles in play are a dense
+# packet or clump (the README's 100-particle cases need ~0.9 per particle), and cost little a step
+CONTACTS_AT_LEAST = 128
+# initial room of the neighbour lists (pairs within their radii plus the skin): the paper case
+# holds at most 1.2-1.8 per particle at 30-60 degrees, 3.1 in the dense bed at 15
+PAIRS_PER_PARTICLE = 2.5
+# first room of a mesh's candidate pairs: the study's flow at 30 degrees holds ~0.6 per particle
+# (those within their radius plus the skin of a facet, ~8 facets each)
+FACET_PAIRS_PER_PARTICLE = 1.0
+FACET_PAIRS_AT_LEAST = 512
+
+# a settled periodic bed (configs/periodic.toml: its lists grew to 9 pairs and 1.3 touching pairs
+# per particle, the base included): each growth is a compilation
+BED_PAIRS = 10.0
+BED_CONTACTS = 2.0
+CONTACTS_ALL_PAIRS = 4  # touching pairs per particle a heap of beads has room for (~3 in a random pile)
+
+
+@dataclass(frozen=True)
+class Capacities:
+    """Room of the lists, per number of particles a step holds (a subset size): learned by
+    overflow, grown by `grown_*` (new values), kept by the caller for its next runs.
+
+    pairs: ((size, room for pairs), ...) once grown (else PAIRS_PER_PARTICLE per particle);
+    contacts: ((size, room for touching pairs and particles on a listed wall), ...) once grown
+    (else CONTACTS_PER_PARTICLE per particle, and one per particle up to CONTACTS_AT_LEAST);
+    row: particles per row of three cells; n: particles of the case; peaks: ((size, most
+    contacts a step of that size needed), ...) and pair_peaks: ((size, most pairs its lists
+    held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
+    sizes the lists of later runs. facets: candidate facets per particle (K) of a mesh wall
+    (0: none), grown as the lists are; facet_pairs: ((size, room for candidate pairs of
+    flowing particles), ...) once grown (else FACET_PAIRS_PER_PARTICLE per particle).
+    """
+
+    n: int
+    row: int
+    pairs: tuple = ()
+    contacts: tuple = ()
+    peaks: tuple = ()
+    pair_peaks: tuple = ()
+    facets: int = 0
+    facet_pairs: tuple = ()
+
+    @classmethod
+    def initial(cls, model) -> Capacities:
+        """The first guess for a model.Model; for a list of all pairs (domain.Domain.all_pairs:
+        the experiment's few beads) room for every pair and CONTACTS_ALL_PAIRS contacts per
+        particle, so that its runs do not grow (each growth is a compilation of its program);
+        for a periodic bed, a dense bed's."""
+        domain = model.domain
+        if domain.mesh is not None:
+            return cls(n=model.n, row=domain.row_capacity, facets=mesh.first_room(domain.mesh))
+        if domain.n_frozen:  # a periodic bed is dense from its first steps: room for it, not for a stream
+            n = model.n
+            return cls(
+                n=n,
+                row=domain.row_capacity,
+                pairs=((n, math.ceil(BED_PAIRS * n)),),
+                contacts=((n, math.ceil(BED_CONTACTS * n)),),
+            )
+        if not domain.all_pairs:
+            return cls(n=model.n, row=domain.row_capacity)
+        held = in_play.sizes(model.n)
+        return cls(
+            n=model.n,
+            row=domain.row_capacity,
+            pairs=tuple((m, max(m * (m - 1) // 2, 1)) for m in held),
+            contacts=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
+        )
+
+    def list_sizes(self, n_held: int) -> tuple[int, int]:
+        """(room for pairs, particles per row of cells) of the lists of a step holding `n_held`
+        particles. The list of every particle has room for the pairs of any size, since a chunk
+        puts its subset's pairs back into it (`in_play.scatter`)."""
+        rooms = dict(self.pairs)
+        room = rooms.get(n_held, math.ceil(PAIRS_PER_PARTICLE * n_held))
+        if n_held == self.n:
+            room = max([room, *rooms.values()])
+        row = neighbors.COMPACT_ROW  # whole rows for `neighbors.compact`: no padding per step
+        return row * math.ceil(room / row), self.row
+
+    def contact_room(self, n_held: int) -> int:
+        """Room of the contact lists of a step holding `n_held` particles (each size on its own:
+        a subset near the insertion face is denser than the whole flow)."""
+        first_guess = max(math.ceil(CONTACTS_PER_PARTICLE * n_held), min(n_held, CONTACTS_AT_LEAST))
+        return dict(self.contacts).get(n_held, first_guess)
+
+    def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> Capacities:
+        """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
+        a row of cells; a batch of lists counts as one)."""
+        n_held = overflowed_nbrs.reference_position.shape[-2]
+        code = int(np.bitwise_or.reduce(np.ravel(jax.device_get(overflowed_nbrs.error.code))))
+        pairs, row = dict(self.pairs), self.row
+        if code & partition.PEC.NEIGHBOR_LIST_OVERFLOW:
+            pairs[n_held] = int(overflowed_nbrs.max_occupancy * factor) + 1
+        if code & partition.PEC.CELL_LIST_OVERFLOW:
+            row = int(overflowed_nbrs.cell_list_capacity * factor) + 1
+        return dataclasses.replace(self, pairs=tuple(sorted(pairs.items())), row=row)
+
+    def grown_contacts(self, n_held: int, factor=CONTACT_GROWTH) -> Capacities:
+        """More room in the contact lists of steps holding `n_held` particles."""
+        contacts = dict(self.contacts)
+        contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
+        return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def facet_pair_room(self, n_held: int) -> int:
+        """Room of a mesh's candidate pairs (particle, facet) in a step holding `n_held` particles."""
+        if not self.facets:
+            return 0
+        first_guess = max(math.ceil(FACET_PAIRS_PER_PARTICLE * n_held), min(n_held * self.facets, FACET_PAIRS_AT_LEAST))
+        return dict(self.facet_pairs).get(n_held, first_guess)
+
+    def grown_facet_pairs(self, n_held: int, peak: int, factor=GROWTH) -> Capacities:
+        """Room for `peak` candidate pairs and more (`factor`), in steps holding `n_held` particles."""
+        rooms = dict(self.facet_pairs)
+        rooms[n_held] = max(int(peak * factor) + 1, self.facet_pair_room(n_held) + 1)
+        return dataclasses.replace(self, facet_pairs=tuple(sorted(rooms.items())))
+
+    def grown_facets(self, peak: int, factor=GROWTH) -> Capacities:
+        """Room for more candidate facets per particle, where a particle had `peak` within reach."""
+        return dataclasses.replace(self, facets=max(int(peak * factor) + 1, self.facets + 1))
+
+    def seen_contacts(self, n_held: int, peak: int) -> Capacities:
+        """These capacities, having seen steps holding `n_held` particles need room for `peak` contacts."""
+        return dataclasses.replace(self, peaks=_raised(self.peaks, n_held, peak))
+
+    def seen_pairs(self, n_held: int, peak: int) -> Capacities:
+        """These capacities, having seen the lists of steps holding `n_held` particles hold `peak` pairs."""
+        if peak <= 0:  # no rebuild: nothing seen
+            return self
+        return dataclasses.replace(self, pair_peaks=_raised(self.pair_peaks, n_held, peak))
+
+    def fitted(self, margin=CONTACT_MARGIN, slack=CONTACT_SLACK) -> Capacities:
+        """The capacities for a later run of the case: the room of each size's contact lists
+        and neighbour lists as it is where it held the most the size needed with less than
+        `slack` times that to spare (its programs are compiled: a later run loads them), else
+        `margin` above that need; the sizes not seen as they are."""
+
+        def fit(rooms, peaks, room_of):
+            rooms = dict(rooms)
+            for size, peak in peaks:
+                room = room_of(size)
+                rooms[size] = room if peak <= room <= slack * peak else max(1, math.ceil(margin * peak))
+            return tuple(sorted(rooms.items()))
+
+        return dataclasses.replace(
+            self,
+            contacts=fit(self.contacts, self.peaks, self.contact_room),
+            pairs=fit(self.pairs, self.pair_peaks, lambda size: self.list_sizes(size)[0]),
+        )
+
+
+def _raised(peaks: tuple, n_held: int, peak: int) -> tuple:
+    """`peaks` ((size, peak), ...) with the peak of size `n_held` raised to at least `peak`."""
+    peaks = dict(peaks)
+    peaks[n_held] = max(int(peak), peaks.get(n_held, 0))
+    return tuple(sorted(peaks.items()))
 
 
 def case_key(config, angles) -> str:

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, mesh, neighbors
+from jaxchute import domain, mesh, neighbors
 from jaxchute.contact import Contact, Material, dot
 from jaxchute.model import CaseInputs, Model
 from jaxchute.neighbors import compact
@@ -28,8 +28,8 @@ from jaxchute.state import EXITED, FLOWING, FROZEN, LOST, WAITING, Particles, St
 
 
 def advance(state: State, particles: Particles, model: Model) -> State:
-    """First half kick and drift; then release, exit (time interpolated in the step) and loss.
-    A waiting particle's place is the closed form `waiting_position`."""
+    """First half kick and drift; then release, exit (time interpolated in the step) and loss
+    (domain.leaving). A waiting particle's place is the closed form `waiting_position`."""
     dt = model.dt
     half = 0.5 * dt
     velocity = state.velocity + half * state.force / particles.mass[:, None]
@@ -37,27 +37,15 @@ def advance(state: State, particles: Particles, model: Model) -> State:
     step = state.step + 1
     was_waiting = (state.status == WAITING)[:, None]
     position = jnp.where(was_waiting, waiting_position(particles, velocity, step, dt), state.position + dt * velocity)
-    position = neighbors.wrap(position, model.grid)  # into the box along periodic axes (periodic.py)
+    position = neighbors.wrap(position, model.domain.grid)  # into the box along periodic axes (periodic_bed.py)
 
     status = jnp.where((state.status == WAITING) & (step >= particles.release_step), FLOWING, state.status)
-    flowing = status == FLOWING
-    z_old, z_new = state.position[:, 2], position[:, 2]
-    exits = flowing & (z_new >= model.length)
-    if model.collecting:  # the first crossing of z = L is the exit; the bead flies on into the box
-        exits = exits & (z_old < model.length) & jnp.isnan(state.exit_time)
-    fraction = (model.length - z_old) / jnp.where(exits, z_new - z_old, 1.0)
-    exit_time = jnp.where(exits, (state.step + fraction) * dt, state.exit_time)
-    exit_velocity = jnp.where(exits[:, None], velocity, state.exit_velocity)
-    lo = model.grid.origin
-    hi = model.grid.origin + model.grid.size
-    outside = jnp.any((position < lo) | (position >= hi), axis=-1)
-    # over the rim of the chute (z < L: past its end there is no rim)
-    rim = chute.over_the_rim(position, model.pipe_radius) & (z_new < model.length)
-    lost = flowing & ~exits & (rim | outside)
-    left = lost if model.collecting else exits | lost
-    status = jnp.where(left & exits, EXITED, jnp.where(lost, LOST, status))
+    out = domain.leaving(model.domain, state.position[:, 2], position, status == FLOWING, state.exit_time)
+    exit_time = jnp.where(out.exits, (state.step + out.fraction) * dt, state.exit_time)
+    exit_velocity = jnp.where(out.exits[:, None], velocity, state.exit_velocity)
+    status = jnp.where(out.gone & out.exits, EXITED, jnp.where(out.lost, LOST, status))
 
-    gone = left[:, None]
+    gone = out.gone[:, None]
     return state.set(
         position=jnp.where(gone, particles.parking, position),
         velocity=jnp.where(gone, 0.0, velocity),
@@ -94,7 +82,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
         (reach_table[jnp.minimum(idx[0], n - 1)], reach_table[jnp.minimum(idx[1], n - 1)])
     )  # (P, 5) each
     # by component: faster on CPU
-    dist2 = sum(neighbors.component_gap(end_i[:, a], end_j[:, a], model.grid, a) ** 2 for a in range(3))
+    dist2 = sum(neighbors.component_gap(end_i[:, a], end_j[:, a], model.domain.grid, a) ** 2 for a in range(3))
     reach = end_i[:, 3] + end_j[:, 3]
     touching = valid & (end_i[:, 4] * end_j[:, 4] >= 2.0) & (dist2 < reach**2)
 
@@ -109,7 +97,7 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
     t_i, t_j = jax.lax.optimization_barrier((body_table[i], body_table[j]))  # one gather of rows per side
     p_i, v_i, w_i, r_i, m_i = t_i[:, 0:3], t_i[:, 3:6], t_i[:, 6:9], t_i[:, 9], t_i[:, 10]
     p_j, v_j, w_j, r_j, m_j = t_j[:, 0:3], t_j[:, 3:6], t_j[:, 6:9], t_j[:, 9], t_j[:, 10]
-    gap = neighbors.minimum_image(p_i - p_j, model.grid)  # from j to i
+    gap = neighbors.minimum_image(p_i - p_j, model.domain.grid)  # from j to i
     dist2 = dot(gap, gap)
     dist = jnp.sqrt(jnp.where(live, dist2, 1.0))
     normal = gap / dist[:, None]
@@ -236,7 +224,7 @@ def wall_forces(
         for v in slots.values():
             was_open |= jnp.any(v != 0, axis=-1)
         touch = mesh.contacts(
-            model.mesh, state.position, radius, state.facets, was_open, flowing, facet_room, 2 * capacity
+            model.domain.mesh, state.position, radius, state.facets, was_open, flowing, facet_room, 2 * capacity
         )
         source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
         flat, n_touching = compact(touch.overlap > 0, capacity)
@@ -248,7 +236,7 @@ def wall_forces(
             touch.normal[flat],
             {f: v[who, source[flat]] for f, v in slots.items()},
             who,
-            model.mesh,
+            model.domain.mesh,
         )
         where = jnp.where(live, who, n)
         new_state = {
@@ -283,10 +271,10 @@ def wall_forces(
         force, torque, new = evaluate() if near is None else jax.lax.cond(near, evaluate, none)
         return force, torque, new, jnp.zeros((), jnp.int32)
 
-    slots = [0, *np.cumsum([w.surfaces for w in model.walls]).tolist()]  # each wall's first state slot
-    parts = [analytic(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.walls)]
+    slots = [0, *np.cumsum([w.surfaces for w in model.domain.walls]).tolist()]  # each wall's first state slot
+    parts = [analytic(w, k) if w.listed else gated(w, k) for k, w in zip(slots, model.domain.walls)]
     facet_pairs = jnp.zeros((), jnp.int32)
-    if model.mesh is not None:  # the mesh's slots are the last K
+    if model.domain.mesh is not None:  # the mesh's slots are the last K
         part, facet_pairs = facets(slots[-1])
         parts.append(part)
     force, torque = parts[0][0], parts[0][1]
@@ -322,7 +310,7 @@ def interact(
     spin = state.spin + half * torque / particles.inertia[:, None]
 
     speed2 = dot(velocity, velocity)
-    bad = flowing[:, 0] & ~(jnp.all(jnp.isfinite(state.position), axis=-1) & (speed2 <= model.max_speed**2))
+    bad = flowing[:, 0] & ~(jnp.all(jnp.isfinite(state.position), axis=-1) & (speed2 <= model.domain.max_speed**2))
     first = (state.fault_step < 0) & jnp.any(bad)
     worst = jnp.argmax(bad).astype(jnp.int32)
     return state.set(
@@ -363,7 +351,7 @@ def step_parts(
     """The StepParts of one case, for `step_with_rebuild`. `capacity`: the contact lists'
     room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
     for a rebuild; `facet_room`: the room of a mesh's candidate pairs."""
-    grid = model.grid
+    grid = model.domain.grid
     gravity = inputs.gravity
 
     def movable(state):
@@ -372,8 +360,10 @@ def step_parts(
 
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""
-        found, most = mesh.candidates(model.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1])
-        k = sum(w.surfaces for w in model.walls)  # the mesh's slots come after the other walls'
+        found, most = mesh.candidates(
+            model.domain.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1]
+        )
+        k = model.domain.wall_slots  # the mesh's slots come after the other walls'
         moved = mesh.remap({f: v[:, k:] for f, v in state.wall.items()}, state.facets, found)
         return state.set(
             facets=found,
@@ -382,7 +372,7 @@ def step_parts(
             wall={f: jnp.concatenate([v[:, :k], moved[f]], axis=1) for f, v in state.wall.items()},
         )
 
-    has_mesh = model.mesh is not None
+    has_mesh = model.domain.mesh is not None
     return StepParts(
         lambda state: advance(state, particles, model),
         lambda state, nbrs: neighbors.needs_rebuild(state.position, nbrs.reference_position, movable(state), grid),

@@ -23,7 +23,8 @@ import numpy as np
 from jaxchute import driver
 from jaxchute.engine import case_config, collect
 from jaxchute.insertion import make_inflow
-from jaxchute.model import Capacities, build, case_inputs, initial_state
+from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.room import Capacities
 
 __all__ = ["sweep", "run_cases", "case_config", "pad_cases", "default_batch_size"]
 

@@ -129,7 +129,8 @@ def _loop_state(**state_options):
     checkpoint must carry: pytrees (dataclass, NamedTuple), dicts with int keys, None, numpy
     scalars, empty arrays, float0 tangents, nested tuples of ints."""
     from jaxchute.contact import Material
-    from jaxchute.model import Capacities, CaseInputs
+    from jaxchute.model import CaseInputs
+    from jaxchute.room import Capacities
 
     material = Material(*(np.full((1, 2, 2), 0.5 + i, np.float32) for i in range(len(Material._fields))))
     inputs = CaseInputs(np.array([25.0], np.float32), np.zeros((1, 3), np.float32), material, material)
@@ -212,7 +213,7 @@ def test_pytrees_that_gain_fields_are_stored_by_their_fields(tmp_path, monkeypat
     them read by the code without those fields is refused as one of another version."""
     import dataclasses
 
-    from jaxchute import model, state
+    from jaxchute import room, state
 
     original = state.State
     grown = dataclasses.make_dataclass(
@@ -223,13 +224,13 @@ def test_pytrees_that_gain_fields_are_stored_by_their_fields(tmp_path, monkeypat
     grown.__module__ = "jaxchute.state"
     grown_capacities = dataclasses.make_dataclass(
         "Capacities",
-        [(f.name, f.type, dataclasses.field(default=f.default)) for f in dataclasses.fields(model.Capacities)]
+        [(f.name, f.type, dataclasses.field(default=f.default)) for f in dataclasses.fields(room.Capacities)]
         + [("rolling", tuple, dataclasses.field(default=()))],
         frozen=True,
     )
-    grown_capacities.__module__ = "jaxchute.model"
+    grown_capacities.__module__ = "jaxchute.room"
     monkeypatch.setattr(state, "State", grown)
-    monkeypatch.setattr(model, "Capacities", grown_capacities)
+    monkeypatch.setattr(room, "Capacities", grown_capacities)
 
     class Grown(grown):  # the new fields filled in
         pass

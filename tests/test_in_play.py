@@ -14,7 +14,8 @@ from jaxchute import driver, in_play, neighbors
 from jaxchute.chunk import Programs, _CompiledAhead
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
-from jaxchute.model import Capacities, build, case_inputs, initial_state
+from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.room import Capacities
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, waiting_position
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
@@ -81,7 +82,7 @@ def config():
 def _listed(model, state, particles, capacities):
     """A list built on the waiting column of `state` (in_play.no_pairs starts a run with none)."""
     return neighbors.allocate(
-        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(model.n), particles.radius
+        model.neighbor_fn, model.domain.grid, state.position, *capacities.list_sizes(model.n), particles.radius
     )
 
 

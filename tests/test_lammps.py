@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxchute import contact, lammps, periodic
+from jaxchute import contact, lammps, periodic_bed
 from jaxchute.config import ConfigError, load_config
 
 CONFIG = "configs/periodic.toml"
@@ -40,7 +40,7 @@ def test_tangential_damping_factor_is_liggghts_ratio():
 
 def test_deck_and_data(tmp_path):
     cfg = load_config(CONFIG, ["periodic.n_particles=150"])
-    bed = periodic.bed(cfg, 0)
+    bed = periodic_bed.inflow(cfg, 0)
     deck = lammps.write_deck(cfg, bed, tmp_path, 100, dump_every=50).read_text()
     assert "boundary p f p" in deck and "pair_style granular" in deck and "run 100" in deck
     e_l = lammps.tsuji_restitution(cfg.material.restitution)
@@ -49,7 +49,7 @@ def test_deck_and_data(tmp_path):
     assert f"{len(bed)} atoms" in data and "3 atom types" in data
     atoms = data[data.index("Atoms # sphere") + 2 : data.index("Velocities") - 1]
     types = np.array([int(row.split()[1]) for row in atoms])
-    assert np.sum(types == 3) == periodic.n_base(cfg) and np.all(types[: periodic.n_base(cfg)] == 3)
+    assert np.sum(types == 3) == periodic_bed.n_base(cfg) and np.all(types[: periodic_bed.n_base(cfg)] == 3)
 
 
 def test_export_refusals():
@@ -73,7 +73,7 @@ def test_export_lammps_command(tmp_path):
 def test_lammps_runs_the_deck(tmp_path):
     """LAMMPS reads the deck and runs it: every sphere is still there, the base has not moved."""
     cfg = load_config(CONFIG, ["periodic.n_particles=150"])
-    bed = periodic.bed(cfg, 0)
+    bed = periodic_bed.inflow(cfg, 0)
     lammps.write_deck(cfg, bed, tmp_path, 200, dump_every=200)
     done = subprocess.run(
         [LMP, "-in", "in.periodic", "-log", "log.lammps"], cwd=tmp_path, capture_output=True, text=True, timeout=120

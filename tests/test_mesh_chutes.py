@@ -52,8 +52,8 @@ def test_each_mesh_config_loads_and_builds_with_a_clear_face(path, facets, lower
     cfg = load_config(path)
     assert cfg.chute.walls == "mesh" and all(Path(m).is_file() for m in cfg.chute.mesh)
     model = build(cfg)
-    m = model.mesh.mesh
-    assert m.counts == facets and model.pipe_radius == math.inf
+    m = model.domain.mesh.mesh
+    assert m.counts == facets and model.domain.rim_radius == math.inf
     lo, hi = m.bounds()
     np.testing.assert_allclose(lo, lower, atol=1e-8)
     np.testing.assert_allclose(hi, upper, atol=1e-8)

@@ -13,7 +13,8 @@ from jaxchute import driver, in_play, neighbors
 from jaxchute._jaxmd import partition
 from jaxchute.config import load_config
 from jaxchute.insertion import make_inflow
-from jaxchute.model import Capacities, build, case_inputs, initial_state
+from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.room import Capacities
 from jaxchute.state import FLOWING
 
 # The same small float64 case as tests/test_run.py, so that one pytest session builds (and, once
@@ -129,13 +130,13 @@ def test_history_survives_a_regrown_list(config):
     particles, state, _ = initial_state(model, make_inflow(config, seed=0), capacities)
     n = model.n
     nbrs = neighbors.allocate(
-        model.neighbor_fn, model.grid, state.position, *capacities.list_sizes(n), particles.radius
+        model.neighbor_fn, model.domain.grid, state.position, *capacities.list_sizes(n), particles.radius
     )
     old_idx = np.asarray(nbrs.idx)
     assert np.any(old_idx[0] < n), "the waiting column should have neighbours"
     new = neighbors.allocate(
         model.neighbor_fn,
-        model.grid,
+        model.domain.grid,
         state.position,
         2 * old_idx.shape[1] + 1,
         2 * int(nbrs.cell_list_capacity),

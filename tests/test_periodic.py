@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxchute import driver, neighbors, periodic, validation
+from jaxchute import driver, neighbors, periodic, periodic_bed, validation
 from jaxchute.chunk import trajectory
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import Inflow
@@ -46,9 +46,9 @@ def test_periodic_list_holds_every_nearest_image_pair():
 
 def test_base_spheres_do_not_overlap_and_cover_the_floor():
     cfg = load_config(CONFIG)
-    base = periodic.base_positions(cfg, np.random.default_rng(0))
+    base = periodic_bed.base_positions(cfg, np.random.default_rng(0))
     p = cfg.periodic
-    assert len(base) == periodic.n_base(cfg)
+    assert len(base) == periodic_bed.n_base(cfg)
     assert np.all(base[:, 1] == 0) and np.all(np.abs(base[:, 0]) <= p.width / 2) and np.all(base[:, 2] < p.length)
     gap = base[:, None] - base[None]
     gap[..., 0] -= p.width * np.round(gap[..., 0] / p.width)
@@ -66,7 +66,7 @@ def _collision(axis, across, v_rel=0.5):
     two = ["periodic.n_particles=2", "periodic.base_coverage=0.01", "run.precision=float64", "run.record_every=1"]
     cfg = load_config(CONFIG, [*SPHERE, *two])
     model = build(cfg)
-    base = periodic.bed(cfg, 0)
+    base = periodic_bed.inflow(cfg, 0)
     r = validation.RADIUS
     gap = 0.000213  # m: 42.6 steps of approach, so that they never just touch at a step (a knife edge of rounding)
     half = r + gap / 2
@@ -78,7 +78,7 @@ def _collision(axis, across, v_rel=0.5):
     a[axis] += period if across else 0.0  # its image in the box
     velocity = np.zeros((2, 3))
     velocity[0, axis], velocity[1, axis] = v_rel / 2, -v_rel / 2
-    nb = model.n_frozen
+    nb = model.domain.n_frozen
     inflow = Inflow(
         np.zeros(nb + 2, int),
         np.concatenate([base.diameter[:nb], [2 * r, 2 * r]]),
@@ -140,7 +140,7 @@ def test_periodic_run_writes_profiles(tmp_path):
         # total solid volume in the bins: every flowing particle once
         bin_volume = cfg.periodic.profile_bin * cfg.periodic.width * cfg.periodic.length
         volume = np.sum(profiles["solid_fraction"][-1]) * bin_volume
-        diameters = periodic.bed(cfg, 0).diameter[periodic.n_base(cfg) :]
+        diameters = periodic_bed.inflow(cfg, 0).diameter[periodic_bed.n_base(cfg) :]
         assert volume == pytest.approx(np.sum(np.pi / 6 * diameters**3), rel=1e-5)  # float32 sums
         assert np.all(series["velocity_mean"][-1][1] < 0)  # the bed is falling onto the base
 
@@ -148,10 +148,10 @@ def test_periodic_run_writes_profiles(tmp_path):
 def test_periodic_model_is_frozen_on_the_base():
     cfg = load_config(CONFIG, ["periodic.n_particles=150"])
     model = build(cfg)
-    assert model.n == 150 + periodic.n_base(cfg) and model.n_frozen == periodic.n_base(cfg)
-    assert model.grid.periodic == (True, False, True)
-    particles = make_particles(model, periodic.bed(cfg, 0))
+    assert model.n == 150 + periodic_bed.n_base(cfg) and model.domain.n_frozen == periodic_bed.n_base(cfg)
+    assert model.domain.grid.periodic == (True, False, True)
+    particles = make_particles(model, periodic_bed.inflow(cfg, 0))
     mass = np.asarray(particles.mass)
     own = cfg.material.density * np.pi / 6 * cfg.periodic.base_diameter**3
-    assert mass[: model.n_frozen] == pytest.approx(FROZEN_MASS * own, rel=1e-6)  # float32
-    assert np.all(mass[model.n_frozen :] < 1e-3)
+    assert mass[: model.domain.n_frozen] == pytest.approx(FROZEN_MASS * own, rel=1e-6)  # float32
+    assert np.all(mass[model.domain.n_frozen :] < 1e-3)

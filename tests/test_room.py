@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxchute import driver, neighbors, periodic, room, runtime
+from jaxchute import driver, neighbors, periodic, periodic_bed, room, runtime
 from jaxchute.chunk import Programs
 from jaxchute.config import load_config
-from jaxchute.model import PAIRS_PER_PARTICLE, Capacities, build, case_inputs
+from jaxchute.model import build, case_inputs
+from jaxchute.room import PAIRS_PER_PARTICLE, Capacities
 
 SMALL = Path(__file__).resolve().parents[1] / "configs" / "small.toml"
 PERIODIC = Path(__file__).resolve().parents[1] / "configs" / "periodic.toml"
@@ -29,7 +30,7 @@ def bed():
 def _run(config, capacities=None, remember=False):
     """A driver run of the periodic bed on a Model of its own (its own compiled chunks)."""
     model = build(config)
-    case = driver.Case(case_inputs(model, config.chute.angle_deg), periodic.bed(config, 0))
+    case = driver.Case(case_inputs(model, config.chute.angle_deg), periodic_bed.inflow(config, 0))
     (run,), grown = driver.run(
         model, [case], observe=periodic.profiles, capacities=capacities, programs=Programs(), remember=remember
     )

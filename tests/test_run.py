@@ -20,7 +20,8 @@ from jaxchute import engine as sim
 from jaxchute.chunk import PROGRAMS
 from jaxchute.config import ConfigError, load_config
 from jaxchute.insertion import make_inflow
-from jaxchute.model import Capacities, build, case_inputs, initial_state
+from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.room import Capacities
 from jaxchute.state import EXITED, FLOWING
 from jaxchute.step import advance
 
@@ -299,7 +300,8 @@ def test_a_fault_stops_the_run_and_keeps_what_came_before(config):
     # 0.7 m/s: more than twice the insertion speed, reached ~0.055 s after the first release
     # (the fall to the floor), so several samples come before the fault; chunks of 4 records
     # (2000 steps), so that the last record before the fault is inside a chunk.
-    model = dataclasses.replace(build(config), max_speed=0.7)
+    model = build(config)
+    model = dataclasses.replace(model, domain=dataclasses.replace(model.domain, max_speed=0.7))
     record_every = model.record_every
     (run,), capacities = driver.run(model, [driver.Case(case_inputs(model, 30.0), make_inflow(config, seed=0))])
     r = sim.collect(config, run, capacities)

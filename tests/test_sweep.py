@@ -24,8 +24,9 @@ from jaxchute import engine as sim
 from jaxchute import in_play
 from jaxchute.cli import main
 from jaxchute.config import load_config
-from jaxchute.model import Capacities, build
+from jaxchute.model import build
 from jaxchute.results import load_results
+from jaxchute.room import Capacities
 from jaxchute.sweep import case_bytes, default_batch_size, pad_cases, run_cases, sweep
 
 OVERRIDES = TINY
