@@ -143,9 +143,14 @@ def _contiguous(a: np.ndarray) -> np.ndarray:
     return a if a.flags.c_contiguous else a.copy(order="C")
 
 
+# classes that moved since checkpoints named them: old name -> new name
+MOVED = {"jaxchute.model:Capacities": "jaxchute.room:Capacities"}
+
+
 def _class(node_kind: str, name: str, where: str):
-    """The jaxchute class `name` ("module:qualname") of a dataclass or NamedTuple node."""
-    module, _, qualname = name.partition(":")
+    """The jaxchute class `name` ("module:qualname", or its new place in MOVED) of a dataclass or
+    NamedTuple node."""
+    module, _, qualname = MOVED.get(name, name).partition(":")
     if not (module == "jaxchute" or module.startswith("jaxchute.")):
         raise CheckpointError(f"names the class {name}; allowed: jaxchute's own classes")
     try:

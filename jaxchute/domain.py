@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import neighbors, sizes
+from jaxchute import sizes
 from jaxchute.state import FLOWING, WAITING
 
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
@@ -34,7 +34,8 @@ class Domain:
 
     kind: what it is ("half-pipe", "mesh", "collection", "periodic bed"); walls: the analytic
     walls (walls.py), each with `surfaces` contact-state slots per particle; mesh: the facets
-    (mesh.MeshWall), whose K slots come after the walls', or None; grid: the lists' box (a
+    (mesh.MeshWall), whose K slots come after the walls', or None; grid: the lists' box
+    (neighbors.Grid; a
     particle outside it is lost; periodic along its periodic axes); parking (N, 3): where a
     particle goes once it has left, one list cutoff from any other; face_z: the insertion face,
     behind which particles wait; exit_z: the exit plane (inf: none); rim_radius: a particle
@@ -50,7 +51,7 @@ class Domain:
     kind: str
     walls: tuple
     mesh: object
-    grid: neighbors.Grid
+    grid: object
     parking: np.ndarray
     face_z: float
     max_speed: float
@@ -86,6 +87,8 @@ def chute_layout(config, walls, n_particles, column_depth, all_pairs=False):
     the reference deck's domain (a particle thrown higher is lost). With `all_pairs` (a few
     dozen beads over a collection box, whose grid would be ~1e6 cells) the cutoff is the grid's
     diagonal instead: one cell, a list of all N (N-1)/2 pairs that never needs a rebuild."""
+    from jaxchute import neighbors  # loads jax-md's partition: not at import (the exports build no domain)
+
     cutoff, skin = list_reach(config.species)
     wall_lo = np.min([w.bounds()[0] for w in walls], axis=0)
     wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)

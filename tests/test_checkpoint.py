@@ -207,6 +207,23 @@ def test_the_loop_state_round_trips_exactly(tmp_path):
         assert f["arrays/batch/2/position"].shape == (6, 3) and "arrays/batch/2/pair/history" in f
 
 
+def test_a_checkpoint_naming_a_class_where_it_was_before_loads(tmp_path, monkeypatch):
+    """Capacities moved from model.py to room.py: a checkpoint written when it was
+    jaxchute.model:Capacities loads into room.Capacities (checkpoint.MOVED)."""
+    from jaxchute import room
+
+    state = _loop_state()
+    with monkeypatch.context() as m:
+        m.setattr(room.Capacities, "__module__", "jaxchute.model")
+        ck.write(tmp_path / "r.h5.checkpoint", META, state)
+    import h5py
+
+    with h5py.File(tmp_path / "r.h5.checkpoint", "r") as f:
+        assert '"jaxchute.model:Capacities"' in f.attrs["tree"]
+    _, back = ck.load(tmp_path / "r.h5.checkpoint")
+    _assert_same_tree(state, back)
+
+
 def test_pytrees_that_gain_fields_are_stored_by_their_fields(tmp_path, monkeypatch):
     """A State with more fields (an (N, K) int array, a dict of (N, K, 3) arrays) and Capacities
     with one more tuple: written and read back with no change to checkpoint.py; a checkpoint of
