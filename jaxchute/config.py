@@ -43,6 +43,7 @@ __all__ = [
     "Material",
     "Wall",
     "Species",
+    "MeshMaterial",
     "Chute",
     "WALL_KINDS",
     "Insertion",
@@ -264,6 +265,14 @@ class Wall(_Contact):
 
 
 @dataclass(frozen=True)
+class MeshMaterial(_Contact):
+    """The particle-wall properties of one mesh of chute.mesh (`[[mesh_material]]`): `file` names
+    it as chute.mesh does (resolved alike); every key left out takes [wall]'s value."""
+
+    file: str = key("", STR, NonEmpty())
+
+
+@dataclass(frozen=True)
 class Species:
     """One particle species: its name, its share of the mass and its diameters: one `diameter`
     (distribution "constant", the default) or a distribution by mass (jaxchute/sizes.py):
@@ -423,6 +432,7 @@ class Config:
     optimise: Optimise = field(default_factory=Optimise)
     collection: Collection = field(default_factory=Collection)
     periodic: Periodic = field(default_factory=Periodic)
+    mesh_material: tuple[MeshMaterial, ...] = ()
 
 
 _CLASSES = {
@@ -436,6 +446,7 @@ _CLASSES = {
     "optimise": Optimise,
     "collection": Collection,
     "periodic": Periodic,
+    "mesh_material": MeshMaterial,
 }
 
 SCHEMA: dict[str, dict[str, Spec]] = {
@@ -647,6 +658,43 @@ def _load_species(raw: Any) -> tuple[Species, ...]:
     return tuple(out)
 
 
+def _load_mesh_materials(raw: Any, wall: Mapping, meshes: tuple, resolved) -> tuple[MeshMaterial, ...]:
+    """The MeshMaterial of each [[mesh_material]] table: its `file` one of chute.mesh (`meshes`, as
+    written; compared as `resolved` paths), once; the keys left out take [wall]'s values."""
+    keys = ", ".join(SCHEMA["mesh_material"])
+    if not isinstance(raw, list) or not all(isinstance(e, Mapping) for e in raw):
+        raise ConfigError(
+            f"mesh_material = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+            f"allowed: an array of tables [[mesh_material]] with keys {keys}"
+        )
+    files = [str(resolved(m)) for m in meshes]
+    out, seen = [], {}
+    for i, entry in enumerate(raw):
+        where = f"mesh_material.{i}"
+        _reject_unknown("mesh_material", entry, where, "[[mesh_material]]")
+        if "file" not in entry:
+            raise ConfigError(f"{where}.file is missing; allowed: one of chute.mesh = {_show(list(meshes))}")
+        name = _convert(f"{where}.file", entry["file"], SCHEMA["mesh_material"]["file"])
+        path = str(resolved(name))
+        if path not in files:
+            raise ConfigError(
+                f"{where}.file = {_show(name)} is not one of chute.mesh = {_show(list(meshes))}; "
+                "allowed: a file of chute.mesh, as written there"
+            )
+        if path in seen:
+            raise ConfigError(
+                f"{where}.file = {_show(name)} repeats mesh_material.{seen[path]}.file; allowed: one table per mesh"
+            )
+        seen[path] = i
+        values = {
+            k: _convert(f"{where}.{k}", entry.get(k, wall[k]), spec)
+            for k, spec in SCHEMA["mesh_material"].items()
+            if k != "file"
+        }
+        out.append(MeshMaterial(file=path, **values))
+    return tuple(out)
+
+
 def species_table(s: Species) -> dict[str, Any]:
     """The [[species]] table of `s`: name, diameter, mass_fraction, and for a distribution its
     distribution, sigma (normal, lognormal) and bounds."""
@@ -715,7 +763,10 @@ def config_from_dict(
                 )
         sections["chute"] = dataclasses.replace(sections["chute"], mesh=tuple(str(p) for p in paths))
 
-    cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **sections)
+    mesh_material = _load_mesh_materials(d.get("mesh_material", []), wall, meshes, resolved)
+    cfg = Config(
+        material=Material(**material), wall=Wall(**wall), species=species, mesh_material=mesh_material, **sections
+    )
     for check in _CROSS_CHECKS:
         check(cfg)
     return cfg
@@ -776,6 +827,11 @@ def _check_walls(cfg: Config) -> None:
         )
     if ch.walls == "mesh" and cfg.periodic.enabled:
         raise ConfigError('chute.walls = "mesh" with periodic.enabled = true; allowed: one of them')
+    if cfg.mesh_material and ch.walls != "mesh":
+        raise ConfigError(
+            f"[[mesh_material]] is given but chute.walls = {_show(ch.walls)}; "
+            'allowed: [[mesh_material]] only with chute.walls = "mesh"'
+        )
 
 
 def _check_chute_width(cfg: Config) -> None:
@@ -1335,6 +1391,9 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
             continue  # no experiment, no periodic chute: the config text of the study's case is unchanged
         if f.name == "species":
             out["species"] = [species_table(s) for s in value]
+        elif f.name == "mesh_material":
+            if value:  # none: the config text of a case without them is unchanged
+                out["mesh_material"] = [dataclasses.asdict(m) for m in value]
         else:
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(value).items()}
     return out
@@ -1357,9 +1416,9 @@ def config_to_toml(cfg: Config) -> str:
             lines.append(f"{line}  # {unit}" if unit else line)
 
     for section, values in d.items():
-        if section == "species":
+        if section in ("species", "mesh_material"):
             for entry in values:
-                table("[[species]]", "species", entry)
+                table(f"[[{section}]]", section, entry)
         else:
             table(f"[{section}]", section, values)
     return "\n".join(lines) + "\n"
@@ -1381,6 +1440,8 @@ def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
             raise ConfigError(f"unknown section {section}; allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
             d["species"] = [species_table(s) if isinstance(s, Species) else dict(s) for s in updates]
+        elif section == "mesh_material":
+            d["mesh_material"] = [dataclasses.asdict(m) if isinstance(m, MeshMaterial) else dict(m) for m in updates]
         else:
             d[section] = {**d.get(section, {}), **_table(section, updates, section)}
     return config_from_dict(d)

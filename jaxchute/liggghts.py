@@ -20,6 +20,7 @@ other style; its manual: "any kind of distribution can be approximated" by sever
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 from pathlib import Path
@@ -272,8 +273,17 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         for name, source in zip(names, user_meshes):
             shutil.copyfile(source, out / f"{name}.stl")
             chute_walls[f"{name}.stl"] = len(read_stl(source))
-        wall_fixes = "".join(f"fix {name} all mesh/surface file {name}.stl type {wall_type}\n" for name in names)
+        own = {m.file: m for m in cfg.mesh_material}  # a mesh of its own material: a type of its own
+        mesh_types = {}
+        for source in user_meshes:
+            if source in own:
+                mesh_types[source] = (box_type + 1 if cfg.collection.enabled else wall_type + 1) + len(mesh_types)
+        wall_fixes = "".join(
+            f"fix {name} all mesh/surface file {name}.stl type {mesh_types.get(source, wall_type)}\n"
+            for name, source in zip(names, user_meshes)
+        )
     else:  # the chute's walls, each meshed by its own `triangles` (walls.py)
+        own, mesh_types = {}, {}
         names = ["pipe", "endw"]
         chute_walls = {
             f"{name}.stl": _write_stl(out / f"{name}.stl", name, wall.triangles(n_seg))
@@ -314,22 +324,25 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
             "open at the exit and the rim."
         )
         wall_names = "half-pipe, end wall"
-    n_types = box_type if box_walls else wall_type
-    types = range(1, n_types + 1)
+    # the surfaces' types and their keys: the walls [wall]'s; the box [wall]'s E, nu and rolling
+    # friction with [collection]'s restitution and friction (as model.box_material); a mesh of
+    # its own [[mesh_material]], its own
     box = cfg.collection
+    surfaces = {wall_type: w}
+    if box_walls:
+        surfaces[box_type] = dataclasses.replace(w, restitution=box.restitution, friction=box.friction)
+    surfaces.update({t: own[source] for source, t in mesh_types.items()})
+    n_types = n_species + len(surfaces)
+    types = range(1, n_types + 1)
 
-    def per_type(particle, wall):
-        return (
-            " ".join(_g(particle) for _ in range(n_species))
-            + " "
-            + " ".join(_g(wall) for _ in range(n_types - n_species))
-        )
+    def per_type(key):
+        values = [getattr(m, key)] * n_species + [getattr(surfaces[t], key) for t in sorted(surfaces)]
+        return " ".join(_g(v) for v in values)
 
-    def per_pair(particle, wall, box_value=None):
-        def value(i, j):
-            if box_type in (i, j) and box_walls:
-                return box_value
-            return wall if wall_type in (i, j) else particle
+    def per_pair(key):
+        def value(i, j):  # a particle against a surface: the surface's (of two surfaces, the later's)
+            touching = [t for t in (i, j) if t in surfaces]
+            return getattr(surfaces[max(touching)] if touching else m, key)
 
         rows = [[value(i, j) for j in types] for i in types]
         return " &\n    ".join(" ".join(_g(v) for v in row) for row in rows)
@@ -339,6 +352,11 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         f"the lab;\n#   restitution {box.restitution}, friction {box.friction}; jaxchute/collection.py)\n"
         if box_walls
         else ""
+    )
+    mesh_doc = "".join(
+        f"#   type {mesh_types[source]}: {name} (its [[mesh_material]])\n"
+        for name, source in zip(names, user_meshes)
+        if source in mesh_types
     )
     box_fixes = "".join(f"fix {w.name} all mesh/surface file {w.name}.stl type {box_type}\n" for w in box_walls)
     wall_meshes = " ".join([*names, *(w.name for w in box_walls)])
@@ -403,7 +421,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         rolling = f" rolling_friction {m.rolling_model}"
         rolling_property = (
             f"fix m5 all property/global coefficientRollingFriction peratomtypepair {n_types} &\n"
-            f"    {per_pair(m.rolling_friction, w.rolling_friction, w.rolling_friction)}\n"
+            f"    {per_pair('rolling_friction')}\n"
         )
     deck = f"""\
 # LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
@@ -419,7 +437,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
 # Atom types:
 {species_doc}
 #   type {wall_type}: the walls ({wall_names}; the faces use it too but touch nothing)
-{box_doc}# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
+{box_doc}{mesh_doc}# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
 # Meshes: {", ".join(f"{name} {n} facets" for name, n in facets.items())}.
 
 variable TMAX index {_g(run.t_end)}
@@ -438,12 +456,12 @@ neighbor        {_g(r_min)} bin
 neigh_modify    delay 0
 
 # materials: particle-particle from [material], particle-wall (type {wall_type}) from [wall]
-fix m1 all property/global youngsModulus peratomtype {per_type(m.youngs_modulus, w.youngs_modulus)}
-fix m2 all property/global poissonsRatio peratomtype {per_type(m.poisson_ratio, w.poisson_ratio)}
+fix m1 all property/global youngsModulus peratomtype {per_type("youngs_modulus")}
+fix m2 all property/global poissonsRatio peratomtype {per_type("poisson_ratio")}
 fix m3 all property/global coefficientRestitution peratomtypepair {n_types} &
-    {per_pair(m.restitution, w.restitution, box.restitution)}
+    {per_pair("restitution")}
 fix m4 all property/global coefficientFriction peratomtypepair {n_types} &
-    {per_pair(m.friction, w.friction, box.friction)}
+    {per_pair("friction")}
 {rolling_property}
 pair_style      gran model hertz tangential history{rolling}
 pair_coeff      * *

@@ -37,9 +37,10 @@ class Model:
 
     case: the config with angle 0, seed 0 and default [optimise]; n: particles (one parking place each); dt (s);
     domain: its walls, the lists' box, parking, exits and what ends a run (domain.py); law
-    (contact.py); pair_material (S, S), wall_material (S,) and, with the collection box,
-    box_material (S,): the config's effective contact properties; record_every: steps per series
-    sample; records_per_chunk.
+    (contact.py); pair_material (S, S), wall_material (S,), with the collection box
+    box_material (S,), and with [[mesh_material]] mesh_material (M, S) for the meshes of
+    chute.mesh whose `mesh_own` (M,) is true: the config's effective contact properties;
+    record_every: steps per series sample; records_per_chunk.
     """
 
     case: Config
@@ -55,6 +56,8 @@ class Model:
     n_species: int
     snapshot_every: int
     box_material: contact.Material | None = None
+    mesh_own: np.ndarray | None = None
+    mesh_material: contact.Material | None = None
 
     @functools.cached_property
     def neighbor_fn(self):
@@ -76,14 +79,12 @@ def materials(config, dtype):
     """Effective contact properties by species pair (S, S) and by species against the wall (S,)."""
     m, w = config.material, config.wall
     n_species = len(config.species)
-    E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
-    G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
-    E_pw = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
-    G_pw = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, w.youngs_modulus, w.poisson_ratio)
 
     def table(value, shape):
         return jnp.full(shape, value, dtype=dtype)
 
+    E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
+    G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
     pair = contact.Material(
         table(E_pp, (n_species,) * 2),
         table(G_pp, (n_species,) * 2),
@@ -91,14 +92,41 @@ def materials(config, dtype):
         table(m.friction, (n_species,) * 2),
         table(m.rolling_friction, (n_species,) * 2),
     )
-    wall = contact.Material(
-        table(E_pw, n_species),
-        table(G_pw, n_species),
-        table(contact.damping_beta(w.restitution), n_species),
-        table(w.friction, n_species),
-        table(w.rolling_friction, n_species),
+    return pair, against(m, w, n_species, dtype)
+
+
+def against(particle, wall, n_species: int, dtype) -> contact.Material:
+    """Effective contact properties (S,) of the particles ([material]) against a wall of
+    `wall`'s keys ([wall], or one [[mesh_material]])."""
+
+    def table(value):
+        return jnp.full(n_species, value, dtype=dtype)
+
+    E = contact.effective_youngs_modulus(
+        particle.youngs_modulus, particle.poisson_ratio, wall.youngs_modulus, wall.poisson_ratio
     )
-    return pair, wall
+    G = contact.effective_shear_modulus(
+        particle.youngs_modulus, particle.poisson_ratio, wall.youngs_modulus, wall.poisson_ratio
+    )
+    return contact.Material(
+        table(E),
+        table(G),
+        table(contact.damping_beta(wall.restitution)),
+        table(wall.friction),
+        table(wall.rolling_friction),
+    )
+
+
+def mesh_materials(config, dtype) -> tuple:
+    """(own (M,) bool, material (M, S)) of the meshes of chute.mesh: which have a [[mesh_material]]
+    and its effective contact properties (the others' rows [wall]'s, not used: a run takes
+    [wall]'s from its CaseInputs); (None, None) when none has one."""
+    if not config.mesh_material:
+        return None, None
+    own = {m.file: m for m in config.mesh_material}
+    rows = [against(config.material, own.get(f, config.wall), len(config.species), dtype) for f in config.chute.mesh]
+    table = contact.Material(*(jnp.stack(field) for field in zip(*rows)))
+    return np.array([f in own for f in config.chute.mesh]), table
 
 
 def law_of(config) -> contact.HertzHistory:
@@ -145,6 +173,7 @@ def _build(case) -> Model:
     dtype = jnp.float64 if case.run.precision == "float64" else jnp.float32
     domain = domain_of(case, dtype)
     pair, wall = materials(case, dtype)
+    mesh_own, mesh_material = mesh_materials(case, dtype)
     return Model(
         case=case,
         dtype=dtype,
@@ -159,6 +188,8 @@ def _build(case) -> Model:
         n_species=len(case.species),
         snapshot_every=case.run.snapshot_every,
         box_material=box_material(case, wall) if case.collection.enabled else None,
+        mesh_own=mesh_own,
+        mesh_material=mesh_material,
     )
 
 

@@ -151,8 +151,9 @@ def wall_forces(
     flowing = state.status == FLOWING
     radius = particles.radius
 
-    def law(overlap, normal, wall_state, who, wall):
-        """The law on the contacts of particles `who` (normal: wall -> particle) with `wall`."""
+    def law(overlap, normal, wall_state, who, wall, by_contact=None):
+        """The law on the contacts of particles `who` (normal: wall -> particle) with `wall`, of
+        its material, or of `by_contact` (a Material per contact) where given."""
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
         velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
@@ -160,7 +161,9 @@ def wall_forces(
         response = model.law(
             Contact(overlap, normal, velocity, r, particles.mass[who], (lever / centre_to_wall)[:, None] * spin),
             wall_state,
-            _pick(model.box_material if wall.material == "box" else material, particles.species[who]),
+            _pick(model.box_material if wall.material == "box" else material, particles.species[who])
+            if by_contact is None
+            else by_contact,
             model.dt,
         )
         torque = -lever[:, None] * jnp.cross(normal, response.tangent)
@@ -237,6 +240,7 @@ def wall_forces(
             {f: v[who, source[flat]] for f, v in slots.items()},
             who,
             model.domain.mesh,
+            None if model.mesh_material is None else mesh_material(state.facets[who, slot], who),
         )
         where = jnp.where(live, who, n)
         new_state = {
@@ -248,6 +252,14 @@ def wall_forces(
             new_state,
             n_touching,
         ), touch.count
+
+    def mesh_material(facet, who):
+        """The material of each contact with a mesh facet: its mesh's [[mesh_material]], or
+        [wall]'s (`material`, traced) for a mesh without one."""
+        part = jnp.asarray(np.append(model.domain.mesh.mesh.part, 0))[facet]  # the padding facet: mesh 0
+        species = particles.species[who]
+        own = jnp.asarray(model.mesh_own)[part]
+        return Material(*(jnp.where(own, m[part, species], w[species]) for m, w in zip(model.mesh_material, material)))
 
     def gated(wall, k):
         def evaluate():

@@ -180,8 +180,8 @@ def test_toml_output_lists_every_key():
     one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
     d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
-        if section in ("collection", "periodic"):
-            assert section not in d  # no experiment, no periodic chute: left out, the case's text is unchanged
+        if section in ("collection", "periodic", "mesh_material"):
+            assert section not in d  # no experiment, periodic chute or meshes: left out, the case's text unchanged
             continue
         if section != "species":
             assert set(d[section]) == set(keys)

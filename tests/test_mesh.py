@@ -281,6 +281,25 @@ def test_export_liggghts_writes_the_meshes_it_was_given(tmp_path):
     assert "chute_pipe.stl" not in deck
 
 
+def test_export_liggghts_gives_a_mesh_of_its_own_material_a_type_of_its_own(tmp_path):
+    from jaxchute.config import replace
+    from jaxchute.liggghts import write_deck
+
+    config = load_config("configs/small.toml", _small_mesh_chute(tmp_path))
+    end = config.chute.mesh[1]
+    config = replace(config, mesh_material=[{"file": end, "friction": 0.125, "restitution": 0.5}])
+    deck = write_deck(config, 30.0, 0, tmp_path / "deck").read_text()
+    # two species (types 1, 2), the walls (3: [wall], also the pipe's) and the end (4: its own)
+    assert "create_box      4 domain" in deck
+    assert "fix mesh0_pipe all mesh/surface file mesh0_pipe.stl type 3" in deck
+    assert "fix mesh1_end all mesh/surface file mesh1_end.stl type 4" in deck
+    rows = deck.split("coefficientFriction peratomtypepair 4 &\n")[1].split("\n")[:4]
+    friction = [[float(v) for v in row.replace("&", "").split()] for row in rows]
+    w, m = config.wall.friction, config.material.friction
+    assert friction[0] == [m, m, w, 0.125] and [row[3] for row in friction] == [0.125] * 4
+    assert "youngsModulus peratomtype" in deck and deck.count("0.125") == 7  # 4 + 3 of the symmetric matrix
+
+
 def test_a_mesh_run_records_its_geometry(tmp_path):
     import h5py
 

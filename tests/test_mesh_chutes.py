@@ -15,7 +15,7 @@ import pytest
 
 import jaxchute
 from jaxchute import chute, validation
-from jaxchute.config import ConfigError, load_config
+from jaxchute.config import ConfigError, config_to_toml, load_config, replace
 from jaxchute.model import build
 
 jaxchute.configure()  # float64, as validation.incline
@@ -112,3 +112,35 @@ def test_a_sphere_rolls_down_the_v_groove_on_both_planes():
     assert a == pytest.approx(5 / 9 * g * math.sin(theta), rel=1e-2)
     assert a < 0.9 * 5 / 7 * g * math.sin(theta)  # not the flat floor's rolling
     assert moved < 1e-4
+
+
+@pytest.mark.parametrize("own_mesh, slides", [("rectangular_walls.stl", True), ("rectangular_end.stl", False)])
+def test_a_mesh_of_its_own_material_takes_its_friction_and_the_others_the_walls(own_mesh, slides):
+    """[[mesh_material]] friction = 0.05 on the rectangle's floor and sides: the sphere slides,
+    a = g (sin - mu cos) (sliding where tan(theta) > 7/2 mu); on its end wall only: the floor
+    keeps [wall]'s 0.3 and the sphere rolls, a = 5/7 g sin. Tolerance 1e-2 as validation.py's
+    against theory."""
+    base = _sphere_model(RECT).case
+    config = replace(base, mesh_material=[{"file": str(CONFIGS / "meshes" / own_mesh), "friction": 0.05}])
+    assert config.mesh_material[0].restitution == config.wall.restitution  # the keys left out: [wall]'s
+    g, theta = chute.GRAVITY, math.radians(THETA)
+    a, moved = _acceleration(build(config), [0.0, -0.025 + R, 0.3], [0.0, -g * math.cos(theta), g * math.sin(theta)])
+    expected = g * (math.sin(theta) - 0.05 * math.cos(theta)) if slides else 5 / 7 * g * math.sin(theta)
+    assert a == pytest.approx(expected, rel=1e-2)
+    assert moved < 1e-4
+
+
+def test_mesh_materials_name_a_mesh_of_the_chute_once(tmp_path):
+    walls, end = (str(CONFIGS / "meshes" / f"rectangular_{p}.stl") for p in ("walls", "end"))
+    base = load_config(RECT)
+    with pytest.raises(ConfigError, match=r"mesh_material.0.file = .* is not one of chute.mesh"):
+        replace(base, mesh_material=[{"file": str(tmp_path / "other.stl")}])
+    with pytest.raises(ConfigError, match=r"mesh_material.1.file = .* repeats mesh_material.0.file"):
+        replace(base, mesh_material=[{"file": walls}, {"file": walls, "friction": 0.1}])
+    with pytest.raises(ConfigError, match=r"unknown key mesh_material.0.density"):
+        replace(base, mesh_material=[{"file": end, "density": 1.0}])
+    with pytest.raises(ConfigError, match=r"mesh_material.0.friction = -1"):
+        replace(base, mesh_material=[{"file": end, "friction": -1}])
+    own = replace(base, mesh_material=[{"file": end, "friction": 0.1}])
+    (tmp_path / "own.toml").write_text(config_to_toml(own))
+    assert "[[mesh_material]]" in config_to_toml(own) and load_config(tmp_path / "own.toml") == own
