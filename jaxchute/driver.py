@@ -464,6 +464,40 @@ def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particle
     return ended, int(np.max(record_steps[-1]))
 
 
+def _key_args(capacities: Capacities, m: int, options) -> tuple:
+    """What the program of a subset of m particles is compiled for (chunk.Programs.key), with
+    `options` (device mesh, observe, transform, tangent damping)."""
+    mesh, observe, transform, tangent_damping = options
+    return (
+        m,
+        capacities.contact_room(m),
+        capacities.list_sizes(m),
+        mesh,
+        observe,
+        transform,
+        tangent_damping,
+        (capacities.facets, capacities.facet_pair_room(m)),
+    )
+
+
+def _call_chunk(programs: Programs, model: Model, capacities: Capacities, options, args, bar):
+    """The chunk's outputs for `args` (steps, inputs, state, nbrs, particles, subset, ...), its
+    program compiled (or loaded) on a first call of its shape."""
+    size = args[5].index.shape[1]
+    key, program = programs.chunk(model, *_key_args(capacities, size, options))
+    if not programs.ran(model, key):
+        bar.compiling(size)
+    return programs.call(model, key, program, args)
+
+
+def _compile_ahead(programs: Programs, model: Model, capacities: Capacities, options, args):
+    """Compile, in the background, the programs of the subset sizes larger than `args`'."""
+    size = args[5].index.shape[1]
+    for larger in (m for m in in_play.sizes(model.n) if m > size):
+        key = programs.key(*_key_args(capacities, larger, options))
+        programs.compile_ahead(model, key, (*args[:5], _subset_like(args[5], larger), *args[6:]))
+
+
 def run(
     model: Model,
     cases,
@@ -508,6 +542,7 @@ def run(
     last = last_step_of(model) if last_step is None else int(last_step)
     tangent = transform == "tangent"
     mesh, place = _mesh(devices), _placer(_mesh(devices), devices[0])
+    options = (mesh, observe, transform, tangent_damping)  # what a chunk's program is compiled for
     chunk_steps_max = model.records_per_chunk * model.record_every
     n_facets = model.domain.mesh.mesh.n if model.domain.mesh is not None else 0  # the padding facet
 
@@ -603,31 +638,11 @@ def run(
                 status, z, velocity_z, radius, steps * model.dt, model.domain.face_z, everyone, active
             )
             size = subset.index.shape[1]
-
-            def shape(m):
-                """What the program of a subset of m particles is compiled for (Programs.key)."""
-                return (
-                    m,
-                    capacities.contact_room(m),
-                    capacities.list_sizes(m),
-                    mesh,
-                    observe,
-                    transform,
-                    tangent_damping,
-                    (capacities.facets, capacities.facet_pair_room(m)),
-                )
-
-            key, program = programs.chunk(model, *shape(size))
-            if not programs.ran(model, key):
-                bar.compiling(size)
             extra = (keep, d_state) if tangent else ()
             args = (jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
-            out = programs.call(model, key, program, args)  # compiled or loaded on a first call
+            out = _call_chunk(programs, model, capacities, options, args, bar)
             if compile_ahead:  # the larger sizes' programs, while this one runs (not while it compiles)
-                for larger in (m for m in in_play.sizes(model.n) if m > size):
-                    programs.compile_ahead(
-                        model, programs.key(*shape(larger)), (*args[:5], _subset_like(args[5], larger), *extra)
-                    )
+                _compile_ahead(programs, model, capacities, options, args)
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
             verdict = judge(capacities, size, active, at, model.record_every, state_new, part_nbrs, reached)
             if verdict.count:
