@@ -179,7 +179,8 @@ def one(chute: str, n: int, settle_s: float, runs: Path, particle_steps: float) 
 
     from jaxchute import driver, neighbors, periodic
     from jaxchute.chunk import sample
-    from jaxchute.config import load_config, memory_estimate
+    from jaxchute.config import load_config
+    from jaxchute.footprint import memory_estimate
     from jaxchute.insertion import Inflow
     from jaxchute.model import Capacities, build, case_inputs
     from jaxchute.state import EXITED, FLOWING, LOST, open_contacts

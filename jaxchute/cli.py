@@ -46,7 +46,8 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, check_memory, load_config, replace
+from jaxchute.config import ConfigError, load_config, replace
+from jaxchute.footprint import check_memory
 from jaxchute.outputs import Output, OutputError, PathLock
 
 PROG = "jaxchute"

@@ -531,7 +531,8 @@ def test_large_species_defaults_to_the_last_and_must_name_a_species():
 
 
 def test_step_counter_and_sideways_velocity_and_memory_are_refused():
-    from jaxchute.config import MAX_STEPS, check_memory, load_config
+    from jaxchute.config import MAX_STEPS, load_config
+    from jaxchute.footprint import check_memory
 
     _raises(["run.t_end", "30000.0", "3e+09 steps", "2^31"], load_config, SMALL, overrides=["run.t_end=30000"])
     load_config(SMALL, overrides=["run.t_end=20000"])  # 2e9 steps: allowed

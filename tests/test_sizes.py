@@ -18,10 +18,10 @@ from jaxchute.config import (
     config_to_toml,
     is_large,
     load_config,
-    memory_estimate,
     validate,
 )
 from jaxchute.config import tomllib as toml
+from jaxchute.footprint import memory_estimate
 from jaxchute.insertion import draw_particles, make_inflow, species_counts
 from jaxchute.model import build
 
