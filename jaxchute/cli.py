@@ -27,7 +27,6 @@ both run (the second refuses at its start).
 from __future__ import annotations
 
 import argparse
-import csv
 import errno
 import json
 import math
@@ -1124,237 +1123,24 @@ def _start_bed(path, load_group) -> dict:
 
 
 # --------------------------------------------------------------------------------------------
-# validate: the physics checks of physics.md (the same cases and tolerances as
-# tests/test_physics.py), as one table.
+# validate: the physics checks of physics.md as one table (the report is validation.py's).
 # --------------------------------------------------------------------------------------------
-
-_VALIDATE_FIELDS = (
-    "check",
-    "quantity",
-    "unit",
-    "jaxchute",
-    "theory",
-    "liggghts",
-    "rel_diff_theory",
-    "rel_diff_liggghts",
-    "tol_theory",
-    "tol_liggghts",
-    "result",
-)
-_RESTITUTION = 0.9
-# The rolling-resistance inclines of `validate` (model, angle, mu, mu_r): LIGGGHTS's runs of
-# tests/data/liggghts/decks/in.incline_rolling (run_incline_rolling.sh) give incline_rolling.csv.
-ROLLING_INCLINES = (
-    ("epsd2", 15, 0.3, 0.05),
-    ("epsd2", 30, 0.3, 0.1),
-    ("epsd2", 15, 0.3, 0.3),
-    ("cdt", 15, 0.3, 0.05),
-    ("cdt", 30, 0.3, 0.1),
-)
-_QUICK_INCLINE_T_END = 0.05  # s
-# Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
-# yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
-# the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-6.
-_QUICK_INCLINE_LIGGGHTS_TOL = 1e-3
-
-
-def _reference_dir(arg: str | None) -> Path | None:
-    if arg is not None:
-        path = Path(arg)
-        if not path.is_dir():
-            raise UsageError(
-                f"--reference {arg}: no such directory; allowed: a directory with "
-                f"LIGGGHTS's collision.csv and incline.csv (tests/data/liggghts)"
-            )
-        return path
-    repository = Path(__file__).resolve().parents[1]
-    for base in (repository, Path.cwd().resolve()):  # a source checkout's copy (tests/data/README.md)
-        path = base / "tests" / "data" / "liggghts"
-        if (path / "collision.csv").is_file():
-            return path
-    return None
-
-
-def _read_reference(ref: Path | None, name: str) -> list[dict] | None:
-    if ref is None or not (ref / name).is_file():
-        return None
-    with open(ref / name, newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _check_row(
-    check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None, tol_liggghts=None, scale=None
-) -> dict:
-    """One row: relative differences (to |theory| and |liggghts|, or both to `scale` where the
-    expected value is 0) and the result (pass: every comparison that can be made is within its
-    tolerance; n/a: none can)."""
-    value = float(value)
-    rel_theory = None if theory is None else abs(value - theory) / (abs(theory) if scale is None else scale)
-    rel_liggghts = None if liggghts is None else abs(value - liggghts) / (abs(liggghts) if scale is None else scale)
-    judged = [
-        (r, tol)
-        for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
-        if r is not None and tol is not None
-    ]
-    result = "n/a" if not judged else ("pass" if all(r <= tol for r, tol in judged) else "FAIL")
-    return {
-        "check": check,
-        "quantity": quantity,
-        "unit": unit,
-        "jaxchute": value,
-        "theory": theory,
-        "liggghts": liggghts,
-        "rel_diff_theory": rel_theory,
-        "rel_diff_liggghts": rel_liggghts,
-        "tol_theory": tol_theory if theory is not None else None,
-        "tol_liggghts": tol_liggghts if liggghts is not None else None,
-        "result": result,
-    }
-
-
-def _collision_rows(validation, v_rel, reference) -> list[dict]:
-    dt = 1e-5
-    r = validation.collision(v_rel, dt=dt)
-    tol = validation.TOLERANCES
-    row = next(
-        (
-            x
-            for x in reference or ()
-            if math.isclose(float(x["v_rel_nominal_mps"]), v_rel) and math.isclose(float(x["dt_s"]), dt)
-        ),
-        None,
-    )
-    name = f"collision {v_rel:g} m/s (e {_RESTITUTION:g}, dt {dt:g} s)"
-    mass = 2500.0 * 4 / 3 * math.pi * validation.RADIUS**3
-    return [
-        # tolerances: validation.TOLERANCES, where each is justified
-        _check_row(
-            name,
-            "restitution",
-            "",
-            r["restitution"],
-            _RESTITUTION,
-            tol["restitution_vs_theory"],
-            None if row is None else float(row["e_measured"]),
-            tol["collision_vs_liggghts"],
-        ),
-        _check_row(
-            name,
-            "contact time",
-            "s",
-            r["contact_time"],
-            None,
-            None,
-            None if row is None else float(row["t_contact_s"]),
-            tol["collision_vs_liggghts"],
-        ),
-        # each pair force is computed once, added to one particle and subtracted from the other
-        _check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15, scale=mass * v_rel),
-    ]
-
-
-def _elastic_rows(validation) -> list[dict]:
-    r = validation.collision(1.0, dt=1e-6, restitution=1.0, friction=0.0)
-    name = "elastic collision 1 m/s (e 1, mu 0, dt 1e-06 s)"
-    tol = validation.TOLERANCES
-    return [
-        _check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"], tol["contact_time_vs_hertz"]),
-        _check_row(
-            name,
-            "kinetic energy after",
-            "J",
-            r["kinetic_energy_after"],
-            r["kinetic_energy_before"],
-            tol["elastic_energy"],
-        ),
-    ]
-
-
-def _incline_case(angle, mu, mu_r=0.0, model="none") -> str:
-    """The case name of LIGGGHTS's rows (incline.csv; incline_rolling.csv with a rolling model)."""
-    return f"a{angle:g}_mu{mu:g}_prim" if model == "none" else f"{model}_a{angle:g}_mu{mu:g}_mur{mu_r:g}"
-
-
-def _incline_rows(validation, angle, mu, reference, t_end=0.2, tol_liggghts=None, mu_r=0.0, model="none") -> list[dict]:
-    r = validation.incline(angle, mu, t_end=t_end, rolling_friction=mu_r, rolling_model=model)
-    tol = validation.TOLERANCES
-    tol_liggghts = tol["incline_vs_liggghts"] if tol_liggghts is None else tol_liggghts
-    rolls = bool(r["rolls"])
-    liggghts = None
-    rows = [x for x in reference or () if x["case"] == _incline_case(angle, mu, mu_r, model)]
-    if rows:
-        import numpy as np
-
-        t = np.array([float(x["t_s"]) for x in rows])
-        vz = np.array([float(x["vz_mps"]) for x in rows])
-        # the window of jaxchute's own fit: t > t_end/4 (t > 0.05 s for the full 0.2 s)
-        late = (t > t_end / 4) & (t <= t_end + 1e-12)
-        if late.sum() >= 2:
-            liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
-    motion = ("rolling" if r["rolling"] > 0 else "at rest") if rolls else "sliding"
-    resistance = "" if model == "none" else f", {model} mu_r {mu_r:g}"
-    name = f"incline {angle:g} deg, mu {mu:g}{resistance} ({motion}, {t_end:g} s)"
-    theory = r["rolling"] if rolls else r["sliding"]
-    if theory > 0:
-        row = _check_row(
-            name,
-            "acceleration",
-            "m/s^2",
-            r["acceleration"],
-            float(theory),
-            tol["incline_vs_theory"],
-            liggghts,
-            tol_liggghts,
-        )
-    else:  # held by rolling resistance: both differences relative to the free g sin(theta)
-        scale = float(r["g"] * math.sin(math.radians(angle)))
-        tol_rest = tol["incline_at_rest"]
-        row = _check_row(name, "acceleration", "m/s^2", r["acceleration"], 0.0, tol_rest, liggghts, tol_rest, scale)
-    out = [row]
-    if not rolls:
-        out.append(
-            _check_row(
-                name,
-                "spin acceleration",
-                "rad/s^2",
-                r["spin_acceleration"],
-                float(r["sliding_spin"]),
-                tol["incline_vs_theory"],
-            )
-        )
-    return out
-
-
-def _cell(x, fmt) -> str:
-    return "—" if x is None else format(x, fmt)
-
-
-def _markdown(rows) -> str:
-    lines = [
-        "| check | jaxchute | theory | LIGGGHTS | rel. diff theory | rel. diff LIGGGHTS | "
-        "tolerance theory / LIGGGHTS | result |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
-    ]
-    for r in rows:
-        unit = f" ({r['unit']})" if r["unit"] else ""
-        lines.append(
-            f"| {r['check']}: {r['quantity']}{unit} | {_cell(r['jaxchute'], '.7g')} | "
-            f"{_cell(r['theory'], '.7g')} | {_cell(r['liggghts'], '.7g')} | "
-            f"{_cell(r['rel_diff_theory'], '.1e')} | {_cell(r['rel_diff_liggghts'], '.1e')} | "
-            f"{_cell(r['tol_theory'], 'g')} / {_cell(r['tol_liggghts'], 'g')} | {r['result']} |"
-        )
-    return "\n".join(lines)
 
 
 def cmd_validate(args, argv) -> int:
-    reference = _reference_dir(args.reference)
+    if args.reference is not None and not os.path.isdir(args.reference):
+        raise UsageError(
+            f"--reference {args.reference}: no such directory; allowed: a directory with "
+            f"LIGGGHTS's collision.csv and incline.csv (tests/data/liggghts)"
+        )
     out = Path(args.out) if args.out is not None else None
     if out is not None:
         _check_out_dir("--out", args.out)
-    collisions = _read_reference(reference, "collision.csv")
-    inclines = _read_reference(reference, "incline.csv")
-    rolling = _read_reference(reference, "incline_rolling.csv")
-    found = {"collision.csv": collisions, "incline.csv": inclines, "incline_rolling.csv": rolling}
+    _start_jax()
+    from jaxchute import validation  # imports jax: only now
+
+    reference = Path(args.reference) if args.reference is not None else validation.reference_dir()
+    found = {name: validation.read_reference(reference, name) for name in validation.REFERENCE_FILES}
     if any(v is None for v in found.values()):
         where = "no reference directory found" if reference is None else f"in {reference}"
         status = ", ".join(f"{name} {'found' if v is not None else 'missing'}" for name, v in found.items())
@@ -1362,38 +1148,7 @@ def cmd_validate(args, argv) -> int:
             f"{PROG} validate: LIGGGHTS reference incomplete ({where}; {status}): those columns stay empty",
             file=sys.stderr,
         )
-
-    _start_jax()
-    from jaxchute import validation  # imports jax: only now
-
-    if args.quick:
-        cases = [
-            ("collision 1 m/s", lambda: _collision_rows(validation, 1.0, collisions)),
-            (
-                "incline 30 deg, mu 0.3",
-                lambda: _incline_rows(
-                    validation, 30, 0.3, inclines, t_end=_QUICK_INCLINE_T_END, tol_liggghts=_QUICK_INCLINE_LIGGGHTS_TOL
-                ),
-            ),
-        ]
-    else:
-        cases = [
-            (f"collision {v:g} m/s", lambda v=v: _collision_rows(validation, v, collisions)) for v in (0.1, 1.0, 3.0)
-        ]
-        cases.append(("elastic collision 1 m/s", lambda: _elastic_rows(validation)))
-        cases += [
-            (f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: _incline_rows(validation, a, mu, inclines))
-            for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))
-        ]
-        cases += [
-            (
-                f"incline {a:g} deg, mu {mu:g}, {model} mu_r {mu_r:g}",
-                lambda a=a, mu=mu, mu_r=mu_r, model=model: _incline_rows(
-                    validation, a, mu, rolling, mu_r=mu_r, model=model
-                ),
-            )
-            for model, a, mu, mu_r in ROLLING_INCLINES
-        ]
+    cases = validation.report_cases(args.quick, found)
     rows = []
     for i, (label, run) in enumerate(cases, 1):
         t0 = time.perf_counter()
@@ -1406,40 +1161,13 @@ def cmd_validate(args, argv) -> int:
             file=sys.stderr,
             flush=True,
         )
-
-    failed = [r for r in rows if r["result"] == "FAIL"]
-    judged = [r for r in rows if r["result"] != "n/a"]
-    table = _markdown(rows)
-    summary = f"{len(judged) - len(failed)} of {len(judged)} checks pass" + (
-        f"; FAILED: {', '.join(r['check'] + ': ' + r['quantity'] for r in failed)}" if failed else ""
-    )
-    print(table)
+    print(validation.markdown(rows))
     print()
-    print(summary)
+    print(validation.summary(rows))
     if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        source = str(reference) if reference is not None else "not found"
-        (out / "validation.md").write_text(
-            "# jaxchute validate\n\n"
-            f"The physics checks of docs/physics.md{' (quick subset)' if args.quick else ''}, in "
-            "float64 through the engine's own step, against theory and LIGGGHTS 3.8 "
-            f"(reference: {source}). Relative differences are to |theory| (to m v_rel for the "
-            "momentum change) and to LIGGGHTS's value.\n\n"
-            f"{table}\n\n{summary}\n",
-            encoding="utf-8",
-        )
-        with open(out / "validation.csv", "w", newline="", encoding="utf-8") as f:
-            writer = csv.DictWriter(f, fieldnames=_VALIDATE_FIELDS, lineterminator="\n")
-            writer.writeheader()
-            for r in rows:
-                writer.writerow(
-                    {
-                        k: "" if r[k] is None else (repr(r[k]) if isinstance(r[k], float) else r[k])
-                        for k in _VALIDATE_FIELDS
-                    }
-                )
+        validation.write_report(out, rows, args.quick, reference)
         print(f"wrote {out / 'validation.md'} and {out / 'validation.csv'}")
-    return 1 if failed else 0
+    return 1 if any(r["result"] == "FAIL" for r in rows) else 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -2,6 +2,8 @@
 
     collision(v_rel)        head-on collision of two 3 mm spheres: restitution, contact time
     incline(angle, mu)      a 3 mm sphere on the chute floor: acceleration down the slope
+    report_cases(quick, references), markdown(rows), summary(rows), write_report(out, rows, ...)
+                            `jaxchute validate`: the checks as rows against theory and LIGGGHTS
 
 Both run the driver (driver.py: Verlet, contact law, walls, history, as every run) on
 hand-placed particles inside the chute, far from any wall they should not touch, in float64
@@ -10,7 +12,11 @@ unless asked otherwise, recording every step.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
+import math
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -166,3 +172,289 @@ def incline(
         "rolls": friction >= 2 / 7 * np.tan(theta) + 5 / 7 * mu_r,
         "g": g,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# The report of `jaxchute validate`: the checks above (the cases and tolerances of
+# tests/test_physics.py) as rows against theory and LIGGGHTS's runs, one table.
+# --------------------------------------------------------------------------------------------
+
+FIELDS = (
+    "check",
+    "quantity",
+    "unit",
+    "jaxchute",
+    "theory",
+    "liggghts",
+    "rel_diff_theory",
+    "rel_diff_liggghts",
+    "tol_theory",
+    "tol_liggghts",
+    "result",
+)
+RESTITUTION = 0.9
+# The rolling-resistance inclines of `validate` (model, angle, mu, mu_r): LIGGGHTS's runs of
+# tests/data/liggghts/decks/in.incline_rolling (run_incline_rolling.sh) give incline_rolling.csv.
+ROLLING_INCLINES = (
+    ("epsd2", 15, 0.3, 0.05),
+    ("epsd2", 30, 0.3, 0.1),
+    ("epsd2", 15, 0.3, 0.3),
+    ("cdt", 15, 0.3, 0.05),
+    ("cdt", 30, 0.3, 0.1),
+)
+QUICK_INCLINE_T_END = 0.05  # s
+# Over --quick's short incline (fit from t_end/4 = 12.5 ms) the sphere's settling bounce is not
+# yet damped out; jaxchute's fit samples it every step, LIGGGHTS's file every 1 ms, which moves
+# the two slopes apart by ~1e-4. The full check (fits from 50 ms) holds them to 1e-6.
+QUICK_INCLINE_LIGGGHTS_TOL = 1e-3
+
+
+def reference_dir() -> Path | None:
+    """LIGGGHTS's reference runs of a source checkout (tests/data/liggghts, tests/data/README.md),
+    beside the package or under the working directory; None where neither has them."""
+    repository = Path(__file__).resolve().parents[1]
+    for base in (repository, Path.cwd().resolve()):
+        path = base / "tests" / "data" / "liggghts"
+        if (path / "collision.csv").is_file():
+            return path
+    return None
+
+
+REFERENCE_FILES = ("collision.csv", "incline.csv", "incline_rolling.csv")
+"""LIGGGHTS's results that the checks compare with (tests/data/liggghts/README.md)."""
+
+
+def read_reference(ref: Path | None, name: str) -> list[dict] | None:
+    """The rows of LIGGGHTS's `name` in `ref`, None where it is missing."""
+    if ref is None or not (ref / name).is_file():
+        return None
+    with open(ref / name, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def check_row(
+    check, quantity, unit, value, theory=None, tol_theory=None, liggghts=None, tol_liggghts=None, scale=None
+) -> dict:
+    """One row: relative differences (to |theory| and |liggghts|, or both to `scale` where the
+    expected value is 0) and the result (pass: every comparison that can be made is within its
+    tolerance; n/a: none can)."""
+    value = float(value)
+    rel_theory = None if theory is None else abs(value - theory) / (abs(theory) if scale is None else scale)
+    rel_liggghts = None if liggghts is None else abs(value - liggghts) / (abs(liggghts) if scale is None else scale)
+    judged = [
+        (r, tol)
+        for r, tol in ((rel_theory, tol_theory), (rel_liggghts, tol_liggghts))
+        if r is not None and tol is not None
+    ]
+    result = "n/a" if not judged else ("pass" if all(r <= tol for r, tol in judged) else "FAIL")
+    return {
+        "check": check,
+        "quantity": quantity,
+        "unit": unit,
+        "jaxchute": value,
+        "theory": theory,
+        "liggghts": liggghts,
+        "rel_diff_theory": rel_theory,
+        "rel_diff_liggghts": rel_liggghts,
+        "tol_theory": tol_theory if theory is not None else None,
+        "tol_liggghts": tol_liggghts if liggghts is not None else None,
+        "result": result,
+    }
+
+
+def collision_rows(v_rel, reference) -> list[dict]:
+    """The head-on collision at v_rel (m/s): restitution, contact time, momentum change."""
+    dt = 1e-5
+    r = collision(v_rel, dt=dt)
+    tol = TOLERANCES
+    row = next(
+        (
+            x
+            for x in reference or ()
+            if math.isclose(float(x["v_rel_nominal_mps"]), v_rel) and math.isclose(float(x["dt_s"]), dt)
+        ),
+        None,
+    )
+    name = f"collision {v_rel:g} m/s (e {RESTITUTION:g}, dt {dt:g} s)"
+    mass = 2500.0 * 4 / 3 * math.pi * RADIUS**3
+    return [
+        # tolerances: TOLERANCES, where each is justified
+        check_row(
+            name,
+            "restitution",
+            "",
+            r["restitution"],
+            RESTITUTION,
+            tol["restitution_vs_theory"],
+            None if row is None else float(row["e_measured"]),
+            tol["collision_vs_liggghts"],
+        ),
+        check_row(
+            name,
+            "contact time",
+            "s",
+            r["contact_time"],
+            None,
+            None,
+            None if row is None else float(row["t_contact_s"]),
+            tol["collision_vs_liggghts"],
+        ),
+        # each pair force is computed once, added to one particle and subtracted from the other
+        check_row(name, "momentum change", "kg m/s", r["momentum_change"], 0.0, 1e-15, scale=mass * v_rel),
+    ]
+
+
+def elastic_rows() -> list[dict]:
+    """The elastic, frictionless collision: contact time against Hertz, energy kept."""
+    r = collision(1.0, dt=1e-6, restitution=1.0, friction=0.0)
+    name = "elastic collision 1 m/s (e 1, mu 0, dt 1e-06 s)"
+    tol = TOLERANCES
+    return [
+        check_row(name, "contact time", "s", r["contact_time"], r["hertz_contact_time"], tol["contact_time_vs_hertz"]),
+        check_row(
+            name,
+            "kinetic energy after",
+            "J",
+            r["kinetic_energy_after"],
+            r["kinetic_energy_before"],
+            tol["elastic_energy"],
+        ),
+    ]
+
+
+def incline_case(angle, mu, mu_r=0.0, model="none") -> str:
+    """The case name of LIGGGHTS's rows (incline.csv; incline_rolling.csv with a rolling model)."""
+    return f"a{angle:g}_mu{mu:g}_prim" if model == "none" else f"{model}_a{angle:g}_mu{mu:g}_mur{mu_r:g}"
+
+
+def incline_rows(angle, mu, reference, t_end=0.2, tol_liggghts=None, mu_r=0.0, model="none") -> list[dict]:
+    r = incline(angle, mu, t_end=t_end, rolling_friction=mu_r, rolling_model=model)
+    tol = TOLERANCES
+    tol_liggghts = tol["incline_vs_liggghts"] if tol_liggghts is None else tol_liggghts
+    rolls = bool(r["rolls"])
+    liggghts = None
+    rows = [x for x in reference or () if x["case"] == incline_case(angle, mu, mu_r, model)]
+    if rows:
+        t = np.array([float(x["t_s"]) for x in rows])
+        vz = np.array([float(x["vz_mps"]) for x in rows])
+        # the window of jaxchute's own fit: t > t_end/4 (t > 0.05 s for the full 0.2 s)
+        late = (t > t_end / 4) & (t <= t_end + 1e-12)
+        if late.sum() >= 2:
+            liggghts = float(np.polyfit(t[late], vz[late], 1)[0])
+    motion = ("rolling" if r["rolling"] > 0 else "at rest") if rolls else "sliding"
+    resistance = "" if model == "none" else f", {model} mu_r {mu_r:g}"
+    name = f"incline {angle:g} deg, mu {mu:g}{resistance} ({motion}, {t_end:g} s)"
+    theory = r["rolling"] if rolls else r["sliding"]
+    if theory > 0:
+        row = check_row(
+            name,
+            "acceleration",
+            "m/s^2",
+            r["acceleration"],
+            float(theory),
+            tol["incline_vs_theory"],
+            liggghts,
+            tol_liggghts,
+        )
+    else:  # held by rolling resistance: both differences relative to the free g sin(theta)
+        scale = float(r["g"] * math.sin(math.radians(angle)))
+        tol_rest = tol["incline_at_rest"]
+        row = check_row(name, "acceleration", "m/s^2", r["acceleration"], 0.0, tol_rest, liggghts, tol_rest, scale)
+    out = [row]
+    if not rolls:
+        out.append(
+            check_row(
+                name,
+                "spin acceleration",
+                "rad/s^2",
+                r["spin_acceleration"],
+                float(r["sliding_spin"]),
+                tol["incline_vs_theory"],
+            )
+        )
+    return out
+
+
+def _cell(x, fmt) -> str:
+    return "—" if x is None else format(x, fmt)
+
+
+def markdown(rows) -> str:
+    """The rows as one markdown table."""
+    lines = [
+        "| check | jaxchute | theory | LIGGGHTS | rel. diff theory | rel. diff LIGGGHTS | "
+        "tolerance theory / LIGGGHTS | result |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for r in rows:
+        unit = f" ({r['unit']})" if r["unit"] else ""
+        lines.append(
+            f"| {r['check']}: {r['quantity']}{unit} | {_cell(r['jaxchute'], '.7g')} | "
+            f"{_cell(r['theory'], '.7g')} | {_cell(r['liggghts'], '.7g')} | "
+            f"{_cell(r['rel_diff_theory'], '.1e')} | {_cell(r['rel_diff_liggghts'], '.1e')} | "
+            f"{_cell(r['tol_theory'], 'g')} / {_cell(r['tol_liggghts'], 'g')} | {r['result']} |"
+        )
+    return "\n".join(lines)
+
+
+def report_cases(quick: bool, references: dict) -> list[tuple[str, Callable[[], list[dict]]]]:
+    """`jaxchute validate`'s checks in order: (label, the call that runs one and returns its rows),
+    against the LIGGGHTS rows of `references` (name -> rows or None, :data:`REFERENCE_FILES`);
+    `quick`: the 1 m/s collision and a short 30-degree incline only."""
+    collisions, inclines, rolling = (references[name] for name in REFERENCE_FILES)
+    if quick:
+        return [
+            ("collision 1 m/s", lambda: collision_rows(1.0, collisions)),
+            (
+                "incline 30 deg, mu 0.3",
+                lambda: incline_rows(
+                    30, 0.3, inclines, t_end=QUICK_INCLINE_T_END, tol_liggghts=QUICK_INCLINE_LIGGGHTS_TOL
+                ),
+            ),
+        ]
+    cases = [(f"collision {v:g} m/s", lambda v=v: collision_rows(v, collisions)) for v in (0.1, 1.0, 3.0)]
+    cases.append(("elastic collision 1 m/s", elastic_rows))
+    cases += [
+        (f"incline {a:g} deg, mu {mu:g}", lambda a=a, mu=mu: incline_rows(a, mu, inclines))
+        for a, mu in ((15, 0.3), (30, 0.3), (30, 0.05))
+    ]
+    cases += [
+        (
+            f"incline {a:g} deg, mu {mu:g}, {model} mu_r {mu_r:g}",
+            lambda a=a, mu=mu, mu_r=mu_r, model=model: incline_rows(a, mu, rolling, mu_r=mu_r, model=model),
+        )
+        for model, a, mu, mu_r in ROLLING_INCLINES
+    ]
+    return cases
+
+
+def summary(rows) -> str:
+    """One line: how many of the judged checks pass, and which failed."""
+    failed = [r for r in rows if r["result"] == "FAIL"]
+    judged = [r for r in rows if r["result"] != "n/a"]
+    return f"{len(judged) - len(failed)} of {len(judged)} checks pass" + (
+        f"; FAILED: {', '.join(r['check'] + ': ' + r['quantity'] for r in failed)}" if failed else ""
+    )
+
+
+def write_report(out: Path, rows, quick: bool, reference: Path | None) -> None:
+    """out/validation.md (the table and its summary) and out/validation.csv (one row per check,
+    the columns of :data:`FIELDS`, floats as repr)."""
+    out.mkdir(parents=True, exist_ok=True)
+    source = str(reference) if reference is not None else "not found"
+    (out / "validation.md").write_text(
+        "# jaxchute validate\n\n"
+        f"The physics checks of docs/physics.md{' (quick subset)' if quick else ''}, in "
+        "float64 through the engine's own step, against theory and LIGGGHTS 3.8 "
+        f"(reference: {source}). Relative differences are to |theory| (to m v_rel for the "
+        "momentum change) and to LIGGGHTS's value.\n\n"
+        f"{markdown(rows)}\n\n{summary(rows)}\n",
+        encoding="utf-8",
+    )
+    with open(out / "validation.csv", "w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS, lineterminator="\n")
+        writer.writeheader()
+        for r in rows:
+            writer.writerow(
+                {k: "" if r[k] is None else (repr(r[k]) if isinstance(r[k], float) else r[k]) for k in FIELDS}
+            )

@@ -2,19 +2,19 @@
 
 The full command takes ~40 s (seven engine runs); here it runs once on its hidden `--quick`
 subset (the 1 m/s collision and a short 30-degree incline, ~15 s), and the full case list, the
-tolerances and the exit status are checked with a stand-in for `jaxchute.validation`.
+tolerances and the exit status are checked with stand-ins for `jaxchute.validation`'s
+collision and incline runs (its report, tolerances and cases are the real ones).
 """
 
 import csv
 import math
-import sys
-import types
 from pathlib import Path
 
 import pytest
 
-import jaxchute
-from jaxchute.cli import ROLLING_INCLINES, build_parser, main
+from jaxchute import validation
+from jaxchute.cli import build_parser, main
+from jaxchute.validation import ROLLING_INCLINES
 
 REFERENCE = Path(__file__).resolve().parent / "data" / "liggghts"  # LIGGGHTS's runs (tests/data/README.md)
 
@@ -130,19 +130,8 @@ def _incline(
 
 
 def _fake_validation(monkeypatch, collision=_collision, incline=_incline):
-    # the stand-in's tolerances: the real module's values (validation.TOLERANCES)
-    tolerances = {
-        "restitution_vs_theory": 1e-2,
-        "collision_vs_liggghts": 1e-6,
-        "contact_time_vs_hertz": 2e-2,
-        "elastic_energy": 1e-4,
-        "incline_vs_theory": 1e-2,
-        "incline_vs_liggghts": 1e-6,
-        "incline_at_rest": 1e-5,
-    }
-    fake = types.SimpleNamespace(RADIUS=RADIUS, TOLERANCES=tolerances, collision=collision, incline=incline)
-    monkeypatch.setitem(sys.modules, "jaxchute.validation", fake)
-    monkeypatch.setattr(jaxchute, "validation", fake, raising=False)
+    monkeypatch.setattr(validation, "collision", collision)
+    monkeypatch.setattr(validation, "incline", incline)
 
 
 def _reference(tmp_path):
