@@ -125,22 +125,46 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{PROG}: error: {' '.join(message.split())}{hint}\n")
 
 
-_OVERWRITE_HELP = "replace FILE.h5 if it exists (without it an existing file is refused: exit 2)"
-
-
-def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "config", nargs="?", metavar="CONFIG", help="a TOML case (default: the packaged paper case, configs/paper.toml)"
-    )
-    p.add_argument(
-        "--set",
+_OPTIONS = {
+    "config": dict(
+        nargs="?", metavar="CONFIG", help="a TOML case (default: the packaged paper case, configs/paper.toml)"
+    ),
+    "--set": dict(
         dest="overrides",
         action="append",
         default=[],
         metavar="K=V",
         help="override a config key, value in TOML syntax (repeatable), e.g. "
         '--set insertion.n_particles=500 --set run.precision="float64"',
-    )
+    ),
+    "--angle": dict(type=float, metavar="DEG", help="chute angle (default chute.angle_deg)"),
+    "--seed": dict(type=int, metavar="N", help="insertion seed (default insertion.seed)"),
+    "--seeds": dict(type=_seeds, default=None, metavar="S,T,...", help="insertion seeds (default insertion.seed)"),
+    "--steps": dict(type=_positive_int, default=10, metavar="K", help="optimiser iterations (default %(default)s)"),
+    "--out": dict(metavar="FILE.h5", help="results file (default %(default)s)"),
+    "--overwrite": dict(
+        action="store_true", help="replace FILE.h5 if it exists (without it an existing file is refused: exit 2)"
+    ),
+}
+"""The options that several commands take, declared once; a command may change a field (its
+default, help, ...) where its meaning differs."""
+
+
+def _add(p: argparse.ArgumentParser, name: str, **changes) -> None:
+    """Add the shared option `name` (:data:`_OPTIONS`) to `p`, with `changes` to its fields."""
+    p.add_argument(name, **{**_OPTIONS[name], **changes})
+
+
+def _add_case(p: argparse.ArgumentParser) -> None:
+    """The case: CONFIG and its --set overrides."""
+    _add(p, "config")
+    _add(p, "--set")
+
+
+def _add_results(p: argparse.ArgumentParser, default: str | None, **changes) -> None:
+    """--out FILE.h5 (default `default`) and --overwrite."""
+    _add(p, "--out", default=default, **changes)
+    _add(p, "--overwrite")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,11 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("run", help="simulate one case", description="Simulate one case.")
-    _add_config(p)
-    p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
-    p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
-    p.add_argument("--out", default="jaxchute_run.h5", metavar="FILE.h5", help="results file (default %(default)s)")
-    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _add_case(p)
+    _add(p, "--angle")
+    _add(p, "--seed")
+    _add_results(p, "jaxchute_run.h5")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser(
@@ -166,7 +189,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="simulate a grid of angles and seeds",
         description="Simulate every angle with every seed; print the S table.",
     )
-    _add_config(p)
+    _add_case(p)
     p.add_argument(
         "--angles",
         type=_angles,
@@ -174,11 +197,8 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="A,B,...",
         help="angles in degrees (default 15,30,45,60)",
     )
-    p.add_argument(
-        "--seeds", type=_seeds, default=None, metavar="S,T,...", help="insertion seeds (default insertion.seed)"
-    )
-    p.add_argument("--out", default="jaxchute_sweep.h5", metavar="FILE.h5", help="results file (default %(default)s)")
-    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _add(p, "--seeds")
+    _add_results(p, "jaxchute_sweep.h5")
     p.add_argument("--figures", default=None, metavar="DIR", help="also draw the figures of `jaxchute plot` into DIR")
     p.add_argument(
         "--batch-size",
@@ -206,25 +226,14 @@ def build_parser() -> argparse.ArgumentParser:
         "[optimise] estimator (default: smoothed, antithetic angle perturbations as one "
         "vmapped sweep per iteration). Writes every run and /optimisation.",
     )
-    _add_config(p)
+    _add_case(p)
     p.add_argument("--init", type=float, default=None, metavar="DEG", help="starting angle (default chute.angle_deg)")
     p.add_argument(
         "--bounds", type=_bounds, default=(15.0, 60.0), metavar="LO,HI", help="angle bounds in degrees (default 15,60)"
     )
-    p.add_argument(
-        "--steps", type=_positive_int, default=10, metavar="K", help="optimiser iterations (default %(default)s)"
-    )
-    p.add_argument(
-        "--seeds",
-        type=_seeds,
-        default=None,
-        metavar="S,T,...",
-        help="seeds averaged in the objective (default insertion.seed)",
-    )
-    p.add_argument(
-        "--out", default="jaxchute_optimise.h5", metavar="FILE.h5", help="results file (default %(default)s)"
-    )
-    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _add(p, "--steps")
+    _add(p, "--seeds", help="seeds averaged in the objective (default insertion.seed)")
+    _add_results(p, "jaxchute_optimise.h5")
     p.set_defaults(func=cmd_optimise)
 
     p = sub.add_parser(
@@ -237,13 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
         "batch per iteration). Writes /calibration, the runs at the fitted values and a figure "
         "calibration_FILE.png beside FILE.h5.",
     )
-    _add_config(p)
+    _add_case(p)
     p.add_argument("--exits", required=True, metavar="EXIT.csv", help="observed exits: t_exit_s, id, diameter_m")
     p.add_argument(
         "--inflow", default=None, metavar="INSERT.csv", help="observed inflow to replay (insertion.replay; one seed)"
     )
     p.add_argument("--series", default=None, metavar="VEL.csv", help="observed mean-velocity series: t_s, vz_m_s")
-    p.add_argument("--angle", type=float, required=True, metavar="DEG", help="chute angle of the observations")
+    _add(p, "--angle", required=True, help="chute angle of the observations")
     p.add_argument(
         "--params", type=_keys, required=True, metavar="KEY[,KEY...]", help="config keys to fit, e.g. wall.friction"
     )
@@ -255,16 +264,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY=LO,HI",
         help="bounds of a fitted key (repeatable; default per key, see docs/interface.md)",
     )
-    p.add_argument(
-        "--steps", type=_positive_int, default=10, metavar="N", help="optimiser iterations (default %(default)s)"
-    )
-    p.add_argument(
-        "--seeds", type=_seeds, default=None, metavar="S,T,...", help="seeds of the simulations (default 0,1)"
-    )
-    p.add_argument(
-        "--out", default="jaxchute_calibrate.h5", metavar="FILE.h5", help="results file (default %(default)s)"
-    )
-    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _add(p, "--steps", metavar="N")
+    _add(p, "--seeds", help="seeds of the simulations (default 0,1)")
+    _add_results(p, "jaxchute_calibrate.h5")
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser(
@@ -275,7 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
         "written, one per line.",
     )
     p.add_argument("files", nargs="+", metavar="FILE.h5", help="results files written by jaxchute")
-    p.add_argument(
+    _add(
+        p,
         "--out",
         default=None,
         metavar="DIR",
@@ -297,9 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="write a case as a LIGGGHTS deck",
         description="Write one case as a LIGGGHTS 3.8 input deck.",
     )
-    _add_config(p)
-    p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
-    p.add_argument("--seed", type=int, metavar="N", help="insertion seed (default insertion.seed)")
+    _add_case(p)
+    _add(p, "--angle")
+    _add(p, "--seed")
     p.add_argument(
         "--pipe-segments",
         type=int,
@@ -307,7 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="facets around the half-pipe's semicircle, even (default: jaxchute.liggghts.pipe_segments, "
         "192 for the paper case)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="deck directory")
+    _add(p, "--out", required=True, metavar="DIR", help="deck directory")
     p.set_defaults(func=cmd_export_liggghts)
 
     p = sub.add_parser(
@@ -316,10 +319,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Write a periodic chute ([periodic]) as a LAMMPS deck of its GRANULAR package (in.periodic, "
         "data.periodic): the same bed, floor and Hertz-Mindlin law (jaxchute/lammps.py).",
     )
-    _add_config(p)
-    p.add_argument("--angle", type=float, metavar="DEG", help="chute angle (default chute.angle_deg)")
-    p.add_argument("--seed", type=int, metavar="N", help="the bed's seed (default insertion.seed)")
-    p.add_argument("--out", required=True, metavar="DIR", help="deck directory")
+    _add_case(p)
+    _add(p, "--angle")
+    _add(p, "--seed", help="the bed's seed (default insertion.seed)")
+    _add(p, "--out", required=True, metavar="DIR", help="deck directory")
     p.add_argument(
         "--start", metavar="FILE.h5", help="start from the bed a periodic run ended with (its /periodic/final)"
     )
@@ -333,13 +336,7 @@ def build_parser() -> argparse.ArgumentParser:
         "stopped, and write its results file; the results equal those of a run that never stopped.",
     )
     p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
-    p.add_argument(
-        "--out",
-        default=None,
-        metavar="FILE.h5",
-        help="results file (default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint)",
-    )
-    p.add_argument("--overwrite", action="store_true", help=_OVERWRITE_HELP)
+    _add_results(p, None, help="results file (default: beside the checkpoint, FILE.h5 of FILE.h5.checkpoint)")
     p.set_defaults(func=cmd_resume)
 
     p = sub.add_parser(
@@ -349,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
         "sphere on an incline) against theory and LIGGGHTS; print a "
         "markdown table. Exit status 0 if every check passes, 1 if not.",
     )
-    p.add_argument("--out", default=None, metavar="DIR", help="also write DIR/validation.md and DIR/validation.csv")
+    _add(p, "--out", default=None, metavar="DIR", help="also write DIR/validation.md and DIR/validation.csv")
     p.add_argument(
         "--reference",
         default=None,
