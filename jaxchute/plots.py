@@ -28,7 +28,6 @@ drawn, and only through its object API with the Agg canvas: no pyplot, no global
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 import warnings
@@ -84,23 +83,18 @@ class Case:
         return int(self.run.seed)
 
 
-def _parse_config(text: str) -> dict:
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # python < 3.11
-        try:
-            import tomli as tomllib
-        except ModuleNotFoundError:
-            return {}
-    try:
-        return tomllib.loads(text or "")
-    except Exception:
-        return {}
-
-
 def _case(run, source: str) -> Case:
-    cfg = _parse_config(getattr(run, "config_toml", ""))
-    species = cfg.get("species") if isinstance(cfg.get("species"), list) else []
+    """A run with what the figures need from its config (results.run_config). A run whose config
+    is not one of this version (an older file) is drawn with the defaults: species named by
+    index, the bins' own width, no chute outline."""
+    from jaxchute.config import large_species_index
+    from jaxchute.results import run_config
+
+    try:
+        cfg = run_config(getattr(run, "config_toml", ""))
+    except ValueError:
+        cfg = None
+    species = cfg.species if cfg is not None else ()
     n_species = len(species)
     by_species = run.series.get("velocity_mean_by_species")
     if by_species is not None and np.ndim(by_species) == 3:
@@ -108,67 +102,41 @@ def _case(run, source: str) -> Case:
     if run.exit_species.size:
         n_species = max(n_species, int(np.max(run.exit_species)) + 1)
     n_species = max(n_species, 1)
-    names = []
-    for i in range(n_species):
-        name = species[i].get("name") if i < len(species) and isinstance(species[i], dict) else None
-        names.append(
-            str(name)
-            if name
-            else ({0: "small", 1: "large"}.get(i, f"species {i}") if n_species == 2 else f"species {i}")
-        )
-    sizes = []
-    if len(species) == n_species:
-        try:
-            sizes = [_size_text(s) for s in species]
-        except (KeyError, TypeError, ValueError, IndexError):
-            sizes = []
-    chute = cfg.get("chute", {}) if isinstance(cfg.get("chute"), dict) else {}
-    analysis = cfg.get("analysis", {}) if isinstance(cfg.get("analysis"), dict) else {}
-    bin_width = _float(analysis.get("bin_width"), math.nan)
-    edges = np.asarray(run.bins.edges, dtype=float)
-    if not bin_width > 0:
+    unnamed = {0: "small", 1: "large"} if n_species == 2 else {}
+    names = [species[i].name if i < len(species) else unnamed.get(i, f"species {i}") for i in range(n_species)]
+    if cfg is None:
+        edges = np.asarray(run.bins.edges, dtype=float)
         bin_width = float(np.median(np.diff(edges))) if edges.size >= 2 else 0.05
-    large = _large_index(run)
-    large_diameter = _float(analysis.get("large_diameter"), 0.0)
+        return Case(run=run, source=source, species_names=names, bin_width=bin_width)
+    large = large_species_index(cfg)
+    large_diameter = cfg.analysis.large_diameter
     phi_bar = _float(run.extra_attrs.get("phi_bar"), math.nan)
-    if not math.isfinite(phi_bar) and species and not large_diameter > 0:
+    if not math.isfinite(phi_bar) and not large_diameter > 0:
         # one density for every species: the volume fraction is the mass fraction
-        with contextlib.suppress(KeyError, TypeError, ValueError, IndexError):
-            phi_bar = float(species[large]["mass_fraction"])
+        phi_bar = species[large].mass_fraction
     return Case(
         run=run,
         source=source,
         species_names=names,
-        bin_width=bin_width,
-        chute_length=_float(chute.get("length"), math.nan),
-        chute_radius=_float(chute.get("radius"), math.nan),
+        bin_width=cfg.analysis.bin_width,
+        chute_length=cfg.chute.length,
+        chute_radius=cfg.chute.radius,
         phi_bar=phi_bar,
         large=large,
-        sizes=sizes,
-        large_diameter=large_diameter if large_diameter > 0 else 0.0,
+        sizes=[_size_text(s) for s in species] if len(species) == n_species else [],
+        large_diameter=large_diameter,
     )
 
 
-def _size_text(species: dict) -> str:
-    """A [[species]] table's diameters in words: "3 mm", "normal 3 ± 0.3 mm", "uniform 1.5-2.5 mm"."""
-    mm = lambda x: _num(float(x) * 1e3)
-    kind = species.get("distribution", "constant")
-    if kind == "constant":
-        return f"{mm(species['diameter'])} mm"
-    if kind == "uniform":
-        lo, hi = species["bounds"]
+def _size_text(species) -> str:
+    """A species' diameters (config.Species) in words: "3 mm", "normal 3 ± 0.3 mm", "uniform 1.5-2.5 mm"."""
+    mm = lambda x: _num(x * 1e3)
+    if species.distribution == "constant":
+        return f"{mm(species.diameter)} mm"
+    if species.distribution == "uniform":
+        lo, hi = species.bounds
         return f"uniform {mm(lo)}-{mm(hi)} mm"
-    return f"{kind} {mm(species['diameter'])} ± {mm(species['sigma'])} mm"
-
-
-def _large_index(run) -> int:
-    """The run's "large" species (analysis.large_species; default the last)."""
-    from jaxchute.results import case_species
-
-    try:
-        return case_species(getattr(run, "config_toml", ""))[1]
-    except ValueError:
-        return -1
+    return f"{species.distribution} {mm(species.diameter)} ± {mm(species.sigma)} mm"
 
 
 def _float(x, default: float) -> float:

@@ -75,6 +75,19 @@ def case_species(config_toml: str) -> tuple[np.ndarray, int]:
     )
 
 
+def run_config(config_toml: str):
+    """The :class:`jaxchute.config.Config` of a run's stored config text, read as a config file
+    is (files it names are not looked for: a replay or mesh may have moved since). Raises
+    ValueError (ConfigError) where the text is not a config of this version."""
+    from .config import config_from_dict, tomllib
+
+    try:
+        d = tomllib.loads(config_toml or "")
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"the run's config_toml is not valid TOML: {e}") from None
+    return config_from_dict(d, check_files=False)
+
+
 def large_diameter_of(config_toml: str) -> float:
     """analysis.large_diameter (m) of a run's config text (0: unset, "large" is a species)."""
     from .config import tomllib
