@@ -30,7 +30,7 @@ the materials traced, gradients.inputs_of). The gradient is the least-squares fi
 (f(u + h) - f(u - h)) / 2 = h . g over the pairs; the curvature H of
 f(u + h) + f(u - h) - 2 f(u) = h^T H h. The whole run's exact derivative (`exact_gradients`,
 reverse mode through gradients.py) is no substitute here: measured against central differences
-(experiments/calibration_study.py), it is wrong by orders of magnitude in the 60-particle clump
+(experiments/studies/calibration_study.py), it is wrong by orders of magnitude in the 60-particle clump
 at 60 degrees, and where it is right (10 dilute beads) the objective's slope still changes at the
 1e-4 scale of the parameter, so the exact slope at a point does not predict the change over an
 optimiser's step; the smoothed slope does.

@@ -2,7 +2,7 @@
 
 A step costs in proportion to the particles it holds, whether they flow or not: 0.10 ms for
 250, 0.38 ms for 1000 and 0.55-0.68 ms for 2000 on this 2-core CPU
-(experiments/step_cost_by_phase.py). Most of a run's particles are out of play most of the
+(experiments/tools/step_cost_by_phase.py). Most of a run's particles are out of play most of the
 time: early on they wait far behind the insertion face, at the end they are parked past the
 exit. So each chunk runs on a subset:
 

@@ -332,7 +332,7 @@ class _Cells:
     spheres in the 3 x 3 x 3 cells around point c, every sphere closer than `side` to it among
     them. With spheres no larger than side / 2, the overlap tests of random sequential addition
     need no others: placing N spheres costs O(N), where bins along z alone cost O(N x the face's
-    area), O(N^2) for a face that grows with N (experiments/scaling.py)."""
+    area), O(N^2) for a face that grows with N (experiments/tools/scaling.py)."""
 
     def __init__(self, side: float):
         self.side = side

@@ -118,7 +118,7 @@ def pipe_segments(config: Config) -> int:
     configs/small.toml and on the first 0.25 s of the paper case, where most beads touch the wall).
     More facets are not closer to an exact cylinder in LIGGGHTS: a bead reaching across an edge
     between two facets gets a contact with each (adjacent facets are not coplanar to LIGGGHTS), and
-    the more facets, the more often (experiments/dense_facets.py; export-liggghts --pipe-segments).
+    the more facets, the more often (experiments/studies/dense_facets.py; export-liggghts --pipe-segments).
     """
     sagitta = resting_overlap(config)
     half_angle = math.acos(max(1.0 - sagitta / config.chute.radius, -1.0))

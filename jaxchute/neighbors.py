@@ -17,7 +17,7 @@ follows the number of pairs (`max_occupancy` is that room).
 The lists are built here by a sort over cells instead of jax-md's cell list: jax-md's build
 scans 27 cells of fixed capacity per particle, computes each distance twice and packs the rows
 with a cumsum, XLA's slowest operation on CPU; it took 7-16 ms per rebuild of the paper case, a
-third of a run (experiments/profile_step.py). `build` sorts the particles by cell (z, then y,
+third of a run (experiments/tools/profile_step.py). `build` sorts the particles by cell (z, then y,
 then x; with periodic axes, `_axes`), so that each row of three cells along x is one contiguous range of the sorted
 particles, and scans only half of the 3 x 3 rows around a particle's cell (the half shell: each
 pair found once).
@@ -300,7 +300,7 @@ def compact(mask, capacity):
 def canonical(i, j, n):
     """Pairs (i, j) (P,) of n particles, the padding (n, n), as (lower, higher), sorted by both:
     one sort of one integer per pair, lower * (n + 1) + higher. (A sort on the two keys,
-    lax.sort(num_keys=2), cost 5-6 times more on this project's CPU: experiments/list_build_cost.py.)"""
+    lax.sort(num_keys=2), cost 5-6 times more on this project's CPU: experiments/tools/list_build_cost.py.)"""
     key_type = jnp.int32 if (n + 1) ** 2 < 2**31 else jnp.int64
     key = jnp.sort(jnp.minimum(i, j).astype(key_type) * (n + 1) + jnp.maximum(i, j))
     return (key // (n + 1)).astype(jnp.int32), (key % (n + 1)).astype(jnp.int32)

@@ -67,7 +67,7 @@ def default_batch_size(model, devices):
     """The slots of a sweep's batch (a multiple of the device count). On CPU, as many cases per
     device as hold CPU_SLOT_PARTICLES particles together, at least one: a vmapped batch of the
     paper's 2000-particle cases on one CPU device is no faster than its cases one after another
-    (261 s against 209 s for the 4 angles' first 0.5 s, experiments/bench_sweep.py), while small
+    (261 s against 209 s for the 4 angles' first 0.5 s, experiments/tools/bench_sweep.py), while small
     cases are dominated by a step's fixed cost, which a batch shares. Elsewhere as many cases as
     fit the devices' memory (`case_bytes` per case)."""
     if getattr(devices[0], "platform", None) == "cpu":

@@ -235,7 +235,7 @@ def test_calibration_group_attributes(tmp_path):
     np.testing.assert_array_equal(g["lower"], [0.05])
 
 
-# The first case of experiments/calibration_study.py: small.toml's 0.2 m of chute at 60 degrees,
+# The first case of experiments/studies/calibration_study.py: small.toml's 0.2 m of chute at 60 degrees,
 # where the beads slide (mu < 2/7 tan 60 = 0.49) and the wall friction sets their deceleration;
 # 60 particles, all out by ~0.25 s; float32. (With dt = 2e-5 s, or 40 particles, the seed-to-seed
 # scatter of the exit times was as large as the change from 0.3 to 0.5 and 8 steps ended 0.2

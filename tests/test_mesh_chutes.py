@@ -1,12 +1,12 @@
 """The packaged mesh chutes (configs/rectangular.toml, configs/v_chute.toml; issue 26, part 3):
-their STL files are what experiments/make_chute_stl.py writes, each config loads and builds
+their STL files are what experiments/tools/make_chute_stl.py writes, each config loads and builds
 with its insertion face clear of the facets (and a face lowered into the walls is refused), and
 one sphere feels the walls where the geometry puts them: rolling down the rectangle's floor and
 along its side wall at 5/7 g sin(theta), and down the V's groove, where it touches both planes
 and rolls on a lever arm of R / sqrt(2), at 5/9 g sin(theta)."""
 
 import dataclasses
-import importlib.util
+import importlib
 import math
 from pathlib import Path
 
@@ -28,15 +28,15 @@ THETA = 30.0
 T_END, DT = 0.03, 1e-5
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("make_chute_stl", ROOT / "experiments" / "make_chute_stl.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+@pytest.fixture
+def script(monkeypatch):
+    """experiments/tools/make_chute_stl.py, imported as its scripts run: from the repository root."""
+    monkeypatch.syspath_prepend(str(ROOT))
+    return importlib.import_module("experiments.tools.make_chute_stl")
 
 
-def test_the_committed_meshes_are_what_the_script_writes(tmp_path):
-    assert _script().main(["--out", str(tmp_path)]) == 0
+def test_the_committed_meshes_are_what_the_script_writes(tmp_path, script):
+    assert script.main(["--out", str(tmp_path)]) == 0
     for path in sorted(tmp_path.glob("*.stl")):
         assert path.read_bytes() == (CONFIGS / "meshes" / path.name).read_bytes(), path.name
 
@@ -48,7 +48,7 @@ def test_the_committed_meshes_are_what_the_script_writes(tmp_path):
         (V, (104, 1), (-0.085, -0.035, 0.0), (0.085, 0.05, 1.3)),
     ],
 )
-def test_each_mesh_config_loads_and_builds_with_a_clear_face(path, facets, lower, upper):
+def test_each_mesh_config_loads_and_builds_with_a_clear_face(path, facets, lower, upper, script):
     cfg = load_config(path)
     assert cfg.chute.walls == "mesh" and all(Path(m).is_file() for m in cfg.chute.mesh)
     model = build(cfg)
@@ -59,7 +59,7 @@ def test_each_mesh_config_loads_and_builds_with_a_clear_face(path, facets, lower
     np.testing.assert_allclose(hi, upper, atol=1e-8)
     assert hi[2] == pytest.approx(cfg.chute.length)  # the walls end at the exit plane
     # every triangle LIGGGHTS-friendly: no angle below 20 degrees
-    assert _script().smallest_angle_deg(m.triangles) > 20.0
+    assert script.smallest_angle_deg(m.triangles) > 20.0
 
 
 @pytest.mark.parametrize("path, face_y", [(RECT, [-0.030, 0.030]), (V, [-0.020, 0.030])])
