@@ -8,8 +8,8 @@ the background, the lists' room kept beside the compilation cache): the first ru
 chunks (one per subset size of the particles in play, jaxchute/in_play.py; the compilation cache
 starts empty) and learns the room of its lists; "compiled" is the faster of the next two (the
 second compiles the sizes whose fitted room changed, the third finds everything compiled); then
-LIGGGHTS (Debian's `liggghts`)
-runs the reference deck on the same case, if installed. Printed per code: steps, wall seconds,
+LIGGGHTS (Debian's `liggghts`) runs the same case, if installed (bench_liggghts.py: the deck of
+export-liggghts, 64 facets). Printed per code: steps, wall seconds,
 particle-steps per second counted two ways (all N particles for every step; only the particles in
 the chute / domain, as LIGGGHTS's figure in the reference data's README, tests/data/README.md), and the ratio of times
 to finish the case (LIGGGHTS time / jaxchute time: above 1 means jaxchute is faster), and a

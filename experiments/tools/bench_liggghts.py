@@ -20,9 +20,8 @@ Measured:
     comparison, n_particles * steps per CPU-second (every particle of the case counted for
     every step, in the domain or not).
 
-The deck runs in chunks and checks TMAX after each, so the run length is TMAX rounded up to a
-chunk. CPU time includes LIGGGHTS's start-up (reading the meshes); the log's own "Loop time"
-total is reported beside it.
+The deck runs in chunks, the last cut to end at TMAX. CPU time includes LIGGGHTS's start-up
+(reading the meshes); the log's own "Loop time" total is reported beside it.
 
 Usage (from the repository root)::
 

@@ -15,11 +15,11 @@ earlier stops there; `--t-end 4` runs every case to its end), in one sitting on 
   one slot per device, each slot taking the next case when its case ends; timed on its first
   run (compiling, from an empty compilation cache) and "compiled": the faster of two more runs
   (the second may compile the sizes whose fitted room changed);
-- where Debian's `liggghts` is installed, LIGGGHTS serial running the reference deck on the same
+- where Debian's `liggghts` is installed, LIGGGHTS serial running the exported deck on the same
   angles with the same particle count and stop time, `--liggghts-at-a-time` processes side by
   side (default 2: both cores busy, as the sharded sweep keeps them; 1: one after another)
-  (experiments/tools/bench_liggghts.py; its deck checks the stop time every 0.05 s, so keep --t-end a
-  multiple of 0.05).
+  (experiments/tools/bench_liggghts.py; its deck stops at --t-end, or earlier once every particle
+  has left).
 
 Prints wall seconds, the neighbour rebuilds (the batch's and each case's alone) and the ratios
 of times.
