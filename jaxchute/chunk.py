@@ -37,6 +37,7 @@ from jax.sharding import PartitionSpec
 from jaxchute import chute, in_play
 from jaxchute.config import TANGENT_DAMPING_MODES
 from jaxchute.model import CaseInputs, Model
+from jaxchute.per_device import PerDevice
 from jaxchute.runtime import reproducible_mode
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING, Particles, State
 from jaxchute.step import StepParts, step_parts, step_with_rebuild, steps_until
@@ -391,6 +392,8 @@ def _jitted(model: Model, key):
         return jax.jit(fn)
     cases = PartitionSpec("cases")
     out_specs = (cases,) * 4 + (PartitionSpec(None, "cases"),) + (cases,) * (n_extra // 2)
+    if reproducible_mode():  # the single-device program on each device's slots (per_device.py says why)
+        return PerDevice(fn, mesh, out_specs)
     return jax.jit(
         jax.shard_map(
             fn,
