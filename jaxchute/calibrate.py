@@ -67,6 +67,7 @@ PARAMETERS = {
 }
 EXIT_COLUMNS = ("t_exit_s", "id", "diameter_m")
 SERIES_COLUMNS = ("t_s", "vz_m_s")
+SERIES_SPEED_LIMIT = 1e3  # m/s: no chute flow is faster; the distance's squares stay finite
 N_BOOTSTRAP = 200  # resamples of the observed exits for their part of the standard error
 
 
@@ -124,9 +125,15 @@ def read_observed(config, exits_path, series_path=None) -> Observed:
     diameter one of the config's species') and optionally a series (a CSV of t_s, vz_m_s). A bad
     file raises ConfigError naming the file, row and column."""
     data = _read_csv(exits_path, EXIT_COLUMNS, "--exits")
-    if np.any(data["t_exit_s"] < 0):
-        k = int(np.flatnonzero(data["t_exit_s"] < 0)[0]) + 2
-        raise ConfigError(f"--exits {str(exits_path)!r}, row {k}, column t_exit_s: negative; allowed: times >= 0 s")
+    t_end = config.run.t_end
+    late = np.flatnonzero((data["t_exit_s"] < 0) | (data["t_exit_s"] > t_end))
+    if late.size:
+        k = int(late[0])
+        raise ConfigError(
+            f"--exits {str(exits_path)!r}, row {k + 2}, column t_exit_s: {float(data['t_exit_s'][k])!r}; "
+            f"allowed: times in [0, {t_end:g}] s, the simulated run.t_end"
+        )
+    _check_ids(config, exits_path, data["id"])
     species, gap = species_of_diameters(config, data["diameter_m"])
     far = np.flatnonzero(gap > REPLAY_DIAMETER_TOLERANCE)
     if far.size:
@@ -140,6 +147,17 @@ def read_observed(config, exits_path, series_path=None) -> Observed:
     if series_path is not None:
         series = _read_csv(series_path, SERIES_COLUMNS, "--series")
         t, v = series["t_s"], series["vz_m_s"]
+        for column, values, out, allowed in (
+            ("t_s", t, (t < 0) | (t > t_end), f"times in [0, {t_end:g}] s, the simulated run.t_end"),
+            ("vz_m_s", v, np.abs(v) > SERIES_SPEED_LIMIT, f"|v_z| <= {SERIES_SPEED_LIMIT:g} m/s"),
+        ):
+            out = np.flatnonzero(out)
+            if out.size:
+                k = int(out[0])
+                raise ConfigError(
+                    f"--series {str(series_path)!r}, row {k + 2}, column {column}: {float(values[k])!r}; "
+                    f"allowed: {allowed}"
+                )
         if np.any(np.diff(t) <= 0):
             k = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 3
             raise ConfigError(
@@ -147,6 +165,30 @@ def read_observed(config, exits_path, series_path=None) -> Observed:
                 "allowed: increasing times"
             )
     return Observed(data["t_exit_s"], species.astype(np.int64), t, v)
+
+
+def _check_ids(config, path, ids) -> None:
+    """The exits' particle ids: whole numbers in [0, insertion.n_particles] (jaxchute's from 0,
+    LIGGGHTS's from 1), each once, so no more exits than the config's particles; else
+    ConfigError naming the row."""
+    n = config.insertion.n_particles
+
+    def bad(k, problem):
+        return ConfigError(
+            f"--exits {str(path)!r}, row {k + 2}, column id: {problem}; allowed: whole numbers in [0, {n}] "
+            "(insertion.n_particles), each particle once"
+        )
+
+    unknown = np.flatnonzero((ids != np.round(ids)) | (ids < 0) | (ids > n))
+    if unknown.size:
+        raise bad(int(unknown[0]), f"{float(ids[unknown[0]])!r} is no particle of the config's {n}")
+    _, first, counts = np.unique(ids, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        twice = ids == ids[first[np.argmax(counts > 1)]]
+        rows = np.flatnonzero(twice)
+        raise bad(int(rows[1]), f"{ids[rows[0]]:g} again (first on row {rows[0] + 2})")
+    if ids.size > n:
+        raise bad(n, f"{ids.size} exits of the config's {n} particles")
 
 
 def write_exits(path, exit_time, ids, diameter) -> Path:
@@ -191,9 +233,9 @@ def check_parameters(config, keys, bounds=None) -> dict:
     for k in keys:
         _, default, (lo_lim, hi_lim) = PARAMETERS[k]
         lo, hi = bounds.get(k, default)
-        if not (lo < hi and lo >= lo_lim and hi <= hi_lim):
+        if not (lo < hi and lo >= lo_lim and hi <= hi_lim and math.isfinite(lo) and math.isfinite(hi)):
             raise ConfigError(
-                f"--bounds {k}={lo!r},{hi!r}: allowed: LO < HI within [{lo_lim:g}, {hi_lim:g}] "
+                f"--bounds {k}={lo!r},{hi!r}: allowed: finite LO < HI within [{lo_lim:g}, {hi_lim:g}] "
                 "(the key's physical range)"
             )
         if k.endswith("rolling_friction") and config.material.rolling_model == "none":

@@ -46,7 +46,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, check_memory, load_config, replace
+from jaxchute.config import ConfigError, check_memory, distinct, load_config, refuse_periodic, replace
 from jaxchute.outputs import Output, OutputError, PathLock
 
 PROG = "jaxchute"
@@ -768,6 +768,12 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
+    refuse_periodic(cfg, "sweep")
+    for flag in ("--angles", "--seeds"):
+        kept, note = distinct(flag, getattr(args, flag[2:]))
+        setattr(args, flag[2:], kept)
+        if note:
+            print(f"{PROG} sweep: {note}", file=sys.stderr)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out, args.overwrite)
     if not args.distributed:  # (a distributed sweep writes no checkpoint)
@@ -775,8 +781,14 @@ def cmd_sweep(args, argv) -> int:
     if args.figures is not None:
         _check_out_dir("--figures", args.figures)
     _check_case(cfg)
+    from jaxchute import distributed  # no jax until initialize; jax.distributed before any other use of jax
+
+    if args.distributed:
+        try:
+            distributed.check_environment()
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     _start_jax()
-    from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
     # the results file is process 0's (checked by every process above, claimed by process 0)
@@ -910,6 +922,10 @@ def _aligned(header, rows) -> str:
 
 def cmd_optimise(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
+    refuse_periodic(cfg, "optimise")
+    args.seeds, note = distinct("--seeds", args.seeds)
+    if note:
+        print(f"{PROG} optimise: {note}", file=sys.stderr)
     _check_cases(cfg, "--bounds", args.bounds, "--seeds", args.seeds)
     init = args.init
     if init is None:  # chute.angle_deg, or the middle of the bounds where it lies outside them
@@ -980,6 +996,10 @@ def cmd_calibrate(args, argv) -> int:
             raise UsageError(f"--inflow {args.inflow}: no such file; allowed: an insert_*.csv of release times")
         overrides.append(f"insertion.replay={json.dumps(os.path.abspath(args.inflow))}")
     cfg = load_config(args.config, overrides)
+    refuse_periodic(cfg, "calibrate")
+    args.seeds, note = distinct("--seeds", args.seeds)
+    if note:
+        print(f"{PROG} calibrate: {note}", file=sys.stderr)
     seeds = args.seeds if args.seeds is not None else ([cfg.insertion.seed] if args.inflow else [0, 1])
     if args.inflow is not None and len(seeds) > 1:
         raise UsageError(
@@ -1062,16 +1082,15 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    if args.pipe_segments is not None and (args.pipe_segments < 2 or args.pipe_segments % 2):
-        raise UsageError(
-            f"--pipe-segments {args.pipe_segments}: facets around the half-pipe; allowed: an even integer >= 2"
-        )
+    from jaxchute.liggghts import CASE, MESHES, check_segments, write_deck  # numpy only
+
+    if args.pipe_segments is not None:
+        check_segments(args.pipe_segments, "--pipe-segments")
     _check_out_dir("--out", args.out)
     if cfg.insertion.replay:
         from jaxchute.insertion import read_replay
 
         read_replay(cfg)
-    from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
 
     deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out, segments=args.pipe_segments)
     box = ()

@@ -40,6 +40,8 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 
 __all__ = [
     "ConfigError",
+    "distinct",
+    "refuse_periodic",
     "Material",
     "Wall",
     "Species",
@@ -907,6 +909,33 @@ def _check_snapshot_every(cfg: Config) -> None:
             f"{record}; allowed: 0 (no snapshots) or a multiple of run.record_every "
             f"(snapshots are taken at series samples)"
         )
+
+
+def refuse_periodic(cfg: Config, command: str) -> None:
+    """ConfigError where `command` (sweep, optimise, calibrate: the chute's cases) is given a
+    periodic config, whose [periodic] section it would ignore (its model has the periodic bed's
+    particles, its inflow the chute's: a traceback after jax started, before)."""
+    if cfg.periodic.enabled:
+        raise ConfigError(
+            f"periodic.enabled = true: {command} runs cases of the chute with its inflow and would ignore "
+            "[periodic]; allowed: jaxchute run (or export-lammps) for a periodic chute, or periodic.enabled = false"
+        )
+
+
+def distinct(flag: str, values):
+    """(the distinct `values` in their first order, a line saying which were given more than once,
+    or None): a repeated angle or seed is one case, and counted twice it would narrow a spread
+    over seeds. `flag` names the option in the line (e.g. "--seeds")."""
+    if values is None:
+        return None, None
+    kept = list(dict.fromkeys(values))
+    if len(kept) == len(values):
+        return list(values), None
+    repeated = [v for v in kept if list(values).count(v) > 1]
+    return kept, (
+        f"{flag} {','.join(f'{v:g}' for v in values)}: {', '.join(f'{v:g}' for v in repeated)} given more "
+        f"than once; each is run once ({flag} {','.join(f'{v:g}' for v in kept)})"
+    )
 
 
 def large_species_index(cfg: Config) -> int:

@@ -18,7 +18,7 @@ import os
 import time
 from pathlib import Path
 
-__all__ = ["initialize", "share", "part_path", "merge"]
+__all__ = ["initialize", "check_environment", "share", "part_path", "merge"]
 
 ENV = ("JAXCHUTE_COORDINATOR", "JAXCHUTE_NUM_PROCESSES", "JAXCHUTE_PROCESS_ID")
 
@@ -28,21 +28,41 @@ def initialize():
     detection); returns (this process's index, number of processes)."""
     import jax
 
-    if ENV[0] in os.environ:
-        missing = [k for k in ENV if k not in os.environ]
-        if missing:
-            raise ValueError(
-                f"{ENV[0]} is set but {', '.join(missing)} is not; allowed: all three "
-                f"of {', '.join(ENV)}, or none (the cluster's own detection)"
-            )
+    given = check_environment()
+    if given is not None:
+        n_processes, process = given
         jax.distributed.initialize(
-            coordinator_address=os.environ[ENV[0]],
-            num_processes=int(os.environ[ENV[1]]),
-            process_id=int(os.environ[ENV[2]]),
+            coordinator_address=os.environ[ENV[0]], num_processes=n_processes, process_id=process
         )
     else:
         jax.distributed.initialize()
     return jax.process_index(), jax.process_count()
+
+
+def check_environment() -> tuple[int, int] | None:
+    """(JAXCHUTE_NUM_PROCESSES, JAXCHUTE_PROCESS_ID) where JAXCHUTE_COORDINATOR is set (all three
+    then, whole numbers with 0 <= id < processes), None where it is not (the cluster's own
+    detection); ValueError naming the variable otherwise. No jax: a command checks it first."""
+    if ENV[0] not in os.environ:
+        return None
+    missing = [k for k in ENV if k not in os.environ]
+    if missing:
+        raise ValueError(
+            f"{ENV[0]} is set but {', '.join(missing)} is not; allowed: all three "
+            f"of {', '.join(ENV)}, or none (the cluster's own detection)"
+        )
+    values = []
+    for name in ENV[1:]:
+        text = os.environ.get(name, "")
+        if not (text.isascii() and text.isdigit()):
+            raise ValueError(f"{name} = {text!r}: allowed: a whole number")
+        values.append(int(text))
+    n_processes, process = values
+    if n_processes < 1 or process >= n_processes:
+        raise ValueError(
+            f"{ENV[1]} = {n_processes}, {ENV[2]} = {process}: allowed: at least 1 process, ids 0 to {ENV[1]} - 1"
+        )
+    return n_processes, process
 
 
 def share(n_cases, process, n_processes):

@@ -192,10 +192,22 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
         )
 
 
-def _check_segments(segments) -> int:
-    """An explicit facet count: an even integer >= 2 (a vertex at the pipe's bottom), else ConfigError."""
-    if isinstance(segments, bool) or not isinstance(segments, (int, np.integer)) or segments < 2 or segments % 2:
-        raise ConfigError(f"segments = {segments!r}: facets around the half-pipe; allowed: an even integer >= 2")
+MAX_PIPE_SEGMENTS = 1024  # the meshes' triangles grow as its square: 2048 on the paper case, 378 MB in 44 s
+
+
+def check_segments(segments, name="segments =") -> int:
+    """An explicit facet count: an even integer from 2 (a vertex at the pipe's bottom) to
+    MAX_PIPE_SEGMENTS, else ConfigError naming `name` (e.g. "--pipe-segments")."""
+    if (
+        isinstance(segments, bool)
+        or not isinstance(segments, (int, np.integer))
+        or not 2 <= segments <= MAX_PIPE_SEGMENTS
+        or segments % 2
+    ):
+        raise ConfigError(
+            f"{name} {segments!r}: facets around the half-pipe; allowed: an even integer from 2 to "
+            f"{MAX_PIPE_SEGMENTS} (the deck's meshes grow as its square: 2048 on the paper case, 378 MB)"
+        )
     return int(segments)
 
 
@@ -254,7 +266,12 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         corners = np.concatenate([w.corners(up) for w in box_walls])
         lo = tuple(np.minimum(lo, corners.min(axis=0) - DOMAIN_MARGIN))
         hi = tuple(np.maximum(hi, corners.max(axis=0) + DOMAIN_MARGIN))
-    n_seg = pipe_segments(cfg) if segments is None else _check_segments(segments)
+    n_seg = pipe_segments(cfg) if segments is None else check_segments(segments)
+    if n_seg > MAX_PIPE_SEGMENTS:  # the default, on a wide chute or with a tiny resting overlap
+        raise ConfigError(
+            f"chute.radius = {ch.radius!r}: the default facet count around the half-pipe (pipe_segments) is "
+            f"{n_seg}; allowed: at most {MAX_PIPE_SEGMENTS} (export-liggghts --pipe-segments N)"
+        )
     seed_insert, seed_distribution, *seed_templates = liggghts_seeds(cfg.insertion.seed, 2 + len(templates))
     theta = math.radians(ch.angle_deg)
     gy, gz = -math.cos(theta), math.sin(theta)

@@ -112,12 +112,18 @@ def check_cache_dir(folder: str | None, name: str = "JAXCHUTE_CACHE_DIR") -> Non
         raise ValueError(f'{what}: cannot write in {here}; allowed: a writable directory, or "" for no cache')
 
 
+MAX_CPU_DEVICES = 256  # XLA devices of one host CPU; XLA makes each at start (100000: 19 GB, minutes)
+
+
 def default_cpu_devices() -> int:
-    """$JAXCHUTE_CPU_DEVICES, else the number of cores this process may run on."""
+    """$JAXCHUTE_CPU_DEVICES (1 to MAX_CPU_DEVICES; ValueError otherwise), else the number of
+    cores this process may run on."""
     text = os.environ.get("JAXCHUTE_CPU_DEVICES", "")
     if text:
-        if not text.isdigit() or int(text) < 1:
-            raise ValueError(f"JAXCHUTE_CPU_DEVICES = {text!r}: expected a whole number of devices, at least 1")
+        if not text.isascii() or not text.isdigit() or not 1 <= int(text) <= MAX_CPU_DEVICES:
+            raise ValueError(
+                f"JAXCHUTE_CPU_DEVICES = {text!r}: allowed: a whole number of devices from 1 to {MAX_CPU_DEVICES}"
+            )
         return int(text)
     try:
         return len(os.sched_getaffinity(0))
@@ -152,8 +158,13 @@ def reproducible_mode() -> bool:
 
 
 def _reproducible_requested(reproducible: bool | None) -> bool:
+    """`reproducible`, or where None $JAXCHUTE_REPRODUCIBLE: "1" on, "0" or unset off (ValueError
+    for anything else: "false" or "no" must not turn it on)."""
     if reproducible is None:
-        return os.environ.get("JAXCHUTE_REPRODUCIBLE", "") not in ("", "0")
+        text = os.environ.get("JAXCHUTE_REPRODUCIBLE", "")
+        if text not in ("", "0", "1"):
+            raise ValueError(f'JAXCHUTE_REPRODUCIBLE = {text!r}: allowed: "1" (on), "0" or unset (off)')
+        return text == "1"
     return bool(reproducible)
 
 

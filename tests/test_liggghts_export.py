@@ -119,9 +119,9 @@ def test_deck_has_the_facet_count_asked_for(segments, tmp_path):
     assert f"the half-pipe ({n} facets around" in deck.read_text()
 
 
-@pytest.mark.parametrize("segments", [0, 7, -2, 2.0, True])
+@pytest.mark.parametrize("segments", [0, 7, -2, 2.0, True, 1026, 10**9])
 def test_deck_refuses_a_bad_facet_count(segments, tmp_path):
-    with pytest.raises(ConfigError, match=r"segments = .*allowed: an even integer >= 2"):
+    with pytest.raises(ConfigError, match=r"segments = .*allowed: an even integer from 2 to 1024"):
         write_deck(load_config(SMALL), 30.0, 0, tmp_path / "deck", segments=segments)
     assert not (tmp_path / "deck").exists()
 

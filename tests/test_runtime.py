@@ -119,4 +119,4 @@ def test_the_cpu_is_split_into_devices_one_per_core_by_default():
 def test_a_bad_device_count_is_named():
     p = _devices(JAXCHUTE_CPU_DEVICES="two")
     assert p.returncode != 0
-    assert "JAXCHUTE_CPU_DEVICES = 'two'" in p.stderr and "at least 1" in p.stderr
+    assert "JAXCHUTE_CPU_DEVICES = 'two'" in p.stderr and "from 1 to 256" in p.stderr
