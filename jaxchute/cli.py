@@ -867,9 +867,15 @@ def _report_sweep(results, out, figures) -> int:
         print("neighbour-list rebuilds per case: " + ", ".join(str(r.extra_attrs.get("n_rebuilds")) for r in results))
     print(f"wrote {out}")
     if figures is not None:
-        from jaxchute.plots import plot_files
+        from jaxchute.plots import PlotInputError, plot_files
 
-        written = plot_files([out], Path(figures))
+        try:
+            written = plot_files([out], Path(figures))
+        except (OSError, PlotInputError):  # the folder became a file (or unwritable) during the sweep
+            raise UsageError(
+                f"--figures {figures}: no folder to write in any more, the results are in {out}; allowed: "
+                f"a folder (draw them with: jaxchute plot {out} --out DIR)"
+            ) from None
         print(f"wrote {len(written)} figures to {figures}")
     return _fault_status(results)
 

@@ -23,7 +23,8 @@ top of a script) calls :func:`configure` instead. It
   carry it. A single run takes the first device;
 * with ``reproducible`` (or ``JAXCHUTE_REPRODUCIBLE=1``), makes a case give the same bits on a
   CPU however it is run: alone, in a sweep's batch of any size and position, sharded or not,
-  or as the primal of a forward-mode run. XLA:CPU contracts ``a * b + c`` into fused
+  or as the primal of a forward-mode run, on any number of devices (a sharded batch runs the
+  single-device program on each device's slots: per_device.py). XLA:CPU contracts ``a * b + c`` into fused
   multiply-adds where its vectoriser chooses, and that choice follows the shapes of a
   program: a batch of two cases rounds differently from a single run, and chaos amplifies the
   last bit. ``--xla_cpu_max_isa=AVX`` leaves out the FMA instructions; with the canonical pair

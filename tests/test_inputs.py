@@ -328,3 +328,20 @@ def test_fuzz_damaged_checkpoints_are_one_line_or_the_same_results(tmp_path_fact
     lines = err.getvalue().strip().splitlines()
     assert rc == 2 and len(lines) == 1 and lines[0].startswith(f"jaxchute: error: {path}"), err.getvalue()
     assert not (folder / "r.h5").exists() and os.listdir(folder) == ["r.h5.checkpoint"]
+
+
+def test_a_figures_folder_that_became_a_file_is_one_line_and_the_results_kept(tmp_path, real_checkpoint):
+    """The sweep's --figures checked at its start, a file there by its end: one line naming it,
+    the results file already written (before: a traceback after the sweep)."""
+    from jaxchute.cli import UsageError, _report_sweep
+
+    _, whole = real_checkpoint
+    figures = tmp_path / "figs"
+    figures.write_text("not a folder")
+    runs, _ = load_results(whole)
+    with (
+        contextlib.redirect_stdout(io.StringIO()),
+        pytest.raises(UsageError, match=f"--figures {figures}: .*results are in"),
+    ):
+        _report_sweep(runs, whole, str(figures))
+    assert whole.exists()
