@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec, SingleDeviceSharding
 
 __all__ = ["PerDevice"]
 
@@ -46,12 +46,29 @@ class PerDevice:
         per = np.shape(x)[0] // n
         return [x[k * per : (k + 1) * per] for k in range(n)]
 
-    def __call__(self, n_steps, *batched):
+    def _local(self, batched, k):
+        """The arguments of device k's program: its block of every leaf of `batched` (arrays, or
+        jax.ShapeDtypeStruct of the sharded batch for a program compiled ahead)."""
         leaves, tree = jax.tree_util.tree_flatten(batched)
-        blocks = [self._blocks(x) for x in leaves]
+        n, device = len(self.devices), self.devices[k]
+
+        def local(x):
+            if isinstance(x, jax.ShapeDtypeStruct):
+                shape = (x.shape[0] // n, *x.shape[1:])
+                return jax.ShapeDtypeStruct(shape, x.dtype, sharding=SingleDeviceSharding(device))
+            return self._blocks(x)[k]
+
+        return jax.tree_util.tree_unflatten(tree, [local(x) for x in leaves])
+
+    def __call__(self, n_steps, *batched):
+        return self._run([self.jitted] * len(self.devices), n_steps, batched)
+
+    def _run(self, programs, n_steps, batched):
+        """Each device's program on its block (dispatched one after another, run side by side),
+        the outputs assembled."""
         outs = [
-            self.jitted(n_steps, *jax.tree_util.tree_unflatten(tree, [b[k] for b in blocks]))
-            for k in range(len(self.devices))
+            program(jax.device_put(n_steps, self.devices[k]), *self._local(batched, k))
+            for k, program in enumerate(programs)
         ]
         return tuple(
             jax.tree_util.tree_map(lambda *parts, spec=spec: self._assemble(parts, spec), *(o[i] for o in outs))
@@ -65,11 +82,27 @@ class PerDevice:
         shape[axis] *= len(parts)
         return jax.make_array_from_single_device_arrays(tuple(shape), NamedSharding(self.mesh, spec), list(parts))
 
-    def lower(self, *args):
-        """Lowered as `jax.jit(...).lower`: the sharded arguments do not fit a single-device
-        program, so a chunk compiled ahead (chunk.Programs.compile_ahead) fails and the call
-        compiles its programs (chunk._CompiledAhead)."""
-        raise TypeError("a per-device chunk is compiled on its first call")
+    def lower(self, n_steps, *batched):
+        """As `jax.jit(...).lower` for chunk.Programs.compile_ahead: `.compile()` compiles every
+        device's program for its block of `batched` (arrays or jax.ShapeDtypeStruct of the
+        sharded batch) and returns a callable that takes the sharded arrays."""
+        return _Lowered(self, n_steps, batched)
 
     def _cache_size(self):
         return self.jitted._cache_size()
+
+
+class _Lowered:
+    """A PerDevice chunk lowered for arguments shaped as `batched`; see PerDevice.lower."""
+
+    def __init__(self, chunk: PerDevice, n_steps, batched):
+        self.chunk, self.n_steps, self.batched = chunk, n_steps, batched
+
+    def compile(self):
+        chunk = self.chunk
+        n_steps = jax.numpy.asarray(self.n_steps)
+        programs = [
+            chunk.jitted.lower(jax.device_put(n_steps, d), *chunk._local(self.batched, k)).compile()
+            for k, d in enumerate(chunk.devices)
+        ]
+        return lambda n_steps, *batched: chunk._run(programs, n_steps, batched)
