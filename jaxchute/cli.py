@@ -711,8 +711,8 @@ def cmd_resume(args, argv) -> int:
     except CheckpointError as e:
         raise UsageError(str(e)) from None
     meta = saved.meta
-    if meta["command"] not in ("run", "sweep"):
-        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run` or `sweep`")
+    if meta["command"] not in ("run", "sweep", "optimise"):
+        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run`, `sweep` or `optimise`")
     try:
         cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
     except (tomllib.TOMLDecodeError, ConfigError) as e:
@@ -746,6 +746,14 @@ def cmd_resume(args, argv) -> int:
             ((angle, seed),) = meta["cases"]
             results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
             return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
+        if meta["command"] == "optimise":
+            from jaxchute.optimise import optimise
+
+            bounds, steps, seeds = tuple(meta["bounds"]), meta["steps"], meta["seeds"]
+            (history,) = optimise(
+                cfg, [meta["init"]], bounds, steps, seeds, progress=True, checkpoint=checkpoint, resume=state
+            )
+            return _finish_optimise(history, output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
         cases = [tuple(c) for c in meta["cases"]]
@@ -944,10 +952,10 @@ def cmd_optimise(args, argv) -> int:
             f"allowed: an angle between them"
         )
     output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg, optimise=True)
     _start_jax()
     from jaxchute.optimise import optimise
-    from jaxchute.results import write_results
 
     seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
     o = cfg.optimise
@@ -963,14 +971,31 @@ def cmd_optimise(args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
+    meta = {
+        "command": "optimise",
+        "cases": [],
+        "out": args.out,
+        "init": init,
+        "bounds": list(args.bounds),
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
+    return _finish_optimise(history, output, meta["command_line"], checkpoint)
+
+
+def _finish_optimise(history, output, command, checkpoint) -> int:
+    """Write an optimisation's results (runs and /optimisation), print its path; the checkpoint goes."""
+    from jaxchute.results import write_results
+
     write_results(
-        args.out,
-        history.runs,
-        command=_command_line(argv),
-        extra_groups={"optimisation": history.group()},
-        output=output,
+        output.path, history.runs, command=command, extra_groups={"optimisation": history.group()}, output=output
     )
+    if checkpoint is not None:
+        checkpoint.done()
     header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
     rows = [
         [str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)]
@@ -989,7 +1014,7 @@ def cmd_optimise(args, argv) -> int:
         f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
         f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations"
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {output.path}")
     return _fault_status(history.runs)
 
 

@@ -18,9 +18,11 @@ interior optimum when S_w falls with the angle.
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -76,19 +78,28 @@ def penalised(value, gradient, cap, weight):
     return f + weight * excess**2, df + 2 * weight * excess * gradient["mean_exit_speed"]
 
 
-def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None):
+def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None, start=None, save=None):
     """Projected Adam from `inits` (deg): `evaluate(angles)` -> (J, dJ) arrays (one per track) at
     every iteration; after each Adam step the angles are projected into `bounds`. The step size
     decays from `learning_rate` (deg) to FINAL_RATE of it over the n_steps (cosine), so an
     iterate driven by noisy derivatives settles instead of jittering by a full step. Returns
     (evaluated angles (n_steps, tracks), J, dJ, final angles). `report(k, angles, J, dJ)` is
-    called after each evaluation (progress)."""
+    called after each evaluation (progress). `save(descent)` after each iteration, with what
+    `start` takes to go on from there (a dict of arrays: the iterations done, the iterate, Adam's
+    state, the rows so far)."""
     lo, hi = (float(b) for b in bounds)
     angle = jnp.clip(jnp.asarray(inits, jnp.float64), lo, hi)
     adam = optax.adam(optax.cosine_decay_schedule(learning_rate, max(n_steps - 1, 1), alpha=FINAL_RATE))
     state = adam.init(angle)
     rows = ([], [], [])
-    for k in range(n_steps):
+    first = 0
+    if start is not None:  # Adam's state as its leaves: optax's classes are not stored (checkpoint.py)
+        first, angle = int(start["iteration"]), jnp.asarray(start["angle"])
+        state = jax.tree_util.tree_unflatten(
+            jax.tree_util.tree_structure(state), [jnp.asarray(x) for x in start["adam"]]
+        )
+        rows = tuple(list(r) for r in start["rows"])
+    for k in range(first, n_steps):
         value, gradient = evaluate(np.asarray(angle))
         value, gradient = np.asarray(value, np.float64), np.asarray(gradient, np.float64)
         for row, x in zip(rows, (np.asarray(angle), value, gradient)):
@@ -98,14 +109,31 @@ def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None):
         # a NaN derivative (no exits) must not move the angle: Adam sees 0 for it
         updates, state = adam.update(jnp.nan_to_num(jnp.asarray(gradient)), state, angle)
         angle = projections.projection_box(optax.apply_updates(angle, updates), lo, hi)
+        if save is not None:
+            leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(state)]
+            save({"iteration": k + 1, "angle": np.asarray(angle), "adam": leaves, "rows": [list(r) for r in rows]})
     return (*(np.array(r) for r in rows), np.asarray(angle))
 
 
-def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progress=False, batch_size=None):
+def optimise(
+    config,
+    inits,
+    bounds,
+    n_steps,
+    seeds,
+    caps=None,
+    rng=None,
+    progress=False,
+    batch_size=None,
+    checkpoint=None,
+    resume=None,
+):
     """Projected Adam on the angle from each of `inits` (deg, one track each), the objective and
     its derivative from the config's estimator averaged over `seeds`, every track's simulations
     of an iteration in one vmapped program. `caps` (m/s, per track) default to [optimise]
-    max_exit_speed. Returns one History per track."""
+    max_exit_speed. Returns one History per track. `checkpoint` (checkpoint.Checkpointer): saved
+    after every iteration (an iteration is many simulations), with the histories so far and the
+    random generator's state; `resume`: such a state, to go on from it to the same results."""
     o = config.optimise
     caps = [o.max_exit_speed] * len(inits) if caps is None else [float(c) for c in caps]
     if len(caps) != len(inits):
@@ -115,6 +143,9 @@ def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progres
     names = [f"{part}_{name}" for name in estimators.SCALARS for part in ("value", "gradient", "error")]
     for h in histories:
         h.scalars = {n: [] for n in names}
+    if resume is not None:
+        histories = list(resume["histories"])
+        rng.bit_generator.state = json.loads(resume["rng"])
 
     def evaluate(angles):
         t0 = time.perf_counter()
@@ -155,7 +186,20 @@ def optimise(config, inits, bounds, n_steps, seeds, caps=None, rng=None, progres
                     flush=True,
                 )
 
-    angles, J, dJ, final = descend(evaluate, inits, bounds, n_steps, o.learning_rate, report)
+    def save(descent):
+        state = {"descent": descent, "histories": histories, "rng": json.dumps(rng.bit_generator.state)}
+        checkpoint.save(state)
+
+    angles, J, dJ, final = descend(
+        evaluate,
+        inits,
+        bounds,
+        n_steps,
+        o.learning_rate,
+        report,
+        start=None if resume is None else resume["descent"],
+        save=None if checkpoint is None else save,
+    )
     for t, h in enumerate(histories):
         h.angle_deg, h.objective, h.gradient = list(angles[:, t]), list(J[:, t]), list(dJ[:, t])
         h.final_angle_deg = float(final[t])
