@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import sys
 import time
@@ -570,12 +571,16 @@ def calibrate(
     rng=None,
     progress=False,
     batch_size=None,
+    checkpoint=None,
+    resume=None,
 ) -> Fit:
     """Fit `keys` (config keys of PARAMETERS) within `bounds` ({key: (lo, hi)}, default the
     keys' defaults) to `observed`: projected Adam (optimise.descend) on the normalised values u
     in [0, 1], its step `learning_rate` (in u) decaying to a tenth, the gradient from `smoothed`
     (perturbations of std `sigma` in u, `n_pairs` per seed) over `seeds`, `n_steps` evaluations.
-    `init`: the starting values (default the config's, clipped into the bounds)."""
+    `init`: the starting values (default the config's, clipped into the bounds). `checkpoint`
+    (checkpoint.Checkpointer): saved after every iteration with the estimates so far, the
+    observation and the random generator's state; `resume`: such a state, to go on from it."""
     from jaxchute.optimise import descend
 
     keys = list(keys)
@@ -585,6 +590,9 @@ def calibrate(
     u0 = np.clip((start - lo) / (hi - lo), 0.0, 1.0)
     rng = np.random.default_rng(0) if rng is None else rng
     estimates, counts = [], []
+    if resume is not None:
+        estimates, counts = list(resume["estimates"]), list(resume["counts"])
+        rng.bit_generator.state = json.loads(resume["rng"])
 
     def evaluate(u):
         t0 = time.perf_counter()
@@ -614,7 +622,20 @@ def calibrate(
             )
         return np.full(len(keys), est.value), est.gradient
 
-    u_path, _, grad, _ = descend(evaluate, u0, (0.0, 1.0), n_steps, learning_rate)
+    def save(descent):
+        rng_state = json.dumps(rng.bit_generator.state)
+        state = {"descent": descent, "estimates": estimates, "counts": counts, "rng": rng_state, "observed": observed}
+        checkpoint.save(state)
+
+    u_path, _, grad, _ = descend(
+        evaluate,
+        u0,
+        (0.0, 1.0),
+        n_steps,
+        learning_rate,
+        start=None if resume is None else resume["descent"],
+        save=None if checkpoint is None else save,
+    )
     last = estimates[-1]
     path = lo + u_path * (hi - lo)
     return Fit(

@@ -711,8 +711,10 @@ def cmd_resume(args, argv) -> int:
     except CheckpointError as e:
         raise UsageError(str(e)) from None
     meta = saved.meta
-    if meta["command"] not in ("run", "sweep", "optimise"):
-        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run`, `sweep` or `optimise`")
+    if meta["command"] not in ("run", "sweep", "optimise", "calibrate"):
+        raise UsageError(
+            f"{path}: a checkpoint of `{meta['command']}`; allowed: `run`, `sweep`, `optimise` or `calibrate`"
+        )
     try:
         cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
     except (tomllib.TOMLDecodeError, ConfigError) as e:
@@ -754,6 +756,22 @@ def cmd_resume(args, argv) -> int:
                 cfg, [meta["init"]], bounds, steps, seeds, progress=True, checkpoint=checkpoint, resume=state
             )
             return _finish_optimise(history, output, meta["command_line"], checkpoint)
+        if meta["command"] == "calibrate":
+            from jaxchute import calibrate as cal
+
+            bounds = {k: tuple(b) for k, b in meta["bounds"].items()}
+            fit = cal.calibrate(
+                cfg,
+                state["observed"],
+                meta["params"],
+                bounds,
+                meta["steps"],
+                meta["seeds"],
+                progress=True,
+                checkpoint=checkpoint,
+                resume=state,
+            )
+            return _finish_calibrate(fit, meta["seeds"], output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
         cases = [tuple(c) for c in meta["cases"]]
@@ -1050,10 +1068,9 @@ def cmd_calibrate(args, argv) -> int:
             raise UsageError(f"{flag} {path}: no such file; allowed: a CSV file")
     observed = cal.read_observed(cfg, args.exits, args.series)
     output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg)
     _start_jax()
-    from jaxchute.plots import plot_files
-    from jaxchute.results import write_results
 
     print(
         f"{PROG} calibrate: {','.join(args.params)} at {_fmt(args.angle)} deg against {observed.exit_time.size} "
@@ -1061,12 +1078,34 @@ def cmd_calibrate(args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True)
+    meta = {
+        "command": "calibrate",
+        "cases": [],
+        "out": args.out,
+        "params": list(args.params),
+        "bounds": {k: list(b) for k, b in bounds.items()},
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
+    return _finish_calibrate(fit, seeds, output, meta["command_line"], checkpoint)
+
+
+def _finish_calibrate(fit, seeds, output, command, checkpoint) -> int:
+    """Write a calibration's results (each seed's run at the fitted values and /calibration),
+    print its tables, draw its figure beside it; the checkpoint goes."""
+    from jaxchute.plots import plot_files
+    from jaxchute.results import write_results
+
+    out, bounds = str(output.path), fit.bounds
     final = fit.last.results[:: fit.last.n_simulations // len(seeds)]  # each seed's run at the fitted values
-    write_results(
-        args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()}, output=output
-    )
-    header = ("iteration", "simulations", *args.params, "objective")
+    write_results(out, final, command=command, extra_groups={"calibration": fit.group()}, output=output)
+    if checkpoint is not None:
+        checkpoint.done()
+    header = ("iteration", "simulations", *fit.keys, "objective")
     rows = [
         [str(k + 1), str(n), *(_fmt(x) for x in row), _fmt(j)]
         for k, (n, row, j) in enumerate(zip(fit.simulations, fit.path, fit.objective))
@@ -1078,14 +1117,14 @@ def cmd_calibrate(args, argv) -> int:
             ("parameter", "start", "fitted", "SE", "bounds"),
             [
                 [k, _fmt(x0), _fmt(v), _fmt(e), f"[{_fmt(bounds[k][0])}, {_fmt(bounds[k][1])}]"]
-                for k, x0, v, e in zip(args.params, fit.path[0], fit.values, fit.errors)
+                for k, x0, v, e in zip(fit.keys, fit.path[0], fit.values, fit.errors)
             ],
         )
     )
     print(f"{fit.n_simulations} simulations")
-    for png in plot_files([args.out], os.path.dirname(os.path.abspath(args.out)), note=lambda m: None):
+    for png in plot_files([out], os.path.dirname(os.path.abspath(out)), note=lambda m: None):
         print(f"wrote {png}")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return _fault_status(final)
 
 

@@ -62,3 +62,43 @@ def test_an_interrupted_optimisation_resumes_to_the_same_results(tmp_path, monke
     for x, y in zip(runs_a, runs_b):
         assert (x.angle_deg, x.n_exited) == (y.angle_deg, y.n_exited)
         np.testing.assert_array_equal(x.exit_time, y.exit_time)
+
+
+CALIBRATE = ["calibrate", str(SMALL), "--angle", "45", "--params", "wall.friction", "--steps", "2", "--seeds", "0"]
+for setting in ("run.t_end=0.1", "chute.length=0.07", "insertion.n_particles=60", "run.dt=2e-5"):
+    CALIBRATE += ["--set", setting]
+
+
+@pytest.mark.slow
+def test_an_interrupted_calibration_resumes_to_the_same_results(tmp_path, monkeypatch, capsys):
+    """The same for `calibrate`: its checkpoint also holds the observation, so `resume` reads no
+    CSV file again."""
+    from jaxchute import calibrate as cal
+
+    monkeypatch.chdir(tmp_path)
+    exits = cal.write_exits(tmp_path / "obs.csv", np.linspace(0.04, 0.09, 12), np.arange(12), np.full(12, 0.003))
+    argv = [*CALIBRATE, "--exits", str(exits)]
+    assert main([*argv, "--out", "whole.h5"]) == 0
+
+    real, calls = cal.smoothed, {"n": 0}
+
+    def interrupted(*args, **kwargs):  # Ctrl-C during the second iteration's simulations
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(cal, "smoothed", interrupted)
+    assert main([*argv, "--out", "cut.h5"]) == 130
+    assert "cut.h5.checkpoint" in capsys.readouterr().err
+    monkeypatch.setattr(cal, "smoothed", real)
+    exits.write_text("t_exit_s,id,diameter_m\n")  # the observation is the checkpoint's
+
+    assert main(["resume", "cut.h5.checkpoint"]) == 0
+    assert not (tmp_path / "cut.h5.checkpoint").exists() and (tmp_path / "calibration_cut.png").exists()
+    with h5py.File(tmp_path / "whole.h5") as a, h5py.File(tmp_path / "cut.h5") as b:
+        ga, gb = a["calibration"], b["calibration"]
+        assert sorted(ga) == sorted(gb)
+        for name in ga:
+            np.testing.assert_array_equal(ga[name][()], gb[name][()], err_msg=name)
+        assert {k: str(v) for k, v in ga.attrs.items()} == {k: str(v) for k, v in gb.attrs.items()}
