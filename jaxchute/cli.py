@@ -19,8 +19,8 @@ nothing written), or a results file that appeared at the path during the run (th
 beside it: outputs.py); 3 a numerical fault in a run (the results file is written, the faulty run
 marked completed = false with the fault in its message); 130 interrupted (Ctrl-C: no traceback,
 an earlier results file of that name intact), 143 terminated (SIGTERM); both write a checkpoint
-of a run or sweep. An existing results file is never replaced unless --overwrite is given, a
-file that appears during the run never (outputs.py), and two commands writing one path cannot
+of a run, sweep, optimise or calibrate. An existing results file is never replaced unless
+--overwrite is given, a file that appears during the run never (outputs.py), and two commands writing one path cannot
 both run (the second refuses at its start).
 """
 
@@ -328,8 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "resume",
-        help="go on with an interrupted run or sweep from its checkpoint",
-        description="Go on with the run or sweep that wrote CHECKPOINT (run.checkpoint_every > 0) from where it "
+        help="go on with an interrupted run, sweep, optimise or calibrate from its checkpoint",
+        description="Go on with the run, sweep, optimise or calibrate that wrote CHECKPOINT from where it "
         "stopped, and write its results file; the results equal those of a run that never stopped.",
     )
     p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
@@ -700,8 +700,9 @@ def _check_devices(meta, path) -> None:
 
 
 def cmd_resume(args, argv) -> int:
-    """Go on with the run or sweep of a checkpoint from where it stopped, on the devices and in
-    the mode it ran; write its results beside the checkpoint (or at --out)."""
+    """Go on with the run, sweep, optimisation or calibration of a checkpoint from where it
+    stopped, on the devices and in the mode it ran; write its results beside the checkpoint (or
+    at --out)."""
     from jaxchute.checkpoint import Checkpointer, CheckpointError, read
     from jaxchute.config import config_from_dict
 
