@@ -19,8 +19,8 @@ nothing written), or a results file that appeared at the path during the run (th
 beside it: outputs.py); 3 a numerical fault in a run (the results file is written, the faulty run
 marked completed = false with the fault in its message); 130 interrupted (Ctrl-C: no traceback,
 an earlier results file of that name intact), 143 terminated (SIGTERM); both write a checkpoint
-of a run or sweep. An existing results file is never replaced unless --overwrite is given, a
-file that appears during the run never (outputs.py), and two commands writing one path cannot
+of a run, sweep, optimise or calibrate. An existing results file is never replaced unless
+--overwrite is given, a file that appears during the run never (outputs.py), and two commands writing one path cannot
 both run (the second refuses at its start).
 """
 
@@ -45,7 +45,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, load_config, replace
+from jaxchute.config import ConfigError, distinct, load_config, refuse_periodic, replace
 from jaxchute.footprint import check_memory
 from jaxchute.outputs import Output, OutputError, PathLock
 
@@ -331,8 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "resume",
-        help="go on with an interrupted run or sweep from its checkpoint",
-        description="Go on with the run or sweep that wrote CHECKPOINT (run.checkpoint_every > 0) from where it "
+        help="go on with an interrupted run, sweep, optimise or calibrate from its checkpoint",
+        description="Go on with the run, sweep, optimise or calibrate that wrote CHECKPOINT from where it "
         "stopped, and write its results file; the results equal those of a run that never stopped.",
     )
     p.add_argument("checkpoint", metavar="FILE.h5.checkpoint")
@@ -697,8 +697,9 @@ def _check_devices(meta, path) -> None:
 
 
 def cmd_resume(args, argv) -> int:
-    """Go on with the run or sweep of a checkpoint from where it stopped, on the devices and in
-    the mode it ran; write its results beside the checkpoint (or at --out)."""
+    """Go on with the run, sweep, optimisation or calibration of a checkpoint from where it
+    stopped, on the devices and in the mode it ran; write its results beside the checkpoint (or
+    at --out)."""
     from jaxchute.checkpoint import Checkpointer, CheckpointError, read
     from jaxchute.config import config_from_dict
 
@@ -708,8 +709,10 @@ def cmd_resume(args, argv) -> int:
     except CheckpointError as e:
         raise UsageError(str(e)) from None
     meta = saved.meta
-    if meta["command"] not in ("run", "sweep"):
-        raise UsageError(f"{path}: a checkpoint of `{meta['command']}`; allowed: one of `run` or `sweep`")
+    if meta["command"] not in ("run", "sweep", "optimise", "calibrate"):
+        raise UsageError(
+            f"{path}: a checkpoint of `{meta['command']}`; allowed: `run`, `sweep`, `optimise` or `calibrate`"
+        )
     try:
         cfg = config_from_dict(tomllib.loads(meta["config_toml"]))
     except (tomllib.TOMLDecodeError, ConfigError) as e:
@@ -743,6 +746,30 @@ def cmd_resume(args, argv) -> int:
             ((angle, seed),) = meta["cases"]
             results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
             return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
+        if meta["command"] == "optimise":
+            from jaxchute.optimise import optimise
+
+            bounds, steps, seeds = tuple(meta["bounds"]), meta["steps"], meta["seeds"]
+            (history,) = optimise(
+                cfg, [meta["init"]], bounds, steps, seeds, progress=True, checkpoint=checkpoint, resume=state
+            )
+            return _finish_optimise(history, output, meta["command_line"], checkpoint)
+        if meta["command"] == "calibrate":
+            from jaxchute import calibrate as cal
+
+            bounds = {k: tuple(b) for k, b in meta["bounds"].items()}
+            fit = cal.calibrate(
+                cfg,
+                state["observed"],
+                meta["params"],
+                bounds,
+                meta["steps"],
+                meta["seeds"],
+                progress=True,
+                checkpoint=checkpoint,
+                resume=state,
+            )
+            return _finish_calibrate(fit, meta["seeds"], output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
         cases = [tuple(c) for c in meta["cases"]]
@@ -765,6 +792,12 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
+    refuse_periodic(cfg, "sweep")
+    for flag in ("--angles", "--seeds"):
+        kept, note = distinct(flag, getattr(args, flag[2:]))
+        setattr(args, flag[2:], kept)
+        if note:
+            print(f"{PROG} sweep: {note}", file=sys.stderr)
     _check_cases(cfg, "--angles", args.angles, "--seeds", args.seeds)
     _check_out_file(args.out, args.overwrite)
     if not args.distributed:  # (a distributed sweep writes no checkpoint)
@@ -772,8 +805,14 @@ def cmd_sweep(args, argv) -> int:
     if args.figures is not None:
         _check_out_dir("--figures", args.figures)
     _check_case(cfg)
+    from jaxchute import distributed  # no jax until initialize; jax.distributed before any other use of jax
+
+    if args.distributed:
+        try:
+            distributed.check_environment()
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     _start_jax()
-    from jaxchute import distributed  # jax only now; jax.distributed before any other use of jax
 
     process, n_processes = distributed.initialize() if args.distributed else (0, 1)
     # the results file is process 0's (checked by every process above, claimed by process 0)
@@ -852,9 +891,15 @@ def _report_sweep(results, out, figures) -> int:
         print("neighbour-list rebuilds per case: " + ", ".join(str(r.extra_attrs.get("n_rebuilds")) for r in results))
     print(f"wrote {out}")
     if figures is not None:
-        from jaxchute.plots import plot_files
+        from jaxchute.plots import PlotInputError, plot_files
 
-        written = plot_files([out], Path(figures))
+        try:
+            written = plot_files([out], Path(figures))
+        except (OSError, PlotInputError):  # the folder became a file (or unwritable) during the sweep
+            raise UsageError(
+                f"--figures {figures}: no folder to write in any more, the results are in {out}; allowed: "
+                f"a folder (draw them with: jaxchute plot {out} --out DIR)"
+            ) from None
         print(f"wrote {len(written)} figures to {figures}")
     return _fault_status(results)
 
@@ -907,6 +952,10 @@ def _aligned(header, rows) -> str:
 
 def cmd_optimise(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
+    refuse_periodic(cfg, "optimise")
+    args.seeds, note = distinct("--seeds", args.seeds)
+    if note:
+        print(f"{PROG} optimise: {note}", file=sys.stderr)
     _check_cases(cfg, "--bounds", args.bounds, "--seeds", args.seeds)
     init = args.init
     if init is None:  # chute.angle_deg, or the middle of the bounds where it lies outside them
@@ -919,10 +968,10 @@ def cmd_optimise(args, argv) -> int:
             f"allowed: an angle between them"
         )
     output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg, optimise=True)
     _start_jax()
     from jaxchute.optimise import optimise
-    from jaxchute.results import write_results
 
     seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
     o = cfg.optimise
@@ -938,14 +987,31 @@ def cmd_optimise(args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True)
+    meta = {
+        "command": "optimise",
+        "cases": [],
+        "out": args.out,
+        "init": init,
+        "bounds": list(args.bounds),
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
+    return _finish_optimise(history, output, meta["command_line"], checkpoint)
+
+
+def _finish_optimise(history, output, command, checkpoint) -> int:
+    """Write an optimisation's results (runs and /optimisation), print its path; the checkpoint goes."""
+    from jaxchute.results import write_results
+
     write_results(
-        args.out,
-        history.runs,
-        command=_command_line(argv),
-        extra_groups={"optimisation": history.group()},
-        output=output,
+        output.path, history.runs, command=command, extra_groups={"optimisation": history.group()}, output=output
     )
+    if checkpoint is not None:
+        checkpoint.done()
     header = ("iteration", "angle_deg", "J", "dJ/dangle", "objective", "mean_exit_speed")
     rows = [
         [str(k + 1), _fmt(a), _fmt(j), _fmt(g), _fmt(f), _fmt(v)]
@@ -964,7 +1030,7 @@ def cmd_optimise(args, argv) -> int:
         f"best angle {_fmt(history.best_angle_deg)} deg (least J evaluated), final iterate "
         f"{_fmt(history.final_angle_deg)} deg, {history.n_simulations} simulations"
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {output.path}")
     return _fault_status(history.runs)
 
 
@@ -977,6 +1043,10 @@ def cmd_calibrate(args, argv) -> int:
             raise UsageError(f"--inflow {args.inflow}: no such file; allowed: an insert_*.csv of release times")
         overrides.append(f"insertion.replay={json.dumps(os.path.abspath(args.inflow))}")
     cfg = load_config(args.config, overrides)
+    refuse_periodic(cfg, "calibrate")
+    args.seeds, note = distinct("--seeds", args.seeds)
+    if note:
+        print(f"{PROG} calibrate: {note}", file=sys.stderr)
     seeds = args.seeds if args.seeds is not None else ([cfg.insertion.seed] if args.inflow else [0, 1])
     if args.inflow is not None and len(seeds) > 1:
         raise UsageError(
@@ -996,10 +1066,9 @@ def cmd_calibrate(args, argv) -> int:
             raise UsageError(f"{flag} {path}: no such file; allowed: a CSV file")
     observed = cal.read_observed(cfg, args.exits, args.series)
     output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
     _check_case(cfg)
     _start_jax()
-    from jaxchute.plots import plot_files
-    from jaxchute.results import write_results
 
     print(
         f"{PROG} calibrate: {','.join(args.params)} at {_fmt(args.angle)} deg against {observed.exit_time.size} "
@@ -1007,12 +1076,34 @@ def cmd_calibrate(args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True)
+    meta = {
+        "command": "calibrate",
+        "cases": [],
+        "out": args.out,
+        "params": list(args.params),
+        "bounds": {k: list(b) for k, b in bounds.items()},
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
+    return _finish_calibrate(fit, seeds, output, meta["command_line"], checkpoint)
+
+
+def _finish_calibrate(fit, seeds, output, command, checkpoint) -> int:
+    """Write a calibration's results (each seed's run at the fitted values and /calibration),
+    print its tables, draw its figure beside it; the checkpoint goes."""
+    from jaxchute.plots import plot_files
+    from jaxchute.results import write_results
+
+    out, bounds = str(output.path), fit.bounds
     final = fit.last.results[:: fit.last.n_simulations // len(seeds)]  # each seed's run at the fitted values
-    write_results(
-        args.out, final, command=_command_line(argv), extra_groups={"calibration": fit.group()}, output=output
-    )
-    header = ("iteration", "simulations", *args.params, "objective")
+    write_results(out, final, command=command, extra_groups={"calibration": fit.group()}, output=output)
+    if checkpoint is not None:
+        checkpoint.done()
+    header = ("iteration", "simulations", *fit.keys, "objective")
     rows = [
         [str(k + 1), str(n), *(_fmt(x) for x in row), _fmt(j)]
         for k, (n, row, j) in enumerate(zip(fit.simulations, fit.path, fit.objective))
@@ -1024,14 +1115,14 @@ def cmd_calibrate(args, argv) -> int:
             ("parameter", "start", "fitted", "SE", "bounds"),
             [
                 [k, _fmt(x0), _fmt(v), _fmt(e), f"[{_fmt(bounds[k][0])}, {_fmt(bounds[k][1])}]"]
-                for k, x0, v, e in zip(args.params, fit.path[0], fit.values, fit.errors)
+                for k, x0, v, e in zip(fit.keys, fit.path[0], fit.values, fit.errors)
             ],
         )
     )
     print(f"{fit.n_simulations} simulations")
-    for png in plot_files([args.out], os.path.dirname(os.path.abspath(args.out)), note=lambda m: None):
+    for png in plot_files([out], os.path.dirname(os.path.abspath(out)), note=lambda m: None):
         print(f"wrote {png}")
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return _fault_status(final)
 
 
@@ -1059,16 +1150,15 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    if args.pipe_segments is not None and (args.pipe_segments < 2 or args.pipe_segments % 2):
-        raise UsageError(
-            f"--pipe-segments {args.pipe_segments}: facets around the half-pipe; allowed: an even integer >= 2"
-        )
+    from jaxchute.liggghts import CASE, MESHES, check_segments, write_deck  # numpy only
+
+    if args.pipe_segments is not None:
+        check_segments(args.pipe_segments, "--pipe-segments")
     _check_out_dir("--out", args.out)
     if cfg.insertion.replay:
         from jaxchute.insertion import read_replay
 
         read_replay(cfg)
-    from jaxchute.liggghts import CASE, MESHES, write_deck  # numpy only
 
     deck = write_deck(cfg, cfg.chute.angle_deg, cfg.insertion.seed, args.out, segments=args.pipe_segments)
     box = ()
