@@ -425,15 +425,16 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     n, k = facets.shape
     t = wall.mesh.n
     # a row's real candidates come first (ascending, then T): entry e of the list is slot
-    # e - start[who] of the particle `who` whose entries span it
+    # e - start[who] of the particle `who` whose entries span it, `who` the number of rows
+    # that end at or before e (a count of the rows' ends, not a search)
     per_row = jnp.where(flowing, jnp.sum(facets < t, axis=1), 0).astype(jnp.int32)
     end = jnp.cumsum(per_row)
     count = end[-1]
     entry = jnp.arange(room, dtype=jnp.int32)
     live = entry < count
-    who = jnp.minimum(jnp.searchsorted(end, entry, side="right"), n - 1).astype(jnp.int32)
-    who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
-    slot = jnp.where(live, entry - (end[who] - per_row[who]), k - 1)
+    ends_at = jnp.zeros(room, jnp.int32).at[end].add(1, mode="drop")
+    who = jnp.where(live, jnp.minimum(jnp.cumsum(ends_at), n - 1), n - 1)  # padding last: who stays sorted
+    slot = jnp.where(live, entry - (end - per_row)[who], k - 1)
     facet = jnp.where(live, facets[who, slot], t)
     f = wall.arrays(position.dtype)
     p = position[who]
@@ -453,21 +454,27 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     picked = jnp.where(held, picked, who.shape[0] - 1)
     r_who, r_group, r_slot = jnp.where(held, who[picked], -1), group[picked], slot[picked]
     r_face, r_opened = held & face[picked], held & opened[picked]
-    r_new_face = r_face & ~r_opened
-    r_dropped = jnp.zeros_like(held)
-    r_carry = jnp.full(held.shape, -1, jnp.int32)
-    # a particle's entries lie within k - 1 places of each other: compare each with those
-    for d in range(1, min(k, settle_room)):
-        for before in (True, False):  # the entry d places before (a lower facet) or after
+    # a particle's entries lie within k - 1 places of each other: in blocks of B >= k - 1
+    # entries, each is compared with those of its block and the blocks either side (one
+    # broadcast comparison, no shifted copies)
+    block = max(k - 1, 1)
+    blocks = -(-settle_room // block)
 
-            def near(x, fill):
-                pad = jnp.full((d, *x.shape[1:]), fill, x.dtype)
-                return jnp.concatenate([pad, x[:-d]]) if before else jnp.concatenate([x[d:], pad])
+    def beside_blocks(x, fill):
+        """x (S,) as (blocks, B, 1) and its neighbours' (blocks, 1, 3 B)."""
+        x = jnp.pad(x, (block, blocks * block - settle_room + block), constant_values=fill).reshape(blocks + 2, block)
+        return x[1:-1, :, None], jnp.concatenate([x[:-2], x[1:-1], x[2:]], axis=1)[:, None, :]
 
-            beside = (near(r_who, -2) == r_who) & (near(r_group, -2) == r_group) & held
-            ahead = near(r_face, False) & (near(r_opened, False) | before)
-            r_dropped |= r_new_face & beside & ahead
-            r_carry = jnp.maximum(r_carry, jnp.where(beside & near(r_opened, False), near(r_slot, -1), -1))
+    (e_who, o_who), (e_group, o_group) = beside_blocks(r_who, -2), beside_blocks(r_group, -2)
+    (e_face, o_face), (e_opened, o_opened) = beside_blocks(r_face, False), beside_blocks(r_opened, False)
+    _, o_slot = beside_blocks(r_slot, -1)
+    place = np.arange(3 * block) - block  # the other entry's place in its window, against the entry's own
+    before = jnp.asarray(place[None, :] < np.arange(block)[:, None])  # (B, 3 B): a lower facet
+    beside = (o_who == e_who) & (o_who >= 0) & (o_group == e_group) & jnp.asarray(place[None, :] != np.arange(block)[:, None])
+    ahead = o_face & (o_opened | before)
+    r_dropped = (e_face & ~e_opened)[..., 0] & jnp.any(beside & ahead, axis=2)
+    r_carry = jnp.max(jnp.where(beside & o_opened, o_slot, -1), axis=2)
+    r_dropped, r_carry = r_dropped.ravel()[:settle_room], r_carry.ravel()[:settle_room]
     back = jnp.where(held, picked, who.shape[0])
     dropped = jnp.zeros_like(live).at[back].set(r_dropped, mode="drop")
     carry = jnp.full(who.shape, -1, jnp.int32).at[back].set(r_carry, mode="drop")
