@@ -454,27 +454,7 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     picked = jnp.where(held, picked, who.shape[0] - 1)
     r_who, r_group, r_slot = jnp.where(held, who[picked], -1), group[picked], slot[picked]
     r_face, r_opened = held & face[picked], held & opened[picked]
-    # a particle's entries lie within k - 1 places of each other: in blocks of B >= k - 1
-    # entries, each is compared with those of its block and the blocks either side (one
-    # broadcast comparison, no shifted copies)
-    block = max(k - 1, 1)
-    blocks = -(-settle_room // block)
-
-    def beside_blocks(x, fill):
-        """x (S,) as (blocks, B, 1) and its neighbours' (blocks, 1, 3 B)."""
-        x = jnp.pad(x, (block, blocks * block - settle_room + block), constant_values=fill).reshape(blocks + 2, block)
-        return x[1:-1, :, None], jnp.concatenate([x[:-2], x[1:-1], x[2:]], axis=1)[:, None, :]
-
-    (e_who, o_who), (e_group, o_group) = beside_blocks(r_who, -2), beside_blocks(r_group, -2)
-    (e_face, o_face), (e_opened, o_opened) = beside_blocks(r_face, False), beside_blocks(r_opened, False)
-    _, o_slot = beside_blocks(r_slot, -1)
-    place = np.arange(3 * block) - block  # the other entry's place in its window, against the entry's own
-    before = jnp.asarray(place[None, :] < np.arange(block)[:, None])  # (B, 3 B): a lower facet
-    beside = (o_who == e_who) & (o_who >= 0) & (o_group == e_group) & jnp.asarray(place[None, :] != np.arange(block)[:, None])
-    ahead = o_face & (o_opened | before)
-    r_dropped = (e_face & ~e_opened)[..., 0] & jnp.any(beside & ahead, axis=2)
-    r_carry = jnp.max(jnp.where(beside & o_opened, o_slot, -1), axis=2)
-    r_dropped, r_carry = r_dropped.ravel()[:settle_room], r_carry.ravel()[:settle_room]
+    r_dropped, r_carry = _coplanar_rules(r_who, r_group, r_slot, r_face, r_opened, max(k - 1, 1))
     back = jnp.where(held, picked, who.shape[0])
     dropped = jnp.zeros_like(live).at[back].set(r_dropped, mode="drop")
     carry = jnp.full(who.shape, -1, jnp.int32).at[back].set(r_carry, mode="drop")
@@ -482,6 +462,39 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     carry = jnp.where(counted & new_face, carry, -1)
     overlap = jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0)
     return Touches(who, slot, live, overlap, gap / distance[:, None], carry, count)
+
+
+def _coplanar_rules(who, group, slot, face, opened, block: int):
+    """(dropped, carry) of the entries of a list (S,) sorted by particle `who` (-1: none), whose
+    entries of one particle lie within `block` places: dropped, a new face contact beside a
+    face contact of its particle and flat region that is open or of a lower facet (the list's
+    order); carry, the highest slot of an open contact of its particle and flat region (-1: none).
+
+    The list in blocks of `block` entries, each compared with those of its own block and of the
+    blocks either side: three broadcast comparisons (blocks, B, B), whatever K."""
+    size = who.shape[0]
+    blocks = -(-size // block)
+    kind = group * 4 + 2 * face + opened  # the flat region and the flags in one number (T < 2^29)
+
+    def padded(x, fill):
+        """x (S,) as (blocks + 2, B), a block of `fill` either side."""
+        return jnp.pad(x, (block, (blocks + 1) * block - size), constant_values=fill).reshape(blocks + 2, block)
+
+    b_who, b_kind, b_slot = padded(who, -2), padded(kind, -4), padded(slot, -1)
+    e_who, e_kind = b_who[1:-1, :, None], b_kind[1:-1, :, None]
+    dropped = jnp.zeros((blocks, block), bool)
+    carry = jnp.full((blocks, block), -1, jnp.int32)
+    place = np.arange(block)
+    for side, lower in ((0, True), (1, place[None, :] < place[:, None]), (2, False)):  # before, own, after
+        o_who, o_kind, o_slot = (x[side : side + blocks, None, :] for x in (b_who, b_kind, b_slot))
+        beside = (o_who == e_who) & (o_who >= 0) & ((o_kind >> 2) == (e_kind >> 2))
+        if side == 1:
+            beside &= jnp.asarray(place[None, :] != place[:, None])  # not itself
+        o_face, o_opened = (o_kind & 2) > 0, (o_kind & 1) > 0
+        dropped |= jnp.any(beside & o_face & (o_opened | jnp.asarray(lower)), axis=2)
+        carry = jnp.maximum(carry, jnp.max(jnp.where(beside & o_opened, o_slot, -1), axis=2))
+    new_face = face & ~opened
+    return new_face & dropped.ravel()[:size], carry.ravel()[:size]
 
 
 def needs_rebuild(position, reference, movable, skin):

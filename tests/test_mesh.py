@@ -297,3 +297,29 @@ def test_a_mesh_run_records_its_geometry(tmp_path):
 
     assert facts[0]["sha256"] == hashlib.sha256((tmp_path / "pipe.stl").read_bytes()).hexdigest()
     np.testing.assert_allclose(facts[0]["upper"], [0.025, 0.0, 0.25], atol=1e-6)
+
+
+def test_the_coplanar_rules_in_blocks_are_the_rules_entry_by_entry():
+    """mesh._coplanar_rules against the rules written out for each pair of entries of one
+    particle: random lists sorted by particle, each particle's entries within `block` places."""
+    rng = np.random.default_rng(3)
+    for block in (1, 3, 7):
+        counts = rng.integers(1, block + 2, 40)  # up to block + 1 entries: within `block` places
+        who = np.repeat(np.arange(len(counts)), counts)
+        size = len(who) + 5
+        who = np.concatenate([who, np.full(5, -1)])  # the list's unused end
+        slot = np.concatenate([np.concatenate([np.sort(rng.choice(20, c, replace=False)) for c in counts]), -np.ones(5, int)])
+        group, face, opened = rng.integers(0, 3, size), rng.random(size) < 0.6, rng.random(size) < 0.4
+        held = who >= 0
+        face, opened = face & held, opened & held
+        dropped, carry = mesh._coplanar_rules(*(jnp.asarray(x) for x in (who, group, slot, face, opened)), block)
+        want_dropped, want_carry = np.zeros(size, bool), np.full(size, -1)
+        for e in range(size):
+            for o in range(size):
+                if o == e or who[e] < 0 or who[o] != who[e] or group[o] != group[e]:
+                    continue
+                want_dropped[e] |= face[e] & ~opened[e] & face[o] & (opened[o] | (o < e))
+                if opened[o]:
+                    want_carry[e] = max(want_carry[e], slot[o])
+        np.testing.assert_array_equal(np.asarray(dropped), want_dropped)
+        np.testing.assert_array_equal(np.asarray(carry), want_carry)
