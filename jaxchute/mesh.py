@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute.config import ConfigError
+from jaxchute.neighbors import _running_count
 
 COPLANAR = 1.0 - 1e-5  # |n_a . n_b| above this: coplanar facets (LIGGGHTS's default curvature, ~0.26 deg)
 WELD = 1e-9  # m: vertices closer than this are one node
@@ -376,20 +377,25 @@ def candidates(wall: MeshWall, position, radius, skin, room: int):
     gap = position[:, None, :] - q
     reach = radius[:, None] + skin
     within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
-    ranked = jnp.sort(jnp.where(within, near, t), axis=1)
+    # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
+    place = jnp.where(within, _running_count(within, axis=1) - 1, room)
+    rows = jnp.broadcast_to(jnp.arange(near.shape[0])[:, None], near.shape)
+    ranked = jnp.full((near.shape[0], room), t, jnp.int32).at[rows, place].set(near, mode="drop")
     count = jnp.max(jnp.sum(within, axis=1), initial=0).astype(jnp.int32)
-    if ranked.shape[1] < room:
-        ranked = jnp.pad(ranked, ((0, 0), (0, room - ranked.shape[1])), constant_values=t)
-    return ranked[:, :room].astype(jnp.int32), count
+    return ranked, count
 
 
 def remap(wall_state: dict, old_facets, new_facets) -> dict:
     """The mesh slots' contact state {name: (N, K, ...)} moved from `old_facets` (N, K) to the
     slots of the same facets in `new_facets` (N, K); zero where a facet is new."""
     same = old_facets[:, None, :] == new_facets[:, :, None]  # (N, new, old); padding slots carry zeros
+    old = jnp.argmax(same, axis=2)  # the old slot of each new one's facet (a padding slot, or none)
+    found = jnp.any(same, axis=2)
 
     def move(x):
-        return jnp.einsum("nko,no...->nk...", same.astype(x.dtype), x)
+        trailing = (1,) * (x.ndim - 2)
+        x = jnp.take_along_axis(x, old.reshape(*old.shape, *trailing), axis=1)
+        return jnp.where(found.reshape(*found.shape, *trailing), x, 0)
 
     return jax.tree_util.tree_map(move, wall_state)
 
@@ -410,10 +416,11 @@ class Touches(NamedTuple):
     count: jnp.ndarray
 
 
-def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: int, settle_room: int) -> Touches:
+def contacts(wall: MeshWall, position, radius, facets, held, flowing, room: int, settle_room: int) -> Touches:
     """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
-    `was_open` (N, K): the slots with contact state from the last step.
+    `held` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is open
+    where any of it is non-zero).
 
     A contact on an inactive edge or corner does not count, nor a new face contact beside a
     coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
@@ -445,7 +452,10 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     active = jnp.take_along_axis(f["active"][facet], feature[:, None], axis=-1)[:, 0]
     touching = live & active & (overlap > 0)
     face = touching & (feature == 0)
-    opened = live & was_open[who, slot]
+    kept = jnp.zeros(room, bool)
+    for x in held.values():
+        kept |= jnp.any((x[who, slot] != 0).reshape(room, -1), axis=1)
+    opened = live & kept
     group = jnp.where(live, f["group"][facet], -1)
     new_face = face & ~opened
     # the rules compare only face contacts and open contacts (of the last step): a short list

@@ -144,10 +144,9 @@ def _contacts(triangles, position, radius, was_open=None):
     m = mesh.Mesh(triangles, mesh.weld(triangles), np.zeros(t, np.int32), ("t",), ("",), (t,), (), ())
     wall = mesh.MeshWall.of(m, reach=2 * radius)
     facets = jnp.arange(t, dtype=jnp.int32)[None]
-    was_open = jnp.zeros((1, t), bool) if was_open is None else jnp.asarray([was_open])
-    touch = mesh.contacts(
-        wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, was_open, jnp.ones(1, bool), t, t
-    )
+    was_open = np.zeros((1, t), bool) if was_open is None else np.asarray([was_open])
+    held = {"history": jnp.asarray(was_open[..., None] * [0.0, 1e-6, 0.0])}  # an open contact's state is not zero
+    touch = mesh.contacts(wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, held, jnp.ones(1, bool), t, t)
     assert int(touch.count) == t and np.all(np.asarray(touch.slot) == np.arange(t))  # one entry per facet, in order
     return np.asarray(touch.overlap), np.asarray(touch.normal), np.asarray(touch.carry)
 
@@ -323,3 +322,17 @@ def test_the_coplanar_rules_in_blocks_are_the_rules_entry_by_entry():
                     want_carry[e] = max(want_carry[e], slot[o])
         np.testing.assert_array_equal(np.asarray(dropped), want_dropped)
         np.testing.assert_array_equal(np.asarray(carry), want_carry)
+
+
+def test_the_remap_moves_each_facets_state_to_its_new_slot():
+    t, k = 30, 6
+    rng = np.random.default_rng(4)
+    rows = [np.sort(rng.choice(t, rng.integers(0, k + 1), replace=False)) for _ in range(2 * 20)]
+    pad = lambda r: np.concatenate([r, np.full(k - len(r), t)])  # noqa: E731
+    old, new = np.stack([pad(r) for r in rows[::2]]), np.stack([pad(r) for r in rows[1::2]])
+    history = rng.normal(size=(20, k, 3)) * (old < t)[..., None]  # padding slots carry zeros
+    got = np.asarray(mesh.remap({"h": jnp.asarray(history)}, jnp.asarray(old), jnp.asarray(new))["h"])
+    for n in range(20):
+        for s in range(k):
+            was = np.flatnonzero((old[n] == new[n, s]) & (new[n, s] < t))
+            np.testing.assert_array_equal(got[n, s], history[n, was[0]] if len(was) else 0.0)
