@@ -8,7 +8,9 @@ For each angle and seed, the packaged paper case runs with `chute.walls = "half-
 "compiled" is the second). Printed per run: wall seconds, steps, particle-steps per second
 (all N particles every step), the ratio mesh / analytic of the compiled times, and per case the
 mean residence (exit) time per species, the mean exit speed, S and S_w, the particles exited
-and lost, so that the two walls' results can be set side by side.
+and lost, so that the two walls' results can be set side by side. Also the process's CPU
+seconds of each run (all its threads), less disturbed than wall seconds by other jobs on a
+shared machine, and their ratio.
 """
 
 from __future__ import annotations
@@ -27,14 +29,15 @@ MESHES = (ROOT / "tests/data/meshes/chute_pipe.stl", ROOT / "tests/data/meshes/c
 def one_run(config, angle, seed):
     import jaxchute
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     r = jaxchute.simulate(config, angle_deg=angle, seed=seed, remember=True, compile_ahead=True)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     steps = int(r.extra_attrs["n_steps"])
     t = np.asarray(r.exit_time)
     species = np.asarray(r.exit_species)
     row = {
         "wall_s": wall,
+        "cpu_s": cpu,
         "steps": steps,
         "particle_steps_per_s": steps * config.insertion.n_particles / wall,
         "n_exited": int(r.n_exited),
@@ -65,7 +68,7 @@ def main(argv=None):
     }
     lines = [f"# The study's chute as a mesh against the analytic half-pipe ({time.strftime('%Y-%m-%d')})", ""]
     lines += [f"`python experiments/bench_mesh.py {' '.join(argv if argv is not None else sys.argv[1:])}`", ""]
-    head = "| angle | seed | walls | run | wall s | steps | M particle-steps/s | exited | lost | "
+    head = "| angle | seed | walls | run | wall s | CPU s | steps | M particle-steps/s | exited | lost | "
     names = [s.name for s in configs["analytic"].species]
     head += " | ".join(f"t_exit {n} (s)" for n in names) + " | v_exit (m/s) | S | S_w |"
     lines += [head, "|" + "---|" * (head.count("|") - 1)]
@@ -77,18 +80,19 @@ def main(argv=None):
                 for walls in ("analytic", "mesh"):
                     row = one_run(configs[walls], angle, seed)
                     if label == "compiled":
-                        compiled[walls] = row["wall_s"]
+                        compiled[walls] = row["wall_s"], row["cpu_s"]
                     times = " | ".join(f"{row[f't_exit_{n}']:.4f}" for n in names)
                     line = (
-                        f"| {angle:g} | {seed} | {walls} | {label} | {row['wall_s']:.1f} | {row['steps']} | "
+                        f"| {angle:g} | {seed} | {walls} | {label} | {row['wall_s']:.1f} | {row['cpu_s']:.1f} | "
+                        f"{row['steps']} | "
                         f"{row['particle_steps_per_s'] / 1e6:.2f} | {row['n_exited']} | {row['n_lost']} | {times} | "
                         f"{row['v_exit']:.3f} | {row['S']:.3f} | {row['S_w']:.3f} |"
                     )
                     print(line, flush=True)
                     lines.append(line)
-            ratios.append((angle, seed, compiled["mesh"] / compiled["analytic"]))
-    lines += ["", "| angle | seed | compiled time mesh / analytic |", "|---|---|---|"]
-    lines += [f"| {a:g} | {s} | {r:.2f} |" for a, s, r in ratios]
+            ratios.append((angle, seed, *(m / a for m, a in zip(compiled["mesh"], compiled["analytic"]))))
+    lines += ["", "| angle | seed | compiled time mesh / analytic: wall | CPU |", "|---|---|---|---|"]
+    lines += [f"| {a:g} | {s} | {r:.2f} | {c:.2f} |" for a, s, r, c in ratios]
     print("\n".join(lines[-len(ratios) - 3 :]))
     if args.out:
         Path(args.out).write_text("\n".join(lines) + "\n")

@@ -416,11 +416,11 @@ class Touches(NamedTuple):
     count: jnp.ndarray
 
 
-def contacts(wall: MeshWall, position, radius, facets, held, flowing, room: int, settle_room: int) -> Touches:
+def contacts(wall: MeshWall, position, radius, facets, slot_state, flowing, room: int, settle_room: int) -> Touches:
     """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
-    `held` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is open
-    where any of it is non-zero).
+    `slot_state` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is
+    open where any of it is non-zero).
 
     A contact on an inactive edge or corner does not count, nor a new face contact beside a
     coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
@@ -453,7 +453,7 @@ def contacts(wall: MeshWall, position, radius, facets, held, flowing, room: int,
     touching = live & active & (overlap > 0)
     face = touching & (feature == 0)
     kept = jnp.zeros(room, bool)
-    for x in held.values():
+    for x in slot_state.values():
         kept |= jnp.any((x[who, slot] != 0).reshape(room, -1), axis=1)
     opened = live & kept
     group = jnp.where(live, f["group"][facet], -1)

@@ -232,7 +232,9 @@ def wall_forces(
         history of the coplanar facet it slid from, on the contact list; the state of the
         pairs scattered back into the particles' facet slots (N, K, ...)."""
         slots = {f: v[:, k:] for f, v in state.wall.items()}
-        touch = mesh.contacts(model.mesh, state.position, radius, state.facets, slots, flowing, facet_room, 2 * capacity)
+        touch = mesh.contacts(
+            model.mesh, state.position, radius, state.facets, slots, flowing, facet_room, 2 * capacity
+        )
         source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
         flat, n_touching = compact(touch.overlap > 0, capacity)
         live = flat < touch.who.shape[0]

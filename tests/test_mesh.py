@@ -146,7 +146,9 @@ def _contacts(triangles, position, radius, was_open=None):
     facets = jnp.arange(t, dtype=jnp.int32)[None]
     was_open = np.zeros((1, t), bool) if was_open is None else np.asarray([was_open])
     held = {"history": jnp.asarray(was_open[..., None] * [0.0, 1e-6, 0.0])}  # an open contact's state is not zero
-    touch = mesh.contacts(wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, held, jnp.ones(1, bool), t, t)
+    touch = mesh.contacts(
+        wall, jnp.asarray([position], float), jnp.asarray([radius]), facets, held, jnp.ones(1, bool), t, t
+    )
     assert int(touch.count) == t and np.all(np.asarray(touch.slot) == np.arange(t))  # one entry per facet, in order
     return np.asarray(touch.overlap), np.asarray(touch.normal), np.asarray(touch.carry)
 
@@ -307,7 +309,9 @@ def test_the_coplanar_rules_in_blocks_are_the_rules_entry_by_entry():
         who = np.repeat(np.arange(len(counts)), counts)
         size = len(who) + 5
         who = np.concatenate([who, np.full(5, -1)])  # the list's unused end
-        slot = np.concatenate([np.concatenate([np.sort(rng.choice(20, c, replace=False)) for c in counts]), -np.ones(5, int)])
+        slot = np.concatenate(
+            [np.concatenate([np.sort(rng.choice(20, c, replace=False)) for c in counts]), -np.ones(5, int)]
+        )
         group, face, opened = rng.integers(0, 3, size), rng.random(size) < 0.6, rng.random(size) < 0.4
         held = who >= 0
         face, opened = face & held, opened & held
