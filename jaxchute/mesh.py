@@ -50,6 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute.config import ConfigError
+from jaxchute.neighbors import _running_count
 
 COPLANAR = 1.0 - 1e-5  # |n_a . n_b| above this: coplanar facets (LIGGGHTS's default curvature, ~0.26 deg)
 WELD = 1e-9  # m: vertices closer than this are one node
@@ -376,20 +377,25 @@ def candidates(wall: MeshWall, position, radius, skin, room: int):
     gap = position[:, None, :] - q
     reach = radius[:, None] + skin
     within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
-    ranked = jnp.sort(jnp.where(within, near, t), axis=1)
+    # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
+    place = jnp.where(within, _running_count(within, axis=1) - 1, room)
+    rows = jnp.broadcast_to(jnp.arange(near.shape[0])[:, None], near.shape)
+    ranked = jnp.full((near.shape[0], room), t, jnp.int32).at[rows, place].set(near, mode="drop")
     count = jnp.max(jnp.sum(within, axis=1), initial=0).astype(jnp.int32)
-    if ranked.shape[1] < room:
-        ranked = jnp.pad(ranked, ((0, 0), (0, room - ranked.shape[1])), constant_values=t)
-    return ranked[:, :room].astype(jnp.int32), count
+    return ranked, count
 
 
 def remap(wall_state: dict, old_facets, new_facets) -> dict:
     """The mesh slots' contact state {name: (N, K, ...)} moved from `old_facets` (N, K) to the
     slots of the same facets in `new_facets` (N, K); zero where a facet is new."""
     same = old_facets[:, None, :] == new_facets[:, :, None]  # (N, new, old); padding slots carry zeros
+    old = jnp.argmax(same, axis=2)  # the old slot of each new one's facet (a padding slot, or none)
+    found = jnp.any(same, axis=2)
 
     def move(x):
-        return jnp.einsum("nko,no...->nk...", same.astype(x.dtype), x)
+        trailing = (1,) * (x.ndim - 2)
+        x = jnp.take_along_axis(x, old.reshape(*old.shape, *trailing), axis=1)
+        return jnp.where(found.reshape(*found.shape, *trailing), x, 0)
 
     return jax.tree_util.tree_map(move, wall_state)
 
@@ -410,10 +416,11 @@ class Touches(NamedTuple):
     count: jnp.ndarray
 
 
-def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: int, settle_room: int) -> Touches:
+def contacts(wall: MeshWall, position, radius, facets, slot_state, flowing, room: int, settle_room: int) -> Touches:
     """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
-    `was_open` (N, K): the slots with contact state from the last step.
+    `slot_state` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is
+    open where any of it is non-zero).
 
     A contact on an inactive edge or corner does not count, nor a new face contact beside a
     coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
@@ -425,15 +432,16 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     n, k = facets.shape
     t = wall.mesh.n
     # a row's real candidates come first (ascending, then T): entry e of the list is slot
-    # e - start[who] of the particle `who` whose entries span it
+    # e - start[who] of the particle `who` whose entries span it, `who` the number of rows
+    # that end at or before e (a count of the rows' ends, not a search)
     per_row = jnp.where(flowing, jnp.sum(facets < t, axis=1), 0).astype(jnp.int32)
     end = jnp.cumsum(per_row)
     count = end[-1]
     entry = jnp.arange(room, dtype=jnp.int32)
     live = entry < count
-    who = jnp.minimum(jnp.searchsorted(end, entry, side="right"), n - 1).astype(jnp.int32)
-    who = jnp.where(live, who, n - 1)  # padding last: who stays sorted
-    slot = jnp.where(live, entry - (end[who] - per_row[who]), k - 1)
+    ends_at = jnp.zeros(room, jnp.int32).at[end].add(1, mode="drop")
+    who = jnp.where(live, jnp.minimum(jnp.cumsum(ends_at), n - 1), n - 1)  # padding last: who stays sorted
+    slot = jnp.where(live, entry - (end - per_row)[who], k - 1)
     facet = jnp.where(live, facets[who, slot], t)
     f = wall.arrays(position.dtype)
     p = position[who]
@@ -444,7 +452,10 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     active = jnp.take_along_axis(f["active"][facet], feature[:, None], axis=-1)[:, 0]
     touching = live & active & (overlap > 0)
     face = touching & (feature == 0)
-    opened = live & was_open[who, slot]
+    kept = jnp.zeros(room, bool)
+    for x in slot_state.values():
+        kept |= jnp.any((x[who, slot] != 0).reshape(room, -1), axis=1)
+    opened = live & kept
     group = jnp.where(live, f["group"][facet], -1)
     new_face = face & ~opened
     # the rules compare only face contacts and open contacts (of the last step): a short list
@@ -453,21 +464,7 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     picked = jnp.where(held, picked, who.shape[0] - 1)
     r_who, r_group, r_slot = jnp.where(held, who[picked], -1), group[picked], slot[picked]
     r_face, r_opened = held & face[picked], held & opened[picked]
-    r_new_face = r_face & ~r_opened
-    r_dropped = jnp.zeros_like(held)
-    r_carry = jnp.full(held.shape, -1, jnp.int32)
-    # a particle's entries lie within k - 1 places of each other: compare each with those
-    for d in range(1, min(k, settle_room)):
-        for before in (True, False):  # the entry d places before (a lower facet) or after
-
-            def near(x, fill):
-                pad = jnp.full((d, *x.shape[1:]), fill, x.dtype)
-                return jnp.concatenate([pad, x[:-d]]) if before else jnp.concatenate([x[d:], pad])
-
-            beside = (near(r_who, -2) == r_who) & (near(r_group, -2) == r_group) & held
-            ahead = near(r_face, False) & (near(r_opened, False) | before)
-            r_dropped |= r_new_face & beside & ahead
-            r_carry = jnp.maximum(r_carry, jnp.where(beside & near(r_opened, False), near(r_slot, -1), -1))
+    r_dropped, r_carry = _coplanar_rules(r_who, r_group, r_slot, r_face, r_opened, max(k - 1, 1))
     back = jnp.where(held, picked, who.shape[0])
     dropped = jnp.zeros_like(live).at[back].set(r_dropped, mode="drop")
     carry = jnp.full(who.shape, -1, jnp.int32).at[back].set(r_carry, mode="drop")
@@ -475,6 +472,39 @@ def contacts(wall: MeshWall, position, radius, facets, was_open, flowing, room: 
     carry = jnp.where(counted & new_face, carry, -1)
     overlap = jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0)
     return Touches(who, slot, live, overlap, gap / distance[:, None], carry, count)
+
+
+def _coplanar_rules(who, group, slot, face, opened, block: int):
+    """(dropped, carry) of the entries of a list (S,) sorted by particle `who` (-1: none), whose
+    entries of one particle lie within `block` places: dropped, a new face contact beside a
+    face contact of its particle and flat region that is open or of a lower facet (the list's
+    order); carry, the highest slot of an open contact of its particle and flat region (-1: none).
+
+    The list in blocks of `block` entries, each compared with those of its own block and of the
+    blocks either side: three broadcast comparisons (blocks, B, B), whatever K."""
+    size = who.shape[0]
+    blocks = -(-size // block)
+    kind = group * 4 + 2 * face + opened  # the flat region and the flags in one number (T < 2^29)
+
+    def padded(x, fill):
+        """x (S,) as (blocks + 2, B), a block of `fill` either side."""
+        return jnp.pad(x, (block, (blocks + 1) * block - size), constant_values=fill).reshape(blocks + 2, block)
+
+    b_who, b_kind, b_slot = padded(who, -2), padded(kind, -4), padded(slot, -1)
+    e_who, e_kind = b_who[1:-1, :, None], b_kind[1:-1, :, None]
+    dropped = jnp.zeros((blocks, block), bool)
+    carry = jnp.full((blocks, block), -1, jnp.int32)
+    place = np.arange(block)
+    for side, lower in ((0, True), (1, place[None, :] < place[:, None]), (2, False)):  # before, own, after
+        o_who, o_kind, o_slot = (x[side : side + blocks, None, :] for x in (b_who, b_kind, b_slot))
+        beside = (o_who == e_who) & (o_who >= 0) & ((o_kind >> 2) == (e_kind >> 2))
+        if side == 1:
+            beside &= jnp.asarray(place[None, :] != place[:, None])  # not itself
+        o_face, o_opened = (o_kind & 2) > 0, (o_kind & 1) > 0
+        dropped |= jnp.any(beside & o_face & (o_opened | jnp.asarray(lower)), axis=2)
+        carry = jnp.maximum(carry, jnp.max(jnp.where(beside & o_opened, o_slot, -1), axis=2))
+    new_face = face & ~opened
+    return new_face & dropped.ravel()[:size], carry.ravel()[:size]
 
 
 def needs_rebuild(position, reference, movable, skin):
