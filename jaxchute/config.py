@@ -1166,7 +1166,8 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
     """A copy of the raw dict ``d`` with ``"section.key=value"`` overrides applied.
 
     Tables: ``section.key=v``.  Species: ``species.N.key=v`` (N an index or a species name)
-    or ``species=[{name = "a", diameter = 0.002, mass_fraction = 1.0}]`` to replace them all.
+    or ``species=[{name = "a", diameter = 0.002, mass_fraction = 1.0}]`` to replace them all;
+    meshes' materials alike: ``mesh_material.N.key=v`` or ``mesh_material=[{file = "end.stl"}]``.
     A relative ``insertion.replay`` is taken relative to the current directory.
     """
     import copy
@@ -1181,6 +1182,9 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
             raise ConfigError(f"unknown section {where} (in --set {text}); allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
             _override_species(out, path, value, text)
+            continue
+        if section == "mesh_material":
+            _override_mesh_material(out, path, value, text)
             continue
         if len(path) == 1 and isinstance(value, Mapping):
             items = dict(value)
@@ -1200,6 +1204,34 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
         _table(section, table, section)
         table.update(items)
     return out
+
+
+def _override_mesh_material(out: dict, path: list[str], value: Any, text: str) -> None:
+    """`mesh_material=[...]` (every table) or `mesh_material.N.KEY=value` (N the index of a
+    [[mesh_material]] table; one past the last adds a table); a relative `file` taken from the
+    current directory."""
+    tables = out.get("mesh_material", [])
+    if len(path) == 1:
+        tables = value
+    elif len(path) == 3 and path[1].isdigit() and int(path[1]) <= len(tables) and path[2] in SCHEMA["mesh_material"]:
+        if not isinstance(tables, list) or not all(isinstance(t, Mapping) for t in tables):
+            raise ConfigError(f"--set {text}: mesh_material = {_show(tables)} is not an array of tables")
+        tables = [dict(t) for t in tables] + ([{}] if int(path[1]) == len(tables) else [])
+        tables[int(path[1])][path[2]] = value
+    else:
+        raise ConfigError(
+            f"--set {text}: {'.'.join(path)} is not a key; allowed: mesh_material.N.KEY=value (N the index of "
+            f"a [[mesh_material]] table, one past the last for a new one; KEY one of "
+            f"{', '.join(SCHEMA['mesh_material'])}) or mesh_material=[...]"
+        )
+    if isinstance(tables, list):
+        tables = [
+            {**t, "file": os.path.abspath(os.path.expanduser(t["file"]))}
+            if isinstance(t, Mapping) and isinstance(t.get("file"), str) and t["file"]
+            else t
+            for t in tables
+        ]
+    out["mesh_material"] = tables
 
 
 def _override_species(out: dict, path: list[str], value: Any, text: str) -> None:

@@ -50,7 +50,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute.config import ConfigError
-from jaxchute.neighbors import _running_count
 
 COPLANAR = 1.0 - 1e-5  # |n_a . n_b| above this: coplanar facets (LIGGGHTS's default curvature, ~0.26 deg)
 WELD = 1e-9  # m: vertices closer than this are one node
@@ -364,6 +363,8 @@ def candidates(wall: MeshWall, position, radius, skin, room: int):
     """(facets (N, room) int32, the most facets one particle had within reach): per particle
     the facets within its radius plus `skin` (m) of `position`, ascending, padded with T; those
     past `room` are left out (an overflow when the count exceeds `room`)."""
+    from jaxchute import neighbors  # the lists' module loads jax-md's partition: not at import (the exports)
+
     cells, t = wall.cells, wall.mesh.n
     table = jnp.asarray(cells.table)
     index = jnp.floor((position - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
@@ -378,7 +379,7 @@ def candidates(wall: MeshWall, position, radius, skin, room: int):
     reach = radius[:, None] + skin
     within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
     # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
-    place = jnp.where(within, _running_count(within, axis=1) - 1, room)
+    place = jnp.where(within, neighbors.running_count(within, axis=1) - 1, room)
     rows = jnp.broadcast_to(jnp.arange(near.shape[0])[:, None], near.shape)
     ranked = jnp.full((near.shape[0], room), t, jnp.int32).at[rows, place].set(near, mode="drop")
     count = jnp.max(jnp.sum(within, axis=1), initial=0).astype(jnp.int32)

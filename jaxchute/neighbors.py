@@ -105,7 +105,7 @@ def _cells(grid: Grid):
     return dims, np.asarray(grid.size) / dims
 
 
-def _running_count(mask, axis):
+def running_count(mask, axis):
     """Inclusive prefix count of mask along `axis`, unrolled over that (short) axis: XLA's CPU
     cumsum is several times slower."""
     count = mask.astype(jnp.int32)
@@ -191,7 +191,7 @@ def neighbor_fn(grid: Grid):
         # the place of each near candidate in the flat list: particle i's pairs follow those of
         # the particles before it; within them, prefix counts along the window of each of the 5
         # rows (W steps), then across the rows (5 steps)
-        within = _running_count(near, axis=0)  # (W, N, 5)
+        within = running_count(near, axis=0)  # (W, N, 5)
         per_row = within[-1]
         before = jnp.concatenate([jnp.zeros((n, 1), jnp.int32), jnp.cumsum(per_row, axis=1)[:, :-1]], axis=1)
         occupancy = before[:, -1] + per_row[:, -1]  # pairs of each particle i
@@ -288,7 +288,7 @@ def compact(mask, capacity):
         out, count = compact(padded, capacity)
         return jnp.minimum(out, size), count
     n, k = mask.shape
-    within = _running_count(mask, axis=1)  # inclusive prefix per row
+    within = running_count(mask, axis=1)  # inclusive prefix per row
     row_total = within[:, -1]
     row_start = jnp.cumsum(row_total) - row_total
     place = jnp.where(mask, row_start[:, None] + within - 1, capacity)

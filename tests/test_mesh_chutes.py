@@ -141,6 +141,8 @@ def test_mesh_materials_name_a_mesh_of_the_chute_once(tmp_path):
         replace(base, mesh_material=[{"file": end, "density": 1.0}])
     with pytest.raises(ConfigError, match=r"mesh_material.0.friction = -1"):
         replace(base, mesh_material=[{"file": end, "friction": -1}])
+    on_the_command_line = load_config(RECT, [f'mesh_material.0.file="{end}"', "mesh_material.0.friction=0.1"])
     own = replace(base, mesh_material=[{"file": end, "friction": 0.1}])
+    assert on_the_command_line == own
     (tmp_path / "own.toml").write_text(config_to_toml(own))
     assert "[[mesh_material]]" in config_to_toml(own) and load_config(tmp_path / "own.toml") == own

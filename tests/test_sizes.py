@@ -200,7 +200,7 @@ def test_largest_possible_diameter_sets_the_cutoff_and_smallest_the_skin():
     cfg = config_from_dict({**THREE, "insertion": {"n_particles": 100}})
     lo, hi = 0.0015, cfg.species[2].bounds[1]
     assert (sizes.smallest(cfg.species), sizes.largest(cfg.species)) == (lo, hi)
-    grid = build(cfg).grid
+    grid = build(cfg).domain.grid
     assert grid.skin == pytest.approx(lo / 2, rel=1e-15)
     assert grid.cutoff == pytest.approx(hi + lo / 2, rel=1e-15)
     # the memory estimate's cells follow the same cutoff: the bounds as two species of one
