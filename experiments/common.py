@@ -53,6 +53,13 @@ def timed(cmd, cwd, stdout_path, stderr_path=None, timeout=None):
     return proc.returncode, wall, cpu
 
 
+def write_report(path, text: str) -> None:
+    """Print a study's markdown report and write it to `path` (its folder made)."""
+    print(text)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(text)
+
+
 def log(msg):
     print(f"[crosscheck {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 

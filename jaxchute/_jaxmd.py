@@ -6,7 +6,8 @@ error codes (`PartitionError`, `PEC`) and `NeighborListFns`. `import jax_md.part
 flax and e3nn-jax, rigid bodies, energies): ~7 s over `import jax` on this project's 2-core CPU,
 for a module that needs a fraction of a second (docs/measurements.md, "jax-md a requirement").
 
-So, when jax_md is not imported yet, this module registers a bare package module `jax_md` (the
+`partition` is imported on its first use, not with this module. When jax_md is not imported
+yet, this module then registers a bare package module `jax_md` (the
 installed package's own spec and `__path__`, none of its code run) and imports
 `jax_md.partition` through Python's normal machinery, which runs only that module and what it
 imports (`jax_md.space`, `jax_md.util`, `jax_md.dataclasses`, absl, jraph). They are the
@@ -25,8 +26,6 @@ import importlib
 import importlib.util
 import sys
 import types
-
-__all__ = ["partition"]
 
 
 def _bare_package(name: str) -> types.ModuleType:
@@ -54,5 +53,12 @@ def _bare_package(name: str) -> types.ModuleType:
     return package
 
 
-_bare_package("jax_md")
-partition = importlib.import_module("jax_md.partition")
+def __getattr__(name: str):
+    """`partition`, imported on first use (PEP 562): a module that imports this one only to use
+    the lists in its functions (neighbors.py) costs nothing at import."""
+    if name != "partition":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    _bare_package("jax_md")
+    module = importlib.import_module("jax_md.partition")
+    globals()["partition"] = module
+    return module

@@ -15,7 +15,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import mesh, sizes
+from jaxchute import mesh, neighbors, sizes
 from jaxchute.domain import ALL_PAIRS_MAX, Domain, chute_layout, list_reach
 from jaxchute.walls import EndWall, HalfPipe
 
@@ -64,10 +64,8 @@ def domain(config, dtype, n: int, column_depth: float, box=None) -> Domain:
     insertion face, its grid in `dtype`; `box`: the experiment's box below the exit
     (collection.Box), or None. A particle is lost over the half-pipe's rim; with a mesh, once it
     leaves the grid's box (the meshes' bounds plus two list cutoffs)."""
-    from jaxchute import neighbors  # loads jax-md's partition: not at import (the exports build no domain)
-
-    chute_walls_, facets = chute_walls(config)
-    all_walls = chute_walls_ + (box.walls if box else ())
+    pipe_walls, facets = chute_walls(config)
+    all_walls = pipe_walls + (box.walls if box else ())
     all_pairs = bool(box) and n <= ALL_PAIRS_MAX
     grid, parking = chute_layout(config, all_walls + ((facets,) if facets else ()), n, column_depth, all_pairs)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import sizes
+from jaxchute import neighbors, sizes
 from jaxchute.state import FLOWING, WAITING
 
 SKIN_PER_RADIUS = 1.0  # neighbour-list skin, in units of the smallest radius
@@ -51,7 +51,7 @@ class Domain:
     kind: str
     walls: tuple
     mesh: object
-    grid: object
+    grid: neighbors.Grid
     parking: np.ndarray
     face_z: float
     max_speed: float
@@ -87,8 +87,6 @@ def chute_layout(config, walls, n_particles, column_depth, all_pairs=False):
     the reference deck's domain (a particle thrown higher is lost). With `all_pairs` (a few
     dozen beads over a collection box, whose grid would be ~1e6 cells) the cutoff is the grid's
     diagonal instead: one cell, a list of all N (N-1)/2 pairs that never needs a rebuild."""
-    from jaxchute import neighbors  # loads jax-md's partition: not at import (the exports build no domain)
-
     cutoff, skin = list_reach(config.species)
     wall_lo = np.min([w.bounds()[0] for w in walls], axis=0)
     wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)

@@ -49,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxchute import neighbors
 from jaxchute.config import ConfigError
 
 COPLANAR = 1.0 - 1e-5  # |n_a . n_b| above this: coplanar facets (LIGGGHTS's default curvature, ~0.26 deg)
@@ -363,8 +364,6 @@ def candidates(wall: MeshWall, position, radius, skin, room: int):
     """(facets (N, room) int32, the most facets one particle had within reach): per particle
     the facets within its radius plus `skin` (m) of `position`, ascending, padded with T; those
     past `room` are left out (an overflow when the count exceeds `room`)."""
-    from jaxchute import neighbors  # the lists' module loads jax-md's partition: not at import (the exports)
-
     cells, t = wall.cells, wall.mesh.n
     table = jnp.asarray(cells.table)
     index = jnp.floor((position - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute._jaxmd import partition
+from jaxchute import _jaxmd  # jax-md's partition, loaded when a list is first built
 from jaxchute.state import map_pairs, open_contacts
 
 # The half shell: of the 3 x 3 rows of cells (dz, dy) around a particle's cell, those with
@@ -205,33 +205,33 @@ def neighbor_fn(grid: Grid):
         # canonical order: each pair as (lower id, higher id), sorted by both; so the touching
         # pairs, and with them every force sum, come in one order whenever the list was built
         i, j = canonical(i, j, n)
-        error = error.update(partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
-        error = error.update(partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
+        error = error.update(_jaxmd.partition.PEC.CELL_LIST_OVERFLOW, window_overflow)
+        error = error.update(_jaxmd.partition.PEC.NEIGHBOR_LIST_OVERFLOW, total > p)
         return flat_list(jnp.stack([i, j]), position, error, int(w), int(p), update)
 
     # jitted: run op by op, a first build of the paper case took 5.4 s, most of a short run's setup
     @functools.partial(jax.jit, static_argnums=(1, 2))
     def allocate(position, max_pairs, row_capacity, radius=None):
-        error = partition.PartitionError(jnp.zeros((), jnp.uint8))
+        error = _jaxmd.partition.PartitionError(jnp.zeros((), jnp.uint8))
         return build(position, int(max_pairs), int(row_capacity), error, radius)
 
     def update(position, nbrs, radius=None, **_):
         return build(position, nbrs.max_occupancy, nbrs.cell_list_capacity, nbrs.error, radius)
 
-    return partition.NeighborListFns(allocate, update)
+    return _jaxmd.partition.NeighborListFns(allocate, update)
 
 
 def flat_list(idx, reference_position, error, row_capacity: int, max_pairs: int, update_fn):
     """A list of pairs idx (2, P) in this module's flat format (jax-md's OrderedSparse, no cell
     list kept), built at `reference_position` (N, 3) m, with room for `max_pairs` pairs and
     `row_capacity` particles per row of cells; `update_fn` rebuilds it."""
-    return partition.NeighborList(
+    return _jaxmd.partition.NeighborList(
         idx=idx,
         reference_position=reference_position,
         error=error,
         cell_list_capacity=row_capacity,
         max_occupancy=max_pairs,
-        format=partition.OrderedSparse,
+        format=_jaxmd.partition.OrderedSparse,
         cell_size=None,
         cell_list_fn=None,
         update_fn=update_fn,

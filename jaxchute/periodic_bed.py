@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from jaxchute import sizes
+from jaxchute import neighbors, sizes
 from jaxchute.chute import GRAVITY
 from jaxchute.config import list_cutoff
 from jaxchute.domain import PARKING_SPACING, Domain, list_reach
@@ -192,8 +192,6 @@ def domain(config, dtype) -> Domain:
     """The periodic bed's Domain, its grid in `dtype`: one period along x and z, the floor, the
     base's spheres frozen (the first n_base particles), parking above the box; no exit, no rim.
     A particle is lost once it leaves the box's top."""
-    from jaxchute import neighbors  # loads jax-md's partition: not at import (export-lammps builds no domain)
-
     n = n_base(config) + config.periodic.n_particles
     lo, hi, floor = box(config)
     cutoff = list_cutoff(config)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import ROOT
+from experiments.common import ROOT, write_report
 
 DENSE = {"material": {"restitution": 0.5, "friction": 0.5}, "wall": {"restitution": 0.5, "friction": 0.5}}
 ANGLE = 30.0
@@ -91,10 +91,7 @@ def main(argv=None):
         "inflows (docs/measurements.md): +7.6 / +8.1 ms.",
         f"Run times: analytic {walls_s['analytic']:.0f} s, mesh {walls_s['mesh']:.0f} s.",
     ]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(text)
+    write_report(a.out, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import ROOT
+from experiments.common import ROOT, write_report
 
 REFERENCE = (ROOT / "tests/data/meshes/chute_pipe.stl", ROOT / "tests/data/meshes/chute_end.stl")
 QUANTITIES = ("residence small (s)", "residence large (s)", "exit speed (m/s)", "S", "S_w")
@@ -115,10 +115,7 @@ def main(argv=None):
             lines.append(f"| {angle:g} | {q} | " + " | ".join(cells) + " |")
     lines += ["", "Sweep wall times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()) + "."]
     lines += [f"Rows outside 2 SE: {n_out} of {2 * len(angles) * len(QUANTITIES)}."]
-    text = "\n".join(lines) + "\n"
-    print(text)
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(text)
+    write_report(a.out, "\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
