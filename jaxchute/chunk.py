@@ -115,7 +115,7 @@ def local_groups(damping: TangentDamping, model: Model, state: State, particles:
     """(group, n_groups) of one case: the group (M,) of each held particle whose mean tangent
     `damp_tangent` keeps, n_groups for a particle not flowing (no mean kept)."""
     if damping.bin_length > 0:
-        n_bins = max(1, math.ceil(model.domain.exit_z / damping.bin_length))
+        n_bins = max(1, math.ceil(model.domain.exit_at / damping.bin_length))
         z = lax.stop_gradient(state.position[:, 2])
         bin_ = jnp.clip(jnp.floor(z / damping.bin_length), 0, n_bins - 1).astype(jnp.int32)
     else:

@@ -33,19 +33,31 @@ def walls(radius: float, length: float) -> tuple:
     return (HalfPipe(radius, length), EndWall(radius))
 
 
-def max_speed(config) -> float:
+def max_speed(config, extent: float = 0.0, wall_speed: float = 0.0) -> float:
     """Speed (m/s) above which a particle has blown up.
 
     No particle can gain more than the potential energy of a fall over the chute's length and
-    height, v_fall = sqrt(2 g (L + 2 Rc)), plus its insertion speed. Collisions can concentrate
-    energy, so allow three times that; an unstable contact (dt too large, a deep overlap) throws
-    particles out at speeds of overlap/dt, orders of magnitude beyond it.
+    height, or over the meshes' `extent` (m, their box's diagonal) where larger,
+    v_fall = sqrt(2 |g| h), plus its insertion speed and the fastest moving wall's `wall_speed`.
+    Collisions can concentrate energy, so allow three times that; an unstable contact (dt too
+    large, a deep overlap) throws particles out at speeds of overlap/dt, orders of magnitude
+    beyond it.
     """
-    height = config.chute.length + 2 * config.chute.radius
+    height = max(config.chute.length + 2 * config.chute.radius, extent)
     if config.collection.enabled:  # and on into the box below the exit
         height += config.collection.drop
-    fall = math.sqrt(2 * GRAVITY * height)
-    return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)))
+    g = float(np.linalg.norm(config.gravity.vector)) if config.gravity.vector else GRAVITY
+    fall = math.sqrt(2 * g * height)
+    return 3.0 * (fall + float(np.linalg.norm(config.insertion.velocity)) + wall_speed)
+
+
+def exit_plane(config) -> tuple[tuple, float]:
+    """(normal (3,), offset m) of the exit plane normal . x = offset: [outlet]'s, or z = L."""
+    if not config.outlet.normal:
+        return (0.0, 0.0, 1.0), config.chute.length
+    normal = np.asarray(config.outlet.normal, np.float64)
+    normal = normal / np.linalg.norm(normal)
+    return tuple(float(c) for c in normal), float(normal @ np.asarray(config.outlet.point, np.float64))
 
 
 def chute_walls(config) -> tuple:
@@ -54,7 +66,13 @@ def chute_walls(config) -> tuple:
     if config.chute.walls != "mesh":
         return walls(config.chute.radius, config.chute.length), None
     _, skin = list_reach(config.species)
-    facets = mesh.MeshWall.of(mesh.load_meshes(config.chute.mesh), sizes.largest(config.species) / 2 + skin)
+    moving = {m.file: mesh.Motion.of(m) for m in config.mesh_motion}
+    facets = mesh.MeshWall.of(
+        mesh.load_meshes(config.chute.mesh),
+        sizes.largest(config.species) / 2 + skin,
+        [moving.get(f) for f in config.chute.mesh],
+        config.run.t_end,
+    )
     mesh.check_face(facets.mesh, config)
     return (), facets
 
@@ -68,6 +86,12 @@ def domain(config, dtype, n: int, column_depth: float, box=None) -> Domain:
     all_walls = pipe_walls + (box.walls if box else ())
     all_pairs = bool(box) and n <= ALL_PAIRS_MAX
     grid, parking = chute_layout(config, all_walls + ((facets,) if facets else ()), n, column_depth, all_pairs)
+    normal, offset = exit_plane(config)
+    extent, wall_speed = 0.0, 0.0
+    if facets:
+        lo, hi = facets.bounds()
+        extent = float(np.linalg.norm(hi - lo))
+        wall_speed = mesh.fastest(facets)
     grid = grid._replace(origin=grid.origin.astype(dtype), size=grid.size.astype(dtype))
     row_capacity = neighbors.row_capacity_estimate(grid, sizes.smallest(config.species) / 2)
     if box:
@@ -79,9 +103,10 @@ def domain(config, dtype, n: int, column_depth: float, box=None) -> Domain:
         grid=grid,
         parking=parking,
         face_z=config.chute.insertion_z,
-        max_speed=max_speed(config),
+        max_speed=max_speed(config, extent, wall_speed),
         row_capacity=row_capacity,
-        exit_z=config.chute.length,
+        exit_at=offset,
+        exit_normal=normal,
         rim_radius=math.inf if facets else config.chute.radius,
         rest_speed=box.rest_speed if box else None,
     )

@@ -143,6 +143,15 @@ VEC3 = Kind("a list of 3 numbers [x, y, z]", _to_floats(3))
 PAIR = Kind("a list of 2 numbers [lo, hi]", _to_floats(2))
 
 
+def _to_optional_vec3(v):
+    if isinstance(v, (list, tuple)) and len(v) == 0:
+        return ()
+    return _to_floats(3)(v)
+
+
+OPTIONAL_VEC3 = Kind("[] or a list of 3 numbers [x, y, z]", _to_optional_vec3)
+
+
 def _to_strs(v):
     if isinstance(v, (list, tuple)) and all(isinstance(x, str) for x in v):
         return tuple(v)
@@ -269,6 +278,50 @@ class MeshMaterial(_Contact):
     it as chute.mesh does (resolved alike); every key left out takes [wall]'s value."""
 
     file: str = key("", STR, NonEmpty())
+
+
+@dataclass(frozen=True)
+class NonZero:
+    """A vector of non-zero length (or none: [])."""
+
+    def ok(self, v) -> bool:
+        return len(v) == 0 or math.fsum(x * x for x in v) > 0.0
+
+    def allowed(self, name: str) -> str:
+        return f"{name} [] or a vector of non-zero length"
+
+
+@dataclass(frozen=True)
+class MeshMotion:
+    """How one mesh of chute.mesh moves (`[[mesh_motion]]`, LIGGGHTS's `fix move/mesh`): from
+    `start` it turns at `rpm` about the axis through `point` along `axis` (right-handed) and
+    moves at `velocity`; from `remove_at` (0: never) it is gone, as a plug a deck `unfix`es."""
+
+    file: str = key("", STR, NonEmpty())
+    rpm: float = key(0.0, REAL, None, "1/min")  # revolutions per minute about `axis` (negative: the other way)
+    axis: tuple[float, float, float] = key((0.0, 0.0, 1.0), VEC3, NonZero())  # the rotation axis's direction
+    point: tuple[float, float, float] = key((0.0, 0.0, 0.0), VEC3, None, "m")  # a point on the axis at `start`
+    velocity: tuple[float, float, float] = key((0.0, 0.0, 0.0), VEC3, None, "m/s")  # translation
+    start: float = key(0.0, REAL, NON_NEGATIVE, "s")  # the mesh is still before this time
+    remove_at: float = key(0.0, REAL, NON_NEGATIVE, "s")  # the mesh is removed from this time on (0: never)
+
+
+@dataclass(frozen=True)
+class Gravity:
+    """Gravity as a vector in the domain's frame (a drum's, a hopper's); [] (the default): the
+    chute's, g (0, -cos theta, sin theta) of chute.angle_deg."""
+
+    vector: tuple[float, float, float] | tuple[()] = key((), OPTIONAL_VEC3, NonZero(), "m/s^2")
+
+
+@dataclass(frozen=True)
+class Outlet:
+    """The plane through which particles leave and are recorded (times, species, positions,
+    velocities): crossing it along `normal` from the side it points away from. [] (the
+    default): the chute's exit, the plane z = chute.length crossed downstream."""
+
+    point: tuple[float, float, float] | tuple[()] = key((), OPTIONAL_VEC3, None, "m")
+    normal: tuple[float, float, float] | tuple[()] = key((), OPTIONAL_VEC3, NonZero())
 
 
 @dataclass(frozen=True)
@@ -431,7 +484,10 @@ class Config:
     optimise: Optimise = field(default_factory=Optimise)
     collection: Collection = field(default_factory=Collection)
     periodic: Periodic = field(default_factory=Periodic)
+    gravity: Gravity = field(default_factory=Gravity)
+    outlet: Outlet = field(default_factory=Outlet)
     mesh_material: tuple[MeshMaterial, ...] = ()
+    mesh_motion: tuple[MeshMotion, ...] = ()
 
 
 _CLASSES = {
@@ -445,8 +501,13 @@ _CLASSES = {
     "optimise": Optimise,
     "collection": Collection,
     "periodic": Periodic,
+    "gravity": Gravity,
+    "outlet": Outlet,
     "mesh_material": MeshMaterial,
+    "mesh_motion": MeshMotion,
 }
+PER_MESH = ("mesh_material", "mesh_motion")
+"""The arrays of tables with one table per mesh of chute.mesh, named by its `file`."""
 
 SCHEMA: dict[str, dict[str, Spec]] = {
     section: {f.name: f.metadata["spec"] for f in dataclasses.fields(cls)} for section, cls in _CLASSES.items()
@@ -657,23 +718,25 @@ def _load_species(raw: Any) -> tuple[Species, ...]:
     return tuple(out)
 
 
-def _load_mesh_materials(raw: Any, wall: Mapping, meshes: tuple, resolved) -> tuple[MeshMaterial, ...]:
-    """The MeshMaterial of each [[mesh_material]] table: its `file` one of chute.mesh (`meshes`, as
-    written; compared as `resolved` paths), once; the keys left out take [wall]'s values."""
-    keys = ", ".join(SCHEMA["mesh_material"])
+def _load_per_mesh(section: str, raw: Any, defaults: Mapping, meshes: tuple, resolved) -> tuple:
+    """The tables of a PER_MESH `section` ([[mesh_material]], [[mesh_motion]]): each `file` one of
+    chute.mesh (`meshes`, as written; compared as `resolved` paths), once; the keys left out take
+    `defaults` ([wall]'s values, or the section's own defaults)."""
+    cls = _CLASSES[section]
+    keys = ", ".join(SCHEMA[section])
     if not isinstance(raw, list) or not all(isinstance(e, Mapping) for e in raw):
         raise ConfigError(
-            f"mesh_material = {_show(raw)} has the wrong type ({_type_name(raw)}); "
-            f"allowed: an array of tables [[mesh_material]] with keys {keys}"
+            f"{section} = {_show(raw)} has the wrong type ({_type_name(raw)}); "
+            f"allowed: an array of tables [[{section}]] with keys {keys}"
         )
     files = [str(resolved(m)) for m in meshes]
     out, seen = [], {}
     for i, entry in enumerate(raw):
-        where = f"mesh_material.{i}"
-        _reject_unknown("mesh_material", entry, where, "[[mesh_material]]")
+        where = f"{section}.{i}"
+        _reject_unknown(section, entry, where, f"[[{section}]]")
         if "file" not in entry:
             raise ConfigError(f"{where}.file is missing; allowed: one of chute.mesh = {_show(list(meshes))}")
-        name = _convert(f"{where}.file", entry["file"], SCHEMA["mesh_material"]["file"])
+        name = _convert(f"{where}.file", entry["file"], SCHEMA[section]["file"])
         path = str(resolved(name))
         if path not in files:
             raise ConfigError(
@@ -682,15 +745,13 @@ def _load_mesh_materials(raw: Any, wall: Mapping, meshes: tuple, resolved) -> tu
             )
         if path in seen:
             raise ConfigError(
-                f"{where}.file = {_show(name)} repeats mesh_material.{seen[path]}.file; allowed: one table per mesh"
+                f"{where}.file = {_show(name)} repeats {section}.{seen[path]}.file; allowed: one table per mesh"
             )
         seen[path] = i
         values = {
-            k: _convert(f"{where}.{k}", entry.get(k, wall[k]), spec)
-            for k, spec in SCHEMA["mesh_material"].items()
-            if k != "file"
+            k: _convert(f"{where}.{k}", entry.get(k, defaults[k]), spec) for k, spec in SCHEMA[section].items() if k != "file"
         }
-        out.append(MeshMaterial(file=path, **values))
+        out.append(cls(file=path, **values))
     return tuple(out)
 
 
@@ -731,7 +792,7 @@ def config_from_dict(
     wall = _load_section("wall", d.get("wall", {}), material)
     sections = {
         name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection", "periodic")
+        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection", "periodic", "gravity", "outlet")
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
@@ -762,10 +823,11 @@ def config_from_dict(
                 )
         sections["chute"] = dataclasses.replace(sections["chute"], mesh=tuple(str(p) for p in paths))
 
-    mesh_material = _load_mesh_materials(d.get("mesh_material", []), wall, meshes, resolved)
-    cfg = Config(
-        material=Material(**material), wall=Wall(**wall), species=species, mesh_material=mesh_material, **sections
-    )
+    per_mesh = {
+        "mesh_material": _load_per_mesh("mesh_material", d.get("mesh_material", []), wall, meshes, resolved),
+        "mesh_motion": _load_per_mesh("mesh_motion", d.get("mesh_motion", []), _defaults(MeshMotion), meshes, resolved),
+    }
+    cfg = Config(material=Material(**material), wall=Wall(**wall), species=species, **per_mesh, **sections)
     for check in _CROSS_CHECKS:
         check(cfg)
     return cfg
@@ -826,10 +888,33 @@ def _check_walls(cfg: Config) -> None:
         )
     if ch.walls == "mesh" and cfg.periodic.enabled:
         raise ConfigError('chute.walls = "mesh" with periodic.enabled = true; allowed: one of them')
-    if cfg.mesh_material and ch.walls != "mesh":
+    for section in PER_MESH:
+        if getattr(cfg, section) and ch.walls != "mesh":
+            raise ConfigError(
+                f"[[{section}]] is given but chute.walls = {_show(ch.walls)}; "
+                f'allowed: [[{section}]] only with chute.walls = "mesh"'
+            )
+
+
+def _check_outlet(cfg: Config) -> None:
+    o = cfg.outlet
+    if bool(o.point) != bool(o.normal):
         raise ConfigError(
-            f"[[mesh_material]] is given but chute.walls = {_show(ch.walls)}; "
-            'allowed: [[mesh_material]] only with chute.walls = "mesh"'
+            f"outlet.point = {_show(list(o.point))}, outlet.normal = {_show(list(o.normal))}; "
+            "allowed: both [] (the chute's exit z = chute.length) or both a vector"
+        )
+    if o.point and (cfg.collection.enabled or cfg.periodic.enabled):
+        raise ConfigError(
+            f"outlet.point = {_show(list(o.point))} with the collection box or the periodic bed; "
+            "allowed: [outlet] only for a chute or a vessel (the box and the bed have their own ends)"
+        )
+
+
+def _check_gravity(cfg: Config) -> None:
+    if cfg.gravity.vector and cfg.periodic.enabled:
+        raise ConfigError(
+            f"gravity.vector = {_show(list(cfg.gravity.vector))} with periodic.enabled = true; "
+            "allowed: the periodic bed's gravity from chute.angle_deg (gravity.vector = [])"
         )
 
 
@@ -1126,6 +1211,8 @@ _CROSS_CHECKS = (
     _check_snapshot_every,
     _check_collection,
     _check_periodic,
+    _check_outlet,
+    _check_gravity,
 )
 
 
@@ -1183,8 +1270,8 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
         if section == "species":
             _override_species(out, path, value, text)
             continue
-        if section == "mesh_material":
-            _override_mesh_material(out, path, value, text)
+        if section in PER_MESH:
+            _override_per_mesh(out, section, path, value, text)
             continue
         if len(path) == 1 and isinstance(value, Mapping):
             items = dict(value)
@@ -1206,23 +1293,23 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
     return out
 
 
-def _override_mesh_material(out: dict, path: list[str], value: Any, text: str) -> None:
-    """`mesh_material=[...]` (every table) or `mesh_material.N.KEY=value` (N the index of a
-    [[mesh_material]] table; one past the last adds a table); a relative `file` taken from the
-    current directory."""
-    tables = out.get("mesh_material", [])
+def _override_per_mesh(out: dict, section: str, path: list[str], value: Any, text: str) -> None:
+    """`SECTION=[...]` (every table) or `SECTION.N.KEY=value` (N the index of a [[SECTION]]
+    table; one past the last adds a table), SECTION one of PER_MESH; a relative `file` taken from
+    the current directory."""
+    tables = out.get(section, [])
     if len(path) == 1:
         tables = value
-    elif len(path) == 3 and path[1].isdigit() and int(path[1]) <= len(tables) and path[2] in SCHEMA["mesh_material"]:
+    elif len(path) == 3 and path[1].isdigit() and int(path[1]) <= len(tables) and path[2] in SCHEMA[section]:
         if not isinstance(tables, list) or not all(isinstance(t, Mapping) for t in tables):
-            raise ConfigError(f"--set {text}: mesh_material = {_show(tables)} is not an array of tables")
+            raise ConfigError(f"--set {text}: {section} = {_show(tables)} is not an array of tables")
         tables = [dict(t) for t in tables] + ([{}] if int(path[1]) == len(tables) else [])
         tables[int(path[1])][path[2]] = value
     else:
         raise ConfigError(
-            f"--set {text}: {'.'.join(path)} is not a key; allowed: mesh_material.N.KEY=value (N the index of "
-            f"a [[mesh_material]] table, one past the last for a new one; KEY one of "
-            f"{', '.join(SCHEMA['mesh_material'])}) or mesh_material=[...]"
+            f"--set {text}: {'.'.join(path)} is not a key; allowed: {section}.N.KEY=value (N the index of "
+            f"a [[{section}]] table, one past the last for a new one; KEY one of "
+            f"{', '.join(SCHEMA[section])}) or {section}=[...]"
         )
     if isinstance(tables, list):
         tables = [
@@ -1231,7 +1318,7 @@ def _override_mesh_material(out: dict, path: list[str], value: Any, text: str) -
             else t
             for t in tables
         ]
-    out["mesh_material"] = tables
+    out[section] = tables
 
 
 def _override_species(out: dict, path: list[str], value: Any, text: str) -> None:
@@ -1309,13 +1396,18 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        if (f.name, value) in (("collection", Collection()), ("periodic", Periodic())):
+        if (f.name, value) in (
+            ("collection", Collection()),
+            ("periodic", Periodic()),
+            ("gravity", Gravity()),
+            ("outlet", Outlet()),
+        ):
             continue  # no experiment, no periodic chute: the config text of the study's case is unchanged
         if f.name == "species":
             out["species"] = [species_table(s) for s in value]
-        elif f.name == "mesh_material":
+        elif f.name in PER_MESH:
             if value:  # none: the config text of a case without them is unchanged
-                out["mesh_material"] = [dataclasses.asdict(m) for m in value]
+                out[f.name] = [dataclasses.asdict(m) for m in value]
         else:
             out[f.name] = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(value).items()}
     return out
@@ -1338,7 +1430,7 @@ def config_to_toml(cfg: Config) -> str:
             lines.append(f"{line}  # {unit}" if unit else line)
 
     for section, values in d.items():
-        if section in ("species", "mesh_material"):
+        if section in ("species", *PER_MESH):
             for entry in values:
                 table(f"[[{section}]]", section, entry)
         else:
@@ -1362,8 +1454,8 @@ def replace(cfg: Config, **section_updates: Mapping[str, Any]) -> Config:
             raise ConfigError(f"unknown section {section}; allowed sections: " + ", ".join(SECTIONS))
         if section == "species":
             d["species"] = [species_table(s) if isinstance(s, Species) else dict(s) for s in updates]
-        elif section == "mesh_material":
-            d["mesh_material"] = [dataclasses.asdict(m) if isinstance(m, MeshMaterial) else dict(m) for m in updates]
+        elif section in PER_MESH:
+            d[section] = [m if isinstance(m, Mapping) else dataclasses.asdict(m) for m in updates]
         else:
             d[section] = {**d.get(section, {}), **_table(section, updates, section)}
     return config_from_dict(d)

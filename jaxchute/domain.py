@@ -38,11 +38,13 @@ class Domain:
     (neighbors.Grid; a
     particle outside it is lost; periodic along its periodic axes); parking (N, 3): where a
     particle goes once it has left, one list cutoff from any other; face_z: the insertion face,
-    behind which particles wait; exit_z: the exit plane (inf: none); rim_radius: a particle
+    behind which particles wait; exit_normal (3,) and exit_at (m): the exit plane (the outlet),
+    exit_normal . x = exit_at, crossed along exit_normal (exit_at inf: none; a chute's is
+    z = L); rim_radius: a particle
     farther than this from the axis above the floor's level is lost (the half-pipe's open rim;
     inf: no rim); n_frozen: the first n_frozen particles are fixed (the periodic bed's base);
     rest_speed (m/s): None when a particle that exits leaves the flow and a run ends once none
-    is waiting or flowing; else an exit is the first crossing of exit_z, the particle flies on,
+    is waiting or flowing; else an exit is the first crossing of the exit plane, the particle flies on,
     and a run ends once all in play rest past the exit slower than this (the collection box);
     max_speed (m/s): faster is a blow-up; row_capacity: the particles per row of three cells
     the lists first make room for.
@@ -56,7 +58,8 @@ class Domain:
     face_z: float
     max_speed: float
     row_capacity: int
-    exit_z: float = math.inf
+    exit_at: float = math.inf
+    exit_normal: tuple = (0.0, 0.0, 1.0)
     rim_radius: float = math.inf
     n_frozen: int = 0
     rest_speed: float | None = None
@@ -65,6 +68,16 @@ class Domain:
     def all_pairs(self) -> bool:
         """The lists' box is one cell: every pair listed, no rebuild ever needed."""
         return self.grid.cutoff >= float(np.max(self.grid.size))
+
+    def beyond(self, position, xp=jnp):
+        """(...,) m: how far past the exit plane `position` (..., 3) lies (negative: short of it);
+        along an axis, that coordinate itself (no rounding)."""
+        n = np.asarray(self.exit_normal, np.float64)
+        axis = np.flatnonzero(n)
+        if len(axis) == 1 and abs(n[axis[0]]) == 1.0:
+            sign = float(n[axis[0]])  # a Python float: the position's precision is kept
+            return (position[..., axis[0]] if sign > 0 else -position[..., axis[0]]) - self.exit_at
+        return xp.sum(position * xp.asarray(n / np.linalg.norm(n), position.dtype), axis=-1) - self.exit_at
 
     @property
     def wall_slots(self) -> int:
@@ -90,6 +103,9 @@ def chute_layout(config, walls, n_particles, column_depth, all_pairs=False):
     cutoff, skin = list_reach(config.species)
     wall_lo = np.min([w.bounds()[0] for w in walls], axis=0)
     wall_hi = np.max([w.bounds()[1] for w in walls], axis=0)
+    if config.outlet.point:  # the outlet plane's point lies in the box
+        wall_lo = np.minimum(wall_lo, config.outlet.point)
+        wall_hi = np.maximum(wall_hi, config.outlet.point)
     margin = 2 * cutoff
     top = max(config.insertion.face_y[1], wall_hi[1]) + 0.03
     lo = np.array(
@@ -124,31 +140,30 @@ class Leaving(NamedTuple):
     gone: jnp.ndarray
 
 
-def leaving(domain: Domain, z_old, position, flowing, exit_time) -> Leaving:
-    """Exits and losses of the flowing particles that moved from z_old (N,) to `position` (N, 3)
+def leaving(domain: Domain, old, position, flowing, exit_time) -> Leaving:
+    """Exits and losses of the flowing particles that moved from `old` to `position` (N, 3)
     (m); `exit_time` (N,) NaN where a particle has not exited yet. Lost: outside the grid's box,
     or over the rim short of the exit plane (past it there is no rim)."""
-    z_new = position[:, 2]
-    exits = flowing & (z_new >= domain.exit_z)
+    s_old, s_new = domain.beyond(old), domain.beyond(position)
+    exits = flowing & (s_new >= 0)
     if domain.rest_speed is not None:  # the first crossing is the exit; the particle flies on
-        exits = exits & (z_old < domain.exit_z) & jnp.isnan(exit_time)
-    fraction = (domain.exit_z - z_old) / jnp.where(exits, z_new - z_old, 1.0)
+        exits = exits & (s_old < 0) & jnp.isnan(exit_time)
+    fraction = -s_old / jnp.where(exits, s_new - s_old, 1.0)
     lo = domain.grid.origin
     hi = domain.grid.origin + domain.grid.size
     outside = jnp.any((position < lo) | (position >= hi), axis=-1)
-    rim = over_the_rim(position, domain.rim_radius) & (z_new < domain.exit_z)
+    rim = over_the_rim(position, domain.rim_radius) & (s_new < 0)
     lost = flowing & ~exits & (rim | outside)
     gone = lost if domain.rest_speed is not None else exits | lost
     return Leaving(exits, fraction, lost, gone)
 
 
-def at_rest(status, position, velocity, exit_z: float, rest_speed: float) -> bool:
-    """True when no particle waits and every one still in play (FLOWING) is past the exit plane
-    (z > exit_z, m) and slower than rest_speed (m/s). Host arrays (N, ...)."""
+def at_rest(status, past, velocity, rest_speed: float) -> bool:
+    """True when no particle waits and every one still in play (FLOWING) is `past` the exit
+    plane (N,) and slower than rest_speed (m/s). Host arrays (N, ...)."""
     status = np.asarray(status)
     flowing = status == FLOWING
     speed2 = np.sum(np.asarray(velocity, np.float64) ** 2, axis=-1)
-    past = np.asarray(position)[:, 2] > exit_z
     return bool(not np.any(status == WAITING) and np.all(~flowing | (past & (speed2 < rest_speed**2))))
 
 
@@ -157,4 +172,6 @@ def ended(domain: Domain, status, position, velocity) -> bool:
     or with `rest_speed`, all at rest past the exit (`at_rest`)."""
     if not np.any(np.asarray(status) <= FLOWING):
         return True
-    return domain.rest_speed is not None and at_rest(status, position, velocity, domain.exit_z, domain.rest_speed)
+    if domain.rest_speed is None:
+        return False
+    return at_rest(status, domain.beyond(np.asarray(position), np) > 0, velocity, domain.rest_speed)

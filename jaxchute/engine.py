@@ -99,7 +99,8 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         box = collection.summary(
             config, np.asarray(state.position), species, diameter, status, np.asarray(state.velocity)
         )
-        rest = domain.at_rest(status, state.position, state.velocity, config.chute.length, config.collection.rest_speed)
+        past = np.asarray(state.position)[:, 2] > config.chute.length  # the box lies past the chute's exit
+        rest = domain.at_rest(status, past, state.velocity, config.collection.rest_speed)
         completed = run.fault is None and rest
         message = run.fault or (
             f"completed: every bead rests (slower than {config.collection.rest_speed} m/s) past the chute's end"
@@ -133,6 +134,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         exit_velocity=exit_velocity,
         exit_release_time=np.asarray(particles.release_time, np.float64)[exited],
         exit_diameter=diameter[exited],
+        exit_position=np.asarray(state.exit_position, np.float64)[exited],
         series=run.series,
         bins=bins,
         snapshots=snapshot_tree(run.snapshots),

@@ -159,7 +159,7 @@ def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capac
 
     part = jax.tree_util.tree_map(rows, state.set(pair=None))
     # a held particle out of play may have moved on since its facets were found: find them again
-    part = part.set(facet_reference=stale(m, state.facet_reference.dtype))
+    part = part.set(facet_reference=stale(m, state.facet_reference.dtype, width=state.facet_reference.shape[-1]))
     error = partition.PartitionError(jnp.zeros((), jnp.uint8)).update(
         partition.PEC.NEIGHBOR_LIST_OVERFLOW, count > max_pairs
     )
@@ -173,11 +173,11 @@ def gather(state: State, particles: Particles, nbrs, index, max_pairs, row_capac
     return part.set(pair=contacts), jax.tree_util.tree_map(rows, particles), part_nbrs
 
 
-def stale(n, dtype, xp=jnp):
-    """Reference positions (N, 3) that make every row they are given rebuild at the next
+def stale(n, dtype, xp=jnp, width: int = 3):
+    """Reference positions (N, width) that make every row they are given rebuild at the next
     step: rows STALE m apart, far beyond any skin (neighbors.needs_rebuild). `xp`: jax.numpy
     (traced) or numpy (on the host, no compilation)."""
-    return -STALE * xp.arange(1, n + 1, dtype=dtype)[:, None] * xp.ones(3, dtype)
+    return -STALE * xp.arange(1, n + 1, dtype=dtype)[:, None] * xp.ones(width, dtype)
 
 
 def no_pairs(update_fn, n, max_pairs, row_capacity, dtype):

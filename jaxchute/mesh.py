@@ -30,11 +30,22 @@ LIGGGHTS classifies a corner region by its vertex unless the angle there is obtu
 test keeps only the last vertex's obtuseness); here the nearest point is always exact, which
 differs only where the nearest point lies on an edge next to a corner region.
 
+A mesh may move (`Motion`, config [[mesh_motion]], LIGGGHTS's `fix move/mesh`): it turns about
+an axis and translates, rigidly, and from `remove_at` it is gone (a hopper's plug). Each such
+mesh is a "group" of facets welded among themselves only. A moving group's facets are kept in
+their rest frame (where they are at t = 0): a particle is carried into each group's rest frame
+(`rest_positions`), found its facets there and touches them there, so the facet table, the
+nearest points and the LIGGGHTS rules are those of a mesh at rest; the contact's normal and gap
+are turned back into the chute frame, and the wall's velocity at the contact point,
+Omega x (q - c(t)) + v, is taken from the particle's (step.wall_forces). The tangential history
+is kept in the chute frame and projected onto the current tangent plane each step, as LIGGGHTS's
+surface model does for a moving mesh.
+
 Each particle carries the facets within its radius plus the list skin, `facets` (N, K), built
 from a table of the facets near each cell of a grid over the mesh (`FacetCells`): a rebuild
 tests every particle against the facets of its cell only, never every facet; a step tests
 its K candidates. The candidates stay valid while no particle has moved more than the skin
-since their build (`needs_rebuild`).
+since their build (`needs_rebuild`), in the rest frame of every group.
 """
 
 from __future__ import annotations
@@ -88,6 +99,72 @@ class Mesh:
             {"file": str(f), "sha256": s, "n_triangles": int(c), "lower": [*map(float, lo)], "upper": [*map(float, hi)]}
             for f, s, c, lo, hi in zip(self.files, self.sha256, self.counts, self.lower, self.upper)
         ]
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A rigid motion of a mesh (config.MeshMotion): from `start` (s) a turn at `omega` (rad/s)
+    about the unit `axis` through `point` (m), the axis carried at `velocity` (m/s); at rest
+    before `start`; gone from `remove_at` (s; inf: never)."""
+
+    axis: tuple = (0.0, 0.0, 1.0)
+    point: tuple = (0.0, 0.0, 0.0)
+    omega: float = 0.0
+    velocity: tuple = (0.0, 0.0, 0.0)
+    start: float = 0.0
+    remove_at: float = math.inf
+
+    @classmethod
+    def of(cls, m) -> Motion:
+        axis = np.asarray(m.axis, np.float64)
+        return cls(
+            tuple(axis / np.linalg.norm(axis)),
+            tuple(m.point),
+            2.0 * math.pi * m.rpm / 60.0,
+            tuple(m.velocity),
+            m.start,
+            m.remove_at if m.remove_at > 0 else math.inf,
+        )
+
+    @property
+    def moves(self) -> bool:
+        return self.omega != 0.0 or any(v != 0.0 for v in self.velocity)
+
+    def placement(self, time, dtype):
+        """(rotation (3, 3), centre (3,)) at `time` (s, traced): a rest point x0 is at
+        rotation (x0 - point) + centre, centre = point + velocity (t - start)."""
+        tau = jnp.maximum(jnp.asarray(time, dtype) - self.start, 0.0)
+        return turned(jnp.asarray(self.axis, dtype), self.omega * tau), jnp.asarray(self.point, dtype) + tau * jnp.asarray(
+            self.velocity, dtype
+        )
+
+    def rates(self, time, dtype):
+        """(angular velocity (3,) rad/s, velocity (3,) m/s) of the mesh at `time` (zero before start)."""
+        going = (jnp.asarray(time, dtype) >= self.start).astype(dtype)
+        return going * self.omega * jnp.asarray(self.axis, dtype), going * jnp.asarray(self.velocity, dtype)
+
+    def swept(self, lower, upper, points, duration: float):
+        """(lower, upper) m: a box holding `points` (n, 3) wherever the motion takes them within
+        `duration` (s) of `start`: each point's circle about the axis (its exact box), moved along
+        the translation."""
+        lower, upper = np.array(lower, np.float64), np.array(upper, np.float64)
+        if self.omega != 0.0:
+            a, p = np.asarray(self.axis), np.asarray(self.point)
+            along = (points - p) @ a
+            centre = p + along[:, None] * a
+            radius = np.linalg.norm(points - centre, axis=1)
+            spread = radius[:, None] * np.sqrt(np.maximum(1.0 - a * a, 0.0))
+            lower, upper = np.minimum(lower, (centre - spread).min(axis=0)), np.maximum(upper, (centre + spread).max(axis=0))
+        shift = np.asarray(self.velocity) * duration
+        return np.minimum(lower, lower + shift), np.maximum(upper, upper + shift)
+
+
+def turned(axis, angle):
+    """The rotation matrix (3, 3) by `angle` (rad) about the unit `axis` (Rodrigues' formula)."""
+    x, y, z = axis[0], axis[1], axis[2]
+    zero = jnp.zeros_like(x)
+    k = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    return jnp.eye(3, dtype=k.dtype) + jnp.sin(angle) * k + (1.0 - jnp.cos(angle)) * (k @ k)
 
 
 def read_stl(path, key: str = "chute.mesh") -> np.ndarray:
@@ -321,8 +398,11 @@ class MeshWall:
     slots of State.wall, K = Capacities.facets).
 
     Arrays on the host: the active edges and corners (T, 3) bool, group (T,): each facet's flat
-    region (`flat_groups`); cells: the facet table; reach (m): the largest radius plus the
-    skin, what the table covers; material: [wall]'s contact properties (step.wall_forces)."""
+    region (`flat_groups`); body (T,): the rigid body it belongs to, an index of `bodies` (the
+    Motion of each: the meshes that move alike, welded among themselves only); cells: the facet
+    table (of the facets at rest); reach (m): the largest radius plus the skin, what the table
+    covers; duration (s): how long the bodies move (for the swept bounds); material: [wall]'s
+    contact properties (step.wall_forces)."""
 
     mesh: Mesh
     cells: FacetCells
@@ -330,51 +410,146 @@ class MeshWall:
     corner_active: np.ndarray
     group: np.ndarray
     reach: float
+    body: np.ndarray
+    bodies: tuple = (Motion(),)
+    duration: float = 0.0
     material: str = "mesh"
 
     @classmethod
-    def of(cls, mesh: Mesh, reach: float) -> MeshWall:
-        edge_active, corner_active = active_features(mesh.triangles, mesh.nodes)
+    def of(cls, mesh: Mesh, reach: float, motions=None, duration: float = 0.0) -> MeshWall:
+        """The wall of `mesh`; `motions`: a Motion (or None: at rest) per file of the mesh;
+        `duration` (s): the run's length, over which moving bodies sweep their bounds."""
+        motions = [m or Motion() for m in (motions or [None] * len(mesh.files))]
+        bodies = tuple(dict.fromkeys(motions))
+        body = np.array([bodies.index(m) for m in motions], np.int32)[mesh.part]
+        nodes = mesh.nodes + body[:, None] * (int(mesh.nodes.max()) + 1)  # no node shared between bodies
+        edge_active, corner_active = active_features(mesh.triangles, nodes)
         cells = facet_cells(mesh.triangles, reach)
-        return cls(mesh, cells, edge_active, corner_active, flat_groups(mesh.triangles, mesh.nodes), reach)
+        return cls(
+            mesh, cells, edge_active, corner_active, flat_groups(mesh.triangles, nodes), reach, body, bodies, duration
+        )
+
+    @property
+    def moves(self) -> bool:
+        """Some body moves: contacts are found in the bodies' rest frames."""
+        return any(b.moves for b in self.bodies)
+
+    @property
+    def removable(self) -> bool:
+        """Some body is removed at a time (a plug)."""
+        return any(math.isfinite(b.remove_at) for b in self.bodies)
 
     def bounds(self):
-        return self.mesh.bounds()
+        """(lower, upper) m: the facets' box, wherever their motion takes them within `duration`."""
+        lower, upper = self.mesh.bounds()
+        for k, b in enumerate(self.bodies):
+            if b.moves:
+                points = self.mesh.triangles[self.body == k].reshape(-1, 3)
+                lower, upper = b.swept(lower, upper, points, max(self.duration - b.start, 0.0))
+        return lower, upper
 
     def arrays(self, dtype):
         """The per-facet arrays a step reads (in the run's precision), padded with one far
-        facet at index T (never touched): corner a, edges ab and ac (T + 1, 3), group (T + 1,),
-        active (T + 1, 7) bool of [face, edge 0-2, corner 0-2]."""
+        facet at index T (never touched): corner a, edges ab and ac (T + 1, 3) at rest, group
+        and body (T + 1,), active (T + 1, 7) bool of [face, edge 0-2, corner 0-2], removed_at
+        (T + 1,) s."""
         tri = self.mesh.triangles
         far = np.full((1, 3), 1e6)
         a = np.concatenate([tri[:, 0], far])
         ab = np.concatenate([tri[:, 1] - tri[:, 0], [[1.0, 0.0, 0.0]]])
         ac = np.concatenate([tri[:, 2] - tri[:, 0], [[0.0, 1.0, 0.0]]])
         active = np.concatenate([np.ones((len(tri), 1), bool), self.edge_active, self.corner_active], axis=1)
+        removed_at = np.array([b.remove_at for b in self.bodies])[self.body]
         return {
             "a": jnp.asarray(a, dtype),
             "ab": jnp.asarray(ab, dtype),
             "ac": jnp.asarray(ac, dtype),
             "group": jnp.asarray(np.concatenate([self.group, [-1]]), jnp.int32),
+            "body": jnp.asarray(np.concatenate([self.body, [0]]), jnp.int32),
             "active": jnp.asarray(np.concatenate([active, np.zeros((1, 7), bool)]), bool),
+            "removed_at": jnp.asarray(np.concatenate([removed_at, [np.inf]]), dtype),
         }
 
 
-def candidates(wall: MeshWall, position, radius, skin, room: int):
+class Frames(NamedTuple):
+    """The bodies' placement at a time (B, ...): rotation (B, 3, 3), centre and point (B, 3) m
+    (a rest point x0 is at rotation (x0 - point) + centre), omega (B, 3) rad/s, velocity (B, 3) m/s."""
+
+    rotation: jnp.ndarray
+    centre: jnp.ndarray
+    point: jnp.ndarray
+    omega: jnp.ndarray
+    velocity: jnp.ndarray
+
+
+def frames(wall: MeshWall, time, dtype) -> Frames:
+    placed = [b.placement(time, dtype) for b in wall.bodies]
+    rates = [b.rates(time, dtype) for b in wall.bodies]
+    return Frames(
+        jnp.stack([r for r, _ in placed]),
+        jnp.stack([c for _, c in placed]),
+        jnp.asarray(np.array([b.point for b in wall.bodies]), dtype),
+        jnp.stack([w for w, _ in rates]),
+        jnp.stack([v for _, v in rates]),
+    )
+
+
+def rest_positions(wall: MeshWall, position, time):
+    """(N, B, 3) m: each position carried into each body's rest frame at `time` (s); a body at
+    rest leaves it as it is. (N, 1, 3), the positions themselves, when no body moves."""
+    if not wall.moves:
+        return position[:, None, :]
+    f = frames(wall, time, position.dtype)
+    out = []
+    for k, b in enumerate(wall.bodies):
+        if b.moves:
+            out.append((position - f.centre[k]) @ f.rotation[k] + f.point[k])  # rotation^T (x - centre) + point
+        else:
+            out.append(position)
+    return jnp.stack(out, axis=1)
+
+
+def fastest(wall: MeshWall) -> float:
+    """The largest speed (m/s) of a facet's point: |omega| times its farthest distance from its
+    body's axis, plus the body's translation."""
+    speed = 0.0
+    for k, b in enumerate(wall.bodies):
+        if b.moves:
+            points = wall.mesh.triangles[wall.body == k].reshape(-1, 3) - np.asarray(b.point)
+            off_axis = np.linalg.norm(np.cross(points, np.asarray(b.axis)), axis=1).max()
+            speed = max(speed, abs(b.omega) * off_axis + float(np.linalg.norm(b.velocity)))
+    return speed
+
+
+def reference_width(wall: MeshWall | None) -> int:
+    """The columns of State.facet_reference: a position (3) in the rest frame of each body."""
+    return 3 * len(wall.bodies) if wall is not None and wall.moves else 3
+
+
+def candidates(wall: MeshWall, position, radius, skin, room: int, time=0.0):
     """(facets (N, room) int32, the most facets one particle had within reach): per particle
-    the facets within its radius plus `skin` (m) of `position`, ascending, padded with T; those
-    past `room` are left out (an overflow when the count exceeds `room`)."""
+    the facets within its radius plus `skin` (m) of `position` at `time` (s), ascending within
+    each body, padded with T; those past `room` are left out (an overflow when the count
+    exceeds `room`)."""
     cells, t = wall.cells, wall.mesh.n
     table = jnp.asarray(cells.table)
-    index = jnp.floor((position - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
-    shape = jnp.asarray(cells.shape, jnp.int32)
-    inside = jnp.all((index >= 0) & (index < shape), axis=-1)
-    flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
-    flat = jnp.where(inside, flat, table.shape[0] - 1)
-    near = table[flat]  # (N, C)
     f = wall.arrays(position.dtype)
-    q, _ = nearest(position[:, None, :], f["a"][near], f["ab"][near], f["ac"][near])
-    gap = position[:, None, :] - q
+    shape = jnp.asarray(cells.shape, jnp.int32)
+    rest = rest_positions(wall, position, time)  # (N, B, 3)
+    nears, points = [], []
+    for k in range(rest.shape[1]):
+        index = jnp.floor((rest[:, k] - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
+        inside = jnp.all((index >= 0) & (index < shape), axis=-1)
+        flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
+        near = table[jnp.where(inside, flat, table.shape[0] - 1)]  # (N, C)
+        if rest.shape[1] > 1:  # this body's facets only
+            near = jnp.where(f["body"][near] == k, near, t)
+        nears.append(near)
+        points.append(jnp.broadcast_to(rest[:, k, None, :], (*near.shape, 3)))
+    near = jnp.concatenate(nears, axis=1) if len(nears) > 1 else nears[0]
+    point = jnp.concatenate(points, axis=1) if len(points) > 1 else position[:, None, :]
+    q, _ = nearest(point, f["a"][near], f["ab"][near], f["ac"][near])
+    gap = point - q
     reach = radius[:, None] + skin
     within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
     # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
@@ -405,7 +580,8 @@ class Touches(NamedTuple):
     row-major (by particle, then by facet): who, slot (P,) int32, live (P,) bool; overlap (P,) m
     and normal (P, 3) of each, those that do not count at overlap <= 0; carry (P,) int32, the
     slot whose history a new face contact takes (-1: none); count: the live pairs (above the
-    room: an overflow)."""
+    room: an overflow); on a moving mesh, the wall's velocity (P, 3) m/s at each contact point
+    and its angular velocity (P, 3) rad/s (None at rest)."""
 
     who: jnp.ndarray
     slot: jnp.ndarray
@@ -414,10 +590,15 @@ class Touches(NamedTuple):
     normal: jnp.ndarray
     carry: jnp.ndarray
     count: jnp.ndarray
+    wall_velocity: jnp.ndarray | None = None
+    wall_spin: jnp.ndarray | None = None
 
 
-def contacts(wall: MeshWall, position, radius, facets, slot_state, flowing, room: int, settle_room: int) -> Touches:
-    """The contacts of the flowing particles with their candidate facets (N, K), on a flat list
+def contacts(
+    wall: MeshWall, position, radius, facets, slot_state, flowing, room: int, settle_room: int, time=0.0
+) -> Touches:
+    """The contacts of the flowing particles with their candidate facets (N, K) at `time` (s;
+    moving and removed bodies), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
     `slot_state` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is
     open where any of it is non-zero).
@@ -445,11 +626,24 @@ def contacts(wall: MeshWall, position, radius, facets, slot_state, flowing, room
     facet = jnp.where(live, facets[who, slot], t)
     f = wall.arrays(position.dtype)
     p = position[who]
-    q, feature = nearest(p, f["a"][facet], f["ab"][facet], f["ac"][facet])
-    gap = p - q
+    wall_velocity = wall_spin = None
+    if wall.moves:  # the nearest point in the facet's body's rest frame, its gap turned back
+        fr = frames(wall, time, position.dtype)
+        body = f["body"][facet]
+        rotation, centre = fr.rotation[body], fr.centre[body]
+        rest = jnp.einsum("pji,pj->pi", rotation, p - centre) + fr.point[body]
+        q, feature = nearest(rest, f["a"][facet], f["ab"][facet], f["ac"][facet])
+        gap = jnp.einsum("pij,pj->pi", rotation, rest - q)
+        wall_spin = fr.omega[body]
+        wall_velocity = jnp.cross(wall_spin, p - gap - centre) + fr.velocity[body]
+    else:
+        q, feature = nearest(p, f["a"][facet], f["ab"][facet], f["ac"][facet])
+        gap = p - q
     distance = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, axis=-1), 1e-30))
     overlap = radius[who] - distance
     active = jnp.take_along_axis(f["active"][facet], feature[:, None], axis=-1)[:, 0]
+    if wall.removable:
+        active &= time < f["removed_at"][facet]
     touching = live & active & (overlap > 0)
     face = touching & (feature == 0)
     kept = jnp.zeros(room, bool)
@@ -471,7 +665,7 @@ def contacts(wall: MeshWall, position, radius, facets, slot_state, flowing, room
     counted = touching & ~dropped
     carry = jnp.where(counted & new_face, carry, -1)
     overlap = jnp.where(counted, overlap, jnp.minimum(overlap, 0.0) - 1.0)
-    return Touches(who, slot, live, overlap, gap / distance[:, None], carry, count)
+    return Touches(who, slot, live, overlap, gap / distance[:, None], carry, count, wall_velocity, wall_spin)
 
 
 def _coplanar_rules(who, group, slot, face, opened, block: int):
@@ -509,9 +703,10 @@ def _coplanar_rules(who, group, slot, face, opened, block: int):
 
 def needs_rebuild(position, reference, movable, skin):
     """True once a movable particle has moved more than the skin (m) since its facets were
-    found: those within r + skin of the reference cover every facet it can touch until then."""
-    moved = jnp.sum((position - reference) ** 2, axis=-1)
-    return jnp.any(movable & (moved > skin * skin))
+    found: those within r + skin of the reference cover every facet it can touch until then.
+    position, reference (N, 3 B): in the rest frame of each body (`rest_positions`)."""
+    moved = jnp.sum((position - reference).reshape(position.shape[0], -1, 3) ** 2, axis=-1)
+    return jnp.any(movable[:, None] & (moved > skin * skin))
 
 
 def first_room(wall: MeshWall) -> int:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, collection, contact, in_play, neighbors, periodic_bed
+from jaxchute import chute, collection, contact, in_play, mesh, neighbors, periodic_bed
 from jaxchute.config import Config, Optimise
 from jaxchute.domain import Domain
 from jaxchute.insertion import make_inflow
@@ -211,6 +211,8 @@ def case_inputs(model: Model, angle_deg) -> CaseInputs:
     case is then batched."""
     theta = np.deg2rad(float(angle_deg))
     gravity = chute.GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
+    if model.case.gravity.vector:  # a vessel's own gravity: the angle does not enter
+        gravity = np.asarray(model.case.gravity.vector, np.float64)
     return CaseInputs(
         jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), model.pair_material, model.wall_material
     )
@@ -262,12 +264,13 @@ def initial_state(model: Model, inflow, capacities):
         pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
         wall=contact_fields(model.law, n, dtype, model.domain.wall_slots + capacities.facets),
         facets=jnp.full((n, capacities.facets), model.domain.mesh.mesh.n if model.domain.mesh else 0, jnp.int32),
-        facet_reference=jnp.asarray(in_play.stale(n, dtype, np)),
+        facet_reference=jnp.asarray(in_play.stale(n, dtype, np, mesh.reference_width(model.domain.mesh))),
         facet_peak=jnp.zeros((), jnp.int32),
         facet_pair_peak=jnp.zeros((), jnp.int32),
         status=jnp.asarray(np.where(np.arange(n) < model.domain.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),
+        exit_position=jnp.full((n, 3), jnp.nan, dtype),
         step=jnp.zeros((), jnp.int32),
         n_rebuilds=jnp.zeros((), jnp.int32),
         fault_step=jnp.full((), -1, jnp.int32),

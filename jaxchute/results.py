@@ -137,6 +137,7 @@ class _Case:
     snapshots: dict = field(default_factory=dict)
     name: str = ""
     exit_diameter: np.ndarray | None = None  # (n,) m; None: taken from the config's species
+    exit_position: np.ndarray | None = None  # (n, 3) m where each crossed the exit plane; None: not recorded
     collection: dict = field(default_factory=dict)  # the experiment's box (collection.summary); {} without
 
     def __post_init__(self):
@@ -323,6 +324,8 @@ def _prepare_run(r, i: int) -> dict:
     sp = sp.astype(np.int32)
     vel = np.asarray(_get(r, "exit_velocity"), dtype=np.float64).reshape(-1, 3)
     rel = np.asarray(_get(r, "exit_release_time"), dtype=np.float64).reshape(-1)
+    position = _get(r, "exit_position", None)
+    position = None if position is None else np.asarray(position, dtype=np.float64).reshape(-1, 3)
     diameter = _get(r, "exit_diameter", None)
     diameter = (
         _diameters_of(attrs["config_toml"], sp, f"run {i}")
@@ -334,6 +337,7 @@ def _prepare_run(r, i: int) -> dict:
         ("exit_diameter", diameter),
         ("exit_velocity", vel),
         ("exit_release_time", rel),
+        *((("exit_position", position),) if position is not None else ()),
     ):
         if a.shape[0] != n:
             raise ValueError(f"run {i}: {name} has {a.shape[0]} rows, exit_time has {n}")
@@ -368,6 +372,7 @@ def _prepare_run(r, i: int) -> dict:
             "exit_diameter": diameter,
             "exit_velocity": vel,
             "exit_release_time": rel,
+            **({"exit_position": position} if position is not None else {}),
         },
         "series": series,
         "segregation": seg,
@@ -527,6 +532,7 @@ def _read_run(name: str, g) -> Results:
         exit_diameter=np.asarray(g["exit_diameter"][()], np.float64) if "exit_diameter" in g else None,
         exit_velocity=ds("exit_velocity", np.float64, (0, 3)),
         exit_release_time=ds("exit_release_time", np.float64, (0,)),
+        exit_position=np.asarray(g["exit_position"][()], np.float64) if "exit_position" in g else None,
         series=series,
         bins=_bins_from(g.get("segregation")),
         extra_attrs=extra,

@@ -59,7 +59,8 @@ class State:
         particle relative to its second).
     wall: the same per particle and wall, {name: (N, W, ...)}.
     status: (N,) WAITING / FLOWING / EXITED / LOST / FROZEN.
-    exit_time (s), exit_velocity (m/s): set when a particle crosses z = L.
+    exit_time (s), exit_velocity (m/s), exit_position (m): set when a particle crosses the exit
+        plane (domain.py; a chute's z = L).
     step: steps done. n_rebuilds: neighbour-list builds so far.
     fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN
         or a runaway speed (-1: none).
@@ -87,6 +88,7 @@ class State:
     status: jnp.ndarray
     exit_time: jnp.ndarray
     exit_velocity: jnp.ndarray
+    exit_position: jnp.ndarray
     step: jnp.ndarray
     n_rebuilds: jnp.ndarray
     fault_step: jnp.ndarray

@@ -40,9 +40,11 @@ def advance(state: State, particles: Particles, model: Model) -> State:
     position = neighbors.wrap(position, model.domain.grid)  # into the box along periodic axes (periodic_bed.py)
 
     status = jnp.where((state.status == WAITING) & (step >= particles.release_step), FLOWING, state.status)
-    out = domain.leaving(model.domain, state.position[:, 2], position, status == FLOWING, state.exit_time)
+    out = domain.leaving(model.domain, state.position, position, status == FLOWING, state.exit_time)
     exit_time = jnp.where(out.exits, (state.step + out.fraction) * dt, state.exit_time)
     exit_velocity = jnp.where(out.exits[:, None], velocity, state.exit_velocity)
+    crossing = state.position + out.fraction[:, None] * (position - state.position)
+    exit_position = jnp.where(out.exits[:, None], crossing, state.exit_position)
     status = jnp.where(out.gone & out.exits, EXITED, jnp.where(out.lost, LOST, status))
 
     gone = out.gone[:, None]
@@ -53,6 +55,7 @@ def advance(state: State, particles: Particles, model: Model) -> State:
         status=status,
         exit_time=exit_time,
         exit_velocity=exit_velocity,
+        exit_position=exit_position,
         step=step,
     )
 
@@ -150,16 +153,21 @@ def wall_forces(
     n = state.position.shape[0]
     flowing = state.status == FLOWING
     radius = particles.radius
+    time = state.step * model.dt  # s: the mesh's place (moving, removed bodies)
 
-    def law(overlap, normal, wall_state, who, wall, by_contact=None):
+    def law(overlap, normal, wall_state, who, wall, by_contact=None, wall_velocity=None, wall_spin=None):
         """The law on the contacts of particles `who` (normal: wall -> particle) with `wall`, of
-        its material, or of `by_contact` (a Material per contact) where given."""
+        its material, or of `by_contact` (a Material per contact) where given; a moving wall's
+        velocity at the contact point and angular velocity (per contact) taken from the particle's."""
         r, spin = radius[who], state.spin[who]
         lever = r - 0.5 * jnp.maximum(overlap, 0.0)
         velocity = state.velocity[who] - jnp.cross(lever[:, None] * spin, normal)
         centre_to_wall = r - jnp.maximum(overlap, 0.0)
+        rolling = (lever / centre_to_wall)[:, None] * spin
+        if wall_velocity is not None:
+            velocity, rolling = velocity - wall_velocity, rolling - wall_spin
         response = model.law(
-            Contact(overlap, normal, velocity, r, particles.mass[who], (lever / centre_to_wall)[:, None] * spin),
+            Contact(overlap, normal, velocity, r, particles.mass[who], rolling),
             wall_state,
             _pick(model.box_material if wall.material == "box" else material, particles.species[who])
             if by_contact is None
@@ -224,7 +232,7 @@ def wall_forces(
         pairs scattered back into the particles' facet slots (N, K, ...)."""
         slots = {f: v[:, k:] for f, v in state.wall.items()}
         touch = mesh.contacts(
-            model.domain.mesh, state.position, radius, state.facets, slots, flowing, facet_room, 2 * capacity
+            model.domain.mesh, state.position, radius, state.facets, slots, flowing, facet_room, 2 * capacity, time
         )
         source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
         flat, n_touching = compact(touch.overlap > 0, capacity)
@@ -238,6 +246,8 @@ def wall_forces(
             who,
             model.domain.mesh,
             None if model.mesh_material is None else mesh_material(state.facets[who, slot], who),
+            None if touch.wall_velocity is None else touch.wall_velocity[flat],
+            None if touch.wall_spin is None else touch.wall_spin[flat],
         )
         where = jnp.where(live, who, n)
         new_state = {
@@ -367,16 +377,22 @@ def step_parts(
         moving = state.status <= FLOWING
         return moving if play is None else moving & (play | (state.status == FLOWING))
 
+    def rest(state):
+        """The positions in the rest frame of each body of the mesh (N, 3 B)."""
+        return mesh.rest_positions(model.domain.mesh, state.position, state.step * model.dt).reshape(
+            state.position.shape[0], -1
+        )
+
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""
         found, most = mesh.candidates(
-            model.domain.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1]
+            model.domain.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1], state.step * model.dt
         )
         k = model.domain.wall_slots  # the mesh's slots come after the other walls'
         moved = mesh.remap({f: v[:, k:] for f, v in state.wall.items()}, state.facets, found)
         return state.set(
             facets=found,
-            facet_reference=state.position,
+            facet_reference=rest(state),
             facet_peak=jnp.maximum(state.facet_peak, most),
             wall={f: jnp.concatenate([v[:, :k], moved[f]], axis=1) for f, v in state.wall.items()},
         )
@@ -388,7 +404,7 @@ def step_parts(
         lambda state, nbrs: neighbors.rebuild(
             model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity, particles.radius
         ),
-        (lambda state: mesh.needs_rebuild(state.position, state.facet_reference, movable(state), grid.skin))
+        (lambda state: mesh.needs_rebuild(rest(state), state.facet_reference, movable(state), grid.skin))
         if has_mesh
         else None,
         find_facets if has_mesh else None,

@@ -85,6 +85,7 @@ def _state(position, velocity, rest, status, pairs, walls):
         status=status,
         exit_time=jnp.zeros(n),
         exit_velocity=jnp.zeros((n, 3)),
+        exit_position=jnp.zeros((n, 3)),
         step=jnp.zeros((), jnp.int32),
         n_rebuilds=jnp.zeros((), jnp.int32),
         fault_step=jnp.zeros((), jnp.int32),
@@ -118,7 +119,7 @@ def test_fluctuation_damping_keeps_the_local_mean_tangent():
     status = jnp.array([FLOWING] * 5 + [WAITING], jnp.int32)
     zeros = jnp.zeros((6, 3))
     state = _state(position, zeros, zeros, status, pairs=2, walls=1)
-    model = SimpleNamespace(domain=SimpleNamespace(exit_z=0.2), n_species=2)
+    model = SimpleNamespace(domain=SimpleNamespace(exit_at=0.2), n_species=2)
     particles = SimpleNamespace(species=jnp.array([0, 0, 1, 0, 0, 1]))
     d = {k: jnp.asarray(rng.standard_normal((6, 3))) for k in ("position", "velocity", "spin", "force", "torque")}
     d_state = zero_tangent(state).set(**d, pair={"history": jnp.ones((6, 2, 3))})
