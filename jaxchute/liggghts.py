@@ -171,6 +171,16 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
         )
     if cfg.chute.walls == "mesh":
         rc = math.inf  # the meshes' own insertion check (mesh.check_face) holds
+    if cfg.mesh_motion:
+        raise ConfigError(
+            f"mesh_motion.0.file = {cfg.mesh_motion[0].file!r}: export-liggghts does not yet write move/mesh "
+            "or a plug's unfix; allowed: meshes at rest ([[mesh_motion]] left out) for export-liggghts"
+        )
+    if cfg.gravity.vector or cfg.outlet.normal:
+        raise ConfigError(
+            f"gravity.vector = {list(cfg.gravity.vector)}, outlet.normal = {list(cfg.outlet.normal)}: "
+            "export-liggghts writes the chute's gravity and exit only; allowed: both [] for export-liggghts"
+        )
     if ins.replay:
         raise ConfigError(
             f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
