@@ -69,6 +69,7 @@ def templates_of(config: Config) -> list[tuple[int, float, float]]:
     return out
 
 
+SNAPSHOT_DUMP = "all_dump.txt"  # with moving meshes or run.snapshot_every: every particle, every so many steps
 FINAL_DUMP = "final_dump.txt"  # with the collection box: every bead's place at the end
 
 
@@ -171,15 +172,12 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
         )
     if cfg.chute.walls == "mesh":
         rc = math.inf  # the meshes' own insertion check (mesh.check_face) holds
-    if cfg.mesh_motion:
+    if cfg.gravity.vector:
+        gravity_angle(cfg)  # a chute's gravity at some angle, or refused
+    if cfg.outlet.normal:
         raise ConfigError(
-            f"mesh_motion.0.file = {cfg.mesh_motion[0].file!r}: export-liggghts does not yet write move/mesh "
-            "or a plug's unfix; allowed: meshes at rest ([[mesh_motion]] left out) for export-liggghts"
-        )
-    if cfg.gravity.vector or cfg.outlet.normal:
-        raise ConfigError(
-            f"gravity.vector = {list(cfg.gravity.vector)}, outlet.normal = {list(cfg.outlet.normal)}: "
-            "export-liggghts writes the chute's gravity and exit only; allowed: both [] for export-liggghts"
+            f"outlet.normal = {list(cfg.outlet.normal)}: export-liggghts writes the chute's exit z = chute.length "
+            "only; allowed: outlet.point = [] and outlet.normal = [] for export-liggghts"
         )
     if ins.replay:
         raise ConfigError(
@@ -201,6 +199,49 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
             f"({extrude} m deep behind the face) reaches the end wall; allowed: "
             f"insertion_z >= {extrude + 2 * r_max:.4g} m"
         )
+
+
+def gravity_angle(cfg: Config) -> float:
+    """The chute angle (deg) whose gravity g (0, -cos, sin), g = 9.81 m/s^2, is gravity.vector
+    (a drum's (0, -g, 0) is 0 degrees, a hopper's (0, 0, g) along its axis z is 90); ConfigError
+    for another vector (the deck's gravity is the chute's)."""
+    gx, gy, gz = cfg.gravity.vector
+    if gx != 0.0 or abs(math.sqrt(gx * gx + gy * gy + gz * gz) - GRAVITY) > 1e-9 * GRAVITY or gy > 0 or gz < 0:
+        raise ConfigError(
+            f"gravity.vector = {list(cfg.gravity.vector)}: export-liggghts writes gravity as the chute's, "
+            f"{GRAVITY} (0, -cos a, sin a) for an angle a in [0, 90] degrees; allowed: such a vector, or []"
+        )
+    return math.degrees(math.atan2(gz, -gy))
+
+
+def mesh_moves(cfg: Config, names) -> tuple[list[str], list[tuple[float, str]]]:
+    """(commands, removals) of the meshes' [[mesh_motion]]: a move/mesh per motion, defined
+    before the walls' fix (LIGGGHTS 3.8 crashes on a move/mesh defined after a run), turning at
+    a variable omega (rad/s) and moving at variable velocities that are zero before `start`
+    (rotate/variable about the axis, its sign the turn's way; linear/variable); and the (time s,
+    mesh name) of each removal, in time order."""
+    by_file = {m.file: m for m in cfg.mesh_motion}
+    commands, removals = [], []
+    for name, source in zip(names, cfg.chute.mesh):
+        m = by_file.get(source)
+        if m is None:
+            continue
+        going = f"(step*dt>={_g(m.start)})"
+        if m.rpm != 0.0:
+            commands.append(f"variable omega_{name} equal {going}*{_g(2 * math.pi * m.rpm / 60.0)}")
+            commands.append(
+                f"fix rot_{name} all move/mesh mesh {name} rotate/variable origin {' '.join(_g(c) for c in m.point)} "
+                f"axis {' '.join(_g(c) for c in m.axis)} omega v_omega_{name}"
+            )
+        if any(v != 0.0 for v in m.velocity):
+            for a, v in zip("xyz", m.velocity):
+                commands.append(f"variable v{a}_{name} equal {going}*{_g(v)}")
+            commands.append(
+                f"fix lin_{name} all move/mesh mesh {name} linear/variable v_vx_{name} v_vy_{name} v_vz_{name}"
+            )
+        if m.remove_at > 0:
+            removals.append((m.remove_at, name))
+    return commands, sorted(removals)
 
 
 MAX_PIPE_SEGMENTS = 1024  # the meshes' triangles grow as its square: 2048 on the paper case, 378 MB in 44 s
@@ -240,6 +281,8 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
     facets around the half-pipe's semicircle (and the end wall's and exit face's half-discs),
     an even number >= 2; default pipe_segments(config). Returns the path of in.chute; run it with
     `liggghts -in in.chute` from out_dir."""
+    if config.gravity.vector:  # a vessel's gravity, written as the chute's at its angle
+        angle_deg = gravity_angle(config)
     cfg = replace(config, chute={"angle_deg": float(angle_deg)}, insertion={"seed": int(seed)})
     out = Path(out_dir)
     ch, ins, run, m, w = cfg.chute, cfg.insertion, cfg.run, cfg.material, cfg.wall
@@ -388,6 +431,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
     box_fixes = "".join(f"fix {w.name} all mesh/surface file {w.name}.stl type {box_type}\n" for w in box_walls)
     wall_meshes = " ".join([*names, *(w.name for w in box_walls)])
     n_meshes = len(names) + len(box_walls)
+    mesh_names = list(names) if user_meshes else []
 
     per_species = [sum(t[0] == k for t in templates) for k in range(n_species)]
     species_doc = "\n".join(_species_doc(k, s, per_species[k]) for k, s in enumerate(cfg.species))
@@ -450,6 +494,33 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
             f"fix m5 all property/global coefficientRollingFriction peratomtypepair {n_types} &\n"
             f"    {per_pair('rolling_friction')}\n"
         )
+    moves, removals = mesh_moves(cfg, mesh_names)
+    move_fixes = "".join(f"{c}\n" for c in moves)
+    events_text, removed, last_step = "", set(), 0
+    for time, name in removals:
+        if time >= run.t_end:
+            continue
+        step = round(time / run.dt)
+        if step > last_step:  # the removals of one step after one run
+            events_text += f"run {step} upto\n"
+            last_step = step
+        removed.add(name)
+        left = [n for n in wall_meshes.split() if n not in removed]
+        events_text += (
+            "unfix walls\n"
+            f"fix walls  all wall/gran model hertz tangential history{rolling} mesh &\n"
+            f"    n_meshes {len(left)} meshes {' '.join(left)}\n"
+        )
+    if events_text:
+        events_text = "# ---- the meshes' removals ([[mesh_motion]] remove_at), each at its time\n" + events_text + "\n"
+    snapshot_every = run.snapshot_every or (run.record_every if cfg.mesh_motion else 0)
+    snapshot_dump = (
+        f"# ---- every particle every {snapshot_every} steps: read by jaxchute.liggghts.read_snapshots\n"
+        f"dump dall all custom {snapshot_every} {SNAPSHOT_DUMP} id type radius x y z vx vy vz\n"
+        f'dump_modify dall sort id format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g %.17g"\n\n'
+        if snapshot_every
+        else ""
+    )
     deck = f"""\
 # LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
 # Run it from this directory:   liggghts -in in.chute
@@ -498,7 +569,7 @@ timestep        {_g(run.dt)}
 fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 
 # walls: {walls_doc}
-{wall_fixes}{box_fixes}fix walls  all wall/gran model hertz tangential history{rolling} mesh &
+{wall_fixes}{box_fixes}{move_fixes}fix walls  all wall/gran model hertz tangential history{rolling} mesh &
     n_meshes {n_meshes} meshes {wall_meshes}
 
 # faces for insertion and exit counting (not walls)
@@ -566,7 +637,7 @@ variable left equal v_nstepmax-step
 variable nrun equal v_left+({chunk}<v_left)*({chunk}-v_left)
 {rest_vars}variable done equal (v_nins>={ins.n_particles})*(v_nchute==0){rest_test}
 variable over equal step>=v_nstepmax
-label runloop
+{snapshot_dump}{events_text}label runloop
 run ${{nrun}} pre no post no
 print "CHECK t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
 if "${{done}} == 1" then "jump SELF finished"
@@ -648,6 +719,28 @@ def read_exits(out_dir) -> dict[str, np.ndarray]:
         "diameter": diameters[template][order],
         "velocity": velocity[order],
     }
+
+
+def read_snapshots(out_dir, dt: float) -> list[dict[str, np.ndarray]]:
+    """Every particle at each dumped step of a deck's run (all_dump.txt), one dict per frame
+    sorted by id: `time` (s; the step times dt), `id`, `species` (0-based), `diameter` (m),
+    `position` (n, 3) m and `velocity` (n, 3) m/s in the chute frame."""
+    dump = _read_dump(Path(out_dir) / SNAPSHOT_DUMP)
+    frames = []
+    for step in np.unique(dump.get("step", np.zeros(0, np.int64))):
+        rows = np.flatnonzero(dump["step"] == step)
+        rows = rows[np.argsort(dump["id"][rows], kind="stable")]
+        frames.append(
+            {
+                "time": float(step) * dt,
+                "id": dump["id"][rows].astype(np.int64),
+                "species": (dump["type"][rows] - 1).astype(np.int64),
+                "diameter": 2 * dump["radius"][rows],
+                "position": np.stack([dump[a][rows] for a in "xyz"], axis=1),
+                "velocity": np.stack([dump[f"v{a}"][rows] for a in "xyz"], axis=1),
+            }
+        )
+    return frames
 
 
 def read_final(out_dir) -> dict[str, np.ndarray]:
