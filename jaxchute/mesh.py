@@ -547,7 +547,7 @@ def candidates(wall: MeshWall, position, radius, skin, room: int, time=0.0):
         nears.append(near)
         points.append(jnp.broadcast_to(rest[:, k, None, :], (*near.shape, 3)))
     near = jnp.concatenate(nears, axis=1) if len(nears) > 1 else nears[0]
-    point = jnp.concatenate(points, axis=1) if len(points) > 1 else position[:, None, :]
+    point = jnp.concatenate(points, axis=1) if len(points) > 1 else rest[:, :1, :]  # (N, B C or 1, 3)
     q, _ = nearest(point, f["a"][near], f["ab"][near], f["ac"][near])
     gap = point - q
     reach = radius[:, None] + skin

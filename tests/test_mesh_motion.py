@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -203,3 +204,25 @@ def test_bad_motion_and_outlet_keys_are_one_line(sets, words):
             load_config("rectangular.toml", sets)
     finally:
         os.chdir(here)
+
+
+def test_a_sphere_in_a_turning_drum_stays_inside_it():
+    """configs/drum.toml's drum (48 facets around, 25 mm) at 120 rpm with one sphere set at its
+    bottom: friction drags it up the turning wall and it rocks about the bottom, never leaving
+    the wall's surface: its distance from the axis stays R cos(pi/48) - r (the flats' inscribed
+    radius) within 0.1 mm (the polygon's corners bulge 0.05 mm; the Hertz overlap is 1e-5 m)."""
+    shell, ends = (str(Path("configs/meshes") / f) for f in ("drum_shell.stl", "drum_ends.stl"))
+    base = validation._config(1, 1e-5, 0.5, MU, "float64")
+    cfg = dataclasses.replace(
+        base,
+        chute=dataclasses.replace(base.chute, walls="mesh", mesh=(shell, ends), insertion_z=0.009, length=0.05),
+        insertion=dataclasses.replace(base.insertion, face_x=(-0.012, 0.012), face_y=(-0.005, 0.015)),
+        mesh_motion=tuple(MeshMotion(file=f, rpm=120.0) for f in (shell, ends)),
+        run=dataclasses.replace(base.run, t_end=0.5),
+    )
+    model = build(cfg)
+    inscribed = 0.025 * math.cos(math.pi / 48) - R
+    x, v = _run(model, [0.0, -inscribed + 1e-5, 0.01], 20000)
+    off_axis = np.hypot(x[:, 0], x[:, 1])
+    assert np.max(np.abs(off_axis - inscribed)) < 1e-4
+    assert np.max(np.abs(x[:, 0])) > 1e-3  # it was dragged up the wall (mm), not left at rest

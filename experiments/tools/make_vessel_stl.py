@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""The STL meshes of a rotating drum (issue 27), in the domain's frame (x, y across the axis,
-y up; z along the axis; metres).
+"""The STL meshes of a rotating drum and a conical hopper (issue 27), in the domain's frame
+(metres; the axis along z for both).
 
-    python -m experiments.tools.make_vessel_stl [--out configs/meshes] [--radius 0.025] [--depth 0.02] [--segments 48]
+    python -m experiments.tools.make_vessel_stl [--out configs/meshes] [--segments 48]
 
 writes, as ASCII STL:
 
@@ -11,8 +11,13 @@ writes, as ASCII STL:
   drum_ends.stl   its two end caps z = 0 and z = depth, each a fan of `segments` triangles
                   from the axis, whose outer edges are the shell's edges (conforming).
 
-The polygon is inscribed: its flats lie radius (1 - cos(pi / segments)) inside the circle
-(0.05 % of the radius at 48). configs/drum.toml turns both about the z axis. The output is
+  hopper_walls.stl  a bin of radius 30 mm from z = 0 (closed by a cap) to z = 60 mm, then a cone
+                    of half-angle 30 degrees (from the axis) down to the orifice of radius 10 mm
+                    (D0 = 20 mm, 6.7 large beads) at z = 94.6 mm; gravity along +z;
+  hopper_plug.stl   the disc closing the orifice (removed at a time: configs/hopper.toml).
+
+Each polygon is inscribed: its flats lie radius (1 - cos(pi / segments)) inside the circle
+(0.2 % of the radius at 48). configs/drum.toml turns the drum about the z axis. The output is
 deterministic; rerun to regenerate the committed files.
 """
 
@@ -40,6 +45,39 @@ def drum(radius: float, depth: float, segments: int) -> tuple[np.ndarray, np.nda
     return np.array(shell), np.array(ends)
 
 
+def _ring(radius: float, z: float, segments: int) -> np.ndarray:
+    angle = 2 * np.pi * np.arange(segments + 1) / segments
+    ring = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.full(segments + 1, z)], axis=1)
+    ring[-1] = ring[0]
+    return ring
+
+
+def _band(lower: np.ndarray, upper: np.ndarray) -> list:
+    """The strips between two rings of vertices (each a quadrilateral split by one diagonal)."""
+    out = []
+    for k in range(len(lower) - 1):
+        a, b, c, d = lower[k], lower[k + 1], upper[k + 1], upper[k]
+        out += [[a, b, c], [a, c, d]]
+    return out
+
+
+def _disc(ring: np.ndarray) -> list:
+    centre = np.array([0.0, 0.0, ring[0, 2]])
+    return [[centre, ring[k + 1], ring[k]] for k in range(len(ring) - 1)]
+
+
+def hopper(
+    bin_radius: float = 0.03, bin_height: float = 0.06, orifice_radius: float = 0.01, half_angle_deg: float = 30.0,
+    segments: int = 48,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(walls, plug) m: the cap, bin and cone of a hopper along +z, and the orifice's disc."""
+    cone = (bin_radius - orifice_radius) / np.tan(np.radians(half_angle_deg))
+    top, shoulder = _ring(bin_radius, 0.0, segments), _ring(bin_radius, bin_height, segments)
+    orifice = _ring(orifice_radius, bin_height + cone, segments)
+    walls = _disc(top) + _band(top, shoulder) + _band(shoulder, orifice)
+    return np.array(walls), np.array(_disc(orifice))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="configs/meshes")
@@ -52,7 +90,11 @@ def main(argv=None) -> int:
     shell, ends = drum(args.radius, args.depth, args.segments)
     write_stl(out / "drum_shell.stl", shell, name="drum_shell")
     write_stl(out / "drum_ends.stl", ends, name="drum_ends")
-    print(f"{out / 'drum_shell.stl'}: {len(shell)} facets; {out / 'drum_ends.stl'}: {len(ends)} facets")
+    walls, plug = hopper(segments=args.segments)
+    write_stl(out / "hopper_walls.stl", walls, name="hopper_walls")
+    write_stl(out / "hopper_plug.stl", plug, name="hopper_plug")
+    for name, t in (("drum_shell", shell), ("drum_ends", ends), ("hopper_walls", walls), ("hopper_plug", plug)):
+        print(f"{out / name}.stl: {len(t)} facets")
     return 0
 
 
