@@ -305,12 +305,15 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         rc = float(max(np.max(np.abs(lower[:2])), np.max(np.abs(upper[:2]))))
     # an upper bound of any speed: free fall over the chute from the inflow speed
     v_max = math.sqrt(float(np.dot(ins.velocity, ins.velocity)) + 2 * GRAVITY * length)
-    exit_every = max(1, min(EXIT_DUMP_EVERY, math.floor(EXIT_WINDOW / (v_max * run.dt))))
+    window = EXIT_WINDOW
+    if user_meshes and upper[2] < length:  # a vessel's outlet below its meshes: the window ends at them
+        window = min(EXIT_WINDOW, length - float(upper[2]))
+    exit_every = max(1, min(EXIT_DUMP_EVERY, math.floor(window / (v_max * run.dt))))
     top = max(ins.face_y[1], 0.0) + DOMAIN_TOP
     # the box: the reference's (4 cm wide, 3 cm above the face); past the exit it holds the exit
     # window, so that every crossing has a record on both sides (v_max * exit_every * dt <= window)
     lo = (-rc - DOMAIN_MARGIN, -rc - DOMAIN_MARGIN, min(0.0, ch.insertion_z - extrude - 2 * r_max) - DOMAIN_MARGIN)
-    hi = (rc + DOMAIN_MARGIN, top, length + EXIT_WINDOW + 0.01)
+    hi = (rc + DOMAIN_MARGIN, top, length + window + 0.01)
     box_walls = ()
     if cfg.collection.enabled:  # the experiment's box (collection.py), level in the lab at this angle
         from jaxchute import collection
@@ -625,10 +628,10 @@ dump dins all custom {insert_every} ins_dump.txt id type radius f_release_fix_in
 dump_modify dins every v_nextins thresh z < {_g(ch.insertion_z)} sort id &
     format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
 
-# ---- exit window: particles within {EXIT_WINDOW} m of z = {length} every {exit_every} steps, to interpolate
+# ---- exit window: particles within {_g(window)} m of z = {length} every {exit_every} steps, to interpolate
 # each crossing time (exit_raw.txt prints the step time to 4 digits)
 dump dexit all custom {exit_every} exit_dump.txt id type x y z vx vy vz
-dump_modify dexit thresh z > {_g(length - EXIT_WINDOW)} sort id format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
+dump_modify dexit thresh z > {_g(length - window)} sort id format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
 
 # ---- run in chunks of {chunk} steps until every particle has been inserted and has left the chute
 # (exited or lost), or t >= TMAX
