@@ -45,7 +45,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, distinct, load_config, refuse_periodic, replace
+from jaxchute.config import ConfigError, distinct, load_config, refuse_angles, refuse_periodic, replace
 from jaxchute.footprint import check_memory
 from jaxchute.outputs import Output, OutputError, PathLock
 
@@ -484,8 +484,11 @@ def _summary(results, cfg, out: str) -> str:
     from jaxchute.observables import stored  # numpy: already loaded by config
 
     n_in, n_ex, n_lost = int(results.n_inserted), int(results.n_exited), int(results.n_lost)
+    where = (
+        f"gravity {list(cfg.gravity.vector)} m/s^2" if cfg.gravity.vector else f"angle {_fmt(cfg.chute.angle_deg)} deg"
+    )
     lines = [
-        f"angle {_fmt(cfg.chute.angle_deg)} deg, seed {cfg.insertion.seed}",
+        f"{where}, seed {cfg.insertion.seed}",
         f"particles: inserted {n_in}, exited {n_ex}, lost {n_lost}, still in the chute {n_in - n_ex - n_lost}",
         ", ".join(f"{o.symbol} = {_fmt(getattr(results, o.name, math.nan))}" for o in stored()),
     ]
@@ -793,6 +796,7 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
+    refuse_angles(cfg, "sweep --angles")
     for flag in ("--angles", "--seeds"):
         kept, note = distinct(flag, getattr(args, flag[2:]))
         setattr(args, flag[2:], kept)

@@ -1049,6 +1049,16 @@ def _check_snapshot_every(cfg: Config) -> None:
         )
 
 
+def refuse_angles(cfg: Config, command: str) -> None:
+    """ConfigError where `command` moves the chute angle of a config whose gravity is its own
+    vector ([gravity]): the angle would change nothing."""
+    if cfg.gravity.vector:
+        raise ConfigError(
+            f"gravity.vector = {_show(list(cfg.gravity.vector))}: {command} moves chute.angle_deg, which does "
+            "not enter a case with its own gravity; allowed: gravity.vector = [] (the chute's gravity)"
+        )
+
+
 def refuse_periodic(cfg: Config, command: str) -> None:
     """ConfigError where `command` (sweep, optimise, calibrate: the chute's cases) is given a
     periodic config, whose [periodic] section it would ignore (its model has the periodic bed's

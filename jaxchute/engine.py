@@ -54,7 +54,8 @@ def simulate(
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
-    case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), f"{angle:g} deg seed {seed}")
+    label = f"seed {seed}" if config.gravity.vector else f"{angle:g} deg seed {seed}"  # a vessel: no angle
+    case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), label)
     (run,), capacities = driver.run(
         model,
         [case],

@@ -226,3 +226,16 @@ def test_a_sphere_in_a_turning_drum_stays_inside_it():
     off_axis = np.hypot(x[:, 0], x[:, 1])
     assert np.max(np.abs(off_axis - inscribed)) < 1e-4
     assert np.max(np.abs(x[:, 0])) > 1e-3  # it was dragged up the wall (mm), not left at rest
+
+
+def test_a_sweep_of_angles_is_refused_with_a_gravity_vector(tmp_path):
+    """The angle does not enter a case with its own gravity: sweep says so in one line, exit 2."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-m", "jaxchute", "sweep", "configs/small.toml", "--angles", "20,30", "--set",
+         "gravity.vector=[0.0, -9.81, 0.0]", "--out", str(tmp_path / "s.h5")],
+        capture_output=True, text=True,
+    )
+    assert out.returncode == 2 and "gravity.vector" in out.stderr and len(out.stderr.strip().splitlines()) == 1
