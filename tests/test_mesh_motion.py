@@ -239,3 +239,26 @@ def test_a_sweep_of_angles_is_refused_with_a_gravity_vector(tmp_path):
         capture_output=True, text=True,
     )
     assert out.returncode == 2 and "gravity.vector" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_export_liggghts_writes_the_motions_the_plug_and_the_gravity(tmp_path):
+    """The drum's deck turns both meshes with rotate/variable (omega 0 before the start, then
+    2 pi rpm / 60), the hopper's makes its walls' fix again without the plug at remove_at, and
+    each writes its gravity vector as the chute's at its angle (drum: 0 degrees, hopper: 90)."""
+    from jaxchute.liggghts import write_deck
+
+    here = Path("configs").resolve()
+    drum = load_config(here / "drum.toml")
+    deck = write_deck(drum, drum.chute.angle_deg, 0, tmp_path / "drum").read_text()
+    omega = 2 * math.pi * 20.0 / 60.0
+    assert f"variable omega_mesh0_drum_shell equal (step*dt>=0.8)*{omega!r}" in deck
+    assert "fix rot_mesh0_drum_shell all move/mesh mesh mesh0_drum_shell rotate/variable origin 0.0 0.0 0.0" in deck
+    assert deck.index("move/mesh mesh mesh1_drum_ends") < deck.index("fix walls  all wall/gran")  # before the walls
+    assert "fix gravi all gravity 9.81 vector 0.0 -1.0 0.0" in deck
+    hopper = load_config(here / "hopper.toml")
+    deck = write_deck(hopper, hopper.chute.angle_deg, 0, tmp_path / "hopper").read_text()
+    removal = deck.index(f"run {round(1.0 / hopper.run.dt)} upto\nunfix walls\n")
+    assert "n_meshes 1 meshes mesh0_hopper_walls" in deck[removal:]
+    assert "vector 0.0 6.123233995736766e-17 1.0" in deck or "vector 0.0 -6.123233995736766e-17 1.0" in deck
+    with pytest.raises(ConfigError, match="gravity.vector"):
+        write_deck(load_config(here / "drum.toml", ["gravity.vector=[1.0, -9.81, 0.0]"]), 0.0, 0, tmp_path / "bad")
