@@ -69,15 +69,18 @@ class Domain:
         """The lists' box is one cell: every pair listed, no rebuild ever needed."""
         return self.grid.cutoff >= float(np.max(self.grid.size))
 
-    def beyond(self, position, xp=jnp):
-        """(...,) m: how far past the exit plane `position` (..., 3) lies (negative: short of it);
-        along an axis, that coordinate itself (no rounding)."""
+    def along(self, position, xp=jnp):
+        """(...,) m: the coordinate of `position` (..., 3) along the exit plane's normal (the
+        plane is along = exit_at); along an axis, that coordinate itself (no rounding)."""
         n = np.asarray(self.exit_normal, np.float64)
         axis = np.flatnonzero(n)
         if len(axis) == 1 and abs(n[axis[0]]) == 1.0:
-            sign = float(n[axis[0]])  # a Python float: the position's precision is kept
-            return (position[..., axis[0]] if sign > 0 else -position[..., axis[0]]) - self.exit_at
-        return xp.sum(position * xp.asarray(n / np.linalg.norm(n), position.dtype), axis=-1) - self.exit_at
+            return position[..., axis[0]] if n[axis[0]] > 0 else -position[..., axis[0]]
+        return xp.sum(position * xp.asarray(n / np.linalg.norm(n), position.dtype), axis=-1)
+
+    def beyond(self, position, xp=jnp):
+        """(...,) m: how far past the exit plane `position` (..., 3) lies (negative: short of it)."""
+        return self.along(position, xp) - self.exit_at
 
     @property
     def wall_slots(self) -> int:
@@ -144,15 +147,15 @@ def leaving(domain: Domain, old, position, flowing, exit_time) -> Leaving:
     """Exits and losses of the flowing particles that moved from `old` to `position` (N, 3)
     (m); `exit_time` (N,) NaN where a particle has not exited yet. Lost: outside the grid's box,
     or over the rim short of the exit plane (past it there is no rim)."""
-    s_old, s_new = domain.beyond(old), domain.beyond(position)
-    exits = flowing & (s_new >= 0)
+    c_old, c_new = domain.along(old), domain.along(position)
+    exits = flowing & (c_new >= domain.exit_at)
     if domain.rest_speed is not None:  # the first crossing is the exit; the particle flies on
-        exits = exits & (s_old < 0) & jnp.isnan(exit_time)
-    fraction = -s_old / jnp.where(exits, s_new - s_old, 1.0)
+        exits = exits & (c_old < domain.exit_at) & jnp.isnan(exit_time)
+    fraction = (domain.exit_at - c_old) / jnp.where(exits, c_new - c_old, 1.0)
     lo = domain.grid.origin
     hi = domain.grid.origin + domain.grid.size
     outside = jnp.any((position < lo) | (position >= hi), axis=-1)
-    rim = over_the_rim(position, domain.rim_radius) & (s_new < 0)
+    rim = over_the_rim(position, domain.rim_radius) & (c_new < domain.exit_at)
     lost = flowing & ~exits & (rim | outside)
     gone = lost if domain.rest_speed is not None else exits | lost
     return Leaving(exits, fraction, lost, gone)
