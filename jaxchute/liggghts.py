@@ -514,8 +514,10 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
             f"fix walls  all wall/gran model hertz tangential history{rolling} mesh &\n"
             f"    n_meshes {len(left)} meshes {' '.join(left)}\n"
         )
-    if events_text:
-        events_text = "# ---- the meshes' removals ([[mesh_motion]] remove_at), each at its time\n" + events_text + "\n"
+    if events_text:  # a run of 0 steps sets the new walls' fix up (the loop's runs skip the set-up: pre no)
+        events_text = (
+            "# ---- the meshes' removals ([[mesh_motion]] remove_at), each at its time\n" + events_text + "run 0 post no\n\n"
+        )
     snapshot_every = run.snapshot_every or (run.record_every if cfg.mesh_motion else 0)
     snapshot_dump = (
         f"# ---- every particle every {snapshot_every} steps: read by jaxchute.liggghts.read_snapshots\n"

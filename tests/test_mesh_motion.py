@@ -258,7 +258,7 @@ def test_export_liggghts_writes_the_motions_the_plug_and_the_gravity(tmp_path):
     hopper = load_config(here / "hopper.toml")
     deck = write_deck(hopper, hopper.chute.angle_deg, 0, tmp_path / "hopper").read_text()
     removal = deck.index(f"run {round(1.0 / hopper.run.dt)} upto\nunfix walls\n")
-    assert "n_meshes 1 meshes mesh0_hopper_walls" in deck[removal:]
+    assert "n_meshes 1 meshes mesh0_hopper_walls\nrun 0 post no\n" in deck[removal:]  # the new walls set up
     assert "vector 0.0 6.123233995736766e-17 1.0" in deck or "vector 0.0 -6.123233995736766e-17 1.0" in deck
     with pytest.raises(ConfigError, match="gravity.vector"):
         write_deck(load_config(here / "drum.toml", ["gravity.vector=[1.0, -9.81, 0.0]"]), 0.0, 0, tmp_path / "bad")
