@@ -350,7 +350,8 @@ TANGENT_DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")  # chu
 
 @dataclass(frozen=True)
 class Optimise:
-    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative."""
+    """`jaxchute optimise`: what it minimises and how it estimates the angle derivative (or,
+    with --params, the gradient in several keys)."""
 
     objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES))
     estimator: str = key("smoothed", STR, OneOf(("smoothed", "pathwise")))  # jaxchute/estimators.py
@@ -367,6 +368,11 @@ class Optimise:
     tangent_damping_bin: float = key(0.0, REAL, NON_NEGATIVE, "m")  # the bins' length along z (0: the whole chute)
     max_exit_speed: float = key(0.0, REAL, NON_NEGATIVE, "m/s")  # cap on the mean exit speed (0: none)
     penalty: float = key(10.0, REAL, NON_NEGATIVE, "(m/s)^-2")  # weight of (speed - cap)^2 above the cap
+    min_throughput: float = key(0.0, REAL, NON_NEGATIVE, "kg/s")  # floor on the exits' mass rate (0: none)
+    throughput_penalty: float = key(1000.0, REAL, NON_NEGATIVE, "(kg/s)^-2")  # weight of (floor - Q)^2 below it
+    # `optimise --params`: the perturbations' std and Adam's step, as fractions of each key's bound width
+    perturbation_fraction: float = key(0.1, REAL, POSITIVE)
+    learning_rate_fraction: float = key(0.05, REAL, POSITIVE)
 
 
 @dataclass(frozen=True)

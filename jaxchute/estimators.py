@@ -23,8 +23,17 @@ chaotic flow makes hard (docs/design.md).
   curve (which differs from the curve's by O(sigma^2 f3)); it needs only values, so chaos
   costs it variance, never a blow-up.
 
-Both report the value and derivative of the config's objective ([optimise] objective) and of the
-mean exit speed (for the optimiser's speed cap), with the standard error over seeds (pairs).
+Both report the value and derivative of the config's objective ([optimise] objective), of the
+mean exit speed (for the optimiser's speed cap) and of the throughput (for its floor), with the
+standard error over seeds (pairs).
+
+- `smoothed_design`: the smoothed estimator in several config keys at once (parameters.py), in
+  the normalised coordinates u = (x - lo) / (hi - lo) of their bounds: per seed `n_pairs`
+  antithetic pairs u +- sigma eps, eps ~ N(0, I) (one random direction each, the same seed for
+  both: common random numbers), every run of every pair ONE vmapped program
+  (sweep.run_variants); the gradient is the least-squares fit of (f+ - f-) / 2 = h . g over the
+  pairs (`secant_gradient`), determined once pairs x seeds >= the keys. The perturbed points
+  are clipped into the bounds (h is what is left after the clip). Forward mode is angle-only.
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ from jaxchute.engine import collect
 from jaxchute.model import build, case_inputs
 from jaxchute.state import EXITED
 
-SCALARS = ("objective", "mean_exit_speed")
+SCALARS = ("objective", "mean_exit_speed", "throughput")
 
 
 class Estimate(NamedTuple):
@@ -78,12 +87,13 @@ def exits_of_results(results, config) -> obj.Exits:
 
 def scalar_fns(config, exit_time):
     """{name: f(exits)} for SCALARS: the config's objective (soft bins wide enough for these
-    host-side exit times) and the mean exit speed."""
+    host-side exit times), the mean exit speed and the throughput (objective.throughput)."""
     a = config.analysis
     n_bins = obj.bins_needed(exit_time, a.bin_width) + 2 if len(exit_time) else 1
     return {
         "objective": obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins),
         "mean_exit_speed": obj.mean_exit_speed,
+        "throughput": lambda exits: obj.throughput(exits, config.material.density),
     }
 
 
@@ -167,6 +177,70 @@ def smoothed(config, angle, seeds, sigma=None, n_pairs=None, rng=None, progress=
         progress,
         batch_size,
     )[0]
+
+
+class DesignEstimate(NamedTuple):
+    """At the normalised point `u` (P,): per scalar of SCALARS its mean `value` over the runs,
+    its `gradient` (P,) in u (per unit of each key's bound width) and that gradient's standard
+    error (P,); `n_simulations` runs were used; `results` holds them (Results, pairs in order:
+    plus then minus)."""
+
+    u: np.ndarray
+    value: dict
+    gradient: dict
+    error: dict
+    n_simulations: int
+    results: list
+
+
+def secant_gradient(differences, offsets):
+    """(gradient (P,), standard error (P,)) of antithetic pairs in P dimensions: `differences`
+    f(u + h_j) - f(u - h_j) at half-offsets `offsets` h_j (J, P), the least-squares solution of
+    differences / 2 = h . g (`secant_slope` in one dimension). Pairs with a NaN difference are
+    dropped; with fewer pairs than P the least-norm solution (the gradient's projection on the
+    directions drawn) and NaN errors; NaN where none is left."""
+    d, h = np.asarray(differences, float) / 2, np.atleast_2d(np.asarray(offsets, float))
+    keep = np.isfinite(d) & np.any(h != 0, axis=1)
+    d, h = d[keep], h[keep]
+    p = h.shape[1]
+    if len(d) == 0:
+        return np.full(p, math.nan), np.full(p, math.nan)
+    g, *_ = np.linalg.lstsq(h, d, rcond=None)
+    if len(d) <= p:
+        return g, np.full(p, math.nan)
+    s2 = float(np.sum((d - h @ g) ** 2) / (len(d) - p))
+    return g, np.sqrt(np.diag(s2 * np.linalg.pinv(h.T @ h)))
+
+
+def smoothed_design(
+    config, keys, bounds, u, seeds, sigma, n_pairs, rng, progress=False, batch_size=None, column_depth=None
+):
+    """The smoothed estimator at the normalised point `u` (P,) of the design `keys` within their
+    `bounds` ({key: (lo, hi)}, parameters.check_design): per seed `n_pairs` antithetic pairs
+    u +- sigma eps (clipped into [0, 1]), ONE vmapped sweep (module docstring); `column_depth`:
+    as sweep.run_variants'."""
+    from jaxchute import parameters
+
+    lo, hi = (np.array([bounds[k][i] for k in keys], float) for i in (0, 1))
+    u = np.asarray(u, float)
+    eps = rng.standard_normal((len(seeds), n_pairs, len(keys)))
+    variants, offsets = [], []
+    for j, s in enumerate(seeds):
+        for m in range(n_pairs):
+            plus, minus = np.clip(u + sigma * eps[j, m], 0, 1), np.clip(u - sigma * eps[j, m], 0, 1)
+            offsets.append((plus - minus) / 2)
+            for point in (plus, minus):
+                variants.append((parameters.config_at(config, dict(zip(keys, lo + point * (hi - lo)))), int(s)))
+    results = sw.run_variants(config, variants, progress, batch_size, "smoothed", column_depth)
+    values = [scalars_of(r, cfg) for r, (cfg, _) in zip(results, variants)]
+    value, gradient, error = {}, {}, {}
+    for name in SCALARS:
+        fp = np.array([v[name] for v in values[0::2]])
+        fm = np.array([v[name] for v in values[1::2]])
+        both = np.concatenate([fp, fm])
+        value[name] = float(np.mean(both[np.isfinite(both)])) if np.isfinite(both).any() else math.nan
+        gradient[name], error[name] = secant_gradient(fp - fm, np.array(offsets))
+    return DesignEstimate(u, value, gradient, error, len(results), results)
 
 
 # ------------------------------------------------------------------------------------------

@@ -159,19 +159,22 @@ def case_key(config) -> Config:
     )
 
 
-def build(config) -> Model:
-    """The Model of a config (cached per `case_key`: the same case gives the same Model)."""
-    return _build(case_key(config))
+def build(config, column_depth=None) -> Model:
+    """The Model of a config (cached per `case_key`: the same case gives the same Model).
+    `column_depth` (m): the waiting column its domain makes room for (default: its own inflow's,
+    `column_depth_of`); cases whose inflows differ (insertion.velocity, mass_rate) share one
+    Model of the deepest of their columns."""
+    return _build(case_key(config), None if column_depth is None else float(column_depth))
 
 
 @functools.lru_cache(maxsize=16)
-def _build(case) -> Model:
+def _build(case, column_depth=None) -> Model:
     if case.run.precision == "float64" and not jax.config.jax_enable_x64:
         raise RuntimeError(
             'run.precision = "float64" needs 64-bit JAX: call jaxchute.configure() first (the command line does)'
         )
     dtype = jnp.float64 if case.run.precision == "float64" else jnp.float32
-    domain = domain_of(case, dtype)
+    domain = domain_of(case, dtype, column_depth)
     pair, wall = materials(case, dtype)
     mesh_own, mesh_material = mesh_materials(case, dtype)
     return Model(
@@ -193,27 +196,32 @@ def _build(case) -> Model:
     )
 
 
-def domain_of(case, dtype) -> Domain:
+def column_depth_of(config, inflow) -> float:
+    """How deep (m) behind the insertion face an inflow's last particle waits at t = 0."""
+    return float(np.max(inflow.release_time) * config.insertion.velocity[2])
+
+
+def domain_of(case, dtype, column_depth=None) -> Domain:
     """The Domain of a config (domain.py): the periodic bed, a chute with the collection box, or
     a chute (the half-pipe or meshes). The inflow of seed 0 sizes a chute's waiting column (every
-    seed's is as long: the same mass rate and particles)."""
+    seed's is as long: the same mass rate and particles), unless `column_depth` (m) is given."""
     if case.periodic.enabled:
         return periodic_bed.domain(case, dtype)
     inflow = make_inflow(case, seed=0)
-    depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
+    depth = column_depth_of(case, inflow) if column_depth is None else column_depth
     build_domain = collection.domain if case.collection.enabled else chute.domain
     return build_domain(case, dtype, len(inflow), depth)
 
 
-def case_inputs(model: Model, angle_deg) -> CaseInputs:
-    """The CaseInputs of the model's own materials at `angle_deg`. Gravity is computed here, in
-    float64 on the host, and rounded once to the run's precision: the same bits however the
-    case is then batched."""
+def case_inputs(model: Model, angle_deg, config=None) -> CaseInputs:
+    """The CaseInputs at `angle_deg` of the model's own materials, or of `config`'s ([material]
+    and [wall]: a case of the model's shape with other contact properties). Gravity is computed
+    here, in float64 on the host, and rounded once to the run's precision: the same bits however
+    the case is then batched."""
     theta = np.deg2rad(float(angle_deg))
     gravity = chute.GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
-    return CaseInputs(
-        jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), model.pair_material, model.wall_material
-    )
+    pair, wall = (model.pair_material, model.wall_material) if config is None else materials(config, model.dtype)
+    return CaseInputs(jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), pair, wall)
 
 
 def make_particles(model: Model, inflow) -> Particles:

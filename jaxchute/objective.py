@@ -1,5 +1,5 @@
 """Smooth scalars of a run's exits, to differentiate: soft-binned S (Eq. 5) and S_w, mean exit
-speed, time to empty the chute. Pure jax; each tends to its hard value as `smoothing` -> 0.
+speed, throughput, time to empty the chute. Pure jax; each tends to its hard value as `smoothing` -> 0.
 
 Soft bins. Each exit time t_p is read as blurred by a Gaussian of standard deviation
 sigma = `smoothing` (s): particle p belongs to bin i = [e_i, e_i+1) with the probability
@@ -151,6 +151,25 @@ def mean_exit_speed(exits: Exits):
     speed = _safe_root(jnp.sum(exits.velocity**2, axis=-1))
     n = jnp.sum(exits.exited)
     return jnp.sum(jnp.where(exits.exited, speed, 0.0)) / jnp.maximum(n, 1)
+
+
+THROUGHPUT_SPAN = math.sqrt(12.0)
+"""The span T of exits at a constant rate over T, in units of their times' standard deviation."""
+
+
+def throughput(exits: Exits, density):
+    """The mass rate (kg/s) leaving through the exit: Q = M / T, M the exited particles' mass
+    (kg; `density` kg/m^3 times their volumes), T the time the exits span, measured as
+    THROUGHPUT_SPAN times the mass-weighted standard deviation of their exit times (s): exactly
+    the span of a stream leaving at a constant rate, and smooth in every exit time, where the
+    first-to-last interval moves with two particles only. NaN with no spread (fewer than two
+    exits)."""
+    mass = jnp.where(exits.exited, density * exits.volume, 0.0)
+    total = jnp.sum(mass)
+    share = mass / jnp.maximum(total, jnp.finfo(mass.dtype).tiny)
+    mean = jnp.sum(share * exits.time)
+    spread = _safe_root(jnp.sum(share * (exits.time - mean) ** 2))
+    return jnp.where(spread > 0, total / jnp.where(spread > 0, THROUGHPUT_SPAN * spread, 1.0), jnp.nan)
 
 
 def time_to_empty(exits: Exits, smoothing):

@@ -23,10 +23,10 @@ import numpy as np
 from jaxchute import driver
 from jaxchute.engine import case_config, collect
 from jaxchute.insertion import make_inflow
-from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.model import build, case_inputs, column_depth_of, initial_state
 from jaxchute.room import Capacities
 
-__all__ = ["sweep", "run_cases", "case_config", "pad_cases", "default_batch_size"]
+__all__ = ["sweep", "run_cases", "run_variants", "case_config", "pad_cases", "default_batch_size"]
 
 
 def pad_cases(n_cases, n_devices):
@@ -90,6 +90,37 @@ def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
     if batch_size is None:
         batch_size = default_batch_size(build(config), devices)
     return len(pad_cases(min(max(batch_size, 1), n_cases), len(devices)))
+
+
+def run_variants(config, variants, progress=False, batch_size=None, label="variants", column_depth=None):
+    """Run cases that differ from `config` in the keys a run takes per case (parameters.DESIGN:
+    the angle, [material] and [wall]'s contact properties, the inflow's speed and mass rate):
+    `variants` is a list of (case config, seed), all ONE vmapped batch of one Model (built from
+    `config`, with room for the deepest waiting column among the cases' inflows), each case with
+    its own CaseInputs (model.case_inputs of its config) and inflow. Returns one `Results` per
+    case, in order, each of its own config. `column_depth` (m): room for at least so deep a
+    column (parameters.deepest_column: the same Model, no new trace, over many calls)."""
+    variants = [(cfg, int(s)) for cfg, s in variants]
+    if not variants:
+        return []
+    inflows = [make_inflow(case_config(cfg, cfg.chute.angle_deg, s), seed=s) for cfg, s in variants]
+    depth = max([column_depth or 0.0] + [column_depth_of(cfg, inflow) for (cfg, _), inflow in zip(variants, inflows)])
+    model = build(config, column_depth=depth)
+    devices = list(jax.local_devices())
+    n_slots = n_slots_for(config, len(variants), batch_size, devices)
+    cases = [
+        driver.Case(case_inputs(model, cfg.chute.angle_deg, cfg), inflow, f"{label} case {k} seed {s}")
+        for k, ((cfg, s), inflow) in enumerate(zip(variants, inflows))
+    ]
+    runs, capacities = driver.run(
+        model,
+        cases,
+        n_slots=n_slots,
+        devices=devices,
+        progress=progress,
+        label=f"{label}: {len(cases)} cases in {n_slots} slots",
+    )
+    return [collect(case_config(cfg, cfg.chute.angle_deg, s), run, capacities) for (cfg, s), run in zip(variants, runs)]
 
 
 def run_cases(
