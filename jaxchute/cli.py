@@ -3,6 +3,7 @@
     jaxchute run      [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--out FILE.h5]
     jaxchute sweep    [CONFIG] --angles 15,30,45,60 [--seeds 0,1,2,3] [--set K=V]... [--out FILE.h5]
     jaxchute optimise [CONFIG] [--init DEG] [--bounds LO,HI] [--steps K] [--seeds ...] [--out FILE.h5]
+    jaxchute optimise [CONFIG] --params KEY[,KEY...] --bounds KEY=LO,HI... [--init KEY=VALUE]... [--steps K] ...
     jaxchute calibrate [CONFIG] --exits EXIT.csv [--inflow INSERT.csv] [--series VEL.csv] --angle DEG
                       --params KEY[,KEY...] [--bounds KEY=LO,HI]... [--steps N] [--seeds ...] [--out FILE.h5]
     jaxchute plot     FILE.h5 [--out DIR]
@@ -87,6 +88,38 @@ def _bounds(text: str) -> tuple[float, float]:
     if len(values) != 2 or not values[0] < values[1]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected LO,HI with LO < HI, e.g. 15,60")
     return values[0], values[1]
+
+
+def _angle_or_key_bounds(text: str):
+    """optimise's --bounds: (None, (LO, HI)) of the angle, or (KEY, (LO, HI)) of a --params key."""
+    return _key_bounds(text) if "=" in text else (None, _bounds(text))
+
+
+def _angle_or_key_value(text: str):
+    """optimise's --init: (None, DEG) of the angle, or (KEY, VALUE) of a --params key."""
+    key, sep, rest = text.partition("=")
+    try:
+        if not sep:
+            return None, float(text)
+        if not key.strip():
+            raise ValueError
+        return key.strip(), float(rest)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected DEG (the angle) or, with --params, KEY=VALUE, e.g. wall.friction=0.3"
+        ) from None
+
+
+class _AngleOrKey(argparse.Action):
+    """Store a plain value (the angle-only form) in `dest`, append a KEY=... one to `dest`_by_key."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        key, value = values
+        if key is None:
+            setattr(namespace, self.dest, value)
+        else:
+            name = f"{self.dest}_by_key"
+            setattr(namespace, name, [*(getattr(namespace, name, None) or []), (key, value)])
 
 
 def _key_bounds(text: str) -> tuple[str, tuple[float, float]]:
@@ -220,21 +253,43 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "optimise",
         aliases=["optimize"],
-        help="find the angle that minimises S_w",
-        description="Projected Adam on the chute angle minimising [optimise] objective (default "
-        "S_w, plus a penalty above [optimise] max_exit_speed), its derivative from "
-        "[optimise] estimator (default: smoothed, antithetic angle perturbations as one "
-        "vmapped sweep per iteration). Writes every run and /optimisation.",
+        help="find the angle (or the design, --params) that minimises S_w",
+        description="Projected Adam on the chute angle, or with --params on several config keys, "
+        "minimising [optimise] objective (default S_w, plus penalties above [optimise] "
+        "max_exit_speed and below min_throughput), its derivative from [optimise] estimator "
+        "(default: smoothed, antithetic perturbations as one vmapped sweep per iteration; "
+        "with --params always smoothed). Writes every run and /optimisation.",
     )
     _add_case(p)
-    p.add_argument("--init", type=float, default=None, metavar="DEG", help="starting angle (default chute.angle_deg)")
     p.add_argument(
-        "--bounds", type=_bounds, default=(15.0, 60.0), metavar="LO,HI", help="angle bounds in degrees (default 15,60)"
+        "--params",
+        type=_keys,
+        default=None,
+        metavar="KEY[,KEY...]",
+        help="config keys to optimise together, e.g. chute.angle_deg,wall.friction,insertion.velocity.z,"
+        "insertion.mass_rate (each needs --bounds KEY=LO,HI)",
+    )
+    p.add_argument(
+        "--init",
+        type=_angle_or_key_value,
+        action=_AngleOrKey,
+        default=None,
+        metavar="DEG | KEY=VALUE",
+        help="starting angle (default chute.angle_deg); with --params a key's start (repeatable; default the "
+        "config's value)",
+    )
+    p.add_argument(
+        "--bounds",
+        type=_angle_or_key_bounds,
+        action=_AngleOrKey,
+        default=None,
+        metavar="LO,HI | KEY=LO,HI",
+        help="angle bounds in degrees (default 15,60); with --params a key's bounds (repeatable, one per key)",
     )
     _add(p, "--steps")
     _add(p, "--seeds", help="seeds averaged in the objective (default insertion.seed)")
     _add_results(p, "jaxchute_optimise.h5")
-    p.set_defaults(func=cmd_optimise)
+    p.set_defaults(func=cmd_optimise, bounds_by_key=None, init_by_key=None)
 
     p = sub.add_parser(
         "calibrate",
@@ -746,6 +801,22 @@ def cmd_resume(args, argv) -> int:
             ((angle, seed),) = meta["cases"]
             results = simulate(cfg, angle_deg=angle, seed=seed, progress=True, checkpoint=checkpoint, resume=state)
             return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
+        if meta["command"] == "optimise" and "params" in meta:
+            from jaxchute.optimise import optimise_design
+
+            bounds = {k: tuple(b) for k, b in meta["bounds"].items()}
+            design = optimise_design(
+                cfg,
+                meta["params"],
+                bounds,
+                meta["init"],
+                meta["steps"],
+                meta["seeds"],
+                progress=True,
+                checkpoint=checkpoint,
+                resume=state,
+            )
+            return _finish_design(design, output, meta["command_line"], checkpoint)
         if meta["command"] == "optimise":
             from jaxchute.optimise import optimise
 
@@ -956,6 +1027,16 @@ def cmd_optimise(args, argv) -> int:
     args.seeds, note = distinct("--seeds", args.seeds)
     if note:
         print(f"{PROG} optimise: {note}", file=sys.stderr)
+    if args.params is not None:
+        return _optimise_design(cfg, args, argv)
+    for flag, keyed in (("--bounds", args.bounds_by_key), ("--init", args.init_by_key)):
+        if keyed:
+            raise UsageError(
+                f"{flag} {keyed[0][0]}=...: a key's {flag[2:]} needs --params; allowed: --params KEY[,KEY...] "
+                f"with {flag} KEY=..., or the angle-only {flag} {'LO,HI' if flag == '--bounds' else 'DEG'}"
+            )
+    if args.bounds is None:
+        args.bounds = (15.0, 60.0)
     _check_cases(cfg, "--bounds", args.bounds, "--seeds", args.seeds)
     init = args.init
     if init is None:  # chute.angle_deg, or the middle of the bounds where it lies outside them
@@ -1001,6 +1082,96 @@ def cmd_optimise(args, argv) -> int:
     with _ResumeHint(checkpoint):
         (history,) = optimise(cfg, [init], args.bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
     return _finish_optimise(history, output, meta["command_line"], checkpoint)
+
+
+def _by_key(flag: str, pairs) -> dict:
+    """{key: value} of repeated `flag` KEY=... options, each key once."""
+    out = {}
+    for key, value in pairs or ():
+        if key in out:
+            raise UsageError(f"{flag} {key} given twice; allowed: one {flag} per key")
+        out[key] = value
+    return out
+
+
+def _optimise_design(cfg, args, argv) -> int:
+    """`optimise --params`: projected Adam on several config keys (optimise.optimise_design)."""
+    from jaxchute import parameters  # numpy only
+
+    for flag, plain, form in (("--bounds", args.bounds, "KEY=LO,HI"), ("--init", args.init, "KEY=VALUE")):
+        if plain is not None:
+            raise UsageError(f"{flag} {plain!r} names no key; allowed with --params: {flag} {form}, once per key")
+    bounds, starts = parameters.check_design(
+        cfg, args.params, _by_key("--bounds", args.bounds_by_key), _by_key("--init", args.init_by_key)
+    )
+    seeds = args.seeds if args.seeds is not None else [cfg.insertion.seed]
+    _check_cases(cfg, "--bounds", [], "--seeds", seeds)
+    parameters.check_estimator(cfg)
+    o = cfg.optimise
+    output = _claim_out(args, args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
+    _check_case(cfg, optimise=True)
+    _start_jax()
+    from jaxchute.optimise import optimise_design
+
+    here = ", ".join(f"{k} {_fmt(starts[k])} in [{_fmt(bounds[k][0])}, {_fmt(bounds[k][1])}]" for k in args.params)
+    limits = (f", mean exit speed capped at {_fmt(o.max_exit_speed)} m/s" if o.max_exit_speed > 0 else "") + (
+        f", throughput at least {_fmt(o.min_throughput)} kg/s" if o.min_throughput > 0 else ""
+    )
+    print(
+        f"{PROG} optimise: {o.objective} from {here}; {args.steps} Adam steps of {_fmt(o.learning_rate_fraction)} "
+        f"of each width, seeds {','.join(map(str, seeds))}; smoothed estimator: {o.n_perturbations} antithetic "
+        f"pairs per seed, sigma {_fmt(o.perturbation_fraction)} of each width{limits}",
+        file=sys.stderr,
+        flush=True,
+    )
+    meta = {
+        "command": "optimise",
+        "cases": [],
+        "out": args.out,
+        "params": list(args.params),
+        "bounds": {k: list(b) for k, b in bounds.items()},
+        "init": starts,
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    with _ResumeHint(checkpoint):
+        design = optimise_design(
+            cfg, args.params, bounds, starts, args.steps, seeds, progress=True, checkpoint=checkpoint
+        )
+    return _finish_design(design, output, meta["command_line"], checkpoint)
+
+
+def _finish_design(design, output, command, checkpoint) -> int:
+    """Write an optimisation of several keys (runs and /optimisation), print its path."""
+    from jaxchute.results import write_results
+
+    write_results(
+        output.path, design.runs, command=command, extra_groups={"optimisation": design.group()}, output=output
+    )
+    if checkpoint is not None:
+        checkpoint.done()
+    header = ("iteration", *design.keys, "J", "objective", "mean_exit_speed", "throughput")
+    rows = [
+        [str(k + 1), *(_fmt(x) for x in point), _fmt(j), _fmt(f), _fmt(v), _fmt(q)]
+        for k, (point, j, f, v, q) in enumerate(
+            zip(
+                design.path,
+                design.objective,
+                design.scalars["value_objective"],
+                design.scalars["value_mean_exit_speed"],
+                design.scalars["value_throughput"],
+            )
+        )
+    ]
+    print(_aligned(header, rows))
+    best = ", ".join(f"{k} {_fmt(x)}" for k, x in zip(design.keys, design.best))
+    final = ", ".join(f"{k} {_fmt(x)}" for k, x in zip(design.keys, design.final))
+    print(f"best {best} (least J evaluated); final iterate {final}; {design.n_simulations} simulations")
+    print(f"wrote {output.path}")
+    return _fault_status(design.runs)
 
 
 def _finish_optimise(history, output, command, checkpoint) -> int:

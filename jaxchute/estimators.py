@@ -212,35 +212,50 @@ def secant_gradient(differences, offsets):
     return g, np.sqrt(np.diag(s2 * np.linalg.pinv(h.T @ h)))
 
 
+def antithetic_points(u, n_seeds, sigma, n_pairs, rng):
+    """(points (n_seeds, n_pairs, 2, P), half-offsets (n_seeds * n_pairs, P)) of the antithetic
+    pairs u +- sigma eps about the normalised point `u` (P,), eps ~ N(0, I) drawn from `rng`,
+    each point clipped into [0, 1] (the half-offset (plus - minus) / 2 is what is left)."""
+    u = np.asarray(u, float)
+    eps = rng.standard_normal((n_seeds, n_pairs, len(u)))
+    points = np.stack([np.clip(u + sigma * eps, 0, 1), np.clip(u - sigma * eps, 0, 1)], axis=2)
+    return points, ((points[:, :, 0] - points[:, :, 1]) / 2).reshape(-1, len(u))
+
+
+def fit_pairs(values, offsets):
+    """(value, gradient (P,), standard error (P,)), dicts over SCALARS, of the runs' scalars
+    `values` (dicts, pairs in order: plus then minus) at half-offsets `offsets` (J, P): the mean
+    over every run and `secant_gradient`."""
+    value, gradient, error = {}, {}, {}
+    for name in SCALARS:
+        fp = np.array([v[name] for v in values[0::2]], float)
+        fm = np.array([v[name] for v in values[1::2]], float)
+        both = np.concatenate([fp, fm])
+        value[name] = float(np.mean(both[np.isfinite(both)])) if np.isfinite(both).any() else math.nan
+        gradient[name], error[name] = secant_gradient(fp - fm, offsets)
+    return value, gradient, error
+
+
 def smoothed_design(
     config, keys, bounds, u, seeds, sigma, n_pairs, rng, progress=False, batch_size=None, column_depth=None
 ):
     """The smoothed estimator at the normalised point `u` (P,) of the design `keys` within their
     `bounds` ({key: (lo, hi)}, parameters.check_design): per seed `n_pairs` antithetic pairs
-    u +- sigma eps (clipped into [0, 1]), ONE vmapped sweep (module docstring); `column_depth`:
-    as sweep.run_variants'."""
+    (`antithetic_points`), ONE vmapped sweep (module docstring), fitted by `fit_pairs`;
+    `column_depth`: as sweep.run_variants'."""
     from jaxchute import parameters
 
     lo, hi = (np.array([bounds[k][i] for k in keys], float) for i in (0, 1))
-    u = np.asarray(u, float)
-    eps = rng.standard_normal((len(seeds), n_pairs, len(keys)))
-    variants, offsets = [], []
-    for j, s in enumerate(seeds):
-        for m in range(n_pairs):
-            plus, minus = np.clip(u + sigma * eps[j, m], 0, 1), np.clip(u - sigma * eps[j, m], 0, 1)
-            offsets.append((plus - minus) / 2)
-            for point in (plus, minus):
-                variants.append((parameters.config_at(config, dict(zip(keys, lo + point * (hi - lo)))), int(s)))
+    points, offsets = antithetic_points(u, len(seeds), sigma, n_pairs, rng)
+    variants = [
+        (parameters.config_at(config, dict(zip(keys, lo + point * (hi - lo)))), int(s))
+        for s, per_seed in zip(seeds, points)
+        for pair in per_seed
+        for point in pair
+    ]
     results = sw.run_variants(config, variants, progress, batch_size, "smoothed", column_depth)
     values = [scalars_of(r, cfg) for r, (cfg, _) in zip(results, variants)]
-    value, gradient, error = {}, {}, {}
-    for name in SCALARS:
-        fp = np.array([v[name] for v in values[0::2]])
-        fm = np.array([v[name] for v in values[1::2]])
-        both = np.concatenate([fp, fm])
-        value[name] = float(np.mean(both[np.isfinite(both)])) if np.isfinite(both).any() else math.nan
-        gradient[name], error[name] = secant_gradient(fp - fm, np.array(offsets))
-    return DesignEstimate(u, value, gradient, error, len(results), results)
+    return DesignEstimate(np.asarray(u, float), *fit_pairs(values, offsets), len(results), results)
 
 
 # ------------------------------------------------------------------------------------------

@@ -296,14 +296,8 @@ def optimise_design(
     smoothed estimator over `seeds` (module docstring), each iteration's runs one vmapped
     program. Returns a Design. `checkpoint`, `resume`: as `optimise`'s. Forward mode
     ([optimise] estimator = "pathwise") is angle-only: refused here (ConfigError)."""
-    from jaxchute.config import ConfigError
-
+    parameters.check_estimator(config)
     o = config.optimise
-    if o.estimator != "smoothed":
-        raise ConfigError(
-            f'optimise.estimator = "{o.estimator}" is angle-only (its tangent is d/d angle); allowed: "smoothed" '
-            "with --params, or the angle-only form --init DEG --bounds LO,HI"
-        )
     keys = list(keys)
     lo, hi = (np.array([bounds[k][i] for k in keys], float) for i in (0, 1))
     width = hi - lo

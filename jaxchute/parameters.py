@@ -83,6 +83,18 @@ def check_keys(keys) -> list:
     return keys
 
 
+def check_estimator(config) -> None:
+    """--params needs the smoothed estimator: forward mode carries d/d angle only (its tangent is
+    the angle's; the materials' would be one more tangent each, the inflow's none: a release
+    moves in whole steps). ConfigError otherwise."""
+    estimator = config.optimise.estimator
+    if estimator != "smoothed":
+        raise ConfigError(
+            f'optimise.estimator = "{estimator}" is angle-only (its tangent is d/d angle); allowed: "smoothed" '
+            "with --params, or the angle-only form --init DEG --bounds LO,HI"
+        )
+
+
 def values_of(config, keys) -> list:
     """The config's values of `keys` (floats)."""
     out = []

@@ -951,6 +951,30 @@ def _fig_optimisation(path: Path, group: dict, out_dir: Path, written: list) -> 
     _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
 
 
+def _fig_design(path: Path, group: dict, out_dir: Path, written: list) -> None:
+    """`jaxchute optimise --params`'s path: each key per iteration (its bounds dashed), and J."""
+    keys = str(group["keys"]).split(",")
+    fig, axes = _new_figure(1, len(keys) + 1, size=(4.2 * (len(keys) + 1), 3.8))
+    from matplotlib.ticker import MaxNLocator
+
+    J = np.asarray(group["objective"])
+    k = np.arange(1, len(J) + 1)
+    for i, key in enumerate(keys):
+        ax = axes[0, i]
+        ax.plot(k, np.asarray(group[key]), "o-")
+        for edge in ("lower", "upper"):
+            ax.axhline(float(group[f"{key}.{edge}"]), ls="--", lw=1, color="0.5")
+        ax.set(xlabel="iteration", ylabel=key, title=f"{key}: final {float(group[f'{key}.final']):.4g}")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax = axes[0, len(keys)]
+    ax.plot(k, J, "o-", label="J (objective + penalties)")
+    ax.plot(k, np.asarray(group["value_objective"]), ".", label="objective alone")
+    ax.set(xlabel="iteration", ylabel="J", title=f"{path.name}: {int(group['n_simulations'])} simulations")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.legend(fontsize=8)
+    _save(fig, out_dir, f"optimisation_{path.stem}.png", written)
+
+
 def _fig_calibration(path: Path, group: dict, out_dir: Path, written: list) -> None:
     """`jaxchute calibrate`'s path: each fitted parameter against the simulations used (its
     fitted value and +-1 SE as a band), and the objective."""
@@ -991,7 +1015,7 @@ def plot_files(
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         for p, group in optimised.items():
-            _fig_optimisation(p, group, out, written)
+            (_fig_design if "keys" in group else _fig_optimisation)(p, group, out, written)
         for p, group in calibrated.items():
             _fig_calibration(p, group, out, written)
     rest = [c for c in cases if Path(c.source) not in optimised and Path(c.source) not in calibrated]
