@@ -169,7 +169,8 @@ def throughput(exits: Exits, density):
     share = mass / jnp.maximum(total, jnp.finfo(mass.dtype).tiny)
     mean = jnp.sum(share * exits.time)
     spread = _safe_root(jnp.sum(share * (exits.time - mean) ** 2))
-    return jnp.where(spread > 0, total / jnp.where(spread > 0, THROUGHPUT_SPAN * spread, 1.0), jnp.nan)
+    some = (jnp.sum(exits.exited) >= 2) & (spread > 0)
+    return jnp.where(some, total / jnp.where(some, THROUGHPUT_SPAN * spread, 1.0), jnp.nan)
 
 
 def time_to_empty(exits: Exits, smoothing):

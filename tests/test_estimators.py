@@ -180,7 +180,9 @@ def test_smoothed_estimator_is_unbiased_for_the_smoothed_curve(config, monkeypat
 
     monkeypatch.setattr(est.sw, "run_cases", fake_run_cases)
     monkeypatch.setattr(
-        est, "scalars_of", lambda r, c: {"objective": (r.angle - 40) ** 3 / 100, "mean_exit_speed": 0.02 * r.angle}
+        est,
+        "scalars_of",
+        lambda r, c: {"objective": (r.angle - 40) ** 3 / 100, "mean_exit_speed": 0.02 * r.angle, "throughput": 0.1},
     )
     sigma = 2.0
     e = est.smoothed(config, 30.0, seeds=range(50), sigma=sigma, n_pairs=200, rng=np.random.default_rng(1))

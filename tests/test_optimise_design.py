@@ -13,6 +13,7 @@ from jaxchute import parameters
 from jaxchute.cli import build_parser, main
 from jaxchute.config import ConfigError, load_config
 from jaxchute.optimise import penalised
+from jaxchute.results import run_config
 
 # tests/test_optimise.py's short chute: every particle leaves within ~0.07 s
 CASE = []
@@ -208,7 +209,103 @@ def test_a_two_key_optimisation_writes_each_key_and_stays_in_bounds(tmp_path, mo
         # every perturbed run inside the bounds, each of its own angle and wall friction
         for run in f["runs"].values():
             assert 35.0 <= run.attrs["angle_deg"] <= 55.0
-            toml = run.attrs["config_toml"]
-            friction = float(toml.split("[wall]")[1].split("friction")[1].split("=")[1].split()[0])
-            assert 0.1 <= friction <= 0.5
+            assert 0.1 <= run_config(run.attrs["config_toml"]).wall.friction <= 0.5
     assert main(["plot", "design.h5", "--out", "figures"]) == 0
+
+
+def test_variants_take_their_own_inflow_and_materials():
+    """sweep.run_variants: cases of their own mass rate and wall friction in one batch; each
+    runs its own inflow (its exits' release times are its inflow's, not the other's) and its
+    Results carry its own config. In the column mode: this stream's 60 particles fit one of
+    insert/stream's packets (80 at 0.05 kg/s), released alike at any higher rate."""
+    from jaxchute import sweep
+    from jaxchute.insertion import make_inflow
+
+    cfg = load_config(SMALL, [s for s in CASE if s != "--set"] + ["chute.angle_deg=45", 'insertion.mode="column"'])
+    variants = [
+        (parameters.config_at(cfg, {"insertion.mass_rate": rate, "wall.friction": mu}), 0)
+        for rate, mu in ((0.02, 0.2), (0.04, 0.4))
+    ]
+    results = sweep.run_variants(cfg, variants)
+    inflows = [make_inflow(case, seed=0).release_time for case, _ in variants]
+    for k, ((case, _), r) in enumerate(zip(variants, results)):
+        assert run_config(r.config_toml) == case and r.n_exited > 10
+
+        def gap(release):
+            return np.max(np.min(np.abs(r.exit_release_time[:, None] - release[None, :]), axis=1))
+
+        assert gap(inflows[k]) < 1e-6 and gap(inflows[1 - k]) > 1e-4
+    assert np.max(inflows[0]) > 1.9 * np.max(inflows[1])  # the column twice as deep at half the rate
+
+
+def test_throughput_of_a_constant_stream():
+    """objective.throughput: n equal masses leaving evenly over T give M / T (their times'
+    variance is T^2 (1 - 1/n^2) / 12), whatever the order; fewer than two exits give NaN."""
+    import jax.numpy as jnp
+
+    from jaxchute import objective as obj
+
+    n, T, density = 1000, 0.4, 2500.0
+    t = 0.3 + (np.arange(n) + 0.5) * T / n
+    exits = obj.Exits(
+        jnp.asarray(np.random.default_rng(0).permutation(t)),
+        jnp.zeros((n, 3)),
+        jnp.ones(n, bool),
+        jnp.full(n, 1e-9),
+        jnp.zeros(n, bool),
+        jnp.asarray(0.5),
+    )
+    M = n * density * 1e-9
+    np.testing.assert_allclose(float(obj.throughput(exits, density)), M / T / np.sqrt(1 - 1 / n**2), rtol=1e-5)
+    one = exits._replace(exited=jnp.arange(n) == 0)
+    assert np.isnan(float(obj.throughput(one, density)))
+
+
+@pytest.mark.slow
+def test_an_interrupted_design_resumes_to_the_same_results(tmp_path, monkeypatch, capsys):
+    """tests/test_optimise_resume.py's check for --params: a Ctrl-C in the second iteration,
+    then `jaxchute resume`, gives the results of an optimisation that never stopped, bit for bit."""
+    from jaxchute import checkpoint as ck
+
+    monkeypatch.chdir(tmp_path)
+    argv = [
+        "optimise",
+        str(SMALL),
+        "--params",
+        "insertion.mass_rate,wall.friction",
+        "--bounds",
+        "insertion.mass_rate=0.01,0.03",
+        "--bounds",
+        "wall.friction=0.1,0.5",
+        "--steps",
+        "2",
+        "--seeds",
+        "0",
+        *CASE,
+        "--set",
+        "chute.angle_deg=45",
+        "--set",
+        "optimise.n_perturbations=1",
+    ]
+    assert main([*argv, "--out", "whole.h5"]) == 0
+    real, calls = est.smoothed_design, {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(est, "smoothed_design", interrupted)
+    assert main([*argv, "--out", "cut.h5"]) == 130
+    meta, state = ck.load(tmp_path / "cut.h5.checkpoint")
+    assert meta["params"] == ["insertion.mass_rate", "wall.friction"] and state["descent"]["iteration"] == 1
+    monkeypatch.setattr(est, "smoothed_design", real)
+    capsys.readouterr()
+    assert main(["resume", "cut.h5.checkpoint"]) == 0
+    with h5py.File(tmp_path / "whole.h5") as a, h5py.File(tmp_path / "cut.h5") as b:
+        ga, gb = a["optimisation"], b["optimisation"]
+        assert sorted(ga) == sorted(gb) and dict(ga.attrs) == dict(gb.attrs)
+        for name in ga:
+            np.testing.assert_array_equal(ga[name][()], gb[name][()], err_msg=name)
+        assert len(a["runs"]) == len(b["runs"]) == 4
