@@ -302,8 +302,9 @@ def optimise_design(
     lo, hi = (np.array([bounds[k][i] for k in keys], float) for i in (0, 1))
     width = hi - lo
     rng = np.random.default_rng(0) if rng is None else rng
-    design = Design(keys, {k: tuple(bounds[k]) for k in keys}, max_exit_speed=o.max_exit_speed)
-    design.min_throughput = o.min_throughput
+    design = Design(
+        keys, {k: tuple(bounds[k]) for k in keys}, max_exit_speed=o.max_exit_speed, min_throughput=o.min_throughput
+    )
     design.scalars = {f"{part}_{n}": [] for n in estimators.SCALARS for part in ("value", "gradient", "error")}
     if resume is not None:
         design = resume["design"]
