@@ -4,7 +4,7 @@ found by jaxchute's smoothed estimator against gradient-free optimisers on the s
 
     python -m experiments.studies.design_study [--particles 2000] [--budget 192] [--seeds 0,1]
         [--fresh-seeds 100,101,102,103] [--methods estimator cma optuna grid] [--cap 1.5]
-        [--floor 0.08] [--pairs 2]
+        [--floor 0.06] [--pairs 2] [--set K=V]... [--out DIR]
 
 The case: experiments.common's "dissipative" mixture (restitution and friction 0.5 for the
 particles and the walls) of `--particles`; the keys KEYS within BOUNDS (the angle, the wall
@@ -24,9 +24,10 @@ for the whole study: parameters.deepest_column):
 It reports, per method, the simulations it took to come within 1 SE of the best J any method
 found, its best design, and that design's J and S_w re-measured on `--fresh-seeds` (all of them
 in one batch); a method whose package is not installed is skipped with a line saying so. Writes
-experiments/results/design_study_<particles>.md and .png. At 2000 particles a budget of 192 is
+design_study_<particles>.md and .png into `--out` (default experiments/results/). At 2000 particles a budget of 192 is
 hours on this 2-core CPU: check it starts first, e.g. `--particles 60 --budget 8 --seeds 0
---fresh-seeds 5 --pairs 1 --set chute.length=0.15 --set run.t_end=0.4` (a short chute).
+--fresh-seeds 5 --pairs 1 --set chute.length=0.45 --set run.t_end=0.5 --out /tmp/check` (a short
+chute).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from __future__ import annotations
 import argparse
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -47,8 +49,8 @@ KEYS = ("chute.angle_deg", "wall.friction", "insertion.velocity.z", "insertion.m
 BOUNDS = {
     "chute.angle_deg": (20.0, 60.0),
     "wall.friction": (0.1, 0.8),
-    "insertion.velocity.z": (0.05, 0.4),
-    "insertion.mass_rate": (0.05, 0.2),
+    "insertion.velocity.z": (0.1, 0.4),
+    "insertion.mass_rate": (0.04, 0.12),  # at most 0.126 kg/s at 0.1 m/s: the face carries a solid fraction 0.3
 }
 BATCH = 8  # points per batch of the gradient-free methods (CMA-ES's population)
 
@@ -137,7 +139,9 @@ def run_optuna(evaluate, budget):
 
 
 def run_grid(evaluate, budget):
-    levels = max(2, int((budget // len(evaluate.seeds)) ** (1 / len(KEYS))))
+    levels = int((budget // len(evaluate.seeds)) ** (1 / len(KEYS)) + 1e-9)
+    if levels < 2:
+        raise ImportError(f"a grid of 2 levels in {len(KEYS)} keys needs {2 ** len(KEYS) * len(evaluate.seeds)} runs")
     axis = np.linspace(0.0, 1.0, levels)
     points = np.array(np.meshgrid(*[axis] * len(KEYS), indexing="ij")).reshape(len(KEYS), -1).T
     for start in range(0, len(points), BATCH):
@@ -153,9 +157,10 @@ def main(argv=None):
     p.add_argument("--fresh-seeds", default="100,101,102,103")
     p.add_argument("--methods", nargs="+", default=["estimator", "cma", "optuna", "grid"])
     p.add_argument("--cap", type=float, default=1.5, help="m/s, optimise.max_exit_speed")
-    p.add_argument("--floor", type=float, default=0.08, help="kg/s, optimise.min_throughput")
+    p.add_argument("--floor", type=float, default=0.06, help="kg/s, optimise.min_throughput")
     p.add_argument("--pairs", type=int, default=2, help="the estimator's antithetic pairs per seed")
     p.add_argument("--set", action="append", default=[], metavar="K=V", help="a config override (a short check)")
+    p.add_argument("--out", default=str(RESULTS), metavar="DIR", help="where the report goes (default %(default)s)")
     args = p.parse_args(argv)
     runtime.configure()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -183,8 +188,8 @@ def main(argv=None):
             else:
                 logs[method] = {"cma": run_cma, "optuna": run_optuna, "grid": run_grid}[method](evaluate, args.budget)
                 best_of[method] = min(logs[method], key=lambda row: row[1])[3]
-        except ImportError as e:
-            log(f"design study: {method} skipped ({e}; pip install it)")
+        except ImportError as e:  # its package missing, or (the grid) a budget too small for it
+            log(f"design study: {method} skipped ({e})")
             continue
         walls[method] = time.perf_counter() - t0
         log(f"design study: {method}: {logs[method][-1][0]} simulations, {walls[method]:.0f} s")
@@ -224,7 +229,8 @@ def report(args, cfg, seeds, fresh, depth, logs, best_of, walls):
         )
     lines += ["", "Wall time per method (s): " + ", ".join(f"{m} {w:.0f}" for m, w in walls.items()), ""]
     name = f"design_study_{args.particles}"
-    write_report(RESULTS / f"{name}.md", "\n".join(lines))
+    out = Path(args.out)
+    write_report(out / f"{name}.md", "\n".join(lines))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m in methods:
         sims = [r[0] for r in logs[m]]
@@ -232,7 +238,7 @@ def report(args, cfg, seeds, fresh, depth, logs, best_of, walls):
     ax.axhspan(best[1] - tolerance, best[1] + tolerance, color="0.85", label="best +- 1 SE")
     ax.set(xlabel="simulations", ylabel="best J so far", title=name)
     ax.legend()
-    fig.savefig(RESULTS / f"{name}.png", dpi=120, bbox_inches="tight")
+    fig.savefig(out / f"{name}.png", dpi=120, bbox_inches="tight")
 
 
 if __name__ == "__main__":
