@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import driver
+from jaxchute import driver, parameters
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
 from jaxchute.chunk import TangentDamping
@@ -198,7 +198,8 @@ def secant_gradient(differences, offsets):
     f(u + h_j) - f(u - h_j) at half-offsets `offsets` h_j (J, P), the least-squares solution of
     differences / 2 = h . g (`secant_slope` in one dimension). Pairs with a NaN difference are
     dropped; with fewer pairs than P the least-norm solution (the gradient's projection on the
-    directions drawn) and NaN errors; NaN where none is left."""
+    directions drawn); with no more pairs than P NaN errors (no residual to measure them by);
+    NaN where no pair is left."""
     d, h = np.asarray(differences, float) / 2, np.atleast_2d(np.asarray(offsets, float))
     keep = np.isfinite(d) & np.any(h != 0, axis=1)
     d, h = d[keep], h[keep]
@@ -243,8 +244,6 @@ def smoothed_design(
     `bounds` ({key: (lo, hi)}, parameters.check_design): per seed `n_pairs` antithetic pairs
     (`antithetic_points`), ONE vmapped sweep (module docstring), fitted by `fit_pairs`;
     `column_depth`: as sweep.run_variants'."""
-    from jaxchute import parameters
-
     lo, hi = (np.array([bounds[k][i] for k in keys], float) for i in (0, 1))
     points, offsets = antithetic_points(u, len(seeds), sigma, n_pairs, rng)
     variants = [
