@@ -180,8 +180,9 @@ def test_toml_output_lists_every_key():
     one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
     d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
-        if section in ("collection", "periodic", "mesh_material"):
-            assert section not in d  # no experiment, periodic chute or meshes: left out, the case's text unchanged
+        if section in ("collection", "periodic", "gravity", "outlet", "mesh_material", "mesh_motion"):
+            # no experiment, periodic chute, own gravity, outlet or meshes: left out, the case's text unchanged
+            assert section not in d
             continue
         if section != "species":
             assert set(d[section]) == set(keys)
@@ -192,6 +193,8 @@ def test_toml_output_lists_every_key():
     assert set(with_box["collection"]) == set(SCHEMA["collection"])
     periodic = tomllib.loads(config_to_toml(replace(Config(), periodic={"enabled": True})))
     assert set(periodic["periodic"]) == set(SCHEMA["periodic"])
+    vessel = tomllib.loads(config_to_toml(replace(Config(), gravity={"vector": [0.0, -9.81, 0.0]})))
+    assert set(vessel["gravity"]) == set(SCHEMA["gravity"])
 
 
 # ---------------------------------------------------------------------------- overrides
