@@ -45,7 +45,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, distinct, load_config, refuse_periodic, replace
+from jaxchute.config import ConfigError, distinct, load_config, refuse_fill, refuse_periodic, replace
 from jaxchute.footprint import check_memory
 from jaxchute.outputs import Output, OutputError, PathLock
 
@@ -183,6 +183,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add(p, "--seed")
     _add_results(p, "jaxchute_run.h5")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "fill",
+        help="fill a region and settle it: the start of later runs",
+        description="Pack [fill]'s region with the mixture (random sequential addition, as LIGGGHTS's "
+        "insert/pack), settle it under gravity until its mean kinetic energy per particle is below "
+        "fill.settle_ke (or for fill.settle_max_time), and write the settled state (/settled, with the "
+        "case's config hash). A run whose fill.state names the file starts from it.",
+    )
+    _add_case(p)
+    _add(p, "--angle")
+    _add(p, "--seed")
+    _add_results(p, "settled.h5", help="the settled state's file (default %(default)s)")
+    p.set_defaults(func=cmd_fill)
 
     p = sub.add_parser(
         "sweep",
@@ -536,6 +550,40 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
 
 
+def cmd_fill(args, argv: Sequence[str]) -> int:
+    cfg = load_config(args.config, _case_overrides(args))
+    if not cfg.fill.enabled:
+        raise ConfigError("fill.enabled = false: there is nothing to fill; allowed: a config with [fill] enabled = true")
+    output = _claim_out(args, args.out, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    from jaxchute import filling
+    from jaxchute.engine import case_config
+
+    case = case_config(cfg, cfg.chute.angle_deg, cfg.insertion.seed)
+    settled = filling.settle(case, progress=True)
+    filling.write_state(output.path, settled, case, _command_line(argv), output=output)
+    print(_fill_summary(settled, case, output.path))
+    return EXIT_OK
+
+
+def _fill_summary(settled, cfg, out) -> str:
+    """What `fill` (or a run that filled) prints: the packing, the settle, the file."""
+    info = settled.info
+    rest = (
+        f"at rest after {_fmt(info['time_s'])} s"
+        if info["at_rest"]
+        else f"NOT at rest at fill.settle_max_time = {_fmt(cfg.fill.settle_max_time)} s"
+    )
+    return (
+        f"fill: {len(settled.inflow)} particles packed at a solid fraction of {info['packed_solid_fraction']:.3f} "
+        f"({cfg.fill.region}), lost {info['n_lost']}\n"
+        f"settle: {rest}, mean kinetic energy {info['kinetic_energy']:.3g} J per particle "
+        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n"
+        f"wrote {out}"
+    )
+
+
 def _run_periodic(cfg, output, command) -> int:
     """`run` of a periodic chute ([periodic]): /periodic in the results file, a summary."""
     import numpy as np
@@ -793,6 +841,7 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
+    refuse_fill(cfg, "sweep")
     for flag in ("--angles", "--seeds"):
         kept, note = distinct(flag, getattr(args, flag[2:]))
         setattr(args, flag[2:], kept)
@@ -953,6 +1002,7 @@ def _aligned(header, rows) -> str:
 def cmd_optimise(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "optimise")
+    refuse_fill(cfg, "optimise")
     args.seeds, note = distinct("--seeds", args.seeds)
     if note:
         print(f"{PROG} optimise: {note}", file=sys.stderr)
@@ -1044,6 +1094,7 @@ def cmd_calibrate(args, argv) -> int:
         overrides.append(f"insertion.replay={json.dumps(os.path.abspath(args.inflow))}")
     cfg = load_config(args.config, overrides)
     refuse_periodic(cfg, "calibrate")
+    refuse_fill(cfg, "calibrate")
     args.seeds, note = distinct("--seeds", args.seeds)
     if note:
         print(f"{PROG} calibrate: {note}", file=sys.stderr)
@@ -1150,6 +1201,7 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
+    refuse_fill(cfg, "export-liggghts")
     from jaxchute.liggghts import CASE, MESHES, check_segments, write_deck  # numpy only
 
     if args.pipe_segments is not None:

@@ -42,6 +42,7 @@ __all__ = [
     "ConfigError",
     "distinct",
     "refuse_periodic",
+    "refuse_fill",
     "Material",
     "Wall",
     "Species",
@@ -411,6 +412,39 @@ class Periodic:
     profile_bin: float = key(0.001, REAL, POSITIVE, "m")  # depth bins of the profiles
 
 
+FILL_REGIONS = ("box", "cylinder")
+"""The values of fill.region (jaxchute/filling.py)."""
+AXES = ("x", "y", "z")
+RSA_JAMMING = 0.38
+"""Random sequential addition of equal spheres jams at a solid fraction of 0.384 (3-D)."""
+
+
+@dataclass(frozen=True)
+class Fill:
+    """A region filled with the mixture before the run, as LIGGGHTS's `fix insert/pack`
+    (jaxchute/filling.py): spheres placed at random without overlap, then settled under gravity
+    until their mean kinetic energy falls below `settle_ke` (or for `settle_max_time`); the run
+    proper starts from the settled state. Disabled (the default): [insertion]'s inflow."""
+
+    enabled: bool = key(False, BOOL)
+    # "box" (lower, upper) or "cylinder" (centre, axis, radius, length)
+    region: str = key("box", STR, OneOf(FILL_REGIONS))
+    lower: tuple[float, float, float] = key((-0.01, 0.0, 0.0), VEC3, None, "m")  # box: its lowest corner (domain frame)
+    upper: tuple[float, float, float] = key((0.01, 0.02, 0.02), VEC3, None, "m")  # box: its highest corner
+    centre: tuple[float, float, float] = key((0.0, 0.01, 0.01), VEC3, None, "m")  # cylinder: the midpoint of its axis
+    axis: str = key("z", STR, OneOf(AXES))  # cylinder: the axis it lies along
+    radius: float = key(0.01, REAL, POSITIVE, "m")  # cylinder
+    length: float = key(0.02, REAL, POSITIVE, "m")  # cylinder, along its axis
+    # the packing's target, one of the two: its solid volume over the region's (below RSA_JAMMING), or a count
+    solid_fraction: float = key(0.0, REAL, Range(0, RSA_JAMMING, lo_inclusive=True))
+    n_particles: int = key(0, INT, NON_NEGATIVE)
+    # settled: the mean translational kinetic energy per particle below this
+    settle_ke: float = key(1e-9, REAL, POSITIVE, "J")
+    settle_max_time: float = key(1.0, REAL, POSITIVE, "s")  # the settle's longest time (then the run goes on unsettled)
+    # HDF5 file of the settled state: read when it holds this case's, else written ("": neither)
+    state: str = key("", STR)
+
+
 DEFAULT_SPECIES = (
     Species(name="small", diameter=0.002, mass_fraction=0.3),
     Species(name="large", diameter=0.003, mass_fraction=0.7),
@@ -431,6 +465,7 @@ class Config:
     optimise: Optimise = field(default_factory=Optimise)
     collection: Collection = field(default_factory=Collection)
     periodic: Periodic = field(default_factory=Periodic)
+    fill: Fill = field(default_factory=Fill)
     mesh_material: tuple[MeshMaterial, ...] = ()
 
 
@@ -445,6 +480,7 @@ _CLASSES = {
     "optimise": Optimise,
     "collection": Collection,
     "periodic": Periodic,
+    "fill": Fill,
     "mesh_material": MeshMaterial,
 }
 
@@ -731,7 +767,7 @@ def config_from_dict(
     wall = _load_section("wall", d.get("wall", {}), material)
     sections = {
         name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
-        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection", "periodic")
+        for name in ("chute", "insertion", "run", "analysis", "optimise", "collection", "periodic", "fill")
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES
 
@@ -751,6 +787,10 @@ def config_from_dict(
                 f'allowed: "" (no replay) or an existing CSV file'
             )
         sections["insertion"] = dataclasses.replace(sections["insertion"], replay=str(path))
+
+    state = sections["fill"].state
+    if state:  # need not exist: a run writes it
+        sections["fill"] = dataclasses.replace(sections["fill"], state=str(resolved(state)))
 
     meshes = sections["chute"].mesh
     if meshes:
@@ -975,6 +1015,17 @@ def refuse_periodic(cfg: Config, command: str) -> None:
         )
 
 
+def refuse_fill(cfg: Config, command: str) -> None:
+    """ConfigError where `command` (sweep, optimise, calibrate, the exports) is given a config
+    with [fill], which it does not fill yet (its model has the fill's particles, its inflow the
+    chute's)."""
+    if cfg.fill.enabled:
+        raise ConfigError(
+            f"fill.enabled = true: {command} does not fill yet (it would run [insertion]'s inflow); allowed: "
+            "jaxchute run or jaxchute fill for a config with [fill], or fill.enabled = false"
+        )
+
+
 def distinct(flag: str, values):
     """(the distinct `values` in their first order, a line saying which were given more than once,
     or None): a repeated angle or seed is one case, and counted twice it would narrow a spread
@@ -1110,6 +1161,43 @@ def _check_periodic(cfg: Config) -> None:
         )
 
 
+def _check_fill(cfg: Config) -> None:
+    f = cfg.fill
+    if not f.enabled:
+        return
+    for other, why in (
+        (cfg.periodic.enabled and "periodic.enabled = true", "the periodic bed is filled by its own lattice"),
+        (cfg.insertion.replay and f"insertion.replay = {_show(cfg.insertion.replay)}", "a fill replaces the inflow"),
+    ):
+        if other:
+            raise ConfigError(f"fill.enabled = true with {other}: {why}; allowed: one of them")
+    if (f.solid_fraction > 0) == (f.n_particles > 0):
+        raise ConfigError(
+            f"fill.solid_fraction = {_num(f.solid_fraction)}, fill.n_particles = {f.n_particles}: the packing "
+            "needs one target; allowed: exactly one of them > 0"
+        )
+    largest = sizes.largest(cfg.species)
+    if f.region == "box":
+        sides = [hi - lo for lo, hi in zip(f.lower, f.upper)]
+        if not min(sides) > largest:
+            raise ConfigError(
+                f"fill.lower = {_show(list(f.lower))}, fill.upper = {_show(list(f.upper))} m: a side of "
+                f"{min(sides):.6g} m; allowed: upper - lower > the largest diameter {_num(largest)} m on every axis"
+            )
+    else:
+        for name, size in (("radius", 2 * f.radius), ("length", f.length)):
+            if not size > largest:
+                raise ConfigError(
+                    f"fill.{name} = {_num(getattr(f, name))} m: the cylinder is too small for the largest "
+                    f"diameter {_num(largest)} m; allowed: 2 radius and length > {_num(largest)} m"
+                )
+    if not f.settle_max_time / cfg.run.dt < MAX_STEPS:
+        raise ConfigError(
+            f"fill.settle_max_time = {_num(f.settle_max_time)} s is {f.settle_max_time / cfg.run.dt:.4g} steps of "
+            f"run.dt; allowed: fewer than {MAX_STEPS} steps"
+        )
+
+
 _CROSS_CHECKS = (
     _check_walls,
     _check_rolling_model,
@@ -1126,6 +1214,7 @@ _CROSS_CHECKS = (
     _check_snapshot_every,
     _check_collection,
     _check_periodic,
+    _check_fill,
 )
 
 
@@ -1309,7 +1398,7 @@ def config_to_dict(cfg: Config) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        if (f.name, value) in (("collection", Collection()), ("periodic", Periodic())):
+        if (f.name, value) in (("collection", Collection()), ("periodic", Periodic()), ("fill", Fill())):
             continue  # no experiment, no periodic chute: the config text of the study's case is unchanged
         if f.name == "species":
             out["species"] = [species_table(s) for s in value]

@@ -42,7 +42,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceShardin
 from jaxchute import domain, in_play, neighbors, room, runtime
 from jaxchute._jaxmd import partition
 from jaxchute.chunk import PROGRAMS, UNIFORM, Programs, sample, zero_tangent
-from jaxchute.model import CaseInputs, Model, fit, initial_state, make_particles
+from jaxchute.model import CaseInputs, Model, fit, initial_state, make_particles, resumed_state, start_room
 from jaxchute.room import Capacities
 from jaxchute.state import FLOWING
 
@@ -54,13 +54,15 @@ class SimulationFault(RuntimeError):
 @dataclass
 class Case:
     """One case to run: its inputs (model.case_inputs), its inflow (insertion.Inflow), a label
-    for progress, and for forward-mode runs the factor `keep` (exp(-damping dt)) by which its
-    tangents are multiplied at every step."""
+    for progress, for forward-mode runs the factor `keep` (exp(-damping dt)) by which its
+    tangents are multiplied at every step, and `start`: None (t = 0 from the inflow) or the
+    state a run ended with to go on from at t = 0 (model.resumed_state; filling.Settled.start)."""
 
     inputs: CaseInputs
     inflow: object
     label: str = ""
     keep: float = 1.0
+    start: dict | None = None
 
 
 @dataclass
@@ -424,15 +426,15 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     return Verdict("accept", seen)
 
 
-def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk):
+def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None):
     """Keep an accepted chunk in the ledger, for each case in the slots: its new records (those
     past its steps `at`), snapshot frames, chunk entry and forward-mode boundary values.
     `samples`: the chunk's records (host); `state`, `d_state`: the batch after it. Returns (the
-    slots whose cases have ended, by their domain or at `last`; the last step recorded)."""
+    slots whose cases have ended, by their domain, by `until` or at `last`; the last step recorded)."""
     record_steps = np.asarray(samples["step"])  # (records, slots)
     fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
     host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
-    if model.domain.rest_speed is not None:  # a case ends once its particles rest (domain.ended)
+    if model.domain.rest_speed is not None or until is not None:  # a case may end at rest
         host_position, host_velocity = (np.asarray(x) for x in jax.device_get((state.position, state.velocity)))
     else:
         host_position = host_velocity = np.zeros((len(slots.slot_case), 0))
@@ -458,6 +460,7 @@ def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particle
                 ledger.boundary[c].setdefault(k, []).append(v[s])
         if (
             domain.ended(model.domain, host_status[s], host_position[s], host_velocity[s])
+            or (until is not None and until(host_status[s], host_velocity[s], _take(host_particles, s)))
             or record_steps[-1, s] >= last
         ):
             ended.append(int(s))
@@ -516,12 +519,14 @@ def run(
     resume=None,
     remember=False,
     compile_ahead=False,
+    until=None,
 ):
     """Run `cases` (a list of Case) through a batch of `n_slots` slots (a multiple of the number
     of `devices`, default one device) to their ends: the domain's end (domain.ended),
-    `last_step` (default run.t_end) or a fault. `transform`: "plain" or "tangent" (forward mode
-    in the angle, its tangents damped by each case's `keep` as `tangent_damping` says,
-    chunk.TangentDamping); `observe`: the observation recorded every run.record_every steps
+    `until(status, velocity, particles)` (host arrays of one case) at a chunk boundary (a
+    settle's rest: filling.at_rest), `last_step` (default run.t_end) or a fault. `transform`:
+    "plain" or "tangent" (forward mode in the angle, its tangents damped by each case's `keep`
+    as `tangent_damping` says, chunk.TangentDamping); `observe`: the observation recorded every run.record_every steps
     (chunk.sample, or chunk.trajectory). `checkpoint` (checkpoint.Checkpointer): where the
     loop's state is written at chunk boundaries when it is due, and on an interrupt; `resume`:
     such a state (from `checkpoint.load`) to go on from, as if the run had not stopped.
@@ -539,6 +544,9 @@ def run(
     folder = runtime.cache_folder() if remember else None
     angles = [float(np.ravel(c.inputs.angle_deg)[0]) for c in cases]
     capacities = capacities or room.recall(folder, model.case, angles) or Capacities.initial(model)
+    for case in cases:
+        if case.start is not None:  # room for its open contacts and candidate facets
+            capacities = capacities.holding(*start_room(case.start))
     last = last_step_of(model) if last_step is None else int(last_step)
     tangent = transform == "tangent"
     mesh, place = _mesh(devices), _placer(_mesh(devices), devices[0])
@@ -548,9 +556,13 @@ def run(
 
     def start(c):
         """(inputs, particles, state, nbrs, keep) of case c at t = 0, on the host."""
-        particles, state, nbrs = initial_state(model, cases[c].inflow, capacities)
-        keep = np.asarray(cases[c].keep, model.dtype)
-        return jax.device_get((cases[c].inputs, particles, state, nbrs, keep))
+        case = cases[c]
+        if case.start is None:
+            particles, state, nbrs = initial_state(model, case.inflow, capacities)
+        else:
+            particles, state, nbrs = resumed_state(model, case.inflow, capacities, case.start)
+        keep = np.asarray(case.keep, model.dtype)
+        return jax.device_get((case.inputs, particles, state, nbrs, keep))
 
     n = len(cases)
     if resume is None:
@@ -669,7 +681,7 @@ def run(
             at_boundary = False
             state, nbrs, d_state = state_new, nbrs_new, (out[5] if tangent else None)
             ended, reached_step = _keep_chunk(
-                model, ledger, slots, at, jax.device_get(samples), state, d_state, host_particles, last, t_chunk
+                model, ledger, slots, at, jax.device_get(samples), state, d_state, host_particles, last, t_chunk, until
             )
             if ended:
                 end(ended, *jax.device_get((state, nbrs)))

@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from jaxchute import collection, domain, driver, observables
+from jaxchute import collection, domain, driver, filling, observables, packing
 from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
@@ -49,12 +49,21 @@ def simulate(
     `seed` (default insertion.seed); returns `Results`. A fault (NaN, blow-up) stops the run:
     the results up to there are returned with `completed = False` and the reason in `message`.
     `capacities`: the lists' room to start from (default: the model's first guess);
-    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py)."""
+    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py).
+    With `[fill]` the run starts from the settled fill (filling.settled_state: read from
+    fill.state where it holds this case's, else packed and settled first)."""
     angle = config.chute.angle_deg if angle_deg is None else float(angle_deg)
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
-    case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), f"{angle:g} deg seed {seed}")
+    label = f"{angle:g} deg seed {seed}"
+    if config.fill.enabled and resume is None:
+        settled, _ = filling.settled_state(config, progress=progress)
+        case = driver.Case(case_inputs(model, angle), settled.inflow, label, start=settled.start)
+    elif config.fill.enabled:  # the checkpoint holds the state; the fill's particles, as packed
+        case = driver.Case(case_inputs(model, angle), packing.packed_inflow(config, seed), label)
+    else:
+        case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), label)
     (run,), capacities = driver.run(
         model,
         [case],

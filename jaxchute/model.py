@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxchute import chute, collection, contact, in_play, neighbors, periodic_bed
+from jaxchute import chute, collection, contact, in_play, neighbors, packing, periodic_bed
 from jaxchute.config import Config, Optimise
 from jaxchute.domain import Domain
 from jaxchute.insertion import make_inflow
@@ -196,12 +196,14 @@ def _build(case) -> Model:
 def domain_of(case, dtype) -> Domain:
     """The Domain of a config (domain.py): the periodic bed, a chute with the collection box, or
     a chute (the half-pipe or meshes). The inflow of seed 0 sizes a chute's waiting column (every
-    seed's is as long: the same mass rate and particles)."""
+    seed's is as long: the same mass rate and particles); a fill (packing.py) has none."""
     if case.periodic.enabled:
         return periodic_bed.domain(case, dtype)
+    build_domain = collection.domain if case.collection.enabled else chute.domain
+    if case.fill.enabled:  # the fill's particles, none waiting behind the face
+        return build_domain(case, dtype, packing.count(case), 0.0)
     inflow = make_inflow(case, seed=0)
     depth = float(np.max(inflow.release_time) * case.insertion.velocity[2])
-    build_domain = collection.domain if case.collection.enabled else chute.domain
     return build_domain(case, dtype, len(inflow), depth)
 
 
@@ -277,6 +279,50 @@ def initial_state(model: Model, inflow, capacities):
         list_peak=jnp.zeros((), jnp.int32),
     )
     return particles, state, nbrs
+
+
+def start_room(start: dict) -> tuple[int, int]:
+    """(open pair contacts, candidate facets per particle) of a saved start (`resumed_state`):
+    the room its lists must have."""
+    return int(np.shape(start["pairs"])[1]), int(np.shape(start["facets"])[1])
+
+
+def resumed_state(model: Model, inflow, capacities, start: dict):
+    """Particles, state and list of every particle at t = 0 going on from `start`, a state a run
+    ended with at a chunk boundary (filling.Settled.start, host arrays): its positions,
+    velocities, spins, forces, torques and status; its open pair contacts `pairs` (2, C) with
+    their state `pair`, put first in a list of the room of `capacities`; its wall contact state
+    and candidate facets, padded to the room's facets with empty slots. `capacities` must hold
+    `start_room(start)`."""
+    particles, state, nbrs = initial_state(model, inflow, capacities)
+    n, dtype = model.n, model.dtype
+    pairs, facets = start_room(start)
+    room, slots = nbrs.idx.shape[1], capacities.facets
+    if pairs > room or facets > slots:
+        raise ValueError(f"a start of {pairs} open contacts and {facets} facets per particle; room for {room}, {slots}")
+    idx = np.full((2, room), n, np.int32)
+    idx[:, :pairs] = np.asarray(start["pairs"])
+    pair = {k: np.zeros(v.shape, v.dtype) for k, v in jax.device_get(state.pair).items()}
+    for k in pair:
+        pair[k][:pairs] = np.asarray(start["pair"][k])
+    n_wall = model.domain.wall_slots
+    wall = {}
+    for k, v in jax.device_get(state.wall).items():
+        w = np.zeros(v.shape, v.dtype)
+        saved = np.asarray(start["wall"][k])
+        w[:, : n_wall + facets] = saved
+        wall[k] = w
+    facet_ids = np.array(state.facets)
+    facet_ids[:, :facets] = np.asarray(start["facets"])
+    f = functools.partial(jnp.asarray, dtype=dtype)
+    state = state.set(
+        **{k: f(start[k]) for k in ("position", "velocity", "spin", "force", "torque")},
+        status=jnp.asarray(start["status"], jnp.int32),
+        pair={k: f(v) for k, v in pair.items()},
+        wall={k: f(v) for k, v in wall.items()},
+        facets=jnp.asarray(facet_ids, jnp.int32),
+    )
+    return particles, state, nbrs.set(idx=idx)
 
 
 def fit(capacities, state: State, nbrs, *tangents, n_facets: int = 0):

@@ -148,6 +148,14 @@ class Capacities:
             row = int(overflowed_nbrs.cell_list_capacity * factor) + 1
         return dataclasses.replace(self, pairs=tuple(sorted(pairs.items())), row=row)
 
+    def holding(self, pairs: int, facets: int) -> Capacities:
+        """Room for a start of `pairs` open contacts in the list of every particle and `facets`
+        candidate facets per particle (model.resumed_state), or these capacities if they hold it."""
+        rooms = dict(self.pairs)
+        if pairs > self.list_sizes(self.n)[0]:
+            rooms[self.n] = pairs
+        return dataclasses.replace(self, pairs=tuple(sorted(rooms.items())), facets=max(self.facets, facets))
+
     def grown_contacts(self, n_held: int, factor=CONTACT_GROWTH) -> Capacities:
         """More room in the contact lists of steps holding `n_held` particles."""
         contacts = dict(self.contacts)

@@ -1,0 +1,226 @@
+"""The settle of a fill (`[fill]`) and its saved state: the region packed by packing.py is
+settled under gravity until it is at rest, and the settled state saved, so that the run proper
+(and a second run of the case) starts from it instead of filling again.
+
+    settled = settle(config, progress=True)            # pack, then a run of the case's model until at rest
+    write_state("settled.h5", settled, config, cmd)    # /settled: the state and its case's hash
+    settled = read_state("settled.h5", config)         # None where the file holds another case's
+    runs, _ = driver.run(model, [driver.Case(inputs, settled.inflow, start=settled.start)])
+
+The settle is a run of the case's own model and gravity (model.case_inputs): every particle
+released at t = 0 at rest, until the mean translational kinetic energy of the particles in play
+falls below `fill.settle_ke` (J per particle: LIGGGHTS's `compute ke` over the atom count, thermo's
+ke with `thermo_modify norm yes`), checked at each chunk boundary (about every 2000 steps), or
+until `fill.settle_max_time`. The settled state is everything a chunk boundary carries:
+positions, velocities, spins, forces and torques, status, the open contacts' tangential
+histories (pairs and walls) and the mesh's candidate facets; the run proper starts from it at
+t = 0 (`model.resumed_state`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from jaxchute import driver, model
+from jaxchute.config import ConfigError, config_to_toml
+from jaxchute.insertion import Inflow
+from jaxchute.packing import packed_inflow, region_of, solid_fraction
+from jaxchute.state import FLOWING, open_contacts
+
+FORMAT = 1  # the layout of a settled state's /settled group
+INFO = ("config_hash", "time_s", "n_steps", "at_rest", "kinetic_energy", "settle_ke", "packed_solid_fraction", "n_lost")
+
+
+def mean_kinetic_energy(status, velocity, mass) -> float:
+    """The mean translational kinetic energy (J) per particle in play (FLOWING; 0 where none)."""
+    flowing = np.asarray(status) == FLOWING
+    v = np.asarray(velocity, np.float64)[flowing]
+    m = np.asarray(mass, np.float64)[flowing]
+    return float(0.5 * np.sum(m * np.sum(v**2, axis=1)) / max(1, int(flowing.sum())))
+
+
+def at_rest(settle_ke: float):
+    """The settle's end (driver.run's `until`): the mean kinetic energy per particle in play below
+    `settle_ke` (J)."""
+
+    def rule(status, velocity, particles) -> bool:
+        return mean_kinetic_energy(status, velocity, particles.mass) < settle_ke
+
+    return rule
+
+
+@dataclass(frozen=True)
+class Settled:
+    """A settled fill: `inflow` (its particles: species, diameters m, the settled places m and
+    velocities m/s, released at t = 0), `start` (model.resumed_state's arrays: position,
+    velocity, spin, force, torque, status, wall {name: (N, slots, ...)}, facets (N, K), pairs
+    (2, C) and pair {name: (C, ...)}, the open contacts), and how it went (`info`: config_hash,
+    time_s, n_steps, at_rest, kinetic_energy J per particle, packed_solid_fraction, n_lost)."""
+
+    inflow: Inflow
+    start: dict
+    info: dict
+
+
+def hash_key(config):
+    """The part of a case's config its settled state depends on: [run]'s t_end, snapshots and
+    checkpoints, [analysis], [optimise] and fill.state set to their defaults."""
+    default_run = type(config.run)()
+    return dataclasses.replace(
+        config,
+        run=dataclasses.replace(
+            config.run,
+            t_end=default_run.t_end,
+            snapshot_every=default_run.snapshot_every,
+            checkpoint_every=default_run.checkpoint_every,
+        ),
+        analysis=type(config.analysis)(),
+        optimise=type(config.optimise)(),
+        fill=dataclasses.replace(config.fill, state=""),
+    )
+
+
+def config_hash(config) -> str:
+    """sha256 of the case's `hash_key` config as TOML and the bytes of its mesh files: equal
+    hashes, the same settled state."""
+    h = hashlib.sha256(config_to_toml(hash_key(config)).encode())
+    for path in config.chute.mesh:
+        h.update(b"\0" + hashlib.sha256(Path(path).read_bytes()).digest())
+    return h.hexdigest()
+
+
+def settle(config, progress: bool = False, label: str = "fill") -> Settled:
+    """Pack the fill of `config`'s case (its angle and seed: engine.case_config) and settle it:
+    a run of the case's model until `at_rest` or fill.settle_max_time. Returns the Settled."""
+    m = model.build(config)
+    inflow = packed_inflow(config)
+    packed = solid_fraction(region_of(config.fill), inflow.diameter / 2)
+    inputs = model.case_inputs(m, config.chute.angle_deg)
+    last = math.ceil(config.fill.settle_max_time / m.dt - 1e-9)
+    (run,), _ = driver.run(
+        m,
+        [driver.Case(inputs, inflow, label)],
+        last_step=last,
+        until=at_rest(config.fill.settle_ke),
+        progress=progress,
+        label=label,
+    )
+    if run.fault is not None:
+        raise driver.SimulationFault(f"the settle of the fill: {run.fault}")
+    state, nbrs = run.state, run.nbrs
+    opened = np.asarray(open_contacts(state.pair))
+    status = np.asarray(state.status)
+    ke = mean_kinetic_energy(status, state.velocity, np.asarray(run.particles.mass))
+    start = {
+        **{k: np.asarray(getattr(state, k)) for k in ("position", "velocity", "spin", "force", "torque", "status")},
+        "wall": {k: np.asarray(v) for k, v in state.wall.items()},
+        "facets": np.asarray(state.facets),
+        "pairs": np.asarray(nbrs.idx)[:, opened],
+        "pair": {k: np.asarray(v)[opened] for k, v in state.pair.items()},
+    }
+    n_steps = int(state.step)
+    info = {
+        "config_hash": config_hash(config),
+        "time_s": n_steps * m.dt,
+        "n_steps": n_steps,
+        "at_rest": ke < config.fill.settle_ke,
+        "kinetic_energy": ke,
+        "settle_ke": config.fill.settle_ke,
+        "packed_solid_fraction": packed,
+        "n_lost": int(np.sum(status != FLOWING)),
+    }
+    settled_inflow = dataclasses.replace(
+        inflow, position=np.asarray(state.position, np.float64), velocity=np.asarray(state.velocity, np.float64)
+    )
+    return Settled(settled_inflow, start, info)
+
+
+def tree(settled: Settled, config) -> dict:
+    """The /settled group of a state file: its info as attributes, the config as TOML, the
+    particles and the start's arrays."""
+    inflow = settled.inflow
+    return {
+        "format": FORMAT,
+        **settled.info,
+        "config_toml": config_to_toml(config),
+        "species": np.asarray(inflow.species, np.int32),
+        "diameter": np.asarray(inflow.diameter, np.float64),
+        "start": settled.start,
+    }
+
+
+def write_state(path, settled: Settled, config, command: str, output=None) -> Path:
+    """Write the settled state to `path` (HDF5, atomic: results.write_results' rule) as /settled."""
+    from jaxchute.results import write_results
+
+    return write_results(path, [], command=command, extra_groups={"settled": tree(settled, config)}, output=output)
+
+
+def read_state(path, config) -> Settled | None:
+    """The settled state in `path` of `config`'s case (None: no file there). A file that is not
+    a state file, or holds another case's (another config_hash), is a ConfigError naming
+    fill.state: it is never replaced by another case's."""
+    from jaxchute.results import load_group
+
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        g = load_group(path, "settled")
+    except (OSError, KeyError) as e:
+        raise ConfigError(
+            f"fill.state = {str(path)!r}: not a settled state ({' '.join(str(e).split())}); allowed: a file "
+            "that `jaxchute fill` or a run with [fill] wrote, or a path where none is yet"
+        ) from None
+    if int(g.get("format", -1)) != FORMAT or "start" not in g:
+        raise ConfigError(f"fill.state = {str(path)!r}: a settled state of another format; allowed: format {FORMAT}")
+    if g["config_hash"] != config_hash(config):
+        raise ConfigError(
+            f"fill.state = {str(path)!r} holds the settled state of another case (config hash "
+            f"{g['config_hash'][:12]}, this case's {config_hash(config)[:12]}: its config, angle, seed or meshes "
+            "differ); allowed: that case's config, another path, or remove the file to fill again"
+        )
+    start = g["start"]
+    n = len(g["species"])
+    inflow = Inflow(
+        np.asarray(g["species"], np.int64),
+        np.asarray(g["diameter"], np.float64),
+        np.zeros(n),
+        np.asarray(start["position"], np.float64),
+        np.asarray(start["velocity"], np.float64),
+    )
+    info = {k: g[k] for k in INFO}
+    return Settled(inflow, {k: start[k] for k in start}, info)
+
+
+def settled_state(config, progress: bool = False, command: str = "", output=None) -> tuple[Settled, bool]:
+    """(the settled state of `config`'s case, whether it was read from fill.state): read where
+    fill.state holds this case's, else settled now and, with fill.state, written there."""
+    path = config.fill.state
+    if path:
+        found = read_state(path, config)
+        if found is not None:
+            return found, True
+    settled = settle(config, progress=progress)
+    if path:
+        write_state(path, settled, config, command or "jaxchute fill", output=output)
+    return settled, False
+
+
+__all__ = [
+    "mean_kinetic_energy",
+    "at_rest",
+    "Settled",
+    "hash_key",
+    "config_hash",
+    "settle",
+    "write_state",
+    "read_state",
+    "settled_state",
+]
