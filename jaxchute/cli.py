@@ -524,6 +524,9 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     output = _claim_out(args, args.out, args.overwrite)
     _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
+    fill_output = None
+    if cfg.fill.enabled and cfg.fill.state and not os.path.lexists(cfg.fill.state):  # the run writes it
+        fill_output = _claim_out(args, cfg.fill.state, flag="fill.state")
     _check_case(cfg)
     _start_jax()
     if cfg.periodic.enabled:
@@ -536,6 +539,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
+    settled = _settled_fill(cfg, args, meta["command_line"], fill_output) if cfg.fill.enabled else None
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
@@ -546,6 +550,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             checkpoint=checkpoint,
             remember=True,
             compile_ahead=True,
+            settled=settled,
         )
     return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
 
@@ -553,7 +558,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
 def cmd_fill(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     if not cfg.fill.enabled:
-        raise ConfigError("fill.enabled = false: there is nothing to fill; allowed: a config with [fill] enabled = true")
+        raise ConfigError("fill.enabled = false: nothing to fill; allowed: a config with [fill] enabled = true")
     output = _claim_out(args, args.out, args.overwrite)
     _check_case(cfg)
     _start_jax()
@@ -565,6 +570,21 @@ def cmd_fill(args, argv: Sequence[str]) -> int:
     filling.write_state(output.path, settled, case, _command_line(argv), output=output)
     print(_fill_summary(settled, case, output.path))
     return EXIT_OK
+
+
+def _settled_fill(cfg, args, command, output):
+    """The settled fill a `run` starts from (filling.settled_state: read from fill.state, or
+    settled now and written there through `output`), with a line on stderr saying which."""
+    from jaxchute import filling
+    from jaxchute.engine import case_config
+
+    case = case_config(cfg, cfg.chute.angle_deg, cfg.insertion.seed)
+    settled, read = filling.settled_state(case, progress=True, command=command, output=output)
+    if read:
+        print(f"{PROG}: the run starts from the settled fill in {cfg.fill.state}", file=sys.stderr)
+    else:
+        print(_fill_summary(settled, case, cfg.fill.state), file=sys.stderr)
+    return settled
 
 
 def _fill_summary(settled, cfg, out) -> str:
@@ -579,8 +599,7 @@ def _fill_summary(settled, cfg, out) -> str:
         f"fill: {len(settled.inflow)} particles packed at a solid fraction of {info['packed_solid_fraction']:.3f} "
         f"({cfg.fill.region}), lost {info['n_lost']}\n"
         f"settle: {rest}, mean kinetic energy {info['kinetic_energy']:.3g} J per particle "
-        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n"
-        f"wrote {out}"
+        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n" + (f"wrote {out}" if out else 'not saved (fill.state = "")')
     )
 
 

@@ -439,7 +439,8 @@ class Fill:
     solid_fraction: float = key(0.0, REAL, Range(0, RSA_JAMMING, lo_inclusive=True))
     n_particles: int = key(0, INT, NON_NEGATIVE)
     # settled: the mean translational kinetic energy per particle below this
-    settle_ke: float = key(1e-9, REAL, POSITIVE, "J")
+    # (1e-10 J: an rms speed of 3 mm/s for the paper mixture's mean bead of 2.1e-5 kg)
+    settle_ke: float = key(1e-10, REAL, POSITIVE, "J")
     settle_max_time: float = key(1.0, REAL, POSITIVE, "s")  # the settle's longest time (then the run goes on unsettled)
     # HDF5 file of the settled state: read when it holds this case's, else written ("": neither)
     state: str = key("", STR)

@@ -44,21 +44,24 @@ def simulate(
     resume=None,
     remember=False,
     compile_ahead=False,
+    settled=None,
 ) -> Results:
     """Run the case of `config` at `angle_deg` (default chute.angle_deg) with the inflow of
     `seed` (default insertion.seed); returns `Results`. A fault (NaN, blow-up) stops the run:
     the results up to there are returned with `completed = False` and the reason in `message`.
     `capacities`: the lists' room to start from (default: the model's first guess);
     `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py).
-    With `[fill]` the run starts from the settled fill (filling.settled_state: read from
-    fill.state where it holds this case's, else packed and settled first)."""
+    With `[fill]` the run starts from the settled fill `settled` (filling.Settled; default
+    filling.settled_state: read from fill.state where it holds this case's, else packed and
+    settled first)."""
     angle = config.chute.angle_deg if angle_deg is None else float(angle_deg)
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
     label = f"{angle:g} deg seed {seed}"
     if config.fill.enabled and resume is None:
-        settled, _ = filling.settled_state(config, progress=progress)
+        if settled is None:
+            settled, _ = filling.settled_state(config, progress=progress)
         case = driver.Case(case_inputs(model, angle), settled.inflow, label, start=settled.start)
     elif config.fill.enabled:  # the checkpoint holds the state; the fill's particles, as packed
         case = driver.Case(case_inputs(model, angle), packing.packed_inflow(config, seed), label)

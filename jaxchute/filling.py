@@ -95,10 +95,26 @@ def config_hash(config) -> str:
     return h.hexdigest()
 
 
+def check_region(config, domain) -> None:
+    """ConfigError where the fill's region reaches out of the domain's box (its particles would
+    be lost at once)."""
+    lo, hi = region_of(config.fill).bounds()
+    box_lo = np.asarray(domain.grid.origin, float)
+    box_hi = box_lo + np.asarray(domain.grid.size, float)
+    if np.any(lo < box_lo) or np.any(hi > box_hi):
+        keys = "fill.lower, fill.upper" if config.fill.region == "box" else "fill.centre, radius, length"
+        raise ConfigError(
+            f"{keys}: the region [{', '.join(f'{v:g}' for v in lo)}] .. [{', '.join(f'{v:g}' for v in hi)}] m "
+            f"reaches out of the domain's box [{', '.join(f'{v:g}' for v in box_lo)}] .. "
+            f"[{', '.join(f'{v:g}' for v in box_hi)}] m; allowed: a region inside it (inside the walls)"
+        )
+
+
 def settle(config, progress: bool = False, label: str = "fill") -> Settled:
     """Pack the fill of `config`'s case (its angle and seed: engine.case_config) and settle it:
     a run of the case's model until `at_rest` or fill.settle_max_time. Returns the Settled."""
     m = model.build(config)
+    check_region(config, m.domain)
     inflow = packed_inflow(config)
     packed = solid_fraction(region_of(config.fill), inflow.diameter / 2)
     inputs = model.case_inputs(m, config.chute.angle_deg)
@@ -219,6 +235,7 @@ __all__ = [
     "Settled",
     "hash_key",
     "config_hash",
+    "check_region",
     "settle",
     "write_state",
     "read_state",

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxchute import chute, collection, contact, in_play, neighbors, packing, periodic_bed
-from jaxchute.config import Config, Optimise
+from jaxchute.config import Config, Fill, Optimise
 from jaxchute.domain import Domain
 from jaxchute.insertion import make_inflow
 from jaxchute.state import FROZEN, WAITING, Particles, State
@@ -148,14 +148,18 @@ def box_material(config, wall: contact.Material) -> contact.Material:
 
 
 def case_key(config) -> Config:
-    """The part of a config that a compiled program depends on: angle, seed, checkpoints and
-    [optimise] reset."""
+    """The part of a config that a compiled program depends on: angle, seed, checkpoints,
+    [optimise] and the fill's settle (when it ends, its file) reset."""
+    fill = Fill()
     return dataclasses.replace(
         config,
         insertion=dataclasses.replace(config.insertion, seed=0),
         chute=dataclasses.replace(config.chute, angle_deg=0.0),
         run=dataclasses.replace(config.run, checkpoint_every=0.0),
         optimise=Optimise(),
+        fill=dataclasses.replace(
+            config.fill, settle_ke=fill.settle_ke, settle_max_time=fill.settle_max_time, state=fill.state
+        ),
     )
 
 

@@ -46,6 +46,14 @@ class Region(NamedTuple):
             return float(np.prod(self.upper - self.lower))
         return math.pi * self.radius**2 * self.length
 
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lowest corner, highest corner) (3,) m of the box around the region."""
+        if self.kind == "box":
+            return self.lower, self.upper
+        half = np.full(3, self.radius)
+        half[self.axis] = self.length / 2
+        return self.centre - half, self.centre + half
+
     def inside(self, centres, radius) -> np.ndarray:
         """(N,) bool: the spheres of `centres` (N, 3) and `radius` (N,) (m) wholly inside."""
         c, r = np.asarray(centres, float), np.asarray(radius, float)
