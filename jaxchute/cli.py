@@ -599,7 +599,8 @@ def _fill_summary(settled, cfg, out) -> str:
         f"fill: {len(settled.inflow)} particles packed at a solid fraction of {info['packed_solid_fraction']:.3f} "
         f"({cfg.fill.region}), lost {info['n_lost']}\n"
         f"settle: {rest}, mean kinetic energy {info['kinetic_energy']:.3g} J per particle "
-        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n" + (f"wrote {out}" if out else 'not saved (fill.state = "")')
+        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n"
+        + (f"wrote {out}" if out else 'not saved (fill.state = "")')
     )
 
 
