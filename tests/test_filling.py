@@ -173,9 +173,14 @@ def test_the_settled_bed_rests_as_deep_as_its_mass_at_a_random_packing(settled):
     assert info["at_rest"] and info["kinetic_energy"] < cfg.fill.settle_ke and info["n_lost"] == 0
     assert 0 < info["time_s"] < cfg.fill.settle_max_time
     p, r = s.inflow.position, s.inflow.diameter / 2
-    assert min_gap(p, r) > -0.01 * r.min()  # resting overlaps: under 1 % of a small radius
-    d_large = 2 * r.max()
     volume = 4 / 3 * math.pi * np.sum(r**3)
+    # no resting overlap deeper than Hertz's under the whole bed's weight on one contact of two
+    # small beads (5.7e-5 m): a packing that overlapped or a bed that did not settle would
+    weight = cfg.material.density * volume * 9.81
+    e_star = cfg.material.youngs_modulus / (2 * (1 - cfg.material.poisson_ratio**2))
+    hertz = (3 * weight / (4 * e_star * math.sqrt(r.min() / 2))) ** (2 / 3)
+    assert min_gap(p, r) > -hertz
+    d_large = 2 * r.max()
     height = 2 * np.sum(r**3 * p[:, 1]) / np.sum(r**3)
     lower = np.array([-W / 2, 0.0, 0.0]) + d_large
     upper = np.array([W / 2, height, W]) - d_large
