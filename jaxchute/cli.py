@@ -539,7 +539,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
-    settled = _settled_fill(cfg, args, meta["command_line"], fill_output) if cfg.fill.enabled else None
+    fill = {"settled": _settled_fill(cfg, args, meta["command_line"], fill_output)} if cfg.fill.enabled else {}
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
@@ -550,7 +550,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             checkpoint=checkpoint,
             remember=True,
             compile_ahead=True,
-            settled=settled,
+            **fill,
         )
     return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
 

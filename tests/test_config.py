@@ -180,8 +180,8 @@ def test_toml_output_lists_every_key():
     one = {"name": "one", "diameter": 0.002, "mass_fraction": 0.5}
     d = tomllib.loads(config_to_toml(config_from_dict({"species": [one, normal]})))
     for section, keys in SCHEMA.items():
-        if section in ("collection", "periodic", "mesh_material"):
-            assert section not in d  # no experiment, periodic chute or meshes: left out, the case's text unchanged
+        if section in ("collection", "periodic", "fill", "mesh_material"):
+            assert section not in d  # none of them: left out, the case's text unchanged
             continue
         if section != "species":
             assert set(d[section]) == set(keys)
@@ -192,6 +192,8 @@ def test_toml_output_lists_every_key():
     assert set(with_box["collection"]) == set(SCHEMA["collection"])
     periodic = tomllib.loads(config_to_toml(replace(Config(), periodic={"enabled": True})))
     assert set(periodic["periodic"]) == set(SCHEMA["periodic"])
+    fill = tomllib.loads(config_to_toml(replace(Config(), fill={"enabled": True, "n_particles": 10})))
+    assert set(fill["fill"]) == set(SCHEMA["fill"])
 
 
 # ---------------------------------------------------------------------------- overrides
