@@ -539,7 +539,15 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
-    fill = {"settled": _settled_fill(cfg, args, meta["command_line"], fill_output)} if cfg.fill.enabled else {}
+    fill = {}
+    if cfg.fill.enabled:
+        from jaxchute.driver import SimulationFault
+
+        try:
+            fill["settled"] = _settled_fill(cfg, meta["command_line"], fill_output)
+        except SimulationFault as e:
+            print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+            return EXIT_FAULT
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
@@ -563,16 +571,21 @@ def cmd_fill(args, argv: Sequence[str]) -> int:
     _check_case(cfg)
     _start_jax()
     from jaxchute import filling
+    from jaxchute.driver import SimulationFault
     from jaxchute.engine import case_config
 
     case = case_config(cfg, cfg.chute.angle_deg, cfg.insertion.seed)
-    settled = filling.settle(case, progress=True)
+    try:
+        settled = filling.settle(case, progress=True)
+    except SimulationFault as e:
+        print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+        return EXIT_FAULT
     filling.write_state(output.path, settled, case, _command_line(argv), output=output)
     print(_fill_summary(settled, case, output.path))
     return EXIT_OK
 
 
-def _settled_fill(cfg, args, command, output):
+def _settled_fill(cfg, command, output):
     """The settled fill a `run` starts from (filling.settled_state: read from fill.state, or
     settled now and written there through `output`), with a line on stderr saying which."""
     from jaxchute import filling

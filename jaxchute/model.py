@@ -309,13 +309,10 @@ def resumed_state(model: Model, inflow, capacities, start: dict):
     pair = {k: np.zeros(v.shape, v.dtype) for k, v in jax.device_get(state.pair).items()}
     for k in pair:
         pair[k][:pairs] = np.asarray(start["pair"][k])
-    n_wall = model.domain.wall_slots
-    wall = {}
-    for k, v in jax.device_get(state.wall).items():
-        w = np.zeros(v.shape, v.dtype)
-        saved = np.asarray(start["wall"][k])
-        w[:, : n_wall + facets] = saved
-        wall[k] = w
+    slots_saved = model.domain.wall_slots + facets  # the analytic walls', then the saved facets'
+    wall = {k: np.zeros(v.shape, v.dtype) for k, v in jax.device_get(state.wall).items()}
+    for k in wall:
+        wall[k][:, :slots_saved] = np.asarray(start["wall"][k])
     facet_ids = np.array(state.facets)
     facet_ids[:, :facets] = np.asarray(start["facets"])
     f = functools.partial(jnp.asarray, dtype=dtype)
