@@ -524,9 +524,6 @@ def cmd_run(args, argv: Sequence[str]) -> int:
     cfg = load_config(args.config, _case_overrides(args))
     output = _claim_out(args, args.out, args.overwrite)
     _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
-    fill_output = None
-    if cfg.fill.enabled and cfg.fill.state and not os.path.lexists(cfg.fill.state):  # the run writes it
-        fill_output = _claim_out(args, cfg.fill.state, flag="fill.state")
     _check_case(cfg)
     _start_jax()
     if cfg.periodic.enabled:
@@ -544,7 +541,7 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         from jaxchute.driver import SimulationFault
 
         try:
-            fill["settled"] = _settled_fill(cfg, meta["command_line"], fill_output)
+            (fill["settled"],) = _settled_fills(cfg, args, meta["cases"], meta["command_line"])
         except SimulationFault as e:
             print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
             return EXIT_FAULT
@@ -585,18 +582,23 @@ def cmd_fill(args, argv: Sequence[str]) -> int:
     return EXIT_OK
 
 
-def _settled_fill(cfg, command, output):
-    """The settled fill a `run` starts from (filling.settled_state: read from fill.state, or
-    settled now and written there through `output`), with a line on stderr saying which."""
+def _settled_fills(cfg, args, cases, command, n_slots=1):
+    """The settled fills the (angle, seed) `cases` of a `run` or `sweep` start from
+    (filling.settled_states: read from fill.state; the others settled in one batch and added to
+    it, claimed as --out is), with a line on stderr for each."""
     from jaxchute import filling
-    from jaxchute.engine import case_config
+    from jaxchute.model import case_config
 
-    case = case_config(cfg, cfg.chute.angle_deg, cfg.insertion.seed)
-    settled, read = filling.settled_state(case, progress=True, command=command, output=output)
-    if read:
-        print(f"{PROG}: the run starts from the settled fill in {cfg.fill.state}", file=sys.stderr)
-    else:
-        print(_fill_summary(settled, case, cfg.fill.state), file=sys.stderr)
+    output = None
+    path = cfg.fill.state
+    if path:
+        groups = filling.read_groups(path)
+        if any(filling.config_hash(case_config(cfg, a, s)) not in groups for a, s in cases):  # it will be written
+            output = _claim_out(args, path, overwrite=True, flag="fill.state")
+    settled, read = filling.settled_states(cfg, cases, True, command, output, n_slots=n_slots)
+    for (a, s), st, was_read in zip(cases, settled, read):
+        what = f"starts from the settled fill in {path}" if was_read else _fill_summary(st, cfg, path)
+        print(f"{PROG}: {_fmt(a)} deg seed {s}: {what}".replace("\n", "; "), file=sys.stderr)
     return settled
 
 
@@ -874,7 +876,11 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
-    refuse_fill(cfg, "sweep")
+    if cfg.fill.enabled and args.distributed:
+        raise ConfigError(
+            "fill.enabled = true with --distributed: the processes would each write fill.state; allowed: "
+            "a sweep of one process, or fill.enabled = false"
+        )
     for flag in ("--angles", "--seeds"):
         kept, note = distinct(flag, getattr(args, flag[2:]))
         setattr(args, flag[2:], kept)
@@ -930,6 +936,17 @@ def cmd_sweep(args, argv) -> int:
             "command_line": _command_line(argv),
         }
         checkpoint = _checkpointer(cfg, args.out, meta)
+    fill = {}
+    if cfg.fill.enabled:  # each case's settled fill, the missing ones settled in one batch first
+        from jaxchute.driver import SimulationFault
+        from jaxchute.sweep import n_slots_for
+
+        try:
+            slots = n_slots_for(cfg, len(mine), args.batch_size)
+            fill["settled"] = _settled_fills(cfg, args, mine, _command_line(argv), slots)
+        except SimulationFault as e:
+            print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+            return EXIT_FAULT
     with _ResumeHint(checkpoint):
         results = run_cases(
             cfg,
@@ -939,6 +956,7 @@ def cmd_sweep(args, argv) -> int:
             checkpoint=checkpoint,
             remember=True,
             compile_ahead=True,
+            **fill,
         )
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if n_processes > 1:

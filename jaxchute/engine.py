@@ -9,29 +9,18 @@ runs (validation.py) are calls of the same driver.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
 from jaxchute import collection, domain, driver, filling, observables, packing
 from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
-from jaxchute.model import build, case_inputs
+from jaxchute.model import build, case_config, case_inputs
 from jaxchute.results import Results
 from jaxchute.room import Capacities
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING
 
 __all__ = ["simulate", "collect", "case_config", "SimulationFault"]
-
-
-def case_config(config, angle, seed):
-    """`config` with chute.angle_deg and insertion.seed of one case."""
-    return dataclasses.replace(
-        config,
-        chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
-        insertion=dataclasses.replace(config.insertion, seed=int(seed)),
-    )
 
 
 def simulate(

@@ -1,10 +1,10 @@
 """The settle of a fill (`[fill]`) and its saved state: the region packed by packing.py is
 settled under gravity until it is at rest, and the settled state saved, so that the run proper
-(and a second run of the case) starts from it instead of filling again.
+(and a second run or a sweep of the case) starts from it instead of filling again.
 
-    settled = settle(config, progress=True)            # pack, then a run of the case's model until at rest
-    write_state("settled.h5", settled, config, cmd)    # /settled: the state and its case's hash
-    settled = read_state("settled.h5", config)         # None where the file holds another case's
+    settled = settle(config)                                 # pack, then a run of the case's model until at rest
+    settled, read = settled_states(config, [(30.0, 0), (30.0, 1)])   # from fill.state; the missing settled, added
+    write_state("settled.h5", settled, config, command)      # /settled/HASH: the state under its case's hash
     runs, _ = driver.run(model, [driver.Case(inputs, settled.inflow, start=settled.start)])
 
 The settle is a run of the case's own model and gravity (model.case_inputs): every particle
@@ -33,7 +33,7 @@ from jaxchute.insertion import Inflow
 from jaxchute.packing import packed_inflow, region_of, solid_fraction
 from jaxchute.state import FLOWING, open_contacts
 
-FORMAT = 1  # the layout of a settled state's /settled group
+FORMAT = 1  # the layout of a settled state's group /settled/HASH
 INFO = ("config_hash", "time_s", "n_steps", "at_rest", "kinetic_energy", "settle_ke", "packed_solid_fraction", "n_lost")
 
 
@@ -110,23 +110,38 @@ def check_region(config, domain) -> None:
         )
 
 
-def settle(config, progress: bool = False, label: str = "fill") -> Settled:
-    """Pack the fill of `config`'s case (its angle and seed: engine.case_config) and settle it:
-    a run of the case's model until `at_rest` or fill.settle_max_time. Returns the Settled."""
+def settle_cases(config, cases, progress: bool = False, n_slots: int = 1, devices=None) -> list[Settled]:
+    """Pack and settle the fill of each (angle, seed) of `cases` (of `config`'s case otherwise):
+    one run of the case's model through a batch of `n_slots` slots (a sweep's: driver.run),
+    each case until `at_rest` or fill.settle_max_time. Returns one Settled per case, in order."""
     m = model.build(config)
     check_region(config, m.domain)
-    inflow = packed_inflow(config)
-    packed = solid_fraction(region_of(config.fill), inflow.diameter / 2)
-    inputs = model.case_inputs(m, config.chute.angle_deg)
+    configs = [model.case_config(config, a, seed) for a, seed in cases]
+    inflows = [packed_inflow(c) for c in configs]
     last = math.ceil(config.fill.settle_max_time / m.dt - 1e-9)
-    (run,), _ = driver.run(
+    runs, _ = driver.run(
         m,
-        [driver.Case(inputs, inflow, label)],
+        [
+            driver.Case(model.case_inputs(m, a), inflow, f"fill {a:g} deg seed {seed}")
+            for (a, seed), inflow in zip(cases, inflows)
+        ],
+        n_slots=n_slots,
+        devices=devices,
         last_step=last,
         until=at_rest(config.fill.settle_ke),
         progress=progress,
-        label=label,
+        label="fill" if len(cases) == 1 else f"fill of {len(cases)} cases",
     )
+    return [_settled(c, inflow, run, m.dt) for c, inflow, run in zip(configs, inflows, runs)]
+
+
+def settle(config, progress: bool = False) -> Settled:
+    """The settled fill of `config`'s case (its angle and seed)."""
+    return settle_cases(config, [(config.chute.angle_deg, config.insertion.seed)], progress)[0]
+
+
+def _settled(config, inflow, run, dt) -> Settled:
+    """The Settled of a case's settle run (a driver.CaseRun) from its packed `inflow`."""
     if run.fault is not None:
         raise driver.SimulationFault(f"the settle of the fill: {run.fault}")
     state, nbrs = run.state, run.nbrs
@@ -143,12 +158,12 @@ def settle(config, progress: bool = False, label: str = "fill") -> Settled:
     n_steps = int(state.step)
     info = {
         "config_hash": config_hash(config),
-        "time_s": n_steps * m.dt,
+        "time_s": n_steps * dt,
         "n_steps": n_steps,
         "at_rest": ke < config.fill.settle_ke,
         "kinetic_energy": ke,
         "settle_ke": config.fill.settle_ke,
-        "packed_solid_fraction": packed,
+        "packed_solid_fraction": solid_fraction(region_of(config.fill), inflow.diameter / 2),
         "n_lost": int(np.sum(status != FLOWING)),
     }
     settled_inflow = dataclasses.replace(
@@ -158,7 +173,7 @@ def settle(config, progress: bool = False, label: str = "fill") -> Settled:
 
 
 def tree(settled: Settled, config) -> dict:
-    """The /settled group of a state file: its info as attributes, the config as TOML, the
+    """One case's group of a state file: its info as attributes, the config as TOML, the
     particles and the start's arrays."""
     inflow = settled.inflow
     return {
@@ -171,37 +186,44 @@ def tree(settled: Settled, config) -> dict:
     }
 
 
-def write_state(path, settled: Settled, config, command: str, output=None) -> Path:
-    """Write the settled state to `path` (HDF5, atomic: results.write_results' rule) as /settled."""
+def write_states(path, groups: dict, command: str, output=None) -> Path:
+    """Write a state file (HDF5, atomic: results.write_results' rule): /settled/HASH per case,
+    `groups` {config hash: `tree`}."""
     from jaxchute.results import write_results
 
-    return write_results(path, [], command=command, extra_groups={"settled": tree(settled, config)}, output=output)
+    return write_results(path, [], command=command, extra_groups={"settled": groups}, output=output)
 
 
-def read_state(path, config) -> Settled | None:
-    """The settled state in `path` of `config`'s case (None: no file there). A file that is not
-    a state file, or holds another case's (another config_hash), is a ConfigError naming
-    fill.state: it is never replaced by another case's."""
+def write_state(path, settled: Settled, config, command: str, output=None) -> Path:
+    """Write one case's settled state to `path` as a new state file."""
+    return write_states(path, {settled.info["config_hash"]: tree(settled, config)}, command, output)
+
+
+def read_groups(path) -> dict:
+    """{config hash: group tree} of the state file `path` ({} where there is no file). A file
+    that is not a state file is a ConfigError naming fill.state."""
     from jaxchute.results import load_group
 
     path = Path(path)
     if not path.exists():
-        return None
+        return {}
     try:
-        g = load_group(path, "settled")
+        groups = load_group(path, "settled")
     except (OSError, KeyError) as e:
         raise ConfigError(
             f"fill.state = {str(path)!r}: not a settled state ({' '.join(str(e).split())}); allowed: a file "
             "that `jaxchute fill` or a run with [fill] wrote, or a path where none is yet"
         ) from None
-    if int(g.get("format", -1)) != FORMAT or "start" not in g:
-        raise ConfigError(f"fill.state = {str(path)!r}: a settled state of another format; allowed: format {FORMAT}")
-    if g["config_hash"] != config_hash(config):
-        raise ConfigError(
-            f"fill.state = {str(path)!r} holds the settled state of another case (config hash "
-            f"{g['config_hash'][:12]}, this case's {config_hash(config)[:12]}: its config, angle, seed or meshes "
-            "differ); allowed: that case's config, another path, or remove the file to fill again"
-        )
+    for name, g in groups.items():
+        if not isinstance(g, dict) or int(g.get("format", -1)) != FORMAT or "start" not in g:
+            raise ConfigError(
+                f"fill.state = {str(path)!r}: /settled/{name} is not a settled state of format {FORMAT}; allowed: "
+                "a file that this jaxchute's `fill` or a run with [fill] wrote"
+            )
+    return groups
+
+
+def _of_group(g: dict) -> Settled:
     start = g["start"]
     n = len(g["species"])
     inflow = Inflow(
@@ -211,22 +233,40 @@ def read_state(path, config) -> Settled | None:
         np.asarray(start["position"], np.float64),
         np.asarray(start["velocity"], np.float64),
     )
-    info = {k: g[k] for k in INFO}
-    return Settled(inflow, {k: start[k] for k in start}, info)
+    return Settled(inflow, {k: start[k] for k in start}, {k: g[k] for k in INFO})
+
+
+def read_state(path, config) -> Settled | None:
+    """The settled state of `config`'s case in the state file `path` (its config_hash), or None
+    (no file, or none of this case in it)."""
+    g = read_groups(path).get(config_hash(config))
+    return None if g is None else _of_group(g)
+
+
+def settled_states(config, cases, progress=False, command="", output=None, n_slots=1, devices=None):
+    """(one Settled per (angle, seed) of `cases`, per case whether it was read from fill.state):
+    those the file holds are read, the others settled in one batch (`settle_cases`) and, with
+    fill.state, added to it (the cases already there kept)."""
+    path = config.fill.state
+    groups = read_groups(path) if path else {}
+    configs = [model.case_config(config, a, seed) for a, seed in cases]
+    hashes = [config_hash(c) for c in configs]
+    missing = [k for k, h in enumerate(hashes) if h not in groups]
+    fresh = settle_cases(config, [cases[k] for k in missing], progress, min(n_slots, len(missing)) or 1, devices)
+    if missing and path:
+        new = {hashes[k]: tree(st, configs[k]) for k, st in zip(missing, fresh)}
+        write_states(path, {**groups, **new}, command or "jaxchute fill", output=output)
+    settled = dict(zip(missing, fresh))
+    out = [settled[k] if k in settled else _of_group(groups[h]) for k, h in enumerate(hashes)]
+    return out, [k not in settled for k in range(len(cases))]
 
 
 def settled_state(config, progress: bool = False, command: str = "", output=None) -> tuple[Settled, bool]:
-    """(the settled state of `config`'s case, whether it was read from fill.state): read where
-    fill.state holds this case's, else settled now and, with fill.state, written there."""
-    path = config.fill.state
-    if path:
-        found = read_state(path, config)
-        if found is not None:
-            return found, True
-    settled = settle(config, progress=progress)
-    if path:
-        write_state(path, settled, config, command or "jaxchute fill", output=output)
-    return settled, False
+    """(the settled state of `config`'s case, whether it was read from fill.state)."""
+    (one,), (read,) = settled_states(
+        config, [(config.chute.angle_deg, config.insertion.seed)], progress, command, output
+    )
+    return one, read
 
 
 __all__ = [
@@ -236,8 +276,13 @@ __all__ = [
     "hash_key",
     "config_hash",
     "check_region",
+    "settle_cases",
     "settle",
+    "tree",
+    "write_states",
     "write_state",
+    "read_groups",
     "read_state",
+    "settled_states",
     "settled_state",
 ]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import os
 
-from jaxchute import sizes
+from jaxchute import packing, sizes
 from jaxchute.config import Config, ConfigError, n_steps_bound
 
 __all__ = ["memory_estimate", "check_memory", "machine_memory", "MEMORY_KEYS"]
@@ -93,8 +93,10 @@ def memory_estimate(cfg: Config, optimise: bool = False) -> dict[str, float]:
 
 
 def _particles_of(cfg: Config) -> int:
-    """The particles of a case: the stream's, or the periodic bed's with its base (at most
-    MAX_BASE_COVERAGE of the floor in spheres of base_diameter)."""
+    """The particles of a case: the stream's, the fill's (packing.count), or the periodic bed's
+    with its base (at most MAX_BASE_COVERAGE of the floor in spheres of base_diameter)."""
+    if cfg.fill.enabled:
+        return packing.count(cfg)
     if not cfg.periodic.enabled:
         return cfg.insertion.n_particles
     p = cfg.periodic
@@ -141,7 +143,9 @@ def check_memory(cfg: Config, available: int | None = None, optimise: bool = Fal
         "run.snapshot_every": cfg.run.snapshot_every,
     }
     values["periodic.n_particles"] = cfg.periodic.n_particles
+    values["fill.n_particles"] = _particles_of(cfg)  # the count (of fill.solid_fraction, if that is the target)
     renamed = {"insertion.n_particles": "periodic.n_particles"} if cfg.periodic.enabled else {}
+    renamed = {"insertion.n_particles": "fill.n_particles"} if cfg.fill.enabled else renamed
     keys = [renamed.get(k, k) for k in MEMORY_KEYS[part]]
     named = ", ".join(f"{k} = {values[k]!r}" for k in keys)
     raise ConfigError(

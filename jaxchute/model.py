@@ -147,6 +147,15 @@ def box_material(config, wall: contact.Material) -> contact.Material:
     )
 
 
+def case_config(config, angle, seed) -> Config:
+    """`config` with chute.angle_deg and insertion.seed of one case."""
+    return dataclasses.replace(
+        config,
+        chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
+        insertion=dataclasses.replace(config.insertion, seed=int(seed)),
+    )
+
+
 def case_key(config) -> Config:
     """The part of a config that a compiled program depends on: angle, seed, checkpoints,
     [optimise] and the fill's settle (when it ends, its file) reset."""

@@ -20,10 +20,11 @@ import os
 import jax
 import numpy as np
 
-from jaxchute import driver
+from jaxchute import driver, filling
 from jaxchute.engine import case_config, collect
 from jaxchute.insertion import make_inflow
 from jaxchute.model import build, case_inputs, initial_state
+from jaxchute.packing import packed_inflow
 from jaxchute.room import Capacities
 
 __all__ = ["sweep", "run_cases", "case_config", "pad_cases", "default_batch_size"]
@@ -47,7 +48,8 @@ def case_bytes(model):
     """An estimate of the memory (bytes) one case of a batch needs: its State, list and
     Particles, times 4 for the chunk's temporaries (the contact list, the new contact state,
     the rebuild's cell list and remap; measured: 2-3x the state on the paper case)."""
-    particles, state, nbrs = initial_state(model, make_inflow(model.case, seed=0), Capacities.initial(model))
+    inflow = packed_inflow(model.case) if model.case.fill.enabled else make_inflow(model.case, seed=0)
+    particles, state, nbrs = initial_state(model, inflow, Capacities.initial(model))
     arrays = jax.tree_util.tree_leaves((particles, state, nbrs.idx, nbrs.reference_position))
     return 4 * sum(int(np.asarray(x).nbytes) for x in arrays)
 
@@ -78,7 +80,10 @@ def default_batch_size(model, devices):
 
 
 def inflows_of(config, cases) -> dict:
-    """{seed: its inflow} of the (angle, seed) `cases`: one inflow per distinct seed."""
+    """{seed: its inflow} of the (angle, seed) `cases`: one inflow per distinct seed (with [fill],
+    its packed fill)."""
+    if config.fill.enabled:
+        return {s: packed_inflow(case_config(config, 0.0, s)) for s in dict.fromkeys(s for _, s in cases)}
     return {s: make_inflow(case_config(config, 0.0, s), seed=s) for s in dict.fromkeys(s for _, s in cases)}
 
 
@@ -103,23 +108,35 @@ def run_cases(
     resume=None,
     remember=False,
     compile_ahead=False,
+    settled=None,
 ):
     """Run the (angle, seed) `cases` through one vmapped batch of `batch_size` slots (default
     `default_batch_size`; rounded to a multiple of the device count, at most the cases padded
     to one), sharded over `devices` (default this process's devices, `jax.local_devices()`):
     each slot runs one case at a time and takes the next case waiting when its case ends.
     `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py,
-    room.py). Returns one `Results` per case, in order."""
+    room.py). With [fill] each case starts from its settled fill, `settled` (one
+    filling.Settled per case; default filling.settled_states: read from fill.state, or settled
+    in one batch first). Returns one `Results` per case, in order."""
     cases = [(float(a), int(s)) for a, s in cases]
     if not cases:
         return []
     model = build(config)
     devices = list(devices or jax.local_devices())
     n_slots = n_slots_for(config, len(cases), batch_size, devices)
-    inflows = inflows_of(config, cases)
+    if config.fill.enabled and resume is None:
+        if settled is None:
+            settled, _ = filling.settled_states(config, cases, progress, n_slots=n_slots, devices=devices)
+        batch = [
+            driver.Case(case_inputs(model, a), st.inflow, f"{a:g} deg seed {s}", start=st.start)
+            for (a, s), st in zip(cases, settled)
+        ]
+    else:
+        inflows = inflows_of(config, cases)
+        batch = [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}") for a, s in cases]
     runs, capacities = driver.run(
         model,
-        [driver.Case(case_inputs(model, a), inflows[s], f"{a:g} deg seed {s}") for a, s in cases],
+        batch,
         n_slots=n_slots,
         devices=devices,
         capacities=capacities,

@@ -130,10 +130,24 @@ def test_bad_fill_keys_are_one_line_naming_the_key(overrides, words):
 def test_bad_fill_input_on_the_command_line_exits_2_with_one_line(tmp_path, capsys):
     assert main(["fill", SMALL, "--out", str(tmp_path / "s.h5")]) == 2  # no [fill]
     assert main(["fill", SMALL, "--set", "fill.enabled=true", "--out", str(tmp_path / "s.h5")]) == 2
-    assert main(["sweep", SMALL, "--set", "fill.enabled=true", "--set", "fill.n_particles=5"]) == 2
+    assert (
+        main(
+            [
+                "export-liggghts",
+                SMALL,
+                "--set",
+                "fill.enabled=true",
+                "--set",
+                "fill.n_particles=5",
+                "--out",
+                str(tmp_path),
+            ]
+        )
+        == 2
+    )
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("jaxchute: error: fill.") for line in lines)
-    assert "nothing to fill" in lines[0] and "sweep does not fill yet" in lines[2]
+    assert "nothing to fill" in lines[0] and "export-liggghts does not fill yet" in lines[2]
 
 
 # ------------------------------------------------------------------------------ the settle
@@ -219,33 +233,40 @@ def test_the_saved_state_reloads_and_a_run_from_it_goes_on_as_the_settle_would(s
         assert np.array_equal(np.asarray(run.state.wall["history"]), np.asarray(from_file.state.wall["history"]))
 
 
-def test_a_run_reads_its_settled_state_and_refuses_another_case_s(settled, capsys):
+def test_a_state_file_gives_each_case_its_own_and_refuses_what_it_cannot_read(settled):
     cfg, s, path = settled
     found, read = filling.settled_state(cfg)
     assert read and np.array_equal(found.start["position"], s.start["position"])
-    other = case_config(cfg, 0.0, 1)  # another seed: another packing
-    with pytest.raises(ConfigError, match=r"fill\.state = .* holds the settled state of another case"):
-        filling.read_state(path, other)
+    other = case_config(cfg, 0.0, 1)  # another seed: another packing, not in the file
+    assert filling.read_state(path, other) is None
+    assert list(filling.read_groups(path)) == [s.info["config_hash"]]
     bad = path.parent / "not_a_state.h5"
     bad.write_text("no")
     with pytest.raises(ConfigError, match=r"fill\.state = .*: not a settled state"):
         filling.read_state(bad, cfg)
 
 
-def test_fill_then_run_from_its_state_on_the_command_line(settled, tmp_path, capsys):
+def test_fill_run_and_sweep_from_the_state_file_on_the_command_line(settled, tmp_path, capsys):
     """`jaxchute fill` writes the settled state (here cut short by fill.settle_max_time); `run`
-    with fill.state naming it starts from it (no second fill), and refuses it for another seed."""
+    with fill.state naming it starts from it, and for another seed settles that case and adds it
+    to the file; a `sweep` of both then fills nothing and gives the runs' results."""
     cfg, _, _ = settled
     sets = [x for o in fill_overrides(cfg.chute.mesh[0]) + ["fill.settle_max_time=0.05"] for x in ("--set", o)]
     state = tmp_path / "settled.h5"
     assert main(["fill", SMALL, *sets, "--out", str(state)]) == 0
     out = capsys.readouterr().out
     assert "fill: 200 particles packed" in out and "NOT at rest at fill.settle_max_time = 0.05 s" in out
-    run = [*sets, "--set", f'fill.state="{state}"']
-    assert main(["run", SMALL, *run, "--out", str(tmp_path / "r.h5")]) == 0
+    sets += ["--set", f'fill.state="{state}"']
+    assert main(["run", SMALL, *sets, "--out", str(tmp_path / "r0.h5")]) == 0
+    assert f"0 deg seed 0: starts from the settled fill in {state}" in capsys.readouterr().err
+    assert main(["run", SMALL, *sets, "--seed", "1", "--out", str(tmp_path / "r1.h5")]) == 0
+    assert "0 deg seed 1: fill: 200 particles packed" in capsys.readouterr().err
+    assert len(filling.read_groups(state)) == 2  # seed 0's kept, seed 1's added
+    assert main(["sweep", SMALL, *sets, "--angles", "0", "--seeds", "0,1", "--out", str(tmp_path / "sw.h5")]) == 0
     err = capsys.readouterr().err
-    assert f"the run starts from the settled fill in {state}" in err
-    back = load_results(tmp_path / "r.h5").runs[0]
-    assert back.n_inserted == 200 and back.n_lost == 0 and back.n_exited == 0
-    assert main(["run", SMALL, *run, "--seed", "1", "--out", str(tmp_path / "r1.h5")]) == 2
-    assert "holds the settled state of another case" in capsys.readouterr().err
+    assert all(f"seed {k}: starts from the settled fill" in err for k in (0, 1))
+    runs = [load_results(tmp_path / f"r{k}.h5").runs[0] for k in (0, 1)]
+    for one, in_sweep in zip(runs, load_results(tmp_path / "sw.h5").runs):
+        assert one.n_inserted == 200 and one.n_lost == 0 and one.n_exited == 0
+        assert np.array_equal(one.series["velocity_mean"], in_sweep.series["velocity_mean"])
+    assert not np.array_equal(runs[0].series["velocity_mean"], runs[1].series["velocity_mean"])
