@@ -113,7 +113,12 @@ def check_region(config, domain) -> None:
 def settle_cases(config, cases, progress: bool = False, n_slots: int = 1, devices=None) -> list[Settled]:
     """Pack and settle the fill of each (angle, seed) of `cases` (of `config`'s case otherwise):
     one run of the case's model through a batch of `n_slots` slots (a sweep's: driver.run),
-    each case until `at_rest` or fill.settle_max_time. Returns one Settled per case, in order."""
+    each case until `at_rest` or fill.settle_max_time, the slots at most the cases, a multiple of
+    the `devices` (default one). Returns one Settled per case, in order."""
+    if not cases:
+        return []
+    per = len(devices) if devices else 1
+    n_slots = per * math.ceil(min(n_slots, len(cases)) / per)
     m = model.build(config)
     check_region(config, m.domain)
     configs = [model.case_config(config, a, seed) for a, seed in cases]
@@ -252,7 +257,7 @@ def settled_states(config, cases, progress=False, command="", output=None, n_slo
     configs = [model.case_config(config, a, seed) for a, seed in cases]
     hashes = [config_hash(c) for c in configs]
     missing = [k for k, h in enumerate(hashes) if h not in groups]
-    fresh = settle_cases(config, [cases[k] for k in missing], progress, min(n_slots, len(missing)) or 1, devices)
+    fresh = settle_cases(config, [cases[k] for k in missing], progress, n_slots, devices)
     if missing and path:
         new = {hashes[k]: tree(st, configs[k]) for k, st in zip(missing, fresh)}
         write_states(path, {**groups, **new}, command or "jaxchute fill", output=output)
