@@ -8,6 +8,7 @@
     jaxchute plot     FILE.h5 [--out DIR]
     jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--pipe-segments N] --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
+    jaxchute fill     [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--out settled.h5]
 
 A bad config (or a bad argument value, output path, replay file, or a case too big for this
 machine's memory) is one line ``jaxchute: error: ...`` on stderr and exit status 2, before

@@ -54,16 +54,6 @@ class Region(NamedTuple):
         half[self.axis] = self.length / 2
         return self.centre - half, self.centre + half
 
-    def inside(self, centres, radius) -> np.ndarray:
-        """(N,) bool: the spheres of `centres` (N, 3) and `radius` (N,) (m) wholly inside."""
-        c, r = np.asarray(centres, float), np.asarray(radius, float)
-        if self.kind == "box":
-            return np.all((c - r[:, None] >= self.lower) & (c + r[:, None] <= self.upper), axis=1)
-        d = c - self.centre
-        across = np.delete(d, self.axis, axis=1)
-        radial = np.hypot(across[:, 0], across[:, 1])
-        return (radial <= self.radius - r) & (np.abs(d[:, self.axis]) <= self.length / 2 - r)
-
     def draw(self, rng: np.random.Generator, r: float) -> np.ndarray:
         """A centre (3,) uniform over the places where a sphere of radius r lies wholly inside."""
         if self.kind == "box":
