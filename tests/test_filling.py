@@ -2,6 +2,7 @@
 run that goes on from it, and their bad inputs."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from jaxchute.model import build, case_inputs, resumed_state
 from jaxchute.results import load_results
 from jaxchute.room import Capacities
 
-SMALL = "configs/small.toml"
+SMALL = str(Path(__file__).resolve().parents[1] / "configs" / "small.toml")
 W, H = 0.016, 0.04  # m: the test box's floor (x, z) and height (y)
 
 
@@ -270,3 +271,33 @@ def test_fill_run_and_sweep_from_the_state_file_on_the_command_line(settled, tmp
         assert one.n_inserted == 200 and one.n_lost == 0 and one.n_exited == 0
         assert np.array_equal(one.series["velocity_mean"], in_sweep.series["velocity_mean"])
     assert not np.array_equal(runs[0].series["velocity_mean"], runs[1].series["velocity_mean"])
+
+
+def test_a_run_from_a_fill_interrupted_and_resumed_equals_the_uninterrupted_one(settled, tmp_path, monkeypatch):
+    """Ctrl-C after the first chunk of a run that started from the settled fill: `resume` (which
+    takes the state from the checkpoint and the fill's particles from their packing) writes the
+    results of the run that never stopped."""
+    from jaxchute import checkpoint
+
+    cfg, _, path = settled
+    sets = [x for o in fill_overrides(cfg.chute.mesh[0]) + [f'fill.state="{path}"'] for x in ("--set", o)]
+    sets += ["--set", "run.t_end=0.1"]  # two chunks
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", SMALL, *sets, "--out", "whole.h5"]) == 0
+    calls = {"n": 0}
+    real = checkpoint.Checkpointer.due
+
+    def due(self):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the boundary after the first chunk
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(checkpoint.Checkpointer, "due", due)
+    assert main(["run", SMALL, *sets, "--set", "run.checkpoint_every=1e-9", "--out", "cut.h5"]) == 130
+    monkeypatch.setattr(checkpoint.Checkpointer, "due", real)
+    assert main(["resume", "cut.h5.checkpoint"]) == 0
+    whole, cut = (load_results(tmp_path / f).runs[0] for f in ("whole.h5", "cut.h5"))
+    assert whole.series.keys() == cut.series.keys() and len(whole.series["time"]) == 20
+    for key in whole.series:
+        np.testing.assert_array_equal(whole.series[key], cut.series[key], err_msg=key)
