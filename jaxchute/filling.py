@@ -96,13 +96,18 @@ def config_hash(config) -> str:
 
 
 def check_region(config, domain) -> None:
-    """ConfigError where the fill's region reaches out of the domain's box (its particles would
-    be lost at once)."""
+    """ConfigError where the fill's region reaches out of the domain's box, or past its exit
+    plane where an exit leaves the flow (its particles would be lost or leave at once)."""
     lo, hi = region_of(config.fill).bounds()
     box_lo = np.asarray(domain.grid.origin, float)
     box_hi = box_lo + np.asarray(domain.grid.size, float)
+    keys = "fill.lower, fill.upper" if config.fill.region == "box" else "fill.centre, radius, length"
+    if domain.rest_speed is None and hi[2] > domain.exit_z:
+        raise ConfigError(
+            f"{keys}: the region reaches z = {hi[2]:g} m, past the exit plane z = chute.length = "
+            f"{domain.exit_z:g} m, where particles leave; allowed: a region below it"
+        )
     if np.any(lo < box_lo) or np.any(hi > box_hi):
-        keys = "fill.lower, fill.upper" if config.fill.region == "box" else "fill.centre, radius, length"
         raise ConfigError(
             f"{keys}: the region [{', '.join(f'{v:g}' for v in lo)}] .. [{', '.join(f'{v:g}' for v in hi)}] m "
             f"reaches out of the domain's box [{', '.join(f'{v:g}' for v in box_lo)}] .. "

@@ -301,3 +301,12 @@ def test_a_run_from_a_fill_interrupted_and_resumed_equals_the_uninterrupted_one(
     assert whole.series.keys() == cut.series.keys() and len(whole.series["time"]) == 20
     for key in whole.series:
         np.testing.assert_array_equal(whole.series[key], cut.series[key], err_msg=key)
+
+
+def test_a_region_out_of_the_domain_is_refused(settled):
+    cfg, _, _ = settled
+    domain = build(cfg).domain
+    filling.check_region(cfg, domain)  # the test box's own region is inside
+    wide = load_config(SMALL, [*fill_overrides(cfg.chute.mesh[0]), "fill.lower=[-0.05, 0.0, 0.0]"])
+    with pytest.raises(ConfigError, match=r"fill\.lower, fill\.upper: the region .* reaches out of the domain's box"):
+        filling.check_region(wide, build(wide).domain)
