@@ -9,6 +9,7 @@
     jaxchute plot     FILE.h5 [--out DIR]
     jaxchute export-liggghts [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--pipe-segments N] --out DIR
     jaxchute validate [--out DIR] [--reference DIR]
+    jaxchute fill     [CONFIG] [--angle DEG] [--seed N] [--set K=V]... [--out settled.h5]
 
 A bad config (or a bad argument value, output path, replay file, or a case too big for this
 machine's memory) is one line ``jaxchute: error: ...`` on stderr and exit status 2, before
@@ -46,7 +47,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from pathlib import Path
 
 from jaxchute import interrupts
-from jaxchute.config import ConfigError, distinct, load_config, refuse_angles, refuse_periodic, replace
+from jaxchute.config import ConfigError, distinct, load_config, refuse_angles, refuse_fill, refuse_periodic, replace
 from jaxchute.footprint import check_memory
 from jaxchute.outputs import Output, OutputError, PathLock
 
@@ -216,6 +217,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add(p, "--seed")
     _add_results(p, "jaxchute_run.h5")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "fill",
+        help="fill a region and settle it: the start of later runs",
+        description="Pack [fill]'s region with the mixture (random sequential addition, as LIGGGHTS's "
+        "insert/pack), settle it under gravity until its mean kinetic energy per particle is below "
+        "fill.settle_ke (or for fill.settle_max_time), and write the settled state (/settled, with the "
+        "case's config hash). A run whose fill.state names the file starts from it.",
+    )
+    _add_case(p)
+    _add(p, "--angle")
+    _add(p, "--seed")
+    _add_results(p, "settled.h5", help="the settled state's file (default %(default)s)")
+    p.set_defaults(func=cmd_fill)
 
     p = sub.add_parser(
         "sweep",
@@ -580,6 +595,15 @@ def cmd_run(args, argv: Sequence[str]) -> int:
         "out": args.out,
         "command_line": _command_line(argv),
     }
+    fill = {}
+    if cfg.fill.enabled:
+        from jaxchute.driver import SimulationFault
+
+        try:
+            (fill["settled"],) = _settled_fills(cfg, args, meta["cases"], meta["command_line"])
+        except SimulationFault as e:
+            print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+            return EXIT_FAULT
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         results = simulate(
@@ -590,8 +614,68 @@ def cmd_run(args, argv: Sequence[str]) -> int:
             checkpoint=checkpoint,
             remember=True,
             compile_ahead=True,
+            **fill,
         )
     return _finish_run(results, cfg, output, meta["command_line"], checkpoint)
+
+
+def cmd_fill(args, argv: Sequence[str]) -> int:
+    cfg = load_config(args.config, _case_overrides(args))
+    if not cfg.fill.enabled:
+        raise ConfigError("fill.enabled = false: nothing to fill; allowed: a config with [fill] enabled = true")
+    output = _claim_out(args, args.out, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    from jaxchute import filling
+    from jaxchute.driver import SimulationFault
+    from jaxchute.engine import case_config
+
+    case = case_config(cfg, cfg.chute.angle_deg, cfg.insertion.seed)
+    try:
+        settled = filling.settle(case, progress=True)
+    except SimulationFault as e:
+        print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+        return EXIT_FAULT
+    filling.write_state(output.path, settled, case, _command_line(argv), output=output)
+    print(_fill_summary(settled, case, output.path))
+    return EXIT_OK
+
+
+def _settled_fills(cfg, args, cases, command, n_slots=1):
+    """The settled fills the (angle, seed) `cases` of a `run` or `sweep` start from
+    (filling.settled_states: read from fill.state; the others settled in one batch and added to
+    it, claimed as --out is), with a line on stderr for each."""
+    from jaxchute import filling
+    from jaxchute.model import case_config
+
+    output = None
+    path = cfg.fill.state
+    if path:
+        groups = filling.read_groups(path)
+        if any(filling.config_hash(case_config(cfg, a, s)) not in groups for a, s in cases):  # it will be written
+            output = _claim_out(args, path, overwrite=True, flag="fill.state")
+    settled, read = filling.settled_states(cfg, cases, True, command, output, n_slots=n_slots)
+    for (a, s), st, was_read in zip(cases, settled, read):
+        what = f"starts from the settled fill in {path}" if was_read else _fill_summary(st, cfg, path)
+        print(f"{PROG}: {_fmt(a)} deg seed {s}: {what}".replace("\n", "; "), file=sys.stderr)
+    return settled
+
+
+def _fill_summary(settled, cfg, out) -> str:
+    """What `fill` (or a run that filled) prints: the packing, the settle, the file."""
+    info = settled.info
+    rest = (
+        f"at rest after {_fmt(info['time_s'])} s"
+        if info["at_rest"]
+        else f"NOT at rest at fill.settle_max_time = {_fmt(cfg.fill.settle_max_time)} s"
+    )
+    return (
+        f"fill: {len(settled.inflow)} particles packed at a solid fraction of {info['packed_solid_fraction']:.3f} "
+        f"({cfg.fill.region}), lost {info['n_lost']}\n"
+        f"settle: {rest}, mean kinetic energy {info['kinetic_energy']:.3g} J per particle "
+        f"(fill.settle_ke = {_fmt(cfg.fill.settle_ke)} J)\n"
+        + (f"wrote {out}" if out else 'not saved (fill.state = "")')
+    )
 
 
 def _run_periodic(cfg, output, command) -> int:
@@ -868,6 +952,11 @@ def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
     refuse_angles(cfg, "sweep --angles")
+    if cfg.fill.enabled and args.distributed:
+        raise ConfigError(
+            "fill.enabled = true with --distributed: the processes would each write fill.state; allowed: "
+            "a sweep of one process, or fill.enabled = false"
+        )
     for flag in ("--angles", "--seeds"):
         kept, note = distinct(flag, getattr(args, flag[2:]))
         setattr(args, flag[2:], kept)
@@ -923,6 +1012,17 @@ def cmd_sweep(args, argv) -> int:
             "command_line": _command_line(argv),
         }
         checkpoint = _checkpointer(cfg, args.out, meta)
+    fill = {}
+    if cfg.fill.enabled:  # each case's settled fill, the missing ones settled in one batch first
+        from jaxchute.driver import SimulationFault
+        from jaxchute.sweep import n_slots_for
+
+        try:
+            slots = n_slots_for(cfg, len(mine), args.batch_size)
+            fill["settled"] = _settled_fills(cfg, args, mine, _command_line(argv), slots)
+        except SimulationFault as e:
+            print(f"{PROG}: numerical fault: {e} (nothing written)", file=sys.stderr)
+            return EXIT_FAULT
     with _ResumeHint(checkpoint):
         results = run_cases(
             cfg,
@@ -932,6 +1032,7 @@ def cmd_sweep(args, argv) -> int:
             checkpoint=checkpoint,
             remember=True,
             compile_ahead=True,
+            **fill,
         )
     print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
     if n_processes > 1:
@@ -1028,6 +1129,7 @@ def _aligned(header, rows) -> str:
 def cmd_optimise(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "optimise")
+    refuse_fill(cfg, "optimise")
     args.seeds, note = distinct("--seeds", args.seeds)
     if note:
         print(f"{PROG} optimise: {note}", file=sys.stderr)
@@ -1221,6 +1323,7 @@ def cmd_calibrate(args, argv) -> int:
         overrides.append(f"insertion.replay={json.dumps(os.path.abspath(args.inflow))}")
     cfg = load_config(args.config, overrides)
     refuse_periodic(cfg, "calibrate")
+    refuse_fill(cfg, "calibrate")
     args.seeds, note = distinct("--seeds", args.seeds)
     if note:
         print(f"{PROG} calibrate: {note}", file=sys.stderr)
@@ -1327,6 +1430,7 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
+    refuse_fill(cfg, "export-liggghts")
     from jaxchute.liggghts import CASE, MESHES, check_segments, write_deck  # numpy only
 
     if args.pipe_segments is not None:

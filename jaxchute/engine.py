@@ -9,29 +9,18 @@ runs (validation.py) are calls of the same driver.
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 
-from jaxchute import collection, domain, driver, observables
+from jaxchute import collection, domain, driver, filling, observables, packing
 from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
-from jaxchute.model import build, case_inputs
+from jaxchute.model import build, case_config, case_inputs
 from jaxchute.results import Results
 from jaxchute.room import Capacities
 from jaxchute.state import EXITED, FLOWING, LOST, WAITING
 
 __all__ = ["simulate", "collect", "case_config", "SimulationFault"]
-
-
-def case_config(config, angle, seed):
-    """`config` with chute.angle_deg and insertion.seed of one case."""
-    return dataclasses.replace(
-        config,
-        chute=dataclasses.replace(config.chute, angle_deg=float(angle)),
-        insertion=dataclasses.replace(config.insertion, seed=int(seed)),
-    )
 
 
 def simulate(
@@ -44,18 +33,29 @@ def simulate(
     resume=None,
     remember=False,
     compile_ahead=False,
+    settled=None,
 ) -> Results:
     """Run the case of `config` at `angle_deg` (default chute.angle_deg) with the inflow of
     `seed` (default insertion.seed); returns `Results`. A fault (NaN, blow-up) stops the run:
     the results up to there are returned with `completed = False` and the reason in `message`.
     `capacities`: the lists' room to start from (default: the model's first guess);
-    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py)."""
+    `checkpoint`, `resume`, `remember`, `compile_ahead`: as `driver.run` (checkpoint.py, room.py).
+    With `[fill]` the run starts from the settled fill `settled` (filling.Settled; default
+    filling.settled_state: read from fill.state where it holds this case's, else packed and
+    settled first)."""
     angle = config.chute.angle_deg if angle_deg is None else float(angle_deg)
     seed = config.insertion.seed if seed is None else int(seed)
     config = case_config(config, angle, seed)
     model = build(config)
     label = f"seed {seed}" if config.gravity.vector else f"{angle:g} deg seed {seed}"  # a vessel: no angle
-    case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), label)
+    if config.fill.enabled and resume is None:
+        if settled is None:
+            settled, _ = filling.settled_state(config, progress=progress)
+        case = driver.Case(case_inputs(model, angle), settled.inflow, label, start=settled.start)
+    elif config.fill.enabled:  # the checkpoint holds the state; the fill's particles, as packed
+        case = driver.Case(case_inputs(model, angle), packing.packed_inflow(config, seed), label)
+    else:
+        case = driver.Case(case_inputs(model, angle), make_inflow(config, seed=seed), label)
     (run,), capacities = driver.run(
         model,
         [case],
