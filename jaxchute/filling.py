@@ -102,10 +102,12 @@ def check_region(config, domain) -> None:
     box_lo = np.asarray(domain.grid.origin, float)
     box_hi = box_lo + np.asarray(domain.grid.size, float)
     keys = "fill.lower, fill.upper" if config.fill.region == "box" else "fill.centre, radius, length"
-    if domain.rest_speed is None and hi[2] > domain.exit_z:
+    corners = np.array([[(lo, hi)[k >> a & 1][a] for a in range(3)] for k in range(8)])
+    past = float(np.max(domain.beyond(corners, np)))
+    if domain.rest_speed is None and past > 0:
         raise ConfigError(
-            f"{keys}: the region reaches z = {hi[2]:g} m, past the exit plane z = chute.length = "
-            f"{domain.exit_z:g} m, where particles leave; allowed: a region below it"
+            f"{keys}: the region reaches {past:g} m past the exit plane (normal {list(domain.exit_normal)}, "
+            f"at {domain.exit_at:g} m; a chute's z = chute.length), where particles leave; allowed: a region short of it"
         )
     if np.any(lo < box_lo) or np.any(hi > box_hi):
         raise ConfigError(
