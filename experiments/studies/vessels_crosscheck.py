@@ -140,7 +140,15 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     runs = Path(args.runs)
     runs.mkdir(parents=True, exist_ok=True)
-    text = ["# The vessels against LIGGGHTS on the same STL", "", f"`python -m experiments.studies.vessels_crosscheck --runs {args.runs}` at {common.git_state()}.", ""]
+    head, dirty = common.git_state()
+    text = [
+        "# The vessels against LIGGGHTS on the same STL",
+        "",
+        f"`python -m experiments.studies.vessels_crosscheck --runs {args.runs}` at commit {head}"
+        + (f" (changed: {', '.join(dirty)})" if dirty else "")
+        + "; one seed (0) per code, each from its own inflow; the runs' CPU seconds in the last table.",
+        "",
+    ]
     figure = {}
     for name in args.only.split(","):
         cfg = load_config(CONFIGS[name], SETS)
@@ -152,6 +160,7 @@ def main(argv=None) -> int:
             share_rows = [
                 {"from (s)": float(a - shares["edges"][0]), **{c: float(s[i]) for c, s in shares["shares"].items()}}
                 for i, a in enumerate(shares["edges"][:-1])
+                if not all(math.isnan(s[i]) for s in shares["shares"].values())  # past the last exit: none
             ]
             text += [_table(share_rows), ""]
         else:
@@ -173,6 +182,13 @@ def main(argv=None) -> int:
                 )
             text += ["## Drum (configs/drum.toml)", "", _table(rows), ""]
             figure = series
+    text += ["## What each run cost (CPU seconds of its whole process, /usr/bin/time's user time)", ""]
+    cost = []
+    for name in args.only.split(","):
+        for code, path in (("LIGGGHTS", runs / f"lig_{name}" / "time.txt"), ("jaxchute", runs / f"jax_{name}.log")):
+            line = next((x for x in path.read_text().splitlines()[::-1] if "s user" in x), "") if path.is_file() else ""
+            cost.append({"case": name, "code": code, "wall and CPU": line or "not timed"})
+    text += [_table(cost), ""]
     common.write_report(common.RESULTS / "vessels_crosscheck.md", "\n".join(text))
     if figure:
         import matplotlib
