@@ -299,14 +299,27 @@ def wall_forces(
 
 
 def interact(
-    state: State, particles: Particles, idx, inputs: CaseInputs, gravity, model: Model, capacity: int, facet_room=0
+    state: State,
+    particles: Particles,
+    idx,
+    inputs: CaseInputs,
+    gravity,
+    model: Model,
+    capacity: int,
+    facet_room=0,
+    pairs: Callable | None = None,
 ) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
     `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
     touching pairs, and as many particles touching a listed wall; `facet_room`: for this many
-    candidate pairs of a mesh."""
+    candidate pairs of a mesh. `pairs`: another layout's particle-particle contacts in place of
+    `pair_forces` (state, particles, idx, model, material) -> (force, torque, contact state, touching
+    pairs), for `idx` in its own format (experiments/tools/full_list.py)."""
     flowing = (state.status == FLOWING)[:, None]
-    f_pair, t_pair, pair, n_pairs = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
+    if pairs is None:
+        f_pair, t_pair, pair, n_pairs = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
+    else:
+        f_pair, t_pair, pair, n_pairs = pairs(state, particles, idx, model, inputs.pair_material)
     up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
     f_wall, t_wall, wall, n_walls, facet_pairs = wall_forces(
         state, particles, model, inputs.wall_material, capacity, up, facet_room

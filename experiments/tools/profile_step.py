@@ -40,7 +40,7 @@ from jaxchute.results import load_group
 from jaxchute.state import FLOWING, FROZEN
 from jaxchute.step import step_parts, step_with_rebuild
 
-OUR_FILES = ("step.py", "contact.py", "walls.py", "mesh.py", "neighbors.py", "chunk.py")
+OUR_FILES = ("step.py", "full_list.py", "contact.py", "walls.py", "mesh.py", "neighbors.py", "chunk.py")
 
 
 def per_call_ms(body, carry, reps, repeat=3):
