@@ -53,6 +53,19 @@ from jaxchute.step import advance, interact, step_parts, step_with_rebuild
 ROW_MARGIN = 1.25  # the rows' room K over the most partners a particle has at the start
 
 
+def set_skin(per_radius):
+    """The periodic bed's lists with a skin of `per_radius` smallest radii (the code's own:
+    domain.SKIN_PER_RADIUS = 1) instead: periodic_bed's cutoff and skin replaced for this process."""
+    from jaxchute import sizes
+
+    def reach(species):
+        skin = per_radius * sizes.smallest(species) / 2
+        return sizes.largest(species) + skin, skin
+
+    periodic_bed.list_reach = reach
+    periodic_bed.list_cutoff = lambda config: reach(config.species)[0]
+
+
 def warm_case(settled, tile, precision, steps=20):
     """(model, inputs, particles, state, capacities) of the settled bed tiled `tile` x `tile`,
     after a short run (`steps`) that sizes the lists."""
@@ -288,13 +301,16 @@ def main(argv=None):
     ap.add_argument("--widths", default="10", help="rows' law on this many touching slots a row (variants)")
     ap.add_argument("--check", type=int, default=600, help="steps of the float64 comparison (0: none)")
     ap.add_argument("--lammps", action="store_true", help="LAMMPS on one process, the same beds and steps")
+    ap.add_argument("--skin", type=float, help="the lists' skin in smallest radii (default the code's, 1)")
     ap.add_argument("--profile", type=int, default=0, help="the op-level profile of each layout's step at this tile")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results" / "bench_layout.md"))
     args = ap.parse_args(argv)
     settled = load_group(args.settled, "periodic")
+    if args.skin is not None:
+        set_skin(args.skin)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "jaxchute"], cwd=ROOT, capture_output=True, text=True
+        ["git", "status", "--porcelain", "jaxchute", "experiments/tools"], cwd=ROOT, capture_output=True, text=True
     ).stdout
     lines = [
         "# The step's pair layout on the dense periodic bed",
@@ -303,7 +319,8 @@ def main(argv=None):
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} at {commit.strip()}"
         f"{' (+ uncommitted)' if dirty else ''}; "
         f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start; "
-        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '(unset)')!r}; {args.precision}; {args.steps} steps a timing.",
+        f"XLA_FLAGS={os.environ.get('XLA_FLAGS', '(unset)')!r}; {args.precision}; {args.steps} steps a timing; "
+        f"skin {1.0 if args.skin is None else args.skin:g} smallest radii.",
         "",
         "| spheres | layout | CPU us/step | wall us/step | M particle-steps/s (CPU) | M particle-steps/s (wall) | "
         "rebuilds | CPU us/step, no rebuild | a rebuild (CPU ms) | rows / half list (CPU) |",
