@@ -483,6 +483,7 @@ class Frames(NamedTuple):
 
 
 def frames(wall: MeshWall, time, dtype) -> Frames:
+    """The Frames of the wall's bodies at `time` (s, traced), in `dtype`."""
     placed = [b.placement(time, dtype) for b in wall.bodies]
     rates = [b.rates(time, dtype) for b in wall.bodies]
     return Frames(
