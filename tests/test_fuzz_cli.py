@@ -21,7 +21,20 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from jaxchute.cli import main  # noqa: E402
-from jaxchute.config import BOOL, INT, PAIR, REAL, SCHEMA, STR, STRS, VEC3, OneOf, Range, _toml_value  # noqa: E402
+from jaxchute.config import (  # noqa: E402
+    BOOL,
+    INT,
+    OPTIONAL_VEC3,
+    PAIR,
+    REAL,
+    SCHEMA,
+    STR,
+    STRS,
+    VEC3,
+    OneOf,
+    Range,
+    _toml_value,
+)
 
 
 def _fuzz(n: int):
@@ -136,6 +149,14 @@ def _bad_values(spec):
         ]
         if kind is PAIR:
             bad.append(st.tuples(numbers, numbers).filter(lambda p: not p[0] < p[1]).map(list))
+    elif kind is OPTIONAL_VEC3:  # [] or 3 numbers: any other length, no list, strings, non-finite
+        numbers = st.floats(allow_nan=False, allow_infinity=False, width=32)
+        bad = [
+            st.lists(numbers, min_size=1, max_size=5).filter(lambda v: len(v) != 3),
+            _NOT_A_NUMBER.filter(lambda v: not isinstance(v, list)),
+            st.lists(st.text(max_size=2), min_size=3, max_size=3),
+            st.lists(st.sampled_from([math.nan, math.inf]), min_size=3, max_size=3),
+        ]
     elif kind is BOOL:
         bad = [st.integers(), st.floats(allow_nan=False), st.text(max_size=5), st.lists(st.booleans(), max_size=2)]
     elif kind is STRS:
