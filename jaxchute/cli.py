@@ -1233,23 +1233,30 @@ def _optimise_design(cfg, args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    meta = {
-        "command": "optimise",
-        "cases": [],
-        "out": args.out,
-        "params": list(args.params),
-        "bounds": {k: list(b) for k, b in bounds.items()},
-        "init": starts,
-        "steps": args.steps,
-        "seeds": seeds,
-        "command_line": _command_line(argv),
-    }
+    meta = _keys_meta("optimise", args, argv, bounds, seeds, init=starts)
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         design = optimise_design(
             cfg, args.params, bounds, starts, args.steps, seeds, progress=True, checkpoint=checkpoint
         )
     return _finish_design(design, output, meta["command_line"], checkpoint)
+
+
+def _keys_meta(command, args, argv, bounds, seeds, **more) -> dict:
+    """The checkpoint's meta of a fit of config keys (optimise --params, calibrate): the
+    command, its keys, their bounds, steps, seeds and command line, and `more`."""
+    meta = {
+        "command": command,
+        "cases": [],
+        "out": args.out,
+        "params": list(args.params),
+        "bounds": {k: list(b) for k, b in bounds.items()},
+        **more,
+        "steps": args.steps,
+        "seeds": seeds,
+        "command_line": _command_line(argv),
+    }
+    return meta
 
 
 def _finish_design(design, output, command, checkpoint) -> int:
@@ -1356,16 +1363,7 @@ def cmd_calibrate(args, argv) -> int:
         file=sys.stderr,
         flush=True,
     )
-    meta = {
-        "command": "calibrate",
-        "cases": [],
-        "out": args.out,
-        "params": list(args.params),
-        "bounds": {k: list(b) for k, b in bounds.items()},
-        "steps": args.steps,
-        "seeds": seeds,
-        "command_line": _command_line(argv),
-    }
+    meta = _keys_meta("calibrate", args, argv, bounds, seeds)
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
         fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)

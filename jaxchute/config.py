@@ -792,7 +792,9 @@ def _load_per_mesh(section: str, raw: Any, defaults: Mapping, meshes: tuple, res
             )
         seen[path] = i
         values = {
-            k: _convert(f"{where}.{k}", entry.get(k, defaults[k]), spec) for k, spec in SCHEMA[section].items() if k != "file"
+            k: _convert(f"{where}.{k}", entry.get(k, defaults[k]), spec)
+            for k, spec in SCHEMA[section].items()
+            if k != "file"
         }
         out.append(cls(file=path, **values))
     return tuple(out)
@@ -836,7 +838,16 @@ def config_from_dict(
     sections = {
         name: _CLASSES[name](**_load_section(name, d.get(name, {}), _defaults(_CLASSES[name])))
         for name in (
-            "chute", "insertion", "run", "analysis", "optimise", "collection", "periodic", "gravity", "outlet", "fill"
+            "chute",
+            "insertion",
+            "run",
+            "analysis",
+            "optimise",
+            "collection",
+            "periodic",
+            "gravity",
+            "outlet",
+            "fill",
         )
     }
     species = _load_species(d["species"]) if "species" in d else DEFAULT_SPECIES

@@ -38,7 +38,7 @@ class Domain:
     (neighbors.Grid; a
     particle outside it is lost; periodic along its periodic axes); parking (N, 3): where a
     particle goes once it has left, one list cutoff from any other; face_z: the insertion face,
-    behind which particles wait; exit_normal (3,) and exit_at (m): the exit plane (the outlet),
+    behind which particles wait; exit_normal (3,), a unit vector, and exit_at (m): the exit plane (the outlet),
     exit_normal . x = exit_at, crossed along exit_normal (exit_at inf: none; a chute's is
     z = L); rim_radius: a particle
     farther than this from the axis above the floor's level is lost (the half-pipe's open rim;
@@ -76,7 +76,7 @@ class Domain:
         axis = np.flatnonzero(n)
         if len(axis) == 1 and abs(n[axis[0]]) == 1.0:
             return position[..., axis[0]] if n[axis[0]] > 0 else -position[..., axis[0]]
-        return xp.sum(position * xp.asarray(n / np.linalg.norm(n), position.dtype), axis=-1)
+        return xp.sum(position * xp.asarray(n, position.dtype), axis=-1)  # exit_normal is a unit vector
 
     def beyond(self, position, xp=jnp):
         """(...,) m: how far past the exit plane `position` (..., 3) lies (negative: short of it)."""

@@ -107,7 +107,8 @@ def check_region(config, domain) -> None:
     if domain.rest_speed is None and past > 0:
         raise ConfigError(
             f"{keys}: the region reaches {past:g} m past the exit plane (normal {list(domain.exit_normal)}, "
-            f"at {domain.exit_at:g} m; a chute's z = chute.length), where particles leave; allowed: a region short of it"
+            f"at {domain.exit_at:g} m; a chute's z = chute.length), where particles leave; "
+            "allowed: a region short of it"
         )
     if np.any(lo < box_lo) or np.any(hi > box_hi):
         raise ConfigError(

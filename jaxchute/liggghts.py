@@ -516,7 +516,9 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         )
     if events_text:  # a run of 0 steps sets the new walls' fix up (the loop's runs skip the set-up: pre no)
         events_text = (
-            "# ---- the meshes' removals ([[mesh_motion]] remove_at), each at its time\n" + events_text + "run 0 post no\n\n"
+            "# ---- the meshes' removals ([[mesh_motion]] remove_at), each at its time\n"
+            + events_text
+            + "run 0 post no\n\n"
         )
     snapshot_every = run.snapshot_every or (run.record_every if cfg.mesh_motion else 0)
     snapshot_dump = (

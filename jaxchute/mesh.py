@@ -134,9 +134,9 @@ class Motion:
         """(rotation (3, 3), centre (3,)) at `time` (s, traced): a rest point x0 is at
         rotation (x0 - point) + centre, centre = point + velocity (t - start)."""
         tau = jnp.maximum(jnp.asarray(time, dtype) - self.start, 0.0)
-        return turned(jnp.asarray(self.axis, dtype), self.omega * tau), jnp.asarray(self.point, dtype) + tau * jnp.asarray(
-            self.velocity, dtype
-        )
+        return turned(jnp.asarray(self.axis, dtype), self.omega * tau), jnp.asarray(
+            self.point, dtype
+        ) + tau * jnp.asarray(self.velocity, dtype)
 
     def rates(self, time, dtype):
         """(angular velocity (3,) rad/s, velocity (3,) m/s) of the mesh at `time` (zero before start)."""
@@ -154,7 +154,10 @@ class Motion:
             centre = p + along[:, None] * a
             radius = np.linalg.norm(points - centre, axis=1)
             spread = radius[:, None] * np.sqrt(np.maximum(1.0 - a * a, 0.0))
-            lower, upper = np.minimum(lower, (centre - spread).min(axis=0)), np.maximum(upper, (centre + spread).max(axis=0))
+            lower, upper = (
+                np.minimum(lower, (centre - spread).min(axis=0)),
+                np.maximum(upper, (centre + spread).max(axis=0)),
+            )
         shift = np.asarray(self.velocity) * duration
         return np.minimum(lower, lower + shift), np.maximum(upper, upper + shift)
 

@@ -234,9 +234,21 @@ def test_a_sweep_of_angles_is_refused_with_a_gravity_vector(tmp_path):
     import sys
 
     out = subprocess.run(
-        [sys.executable, "-m", "jaxchute", "sweep", "configs/small.toml", "--angles", "20,30", "--set",
-         "gravity.vector=[0.0, -9.81, 0.0]", "--out", str(tmp_path / "s.h5")],
-        capture_output=True, text=True,
+        [
+            sys.executable,
+            "-m",
+            "jaxchute",
+            "sweep",
+            "configs/small.toml",
+            "--angles",
+            "20,30",
+            "--set",
+            "gravity.vector=[0.0, -9.81, 0.0]",
+            "--out",
+            str(tmp_path / "s.h5"),
+        ],
+        capture_output=True,
+        text=True,
     )
     assert out.returncode == 2 and "gravity.vector" in out.stderr and len(out.stderr.strip().splitlines()) == 1
 

@@ -13,7 +13,9 @@ from jaxchute import vessels
 def test_the_discharge_rate_of_a_steady_stream_is_its_rate():
     """A constant stream of 0.09 kg/s with a slow start and a tail: the 20-80 % window sees
     the steady rate exactly (a straight line)."""
-    t = np.concatenate([np.sqrt(np.linspace(0, 1, 50)) * 0.1, 0.1 + np.arange(1, 901) * 0.001, 1.0 + np.linspace(0, 0.5, 50) ** 2])
+    t = np.concatenate(
+        [np.sqrt(np.linspace(0, 1, 50)) * 0.1, 0.1 + np.arange(1, 901) * 0.001, 1.0 + np.linspace(0, 0.5, 50) ** 2]
+    )
     mass = np.full(t.shape, 9e-5)
     assert vessels.discharge_rate(t, mass) == pytest.approx(0.09, rel=1e-9)
     assert math.isnan(vessels.discharge_rate(t[:2], mass[:2]))

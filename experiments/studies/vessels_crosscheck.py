@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +48,7 @@ def run_both(name: str, runs: Path) -> tuple[Path, Path]:
         common.timed(["liggghts", "-in", "in.chute"], lig, lig / "out.txt")
     if not jax.is_file():
         common.log(f"jaxchute {name}")
-        cmd = [common.sys.executable, "-m", "jaxchute", "run", str(CONFIGS[name]), "--out", str(jax)]
+        cmd = [sys.executable, "-m", "jaxchute", "run", str(CONFIGS[name]), "--out", str(jax)]
         common.timed(cmd + [a for s in SETS for a in ("--set", s)], common.ROOT, runs / f"jax_{name}.log")
     return lig, jax
 
@@ -59,7 +60,6 @@ def _mass(cfg, diameter):
 def hopper_rows(cfg, lig: Path, jax: Path) -> tuple[list[dict], dict]:
     from jaxchute.results import load_results
 
-    plug = next(m.remove_at for m in cfg.mesh_motion)
     r = load_results(jax).runs[0]
     exits = {
         "jaxchute": (np.asarray(r.exit_time), np.asarray(r.exit_diameter), np.asarray(r.exit_species)),
@@ -68,27 +68,34 @@ def hopper_rows(cfg, lig: Path, jax: Path) -> tuple[list[dict], dict]:
     exits["LIGGGHTS"] = (e["time"], e["diameter"], e["species"])
     diameters = np.concatenate([d for _, d, _ in exits.values()])
     d32 = float(np.sum(diameters**3) / np.sum(diameters**2))
-    orifice = 0.02
+    from jaxchute.mesh import load_meshes
+
+    plug = next(m for m in cfg.mesh_motion if m.remove_at > 0)
+    lower, upper = load_meshes([plug.file]).bounds()
+    orifice = float(upper[0] - lower[0])  # the plug's disc spans the orifice
     w_beverloo = vessels.beverloo(PACKING * cfg.material.density, orifice, d32)
     rows, shares = [], {}
-    edges = plug + np.arange(0.0, cfg.run.t_end - plug + 1e-9, 0.1)
+    edges = plug.remove_at + np.arange(0.0, cfg.run.t_end - plug.remove_at + 1e-9, 0.1)
     for code, (t, d, species) in exits.items():
         m = _mass(cfg, d)
         order = np.argsort(t)
-        cum = np.cumsum(m[order]) / np.sum(m)
+        t, m, small = t[order], m[order], species[order] == 0
+        first = np.cumsum(m) / np.sum(m) <= 0.5  # the first half of the mass out
         rows.append(
             {
                 "code": code,
                 "beads out": len(t),
                 "rate (kg/s)": vessels.discharge_rate(t, m),
-                "first out after the plug (s)": float(np.min(t) - plug) if len(t) else math.nan,
-                "half the mass out (s)": float(t[order][np.searchsorted(cum, 0.5)] - plug) if len(t) else math.nan,
-                "fines' share, first half": float(np.sum(m[order][cum <= 0.5][species[order][cum <= 0.5] == 0]) / np.sum(m[order][cum <= 0.5])),
-                "fines' share, second half": float(np.sum(m[order][cum > 0.5][species[order][cum > 0.5] == 0]) / np.sum(m[order][cum > 0.5])),
+                "first out after the plug (s)": float(t[0] - plug.remove_at) if len(t) else math.nan,
+                "half the mass out (s)": float(t[np.argmin(first)] - plug.remove_at) if len(t) else math.nan,
+                "fines' share, first half": float(np.sum(m[first & small]) / np.sum(m[first])),
+                "fines' share, second half": float(np.sum(m[~first & small]) / np.sum(m[~first])),
             }
         )
-        shares[code] = vessels.fines_share(t, m, species == 0, edges)
-    rows.append({"code": f"Beverloo (C 0.58, k 1.4, rho_b {PACKING} rho_p, d32 {d32 * 1e3:.2f} mm)", "rate (kg/s)": w_beverloo})
+        shares[code] = vessels.fines_share(t, m, small, edges)
+    rows.append(
+        {"code": f"Beverloo (C 0.58, k 1.4, rho_b {PACKING} rho_p, d32 {d32 * 1e3:.2f} mm)", "rate (kg/s)": w_beverloo}
+    )
     return rows, {"edges": edges, "shares": shares}
 
 
@@ -117,8 +124,20 @@ def drum_series(cfg, lig: Path, jax: Path, settle: float) -> dict:
             if f["time"] < start:
                 continue
             inside = np.hypot(f["position"][:, 0], f["position"][:, 1]) < 0.025  # in the drum (not waiting)
-            p, v, r, small = f["position"][inside, :2], f["velocity"][inside], f["diameter"][inside] / 2, f["species"][inside] == 0
-            rows.append((f["time"], vessels.repose_angle(p, r), vessels.surface_speed(p, v, r), vessels.radial_segregation(p, small)))
+            p, v, r, small = (
+                f["position"][inside, :2],
+                f["velocity"][inside],
+                f["diameter"][inside] / 2,
+                f["species"][inside] == 0,
+            )
+            rows.append(
+                (
+                    f["time"],
+                    vessels.repose_angle(p, r),
+                    vessels.surface_speed(p, v, r),
+                    vessels.radial_segregation(p, small),
+                )
+            )
         out[code] = np.array(rows)
     return out
 
