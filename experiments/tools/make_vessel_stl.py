@@ -67,7 +67,10 @@ def _disc(ring: np.ndarray) -> list:
 
 
 def hopper(
-    bin_radius: float = 0.03, bin_height: float = 0.06, orifice_radius: float = 0.01, half_angle_deg: float = 30.0,
+    bin_radius: float = 0.03,
+    bin_height: float = 0.06,
+    orifice_radius: float = 0.01,
+    half_angle_deg: float = 30.0,
     segments: int = 48,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(walls, plug) m: the cap, bin and cone of a hopper along +z, and the orifice's disc."""
