@@ -1428,7 +1428,6 @@ def cmd_plot(args, argv) -> int:
 
 def cmd_export_liggghts(args, argv) -> int:
     cfg = load_config(args.config, _case_overrides(args))
-    refuse_fill(cfg, "export-liggghts")
     from jaxchute.liggghts import CASE, MESHES, check_segments, write_deck  # numpy only
 
     if args.pipe_segments is not None:

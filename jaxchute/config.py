@@ -1131,7 +1131,7 @@ def refuse_periodic(cfg: Config, command: str) -> None:
 
 
 def refuse_fill(cfg: Config, command: str) -> None:
-    """ConfigError where `command` (sweep, optimise, calibrate, the exports) is given a config
+    """ConfigError where `command` (optimise, calibrate) is given a config
     with [fill], which it does not fill yet (its model has the fill's particles, its inflow the
     chute's)."""
     if cfg.fill.enabled:

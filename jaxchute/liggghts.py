@@ -7,7 +7,8 @@
 
 The deck follows the study's LIGGGHTS deck (its origin: tests/data/README.md), every value
 taken from the config: `pair_style gran model hertz tangential history`, mesh walls of the same
-model, `fix insert/stream` through the insertion face, `fix massflow/mesh` on the exit face.
+model, `fix insert/stream` through the insertion face (with [fill]: `fix insert/pack` of the
+fill's region once, then a settle until at rest, as jaxchute's), `fix massflow/mesh` on the exit face.
 Species k (0-based) is atom type k+1; the walls have their own type, n_species+1, so that the
 particle-wall restitution and friction (LIGGGHTS takes them from the per-type-pair tables at
 (particle type, wall type)) and the wall's Young's modulus and Poisson ratio are [wall]'s.
@@ -184,6 +185,8 @@ def _check_exportable(cfg: Config, extrude: float) -> None:
             f"insertion.replay = {ins.replay!r}: the deck inserts with LIGGGHTS's "
             f'insert/stream; allowed: "" for export-liggghts'
         )
+    if cfg.fill.enabled:
+        return  # insert/pack fills the region instead: the face's checks do not apply
     # insert/stream places centres anywhere on the face (jaxchute keeps spheres inside the pipe)
     x_far = max(abs(ins.face_x[0]), abs(ins.face_x[1]))
     if ins.face_y[0] < 0 and math.hypot(x_far, ins.face_y[0]) + r_max > rc:
@@ -219,14 +222,16 @@ def mesh_moves(cfg: Config, names) -> tuple[list[str], list[tuple[float, str]]]:
     before the walls' fix (LIGGGHTS 3.8 crashes on a move/mesh defined after a run), turning at
     a variable omega (rad/s) and moving at variable velocities that are zero before `start`
     (rotate/variable about the axis, its sign the turn's way; linear/variable); and the (time s,
-    mesh name) of each removal, in time order."""
+    mesh name) of each removal, in time order. With [fill], `start` counts from the settle's
+    end (the deck's variables `filled`, 0 while it settles, and `tfill`, its end in s), as
+    jaxchute's run proper starts at t = 0 from the settled fill."""
     by_file = {m.file: m for m in cfg.mesh_motion}
     commands, removals = [], []
     for name, source in zip(names, cfg.chute.mesh):
         m = by_file.get(source)
         if m is None:
             continue
-        going = f"(step*dt>={_g(m.start)})"
+        going = f"v_filled*(step*dt-v_tfill>={_g(m.start)})" if cfg.fill.enabled else f"(step*dt>={_g(m.start)})"
         if m.rpm != 0.0:
             commands.append(f"variable omega_{name} equal {going}*{_g(2 * math.pi * m.rpm / 60.0)}")
             commands.append(
@@ -242,6 +247,74 @@ def mesh_moves(cfg: Config, names) -> tuple[list[str], list[tuple[float, str]]]:
         if m.remove_at > 0:
             removals.append((m.remove_at, name))
     return commands, sorted(removals)
+
+
+def _fill_region(fill) -> str:
+    """LIGGGHTS's region fillR of a [fill] (box, or cylinder along x, y or z)."""
+    if fill.region == "box":
+        bounds = " ".join(f"{_g(lo)} {_g(hi)}" for lo, hi in zip(fill.lower, fill.upper))
+        return f"region fillR block {bounds} units box"
+    a = "xyz".index(fill.axis)
+    across = " ".join(_g(fill.centre[k]) for k in range(3) if k != a)
+    ends = f"{_g(fill.centre[a] - fill.length / 2)} {_g(fill.centre[a] + fill.length / 2)}"
+    return f"region fillR cylinder {fill.axis} {across} {_g(fill.radius)} {ends} units box"
+
+
+def _fill_sections(cfg: Config, seed: int) -> dict[str, str]:
+    """The deck's text of a [fill], as jaxchute's (packing.py, filling.py): `clock` (the
+    variables `filled`, 0 until the settle ends, and `tfill`, its end in s: the run proper's
+    times and the meshes' starts count from it), `insert` (insert/pack of the mixture, once, at
+    rest, wholly inside the region: fill.solid_fraction as volumefraction_region, or
+    fill.n_particles as particles_in_region), `settle` (runs of jaxchute's chunk length until
+    the mean kinetic energy per particle, thermo's ke with norm yes, is below fill.settle_ke, or
+    for fill.settle_max_time), `setup` (a run of 0 steps: the run proper's dumps set up) and
+    `doc` (the deck's header lines on it)."""
+    from jaxchute.model import STEPS_PER_CHUNK
+
+    f, dt = cfg.fill, cfg.run.dt
+    check = cfg.run.record_every * max(1, round(STEPS_PER_CHUNK / cfg.run.record_every))
+    settle_steps = math.ceil(f.settle_max_time / dt - 1e-9)
+    target = (
+        f"particles_in_region {f.n_particles}" if f.n_particles > 0 else f"volumefraction_region {_g(f.solid_fraction)}"
+    )
+    return {
+        "clock": "variable filled equal 0  # 1 once the fill has settled\nvariable tfill equal 0.0  # s, its end\n",
+        "insert": f"""\
+# the fill ([fill]): the mixture placed at random without overlap, at rest, wholly inside the
+# {f.region} fillR, at the first step
+{_fill_region(f)}
+fix ins all insert/pack seed {seed} distributiontemplate pdd insert_every once overlapcheck yes all_in yes &
+    vel constant 0.0 0.0 0.0 region fillR {target}
+""",
+        "settle": f"""\
+# ---- the settle: runs of {check} steps until the mean kinetic energy per particle is below
+# fill.settle_ke = {_g(f.settle_ke)} J, or for fill.settle_max_time = {_g(f.settle_max_time)} s ({settle_steps} steps)
+thermo_style    custom step atoms ke
+thermo_modify   lost ignore norm yes
+thermo          {check}
+variable keatom equal ke
+variable settleleft equal {settle_steps}-step
+variable nsettle equal v_settleleft+({check}<v_settleleft)*({check}-v_settleleft)
+variable settled equal (v_keatom<{_g(f.settle_ke)})||(step>={settle_steps})
+label settleloop
+run ${{nsettle}} pre no post no
+if "${{settled}} == 1" then "jump SELF settleend"
+jump SELF settleloop
+label settleend
+variable stepnow equal step
+variable nfill equal ${{stepnow}}
+variable tfill equal ${{nfill}}*{_g(dt)}
+variable filled equal 1
+print "SETTLED t=${{tfill}} steps=${{nfill}} atoms=${{nins}} ke=${{keatom}}"
+
+""",
+        "setup": "run 0 post no\n\n",
+        "doc": (
+            "# [fill]: insert/pack fills the region fillR, then the settle; the run proper starts at its end\n"
+            "# (thermo's time, TMAX and the meshes' starts count from it; the dumps' steps from the settle's start;\n"
+            "# the log's SETTLED line gives its steps). No insert/stream, so no ins_dump.txt.\n"
+        ),
+    }
 
 
 MAX_PIPE_SEGMENTS = 1024  # the meshes' triangles grow as its square: 2048 on the paper case, 378 MB in 44 s
@@ -499,13 +572,17 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         )
     moves, removals = mesh_moves(cfg, mesh_names)
     move_fixes = "".join(f"{c}\n" for c in moves)
+    fill = _fill_sections(cfg, seed_insert) if cfg.fill.enabled else None
     events_text, removed, last_step = "", set(), 0
     for time, name in removals:
         if time >= run.t_end:
             continue
         step = round(time / run.dt)
         if step > last_step:  # the removals of one step after one run
-            events_text += f"run {step} upto\n"
+            if fill:  # the removal's step counted from the settle's end
+                events_text += f"variable nremove{step} equal {step}+${{nfill}}\nrun ${{nremove{step}}} upto\n"
+            else:
+                events_text += f"run {step} upto\n"
             last_step = step
         removed.add(name)
         left = [n for n in wall_meshes.split() if n not in removed]
@@ -528,6 +605,32 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
         if snapshot_every
         else ""
     )
+    insertion = (
+        fill["insert"]
+        if fill
+        else f"""\
+# packets of {_g(extrude)} m depth behind the face every {insert_every} steps, moving at the insertion
+# velocity with no forces until they cross the face
+fix ins all insert/stream seed {seed_insert} distributiontemplate pdd nparticles {ins.n_particles} &
+    massrate {_g(ins.mass_rate)} vel constant {_g(ins.velocity[0])} {_g(ins.velocity[1])} {_g(ins.velocity[2])} &
+    overlapcheck yes insertion_face inface extrude_length {_g(extrude)}
+"""
+    )
+    inflow_dump = (
+        ""
+        if fill
+        else f"""\
+# ---- inflow record: every particle at its insertion step (steps 1, {insert_every + 1}, ...), with its
+# insertion position and step and its release step
+variable nextins equal {insert_steps}
+dump dins all custom {insert_every} ins_dump.txt id type radius f_release_fix_insert_stream[1] &
+    f_release_fix_insert_stream[2] f_release_fix_insert_stream[3] f_release_fix_insert_stream[4] &
+    f_release_fix_insert_stream[5]
+dump_modify dins every v_nextins thresh z < {_g(ch.insertion_z)} sort id &
+    format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
+
+"""
+    )
     deck = f"""\
 # LIGGGHTS 3.8 deck written by jaxchute export-liggghts: one case of jaxchute.toml (beside this file).
 # Run it from this directory:   liggghts -in in.chute
@@ -544,7 +647,7 @@ def write_deck(config: Config, angle_deg: float, seed: int, out_dir, segments: i
 #   type {wall_type}: the walls ({wall_names}; the faces use it too but touch nothing)
 {box_doc}{mesh_doc}# Seeds (primes > 10000) derived from jaxchute seed {cfg.insertion.seed}.
 # Meshes: {", ".join(f"{name} {n} facets" for name, n in facets.items())}.
-
+{fill["doc"] if fill else ""}
 variable TMAX index {_g(run.t_end)}
 
 atom_style      granular
@@ -572,7 +675,7 @@ pair_style      gran model hertz tangential history{rolling}
 pair_coeff      * *
 
 timestep        {_g(run.dt)}
-
+{fill["clock"] if fill else ""}
 fix gravi all gravity {GRAVITY} vector 0.0 {_g(gy)} {_g(gz)}
 
 # walls: {walls_doc}
@@ -586,12 +689,7 @@ fix exitface all mesh/surface/planar file exitface.stl type {wall_type}
 {template_fixes}
 fix pdd all particledistribution/discrete {seed_distribution} {len(templates)} {distribution}
 
-# packets of {_g(extrude)} m depth behind the face every {insert_every} steps, moving at the insertion
-# velocity with no forces until they cross the face
-fix ins all insert/stream seed {seed_insert} distributiontemplate pdd nparticles {ins.n_particles} &
-    massrate {_g(ins.mass_rate)} vel constant {_g(ins.velocity[0])} {_g(ins.velocity[1])} {_g(ins.velocity[2])} &
-    overlapcheck yes insertion_face inface extrude_length {_g(extrude)}
-
+{insertion}
 fix integr all nve/sphere
 
 fix exitc all massflow/mesh mesh exitface vec_side 0. 0. 1. count once file exit_raw.txt writeTime
@@ -602,13 +700,13 @@ region inpipe cylinder z 0.0 0.0 {_g(rc)} 0.0 {_g(length)} units box
 region aboverim block {_g(-rc)} {_g(rc)} 0.0 {_g(hi[1])} 0.0 {_g(length)} units box
 region chuteR union 2 inpipe aboverim
 variable one  atom 1.0
-variable flow atom step>=f_release_fix_insert_stream[5]
+variable flow atom {"1.0" if fill else "step>=f_release_fix_insert_stream[5]"}
 variable fvx  atom vx*v_flow
 variable fvy  atom vy*v_flow
 variable fvz  atom vz*v_flow
 {species_vars}
 compute red all reduce/region chuteR sum {" ".join(fields)}
-variable time   equal step*dt
+variable time   equal {"step*dt-v_tfill" if fill else "step*dt"}
 variable nins   equal f_ins[1]
 variable nexit  equal f_exitc[2]
 variable mexit  equal f_exitc[1]
@@ -617,21 +715,13 @@ variable nflow  equal c_red[2]
 variable vx     equal c_red[3]/(c_red[2]+(c_red[2]==0))
 variable vy     equal c_red[4]/(c_red[2]+(c_red[2]==0))
 variable vz     equal c_red[5]/(c_red[2]+(c_red[2]==0))
-
+{fill["settle"] if fill else ""}
 thermo_style    custom {" ".join(thermo_cols)}
 thermo_modify   lost ignore norm no
 thermo          {run.record_every}
 thermo_modify   format float %.10g
 
-# ---- inflow record: every particle at its insertion step (steps 1, {insert_every + 1}, ...), with its
-# insertion position and step and its release step
-variable nextins equal {insert_steps}
-dump dins all custom {insert_every} ins_dump.txt id type radius f_release_fix_insert_stream[1] &
-    f_release_fix_insert_stream[2] f_release_fix_insert_stream[3] f_release_fix_insert_stream[4] &
-    f_release_fix_insert_stream[5]
-dump_modify dins every v_nextins thresh z < {_g(ch.insertion_z)} sort id &
-    format "%d %d %.17g %.17g %.17g %.17g %.17g %.17g"
-
+{inflow_dump}
 # ---- exit window: particles within {_g(window)} m of z = {length} every {exit_every} steps, to interpolate
 # each crossing time (exit_raw.txt prints the step time to 4 digits)
 dump dexit all custom {exit_every} exit_dump.txt id type x y z vx vy vz
@@ -639,12 +729,12 @@ dump_modify dexit thresh z > {_g(length - window)} sort id format "%d %d %.17g %
 
 # ---- run in chunks of {chunk} steps until every particle has been inserted and has left the chute
 # (exited or lost), or t >= TMAX
-variable nstepmax equal round(${{TMAX}}/{_g(run.dt)})
+variable nstepmax equal round(${{TMAX}}/{_g(run.dt)}){"+${nfill}" if fill else ""}
 variable left equal v_nstepmax-step
 variable nrun equal v_left+({chunk}<v_left)*({chunk}-v_left)
-{rest_vars}variable done equal (v_nins>={ins.n_particles})*(v_nchute==0){rest_test}
+{rest_vars}variable done equal {"" if fill else f"(v_nins>={ins.n_particles})*"}(v_nchute==0){rest_test}
 variable over equal step>=v_nstepmax
-{snapshot_dump}{events_text}label runloop
+{snapshot_dump}{fill["setup"] if fill else ""}{events_text}label runloop
 run ${{nrun}} pre no post no
 print "CHECK t=${{time}} nins=${{nins}} nchute=${{nchute}} nexit=${{nexit}}"
 if "${{done}} == 1" then "jump SELF finished"
@@ -771,14 +861,16 @@ def read_thermo(log) -> dict[str, np.ndarray]:
     """The thermo series of a deck's log.liggghts: `time` (T,) s, `step`, `n_inserted`, `n_exited`,
     `n_in_chute` (released particles in the chute), `velocity_mean` (T, 3) m/s and per species
     `n_by_species` (T, S) and `velocity_mean_by_species` (T, S, 3) (NaN where none), as
-    jaxchute's series. Repeated steps (each `run` chunk prints its first step again) are kept once."""
+    jaxchute's series. Repeated steps (each `run` chunk prints its first step again) are kept once;
+    of a log with several thermo styles (a fill's settle, then the run proper), the last one's rows."""
     header, rows = None, {}
     for line in Path(log).read_text().splitlines():
         tok = line.split()
         if not tok:
             continue
         if tok[0] == "Step":
-            header = tok
+            if tok != header:  # a new thermo_style (after a fill's settle): its rows only
+                header, rows = tok, {}
             continue
         if header is None or len(tok) != len(header):
             continue

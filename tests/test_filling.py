@@ -134,21 +134,21 @@ def test_bad_fill_input_on_the_command_line_exits_2_with_one_line(tmp_path, caps
     assert (
         main(
             [
-                "export-liggghts",
+                "optimise",
                 SMALL,
                 "--set",
                 "fill.enabled=true",
                 "--set",
                 "fill.n_particles=5",
                 "--out",
-                str(tmp_path),
+                str(tmp_path / "o.h5"),
             ]
         )
         == 2
     )
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 3 and all(line.startswith("jaxchute: error: fill.") for line in lines)
-    assert "nothing to fill" in lines[0] and "export-liggghts does not fill yet" in lines[2]
+    assert "nothing to fill" in lines[0] and "optimise does not fill yet" in lines[2]
 
 
 # ------------------------------------------------------------------------------ the settle
