@@ -76,7 +76,8 @@ axis = [0.0, 0.0, 1.0]
 point = [0.0, 0.0, 0.0]
 start = 0.0
 
-[insertion]
+[insertion]  # unused (the fill), but checked: a face that could carry its stream
+mass_rate = 0.01
 face_x = [{-radius / 2}, {radius / 2}]
 face_y = [{-radius / 2}, {radius / 2}]
 

@@ -138,7 +138,13 @@ def main():
     (run,), capacities = driver.run(
         model, [driver.Case(inputs, bed)], capacities=None, observe=periodic.profiles if a.periodic else sample
     )
-    wall = time.perf_counter() - t0
+    profile(model, inputs, run, capacities, time.perf_counter() - t0, a.reps, a.top, a.precision)
+
+
+def profile(model, inputs, run, capacities, wall, reps, top, precision):
+    """Print the step's timings and its op-level profile on the final state of a warm-up `run`
+    (driver.run's CaseRun of `model` with `inputs`, its `capacities`, `wall` s): `reps` steps
+    per timing, the `top` ops and source lines."""
     state, particles = jax.tree_util.tree_map(jnp.asarray, (run.state, run.particles))
     n_steps, n = int(state.step), model.n
     later = capacities.fitted()  # the room of a later run of the case
@@ -160,11 +166,17 @@ def main():
     gap = np.asarray(neighbors.minimum_image(jnp.asarray(position[i] - position[j]), model.domain.grid))
     touching = (np.linalg.norm(gap, axis=-1) < radius[i] + radius[j]) & kind[i] & kind[j]
     flowing = np.asarray(state.status) == FLOWING
-    on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.domain.rim_radius - radius)
-    print(
-        f"touching pairs {int(touching.sum())}, particles on the half-pipe {int(on_pipe.sum())} "
-        f"(room {contact_room} each); list entries {len(i)} in room for {nbrs.idx.shape[1]}"
-    )
+    facets = np.asarray(state.facets)
+    if model.domain.mesh is not None:  # its candidate facets per particle, padded with the facet count
+        near = np.sum(facets < model.domain.mesh.mesh.n, axis=1)[flowing]
+        walls = (
+            f"{model.domain.mesh.mesh.n} facets, candidates per flowing particle mean {near.mean():.2f}, "
+            f"max {near.max()} (room {facets.shape[1]})"
+        )
+    else:
+        on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.domain.rim_radius - radius)
+        walls = f"particles on the half-pipe {int(on_pipe.sum())} (room {contact_room} each)"
+    print(f"touching pairs {int(touching.sum())}, {walls}; list entries {len(i)} in room for {nbrs.idx.shape[1]}")
 
     def with_rebuilds(answer):
         """The step with the lists' (and a mesh's facets') rebuild decision fixed to `answer`."""
@@ -187,24 +199,24 @@ def main():
 
     # A rebuild timed on its own in a loop is loop-invariant (the same positions every time) and
     # XLA hoists it out of the loop: its cost is the step that always rebuilds less the step that never does.
-    never = per_call_ms(step_no_rebuild, (state, nbrs), a.reps)
-    always = per_call_ms(step_always_rebuild, (state, nbrs), max(1, a.reps // 20))
+    never = per_call_ms(step_no_rebuild, (state, nbrs), reps)
+    always = per_call_ms(step_always_rebuild, (state, nbrs), max(1, reps // 20))
     rows = [
-        ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), a.reps)),
+        ("step, rebuilding when it must", per_call_ms(full_step, (state, nbrs), reps)),
         ("step with no rebuild", never),
         ("step rebuilding every time", always),
         ("  a rebuild (the difference)", always - never),
     ]
-    print(f"N = {n}, {a.precision}")
+    print(f"N = {n}, {precision}")
     for name, ms in rows:
         print(f"{name:32s} {ms:8.3f} ms   {n / ms * 1e3:10.3g} particle-steps/s")
 
-    total, ops, lines = op_profile(full_step, (state, nbrs), max(1, a.reps // 2))
+    total, ops, lines = op_profile(full_step, (state, nbrs), max(1, reps // 2))
     print(f"\nop-level profile of the step (jax.profiler trace; {total:.0f} us per step in XLA ops)")
-    for us, op, where in ops[: a.top]:
+    for us, op, where in ops[:top]:
         print(f"{us:8.1f} us  {op[:30]:30s} {where}")
     print("\nby source line (innermost jaxchute frame of each op)")
-    for where, us in lines.most_common(a.top):
+    for where, us in lines.most_common(top):
         print(f"{us:8.1f} us  {100 * us / total:5.1f} %  {where}")
 
 
