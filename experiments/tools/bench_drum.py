@@ -29,6 +29,8 @@ particle-step and the ratios, with the load average before and after.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import resource
 import shutil
@@ -174,11 +176,11 @@ def window_deck(cfg, frame: dict, folder: Path) -> Path:
     return deck
 
 
-def jaxchute_window(cfg, frame: dict, runs: int = 2, profile_reps: int = 0) -> list[dict]:
+def jaxchute_window(cfg, frame: dict, runs: int = 2, profile_reps: int = 0) -> tuple[list[dict], str]:
     """The window in jaxchute `runs` times from the frame (every bead released at t = 0 with its
-    place and velocity): per run its CPU and wall seconds, steps and particles. With
-    `profile_reps`, then profile_step's timings and op-level profile of the step on the last
-    run's final state (that many steps per timing)."""
+    place and velocity): (per run its CPU and wall seconds, steps and particles; with
+    `profile_reps`, what profile_step prints of the step on the last run's final state, that
+    many steps per timing, else "")."""
     from jaxchute import driver, model
     from jaxchute.insertion import Inflow
 
@@ -203,11 +205,15 @@ def jaxchute_window(cfg, frame: dict, runs: int = 2, profile_reps: int = 0) -> l
         steps = int(run.state.step)
         rows.append({"cpu_s": cpu, "wall_s": wall, "steps": steps, "particle_steps": n * steps})
         print(f"jaxchute drum run {k + 1}: {steps} steps x {n} beads, {cpu:.1f} CPU s ({wall:.1f} s wall)", flush=True)
+    printed = ""
     if profile_reps:
         from experiments.tools.profile_step import profile
 
-        profile(m, model.case_inputs(m, 0.0), run, capacities, wall, profile_reps, 25, cfg.run.precision)
-    return rows
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            profile(m, model.case_inputs(m, 0.0), run, capacities, wall, profile_reps, 25, cfg.run.precision)
+        printed = out.getvalue()
+        print(printed, flush=True)
+    return rows, printed
 
 
 def chute(t_end: float, precision: str, runs: int = 3) -> list[dict]:
@@ -279,7 +285,7 @@ def main(argv=None) -> int:
     lig = {"cpu_s": cpu_w - cpu_0, "wall_s": wall_w - wall_0, "steps": steps_l, "particle_steps": n * steps_l}
     print(f"LIGGGHTS drum window: {cpu_w:.1f} - {cpu_0:.1f} (TMAX = 0) = {lig['cpu_s']:.1f} CPU s", flush=True)
 
-    jax_runs = jaxchute_window(cfg, frame, profile_reps=args.profile)
+    jax_runs, profiled = jaxchute_window(cfg, frame, profile_reps=args.profile)
     chute_runs = chute(args.chute_t_end, args.precision) if args.chute_t_end > 0 else []
     load_after = os.getloadavg()
 
@@ -325,6 +331,13 @@ def main(argv=None) -> int:
         + ("Chute runs (CPU s): " + ", ".join(f"{r['cpu_s']:.1f}" for r in chute_runs) + "." if chute_runs else ""),
         "",
     ]
+    if profiled:
+        lines += [
+            f"## jaxchute's step on the window's last state (profile_step.profile, {args.profile} steps a timing)",
+            "",
+            *("    " + line for line in profiled.splitlines()),
+            "",
+        ]
     report = Path(args.report or f"experiments/results/bench_drum_{n}.md")
     report.parent.mkdir(parents=True, exist_ok=True)
     report.write_text("\n".join(lines))
