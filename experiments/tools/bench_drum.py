@@ -2,10 +2,11 @@
 one sitting (issue 27, part 6): CPU seconds per particle-step.
 
     python -m experiments.tools.bench_drum [--n 10000] [--radius 0.05] [--depth 0.04] [--settle 0.25]
-        [--window 0.02] [--chute-t-end 0.5] [--report experiments/results/bench_drum_10000.md] [--profile REPS]
+        [--caps fan] [--window 0.02] [--chute-t-end 0.5] [--report FILE.md] [--profile REPS]
 
 The case: the paper's mixture (2 mm and 3 mm glass beads, 30 / 70 % by mass) in a drum of
-`radius` and `depth` (STL from experiments/tools/make_vessel_stl.py's `drum`, 48 flats),
+`radius` and `depth` (STL from experiments/tools/make_vessel_stl.py's `drum`, 48 flats, its end
+caps fans from the axis or, --caps rings, `ringed_cap`'s rings),
 gravity -y, turning at 20 rpm about its axis z. The fill: `export-liggghts` of the case with
 [fill] (a cylinder of n_particles = N inside the drum, insert/pack in LIGGGHTS) settles for
 `settle` s in LIGGGHTS (fill.settle_ke below reach, so the settle runs its whole settle_max_time);
@@ -247,6 +248,7 @@ def main(argv=None) -> int:
     p.add_argument("--window", type=float, default=0.02, help="s of the turning drum timed")
     p.add_argument("--chute-t-end", type=float, default=0.5, help="s of the chute timed (0: no chute)")
     p.add_argument("--precision", default="float32")
+    p.add_argument("--caps", choices=("fan", "rings"), default="fan", help="the end caps (make_vessel_stl.drum)")
     p.add_argument(
         "--profile", type=int, default=0, metavar="REPS", help="then profile the drum's step (REPS steps a timing)"
     )
@@ -263,7 +265,7 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     folder = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_drum_"))
     folder.mkdir(parents=True, exist_ok=True)
-    shell, ends = drum(args.radius, args.depth, SEGMENTS)
+    shell, ends = drum(args.radius, args.depth, SEGMENTS, args.caps)
     write_stl(folder / "drum_shell.stl", shell, name="drum_shell")
     write_stl(folder / "drum_ends.stl", ends, name="drum_ends")
     (folder / "drum.toml").write_text(
@@ -318,6 +320,7 @@ def main(argv=None) -> int:
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; load average (1, 5, 15 min) "
         f"{', '.join(f'{x:.2f}' for x in load_before)} before, {', '.join(f'{x:.2f}' for x in load_after)} after, "
         f"on {os.cpu_count()} cores. Drum radius {args.radius} m, depth {args.depth} m, {SEGMENTS} flats, "
+        f"end caps {args.caps} ({len(ends)} facets), "
         f"{RPM:g} rpm from t = 0; settled {args.settle} s in LIGGGHTS (insert/pack of export-liggghts; its end's "
         f"mean kinetic energy {settled_ke:.2e} J per bead); "
         f"window {args.window} s ({steps_l} steps of {cfg.run.dt} s) from that frame in both codes; "
