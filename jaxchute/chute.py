@@ -22,6 +22,15 @@ from jaxchute.walls import EndWall, HalfPipe
 GRAVITY = 9.81  # m/s^2, as in the reference decks
 
 
+def gravity_of(config, angle_deg=None):
+    """Gravity (3,) m/s^2 in the chute frame of a config, in float64 on the host: [gravity]
+    vector where given, else that of `angle_deg` (default chute.angle_deg)."""
+    if config.gravity.vector:
+        return np.asarray(config.gravity.vector, np.float64)
+    theta = np.deg2rad(float(config.chute.angle_deg if angle_deg is None else angle_deg))
+    return GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
+
+
 def gravity(angle_deg):
     """Gravity (m/s^2) in the chute frame for a chute inclined by angle_deg to the horizontal."""
     theta = jnp.deg2rad(angle_deg)
@@ -60,18 +69,20 @@ def exit_plane(config) -> tuple[tuple, float]:
     return tuple(float(c) for c in normal), float(normal @ np.asarray(config.outlet.point, np.float64))
 
 
+def motions(config) -> list:
+    """The mesh.Motion of each file of chute.mesh ([[mesh_motion]]; None: at rest)."""
+    moving = {m.file: mesh.Motion.of(m) for m in config.mesh_motion}
+    return [moving.get(f) for f in config.chute.mesh]
+
+
 def chute_walls(config) -> tuple:
     """(analytic walls, mesh.MeshWall or None) of `chute.walls`: the half-pipe and its end, or
     the meshes of chute.mesh (checked against the insertion face)."""
     if config.chute.walls != "mesh":
         return walls(config.chute.radius, config.chute.length), None
     _, skin = list_reach(config.species)
-    moving = {m.file: mesh.Motion.of(m) for m in config.mesh_motion}
     facets = mesh.MeshWall.of(
-        mesh.load_meshes(config.chute.mesh),
-        sizes.largest(config.species) / 2 + skin,
-        [moving.get(f) for f in config.chute.mesh],
-        config.run.t_end,
+        mesh.load_meshes(config.chute.mesh), sizes.largest(config.species) / 2 + skin, motions(config), config.run.t_end
     )
     mesh.check_face(facets.mesh, config)
     return (), facets

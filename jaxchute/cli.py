@@ -136,6 +136,14 @@ def _key_bounds(text: str) -> tuple[str, tuple[float, float]]:
 _keys = _list_of(str, "config keys, e.g. wall.friction,material.restitution")
 
 
+def _key_values(text: str) -> tuple[str, list[float]]:
+    """sweep's --over: (KEY, [V1, V2, ...])."""
+    key, sep, rest = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=V1,V2,..., e.g. mesh_motion.rpm=10,20,40")
+    return key.strip(), _list_of(float, "numbers V1,V2,...")(rest)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -241,9 +249,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--angles",
         type=_angles,
-        default=[15.0, 30.0, 45.0, 60.0],
+        default=None,
         metavar="A,B,...",
         help="angles in degrees (default 15,30,45,60)",
+    )
+    p.add_argument(
+        "--over",
+        type=_key_values,
+        default=None,
+        metavar="KEY=V1,V2,...",
+        help="instead of --angles, the values of one key a run takes per case (those of optimise --params, "
+        "e.g. mesh_motion.rpm=10,20,40 or wall.friction=0.2,0.4), at the config's angle; no checkpoint",
     )
     _add(p, "--seeds")
     _add_results(p, "jaxchute_sweep.h5")
@@ -951,6 +967,10 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
+    if args.over is not None:
+        return _sweep_over(cfg, args, argv)
+    if args.angles is None:
+        args.angles = [15.0, 30.0, 45.0, 60.0]
     refuse_angles(cfg, "sweep --angles")
     if cfg.fill.enabled and args.distributed:
         raise ConfigError(
@@ -1045,6 +1065,82 @@ def cmd_sweep(args, argv) -> int:
         results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv), output=output)
         return _report_sweep(results, args.out, args.figures)
     return _finish_sweep(results, output, args.figures, _command_line(argv), checkpoint)
+
+
+def _sweep_over(cfg, args, argv) -> int:
+    """`sweep --over KEY=V1,V2,...`: every value with every seed, ONE vmapped program
+    (sweep.run_variants), at the config's angle."""
+    from jaxchute import parameters
+
+    key, values = args.over
+    for flag, given in (
+        ("--angles", args.angles is not None),
+        ("--distributed", args.distributed),
+        ("--figures", args.figures is not None),
+    ):
+        if given:
+            raise UsageError(
+                f"{flag} with --over {key}=...: allowed: --over alone (its cases run at chute.angle_deg; draw its "
+                "figures from the results file)"
+            )
+    refuse_fill(cfg, "sweep --over")
+    parameters.check_keys([key], flag="--over")
+    values, note = distinct("--over", values)
+    if note:
+        print(f"{PROG} sweep: {note}", file=sys.stderr)
+    seeds, note = distinct("--seeds", args.seeds if args.seeds is not None else [cfg.insertion.seed])
+    if note:
+        print(f"{PROG} sweep: {note}", file=sys.stderr)
+    _check_cases(cfg, "--angles", [], "--seeds", seeds)
+    variants = []
+    for v in values:
+        try:
+            case = parameters.config_at(cfg, {key: v})
+        except ConfigError as e:
+            raise ConfigError(f"--over {key}={v:g}: {e}") from None
+        variants += [(case, s) for s in seeds]
+    _check_out_file(args.out, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite)))
+    from jaxchute.results import write_results
+    from jaxchute.sweep import run_variants
+
+    print(
+        f"{PROG} sweep: {len(values)} values of {key} x {len(seeds)} seeds = {len(variants)} cases, one vmapped "
+        "program (no checkpoint: an interrupted sweep --over starts again)",
+        file=sys.stderr,
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    results = run_variants(cfg, variants, progress=True, batch_size=args.batch_size, label=f"sweep over {key}")
+    print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    for r, (case, _) in zip(results, variants):
+        r.extra_attrs.update({"sweep_key": key, "sweep_value": parameters.values_of(case, [key])[0]})
+    write_results(output.path, results, command=_command_line(argv), output=output)
+    print(_over_table(results, key))
+    print(f"wrote {output.path}")
+    return _fault_status(results)
+
+
+def _over_table(results, key) -> str:
+    """The table of `sweep --over`: per case the key's value, the seed, exits and losses, the
+    per-case observables, and a drum's bed (radial segregation, repose angle) where it has one."""
+    shown = _table_observables()
+    bed = [k for k in ("radial_segregation", "repose_angle_deg") if any(k in r.extra_attrs for r in results)]
+    header = (key, "seed", "n_exited", "n_lost", *(o.symbol for o in shown), *bed)
+    rows = [
+        [
+            _fmt(r.extra_attrs["sweep_value"]),
+            str(r.seed),
+            str(r.n_exited),
+            str(r.n_lost),
+            *(_fmt(getattr(r, o.name, math.nan)) for o in shown),
+            *(_fmt(r.extra_attrs.get(k, math.nan)) for k in bed),
+        ]
+        for r in results
+    ]
+    return _aligned(header, rows)
 
 
 def _finish_sweep(results, output, figures, command, checkpoint) -> int:

@@ -395,8 +395,12 @@ class Analysis:
 
 
 OBJECTIVES = _observables.OBJECTIVES
-"""The scalars `jaxchute optimise` can minimise: the observables declared with a smooth twin
-(jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
+"""The scalars of a run's exits `jaxchute optimise` can minimise: the observables declared with a
+smooth twin (jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
+
+BED_OBJECTIVES = ("radial_segregation",)
+"""The scalars of a drum's bed at the end of a run (engine.collect, vessels.py) that `optimise`
+with the smoothed estimator can minimise (no smooth twin: the estimator smooths)."""
 
 
 TANGENT_DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")  # chunk.TangentDamping
@@ -407,7 +411,7 @@ class Optimise:
     """`jaxchute optimise`: what it minimises and how it estimates the angle derivative (or,
     with --params, the gradient in several keys)."""
 
-    objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES))
+    objective: str = key("segregation_intensity_weighted", STR, OneOf(OBJECTIVES + BED_OBJECTIVES))
     estimator: str = key("smoothed", STR, OneOf(("smoothed", "pathwise")))  # jaxchute/estimators.py
     learning_rate: float = key(2.0, REAL, POSITIVE, "deg")  # Adam's step size on the angle
     perturbation_deg: float = key(5.0, REAL, POSITIVE, "deg")  # std of the smoothed estimator's perturbations
@@ -1313,7 +1317,24 @@ def _check_fill(cfg: Config) -> None:
         )
 
 
+def _check_objective(cfg: Config) -> None:
+    o = cfg.optimise
+    if o.objective not in BED_OBJECTIVES:
+        return
+    if not any(m.rpm != 0 for m in cfg.mesh_motion):
+        raise ConfigError(
+            f'optimise.objective = "{o.objective}" is a turning drum\'s bed, but no [[mesh_motion]] turns; '
+            "allowed: a config with a turning mesh (rpm != 0), or one of " + ", ".join(OBJECTIVES)
+        )
+    if o.estimator != "smoothed":
+        raise ConfigError(
+            f'optimise.objective = "{o.objective}" with optimise.estimator = "{o.estimator}": the bed\'s index has '
+            'no derivative along a path; allowed: optimise.estimator = "smoothed"'
+        )
+
+
 _CROSS_CHECKS = (
+    _check_objective,
     _check_walls,
     _check_rolling_model,
     _check_large_species,
@@ -1414,30 +1435,32 @@ def apply_overrides(d: Mapping[str, Any], overrides: Iterable[str]) -> dict[str,
 
 def _override_per_mesh(out: dict, section: str, path: list[str], value: Any, text: str) -> None:
     """`SECTION=[...]` (every table) or `SECTION.N.KEY=value` (N the index of a [[SECTION]]
-    table; one past the last adds a table), SECTION one of PER_MESH; a relative `file` taken from
-    the current directory."""
+    table; one past the last adds a table), SECTION one of PER_MESH; a relative `file` given
+    here taken from the current directory (the file's own tables keep theirs)."""
     tables = out.get(section, [])
     if len(path) == 1:
-        tables = value
+        tables = [_from_here(t) for t in value] if isinstance(value, list) else value
     elif len(path) == 3 and path[1].isdigit() and int(path[1]) <= len(tables) and path[2] in SCHEMA[section]:
         if not isinstance(tables, list) or not all(isinstance(t, Mapping) for t in tables):
             raise ConfigError(f"--set {text}: {section} = {_show(tables)} is not an array of tables")
         tables = [dict(t) for t in tables] + ([{}] if int(path[1]) == len(tables) else [])
         tables[int(path[1])][path[2]] = value
+        if path[2] == "file":
+            tables[int(path[1])] = _from_here(tables[int(path[1])])
     else:
         raise ConfigError(
             f"--set {text}: {'.'.join(path)} is not a key; allowed: {section}.N.KEY=value (N the index of "
             f"a [[{section}]] table, one past the last for a new one; KEY one of "
             f"{', '.join(SCHEMA[section])}) or {section}=[...]"
         )
-    if isinstance(tables, list):
-        tables = [
-            {**t, "file": os.path.abspath(os.path.expanduser(t["file"]))}
-            if isinstance(t, Mapping) and isinstance(t.get("file"), str) and t["file"]
-            else t
-            for t in tables
-        ]
     out[section] = tables
+
+
+def _from_here(table):
+    """A [[mesh_...]] table given on the command line, its relative `file` taken from the current directory."""
+    if isinstance(table, Mapping) and isinstance(table.get("file"), str) and table["file"]:
+        return {**table, "file": os.path.abspath(os.path.expanduser(table["file"]))}
+    return table
 
 
 def _override_species(out: dict, path: list[str], value: Any, text: str) -> None:

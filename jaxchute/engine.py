@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxchute import collection, domain, driver, filling, observables, packing
+from jaxchute import collection, domain, driver, filling, observables, packing, vessels
 from jaxchute.config import config_to_toml, is_large, large_species_index
 from jaxchute.driver import SimulationFault
 from jaxchute.insertion import make_inflow
@@ -121,6 +121,9 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
             if completed
             else f"stopped at t_end = {config.run.t_end} s with particles still in the chute"
         )
+    drum = vessels.bed(
+        config, np.asarray(state.position, np.float64), diameter / 2, ~large, status == FLOWING
+    )
     capacity = capacities.list_sizes(capacities.n) if capacities else (0, 0)
     return Results(
         angle_deg=config.chute.angle_deg,
@@ -142,6 +145,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
         collection=box,
         extra_attrs={
             **experiment,
+            **drum,
             "message": message,
             "completed": completed,
             "fault": run.fault is not None,

@@ -49,7 +49,7 @@ from jaxchute import driver, parameters
 from jaxchute import objective as obj
 from jaxchute import sweep as sw
 from jaxchute.chunk import TangentDamping
-from jaxchute.config import is_large
+from jaxchute.config import BED_OBJECTIVES, OBJECTIVES, is_large
 from jaxchute.driver import SimulationFault
 from jaxchute.engine import collect
 from jaxchute.model import build, case_inputs
@@ -90,19 +90,27 @@ def scalar_fns(config, exit_time):
     host-side exit times), the mean exit speed and the throughput (objective.throughput)."""
     a = config.analysis
     n_bins = obj.bins_needed(exit_time, a.bin_width) + 2 if len(exit_time) else 1
-    return {
-        "objective": obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins),
+    fns = {
         "mean_exit_speed": obj.mean_exit_speed,
         "throughput": lambda exits: obj.throughput(exits, config.material.density),
     }
+    if config.optimise.objective in OBJECTIVES:  # (a bed's objective is not of the exits)
+        fns["objective"] = obj.objective(config.optimise.objective, a.bin_width, a.smoothing, n_bins)
+    return fns
 
 
 def scalars_of(results, config) -> dict:
-    """The SCALARS of one finished run (NaN where nothing exited)."""
+    """The SCALARS of one finished run (NaN where nothing exited); a bed's objective
+    (config.BED_OBJECTIVES) is the run's own (engine.collect: its extra_attrs)."""
     if results.n_exited == 0:
-        return {k: math.nan for k in SCALARS}
-    exits = exits_of_results(results, config)
-    return {k: float(f(exits)) for k, f in scalar_fns(config, results.exit_time).items()}
+        out = {k: math.nan for k in SCALARS}
+    else:
+        exits = exits_of_results(results, config)
+        out = {k: math.nan for k in SCALARS}
+        out.update({k: float(f(exits)) for k, f in scalar_fns(config, results.exit_time).items()})
+    if config.optimise.objective in BED_OBJECTIVES:
+        out["objective"] = float(results.extra_attrs.get(config.optimise.objective, math.nan))
+    return out
 
 
 # ------------------------------------------------------------------------------------------

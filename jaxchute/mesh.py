@@ -50,6 +50,7 @@ since their build (`needs_rebuild`), in the rest frame of every group.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass
@@ -130,18 +131,28 @@ class Motion:
     def moves(self) -> bool:
         return self.omega != 0.0 or any(v != 0.0 for v in self.velocity)
 
-    def placement(self, time, dtype):
-        """(rotation (3, 3), centre (3,)) at `time` (s, traced): a rest point x0 is at
-        rotation (x0 - point) + centre, centre = point + velocity (t - start)."""
-        tau = jnp.maximum(jnp.asarray(time, dtype) - self.start, 0.0)
-        return turned(jnp.asarray(self.axis, dtype), self.omega * tau), jnp.asarray(
-            self.point, dtype
-        ) + tau * jnp.asarray(self.velocity, dtype)
+    @property
+    def path(self) -> Motion:
+        """The motion without its rates (omega, velocity): what a compiled program fixes; the
+        rates are a case's (`Rates`)."""
+        return dataclasses.replace(self, omega=0.0, velocity=(0.0, 0.0, 0.0))
 
-    def rates(self, time, dtype):
-        """(angular velocity (3,) rad/s, velocity (3,) m/s) of the mesh at `time` (zero before start)."""
+    def placement(self, time, dtype, omega=None, velocity=None):
+        """(rotation (3, 3), centre (3,)) at `time` (s, traced): a rest point x0 is at
+        rotation (x0 - point) + centre, centre = point + velocity (t - start); `omega` (rad/s)
+        and `velocity` (3,) m/s: a case's rates (traced; default the motion's own)."""
+        omega = self.omega if omega is None else omega
+        velocity = jnp.asarray(self.velocity if velocity is None else velocity, dtype)
+        tau = jnp.maximum(jnp.asarray(time, dtype) - self.start, 0.0)
+        return turned(jnp.asarray(self.axis, dtype), omega * tau), jnp.asarray(self.point, dtype) + tau * velocity
+
+    def rates(self, time, dtype, omega=None, velocity=None):
+        """(angular velocity (3,) rad/s, velocity (3,) m/s) of the mesh at `time` (zero before
+        start); `omega`, `velocity`: as `placement`."""
+        omega = self.omega if omega is None else omega
+        velocity = jnp.asarray(self.velocity if velocity is None else velocity, dtype)
         going = (jnp.asarray(time, dtype) >= self.start).astype(dtype)
-        return going * self.omega * jnp.asarray(self.axis, dtype), going * jnp.asarray(self.velocity, dtype)
+        return going * omega * jnp.asarray(self.axis, dtype), going * velocity
 
     def swept(self, lower, upper, points, duration: float):
         """(lower, upper) m: a box holding `points` (n, 3) wherever the motion takes them within
@@ -160,6 +171,15 @@ class Motion:
             )
         shift = np.asarray(self.velocity) * duration
         return np.minimum(lower, lower + shift), np.maximum(upper, upper + shift)
+
+
+class Rates(NamedTuple):
+    """A case's rates of the mesh's bodies (traced, model.CaseInputs.mesh_rates): each body's
+    turning rate omega (B,) rad/s about its axis and its velocity (B, 3) m/s, once it has
+    started. The rest of a motion (axis, point, start, removal) is the compiled program's."""
+
+    omega: jnp.ndarray
+    velocity: jnp.ndarray
 
 
 def turned(axis, angle):
@@ -442,6 +462,35 @@ class MeshWall:
         """Some body is removed at a time (a plug)."""
         return any(math.isfinite(b.remove_at) for b in self.bodies)
 
+    def rates(self, motions, dtype) -> Rates:
+        """The Rates of a case whose meshes move as `motions` (a Motion or None per file of the
+        mesh): the bodies' own (the wall's `bodies`), with each body's rates those of its
+        files. ConfigError where a case's motions do not fit the bodies: a file turning about
+        another axis or point, starting or removed at another time, moving where its body is
+        at rest, or at rates other than its body's other files'."""
+        motions = [m or Motion() for m in motions]
+        body_of = [int(self.body[self.mesh.part == i][0]) for i in range(len(self.mesh.files))]
+        omega, velocity = [], []
+        for k, b in enumerate(self.bodies):
+            files = [i for i, j in enumerate(body_of) if j == k]
+            own = [motions[i] for i in files]
+            for i, m in zip(files, own):
+                if m.path != b.path or (m.moves and not b.moves):
+                    raise ConfigError(
+                        f"mesh_motion of {self.mesh.files[i]!r}: {_described(m)} where the compiled case has "
+                        f"{_described(b)}; allowed: other rpm or velocity only, on a mesh that moves"
+                    )
+                if (m.omega, m.velocity) != (own[0].omega, own[0].velocity):
+                    names = ", ".join(repr(self.mesh.files[j]) for j in files)
+                    raise ConfigError(
+                        f"mesh_motion of {self.mesh.files[i]!r}: rpm {m.omega * 30 / math.pi:g}, velocity "
+                        f"{list(m.velocity)} apart from its body's ({names} move as one); allowed: the same "
+                        "rpm and velocity for each of them"
+                    )
+            omega.append(own[0].omega)
+            velocity.append(own[0].velocity)
+        return Rates(jnp.asarray(omega, dtype), jnp.asarray(np.array(velocity, np.float64).reshape(-1, 3), dtype))
+
     def bounds(self):
         """(lower, upper) m: the facets' box, wherever their motion takes them within `duration`."""
         lower, upper = self.mesh.bounds()
@@ -485,10 +534,25 @@ class Frames(NamedTuple):
     velocity: jnp.ndarray
 
 
-def frames(wall: MeshWall, time, dtype) -> Frames:
-    """The Frames of the wall's bodies at `time` (s, traced), in `dtype`."""
-    placed = [b.placement(time, dtype) for b in wall.bodies]
-    rates = [b.rates(time, dtype) for b in wall.bodies]
+def _described(m: Motion) -> str:
+    """A motion in a sentence (for errors)."""
+    if not m.moves:
+        return "no motion" + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
+    return (
+        f"a motion about axis {list(m.axis)} through {list(m.point)} from {m.start:g} s"
+        + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
+    )
+
+
+def frames(wall: MeshWall, time, dtype, rates: Rates | None = None) -> Frames:
+    """The Frames of the wall's bodies at `time` (s, traced), in `dtype`, at a case's `rates`
+    (default the bodies' own)."""
+
+    def of(k):
+        return {} if rates is None else {"omega": rates.omega[k], "velocity": rates.velocity[k]}
+
+    placed = [b.placement(time, dtype, **of(k)) for k, b in enumerate(wall.bodies)]
+    rates = [b.rates(time, dtype, **of(k)) for k, b in enumerate(wall.bodies)]
     return Frames(
         jnp.stack([r for r, _ in placed]),
         jnp.stack([c for _, c in placed]),
@@ -498,12 +562,13 @@ def frames(wall: MeshWall, time, dtype) -> Frames:
     )
 
 
-def rest_positions(wall: MeshWall, position, time):
-    """(N, B, 3) m: each position carried into each body's rest frame at `time` (s); a body at
-    rest leaves it as it is. (N, 1, 3), the positions themselves, when no body moves."""
+def rest_positions(wall: MeshWall, position, time, rates: Rates | None = None):
+    """(N, B, 3) m: each position carried into each body's rest frame at `time` (s), the bodies
+    at a case's `rates` (default their own); a body at rest leaves it as it is. (N, 1, 3), the
+    positions themselves, when no body moves."""
     if not wall.moves:
         return position[:, None, :]
-    f = frames(wall, time, position.dtype)
+    f = frames(wall, time, position.dtype, rates)
     out = []
     for k, b in enumerate(wall.bodies):
         if b.moves:
@@ -530,16 +595,16 @@ def reference_width(wall: MeshWall | None) -> int:
     return 3 * len(wall.bodies) if wall is not None and wall.moves else 3
 
 
-def candidates(wall: MeshWall, position, radius, skin, room: int, time=0.0):
+def candidates(wall: MeshWall, position, radius, skin, room: int, time=0.0, rates: Rates | None = None):
     """(facets (N, room) int32, the most facets one particle had within reach): per particle
-    the facets within its radius plus `skin` (m) of `position` at `time` (s), ascending within
-    each body, padded with T; those past `room` are left out (an overflow when the count
-    exceeds `room`)."""
+    the facets within its radius plus `skin` (m) of `position` at `time` (s; the bodies at
+    `rates`, default their own), ascending within each body, padded with T; those past `room`
+    are left out (an overflow when the count exceeds `room`)."""
     cells, t = wall.cells, wall.mesh.n
     table = jnp.asarray(cells.table)
     f = wall.arrays(position.dtype)
     shape = jnp.asarray(cells.shape, jnp.int32)
-    rest = rest_positions(wall, position, time)  # (N, B, 3)
+    rest = rest_positions(wall, position, time, rates)  # (N, B, 3)
     nears, points = [], []
     for k in range(rest.shape[1]):
         index = jnp.floor((rest[:, k] - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
@@ -599,10 +664,19 @@ class Touches(NamedTuple):
 
 
 def contacts(
-    wall: MeshWall, position, radius, facets, slot_state, flowing, room: int, settle_room: int, time=0.0
+    wall: MeshWall,
+    position,
+    radius,
+    facets,
+    slot_state,
+    flowing,
+    room: int,
+    settle_room: int,
+    time=0.0,
+    rates: Rates | None = None,
 ) -> Touches:
     """The contacts of the flowing particles with their candidate facets (N, K) at `time` (s;
-    moving and removed bodies), on a flat list
+    moving bodies at `rates`, default their own, and removed bodies), on a flat list
     of the real candidates (their count follows the particles near the mesh, not N K).
     `slot_state` {name: (N, K, ...)}: the slots' contact state from the last step (a contact is
     open where any of it is non-zero).
@@ -632,7 +706,7 @@ def contacts(
     p = position[who]
     wall_velocity = wall_spin = None
     if wall.moves:  # the nearest point in the facet's body's rest frame, its gap turned back
-        fr = frames(wall, time, position.dtype)
+        fr = frames(wall, time, position.dtype, rates)
         body = f["body"][facet]
         rotation, centre = fr.rotation[body], fr.centre[body]
         rest = jnp.einsum("pji,pj->pi", rotation, p - centre) + fr.point[body]

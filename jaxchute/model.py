@@ -66,13 +66,15 @@ class Model:
 
 class CaseInputs(NamedTuple):
     """What a run takes per case as traced values: the chute angle (deg), gravity in the chute
-    frame (3,) m/s^2 (`chute.gravity` of the angle) and the effective contact properties by
-    species pair (S, S) and by species against the walls (S,)."""
+    frame (3,) m/s^2 (`chute.gravity` of the angle), the effective contact properties by
+    species pair (S, S) and by species against the walls (S,), and on a moving mesh its
+    bodies' rates (mesh.Rates: rad/s, m/s; None without one)."""
 
     angle_deg: jnp.ndarray
     gravity: jnp.ndarray
     pair_material: contact.Material
     wall_material: contact.Material
+    mesh_rates: object = None
 
 
 def materials(config, dtype):
@@ -230,16 +232,27 @@ def domain_of(case, dtype, column_depth=None) -> Domain:
 
 
 def case_inputs(model: Model, angle_deg, config=None) -> CaseInputs:
-    """The CaseInputs at `angle_deg` of the model's own materials, or of `config`'s ([material]
-    and [wall]: a case of the model's shape with other contact properties). Gravity is computed
+    """The CaseInputs at `angle_deg` of the model's own materials and mesh rates, or of
+    `config`'s ([material], [wall] and [[mesh_motion]]'s rpm and velocity: a case of the
+    model's shape with other contact properties and rates). Gravity is computed
     here, in float64 on the host, and rounded once to the run's precision: the same bits however
     the case is then batched."""
-    theta = np.deg2rad(float(angle_deg))
-    gravity = chute.GRAVITY * np.array([0.0, -np.cos(theta), np.sin(theta)])
-    if model.case.gravity.vector:  # a vessel's own gravity: the angle does not enter
-        gravity = np.asarray(model.case.gravity.vector, np.float64)
+    gravity = chute.gravity_of(model.case, angle_deg)  # a vessel's own gravity: the angle does not enter
     pair, wall = (model.pair_material, model.wall_material) if config is None else materials(config, model.dtype)
-    return CaseInputs(jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), pair, wall)
+    return CaseInputs(
+        jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), pair, wall, mesh_rates(model, config)
+    )
+
+
+def mesh_rates(model: Model, config=None):
+    """The rates of the model's moving mesh (mesh.Rates) as `config` moves its meshes (default the
+    model's own); None without a moving mesh. ConfigError where `config`'s motions are not the
+    model's but for their rpm and velocity."""
+    wall = model.domain.mesh
+    if wall is None or (config is None and not wall.moves):
+        return None
+    rates = wall.rates(chute.motions(model.case if config is None else config), model.dtype)  # (checked)
+    return rates if wall.moves else None
 
 
 def make_particles(model: Model, inflow) -> Particles:

@@ -311,6 +311,8 @@ def optimise_design(
         rng.bit_generator.state = json.loads(resume["rng"])
 
     depth = parameters.deepest_column(config, keys, bounds, seeds)  # one Model for every iteration
+    if parameters.TURNING in keys:  # ... at the fastest rpm of the bounds (parameters.fastest)
+        config = parameters.config_at(config, {parameters.TURNING: bounds[parameters.TURNING][1]})
 
     def evaluate(u):
         t0 = time.perf_counter()

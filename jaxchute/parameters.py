@@ -13,6 +13,9 @@ release time, place and velocity, host arrays). So the keys of DESIGN move per c
 - [material] and [wall] friction, rolling_friction, restitution: CaseInputs' materials (a
   collection box keeps the config's [wall] E, nu and rolling friction, and a [[mesh_material]]
   its own values: both are the Model's);
+- mesh_motion.rpm (TURNING): CaseInputs' mesh rates (mesh.Rates), every turning mesh at that
+  speed; the Model's is the fastest of the cases (`fastest`: its bounds and blow-up speed hold
+  every case's);
 - insertion.velocity.z (the downstream component of insertion.velocity) and insertion.mass_rate:
   the case's inflow, drawn for its values (the same seed: the same random stream, but another
   draw, since the packets' sizes and the column's depth change). The Model makes room for the
@@ -23,6 +26,7 @@ NOT_TRACED names the float keys that are not, and why. Every other key is refuse
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -38,8 +42,13 @@ DESIGN = {
     "material.restitution": "",
     "insertion.velocity.z": "m/s",
     "insertion.mass_rate": "kg/s",
+    "mesh_motion.rpm": "rpm",
 }
-"""The keys `optimise --params` moves, with their units."""
+"""The keys `optimise --params` and `sweep --over` move, with their units."""
+
+TURNING = "mesh_motion.rpm"
+"""The turning speed (rpm, > 0) of every mesh of [[mesh_motion]] that turns, each in its own
+sense: a drum's shell and end caps together."""
 
 INFLOW_KEYS = ("insertion.velocity.z", "insertion.mass_rate")
 """The keys that change a case's inflow, not its CaseInputs."""
@@ -64,22 +73,28 @@ def _allowed() -> str:
     return ", ".join(DESIGN)
 
 
-def check_keys(keys) -> list:
-    """The `keys` of --params, checked: each one of DESIGN, once; ConfigError naming the key."""
+def check_keys(keys, flag: str = "--params") -> list:
+    """The `keys` of --params (or sweep's --over, `flag`), checked: each one of DESIGN, once;
+    ConfigError naming the key."""
     keys = list(keys)
     if not keys:
-        raise ConfigError(f"--params is empty; allowed: one or more of {_allowed()}")
+        raise ConfigError(f"{flag} is empty; allowed: one or more of {_allowed()}")
     for k in keys:
         if k in DESIGN:
             continue
         if k in NOT_TRACED:
-            raise ConfigError(f"--params {k}: not taken per case ({NOT_TRACED[k]}); allowed: {_allowed()}")
+            raise ConfigError(f"{flag} {k}: not taken per case ({NOT_TRACED[k]}); allowed: {_allowed()}")
         section, _, name = k.partition(".")
+        if section in ("mesh_motion", "mesh_material"):
+            raise ConfigError(
+                f"{flag} {k}: a [[{section}]] key that a run cannot move per case (only {TURNING}: every turning "
+                f"mesh's speed); allowed: {_allowed()}"
+            )
         if name in SCHEMA.get(section, {}):
-            raise ConfigError(f"--params {k}: a config key that optimise cannot move per case; allowed: {_allowed()}")
-        raise ConfigError(f"--params {k}: no such config key; allowed: {_allowed()}")
+            raise ConfigError(f"{flag} {k}: a config key that a run cannot move per case; allowed: {_allowed()}")
+        raise ConfigError(f"{flag} {k}: no such config key; allowed: {_allowed()}")
     if len(set(keys)) != len(keys):
-        raise ConfigError(f"--params {','.join(keys)} names a key twice; allowed: each key once")
+        raise ConfigError(f"{flag} {','.join(keys)} names a key twice; allowed: each key once")
     return keys
 
 
@@ -101,6 +116,8 @@ def values_of(config, keys) -> list:
     for k in keys:
         if k == "insertion.velocity.z":
             out.append(float(config.insertion.velocity[2]))
+        elif k == TURNING:
+            out.append(abs(_turning(config)[0].rpm))
         else:
             section, name = k.split(".")
             out.append(float(getattr(getattr(config, section), name)))
@@ -114,10 +131,41 @@ def config_at(config, values: dict):
         if k == "insertion.velocity.z":
             vx, vy, _ = config.insertion.velocity
             sections.setdefault("insertion", {})["velocity"] = [vx, vy, float(v)]
+        elif k == TURNING:
+            if not float(v) > 0:
+                raise ConfigError(f"{TURNING} = {v!r}: allowed: a turning speed > 0 rpm (each mesh keeps its sense)")
+            _turning(config)
+            sections["mesh_motion"] = [
+                dataclasses.replace(m, rpm=math.copysign(float(v), m.rpm)) if m.rpm != 0 else m
+                for m in config.mesh_motion
+            ]
         else:
             section, name = k.split(".")
             sections.setdefault(section, {})[name] = float(v)
     return replace(config, **sections)
+
+
+def _turning(config) -> list:
+    """The [[mesh_motion]] tables that turn (rpm != 0); ConfigError when none does."""
+    turning = [m for m in config.mesh_motion if m.rpm != 0]
+    if not turning:
+        raise ConfigError(f"{TURNING}: no [[mesh_motion]] turns (rpm != 0); allowed: a config with a turning mesh")
+    return turning
+
+
+def fastest(config, variants):
+    """`config` with each [[mesh_motion]] at the speed of its fastest among `config` and the
+    `variants` (configs of the same meshes): the Model whose bounds and blow-up speed hold every
+    case's (a turning mesh sweeps the same box at any nonzero rpm; the blow-up speed grows with
+    it)."""
+    if not config.mesh_motion:
+        return config
+    tables = list(config.mesh_motion)
+    for v in variants:
+        for i, (m, other) in enumerate(zip(tables, v.mesh_motion)):
+            if abs(other.rpm) > abs(m.rpm):
+                tables[i] = dataclasses.replace(m, rpm=other.rpm)
+    return replace(config, mesh_motion=tables) if tables != list(config.mesh_motion) else config
 
 
 def check_design(config, keys, bounds, inits=None) -> tuple[dict, dict]:

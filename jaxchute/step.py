@@ -138,12 +138,20 @@ def pair_forces(state: State, particles: Particles, idx, model: Model, material:
 
 
 def wall_forces(
-    state: State, particles: Particles, model: Model, material: Material, capacity: int, up, facet_room: int = 0
+    state: State,
+    particles: Particles,
+    model: Model,
+    material: Material,
+    capacity: int,
+    up,
+    facet_room: int = 0,
+    mesh_rates=None,
 ):
     """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, the
     most particles touching one listed wall (those past the first `capacity` are left out), and
     the candidate pairs of a mesh (those past `facet_room` are left out: an overflow).
-    `material`: (S,) by species; `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it).
+    `material`: (S,) by species; `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it);
+    `mesh_rates`: a moving mesh's rates (mesh.Rates, CaseInputs.mesh_rates; None: its own).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
     paper case's flow at 30 degrees) is evaluated on a contact list of the touching particles,
@@ -232,7 +240,16 @@ def wall_forces(
         pairs scattered back into the particles' facet slots (N, K, ...)."""
         slots = {f: v[:, k:] for f, v in state.wall.items()}
         touch = mesh.contacts(
-            model.domain.mesh, state.position, radius, state.facets, slots, flowing, facet_room, 2 * capacity, time
+            model.domain.mesh,
+            state.position,
+            radius,
+            state.facets,
+            slots,
+            flowing,
+            facet_room,
+            2 * capacity,
+            time,
+            mesh_rates,
         )
         source = jnp.where(touch.carry >= 0, touch.carry, touch.slot)
         flat, n_touching = compact(touch.overlap > 0, capacity)
@@ -332,7 +349,7 @@ def interact(
         f_pair, t_pair, pair, n_pairs = pairs(state, particles, idx, model, inputs.pair_material)
     up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
     f_wall, t_wall, wall, n_walls, facet_pairs = wall_forces(
-        state, particles, model, inputs.wall_material, capacity, up, facet_room
+        state, particles, model, inputs.wall_material, capacity, up, facet_room, inputs.mesh_rates
     )
     n_contacts = jnp.maximum(n_pairs, n_walls).astype(jnp.int32)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
@@ -392,14 +409,20 @@ def step_parts(
 
     def rest(state):
         """The positions in the rest frame of each body of the mesh (N, 3 B)."""
-        return mesh.rest_positions(model.domain.mesh, state.position, state.step * model.dt).reshape(
-            state.position.shape[0], -1
-        )
+        return mesh.rest_positions(
+            model.domain.mesh, state.position, state.step * model.dt, inputs.mesh_rates
+        ).reshape(state.position.shape[0], -1)
 
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""
         found, most = mesh.candidates(
-            model.domain.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1], state.step * model.dt
+            model.domain.mesh,
+            state.position,
+            particles.radius,
+            grid.skin,
+            state.facets.shape[1],
+            state.step * model.dt,
+            inputs.mesh_rates,
         )
         k = model.domain.wall_slots  # the mesh's slots come after the other walls'
         moved = mesh.remap({f: v[:, k:] for f, v in state.wall.items()}, state.facets, found)

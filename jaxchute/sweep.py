@@ -20,7 +20,7 @@ import os
 import jax
 import numpy as np
 
-from jaxchute import driver, filling
+from jaxchute import driver, filling, parameters
 from jaxchute.engine import case_config, collect
 from jaxchute.insertion import make_inflow
 from jaxchute.model import build, case_inputs, column_depth_of, initial_state
@@ -99,9 +99,10 @@ def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
 
 def run_variants(config, variants, progress=False, batch_size=None, label="variants", column_depth=None):
     """Run cases that differ from `config` in the keys a run takes per case (parameters.DESIGN:
-    the angle, [material] and [wall]'s contact properties, the inflow's speed and mass rate):
-    `variants` is a list of (case config, seed), all ONE vmapped batch of one Model (built from
-    `config`, with room for the deepest waiting column among the cases' inflows), each case with
+    the angle, [material] and [wall]'s contact properties, the inflow's speed and mass rate,
+    the meshes' rpm): `variants` is a list of (case config, seed), all ONE vmapped batch of one
+    Model (built from `config` at the fastest of the cases' rpm, parameters.fastest, with room
+    for the deepest waiting column among the cases' inflows), each case with
     its own CaseInputs (model.case_inputs of its config) and inflow. Returns one `Results` per
     case, in order, each of its own config. `column_depth` (m): room for at least so deep a
     column (parameters.deepest_column: the same Model, no new trace, over many calls)."""
@@ -110,6 +111,7 @@ def run_variants(config, variants, progress=False, batch_size=None, label="varia
         return []
     inflows = [make_inflow(case_config(cfg, cfg.chute.angle_deg, s), seed=s) for cfg, s in variants]
     depth = max([column_depth or 0.0] + [column_depth_of(cfg, inflow) for (cfg, _), inflow in zip(variants, inflows)])
+    config = parameters.fastest(config, [cfg for cfg, _ in variants])
     model = build(config, column_depth=depth)
     devices = list(jax.local_devices())
     n_slots = n_slots_for(config, len(variants), batch_size, devices)

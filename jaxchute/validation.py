@@ -75,10 +75,11 @@ def _config(n_particles, dt, restitution, friction, precision, rolling_friction=
     )
 
 
-def _trajectory(model, inflow, gravity, n_steps):
+def _trajectory(model, inflow, gravity, n_steps, config=None):
     """Positions, velocities, spins and forces after every step (n_steps, N, 3): a driver run
-    that records every step (chunk.trajectory)."""
-    inputs = case_inputs(model, 0.0)._replace(gravity=np.asarray(gravity, model.dtype))
+    that records every step (chunk.trajectory); `config`: a case's contact properties and mesh
+    rates (model.case_inputs; default the model's own)."""
+    inputs = case_inputs(model, 0.0, config)._replace(gravity=np.asarray(gravity, model.dtype))
     (run,), _ = driver.run(model, [driver.Case(inputs, inflow)], observe=trajectory, last_step=n_steps)
     if run.fault:
         raise SimulationFault(run.fault)

@@ -85,6 +85,36 @@ def surface_speed(position, velocity, radius) -> float:
     return float(np.mean(np.linalg.norm(np.asarray(velocity, float)[top, :2], axis=1)))
 
 
+def cross_section(position, axis, point, up) -> np.ndarray:
+    """Positions (n, 3) m carried into a drum's cross-section (n, 2) m about its `axis` through
+    `point`: y along `up`'s part normal to the axis, x along y x axis (x across, y up, the drum
+    turning about z for a positive rpm)."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    y = np.asarray(up, float) - (np.asarray(up, float) @ axis) * axis
+    y /= np.linalg.norm(y)
+    x = np.cross(y, axis)
+    offset = np.asarray(position, float) - np.asarray(point, float)
+    return np.stack([offset @ x, offset @ y], axis=1)
+
+
+def bed(config, position, radius, small, in_bed) -> dict:
+    """A turning drum's bed at the end of a run ({} without a turning [[mesh_motion]]): its
+    radial segregation index and dynamic angle of repose (deg) in the cross-section of the
+    first turning mesh, of the particles `in_bed` (n,) bool (position (n, 3) m, radius (n,) m,
+    small (n,) bool)."""
+    turning = [m for m in config.mesh_motion if m.rpm != 0]
+    if not turning or not np.any(in_bed):
+        return {}
+    from jaxchute.chute import gravity_of
+
+    m = turning[0]
+    section = cross_section(np.asarray(position)[in_bed], m.axis, m.point, -gravity_of(config))
+    return {
+        "radial_segregation": radial_segregation(section, np.asarray(small)[in_bed]),
+        "repose_angle_deg": repose_angle(section, np.asarray(radius)[in_bed]),
+    }
+
+
 def radial_segregation(position, small) -> float:
     """A drum's radial segregation index: (mean distance of the large beads from the bed's
     centroid - that of the small ones) / the mean distance of all, in the cross-section
