@@ -121,9 +121,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
             if completed
             else f"stopped at t_end = {config.run.t_end} s with particles still in the chute"
         )
-    drum = vessels.bed(
-        config, np.asarray(state.position, np.float64), diameter / 2, ~large, status == FLOWING
-    )
+    drum = vessels.bed(config, np.asarray(state.position, np.float64), diameter / 2, ~large, status == FLOWING)
     capacity = capacities.list_sizes(capacities.n) if capacities else (0, 0)
     return Results(
         angle_deg=config.chute.angle_deg,

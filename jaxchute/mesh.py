@@ -538,9 +538,8 @@ def _described(m: Motion) -> str:
     """A motion in a sentence (for errors)."""
     if not m.moves:
         return "no motion" + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
-    return (
-        f"a motion about axis {list(m.axis)} through {list(m.point)} from {m.start:g} s"
-        + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
+    return f"a motion about axis {list(m.axis)} through {list(m.point)} from {m.start:g} s" + (
+        f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else ""
     )
 
 

@@ -409,9 +409,9 @@ def step_parts(
 
     def rest(state):
         """The positions in the rest frame of each body of the mesh (N, 3 B)."""
-        return mesh.rest_positions(
-            model.domain.mesh, state.position, state.step * model.dt, inputs.mesh_rates
-        ).reshape(state.position.shape[0], -1)
+        return mesh.rest_positions(model.domain.mesh, state.position, state.step * model.dt, inputs.mesh_rates).reshape(
+            state.position.shape[0], -1
+        )
 
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""

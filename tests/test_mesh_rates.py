@@ -126,7 +126,10 @@ def test_a_sweep_over_rpm_is_one_program_and_each_case_is_its_single_run(tmp_pat
         assert swept[1].attrs[key] == single.attrs[key]
     assert swept[0].attrs["repose_angle_deg"] != swept[1].attrs["repose_angle_deg"]  # the rates did enter
     with h5py.File("s.h5") as f:
-        assert f["runs"]["0000"].attrs["sweep_key"] == "mesh_motion.rpm" and f["runs"]["0001"].attrs["sweep_value"] == 120.0
+        assert (
+            f["runs"]["0000"].attrs["sweep_key"] == "mesh_motion.rpm"
+            and f["runs"]["0001"].attrs["sweep_value"] == 120.0
+        )
 
 
 def test_the_smoothed_estimator_reads_a_drum_bed():

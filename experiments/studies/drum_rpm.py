@@ -124,7 +124,9 @@ def main(argv=None) -> int:
         by_rpm[rpm_of(res)].append(bed(res, "radial_segregation"))
         repose[rpm_of(res)].append(bed(res, "repose_angle_deg"))
     mean = np.array([np.mean(by_rpm[r]) for r in rpms])
-    se = np.array([np.std(by_rpm[r], ddof=1) / math.sqrt(len(by_rpm[r])) if len(by_rpm[r]) > 1 else math.nan for r in rpms])
+    se = np.array(
+        [np.std(by_rpm[r], ddof=1) / math.sqrt(len(by_rpm[r])) if len(by_rpm[r]) > 1 else math.nan for r in rpms]
+    )
     slope, intercept = np.polyfit(rpms, mean, 1)
     common.log("optimise")
     bounds = (min(rpms), max(rpms))
@@ -181,7 +183,9 @@ def main(argv=None) -> int:
     ax.errorbar(rpms, mean, yerr=se, fmt="o-", capsize=3, label="sweep (mean +- SE over seeds)")
     for row in rows:
         dx = 0.08 * (bounds[1] - bounds[0])
-        ax.plot([row["rpm"] - dx, row["rpm"] + dx], [row["J"] - row["gradient"] * dx, row["J"] + row["gradient"] * dx], "r-")
+        ax.plot(
+            [row["rpm"] - dx, row["rpm"] + dx], [row["J"] - row["gradient"] * dx, row["J"] + row["gradient"] * dx], "r-"
+        )
         ax.plot(row["rpm"], row["J"], "rs")
     ax.plot([], [], "rs-", label="optimise iterates, estimated slope")
     ax.set_xlabel("drum speed (rpm)")
