@@ -259,7 +259,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="KEY=V1,V2,...",
         help="instead of --angles, the values of one key a run takes per case (those of optimise --params, "
-        "e.g. mesh_motion.rpm=10,20,40 or wall.friction=0.2,0.4), at the config's angle; no checkpoint",
+        "e.g. mesh_motion.rpm=10,20,40 or wall.friction=0.2,0.4), at the config's angle",
     )
     _add(p, "--seeds")
     _add_results(p, "jaxchute_sweep.h5")
@@ -944,6 +944,21 @@ def cmd_resume(args, argv) -> int:
                 resume=state,
             )
             return _finish_calibrate(fit, meta["seeds"], output, meta["command_line"], checkpoint)
+        if "over" in meta:  # sweep --over KEY=values
+            from jaxchute.sweep import run_variants
+
+            key, values = meta["over"]
+            variants = _variants(cfg, key, values, meta["seeds"])
+            results = run_variants(
+                cfg,
+                variants,
+                progress=True,
+                batch_size=meta["n_slots"],
+                label=f"sweep over {key}",
+                checkpoint=checkpoint,
+                resume=state,
+            )
+            return _finish_over(results, variants, key, output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
         cases = [tuple(c) for c in meta["cases"]]
@@ -1092,6 +1107,43 @@ def _sweep_over(cfg, args, argv) -> int:
     if note:
         print(f"{PROG} sweep: {note}", file=sys.stderr)
     _check_cases(cfg, "--angles", [], "--seeds", seeds)
+    variants = _variants(cfg, key, values, seeds)
+    _check_out_file(args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite)))
+    from jaxchute.sweep import n_slots_for, run_variants
+
+    print(
+        f"{PROG} sweep: {len(values)} values of {key} x {len(seeds)} seeds = {len(variants)} cases, one vmapped batch",
+        file=sys.stderr,
+        flush=True,
+    )
+    meta = {
+        "command": "sweep",
+        "over": [key, values],
+        "seeds": seeds,
+        "cases": [[v, s] for v in values for s in seeds],  # (value of the key, seed)
+        "out": args.out,
+        "figures": None,
+        "n_slots": n_slots_for(parameters.fastest(cfg, [c for c, _ in variants]), len(variants), args.batch_size),
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    t0 = time.perf_counter()
+    with _ResumeHint(checkpoint):
+        results = run_variants(
+            cfg, variants, progress=True, batch_size=meta["n_slots"], label=f"sweep over {key}", checkpoint=checkpoint
+        )
+    print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return _finish_over(results, variants, key, output, meta["command_line"], checkpoint)
+
+
+def _variants(cfg, key, values, seeds) -> list:
+    """The (config, seed) cases of `sweep --over KEY=values`: each value with each seed."""
+    from jaxchute import parameters
+
     variants = []
     for v in values:
         try:
@@ -1099,25 +1151,18 @@ def _sweep_over(cfg, args, argv) -> int:
         except ConfigError as e:
             raise ConfigError(f"--over {key}={v:g}: {e}") from None
         variants += [(case, s) for s in seeds]
-    _check_out_file(args.out, args.overwrite)
-    _check_case(cfg)
-    _start_jax()
-    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite)))
-    from jaxchute.results import write_results
-    from jaxchute.sweep import run_variants
+    return variants
 
-    print(
-        f"{PROG} sweep: {len(values)} values of {key} x {len(seeds)} seeds = {len(variants)} cases, one vmapped "
-        "program (no checkpoint: an interrupted sweep --over starts again)",
-        file=sys.stderr,
-        flush=True,
-    )
-    t0 = time.perf_counter()
-    results = run_variants(cfg, variants, progress=True, batch_size=args.batch_size, label=f"sweep over {key}")
-    print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+
+def _finish_over(results, variants, key, output, command, checkpoint) -> int:
+    from jaxchute import parameters
+    from jaxchute.results import write_results
+
     for r, (case, _) in zip(results, variants):
         r.extra_attrs.update({"sweep_key": key, "sweep_value": parameters.values_of(case, [key])[0]})
-    write_results(output.path, results, command=_command_line(argv), output=output)
+    write_results(output.path, results, command=command, output=output)
+    if checkpoint is not None:
+        checkpoint.done()
     print(_over_table(results, key))
     print(f"wrote {output.path}")
     return _fault_status(results)

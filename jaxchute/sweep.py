@@ -97,7 +97,16 @@ def n_slots_for(config, n_cases, batch_size=None, devices=None) -> int:
     return len(pad_cases(min(max(batch_size, 1), n_cases), len(devices)))
 
 
-def run_variants(config, variants, progress=False, batch_size=None, label="variants", column_depth=None):
+def run_variants(
+    config,
+    variants,
+    progress=False,
+    batch_size=None,
+    label="variants",
+    column_depth=None,
+    checkpoint=None,
+    resume=None,
+):
     """Run cases that differ from `config` in the keys a run takes per case (parameters.DESIGN:
     the angle, [material] and [wall]'s contact properties, the inflow's speed and mass rate,
     the meshes' rpm): `variants` is a list of (case config, seed), all ONE vmapped batch of one
@@ -105,7 +114,8 @@ def run_variants(config, variants, progress=False, batch_size=None, label="varia
     for the deepest waiting column among the cases' inflows), each case with
     its own CaseInputs (model.case_inputs of its config) and inflow. Returns one `Results` per
     case, in order, each of its own config. `column_depth` (m): room for at least so deep a
-    column (parameters.deepest_column: the same Model, no new trace, over many calls)."""
+    column (parameters.deepest_column: the same Model, no new trace, over many calls).
+    `checkpoint`, `resume`: as `driver.run` (the same variants, batch size and depth)."""
     variants = [(cfg, int(s)) for cfg, s in variants]
     if not variants:
         return []
@@ -126,6 +136,8 @@ def run_variants(config, variants, progress=False, batch_size=None, label="varia
         devices=devices,
         progress=progress,
         label=f"{label}: {len(cases)} cases in {n_slots} slots",
+        checkpoint=checkpoint,
+        resume=resume,
     )
     return [collect(case_config(cfg, cfg.chute.angle_deg, s), run, capacities) for (cfg, s), run in zip(variants, runs)]
 

@@ -158,3 +158,31 @@ def test_optimise_moves_a_drum_rpm_on_its_bed(tmp_path, monkeypatch, capsys):
         assert np.isfinite(g["value_objective"][0]) and np.isfinite(g["mesh_motion.rpm.gradient"][0]).all()
         rpm = [run_config(r.attrs["config_toml"]).mesh_motion[0].rpm for r in f["runs"].values()]
     assert all(10.0 <= x <= 60.0 for x in rpm) and rpm[0] != rpm[1]
+
+
+@pytest.mark.slow
+def test_an_interrupted_sweep_over_rpm_resumes_to_the_same_results(tmp_path, monkeypatch, capsys):
+    """tests/test_checkpoint.py's check for `sweep --over`: a Ctrl-C at the third chunk
+    boundary, then `jaxchute resume`, gives the results file of a sweep that never stopped."""
+    from test_checkpoint import _interrupt_after
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["sweep", DRUM, "--over", "mesh_motion.rpm=20,120", "--seeds", "0"]
+    argv += [x for s in TINY for x in ("--set", s)]
+    assert main([*argv, "--out", "whole.h5"]) == 0
+    _interrupt_after(monkeypatch, 3)
+    assert main([*argv, "--set", "run.checkpoint_every=1e-9", "--out", "cut.h5"]) == 130
+    assert "jaxchute resume cut.h5.checkpoint" in capsys.readouterr().err
+    monkeypatch.undo()
+    monkeypatch.chdir(tmp_path)
+    assert main(["resume", "cut.h5.checkpoint"]) == 0
+    assert not Path("cut.h5.checkpoint").exists()
+    (a, _), (b, _) = load_results("whole.h5"), load_results("cut.h5")
+    assert len(a) == len(b) == 2
+    for x, y in zip(a, b):  # every attribute but the clock's and the config's checkpoint_every (NaN equal to NaN)
+        clock = {"wall_time_s", "created", "config_toml"}
+        np.testing.assert_equal(
+            {k: v for k, v in x.attrs.items() if k not in clock}, {k: v for k, v in y.attrs.items() if k not in clock}
+        )
+        for key in x.series:
+            np.testing.assert_array_equal(x.series[key], y.series[key], err_msg=key)
