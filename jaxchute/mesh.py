@@ -39,7 +39,8 @@ nearest points and the LIGGGHTS rules are those of a mesh at rest; the contact's
 are turned back into the chute frame, and the wall's velocity at the contact point,
 Omega x (q - c(t)) + v, is taken from the particle's (step.wall_forces). The tangential history
 is kept in the chute frame and projected onto the current tangent plane each step, as LIGGGHTS's
-surface model does for a moving mesh.
+surface model does for a moving mesh. The bodies' rates (Omega, v) may be a case's own
+(`Rates`, traced in model.CaseInputs): one program runs a drum at several speeds.
 
 Each particle carries the facets within its radius plus the list skin, `facets` (N, K), built
 from a table of the facets near each cell of a grid over the mesh (`FacetCells`): a rebuild
@@ -551,13 +552,13 @@ def frames(wall: MeshWall, time, dtype, rates: Rates | None = None) -> Frames:
         return {} if rates is None else {"omega": rates.omega[k], "velocity": rates.velocity[k]}
 
     placed = [b.placement(time, dtype, **of(k)) for k, b in enumerate(wall.bodies)]
-    rates = [b.rates(time, dtype, **of(k)) for k, b in enumerate(wall.bodies)]
+    moving = [b.rates(time, dtype, **of(k)) for k, b in enumerate(wall.bodies)]
     return Frames(
         jnp.stack([r for r, _ in placed]),
         jnp.stack([c for _, c in placed]),
         jnp.asarray(np.array([b.point for b in wall.bodies]), dtype),
-        jnp.stack([w for w, _ in rates]),
-        jnp.stack([v for _, v in rates]),
+        jnp.stack([w for w, _ in moving]),
+        jnp.stack([v for _, v in moving]),
     )
 
 
