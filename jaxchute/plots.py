@@ -996,6 +996,36 @@ def _fig_calibration(path: Path, group: dict, out_dir: Path, written: list) -> N
     _save(fig, out_dir, f"calibration_{path.stem}.png", written)
 
 
+def _fig_over(key: str, cases: Sequence[Case], out_dir: Path, written: list) -> None:
+    """`sweep --over KEY`'s cases: each scalar against the key's value, a point per case and
+    the mean over seeds with its standard error; a drum's bed (radial segregation, repose
+    angle) where the runs have one, else S_w and S."""
+
+    def scalar(c, name):
+        return _float({**c.run.extra_attrs, **c.run.attrs}.get(name, getattr(c.run, name, math.nan)), math.nan)
+
+    bed = any("radial_segregation" in c.run.attrs for c in cases)
+    shown = (
+        [("radial_segregation", "radial segregation index"), ("repose_angle_deg", "repose angle (°)")]
+        if bed
+        else [("segregation_intensity_weighted", "S_w"), ("segregation_intensity", "S (Eq. 5)")]
+    )
+    x = np.array([scalar(c, "sweep_value") for c in cases])
+    values = sorted(set(x[np.isfinite(x)]))
+    fig, axes = _new_figure(1, len(shown), size=(4.6 * len(shown), 3.8))
+    for i, (name, label) in enumerate(shown):
+        ax = axes[0, i]
+        y = np.array([scalar(c, name) for c in cases])
+        ax.plot(x, y, ".", color="0.6", label="a case (seed)")
+        groups = [y[(x == v) & np.isfinite(y)] for v in values]
+        mean = [g.mean() if g.size else math.nan for g in groups]
+        se = [g.std(ddof=1) / math.sqrt(g.size) if g.size > 1 else 0.0 for g in groups]
+        ax.errorbar(values, mean, yerr=se, fmt="o-", capsize=3, label="mean +- SE over seeds")
+        ax.set(xlabel=key, ylabel=label, title=label)
+        ax.legend(fontsize=8)
+    _save(fig, out_dir, f"sweep_over_{key.replace('.', '_')}.png", written)
+
+
 def plot_files(
     paths, out_dir, *, snapshot_time: float | None = None, note: Callable[[str], None] = _stderr_note
 ) -> list[Path]:
@@ -1019,7 +1049,16 @@ def plot_files(
         for p, group in calibrated.items():
             _fig_calibration(p, group, out, written)
     rest = [c for c in cases if Path(c.source) not in optimised and Path(c.source) not in calibrated]
-    if rest or not (optimised or calibrated):
+    over = {}  # sweep --over's cases, by key: their own figure, not the angles'
+    for c in rest:
+        key = c.run.attrs.get("sweep_key")
+        if key:
+            over.setdefault(str(key), []).append(c)
+    for key, cs in over.items():
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        _fig_over(key, cs, Path(out_dir), written)
+    rest = [c for c in rest if not c.run.attrs.get("sweep_key")]
+    if rest or not (optimised or calibrated or over):
         written += plot_runs(rest, out_dir, snapshot_time=snapshot_time, note=note)
     return written
 

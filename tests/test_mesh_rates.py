@@ -125,6 +125,8 @@ def test_a_sweep_over_rpm_is_one_program_and_each_case_is_its_single_run(tmp_pat
     for key in ("radial_segregation", "repose_angle_deg"):
         assert swept[1].attrs[key] == single.attrs[key]
     assert swept[0].attrs["repose_angle_deg"] != swept[1].attrs["repose_angle_deg"]  # the rates did enter
+    assert main(["plot", "s.h5", "--out", "figures"]) == 0  # the bed against the rpm, not the angle's figures
+    assert sorted(p.name for p in Path("figures").iterdir()) == ["sweep_over_mesh_motion_rpm.png"]
     with h5py.File("s.h5") as f:
         assert (
             f["runs"]["0000"].attrs["sweep_key"] == "mesh_motion.rpm"
