@@ -399,8 +399,8 @@ OBJECTIVES = _observables.OBJECTIVES
 smooth twin (jaxchute.observables.OBSERVABLES; jaxchute.objective computes them)."""
 
 BED_OBJECTIVES = ("radial_segregation",)
-"""The scalars of a drum's bed at the end of a run (engine.collect, vessels.py) that `optimise`
-with the smoothed estimator can minimise (no smooth twin: the estimator smooths)."""
+"""The scalars of a drum's bed at the end of a run (engine.collect, vessels.py) whose size
+|index| `optimise` with the smoothed estimator can minimise (no smooth twin: the estimator smooths)."""
 
 
 TANGENT_DAMPING_MODES = ("uniform", "fluctuation", "species_fluctuation")  # chunk.TangentDamping

@@ -101,15 +101,16 @@ def scalar_fns(config, exit_time):
 
 def scalars_of(results, config) -> dict:
     """The SCALARS of one finished run (NaN where nothing exited); a bed's objective
-    (config.BED_OBJECTIVES) is the run's own (engine.collect: its extra_attrs)."""
+    (config.BED_OBJECTIVES) is the size |index| of the run's own (engine.collect: its
+    extra_attrs), whether the fines gather in the core (> 0) or outside (< 0)."""
     if results.n_exited == 0:
         out = {k: math.nan for k in SCALARS}
     else:
         exits = exits_of_results(results, config)
         out = {k: math.nan for k in SCALARS}
         out.update({k: float(f(exits)) for k, f in scalar_fns(config, results.exit_time).items()})
-    if config.optimise.objective in BED_OBJECTIVES:
-        out["objective"] = float(results.extra_attrs.get(config.optimise.objective, math.nan))
+    if config.optimise.objective in BED_OBJECTIVES:  # its size: a bed mixed is 0, either way of segregating above
+        out["objective"] = abs(float(results.extra_attrs.get(config.optimise.objective, math.nan)))
     return out
 
 

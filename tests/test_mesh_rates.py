@@ -135,12 +135,13 @@ def test_a_sweep_over_rpm_is_one_program_and_each_case_is_its_single_run(tmp_pat
 
 
 def test_the_smoothed_estimator_reads_a_drum_bed():
-    """A bed objective is the run's own value (engine.collect), whatever has exited."""
+    """A bed objective is the size of the run's own index (engine.collect), whatever has exited:
+    fines in the core (> 0) or outside (< 0) are both segregated."""
     cfg = load_config(DRUM, ['optimise.objective="radial_segregation"'])
 
     class Run:
         n_exited = 0
-        extra_attrs = {"radial_segregation": 0.125}
+        extra_attrs = {"radial_segregation": -0.125}
 
     values = estimators.scalars_of(Run(), cfg)
     assert values["objective"] == 0.125 and math.isnan(values["mean_exit_speed"])

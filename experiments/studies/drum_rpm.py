@@ -7,12 +7,13 @@
 configs/drum.toml with --n beads poured in (0.5 s) and then turning for --turning s at each rpm:
 the radial segregation index of the bed at the end (engine.collect: vessels.radial_segregation in
 the drum's cross-section; > 0 where the fines gather in a core) per case. The sweep is ONE
-vmapped program (sweep.run_variants: each case's rpm its traced mesh rates). Then optimise.design
-moves the rpm (least index: the speed that mixes best within the time) from the middle of the
-bounds, `--steps` iterations of `--pairs` antithetic pairs on seed 0, each iteration one vmapped
-program. Reports the sweep's table (mean +- standard error over seeds), the sweep's slope
-against rpm (least squares over the sweep's means) beside the estimator's derivative with its
-error at each iterate, and each phase's simulations and CPU seconds.
+vmapped program (sweep.run_variants: each case's rpm its traced mesh rates). Then
+optimise.optimise_design moves the rpm (least |index|, fines in the core or outside: the speed
+that mixes best within the time) from the middle of the bounds, `--steps` iterations of
+`--pairs` antithetic pairs on seed 0, each iteration one vmapped program. Reports the sweep's
+table (mean +- standard error over seeds), the sweep's slope of the mean |index| against rpm
+(least squares) beside the estimator's derivative with its error at each iterate, and each
+phase's simulations and CPU seconds.
 
 Writes experiments/results/drum_rpm.md and drum_rpm.png; the runs are cached in --runs
 (sweep.h5, design.h5: delete them to run again).
@@ -123,11 +124,18 @@ def main(argv=None) -> int:
     for res in results:
         by_rpm[rpm_of(res)].append(bed(res, "radial_segregation"))
         repose[rpm_of(res)].append(bed(res, "repose_angle_deg"))
-    mean = np.array([np.mean(by_rpm[r]) for r in rpms])
-    se = np.array(
-        [np.std(by_rpm[r], ddof=1) / math.sqrt(len(by_rpm[r])) if len(by_rpm[r]) > 1 else math.nan for r in rpms]
-    )
-    slope, intercept = np.polyfit(rpms, mean, 1)
+
+    def mean_se(table):
+        m = np.array([np.mean(table[r]) for r in rpms])
+        e = np.array(
+            [np.std(table[r], ddof=1) / math.sqrt(len(table[r])) if len(table[r]) > 1 else math.nan for r in rpms]
+        )
+        return m, e
+
+    mean, se = mean_se(by_rpm)
+    size, size_se = mean_se({r: np.abs(v) for r, v in by_rpm.items()})  # the objective: |index|
+    slope = np.polyfit(rpms, size, 1)[0]
+    repose_slope = np.polyfit(rpms, [np.nanmean(repose[r]) for r in rpms], 1)[0]
     common.log("optimise")
     bounds = (min(rpms), max(rpms))
     rows, design_cpu = design(cfg, bounds, a.steps, a.pairs, runs / "design.json")
@@ -146,22 +154,24 @@ def main(argv=None) -> int:
         "",
         "## The sweep",
         "",
-        "| rpm | turns | radial index (mean +- SE) | per seed | repose angle (deg) |",
-        "| ---: | ---: | --- | --- | --- |",
+        "| rpm | turns | radial index (mean +- SE) | per seed | its size (mean +- SE) | repose angle (deg) |",
+        "| ---: | ---: | --- | --- | --- | --- |",
     ]
-    for r, m, e in zip(rpms, mean, se):
+    for r, m, e, z, ze in zip(rpms, mean, se, size, size_se):
         seeds_txt = ", ".join(f"{x:.3f}" for x in by_rpm[r])
         lines.append(
-            f"| {r:g} | {r / 60 * a.turning:.2f} | {m:.3f} +- {e:.3f} | {seeds_txt} | {np.nanmean(repose[r]):.1f} |"
+            f"| {r:g} | {r / 60 * a.turning:.2f} | {m:.3f} +- {e:.3f} | {seeds_txt} | {z:.3f} +- {ze:.3f} | "
+            f"{np.nanmean(repose[r]):.1f} |"
         )
     lines += [
         "",
-        f"Least-squares slope of the means against rpm: {slope:.5f} per rpm. Sweep: {len(results)} simulations, "
+        f"Least-squares slope against rpm of the mean size |index| (the objective): {slope:.5f} per rpm; of the "
+        f"repose angle: {repose_slope:.3f} deg per rpm. Sweep: {len(results)} simulations, one vmapped batch, "
         f"{sweep_cpu:.0f} CPU s.",
         "",
         "## optimise --params mesh_motion.rpm (smoothed estimator)",
         "",
-        "| iteration | rpm | J (index) | dJ/d rpm +- SE | the sweep's slope | simulations |",
+        "| iteration | rpm | J = mean size | dJ/d rpm +- SE | the sweep's slope | simulations |",
         "| ---: | ---: | ---: | --- | ---: | ---: |",
     ]
     for k, row in enumerate(rows):
@@ -177,10 +187,15 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, (left, ax) = plt.subplots(1, 2, figsize=(11, 4))
     for r in rpms:
-        ax.plot([r] * len(by_rpm[r]), by_rpm[r], ".", color="0.6")
-    ax.errorbar(rpms, mean, yerr=se, fmt="o-", capsize=3, label="sweep (mean +- SE over seeds)")
+        left.plot([r] * len(by_rpm[r]), by_rpm[r], ".", color="0.6")
+        ax.plot([r] * len(by_rpm[r]), np.abs(by_rpm[r]), ".", color="0.6")
+    left.errorbar(rpms, mean, yerr=se, fmt="o-", capsize=3, label="sweep (mean +- SE over seeds)")
+    left.axhline(0.0, color="k", lw=0.5)
+    left.set(xlabel="drum speed (rpm)", ylabel="radial segregation index", title="the index (> 0: fines in the core)")
+    left.legend(fontsize=8)
+    ax.errorbar(rpms, size, yerr=size_se, fmt="o-", capsize=3, label="sweep (mean +- SE over seeds)")
     for row in rows:
         dx = 0.08 * (bounds[1] - bounds[0])
         ax.plot(
@@ -189,8 +204,8 @@ def main(argv=None) -> int:
         ax.plot(row["rpm"], row["J"], "rs")
     ax.plot([], [], "rs-", label="optimise iterates, estimated slope")
     ax.set_xlabel("drum speed (rpm)")
-    ax.set_ylabel("radial segregation index")
-    ax.set_title(f"{a.n} beads, {a.turning} s of turning")
+    ax.set_ylabel("|index| (the objective)")
+    ax.set_title(f"{a.n} beads, {a.turning} s of turning: optimise's objective")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(common.RESULTS / "drum_rpm.png", dpi=120)
