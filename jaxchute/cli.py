@@ -136,6 +136,14 @@ def _key_bounds(text: str) -> tuple[str, tuple[float, float]]:
 _keys = _list_of(str, "config keys, e.g. wall.friction,material.restitution")
 
 
+def _key_values(text: str) -> tuple[str, list[float]]:
+    """sweep's --over: (KEY, [V1, V2, ...])."""
+    key, sep, rest = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=V1,V2,..., e.g. mesh_motion.rpm=10,20,40")
+    return key.strip(), _list_of(float, "numbers V1,V2,...")(rest)
+
+
 def _positive_int(text: str) -> int:
     try:
         value = int(text)
@@ -241,9 +249,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--angles",
         type=_angles,
-        default=[15.0, 30.0, 45.0, 60.0],
+        default=None,
         metavar="A,B,...",
         help="angles in degrees (default 15,30,45,60)",
+    )
+    p.add_argument(
+        "--over",
+        type=_key_values,
+        default=None,
+        metavar="KEY=V1,V2,...",
+        help="instead of --angles, the values of one key a run takes per case (those of optimise --params, "
+        "e.g. mesh_motion.rpm=10,20,40 or wall.friction=0.2,0.4), at the config's angle",
     )
     _add(p, "--seeds")
     _add_results(p, "jaxchute_sweep.h5")
@@ -928,6 +944,21 @@ def cmd_resume(args, argv) -> int:
                 resume=state,
             )
             return _finish_calibrate(fit, meta["seeds"], output, meta["command_line"], checkpoint)
+        if "over" in meta:  # sweep --over KEY=values
+            from jaxchute.sweep import run_variants
+
+            key, values = meta["over"]
+            variants = _variants(cfg, key, values, meta["seeds"])
+            results = run_variants(
+                cfg,
+                variants,
+                progress=True,
+                batch_size=meta["n_slots"],
+                label=f"sweep over {key}",
+                checkpoint=checkpoint,
+                resume=state,
+            )
+            return _finish_over(results, variants, key, output, meta["command_line"], checkpoint)
         from jaxchute.sweep import run_cases
 
         cases = [tuple(c) for c in meta["cases"]]
@@ -951,6 +982,10 @@ def _check_cases(cfg, angle_flag, angles, seed_flag, seeds) -> None:
 def cmd_sweep(args, argv) -> int:
     cfg = load_config(args.config, args.overrides)
     refuse_periodic(cfg, "sweep")
+    if args.over is not None:
+        return _sweep_over(cfg, args, argv)
+    if args.angles is None:
+        args.angles = [15.0, 30.0, 45.0, 60.0]
     refuse_angles(cfg, "sweep --angles")
     if cfg.fill.enabled and args.distributed:
         raise ConfigError(
@@ -1045,6 +1080,112 @@ def cmd_sweep(args, argv) -> int:
         results = distributed.merge(args.out, len(cases), n_processes, command=_command_line(argv), output=output)
         return _report_sweep(results, args.out, args.figures)
     return _finish_sweep(results, output, args.figures, _command_line(argv), checkpoint)
+
+
+def _sweep_over(cfg, args, argv) -> int:
+    """`sweep --over KEY=V1,V2,...`: every value with every seed, ONE vmapped program
+    (sweep.run_variants), at the config's angle."""
+    from jaxchute import parameters
+
+    key, values = args.over
+    for flag, given in (
+        ("--angles", args.angles is not None),
+        ("--distributed", args.distributed),
+        ("--figures", args.figures is not None),
+    ):
+        if given:
+            raise UsageError(
+                f"{flag} with --over {key}=...: allowed: --over alone (its cases run at chute.angle_deg; draw its "
+                "figures from the results file)"
+            )
+    refuse_fill(cfg, "sweep --over")
+    parameters.check_keys([key], flag="--over")
+    values, note = distinct("--over", values)
+    if note:
+        print(f"{PROG} sweep: {note}", file=sys.stderr)
+    seeds, note = distinct("--seeds", args.seeds if args.seeds is not None else [cfg.insertion.seed])
+    if note:
+        print(f"{PROG} sweep: {note}", file=sys.stderr)
+    _check_cases(cfg, "--angles", [], "--seeds", seeds)
+    variants = _variants(cfg, key, values, seeds)
+    _check_out_file(args.out, args.overwrite)
+    _check_checkpoint_path(args.out + CHECKPOINT_SUFFIX, args.overwrite)
+    _check_case(cfg)
+    _start_jax()
+    output = args.claims.enter_context(_claimed(lambda: Output(args.out, args.overwrite)))
+    from jaxchute.sweep import n_slots_for, run_variants
+
+    print(
+        f"{PROG} sweep: {len(values)} values of {key} x {len(seeds)} seeds = {len(variants)} cases, one vmapped batch",
+        file=sys.stderr,
+        flush=True,
+    )
+    meta = {
+        "command": "sweep",
+        "over": [key, values],
+        "seeds": seeds,
+        "cases": [[v, s] for v in values for s in seeds],  # (value of the key, seed)
+        "out": args.out,
+        "figures": None,
+        "n_slots": n_slots_for(parameters.fastest(cfg, [c for c, _ in variants]), len(variants), args.batch_size),
+        "command_line": _command_line(argv),
+    }
+    checkpoint = _checkpointer(cfg, args.out, meta)
+    t0 = time.perf_counter()
+    with _ResumeHint(checkpoint):
+        results = run_variants(
+            cfg, variants, progress=True, batch_size=meta["n_slots"], label=f"sweep over {key}", checkpoint=checkpoint
+        )
+    print(f"{PROG} sweep: done in {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return _finish_over(results, variants, key, output, meta["command_line"], checkpoint)
+
+
+def _variants(cfg, key, values, seeds) -> list:
+    """The (config, seed) cases of `sweep --over KEY=values`: each value with each seed."""
+    from jaxchute import parameters
+
+    variants = []
+    for v in values:
+        try:
+            case = parameters.config_at(cfg, {key: v})
+        except ConfigError as e:
+            raise ConfigError(f"--over {key}={v:g}: {e}") from None
+        variants += [(case, s) for s in seeds]
+    return variants
+
+
+def _finish_over(results, variants, key, output, command, checkpoint) -> int:
+    from jaxchute import parameters
+    from jaxchute.results import write_results
+
+    for r, (case, _) in zip(results, variants):
+        r.extra_attrs.update({"sweep_key": key, "sweep_value": parameters.values_of(case, [key])[0]})
+    write_results(output.path, results, command=command, output=output)
+    if checkpoint is not None:
+        checkpoint.done()
+    print(_over_table(results, key))
+    print(f"wrote {output.path}")
+    return _fault_status(results)
+
+
+def _over_table(results, key) -> str:
+    """The table of `sweep --over`: per case the key's value, the seed, exits and losses, the
+    per-case observables, and a drum's bed (radial segregation, repose angle) where it has one."""
+    shown = _table_observables()
+    bed = [k for k in ("radial_segregation", "repose_angle_deg") if any(k in r.extra_attrs for r in results)]
+    header = (key, "seed", "n_exited", "n_lost", *(o.symbol for o in shown), *bed)
+    rows = [
+        [
+            _fmt(r.extra_attrs["sweep_value"]),
+            str(r.seed),
+            str(r.n_exited),
+            str(r.n_lost),
+            *(_fmt(getattr(r, o.name, math.nan)) for o in shown),
+            *(_fmt(r.extra_attrs.get(k, math.nan)) for k in bed),
+        ]
+        for r in results
+    ]
+    return _aligned(header, rows)
 
 
 def _finish_sweep(results, output, figures, command, checkpoint) -> int:
