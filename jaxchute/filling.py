@@ -135,7 +135,7 @@ def settle_cases(config, cases, progress: bool = False, n_slots: int = 1, device
     runs, _ = driver.run(
         m,
         [
-            driver.Case(model.case_inputs(m, a), inflow, f"fill {a:g} deg seed {seed}")
+            driver.Case(_held(model.case_inputs(m, a)), inflow, f"fill {a:g} deg seed {seed}")
             for (a, seed), inflow in zip(cases, inflows)
         ],
         n_slots=n_slots,
@@ -146,6 +146,13 @@ def settle_cases(config, cases, progress: bool = False, n_slots: int = 1, device
         label="fill" if len(cases) == 1 else f"fill of {len(cases)} cases",
     )
     return [_settled(c, inflow, run, m.dt) for c, inflow, run in zip(configs, inflows, runs)]
+
+
+def _held(inputs):
+    """A settle's CaseInputs: its meshes held still where they are at t = 0 and none removed
+    (mesh.Rates.still), as the exported deck holds them; the run proper's clock, and with it the
+    meshes' `start` and `remove_at`, starts at the settle's end."""
+    return inputs if inputs.mesh_rates is None else inputs._replace(mesh_rates=inputs.mesh_rates.still())
 
 
 def settle(config, progress: bool = False) -> Settled:

@@ -134,9 +134,9 @@ class Motion:
 
     @property
     def path(self) -> Motion:
-        """The motion without its rates (omega, velocity): what a compiled program fixes; the
-        rates are a case's (`Rates`)."""
-        return dataclasses.replace(self, omega=0.0, velocity=(0.0, 0.0, 0.0))
+        """The motion without its rates (omega, velocity) and removal: what a compiled program
+        fixes; those are a case's (`Rates`)."""
+        return dataclasses.replace(self, omega=0.0, velocity=(0.0, 0.0, 0.0), remove_at=math.inf)
 
     def placement(self, time, dtype, omega=None, velocity=None):
         """(rotation (3, 3), centre (3,)) at `time` (s, traced): a rest point x0 is at
@@ -176,11 +176,17 @@ class Motion:
 
 class Rates(NamedTuple):
     """A case's rates of the mesh's bodies (traced, model.CaseInputs.mesh_rates): each body's
-    turning rate omega (B,) rad/s about its axis and its velocity (B, 3) m/s, once it has
-    started. The rest of a motion (axis, point, start, removal) is the compiled program's."""
+    turning rate omega (B,) rad/s about its axis and its velocity (B, 3) m/s once it has
+    started, and the time it is removed, remove_at (B,) s (inf: never). The rest of a motion
+    (axis, point, start) is the compiled program's."""
 
     omega: jnp.ndarray
     velocity: jnp.ndarray
+    remove_at: jnp.ndarray
+
+    def still(self) -> Rates:
+        """The bodies held where they are at rest and never removed (a fill's settle)."""
+        return Rates(jnp.zeros_like(self.omega), jnp.zeros_like(self.velocity), jnp.full_like(self.remove_at, jnp.inf))
 
 
 def turned(axis, angle):
@@ -465,32 +471,40 @@ class MeshWall:
 
     def rates(self, motions, dtype) -> Rates:
         """The Rates of a case whose meshes move as `motions` (a Motion or None per file of the
-        mesh): the bodies' own (the wall's `bodies`), with each body's rates those of its
-        files. ConfigError where a case's motions do not fit the bodies: a file turning about
-        another axis or point, starting or removed at another time, moving where its body is
-        at rest, or at rates other than its body's other files'."""
+        mesh): the bodies' own (the wall's `bodies`), with each body's rates and removal those
+        of its files. ConfigError where a case's motions do not fit the bodies: a file turning
+        about another axis or point or starting at another time, moving where its body is at
+        rest or removed where it never is, or at rates or a removal other than its body's other
+        files'."""
         motions = [m or Motion() for m in motions]
         body_of = [int(self.body[self.mesh.part == i][0]) for i in range(len(self.mesh.files))]
-        omega, velocity = [], []
+        omega, velocity, remove_at = [], [], []
         for k, b in enumerate(self.bodies):
             files = [i for i, j in enumerate(body_of) if j == k]
             own = [motions[i] for i in files]
             for i, m in zip(files, own):
-                if m.path != b.path or (m.moves and not b.moves):
+                removed = math.isfinite(m.remove_at)
+                if m.path != b.path or (m.moves and not b.moves) or (removed and not math.isfinite(b.remove_at)):
                     raise ConfigError(
                         f"mesh_motion of {self.mesh.files[i]!r}: {_described(m)} where the compiled case has "
-                        f"{_described(b)}; allowed: other rpm or velocity only, on a mesh that moves"
+                        f"{_described(b)}; allowed: other rpm, velocity or remove_at only, on a mesh that moves "
+                        "(or is removed)"
                     )
-                if (m.omega, m.velocity) != (own[0].omega, own[0].velocity):
+                if (m.omega, m.velocity, m.remove_at) != (own[0].omega, own[0].velocity, own[0].remove_at):
                     names = ", ".join(repr(self.mesh.files[j]) for j in files)
                     raise ConfigError(
                         f"mesh_motion of {self.mesh.files[i]!r}: rpm {m.omega * 30 / math.pi:g}, velocity "
-                        f"{list(m.velocity)} apart from its body's ({names} move as one); allowed: the same "
-                        "rpm and velocity for each of them"
+                        f"{list(m.velocity)}, remove_at {m.remove_at:g} apart from its body's ({names} move as "
+                        "one); allowed: the same rpm, velocity and remove_at for each of them"
                     )
             omega.append(own[0].omega)
             velocity.append(own[0].velocity)
-        return Rates(jnp.asarray(omega, dtype), jnp.asarray(np.array(velocity, np.float64).reshape(-1, 3), dtype))
+            remove_at.append(own[0].remove_at)
+        return Rates(
+            jnp.asarray(omega, dtype),
+            jnp.asarray(np.array(velocity, np.float64).reshape(-1, 3), dtype),
+            jnp.asarray(remove_at, dtype),
+        )
 
     def bounds(self):
         """(lower, upper) m: the facets' box, wherever their motion takes them within `duration`."""
@@ -539,8 +553,9 @@ def _described(m: Motion) -> str:
     """A motion in a sentence (for errors)."""
     if not m.moves:
         return "no motion" + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
-    return f"a motion about axis {list(m.axis)} through {list(m.point)} from {m.start:g} s" + (
-        f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else ""
+    return (
+        f"a motion about axis {[float(x) for x in m.axis]} through {[float(x) for x in m.point]} from {m.start:g} s"
+        + (f", removed at {m.remove_at:g} s" if math.isfinite(m.remove_at) else "")
     )
 
 
@@ -721,7 +736,7 @@ def contacts(
     overlap = radius[who] - distance
     active = jnp.take_along_axis(f["active"][facet], feature[:, None], axis=-1)[:, 0]
     if wall.removable:
-        active &= time < f["removed_at"][facet]
+        active &= time < (f["removed_at"][facet] if rates is None else rates.remove_at[f["body"][facet]])
     touching = live & active & (overlap > 0)
     face = touching & (feature == 0)
     kept = jnp.zeros(room, bool)

@@ -67,8 +67,8 @@ class Model:
 class CaseInputs(NamedTuple):
     """What a run takes per case as traced values: the chute angle (deg), gravity in the chute
     frame (3,) m/s^2 (`chute.gravity` of the angle), the effective contact properties by
-    species pair (S, S) and by species against the walls (S,), and on a moving mesh its
-    bodies' rates (mesh.Rates: rad/s, m/s; None without one)."""
+    species pair (S, S) and by species against the walls (S,), and on a moving or removable
+    mesh its bodies' rates and removal times (mesh.Rates: rad/s, m/s, s; None without one)."""
 
     angle_deg: jnp.ndarray
     gravity: jnp.ndarray
@@ -245,14 +245,14 @@ def case_inputs(model: Model, angle_deg, config=None) -> CaseInputs:
 
 
 def mesh_rates(model: Model, config=None):
-    """The rates of the model's moving mesh (mesh.Rates) as `config` moves its meshes (default the
-    model's own); None without a moving mesh. ConfigError where `config`'s motions are not the
-    model's but for their rpm and velocity."""
+    """The rates and removals of the model's moving or removable mesh (mesh.Rates) as `config`
+    moves its meshes (default the model's own); None without one. ConfigError where `config`'s
+    motions are not the model's but for their rpm, velocity and removal."""
     wall = model.domain.mesh
-    if wall is None or (config is None and not wall.moves):
+    if wall is None or (config is None and not (wall.moves or wall.removable)):
         return None
     rates = wall.rates(chute.motions(model.case if config is None else config), model.dtype)  # (checked)
-    return rates if wall.moves else None
+    return rates if wall.moves or wall.removable else None
 
 
 def make_particles(model: Model, inflow) -> Particles:

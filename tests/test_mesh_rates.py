@@ -64,11 +64,14 @@ def test_a_turntable_at_a_case_rpm_drags_the_sphere_at_its_speed(tmp_path):
 
 
 def test_a_case_that_moves_its_mesh_otherwise_is_refused(tmp_path):
-    """Only the rates are a case's: another axis, start or removal, or a motion where the
-    compiled mesh is at rest, is another program (one line naming the mesh)."""
+    """Only the rates and the removal time are a case's: another start, a removal of a mesh the
+    program never removes, or a motion where the compiled mesh is at rest, is another program
+    (one line naming the mesh)."""
     model = _model(_plate(tmp_path / "belt.stl"), velocity=(0.0, 0.0, 0.2))
     for motion, words in (({"start": 0.1}, "from 0.1 s"), ({"remove_at": 0.2}, "removed at 0.2 s")):
-        with pytest.raises(ConfigError, match=f"mesh_motion of .*belt.stl.*{words}.*allowed: other rpm or velocity"):
+        with pytest.raises(
+            ConfigError, match=f"mesh_motion of .*belt.stl.*{words}.*allowed: other rpm, velocity or remove_at"
+        ):
             case_inputs(model, 0.0, _with(model, **motion))
     still = _model(_plate(tmp_path / "still.stl"))
     moving = dataclasses.replace(still.case, mesh_motion=(MeshMotion(file=still.case.chute.mesh[0], rpm=10.0),))
@@ -189,3 +192,21 @@ def test_an_interrupted_sweep_over_rpm_resumes_to_the_same_results(tmp_path, mon
         )
         for key in x.series:
             np.testing.assert_array_equal(x.series[key], y.series[key], err_msg=key)
+
+
+def test_a_plug_held_by_a_settle_stays_past_its_removal(tmp_path):
+    """A fill's settle holds the meshes still and in place (mesh.Rates.still, filling._held):
+    the plate removed at 10 ms in test_mesh_motion still carries the sphere at 30 ms, resting
+    (|v_y| below 1e-3 m/s, as before the removal there), where the run's own rates drop it."""
+    from jaxchute import driver, filling
+    from jaxchute.chunk import trajectory
+
+    model = _model(_plate(tmp_path / "plug.stl"), remove_at=0.01)
+    inflow = validation._inflow([_resting()], [[0.0, 0.0, 0.0]])
+    inputs = case_inputs(model, 0.0)._replace(gravity=np.asarray((0.0, -G, 0.0), model.dtype))
+    held = filling._held(inputs)
+    assert float(held.mesh_rates.remove_at[0]) == math.inf and float(inputs.mesh_rates.remove_at[0]) == 0.01
+    for case, resting in ((held, True), (inputs, False)):
+        (run,), _ = driver.run(model, [driver.Case(case, inflow)], observe=trajectory, last_step=3000)
+        v = np.asarray(run.series["velocity"])[:, 0]
+        assert (np.max(np.abs(v[1500:, 1])) < 1e-3) == resting
