@@ -135,6 +135,7 @@ def main(argv=None) -> int:
     mean, se = mean_se(by_rpm)
     size, size_se = mean_se({r: np.abs(v) for r, v in by_rpm.items()})  # the objective: |index|
     slope = np.polyfit(rpms, size, 1)[0]
+    wall = max(bed(res, "wall_time_s") for res in results)
     repose_slope = np.polyfit(rpms, [np.nanmean(repose[r]) for r in rpms], 1)[0]
     common.log("optimise")
     bounds = (min(rpms), max(rpms))
@@ -167,7 +168,7 @@ def main(argv=None) -> int:
         "",
         f"Least-squares slope against rpm of the mean size |index| (the objective): {slope:.5f} per rpm; of the "
         f"repose angle: {repose_slope:.3f} deg per rpm. Sweep: {len(results)} simulations, one vmapped batch, "
-        f"{sweep_cpu:.0f} CPU s.",
+        + (f"{sweep_cpu:.0f} CPU s." if math.isfinite(sweep_cpu) else f"{wall:.0f} s wall (read back: no CPU s kept)."),
         "",
         "## optimise --params mesh_motion.rpm (smoothed estimator)",
         "",
