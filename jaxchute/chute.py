@@ -20,6 +20,9 @@ from jaxchute.domain import ALL_PAIRS_MAX, Domain, chute_layout, list_reach
 from jaxchute.walls import EndWall, HalfPipe
 
 GRAVITY = 9.81  # m/s^2, as in the reference decks
+# a mesh's candidate facets: those within a particle's radius plus this fraction of the list skin
+# (fewer candidates a step than with the whole skin, found again twice as often; docs/measurements.md)
+FACET_SKIN_PER_SKIN = 0.5
 
 
 def gravity(angle_deg):
@@ -65,13 +68,14 @@ def chute_walls(config) -> tuple:
     the meshes of chute.mesh (checked against the insertion face)."""
     if config.chute.walls != "mesh":
         return walls(config.chute.radius, config.chute.length), None
-    _, skin = list_reach(config.species)
+    skin = FACET_SKIN_PER_SKIN * list_reach(config.species)[1]
     moving = {m.file: mesh.Motion.of(m) for m in config.mesh_motion}
     facets = mesh.MeshWall.of(
         mesh.load_meshes(config.chute.mesh),
         sizes.largest(config.species) / 2 + skin,
         [moving.get(f) for f in config.chute.mesh],
         config.run.t_end,
+        skin,
     )
     mesh.check_face(facets.mesh, config)
     return (), facets

@@ -403,9 +403,10 @@ class MeshWall:
     Arrays on the host: the active edges and corners (T, 3) bool, group (T,): each facet's flat
     region (`flat_groups`); body (T,): the rigid body it belongs to, an index of `bodies` (the
     Motion of each: the meshes that move alike, welded among themselves only); cells: the facet
-    table (of the facets at rest); reach (m): the largest radius plus the skin, what the table
-    covers; duration (s): how long the bodies move (for the swept bounds); material: [wall]'s
-    contact properties (step.wall_forces)."""
+    table (of the facets at rest); skin (m): a particle's candidates are the facets within its
+    radius plus the skin, found again once it has moved the skin (step.step_parts); reach (m):
+    the largest radius plus the skin, what the table covers; duration (s): how long the bodies
+    move (for the swept bounds); material: [wall]'s contact properties (step.wall_forces)."""
 
     mesh: Mesh
     cells: FacetCells
@@ -416,12 +417,14 @@ class MeshWall:
     body: np.ndarray
     bodies: tuple = (Motion(),)
     duration: float = 0.0
+    skin: float = 0.0
     material: str = "mesh"
 
     @classmethod
-    def of(cls, mesh: Mesh, reach: float, motions=None, duration: float = 0.0) -> MeshWall:
+    def of(cls, mesh: Mesh, reach: float, motions=None, duration: float = 0.0, skin: float = 0.0) -> MeshWall:
         """The wall of `mesh`; `motions`: a Motion (or None: at rest) per file of the mesh;
-        `duration` (s): the run's length, over which moving bodies sweep their bounds."""
+        `duration` (s): the run's length, over which moving bodies sweep their bounds; `skin`
+        (m): the candidates' skin (reach: the largest radius plus it)."""
         motions = [m or Motion() for m in (motions or [None] * len(mesh.files))]
         bodies = tuple(dict.fromkeys(motions))
         body = np.array([bodies.index(m) for m in motions], np.int32)[mesh.part]
@@ -429,7 +432,16 @@ class MeshWall:
         edge_active, corner_active = active_features(mesh.triangles, nodes)
         cells = facet_cells(mesh.triangles, reach)
         return cls(
-            mesh, cells, edge_active, corner_active, flat_groups(mesh.triangles, nodes), reach, body, bodies, duration
+            mesh,
+            cells,
+            edge_active,
+            corner_active,
+            flat_groups(mesh.triangles, nodes),
+            reach,
+            body,
+            bodies,
+            duration,
+            skin,
         )
 
     @property

@@ -399,7 +399,12 @@ def step_parts(
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""
         found, most = mesh.candidates(
-            model.domain.mesh, state.position, particles.radius, grid.skin, state.facets.shape[1], state.step * model.dt
+            model.domain.mesh,
+            state.position,
+            particles.radius,
+            model.domain.mesh.skin,
+            state.facets.shape[1],
+            state.step * model.dt,
         )
         k = model.domain.wall_slots  # the mesh's slots come after the other walls'
         moved = mesh.remap({f: v[:, k:] for f, v in state.wall.items()}, state.facets, found)
@@ -417,7 +422,7 @@ def step_parts(
         lambda state, nbrs: neighbors.rebuild(
             model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity, particles.radius
         ),
-        (lambda state: mesh.needs_rebuild(rest(state), state.facet_reference, movable(state), grid.skin))
+        (lambda state: mesh.needs_rebuild(rest(state), state.facet_reference, movable(state), model.domain.mesh.skin))
         if has_mesh
         else None,
         find_facets if has_mesh else None,
