@@ -359,3 +359,44 @@ def test_the_remap_moves_each_facets_state_to_its_new_slot():
         for s in range(k):
             was = np.flatnonzero((old[n] == new[n, s]) & (new[n, s] < t))
             np.testing.assert_array_equal(got[n, s], history[n, was[0]] if len(was) else 0.0)
+
+
+def test_a_chute_mesh_keeps_every_facet_a_sphere_touches_with_its_thinner_skin(tmp_path):
+    """The chute's mesh takes a fraction of the list skin for its candidates; spheres walking
+    onto the pipe's wall and along it, their facets found again whenever one has moved that
+    skin (as step.step_parts does), hold every facet they touch at every step."""
+    from jaxchute import chute, sizes
+    from jaxchute.domain import list_reach
+
+    config = load_config("configs/small.toml", _small_mesh_chute(tmp_path))
+    _, wall = chute.chute_walls(config)
+    radius = sizes.largest(config.species) / 2
+    assert 0 < wall.skin == chute.FACET_SKIN_PER_SKIN * list_reach(config.species)[1] < list_reach(config.species)[1]
+    assert wall.reach == pytest.approx(radius + wall.skin)
+    rng = np.random.default_rng(5)
+    n = 16
+    angle = rng.uniform(-0.5 * np.pi, 0.5 * np.pi, n)  # below the axis, on the pipe's floor and sides
+    start = 0.025 - radius - 2 * wall.skin
+    position = np.column_stack([start * np.sin(angle), -start * np.cos(angle), rng.uniform(0.02, 0.2, n)])
+    outward = np.column_stack([np.sin(angle), -np.cos(angle), np.zeros(n)])
+    step = 0.15 * wall.skin * (outward / 8 + rng.normal(size=(n, 3)) / 2 + [0.0, 0.0, 1.0])  # m a step
+    r = np.full(n, radius)
+    search = jax.jit(lambda p: mesh.candidates(wall, p, jnp.asarray(r), wall.skin, 64)[0])
+    tri = wall.mesh.triangles
+    reference, found, touched = None, None, 0
+    for _ in range(120):
+        position = position + step
+        if reference is None or mesh.needs_rebuild(position, reference, np.ones(n, bool), wall.skin):
+            reference, found = position, np.asarray(search(jnp.asarray(position)))
+        q, _ = mesh.nearest(
+            position[:, None],
+            tri[None, :, 0],
+            tri[None, :, 1] - tri[None, :, 0],
+            tri[None, :, 2] - tri[None, :, 0],
+            xp=np,
+        )
+        touching = np.linalg.norm(position[:, None] - q, axis=-1) < radius
+        touched += int(touching.sum())
+        for row, facets in zip(found, touching):
+            assert set(np.flatnonzero(facets)) <= set(row[row < wall.mesh.n].tolist())
+    assert touched > n  # the spheres reached the wall
