@@ -41,7 +41,8 @@ Omega x (q - c(t)) + v, is taken from the particle's (step.wall_forces). The tan
 is kept in the chute frame and projected onto the current tangent plane each step, as LIGGGHTS's
 surface model does for a moving mesh.
 
-Each particle carries the facets within its radius plus the list skin, `facets` (N, K), built
+Each particle carries the facets within its radius plus the wall's skin (`MeshWall.skin`, a
+fraction of the list skin: chute.FACET_SKIN_PER_SKIN), `facets` (N, K), built
 from a table of the facets near each cell of a grid over the mesh (`FacetCells`): a rebuild
 tests every particle against the facets of its cell only, never every facet; a step tests
 its K candidates. The candidates stay valid while no particle has moved more than the skin
