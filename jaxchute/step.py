@@ -419,7 +419,7 @@ def step_parts(
             model.domain.mesh,
             state.position,
             particles.radius,
-            grid.skin,
+            model.domain.mesh.skin,
             state.facets.shape[1],
             state.step * model.dt,
             inputs.mesh_rates,
@@ -440,7 +440,7 @@ def step_parts(
         lambda state, nbrs: neighbors.rebuild(
             model.neighbor_fn.update, nbrs, state.pair, state.position, grid, capacity, particles.radius
         ),
-        (lambda state: mesh.needs_rebuild(rest(state), state.facet_reference, movable(state), grid.skin))
+        (lambda state: mesh.needs_rebuild(rest(state), state.facet_reference, movable(state), model.domain.mesh.skin))
         if has_mesh
         else None,
         find_facets if has_mesh else None,
