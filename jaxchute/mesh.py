@@ -713,7 +713,8 @@ def contacts(
     coplanar facet in touch (open, or new and of a lower index); a new face contact takes the
     history of an open contact of its flat region. Those rules compare a particle's face and
     open contacts, gathered in a list of `settle_room` (twice the contact lists' room: they are
-    the contacts of this step and the last), in which one particle's lie within K - 1 places."""
+    the contacts of this step and the last; at most `room`: they are among the candidates), in
+    which one particle's lie within K - 1 places."""
     from jaxchute.neighbors import compact
 
     n, k = facets.shape

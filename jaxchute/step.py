@@ -247,7 +247,7 @@ def wall_forces(
             slots,
             flowing,
             facet_room,
-            2 * capacity,
+            min(2 * capacity, facet_room),  # the rules' list: never more than the candidates it picks from
             time,
             mesh_rates,
         )
