@@ -245,14 +245,7 @@ def read_groups(path) -> dict:
 
 def _of_group(g: dict) -> Settled:
     start = g["start"]
-    n = len(g["species"])
-    inflow = Inflow(
-        np.asarray(g["species"], np.int64),
-        np.asarray(g["diameter"], np.float64),
-        np.zeros(n),
-        np.asarray(start["position"], np.float64),
-        np.asarray(start["velocity"], np.float64),
-    )
+    inflow = Inflow.at_once(g["species"], g["diameter"], start["position"], start["velocity"])
     return Settled(inflow, {k: start[k] for k in start}, {k: g[k] for k in INFO})
 
 

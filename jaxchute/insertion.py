@@ -55,6 +55,18 @@ class Inflow:
     def __len__(self):
         return len(self.species)
 
+    @classmethod
+    def at_once(cls, species, diameter, position, velocity) -> Inflow:
+        """Every particle released at t = 0 at its `position` (m) with its `velocity` (m/s): a
+        packed or settled bed, or a frame read back."""
+        return cls(
+            np.asarray(species, np.int64),
+            np.asarray(diameter, np.float64),
+            np.zeros(len(species)),
+            np.asarray(position, np.float64),
+            np.asarray(velocity, np.float64),
+        )
+
 
 def species_counts(config, n=None):
     """Numbers of particles per species (of `n`, default insertion.n_particles) whose (expected)

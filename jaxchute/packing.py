@@ -136,5 +136,4 @@ def packed_inflow(config, seed: int | None = None) -> Inflow:
     species, diameter = species[order], diameter[order]
     key = "fill.n_particles" if config.fill.n_particles > 0 else "fill.solid_fraction"
     position = pack(region_of(config.fill), diameter / 2, rng, key)
-    n = len(species)
-    return Inflow(species, diameter, np.zeros(n), position, np.zeros((n, 3)))
+    return Inflow.at_once(species, diameter, position, np.zeros((len(species), 3)))

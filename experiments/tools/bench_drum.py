@@ -54,6 +54,10 @@ def drum_config(n: int, radius: float, depth: float, settle: float, window: floa
     """The drum's config (TOML; its meshes beside it): N beads of the paper mixture filling a
     cylinder inside the drum, settled for `settle` s, then `window` s turning from t = 0."""
     inner = radius * np.cos(np.pi / SEGMENTS) - CLEARANCE
+    turning = "\n".join(  # the shell and its end caps turn as one
+        f'[[mesh_motion]]\nfile = "{f}"\nrpm = {RPM}\naxis = [0.0, 0.0, 1.0]\npoint = [0.0, 0.0, 0.0]\nstart = 0.0\n'
+        for f in ("drum_shell.stl", "drum_ends.stl")
+    )
     return f"""\
 # bench_drum.py: a drum of {n} beads of the paper mixture, radius {radius} m, depth {depth} m
 [chute]
@@ -65,19 +69,7 @@ length = {depth + 0.01}
 [gravity]
 vector = [0.0, -9.81, 0.0]
 
-[[mesh_motion]]
-file = "drum_shell.stl"
-rpm = {RPM}
-axis = [0.0, 0.0, 1.0]
-point = [0.0, 0.0, 0.0]
-start = 0.0
-
-[[mesh_motion]]
-file = "drum_ends.stl"
-rpm = {RPM}
-axis = [0.0, 0.0, 1.0]
-point = [0.0, 0.0, 0.0]
-start = 0.0
+{turning}
 
 [insertion]  # unused (the fill), but checked: a face that could carry its stream
 mass_rate = 0.01
@@ -185,14 +177,8 @@ def jaxchute_window(cfg, frame: dict, runs: int = 2, profile_reps: int = 0) -> t
     from jaxchute import driver, model
     from jaxchute.insertion import Inflow
 
-    n = len(frame["id"])
-    inflow = Inflow(
-        np.asarray(frame["species"], np.int64),
-        np.asarray(frame["diameter"], np.float64),
-        np.zeros(n),
-        np.asarray(frame["position"], np.float64),
-        np.asarray(frame["velocity"], np.float64),
-    )
+    inflow = Inflow.at_once(frame["species"], frame["diameter"], frame["position"], frame["velocity"])
+    n = len(inflow)
     m = model.build(cfg)
     capacities, rows = None, []
     for k in range(runs):
