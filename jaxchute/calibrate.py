@@ -270,17 +270,19 @@ def config_values(config, keys) -> np.ndarray:
 def energy_distance_squared(x, y, wx=None, wy=None, xp=np):
     """D^2 = 2 E|X - Y| - E|X - X'| - E|Y - Y'| of two weighted 1-D samples (weights default 1,
     normalised here; a weight 0 drops a sample): the V-statistic, scipy.stats.energy_distance(x,
-    y, wx, wy) ** 2. Units of x. `xp`: numpy (host) or jax.numpy (differentiable in x, y and
-    the weights)."""
+    y, wx, wy) ** 2. Units of x. In one dimension D^2 = 2 integral (F - G)^2 dt over the two
+    empirical distribution functions (Szekely's identity), summed here over the gaps of the
+    merged sorted samples: O(n log n), where the pairwise form is O(n^2) (0.14 s at n = 2000).
+    `xp`: numpy (host) or jax.numpy (differentiable in x, y and the weights)."""
     x, y = xp.asarray(x), xp.asarray(y)
     wx = xp.ones_like(x) if wx is None else xp.asarray(wx, x.dtype)
     wy = xp.ones_like(y) if wy is None else xp.asarray(wy, y.dtype)
     px, py = wx / xp.sum(wx), wy / xp.sum(wy)
-
-    def mean_gap(a, pa, b, pb):
-        return pa @ xp.abs(a[:, None] - b[None, :]) @ pb
-
-    return 2 * mean_gap(x, px, y, py) - mean_gap(x, px, x, px) - mean_gap(y, py, y, py)
+    t = xp.concatenate([x, y])
+    order = xp.argsort(t)
+    step = xp.concatenate([px, -py])[order]  # F - G jumps by these at the sorted t
+    gap = xp.cumsum(step)[:-1]
+    return 2 * xp.sum(gap * gap * (t[order][1:] - t[order][:-1]))
 
 
 def distance(sim_time, sim_species, observed: Observed, n_species, sim_series=None, series_weight=1.0, xp=np):
