@@ -24,11 +24,14 @@ dependency for what 1-D samples do not need.
 
 The derivative: the smoothed estimator, as estimators.smoothed does for the angle. In the
 normalised coordinates u = (x - lo) / (hi - lo) of the parameters within their bounds, per seed
-one run at u and `n_pairs` antithetic pairs u +- sigma eps (eps ~ N(0, I), the same seed: common
-random numbers), every run of an iteration ONE vmapped program (driver.run over CaseInputs with
-the materials traced, gradients.inputs_of). The gradient is the least-squares fit of
-(f(u + h) - f(u - h)) / 2 = h . g over the pairs; the curvature H of
-f(u + h) + f(u - h) - 2 f(u) = h^T H h. The whole run's exact derivative (`exact_gradients`,
+`n_pairs` antithetic pairs u +- sigma eps (eps ~ N(0, I), the same seed: common random numbers),
+every run of an iteration ONE vmapped program (driver.run over CaseInputs with the materials
+traced, gradients.inputs_of). The gradient is the least-squares fit of
+(f(u + h) - f(u - h)) / 2 = h . g over the pairs. Only the last iteration also runs u itself
+(per seed) and more pairs, for the curvature H of f(u + h) + f(u - h) - 2 f(u) = h^T H h and
+the standard errors; the steps before it need only the gradient (Adam), so an iteration costs
+2 n_pairs runs a seed, not 1 + 2 n_pairs (at the study's size, 2000 beads, one round of the
+batch's two slots instead of three). The whole run's exact derivative (`exact_gradients`,
 reverse mode through gradients.py) is no substitute here: measured against central differences
 (experiments/studies/calibration_study.py), it is wrong by orders of magnitude in the 60-particle clump
 at 60 degrees, and where it is right (10 dilute beads) the objective's slope still changes at the
@@ -359,7 +362,12 @@ def run_points(config, keys, points, seeds, angle=None, progress=False, batch_si
         configs.append(cfg)
     n_slots = sw.n_slots_for(config, len(cases), batch_size)
     runs, capacities = driver.run(
-        model, cases, n_slots=n_slots, progress=progress, label=f"calibrate: {len(cases)} runs in {n_slots} slots"
+        model,
+        cases,
+        n_slots=n_slots,
+        progress=progress,
+        label=f"calibrate: {len(cases)} runs in {n_slots} slots",
+        remember=True,  # an iteration starts from the room the last one fitted (room.py)
     )
     out = []
     for cfg, run in zip(configs, runs):
@@ -419,9 +427,13 @@ def _symmetric(c, p):
     return H
 
 
-def smoothed(config, observed, keys, bounds, u, seeds, sigma, n_pairs, rng, series_weight=1.0, **run_kw) -> Estimate:
-    """The smoothed estimate at u (module docstring): per seed one run at u and n_pairs
-    antithetic pairs u +- sigma eps, all ONE vmapped program."""
+def smoothed(
+    config, observed, keys, bounds, u, seeds, sigma, n_pairs, rng, series_weight=1.0, centre=True, **run_kw
+) -> Estimate:
+    """The smoothed estimate at u (module docstring): per seed n_pairs antithetic pairs
+    u +- sigma eps, with `centre` also one run at u (for the value at u and the curvature; without
+    it the value is the pairs' mean, the smoothed objective's, and the curvature NaN), all ONE
+    vmapped program."""
     lo, hi = (np.array([bounds[k][i] for k in keys]) for i in (0, 1))
     limits = np.array([PARAMETERS[k][2] for k in keys])
     to_x = lambda uu: np.clip(lo + uu * (hi - lo), limits[:, 0], limits[:, 1])  # noqa: E731
@@ -429,8 +441,9 @@ def smoothed(config, observed, keys, bounds, u, seeds, sigma, n_pairs, rng, seri
     eps = rng.standard_normal((len(seeds), n_pairs, p))
     points, case_seeds, h = [], [], []
     for j, s in enumerate(seeds):
-        points.append(to_x(u))
-        case_seeds.append(s)
+        if centre:
+            points.append(to_x(u))
+            case_seeds.append(s)
         for m in range(n_pairs):
             plus, minus = to_x(u + sigma * eps[j, m]), to_x(u - sigma * eps[j, m])
             points += [plus, minus]
@@ -438,7 +451,7 @@ def smoothed(config, observed, keys, bounds, u, seeds, sigma, n_pairs, rng, seri
             h.append((plus - minus) / 2 / (hi - lo))  # the pair's half-offset in u, after the clip
     runs = run_points(config, keys, points, case_seeds, **run_kw)
     f = np.array([run_distance(r, config, observed, series_weight) for r in runs])
-    value, gradient, H, cov_sim = _fit(f, np.array(h), len(seeds), n_pairs)
+    value, gradient, H, cov_sim = _fit(f, np.array(h), len(seeds), n_pairs, centre)
     # the observation's part: the same runs against bootstrap resamples of the observed exits
     gradients = []
     n = observed.exit_time.size
@@ -446,7 +459,7 @@ def smoothed(config, observed, keys, bounds, u, seeds, sigma, n_pairs, rng, seri
         pick = rng.integers(0, n, n)
         resampled = observed._replace(exit_time=observed.exit_time[pick], species=observed.species[pick])
         fb = np.array([run_distance(r, config, resampled, series_weight) for r in runs])
-        gradients.append(_fit(fb, np.array(h), len(seeds), n_pairs)[1])
+        gradients.append(_fit(fb, np.array(h), len(seeds), n_pairs, centre)[1])
     cov_obs = np.atleast_2d(np.cov(np.array(gradients).T))
     return Estimate(np.asarray(u, float), value, gradient, H, cov_sim, cov_obs, len(runs), [r.results for r in runs])
 
@@ -493,16 +506,20 @@ def exact_gradients(config, observed, keys, values, seeds, angle=None, series_we
     return out
 
 
-def _fit(f, h, n_seeds, n_pairs):
+def _fit(f, h, n_seeds, n_pairs, centre=True):
     """(value, gradient, curvature, gradient covariance) from the objective's values `f` in
-    run order (per seed: centre, then plus/minus pairs) and the pairs' half-offsets h (u)."""
-    per = 1 + 2 * n_pairs
-    f = f.reshape(n_seeds, per)
-    centre, plus, minus = f[:, 0], f[:, 1::2].ravel(), f[:, 2::2].ravel()
+    run order (per seed: the centre if `centre`, then plus/minus pairs) and the pairs'
+    half-offsets h (u). Without the centre: the pairs' mean, and a NaN curvature."""
+    first = int(centre)
+    f = f.reshape(n_seeds, first + 2 * n_pairs)
+    plus, minus = f[:, first::2].ravel(), f[:, first + 1 :: 2].ravel()
     gradient, cov = _lstsq(h, (plus - minus) / 2)
-    curvature = plus + minus - 2 * np.repeat(centre, n_pairs)
+    p = h.shape[1]
+    if not centre:
+        return float(np.nanmean(f)), gradient, np.full((p, p), np.nan), cov
+    curvature = plus + minus - 2 * np.repeat(f[:, 0], n_pairs)
     c, _ = _lstsq(_quadratic_features(h), curvature)
-    return float(np.nanmean(centre)), gradient, _symmetric(c, h.shape[1]), cov
+    return float(np.nanmean(f[:, 0])), gradient, _symmetric(c, p), cov
 
 
 def standard_errors(est: Estimate, bounds, keys) -> np.ndarray:
@@ -568,6 +585,7 @@ def calibrate(
     learning_rate=0.15,
     sigma=0.08,
     n_pairs=2,
+    final_pairs=None,
     series_weight=1.0,
     init=None,
     rng=None,
@@ -579,7 +597,9 @@ def calibrate(
     """Fit `keys` (config keys of PARAMETERS) within `bounds` ({key: (lo, hi)}, default the
     keys' defaults) to `observed`: projected Adam (optimise.descend) on the normalised values u
     in [0, 1], its step `learning_rate` (in u) decaying to a tenth, the gradient from `smoothed`
-    (perturbations of std `sigma` in u, `n_pairs` per seed) over `seeds`, `n_steps` evaluations.
+    (perturbations of std `sigma` in u) over `seeds`, `n_steps` evaluations: `n_pairs` pairs per
+    seed (default 2) at each but the last, which also runs u itself and `final_pairs`
+    (default one more) for the curvature and the standard errors.
     `init`: the starting values (default the config's, clipped into the bounds). `checkpoint`
     (checkpoint.Checkpointer): saved after every iteration with the estimates so far, the
     observation and the random generator's state; `resume`: such a state, to go on from it."""
@@ -591,6 +611,7 @@ def calibrate(
     start = config_values(config, keys) if init is None else np.asarray(init, float)
     u0 = np.clip((start - lo) / (hi - lo), 0.0, 1.0)
     rng = np.random.default_rng(0) if rng is None else rng
+    final_pairs = n_pairs + 1 if final_pairs is None else int(final_pairs)
     estimates, counts = [], []
     if resume is not None:
         estimates, counts = list(resume["estimates"]), list(resume["counts"])
@@ -598,6 +619,7 @@ def calibrate(
 
     def evaluate(u):
         t0 = time.perf_counter()
+        last = len(estimates) == n_steps - 1
         est = smoothed(
             config,
             observed,
@@ -606,11 +628,13 @@ def calibrate(
             u,
             list(seeds),
             sigma,
-            n_pairs,
+            final_pairs if last else n_pairs,
             rng,
             series_weight,
+            centre=last,
             angle=angle,
             batch_size=batch_size,
+            progress=progress,
         )
         estimates.append(est)
         counts.append(sum(e.n_simulations for e in estimates))

@@ -351,6 +351,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="bounds of a fitted key (repeatable; default per key, see docs/interface.md)",
     )
     _add(p, "--steps", metavar="N")
+    p.add_argument(
+        "--pairs",
+        type=_positive_int,
+        default=2,
+        metavar="N",
+        help="antithetic pairs of perturbed parameters per seed and iteration (default %(default)s; the last "
+        "iteration also runs the iterate itself and one pair more, for the standard errors)",
+    )
     _add(p, "--seeds", help="seeds of the simulations (default 0,1)")
     _add_results(p, "jaxchute_calibrate.h5")
     p.set_defaults(func=cmd_calibrate)
@@ -939,6 +947,7 @@ def cmd_resume(args, argv) -> int:
                 bounds,
                 meta["steps"],
                 meta["seeds"],
+                n_pairs=meta.get("pairs", 2),
                 progress=True,
                 checkpoint=checkpoint,
                 resume=state,
@@ -1500,14 +1509,24 @@ def cmd_calibrate(args, argv) -> int:
 
     print(
         f"{PROG} calibrate: {','.join(args.params)} at {_fmt(args.angle)} deg against {observed.exit_time.size} "
-        f"observed exits, {args.steps} Adam steps, seeds {','.join(map(str, seeds))}",
+        f"observed exits, {args.steps} Adam steps, {args.pairs} pairs per seed, seeds {','.join(map(str, seeds))}",
         file=sys.stderr,
         flush=True,
     )
-    meta = _keys_meta("calibrate", args, argv, bounds, seeds)
+    meta = _keys_meta("calibrate", args, argv, bounds, seeds, pairs=args.pairs)
     checkpoint = _checkpointer(cfg, args.out, meta)
     with _ResumeHint(checkpoint):
-        fit = cal.calibrate(cfg, observed, args.params, bounds, args.steps, seeds, progress=True, checkpoint=checkpoint)
+        fit = cal.calibrate(
+            cfg,
+            observed,
+            args.params,
+            bounds,
+            args.steps,
+            seeds,
+            n_pairs=args.pairs,
+            progress=True,
+            checkpoint=checkpoint,
+        )
     return _finish_calibrate(fit, seeds, output, meta["command_line"], checkpoint)
 
 

@@ -122,11 +122,16 @@ class Capacities:
     def list_sizes(self, n_held: int) -> tuple[int, int]:
         """(room for pairs, particles per row of cells) of the lists of a step holding `n_held`
         particles. The list of every particle has room for the pairs of any size, since a chunk
-        puts its subset's pairs back into it (`in_play.scatter`)."""
+        puts its subset's pairs back into it (`in_play.scatter`): for every size grown, and a size
+        not seen starts from its first guess, at most the whole list's own room (which a fit,
+        `fitted`, may have made less: a 60-bead case's 16 pairs against a 32-bead subset's 80);
+        a subset that needs more overflows and grows as any list does."""
         rooms = dict(self.pairs)
-        room = rooms.get(n_held, math.ceil(PAIRS_PER_PARTICLE * n_held))
+        whole = rooms.get(self.n, math.ceil(PAIRS_PER_PARTICLE * self.n))
         if n_held == self.n:
-            room = max([room, *rooms.values()])
+            room = max([whole, *rooms.values()])
+        else:
+            room = rooms.get(n_held, min(math.ceil(PAIRS_PER_PARTICLE * n_held), whole))
         row = neighbors.COMPACT_ROW  # whole rows for `neighbors.compact`: no padding per step
         return row * math.ceil(room / row), self.row
 

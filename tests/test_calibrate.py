@@ -93,6 +93,13 @@ def test_fit_recovers_gradient_and_curvature_of_a_quadratic():
     # f(u+h) + f(u-h) - 2 f(u) = h^T H h: the fitted H is the Hessian (0.5 * 2)
     np.testing.assert_allclose(hessian, H, rtol=1e-8)
     np.testing.assert_allclose(cov, 0.0, atol=1e-20)
+    # the steps before the last run only the pairs: the same gradient, the pairs' mean (5 plus
+    # the mean of h^T H h / 2 over the pairs), no curvature
+    pairs = np.array([v for k, v in enumerate(values) if k % (1 + 2 * n_pairs)])
+    value, gradient, hessian, cov = cal._fit(pairs, h, n_seeds, n_pairs, centre=False)
+    assert value == pytest.approx(5.0 + np.mean([0.5 * x @ H @ x for x in h]), rel=1e-12)
+    np.testing.assert_allclose(gradient, g, rtol=1e-10)
+    assert np.all(np.isnan(hessian)) and hessian.shape == (2, 2)
 
 
 def test_standard_errors_are_the_sandwich():
@@ -277,7 +284,7 @@ def test_cli_recovers_the_wall_friction(tmp_path, monkeypatch, capsys):
     with h5py.File(tmp_path / "cal.h5") as f:
         g = f["calibration"]
         fitted, se = g.attrs["wall.friction"], g.attrs["wall.friction.se"]
-        assert g.attrs["n_simulations"] == 8 * 2 * 5 and len(f["runs"]) == 2
+        assert g.attrs["n_simulations"] == 7 * 2 * 4 + 2 * (1 + 2 * 3) and len(f["runs"]) == 2
         assert g["path"].shape == (8, 1) and g["path"][0, 0] == pytest.approx(0.7)
     # from 0.7, 0.4 away: within a tenth of the truth after 8 steps (the step is 0.15 of the
     # range, 0.14 in mu, decaying to a tenth: the optimiser can travel the way and settle; the

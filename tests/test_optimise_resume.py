@@ -65,6 +65,7 @@ def test_an_interrupted_optimisation_resumes_to_the_same_results(tmp_path, monke
 
 
 CALIBRATE = ["calibrate", str(SMALL), "--angle", "45", "--params", "wall.friction", "--steps", "2", "--seeds", "0"]
+CALIBRATE += ["--pairs", "1"]  # the resumed run must keep it: 1 pair, then the centre and 2 pairs
 for setting in ("run.t_end=0.1", "chute.length=0.07", "insertion.n_particles=60", "run.dt=2e-5"):
     CALIBRATE += ["--set", setting]
 
@@ -102,3 +103,4 @@ def test_an_interrupted_calibration_resumes_to_the_same_results(tmp_path, monkey
         for name in ga:
             np.testing.assert_array_equal(ga[name][()], gb[name][()], err_msg=name)
         assert {k: str(v) for k, v in ga.attrs.items()} == {k: str(v) for k, v in gb.attrs.items()}
+        assert gb.attrs["n_simulations"] == 1 * 2 + (1 + 2 * 2)

@@ -114,6 +114,16 @@ def test_fitted_keeps_rooms_that_fit_and_refits_the_others():
     assert fitted.list_sizes(32)[0] == Capacities(n=320, row=8).list_sizes(32)[0]  # not seen: the first guess
 
 
+def test_the_list_of_every_particle_holds_any_subsets_list_after_a_fit():
+    # a dilute case whose whole list needed little: fitted to 15 pairs, less than the first guess
+    # of a subset size it never saw (calibrate's second run of a 60-bead case stopped in
+    # in_play.scatter: "a subset's list of 80 pairs does not fit the list of all particles (16)")
+    fitted = Capacities(n=60, row=8).seen_pairs(60, 12).fitted()
+    assert dict(fitted.pairs)[60] == 15
+    whole = fitted.list_sizes(60)[0]
+    assert all(fitted.list_sizes(m)[0] <= whole for m in range(1, 61))
+
+
 def test_a_room_grown_past_one_and_a_half_times_its_need_is_refitted():
     """A contact list grows 2x on an overflow, so its room may end up to 2x its need; the contact
     law runs on every row, so a later run refits a room more than 1.5x its need (the paper case at
