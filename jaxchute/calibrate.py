@@ -29,9 +29,9 @@ every run of an iteration ONE vmapped program (driver.run over CaseInputs with t
 traced, gradients.inputs_of). The gradient is the least-squares fit of
 (f(u + h) - f(u - h)) / 2 = h . g over the pairs. Only the last iteration also runs u itself
 (per seed) and more pairs, for the curvature H of f(u + h) + f(u - h) - 2 f(u) = h^T H h and
-the standard errors; the steps before it need only the gradient (Adam), so an iteration costs
-2 n_pairs runs a seed, not 1 + 2 n_pairs (at the study's size, 2000 beads, one round of the
-batch's two slots instead of three). The whole run's exact derivative (`exact_gradients`,
+the standard errors; the steps before it need only the gradient (Adam): 2 n_pairs runs a seed
+(with one pair, at the study's size of 2000 beads, one round of a CPU batch's two slots). The
+whole run's exact derivative (`exact_gradients`,
 reverse mode through gradients.py) is no substitute here: measured against central differences
 (experiments/studies/calibration_study.py), it is wrong by orders of magnitude in the 60-particle clump
 at 60 degrees, and where it is right (10 dilute beads) the objective's slope still changes at the
