@@ -154,11 +154,11 @@ def damp_tangent(state: State, keep, group=None, n_groups=0):
     return state.set(**fields)
 
 
-def _parts(model, particles, inputs, capacity, play, batched, facet_room=0) -> StepParts:
+def _parts(model, particles, inputs, capacity, play, batched, facet_room=0, spill_room=0) -> StepParts:
     """`step.step_parts` of every case of a batch, vmapped over its leading axis (`batched`), or
     of one case."""
     if not batched:
-        return step_parts(model, particles, inputs, capacity, play, facet_room)
+        return step_parts(model, particles, inputs, capacity, play, facet_room, spill_room)
 
     def vmapped(i):
         if model.domain.mesh is None and StepParts._fields[i] in ("needs_facets", "find_facets"):
@@ -166,7 +166,7 @@ def _parts(model, particles, inputs, capacity, play, batched, facet_room=0) -> S
 
         def run(*args):
             def one(p, c, pl, *a):
-                return step_parts(model, p, c, capacity, pl, facet_room)[i](*a)
+                return step_parts(model, p, c, capacity, pl, facet_room, spill_room)[i](*a)
 
             return jax.vmap(one)(particles, inputs, play, *args)
 
@@ -184,7 +184,16 @@ def batched_step(parts: StepParts):
     return lambda state, nbrs: step_with_rebuild(state, nbrs, whole)
 
 
-def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=False, damping=UNIFORM, facet_room=0):
+def make_chunk(
+    model: Model,
+    list_sizes,
+    contact_room,
+    observe=sample,
+    damped=False,
+    damping=UNIFORM,
+    facet_room=0,
+    spill_room=0,
+):
     """chunk(n_steps, inputs, state, nbrs, particles, subset[, keep]) -> (state, nbrs, part_nbrs,
     reached, samples) of a batch (leading axis C on every argument but `n_steps`): `n_steps`
     steps of every case (at most records_per_chunk records), counted here (the cases may have
@@ -221,8 +230,9 @@ def make_chunk(model: Model, list_sizes, contact_room, observe=sample, damped=Fa
                 list_peak=jnp.zeros_like(part.list_peak),
                 facet_peak=jnp.zeros_like(part.facet_peak),
                 facet_pair_peak=jnp.zeros_like(part.facet_pair_peak),
+                facet_spill_peak=jnp.zeros_like(part.facet_spill_peak),
             )
-            parts = _parts(model, part_particles, inputs, contact_room, subset.in_play, batched, facet_room)
+            parts = _parts(model, part_particles, inputs, contact_room, subset.in_play, batched, facet_room, spill_room)
             step = batched_step(parts)
 
             def one_step(carry):
@@ -326,10 +336,11 @@ class Programs:
 
     @staticmethod
     def key(
-        size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM, facets=(0, 0)
+        size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM, facets=(0, 0, 0)
     ):
         """The key of a program: what its shape and code depend on (`facets`: a mesh wall's
-        candidate facets per particle and the room of its candidate pairs)."""
+        candidate facets per particle, the room of its candidate pairs and of the particles in
+        its facet table's wide cells)."""
         return (size, contact_room, tuple(list_sizes), mesh, observe, transform, damping, facets)
 
     def chunk(
@@ -342,7 +353,7 @@ class Programs:
         observe=sample,
         transform: str = "plain",
         damping: TangentDamping = UNIFORM,
-        facets=(0, 0),
+        facets=(0, 0, 0),
     ):
         key = self.key(size, contact_room, list_sizes, mesh, observe, transform, damping, facets)
         table = self._table(model)
@@ -382,9 +393,16 @@ class _Table:
 
 def _jitted(model: Model, key):
     """The jitted chunk of `key` (Programs.key)."""
-    size, contact_room, list_sizes, mesh, observe, transform, damping, (_, facet_room) = key
+    size, contact_room, list_sizes, mesh, observe, transform, damping, (_, facet_room, spill_room) = key
     body = make_chunk(
-        model, list_sizes, contact_room, observe, damped=transform == "tangent", damping=damping, facet_room=facet_room
+        model,
+        list_sizes,
+        contact_room,
+        observe,
+        damped=transform == "tangent",
+        damping=damping,
+        facet_room=facet_room,
+        spill_room=spill_room,
     )
     fn = tangent(body) if transform == "tangent" else body
     n_extra = 2 if transform == "tangent" else 0

@@ -394,7 +394,8 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     """The verdict on a chunk of subsets of `size` particles from the steps `at` (slots,) of the
     `active` slots: its new state `state_new`, the lists of its subsets `part_nbrs` and whether
     a particle out of play came within `reached` (a batch each). Checked in this order: the
-    lists' room (pairs and rows, candidate facets per particle, candidate facet pairs, contacts),
+    lists' room (pairs and rows, candidate facets per particle, candidate facet pairs, particles
+    in the facet table's wide cells, contacts),
     the reach, faults. Reads device values; changes nothing."""
 
     def most(x):
@@ -408,6 +409,9 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     pair_peak = int(np.max(most(state_new.facet_pair_peak), initial=0))
     if pair_peak > capacities.facet_pair_room(size):  # more candidate pairs of a mesh than their room
         return Verdict("grow", capacities.grown_facet_pairs(size, pair_peak), count="n_overflows")
+    spill_peak = int(np.max(most(state_new.facet_spill_peak), initial=0))
+    if spill_peak > capacities.facet_spill:  # more particles in the facet table's wide cells than their room
+        return Verdict("grow", capacities.grown_facet_spill(spill_peak), count="n_overflows")
     peak = most(state_new.contact_peak)  # the contacts the chunk needed
     if np.any(peak > capacities.contact_room(size)):
         return Verdict("grow", capacities.grown_contacts(size), count="n_overflows")
@@ -479,7 +483,7 @@ def _key_args(capacities: Capacities, m: int, options) -> tuple:
         observe,
         transform,
         tangent_damping,
-        (capacities.facets, capacities.facet_pair_room(m)),
+        (capacities.facets, capacities.facet_pair_room(m), capacities.facet_spill),
     )
 
 

@@ -118,14 +118,24 @@ def inputs_of(model: Model, params: Params) -> CaseInputs:
     )
 
 
-def rollout(model: Model, particles: Particles, n_steps: int, contact_capacity: int, checkpoint_every=0, facet_room=0):
+def rollout(
+    model: Model,
+    particles: Particles,
+    n_steps: int,
+    contact_capacity: int,
+    checkpoint_every=0,
+    facet_room=0,
+    spill_room=0,
+):
     """run(params, state, nbrs) -> (state, nbrs) after `n_steps` steps: pure, jit-able and
     differentiable in params (and state) by jvp and grad. checkpoint_every > 0 runs the scan in
     jax.checkpoint'ed chunks of that many steps, so reverse mode keeps n_steps / checkpoint_every
     carries and one chunk's residuals instead of every step's."""
 
     def run(params: Params, state: State, nbrs):
-        parts = step_parts(model, particles, inputs_of(model, params), contact_capacity, facet_room=facet_room)
+        parts = step_parts(
+            model, particles, inputs_of(model, params), contact_capacity, facet_room=facet_room, spill_room=spill_room
+        )
 
         def steps(carry, length):
             def one(carry, _):
@@ -185,12 +195,17 @@ def scalar_of_run(model: Model, begin: Start, n_steps: int, scalar, room=ROOM, c
     from a Start (its particles; contact lists `room` times the start's)."""
     capacity = int(begin.capacities.contact_room(model.n) * room)
     facet_room = int(begin.capacities.facet_pair_room(model.n) * room)
+    spill_room = int(begin.capacities.facet_spill * room)
     particles = begin.particles
-    run = rollout(model, particles, n_steps, capacity, checkpoint_every, facet_room)
+    run = rollout(model, particles, n_steps, capacity, checkpoint_every, facet_room, spill_room)
 
     def f(params, state, nbrs):
         final, final_nbrs = run(params, state, nbrs)
-        overflow = (final.contact_peak > capacity) | (final.facet_pair_peak > facet_room)
+        overflow = (
+            (final.contact_peak > capacity)
+            | (final.facet_pair_peak > facet_room)
+            | (final.facet_spill_peak > spill_room)
+        )
         return scalar(final, particles), Room(final_nbrs.did_buffer_overflow, overflow, final.fault_step)
 
     f.room, f.n_steps, f.dt = room, n_steps, model.dt

@@ -71,6 +71,9 @@ WELD = 1e-9  # m: vertices closer than this are one node
 FACE_EPS = 1e-8  # barycentric tolerance of a face contact, as LIGGGHTS's mesh precision (1e-8)
 MAX_CELLS = 2_000_000  # the facet table's grid: cells grow until there are at most this many
 MAX_FACETS = 2_000_000  # facets of all meshes together
+# the facet table's width: the facets listed by all but this share of its cells that list any
+# (the wider cells' surplus in a spill table, tested by the few particles in such cells only)
+WIDE_SHARE = 0.01
 
 
 @dataclass(frozen=True, eq=False)
@@ -379,13 +382,24 @@ def nearest(p, a, ab, ac, face_eps=FACE_EPS, xp=jnp):
 @dataclass(frozen=True, eq=False)
 class FacetCells:
     """A grid of cubic cells (m) over the mesh's box grown by `reach`, and per cell the facets
-    within `reach` of some point of it (padded with T), found from each facet's distance to the
-    cell's centre (within reach plus half the cell's diagonal)."""
+    within `reach` of some point of it (ascending), found from each facet's distance to the
+    cell's centre (within reach plus half the cell's diagonal).
+
+    `table` holds the first facets of every cell's list, as many as all but WIDE_SHARE of the
+    cells that list any hold (padded with T); the few wide cells that list more (around a node
+    where many facets meet, as a fan's centre) hold the rest in `spill`, their row there
+    `wide[cell]` (S, the padding row of T, for the others)."""
 
     origin: np.ndarray
     cell: float
     shape: tuple
     table: np.ndarray  # (n_cells + 1, C) int32; the last row (outside the grid) holds none
+    wide: np.ndarray  # (n_cells + 1,) int32
+    spill: np.ndarray  # (S + 1, C_spill) int32
+
+    def listed(self, flat) -> np.ndarray:
+        """(..., C + C_spill) the whole lists of the cells `flat` (host), padded with T."""
+        return np.concatenate([self.table[flat], self.spill[self.wide[flat]]], axis=-1)
 
 
 def facet_cells(triangles: np.ndarray, reach: float) -> FacetCells:
@@ -415,12 +429,21 @@ def facet_cells(triangles: np.ndarray, reach: float) -> FacetCells:
     order = np.lexsort((facets_of, cells_of))
     cells_of, facets_of = cells_of[order], facets_of[order]
     count = np.bincount(cells_of, minlength=n_cells)
-    width = max(1, int(count.max(initial=0)))
+    listing = count[count > 0]
+    width = max(1, int(np.quantile(listing, 1.0 - WIDE_SHARE, method="higher")) if len(listing) else 1)
     start = np.cumsum(count) - count
     rank = np.arange(len(cells_of)) - start[cells_of]
     table = np.full((n_cells + 1, width), len(triangles), np.int32)
-    table[cells_of, rank] = facets_of
-    return FacetCells(lo, float(cell), shape, table)
+    main = rank < width
+    table[cells_of[main], rank[main]] = facets_of[main]
+    wide_cells = np.flatnonzero(count > width)
+    wide = np.full(n_cells + 1, len(wide_cells), np.int32)
+    wide[wide_cells] = np.arange(len(wide_cells))
+    spill = np.full(
+        (len(wide_cells) + 1, int(count.max(initial=0)) - width if len(wide_cells) else 0), len(triangles), np.int32
+    )
+    spill[wide[cells_of[~main]], rank[~main] - width] = facets_of[~main]
+    return FacetCells(lo, float(cell), shape, table, wide, spill)
 
 
 @dataclass(frozen=True, eq=False)
@@ -623,38 +646,61 @@ def reference_width(wall: MeshWall | None) -> int:
     return 3 * len(wall.bodies) if wall is not None and wall.moves else 3
 
 
-def candidates(wall: MeshWall, position, radius, skin, room: int, time=0.0, rates: Rates | None = None):
-    """(facets (N, room) int32, the most facets one particle had within reach): per particle
-    the facets within its radius plus `skin` (m) of `position` at `time` (s; the bodies at
-    `rates`, default their own), ascending within each body, padded with T; those past `room`
-    are left out (an overflow when the count exceeds `room`)."""
-    cells, t = wall.cells, wall.mesh.n
-    table = jnp.asarray(cells.table)
+def candidates(
+    wall: MeshWall, position, radius, skin, room: int, spill_room: int, time=0.0, rates: Rates | None = None
+):
+    """(facets (N, room) int32, the most facets one particle had within reach, the most
+    particles in the table's wide cells of one body): per particle the facets within its
+    radius plus `skin` (m) of `position` at `time` (s; the bodies at `rates`, default their
+    own), ascending within each body, padded with T; those past `room` are left out (an
+    overflow when the count exceeds `room`). Each particle tests its cell's row of the table,
+    the first `spill_room` of those in a wide cell its row of the spill as well (the others
+    miss their spill's facets: an overflow when the particles in wide cells exceed `spill_room`)."""
+    cells, t, n = wall.cells, wall.mesh.n, position.shape[0]
     f = wall.arrays(position.dtype)
     shape = jnp.asarray(cells.shape, jnp.int32)
     rest = rest_positions(wall, position, time, rates)  # (N, B, 3)
-    nears, points = [], []
-    for k in range(rest.shape[1]):
+    n_bodies, spills = rest.shape[1], cells.spill.shape[1] > 0
+    rows = jnp.arange(n)
+
+    def within_reach(body, point, near, r):
+        """(near (M, C), those of `body` only, padded with T; (M, C) bool: within r (M,) m plus
+        the skin of `point` (M, 3) m)."""
+        if n_bodies > 1:
+            near = jnp.where(f["body"][near] == body, near, t)
+        p = point[:, None, :]
+        q, _ = nearest(p, f["a"][near], f["ab"][near], f["ac"][near])
+        gap = p - q
+        reach = r[:, None] + skin
+        return near, (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
+
+    pieces, before, crowd = [], jnp.zeros(n, jnp.int32), jnp.zeros((), jnp.int32)  # before: each one's facets so far
+    for k in range(n_bodies):
         index = jnp.floor((rest[:, k] - jnp.asarray(cells.origin, position.dtype)) / cells.cell).astype(jnp.int32)
         inside = jnp.all((index >= 0) & (index < shape), axis=-1)
-        flat = (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2]
-        near = table[jnp.where(inside, flat, table.shape[0] - 1)]  # (N, C)
-        if rest.shape[1] > 1:  # this body's facets only
-            near = jnp.where(f["body"][near] == k, near, t)
-        nears.append(near)
-        points.append(jnp.broadcast_to(rest[:, k, None, :], (*near.shape, 3)))
-    near = jnp.concatenate(nears, axis=1) if len(nears) > 1 else nears[0]
-    point = jnp.concatenate(points, axis=1) if len(points) > 1 else rest[:, :1, :]  # (N, B C or 1, 3)
-    q, _ = nearest(point, f["a"][near], f["ab"][near], f["ac"][near])
-    gap = point - q
-    reach = radius[:, None] + skin
-    within = (near < t) & (jnp.sum(gap * gap, axis=-1) < reach * reach)
-    # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
-    place = jnp.where(within, neighbors.running_count(within, axis=1) - 1, room)
-    rows = jnp.broadcast_to(jnp.arange(near.shape[0])[:, None], near.shape)
-    ranked = jnp.full((near.shape[0], room), t, jnp.int32).at[rows, place].set(near, mode="drop")
-    count = jnp.max(jnp.sum(within, axis=1), initial=0).astype(jnp.int32)
-    return ranked, count
+        flat = jnp.where(
+            inside, (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2], cells.table.shape[0] - 1
+        )
+        near, within = within_reach(k, rest[:, k], jnp.asarray(cells.table)[flat], radius)
+        # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
+        pieces.append((rows, near, within, before))
+        found = jnp.sum(within, axis=1, dtype=jnp.int32)
+        if spills:
+            spill_row = jnp.asarray(cells.wide)[flat]
+            in_wide = spill_row < cells.spill.shape[0] - 1
+            crowd = jnp.maximum(crowd, jnp.sum(in_wide, dtype=jnp.int32))
+            who = jnp.nonzero(in_wide, size=spill_room, fill_value=n)[0]  # (spill_room,); n: none
+            held = jnp.minimum(who, n - 1)
+            spill_row = jnp.where(who < n, spill_row[held], cells.spill.shape[0] - 1)
+            far, far_within = within_reach(k, rest[held, k], jnp.asarray(cells.spill)[spill_row], radius[held])
+            pieces.append((who, far, far_within, before[held] + found[held]))
+            found = found.at[who].add(jnp.sum(far_within, axis=1, dtype=jnp.int32), mode="drop")
+        before = before + found
+    ranked = jnp.full((n, room), t, jnp.int32)
+    for who, near, within, start in pieces:
+        place = jnp.where(within, start[:, None] + neighbors.running_count(within, axis=1) - 1, room)
+        ranked = ranked.at[jnp.broadcast_to(who[:, None], near.shape), place].set(near, mode="drop")
+    return ranked, jnp.max(before, initial=0), crowd
 
 
 def remap(wall_state: dict, old_facets, new_facets) -> dict:
@@ -824,7 +870,7 @@ def first_room(wall: MeshWall) -> int:
     points = np.concatenate([tri.mean(axis=1), 0.5 * (tri + np.roll(tri, -1, axis=1)).reshape(-1, 3)])
     cells = wall.cells
     index = np.clip(np.floor((points - cells.origin) / cells.cell).astype(int), 0, np.array(cells.shape) - 1)
-    near = cells.table[np.ravel_multi_index(tuple(index.T), cells.shape)]  # (S, C)
+    near = cells.listed(np.ravel_multi_index(tuple(index.T), cells.shape))  # (S, C)
     t = wall.mesh.n
     safe = np.minimum(near, t - 1)
     q, _ = nearest(points[:, None, :], tri[safe, 0], tri[safe, 1] - tri[safe, 0], tri[safe, 2] - tri[safe, 0], xp=np)

@@ -304,6 +304,7 @@ def initial_state(model: Model, inflow, capacities):
         facet_reference=jnp.asarray(in_play.stale(n, dtype, np, mesh.reference_width(model.domain.mesh))),
         facet_peak=jnp.zeros((), jnp.int32),
         facet_pair_peak=jnp.zeros((), jnp.int32),
+        facet_spill_peak=jnp.zeros((), jnp.int32),
         status=jnp.asarray(np.where(np.arange(n) < model.domain.n_frozen, FROZEN, WAITING), jnp.int32),
         exit_time=jnp.full((n,), jnp.nan, dtype),
         exit_velocity=jnp.full((n, 3), jnp.nan, dtype),

@@ -59,6 +59,9 @@ PAIRS_PER_PARTICLE = 2.5
 # (those within their radius plus the skin of a facet, ~8 facets each)
 FACET_PAIRS_PER_PARTICLE = 1.0
 FACET_PAIRS_AT_LEAST = 512
+# first room of the particles in a mesh's wide facet cells at a search (mesh.FacetCells: the
+# cells around a node where many facets meet, as the end wall's fan centre)
+FACET_SPILL = 8
 
 # a settled periodic bed (configs/periodic.toml: its lists grew to 9 pairs and 1.3 touching pairs
 # per particle, the base included): each growth is a compilation
@@ -80,7 +83,9 @@ class Capacities:
     held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
     sizes the lists of later runs. facets: candidate facets per particle (K) of a mesh wall
     (0: none), grown as the lists are; facet_pairs: ((size, room for candidate pairs of
-    flowing particles), ...) once grown (else FACET_PAIRS_PER_PARTICLE per particle).
+    flowing particles), ...) once grown (else FACET_PAIRS_PER_PARTICLE per particle);
+    facet_spill: particles in the wide cells of a mesh's facet table at a search (FACET_SPILL
+    at first), grown as the lists are.
     """
 
     n: int
@@ -91,6 +96,7 @@ class Capacities:
     pair_peaks: tuple = ()
     facets: int = 0
     facet_pairs: tuple = ()
+    facet_spill: int = 0
 
     @classmethod
     def initial(cls, model) -> Capacities:
@@ -100,7 +106,7 @@ class Capacities:
         for a periodic bed, a dense bed's."""
         domain = model.domain
         if domain.mesh is not None:
-            return cls(n=model.n, row=domain.row_capacity, facets=mesh.first_room(domain.mesh))
+            return cls(n=model.n, row=domain.row_capacity, facets=mesh.first_room(domain.mesh), facet_spill=FACET_SPILL)
         if domain.n_frozen:  # a periodic bed is dense from its first steps: room for it, not for a stream
             n = model.n
             return cls(
@@ -175,6 +181,10 @@ class Capacities:
         rooms[n_held] = max(int(peak * factor) + 1, self.facet_pair_room(n_held) + 1)
         return dataclasses.replace(self, facet_pairs=tuple(sorted(rooms.items())))
 
+    def grown_facet_spill(self, peak: int, factor=GROWTH) -> Capacities:
+        """Room for `peak` particles in the wide facet cells at a search and more (`factor`)."""
+        return dataclasses.replace(self, facet_spill=max(int(peak * factor) + 1, self.facet_spill + 1))
+
     def grown_facets(self, peak: int, factor=GROWTH) -> Capacities:
         """Room for more candidate facets per particle, where a particle had `peak` within reach."""
         return dataclasses.replace(self, facets=max(int(peak * factor) + 1, self.facets + 1))
@@ -240,6 +250,7 @@ def recall(folder, config, angles) -> Capacities | None:
             contacts=tuple((int(m), int(r)) for m, r in d["contacts"]),
             facets=int(d.get("facets", 0)),
             facet_pairs=tuple((int(m), int(r)) for m, r in d.get("facet_pairs", [])),
+            facet_spill=int(d.get("facet_spill", 0)),
         )
     except (OSError, ValueError, KeyError, TypeError):
         return None
@@ -260,6 +271,7 @@ def remember(folder, config, angles, capacities: Capacities) -> None:
             "contacts": fitted.contacts,
             "facets": fitted.facets,
             "facet_pairs": fitted.facet_pairs,
+            "facet_spill": fitted.facet_spill,
         }
     )
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")  # written whole, then renamed

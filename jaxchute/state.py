@@ -75,7 +75,8 @@ class State:
     facet_peak: the most facets one particle had within reach at a build since the chunk
         began (above K: the candidates overflowed). facet_pair_peak: the most candidate pairs
         (particle, facet) of flowing particles in a step since the chunk began (their room:
-        `Capacities.facet_pair_room`).
+        `Capacities.facet_pair_room`). facet_spill_peak: the most particles in the facet
+        table's wide cells at a build since the chunk began (their room: `Capacities.facet_spill`).
     """
 
     position: jnp.ndarray
@@ -100,6 +101,7 @@ class State:
     facet_reference: jnp.ndarray
     facet_peak: jnp.ndarray
     facet_pair_peak: jnp.ndarray
+    facet_spill_peak: jnp.ndarray
 
 
 def map_pairs(fn, pair: dict) -> dict:

@@ -395,11 +395,18 @@ class StepParts(NamedTuple):
 
 
 def step_parts(
-    model: Model, particles: Particles, inputs: CaseInputs, capacity: int, play=None, facet_room: int = 0
+    model: Model,
+    particles: Particles,
+    inputs: CaseInputs,
+    capacity: int,
+    play=None,
+    facet_room: int = 0,
+    spill_room: int = 0,
 ) -> StepParts:
     """The StepParts of one case, for `step_with_rebuild`. `capacity`: the contact lists'
     room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
-    for a rebuild; `facet_room`: the room of a mesh's candidate pairs."""
+    for a rebuild; `facet_room`: the room of a mesh's candidate pairs; `spill_room`: of the
+    particles in its facet table's wide cells at a search (mesh.candidates)."""
     grid = model.domain.grid
     gravity = inputs.gravity
 
@@ -415,12 +422,13 @@ def step_parts(
 
     def find_facets(state):
         """The candidate facets at the current positions, the mesh slots' state carried to them."""
-        found, most = mesh.candidates(
+        found, most, crowd = mesh.candidates(
             model.domain.mesh,
             state.position,
             particles.radius,
             model.domain.mesh.skin,
             state.facets.shape[1],
+            spill_room,
             state.step * model.dt,
             inputs.mesh_rates,
         )
@@ -430,6 +438,7 @@ def step_parts(
             facets=found,
             facet_reference=rest(state),
             facet_peak=jnp.maximum(state.facet_peak, most),
+            facet_spill_peak=jnp.maximum(state.facet_spill_peak, crowd),
             wall={f: jnp.concatenate([v[:, :k], moved[f]], axis=1) for f, v in state.wall.items()},
         )
 

@@ -97,6 +97,7 @@ def _state(position, velocity, rest, status, pairs, walls):
         facet_reference=jnp.zeros((n, 3)),
         facet_peak=jnp.zeros((), jnp.int32),
         facet_pair_peak=jnp.zeros((), jnp.int32),
+        facet_spill_peak=jnp.zeros((), jnp.int32),
     )
 
 

@@ -15,8 +15,11 @@ import numpy as np
 import pytest
 
 import jaxchute
-from jaxchute import mesh, validation, walls
+from jaxchute import driver, mesh, validation, walls
 from jaxchute.config import ConfigError, load_config
+from jaxchute.insertion import Inflow
+from jaxchute.model import build, case_inputs
+from jaxchute.room import Capacities
 
 jaxchute.configure()  # float64 for the physics and gradient checks
 
@@ -174,14 +177,20 @@ def test_a_sphere_over_the_flat_seam_touches_once_and_carries_its_history():
 
 
 def test_candidates_are_every_facet_within_reach():
+    """Also for the particles in the facet table's wide cells (around the end wall's fan centre,
+    where 64 facets meet), and an overflow reported when they are more than their room."""
     m = mesh.load_meshes([PIPE, END])
     wall = mesh.MeshWall.of(m, reach=0.0025)
+    cells = wall.cells
+    assert len(cells.spill) > 1 and cells.table.shape[1] + cells.spill.shape[1] == 64  # some wide cells
     rng = np.random.default_rng(0)
-    n = 300
+    n, n_centre = 300, 20
     position = np.column_stack([rng.uniform(-0.03, 0.03, n), rng.uniform(-0.03, 0.01, n), rng.uniform(-0.01, 1.31, n)])
+    position[:n_centre] = rng.uniform(-0.004, 0.004, (n_centre, 3))  # around the fan's centre
     radius = rng.uniform(0.001, 0.0015, n)
     skin = 0.0025 - 0.0015
-    found, most = mesh.candidates(wall, jnp.asarray(position), jnp.asarray(radius), skin, room=64)
+    args = (wall, jnp.asarray(position), jnp.asarray(radius), skin)
+    found, most, crowd = mesh.candidates(*args, room=64, spill_room=n)
     tri = m.triangles
     q, _ = mesh.nearest(
         position[:, None], tri[None, :, 0], tri[None, :, 1] - tri[None, :, 0], tri[None, :, 2] - tri[None, :, 0], xp=np
@@ -191,6 +200,11 @@ def test_candidates_are_every_facet_within_reach():
     assert int(most) == max(len(e) for e in expected) and int(most) <= 64
     for row, e in zip(np.asarray(found), expected):
         np.testing.assert_array_equal(row[row < m.n], e)
+    assert 1 < int(crowd) < n_centre  # most of those near the centre in a wide cell
+    short, _, overflowed = mesh.candidates(*args, room=64, spill_room=int(crowd) - 1)
+    assert int(overflowed) == int(crowd)  # more than the room: the run grows it and reruns
+    missed = [len(e) - int(np.sum(row < m.n)) for row, e in zip(np.asarray(short), expected)]
+    assert max(missed) > 0 and min(missed) == 0
 
 
 def _mesh_config(precision_config):
@@ -259,7 +273,7 @@ def test_jax_sees_the_mesh_as_constants():
     """The facet arrays enter a jitted step as constants of the program, not as arguments."""
     m = mesh.load_meshes([END])
     wall = mesh.MeshWall.of(m, reach=0.0025)
-    f = jax.jit(lambda p: mesh.candidates(wall, p, jnp.full((1,), 0.001), 0.001, 8)[1])
+    f = jax.jit(lambda p: mesh.candidates(wall, p, jnp.full((1,), 0.001), 0.001, 8, 1)[1])
     assert int(f(jnp.asarray([[0.0, -0.01, 0.0005]]))) > 0
 
 
@@ -381,7 +395,7 @@ def test_a_chute_mesh_keeps_every_facet_a_sphere_touches_with_its_thinner_skin(t
     outward = np.column_stack([np.sin(angle), -np.cos(angle), np.zeros(n)])
     step = 0.15 * wall.skin * (outward / 8 + rng.normal(size=(n, 3)) / 2 + [0.0, 0.0, 1.0])  # m a step
     r = np.full(n, radius)
-    search = jax.jit(lambda p: mesh.candidates(wall, p, jnp.asarray(r), wall.skin, 64)[0])
+    search = jax.jit(lambda p: mesh.candidates(wall, p, jnp.asarray(r), wall.skin, 64, n)[0])
     tri = wall.mesh.triangles
     reference, found, touched = None, None, 0
     for _ in range(120):
@@ -400,3 +414,26 @@ def test_a_chute_mesh_keeps_every_facet_a_sphere_touches_with_its_thinner_skin(t
         for row, facets in zip(found, touching):
             assert set(np.flatnonzero(facets)) <= set(row[row < wall.mesh.n].tolist())
     assert touched > n  # the spheres reached the wall
+
+
+def test_particles_at_the_fans_centre_grow_their_room_and_the_run_is_the_same(tmp_path):
+    """Beads released beside the end wall's centre, where the fan's 64 facets meet, sit in the
+    facet table's wide cells, whose room (Capacities.facet_spill) a run grows on overflow and
+    reruns, to the same bits as a run with room from the start."""
+    config = load_config(
+        "configs/small.toml", _small_mesh_chute(tmp_path) + ["insertion.n_particles=6", "run.t_end=0.02"]
+    )
+    x, y = np.meshgrid([-0.003, 0.0, 0.003], [-0.0015, 0.0015])
+    position = np.column_stack([x.ravel(), y.ravel(), np.full(6, 0.0025)])  # 2 mm beads, 3 mm apart
+    inflow = Inflow.at_once(np.zeros(6), np.full(6, 0.002), position, np.zeros((6, 3)))
+    model = build(config)
+    case = driver.Case(case_inputs(model, 30.0), inflow)
+    roomy = dataclasses.replace(Capacities.initial(model), facet_spill=6)
+    (plain,), _ = driver.run(model, [case], capacities=roomy)
+    (grown,), capacities = driver.run(model, [case], capacities=dataclasses.replace(roomy, facet_spill=1))
+    assert plain.n_overflows == 0 and grown.n_overflows > 0 and capacities.facet_spill > 1
+    assert int(grown.state.step) == int(plain.state.step)
+    for key in ("status", "position", "velocity", "spin", "facets"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(grown.state, key)), np.asarray(getattr(plain.state, key)), err_msg=key
+        )

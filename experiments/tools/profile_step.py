@@ -156,7 +156,9 @@ def profile(model, inputs, run, capacities, wall, reps, top, precision):
     )
     nbrs = neighbors.allocate(model.neighbor_fn, model.domain.grid, state.position, *sizes, particles.radius)
     state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
-    parts = step_parts(model, particles, inputs, contact_room, facet_room=later.facet_pair_room(n))
+    parts = step_parts(
+        model, particles, inputs, contact_room, facet_room=later.facet_pair_room(n), spill_room=later.facet_spill
+    )
 
     position = np.asarray(state.position, float)
     radius = np.asarray(particles.radius, float)
