@@ -74,6 +74,9 @@ MAX_FACETS = 2_000_000  # facets of all meshes together
 # the facet table's width: the facets listed by all but this share of its cells that list any
 # (the wider cells' surplus in a spill table, tested by the few particles in such cells only)
 WIDE_SHARE = 0.01
+# the facet table's cells grown by the reach and this fraction of the mesh's extent: a float32
+# distance (rounded to ~1e-7 of the positions) never finds a facet the table left out
+TABLE_SLACK = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -382,8 +385,8 @@ def nearest(p, a, ab, ac, face_eps=FACE_EPS, xp=jnp):
 @dataclass(frozen=True, eq=False)
 class FacetCells:
     """A grid of cubic cells (m) over the mesh's box grown by `reach`, and per cell the facets
-    within `reach` of some point of it (ascending), found from each facet's distance to the
-    cell's centre (within reach plus half the cell's diagonal).
+    within `reach` of some point of it (ascending): those within reach plus half the cell's
+    diagonal of its centre that meet the cell grown by reach (and TABLE_SLACK).
 
     `table` holds the first facets of every cell's list, as many as all but WIDE_SHARE of the
     cells that list any hold (padded with T); the few wide cells that list more (around a node
@@ -425,6 +428,10 @@ def facet_cells(triangles: np.ndarray, reach: float) -> FacetCells:
         cells_of.append(flat)
         facets_of.append(np.full(len(flat), f))
     cells_of, facets_of = np.concatenate(cells_of), np.concatenate(facets_of)
+    corner = lo + np.stack(np.unravel_index(cells_of, shape), axis=1) * cell
+    grown = reach + TABLE_SLACK * float(np.abs(triangles).max(initial=0.0))
+    meets = triangles_meet_box(triangles[facets_of], corner - grown, corner + cell + grown)
+    cells_of, facets_of = cells_of[meets], facets_of[meets]
     n_cells = int(np.prod(shape))
     order = np.lexsort((facets_of, cells_of))
     cells_of, facets_of = cells_of[order], facets_of[order]
@@ -899,10 +906,11 @@ def check_face(mesh: Mesh, config) -> None:
 
 
 def triangles_meet_box(triangles: np.ndarray, lo, hi) -> np.ndarray:
-    """(T,) bool: the triangles that meet the box [lo, hi] (separating axes: the box's three
-    axes, the triangle's normal and the nine cross products of their edges)."""
+    """(T,) bool: the triangles that meet the box [lo, hi] (3,), or each its own box (T, 3)
+    (separating axes: the box's three axes, the triangle's normal and the nine cross products
+    of their edges)."""
     centre, half = 0.5 * (np.asarray(lo) + np.asarray(hi)), 0.5 * (np.asarray(hi) - np.asarray(lo))
-    v = triangles - centre  # (T, 3, 3)
+    v = triangles - centre[..., None, :]  # (T, 3, 3)
     edges = np.roll(v, -1, axis=1) - v
     axes = [np.broadcast_to(np.eye(3)[k], (len(v), 3)) for k in range(3)]
     axes.append(np.cross(edges[:, 0], edges[:, 1]))
@@ -910,7 +918,7 @@ def triangles_meet_box(triangles: np.ndarray, lo, hi) -> np.ndarray:
     meets = np.ones(len(v), bool)
     for axis in axes:
         p = np.einsum("tkc,tc->tk", v, axis)
-        r = np.abs(axis) @ half
+        r = np.sum(np.abs(axis) * half, axis=-1)
         meets &= ~((p.min(axis=1) > r) | (p.max(axis=1) < -r))
     return meets
 
