@@ -689,7 +689,6 @@ def candidates(
             inside, (index[:, 0] * shape[1] + index[:, 1]) * shape[2] + index[:, 2], cells.table.shape[0] - 1
         )
         near, within = within_reach(k, rest[:, k], jnp.asarray(cells.table)[flat], radius)
-        # a cell's list is ascending: the facets within reach, moved to the front of the row, stay so
         pieces.append((rows, near, within, before))
         found = jnp.sum(within, axis=1, dtype=jnp.int32)
         if spills:
@@ -703,6 +702,8 @@ def candidates(
             pieces.append((who, far, far_within, before[held] + found[held]))
             found = found.at[who].add(jnp.sum(far_within, axis=1, dtype=jnp.int32), mode="drop")
         before = before + found
+    # a cell's list is ascending: the facets within reach, moved to the front of the row (its spill's
+    # after its table's), stay so
     ranked = jnp.full((n, room), t, jnp.int32)
     for who, near, within, start in pieces:
         place = jnp.where(within, start[:, None] + neighbors.running_count(within, axis=1) - 1, room)
