@@ -73,6 +73,12 @@ EXIT_COLUMNS = ("t_exit_s", "id", "diameter_m")
 SERIES_COLUMNS = ("t_s", "vz_m_s")
 SERIES_SPEED_LIMIT = 1e3  # m/s: no chute flow is faster; the distance's squares stay finite
 N_BOOTSTRAP = 200  # resamples of the observed exits for their part of the standard error
+# Adam's b1 in a fit: a first moment remembered for ~2 steps, not optax's ~10 (b1 0.9), a fit's
+# whole budget: from 0.125 below LIGGGHTS's wall friction at 45 degrees (2000 beads) b1 0.9 carried
+# the iterate 0.03 past it in 10 steps (experiments/results/calibration_size.md); on a noisy
+# quadratic (session script, 200 paths of 10 steps, three starts and noise levels) b1 0.5 ended
+# within 0.02 of the minimum in 81-100 % of the paths, b1 0.9 in 0-38 % from the far starts.
+MOMENTUM = 0.5
 
 
 class Observed(NamedTuple):
@@ -595,7 +601,7 @@ def calibrate(
     resume=None,
 ) -> Fit:
     """Fit `keys` (config keys of PARAMETERS) within `bounds` ({key: (lo, hi)}, default the
-    keys' defaults) to `observed`: projected Adam (optimise.descend) on the normalised values u
+    keys' defaults) to `observed`: projected Adam (optimise.descend, b1 MOMENTUM) on the normalised values u
     in [0, 1], its step `learning_rate` (in u) decaying to a tenth, the gradient from `smoothed`
     (perturbations of std `sigma` in u) over `seeds`, `n_steps` evaluations: `n_pairs` pairs per
     seed (default 2) at each but the last, which also runs u itself and `final_pairs`
@@ -661,6 +667,7 @@ def calibrate(
         learning_rate,
         start=None if resume is None else resume["descent"],
         save=None if checkpoint is None else save,
+        momentum=MOMENTUM,
     )
     last = estimates[-1]
     path = lo + u_path * (hi - lo)

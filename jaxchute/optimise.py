@@ -95,7 +95,7 @@ def penalised(value, gradient, cap, weight, floor=0.0, floor_weight=0.0):
     return J, dJ
 
 
-def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None, start=None, save=None):
+def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None, start=None, save=None, momentum=0.9):
     """Projected Adam from `inits` (deg): `evaluate(angles)` -> (J, dJ) arrays (one per track) at
     every iteration; after each Adam step the angles are projected into `bounds`. The step size
     decays from `learning_rate` (deg) to FINAL_RATE of it over the n_steps (cosine), so an
@@ -103,10 +103,10 @@ def descend(evaluate, inits, bounds, n_steps, learning_rate, report=None, start=
     (evaluated angles (n_steps, tracks), J, dJ, final angles). `report(k, angles, J, dJ)` is
     called after each evaluation (progress). `save(descent)` after each iteration, with what
     `start` takes to go on from there (a dict of arrays: the iterations done, the iterate, Adam's
-    state, the rows so far)."""
+    state, the rows so far). `momentum`: Adam's b1 (its first moment's decay per step)."""
     lo, hi = (float(b) for b in bounds)
     angle = jnp.clip(jnp.asarray(inits, jnp.float64), lo, hi)
-    adam = optax.adam(optax.cosine_decay_schedule(learning_rate, max(n_steps - 1, 1), alpha=FINAL_RATE))
+    adam = optax.adam(optax.cosine_decay_schedule(learning_rate, max(n_steps - 1, 1), alpha=FINAL_RATE), b1=momentum)
     state = adam.init(angle)
     rows = ([], [], [])
     first = 0
