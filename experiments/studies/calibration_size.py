@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import RESULTS, ROOT, log, run_liggghts, timed, write_report
+from experiments.common import RESULTS, ROOT, git_state, log, run_liggghts, timed, write_report
+from jaxchute import calibrate
 
 RUNS = RESULTS / "calibration_size_runs"
 CONFIG = ROOT / "configs" / "paper.toml"
@@ -88,11 +89,13 @@ def cmd_fit(args) -> None:
         "--overwrite",
         *[x for s in args.set for x in ("--set", s)],
     ]
+    head, dirty = git_state()
+    code = head + ("+" if dirty else "")  # the code the fit runs ("+": jaxchute's files uncommitted)
     log(" ".join(cmd[2:]))
     rc, wall, cpu = timed(cmd, ROOT, RUNS / f"{name}.stdout", log_path)
     shown = [str(Path(x).relative_to(ROOT)) if x.startswith(str(ROOT)) else x for x in cmd[4:]]
     record = {"command": " ".join(["jaxchute", cmd[3], *shown]), "rc": rc, "wall_s": wall, "cpu_s": cpu}
-    record.update(fit_record(name))
+    record.update(fit_record(name), adam_b1=calibrate.MOMENTUM, code=code)
     (RUNS / f"{name}.json").write_text(json.dumps(record, indent=1))
     log(f"fit {name}: rc {rc}, {wall:.0f} s wall, {cpu:.0f} s CPU")
 
@@ -138,14 +141,14 @@ def cmd_report(args) -> None:
         f"[{BOUNDS[0]}, {BOUNDS[1]}]: `python -m experiments.studies.calibration_size liggghts`, "
         "then `... fit [--start X --out NAME]`, then `... report --fits NAME...`.",
         "",
-        "| fit | start | iterations | simulations | wall / CPU (min) | fitted | SE | hidden | error |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| fit | code | Adam b1 | start | iterations | simulations | wall / CPU (min) | fitted | SE | hidden | error |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name in args.fits:
         rec = json.loads((RUNS / f"{name}.json").read_text())
         value, se, rows = rec["fitted"], rec["se"], rec["iterations"]
         lines.append(
-            f"| {name} | {rows[0][1]:.3g} | {len(rows)} | {rec['n_simulations']} | "
+            f"| {name} | {rec['code']} | {rec['adam_b1']} | {rows[0][1]:.3g} | {len(rows)} | {rec['n_simulations']} | "
             f"{rec['wall_s'] / 60:.1f} / {rec['cpu_s'] / 60:.1f} | {value:.4f} | {se:.4f} | {hidden:.3f} | "
             f"{value - hidden:+.4f} |"
         )
