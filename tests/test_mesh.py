@@ -200,7 +200,14 @@ def test_candidates_are_every_facet_within_reach():
     assert int(most) == max(len(e) for e in expected) and int(most) <= 64
     for row, e in zip(np.asarray(found), expected):
         np.testing.assert_array_equal(row[row < m.n], e)
-    assert 1 < int(crowd) < n_centre  # most of those near the centre in a wide cell
+    # the particles in a wide cell, counted on the host from the table's own grid: some of those
+    # near the fan's centre (a spill room of one less must then overflow)
+    index = np.floor((position - cells.origin) / cells.cell).astype(int)
+    inside = np.all((index >= 0) & (index < np.array(cells.shape)), axis=1)
+    clipped = np.clip(index, 0, np.array(cells.shape) - 1)
+    flat = np.where(inside, np.ravel_multi_index(tuple(clipped.T), cells.shape), -1)  # -1: the row outside
+    in_wide = inside & (cells.wide[flat] < len(cells.spill) - 1)
+    assert int(crowd) == int(in_wide.sum()) and int(crowd) > 1 and in_wide[n_centre:].sum() < int(crowd)
     short, _, overflowed = mesh.candidates(*args, room=64, spill_room=int(crowd) - 1)
     assert int(overflowed) == int(crowd)  # more than the room: the run grows it and reruns
     missed = [len(e) - int(np.sum(row < m.n)) for row, e in zip(np.asarray(short), expected)]
