@@ -154,11 +154,12 @@ def damp_tangent(state: State, keep, group=None, n_groups=0):
     return state.set(**fields)
 
 
-def _parts(model, particles, inputs, capacity, play, batched, facet_room=0, spill_room=0) -> StepParts:
+def _parts(model, particles, inputs, rooms, play, batched, facet_room=0, spill_room=0) -> StepParts:
     """`step.step_parts` of every case of a batch, vmapped over its leading axis (`batched`), or
-    of one case."""
+    of one case; `rooms`: (the pairs' contact list's, the walls')."""
+    capacity, wall_room = rooms
     if not batched:
-        return step_parts(model, particles, inputs, capacity, play, facet_room, spill_room)
+        return step_parts(model, particles, inputs, capacity, play, facet_room, spill_room, wall_room)
 
     def vmapped(i):
         if model.domain.mesh is None and StepParts._fields[i] in ("needs_facets", "find_facets"):
@@ -166,7 +167,7 @@ def _parts(model, particles, inputs, capacity, play, batched, facet_room=0, spil
 
         def run(*args):
             def one(p, c, pl, *a):
-                return step_parts(model, p, c, capacity, pl, facet_room, spill_room)[i](*a)
+                return step_parts(model, p, c, capacity, pl, facet_room, spill_room, wall_room)[i](*a)
 
             return jax.vmap(one)(particles, inputs, play, *args)
 
@@ -187,7 +188,7 @@ def batched_step(parts: StepParts):
 def make_chunk(
     model: Model,
     list_sizes,
-    contact_room,
+    rooms,
     observe=sample,
     damped=False,
     damping=UNIFORM,
@@ -227,12 +228,13 @@ def make_chunk(
             part, part_particles, part_nbrs = v_gather(state, particles, nbrs, subset.index)
             part = part.set(  # this chunk's need
                 contact_peak=jnp.zeros_like(part.contact_peak),
+                wall_peak=jnp.zeros_like(part.wall_peak),
                 list_peak=jnp.zeros_like(part.list_peak),
                 facet_peak=jnp.zeros_like(part.facet_peak),
                 facet_pair_peak=jnp.zeros_like(part.facet_pair_peak),
                 facet_spill_peak=jnp.zeros_like(part.facet_spill_peak),
             )
-            parts = _parts(model, part_particles, inputs, contact_room, subset.in_play, batched, facet_room, spill_room)
+            parts = _parts(model, part_particles, inputs, rooms, subset.in_play, batched, facet_room, spill_room)
             step = batched_step(parts)
 
             def one_step(carry):
@@ -335,19 +337,18 @@ class Programs:
         return out
 
     @staticmethod
-    def key(
-        size, contact_room, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM, facets=(0, 0, 0)
-    ):
-        """The key of a program: what its shape and code depend on (`facets`: a mesh wall's
+    def key(size, rooms, list_sizes, mesh=None, observe=sample, transform="plain", damping=UNIFORM, facets=(0, 0, 0)):
+        """The key of a program: what its shape and code depend on (`rooms`: of the pairs' and
+        the walls' contact lists; `facets`: a mesh wall's
         candidate facets per particle, the room of its candidate pairs and of the particles in
         its facet table's wide cells)."""
-        return (size, contact_room, tuple(list_sizes), mesh, observe, transform, damping, facets)
+        return (size, tuple(rooms), tuple(list_sizes), mesh, observe, transform, damping, facets)
 
     def chunk(
         self,
         model: Model,
         size: int,
-        contact_room: int,
+        rooms: tuple,
         list_sizes,
         mesh=None,
         observe=sample,
@@ -355,7 +356,7 @@ class Programs:
         damping: TangentDamping = UNIFORM,
         facets=(0, 0, 0),
     ):
-        key = self.key(size, contact_room, list_sizes, mesh, observe, transform, damping, facets)
+        key = self.key(size, rooms, list_sizes, mesh, observe, transform, damping, facets)
         table = self._table(model)
         if key not in table.cache:
             ahead = table.ahead.pop(key, None)
@@ -393,11 +394,11 @@ class _Table:
 
 def _jitted(model: Model, key):
     """The jitted chunk of `key` (Programs.key)."""
-    size, contact_room, list_sizes, mesh, observe, transform, damping, (_, facet_room, spill_room) = key
+    size, rooms, list_sizes, mesh, observe, transform, damping, (_, facet_room, spill_room) = key
     body = make_chunk(
         model,
         list_sizes,
-        contact_room,
+        rooms,
         observe,
         damped=transform == "tangent",
         damping=damping,

@@ -708,7 +708,7 @@ def _run_periodic(cfg, output, command) -> int:
 
     from jaxchute import periodic
 
-    results, _ = periodic.simulate(cfg, progress=True)
+    results, _ = periodic.simulate(cfg, progress=True, remember=True)
     out = output.path
     periodic.write(out, results, command, output=output)
     s, steady = results.series, results.steady

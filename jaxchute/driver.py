@@ -395,7 +395,7 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     `active` slots: its new state `state_new`, the lists of its subsets `part_nbrs` and whether
     a particle out of play came within `reached` (a batch each). Checked in this order: the
     lists' room (pairs and rows, candidate facets per particle, candidate facet pairs, particles
-    in the facet table's wide cells, contacts),
+    in the facet table's wide cells, the pairs' and the walls' contacts),
     the reach, faults. Reads device values; changes nothing."""
 
     def most(x):
@@ -415,6 +415,9 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     peak = most(state_new.contact_peak)  # the contacts the chunk needed
     if np.any(peak > capacities.contact_room(size)):
         return Verdict("grow", capacities.grown_contacts(size), count="n_overflows")
+    wall_peak = most(state_new.wall_peak)
+    if np.any(wall_peak > capacities.wall_room(size)):
+        return Verdict("grow", capacities.grown_walls(size), count="n_overflows")
     if np.any(most(reached)):
         return Verdict("everyone", capacities, count="n_reach_reruns")
     fault_step = np.asarray(jax.device_get(state_new.fault_step))
@@ -426,8 +429,8 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
         return Verdict("truncate", capacities, steps=min(good))
     if faulty:
         return Verdict("end", capacities, faulty=faulty)
-    seen = capacities.seen_contacts(size, int(peak.max())).seen_pairs(size, int(most(state_new.list_peak).max()))
-    return Verdict("accept", seen)
+    seen = capacities.seen_contacts(size, int(peak.max())).seen_walls(size, int(wall_peak.max()))
+    return Verdict("accept", seen.seen_pairs(size, int(most(state_new.list_peak).max())))
 
 
 def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None):
@@ -477,7 +480,7 @@ def _key_args(capacities: Capacities, m: int, options) -> tuple:
     mesh, observe, transform, tangent_damping = options
     return (
         m,
-        capacities.contact_room(m),
+        (capacities.contact_room(m), capacities.wall_room(m)),
         capacities.list_sizes(m),
         mesh,
         observe,

@@ -155,6 +155,7 @@ def collect(config, run: driver.CaseRun, capacities: Capacities | None = None) -
             "neighbor_capacity": capacity[0],
             "cell_capacity": capacity[1],
             "contact_capacity": capacities.contact_room(capacities.n) if capacities else 0,
+            "wall_contact_capacity": capacities.wall_room(capacities.n) if capacities else 0,
             "phi_bar": phi_bar,
             "precision": config.run.precision,
         },

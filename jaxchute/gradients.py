@@ -126,15 +126,23 @@ def rollout(
     checkpoint_every=0,
     facet_room=0,
     spill_room=0,
+    wall_room=None,
 ):
     """run(params, state, nbrs) -> (state, nbrs) after `n_steps` steps: pure, jit-able and
-    differentiable in params (and state) by jvp and grad. checkpoint_every > 0 runs the scan in
+    differentiable in params (and state) by jvp and grad; `contact_capacity`, `wall_room`: the
+    pairs' and the walls' contact lists' room (step.step_parts). checkpoint_every > 0 runs the scan in
     jax.checkpoint'ed chunks of that many steps, so reverse mode keeps n_steps / checkpoint_every
     carries and one chunk's residuals instead of every step's."""
 
     def run(params: Params, state: State, nbrs):
         parts = step_parts(
-            model, particles, inputs_of(model, params), contact_capacity, facet_room=facet_room, spill_room=spill_room
+            model,
+            particles,
+            inputs_of(model, params),
+            contact_capacity,
+            facet_room=facet_room,
+            spill_room=spill_room,
+            wall_room=wall_room,
         )
 
         def steps(carry, length):
@@ -194,15 +202,17 @@ def scalar_of_run(model: Model, begin: Start, n_steps: int, scalar, room=ROOM, c
     """f(params, state, nbrs) -> (scalar(final state, particles), Room) of an n_steps rollout
     from a Start (its particles; contact lists `room` times the start's)."""
     capacity = int(begin.capacities.contact_room(model.n) * room)
+    wall_room = int(begin.capacities.wall_room(model.n) * room)
     facet_room = int(begin.capacities.facet_pair_room(model.n) * room)
     spill_room = int(begin.capacities.facet_spill * room)
     particles = begin.particles
-    run = rollout(model, particles, n_steps, capacity, checkpoint_every, facet_room, spill_room)
+    run = rollout(model, particles, n_steps, capacity, checkpoint_every, facet_room, spill_room, wall_room)
 
     def f(params, state, nbrs):
         final, final_nbrs = run(params, state, nbrs)
         overflow = (
             (final.contact_peak > capacity)
+            | (final.wall_peak > wall_room)
             | (final.facet_pair_peak > facet_room)
             | (final.facet_spill_peak > spill_room)
         )

@@ -315,6 +315,7 @@ def initial_state(model: Model, inflow, capacities):
         fault_particle=jnp.full((), -1, jnp.int32),
         fault_speed=jnp.zeros((), dtype),
         contact_peak=jnp.zeros((), jnp.int32),
+        wall_peak=jnp.zeros((), jnp.int32),
         list_peak=jnp.zeros((), jnp.int32),
     )
     return particles, state, nbrs

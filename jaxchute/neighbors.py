@@ -83,12 +83,15 @@ def _wrapped(d, grid: Grid, axis: int):
 
 
 def wrap(position, grid: Grid):
-    """Positions (..., 3) m moved into the box along its periodic axes."""
+    """Positions (..., 3) m of a step moved into the box along its periodic axes: by one period
+    where a particle crossed a face (no particle goes a period in a step; `domain.max_speed`),
+    unchanged inside (lo + mod(x - lo, size) rounded every coordinate, and its fmod was ~2 %
+    of a step of the dense bed)."""
     if not any(grid.periodic):
         return position
     lo, size = jnp.asarray(grid.origin, position.dtype), jnp.asarray(grid.size, position.dtype)
-    inside = lo + jnp.mod(position - lo, size)
-    return jnp.where(jnp.asarray(grid.periodic), inside, position)
+    shift = jnp.where(position < lo, size, jnp.where(position >= lo + size, -size, 0.0))
+    return position + jnp.where(jnp.asarray(grid.periodic), shift, 0.0)
 
 
 def _axes(grid: Grid):

@@ -180,10 +180,11 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
     )
 
 
-def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None, start=None):
+def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None, start=None, remember=False):
     """Run the periodic chute of `config` at `angle_deg` (default chute.angle_deg) with the bed of
     `seed` (default insertion.seed), or from the bed `start` (an Inflow: periodic_bed.continued,
-    periodic_bed.tiled), for run.t_end; returns (PeriodicResults, the grown Capacities)."""
+    periodic_bed.tiled), for run.t_end; `remember`: start from the lists' room the last run of
+    the case kept, and keep this run's (driver.run); returns (PeriodicResults, the grown Capacities)."""
     from jaxchute import driver
     from jaxchute.engine import case_config
     from jaxchute.model import build, case_inputs
@@ -197,7 +198,13 @@ def simulate(config, angle_deg=None, seed=None, progress=False, capacities=None,
         raise ValueError(f"the bed has {len(inflow)} particles, the config {model.n}")
     case = driver.Case(case_inputs(model, angle), inflow, f"periodic {angle:g} deg seed {seed}")
     (run,), capacities = driver.run(
-        model, [case], observe=profiles, capacities=capacities, progress=progress, label=case.label
+        model,
+        [case],
+        observe=profiles,
+        capacities=capacities,
+        progress=progress,
+        label=case.label,
+        remember=remember,
     )
     return summarise(config, run, angle, seed), capacities
 

@@ -4,6 +4,7 @@ learned, kept beside the compilation cache.
 
     capacities = Capacities.initial(model)             # the first guess
     capacities = capacities.grown_contacts(n_held)     # after an overflow: a new value
+    capacities = capacities.grown_walls(n_held)        # the same, of the walls' contact lists
     capacities = recall(folder, config, angles)        # None: no run of this case kept one
     remember(folder, config, angles, capacities)       # after a run: its fitted room
 
@@ -63,10 +64,15 @@ FACET_PAIRS_AT_LEAST = 512
 # cells around a node where many facets meet, as the end wall's fan centre)
 FACET_SPILL = 8
 
-# a settled periodic bed (configs/periodic.toml: its lists grew to 9 pairs and 1.3 touching pairs
-# per particle, the base included): each growth is a compilation
-BED_PAIRS = 10.0
-BED_CONTACTS = 2.0
+# a periodic bed's first room, per sphere (the base included): configs/periodic.toml's bed needs
+# 5.4 pairs (each pair's radii plus the skin) and 1.0 touching pairs per sphere from its first
+# steps (5.5 and 1.0 tiled 2 x 2 after 1 s of flow), so ~1.2 x that: each growth is a compilation,
+# and a step pays for every row of the room (the old 10 and 2 made a step of the 9144-sphere bed
+# ~30 % slower than its fitted room: docs/measurements.md)
+BED_PAIRS = 6.5
+BED_CONTACTS = 1.25
+# ... and of its floor's contact list: the few spheres that slip between the base's touch it
+BED_WALL_CONTACTS = 0.02
 CONTACTS_ALL_PAIRS = 4  # touching pairs per particle a heap of beads has room for (~3 in a random pile)
 
 
@@ -76,14 +82,16 @@ class Capacities:
     overflow, grown by `grown_*` (new values), kept by the caller for its next runs.
 
     pairs: ((size, room for pairs), ...) once grown (else PAIRS_PER_PARTICLE per particle);
-    contacts: ((size, room for touching pairs and particles on a listed wall), ...) once grown
-    (else CONTACTS_PER_PARTICLE per particle, and one per particle up to CONTACTS_AT_LEAST);
-    row: particles per row of three cells; n: particles of the case; peaks: ((size, most
-    contacts a step of that size needed), ...) and pair_peaks: ((size, most pairs its lists
-    held), ...), seen by the runs so far (`seen_contacts`, `seen_pairs`), from which `fitted`
-    sizes the lists of later runs. facets: candidate facets per particle (K) of a mesh wall
-    (0: none), grown as the lists are; facet_pairs: ((size, room for candidate pairs of
-    flowing particles), ...) once grown (else FACET_PAIRS_PER_PARTICLE per particle);
+    contacts: ((size, room for touching pairs), ...) once grown (else CONTACTS_PER_PARTICLE per
+    particle, and one per particle up to CONTACTS_AT_LEAST); walls: the same of the walls'
+    contact lists (particles touching one listed wall, a mesh's touching candidate pairs), with
+    the same first guess; row: particles per row of three cells; n: particles of the case;
+    peaks, wall_peaks: ((size, most contacts a step of that size needed), ...) and pair_peaks:
+    ((size, most pairs its lists held), ...), seen by the runs so far (`seen_contacts`,
+    `seen_walls`, `seen_pairs`), from which `fitted` sizes the lists of later runs. facets:
+    candidate facets per particle (K) of a mesh wall (0: none), grown as the lists are;
+    facet_pairs: ((size, room for candidate pairs of flowing particles), ...) once grown (else
+    FACET_PAIRS_PER_PARTICLE per particle);
     facet_spill: particles in the wide cells of a mesh's facet table at a search (FACET_SPILL
     at first), grown as the lists are.
     """
@@ -94,6 +102,8 @@ class Capacities:
     contacts: tuple = ()
     peaks: tuple = ()
     pair_peaks: tuple = ()
+    walls: tuple = ()
+    wall_peaks: tuple = ()
     facets: int = 0
     facet_pairs: tuple = ()
     facet_spill: int = 0
@@ -114,6 +124,7 @@ class Capacities:
                 row=domain.row_capacity,
                 pairs=((n, math.ceil(BED_PAIRS * n)),),
                 contacts=((n, math.ceil(BED_CONTACTS * n)),),
+                walls=((n, max(math.ceil(BED_WALL_CONTACTS * n), min(n, CONTACTS_AT_LEAST))),),
             )
         if not domain.all_pairs:
             return cls(n=model.n, row=domain.row_capacity)
@@ -123,6 +134,7 @@ class Capacities:
             row=domain.row_capacity,
             pairs=tuple((m, max(m * (m - 1) // 2, 1)) for m in held),
             contacts=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
+            walls=tuple((m, CONTACTS_ALL_PAIRS * m) for m in held),
         )
 
     def list_sizes(self, n_held: int) -> tuple[int, int]:
@@ -142,10 +154,14 @@ class Capacities:
         return row * math.ceil(room / row), self.row
 
     def contact_room(self, n_held: int) -> int:
-        """Room of the contact lists of a step holding `n_held` particles (each size on its own:
-        a subset near the insertion face is denser than the whole flow)."""
-        first_guess = max(math.ceil(CONTACTS_PER_PARTICLE * n_held), min(n_held, CONTACTS_AT_LEAST))
-        return dict(self.contacts).get(n_held, first_guess)
+        """Room of the pairs' contact list of a step holding `n_held` particles (each size on its
+        own: a subset near the insertion face is denser than the whole flow)."""
+        return dict(self.contacts).get(n_held, _first_contact_room(n_held))
+
+    def wall_room(self, n_held: int) -> int:
+        """Room of the walls' contact lists of a step holding `n_held` particles: the most
+        particles touching one listed wall, or a mesh's touching candidate pairs."""
+        return dict(self.walls).get(n_held, _first_contact_room(n_held))
 
     def grown_lists(self, overflowed_nbrs, factor=GROWTH) -> Capacities:
         """More room where `overflowed_nbrs` ran out (pairs, for lists of its size, or places in
@@ -168,10 +184,16 @@ class Capacities:
         return dataclasses.replace(self, pairs=tuple(sorted(rooms.items())), facets=max(self.facets, facets))
 
     def grown_contacts(self, n_held: int, factor=CONTACT_GROWTH) -> Capacities:
-        """More room in the contact lists of steps holding `n_held` particles."""
+        """More room in the pairs' contact list of steps holding `n_held` particles."""
         contacts = dict(self.contacts)
         contacts[n_held] = int(self.contact_room(n_held) * factor) + 1
         return dataclasses.replace(self, contacts=tuple(sorted(contacts.items())))
+
+    def grown_walls(self, n_held: int, factor=CONTACT_GROWTH) -> Capacities:
+        """More room in the walls' contact lists of steps holding `n_held` particles."""
+        walls = dict(self.walls)
+        walls[n_held] = int(self.wall_room(n_held) * factor) + 1
+        return dataclasses.replace(self, walls=tuple(sorted(walls.items())))
 
     def facet_pair_room(self, n_held: int) -> int:
         """Room of a mesh's candidate pairs (particle, facet) in a step holding `n_held` particles."""
@@ -198,6 +220,10 @@ class Capacities:
         """These capacities, having seen steps holding `n_held` particles need room for `peak` contacts."""
         return dataclasses.replace(self, peaks=_raised(self.peaks, n_held, peak))
 
+    def seen_walls(self, n_held: int, peak: int) -> Capacities:
+        """These capacities, having seen steps holding `n_held` particles need room for `peak` wall contacts."""
+        return dataclasses.replace(self, wall_peaks=_raised(self.wall_peaks, n_held, peak))
+
     def seen_pairs(self, n_held: int, peak: int) -> Capacities:
         """These capacities, having seen the lists of steps holding `n_held` particles hold `peak` pairs."""
         if peak <= 0:  # no rebuild: nothing seen
@@ -210,18 +236,25 @@ class Capacities:
         `slack` times that to spare (its programs are compiled: a later run loads them), else
         `margin` above that need; the sizes not seen as they are."""
 
-        def fit(rooms, peaks, room_of):
+        def fit(rooms, peaks, room_of, least=lambda size: 1):
             rooms = dict(rooms)
             for size, peak in peaks:
                 room = room_of(size)
-                rooms[size] = room if peak <= room <= slack * peak else max(1, math.ceil(margin * peak))
+                rooms[size] = room if peak <= room <= slack * peak else max(least(size), math.ceil(margin * peak))
             return tuple(sorted(rooms.items()))
 
         return dataclasses.replace(
             self,
             contacts=fit(self.contacts, self.peaks, self.contact_room),
+            # a wall none touched in a run (a bed's floor) is touched in the next: room for a few
+            walls=fit(self.walls, self.wall_peaks, self.wall_room, lambda size: min(size, CONTACTS_AT_LEAST)),
             pairs=fit(self.pairs, self.pair_peaks, lambda size: self.list_sizes(size)[0]),
         )
+
+
+def _first_contact_room(n_held: int) -> int:
+    """The first guess of a contact list's room in a step holding `n_held` particles."""
+    return max(math.ceil(CONTACTS_PER_PARTICLE * n_held), min(n_held, CONTACTS_AT_LEAST))
 
 
 def _raised(peaks: tuple, n_held: int, peak: int) -> tuple:
@@ -253,6 +286,7 @@ def recall(folder, config, angles) -> Capacities | None:
             row=int(d["row"]),
             pairs=tuple((int(m), int(r)) for m, r in d["pairs"]),
             contacts=tuple((int(m), int(r)) for m, r in d["contacts"]),
+            walls=tuple((int(m), int(r)) for m, r in d.get("walls", [])),
             facets=int(d.get("facets", 0)),
             facet_pairs=tuple((int(m), int(r)) for m, r in d.get("facet_pairs", [])),
             facet_spill=int(d.get("facet_spill", 0)),
@@ -274,6 +308,7 @@ def remember(folder, config, angles, capacities: Capacities) -> None:
             "row": fitted.row,
             "pairs": fitted.pairs,
             "contacts": fitted.contacts,
+            "walls": fitted.walls,
             "facets": fitted.facets,
             "facet_pairs": fitted.facet_pairs,
             "facet_spill": fitted.facet_spill,

@@ -64,9 +64,11 @@ class State:
     step: steps done. n_rebuilds: neighbour-list builds so far.
     fault_step, fault_particle, fault_speed: first step, particle and its speed (m/s) with a NaN
         or a runaway speed (-1: none).
-    contact_peak: the most touching pairs, or particles touching one listed wall, in a step
-        since the chunk began: the room the contact lists need. Above their room the lists
-        overflowed (it stays at the first such step's count: the steps past it miss contacts).
+    contact_peak: the most touching pairs in a step since the chunk began: the room the pairs'
+        contact list needs. Above its room the list overflowed (it stays at the first such
+        step's count: the steps past it miss contacts).
+    wall_peak: the same of the walls' contact lists: the most particles touching one listed
+        wall, or a mesh's touching candidate pairs, in a step.
     list_peak: the most pairs a neighbour list held after a rebuild since the chunk began: the
         room the lists need (an overflowing list sets its error code instead).
     facets: (N, K) int32, a mesh wall's candidate facets per particle, ascending, padded with
@@ -96,6 +98,7 @@ class State:
     fault_particle: jnp.ndarray
     fault_speed: jnp.ndarray
     contact_peak: jnp.ndarray
+    wall_peak: jnp.ndarray
     list_peak: jnp.ndarray
     facets: jnp.ndarray
     facet_reference: jnp.ndarray

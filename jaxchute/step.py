@@ -150,7 +150,8 @@ def wall_forces(
     """Force, torque and new wall contact state {name: (N, W, ...)} of the walls' contacts, the
     most particles touching one listed wall (those past the first `capacity` are left out), and
     the candidate pairs of a mesh (those past `facet_room` are left out: an overflow).
-    `material`: (S,) by species; `up` (3,): the unit vector against gravity (walls fixed in the lab turn with it);
+    `capacity`: the walls' contact lists' room; `material`: (S,) by species; `up` (3,): the
+    unit vector against gravity (walls fixed in the lab turn with it);
     `mesh_rates`: a moving mesh's rates (mesh.Rates, CaseInputs.mesh_rates; None: its own).
 
     A listed wall (few particles touch it at a time: 81 of 2000 touch the half-pipe in the
@@ -335,23 +336,25 @@ def interact(
     capacity: int,
     facet_room=0,
     pairs: Callable | None = None,
+    wall_room: int | None = None,
 ) -> State:
     """Forces at the current positions (half-step velocities), then the second half kick.
-    `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many
-    touching pairs, and as many particles touching a listed wall; `facet_room`: for this many
+    `gravity` (3,) m/s^2 (inputs.gravity); `capacity`: room for this many touching pairs;
+    `wall_room`: for this many particles touching a listed wall, or touching pairs of a mesh
+    (default `capacity`); `facet_room`: for this many
     candidate pairs of a mesh. `pairs`: another layout's particle-particle contacts in place of
     `pair_forces` (state, particles, idx, model, material) -> (force, torque, contact state, touching
     pairs), for `idx` in its own format (experiments/tools/full_list.py)."""
     flowing = (state.status == FLOWING)[:, None]
+    wall_room = capacity if wall_room is None else wall_room
     if pairs is None:
         f_pair, t_pair, pair, n_pairs = pair_forces(state, particles, idx, model, inputs.pair_material, capacity)
     else:
         f_pair, t_pair, pair, n_pairs = pairs(state, particles, idx, model, inputs.pair_material)
     up = -gravity / jnp.sqrt(jnp.maximum(dot(gravity, gravity), 1e-30))
     f_wall, t_wall, wall, n_walls, facet_pairs = wall_forces(
-        state, particles, model, inputs.wall_material, capacity, up, facet_room, inputs.mesh_rates
+        state, particles, model, inputs.wall_material, wall_room, up, facet_room, inputs.mesh_rates
     )
-    n_contacts = jnp.maximum(n_pairs, n_walls).astype(jnp.int32)
     force = jnp.where(flowing, f_pair + f_wall + particles.mass[:, None] * gravity, 0.0)
     torque = jnp.where(flowing, t_pair + t_wall, 0.0)
     half = 0.5 * model.dt
@@ -370,15 +373,20 @@ def interact(
         pair=pair,
         wall=wall,
         # the need of the steps with every contact in the lists (a step past an overflow misses some)
-        contact_peak=jnp.where(
-            state.contact_peak > capacity, state.contact_peak, jnp.maximum(state.contact_peak, n_contacts)
-        ),
+        contact_peak=_peak(state.contact_peak, n_pairs, capacity),
+        wall_peak=_peak(state.wall_peak, n_walls, wall_room),
         facet_pair_peak=jnp.maximum(state.facet_pair_peak, facet_pairs),
         fault_step=jnp.where(first, state.step, state.fault_step),
         fault_particle=jnp.where(first, worst, state.fault_particle),
         # a diagnostic with no derivative: sqrt'(0) of a parked particle would put NaN into grad
         fault_speed=jnp.where(first, jax.lax.stop_gradient(jnp.sqrt(speed2[worst])), state.fault_speed),
     )
+
+
+def _peak(peak, count, room):
+    """The most contacts a list needed so far, `peak`, after a step that needed `count`: kept
+    as it is past the first step that overflowed the list's `room`."""
+    return jnp.where(peak > room, peak, jnp.maximum(peak, count.astype(jnp.int32)))
 
 
 class StepParts(NamedTuple):
@@ -402,11 +410,13 @@ def step_parts(
     play=None,
     facet_room: int = 0,
     spill_room: int = 0,
+    wall_room: int | None = None,
 ) -> StepParts:
-    """The StepParts of one case, for `step_with_rebuild`. `capacity`: the contact lists'
-    room; `play` (N,) marks the particles in play (in_play.py; default all): only those count
-    for a rebuild; `facet_room`: the room of a mesh's candidate pairs; `spill_room`: of the
-    particles in its facet table's wide cells at a search (mesh.candidates)."""
+    """The StepParts of one case, for `step_with_rebuild`. `capacity`: the pairs' contact
+    list's room; `wall_room`: the walls' (default `capacity`); `play` (N,) marks the particles
+    in play (in_play.py; default all): only those count for a rebuild; `facet_room`: the room
+    of a mesh's candidate pairs; `spill_room`: of the particles in its facet table's wide cells
+    at a search (mesh.candidates)."""
     grid = model.domain.grid
     gravity = inputs.gravity
 
@@ -453,7 +463,9 @@ def step_parts(
         if has_mesh
         else None,
         find_facets if has_mesh else None,
-        lambda state, nbrs: interact(state, particles, nbrs.idx, inputs, gravity, model, capacity, facet_room),
+        lambda state, nbrs: interact(
+            state, particles, nbrs.idx, inputs, gravity, model, capacity, facet_room, wall_room=wall_room
+        ),
     )
 
 

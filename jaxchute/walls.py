@@ -163,12 +163,14 @@ class EndWall:
 @dataclass(frozen=True)
 class Floor:
     """The periodic chute's flat floor y = `height` (m), unbounded in x and z: it holds up any
-    particle that slips between the frozen spheres of the rough base."""
+    particle that slips between the frozen spheres of the rough base. Listed: a few such
+    particles touch it, but in most steps one does (its law on every particle, when one was
+    near, was ~12 % of a step of the dense bed)."""
 
     height: float
     extent: tuple  # (x_lo, x_hi, z_lo, z_hi) m: the periodic box, for bounds and triangles
     name: str = "floor"
-    listed: bool = False
+    listed: bool = True
     material: str = "wall"
     surfaces: int = 1
 
@@ -177,8 +179,7 @@ class Floor:
         return _contact(position, radius, nearest)
 
     def near(self, position, radius, flowing):
-        """Only a flowing particle within its radius of the floor can touch it."""
-        return jnp.any(flowing & (position[:, 1] - radius < self.height))
+        return None
 
     def bounds(self):
         x_lo, x_hi, z_lo, z_hi = self.extent

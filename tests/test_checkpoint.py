@@ -117,7 +117,16 @@ def _state(n=6, p=9, seed=0, state_class=None):
     for f in dataclasses.fields(cls):
         if f.name in ("pair", "wall"):
             values[f.name] = {"history": rng.normal(size=(p if f.name == "pair" else n, 3))}
-        elif f.name in ("status", "step", "n_rebuilds", "fault_step", "fault_particle", "contact_peak", "list_peak"):
+        elif f.name in (
+            "status",
+            "step",
+            "n_rebuilds",
+            "fault_step",
+            "fault_particle",
+            "contact_peak",
+            "wall_peak",
+            "list_peak",
+        ):
             values[f.name] = rng.integers(-1, 5, size=(n,)).astype(np.int32)
         else:
             values[f.name] = rng.normal(size=(n, 3)).astype(np.float32)

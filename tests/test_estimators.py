@@ -92,6 +92,7 @@ def _state(position, velocity, rest, status, pairs, walls):
         fault_particle=jnp.zeros((), jnp.int32),
         fault_speed=jnp.zeros(()),
         contact_peak=jnp.zeros((), jnp.int32),
+        wall_peak=jnp.zeros((), jnp.int32),
         list_peak=jnp.zeros((), jnp.int32),
         facets=jnp.zeros((n, 0), jnp.int32),
         facet_reference=jnp.zeros((n, 3)),

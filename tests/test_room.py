@@ -58,7 +58,7 @@ def test_a_run_sees_the_contacts_its_steps_needed(learned):
 def test_the_room_kept_is_the_fitted_room(bed, learned):
     folder, model, _, grown = learned
     kept = room.recall(folder, bed, [bed.chute.angle_deg])
-    assert kept == dataclasses.replace(grown.fitted(), peaks=(), pair_peaks=())
+    assert kept == dataclasses.replace(grown.fitted(), peaks=(), pair_peaks=(), wall_peaks=())
 
 
 def test_room_for_the_peak_suffices_and_one_less_overflows(bed, learned):
@@ -91,6 +91,57 @@ def test_room_for_the_list_peak_suffices_and_one_less_overflows(bed, learned):
     assert short.n_overflows >= 1 and regrown.list_sizes(size)[0] >= pairs
     np.testing.assert_array_equal(short.state.position, run.state.position)
     np.testing.assert_array_equal(short.state.velocity, run.state.velocity)
+
+
+@pytest.fixture(scope="module")
+def chute():
+    """A short run of the small chute (its particles roll on the half-pipe, a listed wall) from
+    the first guess: (config, run, capacities)."""
+    config = load_config(SMALL, ["run.t_end=0.15", 'run.precision="float64"'])
+    model = build(config)
+    from jaxchute.insertion import make_inflow
+
+    case = driver.Case(case_inputs(model, config.chute.angle_deg), make_inflow(config))
+    (run,), grown = driver.run(model, [case], programs=Programs())
+    return config, run, grown
+
+
+def test_room_for_the_wall_peak_suffices_and_one_less_overflows(chute):
+    """The walls' contact lists have a room of their own: with exactly the most particles that
+    touched the half-pipe in a step nothing overflows and every number is the same; with one
+    place less the list overflows, grows and still changes no number."""
+    config, run, grown = chute
+    assert run.fault is None and run.n_overflows == 0
+    size, peak = max(grown.wall_peaks, key=lambda kept: kept[1])
+    assert 0 < peak <= grown.wall_room(size) and peak < size  # the wall's own need, not the pairs'
+
+    def rerun(room):
+        model = build(config)
+        case = driver.Case(case_inputs(model, config.chute.angle_deg), run.inflow)
+        walls = dict(grown.wall_peaks) | {size: room}
+        (again,), regrown = driver.run(
+            model, [case], programs=Programs(), capacities=dataclasses.replace(grown, walls=tuple(walls.items()))
+        )
+        return again, regrown
+
+    again, _ = rerun(peak)
+    assert again.n_overflows == 0
+    np.testing.assert_array_equal(again.state.position, run.state.position)
+    short, regrown = rerun(peak - 1)
+    assert short.n_overflows >= 1 and regrown.wall_room(size) > peak - 1
+    np.testing.assert_array_equal(short.state.position, run.state.position)
+    np.testing.assert_array_equal(short.state.velocity, run.state.velocity)
+
+
+def test_a_wall_room_is_fitted_to_at_least_a_few_contacts():
+    """A wall that no particle touched in a run (a bed's floor before a sphere slips through
+    the base) keeps room for CONTACTS_AT_LEAST in the next, not one: each growth is a compilation."""
+    caps = Capacities(n=2000, row=8, walls=((1024, 400), (2000, 900)))
+    fitted = caps.seen_walls(1024, 0).seen_walls(2000, 400).seen_walls(64, 10).fitted(margin=1.25, slack=1.5)
+    assert fitted.wall_room(1024) == room.CONTACTS_AT_LEAST
+    assert fitted.wall_room(2000) == 500  # 2.25 x its need: a quarter above it
+    assert fitted.wall_room(64) == 64  # 6.4 x its need, refitted, but not below min(size, CONTACTS_AT_LEAST)
+    assert Capacities(n=2000, row=8).wall_room(2000) == Capacities(n=2000, row=8).contact_room(2000)
 
 
 def test_fitted_keeps_rooms_that_fit_and_refits_the_others():

@@ -56,13 +56,16 @@ def settle(config, seconds, path: Path):
 
 
 def run_jaxchute(config, bed, steps):
-    """(wall s of the compiled run, results): the first run compiles, the second is timed."""
+    """(wall s of the compiled run, of the first run, results): the first run compiles; the
+    second, timed, starts from the room the first fitted, as a later run of the case does
+    (`room.remember` and `recall`, which `jaxchute run` uses)."""
     cfg = replace(config, run={"t_end": steps * config.run.dt})
     t0 = time.perf_counter()
     _, capacities = periodic.simulate(cfg, start=bed)
     first = time.perf_counter() - t0
+    periodic.simulate(cfg, start=bed, capacities=capacities.fitted())  # compiles the fitted room's programs
     t0 = time.perf_counter()
-    results, _ = periodic.simulate(cfg, start=bed, capacities=capacities)
+    results, _ = periodic.simulate(cfg, start=bed, capacities=capacities.fitted())
     return time.perf_counter() - t0, first, results
 
 

@@ -99,7 +99,8 @@ class Layouts:
         row_state = row_state.set(pair={f: v.reshape(n, self.k, -1) for f, v in row_state.pair.items()})
         self.half_start = (half_state, nbrs)
         self.row_start = (row_state, nbrs, rows, jnp.stack([most, jnp.zeros_like(most)]))
-        self.parts = step_parts(model, particles, inputs, self.room)
+        self.wall_room = capacities.wall_room(n)
+        self.parts = step_parts(model, particles, inputs, self.room, wall_room=self.wall_room)
         self.pairs_listed = int(jnp.sum(nbrs.idx[0] < n))
 
     def half_step(self, rebuild=None):
@@ -145,6 +146,7 @@ class Layouts:
                 model,
                 self.room,
                 pairs=partial(full_list.row_forces, width=width),
+                wall_room=self.wall_room,
             )
             return state, nbrs, rows, most
 

@@ -107,6 +107,7 @@ def item_of_results(r) -> Item:
         "neighbor_capacity",
         "cell_capacity",
         "contact_capacity",
+        "wall_contact_capacity",
         "sweep_n_cases",
         "sweep_n_slots",
         "sweep_n_devices",

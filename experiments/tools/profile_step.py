@@ -152,12 +152,19 @@ def profile(model, inputs, run, capacities, wall, reps, top, precision):
     print(
         f"warm-up run: {n_steps} steps in {wall:.1f} s (incl. compile); rebuilds {int(state.n_rebuilds)} "
         f"({1000 * int(state.n_rebuilds) / n_steps:.1f} per 1000 steps); list sizes {sizes}, "
-        f"contact lists {contact_room}; flowing {int(jnp.sum(state.status == FLOWING))} of {n}"
+        f"contact lists {contact_room} (pairs), {later.wall_room(n)} (walls); "
+        f"flowing {int(jnp.sum(state.status == FLOWING))} of {n}"
     )
     nbrs = neighbors.allocate(model.neighbor_fn, model.domain.grid, state.position, *sizes, particles.radius)
     state = state.set(pair=contact_fields(model.law, nbrs.idx.shape[1], model.dtype))  # open contacts: none kept
     parts = step_parts(
-        model, particles, inputs, contact_room, facet_room=later.facet_pair_room(n), spill_room=later.facet_spill
+        model,
+        particles,
+        inputs,
+        contact_room,
+        facet_room=later.facet_pair_room(n),
+        spill_room=later.facet_spill,
+        wall_room=later.wall_room(n),
     )
 
     position = np.asarray(state.position, float)
@@ -177,7 +184,7 @@ def profile(model, inputs, run, capacities, wall, reps, top, precision):
         )
     else:
         on_pipe = flowing & (np.hypot(position[:, 0], position[:, 1]) > model.domain.rim_radius - radius)
-        walls = f"particles on the half-pipe {int(on_pipe.sum())} (room {contact_room} each)"
+        walls = f"particles on the half-pipe {int(on_pipe.sum())} (room {later.wall_room(n)})"
     print(f"touching pairs {int(touching.sum())}, {walls}; list entries {len(i)} in room for {nbrs.idx.shape[1]}")
 
     def with_rebuilds(answer):
