@@ -77,15 +77,16 @@ def main(argv=None):
             for c in calls:
                 row = by_program[(*c["key"], c["first"])]
                 row[0], row[1], row[2] = row[0] + 1, row[1] + c["s"], row[2] + c["steps"]
-            for (size, contact_room, lists, first), (n, s, steps) in sorted(by_program.items()):
+            for (size, (contact_room, wall_room), lists, first), (n, s, steps) in sorted(by_program.items()):
                 what = "compiling" if first else "compiled "
                 print(
-                    f"    size {size:5d}  contact room {contact_room:5d}  lists {lists}  {what}  {n:3d} chunks "
+                    f"    size {size:5d}  contact rooms {contact_room:5d} / {wall_room:5d}  lists {lists}  {what}  "
+                    f"{n:3d} chunks "
                     f"{s:7.2f} s  {steps:7d} steps  {1e6 * s / max(steps, 1):7.1f} us/step"
                 )
-            for (size, contact_room), submitted, ready in ahead:
+            for (size, rooms), submitted, ready in ahead:
                 span = f"{submitted - t0:.1f} -> {ready - t0:.1f} s"
-                print(f"    in the background: size {size} room {contact_room}, {span}")
+                print(f"    in the background: size {size} rooms {rooms[0]} / {rooms[1]} (pairs / walls), {span}")
             capacities = kept[-1]
             need = ", ".join(
                 f"{size}: {peak} ({peak / size:.3f} per particle) in room {capacities.contact_room(size)}"
