@@ -347,3 +347,28 @@ def test_canonical_order_is_the_lexicographic_order_of_lower_higher(n):
     order = np.lexsort((higher, lower))
     np.testing.assert_array_equal(np.asarray(i), lower[order])
     np.testing.assert_array_equal(np.asarray(j), higher[order])
+
+
+def test_wrap_moves_by_one_period_only_where_a_particle_crossed_a_face():
+    """Periodic axes x and z of a box from -0.03 to 0.03 (x) and 0 to 0.06 (z): a particle inside
+    keeps its coordinates bit for bit, one just past a face comes back a period away, y (not
+    periodic) is never touched."""
+    grid = neighbors.Grid(
+        np.array([-0.03, -0.01, 0.0]), np.array([0.06, 0.05, 0.06]), 0.004, 0.001, periodic=(True, False, True)
+    )
+    position = jnp.asarray(
+        [
+            [0.0123456789, 0.02, 0.0312345678],  # inside
+            [0.0300001, 0.5, -0.0000002],  # past x's upper face and z's lower one; y far out, left alone
+            [-0.0300003, -0.2, 0.0600004],  # past x's lower face and z's upper one
+            [-0.03, 0.0, 0.06],  # on the lower face (inside) and on the upper face (outside)
+        ],
+        jnp.float64,
+    )
+    wrapped = np.asarray(neighbors.wrap(position, grid))
+    np.testing.assert_array_equal(wrapped[0], np.asarray(position[0]))
+    np.testing.assert_allclose(wrapped[1], [0.0300001 - 0.06, 0.5, 0.06 - 0.0000002], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(wrapped[2], [0.06 - 0.0300003, -0.2, 0.0000004], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(wrapped[3], [-0.03, 0.0, 0.0], rtol=0, atol=1e-15)
+    lo, hi = np.array([-0.03, 0.0]), np.array([0.03, 0.06])
+    assert np.all((wrapped[:, [0, 2]] >= lo) & (wrapped[:, [0, 2]] < hi))
