@@ -322,8 +322,9 @@ def remap_pairs(pair, old_idx, new_idx, n, capacity=None):
     A pair found in both lists keeps its values; a new pair starts from zero. Only places with
     a non-zero state (open contacts, at most `capacity`; default all) are carried, in the old
     list's order, which is that of their pairs (canonical: `build`, `in_play.gather` and
-    `scatter` and `model.fit` keep it), and each new pair looks itself up among them
-    (O(P_new log capacity); no sort).
+    `scatter` and `model.fit` keep it), and each looks itself up in the new list, which is in
+    canonical order too (O(capacity log P_new); no sort; the open contacts are a few of the
+    pairs, and a search of each new pair among them cost 4-5 x as many steps).
     """
     p_old = old_idx.shape[1]
     capacity = max(1, p_old if capacity is None else min(capacity, p_old))  # at least one place to look up
@@ -334,14 +335,13 @@ def remap_pairs(pair, old_idx, new_idx, n, capacity=None):
     live = live & (i < n) & (j < n)
     key = _pair_key(i, j, n)
     key = jnp.where(live, key, jnp.iinfo(key.dtype).max)
-    new_i, new_j = new_idx
-    new_key = _pair_key(new_i, new_j, n)
-    at = jnp.minimum(jnp.searchsorted(key, new_key), capacity - 1)
-    found = (key[at] == new_key) & (new_i < n) & (new_j < n)
+    new_key = _pair_key(*new_idx, n)  # ascending; its padding (n, n) above every live pair's key
+    p_new = new_key.shape[0]
+    at = jnp.minimum(jnp.searchsorted(new_key, key), p_new - 1)  # each open contact's place in the new list
+    where = jnp.where(live & (new_key[at] == key), at, p_new)
 
     def carry(x):
-        value = x[slot][at]
-        return jnp.where(found.reshape(found.shape + (1,) * (x.ndim - 1)), value, 0.0)
+        return jnp.zeros((p_new, *x.shape[1:]), x.dtype).at[where].set(x[slot], mode="drop")
 
     return map_pairs(carry, pair)
 

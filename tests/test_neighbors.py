@@ -91,13 +91,14 @@ def test_remap_follows_each_pair(old_pairs, new_pairs, room):
 
 
 def test_remap_carries_every_field_of_the_contact_state():
-    """Contact state is a pytree: every per-pair field (here a vector and a scalar one) follows its pair."""
+    """Contact state is a pytree: every per-pair field (here a vector and a scalar one) follows
+    its pair, from place 1 of the old list to place 1 of the new one, behind a new pair."""
     n = 4
-    old_idx, new_idx = _flat([(0, 1), (1, 2)], 3, n), _flat([(1, 2), (0, 3)], 3, n)
+    old_idx, new_idx = _flat([(0, 1), (1, 2)], 3, n), _flat([(0, 3), (1, 2)], 3, n)
     pair = {"history": jnp.asarray([[1.0, 2, 3], [4, 5, 6], [0, 0, 0]]), "spring": jnp.asarray([[7.0], [8.0], [0.0]])}
     got = neighbors.remap_pairs(pair, jnp.asarray(old_idx), jnp.asarray(new_idx), n)
-    np.testing.assert_array_equal(np.asarray(got["history"]), [[4, 5, 6], [0, 0, 0], [0, 0, 0]])
-    np.testing.assert_array_equal(np.asarray(got["spring"]), [[8.0], [0.0], [0.0]])
+    np.testing.assert_array_equal(np.asarray(got["history"]), [[0, 0, 0], [4, 5, 6], [0, 0, 0]])
+    np.testing.assert_array_equal(np.asarray(got["spring"]), [[0.0], [8.0], [0.0]])
 
 
 def test_a_pair_is_stored_the_same_way_whatever_its_cells():
