@@ -50,6 +50,16 @@ def base_positions(config, rng: np.random.Generator) -> np.ndarray:
     centre = np.full((*cells, 2), np.nan)
     reach = math.ceil(d / min(cell))  # cells within which a centre can be closer than d
     offsets = [(i, j) for i in range(-reach, reach + 1) for j in range(-reach, reach + 1) if (i, j) != (0, 0)]
+    offsets.sort(key=lambda o: o[0] ** 2 + o[1] ** 2)  # the nearest cells first: they rule out the most
+    period = np.array(side)
+
+    def close(cand, other):
+        """Whether each centre of `other` (k, 2) is nearer than d to the candidate beside it in
+        `cand` (k, 2), across the periodic floor; NaN (no centre) never is."""
+        gap = cand - other
+        gap -= period * np.round(gap / period)
+        return np.sum(gap**2, axis=1) < d**2
+
     count = 0
     for _ in range(RSA_ROUNDS):
         empty = np.isnan(centre[..., 0])
@@ -60,15 +70,18 @@ def base_positions(config, rng: np.random.Generator) -> np.ndarray:
         proposal[ci, cj] = cand
         priority = np.full(cells, -1)
         priority[ci, cj] = rank
-        ok = np.ones(len(ci), bool)
-        for di, dj in offsets:
-            ni, nj = (ci + di) % cells[0], (cj + dj) % cells[1]
-            for other, beats in ((centre[ni, nj], None), (proposal[ni, nj], priority[ni, nj] > rank)):
-                gap = cand - other
-                gap -= np.array(side) * np.round(gap / np.array(side))
-                close = np.sum(gap**2, axis=1) < d**2  # NaN (no centre) compares False
-                ok &= ~(close if beats is None else close & beats)
-        keep = np.flatnonzero(ok)[: target - count]
+        # a candidate is kept unless a kept centre, or a candidate of a higher rank, in a cell
+        # near it is too close: each test only on the candidates no earlier one ruled out
+        alive = np.arange(len(ci))
+        for against_kept in (True, False):
+            for di, dj in offsets:
+                ni, nj = (ci[alive] + di) % cells[0], (cj[alive] + dj) % cells[1]
+                if against_kept:
+                    out = close(cand[alive], centre[ni, nj])
+                else:
+                    out = close(cand[alive], proposal[ni, nj]) & (priority[ni, nj] > rank[alive])
+                alive = alive[~out]
+        keep = alive[: target - count]
         centre[ci[keep], cj[keep]] = cand[keep]
         count += len(keep)
         if count == target:
