@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
@@ -562,9 +561,9 @@ def run(
         """(inputs, particles, state, nbrs, keep) of case c at t = 0, on the host."""
         case = cases[c]
         if case.start is None:
-            particles, state, nbrs = initial_state(model, case.inflow, capacities)
+            particles, state, nbrs = initial_state(model, case.inflow, capacities, host=True)
         else:
-            particles, state, nbrs = resumed_state(model, case.inflow, capacities, case.start)
+            particles, state, nbrs = resumed_state(model, case.inflow, capacities, case.start, host=True)
         keep = np.asarray(case.keep, model.dtype)
         return jax.device_get((case.inputs, particles, state, nbrs, keep))
 
@@ -648,14 +647,16 @@ def run(
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
             steps = int(min(chunk_steps_max, np.min(last - at[active]), good_steps or chunk_steps_max))
-            status, z, velocity_z = jax.device_get((state.status, state.position[..., 2], state.velocity[..., 2]))
+            # whole arrays, sliced on the host: a slice on the device is a program to compile
+            status, position, velocity = jax.device_get((state.status, state.position, state.velocity))
+            z, velocity_z = position[..., 2], velocity[..., 2]
             radius = host_particles.radius  # fixed per case: no copy from the device
             subset = in_play.subsets(
                 status, z, velocity_z, radius, steps * model.dt, model.domain.face_z, everyone, active
             )
             size = subset.index.shape[1]
             extra = (keep, d_state) if tangent else ()
-            args = (jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
+            args = (np.asarray(steps, np.int32), inputs, state, nbrs, particles, place(subset), *extra)
             out = _call_chunk(programs, model, capacities, options, args, bar)
             if compile_ahead:  # the larger sizes' programs, while this one runs (not while it compiles)
                 _compile_ahead(programs, model, capacities, options, args)
@@ -708,4 +709,4 @@ def run(
 
 def host_particles_of(model: Model, case: Case):
     """The Particles of a case, on the host."""
-    return jax.device_get(make_particles(model, case.inflow))
+    return make_particles(model, case.inflow, host=True)

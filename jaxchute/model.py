@@ -78,12 +78,13 @@ class CaseInputs(NamedTuple):
 
 
 def materials(config, dtype):
-    """Effective contact properties by species pair (S, S) and by species against the wall (S,)."""
+    """Effective contact properties by species pair (S, S) and by species against the wall (S,):
+    host arrays (numpy), each value rounded once to `dtype`."""
     m, w = config.material, config.wall
     n_species = len(config.species)
 
     def table(value, shape):
-        return jnp.full(shape, value, dtype=dtype)
+        return np.full(shape, np.asarray(value, np.dtype(dtype)))
 
     E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
     G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
@@ -99,10 +100,10 @@ def materials(config, dtype):
 
 def against(particle, wall, n_species: int, dtype) -> contact.Material:
     """Effective contact properties (S,) of the particles ([material]) against a wall of
-    `wall`'s keys ([wall], or one [[mesh_material]])."""
+    `wall`'s keys ([wall], or one [[mesh_material]]): host arrays, as `materials`'."""
 
     def table(value):
-        return jnp.full(n_species, value, dtype=dtype)
+        return np.full(n_species, np.asarray(value, np.dtype(dtype)))
 
     E = contact.effective_youngs_modulus(
         particle.youngs_modulus, particle.poisson_ratio, wall.youngs_modulus, wall.poisson_ratio
@@ -236,12 +237,11 @@ def case_inputs(model: Model, angle_deg, config=None) -> CaseInputs:
     `config`'s ([material], [wall] and [[mesh_motion]]'s rpm and velocity: a case of the
     model's shape with other contact properties and rates). Gravity is computed
     here, in float64 on the host, and rounded once to the run's precision: the same bits however
-    the case is then batched."""
+    the case is then batched. Angle, gravity and materials are host arrays (numpy)."""
     gravity = chute.gravity_of(model.case, angle_deg)  # a vessel's own gravity: the angle does not enter
     pair, wall = (model.pair_material, model.wall_material) if config is None else materials(config, model.dtype)
-    return CaseInputs(
-        jnp.asarray(angle_deg, model.dtype), jnp.asarray(gravity, model.dtype), pair, wall, mesh_rates(model, config)
-    )
+    dtype = np.dtype(model.dtype)
+    return CaseInputs(np.asarray(angle_deg, dtype), np.asarray(gravity, dtype), pair, wall, mesh_rates(model, config))
 
 
 def mesh_rates(model: Model, config=None):
@@ -255,69 +255,75 @@ def mesh_rates(model: Model, config=None):
     return rates if wall.moves or wall.removable else None
 
 
-def make_particles(model: Model, inflow) -> Particles:
-    """The Particles of an inflow (insertion.Inflow) in the model's precision."""
+def make_particles(model: Model, inflow, host: bool = False) -> Particles:
+    """The Particles of an inflow (insertion.Inflow) in the model's precision: rounded on the host
+    (numpy), then put on the default device, or with `host` left there (nothing compiled)."""
     cfg, dt = model.case, model.dt
     radius = inflow.diameter / 2
     mass = cfg.material.density * 4.0 / 3.0 * np.pi * radius**3
     # a frozen sphere's mass: infinite in a contact's reduced mass m_i m_j / (m_i + m_j) to the
     # last bit (as a frozen atom's in LAMMPS), finite in float32
     mass[: model.domain.n_frozen] *= FROZEN_MASS
-    f = functools.partial(jnp.asarray, dtype=model.dtype)
-    return Particles(
+    f = functools.partial(np.asarray, dtype=np.dtype(model.dtype))
+    particles = Particles(
         radius=f(radius),
         mass=f(mass),
         inertia=f(0.4 * mass * radius**2),
-        species=jnp.asarray(inflow.species, jnp.int32),
-        release_step=jnp.asarray(np.ceil(inflow.release_time / dt - 1e-9), jnp.int32),
+        species=np.asarray(inflow.species, np.int32),
+        release_step=np.asarray(np.ceil(inflow.release_time / dt - 1e-9), np.int32),
         release_time=f(inflow.release_time),
         origin=f(inflow.position - inflow.release_time[:, None] * inflow.velocity),
         parking=f(model.domain.parking),
     )
+    return particles if host else jax.device_put(particles)
 
 
-def contact_fields(law, rows: int, dtype, walls: int | None = None) -> dict:
-    """Zero contact state of `law` for `rows` pairs, or (with `walls`) rows x walls."""
+def contact_fields(law, rows: int, dtype, walls: int | None = None, xp=jnp) -> dict:
+    """Zero contact state of `law` for `rows` pairs, or (with `walls`) rows x walls; `xp`:
+    jax.numpy, or numpy (on the host)."""
     lead = (rows,) if walls is None else (rows, walls)
-    return {name: jnp.zeros((*lead, size), dtype) for name, size in law.state_sizes.items()}
+    return {name: xp.zeros((*lead, size), dtype) for name, size in law.state_sizes.items()}
 
 
-def initial_state(model: Model, inflow, capacities):
+def initial_state(model: Model, inflow, capacities, host: bool = False):
     """Particles, the state at t = 0 (every particle waiting behind the face, the frozen ones
-    in place) and its list, of no pair yet (in_play.no_pairs)."""
+    in place) and its list, of no pair yet (in_play.no_pairs: host arrays). Built on the host
+    (numpy: no program to compile for each of its arrays), the particles and state then put on
+    the default device, or with `host` left there (a driver gathers a batch on the host before
+    it places it)."""
     if len(inflow) != model.n:
         raise ValueError(f"inflow has {len(inflow)} particles, the model was built for {model.n}")
-    particles = make_particles(model, inflow)
-    n, dtype = model.n, model.dtype
+    particles = make_particles(model, inflow, host=True)
+    n, dtype = model.n, np.dtype(model.dtype)
     pairs, cells = capacities.list_sizes(n)
     nbrs = in_play.no_pairs(model.neighbor_fn.update, n, pairs, cells, dtype)
-    zeros = jnp.zeros((n, 3), dtype)
+    i32 = functools.partial(np.array, dtype=np.int32)
     state = State(
         position=particles.origin,
-        velocity=jnp.asarray(inflow.velocity, dtype),
-        spin=zeros,
-        force=zeros,
-        torque=zeros,
-        pair=contact_fields(model.law, nbrs.idx.shape[1], dtype),
-        wall=contact_fields(model.law, n, dtype, model.domain.wall_slots + capacities.facets),
-        facets=jnp.full((n, capacities.facets), model.domain.mesh.mesh.n if model.domain.mesh else 0, jnp.int32),
-        facet_reference=jnp.asarray(in_play.stale(n, dtype, np, mesh.reference_width(model.domain.mesh))),
-        facet_peak=jnp.zeros((), jnp.int32),
-        facet_pair_peak=jnp.zeros((), jnp.int32),
-        facet_spill_peak=jnp.zeros((), jnp.int32),
-        status=jnp.asarray(np.where(np.arange(n) < model.domain.n_frozen, FROZEN, WAITING), jnp.int32),
-        exit_time=jnp.full((n,), jnp.nan, dtype),
-        exit_velocity=jnp.full((n, 3), jnp.nan, dtype),
-        exit_position=jnp.full((n, 3), jnp.nan, dtype),
-        step=jnp.zeros((), jnp.int32),
-        n_rebuilds=jnp.zeros((), jnp.int32),
-        fault_step=jnp.full((), -1, jnp.int32),
-        fault_particle=jnp.full((), -1, jnp.int32),
-        fault_speed=jnp.zeros((), dtype),
-        contact_peak=jnp.zeros((), jnp.int32),
-        list_peak=jnp.zeros((), jnp.int32),
+        velocity=np.asarray(inflow.velocity, dtype),
+        spin=np.zeros((n, 3), dtype),
+        force=np.zeros((n, 3), dtype),
+        torque=np.zeros((n, 3), dtype),
+        pair=contact_fields(model.law, nbrs.idx.shape[1], dtype, xp=np),
+        wall=contact_fields(model.law, n, dtype, model.domain.wall_slots + capacities.facets, xp=np),
+        facets=np.full((n, capacities.facets), model.domain.mesh.mesh.n if model.domain.mesh else 0, np.int32),
+        facet_reference=np.asarray(in_play.stale(n, dtype, np, mesh.reference_width(model.domain.mesh))),
+        facet_peak=i32(0),
+        facet_pair_peak=i32(0),
+        facet_spill_peak=i32(0),
+        status=np.where(np.arange(n) < model.domain.n_frozen, FROZEN, WAITING).astype(np.int32),
+        exit_time=np.full((n,), np.nan, dtype),
+        exit_velocity=np.full((n, 3), np.nan, dtype),
+        exit_position=np.full((n, 3), np.nan, dtype),
+        step=i32(0),
+        n_rebuilds=i32(0),
+        fault_step=i32(-1),
+        fault_particle=i32(-1),
+        fault_speed=np.zeros((), dtype),
+        contact_peak=i32(0),
+        list_peak=i32(0),
     )
-    return particles, state, nbrs
+    return (particles, state, nbrs) if host else (*jax.device_put((particles, state)), nbrs)
 
 
 def start_room(start: dict) -> tuple[int, int]:
@@ -326,14 +332,14 @@ def start_room(start: dict) -> tuple[int, int]:
     return int(np.shape(start["pairs"])[1]), int(np.shape(start["facets"])[1])
 
 
-def resumed_state(model: Model, inflow, capacities, start: dict):
+def resumed_state(model: Model, inflow, capacities, start: dict, host: bool = False):
     """Particles, state and list of every particle at t = 0 going on from `start`, a state a run
     ended with at a chunk boundary (filling.Settled.start, host arrays): its positions,
     velocities, spins, forces, torques and status; its open pair contacts `pairs` (2, C) with
     their state `pair`, put first in a list of the room of `capacities`; its wall contact state
     and candidate facets, padded to the room's facets with empty slots. `capacities` must hold
-    `start_room(start)`."""
-    particles, state, nbrs = initial_state(model, inflow, capacities)
+    `start_room(start)`. Built on the host, as `initial_state` (`host`: left there)."""
+    particles, state, nbrs = initial_state(model, inflow, capacities, host=True)
     n, dtype = model.n, model.dtype
     pairs, facets = start_room(start)
     room, slots = nbrs.idx.shape[1], capacities.facets
@@ -341,24 +347,25 @@ def resumed_state(model: Model, inflow, capacities, start: dict):
         raise ValueError(f"a start of {pairs} open contacts and {facets} facets per particle; room for {room}, {slots}")
     idx = np.full((2, room), n, np.int32)
     idx[:, :pairs] = np.asarray(start["pairs"])
-    pair = {k: np.zeros(v.shape, v.dtype) for k, v in jax.device_get(state.pair).items()}
+    pair = {k: np.zeros(v.shape, v.dtype) for k, v in state.pair.items()}
     for k in pair:
         pair[k][:pairs] = np.asarray(start["pair"][k])
     slots_saved = model.domain.wall_slots + facets  # the analytic walls', then the saved facets'
-    wall = {k: np.zeros(v.shape, v.dtype) for k, v in jax.device_get(state.wall).items()}
+    wall = {k: np.zeros(v.shape, v.dtype) for k, v in state.wall.items()}
     for k in wall:
         wall[k][:, :slots_saved] = np.asarray(start["wall"][k])
     facet_ids = np.array(state.facets)
     facet_ids[:, :facets] = np.asarray(start["facets"])
-    f = functools.partial(jnp.asarray, dtype=dtype)
+    f = functools.partial(np.array, dtype=np.dtype(dtype))  # copies: the start is the caller's
     state = state.set(
         **{k: f(start[k]) for k in ("position", "velocity", "spin", "force", "torque")},
-        status=jnp.asarray(start["status"], jnp.int32),
+        status=np.asarray(start["status"], np.int32),
         pair={k: f(v) for k, v in pair.items()},
         wall={k: f(v) for k, v in wall.items()},
-        facets=jnp.asarray(facet_ids, jnp.int32),
+        facets=np.asarray(facet_ids, np.int32),
     )
-    return particles, state, nbrs.set(idx=idx)
+    nbrs = nbrs.set(idx=idx)
+    return (particles, state, nbrs) if host else (*jax.device_put((particles, state)), nbrs)
 
 
 def fit(capacities, state: State, nbrs, *tangents, n_facets: int = 0):

@@ -239,8 +239,8 @@ def test_a_run_starts_from_a_list_of_no_pairs(config, all_particles, monkeypatch
     assert np.all(np.asarray(nbrs.idx) == model.n)
     assert np.all(np.abs(np.asarray(nbrs.reference_position)) >= in_play.STALE)
 
-    def built(model, inflow, capacities):
-        particles, state, _ = initial_state(model, inflow, capacities)
+    def built(model, inflow, capacities, host=False):
+        particles, state, _ = initial_state(model, inflow, capacities, host=host)
         listed = _listed(model, state, particles, capacities)
         assert np.any(np.asarray(listed.idx[0]) < model.n), "the waiting column should have neighbours"
         return particles, state, listed
