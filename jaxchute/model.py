@@ -78,13 +78,13 @@ class CaseInputs(NamedTuple):
 
 
 def materials(config, dtype):
-    """Effective contact properties by species pair (S, S) and by species against the wall (S,):
-    host arrays (numpy), each value rounded once to `dtype`."""
+    """Effective contact properties by species pair (S, S) and by species against the wall (S,),
+    each value rounded once to `dtype` on the host and put on the device (nothing compiled)."""
     m, w = config.material, config.wall
     n_species = len(config.species)
 
     def table(value, shape):
-        return np.full(shape, np.asarray(value, np.dtype(dtype)))
+        return jax.device_put(np.full(shape, np.asarray(value, np.dtype(dtype))))
 
     E_pp = contact.effective_youngs_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
     G_pp = contact.effective_shear_modulus(m.youngs_modulus, m.poisson_ratio, m.youngs_modulus, m.poisson_ratio)
@@ -100,10 +100,10 @@ def materials(config, dtype):
 
 def against(particle, wall, n_species: int, dtype) -> contact.Material:
     """Effective contact properties (S,) of the particles ([material]) against a wall of
-    `wall`'s keys ([wall], or one [[mesh_material]]): host arrays, as `materials`'."""
+    `wall`'s keys ([wall], or one [[mesh_material]]), made as `materials`' are."""
 
     def table(value):
-        return np.full(n_species, np.asarray(value, np.dtype(dtype)))
+        return jax.device_put(np.full(n_species, np.asarray(value, np.dtype(dtype))))
 
     E = contact.effective_youngs_modulus(
         particle.youngs_modulus, particle.poisson_ratio, wall.youngs_modulus, wall.poisson_ratio
@@ -237,11 +237,12 @@ def case_inputs(model: Model, angle_deg, config=None) -> CaseInputs:
     `config`'s ([material], [wall] and [[mesh_motion]]'s rpm and velocity: a case of the
     model's shape with other contact properties and rates). Gravity is computed
     here, in float64 on the host, and rounded once to the run's precision: the same bits however
-    the case is then batched. Angle, gravity and materials are host arrays (numpy)."""
+    the case is then batched (and put on the device: nothing compiled)."""
     gravity = chute.gravity_of(model.case, angle_deg)  # a vessel's own gravity: the angle does not enter
     pair, wall = (model.pair_material, model.wall_material) if config is None else materials(config, model.dtype)
     dtype = np.dtype(model.dtype)
-    return CaseInputs(np.asarray(angle_deg, dtype), np.asarray(gravity, dtype), pair, wall, mesh_rates(model, config))
+    angle, gravity = jax.device_put((np.asarray(angle_deg, dtype), np.asarray(gravity, dtype)))
+    return CaseInputs(angle, gravity, pair, wall, mesh_rates(model, config))
 
 
 def mesh_rates(model: Model, config=None):
