@@ -429,11 +429,15 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     return Verdict("accept", seen)
 
 
-def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None):
+def _keep_chunk(
+    model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None, compile_s=0.0
+):
     """Keep an accepted chunk in the ledger, for each case in the slots: its new records (those
     past its steps `at`), snapshot frames, chunk entry and forward-mode boundary values.
-    `samples`: the chunk's records (host); `state`, `d_state`: the batch after it. Returns (the
-    slots whose cases have ended, by their domain, by `until` or at `last`; the last step recorded)."""
+    `samples`: the chunk's records (host); `state`, `d_state`: the batch after it; `compile_s`:
+    the seconds of the chunk's wall spent on the first call of its program (`_call_chunk`).
+    Returns (the slots whose cases have ended, by their domain, by `until` or at `last`; the last
+    step recorded)."""
     record_steps = np.asarray(samples["step"])  # (records, slots)
     fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
     host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
@@ -449,7 +453,9 @@ def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particle
         c = slots.slot_case[s]
         keep_rows = fresh[:, s]
         ledger.records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
-        ledger.chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
+        ledger.chunks[c].append(
+            {"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s]), "compile_s": compile_s}
+        )
         if snapshot is not None:
             ledger.snapshots[c] += snapshot_frames(
                 {k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
@@ -487,13 +493,18 @@ def _key_args(capacities: Capacities, m: int, options) -> tuple:
 
 
 def _call_chunk(programs: Programs, model: Model, capacities: Capacities, options, args, bar):
-    """The chunk's outputs for `args` (steps, inputs, state, nbrs, particles, subset, ...), its
-    program compiled (or loaded) on a first call of its shape."""
+    """(the chunk's outputs for `args` (steps, inputs, state, nbrs, particles, subset, ...), s of
+    a first call): its program compiled (or loaded) on a first call of its shape. A first call's
+    seconds are its tracing, lowering and compiling or loading (or the wait for a program
+    compiled ahead): the chunk itself runs asynchronously, after the call returns; 0.0 after."""
     size = args[5].index.shape[1]
     key, program = programs.chunk(model, *_key_args(capacities, size, options))
-    if not programs.ran(model, key):
+    first = not programs.ran(model, key)
+    if first:
         bar.compiling(size)
-    return programs.call(model, key, program, args)
+    t = time.perf_counter()
+    out = programs.call(model, key, program, args)
+    return out, (time.perf_counter() - t if first else 0.0)
 
 
 def _compile_ahead(programs: Programs, model: Model, capacities: Capacities, options, args):
@@ -657,7 +668,7 @@ def run(
             size = subset.index.shape[1]
             extra = (keep, d_state) if tangent else ()
             args = (np.asarray(steps, np.int32), inputs, state, nbrs, particles, place(subset), *extra)
-            out = _call_chunk(programs, model, capacities, options, args, bar)
+            out, compile_s = _call_chunk(programs, model, capacities, options, args, bar)
             if compile_ahead:  # the larger sizes' programs, while this one runs (not while it compiles)
                 _compile_ahead(programs, model, capacities, options, args)
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
@@ -686,7 +697,18 @@ def run(
             at_boundary = False
             state, nbrs, d_state = state_new, nbrs_new, (out[5] if tangent else None)
             ended, reached_step = _keep_chunk(
-                model, ledger, slots, at, jax.device_get(samples), state, d_state, host_particles, last, t_chunk, until
+                model,
+                ledger,
+                slots,
+                at,
+                jax.device_get(samples),
+                state,
+                d_state,
+                host_particles,
+                last,
+                t_chunk,
+                until,
+                compile_s,
             )
             if ended:
                 end(ended, *jax.device_get((state, nbrs)))

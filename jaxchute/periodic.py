@@ -87,7 +87,9 @@ class PeriodicResults:
     segregation index); `profiles` (depth y of the bins' centres above the base plane (B,) m and
     per record velocity (T, B, 3) m/s, solid_fraction (T, B), concentration (T, B, S): each
     species' share of the solid volume); `steady`: the profiles averaged over the second half of
-    the run; counts; whether it completed, and the fault's message; `final`: every particle at
+    the run; counts; whether it completed, and the fault's message; wall_time_s, the run's wall
+    time (s), of which compile_time_s went to the first calls of its programs (tracing, lowering,
+    compiling or loading from the compilation cache: driver._call_chunk); `final`: every particle at
     the end (position m, velocity m/s, diameter m, species, frozen), from which a run can go on
     (`periodic_bed.continued`, `simulate(..., start=...)`) or LAMMPS can start (lammps.py)."""
 
@@ -105,6 +107,7 @@ class PeriodicResults:
     wall_time_s: float
     n_rebuilds: int
     final: dict = dataclasses.field(default_factory=dict)
+    compile_time_s: float = 0.0
 
 
 def segregation_index(height_by_species, large: int, small: int, bed_height):
@@ -170,6 +173,7 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
         message=run.fault or "",
         wall_time_s=float(run.wall_time_s),
         n_rebuilds=int(np.asarray(run.state.n_rebuilds)),
+        compile_time_s=float(sum(c.get("compile_s", 0.0) for c in run.chunks)),
         final={
             "position": np.asarray(run.state.position, float),
             "velocity": np.asarray(run.state.velocity, float),
@@ -214,6 +218,7 @@ def tree(results: PeriodicResults) -> dict:
         "completed": results.completed,
         "message": results.message,
         "wall_time_s": results.wall_time_s,
+        "compile_time_s": results.compile_time_s,
         "n_rebuilds": results.n_rebuilds,
         "series": results.series,
         "profiles": results.profiles,
