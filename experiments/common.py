@@ -39,13 +39,14 @@ RESULTS = ROOT / "experiments" / "results"
 # --------------------------------------------------------------------------------------------
 
 
-def timed(cmd, cwd, stdout_path, stderr_path=None, timeout=None):
-    """Run cmd (one process); return (returncode, wall s, CPU s of the child)."""
+def timed(cmd, cwd, stdout_path, stderr_path=None, timeout=None, env=None):
+    """Run cmd (one process; `env`: its environment, default this one's); return (returncode,
+    wall s, CPU s of the child: user + system)."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     with open(stdout_path, "w") as out, open(stderr_path or os.devnull, "w") as err:
         proc = subprocess.run(
-            cmd, cwd=cwd, stdout=out, stderr=err if stderr_path else subprocess.STDOUT, timeout=timeout
+            cmd, cwd=cwd, stdout=out, stderr=err if stderr_path else subprocess.STDOUT, timeout=timeout, env=env
         )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)

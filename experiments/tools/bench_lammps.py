@@ -25,7 +25,6 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -36,7 +35,7 @@ import jaxchute
 
 jaxchute.configure()
 
-from experiments.common import ROOT
+from experiments.common import ROOT, timed
 from jaxchute import lammps, periodic, periodic_bed
 from jaxchute.config import load_config, replace
 from jaxchute.results import load_group
@@ -69,16 +68,24 @@ def run_jaxchute(config, bed, steps):
 def run_lammps(config, bed, steps, procs, where: Path, dump_every=0):
     """(LAMMPS's loop seconds, its log) of `steps` steps on `procs` MPI processes."""
     lammps.write_deck(config, bed, where, steps, dump_every)
+    seconds, log, _, _ = run_deck(where, steps, procs)
+    return seconds, log
+
+
+def run_deck(where: Path, steps, procs):
+    """(LAMMPS's loop seconds, its log, the whole process's wall s and CPU s) of the deck
+    `lammps.write_deck` wrote in `where`, of `steps` steps, on `procs` MPI processes."""
     cmd = [shutil.which("lmp"), "-in", "in.periodic", "-log", "log.lammps"]
     if procs > 1:
         cmd = ["mpirun", "--allow-run-as-root", "--oversubscribe", "-np", str(procs), *cmd]
-    done = subprocess.run(cmd, cwd=where, capture_output=True, text=True)
-    if done.returncode:
-        raise RuntimeError(f"LAMMPS failed in {where}: {done.stdout[-2000:]}{done.stderr[-2000:]}")
-    seconds, n_steps, _ = lammps.loop_time(done.stdout)
+    code, wall, cpu = timed(cmd, where, where / "stdout.txt", where / "stderr.txt")
+    out = (where / "stdout.txt").read_text()
+    if code:
+        raise RuntimeError(f"LAMMPS failed in {where}: {out[-2000:]}{(where / 'stderr.txt').read_text()[-2000:]}")
+    seconds, n_steps, _ = lammps.loop_time(out)
     if n_steps != steps:
         raise RuntimeError(f"LAMMPS ran {n_steps} steps, not {steps}")
-    return seconds, done.stdout
+    return seconds, out, wall, cpu
 
 
 def profile_blocks(config, frames):

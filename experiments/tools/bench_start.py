@@ -1,0 +1,152 @@
+"""A short dense run's fixed cost (issue 28, part 3): whole processes as a user starts them.
+
+    python -m experiments.tools.bench_start [--config configs/periodic.toml] [--tile 2]
+        [--time 0.02] [--runs 3] [--cache DIR] [--work runs/bench_start] [--no-lammps]
+        [--out experiments/results/bench_start.md]
+
+The case: the config's periodic bed `--tile` times as wide and as long, with `--tile`^2 times its
+flowing spheres (tile 2 of configs/periodic.toml: 8000 on 1146 base spheres), run for `--time` s
+from its own lattice at rest, as `jaxchute run CONFIG --set ...` starts it. jaxchute: one
+warm-up process (it fills the compilation cache, `--cache` or the user's own), then `--runs`
+processes of `python -m jaxchute run`, each timed whole (wall, and CPU of the child: user +
+system); the steps' time is the run's own, from its results file (/periodic: wall_time_s less
+compile_time_s, the first calls of its programs), and the fixed cost is the whole process less
+the steps. LAMMPS (where `lmp` is on PATH): the same bed and steps as `jaxchute export-lammps`
+writes them (`lammps.write_deck`), `--runs` processes of `lmp` (bench_lammps.run_deck), its
+steps its own 'Loop time'. The table has each process and the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import h5py
+
+from experiments.common import ROOT, git_state, timed, write_report
+from jaxchute import periodic_bed
+from jaxchute.config import load_config
+
+
+def case_overrides(config, tile: int, seconds: float) -> list[str]:
+    """The --set overrides of the tiled case: `tile` x `tile` periods, `tile`^2 as many spheres, `seconds` s."""
+    p = config.periodic
+    return [
+        f"periodic.width={p.width * tile!r}",
+        f"periodic.length={p.length * tile!r}",
+        f"periodic.n_particles={p.n_particles * tile * tile}",
+        f"run.t_end={seconds!r}",
+    ]
+
+
+def run_jaxchute(config_path, overrides, out: Path, env) -> dict:
+    """One whole `python -m jaxchute run` process: its wall and CPU s, and its run's own times."""
+    cmd = [sys.executable, "-m", "jaxchute", "run", str(config_path), "--out", str(out), "--overwrite"]
+    for o in overrides:
+        cmd += ["--set", o]
+    log = out.with_suffix(".log")
+    code, wall, cpu = timed(cmd, ROOT, log, env=env)
+    if code:
+        sys.exit(f"jaxchute run failed ({code}) after {wall:.1f} s: {log.read_text()[-3000:]}")
+    with h5py.File(out, "r") as f:
+        g = f["periodic"]
+        run_wall, compiling = float(g.attrs["wall_time_s"]), float(g.attrs["compile_time_s"])
+    steps = run_wall - compiling
+    return {"wall": wall, "cpu": cpu, "steps": steps, "compile": compiling, "run": run_wall}
+
+
+def run_lammps(config, work: Path, runs: int) -> list[dict]:
+    """`runs` whole `lmp` processes of the case's bed and steps."""
+    from experiments.tools.bench_lammps import run_deck  # configures jax in this process (not the runs')
+    from jaxchute import lammps
+
+    steps = math.ceil(config.run.t_end / config.run.dt - 1e-9)
+    where = work / "lammps"
+    where.mkdir(parents=True, exist_ok=True)
+    lammps.write_deck(config, periodic_bed.inflow(config, config.insertion.seed), where, steps)
+    out = []
+    for _ in range(runs):
+        loop, _, wall, cpu = run_deck(where, steps, 1)
+        out.append({"wall": wall, "cpu": cpu, "steps": loop})
+    return out
+
+
+def rows(code: str, runs: list[dict]) -> list[str]:
+    """Markdown rows: each process, then the medians."""
+
+    def row(name, r):
+        fixed = r["wall"] - r["steps"]
+        extra = f"{r['compile']:.2f}" if "compile" in r else ""
+        return (
+            f"| {code} | {name} | {r['wall']:.2f} | {r['cpu']:.2f} | {r['steps']:.2f} | {extra} | {fixed:.2f} "
+            f"| {fixed / r['wall']:.0%} |"
+        )
+
+    median = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    return [row(str(i + 1), r) for i, r in enumerate(runs)] + [row("**median**", median)]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default=str(ROOT / "configs" / "periodic.toml"))
+    ap.add_argument("--tile", type=int, default=2, help="periods across and along (default %(default)s)")
+    ap.add_argument("--time", type=float, default=0.02, help="simulated s (default %(default)s)")
+    ap.add_argument("--runs", type=int, default=3, help="timed processes of each code (default %(default)s)")
+    ap.add_argument("--cache", help="JAXCHUTE_CACHE_DIR of the processes (default: the user's own)")
+    ap.add_argument("--work", default=str(ROOT / "runs" / "bench_start"), help="results files, logs, decks")
+    ap.add_argument("--no-lammps", action="store_true", help="skip LAMMPS even where lmp is on PATH")
+    ap.add_argument("--out", help="also write the table here (markdown)")
+    a = ap.parse_args(argv)
+    if a.tile < 1 or a.runs < 1 or not a.time > 0:
+        ap.error(f"--tile {a.tile}, --runs {a.runs}, --time {a.time}: allowed: whole numbers >= 1 and a time > 0")
+    work = Path(a.work)
+    work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ) if a.cache is None else dict(os.environ, JAXCHUTE_CACHE_DIR=a.cache)  # as the user's
+    overrides = case_overrides(load_config(a.config), a.tile, a.time)
+    config = load_config(a.config, overrides)
+    load_start, started = os.getloadavg()[0], time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    run_jaxchute(a.config, overrides, work / "warm_up.h5", env)  # fills the caches
+    mine = [run_jaxchute(a.config, overrides, work / f"run_{i}.h5", env) for i in range(a.runs)]
+    lmp = shutil.which("lmp")
+    theirs = run_lammps(config, work, a.runs) if lmp and not a.no_lammps else []
+    head, dirty = git_state()
+    n = config.periodic.n_particles
+    lines = [
+        "# A short dense run, whole processes: jaxchute against LAMMPS",
+        "",
+        f"Written by `python -m experiments.tools.bench_start {' '.join(argv if argv is not None else sys.argv[1:])}` "
+        f"on {started} at {head}{' (uncommitted changes)' if dirty else ''}; {os.cpu_count()} cores, load average "
+        f"{load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end; "
+        f"compilation cache `{env.get('JAXCHUTE_CACHE_DIR', '~/.cache/jaxchute/xla')}`, warmed by one process first.",
+        "",
+        f"The case: `{os.path.relpath(a.config, ROOT)}` tiled {a.tile} x {a.tile} ({n} spheres on "
+        f"{periodic_bed.n_base(config)} base spheres), {a.time:g} s "
+        f"({math.ceil(a.time / config.run.dt - 1e-9)} steps of {config.run.dt:g} s) from its lattice at rest: "
+        f"`jaxchute run {os.path.relpath(a.config, ROOT)} {' '.join('--set ' + o for o in overrides)}`"
+        + (f"; LAMMPS `{lmp}` on the same bed (`jaxchute export-lammps`'s deck), 1 process." if theirs else "."),
+        "",
+        "Whole: the process's wall and CPU (user + system) seconds. Steps: jaxchute's run's own wall time less "
+        "its programs' first calls (tracing, lowering, loading: the compile column), LAMMPS's 'Loop time'. "
+        "Fixed: whole wall less steps.",
+        "",
+        "| code | process | whole wall (s) | whole CPU (s) | steps (s) | compile or load (s) | fixed (s) "
+        "| fixed / whole |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+        *rows("jaxchute", mine),
+        *(rows("LAMMPS", theirs) if theirs else []),
+    ]
+    text = "\n".join(lines) + "\n"
+    if a.out:
+        write_report(a.out, text)
+    else:
+        print(text)
+
+
+if __name__ == "__main__":
+    main()
