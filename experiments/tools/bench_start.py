@@ -4,16 +4,18 @@
         [--time 0.02] [--runs 3] [--cache DIR] [--work runs/bench_start] [--no-lammps]
         [--out experiments/results/bench_start.md]
 
-The case: the config's periodic bed `--tile` times as wide and as long, with `--tile`^2 times its
-flowing spheres (tile 2 of configs/periodic.toml: 8000 on 1146 base spheres), run for `--time` s
-from its own lattice at rest, as `jaxchute run CONFIG --set ...` starts it. jaxchute: one
-warm-up process (it fills the compilation cache, `--cache` or the user's own), then `--runs`
-processes of `python -m jaxchute run`, each timed whole (wall, and CPU of the child: user +
-system); the steps' time is the run's own, from its results file (/periodic: wall_time_s less
-compile_time_s, the first calls of its programs), and the fixed cost is the whole process less
-the steps. LAMMPS (where `lmp` is on PATH): the same bed and steps as `jaxchute export-lammps`
-writes them (`lammps.write_deck`), `--runs` processes of `lmp` (bench_lammps.run_deck), its
-steps its own 'Loop time'. The table has each process and the medians.
+The case: the config's periodic bed `--tile` times as wide and as long, with `--tile`^2 times
+its flowing spheres (tile 2 of configs/periodic.toml: 8000 on 1146 base spheres), run for
+`--time` s from its own lattice at rest, as `jaxchute run CONFIG --set ...` starts it. jaxchute:
+one warm-up process (it fills the compilation cache, `--cache` or the user's own, and Python's
+bytecode caches: the children run without PYTHONDONTWRITEBYTECODE, as a user's shell does, or
+each would compile jaxchute's sources again), then `--runs` processes of `python -m jaxchute
+run`, each timed whole (wall, and CPU of the child: user + system); the steps' time is the run's
+own, from its results file (/periodic: wall_time_s less compile_time_s, the first calls of its
+programs), and the fixed cost is the whole process less the steps. LAMMPS (where `lmp` is on
+PATH): the same bed and steps as `jaxchute export-lammps` writes them (`lammps.write_deck`),
+`--runs` processes of `lmp` (bench_lammps.run_deck), its steps its own 'Loop time'. The table
+has each process and the medians.
 """
 
 from __future__ import annotations
@@ -107,7 +109,9 @@ def main(argv=None):
         ap.error(f"--tile {a.tile}, --runs {a.runs}, --time {a.time}: allowed: whole numbers >= 1 and a time > 0")
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ) if a.cache is None else dict(os.environ, JAXCHUTE_CACHE_DIR=a.cache)  # as the user's
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}  # as a user's shell
+    if a.cache is not None:
+        env["JAXCHUTE_CACHE_DIR"] = a.cache
     overrides = case_overrides(load_config(a.config), a.tile, a.time)
     config = load_config(a.config, overrides)
     load_start, started = os.getloadavg()[0], time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
