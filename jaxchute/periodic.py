@@ -89,7 +89,8 @@ class PeriodicResults:
     species' share of the solid volume); `steady`: the profiles averaged over the second half of
     the run; counts; whether it completed, and the fault's message; wall_time_s, the run's wall
     time (s), of which compile_time_s went to the first calls of its programs (tracing, lowering,
-    compiling or loading from the compilation cache: driver._call_chunk); `final`: every particle at
+    compiling or loading from the compilation cache: driver._call_chunk) and steps_time_s to the
+    rest of its chunks (the steps, and the host's work between chunks); `final`: every particle at
     the end (position m, velocity m/s, diameter m, species, frozen), from which a run can go on
     (`periodic_bed.continued`, `simulate(..., start=...)`) or LAMMPS can start (lammps.py)."""
 
@@ -108,6 +109,7 @@ class PeriodicResults:
     n_rebuilds: int
     final: dict = dataclasses.field(default_factory=dict)
     compile_time_s: float = 0.0
+    steps_time_s: float = 0.0
 
 
 def segregation_index(height_by_species, large: int, small: int, bed_height):
@@ -174,6 +176,7 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
         wall_time_s=float(run.wall_time_s),
         n_rebuilds=int(np.asarray(run.state.n_rebuilds)),
         compile_time_s=float(sum(c.get("compile_s", 0.0) for c in run.chunks)),
+        steps_time_s=float(sum(c["wall_s"] - c.get("compile_s", 0.0) for c in run.chunks)),
         final={
             "position": np.asarray(run.state.position, float),
             "velocity": np.asarray(run.state.velocity, float),
@@ -219,6 +222,7 @@ def tree(results: PeriodicResults) -> dict:
         "message": results.message,
         "wall_time_s": results.wall_time_s,
         "compile_time_s": results.compile_time_s,
+        "steps_time_s": results.steps_time_s,
         "n_rebuilds": results.n_rebuilds,
         "series": results.series,
         "profiles": results.profiles,

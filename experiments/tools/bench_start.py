@@ -11,8 +11,8 @@ one warm-up process (it fills the compilation cache, `--cache` or the user's own
 bytecode caches: the children run without PYTHONDONTWRITEBYTECODE, as a user's shell does, or
 each would compile jaxchute's sources again), then `--runs` processes of `python -m jaxchute
 run`, each timed whole (wall, and CPU of the child: user + system); the steps' time is the run's
-own, from its results file (/periodic: wall_time_s less compile_time_s, the first calls of its
-programs), and the fixed cost is the whole process less the steps. LAMMPS (where `lmp` is on
+own, from its results file (/periodic/steps_time_s: its chunks' wall less the first calls of their
+programs, compile_time_s), and the fixed cost is the whole process less the steps. LAMMPS (where `lmp` is on
 PATH): the same bed and steps as `jaxchute export-lammps` writes them (`lammps.write_deck`),
 `--runs` processes of `lmp` (bench_lammps.run_deck), its steps its own 'Loop time'. The table
 has each process and the medians.
@@ -47,20 +47,20 @@ def case_overrides(config, tile: int, seconds: float) -> list[str]:
     ]
 
 
-def run_jaxchute(config_path, overrides, out: Path, env) -> dict:
-    """One whole `python -m jaxchute run` process: its wall and CPU s, and its run's own times."""
+def run_jaxchute(config_path, overrides, out: Path, env, cwd=ROOT) -> dict:
+    """One whole `python -m jaxchute run` process (of the jaxchute in `cwd`): its wall and CPU s,
+    and its run's own times."""
     cmd = [sys.executable, "-m", "jaxchute", "run", str(config_path), "--out", str(out), "--overwrite"]
     for o in overrides:
         cmd += ["--set", o]
     log = out.with_suffix(".log")
-    code, wall, cpu = timed(cmd, ROOT, log, env=env)
+    code, wall, cpu = timed(cmd, cwd, log, env=env)
     if code:
         sys.exit(f"jaxchute run failed ({code}) after {wall:.1f} s: {log.read_text()[-3000:]}")
     with h5py.File(out, "r") as f:
         g = f["periodic"]
-        run_wall, compiling = float(g.attrs["wall_time_s"]), float(g.attrs["compile_time_s"])
-    steps = run_wall - compiling
-    return {"wall": wall, "cpu": cpu, "steps": steps, "compile": compiling, "run": run_wall}
+        times = {k: float(g.attrs[f"{k}_time_s"]) for k in ("wall", "compile", "steps")}
+    return {"wall": wall, "cpu": cpu, "steps": times["steps"], "compile": times["compile"], "run": times["wall"]}
 
 
 def run_lammps(config, work: Path, runs: int) -> list[dict]:
@@ -135,8 +135,8 @@ def main(argv=None):
         f"`jaxchute run {os.path.relpath(a.config, ROOT)} {' '.join('--set ' + o for o in overrides)}`"
         + (f"; LAMMPS `{lmp}` on the same bed (`jaxchute export-lammps`'s deck), 1 process." if theirs else "."),
         "",
-        "Whole: the process's wall and CPU (user + system) seconds. Steps: jaxchute's run's own wall time less "
-        "its programs' first calls (tracing, lowering, loading: the compile column), LAMMPS's 'Loop time'. "
+        "Whole: the process's wall and CPU (user + system) seconds. Steps: jaxchute's run's own chunks' wall "
+        "less their programs' first calls (tracing, lowering, loading: the compile column), LAMMPS's 'Loop time'. "
         "Fixed: whole wall less steps.",
         "",
         "| code | process | whole wall (s) | whole CPU (s) | steps (s) | compile or load (s) | fixed (s) "
