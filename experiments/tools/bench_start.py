@@ -21,6 +21,7 @@ has each process and the medians.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import math
 import os
 import shutil
@@ -127,7 +128,9 @@ def main(argv=None):
         f"Written by `python -m experiments.tools.bench_start {' '.join(argv if argv is not None else sys.argv[1:])}` "
         f"on {started} at {head}{' (uncommitted changes)' if dirty else ''}; {os.cpu_count()} cores, load average "
         f"{load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end; "
-        f"compilation cache `{env.get('JAXCHUTE_CACHE_DIR', '~/.cache/jaxchute/xla')}`, warmed by one process first.",
+        f"compilation cache `{env.get('JAXCHUTE_CACHE_DIR', '~/.cache/jaxchute/xla')}`, warmed by one process first; "
+        + ", ".join(f"{d} {importlib.metadata.version(d)}" for d in ("jax", "jaxlib", "ml_dtypes", "numpy"))
+        + ".",
         "",
         f"The case: `{os.path.relpath(a.config, ROOT)}` tiled {a.tile} x {a.tile} ({n} spheres on "
         f"{periodic_bed.n_base(config)} base spheres), {a.time:g} s "
