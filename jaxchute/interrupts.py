@@ -8,19 +8,25 @@ as exceptions that a run handles alike, and sections that they cannot cut.
 The driver writes its checkpoint on a KeyboardInterrupt, so a SIGTERM writes one too. A write
 of a results file or a checkpoint runs `deferred`: a signal arriving in it (where it would be
 raised inside h5py's C callbacks and come out as "Exception ignored ...") is raised after the
-write completed, so the file is the old one or the new one, never half of one. Standard library
-only (the CLI imports it before jax).
+write completed, so the file is the old one or the new one, never half of one. A SIGTERM that
+lands in one of the garbage collector's callbacks (jax's frees XLA buffers at every collection),
+where a raised exception is printed as "Exception ignored in ..." and dropped, is sent again
+RETRY_S later instead, once the callback has returned. Standard library only (the CLI imports it
+before jax).
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
+import os
 import signal
 import threading
 
 __all__ = ["Terminated", "install", "restore", "deferred", "exit_status"]
 
 EXIT_SIGINT, EXIT_SIGTERM = 128 + signal.SIGINT, 128 + signal.SIGTERM  # 130, 143: the shells' convention
+RETRY_S = 0.01  # s: a SIGTERM that arrived in a garbage collector's callback is sent again after this
 
 
 class Terminated(KeyboardInterrupt):
@@ -32,7 +38,21 @@ def exit_status(interrupt: BaseException) -> int:
     return EXIT_SIGTERM if isinstance(interrupt, Terminated) else EXIT_SIGINT
 
 
+def _in_gc_callback(frame) -> bool:
+    """Whether `frame` (or a frame that called it) is one of gc.callbacks' functions: there a
+    raised exception is printed and dropped."""
+    codes = {getattr(callback, "__code__", None) for callback in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False
+
+
 def _terminate(signum, frame):
+    if _in_gc_callback(frame):  # raised here it would be lost: the signal again once the callback is done
+        threading.Timer(RETRY_S, os.kill, (os.getpid(), signum)).start()
+        return
     raise Terminated()
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jaxchute import checkpoint as ck
+from jaxchute import interrupts
 from jaxchute.cli import main
 from jaxchute.results import load_results
 
@@ -376,6 +377,37 @@ def test_a_run_does_not_replace_an_earlier_runs_checkpoint(tmp_path, capsys):
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "r.h5.checkpoint exists" in line and "jaxchute resume" in line and "--overwrite" in line
     assert (tmp_path / "r.h5.checkpoint").read_bytes() == b"an interrupted run's work"
+
+
+def test_a_sigterm_that_lands_in_a_gc_callback_still_stops_the_command():
+    """SIGTERM handled while one of the garbage collector's callbacks runs (jax's frees XLA's
+    buffers at every collection), where a raised exception is printed and dropped, is sent again
+    once the callback is done: it still raises Terminated (the SIGTERM test below lost it so)."""
+    import gc
+    import os
+    import signal
+    import time
+
+    sent = []
+
+    def callback(phase, info):
+        if phase == "start" and not sent:
+            sent.append(True)
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):  # the handler runs here, inside the callback
+                pass
+
+    previous = interrupts.install()
+    gc.callbacks.append(callback)
+    try:
+        with pytest.raises(interrupts.Terminated):
+            gc.collect()
+            for _ in range(200):  # up to 2 s for the signal sent again
+                time.sleep(0.01)
+    finally:
+        gc.callbacks.remove(callback)
+        interrupts.restore(previous)
+    assert sent
 
 
 def test_sigterm_writes_a_checkpoint_and_exits_143_and_resume_writes_beside_it(tmp_path, monkeypatch):
