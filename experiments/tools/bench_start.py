@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.metadata
+import json
 import math
 import os
 import shutil
@@ -33,6 +34,7 @@ from pathlib import Path
 import h5py
 
 from experiments.common import ROOT, git_state, timed, write_report
+from experiments.tools import start_items
 from jaxchute import periodic_bed
 from jaxchute.config import load_config
 
@@ -48,20 +50,27 @@ def case_overrides(config, tile: int, seconds: float) -> list[str]:
     ]
 
 
-def run_jaxchute(config_path, overrides, out: Path, env, cwd=ROOT) -> dict:
+def run_jaxchute(config_path, overrides, out: Path, env, cwd=ROOT, marked=False) -> dict:
     """One whole `python -m jaxchute run` process (of the jaxchute in `cwd`): its wall and CPU s,
-    and its run's own times."""
-    cmd = [sys.executable, "-m", "jaxchute", "run", str(config_path), "--out", str(out), "--overwrite"]
+    and its run's own times; `marked`: the same command under start_items, and its items."""
+    command = ["run", str(config_path), "--out", str(out), "--overwrite"]
     for o in overrides:
-        cmd += ["--set", o]
+        command += ["--set", o]
+    marks = out.with_suffix(".marks.json")
+    cmd = [sys.executable, "-m", *(("experiments.tools.start_items", str(marks)) if marked else ("jaxchute",))]
     log = out.with_suffix(".log")
-    code, wall, cpu = timed(cmd, cwd, log, env=env)
+    started = time.time()
+    code, wall, cpu = timed([*cmd, *command], cwd, log, env=env)
+    ended = time.time()
     if code:
         sys.exit(f"jaxchute run failed ({code}) after {wall:.1f} s: {log.read_text()[-3000:]}")
     with h5py.File(out, "r") as f:
         g = f["periodic"]
         times = {k: float(g.attrs[f"{k}_time_s"]) for k in ("wall", "compile", "steps")}
-    return {"wall": wall, "cpu": cpu, "steps": times["steps"], "compile": times["compile"], "run": times["wall"]}
+    out = {"wall": wall, "cpu": cpu, "steps": times["steps"], "compile": times["compile"], "run": times["wall"]}
+    if marked:
+        out["items"] = start_items.items(json.loads(marks.read_text()), started, ended)
+    return out
 
 
 def run_lammps(config, work: Path, runs: int) -> list[dict]:
@@ -91,8 +100,30 @@ def rows(code: str, runs: list[dict]) -> list[str]:
             f"| {fixed / r['wall']:.0%} |"
         )
 
-    median = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    median = {k: statistics.median(r[k] for r in runs) for k in runs[0] if k != "items"}
     return [row(str(i + 1), r) for i, r in enumerate(runs)] + [row("**median**", median)]
+
+
+def item_rows(runs: list[dict]) -> list[str]:
+    """Markdown: jaxchute's processes item by item (start_items), the medians over the runs."""
+    names = list(runs[0]["items"])
+    lines = [
+        f"Where jaxchute's whole process goes (`--items`: the runs under `experiments.tools.start_items`), "
+        f"medians of {len(runs)} processes:",
+        "",
+        "| item | wall (s) | CPU (s) |",
+        "|---|---:|---:|",
+    ]
+    for name in names:
+        wall = statistics.median(r["items"][name][0] for r in runs)
+        cpus = [r["items"][name][1] for r in runs]
+        cpu = "" if cpus[0] is None else f"{statistics.median(cpus):.3f}"
+        lines.append(f"| {name} | {wall:.3f} | {cpu} |")
+    total = statistics.median(sum(w for w, _ in r["items"].values()) for r in runs)
+    lines.append(
+        f"| sum of the items (the whole process: {statistics.median(r['wall'] for r in runs):.3f}) | {total:.3f} | |"
+    )
+    return lines
 
 
 def main(argv=None):
@@ -104,6 +135,9 @@ def main(argv=None):
     ap.add_argument("--cache", help="JAXCHUTE_CACHE_DIR of the processes (default: the user's own)")
     ap.add_argument("--work", default=str(ROOT / "runs" / "bench_start"), help="results files, logs, decks")
     ap.add_argument("--no-lammps", action="store_true", help="skip LAMMPS even where lmp is on PATH")
+    ap.add_argument(
+        "--items", action="store_true", help="run jaxchute under start_items and add where its time goes, item by item"
+    )
     ap.add_argument("--out", help="also write the table here (markdown)")
     a = ap.parse_args(argv)
     if a.tile < 1 or a.runs < 1 or not a.time > 0:
@@ -117,7 +151,7 @@ def main(argv=None):
     config = load_config(a.config, overrides)
     load_start, started = os.getloadavg()[0], time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     run_jaxchute(a.config, overrides, work / "warm_up.h5", env)  # fills the caches
-    mine = [run_jaxchute(a.config, overrides, work / f"run_{i}.h5", env) for i in range(a.runs)]
+    mine = [run_jaxchute(a.config, overrides, work / f"run_{i}.h5", env, marked=a.items) for i in range(a.runs)]
     lmp = shutil.which("lmp")
     theirs = run_lammps(config, work, a.runs) if lmp and not a.no_lammps else []
     head, dirty = git_state()
@@ -148,6 +182,8 @@ def main(argv=None):
         *rows("jaxchute", mine),
         *(rows("LAMMPS", theirs) if theirs else []),
     ]
+    if a.items:
+        lines += ["", *item_rows(mine)]
     text = "\n".join(lines) + "\n"
     if a.out:
         write_report(a.out, text)
