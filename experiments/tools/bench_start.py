@@ -7,15 +7,17 @@
 The case: the config's periodic bed `--tile` times as wide and as long, with `--tile`^2 times
 its flowing spheres (tile 2 of configs/periodic.toml: 8000 on 1146 base spheres), run for
 `--time` s from its own lattice at rest, as `jaxchute run CONFIG --set ...` starts it. jaxchute:
-one warm-up process (it fills the compilation cache, `--cache` or the user's own, and Python's
-bytecode caches: the children run without PYTHONDONTWRITEBYTECODE, as a user's shell does, or
-each would compile jaxchute's sources again), then `--runs` processes of `python -m jaxchute
-run`, each timed whole (wall, and CPU of the child: user + system); the steps' time is the run's
-own, from its results file (/periodic/steps_time_s: its chunks' wall less the first calls of their
-programs, compile_time_s), and the fixed cost is the whole process less the steps. LAMMPS (where `lmp` is on
-PATH): the same bed and steps as `jaxchute export-lammps` writes them (`lammps.write_deck`),
-`--runs` processes of `lmp` (bench_lammps.run_deck), its steps its own 'Loop time'. The table
-has each process and the medians.
+warm-up processes (they fill the compilation cache, `--cache` or the user's own, and Python's
+bytecode caches, until one changes nothing in the compilation cache: a case's first run refits
+the lists' room it remembers, and the next compiles the programs of that room; at most `--warm-
+ups`; the children run without PYTHONDONTWRITEBYTECODE, as a user's shell does, or each would
+compile jaxchute's sources again), then `--runs` processes of `python -m jaxchute run`, each
+timed whole (wall, and CPU of the child: user + system); the steps' time is the run's own, from
+its results file (/periodic/steps_time_s: its chunks' wall less the first calls of their
+programs, compile_time_s), and the fixed cost is the whole process less the steps. LAMMPS (where
+`lmp` is on PATH): the same bed and steps as `jaxchute export-lammps` writes them
+(`lammps.write_deck`), `--runs` processes of `lmp` (bench_lammps.run_deck), its steps its own
+'Loop time'. The table has each process and the medians.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ import h5py
 
 from experiments.common import ROOT, git_state, timed, write_report
 from experiments.tools import start_items
-from jaxchute import periodic_bed
+from jaxchute import periodic_bed, runtime
 from jaxchute.config import load_config
 
 
@@ -71,6 +73,33 @@ def run_jaxchute(config_path, overrides, out: Path, env, cwd=ROOT, marked=False)
     if marked:
         out["items"] = start_items.items(json.loads(marks.read_text()), started, ended)
     return out
+
+
+def cache_state(env):
+    """What a run can change in the compilation cache of `env` (runtime.py: programs, and the
+    lists' room each case remembers, room.py): the programs' names and the room files' texts;
+    None without a cache."""
+    folder = env.get("JAXCHUTE_CACHE_DIR", runtime.default_cache_dir())  # default: ~/.cache/jaxchute/xla
+    if not folder:
+        return None
+    here = Path(folder).expanduser() / runtime.machine_key()
+    if not here.is_dir():
+        return frozenset()
+    return frozenset(
+        (str(f.relative_to(here)), f.read_text() if f.suffix == ".json" else "") for f in here.rglob("*") if f.is_file()
+    )
+
+
+def warm_up(config_path, overrides, work: Path, env, most: int) -> tuple[int, bool]:
+    """Warm-up processes until one leaves the compilation cache as it found it (a run of a case
+    whose room changed compiles the programs of the new room), at most `most`: (how many ran,
+    whether the last changed nothing)."""
+    for k in range(1, most + 1):
+        before = cache_state(env)
+        run_jaxchute(config_path, overrides, work / f"warm_up_{k}.h5", env)
+        if before is None or cache_state(env) == before:
+            return k, True
+    return most, False
 
 
 def run_lammps(config, work: Path, runs: int) -> list[dict]:
@@ -133,6 +162,12 @@ def main(argv=None):
     ap.add_argument("--time", type=float, default=0.02, help="simulated s (default %(default)s)")
     ap.add_argument("--runs", type=int, default=3, help="timed processes of each code (default %(default)s)")
     ap.add_argument("--cache", help="JAXCHUTE_CACHE_DIR of the processes (default: the user's own)")
+    ap.add_argument(
+        "--warm-ups",
+        type=int,
+        default=3,
+        help="at most this many warm-up processes, until one changes nothing in the cache (default %(default)s)",
+    )
     ap.add_argument("--work", default=str(ROOT / "runs" / "bench_start"), help="results files, logs, decks")
     ap.add_argument("--no-lammps", action="store_true", help="skip LAMMPS even where lmp is on PATH")
     ap.add_argument(
@@ -140,8 +175,11 @@ def main(argv=None):
     )
     ap.add_argument("--out", help="also write the table here (markdown)")
     a = ap.parse_args(argv)
-    if a.tile < 1 or a.runs < 1 or not a.time > 0:
-        ap.error(f"--tile {a.tile}, --runs {a.runs}, --time {a.time}: allowed: whole numbers >= 1 and a time > 0")
+    if a.tile < 1 or a.runs < 1 or a.warm_ups < 1 or not a.time > 0:
+        ap.error(
+            f"--tile {a.tile}, --runs {a.runs}, --warm-ups {a.warm_ups}, --time {a.time}: "
+            "allowed: whole numbers >= 1 and a time > 0"
+        )
     work = Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}  # as a user's shell
@@ -150,7 +188,7 @@ def main(argv=None):
     overrides = case_overrides(load_config(a.config), a.tile, a.time)
     config = load_config(a.config, overrides)
     load_start, started = os.getloadavg()[0], time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    run_jaxchute(a.config, overrides, work / "warm_up.h5", env)  # fills the caches
+    warm_ups, settled = warm_up(a.config, overrides, work, env, a.warm_ups)
     mine = [run_jaxchute(a.config, overrides, work / f"run_{i}.h5", env, marked=a.items) for i in range(a.runs)]
     lmp = shutil.which("lmp")
     theirs = run_lammps(config, work, a.runs) if lmp and not a.no_lammps else []
@@ -162,7 +200,9 @@ def main(argv=None):
         f"Written by `python -m experiments.tools.bench_start {' '.join(argv if argv is not None else sys.argv[1:])}` "
         f"on {started} at {head}{' (uncommitted changes)' if dirty else ''}; {os.cpu_count()} cores, load average "
         f"{load_start:.2f} at the start, {os.getloadavg()[0]:.2f} at the end; "
-        f"compilation cache `{env.get('JAXCHUTE_CACHE_DIR', '~/.cache/jaxchute/xla')}`, warmed by one process first; "
+        f"compilation cache `{env.get('JAXCHUTE_CACHE_DIR', '~/.cache/jaxchute/xla')}`, warmed by {warm_ups} "
+        f"process{'es' if warm_ups > 1 else ''} first ({'the last' if settled else 'even the last'} "
+        f"{'changed nothing in it' if settled else 'changed it'}); "
         + ", ".join(f"{d} {importlib.metadata.version(d)}" for d in ("jax", "jaxlib", "ml_dtypes", "numpy"))
         + ".",
         "",
