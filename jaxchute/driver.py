@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec, SingleDeviceSharding
 
@@ -433,11 +432,15 @@ def judge(capacities: Capacities, size: int, active, at, record_every: int, stat
     return Verdict("accept", seen.seen_pairs(size, int(most(state_new.list_peak).max())))
 
 
-def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None):
+def _keep_chunk(
+    model, ledger, slots, at, samples, state, d_state, host_particles, last, t_chunk, until=None, compile_s=0.0
+):
     """Keep an accepted chunk in the ledger, for each case in the slots: its new records (those
     past its steps `at`), snapshot frames, chunk entry and forward-mode boundary values.
-    `samples`: the chunk's records (host); `state`, `d_state`: the batch after it. Returns (the
-    slots whose cases have ended, by their domain, by `until` or at `last`; the last step recorded)."""
+    `samples`: the chunk's records (host); `state`, `d_state`: the batch after it; `compile_s`:
+    the seconds of the chunk's wall spent on the first call of its program (`_call_chunk`).
+    Returns (the slots whose cases have ended, by their domain, by `until` or at `last`; the last
+    step recorded)."""
     record_steps = np.asarray(samples["step"])  # (records, slots)
     fresh = np.diff(np.concatenate([at[None], record_steps]), axis=0) > 0
     host_status, rebuilds = (np.asarray(x) for x in jax.device_get((state.status, state.n_rebuilds)))
@@ -453,7 +456,9 @@ def _keep_chunk(model, ledger, slots, at, samples, state, d_state, host_particle
         c = slots.slot_case[s]
         keep_rows = fresh[:, s]
         ledger.records[c].append({k: np.asarray(v)[keep_rows, s] for k, v in samples.items()})
-        ledger.chunks[c].append({"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s])})
+        ledger.chunks[c].append(
+            {"step": int(record_steps[-1, s]), "wall_s": wall, "n_rebuilds": int(rebuilds[s]), "compile_s": compile_s}
+        )
         if snapshot is not None:
             ledger.snapshots[c] += snapshot_frames(
                 {k: np.asarray(v)[keep_rows, s] for k, v in snapshot.items()},
@@ -491,13 +496,18 @@ def _key_args(capacities: Capacities, m: int, options) -> tuple:
 
 
 def _call_chunk(programs: Programs, model: Model, capacities: Capacities, options, args, bar):
-    """The chunk's outputs for `args` (steps, inputs, state, nbrs, particles, subset, ...), its
-    program compiled (or loaded) on a first call of its shape."""
+    """(the chunk's outputs for `args` (steps, inputs, state, nbrs, particles, subset, ...), s of
+    a first call): its program compiled (or loaded) on a first call of its shape. A first call's
+    seconds are its tracing, lowering and compiling or loading (or the wait for a program
+    compiled ahead): the chunk itself runs asynchronously, after the call returns; 0.0 after."""
     size = args[5].index.shape[1]
     key, program = programs.chunk(model, *_key_args(capacities, size, options))
-    if not programs.ran(model, key):
+    first = not programs.ran(model, key)
+    if first:
         bar.compiling(size)
-    return programs.call(model, key, program, args)
+    t = time.perf_counter()
+    out = programs.call(model, key, program, args)
+    return out, (time.perf_counter() - t if first else 0.0)
 
 
 def _compile_ahead(programs: Programs, model: Model, capacities: Capacities, options, args):
@@ -565,9 +575,9 @@ def run(
         """(inputs, particles, state, nbrs, keep) of case c at t = 0, on the host."""
         case = cases[c]
         if case.start is None:
-            particles, state, nbrs = initial_state(model, case.inflow, capacities)
+            particles, state, nbrs = initial_state(model, case.inflow, capacities, host=True)
         else:
-            particles, state, nbrs = resumed_state(model, case.inflow, capacities, case.start)
+            particles, state, nbrs = resumed_state(model, case.inflow, capacities, case.start, host=True)
         keep = np.asarray(case.keep, model.dtype)
         return jax.device_get((case.inputs, particles, state, nbrs, keep))
 
@@ -651,15 +661,17 @@ def run(
             t_chunk = time.perf_counter()
             at = np.asarray(jax.device_get(state.step))
             steps = int(min(chunk_steps_max, np.min(last - at[active]), good_steps or chunk_steps_max))
-            status, z, velocity_z = jax.device_get((state.status, state.position[..., 2], state.velocity[..., 2]))
+            # whole arrays, sliced on the host: a slice on the device is a program to compile
+            status, position, velocity = jax.device_get((state.status, state.position, state.velocity))
+            z, velocity_z = position[..., 2], velocity[..., 2]
             radius = host_particles.radius  # fixed per case: no copy from the device
             subset = in_play.subsets(
                 status, z, velocity_z, radius, steps * model.dt, model.domain.face_z, everyone, active
             )
             size = subset.index.shape[1]
             extra = (keep, d_state) if tangent else ()
-            args = (jnp.asarray(steps, jnp.int32), inputs, state, nbrs, particles, place(subset), *extra)
-            out = _call_chunk(programs, model, capacities, options, args, bar)
+            args = (np.asarray(steps, np.int32), inputs, state, nbrs, particles, place(subset), *extra)
+            out, compile_s = _call_chunk(programs, model, capacities, options, args, bar)
             if compile_ahead:  # the larger sizes' programs, while this one runs (not while it compiles)
                 _compile_ahead(programs, model, capacities, options, args)
             state_new, nbrs_new, part_nbrs, reached, samples = out[:5]
@@ -688,7 +700,18 @@ def run(
             at_boundary = False
             state, nbrs, d_state = state_new, nbrs_new, (out[5] if tangent else None)
             ended, reached_step = _keep_chunk(
-                model, ledger, slots, at, jax.device_get(samples), state, d_state, host_particles, last, t_chunk, until
+                model,
+                ledger,
+                slots,
+                at,
+                jax.device_get(samples),
+                state,
+                d_state,
+                host_particles,
+                last,
+                t_chunk,
+                until,
+                compile_s,
             )
             if ended:
                 end(ended, *jax.device_get((state, nbrs)))
@@ -711,4 +734,4 @@ def run(
 
 def host_particles_of(model: Model, case: Case):
     """The Particles of a case, on the host."""
-    return jax.device_get(make_particles(model, case.inflow))
+    return make_particles(model, case.inflow, host=True)
