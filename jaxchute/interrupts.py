@@ -9,9 +9,10 @@ The driver writes its checkpoint on a KeyboardInterrupt, so a SIGTERM writes one
 of a results file or a checkpoint runs `deferred`: a signal arriving in it (where it would be
 raised inside h5py's C callbacks and come out as "Exception ignored ...") is raised after the
 write completed, so the file is the old one or the new one, never half of one. A SIGTERM that
-lands in one of the garbage collector's callbacks (jax's frees XLA buffers at every collection),
-where a raised exception is printed as "Exception ignored in ..." and dropped, is sent again
-RETRY_S later instead, once the callback has returned. Standard library only (the CLI imports it
+lands while the garbage collector runs (in one of its callbacks: jax's frees XLA buffers at
+every collection; or in a weakref callback or finalizer of what it collects), where a raised
+exception is printed as "Exception ignored in ..." and dropped, is sent again RETRY_S later
+instead, once the collection is over. Standard library only (the CLI imports it
 before jax).
 """
 
@@ -38,6 +39,14 @@ def exit_status(interrupt: BaseException) -> int:
     return EXIT_SIGTERM if isinstance(interrupt, Terminated) else EXIT_SIGINT
 
 
+_collecting = False  # while the garbage collector runs (`_track`, one of gc.callbacks while installed)
+
+
+def _track(phase, info):
+    global _collecting
+    _collecting = phase == "start"
+
+
 def _in_gc_callback(frame) -> bool:
     """Whether `frame` (or a frame that called it) is one of gc.callbacks' functions: there a
     raised exception is printed and dropped."""
@@ -50,7 +59,7 @@ def _in_gc_callback(frame) -> bool:
 
 
 def _terminate(signum, frame):
-    if _in_gc_callback(frame):  # raised here it would be lost: the signal again once the callback is done
+    if _collecting or _in_gc_callback(frame):  # raised here it would be lost: the signal again once it is done
         threading.Timer(RETRY_S, os.kill, (os.getpid(), signum)).start()
         return
     raise Terminated()
@@ -64,13 +73,19 @@ def install():
     """From now on SIGTERM raises `Terminated` in the main thread (SIGINT keeps Python's
     KeyboardInterrupt); returns the handler it replaced (None outside the main thread, where it
     does nothing: signals go to the main one)."""
-    return signal.signal(signal.SIGTERM, _terminate) if _in_main_thread() else None
+    if not _in_main_thread():
+        return None
+    if _track not in gc.callbacks:
+        gc.callbacks.insert(0, _track)  # first: it marks a collection before any other callback runs
+    return signal.signal(signal.SIGTERM, _terminate)
 
 
 def restore(previous) -> None:
     """Put back the SIGTERM handler `install` returned."""
     if previous is not None and _in_main_thread():
         signal.signal(signal.SIGTERM, previous)
+        if _track in gc.callbacks and previous is not _terminate:
+            gc.callbacks.remove(_track)
 
 
 _held: list | None = None  # while a deferred section runs: the signals that arrived in it
