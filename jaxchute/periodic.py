@@ -175,8 +175,8 @@ def summarise(config, run, angle_deg: float, seed: int) -> PeriodicResults:
         message=run.fault or "",
         wall_time_s=float(run.wall_time_s),
         n_rebuilds=int(np.asarray(run.state.n_rebuilds)),
-        compile_time_s=float(sum(c.get("compile_s", 0.0) for c in run.chunks)),
-        steps_time_s=float(sum(c["wall_s"] - c.get("compile_s", 0.0) for c in run.chunks)),
+        compile_time_s=float(sum(c["compile_s"] for c in run.chunks)),
+        steps_time_s=float(sum(c["wall_s"] - c["compile_s"] for c in run.chunks)),
         final={
             "position": np.asarray(run.state.position, float),
             "velocity": np.asarray(run.state.velocity, float),

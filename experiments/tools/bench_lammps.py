@@ -62,9 +62,10 @@ def run_jaxchute(config, bed, steps):
     t0 = time.perf_counter()
     _, capacities = periodic.simulate(cfg, start=bed)
     first = time.perf_counter() - t0
-    periodic.simulate(cfg, start=bed, capacities=capacities.fitted())  # compiles the fitted room's programs
+    later = capacities.fitted()
+    periodic.simulate(cfg, start=bed, capacities=later)  # compiles the fitted room's programs
     t0 = time.perf_counter()
-    results, _ = periodic.simulate(cfg, start=bed, capacities=capacities.fitted())
+    results, _ = periodic.simulate(cfg, start=bed, capacities=later)
     return time.perf_counter() - t0, first, results
 
 
