@@ -4,7 +4,7 @@ found by jaxchute's smoothed estimator against gradient-free optimisers on the s
 
     python -m experiments.studies.design_study [--particles 2000] [--budget 192] [--seeds 0,1]
         [--fresh-seeds 100,101,102,103] [--methods estimator cma optuna grid] [--cap 1.5]
-        [--floor 0.06] [--pairs 2] [--set K=V]... [--out DIR]
+        [--floor 0.06] [--pairs 2] [--set K=V]... [--out DIR] [--state DIR]
 
 The case: experiments.common's "dissipative" mixture (restitution and friction 0.5 for the
 particles and the walls) of `--particles`; the keys KEYS within BOUNDS (the angle, the wall
@@ -21,6 +21,14 @@ for the whole study: parameters.deepest_column):
 - optuna: its default TPE sampler (the `optuna` package), BATCH trials asked then told per batch;
 - grid: a coarse grid of L levels per key, L^4 points within the budget.
 
+Nothing is lost when it stops: every batch's J and S_w per point and seed are appended to
+`--state`/evaluations.jsonl (default runs/design_study/<a digest of the settings>), and asked again
+they are read back instead of run (CMA-ES, TPE and the grid ask the same points from the same
+answers, so a rerun replays up to where it stopped and goes on); the estimator's iterations are a
+checkpoint there (optimise_design's own, jaxchute.checkpoint), a finished method's log a JSON
+file. So the study can run one method per sitting (`--methods cma`, later `--methods optuna`...);
+the report covers every finished method of these settings.
+
 It reports, per method, the simulations it took to come within 1 SE of the best J any method
 found, its best design, and that design's J and S_w re-measured on `--fresh-seeds` (all of them
 in one batch); a method whose package is not installed is skipped with a line saying so. Writes
@@ -33,14 +41,16 @@ chute).
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from experiments.common import MIXTURES, RESULTS, log, write_report
-from jaxchute import estimators, parameters, runtime
+from experiments.common import MIXTURES, RESULTS, ROOT, log, write_report
+from jaxchute import checkpoint, estimators, parameters, runtime
 from jaxchute import sweep as sw
 from jaxchute.config import load_config
 from jaxchute.optimise import optimise_design, penalised
@@ -52,6 +62,7 @@ BOUNDS = {
     "insertion.velocity.z": (0.1, 0.4),
     "insertion.mass_rate": (0.04, 0.12),  # at most 0.126 kg/s at 0.1 m/s: the face carries a solid fraction 0.3
 }
+METHODS = ("estimator", "cma", "optuna", "grid")
 BATCH = 8  # points per batch of the gradient-free methods (CMA-ES's population)
 
 
@@ -59,10 +70,18 @@ class Evaluator:
     """J at points of the unit box (n, 4) on the study's seeds, one batch per call; keeps every
     evaluation in order (the simulations so far, J, its SE over seeds, the point)."""
 
-    def __init__(self, cfg, seeds, depth):
-        self.cfg, self.seeds, self.depth = cfg, list(seeds), depth
+    def __init__(self, cfg, seeds, depth, cache: Path | None = None):
+        self.cfg, self.seeds, self.depth, self.cache = cfg, list(seeds), depth, cache
         self.lo, self.hi = (np.array([BOUNDS[k][i] for k in KEYS]) for i in (0, 1))
         self.log = []  # (simulations after, J, SE, point in key units, S_w)
+        self.known = {}  # a batch's key -> (J, S_w) lists read from `cache`
+        if cache is not None and cache.is_file():
+            for line in cache.read_text().splitlines():
+                try:
+                    row = json.loads(line)
+                except json.JSONDecodeError:  # the last line of a run killed while writing it
+                    continue
+                self.known[row["key"]] = (row["J"], row["S_w"])
 
     @property
     def used(self) -> int:
@@ -74,6 +93,10 @@ class Evaluator:
 
     def per_seed(self, points, seeds):
         """(J (n, seeds), S_w (n, seeds)) of the points (key units) on `seeds`, one batch."""
+        key = json.dumps([[float(v) for v in x] for x in points] + [[int(s) for s in seeds]])
+        if key in self.known:
+            J, f = self.known[key]
+            return np.array(J, float), np.array(f, float)
         o = self.cfg.optimise
         variants = [(parameters.config_at(self.cfg, dict(zip(KEYS, x))), s) for x in points for s in seeds]
         results = sw.run_variants(self.cfg, variants, label="design study", column_depth=self.depth)
@@ -83,7 +106,12 @@ class Evaluator:
             zero = dict.fromkeys(estimators.SCALARS, 0.0)
             J.append(penalised(v, zero, o.max_exit_speed, o.penalty, o.min_throughput, o.throughput_penalty)[0])
             f.append(v["objective"])
-        return np.array(J).reshape(len(points), len(seeds)), np.array(f).reshape(len(points), len(seeds))
+        J, f = np.array(J).reshape(len(points), len(seeds)), np.array(f).reshape(len(points), len(seeds))
+        if self.cache is not None:
+            self.cache.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.cache, "a") as out:  # one line a batch: a line cut short by a kill is skipped on reading
+                out.write(json.dumps({"key": key, "J": J.tolist(), "S_w": f.tolist()}) + "\n")
+        return J, f
 
     def __call__(self, us):
         points = [self.values(u) for u in us]
@@ -102,12 +130,19 @@ def _se(values):
     return values.std(axis=1, ddof=1) / math.sqrt(n) if n > 1 else np.full(values.shape[0], np.nan)
 
 
-def run_estimator(cfg, seeds, budget, pairs, depth):
-    """optimise_design from the middle, as many iterations as the budget holds."""
+def run_estimator(cfg, seeds, budget, pairs, depth, state: Path):
+    """optimise_design from the middle, as many iterations as the budget holds; its iterations
+    checkpointed to `state`/estimator.ckpt (resumed from there when it is there)."""
     per_iteration = 2 * pairs * len(seeds)
     steps = max(1, budget // per_iteration)
     start = {k: 0.5 * sum(BOUNDS[k]) for k in KEYS}
-    design = optimise_design(cfg, list(KEYS), BOUNDS, start, steps, seeds, progress=True)
+    path = state / "estimator.ckpt"
+    resume = checkpoint.load(path)[1] if path.is_file() else None
+    saver = checkpoint.Checkpointer(path, 0, {"command": "design_study estimator"})
+    design = optimise_design(
+        cfg, list(KEYS), BOUNDS, start, steps, seeds, progress=True, checkpoint=saver, resume=resume
+    )
+    saver.done()  # its iterations are in the method's log file now
     f = np.array(design.scalars["value_objective"])
     return [
         ((k + 1) * per_iteration, float(j), math.nan, np.array(x), float(s))
@@ -155,12 +190,15 @@ def main(argv=None):
     p.add_argument("--budget", type=int, default=192, help="simulations per method")
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--fresh-seeds", default="100,101,102,103")
-    p.add_argument("--methods", nargs="+", default=["estimator", "cma", "optuna", "grid"])
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--cap", type=float, default=1.5, help="m/s, optimise.max_exit_speed")
     p.add_argument("--floor", type=float, default=0.06, help="kg/s, optimise.min_throughput")
     p.add_argument("--pairs", type=int, default=2, help="the estimator's antithetic pairs per seed")
     p.add_argument("--set", action="append", default=[], metavar="K=V", help="a config override (a short check)")
     p.add_argument("--out", default=str(RESULTS), metavar="DIR", help="where the report goes (default %(default)s)")
+    p.add_argument(
+        "--state", metavar="DIR", help="where evaluations and finished methods are kept (default: under runs/)"
+    )
     args = p.parse_args(argv)
     runtime.configure()
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -178,13 +216,27 @@ def main(argv=None):
     )
     parameters.check_design(cfg, list(KEYS), BOUNDS)
     depth = parameters.deepest_column(cfg, list(KEYS), BOUNDS, seeds + fresh)
+    settings = [args.particles, args.budget, seeds, fresh, args.cap, args.floor, args.pairs, args.set]
+    digest = hashlib.sha256(json.dumps(settings).encode()).hexdigest()[:12]
+    state = Path(args.state) if args.state else ROOT / "runs" / "design_study" / digest
+    log(f"design study: state in {state}")
+    cache = state / "evaluations.jsonl"
     logs, best_of, walls = {}, {}, {}
-    for method in args.methods:
+    for method in METHODS:  # those named run (or are read back); others finished before are read back
+        done = state / f"{method}.json"
+        if method not in args.methods and not done.is_file():
+            continue
+        if done.is_file():
+            saved = json.loads(done.read_text())
+            logs[method] = [(n, j, e, np.array(x), s) for n, j, e, x, s in saved["log"]]
+            best_of[method], walls[method] = np.array(saved["best"]), saved["wall_s"]
+            log(f"design study: {method} finished before ({done})")
+            continue
         t0 = time.perf_counter()
-        evaluate = Evaluator(cfg, seeds, depth)
+        evaluate = Evaluator(cfg, seeds, depth, cache)
         try:
             if method == "estimator":
-                logs[method], best_of[method] = run_estimator(cfg, seeds, args.budget, args.pairs, depth)
+                logs[method], best_of[method] = run_estimator(cfg, seeds, args.budget, args.pairs, depth, state)
             else:
                 logs[method] = {"cma": run_cma, "optuna": run_optuna, "grid": run_grid}[method](evaluate, args.budget)
                 best_of[method] = min(logs[method], key=lambda row: row[1])[3]
@@ -192,11 +244,13 @@ def main(argv=None):
             log(f"design study: {method} skipped ({e})")
             continue
         walls[method] = time.perf_counter() - t0
+        rows = [(n, j, e, [float(v) for v in x], s) for n, j, e, x, s in logs[method]]
+        done.write_text(json.dumps({"log": rows, "best": [float(v) for v in best_of[method]], "wall_s": walls[method]}))
         log(f"design study: {method}: {logs[method][-1][0]} simulations, {walls[method]:.0f} s")
-    report(args, cfg, seeds, fresh, depth, logs, best_of, walls)
+    report(args, cfg, seeds, fresh, depth, logs, best_of, walls, cache)
 
 
-def report(args, cfg, seeds, fresh, depth, logs, best_of, walls):
+def report(args, cfg, seeds, fresh, depth, logs, best_of, walls, cache=None):
     """The table (method, simulations, to within 1 SE, best J, fresh J and S_w, design) and figure."""
     import matplotlib
 
@@ -206,7 +260,7 @@ def report(args, cfg, seeds, fresh, depth, logs, best_of, walls):
     found = [row for rows in logs.values() for row in rows if np.isfinite(row[1])]
     best = min(found, key=lambda row: row[1])
     tolerance = best[2] if np.isfinite(best[2]) else 0.0
-    measure = Evaluator(cfg, fresh, depth)
+    measure = Evaluator(cfg, fresh, depth, cache)
     methods = list(best_of)
     J_fresh, f_fresh = measure.per_seed([best_of[m] for m in methods], fresh) if methods else ([], [])
     lines = [
