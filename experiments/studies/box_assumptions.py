@@ -115,19 +115,22 @@ def cmd_report(args) -> None:
         "from configs/experiment.toml (49 beads, 28 x 2 mm + 21 x 3 mm) and sweeps 15-60 deg x 10 seeds in one "
         "vmapped batch. Slopes are least-squares over all cases, per 15 deg, with their SE; t = slope / SE. "
         "'excess' is S_expt minus the mean S_expt of the same beads with species labels shuffled "
-        "(1000 shuffles): what a well-mixed heap in the same partitions would not give.",
+        "(1000 shuffles): what a well-mixed heap in the same partitions would not give. 'moving at t_end': "
+        "cases that reached run.t_end (5 s) with a bead faster than collection.rest_speed (their places "
+        "at t_end are used).",
         "",
         "| assumption | what changes | cases | S_expt slope /15 deg (SE) | t | trend | excess slope /15 deg (SE) | t | "
-        "S_expt at 15 / 60 deg | lost at 15 / 60 | wall s |",
-        "| --- | --- | ---: | ---: | ---: | --- | ---: | ---: | --- | --- | ---: |",
+        "S_expt at 15 / 60 deg | lost at 15 / 60 | moving at t_end | wall s |",
+        "| --- | --- | ---: | ---: | ---: | --- | ---: | ---: | --- | --- | ---: | ---: |",
     ]
     land = [
         "",
-        "Where the beads land (means over seeds): mean partition index of the small and large beads, "
-        "and the heap's spread (SD of the partition index), per angle.",
+        "Per angle: S_expt (mean and SE over seeds) and its shuffled floor; where the beads land (means over "
+        "seeds): the mean partition index of the small and large beads and the heap's spread (SD of the "
+        "partition index).",
         "",
-        "| assumption | angle (deg) | small | large | large - small | spread | beads in the box |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| assumption | angle (deg) | S_expt (SE) | floor | small | large | large - small | spread | in the box |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for i, (name, doc) in enumerate(done.items()):
@@ -141,12 +144,14 @@ def cmd_report(args) -> None:
             f"| {name} | {ASSUMPTIONS[name][0]} | {len(rows)} | {b * 15:+.4f} ({se * 15:.4f}) | {b / se:+.2f} | "
             f"{verdict(b, se)} | {be * 15:+.4f} ({see * 15:.4f}) | {be / see:+.2f} | "
             f"{table[angles[0]]['mean']:.3f} / {table[angles[-1]]['mean']:.3f} | "
-            f"{lost[angles[0]]:.1f} / {lost[angles[-1]]:.1f} | {doc['wall_s']:.0f} |"
+            f"{lost[angles[0]]:.1f} / {lost[angles[-1]]:.1f} | {sum(not r.get('completed', True) for r in rows)} | "
+            f"{doc['wall_s']:.0f} |"
         )
         for a in angles:
             w = landing(rows, a)
             land.append(
-                f"| {name} | {a:g} | {w['small']:.2f} | {w['large']:.2f} | {w['large'] - w['small']:+.2f} | "
+                f"| {name} | {a:g} | {table[a]['mean']:.3f} ({table[a]['se']:.3f}) | {table[a]['floor']:.3f} | "
+                f"{w['small']:.2f} | {w['large']:.2f} | {w['large'] - w['small']:+.2f} | "
                 f"{w['spread']:.2f} | {table[a]['collected']:.1f} |"
             )
         ax.errorbar(
